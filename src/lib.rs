@@ -1,0 +1,18 @@
+//! facecal: semantic calibration and tracker fine-tuning for facial rigs.
+//!
+//! Implements "Improving Facial Rig Semantics for Tracking and Retargeting" (Omens, Thurman,
+//! Yu, Fedkiw; Computer Graphics Forum 2026). Equation numbers refer to its supplementary
+//! material. Layout, bottom up:
+//!
+//! - [`rig`]: the [`rig::Rig`] trait and its frameworks (linear, blendshape, …);
+//! - [`optim`]: the one optimisation loop (SGD, L-BFGS) and the exact bounded-L1 QP;
+//! - [`tracker`]: geometry → controls behind the [`tracker::Tracker`] trait;
+//! - [`implicit`]: ∂ℓ/∂c → ∂ℓ/∂θ through the tracker (Eq. 8/36b) and Broyden estimates (Eq. 1-4);
+//! - [`paper`]: the paper's linear examples (Section 3), end to end.
+
+pub mod error;
+pub mod linalg;
+pub mod optim;
+pub mod rig;
+
+pub use error::{Error, Result};

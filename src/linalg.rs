@@ -1,0 +1,236 @@
+//! Small dense linear-algebra helpers over `faer` (f64). Everything here is sequential and
+//! deterministic; parallelism lives in the callers, split in a fixed way.
+
+use faer::{Mat, Side};
+
+/// Dot product (sequential, fixed order).
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    debug_assert_eq!(a.len(), b.len());
+    // Four accumulators: vectorises, and the order is fixed so the result is reproducible.
+    let mut s = [0.0f64; 4];
+    let chunks = a.len() / 4;
+    for k in 0..chunks {
+        let i = 4 * k;
+        s[0] += a[i] * b[i];
+        s[1] += a[i + 1] * b[i + 1];
+        s[2] += a[i + 2] * b[i + 2];
+        s[3] += a[i + 3] * b[i + 3];
+    }
+    let mut t = (s[0] + s[1]) + (s[2] + s[3]);
+    for i in 4 * chunks..a.len() {
+        t += a[i] * b[i];
+    }
+    t
+}
+
+/// y += alpha · x.
+pub fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi += alpha * xi;
+    }
+}
+
+/// Squared Euclidean norm.
+pub fn norm2(a: &[f64]) -> f64 {
+    dot(a, a)
+}
+
+/// Euclidean norm.
+pub fn norm(a: &[f64]) -> f64 {
+    norm2(a).sqrt()
+}
+
+/// Max-abs norm.
+pub fn norm_inf(a: &[f64]) -> f64 {
+    a.iter().fold(0.0f64, |m, x| m.max(x.abs()))
+}
+
+/// a − b.
+pub fn sub(a: &[f64], b: &[f64]) -> Vec<f64> {
+    a.iter().zip(b).map(|(x, y)| x - y).collect()
+}
+
+/// Gram matrix JᵀJ of a dense M×n matrix.
+pub fn gram(j: &Mat<f64>) -> Mat<f64> {
+    j.transpose() * j
+}
+
+/// A · x for a dense matrix and a slice.
+pub fn matvec(a: &Mat<f64>, x: &[f64]) -> Vec<f64> {
+    let mut y = vec![0.0; a.nrows()];
+    for (k, &xk) in x.iter().enumerate() {
+        if xk != 0.0 {
+            axpy(xk, a.col_as_slice(k), &mut y);
+        }
+    }
+    y
+}
+
+/// Aᵀ · y for a dense matrix and a slice.
+pub fn matvec_t(a: &Mat<f64>, y: &[f64]) -> Vec<f64> {
+    (0..a.ncols()).map(|k| dot(a.col_as_slice(k), y)).collect()
+}
+
+/// Dense matrix from a row-major slice.
+pub fn from_row_major(nrows: usize, ncols: usize, data: &[f64]) -> Mat<f64> {
+    Mat::from_fn(nrows, ncols, |i, j| data[i * ncols + j])
+}
+
+/// Row-major copy of a dense matrix.
+pub fn to_row_major(a: &Mat<f64>) -> Vec<f64> {
+    let mut out = Vec::with_capacity(a.nrows() * a.ncols());
+    for i in 0..a.nrows() {
+        for j in 0..a.ncols() {
+            out.push(a[(i, j)]);
+        }
+    }
+    out
+}
+
+/// Solution of the symmetric positive semi-definite system G x = b by the pseudo-inverse:
+/// eigenvalues below `rcond · λ_max` are dropped (minimum-norm solution). Returns x and the
+/// number of dropped directions.
+pub fn sym_pinv_solve(g: &Mat<f64>, b: &[f64], rcond: f64) -> (Vec<f64>, usize) {
+    let n = g.nrows();
+    if n == 0 {
+        return (Vec::new(), 0);
+    }
+    // Cholesky first: cheap and exact for the well-posed case.
+    if let Ok(llt) = g.llt(Side::Lower) {
+        let l = llt.L();
+        let mut min_d = f64::INFINITY;
+        let mut max_d = 0.0f64;
+        for i in 0..n {
+            let d = l[(i, i)] * l[(i, i)];
+            min_d = min_d.min(d);
+            max_d = max_d.max(d);
+        }
+        if min_d > rcond.sqrt() * max_d {
+            let mut x = Mat::from_fn(n, 1, |i, _| b[i]);
+            faer::linalg::solvers::Solve::solve_in_place(&llt, x.as_mut());
+            if x.col_as_slice(0).iter().all(|v| v.is_finite()) {
+                return (x.col_as_slice(0).to_vec(), 0);
+            }
+        }
+    }
+    let evd = match g.self_adjoint_eigen(Side::Lower) {
+        Ok(e) => e,
+        Err(_) => return (vec![0.0; n], n),
+    };
+    let u = evd.U();
+    let s = evd.S().column_vector();
+    let mut smax = 0.0f64;
+    for i in 0..n {
+        smax = smax.max(s[i].abs());
+    }
+    let tol = rcond * smax;
+    let mut x = vec![0.0; n];
+    let mut dropped = 0;
+    for k in 0..n {
+        let lam = s[k];
+        if lam <= tol || lam <= 0.0 {
+            dropped += 1;
+            continue;
+        }
+        let mut ub = 0.0;
+        for i in 0..n {
+            ub += u[(i, k)] * b[i];
+        }
+        let coef = ub / lam;
+        for i in 0..n {
+            x[i] += coef * u[(i, k)];
+        }
+    }
+    (x, dropped)
+}
+
+/// Pseudo-inverse of a general dense matrix (SVD, relative cutoff `rcond`).
+pub fn pinv(a: &Mat<f64>, rcond: f64) -> Mat<f64> {
+    let (m, n) = (a.nrows(), a.ncols());
+    let svd = match a.thin_svd() {
+        Ok(s) => s,
+        Err(_) => return Mat::zeros(n, m),
+    };
+    let s = svd.S().column_vector();
+    let k = s.nrows();
+    let smax = if k > 0 { s[0].abs() } else { 0.0 };
+    let mut out = Mat::<f64>::zeros(n, m);
+    for r in 0..k {
+        if s[r] <= rcond * smax || s[r] <= 0.0 {
+            continue;
+        }
+        let inv = 1.0 / s[r];
+        for i in 0..n {
+            let vi = svd.V()[(i, r)] * inv;
+            for j in 0..m {
+                out[(i, j)] += vi * svd.U()[(j, r)];
+            }
+        }
+    }
+    out
+}
+
+/// Solves the square system A x = b by LU with partial pivoting. Returns None when A is
+/// numerically singular (a non-finite solution or a tiny pivot).
+pub fn lu_solve(a: &Mat<f64>, b: &[f64]) -> Option<Vec<f64>> {
+    let n = a.nrows();
+    if a.ncols() != n || b.len() != n {
+        return None;
+    }
+    let lu = a.partial_piv_lu();
+    let u = lu.U();
+    let mut umax = 0.0f64;
+    let mut umin = f64::INFINITY;
+    for i in 0..n {
+        umax = umax.max(u[(i, i)].abs());
+        umin = umin.min(u[(i, i)].abs());
+    }
+    if n > 0 && (umin <= 1e-14 * umax || umax == 0.0) {
+        return None;
+    }
+    let mut x = Mat::from_fn(n, 1, |i, _| b[i]);
+    faer::linalg::solvers::Solve::solve_in_place(&lu, x.as_mut());
+    let x = x.col_as_slice(0).to_vec();
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+/// Squared Frobenius norm of a dense matrix.
+pub fn frob2(a: &Mat<f64>) -> f64 {
+    let mut s = 0.0;
+    for j in 0..a.ncols() {
+        s += norm2(a.col_as_slice(j));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pinv_solve_handles_singular_and_regular() {
+        let g = from_row_major(2, 2, &[2.0, 0.0, 0.0, 0.0]);
+        let (x, dropped) = sym_pinv_solve(&g, &[4.0, 1.0], 1e-12);
+        assert_eq!(dropped, 1);
+        assert!((x[0] - 2.0).abs() < 1e-12 && x[1].abs() < 1e-12);
+        let g = from_row_major(2, 2, &[4.0, 1.0, 1.0, 3.0]);
+        let (x, dropped) = sym_pinv_solve(&g, &[1.0, 2.0], 1e-12);
+        assert_eq!(dropped, 0);
+        assert!((4.0 * x[0] + x[1] - 1.0).abs() < 1e-12);
+        assert!((x[0] + 3.0 * x[1] - 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn pinv_of_rank_deficient() {
+        let a = from_row_major(3, 2, &[1.0, 2.0, 2.0, 4.0, 3.0, 6.0]);
+        let p = pinv(&a, 1e-12);
+        // A A⁺ A = A
+        let r = &(&a * &p) * &a;
+        for i in 0..3 {
+            for j in 0..2 {
+                assert!((r[(i, j)] - a[(i, j)]).abs() < 1e-10);
+            }
+        }
+        assert!(lu_solve(&from_row_major(2, 2, &[1.0, 2.0, 2.0, 4.0]), &[1.0, 1.0]).is_none());
+    }
+}

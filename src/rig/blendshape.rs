@@ -1,0 +1,481 @@
+//! `BlendshapeRig`: v = n + Σ_j c_j d_j + Σ_k (Π_{i∈k} c_i) d_k (ARKit / ICT style), θ = the
+//! deltas. Each delta lives on a support (a vertex subset, or every vertex), so a sparse shape
+//! costs only its support, and the rig is linear in θ — derivative products are plain gathers.
+
+use super::{ParamSubset, Rig, Topology};
+use crate::error::{Error, Result};
+use crate::linalg;
+use faer::Mat;
+
+/// One internal column of the rig: a shape (one control) or a combination (corrective) shape
+/// driven by the product of several controls.
+#[derive(Clone, Debug, PartialEq)]
+struct Column {
+    /// Controls whose product activates the column (one for a plain shape).
+    controls: Vec<usize>,
+    /// Vertex support (sorted, unique), or None for every vertex.
+    support: Option<Vec<u32>>,
+    /// Offset of the column's deltas in θ.
+    offset: usize,
+}
+
+/// A plain shape, as given to [`BlendshapeRig::new`].
+#[derive(Clone, Debug)]
+pub struct Shape {
+    /// Control name.
+    pub name: String,
+    /// Vertex support (sorted, unique) or None for a dense shape.
+    pub support: Option<Vec<u32>>,
+    /// Deltas, xyz per support vertex (3·|support|, or 3·V when dense).
+    pub deltas: Vec<f64>,
+}
+
+impl Shape {
+    /// A dense shape from a full delta vector; vertices whose delta is below `threshold`
+    /// (max-abs) are dropped from the support when `threshold` is Some.
+    pub fn from_dense(name: impl Into<String>, deltas: &[f64], threshold: Option<f64>) -> Shape {
+        let name = name.into();
+        match threshold {
+            None => Shape {
+                name,
+                support: None,
+                deltas: deltas.to_vec(),
+            },
+            Some(t) => {
+                let mut support = Vec::new();
+                let mut d = Vec::new();
+                for (v, xyz) in deltas.chunks_exact(3).enumerate() {
+                    if xyz.iter().any(|x| x.abs() > t) {
+                        support.push(v as u32);
+                        d.extend_from_slice(xyz);
+                    }
+                }
+                Shape {
+                    name,
+                    support: Some(support),
+                    deltas: d,
+                }
+            }
+        }
+    }
+}
+
+/// A combination (corrective) shape c_i c_j … d_ij….
+#[derive(Clone, Debug)]
+pub struct Combination {
+    /// Indices of the controls whose product drives the shape (at least two, distinct).
+    pub controls: Vec<usize>,
+    /// Vertex support or None for dense.
+    pub support: Option<Vec<u32>>,
+    /// Deltas on the support.
+    pub deltas: Vec<f64>,
+}
+
+/// A blendshape rig. See the module docs.
+#[derive(Clone, Debug)]
+pub struct BlendshapeRig {
+    names: Vec<String>,
+    bounds: Vec<(f64, f64)>,
+    neutral: Vec<f64>,
+    columns: Vec<Column>,
+    theta: Vec<f64>,
+    topology: Option<Topology>,
+}
+
+impl BlendshapeRig {
+    /// A rig from a neutral (3·V) and its shapes; controls are bounded to [0, 1].
+    pub fn new(neutral: Vec<f64>, shapes: Vec<Shape>) -> Result<Self> {
+        if neutral.len() % 3 != 0 {
+            return Err(Error::shape("neutral", "a multiple of 3 coordinates", neutral.len()));
+        }
+        let nv = neutral.len() / 3;
+        let mut names = Vec::with_capacity(shapes.len());
+        let mut columns = Vec::with_capacity(shapes.len());
+        let mut theta = Vec::new();
+        for (j, s) in shapes.into_iter().enumerate() {
+            if names.contains(&s.name) {
+                return Err(Error::invalid(format!("duplicate control name `{}`", s.name)));
+            }
+            check_support(&s.name, s.support.as_deref(), s.deltas.len(), nv)?;
+            columns.push(Column {
+                controls: vec![j],
+                support: s.support,
+                offset: theta.len(),
+            });
+            theta.extend_from_slice(&s.deltas);
+            names.push(s.name);
+        }
+        let n = names.len();
+        Ok(BlendshapeRig {
+            names,
+            bounds: vec![(0.0, 1.0); n],
+            neutral,
+            columns,
+            theta,
+            topology: None,
+        })
+    }
+
+    /// Adds a combination (corrective) shape; its deltas are appended to θ.
+    pub fn add_combination(&mut self, combo: Combination) -> Result<()> {
+        let n = self.names.len();
+        let mut ctrl = combo.controls.clone();
+        ctrl.sort_unstable();
+        ctrl.dedup();
+        if ctrl.len() < 2 || ctrl.len() != combo.controls.len() || ctrl.iter().any(|&i| i >= n) {
+            return Err(Error::invalid(format!(
+                "a combination needs at least two distinct controls below {n}, got {:?}",
+                combo.controls
+            )));
+        }
+        let label = ctrl
+            .iter()
+            .map(|&i| self.names[i].as_str())
+            .collect::<Vec<_>>()
+            .join("*");
+        check_support(&label, combo.support.as_deref(), combo.deltas.len(), self.n_vertices())?;
+        self.columns.push(Column {
+            controls: ctrl,
+            support: combo.support,
+            offset: self.theta.len(),
+        });
+        self.theta.extend_from_slice(&combo.deltas);
+        Ok(())
+    }
+
+    /// Sets the control bounds.
+    pub fn set_bounds(&mut self, bounds: Vec<(f64, f64)>) -> Result<()> {
+        if bounds.len() != self.names.len() {
+            return Err(Error::shape("bounds", self.names.len(), bounds.len()));
+        }
+        if let Some((i, _)) = bounds.iter().enumerate().find(|(_, b)| !(b.0 <= b.1)) {
+            return Err(Error::invalid(format!(
+                "bounds of `{}`: lower must not exceed upper",
+                self.names[i]
+            )));
+        }
+        self.bounds = bounds;
+        Ok(())
+    }
+    /// Attaches mesh topology.
+    pub fn set_topology(&mut self, t: Option<Topology>) {
+        self.topology = t;
+    }
+    /// Number of vertices V.
+    pub fn n_vertices(&self) -> usize {
+        self.neutral.len() / 3
+    }
+    /// The neutral n (3·V).
+    pub fn neutral(&self) -> &[f64] {
+        &self.neutral
+    }
+    /// Replaces the neutral (same vertex count).
+    pub fn set_neutral(&mut self, neutral: Vec<f64>) -> Result<()> {
+        if neutral.len() != self.neutral.len() {
+            return Err(Error::shape("neutral", self.neutral.len(), neutral.len()));
+        }
+        self.neutral = neutral;
+        Ok(())
+    }
+    /// Number of combination shapes.
+    pub fn n_combinations(&self) -> usize {
+        self.columns.len() - self.names.len()
+    }
+    /// Controls of combination `k`.
+    pub fn combination_controls(&self, k: usize) -> &[usize] {
+        &self.columns[self.names.len() + k].controls
+    }
+    /// Number of internal columns (shapes + combinations).
+    pub fn n_columns(&self) -> usize {
+        self.columns.len()
+    }
+    /// Controls of internal column `k`.
+    pub fn column_controls(&self, k: usize) -> &[usize] {
+        &self.columns[k].controls
+    }
+    /// Vertex support of internal column `k` (None = every vertex).
+    pub fn column_support(&self, k: usize) -> Option<&[u32]> {
+        self.columns[k].support.as_deref()
+    }
+    /// θ range of internal column `k`.
+    pub fn column_range(&self, k: usize) -> std::ops::Range<usize> {
+        let c = &self.columns[k];
+        c.offset..c.offset + 3 * self.support_len(c)
+    }
+    /// Dense delta (3·V) of internal column `k` under parameters `theta`.
+    pub fn column_dense(&self, k: usize, theta: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; self.neutral.len()];
+        self.add_column(k, 1.0, theta, &mut out);
+        out
+    }
+
+    fn support_len(&self, c: &Column) -> usize {
+        c.support.as_ref().map_or(self.n_vertices(), |s| s.len())
+    }
+    /// Activation of column k at c: the product of its controls.
+    fn activation(&self, k: usize, c: &[f64]) -> f64 {
+        self.columns[k].controls.iter().map(|&i| c[i]).product()
+    }
+    /// ∂activation_k/∂c_j.
+    fn dactivation(&self, k: usize, j: usize, c: &[f64]) -> f64 {
+        let ctrl = &self.columns[k].controls;
+        if !ctrl.contains(&j) {
+            return 0.0;
+        }
+        ctrl.iter().filter(|&&i| i != j).map(|&i| c[i]).product()
+    }
+    /// ∂²activation_k/∂c_a∂c_b (a ≠ b).
+    fn d2activation(&self, k: usize, a: usize, b: usize, c: &[f64]) -> f64 {
+        let ctrl = &self.columns[k].controls;
+        if a == b || !ctrl.contains(&a) || !ctrl.contains(&b) {
+            return 0.0;
+        }
+        ctrl.iter()
+            .filter(|&&i| i != a && i != b)
+            .map(|&i| c[i])
+            .product()
+    }
+    /// out += alpha · d_k.
+    fn add_column(&self, k: usize, alpha: f64, theta: &[f64], out: &mut [f64]) {
+        if alpha == 0.0 {
+            return;
+        }
+        let col = &self.columns[k];
+        let r = self.column_range(k);
+        let d = &theta[r];
+        match &col.support {
+            None => linalg::axpy(alpha, d, out),
+            Some(s) => {
+                for (t, &v) in s.iter().enumerate() {
+                    let v = v as usize;
+                    out[3 * v] += alpha * d[3 * t];
+                    out[3 * v + 1] += alpha * d[3 * t + 1];
+                    out[3 * v + 2] += alpha * d[3 * t + 2];
+                }
+            }
+        }
+    }
+    /// d_kᵀ r.
+    fn dot_column(&self, k: usize, theta: &[f64], r: &[f64]) -> f64 {
+        let col = &self.columns[k];
+        let d = &theta[self.column_range(k)];
+        match &col.support {
+            None => linalg::dot(d, r),
+            Some(s) => {
+                let mut acc = 0.0;
+                for (t, &v) in s.iter().enumerate() {
+                    let v = v as usize;
+                    acc += d[3 * t] * r[3 * v] + d[3 * t + 1] * r[3 * v + 1] + d[3 * t + 2] * r[3 * v + 2];
+                }
+                acc
+            }
+        }
+    }
+    /// Writes alpha · r restricted to column k's support into `out` (the column's θ block).
+    fn gather_support(&self, k: usize, alpha: f64, r: &[f64], out: &mut [f64]) {
+        match &self.columns[k].support {
+            None => {
+                for (o, x) in out.iter_mut().zip(r) {
+                    *o = alpha * x;
+                }
+            }
+            Some(s) => {
+                for (t, &v) in s.iter().enumerate() {
+                    let v = v as usize;
+                    out[3 * t] = alpha * r[3 * v];
+                    out[3 * t + 1] = alpha * r[3 * v + 1];
+                    out[3 * t + 2] = alpha * r[3 * v + 2];
+                }
+            }
+        }
+    }
+    /// Per-column weights w_k → Σ_k w_k (r on support_k) packed into θ layout (or a subset).
+    fn column_weighted_gather(&self, w: &[f64], r: &[f64], subset: Option<&ParamSubset>) -> Vec<f64> {
+        let mut full = vec![0.0; self.theta.len()];
+        for k in 0..self.columns.len() {
+            if w[k] == 0.0 {
+                continue;
+            }
+            if let Some(s) = subset {
+                let range = self.column_range(k);
+                if !s.blocks().iter().any(|b| b.start < range.end && range.start < b.end) {
+                    continue;
+                }
+            }
+            let range = self.column_range(k);
+            self.gather_support(k, w[k], r, &mut full[range]);
+        }
+        match subset {
+            Some(s) => s.gather(&full),
+            None => full,
+        }
+    }
+}
+
+fn check_support(name: &str, support: Option<&[u32]>, n_deltas: usize, nv: usize) -> Result<()> {
+    match support {
+        None => {
+            if n_deltas != 3 * nv {
+                return Err(Error::shape(
+                    format!("deltas of shape `{name}`"),
+                    3 * nv,
+                    n_deltas,
+                ));
+            }
+        }
+        Some(s) => {
+            if n_deltas != 3 * s.len() {
+                return Err(Error::shape(
+                    format!("deltas of shape `{name}`"),
+                    3 * s.len(),
+                    n_deltas,
+                ));
+            }
+            if s.windows(2).any(|w| w[0] >= w[1]) {
+                return Err(Error::invalid(format!(
+                    "support of shape `{name}` must be sorted and unique"
+                )));
+            }
+            if let Some(&last) = s.last() {
+                if last as usize >= nv {
+                    return Err(Error::invalid(format!(
+                        "support of shape `{name}` indexes vertex {last}, the rig has {nv}"
+                    )));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+impl Rig for BlendshapeRig {
+    fn control_names(&self) -> &[String] {
+        &self.names
+    }
+    fn bounds(&self) -> &[(f64, f64)] {
+        &self.bounds
+    }
+    fn n_outputs(&self) -> usize {
+        self.neutral.len()
+    }
+    fn n_params(&self) -> usize {
+        self.theta.len()
+    }
+    fn params(&self) -> &[f64] {
+        &self.theta
+    }
+    fn set_params(&mut self, theta: &[f64]) {
+        self.theta.copy_from_slice(theta);
+    }
+    fn framework(&self) -> &'static str {
+        "blendshape"
+    }
+    fn is_affine_in_c(&self) -> bool {
+        self.columns.len() == self.names.len()
+    }
+    fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
+        out.copy_from_slice(&self.neutral);
+        for k in 0..self.columns.len() {
+            self.add_column(k, self.activation(k, c), theta, out);
+        }
+    }
+    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        let n = self.names.len();
+        let mut j = Mat::<f64>::zeros(self.neutral.len(), n);
+        for k in 0..self.columns.len() {
+            for &i in &self.columns[k].controls {
+                let a = self.dactivation(k, i, c);
+                self.add_column(k, a, theta, j.col_as_slice_mut(i));
+            }
+        }
+        j
+    }
+    fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
+        let mut g = vec![0.0; self.names.len()];
+        for k in 0..self.columns.len() {
+            let ctrl = &self.columns[k].controls;
+            let mut dk = None;
+            for &i in ctrl {
+                let a = self.dactivation(k, i, c);
+                if a != 0.0 {
+                    let d = *dk.get_or_insert_with(|| self.dot_column(k, theta, r));
+                    g[i] += a * d;
+                }
+            }
+        }
+        g
+    }
+    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        linalg::gram(&self.jacobian_c(c, theta))
+    }
+    fn vjp_theta(
+        &self,
+        c: &[f64],
+        _theta: &[f64],
+        lambda: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64> {
+        let w: Vec<f64> = (0..self.columns.len()).map(|k| self.activation(k, c)).collect();
+        self.column_weighted_gather(&w, lambda, subset)
+    }
+    fn jvp_theta(&self, c: &[f64], _theta: &[f64], dtheta: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; self.neutral.len()];
+        for k in 0..self.columns.len() {
+            self.add_column(k, self.activation(k, c), dtheta, &mut out);
+        }
+        out
+    }
+    fn vjp_theta_mixed(
+        &self,
+        c: &[f64],
+        _theta: &[f64],
+        y: &[f64],
+        r: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64> {
+        // (∂R/∂c) y = Σ_k (Σ_i ∂a_k/∂c_i y_i) d_k, linear in the deltas.
+        let w: Vec<f64> = (0..self.columns.len())
+            .map(|k| {
+                self.columns[k]
+                    .controls
+                    .iter()
+                    .map(|&i| self.dactivation(k, i, c) * y[i])
+                    .sum()
+            })
+            .collect();
+        self.column_weighted_gather(&w, r, subset)
+    }
+    fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
+        let n = self.names.len();
+        let mut h = Mat::<f64>::zeros(n, n);
+        for k in n..self.columns.len() {
+            let ctrl = &self.columns[k].controls;
+            let dr = self.dot_column(k, theta, r);
+            for &a in ctrl {
+                for &b in ctrl {
+                    h[(a, b)] += self.d2activation(k, a, b, c) * dr;
+                }
+            }
+        }
+        h
+    }
+    fn control_param_blocks(&self, j: usize) -> ParamSubset {
+        ParamSubset::from_blocks(
+            (0..self.columns.len())
+                .filter(|&k| self.columns[k].controls.contains(&j))
+                .map(|k| self.column_range(k))
+                .collect(),
+        )
+    }
+    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
+        ParamSubset::from_blocks(
+            (0..self.columns.len())
+                .filter(|&k| self.activation(k, c) != 0.0)
+                .map(|k| self.column_range(k))
+                .collect(),
+        )
+    }
+    fn topology(&self) -> Option<&Topology> {
+        self.topology.as_ref()
+    }
+}

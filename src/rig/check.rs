@@ -1,0 +1,145 @@
+//! A finite-difference gradient checker for every derivative product of a [`Rig`]
+//! (in the spirit of Ceres' GradientChecker). Used by the tests of every framework.
+
+use super::Rig;
+use crate::linalg;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Largest relative error of each derivative product against central finite differences.
+#[derive(Clone, Debug, Default)]
+pub struct CheckReport {
+    /// ∂R/∂c (dense) against FD in c.
+    pub jacobian_c: f64,
+    /// (∂R/∂c)ᵀr against the dense Jacobian.
+    pub vjp_c: f64,
+    /// Gram matrix against the dense Jacobian.
+    pub gram_c: f64,
+    /// (∂R/∂θ)ᵀλ against FD of λᵀR in random θ directions.
+    pub vjp_theta: f64,
+    /// (∂R/∂θ)δθ against FD of R.
+    pub jvp_theta: f64,
+    /// Mixed product against FD in θ of rᵀ(∂R/∂c)y.
+    pub vjp_theta_mixed: f64,
+    /// Residual Hessian against FD in c of (∂R/∂c)ᵀr.
+    pub residual_hessian_c: f64,
+    /// Restricted VJP against the full one gathered on the subset.
+    pub subset: f64,
+}
+
+impl CheckReport {
+    /// The largest of all errors.
+    pub fn max(&self) -> f64 {
+        [
+            self.jacobian_c,
+            self.vjp_c,
+            self.gram_c,
+            self.vjp_theta,
+            self.jvp_theta,
+            self.vjp_theta_mixed,
+            self.residual_hessian_c,
+            self.subset,
+        ]
+        .into_iter()
+        .fold(0.0, f64::max)
+    }
+}
+
+fn rel_err(a: &[f64], b: &[f64]) -> f64 {
+    let scale = linalg::norm_inf(a).max(linalg::norm_inf(b)).max(1e-300);
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+        / scale
+}
+
+fn rel_err_scalar(a: f64, b: f64) -> f64 {
+    (a - b).abs() / a.abs().max(b.abs()).max(1e-300)
+}
+
+/// Checks every derivative of `rig` at controls `c` and parameters `theta` against central
+/// finite differences with step `h` (relative to the scale of the perturbed variable),
+/// in `n_dirs` random directions drawn from `seed`.
+pub fn check_rig(rig: &dyn Rig, c: &[f64], theta: &[f64], h: f64, n_dirs: usize, seed: u64) -> CheckReport {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (n, m, p) = (rig.n_controls(), rig.n_outputs(), rig.n_params());
+    let mut rep = CheckReport::default();
+    let randv = |rng: &mut ChaCha8Rng, k: usize| -> Vec<f64> { (0..k).map(|_| rng.gen_range(-1.0..1.0)).collect() };
+
+    // ∂R/∂c column by column.
+    let jac = rig.jacobian_c(c, theta);
+    let mut fd = vec![0.0; m * n];
+    let mut an = vec![0.0; m * n];
+    for j in 0..n {
+        let mut cp = c.to_vec();
+        let mut cm = c.to_vec();
+        cp[j] += h;
+        cm[j] -= h;
+        let rp = rig.eval(&cp, theta);
+        let rm = rig.eval(&cm, theta);
+        for i in 0..m {
+            fd[j * m + i] = (rp[i] - rm[i]) / (2.0 * h);
+            an[j * m + i] = jac[(i, j)];
+        }
+    }
+    rep.jacobian_c = rel_err(&an, &fd);
+
+    let r = randv(&mut rng, m);
+    rep.vjp_c = rel_err(&rig.vjp_c(c, theta, &r), &linalg::matvec_t(&jac, &r));
+    let g = rig.gram_c(c, theta);
+    let g_ref = linalg::gram(&jac);
+    rep.gram_c = rel_err(&linalg::to_row_major(&g), &linalg::to_row_major(&g_ref));
+
+    let theta_scale = linalg::norm_inf(theta).max(1.0);
+    let ht = h * theta_scale;
+    for _ in 0..n_dirs {
+        let dth = randv(&mut rng, p);
+        let tp: Vec<f64> = theta.iter().zip(&dth).map(|(t, d)| t + ht * d).collect();
+        let tm: Vec<f64> = theta.iter().zip(&dth).map(|(t, d)| t - ht * d).collect();
+        let rp = rig.eval(c, &tp);
+        let rm = rig.eval(c, &tm);
+        let fd_dir: Vec<f64> = rp.iter().zip(&rm).map(|(a, b)| (a - b) / (2.0 * ht)).collect();
+        rep.jvp_theta = rep.jvp_theta.max(rel_err(&rig.jvp_theta(c, theta, &dth), &fd_dir));
+        let lam = randv(&mut rng, m);
+        let vjp = rig.vjp_theta(c, theta, &lam, None);
+        rep.vjp_theta = rep
+            .vjp_theta
+            .max(rel_err_scalar(linalg::dot(&vjp, &dth), linalg::dot(&lam, &fd_dir)));
+        // Mixed: d/dθ [rᵀ J(c;θ) y] = d/dθ [yᵀ vjp_c(c, θ, r)].
+        let y = randv(&mut rng, n);
+        let fp = linalg::dot(&y, &rig.vjp_c(c, &tp, &lam));
+        let fm = linalg::dot(&y, &rig.vjp_c(c, &tm, &lam));
+        let mixed = rig.vjp_theta_mixed(c, theta, &y, &lam, None);
+        rep.vjp_theta_mixed = rep
+            .vjp_theta_mixed
+            .max(rel_err_scalar(linalg::dot(&mixed, &dth), (fp - fm) / (2.0 * ht)));
+        // Subset restriction.
+        let sub = rig.active_param_blocks(c);
+        let packed = rig.vjp_theta(c, theta, &lam, Some(&sub));
+        rep.subset = rep.subset.max(rel_err(&packed, &sub.gather(&vjp)));
+    }
+
+    // Residual Hessian: d/dc [J(c)ᵀ r] with r fixed.
+    let hess = rig.residual_hessian_c(c, theta, &r);
+    let mut fd_h = vec![0.0; n * n];
+    let mut an_h = vec![0.0; n * n];
+    for j in 0..n {
+        let mut cp = c.to_vec();
+        let mut cm = c.to_vec();
+        cp[j] += h;
+        cm[j] -= h;
+        let gp = rig.vjp_c(&cp, theta, &r);
+        let gm = rig.vjp_c(&cm, theta, &r);
+        for i in 0..n {
+            fd_h[j * n + i] = (gp[i] - gm[i]) / (2.0 * h);
+            an_h[j * n + i] = hess[(i, j)];
+        }
+    }
+    rep.residual_hessian_c = if linalg::norm_inf(&fd_h) < 1e-12 && linalg::norm_inf(&an_h) < 1e-12 {
+        0.0
+    } else {
+        rel_err(&an_h, &fd_h)
+    };
+    rep
+}

@@ -1,0 +1,267 @@
+//! Rigs R(c; θ): the one [`Rig`] trait every rig framework implements, and its frameworks.
+//!
+//! A rig maps n controls c (named, bounded) and P internal parameters θ (blendshape deltas,
+//! joint-matrix nonzeros, PCA bases…) to M outputs v (vertex coordinates or joint DOFs, flat).
+//! Code above this module never asks which framework a rig is: it only uses this trait.
+//!
+//! Derivatives are offered as products, never as M×P matrices:
+//! - ∂R/∂c as a dense M×n matrix ([`Rig::jacobian_c`]) — n is small (≤ a few hundred);
+//! - (∂R/∂θ)ᵀλ ([`Rig::vjp_theta`]), optionally restricted to a [`ParamSubset`];
+//! - (∂R/∂θ)δθ ([`Rig::jvp_theta`]);
+//! - the second-order products the exact tracker derivative needs
+//!   ([`Rig::vjp_theta_mixed`], [`Rig::residual_hessian_c`]).
+//!
+//! [`check`] holds the finite-difference gradient checker every framework is tested with.
+
+pub mod blendshape;
+pub mod check;
+pub mod linear;
+
+pub use blendshape::{BlendshapeRig, Combination, Shape};
+pub use linear::LinearRig;
+
+use faer::Mat;
+use std::ops::Range;
+
+/// A set of parameter blocks (contiguous ranges of θ), sorted and disjoint.
+///
+/// Used for per-expression parameter subsets (Section 5.1) and for frozen columns
+/// (stage 4 of Section 5.2). Restricted products pack the entries of the blocks in order.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct ParamSubset {
+    blocks: Vec<Range<usize>>,
+    len: usize,
+}
+
+impl ParamSubset {
+    /// The subset made of `blocks` (any order, may overlap or be empty; normalised here).
+    pub fn from_blocks(mut blocks: Vec<Range<usize>>) -> Self {
+        blocks.retain(|b| b.start < b.end);
+        blocks.sort_by_key(|b| b.start);
+        let mut merged: Vec<Range<usize>> = Vec::with_capacity(blocks.len());
+        for b in blocks {
+            match merged.last_mut() {
+                Some(last) if b.start <= last.end => last.end = last.end.max(b.end),
+                _ => merged.push(b),
+            }
+        }
+        let len = merged.iter().map(|b| b.len()).sum();
+        ParamSubset {
+            blocks: merged,
+            len,
+        }
+    }
+    /// Every parameter of a rig with `n_params` parameters.
+    pub fn full(n_params: usize) -> Self {
+        Self::from_blocks(vec![0..n_params])
+    }
+    /// The blocks, sorted and disjoint.
+    pub fn blocks(&self) -> &[Range<usize>] {
+        &self.blocks
+    }
+    /// Number of parameters in the subset.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    /// True when the subset holds no parameter.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+    /// Union of two subsets.
+    pub fn union(&self, other: &ParamSubset) -> ParamSubset {
+        let mut b = self.blocks.clone();
+        b.extend(other.blocks.iter().cloned());
+        Self::from_blocks(b)
+    }
+    /// Parameters of `self` that are not in `other`.
+    pub fn minus(&self, other: &ParamSubset) -> ParamSubset {
+        let mut out = Vec::new();
+        for b in &self.blocks {
+            let mut start = b.start;
+            for o in &other.blocks {
+                if o.end <= start || o.start >= b.end {
+                    continue;
+                }
+                if o.start > start {
+                    out.push(start..o.start);
+                }
+                start = start.max(o.end);
+            }
+            if start < b.end {
+                out.push(start..b.end);
+            }
+        }
+        Self::from_blocks(out)
+    }
+    /// Copies the subset's entries of the full vector `full` into a packed vector.
+    pub fn gather(&self, full: &[f64]) -> Vec<f64> {
+        let mut out = Vec::with_capacity(self.len);
+        for b in &self.blocks {
+            out.extend_from_slice(&full[b.clone()]);
+        }
+        out
+    }
+    /// Adds `alpha ·` the packed vector `packed` into the subset's entries of `full`.
+    pub fn scatter_add(&self, packed: &[f64], alpha: f64, full: &mut [f64]) {
+        let mut k = 0;
+        for b in &self.blocks {
+            for (f, p) in full[b.clone()].iter_mut().zip(&packed[k..k + b.len()]) {
+                *f += alpha * p;
+            }
+            k += b.len();
+        }
+    }
+    /// Writes the packed vector into the subset's entries of `full`.
+    pub fn scatter(&self, packed: &[f64], full: &mut [f64]) {
+        let mut k = 0;
+        for b in &self.blocks {
+            full[b.clone()].copy_from_slice(&packed[k..k + b.len()]);
+            k += b.len();
+        }
+    }
+}
+
+/// Mesh topology carried by a rig for export (faces as polygons, optional UVs).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Topology {
+    /// Polygons as vertex indices (triangles, quads, n-gons).
+    pub faces: Vec<Vec<u32>>,
+    /// Texture coordinates (u, v).
+    pub uvs: Vec<[f32; 2]>,
+    /// Per face, the UV index of each corner (same shape as `faces`), if UVs exist.
+    pub face_uvs: Vec<Vec<u32>>,
+}
+
+impl Topology {
+    /// Number of faces.
+    pub fn n_faces(&self) -> usize {
+        self.faces.len()
+    }
+    /// Triangulation of the polygons (fan), for rendering and glTF export.
+    pub fn triangles(&self) -> Vec<[u32; 3]> {
+        let mut t = Vec::new();
+        for f in &self.faces {
+            for k in 1..f.len().saturating_sub(1) {
+                t.push([f[0], f[k], f[k + 1]]);
+            }
+        }
+        t
+    }
+}
+
+/// What the outputs of a rig are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputKind {
+    /// xyz of each vertex, flattened: M = 3·V.
+    Vertices,
+    /// Generic outputs (joint DOFs, linear examples), one "point" per `point_dim` outputs.
+    Generic,
+}
+
+/// The rig interface: R(c; θ) and its derivative products.
+///
+/// Conventions: `c` has length [`n_controls`](Rig::n_controls), `theta` length
+/// [`n_params`](Rig::n_params), outputs length [`n_outputs`](Rig::n_outputs). `theta` is passed
+/// explicitly so that one rig structure serves both the animation rig θ_R and the tracking rig
+/// θ_T; [`params`](Rig::params) are the rig's own θ.
+pub trait Rig: Send + Sync {
+    /// Control names, in order.
+    fn control_names(&self) -> &[String];
+    /// Number of controls n.
+    fn n_controls(&self) -> usize {
+        self.control_names().len()
+    }
+    /// Lower and upper bound of each control.
+    fn bounds(&self) -> &[(f64, f64)];
+    /// Number of outputs M.
+    fn n_outputs(&self) -> usize;
+    /// Number of "points" the outputs are grouped in (vertices); used for *mean* per-point errors.
+    fn n_points(&self) -> usize {
+        (self.n_outputs() / 3).max(1)
+    }
+    /// What the outputs are.
+    fn output_kind(&self) -> OutputKind {
+        OutputKind::Vertices
+    }
+    /// Number of parameters P.
+    fn n_params(&self) -> usize;
+    /// The rig's own parameters θ.
+    fn params(&self) -> &[f64];
+    /// Replaces the rig's own parameters.
+    fn set_params(&mut self, theta: &[f64]);
+    /// A short name of the framework ("linear", "blendshape", …), for reports and files.
+    fn framework(&self) -> &'static str;
+    /// True when R is affine in c (so ∂R/∂c does not depend on c).
+    fn is_affine_in_c(&self) -> bool {
+        false
+    }
+
+    /// R(c; θ) written into `out` (length M).
+    fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]);
+    /// R(c; θ).
+    fn eval(&self, c: &[f64], theta: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; self.n_outputs()];
+        self.eval_into(c, theta, &mut out);
+        out
+    }
+    /// ∂R/∂c at (c, θ): dense M×n.
+    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64>;
+    /// (∂R/∂c)ᵀ r (length n). Default: through [`jacobian_c`](Rig::jacobian_c).
+    fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
+        let j = self.jacobian_c(c, theta);
+        (0..j.ncols())
+            .map(|k| crate::linalg::dot(j.col_as_slice(k), r))
+            .collect()
+    }
+    /// (∂R/∂c)ᵀ(∂R/∂c) (n×n). Default: through [`jacobian_c`](Rig::jacobian_c).
+    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        crate::linalg::gram(&self.jacobian_c(c, theta))
+    }
+    /// (∂R/∂θ)ᵀ λ at (c, θ). With `subset`, only the subset's entries, packed in block order;
+    /// without, all P entries.
+    fn vjp_theta(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        lambda: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64>;
+    /// (∂R/∂θ) δθ at (c, θ) (length M).
+    fn jvp_theta(&self, c: &[f64], theta: &[f64], dtheta: &[f64]) -> Vec<f64>;
+    /// Mixed second-order product (∂/∂θ [ (∂R/∂c) y ])ᵀ r: the derivative with respect to θ of
+    /// rᵀ (∂R/∂c) y, at (c, θ), y and r held fixed. Needed for the exact derivative of a tracker
+    /// that does not reach zero residual.
+    fn vjp_theta_mixed(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        y: &[f64],
+        r: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64>;
+    /// Σ_m r_m ∇²_c R_m (n×n): the residual-curvature part of the tracker's Hessian.
+    /// Zero for rigs affine in c.
+    fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
+        let _ = (c, theta, r);
+        Mat::zeros(self.n_controls(), self.n_controls())
+    }
+    /// The parameter blocks of the internal columns (shapes, PSD controls) whose activation
+    /// depends on control `j`: freezing these freezes everything control j can move.
+    fn control_param_blocks(&self, j: usize) -> ParamSubset;
+    /// The parameter blocks of the internal columns that are active (nonzero activation) at c:
+    /// the per-expression parameter subset of Section 5.1.
+    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset;
+    /// Mesh topology, when the outputs are the vertices of a mesh.
+    fn topology(&self) -> Option<&Topology> {
+        None
+    }
+    /// The rest output R(0; θ) (the neutral face).
+    fn rest(&self, theta: &[f64]) -> Vec<f64> {
+        self.eval(&vec![0.0; self.n_controls()], theta)
+    }
+    /// Index of a control by name.
+    fn control_index(&self, name: &str) -> Option<usize> {
+        self.control_names().iter().position(|n| n == name)
+    }
+}
