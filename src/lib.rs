@@ -10,6 +10,7 @@
 //! - [`implicit`]: ∂ℓ/∂c → ∂ℓ/∂θ through the tracker (Eq. 8/36b) and Broyden estimates (Eq. 1-4);
 //! - [`paper`]: the paper's linear examples (Section 3), end to end.
 
+pub mod cli;
 pub mod error;
 pub mod linalg;
 pub mod optim;

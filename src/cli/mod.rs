@@ -1,0 +1,35 @@
+//! The command-line interface: one file per command. Each parses its arguments, calls one
+//! pipeline stage of the library, and prints a plain summary or `--json`.
+
+pub mod paper;
+
+use clap::{Parser, Subcommand};
+
+/// facecal: make facial rigs semantically right for tracking and retargeting.
+#[derive(Parser, Debug)]
+#[command(name = "facecal", version, about, long_about = None)]
+pub struct Cli {
+    /// Log level filter (error, warn, info, debug, trace); also RUST_LOG.
+    #[arg(long, global = true, default_value = "warn")]
+    pub log: String,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The commands.
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// The whole pipeline on the embedded demo rig (the first command a new user runs).
+    Demo(paper::DemoArgs),
+    /// Reproductions of the paper's experiments.
+    #[command(subcommand)]
+    Paper(paper::PaperCommand),
+}
+
+/// Runs the parsed command.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Demo(a) => paper::run_demo(a),
+        Command::Paper(c) => paper::run(c),
+    }
+}
