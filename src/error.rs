@@ -72,7 +72,11 @@ impl Error {
         }
     }
     /// Parse error helper.
-    pub fn parse(path: impl Into<PathBuf>, line: Option<usize>, message: impl Into<String>) -> Self {
+    pub fn parse(
+        path: impl Into<PathBuf>,
+        line: Option<usize>,
+        message: impl Into<String>,
+    ) -> Self {
         Error::Parse {
             path: path.into(),
             line,

@@ -10,10 +10,15 @@
 //! - [`implicit`]: ∂ℓ/∂c → ∂ℓ/∂θ through the tracker (Eq. 8/36b) and Broyden estimates (Eq. 1-4);
 //! - [`paper`]: the paper's linear examples (Section 3), end to end.
 
+// Numeric kernels index several arrays in lock-step; ranges read better than zips there.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+
 pub mod cli;
 pub mod error;
+pub mod implicit;
 pub mod linalg;
 pub mod optim;
 pub mod rig;
+pub mod tracker;
 
 pub use error::{Error, Result};

@@ -12,25 +12,53 @@ fn random_blendshape(seed: u64, combos: bool) -> BlendshapeRig {
     let mut shapes = Vec::new();
     for j in 0..5 {
         let dense: Vec<f64> = (0..3 * nv)
-            .map(|i| if (i / 3 + j) % 3 == 0 { 0.0 } else { rng.gen_range(-0.5..0.5) })
+            .map(|i| {
+                if (i / 3 + j) % 3 == 0 {
+                    0.0
+                } else {
+                    rng.gen_range(-0.5..0.5)
+                }
+            })
             .collect();
         // Alternate dense and sparse storage.
-        shapes.push(Shape::from_dense(format!("s{j}"), &dense, if j % 2 == 0 { Some(0.0) } else { None }));
+        shapes.push(Shape::from_dense(
+            format!("s{j}"),
+            &dense,
+            if j % 2 == 0 { Some(0.0) } else { None },
+        ));
     }
     let mut rig = BlendshapeRig::new(neutral, shapes).unwrap();
     if combos {
         let d: Vec<f64> = (0..3 * nv).map(|_| rng.gen_range(-0.2..0.2)).collect();
-        rig.add_combination(Combination { controls: vec![0, 2], support: None, deltas: d }).unwrap();
+        rig.add_combination(Combination {
+            controls: vec![0, 2],
+            support: None,
+            deltas: d,
+        })
+        .unwrap();
         let supp: Vec<u32> = (0..nv as u32).filter(|v| v % 4 == 1).collect();
-        let d: Vec<f64> = (0..3 * supp.len()).map(|_| rng.gen_range(-0.2..0.2)).collect();
-        rig.add_combination(Combination { controls: vec![1, 3, 4], support: Some(supp), deltas: d }).unwrap();
+        let d: Vec<f64> = (0..3 * supp.len())
+            .map(|_| rng.gen_range(-0.2..0.2))
+            .collect();
+        rig.add_combination(Combination {
+            controls: vec![1, 3, 4],
+            support: Some(supp),
+            deltas: d,
+        })
+        .unwrap();
     }
     rig
 }
 
 #[test]
 fn linear_rig_derivatives() {
-    let rig = LinearRig::new(4, 3, &[1.0, 2.0, 0.5, -1.0, 0.3, 0.7, 2.0, -0.4, 0.1, 0.9, 1.1, -2.0]);
+    let rig = LinearRig::new(
+        4,
+        3,
+        &[
+            1.0, 2.0, 0.5, -1.0, 0.3, 0.7, 2.0, -0.4, 0.1, 0.9, 1.1, -2.0,
+        ],
+    );
     let rep = check_rig(&rig, &[0.3, -0.7, 1.2], rig.params(), 1e-5, 5, 1);
     assert!(rep.max() < 1e-6, "{rep:?}");
 }
@@ -65,16 +93,23 @@ fn blendshape_subsets_follow_activation() {
     let expect = rig.column_range(0).len() + rig.column_range(2).len() + rig.column_range(5).len();
     assert_eq!(sub.len(), expect);
     let frozen = rig.control_param_blocks(2);
-    assert_eq!(frozen.len(), rig.column_range(2).len() + rig.column_range(5).len());
+    assert_eq!(
+        frozen.len(),
+        rig.column_range(2).len() + rig.column_range(5).len()
+    );
 }
 
 #[test]
 fn blendshape_rejects_bad_shapes() {
-    let err = BlendshapeRig::new(vec![0.0; 6], vec![Shape::from_dense("a", &[0.0; 3], None)]).unwrap_err();
+    let err = BlendshapeRig::new(vec![0.0; 6], vec![Shape::from_dense("a", &[0.0; 3], None)])
+        .unwrap_err();
     assert!(err.to_string().contains("`a`"), "{err}");
     let err = BlendshapeRig::new(
         vec![0.0; 6],
-        vec![Shape::from_dense("a", &[0.0; 6], None), Shape::from_dense("a", &[0.0; 6], None)],
+        vec![
+            Shape::from_dense("a", &[0.0; 6], None),
+            Shape::from_dense("a", &[0.0; 6], None),
+        ],
     )
     .unwrap_err();
     assert!(err.to_string().contains("duplicate"), "{err}");

@@ -31,6 +31,9 @@ impl Default for LbfgsOptions {
     }
 }
 
+/// φ(α) = (f, φ'(α), ∇f) along the search direction.
+type LineFn<'a> = dyn FnMut(&mut State, f64) -> Result<(f64, f64, Vec<f64>)> + 'a;
+
 pub(crate) struct Lbfgs {
     opts: LbfgsOptions,
     s: VecDeque<Vec<f64>>,
@@ -53,7 +56,9 @@ impl Lbfgs {
         let k = self.s.len();
         let mut q: Vec<f64> = g.to_vec();
         let mut alpha = vec![0.0; k];
-        let rho: Vec<f64> = (0..k).map(|i| 1.0 / linalg::dot(&self.y[i], &self.s[i])).collect();
+        let rho: Vec<f64> = (0..k)
+            .map(|i| 1.0 / linalg::dot(&self.y[i], &self.s[i]))
+            .collect();
         for i in (0..k).rev() {
             alpha[i] = rho[i] * linalg::dot(&self.s[i], &q);
             linalg::axpy(-alpha[i], &self.y[i], &mut q);
@@ -74,7 +79,7 @@ impl Lbfgs {
         let n = st.x.len();
         let mut d = self.direction(&st.g);
         let mut dg = linalg::dot(&d, &st.g);
-        if !(dg < 0.0) {
+        if dg >= 0.0 || dg.is_nan() {
             // Not a descent direction (bad curvature pairs): restart from steepest descent.
             self.s.clear();
             self.y.clear();
@@ -143,13 +148,33 @@ fn strong_wolfe(
             best = Some((a, f, g.clone()));
         }
         if !f.is_finite() || f > f0 + o.c1 * a * dg0 || (evals > 1 && f >= f_prev) {
-            return Ok(zoom(st, &mut phi, (a_prev, f_prev, dg_prev), (a, f, dg), f0, dg0, o, evals)?.or(best));
+            return Ok(zoom(
+                st,
+                &mut phi,
+                (a_prev, f_prev, dg_prev),
+                (a, f, dg),
+                f0,
+                dg0,
+                o,
+                evals,
+            )?
+            .or(best));
         }
         if dg.abs() <= -o.c2 * dg0 {
             return Ok(Some((a, f, g)));
         }
         if dg >= 0.0 {
-            return Ok(zoom(st, &mut phi, (a, f, dg), (a_prev, f_prev, dg_prev), f0, dg0, o, evals)?.or(best));
+            return Ok(zoom(
+                st,
+                &mut phi,
+                (a, f, dg),
+                (a_prev, f_prev, dg_prev),
+                f0,
+                dg0,
+                o,
+                evals,
+            )?
+            .or(best));
         }
         if evals >= o.max_line_evals {
             return Ok(best);
@@ -164,7 +189,7 @@ fn strong_wolfe(
 #[allow(clippy::too_many_arguments)]
 fn zoom(
     st: &mut State,
-    phi: &mut dyn FnMut(&mut State, f64) -> Result<(f64, f64, Vec<f64>)>,
+    phi: &mut LineFn<'_>,
     mut lo: (f64, f64, f64),
     mut hi: (f64, f64, f64),
     f0: f64,

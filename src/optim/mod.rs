@@ -7,6 +7,7 @@
 //! *solver* with a finite termination, not an iterative descent, and lives beside it.
 
 pub mod lbfgs;
+pub mod lm;
 pub mod qp;
 
 use crate::error::{Error, Result};
@@ -78,7 +79,10 @@ pub enum StopReason {
 impl StopReason {
     /// True for the reasons that mean "converged".
     pub fn converged(self) -> bool {
-        matches!(self, StopReason::GradTol | StopReason::ValueTarget | StopReason::ChangeTol)
+        matches!(
+            self,
+            StopReason::GradTol | StopReason::ValueTarget | StopReason::ChangeTol
+        )
     }
 }
 
@@ -94,7 +98,10 @@ pub struct SgdOptions {
 
 impl Default for SgdOptions {
     fn default() -> Self {
-        SgdOptions { lr: 0.1, momentum: 0.0 }
+        SgdOptions {
+            lr: 0.1,
+            momentum: 0.0,
+        }
     }
 }
 
@@ -168,7 +175,12 @@ pub(crate) struct State {
 }
 
 impl State {
-    pub(crate) fn eval(&mut self, obj: &mut dyn Objective, x: &[f64], g: &mut [f64]) -> Result<f64> {
+    pub(crate) fn eval(
+        &mut self,
+        obj: &mut dyn Objective,
+        x: &[f64],
+        g: &mut [f64],
+    ) -> Result<f64> {
         self.evaluations += 1;
         obj.value_grad(x, g)
     }
@@ -281,7 +293,9 @@ pub fn minimize(
                 reason = StopReason::Interrupted;
                 break;
             }
-            if stop.rel_change_tol > 0.0 && (st.f - f_prev).abs() <= stop.rel_change_tol * st.f.abs().max(1.0) {
+            if stop.rel_change_tol > 0.0
+                && (st.f - f_prev).abs() <= stop.rel_change_tol * st.f.abs().max(1.0)
+            {
                 reason = StopReason::ChangeTol;
                 break;
             }
@@ -340,10 +354,30 @@ mod tests {
             max_x_norm: 1e3,
             ..Default::default()
         };
-        let r = minimize(&mut f, &[1.0], &Method::Sgd(SgdOptions { lr: 1.5, momentum: 0.0 }), &stop, &mut NoObserver).unwrap();
+        let r = minimize(
+            &mut f,
+            &[1.0],
+            &Method::Sgd(SgdOptions {
+                lr: 1.5,
+                momentum: 0.0,
+            }),
+            &stop,
+            &mut NoObserver,
+        )
+        .unwrap();
         assert_eq!(r.reason, StopReason::Diverged);
         assert_eq!(r.best_x, vec![1.0]);
-        let r = minimize(&mut f, &[1.0], &Method::Sgd(SgdOptions { lr: 0.25, momentum: 0.0 }), &stop, &mut NoObserver).unwrap();
+        let r = minimize(
+            &mut f,
+            &[1.0],
+            &Method::Sgd(SgdOptions {
+                lr: 0.25,
+                momentum: 0.0,
+            }),
+            &stop,
+            &mut NoObserver,
+        )
+        .unwrap();
         assert_eq!(r.reason, StopReason::GradTol);
         assert!(r.best_x[0].abs() < 1e-8);
     }
@@ -359,7 +393,17 @@ mod tests {
             n += 1;
             n < 3
         };
-        let r = minimize(&mut f, &[1.0], &Method::Sgd(SgdOptions { lr: 0.01, momentum: 0.0 }), &StopRule::default(), &mut obs).unwrap();
+        let r = minimize(
+            &mut f,
+            &[1.0],
+            &Method::Sgd(SgdOptions {
+                lr: 0.01,
+                momentum: 0.0,
+            }),
+            &StopRule::default(),
+            &mut obs,
+        )
+        .unwrap();
         assert_eq!(r.reason, StopReason::Interrupted);
         assert_eq!(r.iterations, 2);
     }

@@ -124,7 +124,14 @@ impl Var {
 
 /// KKT residual of x for the problem (absolute): the largest violation of a one-sided
 /// optimality condition.
-pub fn kkt_residual(q_mat: &Mat<f64>, q: &[f64], lambda: f64, l: &[f64], u: &[f64], x: &[f64]) -> f64 {
+pub fn kkt_residual(
+    q_mat: &Mat<f64>,
+    q: &[f64],
+    lambda: f64,
+    l: &[f64],
+    u: &[f64],
+    x: &[f64],
+) -> f64 {
     kkt_residual_from_grad(&grad(q_mat, q, x), lambda, l, u, x)
 }
 
@@ -287,7 +294,11 @@ pub fn solve(
                     (vars[i].interval(x[i] - 1e-300).0, x[i])
                 };
                 let mid = if dir > 0.0 {
-                    if hi.is_finite() { x[i] + 1e-9 * (hi - x[i]) } else { x[i] + 1e-9 * x[i].abs().max(1e-12) }
+                    if hi.is_finite() {
+                        x[i] + 1e-9 * (hi - x[i])
+                    } else {
+                        x[i] + 1e-9 * x[i].abs().max(1e-12)
+                    }
                 } else if lo.is_finite() {
                     x[i] - 1e-9 * (x[i] - lo)
                 } else {
@@ -329,20 +340,49 @@ mod tests {
 
     fn objective(qm: &Mat<f64>, q: &[f64], lambda: f64, x: &[f64]) -> f64 {
         let qx = linalg::matvec(qm, x);
-        0.5 * linalg::dot(x, &qx) + linalg::dot(q, x) + lambda * x.iter().map(|v| v.abs()).sum::<f64>()
+        0.5 * linalg::dot(x, &qx)
+            + linalg::dot(q, x)
+            + lambda * x.iter().map(|v| v.abs()).sum::<f64>()
     }
 
     #[test]
     fn one_dimensional_cases() {
         let qm = linalg::from_row_major(1, 1, &[2.0]);
         // min x² − 2x on [0, 0.5] → 0.5 (upper bound)
-        let r = solve(&qm, &[-2.0], 0.0, &[0.0], &[0.5], &[0.0], &QpOptions::default());
+        let r = solve(
+            &qm,
+            &[-2.0],
+            0.0,
+            &[0.0],
+            &[0.5],
+            &[0.0],
+            &QpOptions::default(),
+        );
         assert!(r.converged && r.x[0] == 0.5 && r.state[0] == VarState::Upper);
         // min x² − 2x + 3|x| on [−1, 1] → 0 (held by L1)
-        let r = solve(&qm, &[-2.0], 3.0, &[-1.0], &[1.0], &[0.7], &QpOptions::default());
-        assert!(r.converged && r.x[0] == 0.0 && r.state[0] == VarState::Zero, "{r:?}");
+        let r = solve(
+            &qm,
+            &[-2.0],
+            3.0,
+            &[-1.0],
+            &[1.0],
+            &[0.7],
+            &QpOptions::default(),
+        );
+        assert!(
+            r.converged && r.x[0] == 0.0 && r.state[0] == VarState::Zero,
+            "{r:?}"
+        );
         // min x² + 2x + 0.5|x| on [−1, 1] → −0.75
-        let r = solve(&qm, &[2.0], 0.5, &[-1.0], &[1.0], &[0.0], &QpOptions::default());
+        let r = solve(
+            &qm,
+            &[2.0],
+            0.5,
+            &[-1.0],
+            &[1.0],
+            &[0.0],
+            &QpOptions::default(),
+        );
         assert!(r.converged && (r.x[0] + 0.75).abs() < 1e-12, "{r:?}");
     }
 

@@ -86,7 +86,11 @@ impl BlendshapeRig {
     /// A rig from a neutral (3·V) and its shapes; controls are bounded to [0, 1].
     pub fn new(neutral: Vec<f64>, shapes: Vec<Shape>) -> Result<Self> {
         if neutral.len() % 3 != 0 {
-            return Err(Error::shape("neutral", "a multiple of 3 coordinates", neutral.len()));
+            return Err(Error::shape(
+                "neutral",
+                "a multiple of 3 coordinates",
+                neutral.len(),
+            ));
         }
         let nv = neutral.len() / 3;
         let mut names = Vec::with_capacity(shapes.len());
@@ -94,7 +98,10 @@ impl BlendshapeRig {
         let mut theta = Vec::new();
         for (j, s) in shapes.into_iter().enumerate() {
             if names.contains(&s.name) {
-                return Err(Error::invalid(format!("duplicate control name `{}`", s.name)));
+                return Err(Error::invalid(format!(
+                    "duplicate control name `{}`",
+                    s.name
+                )));
             }
             check_support(&s.name, s.support.as_deref(), s.deltas.len(), nv)?;
             columns.push(Column {
@@ -133,7 +140,12 @@ impl BlendshapeRig {
             .map(|&i| self.names[i].as_str())
             .collect::<Vec<_>>()
             .join("*");
-        check_support(&label, combo.support.as_deref(), combo.deltas.len(), self.n_vertices())?;
+        check_support(
+            &label,
+            combo.support.as_deref(),
+            combo.deltas.len(),
+            self.n_vertices(),
+        )?;
         self.columns.push(Column {
             controls: ctrl,
             support: combo.support,
@@ -148,7 +160,11 @@ impl BlendshapeRig {
         if bounds.len() != self.names.len() {
             return Err(Error::shape("bounds", self.names.len(), bounds.len()));
         }
-        if let Some((i, _)) = bounds.iter().enumerate().find(|(_, b)| !(b.0 <= b.1)) {
+        if let Some((i, _)) = bounds
+            .iter()
+            .enumerate()
+            .find(|(_, b)| b.0.partial_cmp(&b.1).is_none_or(|o| o.is_gt()))
+        {
             return Err(Error::invalid(format!(
                 "bounds of `{}`: lower must not exceed upper",
                 self.names[i]
@@ -265,7 +281,9 @@ impl BlendshapeRig {
                 let mut acc = 0.0;
                 for (t, &v) in s.iter().enumerate() {
                     let v = v as usize;
-                    acc += d[3 * t] * r[3 * v] + d[3 * t + 1] * r[3 * v + 1] + d[3 * t + 2] * r[3 * v + 2];
+                    acc += d[3 * t] * r[3 * v]
+                        + d[3 * t + 1] * r[3 * v + 1]
+                        + d[3 * t + 2] * r[3 * v + 2];
                 }
                 acc
             }
@@ -290,7 +308,12 @@ impl BlendshapeRig {
         }
     }
     /// Per-column weights w_k → Σ_k w_k (r on support_k) packed into θ layout (or a subset).
-    fn column_weighted_gather(&self, w: &[f64], r: &[f64], subset: Option<&ParamSubset>) -> Vec<f64> {
+    fn column_weighted_gather(
+        &self,
+        w: &[f64],
+        r: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64> {
         let mut full = vec![0.0; self.theta.len()];
         for k in 0..self.columns.len() {
             if w[k] == 0.0 {
@@ -298,7 +321,11 @@ impl BlendshapeRig {
             }
             if let Some(s) = subset {
                 let range = self.column_range(k);
-                if !s.blocks().iter().any(|b| b.start < range.end && range.start < b.end) {
+                if !s
+                    .blocks()
+                    .iter()
+                    .any(|b| b.start < range.end && range.start < b.end)
+                {
                     continue;
                 }
             }
@@ -415,7 +442,9 @@ impl Rig for BlendshapeRig {
         lambda: &[f64],
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
-        let w: Vec<f64> = (0..self.columns.len()).map(|k| self.activation(k, c)).collect();
+        let w: Vec<f64> = (0..self.columns.len())
+            .map(|k| self.activation(k, c))
+            .collect();
         self.column_weighted_gather(&w, lambda, subset)
     }
     fn jvp_theta(&self, c: &[f64], _theta: &[f64], dtheta: &[f64]) -> Vec<f64> {

@@ -61,11 +61,20 @@ fn rel_err_scalar(a: f64, b: f64) -> f64 {
 /// Checks every derivative of `rig` at controls `c` and parameters `theta` against central
 /// finite differences with step `h` (relative to the scale of the perturbed variable),
 /// in `n_dirs` random directions drawn from `seed`.
-pub fn check_rig(rig: &dyn Rig, c: &[f64], theta: &[f64], h: f64, n_dirs: usize, seed: u64) -> CheckReport {
+pub fn check_rig(
+    rig: &dyn Rig,
+    c: &[f64],
+    theta: &[f64],
+    h: f64,
+    n_dirs: usize,
+    seed: u64,
+) -> CheckReport {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (n, m, p) = (rig.n_controls(), rig.n_outputs(), rig.n_params());
     let mut rep = CheckReport::default();
-    let randv = |rng: &mut ChaCha8Rng, k: usize| -> Vec<f64> { (0..k).map(|_| rng.gen_range(-1.0..1.0)).collect() };
+    let randv = |rng: &mut ChaCha8Rng, k: usize| -> Vec<f64> {
+        (0..k).map(|_| rng.gen_range(-1.0..1.0)).collect()
+    };
 
     // ∂R/∂c column by column.
     let jac = rig.jacobian_c(c, theta);
@@ -99,21 +108,29 @@ pub fn check_rig(rig: &dyn Rig, c: &[f64], theta: &[f64], h: f64, n_dirs: usize,
         let tm: Vec<f64> = theta.iter().zip(&dth).map(|(t, d)| t - ht * d).collect();
         let rp = rig.eval(c, &tp);
         let rm = rig.eval(c, &tm);
-        let fd_dir: Vec<f64> = rp.iter().zip(&rm).map(|(a, b)| (a - b) / (2.0 * ht)).collect();
-        rep.jvp_theta = rep.jvp_theta.max(rel_err(&rig.jvp_theta(c, theta, &dth), &fd_dir));
+        let fd_dir: Vec<f64> = rp
+            .iter()
+            .zip(&rm)
+            .map(|(a, b)| (a - b) / (2.0 * ht))
+            .collect();
+        rep.jvp_theta = rep
+            .jvp_theta
+            .max(rel_err(&rig.jvp_theta(c, theta, &dth), &fd_dir));
         let lam = randv(&mut rng, m);
         let vjp = rig.vjp_theta(c, theta, &lam, None);
-        rep.vjp_theta = rep
-            .vjp_theta
-            .max(rel_err_scalar(linalg::dot(&vjp, &dth), linalg::dot(&lam, &fd_dir)));
+        rep.vjp_theta = rep.vjp_theta.max(rel_err_scalar(
+            linalg::dot(&vjp, &dth),
+            linalg::dot(&lam, &fd_dir),
+        ));
         // Mixed: d/dθ [rᵀ J(c;θ) y] = d/dθ [yᵀ vjp_c(c, θ, r)].
         let y = randv(&mut rng, n);
         let fp = linalg::dot(&y, &rig.vjp_c(c, &tp, &lam));
         let fm = linalg::dot(&y, &rig.vjp_c(c, &tm, &lam));
         let mixed = rig.vjp_theta_mixed(c, theta, &y, &lam, None);
-        rep.vjp_theta_mixed = rep
-            .vjp_theta_mixed
-            .max(rel_err_scalar(linalg::dot(&mixed, &dth), (fp - fm) / (2.0 * ht)));
+        rep.vjp_theta_mixed = rep.vjp_theta_mixed.max(rel_err_scalar(
+            linalg::dot(&mixed, &dth),
+            (fp - fm) / (2.0 * ht),
+        ));
         // Subset restriction.
         let sub = rig.active_param_blocks(c);
         let packed = rig.vjp_theta(c, theta, &lam, Some(&sub));

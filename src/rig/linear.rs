@@ -17,7 +17,11 @@ pub struct LinearRig {
 impl LinearRig {
     /// A linear rig from a row-major M×n matrix, unbounded controls `c0, c1, …`, zero offset.
     pub fn new(n_outputs: usize, n_controls: usize, a_row_major: &[f64]) -> Self {
-        assert_eq!(a_row_major.len(), n_outputs * n_controls, "A has the wrong size");
+        assert_eq!(
+            a_row_major.len(),
+            n_outputs * n_controls,
+            "A has the wrong size"
+        );
         LinearRig {
             names: (0..n_controls).map(|i| format!("c{i}")).collect(),
             bounds: vec![(f64::NEG_INFINITY, f64::INFINITY); n_controls],
@@ -48,7 +52,11 @@ impl LinearRig {
     fn row_block(&self, j: usize) -> ParamSubset {
         // Column j of A: entries i·n + j. One block per row.
         let n = self.n();
-        ParamSubset::from_blocks((0..self.n_outputs).map(|i| i * n + j..i * n + j + 1).collect())
+        ParamSubset::from_blocks(
+            (0..self.n_outputs)
+                .map(|i| i * n + j..i * n + j + 1)
+                .collect(),
+        )
     }
 }
 

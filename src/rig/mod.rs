@@ -53,7 +53,7 @@ impl ParamSubset {
     }
     /// Every parameter of a rig with `n_params` parameters.
     pub fn full(n_params: usize) -> Self {
-        Self::from_blocks(vec![0..n_params])
+        Self::from_blocks(std::iter::once(0..n_params).collect())
     }
     /// The blocks, sorted and disjoint.
     pub fn blocks(&self) -> &[Range<usize>] {

@@ -1,0 +1,288 @@
+//! The reformulated Broyden estimate of ∂v̂/∂θ for black-box trackers (Section 2, Eq. 1-4).
+//!
+//! The estimate B ≈ ∂v̂/∂θ (M × P_sub) is kept in low-rank form B = Σ_k u_k w_kᵀ. One update
+//! along a unit direction d (Eq. 3) adds the rank-one correction
+//! ((v̂(θ + s d) − v̂(θ))/s − B d) dᵀ, after which B d equals the finite difference (Eq. 4). The
+//! step s of each direction is chosen where the finite difference is least sensitive to s
+//! (the L_Δ criterion of Section 3.6). Estimates are warm-started from the previous
+//! optimisation step by keeping the factors; [`LowRank::compress`] caps the rank by an exact
+//! truncated SVD of the factors.
+
+use crate::error::Result;
+use crate::linalg;
+use faer::Mat;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// B = Σ_k u_k w_kᵀ with u_k ∈ R^M, w_k ∈ R^P.
+#[derive(Clone, Debug, Default)]
+pub struct LowRank {
+    /// Output-side factors (length M each).
+    pub u: Vec<Vec<f64>>,
+    /// Parameter-side factors (length P each).
+    pub w: Vec<Vec<f64>>,
+}
+
+impl LowRank {
+    /// The zero estimate (the paper's initial guess).
+    pub fn zero() -> Self {
+        LowRank::default()
+    }
+    /// Rank (number of terms).
+    pub fn rank(&self) -> usize {
+        self.u.len()
+    }
+    /// B d (length M); `m` is M, for the zero estimate.
+    pub fn apply(&self, d: &[f64], m: usize) -> Vec<f64> {
+        let mut out = vec![0.0; m];
+        for (u, w) in self.u.iter().zip(&self.w) {
+            linalg::axpy(linalg::dot(w, d), u, &mut out);
+        }
+        out
+    }
+    /// Bᵀλ (length P). The zero estimate gives an empty vector's worth of zeros via `p`.
+    pub fn vjp_len(&self, lambda: &[f64], p: usize) -> Vec<f64> {
+        let mut out = vec![0.0; p];
+        for (u, w) in self.u.iter().zip(&self.w) {
+            linalg::axpy(linalg::dot(u, lambda), w, &mut out);
+        }
+        out
+    }
+    /// Bᵀλ, with P taken from the factors (empty when the estimate is zero).
+    pub fn vjp(&self, lambda: &[f64]) -> Vec<f64> {
+        let p = self.w.first().map_or(0, |w| w.len());
+        self.vjp_len(lambda, p)
+    }
+    /// ‖B‖²_F = Σ_jk (u_j·u_k)(w_j·w_k).
+    pub fn frob2(&self) -> f64 {
+        let r = self.rank();
+        let mut s = 0.0;
+        for j in 0..r {
+            for k in 0..r {
+                s += linalg::dot(&self.u[j], &self.u[k]) * linalg::dot(&self.w[j], &self.w[k]);
+            }
+        }
+        s
+    }
+    /// Dense M×P matrix (for diagnostics on small problems only).
+    pub fn dense(&self, m: usize, p: usize) -> Mat<f64> {
+        let mut b = Mat::<f64>::zeros(m, p);
+        for (u, w) in self.u.iter().zip(&self.w) {
+            for j in 0..p {
+                for i in 0..m {
+                    b[(i, j)] += u[i] * w[j];
+                }
+            }
+        }
+        b
+    }
+    /// One secant update along the unit direction `d` with finite difference `fd` ≈ ∂v̂/∂θ·d
+    /// (Eq. 3): B ← B + (fd − B d) dᵀ.
+    pub fn update(&mut self, d: &[f64], fd: &[f64]) {
+        let bd = self.apply(d, fd.len());
+        let corr = linalg::sub(fd, &bd);
+        self.u.push(corr);
+        self.w.push(d.to_vec());
+    }
+    /// Caps the rank at `max_rank` by the best rank-`max_rank` approximation (exact SVD of the
+    /// small core after QR of both factor blocks).
+    pub fn compress(&mut self, max_rank: usize) {
+        let r = self.rank();
+        if r <= max_rank {
+            return;
+        }
+        let m = self.u[0].len();
+        let p = self.w[0].len();
+        let um = Mat::from_fn(m, r, |i, k| self.u[k][i]);
+        let wm = Mat::from_fn(p, r, |i, k| self.w[k][i]);
+        let qu = um.qr();
+        let qw = wm.qr();
+        let (qu_q, ru) = (qu.compute_thin_Q(), qu.thin_R().to_owned());
+        let (qw_q, rw) = (qw.compute_thin_Q(), qw.thin_R().to_owned());
+        let core = &ru * rw.transpose();
+        let Ok(svd) = core.svd() else { return };
+        let s = svd.S().column_vector();
+        let keep = max_rank.min(s.nrows());
+        let left = &qu_q * svd.U();
+        let right = &qw_q * svd.V();
+        self.u = (0..keep)
+            .map(|k| (0..left.nrows()).map(|i| left[(i, k)] * s[k]).collect())
+            .collect();
+        self.w = (0..keep)
+            .map(|k| (0..right.nrows()).map(|i| right[(i, k)]).collect())
+            .collect();
+    }
+}
+
+/// The default step grid of Section 3.6: 1e-7, 1e-6, …, 1e2.
+pub fn default_steps() -> Vec<f64> {
+    (-7..=2).map(|e| 10f64.powi(e)).collect()
+}
+
+/// L_Δ(s) for every s of the grid: the sum of the distances of the finite difference at s to
+/// those at its lower and higher neighbours (one neighbour at the ends).
+pub fn l_delta(fds: &[Vec<f64>]) -> Vec<f64> {
+    let k = fds.len();
+    (0..k)
+        .map(|i| {
+            let mut s = 0.0;
+            if i > 0 {
+                s += linalg::norm(&linalg::sub(&fds[i], &fds[i - 1]));
+            }
+            if i + 1 < k {
+                s += linalg::norm(&linalg::sub(&fds[i], &fds[i + 1]));
+            }
+            if k > 2 && (i == 0 || i + 1 == k) {
+                // One neighbour only: count it twice so the ends are not favoured.
+                s *= 2.0;
+            }
+            s
+        })
+        .collect()
+}
+
+/// Finite differences of `vhat` along `d` for each step of `steps`, and the index of the step
+/// with the smallest L_Δ. `vhat(s)` returns v̂(θ + s·d); `v0` = v̂(θ).
+pub fn finite_differences(
+    v0: &[f64],
+    steps: &[f64],
+    mut vhat: impl FnMut(f64) -> Result<Vec<f64>>,
+) -> Result<(Vec<Vec<f64>>, Vec<f64>, usize)> {
+    let mut fds = Vec::with_capacity(steps.len());
+    for &s in steps {
+        let v = vhat(s)?;
+        fds.push(
+            v.iter()
+                .zip(v0)
+                .map(|(a, b)| (a - b) / s)
+                .collect::<Vec<f64>>(),
+        );
+    }
+    let ld = l_delta(&fds);
+    let best = if steps.len() == 1 {
+        0
+    } else {
+        ld.iter()
+            .enumerate()
+            .filter(|(_, x)| x.is_finite())
+            .min_by(|a, b| a.1.total_cmp(b.1))
+            .map_or(steps.len() / 2, |(i, _)| i)
+    };
+    Ok((fds, ld, best))
+}
+
+/// How update directions are chosen.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Directions {
+    /// k random unit directions per optimisation step.
+    Random(usize),
+    /// One direction along the current (estimated) steepest-descent direction.
+    SteepestDescent,
+}
+
+/// Options of the Broyden estimator.
+#[derive(Clone, Debug)]
+pub struct BroydenOptions {
+    /// Direction choice (default: steepest descent, the paper's best).
+    pub directions: Directions,
+    /// Steps s tried per direction (default [`default_steps`]; one entry = fixed step).
+    pub steps: Vec<f64>,
+    /// Rank cap of each estimate (default 32).
+    pub max_rank: usize,
+    /// Seed of the random directions (default 0).
+    pub seed: u64,
+}
+
+impl Default for BroydenOptions {
+    fn default() -> Self {
+        BroydenOptions {
+            directions: Directions::SteepestDescent,
+            steps: default_steps(),
+            max_rank: 32,
+            seed: 0,
+        }
+    }
+}
+
+/// A deterministic stream of random unit directions.
+pub struct DirectionStream {
+    rng: ChaCha8Rng,
+}
+
+impl DirectionStream {
+    /// A stream from `seed`.
+    pub fn new(seed: u64) -> Self {
+        DirectionStream {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+    /// The next unit direction of dimension p (Gaussian via Box-Muller, normalised).
+    pub fn next_unit(&mut self, p: usize) -> Vec<f64> {
+        let mut d: Vec<f64> = (0..p)
+            .map(|_| {
+                let u1: f64 = self.rng.gen_range(f64::EPSILON..1.0);
+                let u2: f64 = self.rng.gen_range(0.0..1.0);
+                (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+            })
+            .collect();
+        let nrm = linalg::norm(&d).max(1e-300);
+        d.iter_mut().for_each(|v| *v /= nrm);
+        d
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn update_satisfies_secant_equation_and_compress_is_exact() {
+        let mut b = LowRank::zero();
+        let mut ds = DirectionStream::new(1);
+        let truth = |d: &[f64]| -> Vec<f64> { vec![d[0] + 2.0 * d[1], -d[2], 3.0 * d[3] - d[0]] };
+        for _ in 0..6 {
+            let d = ds.next_unit(4);
+            let fd = truth(&d);
+            b.update(&d, &fd);
+            // Eq. 4: B d = finite difference.
+            let bd = b.apply(&d, 3);
+            assert!(linalg::norm(&linalg::sub(&bd, &fd)) < 1e-12);
+        }
+        let dense = b.dense(3, 4);
+        let mut c = b.clone();
+        c.compress(3);
+        assert_eq!(c.rank(), 3);
+        let dc = c.dense(3, 4);
+        // Rank of B is ≤ 3 (M = 3), so the compression is lossless.
+        assert!(
+            linalg::frob2(&(&dense - &dc)) < 1e-20,
+            "{:?}",
+            linalg::frob2(&(&dense - &dc))
+        );
+        assert!((c.frob2() - linalg::frob2(&dense)).abs() < 1e-10);
+        // After enough random directions the estimate approaches the truth.
+        let truth_m = Mat::from_fn(3, 4, |i, j| {
+            let mut e = vec![0.0; 4];
+            e[j] = 1.0;
+            truth(&e)[i]
+        });
+        for _ in 0..200 {
+            let d = ds.next_unit(4);
+            c.update(&d, &truth(&d));
+            c.compress(4);
+        }
+        assert!(linalg::frob2(&(&c.dense(3, 4) - &truth_m)) < 1e-8);
+    }
+
+    #[test]
+    fn step_choice_avoids_roundoff_and_truncation() {
+        // v̂(s) = sin(θ + s): FD error is truncation at large s, round-off at tiny s.
+        let v0 = vec![0.3f64.sin()];
+        let (fds, ld, best) =
+            finite_differences(&v0, &default_steps(), |s| Ok(vec![(0.3 + s).sin()])).unwrap();
+        assert_eq!(ld.len(), 10);
+        let s = default_steps()[best];
+        assert!((1e-7..=1e-2).contains(&s), "chose s = {s}");
+        assert!((fds[best][0] - 0.3f64.cos()).abs() < 1e-4);
+    }
+}

@@ -1,0 +1,147 @@
+//! Implicit differentiation through a tracker: ∂ℓ/∂c at the tracked controls → ∂ℓ/∂θ_T.
+//!
+//! Differentiating v̂ = R(T(v; θ); θ) gives (Eq. 7/8, 36b)
+//!
+//!   (∂R/∂c) ∂T/∂θ = −∂R/∂θ + ∂v̂/∂θ,
+//!
+//! solved with the pseudo-inverse of the normal equations. In adjoint form, never forming an
+//! M×P matrix:
+//!
+//!   λ = J_c (J_cᵀJ_c + μI)⁺ ∂ℓ/∂c,     ∂ℓ/∂θ = −(∂R/∂θ)ᵀλ + (∂v̂/∂θ)ᵀλ,
+//!
+//! where J_c keeps only the controls that move: not at a bound or held at zero by the L1 term,
+//! and, for the filtered tracker T_H, inside H (Section 5.2: "using the normal equations on
+//! ∂R/∂c·H"). The source of (∂v̂/∂θ)ᵀλ is a [`Dvhat`]: none (the exact-inverse assumption),
+//! exact (differentiable trackers), or a Broyden estimate ([`broyden`], Eq. 1-4).
+
+pub mod broyden;
+
+use crate::error::{Error, Result};
+use crate::linalg;
+use crate::rig::ParamSubset;
+use crate::tracker::{PreparedTracker, TrackRequest, TrackResult};
+use faer::Mat;
+
+/// Where (∂v̂/∂θ)ᵀλ comes from.
+#[derive(Clone, Copy)]
+pub enum Dvhat<'a> {
+    /// ∂v̂/∂θ = 0: assume the tracker inverts the rig exactly (v̂ = v).
+    None,
+    /// The tracker's own exact derivative (trackers with [`crate::tracker::Differentiability::Exact`]).
+    Exact,
+    /// A low-rank estimate (Broyden, Eq. 3), in the coordinates of the same parameter subset.
+    Estimate(&'a broyden::LowRank),
+}
+
+/// Options of [`implicit_gradient`].
+#[derive(Clone, Debug)]
+pub struct ImplicitOptions {
+    /// Levenberg-Marquardt regularisation μ of the normal equations (default 0).
+    pub mu: f64,
+    /// Relative eigenvalue cutoff of the pseudo-inverse (default 1e-12).
+    pub rcond: f64,
+}
+
+impl Default for ImplicitOptions {
+    fn default() -> Self {
+        ImplicitOptions {
+            mu: 0.0,
+            rcond: 1e-12,
+        }
+    }
+}
+
+/// The adjoint vector λ = J_F (J_FᵀJ_F + μI)⁺ g_F of Eq. 36b (length M); F = moving controls.
+pub fn adjoint(jac: &Mat<f64>, g: &[f64], moving: &[bool], opts: &ImplicitOptions) -> Vec<f64> {
+    let free: Vec<usize> = (0..g.len()).filter(|&i| moving[i]).collect();
+    let nf = free.len();
+    if nf == 0 {
+        return vec![0.0; jac.nrows()];
+    }
+    let jf = Mat::from_fn(jac.nrows(), nf, |i, a| jac[(i, free[a])]);
+    let mut gram = linalg::gram(&jf);
+    for a in 0..nf {
+        gram[(a, a)] += opts.mu;
+    }
+    let gf: Vec<f64> = free.iter().map(|&i| g[i]).collect();
+    let (y, _) = linalg::sym_pinv_solve(&gram, &gf, opts.rcond);
+    linalg::matvec(&jf, &y)
+}
+
+/// ∂ℓ/∂θ (Eq. 36b, adjoint form) for the tracked `result` of `req`, given ∂ℓ/∂c = `dl_dc`.
+///
+/// `keep` is the filter H of T_H (None = the full tracker): outside it the output is zeroed, so
+/// ∂ℓ/∂c is masked and those controls leave the normal equations. With [`Dvhat::Exact`] the
+/// result is the exact derivative (∂T_H/∂θ)ᵀ∂ℓ/∂c from the tracker's own adjoint — the limit
+/// of Eq. 36b with the true ∂v̂/∂θ. Restricted to `subset` (packed) when given.
+pub fn implicit_gradient(
+    tracker: &dyn PreparedTracker,
+    req: &TrackRequest,
+    result: &TrackResult,
+    dl_dc: &[f64],
+    keep: Option<&[bool]>,
+    dvhat: Dvhat<'_>,
+    subset: Option<&ParamSubset>,
+    opts: &ImplicitOptions,
+) -> Result<Vec<f64>> {
+    let (rig, theta, c) = (tracker.rig(), tracker.theta(), &result.controls);
+    let mut moving = result.moving();
+    let mut g = dl_dc.to_vec();
+    if let Some(k) = keep {
+        for i in 0..g.len() {
+            if !k[i] {
+                g[i] = 0.0;
+                moving[i] = false;
+            }
+        }
+    }
+    if let Dvhat::Exact = dvhat {
+        return tracker.tracker_vjp(req, result, &g, subset).unwrap_or_else(|| {
+            Err(Error::invalid(
+                "this tracker has no exact derivative: use the exact-inverse assumption or a Broyden estimate",
+            ))
+        });
+    }
+    let jac = rig.jacobian_c(c, theta);
+    let lambda = adjoint(&jac, &g, &moving, opts);
+    let mut grad = rig.vjp_theta(c, theta, &lambda, subset);
+    grad.iter_mut().for_each(|v| *v = -*v);
+    if let Dvhat::Estimate(b) = dvhat {
+        let corr = b.vjp(&lambda);
+        if corr.len() != grad.len() {
+            return Err(Error::shape(
+                "Broyden estimate of ∂v̂/∂θ (parameters)",
+                grad.len(),
+                corr.len(),
+            ));
+        }
+        linalg::axpy(1.0, &corr, &mut grad);
+    }
+    Ok(grad)
+}
+
+/// Eq. 36b with an explicit (∂v̂/∂θ)ᵀλ: −(∂R/∂θ)ᵀλ + (∂v̂/∂θ)ᵀλ, using the tracker's exact
+/// [`PreparedTracker::dvhat_vjp`]. Algebraically equal to the exact branch of
+/// [`implicit_gradient`] when J_FᵀJ_F is invertible; kept to test exactly that identity.
+pub fn eq36b_with_exact_dvhat(
+    tracker: &dyn PreparedTracker,
+    req: &TrackRequest,
+    result: &TrackResult,
+    dl_dc: &[f64],
+    subset: Option<&ParamSubset>,
+    opts: &ImplicitOptions,
+) -> Result<Vec<f64>> {
+    let (rig, theta, c) = (tracker.rig(), tracker.theta(), &result.controls);
+    let jac = rig.jacobian_c(c, theta);
+    let lambda = adjoint(&jac, dl_dc, &result.moving(), opts);
+    let mut grad = rig.vjp_theta(c, theta, &lambda, subset);
+    grad.iter_mut().for_each(|v| *v = -*v);
+    let dv = tracker
+        .dvhat_vjp(req, result, &lambda, subset)
+        .ok_or_else(|| Error::invalid("this tracker has no exact ∂v̂/∂θ"))??;
+    linalg::axpy(1.0, &dv, &mut grad);
+    Ok(grad)
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,126 @@
+//! Projected Levenberg-Marquardt for  min f(x) + λ‖x‖₁,  l ≤ x ≤ u,  f a sum of squares.
+//!
+//! Each step minimises the damped Gauss-Newton model of f plus the exact L1 and bound terms
+//! with the active-set QP ([`super::qp::solve`]), accepts it when the true objective decreases,
+//! and adapts the damping. Stops when the KKT residual of the true problem meets the tolerance.
+
+use super::qp::{self, QpOptions};
+use crate::error::Result;
+use crate::linalg;
+use faer::Mat;
+
+/// A least-squares problem seen through its Gauss-Newton model.
+pub trait GaussNewtonProblem {
+    /// f(x), ∇f(x) and the Gauss-Newton curvature (2/N)·JᵀJ at x.
+    fn model(&mut self, x: &[f64]) -> Result<(f64, Vec<f64>, Mat<f64>)>;
+    /// f(x) alone.
+    fn value(&mut self, x: &[f64]) -> Result<f64>;
+}
+
+/// Options of [`projected_lm`].
+#[derive(Clone, Debug)]
+pub struct LmOptions {
+    /// KKT tolerance relative to the problem scale (default 1e-9).
+    pub kkt_tol: f64,
+    /// Maximum accepted steps (default 100).
+    pub max_iters: usize,
+    /// Initial damping relative to max diag of the curvature (default 1e-6).
+    pub mu0: f64,
+}
+
+impl Default for LmOptions {
+    fn default() -> Self {
+        LmOptions {
+            kkt_tol: 1e-9,
+            max_iters: 100,
+            mu0: 1e-6,
+        }
+    }
+}
+
+/// Outcome of [`projected_lm`].
+#[derive(Clone, Debug)]
+pub struct LmResult {
+    /// The answer.
+    pub x: Vec<f64>,
+    /// f(x) + λ‖x‖₁.
+    pub objective: f64,
+    /// Accepted steps.
+    pub iterations: usize,
+    /// KKT residual (absolute).
+    pub kkt: f64,
+    /// True when the KKT tolerance was met.
+    pub converged: bool,
+    /// ∇f at the answer.
+    pub grad: Vec<f64>,
+}
+
+fn l1(x: &[f64]) -> f64 {
+    x.iter().map(|v| v.abs()).sum()
+}
+
+/// Projected LM from x0 (clamped into the box).
+pub fn projected_lm(
+    p: &mut dyn GaussNewtonProblem,
+    x0: &[f64],
+    lambda: f64,
+    l: &[f64],
+    u: &[f64],
+    o: &LmOptions,
+) -> Result<LmResult> {
+    let n = x0.len();
+    let mut x: Vec<f64> = (0..n).map(|i| x0[i].clamp(l[i], u[i])).collect();
+    let (mut f, mut g, mut h) = p.model(&x)?;
+    let mut obj = f + lambda * l1(&x);
+    let mut dmax = (0..n).map(|i| h[(i, i)]).fold(0.0f64, f64::max);
+    let scale = linalg::norm_inf(&g).max(dmax).max(lambda).max(1e-300);
+    let tol = o.kkt_tol * scale;
+    let mut mu = o.mu0;
+    let mut iterations = 0;
+    let mut kkt = qp::kkt_residual_from_grad(&g, lambda, l, u, &x);
+    let qp_opts = QpOptions::default();
+    while kkt > tol && iterations < o.max_iters {
+        let mut accepted = false;
+        for _ in 0..30 {
+            let mut q_mat = h.clone();
+            for i in 0..n {
+                q_mat[(i, i)] += mu * h[(i, i)].max(1e-12 * dmax.max(1e-300));
+            }
+            // Model in absolute coordinates: ½zᵀQz + (g − Qx)ᵀz.
+            let qx = linalg::matvec(&q_mat, &x);
+            let q: Vec<f64> = (0..n).map(|i| g[i] - qx[i]).collect();
+            let z = qp::solve(&q_mat, &q, lambda, l, u, &x, &qp_opts).x;
+            let f_new = p.value(&z)?;
+            let obj_new = f_new + lambda * l1(&z);
+            if obj_new.is_finite() && obj_new < obj {
+                x = z;
+                accepted = true;
+                mu = (mu / 3.0).max(1e-15);
+                break;
+            }
+            mu *= 4.0;
+            if linalg::norm_inf(&linalg::sub(&z, &x)) <= 1e-15 * linalg::norm_inf(&x).max(1.0) {
+                break;
+            }
+        }
+        if !accepted {
+            break;
+        }
+        iterations += 1;
+        let m = p.model(&x)?;
+        f = m.0;
+        g = m.1;
+        h = m.2;
+        dmax = (0..n).map(|i| h[(i, i)]).fold(0.0f64, f64::max);
+        obj = f + lambda * l1(&x);
+        kkt = qp::kkt_residual_from_grad(&g, lambda, l, u, &x);
+    }
+    Ok(LmResult {
+        x,
+        objective: obj,
+        iterations,
+        kkt,
+        converged: kkt <= tol,
+        grad: g,
+    })
+}

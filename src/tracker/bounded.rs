@@ -1,0 +1,271 @@
+//! The bounded sparse tracker, solved to optimality:
+//!
+//! min_c (1/N)‖R(c; θ) − v‖² + λ‖c‖₁   subject to   lo ≤ c ≤ hi     (N = number of points).
+//!
+//! For rigs affine in c the objective is a quadratic in c: [`prepare`](BoundedTracker) forms
+//! the n×n Gram matrix JᵀJ once per θ, and each frame costs one Jᵀ(v − R(0)) product plus the
+//! exact active-set solve ([`crate::optim::qp`]). Other rigs use projected Levenberg-Marquardt
+//! ([`crate::optim::lm`]) on the same subproblem. Both stop on the KKT residual
+//! (`kkt_tol`, relative to the problem scale), reported in every [`TrackResult`].
+
+use super::{
+    check_target, stationarity_vjp, Differentiability, PreparedTracker, TrackRequest, TrackResult,
+    Tracker,
+};
+use crate::error::Result;
+use crate::linalg;
+use crate::optim::lm::{projected_lm, GaussNewtonProblem, LmOptions};
+use crate::optim::qp::{self, QpOptions, VarState};
+use crate::rig::{ParamSubset, Rig};
+use faer::Mat;
+
+/// Options of the bounded tracker.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BoundedOptions {
+    /// L1 weight λ on the controls (default 1e-4, the paper's tracker's sparsity weight).
+    pub l1: f64,
+    /// KKT tolerance relative to the problem scale (default 1e-10 affine, used ×10 for LM).
+    pub kkt_tol: f64,
+    /// Maximum LM steps for rigs not affine in c (default 100).
+    pub max_iters: usize,
+}
+
+impl Default for BoundedOptions {
+    fn default() -> Self {
+        BoundedOptions {
+            l1: 1e-4,
+            kkt_tol: 1e-10,
+            max_iters: 100,
+        }
+    }
+}
+
+/// The bounded sparse tracker. See the module docs.
+#[derive(Clone, Debug, Default)]
+pub struct BoundedTracker {
+    /// Options.
+    pub opts: BoundedOptions,
+}
+
+impl BoundedTracker {
+    /// A bounded tracker with options.
+    pub fn new(opts: BoundedOptions) -> Self {
+        BoundedTracker { opts }
+    }
+}
+
+struct Prepared<'a> {
+    rig: &'a dyn Rig,
+    theta: &'a [f64],
+    opts: &'a BoundedOptions,
+    /// For affine rigs: R(0; θ) and JᵀJ.
+    affine: Option<(Vec<f64>, Mat<f64>)>,
+}
+
+impl Tracker for BoundedTracker {
+    fn name(&self) -> String {
+        "bounded".into()
+    }
+    fn differentiability(&self) -> Differentiability {
+        Differentiability::Exact
+    }
+    fn prepare<'a>(
+        &'a self,
+        rig: &'a dyn Rig,
+        theta: &'a [f64],
+    ) -> Result<Box<dyn PreparedTracker + 'a>> {
+        let affine = rig.is_affine_in_c().then(|| {
+            let zero = vec![0.0; rig.n_controls()];
+            (rig.eval(&zero, theta), rig.gram_c(&zero, theta))
+        });
+        Ok(Box::new(Prepared {
+            rig,
+            theta,
+            opts: &self.opts,
+            affine,
+        }))
+    }
+}
+
+impl Prepared<'_> {
+    fn box_bounds(&self, free: Option<&[bool]>) -> (Vec<f64>, Vec<f64>) {
+        let b = self.rig.bounds();
+        let mut l: Vec<f64> = b.iter().map(|x| x.0).collect();
+        let mut u: Vec<f64> = b.iter().map(|x| x.1).collect();
+        if let Some(f) = free {
+            for i in 0..l.len() {
+                if !f[i] {
+                    l[i] = 0.0;
+                    u[i] = 0.0;
+                }
+            }
+        }
+        (l, u)
+    }
+}
+
+struct Lsq<'a> {
+    rig: &'a dyn Rig,
+    theta: &'a [f64],
+    target: &'a [f64],
+    inv_n: f64,
+}
+
+impl GaussNewtonProblem for Lsq<'_> {
+    fn model(&mut self, x: &[f64]) -> Result<(f64, Vec<f64>, Mat<f64>)> {
+        let r = linalg::sub(&self.rig.eval(x, self.theta), self.target);
+        let jac = self.rig.jacobian_c(x, self.theta);
+        let g: Vec<f64> = linalg::matvec_t(&jac, &r)
+            .iter()
+            .map(|v| 2.0 * self.inv_n * v)
+            .collect();
+        let mut h = linalg::gram(&jac);
+        let s = 2.0 * self.inv_n;
+        for j in 0..h.ncols() {
+            for i in 0..h.nrows() {
+                h[(i, j)] *= s;
+            }
+        }
+        Ok((self.inv_n * linalg::norm2(&r), g, h))
+    }
+    fn value(&mut self, x: &[f64]) -> Result<f64> {
+        let r = linalg::sub(&self.rig.eval(x, self.theta), self.target);
+        Ok(self.inv_n * linalg::norm2(&r))
+    }
+}
+
+impl PreparedTracker for Prepared<'_> {
+    fn track(&self, req: &TrackRequest) -> Result<TrackResult> {
+        check_target(self.rig, req.target)?;
+        let n = self.rig.n_controls();
+        let inv_n = 1.0 / self.rig.n_points() as f64;
+        let (l, u) = self.box_bounds(req.free);
+        let zero = vec![0.0; n];
+        let x0 = req.warm.unwrap_or(&zero);
+        let lambda = self.opts.l1;
+        let state_of = |x: &[f64]| -> Vec<VarState> {
+            (0..n)
+                .map(|i| {
+                    if x[i] == l[i] {
+                        VarState::Lower
+                    } else if x[i] == u[i] {
+                        VarState::Upper
+                    } else if x[i] == 0.0 && lambda > 0.0 {
+                        VarState::Zero
+                    } else {
+                        VarState::Free
+                    }
+                })
+                .collect()
+        };
+        match &self.affine {
+            Some((rest, gram)) => {
+                let d = linalg::sub(req.target, rest);
+                let h = self.rig.vjp_c(&zero, self.theta, &d);
+                let s = 2.0 * inv_n;
+                let q_mat = Mat::from_fn(n, n, |i, j| s * gram[(i, j)]);
+                let q: Vec<f64> = h.iter().map(|v| -s * v).collect();
+                let r = qp::solve(
+                    &q_mat,
+                    &q,
+                    lambda,
+                    &l,
+                    &u,
+                    x0,
+                    &QpOptions {
+                        kkt_tol: self.opts.kkt_tol,
+                        ..Default::default()
+                    },
+                );
+                // Data term from the quadratic form: (xᵀGx − 2hᵀx + ‖d‖²)/N.
+                let gx = linalg::matvec(gram, &r.x);
+                let data = ((linalg::dot(&r.x, &gx) - 2.0 * linalg::dot(&h, &r.x)
+                    + linalg::norm2(&d))
+                    * inv_n)
+                    .max(0.0);
+                let l1: f64 = r.x.iter().map(|v| v.abs()).sum();
+                Ok(TrackResult {
+                    state: state_of(&r.x),
+                    controls: r.x,
+                    converged: r.converged,
+                    iterations: r.iterations,
+                    objective: data + lambda * l1,
+                    residual: data,
+                    kkt: r.kkt,
+                })
+            }
+            None => {
+                let mut p = Lsq {
+                    rig: self.rig,
+                    theta: self.theta,
+                    target: req.target,
+                    inv_n,
+                };
+                let o = LmOptions {
+                    kkt_tol: self.opts.kkt_tol * 10.0,
+                    max_iters: self.opts.max_iters,
+                    ..Default::default()
+                };
+                let r = projected_lm(&mut p, x0, lambda, &l, &u, &o)?;
+                let data = r.objective - lambda * r.x.iter().map(|v| v.abs()).sum::<f64>();
+                Ok(TrackResult {
+                    state: state_of(&r.x),
+                    controls: r.x,
+                    converged: r.converged,
+                    iterations: r.iterations,
+                    objective: r.objective,
+                    residual: data.max(0.0),
+                    kkt: r.kkt,
+                })
+            }
+        }
+    }
+
+    fn rig(&self) -> &dyn Rig {
+        self.rig
+    }
+    fn theta(&self) -> &[f64] {
+        self.theta
+    }
+
+    fn tracker_vjp(
+        &self,
+        req: &TrackRequest,
+        result: &TrackResult,
+        w: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Option<Result<Vec<f64>>> {
+        let c = &result.controls;
+        Some(Ok({
+            let r = linalg::sub(&self.rig.eval(c, self.theta), req.target);
+            let mut hess = match &self.affine {
+                Some((_, g)) => g.clone(),
+                None => {
+                    let jac = self.rig.jacobian_c(c, self.theta);
+                    let mut h = linalg::gram(&jac);
+                    let rh = self.rig.residual_hessian_c(c, self.theta, &r);
+                    h += &rh;
+                    h
+                }
+            };
+            // Guard the same way the QP does, so a singular JᵀJ has a defined answer.
+            let dmax = (0..hess.nrows())
+                .map(|i| hess[(i, i)])
+                .fold(0.0f64, f64::max);
+            for i in 0..hess.nrows() {
+                hess[(i, i)] += 1e-13 * dmax;
+            }
+            stationarity_vjp(
+                self.rig,
+                self.theta,
+                c,
+                &r,
+                &hess,
+                &result.moving(),
+                w,
+                subset,
+            )
+        }))
+    }
+}

@@ -1,0 +1,236 @@
+//! Trackers: geometry v → controls c = T(v; θ_T), behind the one [`Tracker`] trait.
+//!
+//! A tracker is *prepared* for one rig and one θ ([`Tracker::prepare`]), which lets it factor
+//! what does not change between frames (the Gram matrix of a blendshape rig); the prepared
+//! tracker then tracks any number of targets. Built-in trackers:
+//! - [`linear_solve::LinearSolveTracker`]: the linear solves of Section 3.1;
+//! - [`bounded::BoundedTracker`]: min mean‖R(c;θ) − v‖² + λ‖c‖₁, lo ≤ c ≤ hi, solved to a stated
+//!   KKT tolerance (exact active set for rigs affine in c, projected Levenberg-Marquardt
+//!   otherwise);
+//! - [`lbfgs::LbfgsTracker`]: the paper's open-source tracker (Section 5.5);
+//! - [`perturbed::PerturbedTracker`]: T1 (Eq. 23) and T2 (Eq. 28) around any other tracker.
+//!
+//! The decimated tracker T_D of Section 5.2 is a request option ([`TrackRequest::free`]: the
+//! controls outside D do not exist for the solve); the filtered tracker T_H = H·T is applied by
+//! the caller to the output ([`filter`]).
+
+pub mod bounded;
+pub mod lbfgs;
+pub mod linear_solve;
+pub mod perturbed;
+
+use crate::error::Result;
+use crate::linalg;
+use crate::optim::qp::VarState;
+use crate::rig::{ParamSubset, Rig};
+use faer::Mat;
+use rayon::prelude::*;
+
+/// What a tracker must solve for one target.
+#[derive(Clone, Copy, Debug)]
+pub struct TrackRequest<'a> {
+    /// The target geometry (length M).
+    pub target: &'a [f64],
+    /// A warm start (e.g. the previous frame's controls).
+    pub warm: Option<&'a [f64]>,
+    /// Decimation (T_D): when given, only controls with `free[i] == true` may be nonzero.
+    pub free: Option<&'a [bool]>,
+}
+
+impl<'a> TrackRequest<'a> {
+    /// A cold request for `target`.
+    pub fn new(target: &'a [f64]) -> Self {
+        TrackRequest {
+            target,
+            warm: None,
+            free: None,
+        }
+    }
+}
+
+/// Tracker output and diagnostics.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TrackResult {
+    /// The controls.
+    pub controls: Vec<f64>,
+    /// True when the tracker's own stopping rule reports convergence.
+    pub converged: bool,
+    /// Iterations the solve took.
+    pub iterations: usize,
+    /// The tracker's objective at the answer.
+    pub objective: f64,
+    /// Mean squared per-point geometry error mean‖R(c;θ) − v‖².
+    pub residual: f64,
+    /// KKT residual (optimality measure; NaN when the tracker does not define one).
+    pub kkt: f64,
+    /// Per control: free, at a bound, or held at zero. Empty when unknown (black boxes).
+    pub state: Vec<VarState>,
+}
+
+impl TrackResult {
+    /// Indices of the controls that sit at a bound or at zero (they do not move under small
+    /// changes of θ, so implicit differentiation leaves them out).
+    pub fn active_bounds(&self) -> Vec<usize> {
+        self.state
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| **s != VarState::Free)
+            .map(|(i, _)| i)
+            .collect()
+    }
+    /// Controls that move with θ: the free ones (all, when the state is unknown).
+    pub fn moving(&self) -> Vec<bool> {
+        if self.state.is_empty() {
+            return vec![true; self.controls.len()];
+        }
+        self.state.iter().map(|s| *s == VarState::Free).collect()
+    }
+}
+
+/// How much of its own derivative a tracker knows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Differentiability {
+    /// The exact derivative of the output with respect to θ is available
+    /// ([`PreparedTracker::dvhat_vjp`] returns Some).
+    Exact,
+    /// A white box without an exact derivative (e.g. a truncated iterative solve).
+    Inexact,
+    /// A black box: only its outputs can be observed.
+    BlackBox,
+}
+
+/// A tracker factory: prepares itself for a rig and a θ.
+pub trait Tracker: Send + Sync {
+    /// A short name for reports.
+    fn name(&self) -> String;
+    /// What derivative information the tracker offers.
+    fn differentiability(&self) -> Differentiability;
+    /// Prepares tracking with `rig` under parameters `theta` (factorisations happen here).
+    fn prepare<'a>(
+        &'a self,
+        rig: &'a dyn Rig,
+        theta: &'a [f64],
+    ) -> Result<Box<dyn PreparedTracker + 'a>>;
+}
+
+/// A tracker bound to one rig and one θ.
+pub trait PreparedTracker: Send + Sync {
+    /// The rig the tracker inverts.
+    fn rig(&self) -> &dyn Rig;
+    /// The parameters θ_T it was prepared with.
+    fn theta(&self) -> &[f64];
+    /// Tracks one target.
+    fn track(&self, req: &TrackRequest) -> Result<TrackResult>;
+    /// Tracks many independent targets (in parallel, results in order; identical for any
+    /// thread count). Black boxes override this to send one batch.
+    fn track_many(&self, reqs: &[TrackRequest]) -> Result<Vec<TrackResult>> {
+        reqs.par_iter().map(|r| self.track(r)).collect()
+    }
+    /// (∂T/∂θ)ᵀw exactly, when the tracker is differentiable; `None` otherwise. Restricted to
+    /// `subset` (packed) when given.
+    fn tracker_vjp(
+        &self,
+        req: &TrackRequest,
+        result: &TrackResult,
+        w: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Option<Result<Vec<f64>>> {
+        let _ = (req, result, w, subset);
+        None
+    }
+    /// (∂v̂/∂θ)ᵀλ for v̂ = R(T(v; θ); θ) (Eq. 5): (∂R/∂θ)ᵀλ + (∂T/∂θ)ᵀ(∂R/∂c)ᵀλ, exactly, when
+    /// the tracker is differentiable; `None` otherwise.
+    fn dvhat_vjp(
+        &self,
+        req: &TrackRequest,
+        result: &TrackResult,
+        lambda: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Option<Result<Vec<f64>>> {
+        let (rig, theta, c) = (self.rig(), self.theta(), &result.controls);
+        let jt_lambda = rig.vjp_c(c, theta, lambda);
+        let t = self.tracker_vjp(req, result, &jt_lambda, subset)?;
+        Some(t.map(|t| {
+            let mut out = rig.vjp_theta(c, theta, lambda, subset);
+            linalg::axpy(1.0, &t, &mut out);
+            out
+        }))
+    }
+}
+
+/// The filtered tracker output T_H = H·T (Section 5.2): zero every control outside `keep`.
+pub fn filter(controls: &[f64], keep: &[bool]) -> Vec<f64> {
+    controls
+        .iter()
+        .zip(keep)
+        .map(|(c, k)| if *k { *c } else { 0.0 })
+        .collect()
+}
+
+/// Mean squared per-point error of `rig` at c against `target`, and the residual R − v.
+pub fn residual(rig: &dyn Rig, c: &[f64], theta: &[f64], target: &[f64]) -> (f64, Vec<f64>) {
+    let r = linalg::sub(&rig.eval(c, theta), target);
+    (linalg::norm2(&r) / rig.n_points() as f64, r)
+}
+
+/// Checks a target's length against the rig.
+pub fn check_target(rig: &dyn Rig, target: &[f64]) -> Result<()> {
+    if target.len() != rig.n_outputs() {
+        return Err(crate::Error::shape(
+            "target geometry",
+            format!("{} values ({} points)", rig.n_outputs(), rig.n_points()),
+            target.len(),
+        ));
+    }
+    if let Some(i) = target.iter().position(|v| !v.is_finite()) {
+        return Err(crate::Error::invalid(format!(
+            "target geometry value {i} (point {}) is not finite",
+            i / 3
+        )));
+    }
+    Ok(())
+}
+
+/// The exact adjoint of a tracker defined by a stationarity condition (Eq. 8 made exact):
+///
+/// at the answer c of min (1/N)‖R(c;θ) − v‖² + (damping, L1, bounds), the moving controls F
+/// satisfy (∂R/∂c)_Fᵀ r + (1/2)·N·(L1 and damping terms) = 0, r = R − v. The implicit function
+/// theorem gives, for any w ∈ Rⁿ, (∂T/∂θ)ᵀ w = −[(∂R/∂θ)ᵀ(J y) + (∂/∂θ (J y))ᵀ r] with
+/// y = H_FF⁻¹ w_F (zero outside F), J = ∂R/∂c and H the Hessian of the tracker objective
+/// (times N/2): JᵀJ + Σ r_m ∇²R_m + damping.
+///
+/// `hess` is that Hessian (n×n); controls with `moving[i] == false` do not move.
+#[allow(clippy::too_many_arguments)]
+pub fn stationarity_vjp(
+    rig: &dyn Rig,
+    theta: &[f64],
+    c: &[f64],
+    r: &[f64],
+    hess: &Mat<f64>,
+    moving: &[bool],
+    w: &[f64],
+    subset: Option<&ParamSubset>,
+) -> Vec<f64> {
+    let free: Vec<usize> = (0..c.len()).filter(|&i| moving[i]).collect();
+    let len = subset.map_or(rig.n_params(), |s| s.len());
+    if free.is_empty() {
+        return vec![0.0; len];
+    }
+    let nf = free.len();
+    let hff = Mat::from_fn(nf, nf, |a, b| hess[(free[a], free[b])]);
+    let wf: Vec<f64> = free.iter().map(|&i| w[i]).collect();
+    let (yf, _) = linalg::sym_pinv_solve(&hff, &wf, 1e-12);
+    let mut y = vec![0.0; c.len()];
+    for (a, &i) in free.iter().enumerate() {
+        y[i] = yf[a];
+    }
+    let jac = rig.jacobian_c(c, theta);
+    let jy = linalg::matvec(&jac, &y);
+    let mut out = rig.vjp_theta(c, theta, &jy, subset);
+    let mixed = rig.vjp_theta_mixed(c, theta, &y, r, subset);
+    for (o, m) in out.iter_mut().zip(&mixed) {
+        *o = -(*o + m);
+    }
+    out
+}
