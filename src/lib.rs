@@ -18,6 +18,7 @@ pub mod error;
 pub mod implicit;
 pub mod linalg;
 pub mod optim;
+pub mod paper;
 pub mod rig;
 pub mod tracker;
 

@@ -194,6 +194,57 @@ pub fn lu_solve(a: &Mat<f64>, b: &[f64]) -> Option<Vec<f64>> {
     x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
+/// Solves A X = B for a square A (LU with partial pivoting, one factorisation for every
+/// column of B). None when A is numerically singular.
+pub fn lu_solve_mat(a: &Mat<f64>, b: &Mat<f64>) -> Option<Mat<f64>> {
+    let n = a.nrows();
+    if a.ncols() != n || b.nrows() != n {
+        return None;
+    }
+    let lu = a.partial_piv_lu();
+    let u = lu.U();
+    let mut umax = 0.0f64;
+    let mut umin = f64::INFINITY;
+    for i in 0..n {
+        umax = umax.max(u[(i, i)].abs());
+        umin = umin.min(u[(i, i)].abs());
+    }
+    if n > 0 && (umin <= 1e-14 * umax || umax == 0.0) {
+        return None;
+    }
+    let mut x = b.clone();
+    faer::linalg::solvers::Solve::solve_in_place(&lu, x.as_mut());
+    (0..x.ncols())
+        .all(|j| x.col_as_slice(j).iter().all(|v| v.is_finite()))
+        .then_some(x)
+}
+
+/// Solves G X = B for a symmetric positive semi-definite G: Cholesky when well-conditioned,
+/// else the pseudo-inverse column by column.
+pub fn sym_solve_mat(g: &Mat<f64>, b: &Mat<f64>, rcond: f64) -> Mat<f64> {
+    if let Ok(llt) = g.llt(Side::Lower) {
+        let l = llt.L();
+        let n = g.nrows();
+        let (mut dmin, mut dmax) = (f64::INFINITY, 0.0f64);
+        for i in 0..n {
+            let d = l[(i, i)] * l[(i, i)];
+            dmin = dmin.min(d);
+            dmax = dmax.max(d);
+        }
+        if dmin > rcond.sqrt() * dmax {
+            let mut x = b.clone();
+            faer::linalg::solvers::Solve::solve_in_place(&llt, x.as_mut());
+            return x;
+        }
+    }
+    let mut x = Mat::<f64>::zeros(b.nrows(), b.ncols());
+    for j in 0..b.ncols() {
+        let (col, _) = sym_pinv_solve(g, b.col_as_slice(j), rcond);
+        x.col_as_slice_mut(j).copy_from_slice(&col);
+    }
+    x
+}
+
 /// Squared Frobenius norm of a dense matrix.
 pub fn frob2(a: &Mat<f64>) -> f64 {
     let mut s = 0.0;

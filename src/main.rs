@@ -1,5 +1,8 @@
 use clap::Parser;
 
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> std::process::ExitCode {
     let cli = facecal::cli::Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()

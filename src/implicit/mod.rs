@@ -107,14 +107,14 @@ pub fn implicit_gradient(
     let mut grad = rig.vjp_theta(c, theta, &lambda, subset);
     grad.iter_mut().for_each(|v| *v = -*v);
     if let Dvhat::Estimate(b) = dvhat {
-        let corr = b.vjp(&lambda);
-        if corr.len() != grad.len() {
+        if b.rank() > 0 && b.w[0].len() != grad.len() {
             return Err(Error::shape(
                 "Broyden estimate of ∂v̂/∂θ (parameters)",
                 grad.len(),
-                corr.len(),
+                b.w[0].len(),
             ));
         }
+        let corr = b.vjp_len(&lambda, grad.len());
         linalg::axpy(1.0, &corr, &mut grad);
     }
     Ok(grad)

@@ -75,6 +75,7 @@ impl Tracker for LinearSolveTracker {
         let a = rig.jacobian_c(&zero, theta);
         let m = a.nrows();
         let gram = linalg::gram(&a);
+        let at = a.transpose().to_owned();
         let (solve, mu) = match self.method {
             LinearSolve::Inverse => {
                 if m != n {
@@ -82,17 +83,12 @@ impl Tracker for LinearSolveTracker {
                         "the inverse needs a square rig, this one is {m}×{n}"
                     )));
                 }
-                let mut inv = Mat::<f64>::zeros(n, n);
-                for k in 0..n {
-                    let e: Vec<f64> = (0..n).map(|i| if i == k { 1.0 } else { 0.0 }).collect();
-                    let col = linalg::lu_solve(&a, &e).ok_or_else(|| {
-                        Error::numerical(
-                            "the tracking rig Â is singular",
-                            "use least squares, the pseudo-inverse or LM",
-                        )
-                    })?;
-                    inv.col_as_slice_mut(k).copy_from_slice(&col);
-                }
+                let inv = linalg::lu_solve_mat(&a, &Mat::identity(n, n)).ok_or_else(|| {
+                    Error::numerical(
+                        "the tracking rig Â is singular",
+                        "use least squares, the pseudo-inverse or LM",
+                    )
+                })?;
                 (inv, 0.0)
             }
             LinearSolve::LeastSquares => {
@@ -101,16 +97,9 @@ impl Tracker for LinearSolveTracker {
                         "least squares needs M ≥ n, this rig is {m}×{n}"
                     )));
                 }
-                let mut s = Mat::<f64>::zeros(n, m);
-                for i in 0..m {
-                    let row: Vec<f64> = (0..n).map(|j| a[(i, j)]).collect();
-                    let col = linalg::lu_solve(&gram, &row).ok_or_else(|| {
-                        Error::numerical("ÂᵀÂ is singular", "use the pseudo-inverse or LM")
-                    })?;
-                    for j in 0..n {
-                        s[(j, i)] = col[j];
-                    }
-                }
+                let s = linalg::lu_solve_mat(&gram, &at).ok_or_else(|| {
+                    Error::numerical("ÂᵀÂ is singular", "use the pseudo-inverse or LM")
+                })?;
                 (s, 0.0)
             }
             LinearSolve::PseudoInverse => (linalg::pinv(&a, 1e-12), 0.0),
@@ -119,15 +108,7 @@ impl Tracker for LinearSolveTracker {
                 for i in 0..n {
                     g[(i, i)] += mu;
                 }
-                let mut s = Mat::<f64>::zeros(n, m);
-                for i in 0..m {
-                    let row: Vec<f64> = (0..n).map(|j| a[(i, j)]).collect();
-                    let (col, _) = linalg::sym_pinv_solve(&g, &row, 1e-14);
-                    for j in 0..n {
-                        s[(j, i)] = col[j];
-                    }
-                }
-                (s, mu)
+                (linalg::sym_solve_mat(&g, &at, 1e-14), mu)
             }
         };
         let mut hess = gram;
