@@ -18,9 +18,8 @@ pub mod broyden;
 
 use crate::error::{Error, Result};
 use crate::linalg;
-use crate::rig::ParamSubset;
+use crate::rig::{ParamSubset, Rig};
 use crate::tracker::{PreparedTracker, TrackRequest, TrackResult};
-use faer::Mat;
 
 /// Where (∂v̂/∂θ)ᵀλ comes from.
 #[derive(Clone, Copy)]
@@ -52,13 +51,21 @@ impl Default for ImplicitOptions {
 }
 
 /// The adjoint vector λ = J_F (J_FᵀJ_F + μI)⁺ g_F of Eq. 36b (length M); F = moving controls.
-pub fn adjoint(jac: &Mat<f64>, g: &[f64], moving: &[bool], opts: &ImplicitOptions) -> Vec<f64> {
+/// Only the columns of J in F are formed.
+pub fn adjoint(
+    rig: &dyn Rig,
+    c: &[f64],
+    theta: &[f64],
+    g: &[f64],
+    moving: &[bool],
+    opts: &ImplicitOptions,
+) -> Vec<f64> {
     let free: Vec<usize> = (0..g.len()).filter(|&i| moving[i]).collect();
     let nf = free.len();
     if nf == 0 {
-        return vec![0.0; jac.nrows()];
+        return vec![0.0; rig.n_outputs()];
     }
-    let jf = Mat::from_fn(jac.nrows(), nf, |i, a| jac[(i, free[a])]);
+    let jf = rig.jacobian_c_cols(c, theta, &free);
     let mut gram = linalg::gram(&jf);
     for a in 0..nf {
         gram[(a, a)] += opts.mu;
@@ -102,8 +109,7 @@ pub fn implicit_gradient(
             ))
         });
     }
-    let jac = rig.jacobian_c(c, theta);
-    let lambda = adjoint(&jac, &g, &moving, opts);
+    let lambda = adjoint(rig, c, theta, &g, &moving, opts);
     let mut grad = rig.vjp_theta(c, theta, &lambda, subset);
     grad.iter_mut().for_each(|v| *v = -*v);
     if let Dvhat::Estimate(b) = dvhat {
@@ -132,8 +138,7 @@ pub fn eq36b_with_exact_dvhat(
     opts: &ImplicitOptions,
 ) -> Result<Vec<f64>> {
     let (rig, theta, c) = (tracker.rig(), tracker.theta(), &result.controls);
-    let jac = rig.jacobian_c(c, theta);
-    let lambda = adjoint(&jac, dl_dc, &result.moving(), opts);
+    let lambda = adjoint(rig, c, theta, dl_dc, &result.moving(), opts);
     let mut grad = rig.vjp_theta(c, theta, &lambda, subset);
     grad.iter_mut().for_each(|v| *v = -*v);
     let dv = tracker

@@ -417,6 +417,18 @@ impl Rig for BlendshapeRig {
         }
         j
     }
+    fn jacobian_c_cols(&self, c: &[f64], theta: &[f64], cols: &[usize]) -> Mat<f64> {
+        let mut j = Mat::<f64>::zeros(self.neutral.len(), cols.len());
+        for k in 0..self.columns.len() {
+            for (a, &i) in cols.iter().enumerate() {
+                if self.columns[k].controls.contains(&i) {
+                    let d = self.dactivation(k, i, c);
+                    self.add_column(k, d, theta, j.col_as_slice_mut(a));
+                }
+            }
+        }
+        j
+    }
     fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
         let mut g = vec![0.0; self.names.len()];
         for k in 0..self.columns.len() {

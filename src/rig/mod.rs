@@ -207,6 +207,13 @@ pub trait Rig: Send + Sync {
     }
     /// ∂R/∂c at (c, θ): dense M×n.
     fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64>;
+    /// The columns `cols` of ∂R/∂c (M×|cols|): cheaper than the whole Jacobian when only a few
+    /// controls move (decimated and filtered trackers). Default: through
+    /// [`jacobian_c`](Rig::jacobian_c).
+    fn jacobian_c_cols(&self, c: &[f64], theta: &[f64], cols: &[usize]) -> Mat<f64> {
+        let j = self.jacobian_c(c, theta);
+        Mat::from_fn(j.nrows(), cols.len(), |i, a| j[(i, cols[a])])
+    }
     /// (∂R/∂c)ᵀ r (length n). Default: through [`jacobian_c`](Rig::jacobian_c).
     fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
         let j = self.jacobian_c(c, theta);

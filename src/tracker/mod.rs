@@ -225,8 +225,7 @@ pub fn stationarity_vjp(
     for (a, &i) in free.iter().enumerate() {
         y[i] = yf[a];
     }
-    let jac = rig.jacobian_c(c, theta);
-    let jy = linalg::matvec(&jac, &y);
+    let jy = linalg::matvec(&rig.jacobian_c_cols(c, theta, &free), &yf);
     let mut out = rig.vjp_theta(c, theta, &jy, subset);
     let mixed = rig.vjp_theta_mixed(c, theta, &y, r, subset);
     for (o, m) in out.iter_mut().zip(&mixed) {
