@@ -13,13 +13,16 @@
 // Numeric kernels index several arrays in lock-step; ranges read better than zips there.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
+pub mod calibrate;
 pub mod cli;
 pub mod error;
+pub mod expressions;
 pub mod implicit;
 pub mod linalg;
 pub mod optim;
 pub mod paper;
 pub mod rig;
+pub mod synth;
 pub mod tracker;
 
 pub use error::{Error, Result};

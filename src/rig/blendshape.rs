@@ -2,10 +2,11 @@
 //! deltas. Each delta lives on a support (a vertex subset, or every vertex), so a sparse shape
 //! costs only its support, and the rig is linear in θ — derivative products are plain gathers.
 
-use super::{ParamSubset, Rig, Topology};
+use super::{MaskedFit, ParamSubset, Rig, Topology};
 use crate::error::{Error, Result};
 use crate::linalg;
 use faer::Mat;
+use rayon::prelude::*;
 
 /// One internal column of the rig: a shape (one control) or a combination (corrective) shape
 /// driven by the product of several controls.
@@ -518,5 +519,183 @@ impl Rig for BlendshapeRig {
     }
     fn topology(&self) -> Option<&Topology> {
         self.topology.as_ref()
+    }
+    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
+        self.set_neutral(rest.to_vec())
+    }
+    fn fit_masked_exact(&self, fit: &MaskedFit) -> Option<Result<Vec<f64>>> {
+        Some(self.fit_exact(fit))
+    }
+}
+
+impl BlendshapeRig {
+    /// Eq. 33 for a blendshape rig, exactly: the rig is linear in its deltas, so the fit
+    /// separates per vertex into small normal equations over the shapes whose support holds the
+    /// vertex and the expressions whose mask holds it (one Cholesky per vertex pattern).
+    fn fit_exact(&self, fit: &MaskedFit) -> Result<Vec<f64>> {
+        let nv = self.n_vertices();
+        let ne = fit.controls.len();
+        if fit.targets.len() != ne || fit.masks.len() != ne || fit.weights.len() != ne {
+            return Err(Error::invalid(
+                "calibration: controls, targets, masks and weights differ in count",
+            ));
+        }
+        for (e, t) in fit.targets.iter().enumerate() {
+            if t.len() != self.neutral.len() {
+                return Err(Error::shape(
+                    format!("calibration target {e}"),
+                    self.neutral.len(),
+                    t.len(),
+                ));
+            }
+        }
+        let free_start: Vec<bool> = (0..self.columns.len())
+            .map(|k| {
+                let r = self.column_range(k);
+                fit.free
+                    .blocks()
+                    .iter()
+                    .any(|b| b.start <= r.start && r.end <= b.end && r.start < r.end)
+            })
+            .collect();
+        let act: Vec<Vec<f64>> = fit
+            .controls
+            .iter()
+            .map(|c| {
+                (0..self.columns.len())
+                    .map(|k| self.activation(k, c))
+                    .collect()
+            })
+            .collect();
+        let unknown: Vec<usize> = (0..self.columns.len())
+            .filter(|&k| free_start[k] && (0..ne).any(|e| act[e][k] != 0.0))
+            .collect();
+        let mut theta = fit.theta0.to_vec();
+        if unknown.is_empty() {
+            return Ok(theta);
+        }
+        // Targets minus everything that does not change.
+        let mut theta_z = fit.theta0.to_vec();
+        for &k in &unknown {
+            theta_z[self.column_range(k)]
+                .iter_mut()
+                .for_each(|x| *x = 0.0);
+        }
+        let rhs: Vec<Vec<f64>> = (0..ne)
+            .map(|e| linalg::sub(&fit.targets[e], &self.eval(&fit.controls[e], &theta_z)))
+            .collect();
+        let in_mask: Vec<Vec<bool>> = fit
+            .masks
+            .iter()
+            .map(|m| match m {
+                None => vec![true; nv],
+                Some(idx) => {
+                    let mut b = vec![false; nv];
+                    for &v in idx {
+                        if (v as usize) < nv {
+                            b[v as usize] = true;
+                        }
+                    }
+                    b
+                }
+            })
+            .collect();
+        // slot[u][v] = position of vertex v in unknown column u's support.
+        let slots: Vec<Vec<u32>> = unknown
+            .iter()
+            .map(|&k| match &self.columns[k].support {
+                None => (0..nv as u32).collect(),
+                Some(s) => {
+                    let mut m = vec![u32::MAX; nv];
+                    for (t, &v) in s.iter().enumerate() {
+                        m[v as usize] = t as u32;
+                    }
+                    m
+                }
+            })
+            .collect();
+        let chunk = 512;
+        let results: Vec<Vec<(usize, [f64; 3])>> = (0..nv.div_ceil(chunk))
+            .into_par_iter()
+            .map(|ci| {
+                let mut out = Vec::new();
+                let mut cache: std::collections::HashMap<(Vec<bool>, Vec<usize>), Mat<f64>> =
+                    Default::default();
+                for v in ci * chunk..((ci + 1) * chunk).min(nv) {
+                    let cols: Vec<usize> = (0..unknown.len())
+                        .filter(|&u| slots[u][v] != u32::MAX)
+                        .collect();
+                    if cols.is_empty() {
+                        continue;
+                    }
+                    let rows: Vec<bool> = (0..ne)
+                        .map(|e| in_mask[e][v] && fit.weights[e] != 0.0)
+                        .collect();
+                    let nc = cols.len();
+                    let key = (rows.clone(), cols.clone());
+                    let inv = cache.entry(key).or_insert_with(|| {
+                        let mut n = Mat::<f64>::zeros(nc, nc);
+                        for e in 0..ne {
+                            if !rows[e] {
+                                continue;
+                            }
+                            for a in 0..nc {
+                                let xa = act[e][unknown[cols[a]]];
+                                if xa == 0.0 {
+                                    continue;
+                                }
+                                for b in 0..nc {
+                                    n[(a, b)] += fit.weights[e] * xa * act[e][unknown[cols[b]]];
+                                }
+                            }
+                        }
+                        for a in 0..nc {
+                            n[(a, a)] += fit.reg;
+                        }
+                        linalg::sym_solve_mat(&n, &Mat::identity(nc, nc), 1e-14)
+                    });
+                    let mut b = Mat::<f64>::zeros(nc, 3);
+                    for a in 0..nc {
+                        let k = unknown[cols[a]];
+                        let off = self.columns[k].offset + 3 * slots[cols[a]][v] as usize;
+                        for d in 0..3 {
+                            b[(a, d)] = fit.reg * fit.theta0[off + d];
+                        }
+                    }
+                    for e in 0..ne {
+                        if !rows[e] {
+                            continue;
+                        }
+                        for a in 0..nc {
+                            let xa = act[e][unknown[cols[a]]];
+                            if xa != 0.0 {
+                                for d in 0..3 {
+                                    b[(a, d)] += fit.weights[e] * xa * rhs[e][3 * v + d];
+                                }
+                            }
+                        }
+                    }
+                    let x = &*inv * &b;
+                    for a in 0..nc {
+                        let k = unknown[cols[a]];
+                        let off = self.columns[k].offset + 3 * slots[cols[a]][v] as usize;
+                        out.push((off, [x[(a, 0)], x[(a, 1)], x[(a, 2)]]));
+                    }
+                }
+                out
+            })
+            .collect();
+        for chunk in results {
+            for (off, x) in chunk {
+                theta[off..off + 3].copy_from_slice(&x);
+            }
+        }
+        if theta.iter().any(|x| !x.is_finite()) {
+            return Err(Error::numerical(
+                "calibration produced non-finite deltas",
+                "check the captures for NaN/Inf and raise the regulariser weight",
+            ));
+        }
+        Ok(theta)
     }
 }

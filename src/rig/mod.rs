@@ -149,6 +149,28 @@ impl Topology {
     }
 }
 
+/// The masked least-squares problem of Simon-Says calibration (Eq. 33):
+///
+/// min_θ Σ_k w_k ‖M_k ⊙ (R(c_k; θ) − v_k)‖² + ρ ‖θ_F − θ0_F‖²,
+///
+/// over the free parameters F (everything else stays at θ0).
+pub struct MaskedFit<'a> {
+    /// Controls of each expression (c_k or c_k⁺).
+    pub controls: &'a [Vec<f64>],
+    /// Target geometry of each expression (aligned captures), length M each.
+    pub targets: &'a [Vec<f64>],
+    /// Per expression, the points (vertices) whose error counts (None = all).
+    pub masks: &'a [Option<Vec<u32>>],
+    /// Per expression, its weight w_k.
+    pub weights: &'a [f64],
+    /// Starting (and prior) parameters θ0.
+    pub theta0: &'a [f64],
+    /// The parameters that may change.
+    pub free: &'a ParamSubset,
+    /// Regulariser weight ρ per parameter.
+    pub reg: f64,
+}
+
 /// What the outputs of a rig are.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -266,6 +288,22 @@ pub trait Rig: Send + Sync {
     /// The rest output R(0; θ) (the neutral face).
     fn rest(&self, theta: &[f64]) -> Vec<f64> {
         self.eval(&vec![0.0; self.n_controls()], theta)
+    }
+    /// Replaces the rest output R(0; θ) (a blendshape rig's neutral) — what Simon-Says
+    /// calibration does with the performer's neutral capture. Rigs whose rest output is not a
+    /// free quantity return an error naming the framework.
+    fn set_rest(&mut self, rest: &[f64]) -> crate::Result<()> {
+        let _ = rest;
+        Err(crate::Error::invalid(format!(
+            "a {} rig cannot replace its rest output",
+            self.framework()
+        )))
+    }
+    /// Solves the masked least-squares fit of Eq. 33 *exactly*, when the framework can (a rig
+    /// linear in θ with a separable structure); `None` means "use the generic iterative path".
+    fn fit_masked_exact(&self, fit: &MaskedFit) -> Option<crate::Result<Vec<f64>>> {
+        let _ = fit;
+        None
     }
     /// Index of a control by name.
     fn control_index(&self, name: &str) -> Option<usize> {

@@ -1,0 +1,489 @@
+//! Simon-Says calibration of the animation rig θ_R to a performer (Section 4, Eq. 32/33).
+//!
+//! 1. Each capture is aligned rigidly (Kabsch) to the rig frame on the points its mask leaves
+//!    out (the parts that should not move), the neutral capture on every point; the aligned
+//!    neutral capture replaces the rig's rest output.
+//! 2. Optional mistake handling (Section 4.1): `augment` tracks each capture with the current
+//!    rig and forms c⁺ = c + (I − H(c)) T(v; θ_R) (Eq. 32), leaving listed interfering controls
+//!    at zero; `mask_mistakes` instead removes from the mask the points the spurious controls
+//!    move (the (c, v⁻) pairs).
+//! 3. Eq. 33 — min_θ Σ_k w_k ‖M_k ⊙ (R(c_k; θ) − v_k)‖² + ρ‖θ − θ0‖² over the parameters of the
+//!    controls the expressions activate (the rest stay frozen): exactly where the rig offers
+//!    it ([`Rig::fit_masked_exact`], blendshapes), else by L-BFGS (Section 4.2: 4 iterations,
+//!    tolerance_grad 1e-7).
+
+use crate::error::{Error, Result};
+use crate::expressions::ResolvedSet;
+use crate::linalg;
+use crate::optim::{self, lbfgs::LbfgsOptions, Method, NoObserver, StopRule};
+use crate::rig::{MaskedFit, OutputKind, ParamSubset, Rig};
+use crate::tracker::bounded::BoundedTracker;
+use crate::tracker::{TrackRequest, Tracker};
+use faer::Mat;
+use serde::{Deserialize, Serialize};
+
+/// Calibration settings; every field has a documented default.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CalibrateOptions {
+    /// Weight of the geometry term (default 1; Section 4.2 uses 100 for semantic FLAME).
+    pub data_weight: f64,
+    /// Weight of the parameter regulariser (default 0.1 for blendshape rigs, 10 for joint rigs,
+    /// 5 for PCA rigs: Section 4.2).
+    pub reg_weight: f64,
+    /// The regulariser is a *mean* over the free parameters, as in the paper (default true).
+    pub reg_mean: bool,
+    /// Align captures rigidly before fitting (default true).
+    pub align: bool,
+    /// Replace the rig's rest output by the aligned neutral capture (default true).
+    pub replace_neutral: bool,
+    /// Use the expressions' masks (default true; false = the naive fit on every point).
+    pub use_masks: bool,
+    /// Eq. 32 augmentation (default false).
+    pub augment: bool,
+    /// Mask out the regions of spurious controls instead (default false).
+    pub mask_mistakes: bool,
+    /// A tracked control above this value counts as spurious (default 0.05).
+    pub spurious_threshold: f64,
+    /// L-BFGS iterations for rigs without an exact solve (default 4).
+    pub lbfgs_iters: usize,
+    /// L-BFGS gradient tolerance (default 1e-7).
+    pub lbfgs_grad_tol: f64,
+}
+
+impl Default for CalibrateOptions {
+    fn default() -> Self {
+        CalibrateOptions {
+            data_weight: 1.0,
+            reg_weight: 0.1,
+            reg_mean: true,
+            align: true,
+            replace_neutral: true,
+            use_masks: true,
+            augment: false,
+            mask_mistakes: false,
+            spurious_threshold: 0.05,
+            lbfgs_iters: 4,
+            lbfgs_grad_tol: 1e-7,
+        }
+    }
+}
+
+impl CalibrateOptions {
+    /// The Section 4.2 defaults of a framework ("blendshape", "joint", "pca").
+    pub fn for_framework(framework: &str) -> Self {
+        let mut o = CalibrateOptions::default();
+        match framework {
+            "joint" => o.reg_weight = 10.0,
+            "pca" => {
+                o.reg_weight = 5.0;
+                o.data_weight = 100.0;
+            }
+            _ => {}
+        }
+        o
+    }
+}
+
+/// A rigid alignment.
+#[derive(Clone, Debug, Serialize)]
+pub struct Alignment {
+    /// Rotation angle (degrees).
+    pub rotation_deg: f64,
+    /// Translation.
+    pub translation: [f64; 3],
+    /// RMS distance on the alignment points before / after.
+    pub rms_before: f64,
+    /// After.
+    pub rms_after: f64,
+    /// Number of points used.
+    pub points: usize,
+}
+
+/// Per-expression report.
+#[derive(Clone, Debug, Serialize)]
+pub struct ExpressionReport {
+    /// Expression name.
+    pub name: String,
+    /// RMS per-point error inside the mask, before calibration.
+    pub masked_before: f64,
+    /// … after.
+    pub masked_after: f64,
+    /// RMS per-point error over every point, before.
+    pub whole_before: f64,
+    /// … after.
+    pub whole_after: f64,
+    /// The capture's rigid alignment.
+    pub alignment: Option<Alignment>,
+    /// Spurious controls found (augment / mask-mistakes): name and tracked value.
+    pub spurious: Vec<(String, f64)>,
+    /// Points in the mask.
+    pub mask_points: usize,
+}
+
+/// Calibration report.
+#[derive(Clone, Debug, Serialize)]
+pub struct CalibrationReport {
+    /// Per expression.
+    pub expressions: Vec<ExpressionReport>,
+    /// "exact" or "lbfgs".
+    pub method: String,
+    /// Number of parameters that were free.
+    pub free_parameters: usize,
+    /// Whether the neutral capture replaced the rig's rest.
+    pub neutral_replaced: bool,
+    /// The options used.
+    pub options: CalibrateOptions,
+}
+
+/// Rigid transform y ≈ R x + t of 3-D points (Kabsch).
+pub fn kabsch(x: &[f64], y: &[f64], points: &[usize]) -> ([[f64; 3]; 3], [f64; 3]) {
+    let np = points.len().max(1) as f64;
+    let mut cx = [0.0; 3];
+    let mut cy = [0.0; 3];
+    for &p in points {
+        for d in 0..3 {
+            cx[d] += x[3 * p + d] / np;
+            cy[d] += y[3 * p + d] / np;
+        }
+    }
+    let mut h = Mat::<f64>::zeros(3, 3);
+    for &p in points {
+        for a in 0..3 {
+            for b in 0..3 {
+                h[(a, b)] += (x[3 * p + a] - cx[a]) * (y[3 * p + b] - cy[b]);
+            }
+        }
+    }
+    let mut r = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    if let Ok(svd) = h.svd() {
+        let (u, v) = (svd.U(), svd.V());
+        let mut d = [1.0, 1.0, 1.0];
+        let vut = v * u.transpose();
+        let det = vut[(0, 0)] * (vut[(1, 1)] * vut[(2, 2)] - vut[(1, 2)] * vut[(2, 1)])
+            - vut[(0, 1)] * (vut[(1, 0)] * vut[(2, 2)] - vut[(1, 2)] * vut[(2, 0)])
+            + vut[(0, 2)] * (vut[(1, 0)] * vut[(2, 1)] - vut[(1, 1)] * vut[(2, 0)]);
+        if det < 0.0 {
+            d[2] = -1.0;
+        }
+        for a in 0..3 {
+            for b in 0..3 {
+                r[a][b] = (0..3).map(|k| v[(a, k)] * d[k] * u[(b, k)]).sum();
+            }
+        }
+    }
+    let mut t = [0.0; 3];
+    for a in 0..3 {
+        t[a] = cy[a] - (0..3).map(|b| r[a][b] * cx[b]).sum::<f64>();
+    }
+    (r, t)
+}
+
+fn apply_rigid(x: &[f64], r: &[[f64; 3]; 3], t: &[f64; 3]) -> Vec<f64> {
+    let mut out = vec![0.0; x.len()];
+    for p in 0..x.len() / 3 {
+        for a in 0..3 {
+            out[3 * p + a] = t[a] + (0..3).map(|b| r[a][b] * x[3 * p + b]).sum::<f64>();
+        }
+    }
+    out
+}
+
+fn rms(a: &[f64], b: &[f64], points: Option<&[u32]>, dim: usize) -> f64 {
+    let np = a.len() / dim;
+    let (sum, cnt) = match points {
+        None => ((0..np).map(|p| point_d2(a, b, p, dim)).sum::<f64>(), np),
+        Some(idx) => (
+            idx.iter()
+                .map(|&p| point_d2(a, b, p as usize, dim))
+                .sum::<f64>(),
+            idx.len(),
+        ),
+    };
+    (sum / cnt.max(1) as f64).sqrt()
+}
+
+fn point_d2(a: &[f64], b: &[f64], p: usize, dim: usize) -> f64 {
+    (0..dim)
+        .map(|d| (a[p * dim + d] - b[p * dim + d]).powi(2))
+        .sum()
+}
+
+/// Aligns `capture` to `reference` on `points` (all when None); returns the aligned capture.
+pub fn align_capture(
+    capture: &[f64],
+    reference: &[f64],
+    points: Option<Vec<usize>>,
+) -> (Vec<f64>, Alignment) {
+    let np = capture.len() / 3;
+    let pts = points
+        .filter(|p| p.len() >= 10)
+        .unwrap_or_else(|| (0..np).collect());
+    let (r, t) = kabsch(capture, reference, &pts);
+    let aligned = apply_rigid(capture, &r, &t);
+    let sel: Vec<u32> = pts.iter().map(|&p| p as u32).collect();
+    let trace = r[0][0] + r[1][1] + r[2][2];
+    let angle = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+    let al = Alignment {
+        rotation_deg: angle,
+        translation: t,
+        rms_before: rms(capture, reference, Some(&sel), 3),
+        rms_after: rms(&aligned, reference, Some(&sel), 3),
+        points: pts.len(),
+    };
+    (aligned, al)
+}
+
+/// Calibrates `rig` in place to the captures (one per expression of `set`, same order).
+pub fn calibrate(
+    rig: &mut dyn Rig,
+    set: &ResolvedSet,
+    captures: &[Vec<f64>],
+    opts: &CalibrateOptions,
+) -> Result<CalibrationReport> {
+    let ne = set.expressions.len();
+    if captures.len() != ne {
+        return Err(Error::shape(
+            "captures",
+            format!("{ne} (one per expression)"),
+            captures.len(),
+        ));
+    }
+    let m = rig.n_outputs();
+    for (e, c) in set.expressions.iter().zip(captures) {
+        if c.len() != m {
+            return Err(Error::shape(
+                format!("capture `{}`", e.name),
+                format!("{m} values ({} points)", rig.n_points()),
+                c.len(),
+            ));
+        }
+        if let Some(i) = c.iter().position(|v| !v.is_finite()) {
+            return Err(Error::invalid(format!(
+                "capture `{}`: value {i} (point {}) is not finite",
+                e.name,
+                i / 3
+            )));
+        }
+    }
+    let dim = (m / rig.n_points()).max(1);
+    let vertices = rig.output_kind() == OutputKind::Vertices && dim == 3;
+    let np = rig.n_points();
+    let theta0 = rig.params().to_vec();
+    let rest0 = rig.rest(&theta0);
+
+    // 1. Alignment: the neutral to the rig, every other capture to the aligned neutral.
+    let neutral_idx = set
+        .expressions
+        .iter()
+        .position(|e| e.controls.iter().all(|v| *v == 0.0));
+    let mut aligned: Vec<Vec<f64>> = captures.to_vec();
+    let mut alignments: Vec<Option<Alignment>> = vec![None; ne];
+    if opts.align && vertices {
+        let reference_neutral = match neutral_idx {
+            Some(k) => {
+                let (a, al) = align_capture(&captures[k], &rest0, None);
+                aligned[k] = a.clone();
+                alignments[k] = Some(al);
+                a
+            }
+            None => rest0.clone(),
+        };
+        for k in 0..ne {
+            if Some(k) == neutral_idx {
+                continue;
+            }
+            let outside: Option<Vec<usize>> = set.expressions[k].mask.as_ref().map(|mk| {
+                let mut inside = vec![false; np];
+                mk.iter().for_each(|&p| inside[p as usize] = true);
+                (0..np).filter(|&p| !inside[p]).collect()
+            });
+            let (a, al) = align_capture(&captures[k], &reference_neutral, outside);
+            aligned[k] = a;
+            alignments[k] = Some(al);
+        }
+    }
+    let mut neutral_replaced = false;
+    if opts.replace_neutral {
+        if let Some(k) = neutral_idx {
+            if rig.set_rest(&aligned[k]).is_ok() {
+                neutral_replaced = true;
+            }
+        }
+    }
+
+    // 2. Mistakes: Eq. 32.
+    let mut controls: Vec<Vec<f64>> = set.expressions.iter().map(|e| e.controls.clone()).collect();
+    let mut masks: Vec<Option<Vec<u32>>> = set
+        .expressions
+        .iter()
+        .map(|e| if opts.use_masks { e.mask.clone() } else { None })
+        .collect();
+    let mut spurious: Vec<Vec<(String, f64)>> = vec![Vec::new(); ne];
+    if opts.augment || opts.mask_mistakes {
+        let tracker = BoundedTracker::default();
+        let theta_now = rig.params().to_vec();
+        let prep = tracker.prepare(&*rig, &theta_now)?;
+        for k in 0..ne {
+            let e = &set.expressions[k];
+            if Some(k) == neutral_idx {
+                continue;
+            }
+            let t = prep.track(&TrackRequest::new(&aligned[k]))?.controls;
+            let primary = e.primary();
+            for j in 0..t.len() {
+                if !primary[j] && !e.keep_zero[j] && t[j].abs() > opts.spurious_threshold {
+                    spurious[k].push((rig.control_names()[j].clone(), t[j]));
+                    if opts.augment {
+                        controls[k][j] = t[j];
+                    }
+                }
+            }
+            if opts.mask_mistakes && !spurious[k].is_empty() {
+                let mut own = vec![false; np];
+                for j in 0..primary.len() {
+                    if primary[j] {
+                        set.regions.moved[j]
+                            .iter()
+                            .for_each(|&p| own[p as usize] = true);
+                    }
+                }
+                let mut drop = vec![false; np];
+                for (name, _) in &spurious[k] {
+                    if let Some(j) = rig.control_index(name) {
+                        set.regions.moved[j]
+                            .iter()
+                            .filter(|&&p| !own[p as usize])
+                            .for_each(|&p| drop[p as usize] = true);
+                    }
+                }
+                let base: Vec<u32> = masks[k].clone().unwrap_or_else(|| (0..np as u32).collect());
+                masks[k] = Some(base.into_iter().filter(|&p| !drop[p as usize]).collect());
+            }
+        }
+    }
+
+    // Errors before.
+    let theta_start = rig.params().to_vec();
+    let before: Vec<(f64, f64)> = (0..ne)
+        .map(|k| {
+            let r = rig.eval(&set.expressions[k].controls, &theta_start);
+            (
+                rms(&r, &aligned[k], masks[k].as_deref(), dim),
+                rms(&r, &aligned[k], None, dim),
+            )
+        })
+        .collect();
+
+    // 3. Eq. 33 over the parameters of the asked-for controls.
+    let mut free = ParamSubset::default();
+    for e in &set.expressions {
+        free = free.union(&rig.active_param_blocks(&e.controls));
+    }
+    let reg = if opts.reg_mean {
+        opts.reg_weight / free.len().max(1) as f64
+    } else {
+        opts.reg_weight
+    };
+    let weights: Vec<f64> = set
+        .expressions
+        .iter()
+        .map(|e| e.weight * opts.data_weight)
+        .collect();
+    let fit = MaskedFit {
+        controls: &controls,
+        targets: &aligned,
+        masks: &masks,
+        weights: &weights,
+        theta0: &theta_start,
+        free: &free,
+        reg,
+    };
+    let (theta, method) = match rig.fit_masked_exact(&fit) {
+        Some(r) => (r?, "exact"),
+        None => (lbfgs_fit(&*rig, &fit, dim, opts)?, "lbfgs"),
+    };
+    rig.set_params(&theta);
+    let expressions = (0..ne)
+        .map(|k| {
+            let r = rig.eval(&set.expressions[k].controls, &theta);
+            ExpressionReport {
+                name: set.expressions[k].name.clone(),
+                masked_before: before[k].0,
+                masked_after: rms(&r, &aligned[k], masks[k].as_deref(), dim),
+                whole_before: before[k].1,
+                whole_after: rms(&r, &aligned[k], None, dim),
+                alignment: alignments[k].clone(),
+                spurious: spurious[k].clone(),
+                mask_points: masks[k].as_ref().map_or(np, |m| m.len()),
+            }
+        })
+        .collect();
+    Ok(CalibrationReport {
+        expressions,
+        method: method.into(),
+        free_parameters: free.len(),
+        neutral_replaced,
+        options: opts.clone(),
+    })
+}
+
+/// Eq. 33 by L-BFGS over the free parameters (rigs without an exact solve).
+fn lbfgs_fit(
+    rig: &dyn Rig,
+    fit: &MaskedFit,
+    dim: usize,
+    opts: &CalibrateOptions,
+) -> Result<Vec<f64>> {
+    let x0 = fit.free.gather(fit.theta0);
+    let theta0_free = x0.clone();
+    let np = rig.n_points();
+    let mask_w: Vec<Vec<f64>> = fit
+        .masks
+        .iter()
+        .map(|m| match m {
+            None => vec![1.0; np],
+            Some(idx) => {
+                let mut w = vec![0.0; np];
+                idx.iter().for_each(|&p| w[p as usize] = 1.0);
+                w
+            }
+        })
+        .collect();
+    let mut obj = |x: &[f64], g: &mut [f64]| -> Result<f64> {
+        let mut theta = fit.theta0.to_vec();
+        fit.free.scatter(x, &mut theta);
+        let mut f = 0.0;
+        g.iter_mut().for_each(|v| *v = 0.0);
+        for k in 0..fit.controls.len() {
+            let mut r = linalg::sub(&rig.eval(&fit.controls[k], &theta), &fit.targets[k]);
+            for (i, ri) in r.iter_mut().enumerate() {
+                *ri *= mask_w[k][i / dim];
+            }
+            f += fit.weights[k] * linalg::norm2(&r);
+            let gk = rig.vjp_theta(&fit.controls[k], &theta, &r, Some(fit.free));
+            linalg::axpy(2.0 * fit.weights[k], &gk, g);
+        }
+        for i in 0..x.len() {
+            let d = x[i] - theta0_free[i];
+            f += fit.reg * d * d;
+            g[i] += 2.0 * fit.reg * d;
+        }
+        Ok(f)
+    };
+    let stop = StopRule {
+        max_iters: opts.lbfgs_iters,
+        grad_tol: opts.lbfgs_grad_tol,
+        ..Default::default()
+    };
+    let r = optim::minimize(
+        &mut obj,
+        &x0,
+        &Method::Lbfgs(LbfgsOptions::default()),
+        &stop,
+        &mut NoObserver,
+    )?;
+    let mut theta = fit.theta0.to_vec();
+    fit.free.scatter(&r.best_x, &mut theta);
+    Ok(theta)
+}
