@@ -16,6 +16,7 @@
 pub mod cli;
 pub mod error;
 pub mod implicit;
+pub mod io;
 pub mod linalg;
 pub mod optim;
 pub mod rig;

@@ -42,6 +42,12 @@ impl LinearRig {
         self.bounds = bounds;
         self
     }
+    /// The same rig with control names (one per control; used by the rig file loader).
+    pub fn with_names(mut self, names: Vec<String>) -> Self {
+        assert_eq!(names.len(), self.names.len(), "one name per control");
+        self.names = names;
+        self
+    }
     /// A(θ) as a dense matrix.
     pub fn matrix(&self, theta: &[f64]) -> Mat<f64> {
         linalg::from_row_major(self.n_outputs, self.names.len(), theta)

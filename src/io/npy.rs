@@ -1,0 +1,342 @@
+//! `.npy` / `.npz` arrays of float32 or float64, C or Fortran order, either endianness.
+//! In memory every array is f64 in C (row-major) order ([`Array`]).
+
+use crate::error::{Error, Result};
+use crate::io::atomic_write;
+use npyz::WriterBuilder;
+use std::io::Read;
+use std::path::Path;
+
+/// An n-dimensional f64 array in C order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Array {
+    /// Dimensions.
+    pub shape: Vec<usize>,
+    /// Entries, row-major.
+    pub data: Vec<f64>,
+}
+
+/// Element type written to a file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Dtype {
+    /// `<f4`.
+    F32,
+    /// `<f8`.
+    F64,
+}
+
+/// Reads an array from `.npy`, or from `.npz` (the array `name`, or else the only array, or
+/// else an error listing the names).
+pub fn read_array(path: &Path, name: Option<&str>) -> Result<Array> {
+    if crate::io::extension(path) == "npz" {
+        let mut z = npyz::npz::NpzArchive::open(path).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound {
+                Error::io(path, e)
+            } else {
+                Error::parse(path, None, format!("not a valid .npz archive: {e}"))
+            }
+        })?;
+        let names: Vec<String> = z.array_names().map(str::to_string).collect();
+        let chosen = match name {
+            Some(n) if names.iter().any(|m| m == n) => n.to_string(),
+            Some(n) => {
+                return Err(Error::parse(
+                    path,
+                    None,
+                    format!("has no array `{n}`; it holds {names:?}"),
+                ))
+            }
+            None if names.len() == 1 => names[0].clone(),
+            None => {
+                return Err(Error::parse(
+                    path,
+                    None,
+                    format!(
+                        "holds {} arrays {names:?}; expected exactly one",
+                        names.len()
+                    ),
+                ))
+            }
+        };
+        let file = z
+            .by_name(&chosen)
+            .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?
+            .ok_or_else(|| Error::parse(path, None, format!("array `{chosen}` is missing")))?;
+        decode(path, file, Some(&chosen))
+    } else {
+        let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        let r = npyz::NpyFile::new(std::io::BufReader::new(f))
+            .map_err(|e| Error::parse(path, None, format!("not a valid .npy file: {e}")))?;
+        decode(path, r, None)
+    }
+}
+
+fn decode<R: Read>(path: &Path, f: npyz::NpyFile<R>, array: Option<&str>) -> Result<Array> {
+    let what = array.map(|a| format!("array `{a}`: ")).unwrap_or_default();
+    let shape: Vec<usize> = f.shape().iter().map(|&d| d as usize).collect();
+    let order = f.order();
+    let dtype = match f.dtype() {
+        npyz::DType::Plain(t) => t.to_string(),
+        other => format!("{other:?}"),
+    };
+    let bad = |e: std::io::Error| {
+        Error::parse(path, None, format!("{what}truncated or corrupt data: {e}"))
+    };
+    let data: Vec<f64> = match dtype.get(1..) {
+        Some("f8") => f.into_vec::<f64>().map_err(bad)?,
+        Some("f4") => f
+            .into_vec::<f32>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        _ => {
+            return Err(Error::parse(
+                path,
+                None,
+                format!("{what}dtype `{dtype}`; expected float32 or float64"),
+            ))
+        }
+    };
+    let n: usize = shape.iter().product();
+    if data.len() != n {
+        return Err(Error::parse(
+            path,
+            None,
+            format!(
+                "{what}holds {} values; its shape {shape:?} needs {n}",
+                data.len()
+            ),
+        ));
+    }
+    let data = match order {
+        npyz::Order::C => data,
+        npyz::Order::Fortran => fortran_to_c(&shape, &data),
+    };
+    Ok(Array { shape, data })
+}
+
+/// Reorders Fortran-order (column-major) data of `shape` into C order.
+fn fortran_to_c(shape: &[usize], data: &[f64]) -> Vec<f64> {
+    let nd = shape.len();
+    if nd < 2 {
+        return data.to_vec();
+    }
+    let mut out = vec![0.0; data.len()];
+    // Strides of the Fortran layout.
+    let mut fstride = vec![1usize; nd];
+    for k in 1..nd {
+        fstride[k] = fstride[k - 1] * shape[k - 1];
+    }
+    let mut idx = vec![0usize; nd];
+    for o in out.iter_mut() {
+        let src: usize = idx.iter().zip(&fstride).map(|(i, s)| i * s).sum();
+        *o = data[src];
+        for k in (0..nd).rev() {
+            idx[k] += 1;
+            if idx[k] < shape[k] {
+                break;
+            }
+            idx[k] = 0;
+        }
+    }
+    out
+}
+
+fn check_len(path: &Path, shape: &[usize], n: usize) -> Result<()> {
+    let want: usize = shape.iter().product();
+    if want != n {
+        return Err(Error::shape(
+            format!("data for {}", path.display()),
+            format!("{want} values for shape {shape:?}"),
+            n,
+        ));
+    }
+    Ok(())
+}
+
+/// Writes a float64 `.npy` array (C order), atomically.
+pub fn write_npy_f64(path: &Path, shape: &[usize], data: &[f64]) -> Result<()> {
+    write_npy(path, shape, data, Dtype::F64)
+}
+
+/// Writes a `.npy` array (C order) as float32 or float64, atomically.
+pub fn write_npy(path: &Path, shape: &[usize], data: &[f64], dtype: Dtype) -> Result<()> {
+    check_len(path, shape, data.len())?;
+    let shape64: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+    atomic_write(path, |w| {
+        let io = |e| Error::io(path, e);
+        match dtype {
+            Dtype::F64 => {
+                let mut wr = npyz::WriteOptions::<f64>::new()
+                    .default_dtype()
+                    .shape(&shape64)
+                    .writer(w)
+                    .begin_nd()
+                    .map_err(io)?;
+                wr.extend(data.iter().copied()).map_err(io)?;
+                wr.finish().map_err(io)
+            }
+            Dtype::F32 => {
+                let mut wr = npyz::WriteOptions::<f32>::new()
+                    .default_dtype()
+                    .shape(&shape64)
+                    .writer(w)
+                    .begin_nd()
+                    .map_err(io)?;
+                wr.extend(data.iter().map(|&x| x as f32)).map_err(io)?;
+                wr.finish().map_err(io)
+            }
+        }
+    })
+}
+
+/// Writes several float64 arrays into one `.npz` archive (uncompressed), atomically.
+pub fn write_npz_f64(path: &Path, arrays: &[(&str, &[usize], &[f64])]) -> Result<()> {
+    for (_, shape, data) in arrays {
+        check_len(path, shape, data.len())?;
+    }
+    atomic_write(path, |w| {
+        let io = |e| Error::io(path, e);
+        let mut buf = std::io::Cursor::new(Vec::new());
+        {
+            let mut z = npyz::npz::NpzWriter::new(&mut buf);
+            for (name, shape, data) in arrays {
+                let shape64: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+                let opts = npyz::zip::write::FileOptions::default()
+                    .compression_method(npyz::zip::CompressionMethod::Stored);
+                let mut wr = z
+                    .array::<f64>(name, opts)
+                    .map_err(io)?
+                    .default_dtype()
+                    .shape(&shape64)
+                    .begin_nd()
+                    .map_err(io)?;
+                wr.extend(data.iter().copied()).map_err(io)?;
+                wr.finish().map_err(io)?;
+            }
+            z.zip_writer()
+                .finish()
+                .map_err(|e| Error::parse(path, None, format!("writing the archive: {e}")))?;
+        }
+        std::io::Write::write_all(w, buf.get_ref()).map_err(io)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fortran_file(dir: &Path, typestr: &str, shape: &[u64], bytes: &[u8]) -> std::path::PathBuf {
+        // Hand-made .npy v1.0 with fortran_order True.
+        let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+        let mut header = format!(
+            "{{'descr': '{typestr}', 'fortran_order': True, 'shape': ({},), }}",
+            dims.join(", ")
+        );
+        while (10 + header.len() + 1) % 64 != 0 {
+            header.push(' ');
+        }
+        header.push('\n');
+        let mut out = b"\x93NUMPY\x01\x00".to_vec();
+        out.extend((header.len() as u16).to_le_bytes());
+        out.extend(header.as_bytes());
+        out.extend(bytes);
+        let p = dir.join(format!("f_{typestr}.npy").replace(['<', '>'], ""));
+        std::fs::write(&p, out).unwrap();
+        p
+    }
+
+    #[test]
+    fn npy_round_trip_f32_f64() {
+        let dir = tempfile::tempdir().unwrap();
+        let data: Vec<f64> = (0..24).map(|i| i as f64 * 0.5 - 3.0).collect();
+        for dt in [Dtype::F32, Dtype::F64] {
+            let p = dir.path().join(format!("a{dt:?}.npy"));
+            write_npy(&p, &[2, 4, 3], &data, dt).unwrap();
+            let a = read_array(&p, None).unwrap();
+            assert_eq!(a.shape, vec![2, 4, 3]);
+            assert_eq!(a.data, data);
+        }
+    }
+
+    #[test]
+    fn fortran_order_is_transposed() {
+        let dir = tempfile::tempdir().unwrap();
+        // A 2×3 matrix [[0,1,2],[3,4,5]] stored column-major: 0 3 1 4 2 5.
+        let col_major = [0.0f64, 3.0, 1.0, 4.0, 2.0, 5.0];
+        let b8: Vec<u8> = col_major.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let p = fortran_file(dir.path(), "<f8", &[2, 3], &b8);
+        let a = read_array(&p, None).unwrap();
+        assert_eq!(a.data, vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0]);
+        let b4: Vec<u8> = col_major
+            .iter()
+            .flat_map(|&x| (x as f32).to_le_bytes())
+            .collect();
+        let p = fortran_file(dir.path(), "<f4", &[2, 3], &b4);
+        assert_eq!(
+            read_array(&p, None).unwrap().data,
+            vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+        );
+        // 3-d: shape (2,2,2), C value at (i,j,k) = 4i+2j+k.
+        let mut f = [0.0f64; 8];
+        for i in 0..2 {
+            for j in 0..2 {
+                for k in 0..2 {
+                    f[i + 2 * j + 4 * k] = (4 * i + 2 * j + k) as f64;
+                }
+            }
+        }
+        let b: Vec<u8> = f.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let p = fortran_file(dir.path(), "<f8", &[2, 2, 2], &b);
+        assert_eq!(
+            read_array(&p, None).unwrap().data,
+            (0..8).map(|x| x as f64).collect::<Vec<_>>()
+        );
+    }
+
+    #[test]
+    fn npz_round_trip_and_names() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.npz");
+        write_npz_f64(
+            &p,
+            &[("x", &[3], &[1.0, 2.0, 3.0]), ("y", &[1, 2], &[4.0, 5.0])],
+        )
+        .unwrap();
+        assert_eq!(read_array(&p, Some("y")).unwrap().data, vec![4.0, 5.0]);
+        let e = read_array(&p, None).unwrap_err().to_string();
+        assert!(e.contains("a.npz") && e.contains("exactly one"), "{e}");
+        assert!(read_array(&p, Some("z"))
+            .unwrap_err()
+            .to_string()
+            .contains("no array `z`"));
+    }
+
+    #[test]
+    fn corrupt_npy_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("bad.npy");
+        std::fs::write(&p, b"not numpy at all").unwrap();
+        assert!(read_array(&p, None)
+            .unwrap_err()
+            .to_string()
+            .contains("bad.npy"));
+        // Truncated data.
+        let q = dir.path().join("t.npy");
+        write_npy_f64(&q, &[10], &[1.0; 10]).unwrap();
+        let bytes = std::fs::read(&q).unwrap();
+        std::fs::write(&q, &bytes[..bytes.len() - 9]).unwrap();
+        assert!(read_array(&q, None)
+            .unwrap_err()
+            .to_string()
+            .contains("t.npy"));
+        // Integer dtype.
+        let b: Vec<u8> = [1i32, 2].iter().flat_map(|x| x.to_le_bytes()).collect();
+        let r = fortran_file(dir.path(), "<i4", &[2, 1], &b);
+        assert!(read_array(&r, None)
+            .unwrap_err()
+            .to_string()
+            .contains("float32 or float64"));
+    }
+}

@@ -1,0 +1,199 @@
+//! Mesh sequences: a folder of OBJ files (one per frame, natural order: `frame2` before
+//! `frame10`) or one `.npy`/`.npz` array of shape (F, V, 3), (F, 3V) or (V, 3).
+
+use crate::error::{Error, Result};
+use crate::io::{atomic_write_dir, extension, natural_cmp, npy, obj};
+use crate::rig::Topology;
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// The OBJ files of a folder, in natural order of their names.
+pub fn obj_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let entry = entry.map_err(|e| Error::io(dir, e))?;
+        let p = entry.path();
+        if p.is_file() && extension(&p) == "obj" {
+            files.push(p);
+        }
+    }
+    files.sort_by(|a, b| {
+        natural_cmp(
+            &a.file_name().unwrap_or_default().to_string_lossy(),
+            &b.file_name().unwrap_or_default().to_string_lossy(),
+        )
+    });
+    Ok(files)
+}
+
+/// Reads a geometry sequence: one 3·V vector per frame. `n_vertices` is the expected V
+/// (every frame is checked against it; 0 accepts any V, equal across frames).
+pub fn read_geometry_sequence(path: &Path, n_vertices: usize) -> Result<Vec<Vec<f64>>> {
+    let want = (n_vertices > 0).then_some(n_vertices);
+    if path.is_dir() {
+        let files = obj_files(path)?;
+        if files.is_empty() {
+            return Err(Error::parse(
+                path,
+                None,
+                "holds no .obj file; expected one OBJ per frame",
+            ));
+        }
+        let meshes: Vec<Result<obj::Mesh>> = files.par_iter().map(|f| obj::read_obj(f)).collect();
+        let mut frames = Vec::with_capacity(files.len());
+        let mut first_v = want;
+        for (f, m) in files.iter().zip(meshes) {
+            let m = m?;
+            let v = m.n_vertices();
+            match first_v {
+                Some(w) if w != v => {
+                    return Err(Error::parse(
+                        f,
+                        None,
+                        format!("has {v} vertices; expected {w} (same as the rig / first frame)"),
+                    ))
+                }
+                _ => first_v = Some(v),
+            }
+            frames.push(m.positions);
+        }
+        Ok(frames)
+    } else {
+        match extension(path).as_str() {
+            "npy" | "npz" => read_array_frames(path, want),
+            "obj" => {
+                let m = obj::read_obj(path)?;
+                if let Some(w) = want {
+                    if m.n_vertices() != w {
+                        return Err(Error::parse(
+                            path,
+                            None,
+                            format!("has {} vertices; expected {w}", m.n_vertices()),
+                        ));
+                    }
+                }
+                Ok(vec![m.positions])
+            }
+            _ if !path.exists() => Err(Error::io(
+                path,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or directory"),
+            )),
+            other => Err(Error::parse(
+                path,
+                None,
+                format!("unknown geometry extension `{other}`; expected a folder of OBJs, .obj, .npy or .npz"),
+            )),
+        }
+    }
+}
+
+/// Frames of an array file: (F, V, 3), (F, 3V) or (V, 3) (one frame); NaN/Inf rejected.
+pub fn read_array_frames(path: &Path, n_vertices: Option<usize>) -> Result<Vec<Vec<f64>>> {
+    let a = npy::read_array(path, None)?;
+    let (f, m) = match (a.shape.as_slice(), n_vertices) {
+        ([f, v, 3], _) => (*f, 3 * v),
+        ([v, 3], Some(w)) if *v == w && w != 3 => (1, 3 * v),
+        ([f, m], _) if m % 3 == 0 => (*f, *m),
+        ([v, 3], None) => (1, 3 * v),
+        (s, _) => {
+            return Err(Error::parse(
+                path,
+                None,
+                format!(
+                    "array shape {s:?}; expected (frames, vertices, 3) or (frames, 3·vertices)"
+                ),
+            ))
+        }
+    };
+    if let Some(w) = n_vertices {
+        if m != 3 * w {
+            return Err(Error::parse(
+                path,
+                None,
+                format!(
+                    "array shape {:?} has {} vertices per frame; expected {w}",
+                    a.shape,
+                    m / 3
+                ),
+            ));
+        }
+    }
+    if let Some(k) = a.data.iter().position(|x| !x.is_finite()) {
+        return Err(Error::parse(
+            path,
+            None,
+            format!(
+                "frame {}, vertex {} has a non-finite coordinate",
+                k / m.max(1),
+                (k % m.max(1)) / 3
+            ),
+        ));
+    }
+    Ok((0..f)
+        .map(|i| a.data[i * m..(i + 1) * m].to_vec())
+        .collect())
+}
+
+/// Writes a geometry sequence: `.npy` → one float64 (F, V, 3) array; otherwise a folder with
+/// one `frame_00000.obj`… per frame (with `topology` when given). Atomic.
+pub fn write_geometry_sequence(
+    path: &Path,
+    frames: &[Vec<f64>],
+    topology: Option<&Topology>,
+) -> Result<()> {
+    let m = frames.first().map_or(0, |f| f.len());
+    if let Some(k) = frames.iter().position(|f| f.len() != m || m % 3 != 0) {
+        return Err(Error::shape(
+            format!("frame {k} of the geometry"),
+            m,
+            frames[k].len(),
+        ));
+    }
+    if extension(path) == "npy" {
+        let data: Vec<f64> = frames.iter().flatten().copied().collect();
+        return npy::write_npy_f64(path, &[frames.len(), m / 3, 3], &data);
+    }
+    atomic_write_dir(path, |tmp| {
+        frames
+            .par_iter()
+            .enumerate()
+            .map(|(k, f)| obj::write_obj(&tmp.join(format!("frame_{k:05}.obj")), f, topology))
+            .collect::<Result<Vec<()>>>()
+            .map(|_| ())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn folder_in_natural_order_and_npy() {
+        let dir = tempfile::tempdir().unwrap();
+        let seq = dir.path().join("seq");
+        std::fs::create_dir(&seq).unwrap();
+        for k in [1, 2, 10] {
+            std::fs::write(
+                seq.join(format!("frame{k}.obj")),
+                format!("v {k} 0 0\nv 0 0 0\n"),
+            )
+            .unwrap();
+        }
+        let f = read_geometry_sequence(&seq, 2).unwrap();
+        assert_eq!(
+            f.iter().map(|x| x[0]).collect::<Vec<_>>(),
+            vec![1.0, 2.0, 10.0]
+        );
+        let e = read_geometry_sequence(&seq, 3).unwrap_err().to_string();
+        assert!(e.contains("frame1.obj") && e.contains("expected 3"), "{e}");
+        let p = dir.path().join("g.npy");
+        write_geometry_sequence(&p, &f, None).unwrap();
+        assert_eq!(read_geometry_sequence(&p, 2).unwrap(), f);
+        npy::write_npy_f64(&p, &[3, 6], &f.concat()).unwrap();
+        assert_eq!(read_geometry_sequence(&p, 2).unwrap(), f);
+        let out = dir.path().join("out");
+        write_geometry_sequence(&out, &f, None).unwrap();
+        assert_eq!(read_geometry_sequence(&out, 2).unwrap(), f);
+        assert!(read_geometry_sequence(&dir.path().join("none"), 2).is_err());
+    }
+}
