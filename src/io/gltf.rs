@@ -1,1 +1,826 @@
-//! stub
+//! glTF 2.0: a blendshape rig as a mesh with morph targets (one per control, names in the
+//! mesh's `extras.targetNames`), optionally with an animation of the morph weights; and the
+//! reverse, a rig from a glTF mesh with morph targets.
+//!
+//! Writer details: polygons are fan-triangulated; when the rig has UVs whose indices differ
+//! from the vertex indices, vertices are split per (vertex, UV) pair and the mesh's
+//! `extras.facecal.sourceVertex` names an accessor (u32, one per glTF vertex) holding the
+//! rig vertex of each glTF vertex, so that `rig import` restores the original vertices,
+//! quads and UVs exactly. Morph targets are sparse accessors (only moving vertices are
+//! stored). Positions are float32 in the rig's own units (glTF viewers assume metres).
+//! Texture coordinates are flipped to glTF's convention (t = 1 − v). Combination shapes
+//! cannot be expressed as morph targets and are left out (with a warning).
+
+use crate::error::{Error, Result};
+use crate::io::{atomic_write, extension};
+use crate::rig::{BlendshapeRig, Rig, Shape, Topology};
+use gltf_json as json;
+use json::validation::Checked::Valid;
+use json::validation::USize64;
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::Path;
+
+/// Interpolation of an exported animation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Interpolation {
+    /// Linear between keyframes.
+    Linear,
+    /// Held until the next keyframe.
+    Step,
+}
+
+/// An animation of the rig's controls: one keyframe per frame.
+#[derive(Clone, Copy, Debug)]
+pub struct GltfAnimation<'a> {
+    /// Frames × controls (the rig's control order).
+    pub frames: &'a [Vec<f64>],
+    /// Frames per second (> 0).
+    pub fps: f64,
+    /// Keyframe interpolation.
+    pub interpolation: Interpolation,
+}
+
+/// Writes `rig` as glTF (`.glb` binary, or `.gltf` JSON with the buffer embedded as a data
+/// URI), with an optional animation (frames × controls, fps; LINEAR interpolation).
+pub fn write_gltf(
+    path: &Path,
+    rig: &BlendshapeRig,
+    animation: Option<(&[Vec<f64>], f64)>,
+) -> Result<()> {
+    let anim = animation.map(|(frames, fps)| GltfAnimation {
+        frames,
+        fps,
+        interpolation: Interpolation::Linear,
+    });
+    write_gltf_with(path, rig, anim.as_ref())
+}
+
+/// [`write_gltf`] with the full animation options.
+pub fn write_gltf_with(
+    path: &Path,
+    rig: &BlendshapeRig,
+    animation: Option<&GltfAnimation>,
+) -> Result<()> {
+    let binary = match extension(path).as_str() {
+        "glb" => true,
+        "gltf" => false,
+        other => {
+            return Err(Error::parse(
+                path,
+                None,
+                format!("unknown glTF extension `{other}`; expected .glb or .gltf"),
+            ))
+        }
+    };
+    let bytes = gltf_bytes(rig, animation, binary)?;
+    atomic_write(path, |w| {
+        w.write_all(&bytes).map_err(|e| Error::io(path, e))
+    })
+}
+
+struct Builder {
+    root: json::Root,
+    bin: Vec<u8>,
+}
+
+impl Builder {
+    fn view(
+        &mut self,
+        bytes: &[u8],
+        target: Option<json::buffer::Target>,
+    ) -> json::Index<json::buffer::View> {
+        while self.bin.len() % 4 != 0 {
+            self.bin.push(0);
+        }
+        let offset = self.bin.len();
+        self.bin.extend_from_slice(bytes);
+        self.root.push(json::buffer::View {
+            buffer: json::Index::new(0),
+            byte_length: USize64::from(bytes.len()),
+            byte_offset: Some(USize64::from(offset)),
+            byte_stride: None,
+            name: None,
+            target: target.map(Valid),
+            extensions: None,
+            extras: Default::default(),
+        })
+    }
+    #[allow(clippy::too_many_arguments)]
+    fn accessor(
+        &mut self,
+        view: Option<json::Index<json::buffer::View>>,
+        count: usize,
+        ct: json::accessor::ComponentType,
+        ty: json::accessor::Type,
+        minmax: Option<(Vec<f32>, Vec<f32>)>,
+        sparse: Option<json::accessor::sparse::Sparse>,
+    ) -> json::Index<json::Accessor> {
+        let (min, max) = match minmax {
+            Some((a, b)) => (Some(json::Value::from(a)), Some(json::Value::from(b))),
+            None => (None, None),
+        };
+        self.root.push(json::Accessor {
+            buffer_view: view,
+            byte_offset: view.map(|_| USize64(0)),
+            count: USize64::from(count),
+            component_type: Valid(json::accessor::GenericComponentType(ct)),
+            extensions: None,
+            extras: Default::default(),
+            type_: Valid(ty),
+            min,
+            max,
+            name: None,
+            normalized: false,
+            sparse,
+        })
+    }
+}
+
+fn f32_bytes(x: impl Iterator<Item = f32>) -> Vec<u8> {
+    x.flat_map(|v| v.to_le_bytes()).collect()
+}
+fn u32_bytes(x: impl Iterator<Item = u32>) -> Vec<u8> {
+    x.flat_map(|v| v.to_le_bytes()).collect()
+}
+fn min_max3(points: impl Iterator<Item = [f32; 3]>) -> (Vec<f32>, Vec<f32>) {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    (lo.to_vec(), hi.to_vec())
+}
+
+/// The glTF vertices of a rig: (rig vertex, UV index or none) per glTF vertex, and the
+/// triangles in glTF vertex indices.
+fn split_vertices(
+    nv: usize,
+    topo: Option<&Topology>,
+) -> (Vec<u32>, Vec<Option<u32>>, Vec<[u32; 3]>) {
+    match topo {
+        // UV indices equal to vertex indices: no splitting, the vertex order is kept.
+        Some(t) if !t.face_uvs.is_empty() && t.face_uvs == t.faces && t.uvs.len() == nv => (
+            (0..nv as u32).collect(),
+            (0..nv as u32).map(Some).collect(),
+            t.triangles(),
+        ),
+        Some(t) if !t.face_uvs.is_empty() => {
+            let mut map: HashMap<(u32, u32), u32> = HashMap::new();
+            let mut src = Vec::new();
+            let mut uv = Vec::new();
+            let mut corner_ids: Vec<Vec<u32>> = Vec::with_capacity(t.faces.len());
+            for (f, fu) in t.faces.iter().zip(&t.face_uvs) {
+                let ids = f
+                    .iter()
+                    .zip(fu)
+                    .map(|(&v, &u)| {
+                        *map.entry((v, u)).or_insert_with(|| {
+                            src.push(v);
+                            uv.push(Some(u));
+                            (src.len() - 1) as u32
+                        })
+                    })
+                    .collect();
+                corner_ids.push(ids);
+            }
+            // Vertices used by no face keep a glTF vertex too (no UV), so nothing is lost.
+            let mut used = vec![false; nv];
+            for &v in &src {
+                used[v as usize] = true;
+            }
+            for (v, u) in used.iter().enumerate() {
+                if !u {
+                    src.push(v as u32);
+                    uv.push(None);
+                }
+            }
+            let tris = Topology {
+                faces: corner_ids,
+                uvs: Vec::new(),
+                face_uvs: Vec::new(),
+            }
+            .triangles();
+            (src, uv, tris)
+        }
+        Some(t) => ((0..nv as u32).collect(), Vec::new(), t.triangles()),
+        None => ((0..nv as u32).collect(), Vec::new(), Vec::new()),
+    }
+}
+
+fn gltf_bytes(
+    rig: &BlendshapeRig,
+    animation: Option<&GltfAnimation>,
+    binary: bool,
+) -> Result<Vec<u8>> {
+    let n = rig.n_controls();
+    if n == 0 {
+        return Err(Error::invalid(
+            "the rig has no control: glTF needs at least one morph target",
+        ));
+    }
+    if rig.n_combinations() > 0 {
+        tracing::warn!(
+            "{} combination shapes cannot be written as glTF morph targets; left out",
+            rig.n_combinations()
+        );
+    }
+    let nv = rig.n_vertices();
+    let topo = rig.topology();
+    let (src, uv_of, tris) = split_vertices(nv, topo);
+    let split = src.len() != nv || src.iter().enumerate().any(|(g, &v)| g as u32 != v);
+    let ng = src.len();
+    let neutral = rig.neutral();
+    let mut b = Builder {
+        root: json::Root::default(),
+        bin: Vec::new(),
+    };
+    use json::accessor::{ComponentType as C, Type as T};
+
+    let pos: Vec<[f32; 3]> = src
+        .iter()
+        .map(|&v| {
+            let v = v as usize;
+            [
+                neutral[3 * v] as f32,
+                neutral[3 * v + 1] as f32,
+                neutral[3 * v + 2] as f32,
+            ]
+        })
+        .collect();
+    let pv = b.view(
+        &f32_bytes(pos.iter().flatten().copied()),
+        Some(json::buffer::Target::ArrayBuffer),
+    );
+    let pos_acc = b.accessor(
+        Some(pv),
+        ng,
+        C::F32,
+        T::Vec3,
+        Some(min_max3(pos.iter().copied())),
+        None,
+    );
+    let mut attributes = BTreeMap::new();
+    attributes.insert(Valid(json::mesh::Semantic::Positions), pos_acc);
+    if let Some(t) = topo.filter(|t| !t.face_uvs.is_empty()) {
+        let uv: Vec<f32> = uv_of
+            .iter()
+            .flat_map(|u| match u {
+                Some(u) => {
+                    let [s, v] = t.uvs[*u as usize];
+                    [s, 1.0 - v]
+                }
+                None => [0.0, 0.0],
+            })
+            .collect();
+        let uvv = b.view(
+            &f32_bytes(uv.into_iter()),
+            Some(json::buffer::Target::ArrayBuffer),
+        );
+        let uva = b.accessor(Some(uvv), ng, C::F32, T::Vec2, None, None);
+        attributes.insert(Valid(json::mesh::Semantic::TexCoords(0)), uva);
+    }
+    let indices = if tris.is_empty() {
+        None
+    } else {
+        let iv = b.view(
+            &u32_bytes(tris.iter().flatten().copied()),
+            Some(json::buffer::Target::ElementArrayBuffer),
+        );
+        Some(b.accessor(Some(iv), 3 * tris.len(), C::U32, T::Scalar, None, None))
+    };
+    // Morph targets: sparse accessors over the glTF vertices whose rig vertex moves.
+    let theta = rig.params();
+    let mut targets = Vec::with_capacity(n);
+    for j in 0..n {
+        let d = rig.column_dense(j, theta);
+        let mut idx = Vec::new();
+        let mut val: Vec<[f32; 3]> = Vec::new();
+        for (g, &v) in src.iter().enumerate() {
+            let v = v as usize;
+            let x = [d[3 * v] as f32, d[3 * v + 1] as f32, d[3 * v + 2] as f32];
+            if x != [0.0; 3] {
+                idx.push(g as u32);
+                val.push(x);
+            }
+        }
+        if idx.is_empty() {
+            idx.push(0);
+            val.push([0.0; 3]);
+        }
+        let (mut lo, mut hi) = min_max3(val.iter().copied());
+        if idx.len() < ng {
+            for k in 0..3 {
+                lo[k] = lo[k].min(0.0);
+                hi[k] = hi[k].max(0.0);
+            }
+        }
+        let iv = b.view(&u32_bytes(idx.iter().copied()), None);
+        let vv = b.view(&f32_bytes(val.iter().flatten().copied()), None);
+        let sparse = json::accessor::sparse::Sparse {
+            count: USize64::from(idx.len()),
+            indices: json::accessor::sparse::Indices {
+                buffer_view: iv,
+                byte_offset: USize64(0),
+                component_type: Valid(json::accessor::IndexComponentType(C::U32)),
+                extensions: None,
+                extras: Default::default(),
+            },
+            values: json::accessor::sparse::Values {
+                buffer_view: vv,
+                byte_offset: USize64(0),
+                extensions: None,
+                extras: Default::default(),
+            },
+            extensions: None,
+            extras: Default::default(),
+        };
+        let a = b.accessor(None, ng, C::F32, T::Vec3, Some((lo, hi)), Some(sparse));
+        targets.push(json::mesh::MorphTarget {
+            positions: Some(a),
+            normals: None,
+            tangents: None,
+        });
+    }
+    let mut extras = serde_json::json!({ "targetNames": rig.control_names() });
+    let mut fc = serde_json::Map::new();
+    if split {
+        let sv = b.view(&u32_bytes(src.iter().copied()), None);
+        let sa = b.accessor(Some(sv), ng, C::U32, T::Scalar, None, None);
+        fc.insert("sourceVertex".into(), sa.value().into());
+        fc.insert("nVertices".into(), nv.into());
+    }
+    if let Some(t) = topo.filter(|t| t.faces.iter().any(|f| f.len() != 3)) {
+        let av = b.view(&u32_bytes(t.faces.iter().map(|f| f.len() as u32)), None);
+        let aa = b.accessor(Some(av), t.faces.len(), C::U32, T::Scalar, None, None);
+        fc.insert("faceArities".into(), aa.value().into());
+    }
+    if !fc.is_empty() {
+        extras["facecal"] = serde_json::Value::Object(fc);
+    }
+    let raw = serde_json::value::RawValue::from_string(extras.to_string())
+        .map_err(|e| Error::invalid(format!("glTF extras: {e}")))?;
+    let mesh = b.root.push(json::Mesh {
+        extensions: None,
+        extras: Some(raw),
+        name: Some("facecal_rig".into()),
+        primitives: vec![json::mesh::Primitive {
+            attributes,
+            extensions: None,
+            extras: Default::default(),
+            indices,
+            material: None,
+            mode: Valid(if tris.is_empty() {
+                json::mesh::Mode::Points
+            } else {
+                json::mesh::Mode::Triangles
+            }),
+            targets: Some(targets),
+        }],
+        weights: Some(vec![0.0; n]),
+    });
+    let node = b.root.push(json::Node {
+        mesh: Some(mesh),
+        name: Some("facecal_rig".into()),
+        ..Default::default()
+    });
+    let scene = b.root.push(json::Scene {
+        extensions: None,
+        extras: Default::default(),
+        name: None,
+        nodes: vec![node],
+    });
+    b.root.scene = Some(scene);
+    if let Some(an) = animation {
+        if !(an.fps > 0.0 && an.fps.is_finite()) {
+            return Err(Error::invalid(format!(
+                "animation fps is {}; expected a positive number",
+                an.fps
+            )));
+        }
+        if an.frames.is_empty() {
+            return Err(Error::invalid("the animation has no frame"));
+        }
+        if let Some(k) = an.frames.iter().position(|f| f.len() != n) {
+            return Err(Error::shape(
+                format!("animation frame {k}"),
+                n,
+                an.frames[k].len(),
+            ));
+        }
+        let times: Vec<f32> = (0..an.frames.len())
+            .map(|k| (k as f64 / an.fps) as f32)
+            .collect();
+        let tv = b.view(&f32_bytes(times.iter().copied()), None);
+        let last = *times.last().unwrap_or(&0.0);
+        let ta = b.accessor(
+            Some(tv),
+            times.len(),
+            C::F32,
+            T::Scalar,
+            Some((vec![0.0], vec![last])),
+            None,
+        );
+        let w: Vec<f32> = an.frames.iter().flatten().map(|&x| x as f32).collect();
+        let wv = b.view(&f32_bytes(w.iter().copied()), None);
+        let wa = b.accessor(Some(wv), w.len(), C::F32, T::Scalar, None, None);
+        b.root.push(json::Animation {
+            extensions: None,
+            extras: Default::default(),
+            channels: vec![json::animation::Channel {
+                sampler: json::Index::new(0),
+                target: json::animation::Target {
+                    extensions: None,
+                    extras: Default::default(),
+                    node,
+                    path: Valid(json::animation::Property::MorphTargetWeights),
+                },
+                extensions: None,
+                extras: Default::default(),
+            }],
+            name: Some("controls".into()),
+            samplers: vec![json::animation::Sampler {
+                extensions: None,
+                extras: Default::default(),
+                input: ta,
+                interpolation: Valid(match an.interpolation {
+                    Interpolation::Linear => json::animation::Interpolation::Linear,
+                    Interpolation::Step => json::animation::Interpolation::Step,
+                }),
+                output: wa,
+            }],
+        });
+    }
+    while b.bin.len() % 4 != 0 {
+        b.bin.push(0);
+    }
+    b.root.asset = json::Asset {
+        generator: Some(format!("facecal {}", env!("CARGO_PKG_VERSION"))),
+        version: "2.0".into(),
+        ..Default::default()
+    };
+    let uri = (!binary).then(|| format!("data:application/octet-stream;base64,{}", base64(&b.bin)));
+    b.root.push(json::Buffer {
+        byte_length: USize64::from(b.bin.len()),
+        name: None,
+        uri,
+        extensions: None,
+        extras: Default::default(),
+    });
+    let mut js = b
+        .root
+        .to_vec()
+        .map_err(|e| Error::invalid(format!("glTF JSON: {e}")))?;
+    if !binary {
+        return Ok(js);
+    }
+    while js.len() % 4 != 0 {
+        js.push(b' ');
+    }
+    let total = 12 + 8 + js.len() + 8 + b.bin.len();
+    let mut out = Vec::with_capacity(total);
+    out.extend_from_slice(b"glTF");
+    out.extend_from_slice(&2u32.to_le_bytes());
+    out.extend_from_slice(&(total as u32).to_le_bytes());
+    out.extend_from_slice(&(js.len() as u32).to_le_bytes());
+    out.extend_from_slice(b"JSON");
+    out.extend_from_slice(&js);
+    out.extend_from_slice(&(b.bin.len() as u32).to_le_bytes());
+    out.extend_from_slice(b"BIN\0");
+    out.extend_from_slice(&b.bin);
+    Ok(out)
+}
+
+/// Standard base64 with padding.
+fn base64(data: &[u8]) -> String {
+    const A: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut s = String::with_capacity(data.len().div_ceil(3) * 4);
+    for c in data.chunks(3) {
+        let n = (c[0] as u32) << 16
+            | (*c.get(1).unwrap_or(&0) as u32) << 8
+            | *c.get(2).unwrap_or(&0) as u32;
+        s.push(A[(n >> 18) as usize & 63] as char);
+        s.push(A[(n >> 12) as usize & 63] as char);
+        s.push(if c.len() > 1 {
+            A[(n >> 6) as usize & 63] as char
+        } else {
+            '='
+        });
+        s.push(if c.len() > 2 {
+            A[n as usize & 63] as char
+        } else {
+            '='
+        });
+    }
+    s
+}
+
+/// Reads a blendshape rig from a glTF 2.0 file: the first mesh with morph targets; shapes =
+/// its targets, names from the mesh's `extras.targetNames` (else `target_0`, …).
+pub fn read_gltf_rig(path: &Path) -> Result<BlendshapeRig> {
+    let perr = |m: String| Error::parse(path, None, m);
+    let g = gltf::Gltf::open(path).map_err(|e| match e {
+        gltf::Error::Io(io) => Error::io(path, io),
+        e => perr(format!("not a valid glTF 2.0 file: {e}")),
+    })?;
+    let buffers = gltf::import_buffers(&g.document, path.parent(), g.blob.clone())
+        .map_err(|e| perr(format!("cannot load its buffers: {e}")))?;
+    let doc = &g.document;
+    if doc.meshes().len() == 0 {
+        return Err(perr(
+            "has no mesh; expected a mesh with morph targets".into(),
+        ));
+    }
+    let mesh = doc
+        .meshes()
+        .find(|m| m.primitives().any(|p| p.morph_targets().len() > 0))
+        .ok_or_else(|| {
+            perr("has no morph targets; expected a mesh with one morph target per control".into())
+        })?;
+    let mi = mesh.index();
+    let get = |b: gltf::Buffer| buffers.get(b.index()).map(|d| &d.0[..]);
+    let prims: Vec<gltf::Primitive> = mesh.primitives().collect();
+    let n_targets = prims[0].morph_targets().len();
+    let mut positions: Vec<f64> = Vec::new();
+    let mut deltas: Vec<Vec<f64>> = vec![Vec::new(); n_targets];
+    let mut faces: Vec<Vec<u32>> = Vec::new();
+    let mut texcoords: Vec<[f32; 2]> = Vec::new();
+    let mut all_uv = true;
+    for (pi, p) in prims.iter().enumerate() {
+        let what = format!("mesh {mi} primitive {pi}");
+        if p.morph_targets().len() != n_targets {
+            return Err(perr(format!(
+                "{what} has {} morph targets; expected {n_targets}",
+                p.morph_targets().len()
+            )));
+        }
+        let r = p.reader(get);
+        let pos: Vec<[f32; 3]> = r
+            .read_positions()
+            .ok_or_else(|| perr(format!("{what} has no POSITION attribute")))?
+            .collect();
+        let base = (positions.len() / 3) as u32;
+        let count = pos.len();
+        for q in &pos {
+            if q.iter().any(|x| !x.is_finite()) {
+                return Err(perr(format!("{what}: a POSITION is not finite")));
+            }
+            positions.extend(q.iter().map(|&x| x as f64));
+        }
+        match p.mode() {
+            gltf::mesh::Mode::Triangles => {
+                let idx: Vec<u32> = match r.read_indices() {
+                    Some(i) => i.into_u32().collect(),
+                    None => (0..count as u32).collect(),
+                };
+                if idx.len() % 3 != 0 {
+                    return Err(perr(format!(
+                        "{what}: {} indices is not a multiple of 3",
+                        idx.len()
+                    )));
+                }
+                if let Some(&bad) = idx.iter().find(|&&i| i as usize >= count) {
+                    return Err(perr(format!(
+                        "{what}: index {bad} is out of range ({count} vertices)"
+                    )));
+                }
+                faces.extend(
+                    idx.chunks_exact(3)
+                        .map(|t| t.iter().map(|&i| i + base).collect()),
+                );
+            }
+            gltf::mesh::Mode::Points => {}
+            m => {
+                return Err(perr(format!(
+                    "{what} has mode {m:?}; expected TRIANGLES or POINTS"
+                )))
+            }
+        }
+        match r.read_tex_coords(0) {
+            Some(tc) => texcoords.extend(tc.into_f32().map(|[s, t]| [s, 1.0 - t])),
+            None => all_uv = false,
+        }
+        for (k, t) in r.read_morph_targets().enumerate() {
+            let d = &mut deltas[k];
+            match t.0 {
+                Some(it) => {
+                    let before = d.len();
+                    for q in it {
+                        d.extend(q.iter().map(|&x| x as f64));
+                    }
+                    if d.len() - before != 3 * count {
+                        return Err(perr(format!(
+                            "{what}: morph target {k} has a different vertex count"
+                        )));
+                    }
+                }
+                None => d.extend(std::iter::repeat_n(0.0, 3 * count)),
+            }
+            if d.iter().any(|x| !x.is_finite()) {
+                return Err(perr(format!("{what}: morph target {k} is not finite")));
+            }
+        }
+    }
+    // Names and facecal's vertex map from the mesh extras.
+    let extras: serde_json::Value = match mesh.extras() {
+        Some(raw) => {
+            serde_json::from_str(raw.get()).map_err(|e| perr(format!("mesh {mi} extras: {e}")))?
+        }
+        None => serde_json::Value::Null,
+    };
+    let names: Vec<String> = match extras.get("targetNames") {
+        Some(serde_json::Value::Array(a)) => {
+            if a.len() != n_targets {
+                return Err(perr(format!(
+                    "mesh {mi} extras.targetNames has {} names; expected {n_targets} (one per morph target)",
+                    a.len()
+                )));
+            }
+            a.iter()
+                .enumerate()
+                .map(|(k, v)| {
+                    v.as_str().map(str::to_string).ok_or_else(|| {
+                        perr(format!("mesh {mi} extras.targetNames[{k}] is not a string"))
+                    })
+                })
+                .collect::<Result<_>>()?
+        }
+        Some(_) => {
+            return Err(perr(format!(
+                "mesh {mi} extras.targetNames is not an array of names"
+            )))
+        }
+        None => (0..n_targets).map(|k| format!("target_{k}")).collect(),
+    };
+    let uvs = if all_uv { texcoords } else { Vec::new() };
+    let read_u32 = |key: &str| -> Result<Option<Vec<u32>>> {
+        let Some(ai) = extras
+            .get("facecal")
+            .and_then(|f| f.get(key))
+            .and_then(|v| v.as_u64())
+        else {
+            return Ok(None);
+        };
+        let acc = doc
+            .accessors()
+            .nth(ai as usize)
+            .ok_or_else(|| perr(format!("extras.facecal.{key}: no accessor {ai}")))?;
+        let v = gltf::accessor::Iter::<u32>::new(acc, get)
+            .ok_or_else(|| perr(format!("extras.facecal.{key}: accessor {ai} is unreadable")))?
+            .collect();
+        Ok(Some(v))
+    };
+    if prims.len() == 1 {
+        if let Some(ar) = read_u32("faceArities")? {
+            faces = unfan(&faces, &ar).ok_or_else(|| {
+                perr("extras.facecal.faceArities does not match the triangles".into())
+            })?;
+        }
+    }
+    let map = if prims.len() == 1 {
+        read_u32("sourceVertex")?
+    } else {
+        None
+    };
+    let (positions, deltas, topology) = match map {
+        Some(src) => {
+            let nv = extras["facecal"]["nVertices"].as_u64().unwrap_or(0) as usize;
+            let ng = positions.len() / 3;
+            if src.len() != ng || src.iter().any(|&v| v as usize >= nv) {
+                return Err(perr(format!(
+                    "extras.facecal.sourceVertex: expected {ng} vertex numbers below nVertices = {nv}"
+                )));
+            }
+            let merge = |x: &[f64]| {
+                let mut out = vec![0.0; 3 * nv];
+                for (g, &v) in src.iter().enumerate() {
+                    out[3 * v as usize..3 * v as usize + 3].copy_from_slice(&x[3 * g..3 * g + 3]);
+                }
+                out
+            };
+            let topo = Topology {
+                faces: faces
+                    .iter()
+                    .map(|f| f.iter().map(|&g| src[g as usize]).collect())
+                    .collect(),
+                face_uvs: if uvs.is_empty() {
+                    Vec::new()
+                } else {
+                    faces.clone()
+                },
+                uvs,
+            };
+            (
+                merge(&positions),
+                deltas.iter().map(|d| merge(d)).collect::<Vec<_>>(),
+                Some(topo),
+            )
+        }
+        _ => {
+            let topo = (!faces.is_empty()).then(|| Topology {
+                face_uvs: if uvs.is_empty() {
+                    Vec::new()
+                } else {
+                    faces.clone()
+                },
+                faces,
+                uvs,
+            });
+            (positions, deltas, topo)
+        }
+    };
+    let shapes = names
+        .into_iter()
+        .zip(&deltas)
+        .map(|(n, d)| Shape::from_dense(n, d, Some(0.0)))
+        .collect();
+    let mut rig = BlendshapeRig::new(positions, shapes).map_err(|e| perr(format!("{e}")))?;
+    rig.set_topology(topology);
+    Ok(rig)
+}
+
+/// Re-forms the polygons of a fan triangulation: a polygon of arity a became the a − 2
+/// consecutive triangles (p0, pk, pk+1). None when the arities do not match the triangles.
+fn unfan(tris: &[Vec<u32>], arities: &[u32]) -> Option<Vec<Vec<u32>>> {
+    let mut out = Vec::with_capacity(arities.len());
+    let mut t = 0usize;
+    for &a in arities {
+        if a < 3 {
+            return None;
+        }
+        let k = a as usize - 2;
+        let group = tris.get(t..t + k)?;
+        let mut poly = vec![group[0][0], group[0][1], group[0][2]];
+        for tri in &group[1..] {
+            if tri[0] != poly[0] || tri[1] != *poly.last()? {
+                return None;
+            }
+            poly.push(tri[2]);
+        }
+        out.push(poly);
+        t += k;
+    }
+    (t == tris.len()).then_some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn base64_matches_rfc4648() {
+        assert_eq!(base64(b""), "");
+        assert_eq!(base64(b"f"), "Zg==");
+        assert_eq!(base64(b"fo"), "Zm8=");
+        assert_eq!(base64(b"foobar"), "Zm9vYmFy");
+    }
+
+    #[test]
+    fn glb_and_gltf_round_trip() {
+        let rig = crate::io::rigfile::tests::small_rig();
+        let dir = tempfile::tempdir().unwrap();
+        for ext in ["glb", "gltf"] {
+            let p = dir.path().join(format!("r.{ext}"));
+            let frames = vec![vec![0.0, 0.0], vec![1.0, 0.5]];
+            write_gltf(&p, &rig, Some((&frames, 30.0))).unwrap();
+            let back = read_gltf_rig(&p).unwrap();
+            assert_eq!(back.control_names(), rig.control_names());
+            assert_eq!(back.n_vertices(), rig.n_vertices());
+            for c in [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]] {
+                let a = back.eval(&c, back.params());
+                let b = rig.eval(&c, rig.params());
+                assert!(
+                    a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-6),
+                    "{ext} {c:?}"
+                );
+            }
+            let t = back.topology().unwrap();
+            assert_eq!(t.faces, rig.topology().unwrap().faces);
+            assert_eq!(t.uvs.len(), 4);
+        }
+    }
+
+    #[test]
+    fn gltf_without_targets_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("plain.gltf");
+        let js = r#"{"asset":{"version":"2.0"},"buffers":[{"byteLength":36,"uri":"data:application/octet-stream;base64,AAAAAAAAAAAAAAAAAACAPwAAAAAAAAAAAAAAAAAAgD8AAAAA"}],
+            "bufferViews":[{"buffer":0,"byteLength":36}],
+            "accessors":[{"bufferView":0,"componentType":5126,"count":3,"type":"VEC3","min":[0,0,0],"max":[1,1,0]}],
+            "meshes":[{"primitives":[{"attributes":{"POSITION":0}}]}]}"#;
+        std::fs::write(&p, js).unwrap();
+        let e = read_gltf_rig(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("plain.gltf") && e.contains("no morph targets"),
+            "{e}"
+        );
+        std::fs::write(&p, "{not json").unwrap();
+        assert!(read_gltf_rig(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("not a valid glTF"));
+    }
+}

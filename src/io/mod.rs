@@ -20,6 +20,7 @@ pub mod sequence;
 
 pub use controls::{read_controls, write_controls, ControlTable};
 
+pub use import::{import_rig, ImportOptions, ImportReport};
 pub use npy::{read_array, write_npy_f64, Array};
 pub use obj::{read_mesh, write_obj, Mesh};
 pub use rigfile::{AnyRig, RigFile, RigMeta};

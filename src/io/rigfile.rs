@@ -664,7 +664,7 @@ impl Tensors<'_> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     pub(crate) fn small_rig() -> BlendshapeRig {

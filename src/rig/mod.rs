@@ -15,6 +15,7 @@
 
 pub mod blendshape;
 pub mod check;
+pub mod demo;
 pub mod linear;
 
 pub use blendshape::{BlendshapeRig, Combination, Shape};
