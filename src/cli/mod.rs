@@ -2,6 +2,7 @@
 //! pipeline stage of the library, and prints a plain summary or `--json`.
 
 pub mod paper;
+pub mod rig;
 
 use clap::{Parser, Subcommand};
 
@@ -24,6 +25,9 @@ pub enum Command {
     /// Reproductions of the paper's experiments.
     #[command(subcommand)]
     Paper(paper::PaperCommand),
+    /// Rig files: import (OBJ folder, glTF), info, eval, export, the demo rig.
+    #[command(subcommand)]
+    Rig(rig::RigCommand),
 }
 
 /// Runs the parsed command.
@@ -31,5 +35,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Demo(a) => paper::run_demo(a),
         Command::Paper(c) => paper::run(c),
+        Command::Rig(c) => rig::run(c),
     }
 }
