@@ -1,0 +1,179 @@
+//! The ICT-FaceKit folder, imported unchanged. Data: `$FACECAL_ICT_DIR`, else
+//! `<repo>/../shared/data/ict-facekit`. When missing, each test prints `SKIPPED: …` and
+//! passes, unless `FACECAL_REQUIRE_DATA=1` (CI), where it fails.
+
+use facecal::io::{self, ImportOptions, RigFile, RigMeta};
+use facecal::rig::{BlendshapeRig, Rig};
+use rayon::prelude::*;
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+fn ict_dir() -> Option<PathBuf> {
+    let dir = std::env::var_os("FACECAL_ICT_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ict-facekit")
+        });
+    if dir.join("generic_neutral_mesh.obj").is_file() {
+        return Some(dir);
+    }
+    if std::env::var("FACECAL_REQUIRE_DATA").as_deref() == Ok("1") {
+        panic!(
+            "ICT data not found at {} and FACECAL_REQUIRE_DATA=1",
+            dir.display()
+        );
+    }
+    eprintln!("SKIPPED: ICT data not found at {}", dir.display());
+    None
+}
+
+/// The rig, imported once per test binary.
+fn ict() -> Option<&'static (PathBuf, BlendshapeRig)> {
+    static RIG: OnceLock<Option<(PathBuf, BlendshapeRig)>> = OnceLock::new();
+    RIG.get_or_init(|| {
+        let dir = ict_dir()?;
+        let (rig, report) = io::import_rig(&dir, &ImportOptions::default()).expect("ICT import");
+        assert_eq!(report.units, "cm");
+        Some((dir, rig))
+    })
+    .as_ref()
+}
+
+#[test]
+fn ict_imports_unchanged() {
+    let Some((dir, rig)) = ict() else { return };
+    assert_eq!(rig.n_vertices(), 26_719);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("vertex_indices.json")).unwrap())
+            .unwrap();
+    let listed: Vec<String> = json["expressions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(listed.len(), 53);
+    // The 53 listed expressions first, in order, then the extra shape files of the folder.
+    assert_eq!(&rig.control_names()[..53], &listed[..]);
+    let extra: Vec<&str> = rig.control_names()[53..]
+        .iter()
+        .map(String::as_str)
+        .collect();
+    for name in extra.iter() {
+        assert!(dir.join(format!("{name}.obj")).is_file());
+        assert!(!name.starts_with("identity"));
+    }
+    for n in [
+        "cheekRaiser_L",
+        "cheekRaiser_R",
+        "PupilDilate_L",
+        "PupilDilate_R",
+    ] {
+        if dir.join(format!("{n}.obj")).is_file() {
+            assert!(extra.contains(&n), "{n} should be a control");
+        }
+    }
+    let t = rig.topology().expect("faces kept");
+    assert_eq!(t.n_faces(), 26_384);
+    assert!(
+        t.faces.iter().filter(|f| f.len() == 4).count() > 25_000,
+        "quads kept"
+    );
+    assert!(
+        !t.face_uvs.is_empty() && t.uvs.len() > rig.n_vertices(),
+        "separate UV indices kept"
+    );
+    // Sparse storage: exact zero deltas dropped.
+    assert!(rig.n_params() < 3 * rig.n_vertices() * rig.n_controls());
+}
+
+#[test]
+fn ict_each_control_reproduces_its_obj() {
+    let Some((dir, rig)) = ict() else { return };
+    let theta = rig.params();
+    let worst: Vec<(String, f64)> = (0..rig.n_controls())
+        .into_par_iter()
+        .map(|j| {
+            let name = &rig.control_names()[j];
+            let m = io::read_mesh(&dir.join(format!("{name}.obj"))).unwrap();
+            let mut c = vec![0.0; rig.n_controls()];
+            c[j] = 1.0;
+            let v = rig.eval(&c, theta);
+            let err = v
+                .iter()
+                .zip(&m.positions)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            (name.clone(), err)
+        })
+        .collect();
+    for (name, err) in worst {
+        assert!(err < 1e-5, "{name}: max error {err}");
+    }
+    let n = io::read_mesh(&dir.join("generic_neutral_mesh.obj")).unwrap();
+    assert_eq!(rig.rest(theta), n.positions);
+}
+
+#[test]
+fn ict_rig_file_round_trip_and_exports() {
+    let Some((dir, rig)) = ict() else { return };
+    let t = tempfile::tempdir().unwrap();
+    let p = t.path().join("ict.rig");
+    RigFile::new(
+        rig.clone(),
+        RigMeta {
+            units: "cm".into(),
+            ..Default::default()
+        },
+    )
+    .save(&p)
+    .unwrap();
+    let t0 = std::time::Instant::now();
+    let back = RigFile::load(&p).unwrap();
+    eprintln!("ICT rig file load: {:.3} s", t0.elapsed().as_secs_f64());
+    let b = back.rig.as_blendshape().unwrap();
+    assert_eq!(b.params(), rig.params());
+    assert_eq!(b.neutral(), rig.neutral());
+    assert_eq!(b.control_names(), rig.control_names());
+    assert_eq!(b.topology(), rig.topology());
+    // glTF export → import: same controls, same faces (quads restored), f32 precision.
+    let g = t.path().join("ict.glb");
+    io::gltf::write_gltf(&g, rig, None).unwrap();
+    let from_gltf = io::gltf::read_gltf_rig(&g).unwrap();
+    assert_eq!(from_gltf.control_names(), rig.control_names());
+    assert_eq!(
+        from_gltf.topology().unwrap().faces,
+        rig.topology().unwrap().faces
+    );
+    let c: Vec<f64> = (0..rig.n_controls())
+        .map(|j| if j % 7 == 0 { 0.6 } else { 0.0 })
+        .collect();
+    let a = from_gltf.eval(&c, from_gltf.params());
+    let e = rig.eval(&c, rig.params());
+    let err = a
+        .iter()
+        .zip(&e)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    assert!(err < 1e-4, "glTF round trip error {err}");
+    // Identity: the neutral of another person, same topology.
+    let id = dir.join("identity000.obj");
+    if id.is_file() {
+        let opts = ImportOptions {
+            identity: Some(id.clone()),
+            ..Default::default()
+        };
+        let (r, _) = io::import_rig(dir, &opts).unwrap();
+        assert_eq!(r.neutral(), io::read_mesh(&id).unwrap().positions);
+        assert_eq!(r.params(), rig.params());
+    }
+    // --exclude.
+    let opts = ImportOptions {
+        exclude: vec!["jawOpen".into()],
+        ..Default::default()
+    };
+    let (r, rep) = io::import_rig(dir, &opts).unwrap();
+    assert_eq!(r.n_controls(), rig.n_controls() - 1);
+    assert!(r.control_index("jawOpen").is_none());
+    assert_eq!(rep.excluded, vec!["jawOpen".to_string()]);
+}
