@@ -4,6 +4,7 @@
 
 use facecal::io::gltf::{write_gltf_with, GltfAnimation, Interpolation};
 use facecal::rig::Rig;
+use std::io::Write;
 use std::path::Path;
 use std::process::Command;
 
@@ -29,7 +30,11 @@ fn validate(script: &str, file: &Path) {
 #[test]
 fn exported_gltf_passes_the_khronos_validator() {
     let Ok(script) = std::env::var("FACECAL_GLTF_VALIDATOR") else {
-        eprintln!("SKIPPED: set FACECAL_GLTF_VALIDATOR=scripts/validate-gltf.mjs to validate glTF exports");
+        // The real stderr, not the harness's captured eprintln, so the skip is visible.
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED: set FACECAL_GLTF_VALIDATOR=scripts/validate-gltf.mjs to validate glTF exports"
+        );
         return;
     };
     let dir = tempfile::tempdir().unwrap();

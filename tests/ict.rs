@@ -5,6 +5,7 @@
 use facecal::io::{self, ImportOptions, RigFile, RigMeta};
 use facecal::rig::{BlendshapeRig, Rig};
 use rayon::prelude::*;
+use std::io::Write;
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
@@ -23,7 +24,12 @@ fn ict_dir() -> Option<PathBuf> {
             dir.display()
         );
     }
-    eprintln!("SKIPPED: ICT data not found at {}", dir.display());
+    // Written to the real stderr (not the test harness's captured eprintln) so it is visible.
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED: ICT data not found at {}",
+        dir.display()
+    );
     None
 }
 
