@@ -173,6 +173,17 @@ fn ict_rig_file_round_trip_and_exports() {
         assert_eq!(r.neutral(), io::read_mesh(&id).unwrap().positions);
         assert_eq!(r.params(), rig.params());
     }
+    // The result does not depend on the number of threads.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let (one, _) = pool
+        .install(|| io::import_rig(dir, &ImportOptions::default()))
+        .unwrap();
+    assert_eq!(one.params(), rig.params());
+    assert_eq!(one.neutral(), rig.neutral());
+    assert_eq!(one.control_names(), rig.control_names());
     // --exclude.
     let opts = ImportOptions {
         exclude: vec!["jawOpen".into()],

@@ -804,6 +804,23 @@ mod tests {
     }
 
     #[test]
+    fn duplicate_target_names_are_an_error() {
+        let rig = crate::io::rigfile::tests::small_rig();
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("dup.gltf");
+        write_gltf(&p, &rig, None).unwrap();
+        let text = std::fs::read_to_string(&p)
+            .unwrap()
+            .replace(r#"["a","b"]"#, r#"["a","a"]"#);
+        std::fs::write(&p, text).unwrap();
+        let e = read_gltf_rig(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("dup.gltf") && e.contains("duplicate control name"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn gltf_without_targets_is_an_error() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("plain.gltf");

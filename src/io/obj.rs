@@ -76,6 +76,7 @@ pub fn parse_obj(path: &Path, bytes: &[u8]) -> Result<Mesh> {
             "is not text (invalid UTF-8); expected an OBJ mesh",
         )
     })?;
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut positions: Vec<f64> = Vec::new();
     let mut uvs: Vec<[f32; 2]> = Vec::new();
     let mut faces: Vec<Vec<u32>> = Vec::new();
@@ -340,6 +341,13 @@ mod tests {
     #[test]
     fn negative_indices_and_normals() {
         let m = parse("v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nf -3//1 -2//1 -1//1\n").unwrap();
+        assert_eq!(m.topology.unwrap().faces, vec![vec![0, 1, 2]]);
+    }
+
+    #[test]
+    fn bom_and_crlf_are_accepted() {
+        let m = parse("\u{feff}v 0 0 0\r\nv 1 0 0\r\nv 0 1 0\r\nf 1 2 3\r\n").unwrap();
+        assert_eq!(m.n_vertices(), 3);
         assert_eq!(m.topology.unwrap().faces, vec![vec![0, 1, 2]]);
     }
 
