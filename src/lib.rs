@@ -19,6 +19,7 @@ pub mod implicit;
 pub mod io;
 pub mod linalg;
 pub mod optim;
+pub mod paper;
 pub mod rig;
 pub mod tracker;
 
