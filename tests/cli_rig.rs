@@ -135,6 +135,25 @@ fn demo_info_eval_export_import() {
             assert!((a - b).abs() < tol, "{out}: {a} vs {b}");
         }
     }
+    let o = facecal(
+        &[
+            "rig",
+            "import",
+            "demo.glb",
+            "-o",
+            "ex.rig",
+            "--exclude",
+            "jawOpen,jawLeft",
+            "--json",
+        ],
+        d,
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        e["controls"].as_array().unwrap().len(),
+        v["controls"].as_array().unwrap().len() - 2
+    );
     std::fs::write(
         d.join("anim.json"),
         r#"{"controls": ["jawOpen"], "frames": [[0], [1], [0]], "fps": 24}"#,

@@ -79,6 +79,42 @@ pub fn write_gltf_with(
     })
 }
 
+/// [`write_gltf_with`] for any rig whose outputs are mesh vertices and which is affine in the
+/// controls (a blendshape rig without combinations, a tracking rig of the same structure, a
+/// linear rig over vertices): the morph targets are the columns of ∂R/∂c at c = 0 under the
+/// rig's own θ, the neutral is R(0; θ).
+pub fn write_gltf_dyn(path: &Path, rig: &dyn Rig, animation: Option<&GltfAnimation>) -> Result<()> {
+    write_gltf_with(path, &affine_as_blendshape(rig)?, animation)
+}
+
+/// An affine vertex rig as a [`BlendshapeRig`] with the same neutral, shapes (sparse),
+/// names, bounds and topology.
+pub fn affine_as_blendshape(rig: &dyn Rig) -> Result<BlendshapeRig> {
+    if rig.output_kind() != crate::rig::OutputKind::Vertices || rig.n_outputs() % 3 != 0 {
+        return Err(Error::invalid(format!(
+            "a {} rig without vertex outputs cannot be written as a mesh",
+            rig.framework()
+        )));
+    }
+    if !rig.is_affine_in_c() {
+        return Err(Error::invalid(format!(
+            "the {} rig is not affine in its controls (combination shapes?); glTF morph targets cannot express it",
+            rig.framework()
+        )));
+    }
+    let theta = rig.params();
+    let n = rig.n_controls();
+    let zero = vec![0.0; n];
+    let j = rig.jacobian_c(&zero, theta);
+    let shapes = (0..n)
+        .map(|k| Shape::from_dense(rig.control_names()[k].clone(), j.col_as_slice(k), Some(0.0)))
+        .collect();
+    let mut b = BlendshapeRig::new(rig.rest(theta), shapes)?;
+    b.set_bounds(rig.bounds().to_vec())?;
+    b.set_topology(rig.topology().cloned());
+    Ok(b)
+}
+
 struct Builder {
     root: json::Root,
     bin: Vec<u8>,
@@ -801,6 +837,37 @@ mod tests {
             assert_eq!(t.faces, rig.topology().unwrap().faces);
             assert_eq!(t.uvs.len(), 4);
         }
+    }
+
+    #[test]
+    fn dyn_rig_export_matches_the_blendshape_export() {
+        let mut rig = crate::io::rigfile::tests::small_rig();
+        assert!(
+            affine_as_blendshape(&rig).is_err(),
+            "combinations are not affine"
+        );
+        rig = BlendshapeRig::new(
+            rig.neutral().to_vec(),
+            (0..2)
+                .map(|k| {
+                    Shape::from_dense(
+                        rig.control_names()[k].clone(),
+                        &rig.column_dense(k, rig.params()),
+                        Some(0.0),
+                    )
+                })
+                .collect(),
+        )
+        .unwrap();
+        let b = affine_as_blendshape(&rig).unwrap();
+        assert_eq!(
+            b.eval(&[0.3, 0.9], b.params()),
+            rig.eval(&[0.3, 0.9], rig.params())
+        );
+        let dir = tempfile::tempdir().unwrap();
+        write_gltf_dyn(&dir.path().join("d.glb"), &rig, None).unwrap();
+        let lin = crate::rig::LinearRig::new(3, 1, &[1.0, 2.0, 3.0]);
+        assert!(affine_as_blendshape(&lin).is_err());
     }
 
     #[test]
