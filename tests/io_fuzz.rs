@@ -1,0 +1,50 @@
+//! Robustness: readers return errors, never panic, on arbitrary or corrupted input.
+
+use facecal::io::{obj, RigFile, RigMeta};
+use proptest::prelude::*;
+use std::path::Path;
+
+fn demo_bytes() -> &'static [u8] {
+    static BYTES: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+    BYTES.get_or_init(|| {
+        let rig = facecal::rig::demo::demo_rig();
+        RigFile::new(rig, RigMeta::default()).to_bytes().unwrap()
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+    #[test]
+    fn obj_parser_never_panics(s in "(v|vt|f|vn|#|g|x)?[ 0-9./eE+-naif\\n]{0,80}") {
+        let _ = obj::parse_obj(Path::new("fuzz.obj"), s.as_bytes());
+    }
+
+    #[test]
+    fn obj_parser_never_panics_on_bytes(b in proptest::collection::vec(any::<u8>(), 0..64)) {
+        let _ = obj::parse_obj(Path::new("fuzz.obj"), &b);
+    }
+
+    #[test]
+    fn rig_file_corruption_is_an_error_or_a_valid_rig(
+        flips in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..4),
+        cut in proptest::option::of(any::<prop::sample::Index>()),
+    ) {
+        let mut b = demo_bytes().to_vec();
+        // Corrupt the header region mostly: that is where structure lives.
+        let header_end = 8 + u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+        for (i, x) in flips {
+            let k = i.index(header_end.min(b.len()));
+            b[k] = x;
+        }
+        if let Some(c) = cut {
+            b.truncate(c.index(b.len()));
+        }
+        if let Ok(f) = RigFile::from_bytes(Path::new("fuzz.rig"), &b) {
+            // Whatever loads must be usable.
+            let r = f.rig.as_rig();
+            let c = vec![0.5; r.n_controls()];
+            prop_assert_eq!(r.eval(&c, r.params()).len(), r.n_outputs());
+        }
+    }
+}
