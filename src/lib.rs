@@ -18,6 +18,7 @@ pub mod cli;
 pub mod error;
 pub mod expressions;
 pub mod implicit;
+pub mod io;
 pub mod linalg;
 pub mod optim;
 pub mod paper;

@@ -138,7 +138,7 @@ impl ExpressionSet {
                 .find(&needle)
                 .map(|p| p + search_from)
                 .unwrap_or(search_from);
-            search_from = pos;
+            search_from = pos + 1;
             let line = text[..pos].lines().count().max(1);
             if !is_snake_case(&ef.name) {
                 return Err(Error::parse(
