@@ -361,6 +361,15 @@ fn bad_obj_folders() {
         out,
         &["`a`", "twice"],
     );
+    // An output path that cannot be written (even as root).
+    let o = facecal(&["rig", "import", "ok", "-o", "/proc/facecal-test.rig"], d);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("/proc/facecal-test.rig"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!Path::new("/proc/facecal-test.rig").exists());
     // A vertex-only folder is a valid point-cloud rig.
     folder(
         d,

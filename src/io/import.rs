@@ -81,7 +81,7 @@ pub fn import_rig(src: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig, Im
                         source_format: "gltf".into(),
                         controls_from: "glTF morph targets".into(),
                         excluded,
-                        units: "m (glTF)".into(),
+                        units: "unknown".into(),
                         ..Default::default()
                     },
                 )

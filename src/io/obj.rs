@@ -82,15 +82,25 @@ pub fn parse_obj(path: &Path, bytes: &[u8]) -> Result<Mesh> {
     let mut faces: Vec<Vec<u32>> = Vec::new();
     let mut face_uvs: Vec<Vec<u32>> = Vec::new();
     let mut faces_without_uv = 0usize;
+    let n_lines = text.lines().count();
+    let unterminated = !text.ends_with('\n');
     for (k, raw) in text.lines().enumerate() {
         let lineno = k + 1;
+        let cut = if unterminated && lineno == n_lines && !raw.contains("truncated") {
+            " (last line, without a newline: truncated file?)"
+        } else {
+            ""
+        };
         let line = match raw.find('#') {
             Some(i) => &raw[..i],
             None => raw,
         };
         let mut it = line.split_ascii_whitespace();
         let Some(tag) = it.next() else { continue };
-        let err = |msg: String| Error::parse(path, Some(lineno), msg);
+        let err = |msg: String| {
+            let cut = if msg.contains("truncated") { "" } else { cut };
+            Error::parse(path, Some(lineno), format!("{msg}{cut}"))
+        };
         match tag {
             "v" => {
                 for axis in ["x", "y", "z"] {
@@ -365,6 +375,7 @@ mod tests {
             ("v 0 0 0\nv 1 nan 0\n", ":2"),
             ("v 0 0 0\nv 1 inf 0\n", "finite"),
             ("v 0 0 0\nv 1 0", "truncated"),
+            ("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/", "truncated"),
             ("v 0 0 0\nf 1 2 3\n", "out of range"),
             ("hello world\n", "unknown statement"),
             ("v 0 0 x\n", "not a number"),
