@@ -361,6 +361,20 @@ fn bad_obj_folders() {
         out,
         &["`a`", "twice"],
     );
+    let before = std::fs::read(d.join("ok/a.obj")).unwrap();
+    fails(
+        d,
+        &["rig", "import", "ok", "-o", "ok/a.obj"],
+        "never",
+        &["ok/a.obj", "overwrite"],
+    );
+    fails(
+        d,
+        &["rig", "import", "ok", "-o", "ok/new.obj"],
+        "ok/new.obj",
+        &["ok/new.obj"],
+    );
+    assert_eq!(std::fs::read(d.join("ok/a.obj")).unwrap(), before);
     // An output path that cannot be written (even as root).
     let o = facecal(&["rig", "import", "ok", "-o", "/proc/facecal-test.rig"], d);
     assert!(!o.status.success());

@@ -124,11 +124,25 @@ fn import(a: ImportArgs) -> anyhow::Result<()> {
         inputs.push(i);
     }
     io::refuse_overwrite_input(&a.output, &inputs)?;
-    if a.src.is_dir() && a.output.starts_with(&a.src) && io::extension(&a.output) == "obj" {
-        bail!(
-            "refusing to write `{}` into the source folder as an OBJ: it would become a shape",
-            a.output.display()
-        );
+    if a.src.is_dir() {
+        let parent = a
+            .output
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        let out = std::fs::canonicalize(parent)
+            .ok()
+            .map(|p| p.join(a.output.file_name().unwrap_or_default()));
+        let src = std::fs::canonicalize(&a.src).ok();
+        if let (Some(out), Some(src)) = (out, src) {
+            if out.starts_with(&src) && (out.exists() || io::extension(&out) == "obj") {
+                bail!(
+                    "refusing to write `{}`: it would overwrite or add a file read by the import of `{}`; choose another -o",
+                    a.output.display(),
+                    a.src.display()
+                );
+            }
+        }
     }
     let opts = ImportOptions {
         neutral: a.neutral.clone(),
