@@ -536,7 +536,7 @@ mod tests {
         let p = Path::new("set.toml");
         let e = ExpressionSet::parse("[[expression]]\nname = \"a\"\ncontrols = []\n[[expression]]\nname = \"a\"\ncontrols = []\n", p).unwrap_err();
         assert!(
-            e.to_string().contains("set.toml:4") && e.to_string().contains("duplicate"),
+            e.to_string().contains("set.toml:5") && e.to_string().contains("duplicate"),
             "{e}"
         );
         let e = ExpressionSet::parse("[[expression]]\nname = \"JawOpen\"\ncontrols = []\n", p)
