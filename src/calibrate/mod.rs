@@ -70,6 +70,16 @@ impl Default for CalibrateOptions {
 }
 
 impl CalibrateOptions {
+    /// The naive calibration the paper warns against: no masks, no augmentation, and the
+    /// template's neutral kept (so the identity change is baked into every delta).
+    pub fn naive() -> Self {
+        CalibrateOptions {
+            use_masks: false,
+            replace_neutral: false,
+            augment: false,
+            ..Default::default()
+        }
+    }
     /// The Section 4.2 defaults of a framework ("blendshape", "joint", "pca").
     pub fn for_framework(framework: &str) -> Self {
         let mut o = CalibrateOptions::default();
@@ -209,6 +219,17 @@ fn point_d2(a: &[f64], b: &[f64], p: usize, dim: usize) -> f64 {
         .sum()
 }
 
+/// The points no control of the rig moves (outside the `face` region), when at least 30 exist:
+/// they define the rigid frame of a capture.
+pub fn static_points(set: &ResolvedSet, n_points: usize) -> Option<Vec<usize>> {
+    let mut moving = vec![false; n_points];
+    if let Some(face) = set.regions.get("face") {
+        face.iter().for_each(|&p| moving[p as usize] = true);
+    }
+    let pts: Vec<usize> = (0..n_points).filter(|&p| !moving[p]).collect();
+    (pts.len() >= 30).then_some(pts)
+}
+
 /// Aligns `capture` to `reference` on `points` (all when None); returns the aligned capture.
 pub fn align_capture(
     capture: &[f64],
@@ -280,9 +301,12 @@ pub fn calibrate(
     let mut aligned: Vec<Vec<f64>> = captures.to_vec();
     let mut alignments: Vec<Option<Alignment>> = vec![None; ne];
     if opts.align && vertices {
+        // Rigid frame: the points no control moves (back of the head, ears…) when there are
+        // enough of them, else the points outside the expression's mask.
+        let fixed = static_points(set, np);
         let reference_neutral = match neutral_idx {
             Some(k) => {
-                let (a, al) = align_capture(&captures[k], &rest0, None);
+                let (a, al) = align_capture(&captures[k], &rest0, fixed.clone());
                 aligned[k] = a.clone();
                 alignments[k] = Some(al);
                 a
@@ -293,10 +317,12 @@ pub fn calibrate(
             if Some(k) == neutral_idx {
                 continue;
             }
-            let outside: Option<Vec<usize>> = set.expressions[k].mask.as_ref().map(|mk| {
-                let mut inside = vec![false; np];
-                mk.iter().for_each(|&p| inside[p as usize] = true);
-                (0..np).filter(|&p| !inside[p]).collect()
+            let outside: Option<Vec<usize>> = fixed.clone().or_else(|| {
+                set.expressions[k].mask.as_ref().map(|mk| {
+                    let mut inside = vec![false; np];
+                    mk.iter().for_each(|&p| inside[p as usize] = true);
+                    (0..np).filter(|&p| !inside[p]).collect()
+                })
             });
             let (a, al) = align_capture(&captures[k], &reference_neutral, outside);
             aligned[k] = a;
@@ -363,6 +389,36 @@ pub fn calibrate(
         }
     }
 
+    // Let each asked-for control reach the masked points of its expressions, inside its own
+    // region (a smile may not learn jaw motion from a phoneme that also opens the jaw).
+    let n = rig.n_controls();
+    let allowed: Vec<Option<Vec<u32>>> = (0..n)
+        .map(|j| {
+            let users: Vec<usize> = (0..ne)
+                .filter(|&k| set.expressions[k].controls[j] != 0.0)
+                .collect();
+            if users.is_empty() {
+                return Some(Vec::new());
+            }
+            if users.iter().any(|&k| masks[k].is_none()) {
+                return None;
+            }
+            let mut e = vec![0.0; n];
+            e[j] = 1.0;
+            let region = set.regions.of_controls(&*rig, &e);
+            let mut in_region = vec![false; np];
+            region.iter().for_each(|&p| in_region[p as usize] = true);
+            let mut pts: Vec<u32> = users
+                .iter()
+                .flat_map(|&k| masks[k].as_deref().unwrap_or(&[]).iter().copied())
+                .filter(|&p| in_region[p as usize])
+                .collect();
+            pts.sort_unstable();
+            pts.dedup();
+            Some(pts)
+        })
+        .collect();
+    rig.widen_for_fit(&allowed)?;
     // Errors before.
     let theta_start = rig.params().to_vec();
     let before: Vec<(f64, f64)> = (0..ne)
@@ -486,4 +542,25 @@ fn lbfgs_fit(
     let mut theta = fit.theta0.to_vec();
     fit.free.scatter(&r.best_x, &mut theta);
     Ok(theta)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kabsch_recovers_a_rigid_motion() {
+        let x: Vec<f64> = (0..60)
+            .map(|i| ((i * 7919) % 101) as f64 / 10.0 - 5.0)
+            .collect();
+        let (s, c) = 0.3f64.sin_cos();
+        let r = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
+        let t = [0.5, -1.0, 2.0];
+        let y = apply_rigid(&x, &r, &t);
+        let pts: Vec<usize> = (0..20).collect();
+        let (r2, t2) = kabsch(&x, &y, &pts);
+        let y2 = apply_rigid(&x, &r2, &t2);
+        let err = linalg::norm(&linalg::sub(&y, &y2));
+        assert!(err < 1e-9, "kabsch error {err}: {r2:?} {t2:?}");
+    }
 }

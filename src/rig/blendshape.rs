@@ -523,6 +523,69 @@ impl Rig for BlendshapeRig {
     fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
         self.set_neutral(rest.to_vec())
     }
+    fn widen_for_fit(&mut self, allowed: &[Option<Vec<u32>>]) -> Result<()> {
+        if allowed.len() != self.names.len() {
+            return Err(Error::shape(
+                "allowed points per control",
+                self.names.len(),
+                allowed.len(),
+            ));
+        }
+        let nv = self.n_vertices();
+        let mut theta = Vec::with_capacity(self.theta.len());
+        let mut columns = self.columns.clone();
+        for k in 0..self.columns.len() {
+            let old = &self.columns[k];
+            let old_d = &self.theta[self.column_range(k)];
+            let mut want: Option<Vec<bool>> = old.support.as_ref().map(|s| {
+                let mut w = vec![false; nv];
+                s.iter().for_each(|&v| w[v as usize] = true);
+                w
+            });
+            for m in old.controls.iter().map(|&j| &allowed[j]) {
+                match (m, want.as_mut()) {
+                    (None, _) => want = None,
+                    (Some(idx), Some(w)) => idx
+                        .iter()
+                        .filter(|&&v| (v as usize) < nv)
+                        .for_each(|&v| w[v as usize] = true),
+                    (Some(_), None) => {}
+                }
+            }
+            let new_support: Option<Vec<u32>> =
+                want.map(|w| (0..nv as u32).filter(|&v| w[v as usize]).collect());
+            // Re-lay the deltas on the new support (new points start at 0).
+            let mut d = vec![0.0; 3 * new_support.as_ref().map_or(nv, |s| s.len())];
+            let pos = |v: usize| -> Option<usize> {
+                match &new_support {
+                    None => Some(v),
+                    Some(s) => s.binary_search(&(v as u32)).ok(),
+                }
+            };
+            match &old.support {
+                None => {
+                    for v in 0..nv {
+                        if let Some(t) = pos(v) {
+                            d[3 * t..3 * t + 3].copy_from_slice(&old_d[3 * v..3 * v + 3]);
+                        }
+                    }
+                }
+                Some(s) => {
+                    for (t0, &v) in s.iter().enumerate() {
+                        if let Some(t) = pos(v as usize) {
+                            d[3 * t..3 * t + 3].copy_from_slice(&old_d[3 * t0..3 * t0 + 3]);
+                        }
+                    }
+                }
+            }
+            columns[k].support = new_support;
+            columns[k].offset = theta.len();
+            theta.extend_from_slice(&d);
+        }
+        self.columns = columns;
+        self.theta = theta;
+        Ok(())
+    }
     fn fit_masked_exact(&self, fit: &MaskedFit) -> Option<Result<Vec<f64>>> {
         Some(self.fit_exact(fit))
     }

@@ -300,6 +300,13 @@ pub trait Rig: Send + Sync {
             self.framework()
         )))
     }
+    /// Lets the rig extend its parameterisation so that the fit of Eq. 33 can move, for each
+    /// control j, the points `allowed[j]` (None = every point; a blendshape rig widens the
+    /// support of its sparse shapes; new entries start at 0). Default: nothing to do.
+    fn widen_for_fit(&mut self, allowed: &[Option<Vec<u32>>]) -> crate::Result<()> {
+        let _ = allowed;
+        Ok(())
+    }
     /// Solves the masked least-squares fit of Eq. 33 *exactly*, when the framework can (a rig
     /// linear in θ with a separable structure); `None` means "use the generic iterative path".
     fn fit_masked_exact(&self, fit: &MaskedFit) -> Option<crate::Result<Vec<f64>>> {

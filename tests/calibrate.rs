@@ -1,0 +1,169 @@
+//! Simon-Says calibration on synthetic performers (issue 4's "done when"):
+//! masked errors drop for every expression, the performer's expressions are recovered to within
+//! the noise, `--augment` finds injected mistakes, and tracking a held-out range of motion with
+//! the calibrated rig beats the uncalibrated rig — while the naive calibration does worse.
+
+use facecal::calibrate::{calibrate, CalibrateOptions};
+use facecal::expressions::ExpressionSet;
+use facecal::rig::demo::demo_rig;
+use facecal::rig::{BlendshapeRig, Rig};
+use facecal::synth::{self, Performer, SynthOptions};
+use facecal::tracker::bounded::BoundedTracker;
+use facecal::tracker::{TrackRequest, Tracker};
+
+/// Tracks each frame after aligning it rigidly to the rig's neutral on the static points (the
+/// rig's rigid frame, Section 5.5), and returns the mean absolute control error.
+fn mean_abs_control_error(
+    rig: &dyn Rig,
+    frames: &[Vec<f64>],
+    truth: &[Vec<f64>],
+    set: &facecal::expressions::ResolvedSet,
+) -> f64 {
+    let tracker = BoundedTracker::default();
+    let theta = rig.params().to_vec();
+    let prep = tracker.prepare(rig, &theta).unwrap();
+    let rest = rig.rest(&theta);
+    let fixed = facecal::calibrate::static_points(set, rig.n_points());
+    let mut s = 0.0;
+    let mut n = 0usize;
+    for (f, t) in frames.iter().zip(truth) {
+        let (f, _) = facecal::calibrate::align_capture(f, &rest, fixed.clone());
+        let c = prep.track(&TrackRequest::new(&f)).unwrap().controls;
+        s += c.iter().zip(t).map(|(a, b)| (a - b).abs()).sum::<f64>();
+        n += c.len();
+    }
+    s / n as f64
+}
+
+struct Case {
+    rig: BlendshapeRig,
+    performer: Performer,
+    set: facecal::expressions::ResolvedSet,
+    captures: Vec<Vec<f64>>,
+    mistakes: Vec<synth::Mistake>,
+    opts: SynthOptions,
+}
+
+fn case(mistakes: usize) -> Case {
+    let rig = demo_rig();
+    let set = ExpressionSet::load("arkit").unwrap().resolve(&rig).unwrap();
+    let opts = SynthOptions {
+        seed: 5,
+        mistakes,
+        ..Default::default()
+    };
+    let performer = Performer::new(&rig, None, &opts).unwrap();
+    let (captures, mistakes) = synth::captures(&rig, &performer, &set, &opts);
+    Case {
+        rig,
+        performer,
+        set,
+        captures,
+        mistakes,
+        opts,
+    }
+}
+
+#[test]
+fn calibration_lowers_masked_error_and_recovers_expressions() {
+    let c = case(0);
+    let mut rig = c.rig.clone();
+    let rep = calibrate(&mut rig, &c.set, &c.captures, &CalibrateOptions::default()).unwrap();
+    assert_eq!(rep.method, "exact");
+    assert!(rep.neutral_replaced);
+    let noise_rms = c.opts.noise * 3f64.sqrt();
+    for (e, r) in c.set.expressions.iter().zip(&rep.expressions) {
+        eprintln!(
+            "{}: masked {:.4} -> {:.4}, whole {:.4} -> {:.4}",
+            r.name, r.masked_before, r.masked_after, r.whole_before, r.whole_after
+        );
+        let _ = e;
+    }
+    for (k, (e, r)) in c.set.expressions.iter().zip(&rep.expressions).enumerate() {
+        if e.controls.iter().all(|v| *v == 0.0) {
+            continue;
+        }
+        assert!(
+            r.masked_after < r.masked_before,
+            "{}: {} → {}",
+            r.name,
+            r.masked_before,
+            r.masked_after
+        );
+        // An expression whose controls no other expression uses is recovered to within the
+        // noise of its capture (RMS per vertex of isotropic noise σ is √3·σ).
+        let exclusive = c.set.expressions.iter().enumerate().all(|(l, o)| {
+            l == k
+                || o.controls
+                    .iter()
+                    .zip(&e.controls)
+                    .all(|(a, b)| *a == 0.0 || *b == 0.0)
+        });
+        if exclusive {
+            assert!(
+                r.masked_after <= 1.5 * noise_rms,
+                "{}: {} vs noise {noise_rms}",
+                r.name,
+                r.masked_after
+            );
+        }
+    }
+}
+
+#[test]
+fn augment_finds_injected_mistakes_and_proper_beats_naive_on_held_out_rom() {
+    let c = case(3);
+    assert!(!c.mistakes.is_empty());
+    let mut augmented = c.rig.clone();
+    let rep = calibrate(
+        &mut augmented,
+        &c.set,
+        &c.captures,
+        &CalibrateOptions {
+            augment: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    for m in &c.mistakes {
+        let r = rep
+            .expressions
+            .iter()
+            .find(|r| r.name == m.expression)
+            .unwrap();
+        let found = r.spurious.iter().find(|(n, _)| *n == m.control);
+        assert!(
+            found.is_some(),
+            "mistake {m:?} not found; spurious reported: {:?}",
+            r.spurious
+        );
+        let (_, v) = found.unwrap();
+        assert!((v - m.value).abs() < 0.25, "{m:?} tracked as {v}");
+    }
+    // Masks keep the mistakes (and everything outside an expression's region) out of the fit.
+    let mut proper = c.rig.clone();
+    calibrate(
+        &mut proper,
+        &c.set,
+        &c.captures,
+        &CalibrateOptions::default(),
+    )
+    .unwrap();
+    let mut naive = c.rig.clone();
+    calibrate(&mut naive, &c.set, &c.captures, &CalibrateOptions::naive()).unwrap();
+    // Held-out range of motion in the performer's (rig) frame.
+    let truth = synth::range_of_motion(&c.set, 9, 7);
+    let frames: Vec<Vec<f64>> = truth
+        .iter()
+        .map(|t| c.performer.geometry(&c.rig, t))
+        .collect();
+    let e_generic = mean_abs_control_error(&c.rig, &frames, &truth, &c.set);
+    let e_naive = mean_abs_control_error(&naive, &frames, &truth, &c.set);
+    let e_proper = mean_abs_control_error(&proper, &frames, &truth, &c.set);
+    eprintln!("ROM mean |control error|: uncalibrated {e_generic:.4}, naive {e_naive:.4}, proper {e_proper:.4}");
+    assert!(
+        e_proper < e_generic,
+        "calibrated {e_proper} vs uncalibrated {e_generic}"
+    );
+    assert!(e_proper < e_naive, "proper {e_proper} vs naive {e_naive}");
+}
