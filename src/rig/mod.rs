@@ -15,9 +15,13 @@
 
 pub mod blendshape;
 pub mod check;
+pub mod joint;
 pub mod linear;
 
 pub use blendshape::{BlendshapeRig, Combination, Shape};
+pub use joint::{
+    synth_joint_rig, JointControl, JointMatrix, JointOutput, JointRig, SynthJointOptions,
+};
 pub use linear::LinearRig;
 
 use faer::Mat;
