@@ -17,12 +17,14 @@ pub mod blendshape;
 pub mod check;
 pub mod joint;
 pub mod linear;
+pub mod pca;
 
 pub use blendshape::{BlendshapeRig, Combination, Shape};
 pub use joint::{
     synth_joint_rig, JointControl, JointMatrix, JointOutput, JointRig, SynthJointOptions,
 };
 pub use linear::LinearRig;
+pub use pca::{PcaArrays, PcaParams, PcaRig};
 
 use faer::Mat;
 use std::ops::Range;

@@ -1,0 +1,1376 @@
+//! `PcaRig`: a PCA face model with a semantic layer — the semantic FLAME rig (Section 6.3).
+//!
+//! Semantic controls s (n) → PCA coefficients φ = B·s + g = [φ_expr (K); φ_jaw (3)] →
+//! u = base + S_expr·φ_expr with base = template + S_shape·β (identity, fixed) → jaw linear
+//! blend skinning: v_i = u_i + w_i (R(φ_jaw) − I)(u_i − j), R by Rodrigues (axis-angle, as
+//! FLAME), j the jaw joint's rest position, w_i the vertex's jaw weight (the other vertices
+//! follow the fixed head joint). Simplifications against full FLAME, documented here once:
+//! the jaw joint does not move with the expression, the global/neck/eye joints stay at rest
+//! and the pose correctives (`posedirs`) are read and validated but not applied.
+//!
+//! θ is selected by [`PcaParams`]: the expression basis S_expr (3V×K, column-major, column k
+//! contiguous: θ[k·3V + i]), the semantic map B ((K+3)×n, column-major, column j contiguous:
+//! θ[j·(K+3) + k]), or both (θ = [S_expr; B], S_expr first). R is linear in S_expr and in B;
+//! it is nonlinear in φ_jaw, whose Rodrigues derivatives (first and second) are analytic with
+//! series expansions near zero angle ([`rodrigues`]).
+
+use super::{ParamSubset, Rig, Topology};
+use crate::error::{Error, Result};
+use faer::Mat;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+
+type M3 = [[f64; 3]; 3];
+
+/// Which arrays of a [`PcaRig`] are its parameters θ (Section 6.3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PcaParams {
+    /// The expression basis S_expr (3V·K entries).
+    Expr,
+    /// The semantic map B ((K+3)·n entries).
+    Map,
+    /// Both, θ = [S_expr; B].
+    Both,
+}
+
+fn hat(w: [f64; 3]) -> M3 {
+    [[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]]
+}
+fn mul(a: &M3, b: &M3) -> M3 {
+    let mut o = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            o[i][j] = a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j];
+        }
+    }
+    o
+}
+fn lin(terms: &[(f64, &M3)]) -> M3 {
+    let mut o = [[0.0; 3]; 3];
+    for (s, m) in terms {
+        for i in 0..3 {
+            for j in 0..3 {
+                o[i][j] += s * m[i][j];
+            }
+        }
+    }
+    o
+}
+fn mv(a: &M3, x: &[f64]) -> [f64; 3] {
+    [
+        a[0][0] * x[0] + a[0][1] * x[1] + a[0][2] * x[2],
+        a[1][0] * x[0] + a[1][1] * x[1] + a[1][2] * x[2],
+        a[2][0] * x[0] + a[2][1] * x[1] + a[2][2] * x[2],
+    ]
+}
+fn mtv(a: &M3, x: &[f64]) -> [f64; 3] {
+    [
+        a[0][0] * x[0] + a[1][0] * x[1] + a[2][0] * x[2],
+        a[0][1] * x[0] + a[1][1] * x[1] + a[2][1] * x[2],
+        a[0][2] * x[0] + a[1][2] * x[1] + a[2][2] * x[2],
+    ]
+}
+
+/// a(t) = sin θ/θ, b(t) = (1 − cos θ)/θ² as functions of t = θ², with their first and second
+/// t-derivatives: [a, a', a'', b, b', b'']. Series for t < 4 (no cancellation), closed form
+/// beyond.
+pub fn rodrigues_coeffs(t: f64) -> [f64; 6] {
+    if t < 4.0 {
+        let mut o = [0.0; 6];
+        // term_k = (−1)^k t^k / (2k+1)!  and  (−1)^k t^k / (2k+2)!
+        let mut fact_a = 1.0; // (2k+1)!
+        let mut fact_b = 2.0; // (2k+2)!
+        for k in 0..24usize {
+            if k > 0 {
+                fact_a *= ((2 * k) * (2 * k + 1)) as f64;
+                fact_b *= ((2 * k + 1) * (2 * k + 2)) as f64;
+            }
+            let sgn = if k % 2 == 0 { 1.0 } else { -1.0 };
+            let kf = k as f64;
+            let tk = t.powi(k as i32);
+            o[0] += sgn * tk / fact_a;
+            o[3] += sgn * tk / fact_b;
+            if k >= 1 {
+                let tk1 = t.powi(k as i32 - 1);
+                o[1] += sgn * kf * tk1 / fact_a;
+                o[4] += sgn * kf * tk1 / fact_b;
+            }
+            if k >= 2 {
+                let tk2 = t.powi(k as i32 - 2);
+                o[2] += sgn * kf * (kf - 1.0) * tk2 / fact_a;
+                o[5] += sgn * kf * (kf - 1.0) * tk2 / fact_b;
+            }
+        }
+        o
+    } else {
+        let th = t.sqrt();
+        let (s, c) = th.sin_cos();
+        [
+            s / th,
+            (th * c - s) / (2.0 * th.powi(3)),
+            (3.0 * s - 3.0 * th * c - t * s) / (4.0 * th.powi(5)),
+            (1.0 - c) / t,
+            (th * s - 2.0 + 2.0 * c) / (2.0 * t * t),
+            (t * c - 5.0 * th * s + 8.0 - 8.0 * c) / (4.0 * t.powi(3)),
+        ]
+    }
+}
+
+/// Rodrigues' rotation R(ω) = I + a K + b K² (K = [ω]×) with its first derivatives ∂R/∂ω_i
+/// and second derivatives ∂²R/∂ω_i∂ω_j, exact at and near ω = 0 (Section 6.3, FLAME jaw).
+pub fn rodrigues(w: [f64; 3]) -> (M3, [M3; 3], [[M3; 3]; 3]) {
+    let t = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+    let [a, a1, a2, b, b1, b2] = rodrigues_coeffs(t);
+    let k = hat(w);
+    let k2 = mul(&k, &k);
+    let id = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    let r = lin(&[(1.0, &id), (a, &k), (b, &k2)]);
+    let e = |i: usize| {
+        let mut v = [0.0; 3];
+        v[i] = 1.0;
+        hat(v)
+    };
+    let ki = [e(0), e(1), e(2)];
+    // S_i = K_i K + K K_i
+    let si: Vec<M3> = (0..3)
+        .map(|i| lin(&[(1.0, &mul(&ki[i], &k)), (1.0, &mul(&k, &ki[i]))]))
+        .collect();
+    let mut d1 = [[[0.0; 3]; 3]; 3];
+    for i in 0..3 {
+        d1[i] = lin(&[
+            (a, &ki[i]),
+            (b, &si[i]),
+            (2.0 * w[i] * a1, &k),
+            (2.0 * w[i] * b1, &k2),
+        ]);
+    }
+    let mut d2 = [[[[0.0; 3]; 3]; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            let kij = lin(&[(1.0, &mul(&ki[i], &ki[j])), (1.0, &mul(&ki[j], &ki[i]))]);
+            let dij = if i == j { 1.0 } else { 0.0 };
+            d2[i][j] = lin(&[
+                (b, &kij),
+                (2.0 * w[j] * a1, &ki[i]),
+                (2.0 * w[j] * b1, &si[i]),
+                (2.0 * w[i] * a1, &ki[j]),
+                (2.0 * w[i] * b1, &si[j]),
+                (4.0 * w[i] * w[j] * a2 + 2.0 * dij * a1, &k),
+                (4.0 * w[i] * w[j] * b2 + 2.0 * dij * b1, &k2),
+            ]);
+        }
+    }
+    (r, d1, d2)
+}
+
+/// The raw arrays of a [`PcaRig`] (all matrices column-major: column k contiguous).
+#[derive(Clone, Debug, Default)]
+pub struct PcaArrays {
+    /// Semantic control names (n).
+    pub names: Vec<String>,
+    /// Template mesh (3V).
+    pub template: Vec<f64>,
+    /// Identity basis S_shape (3V × S, column-major); may be empty with `beta` empty.
+    pub shape_basis: Vec<f64>,
+    /// Identity coefficients β (S).
+    pub beta: Vec<f64>,
+    /// Expression basis S_expr (3V × K, column-major).
+    pub expr_basis: Vec<f64>,
+    /// Number of expression coefficients K.
+    pub n_expr: usize,
+    /// Semantic map B ((K+3) × n, column-major): rows 0..K expression, K..K+3 jaw axis-angle.
+    pub map: Vec<f64>,
+    /// Offset g (K+3), or empty for zero.
+    pub offset: Vec<f64>,
+    /// Rest position of the jaw joint.
+    pub jaw_joint: [f64; 3],
+    /// Per-vertex jaw skinning weight (V), in [0, 1].
+    pub jaw_weights: Vec<f64>,
+    /// Mesh topology.
+    pub topology: Option<Topology>,
+}
+
+/// The semantic FLAME rig. See the module docs.
+#[derive(Clone, Debug)]
+pub struct PcaRig {
+    names: Vec<String>,
+    bounds: Vec<(f64, f64)>,
+    base: Vec<f64>,
+    expr: Vec<f64>,
+    map: Vec<f64>,
+    offset: Vec<f64>,
+    k: usize,
+    jaw: [f64; 3],
+    wj: Vec<f64>,
+    kind: PcaParams,
+    theta: Vec<f64>,
+    topology: Option<Topology>,
+}
+
+/// Quantities shared by the products at one (s, θ).
+struct State {
+    phi: Vec<f64>,
+    /// Pre-skinning vertices u (3V).
+    u: Vec<f64>,
+    r: M3,
+    d1: [M3; 3],
+    d2: [[M3; 3]; 3],
+}
+
+impl PcaRig {
+    /// A semantic PCA rig (Section 6.3) from raw arrays; every shape is checked, errors name
+    /// the array and its expected shape. Controls are bounded to [0, 1].
+    pub fn new(a: PcaArrays, kind: PcaParams) -> Result<Self> {
+        let nv3 = a.template.len();
+        if nv3 % 3 != 0 {
+            return Err(Error::shape("template", "3·V coordinates", nv3));
+        }
+        let ns = a.beta.len();
+        if a.shape_basis.len() != nv3 * ns {
+            return Err(Error::shape(
+                "shape_basis",
+                format!("3V × S = {nv3} × {ns} = {}", nv3 * ns),
+                a.shape_basis.len(),
+            ));
+        }
+        let k = a.n_expr;
+        if a.expr_basis.len() != nv3 * k {
+            return Err(Error::shape(
+                "expr_basis",
+                format!("3V × K = {nv3} × {k} = {}", nv3 * k),
+                a.expr_basis.len(),
+            ));
+        }
+        let n = a.names.len();
+        if a.map.len() != (k + 3) * n {
+            return Err(Error::shape(
+                "map",
+                format!("(K+3) × n = {} × {n} = {}", k + 3, (k + 3) * n),
+                a.map.len(),
+            ));
+        }
+        if !a.offset.is_empty() && a.offset.len() != k + 3 {
+            return Err(Error::shape(
+                "offset",
+                format!("K+3 = {}", k + 3),
+                a.offset.len(),
+            ));
+        }
+        if a.jaw_weights.len() != nv3 / 3 {
+            return Err(Error::shape(
+                "jaw_weights",
+                format!("V = {}", nv3 / 3),
+                a.jaw_weights.len(),
+            ));
+        }
+        for (i, nm) in a.names.iter().enumerate() {
+            if a.names[..i].contains(nm) {
+                return Err(Error::invalid(format!("duplicate control name `{nm}`")));
+            }
+        }
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        if !(finite(&a.template)
+            && finite(&a.shape_basis)
+            && finite(&a.beta)
+            && finite(&a.expr_basis)
+            && finite(&a.map)
+            && finite(&a.offset)
+            && finite(&a.jaw_weights))
+        {
+            return Err(Error::invalid("PCA rig arrays must be finite"));
+        }
+        let mut base = a.template.clone();
+        for (s, &b) in a.beta.iter().enumerate() {
+            if b != 0.0 {
+                crate::linalg::axpy(b, &a.shape_basis[s * nv3..(s + 1) * nv3], &mut base);
+            }
+        }
+        let offset = if a.offset.is_empty() {
+            vec![0.0; k + 3]
+        } else {
+            a.offset
+        };
+        let mut rig = PcaRig {
+            bounds: vec![(0.0, 1.0); n],
+            names: a.names,
+            base,
+            expr: a.expr_basis,
+            map: a.map,
+            offset,
+            k,
+            jaw: a.jaw_joint,
+            wj: a.jaw_weights,
+            kind,
+            theta: Vec::new(),
+            topology: a.topology,
+        };
+        rig.theta = match kind {
+            PcaParams::Expr => rig.expr.clone(),
+            PcaParams::Map => rig.map.clone(),
+            PcaParams::Both => [rig.expr.as_slice(), rig.map.as_slice()].concat(),
+        };
+        Ok(rig)
+    }
+
+    /// The semantic FLAME rig (Section 6.3) from a FLAME-structured model: the first K
+    /// expression directions (K = rows of `map` − 3), identity β (≤ the model's shape
+    /// directions, zero-padded), the jaw (joint 2) rotating about its regressed rest position
+    /// with the summed skinning weights of the jaw and its descendants. `map` is B, (K+3) × n
+    /// with n = `names.len()`; `offset` is g (K+3) or None.
+    pub fn from_flame(
+        model: &FlameModel,
+        map: &Mat<f64>,
+        offset: Option<&[f64]>,
+        names: Vec<String>,
+        beta: &[f64],
+        kind: PcaParams,
+    ) -> Result<Self> {
+        let n = names.len();
+        if map.ncols() != n {
+            return Err(Error::shape(
+                "semantic map columns",
+                format!("one per semantic control name ({n})"),
+                map.ncols(),
+            ));
+        }
+        if map.nrows() < 3 || map.nrows() - 3 > model.n_expr() {
+            return Err(Error::shape(
+                "semantic map rows",
+                format!(
+                    "K + 3 with K ≤ {} (the model's expression directions) plus 3 jaw angles",
+                    model.n_expr()
+                ),
+                map.nrows(),
+            ));
+        }
+        if beta.len() > model.n_shape {
+            return Err(Error::shape(
+                "identity beta",
+                format!("at most {} (the model's shape directions)", model.n_shape),
+                beta.len(),
+            ));
+        }
+        if model.n_joints() <= FLAME_JAW {
+            return Err(Error::invalid(format!(
+                "FLAME model has {} joints; the jaw is joint {FLAME_JAW}",
+                model.n_joints()
+            )));
+        }
+        let k = map.nrows() - 3;
+        let nv = model.n_vertices();
+        let nd = model.n_dirs;
+        // shapedirs (V, 3, D) C-order → column-major 3V × (count) from direction `first`.
+        let dirs = |first: usize, count: usize| -> Vec<f64> {
+            let mut out = vec![0.0; 3 * nv * count];
+            for c in 0..count {
+                for i in 0..3 * nv {
+                    out[c * 3 * nv + i] = model.shapedirs[i * nd + first + c];
+                }
+            }
+            out
+        };
+        let template = model.v_template.clone();
+        let shape_basis = dirs(0, beta.len());
+        let mut neutral = template.clone();
+        for (s, &b) in beta.iter().enumerate() {
+            crate::linalg::axpy(b, &shape_basis[s * 3 * nv..(s + 1) * 3 * nv], &mut neutral);
+        }
+        let mut jaw = [0.0; 3];
+        for v in 0..nv {
+            let w = model.j_regressor[FLAME_JAW * nv + v];
+            for d in 0..3 {
+                jaw[d] += w * neutral[3 * v + d];
+            }
+        }
+        let jaw_set = model.descendants(FLAME_JAW);
+        let nj = model.n_joints();
+        let jaw_weights = (0..nv)
+            .map(|v| jaw_set.iter().map(|&j| model.weights[v * nj + j]).sum())
+            .collect();
+        let mut map_cm = vec![0.0; (k + 3) * n];
+        for j in 0..n {
+            for r in 0..k + 3 {
+                map_cm[j * (k + 3) + r] = map[(r, j)];
+            }
+        }
+        let topology = Some(Topology {
+            faces: model.faces.iter().map(|f| f.to_vec()).collect(),
+            ..Default::default()
+        });
+        PcaRig::new(
+            PcaArrays {
+                names,
+                template,
+                shape_basis,
+                beta: beta.to_vec(),
+                expr_basis: dirs(model.n_shape, k),
+                n_expr: k,
+                map: map_cm,
+                offset: offset.map(|o| o.to_vec()).unwrap_or_default(),
+                jaw_joint: jaw,
+                jaw_weights,
+                topology,
+            },
+            kind,
+        )
+    }
+
+    /// Sets the control bounds.
+    pub fn set_bounds(&mut self, bounds: Vec<(f64, f64)>) -> Result<()> {
+        if bounds.len() != self.names.len() {
+            return Err(Error::shape("bounds", self.names.len(), bounds.len()));
+        }
+        self.bounds = bounds;
+        Ok(())
+    }
+    /// Which arrays θ holds.
+    pub fn param_kind(&self) -> PcaParams {
+        self.kind
+    }
+    /// Number of vertices V.
+    pub fn n_vertices(&self) -> usize {
+        self.base.len() / 3
+    }
+    /// Number of expression coefficients K.
+    pub fn n_expr(&self) -> usize {
+        self.k
+    }
+    /// The identity neutral template + S_shape·β (3V).
+    pub fn base(&self) -> &[f64] {
+        &self.base
+    }
+    /// The jaw joint's rest position.
+    pub fn jaw_joint(&self) -> [f64; 3] {
+        self.jaw
+    }
+    /// Per-vertex jaw weights.
+    pub fn jaw_weights(&self) -> &[f64] {
+        &self.wj
+    }
+    /// Offset g (K+3).
+    pub fn offset(&self) -> &[f64] {
+        &self.offset
+    }
+    /// S_expr (3V × K, column-major) under parameters θ.
+    pub fn expr_basis<'a>(&'a self, theta: &'a [f64]) -> &'a [f64] {
+        match self.kind {
+            PcaParams::Map => &self.expr,
+            _ => &theta[..self.expr.len()],
+        }
+    }
+    /// B ((K+3) × n, column-major) under parameters θ.
+    pub fn map<'a>(&'a self, theta: &'a [f64]) -> &'a [f64] {
+        match self.kind {
+            PcaParams::Expr => &self.map,
+            PcaParams::Map => theta,
+            PcaParams::Both => &theta[self.expr.len()..],
+        }
+    }
+    /// PCA coefficients φ = B·s + g (K+3): expression, then jaw axis-angle.
+    pub fn coefficients(&self, s: &[f64], theta: &[f64]) -> Vec<f64> {
+        let b = self.map(theta);
+        let k3 = self.k + 3;
+        let mut phi = self.offset.clone();
+        for (j, &sj) in s.iter().enumerate() {
+            if sj != 0.0 {
+                crate::linalg::axpy(sj, &b[j * k3..(j + 1) * k3], &mut phi);
+            }
+        }
+        phi
+    }
+    fn has_expr(&self) -> bool {
+        self.kind != PcaParams::Map
+    }
+    fn has_map(&self) -> bool {
+        self.kind != PcaParams::Expr
+    }
+    fn map_offset(&self) -> usize {
+        if self.kind == PcaParams::Both {
+            self.expr.len()
+        } else {
+            0
+        }
+    }
+    fn state(&self, s: &[f64], theta: &[f64]) -> State {
+        let phi = self.coefficients(s, theta);
+        let sb = self.expr_basis(theta);
+        let nv3 = self.base.len();
+        let mut u = self.base.clone();
+        for k in 0..self.k {
+            if phi[k] != 0.0 {
+                crate::linalg::axpy(phi[k], &sb[k * nv3..(k + 1) * nv3], &mut u);
+            }
+        }
+        let (r, d1, d2) = rodrigues([phi[self.k], phi[self.k + 1], phi[self.k + 2]]);
+        State { phi, u, r, d1, d2 }
+    }
+    /// Q x per vertex: (1 − w) x + w R x.
+    fn q_apply(&self, st: &State, x: &[f64], transpose: bool) -> Vec<f64> {
+        let mut out = vec![0.0; x.len()];
+        for (i, (o, xi)) in out.chunks_exact_mut(3).zip(x.chunks_exact(3)).enumerate() {
+            let w = self.wj[i];
+            let rx = if transpose {
+                mtv(&st.r, xi)
+            } else {
+                mv(&st.r, xi)
+            };
+            for d in 0..3 {
+                o[d] = (1.0 - w) * xi[d] + w * rx[d];
+            }
+        }
+        out
+    }
+    /// ∂v/∂φ_jaw,a: w_i · M (u_i − j) per vertex, for M = ∂R/∂ω_a (or any 3×3).
+    fn jaw_apply(&self, st: &State, m: &M3) -> Vec<f64> {
+        let mut out = vec![0.0; st.u.len()];
+        for (i, o) in out.chunks_exact_mut(3).enumerate() {
+            let w = self.wj[i];
+            if w == 0.0 {
+                continue;
+            }
+            let d = [
+                st.u[3 * i] - self.jaw[0],
+                st.u[3 * i + 1] - self.jaw[1],
+                st.u[3 * i + 2] - self.jaw[2],
+            ];
+            let md = mv(m, &d);
+            for c in 0..3 {
+                o[c] = w * md[c];
+            }
+        }
+        out
+    }
+    /// ρ = w_i Mᵀ r_i per vertex.
+    fn jaw_adjoint(&self, m: &M3, r: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; r.len()];
+        for (i, (o, ri)) in out.chunks_exact_mut(3).zip(r.chunks_exact(3)).enumerate() {
+            let w = self.wj[i];
+            if w != 0.0 {
+                let t = mtv(m, ri);
+                for c in 0..3 {
+                    o[c] = w * t[c];
+                }
+            }
+        }
+        out
+    }
+    /// (∂v/∂φ)ᵀ r and z = Qᵀ r.
+    fn grad_phi(&self, st: &State, theta: &[f64], r: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let z = self.q_apply(st, r, true);
+        let sb = self.expr_basis(theta);
+        let nv3 = self.base.len();
+        let mut g: Vec<f64> = (0..self.k)
+            .map(|k| crate::linalg::dot(&sb[k * nv3..(k + 1) * nv3], &z))
+            .collect();
+        for a in 0..3 {
+            g.push(crate::linalg::dot(&self.jaw_apply(st, &st.d1[a]), r));
+        }
+        (z, g)
+    }
+    /// Σ_m r_m ∇²_φ v_m ((K+3)², row-major) and the ρ_a = w ∂R/∂ω_aᵀ r vectors.
+    fn hess_phi(&self, st: &State, theta: &[f64], r: &[f64]) -> (Vec<f64>, [Vec<f64>; 3]) {
+        let k3 = self.k + 3;
+        let nv3 = self.base.len();
+        let sb = self.expr_basis(theta);
+        let rho = [
+            self.jaw_adjoint(&st.d1[0], r),
+            self.jaw_adjoint(&st.d1[1], r),
+            self.jaw_adjoint(&st.d1[2], r),
+        ];
+        let mut h = vec![0.0; k3 * k3];
+        for k in 0..self.k {
+            for a in 0..3 {
+                let v = crate::linalg::dot(&sb[k * nv3..(k + 1) * nv3], &rho[a]);
+                h[k * k3 + self.k + a] = v;
+                h[(self.k + a) * k3 + k] = v;
+            }
+        }
+        for a in 0..3 {
+            for b in 0..3 {
+                h[(self.k + a) * k3 + self.k + b] =
+                    crate::linalg::dot(&self.jaw_apply(st, &st.d2[a][b]), r);
+            }
+        }
+        (h, rho)
+    }
+    /// Packed θ-vector over `subset` (or all of θ): `fe(k, i)` for S_expr entry (i, k),
+    /// `fm(k, j)` for B entry (k, j).
+    fn per_entry(
+        &self,
+        subset: Option<&ParamSubset>,
+        fe: impl Fn(usize, usize) -> f64,
+        fm: impl Fn(usize, usize) -> f64,
+    ) -> Vec<f64> {
+        let nv3 = self.base.len();
+        let k3 = self.k + 3;
+        let off = self.map_offset();
+        let full = std::slice::from_ref(&(0..self.theta.len())).to_vec();
+        let blocks = subset.map_or(full.as_slice(), |s| s.blocks());
+        let mut out = Vec::with_capacity(blocks.iter().map(|b| b.len()).sum());
+        for b in blocks {
+            for e in b.clone() {
+                out.push(if self.has_expr() && e < self.expr.len() {
+                    fe(e / nv3, e % nv3)
+                } else {
+                    let e = e - off;
+                    fm(e % k3, e / k3)
+                });
+            }
+        }
+        out
+    }
+    fn expr_block(&self, k: usize) -> std::ops::Range<usize> {
+        let nv3 = self.base.len();
+        k * nv3..(k + 1) * nv3
+    }
+    fn map_block(&self, j: usize) -> std::ops::Range<usize> {
+        let k3 = self.k + 3;
+        let off = self.map_offset();
+        off + j * k3..off + (j + 1) * k3
+    }
+}
+
+/// Index of the jaw joint in FLAME's kinematic tree (0 global, 1 neck, 2 jaw, 3/4 eyes).
+pub const FLAME_JAW: usize = 2;
+
+impl Rig for PcaRig {
+    fn control_names(&self) -> &[String] {
+        &self.names
+    }
+    fn bounds(&self) -> &[(f64, f64)] {
+        &self.bounds
+    }
+    fn n_outputs(&self) -> usize {
+        self.base.len()
+    }
+    fn n_params(&self) -> usize {
+        self.theta.len()
+    }
+    fn params(&self) -> &[f64] {
+        &self.theta
+    }
+    fn set_params(&mut self, theta: &[f64]) {
+        self.theta.copy_from_slice(theta);
+    }
+    fn framework(&self) -> &'static str {
+        "pca"
+    }
+    fn is_affine_in_c(&self) -> bool {
+        // Affine only when θ cannot move the jaw and the map never drives it.
+        let k3 = self.k + 3;
+        self.kind == PcaParams::Expr
+            && self.offset[self.k..].iter().all(|&g| g == 0.0)
+            && (0..self.names.len()).all(|j| {
+                self.map[j * k3 + self.k..(j + 1) * k3]
+                    .iter()
+                    .all(|&b| b == 0.0)
+            })
+    }
+    fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
+        let st = self.state(c, theta);
+        for (i, o) in out.chunks_exact_mut(3).enumerate() {
+            let w = self.wj[i];
+            let d = [
+                st.u[3 * i] - self.jaw[0],
+                st.u[3 * i + 1] - self.jaw[1],
+                st.u[3 * i + 2] - self.jaw[2],
+            ];
+            let rd = mv(&st.r, &d);
+            for a in 0..3 {
+                o[a] = st.u[3 * i + a] + w * (rd[a] - d[a]);
+            }
+        }
+    }
+    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        use rayon::prelude::*;
+        let st = self.state(c, theta);
+        let b = self.map(theta);
+        let sb = self.expr_basis(theta);
+        let nv3 = self.base.len();
+        let k3 = self.k + 3;
+        let n = self.names.len();
+        let jaw_cols: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_apply(&st, &st.d1[a])).collect();
+        let mut buf = vec![0.0; nv3 * n];
+        buf.par_chunks_mut(nv3.max(1))
+            .enumerate()
+            .for_each(|(j, col)| {
+                let bj = &b[j * k3..(j + 1) * k3];
+                let mut t = vec![0.0; nv3];
+                for k in 0..self.k {
+                    if bj[k] != 0.0 {
+                        crate::linalg::axpy(bj[k], &sb[k * nv3..(k + 1) * nv3], &mut t);
+                    }
+                }
+                col.copy_from_slice(&self.q_apply(&st, &t, false));
+                for a in 0..3 {
+                    if bj[self.k + a] != 0.0 {
+                        crate::linalg::axpy(bj[self.k + a], &jaw_cols[a], col);
+                    }
+                }
+            });
+        Mat::from_fn(nv3, n, |i, j| buf[j * nv3 + i])
+    }
+    fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
+        let st = self.state(c, theta);
+        let (_, g) = self.grad_phi(&st, theta, r);
+        let b = self.map(theta);
+        let k3 = self.k + 3;
+        (0..self.names.len())
+            .map(|j| crate::linalg::dot(&b[j * k3..(j + 1) * k3], &g))
+            .collect()
+    }
+    fn vjp_theta(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        lambda: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64> {
+        let st = self.state(c, theta);
+        let (z, g) = self.grad_phi(&st, theta, lambda);
+        self.per_entry(subset, |k, i| z[i] * st.phi[k], |k, j| g[k] * c[j])
+    }
+    fn jvp_theta(&self, c: &[f64], theta: &[f64], dtheta: &[f64]) -> Vec<f64> {
+        let st = self.state(c, theta);
+        let nv3 = self.base.len();
+        let k3 = self.k + 3;
+        let sb = self.expr_basis(theta);
+        let mut du = vec![0.0; nv3];
+        if self.has_expr() {
+            for k in 0..self.k {
+                if st.phi[k] != 0.0 {
+                    crate::linalg::axpy(st.phi[k], &dtheta[k * nv3..(k + 1) * nv3], &mut du);
+                }
+            }
+        }
+        let mut dphi = vec![0.0; k3];
+        if self.has_map() {
+            let db = &dtheta[self.map_offset()..];
+            for (j, &cj) in c.iter().enumerate() {
+                if cj != 0.0 {
+                    crate::linalg::axpy(cj, &db[j * k3..(j + 1) * k3], &mut dphi);
+                }
+            }
+            for k in 0..self.k {
+                if dphi[k] != 0.0 {
+                    crate::linalg::axpy(dphi[k], &sb[k * nv3..(k + 1) * nv3], &mut du);
+                }
+            }
+        }
+        let mut dv = self.q_apply(&st, &du, false);
+        for a in 0..3 {
+            if dphi[self.k + a] != 0.0 {
+                crate::linalg::axpy(dphi[self.k + a], &self.jaw_apply(&st, &st.d1[a]), &mut dv);
+            }
+        }
+        dv
+    }
+    fn vjp_theta_mixed(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        y: &[f64],
+        r: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64> {
+        // f(θ) = rᵀ (∂v/∂φ) B y.  η = B y.
+        let st = self.state(c, theta);
+        let k3 = self.k + 3;
+        let b = self.map(theta);
+        let mut eta = vec![0.0; k3];
+        for (j, &yj) in y.iter().enumerate() {
+            if yj != 0.0 {
+                crate::linalg::axpy(yj, &b[j * k3..(j + 1) * k3], &mut eta);
+            }
+        }
+        let (z, g) = self.grad_phi(&st, theta, r);
+        let (h, rho) = self.hess_phi(&st, theta, r);
+        let mut z2 = vec![0.0; r.len()];
+        for a in 0..3 {
+            crate::linalg::axpy(eta[self.k + a], &rho[a], &mut z2);
+        }
+        let heta: Vec<f64> = (0..k3)
+            .map(|p| (0..k3).map(|q| h[p * k3 + q] * eta[q]).sum())
+            .collect();
+        self.per_entry(
+            subset,
+            |k, i| z[i] * eta[k] + z2[i] * st.phi[k],
+            |k, j| g[k] * y[j] + heta[k] * c[j],
+        )
+    }
+    fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
+        let st = self.state(c, theta);
+        let (h, _) = self.hess_phi(&st, theta, r);
+        let k3 = self.k + 3;
+        let n = self.names.len();
+        let b = self.map(theta);
+        // H B (k3 × n), then Bᵀ (H B).
+        let mut hb = vec![0.0; k3 * n];
+        for j in 0..n {
+            let bj = &b[j * k3..(j + 1) * k3];
+            for p in 0..k3 {
+                hb[j * k3 + p] = (0..k3).map(|q| h[p * k3 + q] * bj[q]).sum();
+            }
+        }
+        Mat::from_fn(n, n, |i, j| {
+            crate::linalg::dot(&b[i * k3..(i + 1) * k3], &hb[j * k3..(j + 1) * k3])
+        })
+    }
+    fn control_param_blocks(&self, j: usize) -> ParamSubset {
+        let b = self.map(&self.theta);
+        let k3 = self.k + 3;
+        let mut blocks = Vec::new();
+        if self.has_expr() {
+            for k in 0..self.k {
+                if b[j * k3 + k] != 0.0 {
+                    blocks.push(self.expr_block(k));
+                }
+            }
+        }
+        if self.has_map() {
+            blocks.push(self.map_block(j));
+        }
+        ParamSubset::from_blocks(blocks)
+    }
+    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
+        let b = self.map(&self.theta);
+        let k3 = self.k + 3;
+        let active: Vec<usize> = (0..self.names.len()).filter(|&j| c[j] != 0.0).collect();
+        let mut blocks = Vec::new();
+        if self.has_expr() {
+            for k in 0..self.k {
+                if self.offset[k] != 0.0 || active.iter().any(|&j| b[j * k3 + k] != 0.0) {
+                    blocks.push(self.expr_block(k));
+                }
+            }
+        }
+        if self.has_map() {
+            blocks.extend(active.iter().map(|&j| self.map_block(j)));
+        }
+        ParamSubset::from_blocks(blocks)
+    }
+    fn topology(&self) -> Option<&Topology> {
+        self.topology.as_ref()
+    }
+}
+
+/// A FLAME-structured model, arrays in NumPy C order (Section 6.3).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FlameModel {
+    /// `v_template`, (V, 3).
+    pub v_template: Vec<f64>,
+    /// `shapedirs`, (V, 3, D): the first `n_shape` identity directions, then expression.
+    pub shapedirs: Vec<f64>,
+    /// D, the last dimension of `shapedirs`.
+    pub n_dirs: usize,
+    /// Number of identity (shape) directions S.
+    pub n_shape: usize,
+    /// `posedirs`, (V, 3, P) — validated, not used by [`PcaRig`].
+    pub posedirs: Vec<f64>,
+    /// P, the last dimension of `posedirs`.
+    pub n_pose: usize,
+    /// `J_regressor`, (J, V).
+    pub j_regressor: Vec<f64>,
+    /// `weights`, (V, J).
+    pub weights: Vec<f64>,
+    /// Parent of each joint (from `kintree_table`), None for the root.
+    pub parents: Vec<Option<usize>>,
+    /// `f`, (F, 3).
+    pub faces: Vec<[u32; 3]>,
+}
+
+impl FlameModel {
+    /// Number of vertices V.
+    pub fn n_vertices(&self) -> usize {
+        self.v_template.len() / 3
+    }
+    /// Number of joints J.
+    pub fn n_joints(&self) -> usize {
+        self.parents.len()
+    }
+    /// Number of expression directions D − S.
+    pub fn n_expr(&self) -> usize {
+        self.n_dirs - self.n_shape
+    }
+    /// Joint `j` and all its descendants.
+    pub fn descendants(&self, j: usize) -> Vec<usize> {
+        (0..self.n_joints())
+            .filter(|&k| {
+                let mut a = Some(k);
+                for _ in 0..=self.n_joints() {
+                    match a {
+                        Some(x) if x == j => return true,
+                        Some(x) => a = self.parents[x],
+                        None => return false,
+                    }
+                }
+                false
+            })
+            .collect()
+    }
+}
+
+fn npz_err(path: &Path, msg: impl Into<String>) -> Error {
+    Error::parse(path, None, msg)
+}
+
+/// Reads one array as f64 (C order) with its shape; floats and integers of any size.
+fn read_array<R: std::io::Read + std::io::Seek>(
+    npz: &mut npyz::npz::NpzArchive<R>,
+    path: &Path,
+    key: &str,
+) -> Result<(Vec<f64>, Vec<usize>)> {
+    use npyz::{DType, TypeChar};
+    let npy = npz
+        .by_name(key)
+        .map_err(|e| npz_err(path, format!("array `{key}`: {e}")))?
+        .ok_or_else(|| npz_err(path, format!("missing key `{key}`")))?;
+    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+    let fortran = npy.order() == npyz::Order::Fortran;
+    let ts = match npy.dtype() {
+        DType::Plain(ts) => ts,
+        other => {
+            return Err(npz_err(
+                path,
+                format!("array `{key}`: unsupported dtype {other:?}"),
+            ))
+        }
+    };
+    let bad = |e: std::io::Error| npz_err(path, format!("array `{key}`: {e}"));
+    let data: Vec<f64> = match (ts.type_char(), ts.size_field()) {
+        (TypeChar::Float, 8) => npy.into_vec::<f64>().map_err(bad)?,
+        (TypeChar::Float, 4) => npy
+            .into_vec::<f32>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Int, 8) => npy
+            .into_vec::<i64>()
+            .map_err(bad)?
+            .into_iter()
+            .map(|x| x as f64)
+            .collect(),
+        (TypeChar::Int, 4) => npy
+            .into_vec::<i32>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Uint, 8) => npy
+            .into_vec::<u64>()
+            .map_err(bad)?
+            .into_iter()
+            .map(|x| x as f64)
+            .collect(),
+        (TypeChar::Uint, 4) => npy
+            .into_vec::<u32>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        _ => {
+            return Err(npz_err(
+                path,
+                format!("array `{key}`: unsupported dtype {ts}"),
+            ))
+        }
+    };
+    let data = if fortran && shape.len() > 1 {
+        // Fortran → C order.
+        let total = data.len();
+        let mut out = vec![0.0; total];
+        let mut idx = vec![0usize; shape.len()];
+        for (c_pos, o) in out.iter_mut().enumerate() {
+            let mut rem = c_pos;
+            for d in (0..shape.len()).rev() {
+                idx[d] = rem % shape[d];
+                rem /= shape[d];
+            }
+            let mut f_pos = 0;
+            for d in (0..shape.len()).rev() {
+                f_pos = f_pos * shape[d] + idx[d];
+            }
+            *o = data[f_pos];
+        }
+        out
+    } else {
+        data
+    };
+    Ok((data, shape))
+}
+
+fn expect_shape(
+    path: &Path,
+    key: &str,
+    shape: &[usize],
+    expected: &[Option<usize>],
+    what: &str,
+) -> Result<()> {
+    let ok = shape.len() == expected.len()
+        && shape
+            .iter()
+            .zip(expected)
+            .all(|(s, e)| e.is_none_or(|e| e == *s));
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::shape(
+            format!("{}: `{key}`", path.display()),
+            what,
+            format!("{shape:?}"),
+        ))
+    }
+}
+
+/// Reads a FLAME-structured NPZ (Section 6.3): keys `v_template` (V,3), `shapedirs` (V,3,D),
+/// `posedirs` (V,3,P), `J_regressor` (J,V), `weights` (V,J), `kintree_table` (2,J) with parent
+/// −1 or 2³²−1 for the root, `f` (F,3). `n_shape` is the number of identity directions at the
+/// start of `shapedirs`; None means 300 when D ≥ 300 (FLAME), else 0. Errors name the key and
+/// the expected shape; a kintree that is not a tree is rejected.
+pub fn read_flame_npz(path: impl AsRef<Path>, n_shape: Option<usize>) -> Result<FlameModel> {
+    let path = path.as_ref();
+    let mut npz = npyz::npz::NpzArchive::open(path).map_err(|e| Error::io(path, e))?;
+    let (v_template, sh) = read_array(&mut npz, path, "v_template")?;
+    expect_shape(path, "v_template", &sh, &[None, Some(3)], "(V, 3)")?;
+    let nv = sh[0];
+    let (shapedirs, sh) = read_array(&mut npz, path, "shapedirs")?;
+    expect_shape(
+        path,
+        "shapedirs",
+        &sh,
+        &[Some(nv), Some(3), None],
+        &format!("(V = {nv}, 3, D) like v_template"),
+    )?;
+    let n_dirs = sh[2];
+    let n_shape = n_shape.unwrap_or(if n_dirs >= 300 { 300 } else { 0 });
+    if n_shape > n_dirs {
+        return Err(Error::shape(
+            format!("{}: `shapedirs` identity directions", path.display()),
+            format!("at most D = {n_dirs}"),
+            n_shape,
+        ));
+    }
+    let (posedirs, sh) = read_array(&mut npz, path, "posedirs")?;
+    expect_shape(
+        path,
+        "posedirs",
+        &sh,
+        &[Some(nv), Some(3), None],
+        &format!("(V = {nv}, 3, P) like v_template"),
+    )?;
+    let n_pose = sh[2];
+    let (j_regressor, sh) = read_array(&mut npz, path, "J_regressor")?;
+    expect_shape(
+        path,
+        "J_regressor",
+        &sh,
+        &[None, Some(nv)],
+        &format!("(J, V = {nv}) like v_template"),
+    )?;
+    let nj = sh[0];
+    let (weights, sh) = read_array(&mut npz, path, "weights")?;
+    expect_shape(
+        path,
+        "weights",
+        &sh,
+        &[Some(nv), Some(nj)],
+        &format!("(V = {nv}, J = {nj}) like v_template and J_regressor"),
+    )?;
+    let (kt, sh) = read_array(&mut npz, path, "kintree_table")?;
+    expect_shape(
+        path,
+        "kintree_table",
+        &sh,
+        &[Some(2), Some(nj)],
+        &format!("(2, J = {nj}) like J_regressor"),
+    )?;
+    let (f, sh) = read_array(&mut npz, path, "f")?;
+    expect_shape(path, "f", &sh, &[None, Some(3)], "(F, 3)")?;
+    if n_pose != 9 * nj.saturating_sub(1) && n_pose != 0 {
+        return Err(Error::shape(
+            format!("{}: `posedirs`", path.display()),
+            format!(
+                "(V, 3, 9·(J−1) = {}) for J = {nj} joints",
+                9 * nj.saturating_sub(1)
+            ),
+            format!("(V, 3, {n_pose})"),
+        ));
+    }
+    // Kinematic tree: row 0 parents, row 1 joint ids.
+    let not_tree = |m: String| npz_err(path, format!("`kintree_table` is not a tree: {m}"));
+    let mut parents = vec![None; nj];
+    let mut seen = vec![false; nj];
+    for i in 0..nj {
+        let id = kt[nj + i];
+        if id < 0.0 || id.fract() != 0.0 || id as usize >= nj || seen[id as usize] {
+            return Err(not_tree(format!(
+                "joint id {id} in column {i} is not a permutation of 0..{nj}"
+            )));
+        }
+        seen[id as usize] = true;
+        let p = kt[i];
+        parents[id as usize] = if p < 0.0 || p == 4_294_967_295.0 || p >= 1.8e19 {
+            None
+        } else if p.fract() == 0.0 && (p as usize) < nj {
+            Some(p as usize)
+        } else {
+            return Err(not_tree(format!(
+                "parent {p} of joint {id} is out of range"
+            )));
+        };
+    }
+    let roots = parents.iter().filter(|p| p.is_none()).count();
+    if roots != 1 {
+        return Err(not_tree(format!("{roots} roots, expected exactly one")));
+    }
+    for j in 0..nj {
+        let mut a = parents[j];
+        let mut steps = 0;
+        while let Some(x) = a {
+            steps += 1;
+            if steps > nj {
+                return Err(not_tree(format!("joint {j} is on a cycle")));
+            }
+            a = parents[x];
+        }
+    }
+    let mut faces = Vec::with_capacity(f.len() / 3);
+    for t in f.chunks_exact(3) {
+        if t.iter().any(|&x| x < 0.0 || x as usize >= nv) {
+            return Err(npz_err(
+                path,
+                format!("`f`: face {t:?} indexes a vertex outside 0..{nv}"),
+            ));
+        }
+        faces.push([t[0] as u32, t[1] as u32, t[2] as u32]);
+    }
+    Ok(FlameModel {
+        v_template,
+        shapedirs,
+        n_dirs,
+        n_shape,
+        posedirs,
+        n_pose,
+        j_regressor,
+        weights,
+        parents,
+        faces,
+    })
+}
+
+/// Writes a [`FlameModel`] as a FLAME-structured NPZ (f64 arrays, `f` as uint32,
+/// `kintree_table` as int64 with −1 for the root).
+pub fn write_flame_npz(path: impl AsRef<Path>, m: &FlameModel) -> Result<()> {
+    use npyz::WriterBuilder;
+    let path = path.as_ref();
+    let io = |e: std::io::Error| Error::io(path, e);
+    let mut npz = npyz::npz::NpzWriter::create(path).map_err(io)?;
+    let (nv, nj) = (m.n_vertices() as u64, m.n_joints() as u64);
+    let f64s: [(&str, &[f64], Vec<u64>); 5] = [
+        ("v_template", &m.v_template, vec![nv, 3]),
+        ("shapedirs", &m.shapedirs, vec![nv, 3, m.n_dirs as u64]),
+        ("posedirs", &m.posedirs, vec![nv, 3, m.n_pose as u64]),
+        ("J_regressor", &m.j_regressor, vec![nj, nv]),
+        ("weights", &m.weights, vec![nv, nj]),
+    ];
+    for (key, data, shape) in f64s {
+        npz.array::<f64>(key, Default::default())
+            .map_err(io)?
+            .default_dtype()
+            .shape(&shape)
+            .begin_nd()
+            .map_err(io)?
+            .extend(data.iter().copied())
+            .map_err(io)?;
+    }
+    let kt: Vec<i64> = m
+        .parents
+        .iter()
+        .map(|p| p.map_or(-1, |x| x as i64))
+        .chain((0..m.n_joints()).map(|j| j as i64))
+        .collect();
+    npz.array::<i64>("kintree_table", Default::default())
+        .map_err(io)?
+        .default_dtype()
+        .shape(&[2, nj])
+        .begin_nd()
+        .map_err(io)?
+        .extend(kt)
+        .map_err(io)?;
+    npz.array::<u32>("f", Default::default())
+        .map_err(io)?
+        .default_dtype()
+        .shape(&[m.faces.len() as u64, 3])
+        .begin_nd()
+        .map_err(io)?
+        .extend(m.faces.iter().flatten().copied())
+        .map_err(io)?;
+    Ok(())
+}
+
+/// A synthetic FLAME-structured model (the real FLAME model is licensed and never
+/// downloaded): a generated head mesh of `n_vertices` (FLAME: 5,023), smooth random identity
+/// (`n_shape`) and expression (`n_expr`, on the front of the face) directions, a 5-joint
+/// kintree (0 global, 1 neck, 2 jaw, 3/4 eyes), jaw skinning weights on the lower face.
+pub fn synth_flame(seed: u64, n_vertices: usize, n_shape: usize, n_expr: usize) -> FlameModel {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let nv = n_vertices.max(4);
+    let cols = 100.min(nv);
+    let rows = nv.div_ceil(cols).max(2);
+    let mut v = Vec::with_capacity(3 * nv);
+    for i in 0..nv {
+        let (r, c) = (i / cols, i % cols);
+        let pol = std::f64::consts::PI * (r as f64 + 0.5) / rows as f64;
+        let az = 2.0 * std::f64::consts::PI * c as f64 / cols as f64;
+        let (x, y, z) = (pol.sin() * az.sin(), pol.cos(), pol.sin() * az.cos());
+        // A head: narrower sides, a chin and a nose bump on the front (+z).
+        let nose = 0.15 * (-(x * x / 0.01 + (y - 0.0).powi(2) / 0.04)).exp() * z.max(0.0);
+        v.extend_from_slice(&[0.075 * x, 0.11 * y, 0.09 * z * (1.0 + nose)]);
+    }
+    let mut faces = Vec::new();
+    for r in 0..rows - 1 {
+        for c in 0..cols {
+            let c1 = (c + 1) % cols;
+            let q = [
+                r * cols + c,
+                r * cols + c1,
+                (r + 1) * cols + c1,
+                (r + 1) * cols + c,
+            ];
+            if q.iter().all(|&i| i < nv) {
+                faces.push([q[0] as u32, q[2] as u32, q[1] as u32]);
+                faces.push([q[0] as u32, q[3] as u32, q[2] as u32]);
+            }
+        }
+    }
+    let nd = n_shape + n_expr;
+    let mut shapedirs = vec![0.0; 3 * nv * nd];
+    for d in 0..nd {
+        let expr = d >= n_shape;
+        let amp = if expr {
+            0.004
+        } else {
+            0.006 / (1.0 + 0.05 * d as f64)
+        };
+        for _ in 0..3 {
+            // A bump centre on the mesh (expression: front half), a direction, a width.
+            let centre = loop {
+                let i = rng.gen_range(0..nv);
+                if !expr || v[3 * i + 2] > 0.02 {
+                    break i;
+                }
+            };
+            let cpos = [v[3 * centre], v[3 * centre + 1], v[3 * centre + 2]];
+            let dir = [
+                rng.gen_range(-1.0..1.0),
+                rng.gen_range(-1.0..1.0),
+                rng.gen_range(-1.0..1.0),
+            ];
+            let sigma2: f64 = rng.gen_range(0.0004..0.0016);
+            for i in 0..nv {
+                let d2 = (0..3)
+                    .map(|a| (v[3 * i + a] - cpos[a]).powi(2))
+                    .sum::<f64>();
+                let g = amp * (-d2 / sigma2).exp();
+                if g > 1e-12 {
+                    for a in 0..3 {
+                        shapedirs[(3 * i + a) * nd + d] += g * dir[a];
+                    }
+                }
+            }
+        }
+    }
+    let nj = 5;
+    let targets = [
+        [0.0, -0.1, -0.01],
+        [0.0, -0.08, 0.0],
+        [0.0, -0.05, 0.06],
+        [0.03, 0.03, 0.08],
+        [-0.03, 0.03, 0.08],
+    ];
+    let mut j_regressor = vec![0.0; nj * nv];
+    for (j, t) in targets.iter().enumerate() {
+        let mut d: Vec<(f64, usize)> = (0..nv)
+            .map(|i| {
+                (
+                    (0..3).map(|a| (v[3 * i + a] - t[a]).powi(2)).sum::<f64>(),
+                    i,
+                )
+            })
+            .collect();
+        d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let k = 8.min(nv);
+        for &(_, i) in &d[..k] {
+            j_regressor[j * nv + i] = 1.0 / k as f64;
+        }
+    }
+    let sig = |x: f64| 1.0 / (1.0 + (-x).exp());
+    let mut weights = vec![0.0; nv * nj];
+    for i in 0..nv {
+        let (x, y, z) = (v[3 * i], v[3 * i + 1], v[3 * i + 2]);
+        let jaw = sig((-0.02 - y) / 0.008) * sig(z / 0.015);
+        let eye = |ex: f64| {
+            let d2 = (x - ex).powi(2) + (y - 0.03).powi(2) + (z - 0.08).powi(2);
+            if d2 < 0.015f64.powi(2) {
+                1.0 - jaw
+            } else {
+                0.0
+            }
+        };
+        let (el, er) = (eye(0.03), eye(-0.03));
+        let global = if y < -0.1 { 0.3 * (1.0 - jaw) } else { 0.0 };
+        weights[i * nj] = global;
+        weights[i * nj + 1] = 1.0 - jaw - el - er - global;
+        weights[i * nj + 2] = jaw;
+        weights[i * nj + 3] = el;
+        weights[i * nj + 4] = er;
+    }
+    FlameModel {
+        v_template: v,
+        shapedirs,
+        n_dirs: nd,
+        n_shape,
+        posedirs: vec![0.0; 3 * nv * 9 * (nj - 1)],
+        n_pose: 9 * (nj - 1),
+        j_regressor,
+        weights,
+        parents: vec![None, Some(0), Some(1), Some(1), Some(1)],
+        faces,
+    }
+}
+
+/// A random-but-deterministic sparse semantic map B ((K+3) × n) for the given semantic
+/// control names (Section 6.3's linearised map): each control drives 3–8 expression
+/// coefficients; `jawOpen`/`jawOpenExtreme` open the jaw (rotation about x), `jawLeft`/
+/// `jawRight` turn it (about y), `jawForward` tilts it slightly, `mouth*` controls add a small
+/// jaw opening.
+pub fn synth_semantic_map(names: &[String], n_expr: usize, seed: u64) -> Mat<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = names.len();
+    let mut b = Mat::<f64>::zeros(n_expr + 3, n);
+    for (j, name) in names.iter().enumerate() {
+        if n_expr > 0 {
+            let cnt = rng.gen_range(3..=8).min(n_expr);
+            for _ in 0..cnt {
+                let k = rng.gen_range(0..n_expr);
+                b[(k, j)] = rng.gen_range(-1.5..1.5);
+            }
+        }
+        let jaw: [f64; 3] = match name.as_str() {
+            "jawOpen" => [0.25, 0.0, 0.0],
+            "jawOpenExtreme" => [0.45, 0.0, 0.0],
+            "jawLeft" => [0.0, 0.12, 0.02],
+            "jawRight" => [0.0, -0.12, -0.02],
+            "jawForward" => [-0.04, 0.0, 0.0],
+            s if s.starts_with("mouth") => [rng.gen_range(0.0..0.03), 0.0, 0.0],
+            _ => [0.0; 3],
+        };
+        for a in 0..3 {
+            b[(n_expr + a, j)] = jaw[a];
+        }
+    }
+    b
+}
