@@ -115,7 +115,8 @@ pub struct Alignment {
 pub struct ExpressionReport {
     /// Expression name.
     pub name: String,
-    /// RMS per-point error inside the mask, before calibration.
+    /// RMS per-point error inside the mask, before calibration, at the controls the fit used
+    /// (c, or c⁺ with augmentation).
     pub masked_before: f64,
     /// … after.
     pub masked_after: f64,
@@ -462,7 +463,7 @@ pub fn calibrate(
     rig.set_params(&theta);
     let expressions = (0..ne)
         .map(|k| {
-            let r = rig.eval(&set.expressions[k].controls, &theta);
+            let r = rig.eval(&controls[k], &theta);
             ExpressionReport {
                 name: set.expressions[k].name.clone(),
                 masked_before: before[k].0,

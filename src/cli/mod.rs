@@ -1,6 +1,7 @@
 //! The command-line interface: one file per command. Each parses its arguments, calls one
 //! pipeline stage of the library, and prints a plain summary or `--json`.
 
+pub mod calibrate;
 pub mod paper;
 pub mod rig;
 
@@ -25,6 +26,8 @@ pub enum Command {
     /// Reproductions of the paper's experiments.
     #[command(subcommand)]
     Paper(paper::PaperCommand),
+    /// Simon-Says calibration of a rig to a performer's captures (Eq. 32/33).
+    Calibrate(calibrate::CalibrateArgs),
     /// Rig files: import (OBJ folder, glTF), info, eval, export, the demo rig.
     #[command(subcommand)]
     Rig(rig::RigCommand),
@@ -36,5 +39,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo(a) => paper::run_demo(a),
         Command::Paper(c) => paper::run(c),
         Command::Rig(c) => rig::run(c),
+        Command::Calibrate(a) => calibrate::run(a),
     }
 }

@@ -1,0 +1,231 @@
+//! `facecal calibrate`: Simon-Says calibration of a rig to a performer's captures (Eq. 32/33).
+
+use crate::calibrate::{calibrate, CalibrateOptions, CalibrationReport};
+use crate::expressions::{ExpressionSet, ResolvedSet};
+use crate::io::{self, RigFile};
+use anyhow::{bail, Context};
+use clap::Args;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `facecal calibrate`.
+#[derive(Args, Debug)]
+pub struct CalibrateArgs {
+    /// The template (or current) animation rig.
+    #[arg(long)]
+    pub rig: PathBuf,
+    /// Captures: a folder with `<expression>.obj` or `<expression>.npy`, or one `.npz` whose
+    /// keys are expression names.
+    #[arg(long)]
+    pub captures: PathBuf,
+    /// Expression set: a built-in (arkit, metahuman-semantic, game-character) or a TOML file.
+    #[arg(long, default_value = "arkit")]
+    pub expressions: String,
+    /// Output rig file.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Eq. 32: explain performer mistakes with tracked spurious controls (c⁺).
+    #[arg(long)]
+    pub augment: bool,
+    /// Mask out the regions of spurious controls instead ((c, v⁻) pairs).
+    #[arg(long)]
+    pub mask_mistakes: bool,
+    /// The naive fit (no masks, no augmentation, template neutral kept) — for comparison only.
+    #[arg(long)]
+    pub naive: bool,
+    /// TOML file of calibration options (any field of `CalibrateOptions`).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Folder for the report (report.json, errors.csv).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Reads one capture per expression of `set`; missing and unexpected captures are named.
+pub fn read_captures(
+    dir: &Path,
+    set: &ResolvedSet,
+    n_points: usize,
+) -> anyhow::Result<Vec<Vec<f64>>> {
+    let names: Vec<&str> = set.expressions.iter().map(|e| e.name.as_str()).collect();
+    let expect = 3 * n_points;
+    let check = |name: &str, path: &Path, v: Vec<f64>| -> anyhow::Result<Vec<f64>> {
+        if v.len() != expect {
+            bail!(
+                "{}: capture `{name}` has {} vertices, the rig has {n_points}",
+                path.display(),
+                v.len() / 3
+            );
+        }
+        Ok(v)
+    };
+    if dir.is_file() && io::extension(dir) == "npz" {
+        let mut out = Vec::new();
+        let mut missing = Vec::new();
+        for n in &names {
+            match io::npy::read_array(dir, Some(n)) {
+                Ok(a) => out.push(check(n, dir, a.data)?),
+                Err(_) => missing.push(*n),
+            }
+        }
+        if !missing.is_empty() {
+            bail!(
+                "{}: missing captures for {}",
+                dir.display(),
+                missing.join(", ")
+            );
+        }
+        return Ok(out);
+    }
+    if !dir.is_dir() {
+        bail!(
+            "{}: expected a folder of captures or an .npz file",
+            dir.display()
+        );
+    }
+    let mut out = Vec::new();
+    let mut missing = Vec::new();
+    for n in &names {
+        let obj = dir.join(format!("{n}.obj"));
+        let npy = dir.join(format!("{n}.npy"));
+        if obj.exists() {
+            out.push(check(n, &obj, io::obj::read_mesh(&obj)?.positions)?);
+        } else if npy.exists() {
+            out.push(check(n, &npy, io::npy::read_array(&npy, None)?.data)?);
+        } else {
+            missing.push(*n);
+        }
+    }
+    let mut unexpected = Vec::new();
+    for entry in
+        std::fs::read_dir(dir).with_context(|| format!("{}: cannot list", dir.display()))?
+    {
+        let p = entry?.path();
+        let ext = io::extension(&p);
+        if ext == "obj" || ext == "npy" {
+            let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+            if !names.contains(&stem) {
+                unexpected.push(stem.to_string());
+            }
+        }
+    }
+    if !missing.is_empty() {
+        bail!(
+            "{}: missing captures for {} (expected <expression>.obj or .npy)",
+            dir.display(),
+            missing.join(", ")
+        );
+    }
+    if !unexpected.is_empty() {
+        unexpected.sort();
+        eprintln!(
+            "warning: {}: captures not in the expression set, ignored: {}",
+            dir.display(),
+            unexpected.join(", ")
+        );
+    }
+    Ok(out)
+}
+
+/// Runs `facecal calibrate`.
+pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
+    io::refuse_overwrite_input(&a.output, &[&a.rig, &a.captures])?;
+    let mut file = RigFile::load(&a.rig)?;
+    let framework = file.rig.framework();
+    let mut opts = if a.naive {
+        CalibrateOptions::naive()
+    } else {
+        CalibrateOptions::for_framework(framework)
+    };
+    if let Some(cfg) = &a.config {
+        let text = std::fs::read_to_string(cfg)
+            .with_context(|| format!("{}: cannot read", cfg.display()))?;
+        opts = toml::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", cfg.display(), e.message()))?;
+    }
+    opts.augment |= a.augment;
+    opts.mask_mistakes |= a.mask_mistakes;
+    let set = ExpressionSet::load(&a.expressions)?.resolve(file.rig.as_rig())?;
+    let captures = read_captures(&a.captures, &set, file.rig.as_rig().n_points())?;
+    let t0 = std::time::Instant::now();
+    let report = calibrate(file.rig.as_rig_mut(), &set, &captures, &opts)?;
+    let secs = t0.elapsed().as_secs_f64();
+    file.meta.provenance.command = Some(format!(
+        "facecal calibrate --rig {} --captures {} --expressions {}",
+        a.rig.display(),
+        a.captures.display(),
+        a.expressions
+    ));
+    // The parameter layout may have changed (widened supports): the old tracking θ is void.
+    file.theta_tracking = None;
+    file.save(&a.output)?;
+    if let Some(dir) = &a.report {
+        write_report(dir, &report)?;
+    }
+    if a.json {
+        let mut j = serde_json::to_value(&report)?;
+        j["seconds"] = serde_json::json!(secs);
+        j["output"] = serde_json::json!(a.output);
+        println!("{}", serde_json::to_string_pretty(&j)?);
+    } else {
+        print_report(&report, secs, &a.output);
+    }
+    Ok(())
+}
+
+fn print_report(r: &CalibrationReport, secs: f64, out: &Path) {
+    println!(
+        "Simon-Says calibration ({} solve, {} free parameters, {:.2} s)",
+        r.method, r.free_parameters, secs
+    );
+    println!("RMS per-vertex error, before → after (masked | whole):");
+    println!(
+        "{:<24} {:>10} {:>10} {:>10} {:>10}  spurious",
+        "expression", "masked", "→", "whole", "→"
+    );
+    for e in &r.expressions {
+        let sp: Vec<String> = e
+            .spurious
+            .iter()
+            .map(|(n, v)| format!("{n}={v:.2}"))
+            .collect();
+        println!(
+            "{:<24} {:>10.4} {:>10.4} {:>10.4} {:>10.4}  {}",
+            e.name,
+            e.masked_before,
+            e.masked_after,
+            e.whole_before,
+            e.whole_after,
+            sp.join(" ")
+        );
+    }
+    println!("neutral replaced by the capture: {}", r.neutral_replaced);
+    println!("wrote {}", out.display());
+}
+
+fn write_report(dir: &Path, r: &CalibrationReport) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let json = dir.join("calibration.json");
+    let text = serde_json::to_string_pretty(r)?;
+    io::atomic_write(&json, |w| {
+        use std::io::Write;
+        w.write_all(text.as_bytes())
+            .map_err(|e| crate::Error::io(&json, e))
+    })?;
+    let csv = dir.join("calibration.csv");
+    let mut t = String::from("expression,masked_before,masked_after,whole_before,whole_after\n");
+    for e in &r.expressions {
+        t.push_str(&format!(
+            "{},{},{},{},{}\n",
+            e.name, e.masked_before, e.masked_after, e.whole_before, e.whole_after
+        ));
+    }
+    io::atomic_write(&csv, |w| {
+        use std::io::Write;
+        w.write_all(t.as_bytes())
+            .map_err(|e| crate::Error::io(&csv, e))
+    })?;
+    Ok(())
+}

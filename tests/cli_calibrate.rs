@@ -1,0 +1,183 @@
+//! `facecal calibrate` from the command line, and its bad inputs.
+
+use facecal::expressions::ExpressionSet;
+use facecal::rig::demo::demo_rig;
+use facecal::rig::Rig;
+use facecal::synth::{self, Performer, SynthOptions};
+use std::path::Path;
+use std::process::Command;
+
+fn facecal(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_facecal"))
+        .args(args)
+        .output()
+        .expect("run facecal")
+}
+
+fn setup(dir: &Path) {
+    let rig = demo_rig();
+    let set = ExpressionSet::load("arkit").unwrap().resolve(&rig).unwrap();
+    let o = SynthOptions {
+        seed: 3,
+        ..Default::default()
+    };
+    let p = Performer::new(&rig, None, &o).unwrap();
+    let (caps, _) = synth::captures(&rig, &p, &set, &o);
+    std::fs::create_dir_all(dir.join("captures")).unwrap();
+    for (e, c) in set.expressions.iter().zip(&caps) {
+        facecal::io::obj::write_obj(
+            &dir.join("captures").join(format!("{}.obj", e.name)),
+            c,
+            rig.topology(),
+        )
+        .unwrap();
+    }
+    let out = facecal(&["rig", "demo", "-o", dir.join("demo.rig").to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn calibrate_cli_and_bad_inputs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    setup(d);
+    let rig = d.join("demo.rig");
+    let caps = d.join("captures");
+    let out_rig = d.join("cal.rig");
+    let out = facecal(&[
+        "calibrate",
+        "--rig",
+        rig.to_str().unwrap(),
+        "--captures",
+        caps.to_str().unwrap(),
+        "--expressions",
+        "arkit",
+        "-o",
+        out_rig.to_str().unwrap(),
+        "--augment",
+        "--json",
+        "--report",
+        d.join("report").to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["method"], "exact");
+    for e in j["expressions"].as_array().unwrap() {
+        if e["name"] != "neutral" {
+            assert!(
+                e["masked_after"].as_f64().unwrap() < e["masked_before"].as_f64().unwrap(),
+                "{e}"
+            );
+        }
+    }
+    assert!(
+        out_rig.exists()
+            && d.join("report/calibration.json").exists()
+            && d.join("report/calibration.csv").exists()
+    );
+    let info = facecal(&["rig", "info", out_rig.to_str().unwrap(), "--json"]);
+    assert!(info.status.success());
+
+    // Missing capture: named.
+    std::fs::rename(caps.join("jaw_left.obj"), d.join("jaw_left.obj")).unwrap();
+    let bad = d.join("bad.rig");
+    let out = facecal(&[
+        "calibrate",
+        "--rig",
+        rig.to_str().unwrap(),
+        "--captures",
+        caps.to_str().unwrap(),
+        "-o",
+        bad.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("jaw_left") && !bad.exists(),
+        "{err}"
+    );
+    std::fs::rename(d.join("jaw_left.obj"), caps.join("jaw_left.obj")).unwrap();
+
+    // Wrong vertex count: the file is named.
+    std::fs::write(caps.join("jaw_right.obj"), "v 0 0 0\nv 1 0 0\nv 0 1 0\n").unwrap();
+    let out = facecal(&[
+        "calibrate",
+        "--rig",
+        rig.to_str().unwrap(),
+        "--captures",
+        caps.to_str().unwrap(),
+        "-o",
+        bad.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("jaw_right.obj") && !bad.exists(),
+        "{err}"
+    );
+
+    // Unknown built-in set; unknown control in a user set (file and line); no control of the rig.
+    let out = facecal(&[
+        "calibrate",
+        "--rig",
+        rig.to_str().unwrap(),
+        "--captures",
+        caps.to_str().unwrap(),
+        "--expressions",
+        "nope",
+        "-o",
+        bad.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("arkit"));
+    let set = d.join("set.toml");
+    std::fs::write(&set, "[[expression]]\nname = \"neutral\"\ncontrols = []\n\n[[expression]]\nname = \"smile\"\ncontrols = [\"mouthSmile_L\", \"mouthSmil_R\"]\n").unwrap();
+    let out = facecal(&[
+        "calibrate",
+        "--rig",
+        rig.to_str().unwrap(),
+        "--captures",
+        caps.to_str().unwrap(),
+        "--expressions",
+        set.to_str().unwrap(),
+        "-o",
+        bad.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("set.toml:7") && err.contains("mouthSmil_R"),
+        "{err}"
+    );
+    std::fs::write(&set, "[[expression]]\nname = \"neutral\"\ncontrols = []\n").unwrap();
+    let out = facecal(&[
+        "calibrate",
+        "--rig",
+        rig.to_str().unwrap(),
+        "--captures",
+        caps.to_str().unwrap(),
+        "--expressions",
+        set.to_str().unwrap(),
+        "-o",
+        bad.to_str().unwrap(),
+    ]);
+    assert!(
+        !out.status.success()
+            && String::from_utf8_lossy(&out.stderr).contains("activates no control")
+    );
+    // Never overwrite an input.
+    let out = facecal(&[
+        "calibrate",
+        "--rig",
+        rig.to_str().unwrap(),
+        "--captures",
+        caps.to_str().unwrap(),
+        "-o",
+        rig.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+}
