@@ -421,3 +421,193 @@ pub fn speech(rig: &dyn Rig, seed: u64, n_frames: usize) -> Vec<Vec<f64>> {
         })
         .collect()
 }
+
+/// Geometry of a performance: the performer's true geometry of each frame of `controls`, in
+/// the rig frame (no head motion), with Gaussian noise of standard deviation `noise` drawn
+/// from a stream seeded by `seed` (frames are computed in parallel, noise added in order, so
+/// the result is the same for any thread count).
+pub fn perform(
+    rig: &dyn Rig,
+    p: &Performer,
+    controls: &[Vec<f64>],
+    noise: f64,
+    seed: u64,
+) -> Vec<Vec<f64>> {
+    use rayon::prelude::*;
+    let mut frames: Vec<Vec<f64>> = controls.par_iter().map(|c| p.geometry(rig, c)).collect();
+    if noise > 0.0 {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for f in frames.iter_mut() {
+            for x in f.iter_mut() {
+                *x += noise * gaussian(&mut rng);
+            }
+        }
+    }
+    frames
+}
+
+/// The rig the performer would be if it were exactly of the rig's framework: the same rig with
+/// θ = θ* and the neutral = rest + identity offset (Rig::set_params / Rig::set_rest). Mixing,
+/// response curves and correctives are not representable and stay hidden.
+pub fn true_rig(rig: &mut dyn Rig, p: &Performer) -> Result<()> {
+    rig.set_params(&p.theta);
+    let mut rest = rig.rest(&p.theta);
+    linalg::axpy(1.0, &p.identity, &mut rest);
+    rig.set_rest(&rest)
+}
+
+/// The default expression set for a rig: `arkit` when the rig has all its controls, else
+/// `metahuman-semantic` when it has all of those, else one built from the rig's own controls
+/// ([`expressions_from_controls`]).
+pub fn default_expression_set(rig: &dyn Rig) -> Result<crate::expressions::ExpressionSet> {
+    use crate::expressions::ExpressionSet;
+    for name in ["arkit", "metahuman-semantic"] {
+        let set = ExpressionSet::load(name)?;
+        let all = set
+            .expressions
+            .iter()
+            .flat_map(|e| e.controls.iter())
+            .all(|(c, _)| rig.control_index(c).is_some());
+        if all {
+            return Ok(set);
+        }
+    }
+    expressions_from_controls(rig)
+}
+
+/// The left/right partner of a control name (`_L`/`_R`, `Left`/`Right`, `_l`/`_r`), if any.
+fn lr_partner(name: &str) -> Option<(String, String)> {
+    const PAIRS: [(&str, &str); 6] = [
+        ("_L", "_R"),
+        ("_l", "_r"),
+        ("Left", "Right"),
+        ("left", "right"),
+        (".L", ".R"),
+        ("L", "R"),
+    ];
+    for (l, r) in PAIRS {
+        if let Some(stem) = name.strip_suffix(l) {
+            return Some((stem.to_string(), format!("{stem}{r}")));
+        }
+    }
+    None
+}
+
+fn snake(name: &str) -> String {
+    let mut out = String::new();
+    let mut prev_lower = false;
+    for ch in name.chars() {
+        if ch.is_ascii_alphanumeric() {
+            if ch.is_ascii_uppercase() && prev_lower {
+                out.push('_');
+            }
+            prev_lower = ch.is_ascii_lowercase() || ch.is_ascii_digit();
+            out.push(ch.to_ascii_lowercase());
+        } else {
+            if !out.ends_with('_') {
+                out.push('_');
+            }
+            prev_lower = false;
+        }
+    }
+    let s = out.trim_matches('_').to_string();
+    if s.starts_with(|c: char| c.is_ascii_lowercase()) {
+        s
+    } else {
+        format!("c_{s}")
+    }
+}
+
+/// An expression set built from the rig's controls (issue 7): a neutral, one expression per
+/// left/right pair (both sides at 1) or per unpaired control, and a few combinations of two
+/// expressions of different regions (at 0.6 each). Named `<rig framework>-controls`.
+pub fn expressions_from_controls(rig: &dyn Rig) -> Result<crate::expressions::ExpressionSet> {
+    use std::fmt::Write as _;
+    let names = rig.control_names();
+    let mut used = vec![false; names.len()];
+    let mut groups: Vec<(String, Vec<String>)> = Vec::new();
+    for (i, n) in names.iter().enumerate() {
+        if used[i] {
+            continue;
+        }
+        used[i] = true;
+        let mut members = vec![n.clone()];
+        let mut stem = n.clone();
+        if let Some((s, partner)) = lr_partner(n) {
+            if let Some(k) = names.iter().position(|m| *m == partner) {
+                if !used[k] {
+                    used[k] = true;
+                    members.push(partner);
+                    stem = s;
+                }
+            }
+        }
+        groups.push((stem, members));
+    }
+    let mut seen = std::collections::BTreeSet::new();
+    let mut text = format!(
+        "# Built from the controls of a {} rig: one expression per left/right pair or control,\n# plus a few combinations.\nname = \"{}-controls\"\n\n[[expression]]\nname = \"neutral\"\ncontrols = []\n",
+        rig.framework(),
+        rig.framework()
+    );
+    let quote = |s: &str| serde_json::to_string(s).unwrap_or_default();
+    let mut exprs: Vec<(String, Vec<String>)> = Vec::new();
+    for (stem, members) in &groups {
+        let mut name = snake(stem);
+        if name == "neutral" {
+            name = "neutral_control".into();
+        }
+        let base = name.clone();
+        let mut k = 2;
+        while !seen.insert(name.clone()) {
+            name = format!("{base}_{k}");
+            k += 1;
+        }
+        exprs.push((name, members.clone()));
+    }
+    for (name, members) in &exprs {
+        let list: Vec<String> = members.iter().map(|m| quote(m)).collect();
+        let _ = write!(
+            text,
+            "\n[[expression]]\nname = \"{name}\"\ncontrols = [{}]\n",
+            list.join(", ")
+        );
+    }
+    // A few combinations: pairs of expressions from different regions.
+    let mut combos = 0;
+    'outer: for a in 0..exprs.len() {
+        for b in a + 1..exprs.len() {
+            if combos >= 3 {
+                break 'outer;
+            }
+            let ra = region_of_control(&exprs[a].1[0]);
+            let rb = region_of_control(&exprs[b].1[0]);
+            if ra == rb || (a + b) % 3 != 0 {
+                continue;
+            }
+            let mut name = format!("{}_and_{}", exprs[a].0, exprs[b].0);
+            if !seen.insert(name.clone()) {
+                name = format!("{name}_combo");
+            }
+            let list: Vec<String> = exprs[a]
+                .1
+                .iter()
+                .chain(&exprs[b].1)
+                .map(|m| format!("{} = 0.6", quote(m)))
+                .collect();
+            let _ = write!(
+                text,
+                "\n[[expression]]\nname = \"{name}\"\ncontrols = {{ {} }}\n",
+                list.join(", ")
+            );
+            combos += 1;
+        }
+    }
+    crate::expressions::ExpressionSet::parse(
+        &text,
+        std::path::Path::new(&format!(
+            "<built from the {} rig's controls>",
+            rig.framework()
+        )),
+    )
+}

@@ -1,8 +1,11 @@
 //! The command-line interface: one file per command. Each parses its arguments, calls one
 //! pipeline stage of the library, and prints a plain summary or `--json`.
 
+pub mod eval;
 pub mod paper;
+pub mod retarget;
 pub mod rig;
+pub mod synth;
 
 use clap::{Parser, Subcommand};
 
@@ -28,6 +31,13 @@ pub enum Command {
     /// Rig files: import (OBJ folder, glTF), info, eval, export, the demo rig.
     #[command(subcommand)]
     Rig(rig::RigCommand),
+    /// Synthetic data: a hidden performer's captures, ROM and speech with ground truth.
+    #[command(subcommand)]
+    Synth(synth::SynthCommand),
+    /// Metrics of tracked controls against ground truth (Section 6.5).
+    Eval(eval::EvalArgs),
+    /// Drive a target rig with tracked controls (glTF animation, OBJ frames, controls).
+    Retarget(retarget::RetargetArgs),
 }
 
 /// Runs the parsed command.
@@ -36,5 +46,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo(a) => paper::run_demo(a),
         Command::Paper(c) => paper::run(c),
         Command::Rig(c) => rig::run(c),
+        Command::Synth(c) => synth::run(c),
+        Command::Eval(a) => eval::run(a),
+        Command::Retarget(a) => retarget::run(a),
     }
 }

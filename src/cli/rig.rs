@@ -23,6 +23,29 @@ pub enum RigCommand {
     Export(ExportArgs),
     /// Write the embedded procedural demo rig.
     Demo(DemoArgs),
+    /// Fit a rig to a person's neutral (same topology): swap the neutral, optionally warp the
+    /// deltas with a smooth RBF warp.
+    Fit(FitArgs),
+}
+
+/// Arguments of `facecal rig fit`.
+#[derive(Args, Debug)]
+pub struct FitArgs {
+    /// Rig file.
+    #[arg(long)]
+    pub rig: PathBuf,
+    /// The person's neutral OBJ (the rig's vertex order).
+    #[arg(long)]
+    pub neutral: PathBuf,
+    /// Output rig file.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// `rbf`: also warp the deltas by the Jacobian of a smooth RBF warp template → person.
+    #[arg(long)]
+    pub warp: Option<String>,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Arguments of `facecal rig import`.
@@ -108,6 +131,7 @@ pub fn run(cmd: RigCommand) -> anyhow::Result<()> {
         RigCommand::Eval(a) => eval(a),
         RigCommand::Export(a) => export(a),
         RigCommand::Demo(a) => demo(a),
+        RigCommand::Fit(a) => fit(a),
     }
 }
 
@@ -451,5 +475,46 @@ fn demo(a: DemoArgs) -> anyhow::Result<()> {
         "wrote {} (demo rig: {v} vertices, {n} controls)",
         a.output.display()
     );
+    Ok(())
+}
+
+fn fit(a: FitArgs) -> anyhow::Result<()> {
+    io::refuse_overwrite_input(&a.output, &[&a.rig, &a.neutral])?;
+    let warp = match a.warp.as_deref() {
+        None | Some("none") => crate::fit::Warp::None,
+        Some("rbf") => crate::fit::Warp::Rbf,
+        Some(w) => bail!("--warp {w}: unknown warp; expected `rbf` or `none`"),
+    };
+    let mut file = RigFile::load(&a.rig)?;
+    let mesh = io::read_mesh(&a.neutral)?;
+    let report = crate::fit::fit_neutral(&mut file.rig, &mesh.positions, warp)
+        .with_context(|| format!("fitting {} to {}", a.rig.display(), a.neutral.display()))?;
+    file.meta.provenance.command = Some(command_line());
+    file.meta.provenance.source = Some(format!(
+        "{} fitted to {}",
+        a.rig.display(),
+        a.neutral.display()
+    ));
+    file.save(&a.output)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "fitted {} ({} vertices) to {}: neutral moved {:.4} RMS{}; wrote {}",
+            a.rig.display(),
+            report.vertices,
+            a.neutral.display(),
+            report.neutral_change_rms,
+            if warp == crate::fit::Warp::Rbf {
+                format!(
+                    ", RBF warp on {} centres explains it to {:.4} RMS, max |J − I| {:.3}",
+                    report.centres, report.warp_residual_rms, report.max_jacobian_deviation
+                )
+            } else {
+                String::new()
+            },
+            a.output.display()
+        );
+    }
     Ok(())
 }

@@ -1,0 +1,156 @@
+//! `facecal retarget`: drive a target rig with tracked controls (library:
+//! [`crate::retarget`]); write a glTF animation, an OBJ folder or the retargeted controls.
+
+use crate::io::{self, controls::read_controls_raw, AnyRig, ControlTable, RigFile};
+use crate::retarget::{retarget, ControlMap};
+use anyhow::bail;
+use clap::Args;
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `facecal retarget`.
+#[derive(Args, Debug)]
+pub struct RetargetArgs {
+    /// Tracked controls (.csv / .json; .npy needs --source-rig).
+    #[arg(long)]
+    pub controls: PathBuf,
+    /// The target rig.
+    #[arg(long)]
+    pub rig: PathBuf,
+    /// Output: anim.glb / anim.gltf (mesh + morph targets + animation), a folder (one OBJ per
+    /// frame), or a control table (.csv / .json / .npy).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// TOML map `[map] source = "target"` (default: same names).
+    #[arg(long)]
+    pub map: Option<PathBuf>,
+    /// The rig the controls were tracked with: checks the names and the framework.
+    #[arg(long)]
+    pub source_rig: Option<PathBuf>,
+    /// Frames per second of a glTF animation (default: the table's, else 30).
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `facecal retarget`.
+pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
+    let mut inputs: Vec<&Path> = vec![&a.controls, &a.rig];
+    if let Some(p) = &a.map {
+        inputs.push(p);
+    }
+    if let Some(p) = &a.source_rig {
+        inputs.push(p);
+    }
+    io::refuse_overwrite_input(&a.output, &inputs)?;
+    let ext = io::extension(&a.output);
+    if !matches!(ext.as_str(), "" | "glb" | "gltf" | "csv" | "json" | "npy") {
+        bail!(
+            "{}: unknown output format `.{ext}`; expected .glb, .gltf, .csv, .json, .npy or a folder",
+            a.output.display()
+        );
+    }
+    if let Some(f) = a.fps {
+        if !(f.is_finite() && f > 0.0) {
+            bail!("--fps {f}: expected a positive number of frames per second");
+        }
+    }
+    let source = match &a.source_rig {
+        Some(p) => Some(RigFile::load(p)?),
+        None => None,
+    };
+    let source_rig = source.as_ref().map(|s| s.rig.as_rig());
+    let table: ControlTable = match source_rig {
+        // With the source rig, names are checked against it (unknown column = error).
+        Some(r) => {
+            let raw = read_controls_raw(&a.controls, Some(r.control_names()))?;
+            io::read_controls(&a.controls, r.control_names())?;
+            raw
+        }
+        None => read_controls_raw(&a.controls, None)?,
+    };
+    if table.n_frames() == 0 {
+        bail!(
+            "{}: holds no frame; expected one row of controls per frame",
+            a.controls.display()
+        );
+    }
+    let map = match &a.map {
+        Some(p) => Some(ControlMap::load(p)?),
+        None => None,
+    };
+    let target = RigFile::load(&a.rig)?;
+    let rig = target.rig.as_rig();
+    let (frames, report) = retarget(
+        &table.names,
+        &table.frames,
+        rig,
+        map.as_ref(),
+        source_rig.map(|r| r.framework()),
+    )
+    .map_err(|e| {
+        anyhow::anyhow!(
+            "{e} (controls {}, target rig {})",
+            a.controls.display(),
+            a.rig.display()
+        )
+    })?;
+    let fps = a.fps.or(table.fps).unwrap_or(30.0);
+    match ext.as_str() {
+        "glb" | "gltf" => {
+            let anim = io::gltf::GltfAnimation {
+                frames: &frames,
+                fps,
+                interpolation: io::gltf::Interpolation::Linear,
+            };
+            match &target.rig {
+                AnyRig::Blendshape(b) => io::gltf::write_gltf_with(&a.output, b, Some(&anim))?,
+                _ => io::gltf::write_gltf_dyn(&a.output, rig, Some(&anim))?,
+            }
+        }
+        "csv" | "json" | "npy" => {
+            let mut t = ControlTable::new(rig.control_names().to_vec(), frames.clone());
+            t.frame_ids = table.frame_ids.clone();
+            t.fps = a.fps.or(table.fps);
+            io::write_controls(&a.output, &t)?;
+        }
+        _ => {
+            if rig.output_kind() != crate::rig::OutputKind::Vertices {
+                bail!(
+                    "the target is a {} rig without vertices: write the controls (.csv) instead",
+                    rig.framework()
+                );
+            }
+            let theta = rig.params();
+            let geo: Vec<Vec<f64>> = frames.par_iter().map(|c| rig.eval(c, theta)).collect();
+            io::write_geometry_sequence(&a.output, &geo, rig.topology())?;
+        }
+    }
+    if a.json {
+        let v = serde_json::json!({
+            "output": a.output,
+            "frames": frames.len(),
+            "fps": fps,
+            "report": report,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "retargeted {} frames of {} controls onto {} ({} target controls, {} undriven{}) → {}",
+            frames.len(),
+            table.names.len(),
+            a.rig.display(),
+            rig.n_controls(),
+            report.undriven.len(),
+            if report.clamped > 0 {
+                format!(", {} values clamped to the bounds", report.clamped)
+            } else {
+                String::new()
+            },
+            a.output.display()
+        );
+    }
+    Ok(())
+}

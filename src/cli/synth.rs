@@ -1,0 +1,219 @@
+//! `facecal synth …`: synthetic data with ground truth (library: [`crate::synth`]).
+
+use crate::expressions::ExpressionSet;
+use crate::io::{self, ControlTable, RigFile, RigMeta};
+use crate::synth::{self, Performer, SynthOptions};
+use anyhow::{bail, Context};
+use clap::{Args, Subcommand};
+use std::path::{Path, PathBuf};
+
+/// `facecal synth` subcommands.
+#[derive(Subcommand, Debug)]
+pub enum SynthCommand {
+    /// A hidden performer for a rig: Simon-Says captures, a range of motion and speech with
+    /// their ground-truth controls, and the hidden truth (`truth/`).
+    Performer(PerformerArgs),
+}
+
+/// Arguments of `facecal synth performer`.
+#[derive(Args, Debug)]
+pub struct PerformerArgs {
+    /// The rig file.
+    #[arg(long)]
+    pub rig: PathBuf,
+    /// A person's neutral OBJ (same vertex count) as the performer's identity (default: a
+    /// smooth random change of the rig's neutral).
+    #[arg(long)]
+    pub identity: Option<PathBuf>,
+    /// Expression set: a built-in name or a TOML file (default: arkit, else
+    /// metahuman-semantic, else one built from the rig's controls).
+    #[arg(long)]
+    pub expressions: Option<String>,
+    /// Seed.
+    #[arg(long)]
+    pub seed: u64,
+    /// Output folder.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Perform every capture exactly (no injected mistakes).
+    #[arg(long)]
+    pub no_mistakes: bool,
+    /// Noise standard deviation in rig units (default 0.005).
+    #[arg(long)]
+    pub noise: Option<f64>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs a `synth` subcommand.
+pub fn run(cmd: SynthCommand) -> anyhow::Result<()> {
+    match cmd {
+        SynthCommand::Performer(a) => performer(a),
+    }
+}
+
+/// Frames per ramp of the range of motion.
+const ROM_FRAMES_PER_RAMP: usize = 10;
+/// Frames of the speech sequence.
+const SPEECH_FRAMES: usize = 240;
+
+fn inside(path: &Path, dir: &Path) -> bool {
+    match (std::fs::canonicalize(path), std::fs::canonicalize(dir)) {
+        (Ok(p), Ok(d)) => p.starts_with(d),
+        _ => false,
+    }
+}
+
+fn performer(a: PerformerArgs) -> anyhow::Result<()> {
+    let mut inputs: Vec<&Path> = vec![&a.rig];
+    if let Some(p) = &a.identity {
+        inputs.push(p);
+    }
+    let set_path = a.expressions.as_ref().map(PathBuf::from);
+    if let Some(p) = set_path.as_ref().filter(|p| p.exists()) {
+        inputs.push(p);
+    }
+    io::refuse_overwrite_input(&a.output, &inputs)?;
+    for p in &inputs {
+        if inside(p, &a.output) {
+            bail!(
+                "refusing to write into `{}`: it holds the input `{}`; choose another -o",
+                a.output.display(),
+                p.display()
+            );
+        }
+    }
+    if let Some(x) = a.noise {
+        if !(x.is_finite() && x >= 0.0) {
+            bail!("--noise {x}: expected a finite standard deviation ≥ 0");
+        }
+    }
+    let file = RigFile::load(&a.rig)?;
+    let rig = file.rig.as_rig();
+    if rig.output_kind() != crate::rig::OutputKind::Vertices {
+        bail!(
+            "{}: a {} rig without vertices cannot make mesh captures",
+            a.rig.display(),
+            rig.framework()
+        );
+    }
+    let identity = match &a.identity {
+        Some(p) => {
+            let m = io::read_mesh(p)?;
+            if m.n_vertices() != rig.n_points() {
+                bail!(
+                    "{}: {} vertices; expected the rig's {} (same topology)",
+                    p.display(),
+                    m.n_vertices(),
+                    rig.n_points()
+                );
+            }
+            Some(m.positions)
+        }
+        None => None,
+    };
+    let set = match &a.expressions {
+        Some(s) => ExpressionSet::load(s)?,
+        None => synth::default_expression_set(rig)?,
+    };
+    let resolved = set.resolve(rig)?;
+    let mut o = SynthOptions {
+        seed: a.seed,
+        ..Default::default()
+    };
+    if a.no_mistakes {
+        o.mistakes = 0;
+    }
+    if let Some(x) = a.noise {
+        o.noise = x;
+    }
+    let p = Performer::new(rig, identity.as_deref(), &o)?;
+    let (caps, mistakes) = synth::captures(rig, &p, &resolved, &o);
+    let rom = synth::range_of_motion(&resolved, o.seed, ROM_FRAMES_PER_RAMP);
+    let speech = synth::speech(rig, o.seed, SPEECH_FRAMES);
+    let rom_geo = synth::perform(rig, &p, &rom, o.noise, o.seed.wrapping_add(4000));
+    let speech_geo = synth::perform(rig, &p, &speech, o.noise, o.seed.wrapping_add(5000));
+    let mut truth_rig = file.rig.clone();
+    synth::true_rig(truth_rig.as_rig_mut(), &p)
+        .with_context(|| format!("{}: building the true rig", a.rig.display()))?;
+    let truth_file = RigFile::new(
+        truth_rig,
+        RigMeta {
+            units: file.meta.units.clone(),
+            provenance: io::rigfile::Provenance {
+                source: Some(format!(
+                    "facecal synth performer: the true rig of seed {} for {}",
+                    a.seed,
+                    a.rig.file_name().unwrap_or_default().to_string_lossy()
+                )),
+                command: None,
+                facecal_version: String::new(),
+            },
+            ..Default::default()
+        },
+    );
+    let perf_json = serde_json::json!({
+        "seed": a.seed,
+        "rig": a.rig.file_name().map(|n| n.to_string_lossy().into_owned()),
+        "expression_set": set.name,
+        "options": o,
+        "performer": p,
+        "mistakes": mistakes,
+    });
+    let names = rig.control_names().to_vec();
+    let topo = rig.topology();
+    io::atomic_write_dir(&a.output, |tmp| {
+        let cdir = tmp.join("captures");
+        std::fs::create_dir(&cdir).map_err(|e| crate::Error::io(&cdir, e))?;
+        for (e, v) in resolved.expressions.iter().zip(&caps) {
+            io::write_obj(&cdir.join(format!("{}.obj", e.name)), v, topo)?;
+        }
+        let sp = tmp.join("expressions.toml");
+        io::atomic_write(&sp, |w| {
+            std::io::Write::write_all(w, set.text().as_bytes())
+                .map_err(|e| crate::Error::io(&sp, e))
+        })?;
+        io::write_geometry_sequence(&tmp.join("rom.npy"), &rom_geo, None)?;
+        io::write_controls(
+            &tmp.join("rom_truth.csv"),
+            &ControlTable::new(names.clone(), rom.clone()),
+        )?;
+        io::write_geometry_sequence(&tmp.join("speech.npy"), &speech_geo, None)?;
+        io::write_controls(
+            &tmp.join("speech_truth.csv"),
+            &ControlTable::new(names.clone(), speech.clone()),
+        )?;
+        let tdir = tmp.join("truth");
+        std::fs::create_dir(&tdir).map_err(|e| crate::Error::io(&tdir, e))?;
+        let pj = tdir.join("performer.json");
+        let text = serde_json::to_string_pretty(&perf_json)
+            .map_err(|e| crate::Error::invalid(format!("performer.json: {e}")))?;
+        io::atomic_write(&pj, |w| {
+            std::io::Write::write_all(w, text.as_bytes()).map_err(|e| crate::Error::io(&pj, e))
+        })?;
+        truth_file.save(&tdir.join("performer.rig"))
+    })?;
+    if a.json {
+        let v = serde_json::json!({
+            "output": a.output,
+            "expression_set": set.name,
+            "captures": resolved.expressions.iter().map(|e| &e.name).collect::<Vec<_>>(),
+            "rom_frames": rom.len(),
+            "speech_frames": speech.len(),
+            "mistakes": mistakes,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "wrote {}: {} captures ({}), {} ROM frames, {} speech frames, {} injected mistakes (truth/)",
+            a.output.display(),
+            caps.len(),
+            set.name,
+            rom.len(),
+            speech.len(),
+            mistakes.len()
+        );
+    }
+    Ok(())
+}
