@@ -611,3 +611,56 @@ pub fn expressions_from_controls(rig: &dyn Rig) -> Result<crate::expressions::Ex
         )),
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rig::{BlendshapeRig, Shape};
+
+    #[test]
+    fn default_sets() {
+        let demo = crate::rig::demo::demo_rig();
+        assert_eq!(default_expression_set(&demo).unwrap().name, "arkit");
+        let names = [
+            "JawOpen",
+            "SmileLeft",
+            "SmileRight",
+            "eyeBlink_L",
+            "eyeBlink_R",
+            "tweakNose",
+        ];
+        let neutral: Vec<f64> = (0..12).map(|k| k as f64).collect();
+        let shapes = names
+            .iter()
+            .enumerate()
+            .map(|(j, n)| {
+                let mut d = vec![0.0; 12];
+                d[j % 12] = 1.0;
+                Shape::from_dense(*n, &d, None)
+            })
+            .collect();
+        let rig = BlendshapeRig::new(neutral, shapes).unwrap();
+        let set = default_expression_set(&rig).unwrap();
+        assert_eq!(set.name, "blendshape-controls");
+        let e: Vec<(&str, Vec<&str>)> = set
+            .expressions
+            .iter()
+            .map(|e| {
+                (
+                    e.name.as_str(),
+                    e.controls.iter().map(|c| c.0.as_str()).collect(),
+                )
+            })
+            .collect();
+        assert_eq!(e[0], ("neutral", vec![]));
+        assert_eq!(e[1], ("jaw_open", vec!["JawOpen"]));
+        assert_eq!(e[2], ("smile", vec!["SmileLeft", "SmileRight"]));
+        assert_eq!(e[3], ("eye_blink", vec!["eyeBlink_L", "eyeBlink_R"]));
+        assert_eq!(e[4], ("tweak_nose", vec!["tweakNose"]));
+        assert!(e.len() > 5, "combinations: {e:?}");
+        set.resolve(&rig).unwrap();
+        // The text round-trips (it is what `synth performer` writes).
+        let again = crate::expressions::ExpressionSet::parse(set.text(), "x".as_ref()).unwrap();
+        assert_eq!(again.expressions.len(), set.expressions.len());
+    }
+}
