@@ -17,6 +17,7 @@ pub mod calibrate;
 pub mod cli;
 pub mod error;
 pub mod expressions;
+pub mod finetune;
 pub mod fit;
 pub mod implicit;
 pub mod io;

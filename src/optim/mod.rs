@@ -94,6 +94,9 @@ pub struct SgdOptions {
     pub lr: f64,
     /// Heavy-ball momentum (default 0, as in the paper).
     pub momentum: f64,
+    /// Safeguard (default false): a step that raises f is undone and the learning rate halved
+    /// (the paper's fixed-rate SGD is scale-dependent; this makes a too-large rate harmless).
+    pub backtrack: bool,
 }
 
 impl Default for SgdOptions {
@@ -101,6 +104,7 @@ impl Default for SgdOptions {
         SgdOptions {
             lr: 0.1,
             momentum: 0.0,
+            backtrack: false,
         }
     }
 }
@@ -227,6 +231,10 @@ pub fn minimize(
         Method::Sgd(_) => None,
     };
     let mut momentum_buf = vec![0.0; n];
+    let mut lr = match method {
+        Method::Sgd(o) => o.lr,
+        Method::Lbfgs(_) => 0.0,
+    };
     let reason;
     let mut iterations = 0;
     if !observer.observe(&IterInfo {
@@ -253,14 +261,22 @@ pub fn minimize(
             let f_prev = st.f;
             let outcome = match (method, lb.as_mut()) {
                 (Method::Sgd(o), _) => {
+                    let (x_prev, f_prev, g_prev) = (st.x.clone(), st.f, st.g.clone());
                     for i in 0..n {
                         momentum_buf[i] = o.momentum * momentum_buf[i] + st.g[i];
-                        st.x[i] -= o.lr * momentum_buf[i];
+                        st.x[i] -= lr * momentum_buf[i];
                     }
                     let mut g = vec![0.0; n];
                     let x = st.x.clone();
                     st.f = st.eval(obj, &x, &mut g)?;
                     st.g = g;
+                    if o.backtrack && (st.f > f_prev || st.f.is_nan()) {
+                        st.x = x_prev;
+                        st.f = f_prev;
+                        st.g = g_prev;
+                        momentum_buf.iter_mut().for_each(|m| *m = 0.0);
+                        lr *= 0.5;
+                    }
                     StepOutcome::Moved
                 }
                 (Method::Lbfgs(_), Some(l)) => l.step(&mut st, obj)?,
@@ -359,7 +375,7 @@ mod tests {
             &[1.0],
             &Method::Sgd(SgdOptions {
                 lr: 1.5,
-                momentum: 0.0,
+                ..Default::default()
             }),
             &stop,
             &mut NoObserver,
@@ -372,7 +388,7 @@ mod tests {
             &[1.0],
             &Method::Sgd(SgdOptions {
                 lr: 0.25,
-                momentum: 0.0,
+                ..Default::default()
             }),
             &stop,
             &mut NoObserver,
@@ -398,7 +414,7 @@ mod tests {
             &[1.0],
             &Method::Sgd(SgdOptions {
                 lr: 0.01,
-                momentum: 0.0,
+                ..Default::default()
             }),
             &StopRule::default(),
             &mut obs,

@@ -450,7 +450,7 @@ pub fn gd_stop() -> (Method, StopRule) {
     (
         Method::Sgd(SgdOptions {
             lr: 0.02,
-            momentum: 0.0,
+            ..Default::default()
         }),
         StopRule {
             max_iters: 20_000,

@@ -80,6 +80,10 @@ impl ParamSubset {
         b.extend(other.blocks.iter().cloned());
         Self::from_blocks(b)
     }
+    /// Parameters in both subsets.
+    pub fn intersect(&self, other: &ParamSubset) -> ParamSubset {
+        self.minus(&self.minus(other))
+    }
     /// Parameters of `self` that are not in `other`.
     pub fn minus(&self, other: &ParamSubset) -> ParamSubset {
         let mut out = Vec::new();

@@ -1,0 +1,522 @@
+//! Semantic tracker fine-tuning (Section 5, Eq. 34-36): change the tracking rig θ_T so the
+//! tracker returns the right controls on the Simon-Says captures, differentiating through the
+//! tracker implicitly (Eq. 36b), in the four stages of Section 5.2:
+//!
+//! 1. the decimated tracker T_D (only the expression's controls exist): γ1^D + γ2^D;
+//! 2. the full tracker filtered by H = H(|c⁺|) (T_H): γ1^T + γ2^T;
+//! 3. as 2, with extra γ1 terms holding the worst spurious controls at c⁺ (still only the
+//!    primary columns are optimised);
+//! 4. for each of the worst spurious controls (30 by default), its own γ1 term, optimising that
+//!    control's columns with the primary columns frozen.
+//!
+//! Loss (Eq. 35): Σ_k γ1‖T(v_k; θ_T) − c_k⁺‖² + γ2 mean‖R(T(v_k; θ_T); θ_R) − v_k⁺‖² +
+//! γε‖θ_T − θ_R‖² with v⁺ = R(c⁺; θ_R); the geometry term is a *mean* over points like the
+//! tracker's. Each expression only touches the parameters of its active columns
+//! (Section 5.1), so the cost scales with the active controls, not with P. Each stage keeps
+//! its best θ_T (the optimiser's best-so-far).
+
+use crate::error::{Error, Result};
+use crate::expressions::ResolvedSet;
+use crate::implicit::{implicit_gradient, Dvhat, ImplicitOptions};
+use crate::linalg;
+use crate::optim::{self, Method, NoObserver, SgdOptions, StopRule};
+use crate::rig::{ParamSubset, Rig};
+use crate::tracker::{filter, Differentiability, TrackRequest, Tracker};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Settings of one stage.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageOptions {
+    /// γ1 (control term).
+    pub gamma1: f64,
+    /// γ2 (geometry term through θ_R).
+    pub gamma2: f64,
+    /// γε (stay close to θ_R).
+    pub gamma_eps: f64,
+    /// SGD steps.
+    pub iters: usize,
+}
+
+/// Fine-tuning settings (defaults: Section 5.5).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FinetuneOptions {
+    /// SGD learning rate (1e-2 game character / blendshape, 1e-1 MetaHuman / joint).
+    pub lr: f64,
+    /// Stages to run (default 1, 2, 3, 4).
+    pub stages: Vec<u8>,
+    /// Stage 1.
+    pub stage1: StageOptions,
+    /// Stages 2 and 3.
+    pub stage23: StageOptions,
+    /// Stage 4 (per spurious control).
+    pub stage4: StageOptions,
+    /// Number of spurious controls of stages 3-4 (default 30).
+    pub n_spurious: usize,
+    /// Form c⁺ by Eq. 32 with the tracker on θ_R (default true).
+    pub augment: bool,
+    /// A tracked control above this counts as spurious in c⁺ (default 0.05).
+    pub spurious_threshold: f64,
+}
+
+impl Default for FinetuneOptions {
+    fn default() -> Self {
+        FinetuneOptions::for_framework("blendshape")
+    }
+}
+
+impl FinetuneOptions {
+    /// Section 5.5's settings: MetaHuman for joint rigs, the game character for the others.
+    pub fn for_framework(framework: &str) -> Self {
+        let joint = framework == "joint";
+        FinetuneOptions {
+            lr: if joint { 1e-1 } else { 1e-2 },
+            stages: vec![1, 2, 3, 4],
+            stage1: StageOptions {
+                gamma1: 1e4,
+                gamma2: 1.0,
+                gamma_eps: if joint { 1.0 } else { 1e-2 },
+                iters: 50,
+            },
+            stage23: StageOptions {
+                gamma1: 1e3,
+                gamma2: 1e-1,
+                gamma_eps: if joint { 1e-1 } else { 1e-3 },
+                iters: 50,
+            },
+            stage4: StageOptions {
+                gamma1: 1e3,
+                gamma2: 1e-1,
+                gamma_eps: if joint { 1e-1 } else { 1e-3 },
+                iters: if joint { 10 } else { 20 },
+            },
+            n_spurious: 30,
+            augment: true,
+            spurious_threshold: 0.05,
+        }
+    }
+    /// Overrides every stage's iteration count.
+    pub fn with_iterations(mut self, n: usize) -> Self {
+        self.stage1.iters = n;
+        self.stage23.iters = n;
+        self.stage4.iters = n;
+        self
+    }
+}
+
+/// Per-expression control errors (L2), primary and spurious, as in Figures 8-15.
+#[derive(Clone, Debug, Serialize)]
+pub struct ControlErrors {
+    /// Expression names.
+    pub names: Vec<String>,
+    /// ‖(T(v) − c)_primary‖ per expression.
+    pub primary: Vec<f64>,
+    /// ‖(T(v) − c)_spurious‖ per expression.
+    pub spurious: Vec<f64>,
+}
+
+impl ControlErrors {
+    /// Σ of primary and spurious errors.
+    pub fn total(&self) -> f64 {
+        self.primary
+            .iter()
+            .chain(&self.spurious)
+            .map(|x| x * x)
+            .sum::<f64>()
+            .sqrt()
+    }
+}
+
+/// Report of one stage.
+#[derive(Clone, Debug, Serialize)]
+pub struct StageReport {
+    /// Stage number (1-4).
+    pub stage: u8,
+    /// Errors with the full tracker before the stage.
+    pub before: ControlErrors,
+    /// … after (at the stage's best θ_T).
+    pub after: ControlErrors,
+    /// Loss history (one value per step, all sub-stages of stage 4 concatenated).
+    pub loss: Vec<f64>,
+    /// Spurious controls of stages 3-4.
+    pub spurious_controls: Vec<String>,
+}
+
+/// Fine-tuning outcome.
+#[derive(Clone, Debug, Serialize)]
+pub struct FinetuneReport {
+    /// Per stage.
+    pub stages: Vec<StageReport>,
+    /// The c⁺ used per expression (name → nonzero controls).
+    pub c_plus: Vec<(String, Vec<(String, f64)>)>,
+    /// Settings.
+    pub options: FinetuneOptions,
+}
+
+struct Problem<'a> {
+    rig: &'a dyn Rig,
+    theta_r: &'a [f64],
+    tracker: &'a dyn Tracker,
+    captures: &'a [Vec<f64>],
+    c_plus: Vec<Vec<f64>>,
+    v_plus: Vec<Vec<f64>>,
+    primary: Vec<Vec<bool>>,
+    asked: Vec<Vec<f64>>,
+}
+
+/// Which tracker variant and terms a (sub)stage uses.
+struct Variant {
+    decimated: bool,
+    /// Per expression, the controls filtered in (T_H) / kept (T_D) / counted by γ1.
+    keep: Vec<Vec<bool>>,
+    /// Controls whose columns are trained.
+    trainable: Vec<bool>,
+    opts: StageOptions,
+}
+
+impl Problem<'_> {
+    fn errors(&self, theta_t: &[f64], names: &[String]) -> Result<ControlErrors> {
+        let prep = self.tracker.prepare(self.rig, theta_t)?;
+        let reqs: Vec<TrackRequest> = self.captures.iter().map(|v| TrackRequest::new(v)).collect();
+        let res = prep.track_many(&reqs)?;
+        let mut primary = Vec::new();
+        let mut spurious = Vec::new();
+        for (k, r) in res.iter().enumerate() {
+            let (mut p, mut s) = (0.0, 0.0);
+            for j in 0..r.controls.len() {
+                let e = (r.controls[j] - self.asked[k][j]).powi(2);
+                if self.asked[k][j] != 0.0 {
+                    p += e;
+                } else {
+                    s += e;
+                }
+            }
+            primary.push(p.sqrt());
+            spurious.push(s.sqrt());
+        }
+        Ok(ControlErrors {
+            names: names.to_vec(),
+            primary,
+            spurious,
+        })
+    }
+
+    /// Runs one (sub)stage from θ_T; returns the best θ_T and the loss history.
+    fn run(&self, theta_t0: &[f64], v: &Variant, lr: f64) -> Result<(Vec<f64>, Vec<f64>)> {
+        let n = self.rig.n_controls();
+        let np = self.rig.n_points() as f64;
+        let ctrl_blocks: Vec<ParamSubset> =
+            (0..n).map(|j| self.rig.control_param_blocks(j)).collect();
+        let mut train = ParamSubset::default();
+        for (j, b) in ctrl_blocks.iter().enumerate() {
+            if v.trainable[j] {
+                train = train.union(b);
+            }
+        }
+        // Frozen columns: those of every non-trainable control (a combination column of a
+        // trainable and a frozen control stays frozen).
+        let mut frozen = ParamSubset::default();
+        for (j, b) in ctrl_blocks.iter().enumerate() {
+            if !v.trainable[j] {
+                frozen = frozen.union(b);
+            }
+        }
+        let train = train.minus(&frozen);
+        if train.is_empty() {
+            return Ok((theta_t0.to_vec(), Vec::new()));
+        }
+        let x0 = train.gather(theta_t0);
+        let x_r = train.gather(self.theta_r);
+        let mut obj = |x: &[f64], g: &mut [f64]| -> Result<f64> {
+            let mut theta = theta_t0.to_vec();
+            train.scatter(x, &mut theta);
+            let prep = self.tracker.prepare(self.rig, &theta)?;
+            let parts: Vec<Result<(f64, Vec<f64>)>> = (0..self.captures.len())
+                .into_par_iter()
+                .map(|k| {
+                    let keep = &v.keep[k];
+                    let req = TrackRequest {
+                        target: &self.captures[k],
+                        warm: None,
+                        free: if v.decimated { Some(keep) } else { None },
+                    };
+                    let res = prep.track(&req)?;
+                    let c = filter(&res.controls, keep);
+                    let e1: Vec<f64> = (0..n)
+                        .map(|j| {
+                            if keep[j] {
+                                c[j] - self.c_plus[k][j]
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect();
+                    let rv = linalg::sub(&self.rig.eval(&c, self.theta_r), &self.v_plus[k]);
+                    let loss = v.opts.gamma1 * linalg::norm2(&e1)
+                        + v.opts.gamma2 * linalg::norm2(&rv) / np;
+                    let mut dl_dc: Vec<f64> = e1.iter().map(|x| 2.0 * v.opts.gamma1 * x).collect();
+                    let jr = self.rig.vjp_c(&c, self.theta_r, &rv);
+                    for j in 0..n {
+                        if keep[j] {
+                            dl_dc[j] += 2.0 * v.opts.gamma2 / np * jr[j];
+                        }
+                    }
+                    // Section 5.1: only the trainable columns active at the tracked controls.
+                    let sub = self
+                        .rig
+                        .active_param_blocks(&res.controls)
+                        .intersect(&train);
+                    let dv = match self.tracker.differentiability() {
+                        Differentiability::Exact => Dvhat::Exact,
+                        _ => Dvhat::None,
+                    };
+                    let keep_opt = if v.decimated {
+                        None
+                    } else {
+                        Some(keep.as_slice())
+                    };
+                    let gk = implicit_gradient(
+                        prep.as_ref(),
+                        &req,
+                        &res,
+                        &dl_dc,
+                        keep_opt,
+                        dv,
+                        Some(&sub),
+                        &ImplicitOptions::default(),
+                    )?;
+                    // Into the coordinates of `train`.
+                    let mut full = vec![0.0; 0];
+                    full.resize(self.theta_r.len(), 0.0);
+                    sub.scatter(&gk, &mut full);
+                    Ok((loss, train.gather(&full)))
+                })
+                .collect();
+            // Mean over expressions (PyTorch's default reduction), so the learning rate does
+            // not depend on the size of the expression set.
+            g.iter_mut().for_each(|x| *x = 0.0);
+            let mut loss = 0.0;
+            let inv_k = 1.0 / self.captures.len() as f64;
+            for p in parts {
+                let (l, gk) = p?;
+                loss += inv_k * l;
+                linalg::axpy(inv_k, &gk, g);
+            }
+            for i in 0..x.len() {
+                let d = x[i] - x_r[i];
+                loss += v.opts.gamma_eps * d * d;
+                g[i] += 2.0 * v.opts.gamma_eps * d;
+            }
+            Ok(loss)
+        };
+        let stop = StopRule {
+            max_iters: v.opts.iters,
+            grad_tol: 0.0,
+            max_x_norm: f64::INFINITY,
+            ..Default::default()
+        };
+        let r = optim::minimize(
+            &mut obj,
+            &x0,
+            &Method::Sgd(SgdOptions {
+                lr,
+                momentum: 0.0,
+                backtrack: true,
+            }),
+            &stop,
+            &mut NoObserver,
+        )?;
+        let mut theta = theta_t0.to_vec();
+        train.scatter(&r.best_x, &mut theta);
+        Ok((theta, r.history))
+    }
+}
+
+/// Fine-tunes a tracking rig for `tracker`. `captures` are the Simon-Says captures in the rig
+/// frame (one per expression of `set`). Returns θ_T and the report.
+pub fn finetune(
+    rig: &dyn Rig,
+    theta_r: &[f64],
+    tracker: &dyn Tracker,
+    set: &ResolvedSet,
+    captures: &[Vec<f64>],
+    opts: &FinetuneOptions,
+) -> Result<(Vec<f64>, FinetuneReport)> {
+    let ne = set.expressions.len();
+    if captures.len() != ne {
+        return Err(Error::shape("captures", ne, captures.len()));
+    }
+    for (e, c) in set.expressions.iter().zip(captures) {
+        if c.len() != rig.n_outputs() {
+            return Err(Error::shape(
+                format!("capture `{}`", e.name),
+                rig.n_outputs(),
+                c.len(),
+            ));
+        }
+    }
+    let n = rig.n_controls();
+    let names: Vec<String> = set.expressions.iter().map(|e| e.name.clone()).collect();
+    // c⁺ (Eq. 32) from the tracker on θ_R, and v⁺ = R(c⁺; θ_R).
+    let prep_r = tracker.prepare(rig, theta_r)?;
+    let reqs: Vec<TrackRequest> = captures.iter().map(|v| TrackRequest::new(v)).collect();
+    let tracked = prep_r.track_many(&reqs)?;
+    let mut c_plus = Vec::new();
+    for (e, t) in set.expressions.iter().zip(&tracked) {
+        let mut cp = e.controls.clone();
+        if opts.augment {
+            for j in 0..n {
+                if cp[j] == 0.0 && !e.keep_zero[j] && t.controls[j].abs() > opts.spurious_threshold
+                {
+                    cp[j] = t.controls[j];
+                }
+            }
+        }
+        c_plus.push(cp);
+    }
+    drop(prep_r);
+    let v_plus: Vec<Vec<f64>> = c_plus.iter().map(|c| rig.eval(c, theta_r)).collect();
+    let primary: Vec<Vec<bool>> = c_plus
+        .iter()
+        .map(|c| c.iter().map(|x| *x != 0.0).collect())
+        .collect();
+    let p = Problem {
+        rig,
+        theta_r,
+        tracker,
+        captures,
+        c_plus: c_plus.clone(),
+        v_plus,
+        primary: primary.clone(),
+        asked: set.expressions.iter().map(|e| e.controls.clone()).collect(),
+    };
+    let any_primary: Vec<bool> = (0..n).map(|j| primary.iter().any(|h| h[j])).collect();
+    let mut theta = theta_r.to_vec();
+    let mut stages = Vec::new();
+    let black_box = tracker.differentiability() == Differentiability::BlackBox;
+    for &s in &opts.stages {
+        if s == 1 && black_box {
+            // Section 6.2: closed-source trackers have no decimated variant.
+            continue;
+        }
+        let before = p.errors(&theta, &names)?;
+        // The worst spurious controls over all expressions (against c_k).
+        let spurious = worst_spurious(&p, &theta, opts.n_spurious)?;
+        let mut loss = Vec::new();
+        match s {
+            1 | 2 => {
+                let v = Variant {
+                    decimated: s == 1,
+                    keep: primary.clone(),
+                    trainable: any_primary.clone(),
+                    opts: if s == 1 {
+                        opts.stage1.clone()
+                    } else {
+                        opts.stage23.clone()
+                    },
+                };
+                let (t, l) = p.run(&theta, &v, opts.lr)?;
+                theta = t;
+                loss = l;
+            }
+            3 => {
+                let keep: Vec<Vec<bool>> = primary
+                    .iter()
+                    .map(|h| (0..n).map(|j| h[j] || spurious.contains(&j)).collect())
+                    .collect();
+                let v = Variant {
+                    decimated: false,
+                    keep,
+                    trainable: any_primary.clone(),
+                    opts: opts.stage23.clone(),
+                };
+                let (t, l) = p.run(&theta, &v, opts.lr)?;
+                theta = t;
+                loss = l;
+            }
+            4 => {
+                for &sj in &spurious {
+                    let keep: Vec<Vec<bool>> = primary
+                        .iter()
+                        .map(|h| (0..n).map(|j| h[j] || j == sj).collect())
+                        .collect();
+                    let trainable: Vec<bool> = (0..n).map(|j| j == sj).collect();
+                    let v = Variant {
+                        decimated: false,
+                        keep,
+                        trainable,
+                        opts: opts.stage4.clone(),
+                    };
+                    let (t, l) = p.run(&theta, &v, opts.lr)?;
+                    theta = t;
+                    loss.extend(l);
+                }
+            }
+            other => {
+                return Err(Error::invalid(format!(
+                    "unknown fine-tuning stage {other} (stages are 1-4)"
+                )))
+            }
+        }
+        let after = p.errors(&theta, &names)?;
+        stages.push(StageReport {
+            stage: s,
+            before,
+            after,
+            loss,
+            spurious_controls: spurious
+                .iter()
+                .map(|&j| rig.control_names()[j].clone())
+                .collect(),
+        });
+    }
+    if theta.iter().any(|x| !x.is_finite()) {
+        return Err(Error::numerical(
+            "fine-tuning produced a non-finite θ_T",
+            "lower the learning rate",
+        ));
+    }
+    let c_plus_report = names
+        .iter()
+        .zip(&c_plus)
+        .map(|(nm, c)| {
+            (
+                nm.clone(),
+                c.iter()
+                    .enumerate()
+                    .filter(|(_, v)| **v != 0.0)
+                    .map(|(j, v)| (rig.control_names()[j].clone(), *v))
+                    .collect(),
+            )
+        })
+        .collect();
+    Ok((
+        theta,
+        FinetuneReport {
+            stages,
+            c_plus: c_plus_report,
+            options: opts.clone(),
+        },
+    ))
+}
+
+fn worst_spurious(p: &Problem, theta: &[f64], k: usize) -> Result<Vec<usize>> {
+    let prep = p.tracker.prepare(p.rig, theta)?;
+    let reqs: Vec<TrackRequest> = p.captures.iter().map(|v| TrackRequest::new(v)).collect();
+    let res = prep.track_many(&reqs)?;
+    let n = p.rig.n_controls();
+    let mut worst = vec![0.0f64; n];
+    for (e, r) in res.iter().enumerate() {
+        for j in 0..n {
+            if p.asked[e][j] == 0.0 && !p.primary[e][j] {
+                worst[j] = worst[j].max((r.controls[j] - p.c_plus[e][j]).abs());
+            }
+        }
+    }
+    let mut idx: Vec<usize> = (0..n).filter(|&j| worst[j] > 1e-6).collect();
+    idx.sort_by(|a, b| worst[*b].total_cmp(&worst[*a]).then(a.cmp(b)));
+    idx.truncate(k);
+    Ok(idx)
+}
