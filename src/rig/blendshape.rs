@@ -398,6 +398,9 @@ impl Rig for BlendshapeRig {
     fn framework(&self) -> &'static str {
         "blendshape"
     }
+    fn as_any(&self) -> Option<&dyn std::any::Any> {
+        Some(self)
+    }
     fn is_affine_in_c(&self) -> bool {
         self.columns.len() == self.names.len()
     }

@@ -94,6 +94,9 @@ impl Rig for LinearRig {
     fn framework(&self) -> &'static str {
         "linear"
     }
+    fn as_any(&self) -> Option<&dyn std::any::Any> {
+        Some(self)
+    }
     fn is_affine_in_c(&self) -> bool {
         true
     }

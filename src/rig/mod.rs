@@ -310,4 +310,9 @@ pub trait Rig: Send + Sync {
     fn control_index(&self, name: &str) -> Option<usize> {
         self.control_names().iter().position(|n| n == name)
     }
+    /// The concrete rig, for code that must recover the framework's type (writing a rig behind
+    /// `&dyn Rig` to a `.rig` file for an external tracker). `None`: not recoverable.
+    fn as_any(&self) -> Option<&dyn std::any::Any> {
+        None
+    }
 }

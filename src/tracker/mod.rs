@@ -15,9 +15,13 @@
 //! the caller to the output ([`filter`]).
 
 pub mod bounded;
+pub mod external;
 pub mod lbfgs;
 pub mod linear_solve;
 pub mod perturbed;
+pub mod spec;
+
+pub use spec::tracker_from_spec;
 
 use crate::error::Result;
 use crate::linalg;

@@ -1,0 +1,126 @@
+//! Trackers chosen by a short text spec (for the CLI's `--tracker`):
+//!
+//! | spec | tracker |
+//! |---|---|
+//! | `bounded` | [`BoundedTracker::default`] |
+//! | `lbfgs` | [`LbfgsTracker::default`] |
+//! | `external:CMD` | [`ExternalTracker`] speaking JSON lines with the long-lived process `CMD` |
+//! | `external-oneshot:CMD` | [`ExternalTracker`] running `CMD --rig … --frames … --out …` per batch |
+//!
+//! External specs take options between the kind and the colon, `?key=value&…`:
+//! `timeout=SECS` (per-request timeout, default 60) and `cache=N` (rig files kept, default 8),
+//! e.g. `external?timeout=5:./my-tracker --fast`. `CMD` is split like a shell command line
+//! ([`split_command`](super::external::split_command)); everything after the first colon is
+//! the command, so it may itself contain colons.
+
+use super::bounded::BoundedTracker;
+use super::external::{ExternalOptions, ExternalTracker, Mode};
+use super::lbfgs::LbfgsTracker;
+use super::Tracker;
+use crate::error::{Error, Result};
+use std::time::Duration;
+
+/// The spec forms [`tracker_from_spec`] accepts, for error messages and help texts.
+pub const SPEC_CHOICES: &str =
+    "bounded, lbfgs, external[?timeout=SECS&cache=N]:CMD, external-oneshot[?timeout=SECS&cache=N]:CMD";
+
+/// The tracker of a spec (see the module docs).
+pub fn tracker_from_spec(spec: &str) -> Result<Box<dyn Tracker>> {
+    let spec = spec.trim();
+    match spec {
+        "bounded" => return Ok(Box::new(BoundedTracker::default())),
+        "lbfgs" => return Ok(Box::new(LbfgsTracker::default())),
+        _ => {}
+    }
+    let unknown = || {
+        Error::invalid(format!(
+            "unknown tracker `{spec}`; expected one of: {SPEC_CHOICES}"
+        ))
+    };
+    let Some((head, cmd)) = spec.split_once(':') else {
+        return Err(unknown());
+    };
+    let (kind, query) = match head.split_once('?') {
+        Some((k, q)) => (k, Some(q)),
+        None => (head, None),
+    };
+    let mode = match kind {
+        "external" => Mode::JsonLines,
+        "external-oneshot" => Mode::OneShot,
+        _ => return Err(unknown()),
+    };
+    let mut opts = ExternalOptions {
+        mode,
+        ..ExternalOptions::default()
+    };
+    for kv in query
+        .into_iter()
+        .flat_map(|q| q.split('&'))
+        .filter(|s| !s.is_empty())
+    {
+        let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
+        match k {
+            "timeout" => {
+                let secs: f64 = v
+                    .parse()
+                    .ok()
+                    .filter(|s: &f64| s.is_finite() && *s > 0.0)
+                    .ok_or_else(|| {
+                        Error::invalid(format!(
+                            "tracker `{spec}`: timeout `{v}` is not a positive number of seconds"
+                        ))
+                    })?;
+                opts.timeout = Duration::from_secs_f64(secs);
+            }
+            "cache" => {
+                opts.rig_cache = v.parse().ok().filter(|n| *n >= 1).ok_or_else(|| {
+                    Error::invalid(format!(
+                        "tracker `{spec}`: cache `{v}` is not a positive whole number"
+                    ))
+                })?;
+            }
+            _ => {
+                return Err(Error::invalid(format!(
+                    "tracker `{spec}`: unknown option `{k}`; expected timeout=SECS or cache=N"
+                )))
+            }
+        }
+    }
+    if cmd.trim().is_empty() {
+        return Err(Error::invalid(format!(
+            "tracker `{spec}`: no command after `{kind}:`"
+        )));
+    }
+    Ok(Box::new(ExternalTracker::new(cmd, opts)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn specs_map_to_trackers() {
+        assert_eq!(tracker_from_spec("bounded").unwrap().name(), "bounded");
+        assert!(tracker_from_spec("lbfgs").is_ok());
+        let t = tracker_from_spec("external?timeout=2.5&cache=3:my-tracker --a 'b:c'").unwrap();
+        assert_eq!(t.name(), "external:my-tracker --a 'b:c'");
+        assert_eq!(
+            t.differentiability(),
+            crate::tracker::Differentiability::BlackBox
+        );
+        let t = tracker_from_spec("external-oneshot:x").unwrap();
+        assert_eq!(t.name(), "external-oneshot:x");
+        for (bad, says) in [
+            ("nope", "expected one of: bounded, lbfgs"),
+            ("external:", "no command"),
+            ("external?timeout=0:x", "positive number"),
+            ("external?timeout=abc:x", "positive number"),
+            ("external?speed=1:x", "unknown option `speed`"),
+            ("internal:x", "unknown tracker"),
+            ("external:'x", "unterminated"),
+        ] {
+            let e = tracker_from_spec(bad).err().unwrap().to_string();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
+    }
+}
