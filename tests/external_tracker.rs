@@ -326,3 +326,80 @@ fn black_box_gradient_on_a_demo_expression_is_finite() {
     assert!(g.iter().all(|x| x.is_finite()));
     assert!(g.iter().any(|x| *x != 0.0));
 }
+
+#[test]
+fn example_black_box_clamps_dead_zones_and_seals_lips() {
+    let rig = demo_rig();
+    let theta = rig.params().to_vec();
+    let idx = |n: &str| rig.control_index(n).unwrap();
+    let t = tracker(Mode::JsonLines, "", 60.0);
+    let p = t.prepare(&rig, &theta).unwrap();
+    let track = |set: &[(&str, f64)]| {
+        let mut c = vec![0.0; rig.n_controls()];
+        for (n, v) in set {
+            c[idx(n)] = *v;
+        }
+        p.track(&TrackRequest::new(&rig.eval(&c, &theta)))
+            .unwrap()
+            .controls
+    };
+    // Below the seal threshold mouthClose is tracked; above it, it snaps to jawOpen.
+    let open = track(&[("jawOpen", 0.3), ("mouthClose", 0.45)]);
+    assert!(
+        (open[idx("mouthClose")] - 0.45).abs() < 0.01,
+        "{}",
+        open[idx("mouthClose")]
+    );
+    let sealed = track(&[("jawOpen", 0.3), ("mouthClose", 0.55)]);
+    assert_eq!(sealed[idx("mouthClose")], sealed[idx("jawOpen")]);
+    assert!((sealed[idx("mouthClose")] - 0.3).abs() < 0.01);
+    // Dead zone and clamping.
+    let small = track(&[
+        ("jawOpen", 0.3),
+        ("mouthSmile_L", 0.01),
+        ("eyeBlink_L", 1.3),
+    ]);
+    assert_eq!(small[idx("mouthSmile_L")], 0.0);
+    assert_eq!(small[idx("eyeBlink_L")], 1.0);
+    assert!(small.iter().all(|c| (0.0..=1.0).contains(c)));
+}
+
+#[test]
+fn warm_starts_and_decimation_masks_reach_the_black_box() {
+    let rig = demo_rig();
+    let theta = rig.params().to_vec();
+    let targets = demo_targets(&rig);
+    let jaw = rig.control_index("jawOpen").unwrap();
+    let mut free = vec![true; rig.n_controls()];
+    free[jaw] = false;
+    let warm = vec![0.5; rig.n_controls()];
+    for mode in [Mode::JsonLines, Mode::OneShot] {
+        let t = tracker(mode, "", 60.0);
+        let p = t.prepare(&rig, &theta).unwrap();
+        let cold = p.track(&TrackRequest::new(&targets[0])).unwrap().controls;
+        let reqs = [
+            TrackRequest {
+                target: &targets[0],
+                warm: Some(&warm),
+                free: None,
+            },
+            TrackRequest {
+                target: &targets[0],
+                warm: None,
+                free: Some(&free),
+            },
+        ];
+        let out = p.track_many(&reqs).unwrap();
+        // Affine rig: the warm start does not change the answer.
+        assert_eq!(out[0].controls, cold);
+        assert_eq!(out[1].controls[jaw], 0.0);
+        assert!(out[1].residual > out[0].residual);
+        // A mask of the wrong length is refused before anything is sent.
+        let bad = TrackRequest {
+            target: &targets[0],
+            warm: None,
+            free: Some(&free[1..]),
+        };
+        assert!(matches!(p.track(&bad), Err(facecal::Error::Shape { .. })));
+    }
+}

@@ -194,7 +194,10 @@ impl Solver {
         for k in 0..f {
             let row = |x: &Option<Vec<f64>>| x.as_ref().map(|d| d[k * n..(k + 1) * n].to_vec());
             let w = row(&warm).filter(|w| w.iter().all(|v| v.is_finite()));
-            let fr: Option<Vec<bool>> = row(&free).map(|r| r.iter().map(|&x| x != 0.0).collect());
+            // An all-free row is no mask (the factored path, identical to no mask at all).
+            let fr: Option<Vec<bool>> = row(&free)
+                .map(|r| r.iter().map(|&x| x != 0.0).collect::<Vec<bool>>())
+                .filter(|m| m.iter().any(|b| !b));
             let raw = self.solve(&a.data[k * m..(k + 1) * m], w.as_deref(), fr.as_deref());
             let mut c = self.postprocess(raw);
             if let Some(fr) = &fr {
