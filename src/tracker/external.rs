@@ -645,8 +645,8 @@ impl ExternalTracker {
                     self.request(&mut st, &msg)?;
                 }
                 Mode::OneShot => {
+                    // The lock is held for the run, so no other caller evicts the rig file.
                     let rig_path = self.rig_path(&mut st, key, rig, theta)?;
-                    drop(st);
                     let mut args: Vec<(&str, &Path)> = vec![
                         ("--rig", &rig_path),
                         ("--frames", &frames_path),
