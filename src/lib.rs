@@ -15,6 +15,7 @@
 
 pub mod calibrate;
 pub mod cli;
+pub mod demo;
 pub mod error;
 pub mod expressions;
 pub mod finetune;
@@ -28,6 +29,7 @@ pub mod paper;
 pub mod retarget;
 pub mod rig;
 pub mod synth;
+pub mod track;
 pub mod tracker;
 
 pub use error::{Error, Result};

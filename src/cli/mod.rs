@@ -2,11 +2,14 @@
 //! pipeline stage of the library, and prints a plain summary or `--json`.
 
 pub mod calibrate;
+pub mod demo;
 pub mod eval;
+pub mod finetune;
 pub mod paper;
 pub mod retarget;
 pub mod rig;
 pub mod synth;
+pub mod track;
 
 use clap::{Parser, Subcommand};
 
@@ -25,12 +28,16 @@ pub struct Cli {
 #[derive(Subcommand, Debug)]
 pub enum Command {
     /// The whole pipeline on the embedded demo rig (the first command a new user runs).
-    Demo(paper::DemoArgs),
+    Demo(demo::DemoArgs),
     /// Reproductions of the paper's experiments.
     #[command(subcommand)]
     Paper(paper::PaperCommand),
     /// Simon-Says calibration of a rig to a performer's captures (Eq. 32/33).
     Calibrate(calibrate::CalibrateArgs),
+    /// Track geometry frames with a (tracking) rig.
+    Track(track::TrackArgs),
+    /// Fine-tune the tracking rig so the tracker returns the right controls (Eq. 35).
+    Finetune(finetune::FinetuneArgs),
     /// Rig files: import (OBJ folder, glTF), info, eval, export, the demo rig.
     #[command(subcommand)]
     Rig(rig::RigCommand),
@@ -46,10 +53,12 @@ pub enum Command {
 /// Runs the parsed command.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Demo(a) => paper::run_demo(a),
+        Command::Demo(a) => demo::run(a),
         Command::Paper(c) => paper::run(c),
         Command::Rig(c) => rig::run(c),
         Command::Calibrate(a) => calibrate::run(a),
+        Command::Track(a) => track::run(a),
+        Command::Finetune(a) => finetune::run(a),
         Command::Synth(c) => synth::run(c),
         Command::Eval(a) => eval::run(a),
         Command::Retarget(a) => retarget::run(a),

@@ -1,4 +1,4 @@
-//! `facecal paper …` and, until the full pipeline lands, `facecal demo`.
+//! `facecal paper …`: reproductions of the paper's experiments.
 
 use clap::{Args, Subcommand};
 use facecal_tables::print_linear;
@@ -18,14 +18,6 @@ pub struct LinearArgs {
     pub json: bool,
 }
 
-/// Arguments of `facecal demo`.
-#[derive(Args, Debug)]
-pub struct DemoArgs {
-    /// Print JSON instead of tables.
-    #[arg(long)]
-    pub json: bool,
-}
-
 /// Runs a `paper` subcommand.
 pub fn run(cmd: PaperCommand) -> anyhow::Result<()> {
     match cmd {
@@ -39,11 +31,6 @@ pub fn run(cmd: PaperCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
-}
-
-/// Runs `facecal demo`.
-pub fn run_demo(a: DemoArgs) -> anyhow::Result<()> {
-    run(PaperCommand::Linear(LinearArgs { json: a.json }))
 }
 
 mod facecal_tables {

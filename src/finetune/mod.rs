@@ -142,6 +142,8 @@ pub struct StageReport {
     pub loss: Vec<f64>,
     /// Spurious controls of stages 3-4.
     pub spurious_controls: Vec<String>,
+    /// True when the stage did not lower the control error and its θ_T was discarded.
+    pub reverted: bool,
 }
 
 /// Fine-tuning outcome.
@@ -402,6 +404,7 @@ pub fn finetune(
             continue;
         }
         let before = p.errors(&theta, &names)?;
+        let theta_before = theta.clone();
         // The worst spurious controls over all expressions (against c_k).
         let spurious = worst_spurious(&p, &theta, opts.n_spurious)?;
         let mut loss = Vec::new();
@@ -460,8 +463,17 @@ pub fn finetune(
                 )))
             }
         }
-        let after = p.errors(&theta, &names)?;
+        let mut after = p.errors(&theta, &names)?;
+        // Keep the best θ_T across stages too, by the Simon-Says control error of the full
+        // tracker: a stage whose own objective improved but whose control error did not is
+        // undone (reported as such).
+        let reverted = after.total() > before.total();
+        if reverted {
+            theta = theta_before;
+            after = before.clone();
+        }
         stages.push(StageReport {
+            reverted,
             stage: s,
             before,
             after,

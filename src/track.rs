@@ -1,0 +1,152 @@
+//! Tracking a performance: geometry frames → controls, with warm starts, parallel chunks
+//! (identical results for any thread count: the chunking is fixed, not the threads), and
+//! robustness to failed frames (Section 5.5: restart, then the average of the neighbours).
+
+use crate::calibrate::align_capture;
+use crate::error::Result;
+use crate::rig::Rig;
+use crate::tracker::{TrackRequest, Tracker};
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// Options of [`track_sequence`].
+#[derive(Clone, Debug)]
+pub struct SequenceOptions {
+    /// Frames per chunk; each chunk is tracked in order with warm starts (default 32).
+    pub chunk: usize,
+    /// Align each frame rigidly to the rig's rest on these points first (None = no alignment).
+    pub align_points: Option<Vec<usize>>,
+    /// Align at all (default false).
+    pub align: bool,
+}
+
+impl Default for SequenceOptions {
+    fn default() -> Self {
+        SequenceOptions {
+            chunk: 32,
+            align_points: None,
+            align: false,
+        }
+    }
+}
+
+/// Summary of a tracked sequence.
+#[derive(Clone, Debug, Serialize)]
+pub struct SequenceSummary {
+    /// Frames tracked.
+    pub frames: usize,
+    /// Frames that failed twice (not converged, error, NaN) and were replaced by the average of
+    /// their neighbours, with the reason.
+    pub failed: Vec<(usize, String)>,
+    /// Frames that needed a restart from zero.
+    pub restarted: Vec<usize>,
+    /// Frames per second (wall clock).
+    pub fps: f64,
+    /// Mean and max of the mean squared per-point residual.
+    pub mean_residual: f64,
+    /// Max residual.
+    pub max_residual: f64,
+}
+
+/// Tracks every frame with `tracker` on `rig` under θ.
+pub fn track_sequence(
+    rig: &dyn Rig,
+    theta: &[f64],
+    tracker: &dyn Tracker,
+    frames: &[Vec<f64>],
+    o: &SequenceOptions,
+) -> Result<(Vec<Vec<f64>>, SequenceSummary)> {
+    let t0 = std::time::Instant::now();
+    let prep = tracker.prepare(rig, theta)?;
+    let rest = rig.rest(theta);
+    let n = rig.n_controls();
+    let chunk = o.chunk.max(1);
+    type FrameOut = (Option<Vec<f64>>, f64, Option<String>, bool);
+    let chunks: Vec<Vec<FrameOut>> = frames
+        .par_chunks(chunk)
+        .map(|ch| {
+            let mut out: Vec<FrameOut> = Vec::with_capacity(ch.len());
+            let mut warm: Option<Vec<f64>> = None;
+            for f in ch {
+                let f = if o.align && f.iter().all(|x| x.is_finite()) {
+                    align_capture(f, &rest, o.align_points.clone()).0
+                } else {
+                    f.clone()
+                };
+                let attempt = |w: Option<&[f64]>| -> std::result::Result<(Vec<f64>, f64), String> {
+                    let r = prep
+                        .track(&TrackRequest {
+                            target: &f,
+                            warm: w,
+                            free: None,
+                        })
+                        .map_err(|e| e.to_string())?;
+                    if !r.converged {
+                        return Err("did not converge".into());
+                    }
+                    if r.controls.iter().any(|x| !x.is_finite()) {
+                        return Err("non-finite controls".into());
+                    }
+                    Ok((r.controls, r.residual))
+                };
+                match attempt(warm.as_deref()) {
+                    Ok((c, res)) => {
+                        warm = Some(c.clone());
+                        out.push((Some(c), res, None, false));
+                    }
+                    Err(_) => match attempt(None) {
+                        Ok((c, res)) => {
+                            warm = Some(c.clone());
+                            out.push((Some(c), res, None, true));
+                        }
+                        Err(e) => out.push((None, f64::NAN, Some(e), true)),
+                    },
+                }
+            }
+            out
+        })
+        .collect();
+    let flat: Vec<FrameOut> = chunks.into_iter().flatten().collect();
+    let mut controls: Vec<Option<Vec<f64>>> = flat.iter().map(|x| x.0.clone()).collect();
+    let mut failed = Vec::new();
+    let mut restarted = Vec::new();
+    for (i, x) in flat.iter().enumerate() {
+        if x.3 {
+            restarted.push(i);
+        }
+        if let Some(e) = &x.2 {
+            failed.push((i, e.clone()));
+        }
+    }
+    // Replace failed frames by the average of their nearest good neighbours.
+    let good: Vec<Option<Vec<f64>>> = controls.clone();
+    for (i, _) in &failed {
+        let prev = (0..*i).rev().find_map(|j| good[j].clone());
+        let next = (*i + 1..good.len()).find_map(|j| good[j].clone());
+        controls[*i] = Some(match (prev, next) {
+            (Some(a), Some(b)) => a.iter().zip(&b).map(|(x, y)| 0.5 * (x + y)).collect(),
+            (Some(a), None) | (None, Some(a)) => a,
+            (None, None) => vec![0.0; n],
+        });
+    }
+    let res: Vec<f64> = flat.iter().map(|x| x.1).filter(|x| x.is_finite()).collect();
+    let summary = SequenceSummary {
+        frames: frames.len(),
+        failed,
+        restarted,
+        fps: frames.len() as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+        mean_residual: if res.is_empty() {
+            f64::NAN
+        } else {
+            res.iter().sum::<f64>() / res.len() as f64
+        },
+        max_residual: res.iter().cloned().fold(0.0, f64::max),
+    };
+    Ok((
+        controls
+            .into_iter()
+            .map(|c| c.unwrap_or_else(|| vec![0.0; n]))
+            .collect(),
+        summary,
+    ))
+}
