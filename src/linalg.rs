@@ -173,25 +173,11 @@ pub fn pinv(a: &Mat<f64>, rcond: f64) -> Mat<f64> {
 /// Solves the square system A x = b by LU with partial pivoting. Returns None when A is
 /// numerically singular (a non-finite solution or a tiny pivot).
 pub fn lu_solve(a: &Mat<f64>, b: &[f64]) -> Option<Vec<f64>> {
-    let n = a.nrows();
-    if a.ncols() != n || b.len() != n {
+    if b.len() != a.nrows() {
         return None;
     }
-    let lu = a.partial_piv_lu();
-    let u = lu.U();
-    let mut umax = 0.0f64;
-    let mut umin = f64::INFINITY;
-    for i in 0..n {
-        umax = umax.max(u[(i, i)].abs());
-        umin = umin.min(u[(i, i)].abs());
-    }
-    if n > 0 && (umin <= 1e-14 * umax || umax == 0.0) {
-        return None;
-    }
-    let mut x = Mat::from_fn(n, 1, |i, _| b[i]);
-    faer::linalg::solvers::Solve::solve_in_place(&lu, x.as_mut());
-    let x = x.col_as_slice(0).to_vec();
-    x.iter().all(|v| v.is_finite()).then_some(x)
+    let x = lu_solve_mat(a, &Mat::from_fn(b.len(), 1, |i, _| b[i]))?;
+    Some(x.col_as_slice(0).to_vec())
 }
 
 /// Solves A X = B for a square A (LU with partial pivoting, one factorisation for every
