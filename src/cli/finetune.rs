@@ -32,6 +32,10 @@ pub struct FinetuneArgs {
     /// Overrides every stage's iteration count.
     #[arg(long)]
     pub iterations: Option<usize>,
+    /// Source of ∂v̂/∂θ: exact, exact-inverse or broyden (default: exact for the bounded
+    /// tracker, Broyden for black boxes, the exact-inverse assumption for lbfgs).
+    #[arg(long)]
+    pub dvhat: Option<String>,
     /// TOML file of fine-tuning options (any field of `FinetuneOptions`).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -53,6 +57,16 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("{}: {}", cfg.display(), e.message()))?;
     }
     opts.stages = a.stages.clone();
+    if let Some(d) = &a.dvhat {
+        opts.dvhat = Some(match d.as_str() {
+            "exact" => crate::finetune::DvhatMode::Exact,
+            "exact-inverse" => crate::finetune::DvhatMode::ExactInverse,
+            "broyden" => crate::finetune::DvhatMode::Broyden,
+            other => {
+                anyhow::bail!("--dvhat: `{other}` is not one of exact, exact-inverse, broyden")
+            }
+        });
+    }
     if let Some(n) = a.iterations {
         opts = opts.with_iterations(n);
     }

@@ -17,7 +17,7 @@
 
 use crate::error::{Error, Result};
 use crate::expressions::ResolvedSet;
-use crate::implicit::{implicit_gradient, Dvhat, ImplicitOptions};
+use crate::implicit::{broyden, implicit_gradient, Dvhat, ImplicitOptions};
 use crate::linalg;
 use crate::optim::{self, Method, NoObserver, SgdOptions, StopRule};
 use crate::rig::{ParamSubset, Rig};
@@ -59,6 +59,9 @@ pub struct FinetuneOptions {
     pub augment: bool,
     /// A tracked control above this counts as spurious in c⁺ (default 0.05).
     pub spurious_threshold: f64,
+    /// Source of ∂v̂/∂θ: None = automatic (exact for exact trackers, Broyden for black boxes,
+    /// the exact-inverse assumption for other inexact trackers).
+    pub dvhat: Option<DvhatMode>,
 }
 
 impl Default for FinetuneOptions {
@@ -95,6 +98,7 @@ impl FinetuneOptions {
             n_spurious: 30,
             augment: true,
             spurious_threshold: 0.05,
+            dvhat: None,
         }
     }
     /// Overrides every stage's iteration count.
@@ -157,7 +161,20 @@ pub struct FinetuneReport {
     pub options: FinetuneOptions,
 }
 
+/// Where ∂v̂/∂θ comes from during fine-tuning.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DvhatMode {
+    /// The tracker's exact derivative (exact trackers).
+    Exact,
+    /// ∂v̂/∂θ = 0: assume the tracker inverts the rig exactly.
+    ExactInverse,
+    /// Broyden estimates (Eq. 3), steepest-descent directions, s chosen by L_Δ once per stage.
+    Broyden,
+}
+
 struct Problem<'a> {
+    dvhat: DvhatMode,
     rig: &'a dyn Rig,
     theta_r: &'a [f64],
     tracker: &'a dyn Tracker,
@@ -231,6 +248,17 @@ impl Problem<'_> {
         }
         let x0 = train.gather(theta_t0);
         let x_r = train.gather(self.theta_r);
+        // Broyden estimates (one per expression) live across the steps of the (sub)stage, on a
+        // fixed per-expression subset: the trainable columns active in c⁺.
+        let fixed_sub: Vec<ParamSubset> = self
+            .c_plus
+            .iter()
+            .map(|c| self.rig.active_param_blocks(c).intersect(&train))
+            .collect();
+        let broyden_state: Vec<std::sync::Mutex<(broyden::LowRank, Option<f64>)>> =
+            (0..self.captures.len())
+                .map(|_| std::sync::Mutex::new((broyden::LowRank::zero(), None)))
+                .collect();
         let mut obj = |x: &[f64], g: &mut [f64]| -> Result<f64> {
             let mut theta = theta_t0.to_vec();
             train.scatter(x, &mut theta);
@@ -270,25 +298,87 @@ impl Problem<'_> {
                         .rig
                         .active_param_blocks(&res.controls)
                         .intersect(&train);
-                    let dv = match self.tracker.differentiability() {
-                        Differentiability::Exact => Dvhat::Exact,
-                        _ => Dvhat::None,
-                    };
                     let keep_opt = if v.decimated {
                         None
                     } else {
                         Some(keep.as_slice())
                     };
-                    let gk = implicit_gradient(
-                        prep.as_ref(),
-                        &req,
-                        &res,
-                        &dl_dc,
-                        keep_opt,
-                        dv,
-                        Some(&sub),
-                        &ImplicitOptions::default(),
-                    )?;
+                    let io = ImplicitOptions::default();
+                    let (gk, sub) = match self.dvhat {
+                        DvhatMode::Exact | DvhatMode::ExactInverse => {
+                            let dv = if self.dvhat == DvhatMode::Exact {
+                                Dvhat::Exact
+                            } else {
+                                Dvhat::None
+                            };
+                            (
+                                implicit_gradient(
+                                    prep.as_ref(),
+                                    &req,
+                                    &res,
+                                    &dl_dc,
+                                    keep_opt,
+                                    dv,
+                                    Some(&sub),
+                                    &io,
+                                )?,
+                                sub,
+                            )
+                        }
+                        DvhatMode::Broyden => {
+                            // Section 2: a steepest-descent Broyden update of ∂v̂_k/∂θ per step,
+                            // warm-started across steps, on the expression's fixed subset.
+                            let sub = fixed_sub[k].clone();
+                            let mut st = broyden_state[k]
+                                .lock()
+                                .map_err(|_| Error::invalid("Broyden state poisoned"))?;
+                            let vhat0 = self.rig.eval(&res.controls, &theta);
+                            let pred = implicit_gradient(
+                                prep.as_ref(),
+                                &req,
+                                &res,
+                                &dl_dc,
+                                keep_opt,
+                                Dvhat::Estimate(&st.0),
+                                Some(&sub),
+                                &io,
+                            )?;
+                            let nrm = linalg::norm(&pred);
+                            if nrm > 0.0 && !sub.is_empty() {
+                                let d: Vec<f64> = pred.iter().map(|x| -x / nrm).collect();
+                                let steps = match st.1 {
+                                    Some(s) => vec![s],
+                                    None => broyden::default_steps(),
+                                };
+                                let (fds, _, best) =
+                                    broyden::finite_differences(&vhat0, &steps, |s| {
+                                        let mut th = theta.clone();
+                                        sub.scatter_add(&d, s, &mut th);
+                                        let p2 = self.tracker.prepare(self.rig, &th)?;
+                                        let r2 = p2.track(&req)?;
+                                        Ok(self.rig.eval(&r2.controls, &th))
+                                    })?;
+                                if st.1.is_none() {
+                                    st.1 = Some(steps[best]);
+                                }
+                                st.0.update(&d, &fds[best]);
+                                st.0.compress(16);
+                            }
+                            (
+                                implicit_gradient(
+                                    prep.as_ref(),
+                                    &req,
+                                    &res,
+                                    &dl_dc,
+                                    keep_opt,
+                                    Dvhat::Estimate(&st.0),
+                                    Some(&sub),
+                                    &io,
+                                )?,
+                                sub,
+                            )
+                        }
+                    };
                     // Into the coordinates of `train`.
                     let mut full = vec![0.0; 0];
                     full.resize(self.theta_r.len(), 0.0);
@@ -384,7 +474,19 @@ pub fn finetune(
         .iter()
         .map(|c| c.iter().map(|x| *x != 0.0).collect())
         .collect();
+    let dvhat = opts.dvhat.unwrap_or(match tracker.differentiability() {
+        Differentiability::Exact => DvhatMode::Exact,
+        Differentiability::BlackBox => DvhatMode::Broyden,
+        Differentiability::Inexact => DvhatMode::ExactInverse,
+    });
+    if dvhat == DvhatMode::Exact && tracker.differentiability() != Differentiability::Exact {
+        return Err(Error::invalid(format!(
+            "tracker `{}` has no exact derivative: use dvhat = \"broyden\" or \"exact-inverse\"",
+            tracker.name()
+        )));
+    }
     let p = Problem {
+        dvhat,
         rig,
         theta_r,
         tracker,

@@ -1,0 +1,96 @@
+//! Fine-tuning through trackers without an exact derivative: the example black box (Broyden
+//! estimates of ∂v̂/∂θ, no stage 1, Section 6.2) and the paper's L-BFGS tracker (both sources).
+
+use facecal::calibrate::{align_capture, calibrate, static_points, CalibrateOptions};
+use facecal::expressions::ExpressionSet;
+use facecal::finetune::{finetune, DvhatMode, FinetuneOptions};
+use facecal::rig::demo::demo_rig;
+use facecal::rig::Rig;
+use facecal::synth::{self, Performer, SynthOptions};
+
+fn setup() -> (
+    facecal::rig::BlendshapeRig,
+    facecal::expressions::ResolvedSet,
+    Vec<Vec<f64>>,
+) {
+    let template = demo_rig();
+    let set = ExpressionSet::load("game-character")
+        .unwrap()
+        .resolve(&template)
+        .unwrap();
+    let o = SynthOptions {
+        seed: 4,
+        mistakes: 0,
+        ..Default::default()
+    };
+    let perf = Performer::new(&template, None, &o).unwrap();
+    let (caps, _) = synth::captures(&template, &perf, &set, &o);
+    let mut rig = template.clone();
+    calibrate(&mut rig, &set, &caps, &CalibrateOptions::default()).unwrap();
+    let set = ExpressionSet::load("game-character")
+        .unwrap()
+        .resolve(&rig)
+        .unwrap();
+    let rest = rig.rest(rig.params());
+    let fixed = static_points(&set, rig.n_points());
+    let aligned = caps
+        .iter()
+        .map(|c| align_capture(c, &rest, fixed.clone()).0)
+        .collect();
+    (rig, set, aligned)
+}
+
+#[test]
+fn finetune_through_the_black_box_with_broyden() {
+    let (rig, set, caps) = setup();
+    let spec = format!(
+        "external?timeout=30:{}",
+        env!("CARGO_BIN_EXE_facecal-blackbox-tracker")
+    );
+    let tracker = facecal::tracker::tracker_from_spec(&spec).unwrap();
+    let opts = FinetuneOptions {
+        n_spurious: 2,
+        stages: vec![1, 2, 3],
+        ..FinetuneOptions::default()
+    }
+    .with_iterations(4);
+    let theta_r = rig.params().to_vec();
+    let (theta_t, rep) = finetune(&rig, &theta_r, tracker.as_ref(), &set, &caps, &opts).unwrap();
+    assert!(
+        rep.stages.iter().all(|s| s.stage != 1),
+        "stage 1 must be skipped for a black box"
+    );
+    assert_eq!(rep.stages.len(), 2);
+    for s in &rep.stages {
+        assert!(s.after.total() <= s.before.total() + 1e-12);
+        assert!(!s.loss.is_empty());
+    }
+    assert!(theta_t.iter().all(|x| x.is_finite()));
+}
+
+#[test]
+fn finetune_with_the_lbfgs_tracker_both_sources() {
+    let (rig, set, caps) = setup();
+    let tracker = facecal::tracker::tracker_from_spec("lbfgs").unwrap();
+    let theta_r = rig.params().to_vec();
+    for dv in [DvhatMode::ExactInverse, DvhatMode::Broyden] {
+        let opts = FinetuneOptions {
+            n_spurious: 2,
+            stages: vec![1, 2],
+            dvhat: Some(dv),
+            ..FinetuneOptions::default()
+        }
+        .with_iterations(3);
+        let (_, rep) = finetune(&rig, &theta_r, tracker.as_ref(), &set, &caps, &opts).unwrap();
+        assert_eq!(rep.stages.len(), 2, "{dv:?}");
+        for s in &rep.stages {
+            assert!(s.after.total() <= s.before.total() + 1e-12, "{dv:?}");
+        }
+    }
+    // An exact derivative cannot be asked of an inexact tracker.
+    let opts = FinetuneOptions {
+        dvhat: Some(DvhatMode::Exact),
+        ..FinetuneOptions::default()
+    };
+    assert!(finetune(&rig, &theta_r, tracker.as_ref(), &set, &caps, &opts).is_err());
+}
