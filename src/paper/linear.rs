@@ -67,6 +67,26 @@ pub struct Gammas {
     pub g3: f64,
 }
 
+/// The γ1-only and γ2-only rows of Tables 1-2.
+const SINGLE_TERMS: [(&str, Gammas); 2] = [
+    (
+        "gamma1",
+        Gammas {
+            g1: 1.0,
+            g2: 0.0,
+            g3: 0.0,
+        },
+    ),
+    (
+        "gamma2",
+        Gammas {
+            g1: 0.0,
+            g2: 1.0,
+            g3: 0.0,
+        },
+    ),
+];
+
 /// Where ∂v̂/∂θ comes from in a fit.
 #[derive(Clone, Debug)]
 pub enum DvMode {
@@ -702,24 +722,7 @@ pub fn run_all() -> Result<LinearReport> {
         })
     };
     table1.insert("direct".into(), row1(&direct, 0)?);
-    for (key, g) in [
-        (
-            "gamma1",
-            Gammas {
-                g1: 1.0,
-                g2: 0.0,
-                g3: 0.0,
-            },
-        ),
-        (
-            "gamma2",
-            Gammas {
-                g1: 0.0,
-                g2: 1.0,
-                g3: 0.0,
-            },
-        ),
-    ] {
+    for (key, g) in SINGLE_TERMS {
         let f = p1(g).fit(&IDENTITY, &DvMode::None, &lm, &lstop, 0)?;
         table1.insert(key.into(), row1(&f.theta, f.iters)?);
     }
@@ -746,24 +749,7 @@ pub fn run_all() -> Result<LinearReport> {
     };
     let mut table2 = std::collections::BTreeMap::new();
     table2.insert("direct".into(), row2(&a4, 0)?);
-    for (key, g) in [
-        (
-            "gamma1",
-            Gammas {
-                g1: 1.0,
-                g2: 0.0,
-                g3: 0.0,
-            },
-        ),
-        (
-            "gamma2",
-            Gammas {
-                g1: 0.0,
-                g2: 1.0,
-                g3: 0.0,
-            },
-        ),
-    ] {
+    for (key, g) in SINGLE_TERMS {
         let f = p2(g).fit(&IDENTITY, &DvMode::None, &lm, &lstop, 0)?;
         table2.insert(key.into(), row2(&f.theta, f.iters)?);
     }
