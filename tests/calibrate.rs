@@ -167,3 +167,51 @@ fn augment_finds_injected_mistakes_and_proper_beats_naive_on_held_out_rom() {
     );
     assert!(e_proper < e_naive, "proper {e_proper} vs naive {e_naive}");
 }
+
+#[test]
+fn mask_mistakes_drops_the_mistaken_regions() {
+    let c = case(3);
+    let mut rig = c.rig.clone();
+    let rep = calibrate(
+        &mut rig,
+        &c.set,
+        &c.captures,
+        &CalibrateOptions {
+            mask_mistakes: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    for m in &c.mistakes {
+        let r = rep
+            .expressions
+            .iter()
+            .find(|r| r.name == m.expression)
+            .unwrap();
+        assert!(
+            r.spurious.iter().any(|(n, _)| *n == m.control),
+            "{m:?} not reported: {:?}",
+            r.spurious
+        );
+        let e = c
+            .set
+            .expressions
+            .iter()
+            .find(|e| e.name == m.expression)
+            .unwrap();
+        let full = e.mask.as_ref().map_or(c.rig.n_points(), |v| v.len());
+        assert!(r.mask_points <= full, "{}: mask grew", r.name);
+    }
+    // The masked error still drops for every expression.
+    for (e, r) in c.set.expressions.iter().zip(&rep.expressions) {
+        if e.controls.iter().any(|v| *v != 0.0) {
+            assert!(
+                r.masked_after <= r.masked_before,
+                "{}: {} → {}",
+                r.name,
+                r.masked_before,
+                r.masked_after
+            );
+        }
+    }
+}
