@@ -1,7 +1,7 @@
 //! `facecal demo`: the whole pipeline on the embedded demo rig (or `--rig`), in under a minute.
 
 use crate::demo::{self, DemoOptions};
-use crate::io::gltf::{write_gltf, write_gltf_dyn, GltfAnimation, Interpolation};
+use crate::io::gltf::{write_gltf_dyn, write_gltf_with, GltfAnimation, Interpolation};
 use crate::io::{AnyRig, RigFile};
 use crate::rig::{demo::demo_rig, Rig};
 use crate::synth::{Performer, SynthOptions};
@@ -76,7 +76,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             fps: 30.0,
             interpolation: Interpolation::Linear,
         };
-        crate::io::gltf::write_gltf_with(&glb, &target, Some(&anim))?;
+        write_gltf_with(&glb, &target, Some(&anim))?;
     } else {
         let anim = GltfAnimation {
             frames: &res.speech_controls,
@@ -85,7 +85,6 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         };
         write_gltf_dyn(&glb, template, Some(&anim))?;
     }
-    let _ = write_gltf;
     let json = serde_json::to_value(&res)?;
     let report = a.output.join("demo.json");
     let text = serde_json::to_string_pretty(&json)?;

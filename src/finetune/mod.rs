@@ -379,11 +379,8 @@ impl Problem<'_> {
                             )
                         }
                     };
-                    // Into the coordinates of `train`.
-                    let mut full = vec![0.0; 0];
-                    full.resize(self.theta_r.len(), 0.0);
-                    sub.scatter(&gk, &mut full);
-                    Ok((loss, train.gather(&full)))
+                    // Into the coordinates of `train` (never through a full-θ vector).
+                    Ok((loss, sub.repack(&gk, &train)))
                 })
                 .collect();
             // Mean over expressions (PyTorch's default reduction), so the learning rate does

@@ -122,6 +122,28 @@ impl ParamSubset {
             k += b.len();
         }
     }
+    /// Re-packs `packed` (entries of `self`) into the packed coordinates of `to`, which must
+    /// contain `self`; entries of `to` outside `self` are 0. Costs |to|, not the full θ.
+    pub fn repack(&self, packed: &[f64], to: &ParamSubset) -> Vec<f64> {
+        let mut out = vec![0.0; to.len];
+        let mut to_off = 0usize;
+        let mut ti = 0usize;
+        let mut k = 0usize;
+        for b in &self.blocks {
+            for idx in b.clone() {
+                // Advance to the block of `to` holding idx.
+                while ti < to.blocks.len() && to.blocks[ti].end <= idx {
+                    to_off += to.blocks[ti].len();
+                    ti += 1;
+                }
+                if ti < to.blocks.len() && to.blocks[ti].start <= idx {
+                    out[to_off + idx - to.blocks[ti].start] = packed[k];
+                }
+                k += 1;
+            }
+        }
+        out
+    }
     /// Writes the packed vector into the subset's entries of `full`.
     pub fn scatter(&self, packed: &[f64], full: &mut [f64]) {
         let mut k = 0;
@@ -331,5 +353,20 @@ pub trait Rig: Send + Sync {
     /// `&dyn Rig` to a `.rig` file for an external tracker). `None`: not recoverable.
     fn as_any(&self) -> Option<&dyn std::any::Any> {
         None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn repack_matches_scatter_then_gather() {
+        let to = ParamSubset::from_blocks(vec![2..6, 9..14, 20..22]);
+        let from = ParamSubset::from_blocks(vec![3..5, 10..13, 21..22]);
+        let packed: Vec<f64> = (0..from.len()).map(|i| i as f64 + 1.0).collect();
+        let mut full = vec![0.0; 30];
+        from.scatter(&packed, &mut full);
+        assert_eq!(from.repack(&packed, &to), to.gather(&full));
     }
 }
