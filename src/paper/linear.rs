@@ -545,22 +545,23 @@ struct PerturbedTables {
     sweeps: Vec<Vec<f64>>,
 }
 
+/// The γ1-only problem of Tables 3-6: the first three columns of C and V, θ_R = A.
+fn gamma1_problem(tracker: &dyn Tracker) -> Problem<'_> {
+    Problem {
+        tracker,
+        pairs: pairs(&C, &V, 3),
+        theta_r: A.to_vec(),
+        gammas: SINGLE_TERMS[0].1,
+        rig: square_rig(3),
+        dim: 3,
+    }
+}
+
 /// Tables 3-6 for one perturbed tracker.
 fn perturbed_tables(kind: PerturbKind) -> Result<PerturbedTables> {
     let tr = perturbed(kind);
     let power = if kind == PerturbKind::T1 { 1 } else { 2 };
-    let prob = Problem {
-        tracker: &tr,
-        pairs: pairs(&C, &V, 3),
-        theta_r: A.to_vec(),
-        gammas: Gammas {
-            g1: 1.0,
-            g2: 0.0,
-            g3: 0.0,
-        },
-        rig: square_rig(3),
-        dim: 3,
-    };
+    let prob = gamma1_problem(&tr);
     let (m, stop) = gd_stop();
     let mut t34 = std::collections::BTreeMap::new();
     let mut t56 = std::collections::BTreeMap::new();
@@ -793,18 +794,7 @@ mod tests {
     #[test]
     fn steepest_descent_smoke() {
         let tr = perturbed(PerturbKind::T1);
-        let prob = Problem {
-            tracker: &tr,
-            pairs: pairs(&C, &V, 3),
-            theta_r: A.to_vec(),
-            gammas: Gammas {
-                g1: 1.0,
-                g2: 0.0,
-                g3: 0.0,
-            },
-            rig: square_rig(3),
-            dim: 3,
-        };
+        let prob = gamma1_problem(&tr);
         let (m, mut stop) = gd_stop();
         stop.max_iters = 30;
         let f = prob.fit(
