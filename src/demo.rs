@@ -3,9 +3,12 @@
 //! speech sequence with the generic, calibrated and fine-tuned rigs → retargeting to a second
 //! identity → metrics.
 
-use crate::calibrate::{align_capture, calibrate, static_points, CalibrateOptions};
+use crate::calibrate::{
+    align_capture, calibrate, static_points, CalibrateOptions, CalibrationReport,
+};
 use crate::error::Result;
 use crate::finetune::{finetune, FinetuneOptions, FinetuneReport};
+use crate::metrics::{self, Classes, EvalReport};
 use crate::rig::Rig;
 use crate::synth::{self, Performer, SynthOptions};
 use crate::track::{track_sequence, SequenceOptions};
@@ -27,13 +30,37 @@ pub struct RigScore {
     pub geometry_rms: f64,
 }
 
+/// The tracked result of one rig on one performance, with its full metrics.
+#[derive(Clone, Debug)]
+pub struct DemoRun {
+    /// "generic", "calibrated" or "fine-tuned".
+    pub rig: String,
+    /// "rom" or "speech".
+    pub performance: String,
+    /// Tracked controls (frames × controls).
+    pub controls: Vec<Vec<f64>>,
+    /// Metrics against the truth (Section 6.5), with the per-vertex geometry error.
+    pub eval: EvalReport,
+}
+
 /// Everything the demo computes.
 #[derive(Clone, Debug, Serialize)]
 pub struct DemoResult {
     /// Scores per rig and performance.
     pub scores: Vec<RigScore>,
+    /// Calibration report.
+    pub calibration: CalibrationReport,
     /// Fine-tuning report.
     pub finetune: FinetuneReport,
+    /// Control names (columns of the controls).
+    #[serde(skip)]
+    pub names: Vec<String>,
+    /// Every tracking run.
+    #[serde(skip)]
+    pub runs: Vec<DemoRun>,
+    /// Ground-truth controls of the range-of-motion performance.
+    #[serde(skip)]
+    pub rom_truth: Vec<Vec<f64>>,
     /// Tracked controls of the speech performance with the fine-tuned rig (for retargeting).
     #[serde(skip)]
     pub speech_controls: Vec<Vec<f64>>,
@@ -107,7 +134,7 @@ pub fn run(
     lap("synthetic performer", &mut seconds);
 
     let mut rig = template_clone;
-    calibrate(
+    let calibration = calibrate(
         rig.as_mut(),
         &set,
         &caps,
@@ -132,6 +159,7 @@ pub fn run(
     lap("fine-tuning", &mut seconds);
 
     let mut scores = Vec::new();
+    let mut runs_out = Vec::new();
     let mut speech_controls = Vec::new();
     let seq = SequenceOptions {
         align: true,
@@ -161,37 +189,40 @@ pub fn run(
         for (name, r, th_t, th_r, so) in runs {
             let (ctrl, _) = track_sequence(r, th_t, &tracker, frames, so)?;
             let rest = r.rest(th_r);
-            let (mut mae, mut cnt, mut smae, mut scnt, mut geo) = (0.0, 0usize, 0.0, 0usize, 0.0);
-            for ((c, tr), f) in ctrl.iter().zip(truth.iter()).zip(frames.iter()) {
-                for (a, b) in c.iter().zip(tr) {
-                    mae += (a - b).abs();
-                    cnt += 1;
-                    if *b == 0.0 {
-                        smae += a.abs();
-                        scnt += 1;
-                    }
-                }
-                let fa = align_capture(f, &rest, so.align_points.clone()).0;
-                let v = r.eval(c, th_r);
-                geo += v.iter().zip(&fa).map(|(x, y)| (x - y).powi(2)).sum::<f64>()
-                    / r.n_points() as f64;
-            }
+            let aligned: Vec<Vec<f64>> = frames
+                .iter()
+                .map(|f| align_capture(f, &rest, so.align_points.clone()).0)
+                .collect();
+            let names = r.control_names();
+            let mut eval = metrics::evaluate(names, &ctrl, truth, &Classes::by_prefix(names))?;
+            let geo = metrics::geometry_error(r, &ctrl, &aligned)?;
             scores.push(RigScore {
                 rig: name.into(),
                 performance: perf_name.into(),
-                control_mae: mae / cnt.max(1) as f64,
-                spurious_mae: smae / scnt.max(1) as f64,
-                geometry_rms: (geo / frames.len().max(1) as f64).sqrt(),
+                control_mae: eval.mae,
+                spurious_mae: eval.spurious.mae,
+                geometry_rms: (geo.rms_mean),
             });
+            eval.geometry = Some(geo);
             if perf_name == "speech" && name == "fine-tuned" {
-                speech_controls = ctrl;
+                speech_controls = ctrl.clone();
             }
+            runs_out.push(DemoRun {
+                rig: name.into(),
+                performance: perf_name.into(),
+                controls: ctrl,
+                eval,
+            });
         }
     }
     lap("tracking", &mut seconds);
     Ok(DemoResult {
         scores,
+        calibration,
         finetune: ft,
+        names: template.control_names().to_vec(),
+        runs: runs_out,
+        rom_truth,
         speech_controls,
         speech_truth,
         seconds,

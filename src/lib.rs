@@ -26,6 +26,7 @@ pub mod linalg;
 pub mod metrics;
 pub mod optim;
 pub mod paper;
+pub mod report;
 pub mod retarget;
 pub mod rig;
 pub mod synth;

@@ -140,6 +140,9 @@ pub struct GeometryError {
     pub rms_max: f64,
     /// Frame (0-based row) of the max.
     pub worst_frame: usize,
+    /// Mean over frames of each point's distance (for heat maps).
+    #[serde(skip)]
+    pub per_point: Vec<f64>,
 }
 
 /// Everything `facecal eval` reports.
@@ -315,19 +318,38 @@ pub fn geometry_error(
     let np = rig.n_points().max(1);
     let dim = (m / np).max(1);
     let theta = rig.params();
-    let rms: Vec<f64> = controls
-        .par_iter()
-        .zip(frames.par_iter())
-        .map(|(c, v)| {
-            let r = rig.eval(c, theta);
-            let s: f64 = r
-                .chunks(dim)
-                .zip(v.chunks(dim))
-                .map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>())
-                .sum();
-            (s / np as f64).sqrt()
+    // Chunks of frames in parallel, each summing its per-point distances in frame order, then
+    // the chunks in order: the same sums for any thread count.
+    const CHUNK: usize = 16;
+    let parts: Vec<(Vec<f64>, Vec<f64>)> = controls
+        .par_chunks(CHUNK)
+        .zip(frames.par_chunks(CHUNK))
+        .map(|(cs, vs)| {
+            let mut per_point = vec![0.0; np];
+            let mut rms = Vec::with_capacity(cs.len());
+            for (c, v) in cs.iter().zip(vs) {
+                let r = rig.eval(c, theta);
+                let mut s = 0.0;
+                for (k, (a, b)) in r.chunks(dim).zip(v.chunks(dim)).enumerate() {
+                    let d2: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
+                    s += d2;
+                    per_point[k] += d2.sqrt();
+                }
+                rms.push((s / np as f64).sqrt());
+            }
+            (rms, per_point)
         })
         .collect();
+    let mut rms = Vec::with_capacity(controls.len());
+    let mut per_point = vec![0.0; np];
+    for (r, p) in parts {
+        rms.extend(r);
+        for (a, b) in per_point.iter_mut().zip(p) {
+            *a += b;
+        }
+    }
+    let nf = controls.len().max(1) as f64;
+    per_point.iter_mut().for_each(|x| *x /= nf);
     let mut worst = 0;
     for (k, r) in rms.iter().enumerate() {
         if *r > rms[worst] {
@@ -342,6 +364,7 @@ pub fn geometry_error(
         },
         rms_max: rms.get(worst).copied().unwrap_or(0.0),
         worst_frame: worst,
+        per_point,
     })
 }
 

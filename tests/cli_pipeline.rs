@@ -51,6 +51,8 @@ fn pipeline_from_the_command_line() {
         &set,
         "-o",
         &p(d, "cal.rig"),
+        "--report",
+        &p(d, "report"),
     ]);
     let j: serde_json::Value = serde_json::from_str(&ok(&[
         "finetune",
@@ -64,6 +66,8 @@ fn pipeline_from_the_command_line() {
         &p(d, "track.rig"),
         "--iterations",
         "10",
+        "--report",
+        &p(d, "report"),
         "--json",
     ]))
     .unwrap();
@@ -94,6 +98,8 @@ fn pipeline_from_the_command_line() {
         "-o",
         &p(d, "rom.csv"),
         "--align",
+        "--report",
+        &p(d, "report"),
         "--json",
     ]))
     .unwrap();
@@ -112,10 +118,17 @@ fn pipeline_from_the_command_line() {
         &p(d, "rom.csv"),
         "--truth",
         &p(d, "perf/rom_truth.csv"),
+        "--rig",
+        &p(d, "cal.rig"),
+        "--frames",
+        &p(d, "perf/rom.npy"),
+        "--report",
+        &p(d, "report"),
         "--json",
     ]))
     .unwrap();
     assert!(ev.is_object());
+    check_report(&d.join("report"));
     ok(&[
         "retarget",
         "--controls",
@@ -137,6 +150,69 @@ fn pipeline_from_the_command_line() {
         &p(d, "x.csv"),
     ]);
     assert!(!out.status.success() && !d.join("x.csv").exists());
+}
+
+/// The shared report folder of the pipeline: one section per command, every image present and
+/// a real PNG, and `facecal report` re-renders deleted charts.
+fn check_report(r: &Path) {
+    let page = std::fs::read_to_string(r.join("index.html")).unwrap();
+    for (id, pngs) in [
+        (
+            "calibration",
+            &["calibration_masked.png", "calibration_whole.png"][..],
+        ),
+        (
+            "finetune",
+            &[
+                "finetune_stage1_primary.png",
+                "finetune_stage4_spurious.png",
+            ][..],
+        ),
+        ("track", &["track_controls.png"][..]),
+        (
+            "eval",
+            &[
+                "eval_per_control.png",
+                "eval_curves.png",
+                "eval_geometry_error.png",
+            ][..],
+        ),
+    ] {
+        assert!(page.contains(&format!("id=\"{id}\"")), "index lacks {id}");
+        for f in pngs {
+            assert!(page.contains(f), "index lacks {f}");
+            let img = image::open(r.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+            assert!(img.width() >= 300 && img.height() >= 200, "{f} is tiny");
+        }
+    }
+    std::fs::remove_file(r.join("eval_curves.png")).unwrap();
+    let out = ok(&["report", r.to_str().unwrap()]);
+    assert!(out.contains("4 sections"), "{out}");
+    assert!(r.join("eval_curves.png").exists());
+    // A folder without sections, and a file, are clear errors.
+    let empty = tempfile::tempdir().unwrap();
+    let e = facecal(&["report", empty.path().to_str().unwrap()]);
+    assert!(!e.status.success());
+    assert!(String::from_utf8_lossy(&e.stderr).contains("no report section"));
+    let e = facecal(&["report", r.join("index.html").to_str().unwrap()]);
+    assert!(!e.status.success());
+    assert!(String::from_utf8_lossy(&e.stderr).contains("not a folder"));
+}
+
+/// Mean of R+G over the non-white pixels of one panel of a heat map: viridis gets brighter
+/// with the value, so this orders panels by their error.
+fn panel_brightness(img: &image::RgbImage, x0: u32, x1: u32) -> f64 {
+    let (mut s, mut n) = (0.0, 0usize);
+    for y in 50..img.height() - 40 {
+        for x in x0..x1 {
+            let p = img.get_pixel(x, y).0;
+            if p != [255, 255, 255] {
+                s += p[0] as f64 + p[1] as f64;
+                n += 1;
+            }
+        }
+    }
+    s / n.max(1) as f64
 }
 
 #[test]
@@ -175,4 +251,33 @@ fn demo_prints_the_three_rigs() {
         score("calibrated") < score("generic"),
         "calibration must beat the generic rig"
     );
+    // The report shows what the numbers say: the generic rig's heat-map panel is the
+    // brightest (largest geometry error), and every figure of the page exists.
+    let page = std::fs::read_to_string(tmp.path().join("index.html")).unwrap();
+    for id in ["demo", "calibration", "finetune"] {
+        assert!(page.contains(&format!("id=\"{id}\"")), "index lacks {id}");
+    }
+    for f in page.split("src=\"").skip(1) {
+        let f = &f[..f.find('"').unwrap()];
+        assert!(tmp.path().join(f).exists(), "{f} missing");
+    }
+    let geo = |rig: &str| -> f64 {
+        j["scores"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["rig"] == rig && s["performance"] == "rom")
+            .unwrap()["geometry_rms"]
+            .as_f64()
+            .unwrap()
+    };
+    let img = image::open(tmp.path().join("demo_rom_heatmap.png"))
+        .unwrap()
+        .to_rgb8();
+    // Three 360-px panels side by side.
+    let b: Vec<f64> = (0..3)
+        .map(|k| panel_brightness(&img, 360 * k, 360 * (k + 1)))
+        .collect();
+    assert!(geo("generic") > geo("calibrated"));
+    assert!(b[0] > b[1] && b[0] > b[2], "heat map brightness {b:?}");
 }

@@ -35,7 +35,7 @@ pub struct CalibrateArgs {
     /// TOML file of calibration options (any field of `CalibrateOptions`).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Folder for the report (report.json, errors.csv).
+    /// Report folder: calibration.json, calibration.csv, bar charts and index.html.
     #[arg(long)]
     pub report: Option<PathBuf>,
     /// Print the report as JSON.
@@ -164,6 +164,9 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     if let Some(dir) = &a.report {
         write_report(dir, &report)?;
     }
+    super::add_report(a.report.as_deref(), |_| {
+        Ok(crate::report::sections::calibration(&report, secs))
+    })?;
     if a.json {
         let mut j = serde_json::to_value(&report)?;
         j["seconds"] = serde_json::json!(secs);

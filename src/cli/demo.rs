@@ -93,13 +93,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         w.write_all(text.as_bytes())
             .map_err(|e| crate::Error::io(&report, e))
     })?;
-    let html = a.output.join("index.html");
-    let page = html_page(&res);
-    crate::io::atomic_write(&html, |w| {
-        use std::io::Write;
-        w.write_all(page.as_bytes())
-            .map_err(|e| crate::Error::io(&html, e))
-    })?;
+    let html = write_report(&a.output, &res, template, t0.elapsed().as_secs_f64())?;
     if a.json {
         println!("{text}");
         return Ok(());
@@ -135,29 +129,165 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn html_page(r: &demo::DemoResult) -> String {
-    let mut rows = String::new();
-    for s in &r.scores {
-        rows.push_str(&format!(
-            "<tr><td>{}</td><td>{}</td><td>{:.4}</td><td>{:.4}</td><td>{:.4}</td></tr>\n",
-            s.performance, s.rig, s.control_mae, s.spurious_mae, s.geometry_rms
-        ));
+/// The demo's report: its own section (scores, curves, heat maps) plus the calibration and
+/// fine-tuning sections, in `dir/index.html`.
+fn write_report(
+    dir: &std::path::Path,
+    res: &demo::DemoResult,
+    template: &dyn Rig,
+    secs: f64,
+) -> anyhow::Result<PathBuf> {
+    use crate::report::{sections, BarSeries, Bars, Chart, Figure, Report, Section, Table};
+    let r = Report::create(dir)?;
+    let rigs = ["generic", "calibrated", "fine-tuned"];
+    let takes = ["rom", "speech"];
+    let score = |rig: &str, take: &str, f: fn(&demo::RigScore) -> f64| {
+        res.scores
+            .iter()
+            .find(|s| s.rig == rig && s.performance == take)
+            .map_or(f64::NAN, f)
+    };
+    let bars = |title: &str, y: &str, f: fn(&demo::RigScore) -> f64| {
+        Chart::Bars(Bars {
+            title: title.into(),
+            y_label: y.into(),
+            categories: takes.iter().map(|t| t.to_string()).collect(),
+            series: rigs
+                .iter()
+                .map(|rig| BarSeries {
+                    name: rig.to_string(),
+                    values: takes.iter().map(|t| score(rig, t, f)).collect(),
+                })
+                .collect(),
+        })
+    };
+    let run = |rig: &str, take: &str| {
+        res.runs
+            .iter()
+            .find(|x| x.rig == rig && x.performance == take)
+    };
+    let mut figures = vec![
+        Figure {
+            file: "demo_control_mae.png".into(),
+            caption: "Semantic error: control MAE against the ground truth, per performance and \
+                      tracking rig (lower is better)."
+                .into(),
+            chart: Some(bars("Control MAE", "mean absolute control error", |s| {
+                s.control_mae
+            })),
+        },
+        Figure {
+            file: "demo_geometry.png".into(),
+            caption: "Geometry error of R(T(v; θ_T); θ_R) against the frames (mean per-frame RMS \
+                      per vertex)."
+                .into(),
+            chart: Some(bars("Geometry RMS", "RMS per-vertex distance", |s| {
+                s.geometry_rms
+            })),
+        },
+    ];
+    for take in takes {
+        let runs: Vec<(&str, &[Vec<f64>])> = rigs
+            .iter()
+            .filter_map(|rig| run(rig, take).map(|x| (*rig, x.controls.as_slice())))
+            .collect();
+        let truth = if take == "rom" {
+            &res.rom_truth
+        } else {
+            &res.speech_truth
+        };
+        figures.push(Figure {
+            file: format!("demo_{take}_curves.png"),
+            caption: format!(
+                "{take}: control curves of the three tracking rigs (solid) and the truth (dashed), \
+                 for the controls with the largest errors."
+            ),
+            chart: Some(Chart::Curves(sections::control_curves(
+                &format!("{take}: tracked vs truth"),
+                &res.names,
+                &runs,
+                Some(truth),
+                9,
+            ))),
+        });
+        let panels: Vec<(&str, Vec<f64>)> = rigs
+            .iter()
+            .filter_map(|rig| {
+                run(rig, take)
+                    .and_then(|x| x.eval.geometry.as_ref())
+                    .map(|g| (*rig, g.per_point.clone()))
+            })
+            .collect();
+        figures.extend(sections::heatmap_figure(
+            &r,
+            &format!("demo_{take}_heatmap.png"),
+            &format!("{take}: geometry error per vertex"),
+            template,
+            template.params(),
+            &panels,
+        )?);
     }
-    let mut stages = String::new();
-    for s in &r.finetune.stages {
-        stages.push_str(&format!(
-            "<tr><td>{}</td><td>{:.4}</td><td>{:.4}</td></tr>\n",
-            s.stage,
-            s.before.total(),
-            s.after.total()
-        ));
-    }
-    format!(
-        "<!doctype html><html><head><meta charset=\"utf-8\"><title>facecal demo</title>\
-<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:4px 10px;text-align:right}}</style></head><body>\
-<h1>facecal demo</h1><p>Synthetic performer → calibration → fine-tuning → tracking → retargeting (retarget_speech.glb).</p>\
-<h2>Tracking errors</h2><table><tr><th>take</th><th>rig</th><th>control MAE</th><th>spurious MAE</th><th>geometry RMS</th></tr>{rows}</table>\
-<h2>Fine-tuning (Simon-Says control error)</h2><table><tr><th>stage</th><th>before</th><th>after</th></tr>{stages}</table>\
-<p>Raw numbers: demo.json</p></body></html>"
-    )
+    let rows = res
+        .scores
+        .iter()
+        .map(|s| {
+            vec![
+                s.performance.clone(),
+                s.rig.clone(),
+                format!("{:.4}", s.control_mae),
+                format!("{:.4}", s.spurious_mae),
+                format!("{:.4}", s.geometry_rms),
+            ]
+        })
+        .collect();
+    let mut key_numbers: Vec<(String, String)> = res
+        .scores
+        .iter()
+        .map(|s| {
+            (
+                format!("{} control MAE, {}", s.performance, s.rig),
+                format!("{:.4}", s.control_mae),
+            )
+        })
+        .collect();
+    key_numbers.push(("total seconds".into(), format!("{secs:.1}")));
+    let demo = Section {
+        id: "demo".into(),
+        order: 0,
+        title: "facecal demo: generic vs calibrated vs fine-tuned".into(),
+        command: crate::report::command_line(),
+        key_numbers,
+        tables: vec![
+            Table {
+                title: "Tracking errors".into(),
+                header: ["take", "rig", "control MAE", "spurious MAE", "geometry RMS"]
+                    .map(String::from)
+                    .to_vec(),
+                rows,
+            },
+            Table {
+                title: "Seconds per step".into(),
+                header: vec!["step".into(), "seconds".into()],
+                rows: res
+                    .seconds
+                    .iter()
+                    .map(|(k, v)| vec![k.clone(), format!("{v:.2}")])
+                    .collect(),
+            },
+        ],
+        figures,
+    };
+    r.add(&sections::calibration(
+        &res.calibration,
+        lap(res, "calibration"),
+    ))?;
+    r.add(&sections::finetune(&res.finetune, lap(res, "fine-tuning")))?;
+    Ok(r.add(&demo)?)
+}
+
+fn lap(res: &demo::DemoResult, step: &str) -> f64 {
+    res.seconds
+        .iter()
+        .find(|(k, _)| k == step)
+        .map_or(0.0, |(_, v)| *v)
 }

@@ -25,6 +25,9 @@ pub struct EvalArgs {
     /// TOML `tweakers = ["name", …]` (default: names starting with `tweak`).
     #[arg(long)]
     pub classes: Option<PathBuf>,
+    /// Report folder: per-control bars, curves tracked vs truth, geometry heat map, index.html.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -153,6 +156,28 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             .collect();
         report.geometry = Some(metrics::geometry_error(r, &full, &geo)?);
     }
+    super::add_report(a.report.as_deref(), |rep| {
+        let mut s = crate::report::sections::eval(
+            "eval",
+            "Metrics against the ground truth (Section 6.5)",
+            &report,
+            &tracked.names,
+            &tracked.frames,
+            &truth_frames,
+        );
+        if let (Some(r), Some(g)) = (rig, &report.geometry) {
+            let fig = crate::report::sections::heatmap_figure(
+                rep,
+                "eval_geometry_error.png",
+                "Geometry error",
+                r,
+                r.params(),
+                &[("R(c)", g.per_point.clone())],
+            )?;
+            s.figures.extend(fig);
+        }
+        Ok(s)
+    })?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

@@ -39,6 +39,9 @@ pub struct FinetuneArgs {
     /// TOML file of fine-tuning options (any field of `FinetuneOptions`).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Report folder: per-stage charts and index.html (shared with other commands).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -91,6 +94,9 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         "settings": serde_json::to_value(&opts)?,
     });
     file.save(&a.output)?;
+    super::add_report(a.report.as_deref(), |_| {
+        Ok(crate::report::sections::finetune(&report, secs))
+    })?;
     if a.json {
         let mut j = serde_json::to_value(&report)?;
         j["seconds"] = serde_json::json!(secs);

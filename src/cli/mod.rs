@@ -6,6 +6,7 @@ pub mod demo;
 pub mod eval;
 pub mod finetune;
 pub mod paper;
+pub mod report;
 pub mod retarget;
 pub mod rig;
 pub mod synth;
@@ -48,6 +49,8 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Drive a target rig with tracked controls (glTF animation, OBJ frames, controls).
     Retarget(retarget::RetargetArgs),
+    /// Re-render the charts and index.html of a report folder (`--report DIR` of the commands).
+    Report(report::ReportArgs),
 }
 
 /// Runs the parsed command.
@@ -62,5 +65,20 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Synth(c) => synth::run(c),
         Command::Eval(a) => eval::run(a),
         Command::Retarget(a) => retarget::run(a),
+        Command::Report(a) => report::run(a),
     }
+}
+
+/// Adds a command's section to the report folder `dir` (if given) and says where it is.
+pub(crate) fn add_report(
+    dir: Option<&std::path::Path>,
+    section: impl FnOnce(&crate::report::Report) -> crate::Result<crate::report::Section>,
+) -> anyhow::Result<()> {
+    if let Some(dir) = dir {
+        let r = crate::report::Report::create(dir)?;
+        let s = section(&r)?;
+        let index = r.add(&s)?;
+        eprintln!("report: {}", index.display());
+    }
+    Ok(())
 }

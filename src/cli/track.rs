@@ -33,6 +33,9 @@ pub struct TrackArgs {
     /// number of threads).
     #[arg(long, default_value_t = 32)]
     pub chunk: usize,
+    /// Report folder: control curves, geometry-error heat map and index.html.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -72,6 +75,23 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
         let flat: Vec<f64> = controls.iter().flatten().copied().collect();
         io::npy::write_npy_f64(p, &[controls.len(), rig.n_controls()], &flat)?;
     }
+    super::add_report(a.report.as_deref(), |r| {
+        let mut s = crate::report::sections::track(rig.control_names(), &controls, &summary);
+        if !a.align {
+            // R(T(v; θ_T); θ_R) against the frames, per vertex.
+            let g = crate::metrics::geometry_error(rig, &controls, &frames)?;
+            let fig = crate::report::sections::heatmap_figure(
+                r,
+                "track_geometry_error.png",
+                "Geometry error of the tracked frames",
+                rig,
+                rig.params(),
+                &[("R(T(v))", g.per_point)],
+            )?;
+            s.figures.extend(fig);
+        }
+        Ok(s)
+    })?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

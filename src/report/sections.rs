@@ -1,0 +1,483 @@
+//! The report sections of the pipeline's commands, built from their library reports.
+
+use super::raster::{render_heatmaps, HeatPanel};
+use super::{BarSeries, Bars, Chart, Curves, Figure, LineSeries, Panel, Report, Section, Table};
+use crate::calibrate::CalibrationReport;
+use crate::error::Result;
+use crate::finetune::FinetuneReport;
+use crate::metrics::EvalReport;
+use crate::rig::Rig;
+use crate::track::SequenceSummary;
+
+fn f4(x: f64) -> String {
+    format!("{x:.4}")
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 {
+        0.0
+    } else {
+        s / n as f64
+    }
+}
+
+/// Simon-Says calibration (`facecal calibrate --report`): per-expression geometry error
+/// before/after, masked and whole, and the spurious controls that c⁺ found.
+pub fn calibration(r: &CalibrationReport, seconds: f64) -> Section {
+    let names: Vec<String> = r.expressions.iter().map(|e| e.name.clone()).collect();
+    let bars = |title: &str, b: fn(&crate::calibrate::ExpressionReport) -> (f64, f64)| {
+        Chart::Bars(Bars {
+            title: title.into(),
+            y_label: "RMS per-vertex error".into(),
+            categories: names.clone(),
+            series: vec![
+                BarSeries {
+                    name: "before".into(),
+                    values: r.expressions.iter().map(|e| b(e).0).collect(),
+                },
+                BarSeries {
+                    name: "after".into(),
+                    values: r.expressions.iter().map(|e| b(e).1).collect(),
+                },
+            ],
+        })
+    };
+    let rows = r
+        .expressions
+        .iter()
+        .map(|e| {
+            let sp: Vec<String> = e
+                .spurious
+                .iter()
+                .map(|(n, v)| format!("{n}={v:.2}"))
+                .collect();
+            vec![
+                e.name.clone(),
+                f4(e.masked_before),
+                f4(e.masked_after),
+                f4(e.whole_before),
+                f4(e.whole_after),
+                e.mask_points.to_string(),
+                e.alignment
+                    .as_ref()
+                    .map_or("-".into(), |a| format!("{:.3}°", a.rotation_deg)),
+                sp.join(" "),
+            ]
+        })
+        .collect();
+    Section {
+        id: "calibration".into(),
+        order: 10,
+        title: "Simon-Says calibration (Eq. 33)".into(),
+        command: super::command_line(),
+        key_numbers: vec![
+            ("solve".into(), r.method.clone()),
+            ("free parameters".into(), r.free_parameters.to_string()),
+            (
+                "mean masked error before → after".into(),
+                format!(
+                    "{} → {}",
+                    f4(mean(r.expressions.iter().map(|e| e.masked_before))),
+                    f4(mean(r.expressions.iter().map(|e| e.masked_after)))
+                ),
+            ),
+            (
+                "neutral replaced by the capture".into(),
+                r.neutral_replaced.to_string(),
+            ),
+            ("seconds".into(), format!("{seconds:.2}")),
+        ],
+        tables: vec![Table {
+            title: "Per expression".into(),
+            header: [
+                "expression",
+                "masked before",
+                "masked after",
+                "whole before",
+                "whole after",
+                "mask points",
+                "alignment",
+                "spurious (c⁺)",
+            ]
+            .map(String::from)
+            .to_vec(),
+            rows,
+        }],
+        figures: vec![
+            Figure {
+                file: "calibration_masked.png".into(),
+                caption: "Masked geometry error per expression, before and after calibration \
+                          (what Eq. 33 minimises)."
+                    .into(),
+                chart: Some(bars("Masked error per expression", |e| {
+                    (e.masked_before, e.masked_after)
+                })),
+            },
+            Figure {
+                file: "calibration_whole.png".into(),
+                caption: "Whole-face geometry error per expression. Outside the masks the \
+                          calibrated rig is not asked to match the capture, so it may stay high."
+                    .into(),
+                chart: Some(bars("Whole-face error per expression", |e| {
+                    (e.whole_before, e.whole_after)
+                })),
+            },
+        ],
+    }
+}
+
+/// Tracker fine-tuning (`facecal finetune --report`): per stage, the primary and spurious
+/// control errors per expression before/after (Figures 8-15) and the loss curves.
+pub fn finetune(r: &FinetuneReport, seconds: f64) -> Section {
+    let mut figures = Vec::new();
+    let mut rows = Vec::new();
+    for s in &r.stages {
+        for (kind, b, a) in [
+            ("primary", &s.before.primary, &s.after.primary),
+            ("spurious", &s.before.spurious, &s.after.spurious),
+        ] {
+            figures.push(Figure {
+                file: format!("finetune_stage{}_{kind}.png", s.stage),
+                caption: format!(
+                    "Stage {}: {kind} control error ‖T(v⁺) − c⁺‖ per expression, before and after{}.",
+                    s.stage,
+                    if s.reverted {
+                        " (the stage raised the error and was reverted)"
+                    } else {
+                        ""
+                    }
+                ),
+                chart: Some(Chart::Bars(Bars {
+                    title: format!("Stage {}: {kind} control error", s.stage),
+                    y_label: "L2 control error".into(),
+                    categories: s.before.names.clone(),
+                    series: vec![
+                        BarSeries {
+                            name: "before".into(),
+                            values: b.clone(),
+                        },
+                        BarSeries {
+                            name: "after".into(),
+                            values: a.clone(),
+                        },
+                    ],
+                })),
+            });
+        }
+        rows.push(vec![
+            s.stage.to_string(),
+            f4(s.before.total()),
+            f4(s.after.total()),
+            f4(s.before.primary.iter().map(|x| x * x).sum::<f64>().sqrt()),
+            f4(s.after.primary.iter().map(|x| x * x).sum::<f64>().sqrt()),
+            f4(s.before.spurious.iter().map(|x| x * x).sum::<f64>().sqrt()),
+            f4(s.after.spurious.iter().map(|x| x * x).sum::<f64>().sqrt()),
+            s.loss.len().to_string(),
+            s.reverted.to_string(),
+            s.spurious_controls.join(" "),
+        ]);
+    }
+    let loss_panels: Vec<Panel> = r
+        .stages
+        .iter()
+        .filter(|s| !s.loss.is_empty())
+        .map(|s| Panel {
+            title: format!("stage {}", s.stage),
+            series: vec![LineSeries {
+                name: "loss".into(),
+                y: s.loss.clone(),
+                color: 0,
+                dashed: false,
+            }],
+        })
+        .collect();
+    if !loss_panels.is_empty() {
+        figures.push(Figure {
+            file: "finetune_loss.png".into(),
+            caption: "Fine-tuning loss (Eq. 35) per iteration of each stage.".into(),
+            chart: Some(Chart::Curves(Curves {
+                title: "Loss per iteration".into(),
+                x_label: "iteration".into(),
+                panels: loss_panels,
+            })),
+        });
+    }
+    let (first, last) = (r.stages.first(), r.stages.last());
+    Section {
+        id: "finetune".into(),
+        order: 20,
+        title: "Tracker fine-tuning (Eq. 35, four stages)".into(),
+        command: super::command_line(),
+        key_numbers: vec![
+            (
+                "Simon-Says control error, start → end".into(),
+                format!(
+                    "{} → {}",
+                    first.map_or("-".into(), |s| f4(s.before.total())),
+                    last.map_or("-".into(), |s| f4(s.after.total()))
+                ),
+            ),
+            ("stages".into(), r.stages.len().to_string()),
+            ("seconds".into(), format!("{seconds:.2}")),
+        ],
+        tables: vec![Table {
+            title: "Per stage (L2 over expressions)".into(),
+            header: [
+                "stage",
+                "total before",
+                "total after",
+                "primary before",
+                "primary after",
+                "spurious before",
+                "spurious after",
+                "iterations",
+                "reverted",
+                "spurious controls",
+            ]
+            .map(String::from)
+            .to_vec(),
+            rows,
+        }],
+        figures,
+    }
+}
+
+/// Small multiples of per-frame control curves: for each picked control, one line per run
+/// (solid) and the truth (dashed) if given. Picks the `k` controls with the largest error
+/// against the truth (or the largest activity without truth).
+pub fn control_curves(
+    title: &str,
+    names: &[String],
+    runs: &[(&str, &[Vec<f64>])],
+    truth: Option<&[Vec<f64>]>,
+    k: usize,
+) -> Curves {
+    let n = names.len();
+    let score = |j: usize| -> f64 {
+        runs.iter()
+            .map(|(_, f)| {
+                f.iter()
+                    .enumerate()
+                    .map(|(t, row)| {
+                        let g = truth.and_then(|tr| tr.get(t)).map_or(0.0, |r| r[j]);
+                        let v = row.get(j).copied().unwrap_or(0.0);
+                        if truth.is_some() {
+                            (v - g).abs() + 0.5 * g.abs()
+                        } else {
+                            v.abs()
+                        }
+                    })
+                    .filter(|x| x.is_finite())
+                    .sum::<f64>()
+            })
+            .sum()
+    };
+    let scores: Vec<f64> = (0..n).map(score).collect();
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+    order.truncate(k);
+    let panels = order
+        .iter()
+        .map(|&j| {
+            let mut series: Vec<LineSeries> = runs
+                .iter()
+                .enumerate()
+                .map(|(ri, (name, f))| LineSeries {
+                    name: (*name).into(),
+                    y: f.iter()
+                        .map(|r| r.get(j).copied().unwrap_or(f64::NAN))
+                        .collect(),
+                    color: ri,
+                    dashed: false,
+                })
+                .collect();
+            if let Some(tr) = truth {
+                series.push(LineSeries {
+                    name: "truth".into(),
+                    y: tr
+                        .iter()
+                        .map(|r| r.get(j).copied().unwrap_or(f64::NAN))
+                        .collect(),
+                    color: 7,
+                    dashed: true,
+                });
+            }
+            Panel {
+                title: names[j].clone(),
+                series,
+            }
+        })
+        .collect();
+    Curves {
+        title: title.into(),
+        x_label: "frame".into(),
+        panels,
+    }
+}
+
+/// Tracking (`facecal track --report`): the summary and the curves of the most active controls.
+pub fn track(names: &[String], controls: &[Vec<f64>], s: &SequenceSummary) -> Section {
+    let failed: Vec<String> = s
+        .failed
+        .iter()
+        .map(|(f, why)| format!("{f}: {why}"))
+        .collect();
+    Section {
+        id: "track".into(),
+        order: 30,
+        title: "Tracking".into(),
+        command: super::command_line(),
+        key_numbers: vec![
+            ("frames".into(), s.frames.to_string()),
+            ("frames per second".into(), format!("{:.0}", s.fps)),
+            (
+                "mean / max squared residual per point".into(),
+                format!("{:.3e} / {:.3e}", s.mean_residual, s.max_residual),
+            ),
+            ("restarted frames".into(), format!("{:?}", s.restarted)),
+            (
+                "failed frames (replaced by their neighbours)".into(),
+                if failed.is_empty() {
+                    "none".into()
+                } else {
+                    failed.join("; ")
+                },
+            ),
+        ],
+        tables: vec![],
+        figures: vec![Figure {
+            file: "track_controls.png".into(),
+            caption: "Tracked control curves of the most active controls.".into(),
+            chart: Some(Chart::Curves(control_curves(
+                "Tracked controls",
+                names,
+                &[("tracked", controls)],
+                None,
+                9,
+            ))),
+        }],
+    }
+}
+
+/// Metrics against the ground truth (`facecal eval --report`, and the demo's runs).
+pub fn eval(
+    id: &str,
+    title: &str,
+    r: &EvalReport,
+    names: &[String],
+    tracked: &[Vec<f64>],
+    truth: &[Vec<f64>],
+) -> Section {
+    let mut per: Vec<&crate::metrics::ControlMetrics> = r.per_control.iter().collect();
+    per.sort_by(|a, b| b.mae.total_cmp(&a.mae));
+    per.truncate(40);
+    let mut key_numbers = vec![
+        (
+            "frames × controls".into(),
+            format!("{} × {}", r.frames, r.controls),
+        ),
+        ("control MAE".into(), f4(r.mae)),
+        ("control L2 per frame".into(), f4(r.l2)),
+        ("primary entries MAE (truth ≠ 0)".into(), f4(r.primary.mae)),
+        (
+            "spurious entries MAE (truth = 0)".into(),
+            f4(r.spurious.mae),
+        ),
+        (
+            "tweaker controls MAE".into(),
+            format!("{} ({} tweakers)", f4(r.tweaker_controls.mae), r.n_tweakers),
+        ),
+        (
+            "active controls per frame, tracked / truth".into(),
+            format!("{:.2} / {:.2}", r.sparsity_tracked, r.sparsity_truth),
+        ),
+        ("false activations".into(), r.false_activations.to_string()),
+    ];
+    if let Some(g) = &r.geometry {
+        key_numbers.push((
+            "geometry RMS per vertex, mean / max (frame)".into(),
+            format!("{} / {} ({})", f4(g.rms_mean), f4(g.rms_max), g.worst_frame),
+        ));
+    }
+    Section {
+        id: id.into(),
+        order: 40,
+        title: title.into(),
+        command: super::command_line(),
+        key_numbers,
+        tables: vec![],
+        figures: vec![
+            Figure {
+                file: format!("{id}_per_control.png"),
+                caption: "Mean absolute error per control (the 40 largest).".into(),
+                chart: Some(Chart::Bars(Bars {
+                    title: "MAE per control".into(),
+                    y_label: "mean absolute error".into(),
+                    categories: per.iter().map(|c| c.name.clone()).collect(),
+                    series: vec![BarSeries {
+                        name: "MAE".into(),
+                        values: per.iter().map(|c| c.mae).collect(),
+                    }],
+                })),
+            },
+            Figure {
+                file: format!("{id}_curves.png"),
+                caption: "Per-frame control curves, tracked (solid) vs truth (dashed), for the \
+                          controls with the largest error."
+                    .into(),
+                chart: Some(Chart::Curves(control_curves(
+                    "Tracked vs truth",
+                    names,
+                    &[("tracked", tracked)],
+                    Some(truth),
+                    9,
+                ))),
+            },
+        ],
+    }
+}
+
+/// Renders a geometry-error heat map (one panel per (name, per-vertex values), drawn on the
+/// rig's rest shape under θ) into the report folder and returns its figure. None when the rig
+/// has no mesh (e.g. joint-DOF outputs).
+pub fn heatmap_figure(
+    report: &Report,
+    file: &str,
+    title: &str,
+    rig: &dyn Rig,
+    theta: &[f64],
+    panels: &[(&str, Vec<f64>)],
+) -> Result<Option<Figure>> {
+    let Some(topo) = rig.topology() else {
+        return Ok(None);
+    };
+    let rest = rig.rest(theta);
+    if rest.len() != 3 * rig.n_points() {
+        return Ok(None);
+    }
+    let tris = topo.triangles();
+    let vmax = panels
+        .iter()
+        .flat_map(|(_, v)| v.iter().copied())
+        .filter(|x| x.is_finite())
+        .fold(0.0, f64::max);
+    let hp: Vec<HeatPanel> = panels
+        .iter()
+        .map(|(name, v)| HeatPanel {
+            name,
+            points: &rest,
+            values: v,
+        })
+        .collect();
+    let png = render_heatmaps(title, &tris, &hp, vmax, "distance", 360)?;
+    report.write_image(file, &png)?;
+    Ok(Some(Figure {
+        file: file.into(),
+        caption: format!(
+            "{title}: mean per-vertex distance of R(T(v)) to the frames, on the rest shape \
+             (front view, shared colour scale 0 … {vmax:.4})."
+        ),
+        chart: None,
+    }))
+}
