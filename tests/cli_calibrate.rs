@@ -169,6 +169,53 @@ fn calibrate_cli_and_bad_inputs() {
         !out.status.success()
             && String::from_utf8_lossy(&out.stderr).contains("activates no control")
     );
+    // Mask indices out of range (a .txt list: file and line), duplicate expression names.
+    let mask = d.join("jaw_mask.txt");
+    std::fs::write(&mask, "1 2 3\n4 99999999\n").unwrap();
+    std::fs::write(
+        &set,
+        format!(
+            "[[expression]]\nname = \"neutral\"\ncontrols = []\n\n[[expression]]\nname = \"jaw_open\"\ncontrols = [\"jawOpen\"]\nmask = \"{}\"\n",
+            mask.display()
+        ),
+    )
+    .unwrap();
+    let run_set = || {
+        facecal(&[
+            "calibrate",
+            "--rig",
+            rig.to_str().unwrap(),
+            "--captures",
+            caps.to_str().unwrap(),
+            "--expressions",
+            set.to_str().unwrap(),
+            "-o",
+            bad.to_str().unwrap(),
+        ])
+    };
+    let out = run_set();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains("jaw_mask.txt:2")
+            && err.contains("99999999 is out of range")
+            && !bad.exists(),
+        "{err}"
+    );
+    std::fs::write(
+        &set,
+        "[[expression]]\nname = \"neutral\"\ncontrols = []\n\n[[expression]]\nname = \"jaw_open\"\ncontrols = [\"jawOpen\"]\n\n[[expression]]\nname = \"jaw_open\"\ncontrols = [\"jawOpen\"]\n",
+    )
+    .unwrap();
+    let out = run_set();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains("jaw_open")
+            && err.contains("set.toml")
+            && !bad.exists(),
+        "{err}"
+    );
     // Never overwrite an input.
     let out = facecal(&[
         "calibrate",
