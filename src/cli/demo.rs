@@ -226,6 +226,16 @@ fn write_report(
             template.params(),
             &panels,
         )?);
+        // The generic rig dominates the shared scale: calibrated vs fine-tuned on their own
+        // scale shows what fine-tuning costs in geometry.
+        figures.extend(sections::heatmap_figure(
+            &r,
+            &format!("demo_{take}_heatmap_tuned.png"),
+            &format!("{take}: calibrated vs fine-tuned"),
+            template,
+            template.params(),
+            &panels[panels.len().saturating_sub(2)..],
+        )?);
     }
     let rows = res
         .scores
