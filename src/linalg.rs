@@ -240,6 +240,30 @@ pub fn frob2(a: &Mat<f64>) -> f64 {
     s
 }
 
+/// Solves the 3×3 system A x = b (Cramer's rule); None when A is singular to working
+/// precision (|det| ≤ 1e-12 · ‖A‖³).
+pub fn solve3(a: &[[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
+    let det = |m: &[[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d = det(a);
+    let scale = a.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
+    if !d.is_finite() || d.abs() <= 1e-12 * scale.powi(3) || scale == 0.0 {
+        return None;
+    }
+    let mut x = [0.0; 3];
+    for (c, xc) in x.iter_mut().enumerate() {
+        let mut m = *a;
+        for r in 0..3 {
+            m[r][c] = b[r];
+        }
+        *xc = det(&m) / d;
+    }
+    Some(x)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -84,10 +84,7 @@ struct Solver {
 impl Solver {
     fn load(path: &Path) -> Result<Solver, String> {
         let file = RigFile::load(path).map_err(|e| e.to_string())?;
-        let rig: Box<dyn Rig> = match file.rig {
-            facecal::io::rigfile::AnyRig::Blendshape(r) => Box::new(r),
-            facecal::io::rigfile::AnyRig::Linear(r) => Box::new(r),
-        };
+        let rig: Box<dyn Rig> = file.rig.into_boxed();
         let theta = rig.params().to_vec();
         let n = rig.n_controls();
         let affine = rig.is_affine_in_c().then(|| {

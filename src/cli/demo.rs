@@ -36,10 +36,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         None => AnyRig::Blendshape(demo_rig()),
     };
     let template: &dyn Rig = any.as_rig();
-    let boxed: Box<dyn Rig> = match any.clone() {
-        AnyRig::Blendshape(b) => Box::new(b),
-        AnyRig::Linear(l) => Box::new(l),
-    };
+    let boxed: Box<dyn Rig> = any.clone().into_boxed();
     let o = DemoOptions {
         seed: a.seed,
         iterations: a.iterations,

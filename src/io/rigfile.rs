@@ -14,14 +14,34 @@
 //! | `offset` | F64 | (M,) | linear rig offset b |
 //! | `face_arities`, `faces`, `face_uvs` | U32 | (F,), (ΣF,), (ΣF,) | polygons |
 //! | `uvs` | F32 | (T, 2) | texture coordinates |
+//! | `joint_rest` | F64 | (J, 3) | joint rig: rest positions of the joints |
+//! | `rest_dofs` | F64 | (9J,) | joint rig: rest DOFs q_rest |
+//! | `col_ptr` | U64 | (PSD + 1,) | joint rig: CSC column pointers of J (θ = its values) |
+//! | `row_idx` | U32 | (P,) | joint rig: DOF row of each nonzero of J |
+//! | `skin_rest` | F64 | (V, 3) | joint rig with a skin: rest mesh |
+//! | `skin_counts`, `skin_joints` | U32 | (V,), (ΣI,) | influences per vertex, their joints |
+//! | `skin_weights` | F64 | (ΣI,) | influence weights |
+//! | `base` | F64 | (V, 3) | PCA rig: template + identity (S_shape β) |
+//! | `expr_basis` | F64 | (3V·K,) | PCA rig with θ = B: S_expr, column-major |
+//! | `map` | F64 | ((K+3)·n,) | PCA rig with θ = S_expr: B, column-major |
+//! | `map_offset` | F64 | (K+3,) | PCA rig: g |
+//! | `jaw_joint`, `jaw_weights` | F64 | (3,), (V,) | PCA rig: jaw rest position, weights |
 //! | `theta_tracking` | F64 | (P,) | optional second θ (a tracking rig θ_T, same structure) |
 //! | `extra/<name>` | F64 | any | optional caller arrays |
+//!
+//! Joint rigs (`framework = "joint"`) add a `joint` header object (tweaker flags,
+//! combinations, output `dofs`/`vertices`, whether a skin is stored); PCA rigs (`"pca"`) a
+//! `pca` object (θ layout `expr`/`map`/`both`, K). Both were added in format version 1 (older
+//! builds refuse them by the `framework` field).
 //!
 //! Every field is validated on load; errors name the file and the field.
 
 use crate::error::{Error, Result};
 use crate::io::{atomic_write, npy::Array, obj::check_topology};
-use crate::rig::{BlendshapeRig, Combination, LinearRig, Rig, Shape, Topology};
+use crate::rig::{
+    BlendshapeRig, Combination, JointControl, JointMatrix, JointOutput, JointRig, LinearRig,
+    PcaArrays, PcaParams, PcaRig, Rig, Shape, Topology,
+};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
@@ -32,15 +52,19 @@ pub const FORMAT_VERSION: u32 = 1;
 /// The value of the header's `format` field.
 pub const FORMAT_NAME: &str = "facecal-rig";
 /// Frameworks this build can load.
-pub const FRAMEWORKS: &[&str] = &["blendshape", "linear"];
+pub const FRAMEWORKS: &[&str] = &["blendshape", "linear", "joint", "pca"];
 
-/// A rig of any framework the rig file can hold. New frameworks (joint, PCA) add a variant.
+/// A rig of any framework the rig file can hold.
 #[derive(Clone, Debug)]
 pub enum AnyRig {
     /// A [`BlendshapeRig`].
     Blendshape(BlendshapeRig),
     /// A [`LinearRig`].
     Linear(LinearRig),
+    /// A [`JointRig`] (Section 5.1).
+    Joint(JointRig),
+    /// A [`PcaRig`] (semantic FLAME, Section 6.3).
+    Pca(PcaRig),
 }
 
 impl AnyRig {
@@ -49,6 +73,8 @@ impl AnyRig {
         match self {
             AnyRig::Blendshape(r) => r,
             AnyRig::Linear(r) => r,
+            AnyRig::Joint(r) => r,
+            AnyRig::Pca(r) => r,
         }
     }
     /// Mutable access through the common interface.
@@ -56,6 +82,31 @@ impl AnyRig {
         match self {
             AnyRig::Blendshape(r) => r,
             AnyRig::Linear(r) => r,
+            AnyRig::Joint(r) => r,
+            AnyRig::Pca(r) => r,
+        }
+    }
+    /// The rig as an owned trait object.
+    pub fn into_boxed(self) -> Box<dyn Rig> {
+        match self {
+            AnyRig::Blendshape(r) => Box::new(r),
+            AnyRig::Linear(r) => Box::new(r),
+            AnyRig::Joint(r) => Box::new(r),
+            AnyRig::Pca(r) => Box::new(r),
+        }
+    }
+    /// The rig behind `&dyn Rig` as an [`AnyRig`] (a clone), when its framework is one the
+    /// file can hold ([`Rig::as_any`]).
+    pub fn from_dyn(rig: &dyn Rig) -> Option<AnyRig> {
+        let any = rig.as_any()?;
+        if let Some(r) = any.downcast_ref::<BlendshapeRig>() {
+            Some(r.clone().into())
+        } else if let Some(r) = any.downcast_ref::<LinearRig>() {
+            Some(r.clone().into())
+        } else if let Some(r) = any.downcast_ref::<JointRig>() {
+            Some(r.clone().into())
+        } else {
+            any.downcast_ref::<PcaRig>().map(|r| r.clone().into())
         }
     }
     /// The blendshape rig, if it is one.
@@ -79,6 +130,16 @@ impl From<BlendshapeRig> for AnyRig {
 impl From<LinearRig> for AnyRig {
     fn from(r: LinearRig) -> Self {
         AnyRig::Linear(r)
+    }
+}
+impl From<JointRig> for AnyRig {
+    fn from(r: JointRig) -> Self {
+        AnyRig::Joint(r)
+    }
+}
+impl From<PcaRig> for AnyRig {
+    fn from(r: PcaRig) -> Self {
+        AnyRig::Pca(r)
     }
 }
 
@@ -141,6 +202,32 @@ pub struct ColumnHeader {
     pub support: Option<usize>,
 }
 
+/// The structure of a joint rig in the header (its arrays are tensors).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointHeader {
+    /// Per control, true for a tweaker.
+    pub tweaker: Vec<bool>,
+    /// Raw controls of each combination PSD column (columns n, n+1, …).
+    pub combinations: Vec<Vec<usize>>,
+    /// Number of joints.
+    pub n_joints: usize,
+    /// The selected output.
+    pub output: JointOutput,
+    /// Whether `skin_*` tensors are stored.
+    pub skin: bool,
+}
+
+/// The structure of a PCA rig in the header.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PcaHeader {
+    /// Which arrays θ holds.
+    pub params: PcaParams,
+    /// Number of expression coefficients K.
+    pub n_expr: usize,
+}
+
 /// The JSON document stored under `facecal` in the safetensors metadata.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Header {
@@ -148,7 +235,7 @@ pub struct Header {
     pub format: String,
     /// Format version ([`FORMAT_VERSION`] when written by this build).
     pub format_version: u32,
-    /// "blendshape" or "linear".
+    /// "blendshape", "linear", "joint" or "pca".
     pub framework: String,
     /// Control names, in order.
     pub controls: Vec<String>,
@@ -161,6 +248,12 @@ pub struct Header {
     /// Blendshape columns (shapes first, then combinations).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub columns: Option<Vec<ColumnHeader>>,
+    /// Joint rig structure.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joint: Option<JointHeader>,
+    /// PCA rig structure.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pca: Option<PcaHeader>,
     /// Number of faces and whether UVs exist, when the rig has topology.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub topology: Option<TopologyHeader>,
@@ -226,6 +319,8 @@ impl RigFile {
         tensors.push(("theta".into(), Dtype::F64, vec![p], f64_bytes(rig.params())));
         let mut columns = None;
         let mut topology = None;
+        let mut joint = None;
+        let mut pca = None;
         match &self.rig {
             AnyRig::Blendshape(b) => {
                 let v = b.n_vertices();
@@ -254,37 +349,119 @@ impl RigFile {
                     u32_bytes(supports.into_iter()),
                 ));
                 columns = Some(cols);
-                if let Some(t) = b.topology() {
-                    let arities = u32_bytes(t.faces.iter().map(|f| f.len() as u32));
-                    let flat = u32_bytes(t.faces.iter().flatten().copied());
-                    let n_corners: usize = t.faces.iter().map(|f| f.len()).sum();
-                    tensors.push((
-                        "face_arities".into(),
-                        Dtype::U32,
-                        vec![t.faces.len()],
-                        arities,
-                    ));
-                    tensors.push(("faces".into(), Dtype::U32, vec![n_corners], flat));
-                    if !t.face_uvs.is_empty() {
-                        let uv: Vec<u8> = t
-                            .uvs
-                            .iter()
-                            .flatten()
-                            .flat_map(|x| x.to_le_bytes())
-                            .collect();
-                        tensors.push(("uvs".into(), Dtype::F32, vec![t.uvs.len(), 2], uv));
-                        let fu = u32_bytes(t.face_uvs.iter().flatten().copied());
-                        tensors.push(("face_uvs".into(), Dtype::U32, vec![n_corners], fu));
+                topology = b.topology().map(|t| push_topology(t, &mut tensors));
+            }
+            AnyRig::Joint(j) => {
+                let nj = j.n_joints();
+                let rest: Vec<f64> = j.joint_rest().iter().flatten().copied().collect();
+                tensors.push((
+                    "joint_rest".into(),
+                    Dtype::F64,
+                    vec![nj, 3],
+                    f64_bytes(&rest),
+                ));
+                tensors.push((
+                    "rest_dofs".into(),
+                    Dtype::F64,
+                    vec![j.rest_dofs().len()],
+                    f64_bytes(j.rest_dofs()),
+                ));
+                let cp: Vec<u8> = j
+                    .col_ptr()
+                    .iter()
+                    .flat_map(|&x| (x as u64).to_le_bytes())
+                    .collect();
+                tensors.push(("col_ptr".into(), Dtype::U64, vec![j.col_ptr().len()], cp));
+                tensors.push((
+                    "row_idx".into(),
+                    Dtype::U32,
+                    vec![j.row_idx().len()],
+                    u32_bytes(j.row_idx().iter().copied()),
+                ));
+                let skin = match (j.rest_vertices(), j.influences()) {
+                    (Some(rv), Some(inf)) => {
+                        tensors.push((
+                            "skin_rest".into(),
+                            Dtype::F64,
+                            vec![rv.len() / 3, 3],
+                            f64_bytes(rv),
+                        ));
+                        tensors.push((
+                            "skin_counts".into(),
+                            Dtype::U32,
+                            vec![inf.len()],
+                            u32_bytes(inf.iter().map(|i| i.len() as u32)),
+                        ));
+                        let total: usize = inf.iter().map(|i| i.len()).sum();
+                        tensors.push((
+                            "skin_joints".into(),
+                            Dtype::U32,
+                            vec![total],
+                            u32_bytes(inf.iter().flatten().map(|&(k, _)| k)),
+                        ));
+                        let w: Vec<f64> = inf.iter().flatten().map(|&(_, w)| w).collect();
+                        tensors.push((
+                            "skin_weights".into(),
+                            Dtype::F64,
+                            vec![total],
+                            f64_bytes(&w),
+                        ));
+                        topology = j.skin_topology().map(|t| push_topology(t, &mut tensors));
+                        true
                     }
-                    topology = Some(TopologyHeader {
-                        n_faces: t.faces.len(),
-                        n_uvs: if t.face_uvs.is_empty() {
-                            0
-                        } else {
-                            t.uvs.len()
-                        },
-                    });
+                    _ => false,
+                };
+                joint = Some(JointHeader {
+                    tweaker: (0..j.n_controls()).map(|k| j.is_tweaker(k)).collect(),
+                    combinations: j.combinations(),
+                    n_joints: nj,
+                    output: j.output(),
+                    skin,
+                });
+            }
+            AnyRig::Pca(r) => {
+                let th = r.params();
+                let v = r.n_vertices();
+                tensors.push(("base".into(), Dtype::F64, vec![v, 3], f64_bytes(r.base())));
+                match r.param_kind() {
+                    PcaParams::Map => {
+                        let e = r.expr_basis(th);
+                        tensors.push((
+                            "expr_basis".into(),
+                            Dtype::F64,
+                            vec![e.len()],
+                            f64_bytes(e),
+                        ));
+                    }
+                    PcaParams::Expr => {
+                        let m = r.map(th);
+                        tensors.push(("map".into(), Dtype::F64, vec![m.len()], f64_bytes(m)));
+                    }
+                    PcaParams::Both => {}
                 }
+                tensors.push((
+                    "map_offset".into(),
+                    Dtype::F64,
+                    vec![r.offset().len()],
+                    f64_bytes(r.offset()),
+                ));
+                tensors.push((
+                    "jaw_joint".into(),
+                    Dtype::F64,
+                    vec![3],
+                    f64_bytes(&r.jaw_joint()),
+                ));
+                tensors.push((
+                    "jaw_weights".into(),
+                    Dtype::F64,
+                    vec![v],
+                    f64_bytes(r.jaw_weights()),
+                ));
+                topology = r.topology().map(|t| push_topology(t, &mut tensors));
+                pca = Some(PcaHeader {
+                    params: r.param_kind(),
+                    n_expr: r.n_expr(),
+                });
             }
             AnyRig::Linear(l) => {
                 let offset = l.rest(l.params());
@@ -335,6 +512,8 @@ impl RigFile {
             n_outputs: rig.n_outputs(),
             n_params: p,
             columns,
+            joint,
+            pca,
             topology,
             has_theta_tracking: self.theta_tracking.is_some(),
             extra_arrays: self.extra_arrays.keys().cloned().collect(),
@@ -526,30 +705,12 @@ impl RigFile {
                 }
                 b.set_bounds(bounds).map_err(ctx)?;
                 if let Some(th) = &h.topology {
-                    let arities = t.u32("face_arities", Some(&[th.n_faces]))?;
-                    let total: usize = arities.iter().map(|&a| a as usize).sum();
-                    let flat = t.u32("faces", Some(&[total]))?;
-                    let faces = split(&flat, &arities);
-                    let (uvs, face_uvs) = if th.n_uvs > 0 {
-                        let uv = t.f32("uvs", Some(&[th.n_uvs, 2]))?;
-                        let fu = t.u32("face_uvs", Some(&[total]))?;
-                        (
-                            uv.chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
-                            split(&fu, &arities),
-                        )
-                    } else {
-                        (Vec::new(), Vec::new())
-                    };
-                    let topo = Topology {
-                        faces,
-                        uvs,
-                        face_uvs,
-                    };
-                    check_topology(&topo, v).map_err(|m| perr(format!("topology: {m}")))?;
-                    b.set_topology(Some(topo));
+                    b.set_topology(Some(read_topology(&t, th, v)?));
                 }
                 AnyRig::Blendshape(b)
             }
+            "joint" => AnyRig::Joint(read_joint(&h, &t, theta, bounds)?),
+            "pca" => AnyRig::Pca(read_pca(&h, &t, &theta, bounds)?),
             _ => {
                 let m = h.n_outputs;
                 let offset = t.f64("offset", Some(&[m]))?;
@@ -567,6 +728,14 @@ impl RigFile {
                 )
             }
         };
+        if rig.as_rig().n_outputs() != h.n_outputs {
+            return Err(perr(format!(
+                "field `n_outputs` is {}; the stored {} rig has {} outputs",
+                h.n_outputs,
+                h.framework,
+                rig.as_rig().n_outputs()
+            )));
+        }
         let theta_tracking = if h.has_theta_tracking {
             Some(t.f64("theta_tracking", Some(&[h.n_params]))?)
         } else {
@@ -594,6 +763,222 @@ impl RigFile {
             extra_arrays,
         })
     }
+}
+
+fn push_topology(
+    t: &Topology,
+    tensors: &mut Vec<(String, Dtype, Vec<usize>, Vec<u8>)>,
+) -> TopologyHeader {
+    let arities = u32_bytes(t.faces.iter().map(|f| f.len() as u32));
+    let flat = u32_bytes(t.faces.iter().flatten().copied());
+    let n_corners: usize = t.faces.iter().map(|f| f.len()).sum();
+    tensors.push((
+        "face_arities".into(),
+        Dtype::U32,
+        vec![t.faces.len()],
+        arities,
+    ));
+    tensors.push(("faces".into(), Dtype::U32, vec![n_corners], flat));
+    if !t.face_uvs.is_empty() {
+        let uv: Vec<u8> = t
+            .uvs
+            .iter()
+            .flatten()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        tensors.push(("uvs".into(), Dtype::F32, vec![t.uvs.len(), 2], uv));
+        let fu = u32_bytes(t.face_uvs.iter().flatten().copied());
+        tensors.push(("face_uvs".into(), Dtype::U32, vec![n_corners], fu));
+    }
+    TopologyHeader {
+        n_faces: t.faces.len(),
+        n_uvs: if t.face_uvs.is_empty() {
+            0
+        } else {
+            t.uvs.len()
+        },
+    }
+}
+
+fn read_topology(t: &Tensors, th: &TopologyHeader, v: usize) -> Result<Topology> {
+    let arities = t.u32("face_arities", Some(&[th.n_faces]))?;
+    let total: usize = arities.iter().map(|&a| a as usize).sum();
+    let flat = t.u32("faces", Some(&[total]))?;
+    let faces = split(&flat, &arities);
+    let (uvs, face_uvs) = if th.n_uvs > 0 {
+        let uv = t.f32("uvs", Some(&[th.n_uvs, 2]))?;
+        let fu = t.u32("face_uvs", Some(&[total]))?;
+        (
+            uv.chunks_exact(2).map(|c| [c[0], c[1]]).collect(),
+            split(&fu, &arities),
+        )
+    } else {
+        (Vec::new(), Vec::new())
+    };
+    let topo = Topology {
+        faces,
+        uvs,
+        face_uvs,
+    };
+    check_topology(&topo, v).map_err(|m| Error::parse(t.path, None, format!("topology: {m}")))?;
+    Ok(topo)
+}
+
+fn read_joint(
+    h: &Header,
+    t: &Tensors,
+    theta: Vec<f64>,
+    bounds: Vec<(f64, f64)>,
+) -> Result<JointRig> {
+    let perr = |m: String| Error::parse(t.path, None, m);
+    let jh = h
+        .joint
+        .as_ref()
+        .ok_or_else(|| perr("field `joint` is missing (a joint rig's structure)".into()))?;
+    let n = h.controls.len();
+    if jh.tweaker.len() != n {
+        return Err(perr(format!(
+            "field `joint.tweaker` has {} entries; expected {n} (one per control)",
+            jh.tweaker.len()
+        )));
+    }
+    let nj = jh.n_joints;
+    let n_psd = n + jh.combinations.len();
+    let rest = t.f64("joint_rest", Some(&[nj, 3]))?;
+    let q_rest = t.f64("rest_dofs", Some(&[9 * nj]))?;
+    let col_ptr: Vec<usize> = t
+        .get("col_ptr", Dtype::U64, Some(&[n_psd + 1]))?
+        .chunks_exact(8)
+        .map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as usize)
+        .collect();
+    let row_idx = t.u32("row_idx", Some(&[h.n_params]))?;
+    if col_ptr.last() != Some(&h.n_params) {
+        return Err(perr(format!(
+            "tensor `col_ptr` ends at {:?}; expected the {} nonzeros of `theta`",
+            col_ptr.last(),
+            h.n_params
+        )));
+    }
+    let field = |name: &'static str| {
+        move |e: Error| Error::parse(t.path, None, format!("field `{name}`: {e}"))
+    };
+    let controls = h
+        .controls
+        .iter()
+        .zip(&jh.tweaker)
+        .map(|(name, &tweaker)| JointControl {
+            name: name.clone(),
+            tweaker,
+        })
+        .collect();
+    let mut rig = JointRig::new(
+        controls,
+        jh.combinations.clone(),
+        rest.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        JointMatrix {
+            col_ptr,
+            row_idx,
+            values: theta,
+        },
+    )
+    .map_err(|e| {
+        let what = if e.to_string().contains("combination") {
+            "field `joint.combinations`"
+        } else {
+            "tensors `col_ptr`/`row_idx` (the joint matrix)"
+        };
+        perr(format!("{what}: {e}"))
+    })?;
+    rig.set_rest_dofs(q_rest).map_err(field("rest_dofs"))?;
+    rig.set_bounds(bounds).map_err(field("bounds"))?;
+    if jh.skin {
+        let sr = t.f64("skin_rest", None)?;
+        let nv = sr.len() / 3;
+        t.get("skin_rest", Dtype::F64, Some(&[nv, 3]))?;
+        let counts = t.u32("skin_counts", Some(&[nv]))?;
+        let total: usize = counts.iter().map(|&c| c as usize).sum();
+        let joints = t.u32("skin_joints", Some(&[total]))?;
+        let weights = t.f64("skin_weights", Some(&[total]))?;
+        let mut at = 0usize;
+        let influences = counts
+            .iter()
+            .map(|&c| {
+                let c = c as usize;
+                let inf = (at..at + c).map(|i| (joints[i], weights[i])).collect();
+                at += c;
+                inf
+            })
+            .collect();
+        let topo = match &h.topology {
+            Some(th) => Some(read_topology(t, th, nv)?),
+            None => None,
+        };
+        rig.set_skin(sr, influences, topo)
+            .map_err(|e| perr(format!("tensors `skin_*`: {e}")))?;
+    }
+    rig.set_output(jh.output).map_err(field("joint.output"))?;
+    Ok(rig)
+}
+
+fn read_pca(h: &Header, t: &Tensors, theta: &[f64], bounds: Vec<(f64, f64)>) -> Result<PcaRig> {
+    let perr = |m: String| Error::parse(t.path, None, m);
+    let ph = h
+        .pca
+        .as_ref()
+        .ok_or_else(|| perr("field `pca` is missing (a PCA rig's structure)".into()))?;
+    if h.n_outputs % 3 != 0 {
+        return Err(perr(format!(
+            "field `n_outputs` is {}; expected 3·vertices",
+            h.n_outputs
+        )));
+    }
+    let v = h.n_outputs / 3;
+    let n = h.controls.len();
+    let k = ph.n_expr;
+    let (ne, nm) = (3 * v * k, (k + 3) * n);
+    let expected = match ph.params {
+        PcaParams::Expr => ne,
+        PcaParams::Map => nm,
+        PcaParams::Both => ne + nm,
+    };
+    if theta.len() != expected {
+        return Err(perr(format!(
+            "tensor `theta` has {} entries; expected {expected} for θ = {:?} (3V = {}, K = {k}, n = {n})",
+            theta.len(),
+            ph.params,
+            3 * v
+        )));
+    }
+    let (expr_basis, map) = match ph.params {
+        PcaParams::Expr => (theta.to_vec(), t.f64("map", Some(&[nm]))?),
+        PcaParams::Map => (t.f64("expr_basis", Some(&[ne]))?, theta.to_vec()),
+        PcaParams::Both => (theta[..ne].to_vec(), theta[ne..].to_vec()),
+    };
+    let jj = t.f64("jaw_joint", Some(&[3]))?;
+    let topology = match &h.topology {
+        Some(th) => Some(read_topology(t, th, v)?),
+        None => None,
+    };
+    let mut rig = PcaRig::new(
+        PcaArrays {
+            names: h.controls.clone(),
+            template: t.f64("base", Some(&[v, 3]))?,
+            shape_basis: Vec::new(),
+            beta: Vec::new(),
+            expr_basis,
+            n_expr: k,
+            map,
+            offset: t.f64("map_offset", Some(&[k + 3]))?,
+            jaw_joint: [jj[0], jj[1], jj[2]],
+            jaw_weights: t.f64("jaw_weights", Some(&[v]))?,
+            topology,
+        },
+        ph.params,
+    )
+    .map_err(|e| perr(format!("PCA rig: {e}")))?;
+    rig.set_bounds(bounds)
+        .map_err(|e| perr(format!("field `bounds`: {e}")))?;
+    Ok(rig)
 }
 
 fn split(flat: &[u32], arities: &[u32]) -> Vec<Vec<u32>> {
@@ -779,7 +1164,7 @@ pub(crate) mod tests {
             (good[..good.len() - 10].to_vec(), "not a facecal rig file"),
             (with_header(|h| h["format_version"] = 99.into()), "newer"),
             (
-                with_header(|h| h["framework"] = "joint".into()),
+                with_header(|h| h["framework"] = "bones".into()),
                 "field `framework`",
             ),
             (
@@ -799,6 +1184,200 @@ pub(crate) mod tests {
         for (bytes, needle) in cases {
             let e = RigFile::from_bytes(p, &bytes).unwrap_err().to_string();
             assert!(e.contains("bad.rig") && e.contains(needle), "{needle}: {e}");
+        }
+    }
+
+    fn small_joint(output: JointOutput) -> JointRig {
+        let mut j = crate::rig::synth_joint_rig(crate::rig::SynthJointOptions::small(3)).unwrap();
+        j.set_output(output).unwrap();
+        j
+    }
+
+    fn small_pca(kind: PcaParams) -> PcaRig {
+        use crate::rig::pca::{synth_flame, synth_semantic_map};
+        let model = synth_flame(4, 300, 4, 6);
+        let names: Vec<String> = ["jawOpen", "mouthLeft", "browDownL", "browDownR"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let b = synth_semantic_map(&names, 6, 5);
+        let g = [0.1, 0.0, -0.2, 0.0, 0.0, 0.05, 0.02, 0.0, 0.0];
+        PcaRig::from_flame(&model, &b, Some(&g), names, &[0.5, -0.3], kind).unwrap()
+    }
+
+    fn round_trip(f: &RigFile) -> RigFile {
+        RigFile::from_bytes(Path::new("x.rig"), &f.to_bytes().unwrap()).unwrap()
+    }
+
+    #[test]
+    fn joint_round_trip_is_bit_identical() {
+        for output in [JointOutput::Dofs, JointOutput::Vertices] {
+            let mut j = small_joint(output);
+            j.set_bounds(vec![(-0.5, 1.0); j.n_controls()]).unwrap();
+            let mut q = j.rest_dofs().to_vec();
+            q[4] = 0.01;
+            j.set_rest_dofs(q).unwrap();
+            let mut f = RigFile::new(j.clone(), RigMeta::default());
+            f.theta_tracking = Some(j.params().iter().map(|x| 0.5 * x).collect());
+            let g = round_trip(&f);
+            let AnyRig::Joint(k) = &g.rig else {
+                panic!("not a joint rig")
+            };
+            assert_eq!(k.output(), output);
+            assert_eq!(k.params(), j.params());
+            assert_eq!(k.control_names(), j.control_names());
+            assert_eq!(k.bounds(), j.bounds());
+            assert_eq!(k.combinations(), j.combinations());
+            assert_eq!(k.n_tweakers(), j.n_tweakers());
+            assert_eq!(k.rest_dofs(), j.rest_dofs());
+            assert_eq!(k.skin_topology(), j.skin_topology());
+            assert_eq!(k.topology().is_some(), output == JointOutput::Vertices);
+            let n = j.n_controls();
+            for c in [vec![0.0; n], (0..n).map(|i| 0.05 * i as f64).collect()] {
+                assert_eq!(k.eval(&c, k.params()), j.eval(&c, j.params()));
+            }
+            assert_eq!(g.theta_tracking, f.theta_tracking);
+        }
+    }
+
+    #[test]
+    fn pca_round_trip_is_bit_identical() {
+        for kind in [PcaParams::Expr, PcaParams::Map, PcaParams::Both] {
+            let r = small_pca(kind);
+            let g = round_trip(&RigFile::new(r.clone(), RigMeta::default()));
+            let AnyRig::Pca(p) = &g.rig else {
+                panic!("not a PCA rig")
+            };
+            assert_eq!(p.param_kind(), kind);
+            assert_eq!(p.params(), r.params());
+            assert_eq!(p.base(), r.base());
+            assert_eq!(p.offset(), r.offset());
+            assert_eq!(p.topology(), r.topology());
+            for c in [[0.0; 4], [0.7, 0.2, 0.0, 1.0]] {
+                assert_eq!(p.eval(&c, p.params()), r.eval(&c, r.params()));
+            }
+        }
+    }
+
+    /// The bytes of `f` with tensor `name` replaced by `data` (same dtype and shape).
+    fn with_tensor(f: &RigFile, name: &str, data: Vec<u8>) -> Vec<u8> {
+        let bytes = f.to_bytes().unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let (_, m) = SafeTensors::read_metadata(&bytes).unwrap();
+        let info = m.metadata().clone();
+        let owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(n, v)| {
+                let d = if n == name {
+                    data.clone()
+                } else {
+                    v.data().to_vec()
+                };
+                (n, v.dtype(), v.shape().to_vec(), d)
+            })
+            .collect();
+        let views: Vec<(String, TensorView)> = owned
+            .iter()
+            .map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
+            .collect();
+        safetensors::serialize(views, &info).unwrap()
+    }
+
+    #[test]
+    fn bad_joint_and_pca_files_are_clear_errors() {
+        let p = Path::new("bad.rig");
+        let j = small_joint(JointOutput::Vertices);
+        let f = RigFile::new(j.clone(), RigMeta::default());
+        // A row index past the 9·joints DOFs.
+        let mut rows = j.row_idx().to_vec();
+        *rows.last_mut().unwrap() = 9 * j.n_joints() as u32 + 5;
+        let bad_rows = with_tensor(&f, "row_idx", u32_bytes(rows.into_iter()));
+        // A skin influence on a joint that does not exist.
+        let mut sj = Vec::new();
+        for inf in j.influences().unwrap() {
+            sj.extend(inf.iter().map(|&(k, _)| k));
+        }
+        sj[0] = 10_000;
+        let bad_skin = with_tensor(&f, "skin_joints", u32_bytes(sj.into_iter()));
+        let e = RigFile::from_bytes(p, &bad_rows).unwrap_err().to_string();
+        assert!(
+            e.contains("bad.rig") && e.contains("row_idx") && e.contains("out of range"),
+            "{e}"
+        );
+        let e = RigFile::from_bytes(p, &bad_skin).unwrap_err().to_string();
+        assert!(e.contains("skin_") && e.contains("joints"), "{e}");
+        let edit = |f: &RigFile, edit: &dyn Fn(&mut serde_json::Value)| {
+            let bytes = f.to_bytes().unwrap();
+            let st = SafeTensors::deserialize(&bytes).unwrap();
+            let (_, m) = SafeTensors::read_metadata(&bytes).unwrap();
+            let mut h: serde_json::Value =
+                serde_json::from_str(&m.metadata().as_ref().unwrap()["facecal"]).unwrap();
+            edit(&mut h);
+            let info = Some(HashMap::from([("facecal".to_string(), h.to_string())]));
+            let views: Vec<(String, TensorView)> = st.tensors().into_iter().collect();
+            safetensors::serialize(views, &info).unwrap()
+        };
+        let pf = RigFile::new(small_pca(PcaParams::Expr), RigMeta::default());
+        let cases: Vec<(Vec<u8>, &str)> = vec![
+            (
+                edit(&f, &|h| {
+                    h["joint"]["combinations"][0] = serde_json::json!([0, 0])
+                }),
+                "joint.combinations",
+            ),
+            (
+                edit(&f, &|h| h["joint"]["n_joints"] = 3.into()),
+                "tensor `joint_rest`",
+            ),
+            (
+                edit(&f, &|h| h["joint"]["tweaker"] = serde_json::json!([true])),
+                "joint.tweaker",
+            ),
+            (
+                edit(&f, &|h| {
+                    h.as_object_mut().unwrap().remove("joint");
+                }),
+                "field `joint`",
+            ),
+            (
+                edit(&pf, &|h| h["pca"]["n_expr"] = 5.into()),
+                "tensor `theta`",
+            ),
+            (
+                edit(&pf, &|h| h["pca"]["params"] = "map".into()),
+                "tensor `theta`",
+            ),
+        ];
+        for (bytes, needle) in cases {
+            let e = RigFile::from_bytes(p, &bytes).unwrap_err().to_string();
+            assert!(e.contains("bad.rig") && e.contains(needle), "{needle}: {e}");
+        }
+    }
+
+    #[test]
+    fn set_rest_is_exact_for_joint_and_pca_rigs() {
+        let mut rigs: Vec<Box<dyn Rig>> = vec![
+            Box::new(small_joint(JointOutput::Vertices)),
+            Box::new(small_joint(JointOutput::Dofs)),
+            Box::new(small_pca(PcaParams::Expr)),
+        ];
+        for r in rigs.iter_mut() {
+            let rest = r.rest(r.params());
+            let target: Vec<f64> = rest
+                .iter()
+                .enumerate()
+                .map(|(i, x)| x + 0.01 * (i as f64 * 0.37).sin())
+                .collect();
+            r.set_rest(&target).unwrap();
+            let got = r.rest(r.params());
+            let err = got
+                .iter()
+                .zip(&target)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(err < 1e-12, "{}: {err}", r.framework());
+            assert!(r.set_rest(&target[1..]).is_err());
         }
     }
 }

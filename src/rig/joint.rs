@@ -413,6 +413,46 @@ impl JointRig {
     pub fn influences(&self) -> Option<&[Vec<(u32, f64)>]> {
         self.skin.as_ref().map(|s| s.influences.as_slice())
     }
+    /// Scales the rig's geometry by `s` (a change of length unit): joint positions, the skin's
+    /// rest mesh, and the translation DOFs (rest and the rows tx, ty, tz of J); rotations and
+    /// log-scales are unitless. Afterwards R(c; θ) = s·R_before(c; θ_before) for vertex output.
+    pub fn scale_units(&mut self, s: f64) -> Result<()> {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(Error::invalid(format!(
+                "joint rig unit scale {s}: expected a finite factor > 0"
+            )));
+        }
+        for p in self.joint_rest.iter_mut().flatten() {
+            *p *= s;
+        }
+        for (i, q) in self.q_rest.iter_mut().enumerate() {
+            if i % DOFS_PER_JOINT < 3 {
+                *q *= s;
+            }
+        }
+        for (t, &r) in self.theta.iter_mut().zip(&self.row_idx) {
+            if r as usize % DOFS_PER_JOINT < 3 {
+                *t *= s;
+            }
+        }
+        if let Some(skin) = self.skin.as_mut() {
+            skin.rest.iter_mut().for_each(|x| *x *= s);
+        }
+        Ok(())
+    }
+    /// The rest DOFs q_rest (9·joints).
+    pub fn rest_dofs(&self) -> &[f64] {
+        &self.q_rest
+    }
+    /// The skinned mesh's topology, whatever the selected output ([`Rig::topology`] gives it
+    /// only for vertex output).
+    pub fn skin_topology(&self) -> Option<&Topology> {
+        self.topology.as_ref()
+    }
+    /// The combinations: raw controls of PSD columns n, n+1, … (each ≥ 2 controls).
+    pub fn combinations(&self) -> Vec<Vec<usize>> {
+        self.psd_ctrl[self.names.len()..].to_vec()
+    }
 
     /// PSD activations p(c) (Section 5.1): raw controls, then clamped products.
     pub fn psd(&self, c: &[f64]) -> Vec<f64> {
@@ -684,6 +724,59 @@ impl Rig for JointRig {
     }
     fn framework(&self) -> &'static str {
         "joint"
+    }
+    fn as_any(&self) -> Option<&dyn std::any::Any> {
+        Some(self)
+    }
+    /// DOF output: q_rest = `rest` (J·p(0) = 0). Vertex output: the skin's rest mesh is
+    /// solved per vertex from Σ_k w_k A_k(q_rest) x̃ = rest (exact; the joints stay).
+    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
+        if rest.len() != self.n_outputs() {
+            return Err(Error::shape(
+                "joint rig rest output",
+                self.n_outputs(),
+                rest.len(),
+            ));
+        }
+        if let Some(k) = rest.iter().position(|x| !x.is_finite()) {
+            return Err(Error::invalid(format!(
+                "joint rig rest output: entry {k} is not finite"
+            )));
+        }
+        let q0 = self.dofs(&vec![0.0; self.names.len()], &self.theta);
+        match (self.output, self.skin.as_mut()) {
+            (JointOutput::Vertices, Some(skin)) => {
+                let aff: Vec<Aff> = (0..self.joint_rest.len())
+                    .map(|k| affine_deriv(&q0[9 * k..9 * k + 9], &self.joint_rest[k], &[]))
+                    .collect();
+                for (v, target) in rest.chunks_exact(3).enumerate() {
+                    let mut m = [[0.0; 3]; 3];
+                    let mut b = [target[0], target[1], target[2]];
+                    for &(k, w) in &skin.influences[v] {
+                        let a = &aff[k as usize];
+                        for r in 0..3 {
+                            for c in 0..3 {
+                                m[r][c] += w * a[4 * r + c];
+                            }
+                            b[r] -= w * a[4 * r + 3];
+                        }
+                    }
+                    let x = crate::linalg::solve3(&m, b).ok_or_else(|| {
+                        Error::invalid(format!(
+                            "joint rig: vertex {v}'s skinning transform at rest is singular (weights {:?}); cannot set its rest position",
+                            skin.influences[v]
+                        ))
+                    })?;
+                    skin.rest[3 * v..3 * v + 3].copy_from_slice(&x);
+                }
+                Ok(())
+            }
+            _ => {
+                // q(0) = q_rest + J·p(0) and p(0) = 0 (raw controls 0, products 0).
+                self.q_rest = rest.to_vec();
+                Ok(())
+            }
+        }
     }
     fn is_affine_in_c(&self) -> bool {
         self.output == JointOutput::Dofs && self.psd_ctrl.len() == self.names.len()

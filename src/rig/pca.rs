@@ -657,6 +657,57 @@ impl Rig for PcaRig {
     fn framework(&self) -> &'static str {
         "pca"
     }
+    fn as_any(&self) -> Option<&dyn std::any::Any> {
+        Some(self)
+    }
+    /// Replaces the identity base so that R(0; θ) = `rest`: per vertex, u solves
+    /// ((1 − w) I + w R(g_jaw)) u = rest + w (R − I) j, then base = u − S_expr g_expr
+    /// (exact; the jaw joint stays where it was regressed).
+    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
+        if rest.len() != self.base.len() {
+            return Err(Error::shape(
+                "PCA rig rest output",
+                self.base.len(),
+                rest.len(),
+            ));
+        }
+        if let Some(k) = rest.iter().position(|x| !x.is_finite()) {
+            return Err(Error::invalid(format!(
+                "PCA rig rest output: entry {k} is not finite"
+            )));
+        }
+        let theta = self.theta.clone();
+        let st = self.state(&vec![0.0; self.names.len()], &theta);
+        let mut u = vec![0.0; rest.len()];
+        for (i, (ui, vi)) in u.chunks_exact_mut(3).zip(rest.chunks_exact(3)).enumerate() {
+            let w = self.wj[i];
+            let mut q = [[0.0; 3]; 3];
+            let mut b = [0.0; 3];
+            for r in 0..3 {
+                for c in 0..3 {
+                    let id = if r == c { 1.0 } else { 0.0 };
+                    q[r][c] = (1.0 - w) * id + w * st.r[r][c];
+                    b[r] += w * (st.r[r][c] - id) * self.jaw[c];
+                }
+                b[r] += vi[r];
+            }
+            let x = crate::linalg::solve3(&q, b).ok_or_else(|| {
+                Error::invalid(format!(
+                    "PCA rig: vertex {i}'s jaw transform at rest is singular; cannot set its rest position"
+                ))
+            })?;
+            ui.copy_from_slice(&x);
+        }
+        let nv3 = self.base.len();
+        let sb = self.expr_basis(&theta).to_vec();
+        for k in 0..self.k {
+            if st.phi[k] != 0.0 {
+                crate::linalg::axpy(-st.phi[k], &sb[k * nv3..(k + 1) * nv3], &mut u);
+            }
+        }
+        self.base = u;
+        Ok(())
+    }
     fn is_affine_in_c(&self) -> bool {
         // Affine only when θ cannot move the jaw and the map never drives it.
         let k3 = self.k + 3;
@@ -1162,53 +1213,68 @@ pub fn read_flame_npz(path: impl AsRef<Path>, n_shape: Option<usize>) -> Result<
 }
 
 /// Writes a [`FlameModel`] as a FLAME-structured NPZ (f64 arrays, `f` as uint32,
-/// `kintree_table` as int64 with −1 for the root).
+/// `kintree_table` as int64 with −1 for the root), atomically (uncompressed).
 pub fn write_flame_npz(path: impl AsRef<Path>, m: &FlameModel) -> Result<()> {
     use npyz::WriterBuilder;
     let path = path.as_ref();
     let io = |e: std::io::Error| Error::io(path, e);
-    let mut npz = npyz::npz::NpzWriter::create(path).map_err(io)?;
-    let (nv, nj) = (m.n_vertices() as u64, m.n_joints() as u64);
-    let f64s: [(&str, &[f64], Vec<u64>); 5] = [
-        ("v_template", &m.v_template, vec![nv, 3]),
-        ("shapedirs", &m.shapedirs, vec![nv, 3, m.n_dirs as u64]),
-        ("posedirs", &m.posedirs, vec![nv, 3, m.n_pose as u64]),
-        ("J_regressor", &m.j_regressor, vec![nj, nv]),
-        ("weights", &m.weights, vec![nv, nj]),
-    ];
-    for (key, data, shape) in f64s {
-        npz.array::<f64>(key, Default::default())
+    let mut buf = std::io::Cursor::new(Vec::new());
+    {
+        let mut npz = npyz::npz::NpzWriter::new(&mut buf);
+        let opts = || {
+            npyz::zip::write::FileOptions::default()
+                .compression_method(npyz::zip::CompressionMethod::Stored)
+        };
+        let (nv, nj) = (m.n_vertices() as u64, m.n_joints() as u64);
+        let f64s: [(&str, &[f64], Vec<u64>); 5] = [
+            ("v_template", &m.v_template, vec![nv, 3]),
+            ("shapedirs", &m.shapedirs, vec![nv, 3, m.n_dirs as u64]),
+            ("posedirs", &m.posedirs, vec![nv, 3, m.n_pose as u64]),
+            ("J_regressor", &m.j_regressor, vec![nj, nv]),
+            ("weights", &m.weights, vec![nv, nj]),
+        ];
+        for (key, data, shape) in f64s {
+            let mut w = npz
+                .array::<f64>(key, opts())
+                .map_err(io)?
+                .default_dtype()
+                .shape(&shape)
+                .begin_nd()
+                .map_err(io)?;
+            w.extend(data.iter().copied()).map_err(io)?;
+            w.finish().map_err(io)?;
+        }
+        let kt: Vec<i64> = m
+            .parents
+            .iter()
+            .map(|p| p.map_or(-1, |x| x as i64))
+            .chain((0..m.n_joints()).map(|j| j as i64))
+            .collect();
+        let mut w = npz
+            .array::<i64>("kintree_table", opts())
             .map_err(io)?
             .default_dtype()
-            .shape(&shape)
+            .shape(&[2, nj])
             .begin_nd()
-            .map_err(io)?
-            .extend(data.iter().copied())
             .map_err(io)?;
+        w.extend(kt).map_err(io)?;
+        w.finish().map_err(io)?;
+        let mut w = npz
+            .array::<u32>("f", opts())
+            .map_err(io)?
+            .default_dtype()
+            .shape(&[m.faces.len() as u64, 3])
+            .begin_nd()
+            .map_err(io)?;
+        w.extend(m.faces.iter().flatten().copied()).map_err(io)?;
+        w.finish().map_err(io)?;
+        npz.zip_writer()
+            .finish()
+            .map_err(|e| Error::parse(path, None, format!("writing the archive: {e}")))?;
     }
-    let kt: Vec<i64> = m
-        .parents
-        .iter()
-        .map(|p| p.map_or(-1, |x| x as i64))
-        .chain((0..m.n_joints()).map(|j| j as i64))
-        .collect();
-    npz.array::<i64>("kintree_table", Default::default())
-        .map_err(io)?
-        .default_dtype()
-        .shape(&[2, nj])
-        .begin_nd()
-        .map_err(io)?
-        .extend(kt)
-        .map_err(io)?;
-    npz.array::<u32>("f", Default::default())
-        .map_err(io)?
-        .default_dtype()
-        .shape(&[m.faces.len() as u64, 3])
-        .begin_nd()
-        .map_err(io)?
-        .extend(m.faces.iter().flatten().copied())
-        .map_err(io)?;
-    Ok(())
+    crate::io::atomic_write(path, |w| {
+        std::io::Write::write_all(w, buf.get_ref()).map_err(io)
+    })
 }
 
 /// A synthetic FLAME-structured model (the real FLAME model is licensed and never

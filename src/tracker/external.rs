@@ -36,7 +36,7 @@ use super::{
 use crate::error::{Error, Result};
 use crate::io::npy::{read_array, write_npy_f64};
 use crate::io::rigfile::{AnyRig, RigFile, RigMeta};
-use crate::rig::{BlendshapeRig, LinearRig, Rig};
+use crate::rig::Rig;
 use std::collections::hash_map::DefaultHasher;
 use std::collections::VecDeque;
 use std::hash::{Hash, Hasher};
@@ -753,15 +753,11 @@ pub fn export_rig(rig: &dyn Rig, theta: &[f64]) -> Result<RigFile> {
             theta.len(),
         ));
     }
-    let any = rig.as_any();
-    let mut file: AnyRig = if let Some(b) = any.and_then(|a| a.downcast_ref::<BlendshapeRig>()) {
-        b.clone().into()
-    } else if let Some(l) = any.and_then(|a| a.downcast_ref::<LinearRig>()) {
-        l.clone().into()
-    } else {
+    let Some(mut file) = AnyRig::from_dyn(rig) else {
         return Err(Error::invalid(format!(
-            "a `{}` rig cannot be written to a .rig file for an external tracker (supported: blendshape, linear)",
-            rig.framework()
+            "a `{}` rig cannot be written to a .rig file for an external tracker (supported: {})",
+            rig.framework(),
+            crate::io::rigfile::FRAMEWORKS.join(", ")
         )));
     };
     file.as_rig_mut().set_params(theta);
