@@ -1,5 +1,6 @@
-//! `facecal rig …`: import a rig (OBJ blendshape folder, glTF), describe it, evaluate it on
-//! a control table, export it (glTF, OBJ folder), write the embedded demo rig.
+//! `facecal rig …`: import a rig (OBJ blendshape folder, glTF, FLAME-structured NPZ +
+//! semantic map), describe it, evaluate it on a control table, export it (glTF, OBJ folder),
+//! write the embedded demo rig, a synthetic joint rig or a synthetic FLAME-structured model.
 //! File formats: `docs/formats.md`.
 
 use crate::io::{self, AnyRig, ImportOptions, RigFile, RigMeta};
@@ -12,8 +13,9 @@ use std::path::{Path, PathBuf};
 /// `facecal rig` subcommands.
 #[derive(Subcommand, Debug)]
 pub enum RigCommand {
-    /// Import a rig: an OBJ blendshape folder (neutral + one OBJ per control) or a glTF file
-    /// with morph targets; writes a `.rig` file.
+    /// Import a rig: an OBJ blendshape folder (neutral + one OBJ per control), a glTF file
+    /// with morph targets, or a FLAME-structured .npz with a semantic map (a semantic PCA rig);
+    /// writes a `.rig` file.
     Import(ImportArgs),
     /// Describe a rig file.
     Info(InfoArgs),
@@ -23,6 +25,11 @@ pub enum RigCommand {
     Export(ExportArgs),
     /// Write the embedded procedural demo rig.
     Demo(DemoArgs),
+    /// Write a synthetic MetaHuman-style joint rig (Section 5.1).
+    SynthJoint(SynthJointArgs),
+    /// Write a synthetic FLAME-structured model (.npz) with a matching semantic map and
+    /// control names, ready for `rig import MODEL.npz --semantic-map … --control-names …`.
+    SynthFlame(SynthFlameArgs),
     /// Fit a rig to a person's neutral (same topology): swap the neutral, optionally warp the
     /// deltas with a smooth RBF warp.
     Fit(FitArgs),
@@ -48,10 +55,69 @@ pub struct FitArgs {
     pub json: bool,
 }
 
+/// Arguments of `facecal rig synth-joint`.
+#[derive(Args, Debug)]
+pub struct SynthJointArgs {
+    /// The paper's sizes: 174 controls (97 primary + 77 tweakers), 814 PSD controls, 870
+    /// joints × 9 DOFs, ≈745k nonzeros, a skinned face of ICT size (26,719 vertices).
+    /// Default: a small test rig (21 controls, 40 joints, 150 vertices).
+    #[arg(long)]
+    pub metahuman_scale: bool,
+    /// Seed of the generator.
+    #[arg(long, default_value_t = 2026)]
+    pub seed: u64,
+    /// What the rig outputs: `vertices` (the skinned mesh; needed by `synth performer`,
+    /// `calibrate`, `track`) or `dofs` (the 9·joints DOFs, as the paper's implementation).
+    #[arg(long = "output", default_value = "vertices")]
+    pub output_kind: String,
+    /// Length unit scale: the generator's face is 1.5 units wide; the default 10 makes it a
+    /// 15 cm face (units "cm"), the scale the trackers' defaults (L1 weight 1e-4) expect.
+    #[arg(long, default_value_t = 10.0)]
+    pub unit_scale: f64,
+    /// Output rig file.
+    #[arg(short = 'o', long = "out")]
+    pub out: PathBuf,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `facecal rig synth-flame`.
+#[derive(Args, Debug)]
+pub struct SynthFlameArgs {
+    /// Seed of the generator.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Number of vertices (FLAME: 5,023).
+    #[arg(long, default_value_t = 5023)]
+    pub vertices: usize,
+    /// Number of identity directions S (FLAME: 300).
+    #[arg(long, default_value_t = 300)]
+    pub shape_dims: usize,
+    /// Number of expression directions (FLAME: 100).
+    #[arg(long, default_value_t = 100)]
+    pub expr_dims: usize,
+    /// Semantic controls: the first N primary MetaHuman-style names (at most 97), then
+    /// `extra<k>` (default 97).
+    #[arg(long, default_value_t = 97)]
+    pub controls: usize,
+    /// Output model (.npz).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Where to write the semantic map B ((K+3) × n, .npy; default `<model stem>_map.npy`
+    /// next to the model).
+    #[arg(long)]
+    pub semantic_map_out: Option<PathBuf>,
+    /// Where to write the control names (one a line; default `<model stem>_controls.txt`).
+    #[arg(long)]
+    pub names_out: Option<PathBuf>,
+}
+
 /// Arguments of `facecal rig import`.
 #[derive(Args, Debug)]
 pub struct ImportArgs {
-    /// Source: an OBJ blendshape folder, or a .gltf/.glb file.
+    /// Source: an OBJ blendshape folder, a .gltf/.glb file, or a FLAME-structured .npz
+    /// (with --semantic-map and --control-names).
     pub src: PathBuf,
     /// Output rig file (.rig).
     #[arg(short, long)]
@@ -65,9 +131,31 @@ pub struct ImportArgs {
     /// Controls to leave out, comma separated.
     #[arg(long, value_delimiter = ',')]
     pub exclude: Vec<String>,
-    /// A person's neutral OBJ (same topology) replacing the rig's neutral.
+    /// A person's neutral OBJ (same topology) replacing the rig's neutral; for an .npz
+    /// model, the identity coefficients β (.npy, at most the model's shape directions).
     #[arg(long)]
     pub identity: Option<PathBuf>,
+    /// .npz model: the semantic map B (.npy, shape (K+3, n): K expression coefficients, then
+    /// 3 jaw axis-angle rows; one column per control name).
+    #[arg(long)]
+    pub semantic_map: Option<PathBuf>,
+    /// .npz model: the offset g (.npy, K+3 entries; default zero).
+    #[arg(long)]
+    pub offset: Option<PathBuf>,
+    /// .npz model: the semantic control names, one a line (n lines).
+    #[arg(long)]
+    pub control_names: Option<PathBuf>,
+    /// .npz model: which arrays are θ — `expr` (S_expr, default), `map` (B) or `both`.
+    #[arg(long, default_value = "expr")]
+    pub theta: String,
+    /// .npz model: its length unit, `m` (FLAME's, default), `cm` or `mm`; the rig is written in
+    /// cm, the scale the trackers' defaults (L1 weight 1e-4) and `synth performer` expect.
+    #[arg(long, default_value = "m")]
+    pub model_units: String,
+    /// .npz model: number of identity directions at the start of `shapedirs` (default 300
+    /// when it has at least 300 directions, as FLAME, else 0).
+    #[arg(long)]
+    pub shape_dims: Option<usize>,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -131,6 +219,8 @@ pub fn run(cmd: RigCommand) -> anyhow::Result<()> {
         RigCommand::Eval(a) => eval(a),
         RigCommand::Export(a) => export(a),
         RigCommand::Demo(a) => demo(a),
+        RigCommand::SynthJoint(a) => synth_joint(a),
+        RigCommand::SynthFlame(a) => synth_flame(a),
         RigCommand::Fit(a) => fit(a),
     }
 }
@@ -140,6 +230,22 @@ fn command_line() -> String {
 }
 
 fn import(a: ImportArgs) -> anyhow::Result<()> {
+    if io::extension(&a.src) == "npz" {
+        return import_flame(a);
+    }
+    for (flag, set) in [
+        ("--semantic-map", a.semantic_map.is_some()),
+        ("--offset", a.offset.is_some()),
+        ("--control-names", a.control_names.is_some()),
+        ("--shape-dims", a.shape_dims.is_some()),
+    ] {
+        if set {
+            bail!(
+                "{flag} applies to a FLAME-structured .npz model; `{}` is not one",
+                a.src.display()
+            );
+        }
+    }
     let mut inputs: Vec<&Path> = vec![&a.src];
     if let Some(n) = &a.neutral {
         inputs.push(n);
@@ -259,6 +365,25 @@ pub fn describe(file: &RigFile) -> serde_json::Value {
         "extra": file.meta.extra,
         "extra_arrays": file.extra_arrays.keys().collect::<Vec<_>>(),
     });
+    if let AnyRig::Joint(j) = &file.rig {
+        v["joint"] = serde_json::json!({
+            "primary": j.n_primary(),
+            "tweakers": j.n_tweakers(),
+            "psd_controls": j.n_psd(),
+            "combinations": j.n_psd() - j.n_controls(),
+            "joints": j.n_joints(),
+            "dofs": j.rest_dofs().len(),
+            "nonzeros": j.nnz(),
+            "skinned_vertices": j.n_vertices(),
+            "output": j.output(),
+        });
+    }
+    if let AnyRig::Pca(p) = &file.rig {
+        v["pca"] = serde_json::json!({
+            "expression_coefficients": p.n_expr(),
+            "theta": p.param_kind(),
+        });
+    }
     if let AnyRig::Blendshape(b) = &file.rig {
         let names = b.control_names();
         let combos: Vec<Vec<&str>> = (0..b.n_combinations())
@@ -300,6 +425,18 @@ fn info(a: InfoArgs) -> anyhow::Result<()> {
     println!("  parameters {}", rig.n_params());
     if let Some(c) = d.get("combinations").and_then(|c| c.as_array()) {
         println!("  combinations {}", c.len());
+    }
+    if let Some(j) = d.get("joint") {
+        println!(
+            "  joint      {} primary + {} tweakers, {} PSD controls, {} joints ({} DOFs), {} nonzeros, {} skinned vertices, output {}",
+            j["primary"], j["tweakers"], j["psd_controls"], j["joints"], j["dofs"], j["nonzeros"], j["skinned_vertices"], j["output"]
+        );
+    }
+    if let Some(p) = d.get("pca") {
+        println!(
+            "  pca        K = {} expression coefficients, θ = {}",
+            p["expression_coefficients"], p["theta"]
+        );
     }
     if let Some(f) = d
         .pointer("/sparsity/fraction_stored")
@@ -350,15 +487,26 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn blendshape(file: &RigFile, path: &Path) -> anyhow::Result<BlendshapeRig> {
-    match &file.rig {
-        AnyRig::Blendshape(b) => Ok(b.clone()),
-        other => bail!(
-            "{}: export needs a blendshape rig, this is a {} rig",
+/// The rig to export as a [`BlendshapeRig`]: a blendshape rig as it is; another rig with
+/// vertex outputs (a skinned joint rig, a PCA rig) as its per-control poses — neutral R(0; θ)
+/// and one shape R(e_j; θ) − R(0; θ) per control — which reproduce it exactly only at the
+/// neutral and at each single control at 1 (combinations and joint rotations are nonlinear).
+fn exportable(file: &RigFile, path: &Path) -> anyhow::Result<(BlendshapeRig, bool)> {
+    let rig = match &file.rig {
+        AnyRig::Blendshape(b) => return Ok((b.clone(), false)),
+        other => other.as_rig(),
+    };
+    if rig.output_kind() != crate::rig::OutputKind::Vertices {
+        bail!(
+            "{}: export is not supported for a {} rig whose outputs are not vertices (a joint rig with DOF output: make one with `rig synth-joint --output vertices`, or write its outputs with `rig eval -o OUT.npy`)",
             path.display(),
-            other.framework()
-        ),
+            rig.framework()
+        );
     }
+    if rig.is_affine_in_c() {
+        return Ok((io::gltf::affine_as_blendshape(rig)?, false));
+    }
+    Ok((io::gltf::poses_as_blendshape(rig)?, true))
 }
 
 fn export(a: ExportArgs) -> anyhow::Result<()> {
@@ -368,7 +516,13 @@ fn export(a: ExportArgs) -> anyhow::Result<()> {
     }
     io::refuse_overwrite_input(&a.output, &inputs)?;
     let file = RigFile::load(&a.rig)?;
-    let rig = blendshape(&file, &a.rig)?;
+    let (rig, posed) = exportable(&file, &a.rig)?;
+    if posed {
+        eprintln!(
+            "note: a {} rig is exported as its per-control poses (neutral + R(e_j) − R(0) per control): exact at each single control, not for combinations",
+            file.rig.framework()
+        );
+    }
     let ext = io::extension(&a.output);
     if ext == "glb" || ext == "gltf" {
         let table = match &a.animation {
@@ -513,6 +667,334 @@ fn fit(a: FitArgs) -> anyhow::Result<()> {
             } else {
                 String::new()
             },
+            a.output.display()
+        );
+    }
+    Ok(())
+}
+
+fn meta_for(source: String) -> RigMeta {
+    RigMeta {
+        units: "unknown".into(),
+        provenance: io::rigfile::Provenance {
+            source: Some(source),
+            command: Some(command_line()),
+            facecal_version: String::new(),
+        },
+        ..Default::default()
+    }
+}
+
+fn synth_joint(a: SynthJointArgs) -> anyhow::Result<()> {
+    use crate::rig::{synth_joint_rig, JointOutput, SynthJointOptions};
+    let output = match a.output_kind.as_str() {
+        "dofs" => JointOutput::Dofs,
+        "vertices" => JointOutput::Vertices,
+        other => bail!("--output {other}: expected `dofs` or `vertices`"),
+    };
+    let mut opts = if a.metahuman_scale {
+        let mut o = SynthJointOptions::metahuman_scale();
+        o.with_mesh = output == JointOutput::Vertices;
+        o
+    } else {
+        SynthJointOptions::small(a.seed)
+    };
+    opts.seed = a.seed;
+    let t0 = std::time::Instant::now();
+    let mut rig = synth_joint_rig(opts)?;
+    rig.set_output(output)?;
+    rig.scale_units(a.unit_scale)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let summary = serde_json::json!({
+        "output": a.out,
+        "controls": rig.n_controls(),
+        "primary": rig.n_primary(),
+        "tweakers": rig.n_tweakers(),
+        "psd_controls": rig.n_psd(),
+        "joints": rig.n_joints(),
+        "dofs": rig.rest_dofs().len(),
+        "nonzeros": rig.nnz(),
+        "vertices": rig.n_vertices(),
+        "rig_outputs": rig.n_outputs(),
+        "output_kind": a.output_kind,
+        "seconds": secs,
+    });
+    let mut meta = meta_for(format!(
+        "facecal synthetic joint rig ({}, seed {})",
+        if a.metahuman_scale {
+            "MetaHuman scale"
+        } else {
+            "small"
+        },
+        a.seed
+    ));
+    if a.unit_scale == 10.0 {
+        meta.units = "cm".into();
+    }
+    let file = RigFile::new(rig, meta);
+    file.save(&a.out)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "wrote {}: joint rig, {} controls ({} primary + {} tweakers), {} PSD controls, {} joints × 9 = {} DOFs, {} nonzeros, {} skinned vertices; outputs {} ({}) in {:.2} s",
+            a.out.display(),
+            summary["controls"],
+            summary["primary"],
+            summary["tweakers"],
+            summary["psd_controls"],
+            summary["joints"],
+            summary["dofs"],
+            summary["nonzeros"],
+            summary["vertices"],
+            summary["rig_outputs"],
+            a.output_kind,
+            secs
+        );
+    }
+    Ok(())
+}
+
+/// `<dir>/<stem><suffix>` next to `model`.
+fn sibling(model: &Path, suffix: &str) -> PathBuf {
+    let stem = model.file_stem().unwrap_or_default().to_string_lossy();
+    model.with_file_name(format!("{stem}{suffix}"))
+}
+
+fn synth_flame(a: SynthFlameArgs) -> anyhow::Result<()> {
+    use crate::rig::joint::{METAHUMAN_CONTROLS, METAHUMAN_N_PRIMARY};
+    use crate::rig::pca::{synth_flame, synth_semantic_map, write_flame_npz};
+    if io::extension(&a.output) != "npz" {
+        bail!("{}: expected a .npz output path", a.output.display());
+    }
+    if a.vertices < 100 {
+        bail!("--vertices {}: expected at least 100", a.vertices);
+    }
+    if a.controls == 0 {
+        bail!("--controls 0: expected at least one semantic control");
+    }
+    let map_path = a
+        .semantic_map_out
+        .clone()
+        .unwrap_or_else(|| sibling(&a.output, "_map.npy"));
+    let names_path = a
+        .names_out
+        .clone()
+        .unwrap_or_else(|| sibling(&a.output, "_controls.txt"));
+    if io::extension(&map_path) != "npy" {
+        bail!(
+            "{}: the semantic map is written as .npy",
+            map_path.display()
+        );
+    }
+    if map_path == a.output || names_path == a.output || map_path == names_path {
+        bail!("the model, the semantic map and the names need three different paths");
+    }
+    let names: Vec<String> = (0..a.controls)
+        .map(|k| {
+            if k < METAHUMAN_N_PRIMARY {
+                METAHUMAN_CONTROLS[k].to_string()
+            } else {
+                format!("extra{}", k - METAHUMAN_N_PRIMARY)
+            }
+        })
+        .collect();
+    let model = synth_flame(a.seed, a.vertices, a.shape_dims, a.expr_dims);
+    let b = synth_semantic_map(&names, a.expr_dims, a.seed.wrapping_add(1));
+    write_flame_npz(&a.output, &model)?;
+    let (rows, cols) = (b.nrows(), b.ncols());
+    let flat: Vec<f64> = (0..rows)
+        .flat_map(|r| (0..cols).map(move |c| (r, c)))
+        .map(|(r, c)| b[(r, c)])
+        .collect();
+    io::npy::write_npy_f64(&map_path, &[rows, cols], &flat)?;
+    let text = names.join("\n") + "\n";
+    io::atomic_write(&names_path, |w| {
+        std::io::Write::write_all(w, text.as_bytes()).map_err(|e| crate::Error::io(&names_path, e))
+    })?;
+    println!(
+        "wrote {} (synthetic FLAME-structured model: {} vertices, {} faces, {} shape + {} expression directions, {} joints), {} (semantic map {rows} × {cols}), {} ({} control names)",
+        a.output.display(),
+        model.n_vertices(),
+        model.faces.len(),
+        a.shape_dims,
+        a.expr_dims,
+        model.n_joints(),
+        map_path.display(),
+        names_path.display(),
+        names.len()
+    );
+    println!(
+        "import it: facecal rig import {} --semantic-map {} --control-names {}{} -o RIG",
+        a.output.display(),
+        map_path.display(),
+        names_path.display(),
+        if (a.shape_dims + a.expr_dims >= 300 && a.shape_dims == 300)
+            || (a.shape_dims + a.expr_dims < 300 && a.shape_dims == 0)
+        {
+            String::new()
+        } else {
+            format!(" --shape-dims {}", a.shape_dims)
+        }
+    );
+    Ok(())
+}
+
+/// Reads a names file: one name a line, blank lines and `#` comments ignored.
+fn read_names(path: &Path) -> anyhow::Result<Vec<String>> {
+    let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, e))?;
+    let mut names: Vec<String> = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let n = line.trim();
+        if n.is_empty() || n.starts_with('#') {
+            continue;
+        }
+        if names.iter().any(|m| m == n) {
+            bail!("{}:{}: duplicate control name `{n}`", path.display(), i + 1);
+        }
+        names.push(n.to_string());
+    }
+    if names.is_empty() {
+        bail!(
+            "{}: holds no control name; expected one name a line",
+            path.display()
+        );
+    }
+    Ok(names)
+}
+
+fn import_flame(a: ImportArgs) -> anyhow::Result<()> {
+    use crate::rig::pca::read_flame_npz;
+    use crate::rig::{PcaParams, PcaRig};
+    let (Some(map_path), Some(names_path)) = (&a.semantic_map, &a.control_names) else {
+        bail!(
+            "{}: importing a FLAME-structured model needs --semantic-map B.npy ((K+3) × n) and --control-names NAMES.txt (n lines)",
+            a.src.display()
+        );
+    };
+    if a.neutral.is_some() || a.controls.is_some() || !a.exclude.is_empty() {
+        bail!("--neutral, --controls and --exclude apply to OBJ folders, not to an .npz model");
+    }
+    let mut inputs: Vec<&Path> = vec![&a.src, map_path, names_path];
+    if let Some(p) = &a.offset {
+        inputs.push(p);
+    }
+    if let Some(p) = &a.identity {
+        inputs.push(p);
+    }
+    io::refuse_overwrite_input(&a.output, &inputs)?;
+    let kind = match a.theta.as_str() {
+        "expr" => PcaParams::Expr,
+        "map" => PcaParams::Map,
+        "both" => PcaParams::Both,
+        other => bail!("--theta {other}: expected `expr`, `map` or `both`"),
+    };
+    let to_cm = match a.model_units.as_str() {
+        "m" => 100.0,
+        "cm" => 1.0,
+        "mm" => 0.1,
+        other => bail!("--model-units {other}: expected `m`, `cm` or `mm`"),
+    };
+    let t0 = std::time::Instant::now();
+    let mut model = read_flame_npz(&a.src, a.shape_dims)?;
+    // Lengths to cm: the template and the directions (the regressor, weights and the semantic
+    // map are unitless; jaw angles are radians).
+    for x in model
+        .v_template
+        .iter_mut()
+        .chain(model.shapedirs.iter_mut())
+        .chain(model.posedirs.iter_mut())
+    {
+        *x *= to_cm;
+    }
+    let names = read_names(names_path)?;
+    let b = io::npy::read_array(map_path, None)?;
+    let n = names.len();
+    let k_max = model.n_expr();
+    let expect = format!(
+        "(K+3, {n}): K ≤ {k_max} expression coefficients of the model plus 3 jaw rows, one column per name in {}",
+        names_path.display()
+    );
+    if b.shape.len() != 2 {
+        bail!(
+            "{}: semantic map has shape {:?}; expected {expect}",
+            map_path.display(),
+            b.shape
+        );
+    }
+    let (rows, cols) = (b.shape[0], b.shape[1]);
+    if cols != n || rows < 3 || rows - 3 > k_max {
+        let hint = if rows == n && cols >= 3 && cols - 3 <= k_max {
+            " (it looks transposed)"
+        } else {
+            ""
+        };
+        bail!(
+            "{}: semantic map has shape ({rows}, {cols}); expected {expect}{hint}",
+            map_path.display()
+        );
+    }
+    let map = faer::Mat::from_fn(rows, cols, |r, c| b.data[r * cols + c]);
+    let offset = match &a.offset {
+        Some(p) => {
+            let g = io::npy::read_array(p, None)?;
+            if g.data.len() != rows || g.shape.len() > 2 {
+                bail!(
+                    "{}: offset has shape {:?}; expected ({rows},) like the semantic map's rows",
+                    p.display(),
+                    g.shape
+                );
+            }
+            Some(g.data)
+        }
+        None => None,
+    };
+    let beta = match &a.identity {
+        Some(p) => {
+            let g = io::npy::read_array(p, None)?;
+            if g.data.len() > model.n_shape || g.shape.len() > 2 {
+                bail!(
+                    "{}: identity β has shape {:?}; expected (S,) with S ≤ {} (the model's shape directions)",
+                    p.display(),
+                    g.shape,
+                    model.n_shape
+                );
+            }
+            g.data
+        }
+        None => Vec::new(),
+    };
+    let rig = PcaRig::from_flame(&model, &map, offset.as_deref(), names, &beta, kind)
+        .with_context(|| format!("building the semantic PCA rig from {}", a.src.display()))?;
+    let mut meta = meta_for(a.src.display().to_string());
+    meta.units = "cm".into();
+    let file = RigFile::new(rig, meta);
+    file.save(&a.output)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let rig = file.rig.as_rig();
+    if a.json {
+        let v = serde_json::json!({
+            "output": a.output,
+            "framework": "pca",
+            "vertices": rig.n_points(),
+            "faces": rig.topology().map_or(0, |t| t.n_faces()),
+            "controls": rig.control_names(),
+            "expression_coefficients": rows - 3,
+            "parameters": rig.n_params(),
+            "theta": a.theta,
+            "seconds": secs,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "imported a semantic PCA rig from {}: {} vertices, {} controls, K = {} expression coefficients, θ = {} ({} parameters) in {:.2} s; wrote {}",
+            a.src.display(),
+            rig.n_points(),
+            rig.n_controls(),
+            rows - 3,
+            a.theta,
+            rig.n_params(),
+            secs,
             a.output.display()
         );
     }

@@ -79,12 +79,48 @@ pub fn write_gltf_with(
     })
 }
 
-/// [`write_gltf_with`] for any rig whose outputs are mesh vertices and which is affine in the
-/// controls (a blendshape rig without combinations, a tracking rig of the same structure, a
-/// linear rig over vertices): the morph targets are the columns of ∂R/∂c at c = 0 under the
-/// rig's own θ, the neutral is R(0; θ).
+/// [`write_gltf_with`] for any rig whose outputs are mesh vertices. A rig affine in the
+/// controls (a blendshape rig without combinations, a linear rig over vertices) is written
+/// exactly: the morph targets are the columns of ∂R/∂c at c = 0 under the rig's own θ, the
+/// neutral is R(0; θ). Any other vertex rig (skinned joint rig, PCA rig with a jaw, blendshapes
+/// with combinations) is written as its per-control poses ([`poses_as_blendshape`]).
 pub fn write_gltf_dyn(path: &Path, rig: &dyn Rig, animation: Option<&GltfAnimation>) -> Result<()> {
-    write_gltf_with(path, &affine_as_blendshape(rig)?, animation)
+    let b = if rig.is_affine_in_c() {
+        affine_as_blendshape(rig)?
+    } else {
+        poses_as_blendshape(rig)?
+    };
+    write_gltf_with(path, &b, animation)
+}
+
+/// A vertex rig as the blendshape rig of its per-control poses: neutral R(0; θ) and one shape
+/// R(e_j; θ) − R(0; θ) per control (e_j: control j at 1, clamped to its bounds), under the
+/// rig's own θ. Exact at the neutral and at each single control at 1; combinations and
+/// nonlinear motion (joint rotations, the jaw) are only approximated between them.
+pub fn poses_as_blendshape(rig: &dyn Rig) -> Result<BlendshapeRig> {
+    use rayon::prelude::*;
+    if rig.output_kind() != crate::rig::OutputKind::Vertices || rig.n_outputs() % 3 != 0 {
+        return Err(Error::invalid(format!(
+            "a {} rig without vertex outputs cannot be written as a mesh",
+            rig.framework()
+        )));
+    }
+    let theta = rig.params();
+    let n = rig.n_controls();
+    let rest = rig.rest(theta);
+    let shapes: Vec<Shape> = (0..n)
+        .into_par_iter()
+        .map(|j| {
+            let mut e = vec![0.0; n];
+            e[j] = 1.0_f64.clamp(rig.bounds()[j].0, rig.bounds()[j].1);
+            let d = crate::linalg::sub(&rig.eval(&e, theta), &rest);
+            Shape::from_dense(rig.control_names()[j].clone(), &d, Some(0.0))
+        })
+        .collect();
+    let mut b = BlendshapeRig::new(rest, shapes)?;
+    b.set_bounds(rig.bounds().to_vec())?;
+    b.set_topology(rig.topology().cloned());
+    Ok(b)
 }
 
 /// An affine vertex rig as a [`BlendshapeRig`] with the same neutral, shapes (sparse),
