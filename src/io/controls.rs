@@ -46,7 +46,14 @@ impl ControlTable {
 /// `control_names` (the rig's controls): the result's columns are exactly `control_names`.
 /// Missing controls are 0; a column naming no control is an error that lists the known names.
 pub fn read_controls(path: &Path, control_names: &[String]) -> Result<ControlTable> {
-    let raw = read_controls_raw(path, Some(control_names))?;
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    parse_controls(path, &bytes, control_names)
+}
+
+/// Parses a control table from memory (format by the extension of `path`, which names the file
+/// in errors) and maps its columns onto `control_names`, as [`read_controls`] does.
+pub fn parse_controls(path: &Path, bytes: &[u8], control_names: &[String]) -> Result<ControlTable> {
+    let raw = parse_controls_raw(path, bytes, Some(control_names))?;
     let index: HashMap<&str, usize> = control_names
         .iter()
         .enumerate()
@@ -90,11 +97,22 @@ pub fn read_controls(path: &Path, control_names: &[String]) -> Result<ControlTab
 /// Reads a control table with the file's own columns. `.npy` files carry no names: they need
 /// `names` (their column count must match).
 pub fn read_controls_raw(path: &Path, names: Option<&[String]>) -> Result<ControlTable> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    parse_controls_raw(path, &bytes, names)
+}
+
+/// Parses a control table from memory with the file's own columns (format by the extension of
+/// `path`, which names the file in errors), as [`read_controls_raw`] does.
+pub fn parse_controls_raw(
+    path: &Path,
+    bytes: &[u8],
+    names: Option<&[String]>,
+) -> Result<ControlTable> {
     let table = match extension(path).as_str() {
-        "csv" => read_csv(path)?,
-        "json" => read_json(path)?,
+        "csv" => parse_csv(path, bytes)?,
+        "json" => parse_json(path, bytes)?,
         "npy" | "npz" => {
-            let a = npy::read_array(path, None)?;
+            let a = npy::parse_array_bytes(path, bytes, None)?;
             let names = names.ok_or_else(|| {
                 Error::parse(
                     path,
@@ -155,8 +173,7 @@ pub fn read_controls_raw(path: &Path, names: Option<&[String]>) -> Result<Contro
     Ok(table)
 }
 
-fn read_csv(path: &Path) -> Result<ControlTable> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+fn parse_csv(path: &Path, bytes: &[u8]) -> Result<ControlTable> {
     if bytes.iter().all(|b| b.is_ascii_whitespace()) {
         return Err(Error::parse(
             path,
@@ -167,7 +184,7 @@ fn read_csv(path: &Path) -> Result<ControlTable> {
     let mut rdr = csv::ReaderBuilder::new()
         .has_headers(true)
         .trim(csv::Trim::All)
-        .from_reader(bytes.as_slice());
+        .from_reader(bytes);
     let csv_err = |e: csv::Error| {
         let line = e.position().map(|p| p.line() as usize);
         Error::parse(path, line, format!("malformed CSV: {e}"))
@@ -254,9 +271,8 @@ struct JsonTable {
     frame_ids: Option<Vec<i64>>,
 }
 
-fn read_json(path: &Path) -> Result<ControlTable> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let t: JsonTable = serde_json::from_str(&text).map_err(|e| {
+fn parse_json(path: &Path, bytes: &[u8]) -> Result<ControlTable> {
+    let t: JsonTable = serde_json::from_slice(bytes).map_err(|e| {
         Error::parse(
             path,
             Some(e.line()),

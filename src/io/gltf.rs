@@ -557,12 +557,20 @@ fn base64(data: &[u8]) -> String {
 /// Reads a blendshape rig from a glTF 2.0 file: the first mesh with morph targets; shapes =
 /// its targets, names from the mesh's `extras.targetNames` (else `target_0`, …).
 pub fn read_gltf_rig(path: &Path) -> Result<BlendshapeRig> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    parse_gltf_rig(path, &bytes, path.parent())
+}
+
+/// Parses a `.gltf` / `.glb` rig from memory, as [`read_gltf_rig`] does; `path` names the file
+/// in errors, external buffers are read relative to `base` (`None`: only embedded buffers and
+/// `data:` URIs are allowed).
+pub fn parse_gltf_rig(path: &Path, bytes: &[u8], base: Option<&Path>) -> Result<BlendshapeRig> {
     let perr = |m: String| Error::parse(path, None, m);
-    let g = gltf::Gltf::open(path).map_err(|e| match e {
+    let g = gltf::Gltf::from_slice(bytes).map_err(|e| match e {
         gltf::Error::Io(io) => Error::io(path, io),
         e => perr(format!("not a valid glTF 2.0 file: {e}")),
     })?;
-    let buffers = gltf::import_buffers(&g.document, path.parent(), g.blob.clone())
+    let buffers = gltf::import_buffers(&g.document, base, g.blob.clone())
         .map_err(|e| perr(format!("cannot load its buffers: {e}")))?;
     let doc = &g.document;
     if doc.meshes().len() == 0 {

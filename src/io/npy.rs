@@ -4,7 +4,7 @@
 use crate::error::{Error, Result};
 use crate::io::atomic_write;
 use npyz::WriterBuilder;
-use std::io::Read;
+use std::io::{Read, Seek};
 use std::path::Path;
 
 /// An n-dimensional f64 array in C order.
@@ -28,14 +28,26 @@ pub enum Dtype {
 /// Reads an array from `.npy`, or from `.npz` (the array `name`, or else the only array, or
 /// else an error listing the names).
 pub fn read_array(path: &Path, name: Option<&str>) -> Result<Array> {
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    read_array_from(path, std::io::BufReader::new(f), name)
+}
+
+/// Parses an array from memory, `.npy` or `.npz` by the extension of `path` (which names the
+/// file in errors), as [`read_array`] does.
+pub fn parse_array_bytes(path: &Path, bytes: &[u8], name: Option<&str>) -> Result<Array> {
+    read_array_from(path, std::io::Cursor::new(bytes), name)
+}
+
+/// Reads an array from a reader, `.npy` or `.npz` by the extension of `path` (which names the
+/// file in errors).
+pub fn read_array_from<R: Read + Seek>(
+    path: &Path,
+    reader: R,
+    name: Option<&str>,
+) -> Result<Array> {
     if crate::io::extension(path) == "npz" {
-        let mut z = npyz::npz::NpzArchive::open(path).map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
-                Error::io(path, e)
-            } else {
-                Error::parse(path, None, format!("not a valid .npz archive: {e}"))
-            }
-        })?;
+        let mut z = npyz::npz::NpzArchive::new(reader)
+            .map_err(|e| Error::parse(path, None, format!("not a valid .npz archive: {e}")))?;
         let names: Vec<String> = z.array_names().map(str::to_string).collect();
         let chosen = match name {
             Some(n) if names.iter().any(|m| m == n) => n.to_string(),
@@ -64,8 +76,7 @@ pub fn read_array(path: &Path, name: Option<&str>) -> Result<Array> {
             .ok_or_else(|| Error::parse(path, None, format!("array `{chosen}` is missing")))?;
         decode(path, file, Some(&chosen))
     } else {
-        let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-        let r = npyz::NpyFile::new(std::io::BufReader::new(f))
+        let r = npyz::NpyFile::new(reader)
             .map_err(|e| Error::parse(path, None, format!("not a valid .npy file: {e}")))?;
         decode(path, r, None)
     }

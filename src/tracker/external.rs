@@ -34,7 +34,7 @@ use super::{
     check_target, residual, Differentiability, PreparedTracker, TrackRequest, TrackResult,
 };
 use crate::error::{Error, Result};
-use crate::io::npy::{read_array, write_npy_f64};
+use crate::io::npy::{read_array, write_npy_f64, Array};
 use crate::io::rigfile::{AnyRig, RigFile, RigMeta};
 use crate::rig::{BlendshapeRig, LinearRig, Rig};
 use std::collections::hash_map::DefaultHasher;
@@ -326,8 +326,9 @@ impl Process {
     }
 }
 
-/// Parses one answer line: `{"ok":true,…}` → Ok(Ok), `{"ok":false,"error":…}` → Ok(Err).
-fn parse_answer(
+/// Parses one answer line of the JSON-lines protocol: `{"ok":true,…}` → Ok(Ok),
+/// `{"ok":false,"error":…}` → Ok(Err); anything else is `Err` with a message quoting the line.
+pub fn parse_answer(
     line: &str,
 ) -> std::result::Result<std::result::Result<serde_json::Value, String>, String> {
     let short: String = line.chars().take(200).collect();
@@ -693,22 +694,28 @@ impl ExternalTracker {
         }
         let a = read_array(path, None)
             .map_err(|e| self.err(format!("wrote an unreadable controls file: {e}")))?;
-        if a.shape != [f, n] {
-            return Err(self.err(format!(
-                "wrote controls of shape {:?}; expected ({f}, {n}) (frames × rig controls)",
-                a.shape
-            )));
-        }
-        if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
-            return Err(self.err(format!(
-                "returned a non-finite control ({}) for frame {}, control {}",
-                a.data[i],
-                i / n,
-                i % n
-            )));
-        }
-        Ok(a.data)
+        check_controls(a, f, n).map_err(|m| self.err(m))
     }
+}
+
+/// Validates the controls array a black box wrote for `f` frames of a rig with `n` controls:
+/// shape (f, n), every value finite. Returns the values, or a message.
+pub fn check_controls(a: Array, f: usize, n: usize) -> std::result::Result<Vec<f64>, String> {
+    if a.shape != [f, n] {
+        return Err(format!(
+            "wrote controls of shape {:?}; expected ({f}, {n}) (frames × rig controls)",
+            a.shape
+        ));
+    }
+    if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
+        return Err(format!(
+            "returned a non-finite control ({}) for frame {}, control {}",
+            a.data[i],
+            i / n,
+            i % n
+        ));
+    }
+    Ok(a.data)
 }
 
 /// How long to wait for the rest of a dead process's stderr.
