@@ -3,7 +3,7 @@
 //! robustness to failed frames (Section 5.5: restart, then the average of the neighbours).
 
 use crate::calibrate::align_capture;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::rig::Rig;
 use crate::tracker::{TrackRequest, Tracker};
 use rayon::prelude::*;
@@ -117,6 +117,18 @@ pub fn track_sequence(
         if let Some(e) = &x.2 {
             failed.push((i, e.clone()));
         }
+    }
+    // A tracker that failed on every frame (crashed, hung, never converged) leaves nothing to
+    // interpolate from: that is an error, not a sequence of zeros.
+    if !frames.is_empty() && failed.len() == frames.len() {
+        return Err(Error::numerical(
+            format!(
+                "the tracker failed on every one of the {} frames (frame 0: {})",
+                frames.len(),
+                failed[0].1
+            ),
+            "check the tracker (spec, program, timeout) and that the frames belong to this rig",
+        ));
     }
     // Replace failed frames by the average of their nearest good neighbours.
     let good: Vec<Option<Vec<f64>>> = controls.clone();
