@@ -1,0 +1,1158 @@
+//! The bad-input matrix: every command that reads a kind of input, run through the binary on
+//! each way that input can be wrong (missing, empty, truncated, wrong vertex count, NaN/Inf,
+//! unknown control, out-of-range mask index, duplicate names, topology mismatch, unwritable
+//! output, a crashing / hanging / garbage-speaking external tracker).
+//!
+//! One table, one checker ([`check`]): each case must
+//! 1. exit non-zero,
+//! 2. name the file or field in its message,
+//! 3. not panic,
+//! 4. leave no output behind (the output path does not exist; the output folder, fresh and
+//!    empty before the run, is still empty: no stray temporary files),
+//! 5. leave its inputs unchanged (hashes before and after).
+
+use facecal::io::npy::{read_array, write_npy_f64};
+use std::collections::hash_map::DefaultHasher;
+use std::hash::{Hash, Hasher};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+const BLACKBOX: &str = env!("CARGO_BIN_EXE_facecal-blackbox-tracker");
+
+/// Fixtures shared by every case (read-only inputs; each case writes into its own folder).
+struct Fx {
+    dir: PathBuf,
+}
+
+impl Fx {
+    fn p(&self, rel: &str) -> String {
+        self.dir.join(rel).to_str().unwrap().to_string()
+    }
+    fn write(&self, rel: &str, bytes: impl AsRef<[u8]>) {
+        let p = self.dir.join(rel);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(p, bytes).unwrap();
+    }
+    fn read(&self, rel: &str) -> Vec<u8> {
+        std::fs::read(self.dir.join(rel)).unwrap()
+    }
+    /// A copy of the captures folder (symlinks) with `file` replaced by `bytes`.
+    fn captures_with(&self, name: &str, file: &str, bytes: &[u8]) {
+        let src = self.dir.join("perf/captures");
+        let dst = self.dir.join(name);
+        std::fs::create_dir_all(&dst).unwrap();
+        for e in std::fs::read_dir(&src).unwrap() {
+            let e = e.unwrap();
+            if e.file_name() != file {
+                std::os::unix::fs::symlink(e.path(), dst.join(e.file_name())).unwrap();
+            }
+        }
+        std::fs::write(dst.join(file), bytes).unwrap();
+    }
+}
+
+fn run_ok(args: &[&str]) {
+    let o = Command::new(env!("CARGO_BIN_EXE_facecal"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+fn fixtures() -> &'static Fx {
+    static FX: OnceLock<Fx> = OnceLock::new();
+    FX.get_or_init(|| {
+        // Under the target folder, replaced on every run (no temporary folder leaks).
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bad_input");
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let fx = Fx { dir };
+        run_ok(&["rig", "demo", "-o", &fx.p("demo.rig")]);
+        run_ok(&[
+            "synth",
+            "performer",
+            "--rig",
+            &fx.p("demo.rig"),
+            "--seed",
+            "1",
+            "-o",
+            &fx.p("perf"),
+        ]);
+        // Small inputs: 3 frames of the range of motion, 3 rows of its truth.
+        let rom = read_array(&fx.dir.join("perf/rom.npy"), None).unwrap();
+        let (nv, m) = (rom.shape[1], rom.shape[1] * 3);
+        write_npy_f64(&fx.dir.join("rom3.npy"), &[3, nv, 3], &rom.data[..3 * m]).unwrap();
+        let truth = String::from_utf8(fx.read("perf/rom_truth.csv")).unwrap();
+        let ctl: Vec<&str> = truth.lines().take(4).collect();
+        fx.write("ctl.csv", ctl.join("\n") + "\n");
+        let header = ctl[0];
+        let ncol = header.split(',').count();
+        let row = |v: &str| {
+            std::iter::once("0")
+                .chain(std::iter::repeat_n(v, ncol - 1))
+                .collect::<Vec<_>>()
+                .join(",")
+        };
+        for big in ["perf/rom.npy", "perf/speech.npy"] {
+            std::fs::remove_file(fx.dir.join(big)).unwrap();
+        }
+        // Bad frames.
+        let mut nan = rom.data[..3 * m].to_vec();
+        nan[m + 7] = f64::NAN;
+        write_npy_f64(&fx.dir.join("nan.npy"), &[3, nv, 3], &nan).unwrap();
+        let mut inf = rom.data[..3 * m].to_vec();
+        inf[5] = f64::INFINITY;
+        write_npy_f64(&fx.dir.join("inf.npy"), &[3, nv, 3], &inf).unwrap();
+        let short: Vec<f64> = (0..3)
+            .flat_map(|f| rom.data[f * m..f * m + m - 3].to_vec())
+            .collect();
+        write_npy_f64(&fx.dir.join("wrongv.npy"), &[3, nv - 1, 3], &short).unwrap();
+        let full = fx.read("rom3.npy");
+        fx.write("truncated.npy", &full[..full.len() / 2]);
+        fx.write("empty.npy", b"");
+        fx.write("empty.csv", b"");
+        fx.write("empty.json", b"");
+        fx.write("empty.rig", b"");
+        fx.write("empty.obj", b"");
+        fx.write("empty.toml", b"");
+        fx.write("garbage.rig", b"this is not a rig file at all\n");
+        let rig = fx.read("demo.rig");
+        fx.write("truncated.rig", &rig[..rig.len() * 2 / 3]);
+        fx.write("nan.rig", nan_rig(&rig));
+        // Bad control tables.
+        fx.write("ctl_nan.csv", format!("{header}\n{}\n", row("NaN")));
+        fx.write("ctl_inf.csv", format!("{header}\n{}\n", row("inf")));
+        // The frames of ctl.csv plus a column that names no control.
+        let unknown: Vec<String> = ctl
+            .iter()
+            .enumerate()
+            .map(|(k, l)| format!("{l},{}", if k == 0 { "notAControl" } else { "0.5" }))
+            .collect();
+        fx.write("ctl_unknown.csv", unknown.join("\n") + "\n");
+        fx.write("ctl_dup.csv", "frame,jawOpen,jawOpen\n0,0.5,0.5\n");
+        fx.write("ctl_truncated.csv", format!("{header}\n0,0.5"));
+        fx.write("ctl_text.csv", "frame,jawOpen\n0,abc\n");
+        fx.write(
+            "ctl_unknown.json",
+            r#"{"controls": ["notAControl"], "frames": [[0.5], [0.5], [0.5]]}"#,
+        );
+        fx.write(
+            "ctl_dup.json",
+            r#"{"controls": ["jawOpen", "jawOpen"], "frames": [[0.5, 0.5]]}"#,
+        );
+        fx.write("ctl_truncated.json", r#"{"controls": ["jawOpen"], "fra"#);
+        // Bad expression sets.
+        let set = String::from_utf8(fx.read("perf/expressions.toml")).unwrap();
+        fx.write("set_truncated.toml", &set[..set.len() / 3]);
+        fx.write(
+            "set_unknown.toml",
+            "[[expression]]\nname = \"neutral\"\ncontrols = {}\n[[expression]]\nname = \"jaw_open\"\ncontrols = { notAControl = 1.0 }\n",
+        );
+        fx.write(
+            "set_dup.toml",
+            "[[expression]]\nname = \"jaw_open\"\ncontrols = { jawOpen = 1.0 }\n[[expression]]\nname = \"jaw_open\"\ncontrols = { jawOpen = 0.5 }\n",
+        );
+        fx.write(
+            "set_nan.toml",
+            "[[expression]]\nname = \"jaw_open\"\ncontrols = { jawOpen = nan }\n",
+        );
+        fx.write("mask_oob.txt", "1 2 3\n99999999\n");
+        fx.write(
+            "set_mask.toml",
+            "[[expression]]\nname = \"neutral\"\ncontrols = {}\n[[expression]]\nname = \"jaw_open\"\ncontrols = { jawOpen = 1.0 }\nmask = \"mask_oob.txt\"\n",
+        );
+        fx.write(
+            "set_region.toml",
+            "[[expression]]\nname = \"neutral\"\ncontrols = {}\n[[expression]]\nname = \"jaw_open\"\ncontrols = { jawOpen = 1.0 }\nmask = \"no_such_region\"\n",
+        );
+        // Bad captures (one file of the folder replaced).
+        let jaw = fx.read("perf/captures/jaw_open.obj");
+        let jaw_text = String::from_utf8(jaw.clone()).unwrap();
+        fx.captures_with("caps_empty", "jaw_open.obj", b"");
+        fx.captures_with("caps_truncated", "jaw_open.obj", &jaw[..jaw.len() / 2]);
+        let first_v = jaw_text.find("\nv ").unwrap() + 1;
+        let line_end = first_v + jaw_text[first_v..].find('\n').unwrap();
+        let mut nan_obj = jaw_text.clone();
+        nan_obj.replace_range(first_v..line_end, "v nan 0 0");
+        fx.captures_with("caps_nan", "jaw_open.obj", nan_obj.as_bytes());
+        let mut fewer = jaw_text.clone();
+        fewer.replace_range(first_v..line_end + 1, "");
+        let fewer: String = fewer
+            .lines()
+            .filter(|l| !l.starts_with("f "))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        fx.captures_with("caps_wrongv", "jaw_open.obj", fewer.as_bytes());
+        // An OBJ rig folder whose shape has another face list than the neutral; one with a
+        // shape of a different vertex count; one with a NaN.
+        const QUAD: &str = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n";
+        fx.write("topo/neutral.obj", QUAD);
+        fx.write(
+            "topo/jawOpen.obj",
+            "v 0 0 0\nv 1 0 0\nv 1 1 1\nv 0 1 0\nf 1 2 3\nf 1 3 4\n",
+        );
+        fx.write("vcount/neutral.obj", QUAD);
+        fx.write("vcount/jawOpen.obj", "v 0 0 0\nv 1 0 0\nv 1 1 1\nf 1 2 3\n");
+        fx.write("nanobj/neutral.obj", QUAD);
+        fx.write(
+            "nanobj/jawOpen.obj",
+            "v 0 0 0\nv 1 0 0\nv 1 inf 1\nv 0 1 0\nf 1 2 3 4\n",
+        );
+        fx.write("okobj/neutral.obj", QUAD);
+        fx.write("okobj/jawOpen.obj", "v 0 0 0\nv 1 0 0\nv 1 1 1\nv 0 1 0\nf 1 2 3 4\n");
+        fx.write("emptyobj/neutral.obj", QUAD);
+        fx.write("emptyobj/jawOpen.obj", "");
+        // Frames as an OBJ folder with another topology than the rig.
+        fx.write("topo_frames/f0.obj", QUAD);
+        // A regular file where an output folder's parent should be.
+        fx.write("afile", "x");
+        fx
+    })
+}
+
+/// The demo rig file with one value of its first f64 tensor set to NaN.
+fn nan_rig(bytes: &[u8]) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let (_, t) = header
+        .as_object()
+        .unwrap()
+        .iter()
+        .find(|(k, v)| *k != "__metadata__" && v["dtype"] == "F64")
+        .expect("an f64 tensor");
+    let start = 8 + n + t["data_offsets"][0].as_u64().unwrap() as usize;
+    let mut out = bytes.to_vec();
+    out[start + 8..start + 16].copy_from_slice(&f64::NAN.to_le_bytes());
+    out
+}
+
+/// One row of the matrix.
+struct Case {
+    name: String,
+    /// Arguments; `{out}` is replaced by the case's (fresh, empty) output folder.
+    args: Vec<String>,
+    /// Files or folders that must be unchanged.
+    inputs: Vec<String>,
+    /// Output path (relative to the output folder) that must not exist afterwards.
+    output: String,
+    /// Every one must appear in stderr (a file name, a field, a control).
+    needles: Vec<String>,
+}
+
+fn case(name: &str, args: &[&str], inputs: &[&str], output: &str, needles: &[&str]) -> Case {
+    Case {
+        name: name.into(),
+        args: args.iter().map(|s| s.to_string()).collect(),
+        inputs: inputs.iter().map(|s| s.to_string()).collect(),
+        output: output.into(),
+        needles: needles.iter().map(|s| s.to_string()).collect(),
+    }
+}
+
+fn hash_path(p: &Path, h: &mut DefaultHasher) {
+    if p.is_dir() {
+        let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        entries.sort();
+        for e in entries {
+            e.file_name().hash(h);
+            hash_path(&e, h);
+        }
+    } else if p.exists() {
+        std::fs::read(p).unwrap().hash(h);
+    } else {
+        "missing".hash(h);
+    }
+}
+
+fn hash_of(p: &str) -> u64 {
+    let mut h = DefaultHasher::new();
+    hash_path(Path::new(p), &mut h);
+    h.finish()
+}
+
+/// Runs one case and returns what is wrong with it (empty: all five properties hold).
+fn check(c: &Case) -> Vec<String> {
+    let out_dir = tempfile::tempdir().unwrap();
+    let out = out_dir.path().to_str().unwrap();
+    let args: Vec<String> = c.args.iter().map(|a| a.replace("{out}", out)).collect();
+    let before: Vec<u64> = c.inputs.iter().map(|p| hash_of(p)).collect();
+    let o = Command::new(env!("CARGO_BIN_EXE_facecal"))
+        .args(&args)
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    let mut bad = Vec::new();
+    if o.status.success() {
+        bad.push("exited 0".to_string());
+    }
+    if err.contains("panicked") {
+        bad.push("panicked".into());
+    }
+    for n in &c.needles {
+        if !err.contains(n.as_str()) {
+            bad.push(format!("stderr does not mention `{n}`"));
+        }
+    }
+    if !c.output.is_empty() && out_dir.path().join(&c.output).exists() {
+        bad.push(format!("left the output `{}`", c.output));
+    }
+    let left: Vec<_> = std::fs::read_dir(out_dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    if !left.is_empty() {
+        bad.push(format!("left files in the output folder: {left:?}"));
+    }
+    for (p, h) in c.inputs.iter().zip(before) {
+        if hash_of(p) != h {
+            bad.push(format!("changed the input `{p}`"));
+        }
+    }
+    if !bad.is_empty() {
+        bad.insert(0, format!("stderr: {}", err.trim()));
+    }
+    bad
+}
+
+/// Runs every case (a few at a time) and fails listing every case that broke a property.
+fn run_matrix(cases: Vec<Case>) {
+    let n = cases.len();
+    let results: Vec<(String, Vec<String>)> = std::thread::scope(|s| {
+        let chunks: Vec<&[Case]> = cases.chunks(n.div_ceil(3).max(1)).collect();
+        let handles: Vec<_> = chunks
+            .into_iter()
+            .map(|ch| {
+                s.spawn(move || {
+                    ch.iter()
+                        .map(|c| (c.name.clone(), check(c)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap())
+            .collect()
+    });
+    let failed: Vec<String> = results
+        .iter()
+        .filter(|(_, b)| !b.is_empty())
+        .map(|(name, b)| format!("{name}:\n    {}", b.join("\n    ")))
+        .collect();
+    assert!(
+        failed.is_empty(),
+        "{} of {n} bad-input cases broke a property:\n{}",
+        failed.len(),
+        failed.join("\n")
+    );
+}
+
+/// Bad rig files × every command that reads a rig.
+#[test]
+fn bad_rig_files() {
+    let fx = fixtures();
+    let (rom3, ctl, caps) = (fx.p("rom3.npy"), fx.p("ctl.csv"), fx.p("perf/captures"));
+    let set = fx.p("perf/expressions.toml");
+    let (demo, neutral) = (fx.p("demo.rig"), fx.p("perf/captures/neutral.obj"));
+    let mut cases = Vec::new();
+    let bad = [
+        ("missing", "missing.rig", vec!["missing.rig"]),
+        ("empty", "empty.rig", vec!["empty.rig", "empty"]),
+        ("truncated", "truncated.rig", vec!["truncated.rig"]),
+        ("garbage", "garbage.rig", vec!["garbage.rig"]),
+        ("nan", "nan.rig", vec!["nan.rig", "finite"]),
+    ];
+    for (kind, file, needles) in &bad {
+        let rig = fx.p(file);
+        let needles: Vec<&str> = needles.to_vec();
+        let r = rig.as_str();
+        let table: Vec<(&str, Vec<&str>, &str)> = vec![
+            ("rig info", vec!["rig", "info", r], ""),
+            (
+                "rig eval",
+                vec!["rig", "eval", r, "--controls", &ctl, "-o", "{out}/v.npy"],
+                "v.npy",
+            ),
+            (
+                "rig export",
+                vec!["rig", "export", r, "-o", "{out}/r.glb"],
+                "r.glb",
+            ),
+            (
+                "calibrate",
+                vec![
+                    "calibrate",
+                    "--rig",
+                    r,
+                    "--captures",
+                    &caps,
+                    "--expressions",
+                    &set,
+                    "-o",
+                    "{out}/cal.rig",
+                ],
+                "cal.rig",
+            ),
+            (
+                "finetune",
+                vec![
+                    "finetune",
+                    "--rig",
+                    r,
+                    "--captures",
+                    &caps,
+                    "--expressions",
+                    &set,
+                    "-o",
+                    "{out}/t.rig",
+                    "--iterations",
+                    "1",
+                ],
+                "t.rig",
+            ),
+            (
+                "track",
+                vec!["track", "--rig", r, "--frames", &rom3, "-o", "{out}/c.csv"],
+                "c.csv",
+            ),
+            (
+                "eval",
+                vec![
+                    "eval",
+                    "--controls",
+                    &ctl,
+                    "--truth",
+                    &ctl,
+                    "--rig",
+                    r,
+                    "--frames",
+                    &rom3,
+                ],
+                "",
+            ),
+            (
+                "retarget",
+                vec![
+                    "retarget",
+                    "--controls",
+                    &ctl,
+                    "--rig",
+                    r,
+                    "-o",
+                    "{out}/a.glb",
+                ],
+                "a.glb",
+            ),
+            (
+                "retarget --source-rig",
+                vec![
+                    "retarget",
+                    "--controls",
+                    &ctl,
+                    "--rig",
+                    &demo,
+                    "--source-rig",
+                    r,
+                    "-o",
+                    "{out}/a.glb",
+                ],
+                "a.glb",
+            ),
+            (
+                "synth performer",
+                vec![
+                    "synth",
+                    "performer",
+                    "--rig",
+                    r,
+                    "--seed",
+                    "1",
+                    "-o",
+                    "{out}/p",
+                ],
+                "p",
+            ),
+            (
+                "rig fit",
+                vec![
+                    "rig",
+                    "fit",
+                    "--rig",
+                    r,
+                    "--neutral",
+                    &neutral,
+                    "-o",
+                    "{out}/f.rig",
+                ],
+                "f.rig",
+            ),
+        ];
+        for (cmd, args, output) in table {
+            cases.push(case(
+                &format!("{cmd}: {kind} rig"),
+                &args,
+                &[r, &ctl, &rom3],
+                output,
+                &needles,
+            ));
+        }
+    }
+    run_matrix(cases);
+}
+
+/// Bad geometry: frames (.npy, OBJ folders), captures, OBJ rig folders, neutrals.
+#[test]
+fn bad_geometry() {
+    let fx = fixtures();
+    let rig = fx.p("demo.rig");
+    let set = fx.p("perf/expressions.toml");
+    let ctl = fx.p("ctl.csv");
+    let mut cases = Vec::new();
+    let frames = [
+        ("missing", "missing.npy", vec!["missing.npy"]),
+        ("empty", "empty.npy", vec!["empty.npy"]),
+        ("truncated", "truncated.npy", vec!["truncated.npy"]),
+        ("NaN", "nan.npy", vec!["nan.npy", "finite"]),
+        ("Inf", "inf.npy", vec!["inf.npy", "finite"]),
+        (
+            "wrong vertex count",
+            "wrongv.npy",
+            vec!["wrongv.npy", "8180"],
+        ),
+        ("topology mismatch", "topo_frames", vec!["f0.obj", "4"]),
+    ];
+    for (kind, file, needles) in &frames {
+        let f = fx.p(file);
+        cases.push(case(
+            &format!("track: {kind} frames"),
+            &["track", "--rig", &rig, "--frames", &f, "-o", "{out}/c.csv"],
+            &[&rig, &f],
+            "c.csv",
+            needles,
+        ));
+        cases.push(case(
+            &format!("eval --frames: {kind} frames"),
+            &[
+                "eval",
+                "--controls",
+                &ctl,
+                "--truth",
+                &ctl,
+                "--rig",
+                &rig,
+                "--frames",
+                &f,
+            ],
+            &[&rig, &f, &ctl],
+            "",
+            needles,
+        ));
+    }
+    let captures = [
+        ("missing", "caps_missing", vec!["caps_missing"]),
+        ("empty", "caps_empty", vec!["jaw_open.obj", "empty"]),
+        ("truncated", "caps_truncated", vec!["jaw_open.obj"]),
+        ("NaN", "caps_nan", vec!["jaw_open.obj", "finite"]),
+        (
+            "wrong vertex count",
+            "caps_wrongv",
+            vec!["jaw_open.obj", "8180"],
+        ),
+    ];
+    for (kind, dir, needles) in &captures {
+        let d = fx.p(dir);
+        cases.push(case(
+            &format!("calibrate: {kind} capture"),
+            &[
+                "calibrate",
+                "--rig",
+                &rig,
+                "--captures",
+                &d,
+                "--expressions",
+                &set,
+                "-o",
+                "{out}/cal.rig",
+            ],
+            &[&rig, &d],
+            "cal.rig",
+            needles,
+        ));
+        cases.push(case(
+            &format!("finetune: {kind} capture"),
+            &[
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &d,
+                "--expressions",
+                &set,
+                "-o",
+                "{out}/t.rig",
+                "--iterations",
+                "1",
+            ],
+            &[&rig, &d],
+            "t.rig",
+            needles,
+        ));
+    }
+    let folders = [
+        ("topology mismatch", "topo", vec!["jawOpen.obj", "face"]),
+        ("wrong vertex count", "vcount", vec!["jawOpen.obj", "3"]),
+        ("Inf", "nanobj", vec!["jawOpen.obj", "finite"]),
+        ("empty shape", "emptyobj", vec!["jawOpen.obj", "empty"]),
+        ("missing", "no_such_folder", vec!["no_such_folder"]),
+    ];
+    for (kind, dir, needles) in &folders {
+        let d = fx.p(dir);
+        cases.push(case(
+            &format!("rig import: {kind}"),
+            &["rig", "import", &d, "-o", "{out}/r.rig"],
+            &[&d],
+            "r.rig",
+            needles,
+        ));
+    }
+    let neutrals = [
+        ("missing", "missing.obj", vec!["missing.obj"]),
+        ("empty", "empty.obj", vec!["empty.obj"]),
+        (
+            "truncated",
+            "caps_truncated/jaw_open.obj",
+            vec!["jaw_open.obj"],
+        ),
+        (
+            "NaN",
+            "caps_nan/jaw_open.obj",
+            vec!["jaw_open.obj", "finite"],
+        ),
+        (
+            "wrong vertex count",
+            "caps_wrongv/jaw_open.obj",
+            vec!["jaw_open.obj", "8180"],
+        ),
+    ];
+    for (kind, file, needles) in &neutrals {
+        let f = fx.p(file);
+        cases.push(case(
+            &format!("rig fit: {kind} neutral"),
+            &[
+                "rig",
+                "fit",
+                "--rig",
+                &rig,
+                "--neutral",
+                &f,
+                "-o",
+                "{out}/f.rig",
+            ],
+            &[&rig, &f],
+            "f.rig",
+            needles,
+        ));
+        cases.push(case(
+            &format!("synth performer: {kind} identity"),
+            &[
+                "synth",
+                "performer",
+                "--rig",
+                &rig,
+                "--identity",
+                &f,
+                "--seed",
+                "1",
+                "-o",
+                "{out}/p",
+            ],
+            &[&rig, &f],
+            "p",
+            needles,
+        ));
+    }
+    run_matrix(cases);
+}
+
+/// Bad control tables × rig eval, eval, retarget.
+#[test]
+fn bad_control_tables() {
+    let fx = fixtures();
+    let rig = fx.p("demo.rig");
+    let ctl = fx.p("ctl.csv");
+    let mut cases = Vec::new();
+    let tables = [
+        ("missing", "missing.csv", vec!["missing.csv"]),
+        ("empty CSV", "empty.csv", vec!["empty.csv", "empty"]),
+        ("empty JSON", "empty.json", vec!["empty.json"]),
+        (
+            "truncated CSV",
+            "ctl_truncated.csv",
+            vec!["ctl_truncated.csv"],
+        ),
+        (
+            "truncated JSON",
+            "ctl_truncated.json",
+            vec!["ctl_truncated.json"],
+        ),
+        ("NaN", "ctl_nan.csv", vec!["ctl_nan.csv", "finite"]),
+        ("Inf", "ctl_inf.csv", vec!["ctl_inf.csv", "finite"]),
+        ("text", "ctl_text.csv", vec!["ctl_text.csv", "abc"]),
+        (
+            "unknown control",
+            "ctl_unknown.csv",
+            vec!["ctl_unknown.csv", "notAControl"],
+        ),
+        (
+            "unknown control JSON",
+            "ctl_unknown.json",
+            vec!["ctl_unknown.json", "notAControl"],
+        ),
+        (
+            "duplicate names",
+            "ctl_dup.csv",
+            vec!["ctl_dup.csv", "jawOpen"],
+        ),
+        (
+            "duplicate names JSON",
+            "ctl_dup.json",
+            vec!["ctl_dup.json", "jawOpen"],
+        ),
+    ];
+    for (kind, file, needles) in &tables {
+        let t = fx.p(file);
+        cases.push(case(
+            &format!("rig eval: {kind}"),
+            &["rig", "eval", &rig, "--controls", &t, "-o", "{out}/v.npy"],
+            &[&rig, &t],
+            "v.npy",
+            needles,
+        ));
+        cases.push(case(
+            &format!("eval --controls: {kind}"),
+            &["eval", "--controls", &t, "--truth", &ctl],
+            &[&rig, &t, &ctl],
+            "",
+            needles,
+        ));
+        cases.push(case(
+            &format!("eval --truth: {kind}"),
+            &["eval", "--controls", &ctl, "--truth", &t],
+            &[&t, &ctl],
+            "",
+            needles,
+        ));
+        cases.push(case(
+            &format!("retarget: {kind}"),
+            &[
+                "retarget",
+                "--controls",
+                &t,
+                "--rig",
+                &rig,
+                "-o",
+                "{out}/a.glb",
+            ],
+            &[&rig, &t],
+            "a.glb",
+            needles,
+        ));
+        cases.push(case(
+            &format!("rig export --animation: {kind}"),
+            &[
+                "rig",
+                "export",
+                &rig,
+                "--animation",
+                &t,
+                "-o",
+                "{out}/a.glb",
+            ],
+            &[&rig, &t],
+            "a.glb",
+            needles,
+        ));
+    }
+    run_matrix(cases);
+}
+
+/// Bad expression sets × calibrate, finetune, synth performer.
+#[test]
+fn bad_expression_sets() {
+    let fx = fixtures();
+    let rig = fx.p("demo.rig");
+    let caps = fx.p("perf/captures");
+    let mut cases = Vec::new();
+    let sets = [
+        ("missing", "missing.toml", vec!["missing.toml"]),
+        ("empty", "empty.toml", vec!["empty.toml"]),
+        (
+            "truncated",
+            "set_truncated.toml",
+            vec!["set_truncated.toml"],
+        ),
+        (
+            "unknown control",
+            "set_unknown.toml",
+            vec!["set_unknown.toml", "notAControl"],
+        ),
+        (
+            "duplicate names",
+            "set_dup.toml",
+            vec!["set_dup.toml", "jaw_open"],
+        ),
+        ("NaN value", "set_nan.toml", vec!["set_nan.toml", "jawOpen"]),
+        (
+            "mask index out of range",
+            "set_mask.toml",
+            vec!["mask_oob.txt", "99999999"],
+        ),
+        (
+            "unknown region",
+            "set_region.toml",
+            vec!["set_region.toml", "no_such_region"],
+        ),
+    ];
+    for (kind, file, needles) in &sets {
+        let s = fx.p(file);
+        let ins = [rig.as_str(), s.as_str(), caps.as_str()];
+        cases.push(case(
+            &format!("calibrate: {kind} set"),
+            &[
+                "calibrate",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &s,
+                "-o",
+                "{out}/cal.rig",
+            ],
+            &ins,
+            "cal.rig",
+            needles,
+        ));
+        cases.push(case(
+            &format!("finetune: {kind} set"),
+            &[
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &s,
+                "-o",
+                "{out}/t.rig",
+                "--iterations",
+                "1",
+            ],
+            &ins,
+            "t.rig",
+            needles,
+        ));
+        cases.push(case(
+            &format!("synth performer: {kind} set"),
+            &[
+                "synth",
+                "performer",
+                "--rig",
+                &rig,
+                "--expressions",
+                &s,
+                "--seed",
+                "1",
+                "-o",
+                "{out}/p",
+            ],
+            &ins,
+            "p",
+            needles,
+        ));
+    }
+    run_matrix(cases);
+}
+
+/// Outputs that cannot be written: a missing folder, a folder under a regular file, an output
+/// that is an input. Nothing is created and the inputs stay as they were.
+#[test]
+fn unwritable_outputs() {
+    let fx = fixtures();
+    let rig = fx.p("demo.rig");
+    let (rom3, ctl, caps) = (fx.p("rom3.npy"), fx.p("ctl.csv"), fx.p("perf/captures"));
+    let set = fx.p("perf/expressions.toml");
+    let mut cases = Vec::new();
+    let places = [
+        ("missing folder", "{out}/no/such/dir".to_string(), "no"),
+        ("under a file", format!("{}/x", fx.p("afile")), ""),
+    ];
+    for (kind, dir, output) in &places {
+        let o = |f: &str| format!("{dir}/{f}");
+        let table: Vec<(&str, Vec<String>)> = vec![
+            (
+                "rig demo",
+                vec!["rig".into(), "demo".into(), "-o".into(), o("d.rig")],
+            ),
+            (
+                "rig import",
+                vec![
+                    "rig".into(),
+                    "import".into(),
+                    fx.p("okobj"),
+                    "-o".into(),
+                    o("r.rig"),
+                ],
+            ),
+            (
+                "rig eval",
+                vec![
+                    "rig".into(),
+                    "eval".into(),
+                    rig.clone(),
+                    "--controls".into(),
+                    ctl.clone(),
+                    "-o".into(),
+                    o("v.npy"),
+                ],
+            ),
+            (
+                "rig export",
+                vec![
+                    "rig".into(),
+                    "export".into(),
+                    rig.clone(),
+                    "-o".into(),
+                    o("r.glb"),
+                ],
+            ),
+            (
+                "calibrate",
+                vec![
+                    "calibrate".into(),
+                    "--rig".into(),
+                    rig.clone(),
+                    "--captures".into(),
+                    caps.clone(),
+                    "--expressions".into(),
+                    set.clone(),
+                    "-o".into(),
+                    o("cal.rig"),
+                ],
+            ),
+            (
+                "finetune",
+                vec![
+                    "finetune".into(),
+                    "--rig".into(),
+                    rig.clone(),
+                    "--captures".into(),
+                    caps.clone(),
+                    "--expressions".into(),
+                    set.clone(),
+                    "-o".into(),
+                    o("t.rig"),
+                    "--iterations".into(),
+                    "1".into(),
+                ],
+            ),
+            (
+                "track",
+                vec![
+                    "track".into(),
+                    "--rig".into(),
+                    rig.clone(),
+                    "--frames".into(),
+                    rom3.clone(),
+                    "-o".into(),
+                    o("c.csv"),
+                ],
+            ),
+            (
+                "retarget",
+                vec![
+                    "retarget".into(),
+                    "--controls".into(),
+                    ctl.clone(),
+                    "--rig".into(),
+                    rig.clone(),
+                    "-o".into(),
+                    o("a.glb"),
+                ],
+            ),
+            (
+                "synth performer",
+                vec![
+                    "synth".into(),
+                    "performer".into(),
+                    "--rig".into(),
+                    rig.clone(),
+                    "--seed".into(),
+                    "1".into(),
+                    "-o".into(),
+                    o("p"),
+                ],
+            ),
+        ];
+        for (cmd, args) in table {
+            let file = args[args.iter().position(|a| a == "-o").unwrap() + 1].clone();
+            let file = file.rsplit('/').next().unwrap().to_string();
+            let args: Vec<&str> = args.iter().map(String::as_str).collect();
+            cases.push(case(
+                &format!("{cmd}: output in a {kind}"),
+                &args,
+                &[&rig, &fx.p("afile")],
+                output,
+                &[&file],
+            ));
+        }
+    }
+    // The output is an input.
+    let self_out = [
+        (
+            "track",
+            vec!["track", "--rig", &rig, "--frames", &rom3, "-o", &rom3],
+        ),
+        (
+            "retarget",
+            vec!["retarget", "--controls", &ctl, "--rig", &rig, "-o", &ctl],
+        ),
+        (
+            "calibrate",
+            vec![
+                "calibrate",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "-o",
+                &rig,
+            ],
+        ),
+        (
+            "rig eval",
+            vec!["rig", "eval", &rig, "--controls", &ctl, "-o", &ctl],
+        ),
+    ];
+    for (cmd, args) in self_out {
+        cases.push(case(
+            &format!("{cmd}: output is an input"),
+            &args,
+            &[&rig, &rom3, &ctl],
+            "",
+            &["input"],
+        ));
+    }
+    run_matrix(cases);
+}
+
+/// External trackers that crash, hang or answer garbage × track and finetune.
+#[test]
+fn bad_external_trackers() {
+    let fx = fixtures();
+    let rig = fx.p("demo.rig");
+    let (rom3, caps) = (fx.p("rom3.npy"), fx.p("perf/captures"));
+    let set = fx.p("perf/expressions.toml");
+    let mut cases = Vec::new();
+    let trackers = [
+        (
+            "crash",
+            format!("external:'{BLACKBOX}' --crash-after 0"),
+            vec!["exit"],
+        ),
+        (
+            "timeout",
+            format!("external?timeout=0.5:'{BLACKBOX}' --hang"),
+            vec!["timeout"],
+        ),
+        (
+            "garbage",
+            format!("external:'{BLACKBOX}' --garbage"),
+            vec!["malformed"],
+        ),
+        (
+            "nan",
+            format!("external:'{BLACKBOX}' --nan"),
+            vec!["non-finite"],
+        ),
+        (
+            "wrong shape",
+            format!("external:'{BLACKBOX}' --wrong-shape"),
+            vec!["shape"],
+        ),
+        (
+            "not a program",
+            "external:/nonexistent/tracker".to_string(),
+            vec!["/nonexistent/tracker"],
+        ),
+        (
+            "one-shot crash",
+            format!("external-oneshot:'{BLACKBOX}' --crash-after 0"),
+            vec!["exit"],
+        ),
+        (
+            "one-shot timeout",
+            format!("external-oneshot?timeout=0.5:'{BLACKBOX}' --hang"),
+            vec!["timeout"],
+        ),
+        (
+            "one-shot garbage",
+            format!("external-oneshot:'{BLACKBOX}' --garbage"),
+            vec!["unreadable"],
+        ),
+    ];
+    for (kind, spec, needles) in &trackers {
+        cases.push(case(
+            &format!("track: external tracker {kind}"),
+            &[
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.csv",
+                "--tracker",
+                spec,
+            ],
+            &[&rig, &rom3],
+            "c.csv",
+            needles,
+        ));
+        cases.push(case(
+            &format!("finetune: external tracker {kind}"),
+            &[
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "-o",
+                "{out}/t.rig",
+                "--iterations",
+                "1",
+                "--stages",
+                "2",
+                "--tracker",
+                spec,
+            ],
+            &[&rig, &caps],
+            "t.rig",
+            needles,
+        ));
+    }
+    run_matrix(cases);
+}
