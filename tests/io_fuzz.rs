@@ -48,3 +48,21 @@ proptest! {
         }
     }
 }
+
+/// Found by `cargo fuzz run gltf`: a primitive whose POSITION names a missing accessor made
+/// the glTF crate's validation index out of bounds (a panic); it is a parse error naming the
+/// field.
+#[test]
+fn gltf_position_accessor_out_of_range_is_an_error() {
+    let json =
+        br#"{"asset":{"version":"2.0"},"meshes":[{"primitives":[{"attributes":{"POSITION":5}}]}]}"#;
+    for name in ["bad.gltf", "bad.glb"] {
+        let e = facecal::io::gltf::parse_gltf_rig(Path::new(name), json, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(name) && e.contains("POSITION"), "{e}");
+    }
+    let crash =
+        include_bytes!("../fuzz/corpus/gltf/crash-65331424deca5859c550bf4f13658e33cbd55b6b");
+    assert!(facecal::io::gltf::parse_gltf_rig(Path::new("crash.gltf"), crash, None).is_err());
+}

@@ -566,10 +566,33 @@ pub fn read_gltf_rig(path: &Path) -> Result<BlendshapeRig> {
 /// `data:` URIs are allowed).
 pub fn parse_gltf_rig(path: &Path, bytes: &[u8], base: Option<&Path>) -> Result<BlendshapeRig> {
     let perr = |m: String| Error::parse(path, None, m);
-    let g = gltf::Gltf::from_slice(bytes).map_err(|e| match e {
+    let invalid = |e: gltf::Error| match e {
         gltf::Error::Io(io) => Error::io(path, io),
         e => perr(format!("not a valid glTF 2.0 file: {e}")),
-    })?;
+    };
+    let g = gltf::Gltf::from_slice_without_validation(bytes).map_err(invalid)?;
+    // gltf-json 1.4 indexes each primitive's POSITION accessor without a bounds check while
+    // validating (a panic on a bad index, found by fuzzing): check those indices first.
+    let root = g.document.into_json();
+    let position = gltf::json::validation::Checked::Valid(gltf::json::mesh::Semantic::Positions);
+    for (mi, m) in root.meshes.iter().enumerate() {
+        for (pi, p) in m.primitives.iter().enumerate() {
+            if let Some(a) = p.attributes.get(&position) {
+                if a.value() >= root.accessors.len() {
+                    return Err(perr(format!(
+                        "meshes[{mi}].primitives[{pi}].attributes.POSITION is accessor {}; the file has {} accessors",
+                        a.value(),
+                        root.accessors.len()
+                    )));
+                }
+            }
+        }
+    }
+    let document = gltf::Document::from_json(root).map_err(invalid)?;
+    let g = gltf::Gltf {
+        document,
+        blob: g.blob,
+    };
     let buffers = gltf::import_buffers(&g.document, base, g.blob.clone())
         .map_err(|e| perr(format!("cannot load its buffers: {e}")))?;
     let doc = &g.document;
