@@ -1156,3 +1156,67 @@ fn bad_external_trackers() {
     }
     run_matrix(cases);
 }
+
+/// A rig with a control that moves nothing and two controls with identical shapes: `rig info`
+/// lists both problems with a suggestion (and `--json` as `issues`); `track` warns on stderr
+/// and still never writes a non-finite control.
+#[test]
+fn singular_rigs_are_reported() {
+    let fx = fixtures();
+    const QUAD: &str = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n";
+    const UP: &str = "v 0 0 0\nv 1 0 0\nv 1 1 1\nv 0 1 0\nf 1 2 3 4\n";
+    fx.write("singular/neutral.obj", QUAD);
+    fx.write("singular/jawOpen.obj", UP);
+    fx.write("singular/jawOpenCopy.obj", UP);
+    fx.write("singular/dead.obj", QUAD);
+    fx.write(
+        "singular/side.obj",
+        "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1.5 0\nf 1 2 3 4\n",
+    );
+    let rig = fx.p("singular.rig");
+    run_ok(&["rig", "import", &fx.p("singular"), "-o", &rig]);
+    let out = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_facecal"))
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let info = out(&["rig", "info", &rig]);
+    let text = String::from_utf8_lossy(&info.stdout);
+    assert!(info.status.success());
+    assert!(
+        text.contains("`dead` moves no vertex") && text.contains("--exclude dead"),
+        "{text}"
+    );
+    assert!(
+        text.contains("`jawOpen` and `jawOpenCopy` have identical shapes")
+            && text.contains("cannot tell them apart"),
+        "{text}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_slice(&out(&["rig", "info", &rig, "--json"]).stdout).unwrap();
+    assert_eq!(json["issues"].as_array().unwrap().len(), 2, "{json}");
+    // Track a frame of the rig: a warning, finite controls.
+    let frame = fx.p("singular/jawOpen.obj");
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("c.csv");
+    let t = out(&[
+        "track",
+        "--rig",
+        &rig,
+        "--frames",
+        &frame,
+        "-o",
+        csv.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&t.stderr);
+    assert!(t.status.success(), "{err}");
+    assert!(
+        err.contains("warning") && err.contains("jawOpenCopy"),
+        "{err}"
+    );
+    let table = std::fs::read_to_string(&csv).unwrap();
+    for v in table.lines().skip(1).flat_map(|l| l.split(',').skip(1)) {
+        assert!(v.parse::<f64>().unwrap().is_finite(), "{table}");
+    }
+}

@@ -49,6 +49,25 @@ proptest! {
     }
 }
 
+/// A rig whose parameters hold a NaN is never written (it could not be read back), and the
+/// message says why and what to do; nothing is left at the output path.
+#[test]
+fn rig_file_with_a_non_finite_parameter_is_refused() {
+    use facecal::rig::Rig;
+    let dir = tempfile::tempdir().unwrap();
+    let mut rig = facecal::rig::demo::demo_rig();
+    let mut theta = rig.params().to_vec();
+    theta[3] = f64::NAN;
+    rig.set_params(&theta);
+    let out = dir.path().join("nan.rig");
+    let e = RigFile::new(rig, RigMeta::default())
+        .save(&out)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("nan.rig") && e.contains("not finite"), "{e}");
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
+
 /// Found by `cargo fuzz run gltf`: a primitive whose POSITION names a missing accessor made
 /// the glTF crate's validation index out of bounds (a panic); it is a parse error naming the
 /// field.

@@ -133,6 +133,7 @@ pub fn read_captures(
 pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     io::refuse_overwrite_input(&a.output, &[&a.rig, &a.captures])?;
     let mut file = RigFile::load(&a.rig)?;
+    super::warn_rig_issues(&a.rig, file.rig.as_rig(), file.rig.as_rig().params());
     let framework = file.rig.framework();
     let mut opts = if a.naive {
         CalibrateOptions::naive()

@@ -49,6 +49,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     io::refuse_overwrite_input(&a.output, &[&a.rig, &a.captures])?;
     let mut file = RigFile::load(&a.rig)?;
     let rig = file.rig.as_rig();
+    super::warn_rig_issues(&a.rig, rig, rig.params());
     let mut opts = FinetuneOptions::for_framework(rig.framework());
     if let Some(cfg) = &a.config {
         let text = std::fs::read_to_string(cfg)

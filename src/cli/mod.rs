@@ -50,6 +50,14 @@ pub enum Command {
     Retarget(retarget::RetargetArgs),
 }
 
+/// Prints a warning on stderr for every control of the rig in `file` (path `path`) that a
+/// tracker cannot determine or tell apart ([`crate::rig::diagnose::diagnose`]).
+pub fn warn_rig_issues(path: &std::path::Path, rig: &dyn crate::rig::Rig, theta: &[f64]) {
+    for issue in crate::rig::diagnose::diagnose(rig, theta) {
+        eprintln!("warning: {}: {}", path.display(), issue.message);
+    }
+}
+
 /// Runs the parsed command.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {

@@ -258,6 +258,7 @@ pub fn describe(file: &RigFile) -> serde_json::Value {
         "theta_tracking": file.theta_tracking.is_some(),
         "extra": file.meta.extra,
         "extra_arrays": file.extra_arrays.keys().collect::<Vec<_>>(),
+        "issues": crate::rig::diagnose::diagnose(rig, rig.params()),
     });
     if let AnyRig::Blendshape(b) = &file.rig {
         let names = b.control_names();
@@ -313,6 +314,12 @@ fn info(a: InfoArgs) -> anyhow::Result<()> {
     }
     if file.theta_tracking.is_some() {
         println!("  has a tracking θ (theta_tracking)");
+    }
+    for issue in d["issues"].as_array().into_iter().flatten() {
+        println!(
+            "  warning: {}",
+            issue["message"].as_str().unwrap_or_default()
+        );
     }
     Ok(())
 }

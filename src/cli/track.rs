@@ -47,6 +47,7 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
         .theta_tracking
         .clone()
         .unwrap_or_else(|| rig.params().to_vec());
+    super::warn_rig_issues(&a.rig, rig, &theta);
     let frames = io::sequence::read_geometry_sequence(&a.frames, rig.n_points())
         .with_context(|| format!("reading frames for a rig with {} vertices", rig.n_points()))?;
     let tracker = crate::tracker::tracker_from_spec(&a.tracker)?;

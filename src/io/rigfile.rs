@@ -212,6 +212,24 @@ impl RigFile {
 
     /// Writes the file atomically.
     pub fn save(&self, path: &Path) -> Result<()> {
+        // A rig with a NaN/Inf parameter would be unreadable (and meaningless): refuse it here,
+        // whatever stage produced it.
+        let rig = self.rig.as_rig();
+        for (what, theta) in [
+            ("θ", Some(rig.params())),
+            ("θ_T", self.theta_tracking.as_deref()),
+        ] {
+            if let Some(k) = theta.and_then(|t| t.iter().position(|x| !x.is_finite())) {
+                return Err(Error::numerical(
+                    format!(
+                        "refusing to write {}: parameter {k} of {what} is not finite",
+                        path.display()
+                    ),
+                    "the stage that produced this rig diverged; lower its learning rate or \
+                     iterations, or check its inputs for NaN/Inf",
+                ));
+            }
+        }
         let bytes = self.to_bytes()?;
         atomic_write(path, |w| {
             std::io::Write::write_all(w, &bytes).map_err(|e| Error::io(path, e))

@@ -16,6 +16,7 @@
 pub mod blendshape;
 pub mod check;
 pub mod demo;
+pub mod diagnose;
 pub mod joint;
 pub mod linear;
 pub mod pca;
