@@ -85,3 +85,28 @@ fn gltf_position_accessor_out_of_range_is_an_error() {
         include_bytes!("../fuzz/corpus/gltf/crash-65331424deca5859c550bf4f13658e33cbd55b6b");
     assert!(facecal::io::gltf::parse_gltf_rig(Path::new("crash.gltf"), crash, None).is_err());
 }
+
+/// Found by `cargo fuzz run npy` (a timeout): a `.npy` header of deeply nested brackets made
+/// npyz's header parser backtrack exponentially; it is refused at once with a parse error.
+#[test]
+fn npy_header_with_deep_nesting_is_refused_quickly() {
+    let input =
+        include_bytes!("../fuzz/corpus/npy/timeout-06d0e75a6079efd845fe443752b5d4496f7ed0ce");
+    let t = std::time::Instant::now();
+    let e = facecal::io::npy::parse_array_bytes(Path::new("deep.npy"), input, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("deep.npy") && e.contains("nests brackets"),
+        "{e}"
+    );
+    assert!(t.elapsed().as_secs_f64() < 1.0);
+    // A valid array still reads.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("ok.npy");
+    facecal::io::npy::write_npy_f64(&p, &[2, 1], &[1.0, 2.0]).unwrap();
+    assert_eq!(
+        facecal::io::npy::read_array(&p, None).unwrap().data,
+        [1.0, 2.0]
+    );
+}

@@ -76,10 +76,70 @@ pub fn read_array_from<R: Read + Seek>(
             .ok_or_else(|| Error::parse(path, None, format!("array `{chosen}` is missing")))?;
         decode(path, file, Some(&chosen))
     } else {
+        let mut reader = reader;
+        check_header_nesting(path, &mut reader)?;
         let r = npyz::NpyFile::new(reader)
             .map_err(|e| Error::parse(path, None, format!("not a valid .npy file: {e}")))?;
         decode(path, r, None)
     }
+}
+
+/// Deepest bracket nesting a `.npy` header may have. A real header is a dict holding a shape
+/// tuple (structured dtypes nest a few levels more).
+const MAX_HEADER_NESTING: usize = 16;
+
+/// Refuses a `.npy` header whose brackets nest deeper than [`MAX_HEADER_NESTING`], before npyz
+/// parses it: its Python-literal parser backtracks exponentially in the nesting depth (found by
+/// `cargo fuzz run npy`: a 118-byte header of `[[[[…` ran for more than 10 s). Leaves `reader`
+/// where it was; anything that is not a well-formed header start is left to npyz to report.
+fn check_header_nesting<R: Read + Seek>(path: &Path, reader: &mut R) -> Result<()> {
+    let io = |e: std::io::Error| Error::io(path, e);
+    let start = reader.stream_position().map_err(io)?;
+    let mut pre = Vec::with_capacity(12);
+    reader.by_ref().take(12).read_to_end(&mut pre).map_err(io)?;
+    let header_len = match pre.get(6) {
+        _ if pre.len() < 12 || !pre.starts_with(b"\x93NUMPY") => None,
+        Some(1) => Some((10, u16::from_le_bytes([pre[8], pre[9]]) as u64)),
+        Some(2 | 3) => Some((
+            12,
+            u32::from_le_bytes([pre[8], pre[9], pre[10], pre[11]]) as u64,
+        )),
+        _ => None,
+    };
+    if let Some((offset, len)) = header_len {
+        reader
+            .seek(std::io::SeekFrom::Start(start + offset))
+            .map_err(io)?;
+        let mut header = Vec::new();
+        reader
+            .by_ref()
+            .take(len.min(1 << 20))
+            .read_to_end(&mut header)
+            .map_err(io)?;
+        let (mut depth, mut deepest) = (0usize, 0usize);
+        for &b in &header {
+            match b {
+                b'(' | b'[' | b'{' => {
+                    depth += 1;
+                    deepest = deepest.max(depth);
+                }
+                b')' | b']' | b'}' => depth = depth.saturating_sub(1),
+                _ => {}
+            }
+        }
+        if deepest > MAX_HEADER_NESTING {
+            return Err(Error::parse(
+                path,
+                None,
+                format!(
+                    "not a valid .npy file: its header nests brackets {deepest} deep; expected a \
+                     dict {{'descr': …, 'fortran_order': …, 'shape': (…)}}"
+                ),
+            ));
+        }
+    }
+    reader.seek(std::io::SeekFrom::Start(start)).map_err(io)?;
+    Ok(())
 }
 
 fn decode<R: Read>(path: &Path, f: npyz::NpyFile<R>, array: Option<&str>) -> Result<Array> {
