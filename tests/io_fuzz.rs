@@ -48,3 +48,65 @@ proptest! {
         }
     }
 }
+
+/// A rig whose parameters hold a NaN is never written (it could not be read back), and the
+/// message says why and what to do; nothing is left at the output path.
+#[test]
+fn rig_file_with_a_non_finite_parameter_is_refused() {
+    use facecal::rig::Rig;
+    let dir = tempfile::tempdir().unwrap();
+    let mut rig = facecal::rig::demo::demo_rig();
+    let mut theta = rig.params().to_vec();
+    theta[3] = f64::NAN;
+    rig.set_params(&theta);
+    let out = dir.path().join("nan.rig");
+    let e = RigFile::new(rig, RigMeta::default())
+        .save(&out)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("nan.rig") && e.contains("not finite"), "{e}");
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
+
+/// Found by `cargo fuzz run gltf`: a primitive whose POSITION names a missing accessor made
+/// the glTF crate's validation index out of bounds (a panic); it is a parse error naming the
+/// field.
+#[test]
+fn gltf_position_accessor_out_of_range_is_an_error() {
+    let json =
+        br#"{"asset":{"version":"2.0"},"meshes":[{"primitives":[{"attributes":{"POSITION":5}}]}]}"#;
+    for name in ["bad.gltf", "bad.glb"] {
+        let e = facecal::io::gltf::parse_gltf_rig(Path::new(name), json, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(name) && e.contains("POSITION"), "{e}");
+    }
+    let crash =
+        include_bytes!("../fuzz/corpus/gltf/crash-65331424deca5859c550bf4f13658e33cbd55b6b");
+    assert!(facecal::io::gltf::parse_gltf_rig(Path::new("crash.gltf"), crash, None).is_err());
+}
+
+/// Found by `cargo fuzz run npy` (a timeout): a `.npy` header of deeply nested brackets made
+/// npyz's header parser backtrack exponentially; it is refused at once with a parse error.
+#[test]
+fn npy_header_with_deep_nesting_is_refused_quickly() {
+    let input =
+        include_bytes!("../fuzz/corpus/npy/timeout-06d0e75a6079efd845fe443752b5d4496f7ed0ce");
+    let t = std::time::Instant::now();
+    let e = facecal::io::npy::parse_array_bytes(Path::new("deep.npy"), input, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("deep.npy") && e.contains("nests brackets"),
+        "{e}"
+    );
+    assert!(t.elapsed().as_secs_f64() < 1.0);
+    // A valid array still reads.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("ok.npy");
+    facecal::io::npy::write_npy_f64(&p, &[2, 1], &[1.0, 2.0]).unwrap();
+    assert_eq!(
+        facecal::io::npy::read_array(&p, None).unwrap().data,
+        [1.0, 2.0]
+    );
+}
