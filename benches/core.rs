@@ -67,6 +67,7 @@ fn benches(c: &mut Criterion) {
         target: &target,
         warm: None,
         free: Some(&free),
+        prior: None,
     };
     let res_d = prep.track(&req_d).expect("track");
     let sub_d = rig.active_param_blocks(&res_d.controls);

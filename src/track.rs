@@ -1,11 +1,23 @@
 //! Tracking a performance: geometry frames → controls, with warm starts, parallel chunks
 //! (identical results for any thread count: the chunking is fixed, not the threads), and
 //! robustness to failed frames (Section 5.5: restart, then the average of the neighbours).
+//!
+//! Optional temporal smoothness (`smooth` = W): each frame's objective gets W‖c_t − c_{t−1}‖²,
+//! with c_{t−1} the previous tracked frame's controls (the same vector as the warm start). So
+//! that a chunk's first frame has a previous frame too while chunks still run independently,
+//! each chunk after the first starts `lead_in` frames early: those frames are tracked (with the
+//! same chain of priors) only to build the prior and are then discarded. The result is a
+//! function of the frames, the chunk size and the lead-in only — never of the thread count.
+//! The influence of the history before the lead-in decays geometrically (by W/(W + curvature)
+//! per frame), so the chunk seams are invisible for a long enough lead-in.
+//!
+//! Frames with a NaN/Inf coordinate are reported ([`SequenceSummary::non_finite`]), never
+//! tracked, never used as a warm start or prior, and replaced like failed frames.
 
 use crate::calibrate::align_capture;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::rig::Rig;
-use crate::tracker::{TrackRequest, Tracker};
+use crate::tracker::{Prior, TrackRequest, Tracker};
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -18,6 +30,12 @@ pub struct SequenceOptions {
     pub align_points: Option<Vec<usize>>,
     /// Align at all (default false).
     pub align: bool,
+    /// Temporal smoothness weight W ≥ 0 of W‖c_t − c_{t−1}‖² (default 0: none, every frame on
+    /// its own as before). Needs a tracker that honours a prior (bounded, lbfgs).
+    pub smooth: f64,
+    /// With `smooth` > 0: frames tracked before each chunk (after the first) to build its
+    /// first frame's prior, then discarded (default 16).
+    pub lead_in: usize,
 }
 
 impl Default for SequenceOptions {
@@ -26,6 +44,8 @@ impl Default for SequenceOptions {
             chunk: 32,
             align_points: None,
             align: false,
+            smooth: 0.0,
+            lead_in: 16,
         }
     }
 }
@@ -40,6 +60,8 @@ pub struct SequenceSummary {
     pub failed: Vec<(usize, String)>,
     /// Frames that needed a restart from zero.
     pub restarted: Vec<usize>,
+    /// Frames with a NaN/Inf coordinate: skipped (also listed in `failed`).
+    pub non_finite: Vec<usize>,
     /// Frames per second (wall clock).
     pub fps: f64,
     /// Mean and max of the mean squared per-point residual.
@@ -57,28 +79,71 @@ pub fn track_sequence(
     o: &SequenceOptions,
 ) -> Result<(Vec<Vec<f64>>, SequenceSummary)> {
     let t0 = std::time::Instant::now();
+    if !(o.smooth >= 0.0 && o.smooth.is_finite()) {
+        return Err(Error::invalid(format!(
+            "smoothness weight {}: expected a finite value ≥ 0",
+            o.smooth
+        )));
+    }
+    if o.smooth > 0.0 && !tracker.supports_prior() {
+        return Err(Error::invalid(format!(
+            "the `{}` tracker does not support temporal smoothness; use bounded or lbfgs, or no --smooth",
+            tracker.name()
+        )));
+    }
     let prep = tracker.prepare(rig, theta)?;
     let rest = rig.rest(theta);
     let n = rig.n_controls();
     let chunk = o.chunk.max(1);
+    let non_finite: Vec<Option<usize>> = frames
+        .iter()
+        .map(|f| f.iter().position(|x| !x.is_finite()))
+        .collect();
     type FrameOut = (Option<Vec<f64>>, f64, Option<String>, bool);
-    let chunks: Vec<Vec<FrameOut>> = frames
-        .par_chunks(chunk)
-        .map(|ch| {
-            let mut out: Vec<FrameOut> = Vec::with_capacity(ch.len());
+    let starts: Vec<usize> = (0..frames.len()).step_by(chunk).collect();
+    let chunks: Vec<Vec<FrameOut>> = starts
+        .par_iter()
+        .map(|&start| {
+            let end = (start + chunk).min(frames.len());
+            let first = if o.smooth > 0.0 {
+                start.saturating_sub(o.lead_in)
+            } else {
+                start
+            };
+            let mut out: Vec<FrameOut> = Vec::with_capacity(end - start);
+            // The previous tracked frame's controls: warm start and (with smoothing) prior.
             let mut warm: Option<Vec<f64>> = None;
-            for f in ch {
-                let f = if o.align && f.iter().all(|x| x.is_finite()) {
+            for (i, f) in frames.iter().enumerate().take(end).skip(first) {
+                if let Some(k) = non_finite[i] {
+                    // Never tracked, never a warm start or prior.
+                    out.push((
+                        None,
+                        f64::NAN,
+                        Some(format!(
+                            "vertex {} has a non-finite coordinate; frame skipped",
+                            k / 3
+                        )),
+                        false,
+                    ));
+                    continue;
+                }
+                let f = if o.align {
                     align_capture(f, &rest, o.align_points.clone()).0
                 } else {
                     f.clone()
                 };
+                let prev = warm.clone();
+                let prior = prev.as_deref().filter(|_| o.smooth > 0.0).map(|p| Prior {
+                    controls: p,
+                    weight: o.smooth,
+                });
                 let attempt = |w: Option<&[f64]>| -> std::result::Result<(Vec<f64>, f64), String> {
                     let r = prep
                         .track(&TrackRequest {
                             target: &f,
                             warm: w,
                             free: None,
+                            prior,
                         })
                         .map_err(|e| e.to_string())?;
                     if !r.converged {
@@ -89,7 +154,7 @@ pub fn track_sequence(
                     }
                     Ok((r.controls, r.residual))
                 };
-                match attempt(warm.as_deref()) {
+                match attempt(prev.as_deref()) {
                     Ok((c, res)) => {
                         warm = Some(c.clone());
                         out.push((Some(c), res, None, false));
@@ -103,7 +168,8 @@ pub fn track_sequence(
                     },
                 }
             }
-            out
+            // The lead-in frames only built the prior.
+            out.split_off(start - first)
         })
         .collect();
     let flat: Vec<FrameOut> = chunks.into_iter().flatten().collect();
@@ -134,6 +200,9 @@ pub fn track_sequence(
         frames: frames.len(),
         failed,
         restarted,
+        non_finite: (0..frames.len())
+            .filter(|&i| non_finite[i].is_some())
+            .collect(),
         fps: frames.len() as f64 / t0.elapsed().as_secs_f64().max(1e-9),
         mean_residual: if res.is_empty() {
             f64::NAN

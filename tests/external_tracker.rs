@@ -382,11 +382,13 @@ fn warm_starts_and_decimation_masks_reach_the_black_box() {
                 target: &targets[0],
                 warm: Some(&warm),
                 free: None,
+                prior: None,
             },
             TrackRequest {
                 target: &targets[0],
                 warm: None,
                 free: Some(&free),
+                prior: None,
             },
         ];
         let out = p.track_many(&reqs).unwrap();
@@ -399,6 +401,7 @@ fn warm_starts_and_decimation_masks_reach_the_black_box() {
             target: &targets[0],
             warm: None,
             free: Some(&free[1..]),
+            prior: None,
         };
         assert!(matches!(p.track(&bad), Err(facecal::Error::Shape { .. })));
     }

@@ -52,6 +52,7 @@ fn compare(tracker: &dyn Tracker, rig: &dyn Rig, target: &[f64], seed: u64) -> (
                 target,
                 warm: Some(&res.controls),
                 free: None,
+                prior: None,
             })
             .unwrap();
         assert!(rr.kkt < 1e-12, "{rr:?}");

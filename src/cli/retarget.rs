@@ -1,7 +1,7 @@
 //! `facecal retarget`: drive a target rig with tracked controls (library:
 //! [`crate::retarget`]); write a glTF animation, an OBJ folder or the retargeted controls.
 
-use crate::io::{self, controls::read_controls_raw, AnyRig, ControlTable, RigFile};
+use crate::io::{self, controls::read_controls_raw, ControlTable, RigFile};
 use crate::retarget::{retarget, ControlMap};
 use anyhow::bail;
 use clap::Args;
@@ -105,10 +105,7 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
                 fps,
                 interpolation: io::gltf::Interpolation::Linear,
             };
-            match &target.rig {
-                AnyRig::Blendshape(b) => io::gltf::write_gltf_with(&a.output, b, Some(&anim))?,
-                _ => io::gltf::write_gltf_dyn(&a.output, rig, Some(&anim))?,
-            }
+            io::gltf::write_gltf_rig(&a.output, &target.rig, rig.params(), Some(&anim))?;
         }
         "csv" | "json" | "npy" => {
             let mut t = ControlTable::new(rig.control_names().to_vec(), frames.clone());

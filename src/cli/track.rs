@@ -23,6 +23,21 @@ pub struct TrackArgs {
     /// Also write the controls as .npy (F, n).
     #[arg(long)]
     pub npy: Option<PathBuf>,
+    /// Also write the animation as glTF (.glb / .gltf): the tracking rig's mesh and morph
+    /// targets (under θ_T) with the tracked controls as a morph-weight animation.
+    #[arg(long)]
+    pub glb: Option<PathBuf>,
+    /// Frames per second of the --glb animation.
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// Temporal smoothness weight W: adds W·‖c_t − c_{t−1}‖² to each frame's tracking
+    /// objective (bounded and lbfgs trackers; 0 = off).
+    #[arg(long, default_value_t = 0.0)]
+    pub smooth: f64,
+    /// With --smooth: frames tracked before each chunk to build its first prior, then
+    /// discarded (chunks stay independent, results stay thread-count independent).
+    #[arg(long, default_value_t = 16)]
+    pub lead_in: usize,
     /// Tracker: bounded (default), lbfgs, external:CMD, external-oneshot:CMD.
     #[arg(long, default_value = "bounded")]
     pub tracker: String,
@@ -41,14 +56,32 @@ pub struct TrackArgs {
 /// Runs `facecal track`.
 pub fn run(a: TrackArgs) -> anyhow::Result<()> {
     io::refuse_overwrite_input(&a.output, &[&a.rig, &a.frames])?;
+    for p in a.npy.iter().chain(&a.glb) {
+        io::refuse_overwrite_input(p, &[&a.rig, &a.frames])?;
+    }
+    if let Some(g) = &a.glb {
+        if !matches!(io::extension(g).as_str(), "glb" | "gltf") {
+            anyhow::bail!("--glb {}: expected a .glb or .gltf file", g.display());
+        }
+    }
+    if !(a.fps > 0.0 && a.fps.is_finite()) {
+        anyhow::bail!("--fps {}: expected a positive number", a.fps);
+    }
     let file = RigFile::load(&a.rig)?;
     let rig = file.rig.as_rig();
     let theta = file
         .theta_tracking
         .clone()
         .unwrap_or_else(|| rig.params().to_vec());
-    let frames = io::sequence::read_geometry_sequence(&a.frames, rig.n_points())
-        .with_context(|| format!("reading frames for a rig with {} vertices", rig.n_points()))?;
+    // NaN/Inf frames are kept: the tracker reports and skips them.
+    let frames = io::sequence::read_geometry_sequence_with(&a.frames, rig.n_points(), true)
+        .with_context(|| {
+            format!(
+                "reading frames for the rig {} ({} vertices): frames of another rig or topology?",
+                a.rig.display(),
+                rig.n_points()
+            )
+        })?;
     let tracker = crate::tracker::tracker_from_spec(&a.tracker)?;
     let align_points = if a.align {
         let set = crate::expressions::ResolvedSet {
@@ -64,6 +97,8 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
         chunk: a.chunk,
         align: a.align,
         align_points,
+        smooth: a.smooth,
+        lead_in: a.lead_in,
     };
     let (controls, summary) = track_sequence(rig, &theta, tracker.as_ref(), &frames, &o)?;
     let table = ControlTable::new(rig.control_names().to_vec(), controls.clone());
@@ -71,6 +106,14 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
     if let Some(p) = &a.npy {
         let flat: Vec<f64> = controls.iter().flatten().copied().collect();
         io::npy::write_npy_f64(p, &[controls.len(), rig.n_controls()], &flat)?;
+    }
+    if let Some(p) = &a.glb {
+        let anim = io::gltf::GltfAnimation {
+            frames: &controls,
+            fps: a.fps,
+            interpolation: io::gltf::Interpolation::Linear,
+        };
+        io::gltf::write_gltf_rig(p, &file.rig, &theta, Some(&anim))?;
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
@@ -94,7 +137,9 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
         for (i, e) in &summary.failed {
             println!("frame {i} failed ({e}); replaced by the average of its neighbours");
         }
-        println!("wrote {}", a.output.display());
+        for p in std::iter::once(&a.output).chain(&a.npy).chain(&a.glb) {
+            println!("wrote {}", p.display());
+        }
     }
     Ok(())
 }

@@ -271,6 +271,7 @@ impl Problem<'_> {
                         target: &self.captures[k],
                         warm: None,
                         free: if v.decimated { Some(keep) } else { None },
+                        prior: None,
                     };
                     let res = prep.track(&req)?;
                     let c = filter(&res.controls, keep);

@@ -65,11 +65,27 @@ fn compare(
     keep: Option<&[bool]>,
     seed: u64,
 ) -> (f64, f64, TrackResult) {
+    compare_with(tracker, rig, target, dvhat, keep, seed, None)
+}
+
+/// [`compare`] with a temporal prior in every request (it does not depend on θ).
+fn compare_with(
+    tracker: &dyn Tracker,
+    rig: &dyn Rig,
+    target: &[f64],
+    dvhat: Dvhat,
+    keep: Option<&[bool]>,
+    seed: u64,
+    prior: Option<crate::tracker::Prior>,
+) -> (f64, f64, TrackResult) {
     let theta = rig.params().to_vec();
     let n = rig.n_controls();
     let c_ref: Vec<f64> = (0..n).map(|i| 0.1 * i as f64).collect();
     let prep = tracker.prepare(rig, &theta).unwrap();
-    let req = TrackRequest::new(target);
+    let req = TrackRequest {
+        prior,
+        ..TrackRequest::new(target)
+    };
     let res = prep.track(&req).unwrap();
     let out = |c: &[f64]| -> Vec<f64> {
         match keep {
@@ -101,6 +117,7 @@ fn compare(
                 target,
                 warm: Some(&res.controls),
                 free: None,
+                prior,
             })
             .unwrap();
         assert!(rr.converged, "{rr:?}");
@@ -177,6 +194,54 @@ fn bounded_tracker_nonlinear_rig() {
         rel(an, fd) < 1e-6,
         "implicit {an} vs finite differences {fd}"
     );
+}
+
+#[test]
+fn bounded_tracker_with_a_temporal_prior() {
+    // The prior adds W·‖c − p‖² (p fixed): the exact adjoint must include its curvature, for
+    // the active-set QP (affine rig) and LM (combination shapes) alike. p is the answer
+    // without the prior, so the answer (and the LM's attainable accuracy) stays the same while
+    // its derivative with respect to θ changes. LM accepts a step only when the objective
+    // falls, which with the prior's curvature floors its KKT residual near 1e-10 here, hence
+    // the looser solve tolerance for the combination rig.
+    for (seed, combos, tol) in [(1, false, 1e-12), (5, true, 1e-11)] {
+        let rig = small_blendshape(seed, combos);
+        let mut r = rng(seed + 1);
+        let c_true = [0.4, 0.6, 0.3, 0.7, 0.5, 0.2];
+        let mut target = rig.eval(&c_true, rig.params());
+        target
+            .iter_mut()
+            .for_each(|v| *v += r.gen_range(-0.02..0.02));
+        let tr = BoundedTracker::new(BoundedOptions {
+            l1: 1e-4,
+            kkt_tol: tol,
+            max_iters: 500,
+        });
+        let (an0, _, free) = compare(&tr, &rig, &target, Dvhat::Exact, None, seed + 2);
+        let prior = crate::tracker::Prior {
+            controls: &free.controls,
+            weight: 0.05,
+        };
+        let (an, fd, res) = compare_with(
+            &tr,
+            &rig,
+            &target,
+            Dvhat::Exact,
+            None,
+            seed + 2,
+            Some(prior),
+        );
+        assert!(res.converged, "{res:?}");
+        assert!(
+            rel(an, an0) > 1e-2,
+            "the prior must change the derivative: {an} vs {an0}"
+        );
+        eprintln!("combos {combos}: implicit {an} vs finite differences {fd}");
+        assert!(
+            rel(an, fd) < 1e-6,
+            "combos {combos}: implicit {an} vs finite differences {fd}"
+        );
+    }
 }
 
 #[test]

@@ -87,6 +87,29 @@ pub fn write_gltf_dyn(path: &Path, rig: &dyn Rig, animation: Option<&GltfAnimati
     write_gltf_with(path, &affine_as_blendshape(rig)?, animation)
 }
 
+/// Writes the rig of a rig file as glTF under parameters `theta` (the rig's own θ, or a
+/// tracking rig's θ_T), with an optional animation: a blendshape rig directly (combination
+/// shapes left out, with a warning), any other affine vertex rig through
+/// [`affine_as_blendshape`]. The one writer behind `retarget -o anim.glb` and `track --glb`.
+pub fn write_gltf_rig(
+    path: &Path,
+    rig: &crate::io::AnyRig,
+    theta: &[f64],
+    animation: Option<&GltfAnimation>,
+) -> Result<()> {
+    let mut rig = rig.clone();
+    if theta != rig.as_rig().params() {
+        if theta.len() != rig.as_rig().n_params() {
+            return Err(Error::shape("θ", rig.as_rig().n_params(), theta.len()));
+        }
+        rig.as_rig_mut().set_params(theta);
+    }
+    match &rig {
+        crate::io::AnyRig::Blendshape(b) => write_gltf_with(path, b, animation),
+        other => write_gltf_dyn(path, other.as_rig(), animation),
+    }
+}
+
 /// An affine vertex rig as a [`BlendshapeRig`] with the same neutral, shapes (sparse),
 /// names, bounds and topology.
 pub fn affine_as_blendshape(rig: &dyn Rig) -> Result<BlendshapeRig> {

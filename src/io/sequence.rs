@@ -29,6 +29,16 @@ pub fn obj_files(dir: &Path) -> Result<Vec<PathBuf>> {
 /// Reads a geometry sequence: one 3·V vector per frame. `n_vertices` is the expected V
 /// (every frame is checked against it; 0 accepts any V, equal across frames).
 pub fn read_geometry_sequence(path: &Path, n_vertices: usize) -> Result<Vec<Vec<f64>>> {
+    read_geometry_sequence_with(path, n_vertices, false)
+}
+
+/// [`read_geometry_sequence`]; with `keep_non_finite`, frames of an array file holding NaN/Inf
+/// are returned as they are (for trackers that report and skip them) instead of an error.
+pub fn read_geometry_sequence_with(
+    path: &Path,
+    n_vertices: usize,
+    keep_non_finite: bool,
+) -> Result<Vec<Vec<f64>>> {
     let want = (n_vertices > 0).then_some(n_vertices);
     if path.is_dir() {
         let files = obj_files(path)?;
@@ -60,7 +70,7 @@ pub fn read_geometry_sequence(path: &Path, n_vertices: usize) -> Result<Vec<Vec<
         Ok(frames)
     } else {
         match extension(path).as_str() {
-            "npy" | "npz" => read_array_frames(path, want),
+            "npy" | "npz" => read_array_frames_with(path, want, keep_non_finite),
             "obj" => {
                 let m = obj::read_obj(path)?;
                 if let Some(w) = want {
@@ -89,6 +99,14 @@ pub fn read_geometry_sequence(path: &Path, n_vertices: usize) -> Result<Vec<Vec<
 
 /// Frames of an array file: (F, V, 3), (F, 3V) or (V, 3) (one frame); NaN/Inf rejected.
 pub fn read_array_frames(path: &Path, n_vertices: Option<usize>) -> Result<Vec<Vec<f64>>> {
+    read_array_frames_with(path, n_vertices, false)
+}
+
+fn read_array_frames_with(
+    path: &Path,
+    n_vertices: Option<usize>,
+    keep_non_finite: bool,
+) -> Result<Vec<Vec<f64>>> {
     let a = npy::read_array(path, None)?;
     let (f, m) = match (a.shape.as_slice(), n_vertices) {
         ([f, v, 3], _) => (*f, 3 * v),
@@ -118,7 +136,12 @@ pub fn read_array_frames(path: &Path, n_vertices: Option<usize>) -> Result<Vec<V
             ));
         }
     }
-    if let Some(k) = a.data.iter().position(|x| !x.is_finite()) {
+    if let Some(k) = a
+        .data
+        .iter()
+        .position(|x| !x.is_finite())
+        .filter(|_| !keep_non_finite)
+    {
         return Err(Error::parse(
             path,
             None,

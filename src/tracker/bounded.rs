@@ -7,6 +7,10 @@
 //! exact active-set solve ([`crate::optim::qp`]). Other rigs use projected Levenberg-Marquardt
 //! ([`crate::optim::lm`]) on the same subproblem. Both stop on the KKT residual
 //! (`kkt_tol`, relative to the problem scale), reported in every [`TrackResult`].
+//!
+//! A temporal prior ([`TrackRequest::prior`]) adds W‖c − p‖²: one more quadratic term, 2W·I in
+//! the QP's (or LM model's) curvature and −2W·p in its linear part; same solvers, same stopping
+//! rule, and the adjoint uses the same Hessian.
 
 use super::{
     check_target, stationarity_vjp, Differentiability, PreparedTracker, TrackRequest, TrackResult,
@@ -70,6 +74,9 @@ impl Tracker for BoundedTracker {
     fn differentiability(&self) -> Differentiability {
         Differentiability::Exact
     }
+    fn supports_prior(&self) -> bool {
+        true
+    }
     fn prepare<'a>(
         &'a self,
         rig: &'a dyn Rig,
@@ -110,6 +117,7 @@ struct Lsq<'a> {
     theta: &'a [f64],
     target: &'a [f64],
     inv_n: f64,
+    prior: Option<super::Prior<'a>>,
 }
 
 impl GaussNewtonProblem for Lsq<'_> {
@@ -127,17 +135,27 @@ impl GaussNewtonProblem for Lsq<'_> {
                 h[(i, j)] *= s;
             }
         }
-        Ok((self.inv_n * linalg::norm2(&r), g, h))
+        let mut f = self.inv_n * linalg::norm2(&r);
+        let mut g = g;
+        if let Some(p) = &self.prior {
+            f += p.value(x);
+            for i in 0..x.len() {
+                g[i] += 2.0 * p.weight * (x[i] - p.controls[i]);
+                h[(i, i)] += 2.0 * p.weight;
+            }
+        }
+        Ok((f, g, h))
     }
     fn value(&mut self, x: &[f64]) -> Result<f64> {
         let r = linalg::sub(&self.rig.eval(x, self.theta), self.target);
-        Ok(self.inv_n * linalg::norm2(&r))
+        Ok(self.inv_n * linalg::norm2(&r) + self.prior.map_or(0.0, |p| p.value(x)))
     }
 }
 
 impl PreparedTracker for Prepared<'_> {
     fn track(&self, req: &TrackRequest) -> Result<TrackResult> {
         check_target(self.rig, req.target)?;
+        super::check_prior(self.rig, req.prior.as_ref())?;
         let n = self.rig.n_controls();
         let inv_n = 1.0 / self.rig.n_points() as f64;
         let (l, u) = self.box_bounds(req.free);
@@ -164,8 +182,13 @@ impl PreparedTracker for Prepared<'_> {
                 let d = linalg::sub(req.target, rest);
                 let h = self.rig.vjp_c(&zero, self.theta, &d);
                 let s = 2.0 * inv_n;
-                let q_mat = Mat::from_fn(n, n, |i, j| s * gram[(i, j)]);
-                let q: Vec<f64> = h.iter().map(|v| -s * v).collect();
+                let w = req.prior.map_or(0.0, |p| p.weight);
+                let q_mat = Mat::from_fn(n, n, |i, j| {
+                    s * gram[(i, j)] + if i == j { 2.0 * w } else { 0.0 }
+                });
+                let q: Vec<f64> = (0..n)
+                    .map(|i| -s * h[i] - req.prior.map_or(0.0, |p| 2.0 * w * p.controls[i]))
+                    .collect();
                 let r = qp::solve(
                     &q_mat,
                     &q,
@@ -185,12 +208,13 @@ impl PreparedTracker for Prepared<'_> {
                     * inv_n)
                     .max(0.0);
                 let l1: f64 = r.x.iter().map(|v| v.abs()).sum();
+                let pr = req.prior.map_or(0.0, |p| p.value(&r.x));
                 Ok(TrackResult {
                     state: state_of(&r.x),
                     controls: r.x,
                     converged: r.converged,
                     iterations: r.iterations,
-                    objective: data + lambda * l1,
+                    objective: data + lambda * l1 + pr,
                     residual: data,
                     kkt: r.kkt,
                 })
@@ -201,6 +225,7 @@ impl PreparedTracker for Prepared<'_> {
                     theta: self.theta,
                     target: req.target,
                     inv_n,
+                    prior: req.prior,
                 };
                 let o = LmOptions {
                     kkt_tol: self.opts.kkt_tol * 10.0,
@@ -208,7 +233,9 @@ impl PreparedTracker for Prepared<'_> {
                     ..Default::default()
                 };
                 let r = projected_lm(&mut p, x0, lambda, &l, &u, &o)?;
-                let data = r.objective - lambda * r.x.iter().map(|v| v.abs()).sum::<f64>();
+                let data = r.objective
+                    - lambda * r.x.iter().map(|v| v.abs()).sum::<f64>()
+                    - req.prior.map_or(0.0, |p| p.value(&r.x));
                 Ok(TrackResult {
                     state: state_of(&r.x),
                     controls: r.x,
@@ -249,6 +276,14 @@ impl PreparedTracker for Prepared<'_> {
                     h
                 }
             };
+            // The prior's curvature 2W·I, times N/2 like the data term's JᵀJ (p does not
+            // depend on θ, so the mixed term is unchanged).
+            if let Some(p) = &req.prior {
+                let nw = p.weight * self.rig.n_points() as f64;
+                for i in 0..hess.nrows() {
+                    hess[(i, i)] += nw;
+                }
+            }
             // Guard the same way the QP does, so a singular JᵀJ has a defined answer.
             let dmax = (0..hess.nrows())
                 .map(|i| hess[(i, i)])

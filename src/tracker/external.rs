@@ -827,6 +827,9 @@ impl PreparedTracker for Prepared<'_> {
     }
     /// One batch: one `track` request (JSON lines) or one process run (one shot).
     fn track_many(&self, reqs: &[TrackRequest]) -> Result<Vec<TrackResult>> {
+        for r in reqs {
+            super::no_prior("external", r)?;
+        }
         self.tracker
             .track_batch(self.key, self.rig, self.theta, reqs)
     }

@@ -56,6 +56,9 @@ impl Tracker for LbfgsTracker {
     fn differentiability(&self) -> Differentiability {
         Differentiability::Inexact
     }
+    fn supports_prior(&self) -> bool {
+        true
+    }
     fn prepare<'a>(
         &'a self,
         rig: &'a dyn Rig,
@@ -78,6 +81,7 @@ impl PreparedTracker for Prepared<'_> {
     }
     fn track(&self, req: &TrackRequest) -> Result<TrackResult> {
         check_target(self.rig, req.target)?;
+        super::check_prior(self.rig, req.prior.as_ref())?;
         let n = self.rig.n_controls();
         let free: Vec<usize> = (0..n).filter(|&i| req.free.is_none_or(|f| f[i])).collect();
         let inv_n = 1.0 / self.rig.n_points() as f64;
@@ -95,8 +99,13 @@ impl PreparedTracker for Prepared<'_> {
             let jr = self.rig.vjp_c(&c, self.theta, &r);
             for (k, &i) in free.iter().enumerate() {
                 g[k] = 2.0 * inv_n * jr[i] + l1 * z[k].signum() * (z[k] != 0.0) as i32 as f64;
+                if let Some(p) = &req.prior {
+                    g[k] += 2.0 * p.weight * (c[i] - p.controls[i]);
+                }
             }
-            Ok(inv_n * linalg::norm2(&r) + l1 * z.iter().map(|v| v.abs()).sum::<f64>())
+            Ok(inv_n * linalg::norm2(&r)
+                + l1 * z.iter().map(|v| v.abs()).sum::<f64>()
+                + req.prior.map_or(0.0, |p| p.value(&c)))
         };
         let z0: Vec<f64> = free
             .iter()
@@ -122,7 +131,9 @@ impl PreparedTracker for Prepared<'_> {
         }
         let (res, _) = super::residual(self.rig, &c, self.theta, req.target);
         Ok(TrackResult {
-            objective: res + l1 * c.iter().map(|v| v.abs()).sum::<f64>(),
+            objective: res
+                + l1 * c.iter().map(|v| v.abs()).sum::<f64>()
+                + req.prior.map_or(0.0, |p| p.value(&c)),
             controls: c,
             converged: r.reason.converged(),
             iterations: r.iterations,

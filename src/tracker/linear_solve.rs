@@ -134,6 +134,7 @@ impl PreparedTracker for Prepared<'_> {
     }
     fn track(&self, req: &TrackRequest) -> Result<TrackResult> {
         check_target(self.rig, req.target)?;
+        super::no_prior("linear-solve", req)?;
         if req.free.is_some() {
             return Err(Error::invalid(
                 "the linear-solve tracker has no decimated variant",

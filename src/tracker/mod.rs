@@ -39,6 +39,30 @@ pub struct TrackRequest<'a> {
     pub warm: Option<&'a [f64]>,
     /// Decimation (T_D): when given, only controls with `free[i] == true` may be nonzero.
     pub free: Option<&'a [bool]>,
+    /// A temporal prior: adds `weight`·‖c − controls‖² to the tracker's objective (e.g. the
+    /// previous frame's controls, `facecal track --smooth`). Trackers that cannot honour it
+    /// return an error ([`Tracker::supports_prior`]).
+    pub prior: Option<Prior<'a>>,
+}
+
+/// A quadratic pull of the controls towards `controls`: `weight`·‖c − controls‖².
+#[derive(Clone, Copy, Debug)]
+pub struct Prior<'a> {
+    /// The controls pulled towards (length n).
+    pub controls: &'a [f64],
+    /// The weight W ≥ 0, in the units of the tracker objective (mean squared per-point error).
+    pub weight: f64,
+}
+
+impl Prior<'_> {
+    /// W‖c − p‖².
+    pub fn value(&self, c: &[f64]) -> f64 {
+        self.weight
+            * c.iter()
+                .zip(self.controls)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>()
+    }
 }
 
 impl<'a> TrackRequest<'a> {
@@ -48,6 +72,7 @@ impl<'a> TrackRequest<'a> {
             target,
             warm: None,
             free: None,
+            prior: None,
         }
     }
 }
@@ -110,6 +135,10 @@ pub trait Tracker: Send + Sync {
     fn name(&self) -> String;
     /// What derivative information the tracker offers.
     fn differentiability(&self) -> Differentiability;
+    /// True when the tracker honours [`TrackRequest::prior`] (default false).
+    fn supports_prior(&self) -> bool {
+        false
+    }
     /// Prepares tracking with `rig` under parameters `theta` (factorisations happen here).
     fn prepare<'a>(
         &'a self,
@@ -191,6 +220,35 @@ pub fn check_target(rig: &dyn Rig, target: &[f64]) -> Result<()> {
         return Err(crate::Error::invalid(format!(
             "target geometry value {i} (point {}) is not finite",
             i / 3
+        )));
+    }
+    Ok(())
+}
+
+/// Checks a request's prior against the rig (length, finite values, weight ≥ 0).
+pub fn check_prior(rig: &dyn Rig, prior: Option<&Prior>) -> Result<()> {
+    let Some(p) = prior else { return Ok(()) };
+    if p.controls.len() != rig.n_controls() {
+        return Err(crate::Error::shape(
+            "prior controls",
+            rig.n_controls(),
+            p.controls.len(),
+        ));
+    }
+    if !(p.weight >= 0.0 && p.weight.is_finite()) || p.controls.iter().any(|v| !v.is_finite()) {
+        return Err(crate::Error::invalid(format!(
+            "the temporal prior must be finite with a weight ≥ 0 (weight {})",
+            p.weight
+        )));
+    }
+    Ok(())
+}
+
+/// The error of a tracker that cannot honour a prior.
+pub(crate) fn no_prior(name: &str, req: &TrackRequest) -> Result<()> {
+    if req.prior.is_some() {
+        return Err(crate::Error::invalid(format!(
+            "the {name} tracker does not support a temporal prior (--smooth); use the bounded or lbfgs tracker"
         )));
     }
     Ok(())

@@ -85,6 +85,7 @@ impl PreparedTracker for Prepared<'_> {
         self.base.theta()
     }
     fn track(&self, req: &TrackRequest) -> Result<TrackResult> {
+        super::no_prior("perturbed", req)?;
         let mut r = self.base.track(req)?;
         let off = self.offset(&self.ctilde(req.target));
         linalg::axpy(1.0, &off, &mut r.controls);
