@@ -13,6 +13,10 @@ fn main() -> std::process::ExitCode {
         .init();
     match facecal::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<facecal::cli::Interrupted>().is_some() => {
+            eprintln!("interrupted");
+            std::process::ExitCode::from(130)
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE

@@ -2,7 +2,7 @@
 
 use crate::calibrate::{align_capture, static_points};
 use crate::expressions::ExpressionSet;
-use crate::finetune::{finetune, FinetuneOptions};
+use crate::finetune::{finetune_with, Checkpoint, CheckpointInfo, FinetuneOptions, RunControl};
 use crate::io::{self, RigFile};
 use anyhow::Context;
 use clap::Args;
@@ -42,11 +42,25 @@ pub struct FinetuneArgs {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Continue an interrupted run from `<output>.checkpoint`: its completed stages are
+    /// skipped, the current stage starts from its θ_T.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// `<output>.checkpoint`: where `finetune` keeps the best θ_T so far (after every stage and on
+/// Ctrl-C), as a tracking rig file with the progress in `extra.checkpoint`.
+pub fn checkpoint_path(output: &std::path::Path) -> PathBuf {
+    let mut s = output.as_os_str().to_owned();
+    s.push(".checkpoint");
+    PathBuf::from(s)
 }
 
 /// Runs `facecal finetune`.
 pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     io::refuse_overwrite_input(&a.output, &[&a.rig, &a.captures])?;
+    let ck_path = checkpoint_path(&a.output);
+    io::refuse_overwrite_input(&ck_path, &[&a.rig, &a.captures])?;
     let mut file = RigFile::load(&a.rig)?;
     let rig = file.rig.as_rig();
     let mut opts = FinetuneOptions::for_framework(rig.framework());
@@ -80,17 +94,70 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         .map(|c| align_capture(c, &rest, fixed.clone()).0)
         .collect();
     let tracker = crate::tracker::tracker_from_spec(&a.tracker)?;
-    let t0 = std::time::Instant::now();
-    let (theta_t, report) = finetune(rig, &theta_r, tracker.as_ref(), &set, &aligned, &opts)?;
-    let secs = t0.elapsed().as_secs_f64();
-    file.theta_tracking = Some(theta_t);
-    file.meta.extra = serde_json::json!({
+    let extra = serde_json::json!({
         "animation_rig": a.rig,
         "tracker": a.tracker,
         "expressions": a.expressions,
         "settings": serde_json::to_value(&opts)?,
     });
+    let resume = if a.resume {
+        Some(load_checkpoint(&ck_path, &file, &a.tracker)?)
+    } else {
+        None
+    };
+    // Ctrl-C / SIGTERM only raise the flag; the optimiser's observer stops at the next step.
+    // A second one, while the flag is already up, ends the process at once (status 130).
+    let cancel = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register_conditional_shutdown(sig, 130, cancel.clone())
+            .and_then(|_| signal_hook::flag::register(sig, cancel.clone()))
+            .with_context(|| format!("cannot install the handler of signal {sig}"))?;
+    }
+    let write_checkpoint = |c: &Checkpoint| -> crate::Result<()> {
+        let mut ck = file.clone();
+        ck.theta_tracking = Some(c.theta_t.clone());
+        let mut x = extra.clone();
+        x["checkpoint"] = serde_json::to_value(&c.info).unwrap_or_default();
+        ck.meta.extra = x;
+        ck.save(&ck_path)?;
+        eprintln!(
+            "checkpoint written: {} (stages done {:?}{})",
+            ck_path.display(),
+            c.info.completed_stages,
+            c.info
+                .stage
+                .map(|s| format!(", stage {s} at step {}", c.info.iteration))
+                .unwrap_or_default()
+        );
+        Ok(())
+    };
+    let ctl = RunControl {
+        cancel: Some(&cancel),
+        checkpoint: Some(&write_checkpoint),
+        progress: None,
+        resume,
+    };
+    let t0 = std::time::Instant::now();
+    let (theta_t, report) =
+        finetune_with(rig, &theta_r, tracker.as_ref(), &set, &aligned, &opts, &ctl)?;
+    let secs = t0.elapsed().as_secs_f64();
+    if let Some(info) = &report.interrupted {
+        eprintln!(
+            "interrupted in stage {} after {} steps: the best θ_T so far is in {}; rerun with --resume to continue",
+            info.stage.unwrap_or(0),
+            info.iteration,
+            ck_path.display()
+        );
+        return Err(super::Interrupted.into());
+    }
+    file.theta_tracking = Some(theta_t);
+    file.meta.extra = extra;
     file.save(&a.output)?;
+    // The finished rig supersedes the checkpoint.
+    if ck_path.exists() {
+        std::fs::remove_file(&ck_path)
+            .with_context(|| format!("{}: cannot remove the checkpoint", ck_path.display()))?;
+    }
     if a.json {
         let mut j = serde_json::to_value(&report)?;
         j["seconds"] = serde_json::json!(secs);
@@ -119,4 +186,51 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Loads `<output>.checkpoint` for `--resume`, checking it belongs to this animation rig and
+/// tracker.
+fn load_checkpoint(
+    path: &std::path::Path,
+    file: &RigFile,
+    tracker: &str,
+) -> anyhow::Result<Checkpoint> {
+    if !path.is_file() {
+        anyhow::bail!(
+            "--resume: no checkpoint {} (it is written after each stage and on Ctrl-C)",
+            path.display()
+        );
+    }
+    let ck = RigFile::load(path)?;
+    let rig = file.rig.as_rig();
+    if ck.rig.framework() != file.rig.framework()
+        || ck.rig.as_rig().n_params() != rig.n_params()
+        || ck.rig.as_rig().params() != rig.params()
+    {
+        anyhow::bail!(
+            "{}: the checkpoint was written for another animation rig (θ_R differs from --rig)",
+            path.display()
+        );
+    }
+    let extra = &ck.meta.extra;
+    if let Some(t) = extra.get("tracker").and_then(|t| t.as_str()) {
+        if t != tracker {
+            anyhow::bail!(
+                "{}: the checkpoint was written with --tracker {t}, this run uses {tracker}",
+                path.display()
+            );
+        }
+    }
+    let info: CheckpointInfo =
+        serde_json::from_value(extra.get("checkpoint").cloned().ok_or_else(|| {
+            anyhow::anyhow!("{}: field `extra.checkpoint` missing", path.display())
+        })?)
+        .map_err(|e| anyhow::anyhow!("{}: field `extra.checkpoint`: {e}", path.display()))?;
+    let theta_t = ck.theta_tracking.ok_or_else(|| {
+        anyhow::anyhow!(
+            "{}: the checkpoint holds no θ_T (theta_tracking)",
+            path.display()
+        )
+    })?;
+    Ok(Checkpoint { theta_t, info })
 }

@@ -50,6 +50,19 @@ pub enum Command {
     Retarget(retarget::RetargetArgs),
 }
 
+/// The error of a command stopped by Ctrl-C / SIGTERM after saving its state; the binary
+/// exits with status 130 (128 + SIGINT) on it.
+#[derive(Debug)]
+pub struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("interrupted")
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
 /// Runs the parsed command.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {

@@ -14,16 +14,25 @@
 //! tracker's. Each expression only touches the parameters of its active columns
 //! (Section 5.1), so the cost scales with the active controls, not with P. Each stage keeps
 //! its best θ_T (the optimiser's best-so-far).
+//!
+//! Long runs can be interrupted and resumed ([`finetune_with`], [`RunControl`]): a
+//! cancellation flag is checked by the optimiser's observer after every step; the run then
+//! stops with the best θ_T so far (the stage's best-so-far, kept only if it does not raise the
+//! Simon-Says control error, like a finished stage). Checkpoints (θ_T + [`CheckpointInfo`]) are
+//! handed to the caller after every stage, every stage-4 sub-stage and on interruption; a
+//! resumed run skips the completed stages and starts the current one from the checkpoint θ_T
+//! (with its full step budget).
 
 use crate::error::{Error, Result};
 use crate::expressions::ResolvedSet;
 use crate::implicit::{broyden, implicit_gradient, Dvhat, ImplicitOptions};
 use crate::linalg;
-use crate::optim::{self, Method, NoObserver, SgdOptions, StopRule};
+use crate::optim::{self, IterInfo, Method, SgdOptions, StopReason, StopRule};
 use crate::rig::{ParamSubset, Rig};
 use crate::tracker::{filter, Differentiability, TrackRequest, Tracker};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Settings of one stage.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -150,11 +159,70 @@ pub struct StageReport {
     pub reverted: bool,
 }
 
+/// Where a fine-tuning run stands (stored with a checkpoint's θ_T).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointInfo {
+    /// Stages completed (in the order run); a resumed run skips them.
+    pub completed_stages: Vec<u8>,
+    /// The stage in progress when the checkpoint was taken (None: between stages).
+    pub stage: Option<u8>,
+    /// Optimiser steps done in the stage in progress (all its sub-stages so far).
+    pub iteration: usize,
+    /// True when the run was interrupted.
+    pub interrupted: bool,
+}
+
+/// A checkpoint: the best θ_T so far and where the run stands.
+#[derive(Clone, Debug)]
+pub struct Checkpoint {
+    /// θ_T (full parameter vector).
+    pub theta_t: Vec<f64>,
+    /// Progress.
+    pub info: CheckpointInfo,
+}
+
+/// One optimiser step of a stage, for progress reports.
+#[derive(Clone, Copy, Debug)]
+pub struct Progress {
+    /// Stage (1-4).
+    pub stage: u8,
+    /// Step within the (sub)stage (0 = its starting point, after the stage's setup).
+    pub iteration: usize,
+    /// The stage's loss at this step.
+    pub loss: f64,
+}
+
+/// Receives a checkpoint (e.g. writes it to a file); an error stops the run.
+pub type CheckpointSink<'a> = &'a dyn Fn(&Checkpoint) -> Result<()>;
+
+/// Interruption, checkpoints, resumption and progress of [`finetune_with`].
+#[derive(Default)]
+pub struct RunControl<'a> {
+    /// When this becomes true (e.g. on SIGINT), the run stops after the current step.
+    pub cancel: Option<&'a AtomicBool>,
+    /// Receives every checkpoint; an error stops the run.
+    pub checkpoint: Option<CheckpointSink<'a>>,
+    /// Called after the start and every step of every (sub)stage.
+    pub progress: Option<&'a dyn Fn(&Progress)>,
+    /// Resume from this checkpoint: its completed stages are skipped, θ_T starts at its θ_T.
+    pub resume: Option<Checkpoint>,
+}
+
+impl RunControl<'_> {
+    fn cancelled(&self) -> bool {
+        self.cancel.is_some_and(|c| c.load(Ordering::SeqCst))
+    }
+}
+
 /// Fine-tuning outcome.
 #[derive(Clone, Debug, Serialize)]
 pub struct FinetuneReport {
     /// Per stage.
     pub stages: Vec<StageReport>,
+    /// Stages skipped because a resumed checkpoint had completed them.
+    pub resumed_stages: Vec<u8>,
+    /// Set when the run was interrupted: where it stopped (the θ_T returned is the best so far).
+    pub interrupted: Option<CheckpointInfo>,
     /// The c⁺ used per expression (name → nonzero controls).
     pub c_plus: Vec<(String, Vec<(String, f64)>)>,
     /// Settings.
@@ -222,8 +290,16 @@ impl Problem<'_> {
         })
     }
 
-    /// Runs one (sub)stage from θ_T; returns the best θ_T and the loss history.
-    fn run(&self, theta_t0: &[f64], v: &Variant, lr: f64) -> Result<(Vec<f64>, Vec<f64>)> {
+    /// Runs one (sub)stage from θ_T; returns the best θ_T, the loss history and whether the
+    /// run was interrupted.
+    fn run(
+        &self,
+        theta_t0: &[f64],
+        v: &Variant,
+        lr: f64,
+        stage: u8,
+        ctl: &RunControl,
+    ) -> Result<(Vec<f64>, Vec<f64>, bool)> {
         let n = self.rig.n_controls();
         let np = self.rig.n_points() as f64;
         let ctrl_blocks: Vec<ParamSubset> =
@@ -244,7 +320,7 @@ impl Problem<'_> {
         }
         let train = train.minus(&frozen);
         if train.is_empty() {
-            return Ok((theta_t0.to_vec(), Vec::new()));
+            return Ok((theta_t0.to_vec(), Vec::new(), false));
         }
         let x0 = train.gather(theta_t0);
         let x_r = train.gather(self.theta_r);
@@ -407,6 +483,17 @@ impl Problem<'_> {
             max_x_norm: f64::INFINITY,
             ..Default::default()
         };
+        // The one loop's observer: progress, and the cancellation flag after every step.
+        let mut observer = |info: &IterInfo| {
+            if let Some(p) = ctl.progress {
+                p(&Progress {
+                    stage,
+                    iteration: info.iter,
+                    loss: info.value,
+                });
+            }
+            !ctl.cancelled()
+        };
         let r = optim::minimize(
             &mut obj,
             &x0,
@@ -416,11 +503,11 @@ impl Problem<'_> {
                 backtrack: true,
             }),
             &stop,
-            &mut NoObserver,
+            &mut observer,
         )?;
         let mut theta = theta_t0.to_vec();
         train.scatter(&r.best_x, &mut theta);
-        Ok((theta, r.history))
+        Ok((theta, r.history, r.reason == StopReason::Interrupted))
     }
 }
 
@@ -434,6 +521,39 @@ pub fn finetune(
     captures: &[Vec<f64>],
     opts: &FinetuneOptions,
 ) -> Result<(Vec<f64>, FinetuneReport)> {
+    finetune_with(
+        rig,
+        theta_r,
+        tracker,
+        set,
+        captures,
+        opts,
+        &RunControl::default(),
+    )
+}
+
+/// [`finetune`] with interruption, checkpoints, resumption and progress ([`RunControl`]).
+pub fn finetune_with(
+    rig: &dyn Rig,
+    theta_r: &[f64],
+    tracker: &dyn Tracker,
+    set: &ResolvedSet,
+    captures: &[Vec<f64>],
+    opts: &FinetuneOptions,
+    ctl: &RunControl,
+) -> Result<(Vec<f64>, FinetuneReport)> {
+    if let Some(r) = &ctl.resume {
+        if r.theta_t.len() != theta_r.len() {
+            return Err(Error::shape(
+                "checkpoint θ_T",
+                theta_r.len(),
+                r.theta_t.len(),
+            ));
+        }
+        if r.theta_t.iter().any(|x| !x.is_finite()) {
+            return Err(Error::invalid("the checkpoint θ_T is not finite"));
+        }
+    }
     let ne = set.expressions.len();
     if captures.len() != ne {
         return Err(Error::shape("captures", ne, captures.len()));
@@ -495,19 +615,50 @@ pub fn finetune(
         asked: set.expressions.iter().map(|e| e.controls.clone()).collect(),
     };
     let any_primary: Vec<bool> = (0..n).map(|j| primary.iter().any(|h| h[j])).collect();
-    let mut theta = theta_r.to_vec();
+    let mut theta = ctl
+        .resume
+        .as_ref()
+        .map_or_else(|| theta_r.to_vec(), |r| r.theta_t.clone());
+    let mut completed: Vec<u8> = ctl
+        .resume
+        .as_ref()
+        .map_or_else(Vec::new, |r| r.info.completed_stages.clone());
+    let resumed_stages = completed.clone();
     let mut stages = Vec::new();
+    let mut interrupted = None;
     let black_box = tracker.differentiability() == Differentiability::BlackBox;
+    let checkpoint = |theta: &[f64], info: CheckpointInfo| -> Result<()> {
+        match ctl.checkpoint {
+            Some(f) => f(&Checkpoint {
+                theta_t: theta.to_vec(),
+                info,
+            }),
+            None => Ok(()),
+        }
+    };
     for &s in &opts.stages {
         if s == 1 && black_box {
             // Section 6.2: closed-source trackers have no decimated variant.
             continue;
+        }
+        if resumed_stages.contains(&s) {
+            continue;
+        }
+        if ctl.cancelled() {
+            interrupted = Some(CheckpointInfo {
+                completed_stages: completed.clone(),
+                stage: Some(s),
+                iteration: 0,
+                interrupted: true,
+            });
+            break;
         }
         let before = p.errors(&theta, &names)?;
         let theta_before = theta.clone();
         // The worst spurious controls over all expressions (against c_k).
         let spurious = worst_spurious(&p, &theta, opts.n_spurious)?;
         let mut loss = Vec::new();
+        let mut stopped = false;
         match s {
             1 | 2 => {
                 let v = Variant {
@@ -520,9 +671,10 @@ pub fn finetune(
                         opts.stage23.clone()
                     },
                 };
-                let (t, l) = p.run(&theta, &v, opts.lr)?;
+                let (t, l, i) = p.run(&theta, &v, opts.lr, s, ctl)?;
                 theta = t;
                 loss = l;
+                stopped = i;
             }
             3 => {
                 let keep: Vec<Vec<bool>> = primary
@@ -535,12 +687,13 @@ pub fn finetune(
                     trainable: any_primary.clone(),
                     opts: opts.stage23.clone(),
                 };
-                let (t, l) = p.run(&theta, &v, opts.lr)?;
+                let (t, l, i) = p.run(&theta, &v, opts.lr, s, ctl)?;
                 theta = t;
                 loss = l;
+                stopped = i;
             }
             4 => {
-                for &sj in &spurious {
+                for (q, &sj) in spurious.iter().enumerate() {
                     let keep: Vec<Vec<bool>> = primary
                         .iter()
                         .map(|h| (0..n).map(|j| h[j] || j == sj).collect())
@@ -552,9 +705,24 @@ pub fn finetune(
                         trainable,
                         opts: opts.stage4.clone(),
                     };
-                    let (t, l) = p.run(&theta, &v, opts.lr)?;
+                    let (t, l, i) = p.run(&theta, &v, opts.lr, s, ctl)?;
                     theta = t;
                     loss.extend(l);
+                    if i {
+                        stopped = true;
+                        break;
+                    }
+                    if q + 1 < spurious.len() {
+                        checkpoint(
+                            &theta,
+                            CheckpointInfo {
+                                completed_stages: completed.clone(),
+                                stage: Some(4),
+                                iteration: loss.len(),
+                                interrupted: false,
+                            },
+                        )?;
+                    }
                 }
             }
             other => {
@@ -566,12 +734,13 @@ pub fn finetune(
         let mut after = p.errors(&theta, &names)?;
         // Keep the best θ_T across stages too, by the Simon-Says control error of the full
         // tracker: a stage whose own objective improved but whose control error did not is
-        // undone (reported as such).
+        // undone (reported as such). An interrupted stage is judged the same way.
         let reverted = after.total() > before.total();
         if reverted {
             theta = theta_before;
             after = before.clone();
         }
+        let iteration = loss.len();
         stages.push(StageReport {
             reverted,
             stage: s,
@@ -583,6 +752,28 @@ pub fn finetune(
                 .map(|&j| rig.control_names()[j].clone())
                 .collect(),
         });
+        if stopped {
+            interrupted = Some(CheckpointInfo {
+                completed_stages: completed.clone(),
+                stage: Some(s),
+                iteration,
+                interrupted: true,
+            });
+            break;
+        }
+        completed.push(s);
+        checkpoint(
+            &theta,
+            CheckpointInfo {
+                completed_stages: completed.clone(),
+                stage: None,
+                iteration: 0,
+                interrupted: false,
+            },
+        )?;
+    }
+    if let Some(info) = &interrupted {
+        checkpoint(&theta, info.clone())?;
     }
     if theta.iter().any(|x| !x.is_finite()) {
         return Err(Error::numerical(
@@ -608,6 +799,8 @@ pub fn finetune(
         theta,
         FinetuneReport {
             stages,
+            resumed_stages,
+            interrupted,
             c_plus: c_plus_report,
             options: opts.clone(),
         },
