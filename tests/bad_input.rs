@@ -52,6 +52,39 @@ impl Fx {
     }
 }
 
+/// `track` on frames with a NaN / an Inf: exit 0, the frame named in the summary, every output
+/// row finite (the bad frame replaced by its neighbours' average, never poisoning them).
+#[test]
+fn track_reports_and_skips_non_finite_frames() {
+    let fx = fixtures();
+    let rig = fx.p("demo.rig");
+    for (file, frame) in [("nan.npy", 1), ("inf.npy", 0)] {
+        let out = tempfile::tempdir().unwrap();
+        let csv = out.path().join("c.csv");
+        let o = Command::new(env!("CARGO_BIN_EXE_facecal"))
+            .args(["track", "--rig", &rig, "--frames", &fx.p(file), "-o"])
+            .arg(&csv)
+            .output()
+            .unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(o.status.success(), "{file}: {text}");
+        assert!(text.contains(&format!("frame {frame}")), "{file}: {text}");
+        let table = std::fs::read_to_string(&csv).unwrap();
+        let rows: Vec<&str> = table.lines().skip(1).collect();
+        assert_eq!(rows.len(), 3, "{file}");
+        for r in rows {
+            for v in r.split(',').skip(1) {
+                let x: f64 = v.parse().unwrap();
+                assert!(x.is_finite(), "{file}: {r}");
+            }
+        }
+    }
+}
+
 fn run_ok(args: &[&str]) {
     let o = Command::new(env!("CARGO_BIN_EXE_facecal"))
         .args(args)
@@ -532,13 +565,17 @@ fn bad_geometry() {
     ];
     for (kind, file, needles) in &frames {
         let f = fx.p(file);
-        cases.push(case(
-            &format!("track: {kind} frames"),
-            &["track", "--rig", &rig, "--frames", &f, "-o", "{out}/c.csv"],
-            &[&rig, &f],
-            "c.csv",
-            needles,
-        ));
+        // `track` reports and skips non-finite frames instead (issue 5): see
+        // `track_reports_and_skips_non_finite_frames`.
+        if !matches!(*kind, "NaN" | "Inf") {
+            cases.push(case(
+                &format!("track: {kind} frames"),
+                &["track", "--rig", &rig, "--frames", &f, "-o", "{out}/c.csv"],
+                &[&rig, &f],
+                "c.csv",
+                needles,
+            ));
+        }
         cases.push(case(
             &format!("eval --frames: {kind} frames"),
             &[
