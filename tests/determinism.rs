@@ -53,7 +53,23 @@ fn strip_timings(v: &mut serde_json::Value) {
             });
             m.values_mut().for_each(strip_timings);
         }
-        serde_json::Value::Array(a) => a.iter_mut().for_each(strip_timings),
+        serde_json::Value::Array(a) => {
+            // Report sections: key numbers as [name, value] pairs and tables of run times.
+            a.retain(|x| {
+                let pair_named = |x: &serde_json::Value| {
+                    x.as_array()
+                        .and_then(|p| p.first())
+                        .and_then(|n| n.as_str())
+                        .is_some_and(|n| n.contains("seconds"))
+                };
+                let timing_table = x
+                    .get("title")
+                    .and_then(|t| t.as_str())
+                    .is_some_and(|t| t.starts_with("Seconds"));
+                !(pair_named(x) || timing_table)
+            });
+            a.iter_mut().for_each(strip_timings)
+        }
         _ => {}
     }
 }
