@@ -81,42 +81,27 @@ fn noisy_target(rig: &dyn Rig, c: &[f64], amp: f64, seed: u64) -> Vec<f64> {
     t
 }
 
-// Ignored for now: the projected-LM path of the bounded tracker stops at a precision floor
-// (objective decrease no longer resolvable in f64) that makes the finite difference through
-// the tracker noisy — it moves by 1e-6…1e-3 relative as the step changes (1e-5 vs 3e-5), on
-// both sides of the analytic value, while the rig derivatives themselves pass `check_rig`
-// at < 1e-6. Run with `cargo test --release --test frameworks_tracker -- --ignored
-// --nocapture` (FDH=step) to see the numbers. See docs/frameworks.md.
-#[ignore]
-#[test]
-fn bounded_tracker_joint_rig_dofs_and_skinned() {
-    for output in [JointOutput::Dofs, JointOutput::Vertices] {
-        let mut rig = synth_joint_rig(SynthJointOptions::small(3)).unwrap();
-        rig.set_output(output).unwrap();
-        let c: Vec<f64> = (0..rig.n_controls())
-            .map(|i| 0.3 + 0.4 * ((i as f64 * 0.618).fract()))
-            .collect();
-        let amp = match output {
-            JointOutput::Dofs => 1e-5,
-            JointOutput::Vertices => 1e-6,
-        };
-        let target = noisy_target(&rig, &c, amp, 4);
-        let (an, fd) = compare(&tracker(), &rig, &target, 5);
-        eprintln!(
-            "joint {output:?}: implicit {an:.9e} fd {fd:.9e} rel {:.2e}",
-            rel(an, fd)
-        );
-        assert!(rel(an, fd) < 1e-6, "{output:?}: implicit {an} vs fd {fd}");
-    }
+fn joint_case(output: JointOutput) {
+    let mut rig = synth_joint_rig(SynthJointOptions::small(3)).unwrap();
+    rig.set_output(output).unwrap();
+    let c: Vec<f64> = (0..rig.n_controls())
+        .map(|i| 0.3 + 0.4 * ((i as f64 * 0.618).fract()))
+        .collect();
+    let amp = match output {
+        JointOutput::Dofs => 1e-5,
+        JointOutput::Vertices => 1e-6,
+    };
+    let target = noisy_target(&rig, &c, amp, 4);
+    let (an, fd) = compare(&tracker(), &rig, &target, 5);
+    eprintln!(
+        "joint {output:?}: implicit {an:.9e} fd {fd:.9e} rel {:.2e}",
+        rel(an, fd)
+    );
+    assert!(rel(an, fd) < 1e-6, "{output:?}: implicit {an} vs fd {fd}");
 }
 
-// Ignored for now: the projected-LM path of the bounded tracker stops at a precision floor
-// (objective decrease no longer resolvable in f64) that makes the finite difference through
-// the tracker noisy — it moves by 1e-6…1e-3 relative as the step changes (1e-5 vs 3e-5), on
-// both sides of the analytic value, while the rig derivatives themselves pass `check_rig`
-// at < 1e-6. Run with `cargo test --release --test frameworks_tracker -- --ignored
-// --nocapture` (FDH=step) to see the numbers. See docs/frameworks.md.
-#[ignore]
+// Passes since the projected LM polishes with Gauss-Newton steps accepted on a KKT decrease
+// (src/optim/lm.rs): relative errors 3e-9…5e-10.
 #[test]
 fn bounded_tracker_pca_rig() {
     let names: Vec<String> = [
@@ -142,4 +127,22 @@ fn bounded_tracker_pca_rig() {
         );
         assert!(rel(an, fd) < 1e-6, "{kind:?}: implicit {an} vs fd {fd}");
     }
+}
+
+// Passes since the projected LM polishes with Gauss-Newton steps accepted on a KKT decrease
+// (src/optim/lm.rs): relative error ≈ 1e-10…1e-9 for steps 1e-6…3e-5.
+#[test]
+fn bounded_tracker_joint_rig_dofs() {
+    joint_case(JointOutput::Dofs);
+}
+
+// Still ignored: with skinned output the finite difference through the tracker still moves with
+// the step (rel. 2e-4 at 1e-6, 6e-5 at 1e-5, 8e-6 at 3e-5): the polish steps (undamped
+// Gauss-Newton, without the residual curvature of the skinning) stop lowering the KKT residual
+// before the controls are converged to the precision a 1e-6 match needs. Run with
+// `cargo test --release --test frameworks_tracker -- --ignored --nocapture` (FDH=step).
+#[ignore]
+#[test]
+fn bounded_tracker_joint_rig_skinned() {
+    joint_case(JointOutput::Vertices);
 }

@@ -3,6 +3,11 @@
 //! Each step minimises the damped Gauss-Newton model of f plus the exact L1 and bound terms
 //! with the active-set QP ([`super::qp::solve`]), accepts it when the true objective decreases,
 //! and adapts the damping. Stops when the KKT residual of the true problem meets the tolerance.
+//! When the objective decrease is no longer resolvable in f64 before that (the LM loop finds
+//! no strictly decreasing step), a few undamped Gauss-Newton steps are tried that are accepted
+//! on a decrease of the KKT residual instead (with the objective not above its value by more
+//! than round-off): near a solution the KKT residual still resolves progress that the
+//! objective, quadratic in the distance, no longer can.
 
 use super::qp::{self, QpOptions};
 use crate::error::Result;
@@ -115,6 +120,32 @@ pub fn projected_lm(
         obj = f + lambda * l1(&x);
         kkt = qp::kkt_residual_from_grad(&g, lambda, l, u, &x);
     }
+    // Polish: undamped Gauss-Newton steps accepted on a KKT decrease (see the module docs).
+    let mut polish = 0;
+    while kkt > tol && polish < 8 {
+        polish += 1;
+        let mut q_mat = h.clone();
+        for i in 0..n {
+            q_mat[(i, i)] += 1e-14 * dmax.max(1e-300);
+        }
+        let qx = linalg::matvec(&q_mat, &x);
+        let q: Vec<f64> = (0..n).map(|i| g[i] - qx[i]).collect();
+        let z = qp::solve(&q_mat, &q, lambda, l, u, &x, &qp_opts).x;
+        let m = p.model(&z)?;
+        let obj_z = m.0 + lambda * l1(&z);
+        let kkt_z = qp::kkt_residual_from_grad(&m.1, lambda, l, u, &z);
+        if !(obj_z.is_finite() && obj_z <= obj + 1e-12 * obj.abs().max(1e-300) && kkt_z < kkt) {
+            break;
+        }
+        x = z;
+        f = m.0;
+        g = m.1;
+        h = m.2;
+        dmax = (0..n).map(|i| h[(i, i)]).fold(0.0f64, f64::max);
+        obj = obj_z;
+        kkt = kkt_z;
+    }
+    let _ = f;
     Ok(LmResult {
         x,
         objective: obj,
