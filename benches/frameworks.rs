@@ -1,16 +1,70 @@
 //! Benches of the joint (MetaHuman-scale, Section 5.1) and PCA (FLAME-size, Section 6.3)
 //! frameworks: eval, ∂R/∂c, and one θ-VJP (restricted to a per-expression subset for the
-//! joint rig: the cost of one fine-tuning step per expression).
+//! joint rig: the cost of one fine-tuning step per expression); and issue 7's goals: one
+//! stage-1 fine-tuning iteration over the `metahuman-semantic` expressions and tracking
+//! throughput with the bounded tracker, for both frameworks.
 
 use criterion::{criterion_group, criterion_main, Criterion};
+use facecal::expressions::ExpressionSet;
+use facecal::finetune::{finetune, FinetuneOptions};
 use facecal::rig::joint::METAHUMAN_CONTROLS;
 use facecal::rig::pca::{synth_flame, synth_semantic_map};
 use facecal::rig::{synth_joint_rig, JointOutput, PcaParams, PcaRig, Rig, SynthJointOptions};
+use facecal::synth::{self, Performer, SynthOptions};
+use facecal::track::{track_sequence, SequenceOptions};
+use facecal::tracker::bounded::BoundedTracker;
+
+/// One stage-1 fine-tuning iteration over the `metahuman-semantic` expressions (captures of a
+/// synthetic performer, no head motion) and tracking 128 range-of-motion frames.
+fn pipeline(c: &mut Criterion, tag: &str, rig: &dyn Rig) {
+    let set = ExpressionSet::load("metahuman-semantic")
+        .unwrap()
+        .resolve(rig)
+        .unwrap();
+    let o = SynthOptions {
+        seed: 2,
+        head_rotation_deg: 0.0,
+        head_translation: 0.0,
+        ..Default::default()
+    };
+    let perf = Performer::new(rig, None, &o).unwrap();
+    let (caps, _) = synth::captures(rig, &perf, &set, &o);
+    let theta = rig.params().to_vec();
+    let tracker = BoundedTracker::default();
+    let opts = FinetuneOptions {
+        stages: vec![1],
+        ..FinetuneOptions::for_framework(rig.framework())
+    }
+    .with_iterations(1);
+    c.bench_function(
+        &format!(
+            "{tag}_finetune_stage1_one_iteration_{}_expressions",
+            set.expressions.len()
+        ),
+        |b| b.iter(|| finetune(rig, &theta, &tracker, &set, &caps, &opts).expect("finetune")),
+    );
+    let frames: Vec<Vec<f64>> = synth::range_of_motion(&set, 3, 7)
+        .into_iter()
+        .take(128)
+        .map(|t| perf.geometry(rig, &t))
+        .collect();
+    c.bench_function(&format!("{tag}_track_128_frames_bounded"), |b| {
+        b.iter(|| {
+            track_sequence(rig, &theta, &tracker, &frames, &SequenceOptions::default())
+                .expect("track")
+        })
+    });
+}
 
 fn joint(c: &mut Criterion) {
     let mut opts = SynthJointOptions::metahuman_scale();
     opts.with_mesh = true;
     let mut rig = synth_joint_rig(opts).unwrap();
+    // As `facecal rig synth-joint`: a 15 cm face (the trackers' defaults expect cm).
+    rig.scale_units(10.0).unwrap();
+    // DOF output, as the paper's implementation (the skinned output's LM tracker forms a dense
+    // 80,157 × 174 ∂R/∂c per step and is far slower; see docs/frameworks.md).
+    pipeline(c, "joint_Dofs", &rig);
     let mut ctl = vec![0.0; rig.n_controls()];
     for n in [
         "mouthFunnelUL",
@@ -40,19 +94,30 @@ fn joint(c: &mut Criterion) {
 }
 
 fn pca(c: &mut Criterion) {
-    let model = synth_flame(1, 5023, 10, 100);
+    let mut model = synth_flame(1, 5023, 10, 400);
+    // To cm, as `facecal rig import` does with a FLAME model in metres.
+    for x in model
+        .v_template
+        .iter_mut()
+        .chain(model.shapedirs.iter_mut())
+    {
+        *x *= 100.0;
+    }
     let mut names: Vec<String> = METAHUMAN_CONTROLS[..97]
         .iter()
         .map(|s| s.to_string())
         .collect();
     names.extend((0..25).map(|k| format!("extra{k}")));
     assert_eq!(names.len(), 122);
-    let b = synth_semantic_map(&names, 100, 2);
+    let b = synth_semantic_map(&names, 400, 2);
     let ctl: Vec<f64> = (0..122)
         .map(|j| if j % 5 == 0 { 0.5 } else { 0.0 })
         .collect();
     for kind in [PcaParams::Expr, PcaParams::Both] {
         let rig = PcaRig::from_flame(&model, &b, None, names.clone(), &[0.1; 10], kind).unwrap();
+        if kind == PcaParams::Both {
+            pipeline(c, &format!("pca_{kind:?}_P{}", rig.n_params()), &rig);
+        }
         let theta = rig.params().to_vec();
         let lam: Vec<f64> = (0..rig.n_outputs()).map(|i| (i as f64).sin()).collect();
         let tag = format!("pca_{kind:?}_P{}", rig.n_params());
