@@ -1,11 +1,12 @@
 //! Pipeline benchmarks on the real ICT-FaceKit rig (skipped when the data is missing):
-//! one stage-1 fine-tuning iteration over the 22 `arkit` expressions, and tracking frames
-//! with the bounded tracker (issue 5's performance goals).
+//! one stage-1 fine-tuning iteration over the 22 `arkit` expressions (a whole `finetune` call,
+//! and the optimiser step alone), all four stages with the default settings, and tracking
+//! frames with the bounded tracker (issue 5's performance goals).
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use facecal::calibrate::{calibrate, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
-use facecal::finetune::{finetune, FinetuneOptions};
+use facecal::finetune::{finetune, finetune_with, FinetuneOptions, Progress, RunControl};
 use facecal::io::ImportOptions;
 use facecal::rig::Rig;
 use facecal::synth::{self, Performer, SynthOptions};
@@ -13,7 +14,17 @@ use facecal::track::{track_sequence, SequenceOptions};
 use facecal::tracker::bounded::BoundedTracker;
 use std::path::PathBuf;
 
-fn benches(c: &mut Criterion) {
+type Prepared = (
+    facecal::rig::BlendshapeRig,
+    Vec<f64>,
+    facecal::expressions::ResolvedSet,
+    Vec<Vec<f64>>,
+    Vec<Vec<f64>>,
+);
+
+/// The ICT rig calibrated to a seed-2 performer's 22 `arkit` captures, the captures, and 128
+/// range-of-motion frames of the performer (None without the data).
+fn calibrated_ict() -> Option<Prepared> {
     let dir = std::env::var_os("FACECAL_ICT_DIR")
         .map(PathBuf::from)
         .unwrap_or_else(|| {
@@ -21,7 +32,7 @@ fn benches(c: &mut Criterion) {
         });
     if !dir.join("generic_neutral_mesh.obj").is_file() {
         eprintln!("SKIPPED: ICT data not found at {}", dir.display());
-        return;
+        return None;
     }
     let (template, _) =
         facecal::io::import::import_rig(&dir, &ImportOptions::default()).expect("import");
@@ -41,6 +52,18 @@ fn benches(c: &mut Criterion) {
     calibrate(&mut rig, &set, &caps, &CalibrateOptions::default()).unwrap();
     let set = ExpressionSet::load("arkit").unwrap().resolve(&rig).unwrap();
     let theta = rig.params().to_vec();
+    let truth: Vec<Vec<f64>> = synth::range_of_motion(&set, 3, 7)
+        .into_iter()
+        .take(128)
+        .collect();
+    let frames: Vec<Vec<f64>> = truth.iter().map(|t| perf.geometry(&template, t)).collect();
+    Some((rig, theta, set, caps, frames))
+}
+
+fn benches(c: &mut Criterion) {
+    let Some((rig, theta, set, caps, frames)) = calibrated_ict() else {
+        return;
+    };
     let tracker = BoundedTracker::default();
     let opts = FinetuneOptions {
         stages: vec![1],
@@ -50,11 +73,36 @@ fn benches(c: &mut Criterion) {
     c.bench_function("finetune_stage1_one_iteration_ict_22_expressions", |b| {
         b.iter(|| finetune(&rig, &theta, &tracker, &set, &caps, &opts).expect("finetune"))
     });
-    let truth: Vec<Vec<f64>> = synth::range_of_motion(&set, 3, 7)
-        .into_iter()
-        .take(128)
-        .collect();
-    let frames: Vec<Vec<f64>> = truth.iter().map(|t| perf.geometry(&template, t)).collect();
+    // One stage-1 step alone: the time between the optimiser's observer calls at step 0 (after
+    // c⁺, the error evaluations and the first objective evaluation) and step k, over k steps.
+    c.bench_function("finetune_stage1_per_iteration_ict_22_expressions", |b| {
+        b.iter_custom(|iters| {
+            let k = iters.max(1) as usize;
+            let start = std::cell::Cell::new(None::<std::time::Instant>);
+            let end = std::cell::Cell::new(None::<std::time::Instant>);
+            let progress = |p: &Progress| {
+                if p.iteration == 0 {
+                    start.set(Some(std::time::Instant::now()));
+                }
+                if p.iteration == k {
+                    end.set(Some(std::time::Instant::now()));
+                }
+            };
+            let o = FinetuneOptions {
+                stages: vec![1],
+                ..FinetuneOptions::default()
+            }
+            .with_iterations(k);
+            let ctl = RunControl {
+                progress: Some(&progress),
+                ..Default::default()
+            };
+            finetune_with(&rig, &theta, &tracker, &set, &caps, &o, &ctl).expect("finetune");
+            let elapsed = end.get().expect("k steps") - start.get().expect("step 0");
+            // Scale to `iters` steps (k = iters, so this is the measured time).
+            elapsed * (iters.max(1) as u32) / (k as u32)
+        })
+    });
     c.bench_function("track_128_frames_ict_bounded", |b| {
         b.iter(|| {
             track_sequence(&rig, &theta, &tracker, &frames, &SequenceOptions::default())
@@ -63,9 +111,41 @@ fn benches(c: &mut Criterion) {
     });
 }
 
+/// All four stages with the default settings (Section 5.5): one run takes about a minute, so
+/// criterion's minimum of 10 samples of one run each (about 10 minutes).
+fn four_stages(c: &mut Criterion) {
+    let Some((rig, theta, set, caps, _)) = calibrated_ict() else {
+        return;
+    };
+    let tracker = BoundedTracker::default();
+    let mut g = c.benchmark_group("finetune_four_stages");
+    g.sample_size(10)
+        .warm_up_time(std::time::Duration::from_millis(1))
+        .measurement_time(std::time::Duration::from_secs(1));
+    g.bench_function("ict_22_expressions_default_settings", |b| {
+        b.iter(|| {
+            finetune(
+                &rig,
+                &theta,
+                &tracker,
+                &set,
+                &caps,
+                &FinetuneOptions::default(),
+            )
+            .expect("finetune")
+        })
+    });
+    g.finish();
+}
+
 criterion_group! {
     name = pipeline;
     config = Criterion::default().sample_size(10).measurement_time(std::time::Duration::from_secs(8));
     targets = benches
 }
-criterion_main!(pipeline);
+criterion_group! {
+    name = pipeline_long;
+    config = Criterion::default();
+    targets = four_stages
+}
+criterion_main!(pipeline, pipeline_long);

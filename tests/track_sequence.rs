@@ -305,6 +305,37 @@ fn track_cli_nan_frames_bad_shapes_and_glb() {
             && e.contains(&rig.n_points().to_string()),
         "{e}"
     );
+    // Frames of another rig with the same vertex count: tracked, with a warning.
+    let other: Vec<f64> = geo[..2].concat().iter().map(|x| 3.0 * x + 1.0).collect();
+    let other: Vec<f64> = other
+        .iter()
+        .map(|x| if x.is_finite() { *x } else { 0.0 })
+        .collect();
+    facecal::io::npy::write_npy_f64(&d.join("other.npy"), &[2, m / 3, 3], &other).unwrap();
+    let out = facecal(&[
+        "track",
+        "--rig",
+        &p(d, "demo.rig"),
+        "--frames",
+        &p(d, "other.npy"),
+        "-o",
+        &p(d, "o.csv"),
+    ]);
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && e.contains("warning") && e.contains("other.npy"),
+        "{e}"
+    );
+    let out = facecal(&[
+        "track",
+        "--rig",
+        &p(d, "demo.rig"),
+        "--frames",
+        &p(d, "f.npy"),
+        "-o",
+        &p(d, "g.csv"),
+    ]);
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("warning"));
     // An unsupported tracker with --smooth, and a bad --glb extension: clear errors.
     for (extra, want) in [
         (

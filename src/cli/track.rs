@@ -101,6 +101,25 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
         lead_in: a.lead_in,
     };
     let (controls, summary) = track_sequence(rig, &theta, tracker.as_ref(), &frames, &o)?;
+    // Frames of another rig (or in other units / another frame) with the same vertex count
+    // cannot be told from the header: flag a residual that is a sizeable part of the face.
+    let rest = rig.rest(&theta);
+    let size = (0..3)
+        .map(|d| {
+            let it = rest.iter().skip(d).step_by(3);
+            it.clone().cloned().fold(f64::NEG_INFINITY, f64::max)
+                - it.cloned().fold(f64::INFINITY, f64::min)
+        })
+        .fold(0.0, f64::max);
+    let rms = summary.mean_residual.sqrt();
+    if rms > 0.05 * size {
+        eprintln!(
+            "warning: {}: the mean residual RMS {rms:.3} is {:.0}% of the rig's size {size:.3}: are these frames of the rig {} (same units, aligned; --align)?",
+            a.frames.display(),
+            100.0 * rms / size,
+            a.rig.display()
+        );
+    }
     let table = ControlTable::new(rig.control_names().to_vec(), controls.clone());
     io::controls::write_controls(&a.output, &table)?;
     if let Some(p) = &a.npy {
