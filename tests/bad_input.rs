@@ -1257,3 +1257,23 @@ fn singular_rigs_are_reported() {
         assert!(v.parse::<f64>().unwrap().is_finite(), "{table}");
     }
 }
+
+/// `facecal … | head`: a reader that goes away ends facecal quietly (status 141, no panic).
+#[cfg(unix)]
+#[test]
+fn closed_stdout_is_not_a_panic() {
+    use std::process::Stdio;
+    let rig = fixtures().p("demo.rig");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_facecal"))
+        .args(["rig", "info", &rig])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Close the read end before facecal writes: its first println! meets a broken pipe.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(out.status.code(), Some(141), "{err}");
+}
