@@ -497,17 +497,22 @@ impl Regions {
     }
     /// The auto mask of an expression: the union of the regions of its active controls.
     pub fn of_controls(&self, rig: &dyn Rig, c: &[f64]) -> Vec<u32> {
-        let mut out: Vec<u32> = Vec::new();
+        // A point mask rather than sorting the concatenated regions: linear in the points
+        // (the sort dominated resolving a set; `cargo fuzz run expressions` timed out on it).
+        let mut hit = vec![false; rig.n_points()];
         for (j, v) in c.iter().enumerate() {
             if *v != 0.0 {
                 if let Some(r) = self.get(region_of_control(&rig.control_names()[j])) {
-                    out.extend_from_slice(r);
+                    for &p in r {
+                        if p as usize >= hit.len() {
+                            hit.resize(p as usize + 1, false);
+                        }
+                        hit[p as usize] = true;
+                    }
                 }
             }
         }
-        out.sort_unstable();
-        out.dedup();
-        out
+        (0..hit.len() as u32).filter(|&p| hit[p as usize]).collect()
     }
 }
 
