@@ -110,3 +110,15 @@ fn npy_header_with_deep_nesting_is_refused_quickly() {
         [1.0, 2.0]
     );
 }
+
+/// Found by the second `cargo fuzz run gltf`: indices of a float accessor made the glTF crate
+/// hit `unreachable!`; it is a parse error.
+#[test]
+fn gltf_float_indices_are_an_error() {
+    let crash =
+        include_bytes!("../fuzz/corpus/gltf/crash-6847d8e5cc82788ae0b4c5a663492e52ccaea4bc");
+    let e = facecal::io::gltf::parse_gltf_rig(Path::new("crash.glb"), crash, None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("crash.glb"), "{e}");
+}

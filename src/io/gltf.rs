@@ -639,6 +639,18 @@ pub fn parse_gltf_rig(path: &Path, bytes: &[u8], base: Option<&Path>) -> Result<
         }
         match p.mode() {
             gltf::mesh::Mode::Triangles => {
+                // The gltf crate hits `unreachable!` reading indices of another component type
+                // (found by `cargo fuzz run gltf`): check it first.
+                if let Some(a) = p.indices() {
+                    use gltf::accessor::DataType;
+                    if !matches!(a.data_type(), DataType::U8 | DataType::U16 | DataType::U32) {
+                        return Err(perr(format!(
+                            "{what}: indices accessor {} holds {:?}; expected unsigned integers",
+                            a.index(),
+                            a.data_type()
+                        )));
+                    }
+                }
                 let idx: Vec<u32> = match r.read_indices() {
                     Some(i) => i.into_u32().collect(),
                     None => (0..count as u32).collect(),
