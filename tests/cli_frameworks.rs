@@ -4,24 +4,9 @@
 //! bad FLAME inputs are clear errors. Small rigs, so the whole file runs in seconds.
 
 use std::path::Path;
-use std::process::Command;
 
-fn facecal(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_facecal"))
-        .args(args)
-        .output()
-        .expect("run facecal")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = facecal(args);
-    assert!(
-        out.status.success(),
-        "facecal {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
+mod common;
+use common::{facecal, ok, p};
 
 fn fails(args: &[&str]) -> String {
     let out = facecal(args);
@@ -29,10 +14,6 @@ fn fails(args: &[&str]) -> String {
     let e = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(!e.contains("panicked"), "{e}");
     e
-}
-
-fn p(d: &Path, f: &str) -> String {
-    d.join(f).to_str().unwrap().to_string()
 }
 
 fn json(s: &str) -> serde_json::Value {

@@ -4,29 +4,10 @@
 
 use facecal::io::RigFile;
 use std::io::{BufRead, BufReader};
-use std::path::Path;
 use std::process::{Command, Stdio};
 
-fn facecal(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_facecal"))
-        .args(args)
-        .output()
-        .expect("run facecal")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = facecal(args);
-    assert!(
-        out.status.success(),
-        "facecal {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn p(d: &Path, f: &str) -> String {
-    d.join(f).to_str().unwrap().to_string()
-}
+mod common;
+use common::{facecal, ok, p};
 
 #[test]
 fn sigint_checkpoints_and_resume_finishes() {
