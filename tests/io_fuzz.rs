@@ -122,3 +122,36 @@ fn gltf_float_indices_are_an_error() {
         .to_string();
     assert!(e.contains("crash.glb"), "{e}");
 }
+
+/// Found by `cargo fuzz run npy` (an out-of-memory): a 67-byte `.npy` whose header length field
+/// says 4 GB made npyz allocate it; a header asking for a huge shape over a few bytes of data
+/// must not allocate the shape either. Both are errors naming the file.
+#[test]
+fn npy_lengths_beyond_the_file_are_refused() {
+    let input: &[u8] =
+        include_bytes!("../fuzz/corpus/npy/oom-79a51f66a794f614f2dcc57161887bba27dfc182");
+    let e = facecal::io::npy::parse_array_bytes(Path::new("big.npy"), input, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("big.npy") && e.contains("runs past the end"),
+        "{e}"
+    );
+    let mut header =
+        b"{'descr': '<f8', 'fortran_order': False, 'shape': (100000000000, 3), }".to_vec();
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(b' ');
+    }
+    header.push(b'\n');
+    let mut npy = b"\x93NUMPY\x01\x00".to_vec();
+    npy.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    npy.extend_from_slice(&header);
+    npy.extend_from_slice(&[0u8; 48]);
+    let e = facecal::io::npy::parse_array_bytes(Path::new("shape.npy"), &npy, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("shape.npy") && e.contains("needs") && e.contains("holds 48"),
+        "{e}"
+    );
+}

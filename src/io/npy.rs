@@ -74,13 +74,13 @@ pub fn read_array_from<R: Read + Seek>(
             .by_name(&chosen)
             .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?
             .ok_or_else(|| Error::parse(path, None, format!("array `{chosen}` is missing")))?;
-        decode(path, file, Some(&chosen))
+        decode(path, file, Some(&chosen), None)
     } else {
         let mut reader = reader;
-        check_header_nesting(path, &mut reader)?;
+        let data_bytes = check_header(path, &mut reader)?;
         let r = npyz::NpyFile::new(reader)
             .map_err(|e| Error::parse(path, None, format!("not a valid .npy file: {e}")))?;
-        decode(path, r, None)
+        decode(path, r, None, data_bytes)
     }
 }
 
@@ -88,13 +88,21 @@ pub fn read_array_from<R: Read + Seek>(
 /// tuple (structured dtypes nest a few levels more).
 const MAX_HEADER_NESTING: usize = 16;
 
-/// Refuses a `.npy` header whose brackets nest deeper than [`MAX_HEADER_NESTING`], before npyz
-/// parses it: its Python-literal parser backtracks exponentially in the nesting depth (found by
-/// `cargo fuzz run npy`: a 118-byte header of `[[[[…` ran for more than 10 s). Leaves `reader`
-/// where it was; anything that is not a well-formed header start is left to npyz to report.
-fn check_header_nesting<R: Read + Seek>(path: &Path, reader: &mut R) -> Result<()> {
+/// Checks a `.npy` header before npyz parses it, and returns the number of data bytes after it
+/// (None when the start is not a well-formed header: left to npyz to report). Refuses
+/// - a header length that runs past the end of the file: npyz allocates the header length
+///   first (found by `cargo fuzz run npy`: a 67-byte file asking for a 4 GB header);
+/// - a header whose brackets nest deeper than [`MAX_HEADER_NESTING`]: npyz's Python-literal
+///   parser backtracks exponentially in the depth (found by `cargo fuzz run npy`: a 118-byte
+///   header of `[[[[…` ran for more than 10 s).
+///
+/// Leaves `reader` where it was.
+fn check_header<R: Read + Seek>(path: &Path, reader: &mut R) -> Result<Option<u64>> {
     let io = |e: std::io::Error| Error::io(path, e);
     let start = reader.stream_position().map_err(io)?;
+    let total = reader.seek(std::io::SeekFrom::End(0)).map_err(io)? - start;
+    reader.seek(std::io::SeekFrom::Start(start)).map_err(io)?;
+    let mut data_bytes = None;
     let mut pre = Vec::with_capacity(12);
     reader.by_ref().take(12).read_to_end(&mut pre).map_err(io)?;
     let header_len = match pre.get(6) {
@@ -107,6 +115,17 @@ fn check_header_nesting<R: Read + Seek>(path: &Path, reader: &mut R) -> Result<(
         _ => None,
     };
     if let Some((offset, len)) = header_len {
+        if offset + len > total {
+            return Err(Error::parse(
+                path,
+                None,
+                format!(
+                    "not a valid .npy file: its header length {len} runs past the end of the \
+                     file ({total} bytes)"
+                ),
+            ));
+        }
+        data_bytes = Some(total - offset - len);
         reader
             .seek(std::io::SeekFrom::Start(start + offset))
             .map_err(io)?;
@@ -139,10 +158,17 @@ fn check_header_nesting<R: Read + Seek>(path: &Path, reader: &mut R) -> Result<(
         }
     }
     reader.seek(std::io::SeekFrom::Start(start)).map_err(io)?;
-    Ok(())
+    Ok(data_bytes)
 }
 
-fn decode<R: Read>(path: &Path, f: npyz::NpyFile<R>, array: Option<&str>) -> Result<Array> {
+/// Decodes the data; `data_bytes` (when known) bounds what the shape may ask for, so a header
+/// claiming a huge shape is an error, not a huge allocation.
+fn decode<R: Read>(
+    path: &Path,
+    f: npyz::NpyFile<R>,
+    array: Option<&str>,
+    data_bytes: Option<u64>,
+) -> Result<Array> {
     let what = array.map(|a| format!("array `{a}`: ")).unwrap_or_default();
     let shape: Vec<usize> = f.shape().iter().map(|&d| d as usize).collect();
     let order = f.order();
@@ -153,6 +179,23 @@ fn decode<R: Read>(path: &Path, f: npyz::NpyFile<R>, array: Option<&str>) -> Res
     let bad = |e: std::io::Error| {
         Error::parse(path, None, format!("{what}truncated or corrupt data: {e}"))
     };
+    let item = match dtype.get(1..) {
+        Some("f8") => 8u128,
+        _ => 4,
+    };
+    let need = shape.iter().fold(item, |a, &d| a.saturating_mul(d as u128));
+    if let Some(have) = data_bytes {
+        if need > have as u128 {
+            return Err(Error::parse(
+                path,
+                None,
+                format!(
+                    "{what}truncated: its shape {shape:?} needs {need} bytes of data, the file \
+                     holds {have}"
+                ),
+            ));
+        }
+    }
     let data: Vec<f64> = match dtype.get(1..) {
         Some("f8") => f.into_vec::<f64>().map_err(bad)?,
         Some("f4") => f
