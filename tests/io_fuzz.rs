@@ -111,16 +111,21 @@ fn npy_header_with_deep_nesting_is_refused_quickly() {
     );
 }
 
-/// Found by the second `cargo fuzz run gltf`: indices of a float accessor made the glTF crate
-/// hit `unreachable!`; it is a parse error.
+/// Found by the second and third `cargo fuzz run gltf`: indices of a float accessor, and a
+/// TEXCOORD_0 accessor of a type the glTF crate's reader does not expect, made it hit
+/// `unreachable!`; both are parse errors naming the file and the accessor.
 #[test]
-fn gltf_float_indices_are_an_error() {
-    let crash =
-        include_bytes!("../fuzz/corpus/gltf/crash-6847d8e5cc82788ae0b4c5a663492e52ccaea4bc");
-    let e = facecal::io::gltf::parse_gltf_rig(Path::new("crash.glb"), crash, None)
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("crash.glb"), "{e}");
+fn gltf_accessors_of_unexpected_types_are_errors() {
+    let crashes: [&[u8]; 2] = [
+        include_bytes!("../fuzz/corpus/gltf/crash-6847d8e5cc82788ae0b4c5a663492e52ccaea4bc"),
+        include_bytes!("../fuzz/corpus/gltf/crash-e1495f7bf47fe97466ca3bab6796afbed5d01151"),
+    ];
+    for crash in crashes {
+        let e = facecal::io::gltf::parse_gltf_rig(Path::new("crash.glb"), crash, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("crash.glb") && e.contains("accessor"), "{e}");
+    }
 }
 
 /// Found by `cargo fuzz run npy` (an out-of-memory): a 67-byte `.npy` whose header length field

@@ -683,6 +683,21 @@ pub fn parse_gltf_rig(path: &Path, bytes: &[u8], base: Option<&Path>) -> Result<
                 p.morph_targets().len()
             )));
         }
+        // The gltf crate hits `unreachable!` reading an accessor of a component type its typed
+        // readers do not expect (found by `cargo fuzz run gltf`, for indices and TEXCOORD_0):
+        // check the type first.
+        use gltf::accessor::DataType;
+        let check_type = |a: &gltf::Accessor, attr: &str, allowed: &[DataType]| -> Result<()> {
+            if allowed.contains(&a.data_type()) {
+                Ok(())
+            } else {
+                Err(perr(format!(
+                    "{what}: {attr} accessor {} holds {:?}; expected one of {allowed:?}",
+                    a.index(),
+                    a.data_type()
+                )))
+            }
+        };
         let r = p.reader(get);
         let pos: Vec<[f32; 3]> = r
             .read_positions()
@@ -698,17 +713,8 @@ pub fn parse_gltf_rig(path: &Path, bytes: &[u8], base: Option<&Path>) -> Result<
         }
         match p.mode() {
             gltf::mesh::Mode::Triangles => {
-                // The gltf crate hits `unreachable!` reading indices of another component type
-                // (found by `cargo fuzz run gltf`): check it first.
                 if let Some(a) = p.indices() {
-                    use gltf::accessor::DataType;
-                    if !matches!(a.data_type(), DataType::U8 | DataType::U16 | DataType::U32) {
-                        return Err(perr(format!(
-                            "{what}: indices accessor {} holds {:?}; expected unsigned integers",
-                            a.index(),
-                            a.data_type()
-                        )));
-                    }
+                    check_type(&a, "indices", &[DataType::U8, DataType::U16, DataType::U32])?;
                 }
                 let idx: Vec<u32> = match r.read_indices() {
                     Some(i) => i.into_u32().collect(),
@@ -736,6 +742,13 @@ pub fn parse_gltf_rig(path: &Path, bytes: &[u8], base: Option<&Path>) -> Result<
                     "{what} has mode {m:?}; expected TRIANGLES or POINTS"
                 )))
             }
+        }
+        if let Some(a) = p.get(&gltf::Semantic::TexCoords(0)) {
+            check_type(
+                &a,
+                "TEXCOORD_0",
+                &[DataType::U8, DataType::U16, DataType::F32],
+            )?;
         }
         match r.read_tex_coords(0) {
             Some(tc) => texcoords.extend(tc.into_f32().map(|[s, t]| [s, 1.0 - t])),
