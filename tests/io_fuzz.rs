@@ -126,6 +126,14 @@ fn gltf_accessors_of_unexpected_types_are_errors() {
             .to_string();
         assert!(e.contains("crash.glb") && e.contains("accessor"), "{e}");
     }
+    // Found by the fourth run: a relative buffer URI that does not percent-decode to UTF-8
+    // (the glTF crate unwraps the decoding).
+    let crash =
+        include_bytes!("../fuzz/corpus/gltf/crash-c84e88c89c85d7114292c63a6fc2990e9d8a0b55");
+    let e = facecal::io::gltf::parse_gltf_rig(Path::new("crash.glb"), crash, None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("crash.glb"), "{e}");
 }
 
 /// Found by `cargo fuzz run npy` (an out-of-memory): a 67-byte `.npy` whose header length field

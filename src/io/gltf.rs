@@ -647,6 +647,17 @@ pub fn parse_gltf_rig(path: &Path, bytes: &[u8], base: Option<&Path>) -> Result<
             }
         }
     }
+    // gltf 1.4 unwraps the percent-decoding of a relative buffer URI (a panic on one that does
+    // not decode to UTF-8, found by fuzzing): check those URIs first.
+    for (bi, b) in root.buffers.iter().enumerate() {
+        if let Some(u) = b.uri.as_deref() {
+            if !u.contains(':') && !percent_decodes_to_utf8(u) {
+                return Err(perr(format!(
+                    "buffers[{bi}].uri is not a valid percent-encoded UTF-8 path"
+                )));
+            }
+        }
+    }
     let document = gltf::Document::from_json(root).map_err(invalid)?;
     let g = gltf::Gltf {
         document,
@@ -1022,4 +1033,24 @@ mod tests {
             .to_string()
             .contains("not a valid glTF"));
     }
+}
+
+/// Whether `%XX` percent-decoding of `u` gives valid UTF-8 (a malformed `%` stays literal).
+fn percent_decodes_to_utf8(u: &str) -> bool {
+    let b = u.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        let hex = |c: u8| (c as char).to_digit(16);
+        if b[i] == b'%' && i + 2 < b.len() {
+            if let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
+                out.push((h * 16 + l) as u8);
+                i += 3;
+                continue;
+            }
+        }
+        out.push(b[i]);
+        i += 1;
+    }
+    std::str::from_utf8(&out).is_ok()
 }
