@@ -928,6 +928,26 @@ fn unfan(tris: &[Vec<u32>], arities: &[u32]) -> Option<Vec<Vec<u32>>> {
     (t == tris.len()).then_some(out)
 }
 
+/// Whether `%XX` percent-decoding of `u` gives valid UTF-8 (a malformed `%` stays literal).
+fn percent_decodes_to_utf8(u: &str) -> bool {
+    let b = u.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        let hex = |c: u8| (c as char).to_digit(16);
+        if b[i] == b'%' && i + 2 < b.len() {
+            if let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
+                out.push((h * 16 + l) as u8);
+                i += 3;
+                continue;
+            }
+        }
+        out.push(b[i]);
+        i += 1;
+    }
+    std::str::from_utf8(&out).is_ok()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1033,24 +1053,4 @@ mod tests {
             .to_string()
             .contains("not a valid glTF"));
     }
-}
-
-/// Whether `%XX` percent-decoding of `u` gives valid UTF-8 (a malformed `%` stays literal).
-fn percent_decodes_to_utf8(u: &str) -> bool {
-    let b = u.as_bytes();
-    let mut out = Vec::with_capacity(b.len());
-    let mut i = 0;
-    while i < b.len() {
-        let hex = |c: u8| (c as char).to_digit(16);
-        if b[i] == b'%' && i + 2 < b.len() {
-            if let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
-                out.push((h * 16 + l) as u8);
-                i += 3;
-                continue;
-            }
-        }
-        out.push(b[i]);
-        i += 1;
-    }
-    std::str::from_utf8(&out).is_ok()
 }
