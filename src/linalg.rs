@@ -1,7 +1,8 @@
-//! Small dense linear-algebra helpers over `faer` (f64). Everything here is sequential and
-//! deterministic; parallelism lives in the callers, split in a fixed way.
+//! Small dense linear-algebra helpers over `faer` (f64). Everything here is deterministic:
+//! sequential, or (the Gram matrix) parallel over a fixed split, never over the thread count.
 
 use faer::{Mat, Side};
+use rayon::prelude::*;
 
 /// Dot product (sequential, fixed order).
 pub fn dot(a: &[f64], b: &[f64]) -> f64 {
@@ -50,9 +51,29 @@ pub fn sub(a: &[f64], b: &[f64]) -> Vec<f64> {
     a.iter().zip(b).map(|(x, y)| x - y).collect()
 }
 
-/// Gram matrix JᵀJ of a dense M×n matrix.
+/// Gram matrix JᵀJ of a dense M×n matrix: only the lower triangle is computed, by column
+/// blocks of 16 (block b gives rows b.. of its columns), in parallel, then mirrored. Each block
+/// is one product of fixed shape, so the result does not depend on the thread count, and it
+/// is exactly symmetric.
 pub fn gram(j: &Mat<f64>) -> Mat<f64> {
-    j.transpose() * j
+    const B: usize = 16;
+    let n = j.ncols();
+    let blocks: Vec<(usize, usize)> = (0..n).step_by(B).map(|a| (a, (a + B).min(n))).collect();
+    let parts: Vec<Mat<f64>> = blocks
+        .par_iter()
+        .map(|&(a, e)| j.subcols(a, n - a).transpose() * j.subcols(a, e - a))
+        .collect();
+    let mut g = Mat::<f64>::zeros(n, n);
+    for (&(a, e), p) in blocks.iter().zip(&parts) {
+        for c in a..e {
+            for r in c..n {
+                let v = p[(r - a, c - a)];
+                g[(r, c)] = v;
+                g[(c, r)] = v;
+            }
+        }
+    }
+    g
 }
 
 /// A · x for a dense matrix and a slice.

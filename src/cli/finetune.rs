@@ -51,6 +51,9 @@ pub struct FinetuneArgs {
     pub resume: bool,
 }
 
+/// Least time between two checkpoints inside a stage (stage ends and Ctrl-C always write).
+const CHECKPOINT_EVERY: std::time::Duration = std::time::Duration::from_secs(30);
+
 /// `<output>.checkpoint`: where `finetune` keeps the best θ_T so far (after every stage and on
 /// Ctrl-C), as a tracking rig file with the progress in `extra.checkpoint`.
 pub fn checkpoint_path(output: &std::path::Path) -> PathBuf {
@@ -117,7 +120,20 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
             .and_then(|_| signal_hook::flag::register(sig, cancel.clone()))
             .with_context(|| format!("cannot install the handler of signal {sig}"))?;
     }
+    // Within stage 4 a checkpoint comes after every spurious control's sub-stage; writing a
+    // full rig file each time would cost seconds over a run, so those are written at most
+    // every CHECKPOINT_EVERY. Stage ends and interruptions are always written.
+    let last_write = std::cell::Cell::new(None::<std::time::Instant>);
     let write_checkpoint = |c: &Checkpoint| -> crate::Result<()> {
+        let routine = c.info.stage.is_some() && !c.info.interrupted;
+        if routine
+            && last_write
+                .get()
+                .is_some_and(|t| t.elapsed() < CHECKPOINT_EVERY)
+        {
+            return Ok(());
+        }
+        last_write.set(Some(std::time::Instant::now()));
         let mut ck = file.clone();
         ck.theta_tracking = Some(c.theta_t.clone());
         let mut x = extra.clone();

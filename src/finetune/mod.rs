@@ -335,21 +335,33 @@ impl Problem<'_> {
             (0..self.captures.len())
                 .map(|_| std::sync::Mutex::new((broyden::LowRank::zero(), None)))
                 .collect();
+        // θ_T outside `train` stays at θ_T0: one buffer, only the trained entries rewritten.
+        let mut theta_buf = theta_t0.to_vec();
+        // θ changes only in `train` between evaluations: the tracker may reuse its last
+        // preparation for the rest (stage 4: all but one control's columns).
+        let mut reuse = None;
         let mut obj = |x: &[f64], g: &mut [f64]| -> Result<f64> {
-            let mut theta = theta_t0.to_vec();
-            train.scatter(x, &mut theta);
-            let prep = self.tracker.prepare(self.rig, &theta)?;
-            let parts: Vec<Result<(f64, Vec<f64>)>> = (0..self.captures.len())
+            train.scatter(x, &mut theta_buf);
+            let theta: &[f64] = &theta_buf;
+            let prep = self
+                .tracker
+                .prepare_reusing(self.rig, theta, reuse.take(), &train)?;
+            // Every capture in one batch (trackers batch their per-frame products), then the
+            // per-expression gradients in parallel.
+            let reqs: Vec<TrackRequest> = (0..self.captures.len())
+                .map(|k| TrackRequest {
+                    target: &self.captures[k],
+                    warm: None,
+                    free: if v.decimated { Some(&v.keep[k]) } else { None },
+                    prior: None,
+                })
+                .collect();
+            let tracked = prep.track_many(&reqs)?;
+            let parts: Vec<Result<(f64, ParamSubset, Vec<f64>)>> = (0..self.captures.len())
                 .into_par_iter()
                 .map(|k| {
                     let keep = &v.keep[k];
-                    let req = TrackRequest {
-                        target: &self.captures[k],
-                        warm: None,
-                        free: if v.decimated { Some(keep) } else { None },
-                        prior: None,
-                    };
-                    let res = prep.track(&req)?;
+                    let (req, res) = (&reqs[k], &tracked[k]);
                     let c = filter(&res.controls, keep);
                     let e1: Vec<f64> = (0..n)
                         .map(|j| {
@@ -364,7 +376,7 @@ impl Problem<'_> {
                     let loss = v.opts.gamma1 * linalg::norm2(&e1)
                         + v.opts.gamma2 * linalg::norm2(&rv) / np;
                     let mut dl_dc: Vec<f64> = e1.iter().map(|x| 2.0 * v.opts.gamma1 * x).collect();
-                    let jr = self.rig.vjp_c(&c, self.theta_r, &rv);
+                    let jr = self.rig.vjp_c_masked(&c, self.theta_r, &rv, keep);
                     for j in 0..n {
                         if keep[j] {
                             dl_dc[j] += 2.0 * v.opts.gamma2 / np * jr[j];
@@ -391,8 +403,8 @@ impl Problem<'_> {
                             (
                                 implicit_gradient(
                                     prep.as_ref(),
-                                    &req,
-                                    &res,
+                                    req,
+                                    res,
                                     &dl_dc,
                                     keep_opt,
                                     dv,
@@ -409,11 +421,11 @@ impl Problem<'_> {
                             let mut st = broyden_state[k]
                                 .lock()
                                 .map_err(|_| Error::invalid("Broyden state poisoned"))?;
-                            let vhat0 = self.rig.eval(&res.controls, &theta);
+                            let vhat0 = self.rig.eval(&res.controls, theta);
                             let pred = implicit_gradient(
                                 prep.as_ref(),
-                                &req,
-                                &res,
+                                req,
+                                res,
                                 &dl_dc,
                                 keep_opt,
                                 Dvhat::Estimate(&st.0),
@@ -429,10 +441,10 @@ impl Problem<'_> {
                                 };
                                 let (fds, _, best) =
                                     broyden::finite_differences(&vhat0, &steps, |s| {
-                                        let mut th = theta.clone();
+                                        let mut th = theta.to_vec();
                                         sub.scatter_add(&d, s, &mut th);
                                         let p2 = self.tracker.prepare(self.rig, &th)?;
-                                        let r2 = p2.track(&req)?;
+                                        let r2 = p2.track(req)?;
                                         Ok(self.rig.eval(&r2.controls, &th))
                                     })?;
                                 if st.1.is_none() {
@@ -444,8 +456,8 @@ impl Problem<'_> {
                             (
                                 implicit_gradient(
                                     prep.as_ref(),
-                                    &req,
-                                    &res,
+                                    req,
+                                    res,
                                     &dl_dc,
                                     keep_opt,
                                     Dvhat::Estimate(&st.0),
@@ -456,19 +468,21 @@ impl Problem<'_> {
                             )
                         }
                     };
-                    // Into the coordinates of `train` (never through a full-θ vector).
-                    Ok((loss, sub.repack(&gk, &train)))
+                    Ok((loss, sub, gk))
                 })
                 .collect();
+            reuse = prep.into_reusable();
             // Mean over expressions (PyTorch's default reduction), so the learning rate does
             // not depend on the size of the expression set.
             g.iter_mut().for_each(|x| *x = 0.0);
             let mut loss = 0.0;
             let inv_k = 1.0 / self.captures.len() as f64;
             for p in parts {
-                let (l, gk) = p?;
+                // Into the coordinates of `train`, touching only the expression's subset (in
+                // expression order, so the sum does not depend on the thread count).
+                let (l, sub, gk) = p?;
                 loss += inv_k * l;
-                linalg::axpy(inv_k, &gk, g);
+                sub.add_packed_into(&gk, inv_k, &train, g);
             }
             for i in 0..x.len() {
                 let d = x[i] - x_r[i];

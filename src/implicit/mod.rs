@@ -91,6 +91,11 @@ pub fn implicit_gradient(
     subset: Option<&ParamSubset>,
     opts: &ImplicitOptions,
 ) -> Result<Vec<f64>> {
+    if subset.is_some_and(|s| s.is_empty()) {
+        // Nothing asked for (e.g. a stage-4 expression that does not activate the trained
+        // control): skip the adjoint solve and its M-sized products.
+        return Ok(Vec::new());
+    }
     let (rig, theta, c) = (tracker.rig(), tracker.theta(), &result.controls);
     let mut moving = result.moving();
     let mut g = dl_dc.to_vec();

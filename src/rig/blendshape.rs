@@ -290,6 +290,26 @@ impl BlendshapeRig {
             }
         }
     }
+    /// (∂R/∂c)ᵀ r, only for the controls in `mask` when given: a column none of whose
+    /// controls is in the mask costs nothing.
+    fn vjp_c_impl(&self, c: &[f64], theta: &[f64], r: &[f64], mask: Option<&[bool]>) -> Vec<f64> {
+        let mut g = vec![0.0; self.names.len()];
+        for k in 0..self.columns.len() {
+            let ctrl = &self.columns[k].controls;
+            let mut dk = None;
+            for &i in ctrl {
+                if mask.is_some_and(|m| !m[i]) {
+                    continue;
+                }
+                let a = self.dactivation(k, i, c);
+                if a != 0.0 {
+                    let d = *dk.get_or_insert_with(|| self.dot_column(k, theta, r));
+                    g[i] += a * d;
+                }
+            }
+        }
+        g
+    }
     /// Writes alpha · r restricted to column k's support into `out` (the column's θ block).
     fn gather_support(&self, k: usize, alpha: f64, r: &[f64], out: &mut [f64]) {
         match &self.columns[k].support {
@@ -309,34 +329,42 @@ impl BlendshapeRig {
         }
     }
     /// Per-column weights w_k → Σ_k w_k (r on support_k) packed into θ layout (or a subset).
+    /// With a subset only its entries are written: the cost is the subset's size, never θ's.
     fn column_weighted_gather(
         &self,
         w: &[f64],
         r: &[f64],
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
-        let mut full = vec![0.0; self.theta.len()];
-        for k in 0..self.columns.len() {
-            if w[k] == 0.0 {
-                continue;
-            }
-            if let Some(s) = subset {
+        let Some(s) = subset else {
+            let mut full = vec![0.0; self.theta.len()];
+            for k in (0..self.columns.len()).filter(|&k| w[k] != 0.0) {
                 let range = self.column_range(k);
-                if !s
-                    .blocks()
-                    .iter()
-                    .any(|b| b.start < range.end && range.start < b.end)
-                {
-                    continue;
+                self.gather_support(k, w[k], r, &mut full[range]);
+            }
+            return full;
+        };
+        let mut out = vec![0.0; s.len()];
+        let mut tmp = Vec::new();
+        for k in (0..self.columns.len()).filter(|&k| w[k] != 0.0) {
+            let range = self.column_range(k);
+            let parts: Vec<(std::ops::Range<usize>, usize)> = s.overlaps(range.clone()).collect();
+            match parts.as_slice() {
+                [] => {}
+                [(part, off)] if *part == range => {
+                    self.gather_support(k, w[k], r, &mut out[*off..*off + range.len()]);
+                }
+                _ => {
+                    tmp.resize(range.len(), 0.0);
+                    self.gather_support(k, w[k], r, &mut tmp);
+                    for (part, off) in parts {
+                        let src = &tmp[part.start - range.start..part.end - range.start];
+                        out[off..off + part.len()].copy_from_slice(src);
+                    }
                 }
             }
-            let range = self.column_range(k);
-            self.gather_support(k, w[k], r, &mut full[range]);
         }
-        match subset {
-            Some(s) => s.gather(&full),
-            None => full,
-        }
+        out
     }
 }
 
@@ -434,19 +462,23 @@ impl Rig for BlendshapeRig {
         j
     }
     fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
-        let mut g = vec![0.0; self.names.len()];
+        self.vjp_c_impl(c, theta, r, None)
+    }
+    fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; self.neutral.len()];
         for k in 0..self.columns.len() {
-            let ctrl = &self.columns[k].controls;
-            let mut dk = None;
-            for &i in ctrl {
-                let a = self.dactivation(k, i, c);
-                if a != 0.0 {
-                    let d = *dk.get_or_insert_with(|| self.dot_column(k, theta, r));
-                    g[i] += a * d;
-                }
-            }
+            let w: f64 = self.columns[k]
+                .controls
+                .iter()
+                .filter(|&&i| dc[i] != 0.0)
+                .map(|&i| self.dactivation(k, i, c) * dc[i])
+                .sum();
+            self.add_column(k, w, theta, &mut out);
         }
-        g
+        out
+    }
+    fn vjp_c_masked(&self, c: &[f64], theta: &[f64], r: &[f64], mask: &[bool]) -> Vec<f64> {
+        self.vjp_c_impl(c, theta, r, Some(mask))
     }
     fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
         linalg::gram(&self.jacobian_c(c, theta))

@@ -1,7 +1,7 @@
 //! A finite-difference gradient checker for every derivative product of a [`Rig`]
 //! (in the spirit of Ceres' GradientChecker). Used by the tests of every framework.
 
-use super::Rig;
+use super::{ParamSubset, Rig};
 use crate::linalg;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -95,7 +95,28 @@ pub fn check_rig(
     rep.jacobian_c = rel_err(&an, &fd);
 
     let r = randv(&mut rng, m);
-    rep.vjp_c = rel_err(&rig.vjp_c(c, theta, &r), &linalg::matvec_t(&jac, &r));
+    let full_vjp_c = rig.vjp_c(c, theta, &r);
+    rep.vjp_c = rel_err(&full_vjp_c, &linalg::matvec_t(&jac, &r));
+    // (∂R/∂c)δc against the dense Jacobian, for a δc with zeros (every third control).
+    let dc: Vec<f64> = randv(&mut rng, n)
+        .into_iter()
+        .enumerate()
+        .map(|(j, v)| if j % 3 == 1 { 0.0 } else { v })
+        .collect();
+    rep.jacobian_c = rep.jacobian_c.max(rel_err(
+        &rig.jvp_c(c, theta, &dc),
+        &linalg::matvec(&jac, &dc),
+    ));
+    // The masked product against the full one (every other control).
+    let mask: Vec<bool> = (0..n).map(|j| j % 2 == 0).collect();
+    let masked_ref: Vec<f64> = full_vjp_c
+        .iter()
+        .zip(&mask)
+        .map(|(v, k)| if *k { *v } else { 0.0 })
+        .collect();
+    rep.vjp_c = rep
+        .vjp_c
+        .max(rel_err(&rig.vjp_c_masked(c, theta, &r, &mask), &masked_ref));
     let g = rig.gram_c(c, theta);
     let g_ref = linalg::gram(&jac);
     rep.gram_c = rel_err(&linalg::to_row_major(&g), &linalg::to_row_major(&g_ref));
@@ -135,6 +156,14 @@ pub fn check_rig(
         let sub = rig.active_param_blocks(c);
         let packed = rig.vjp_theta(c, theta, &lam, Some(&sub));
         rep.subset = rep.subset.max(rel_err(&packed, &sub.gather(&vjp)));
+        // A subset that cuts through parameter blocks (the middle third of θ, and the first
+        // entry), for the VJP and the mixed product.
+        let cut =
+            ParamSubset::from_blocks(vec![0..1.min(p), p / 3..(2 * p / 3).max(p / 3 + 1).min(p)]);
+        let packed = rig.vjp_theta(c, theta, &lam, Some(&cut));
+        rep.subset = rep.subset.max(rel_err(&packed, &cut.gather(&vjp)));
+        let packed = rig.vjp_theta_mixed(c, theta, &y, &lam, Some(&cut));
+        rep.subset = rep.subset.max(rel_err(&packed, &cut.gather(&mixed)));
     }
 
     // Residual Hessian: d/dc [J(c)ᵀ r] with r fixed.

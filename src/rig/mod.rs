@@ -28,6 +28,7 @@ pub use joint::{
 pub use linear::LinearRig;
 pub use pca::{PcaArrays, PcaParams, PcaRig};
 
+use crate::linalg;
 use faer::Mat;
 use std::ops::Range;
 
@@ -127,23 +128,35 @@ impl ParamSubset {
     /// contain `self`; entries of `to` outside `self` are 0. Costs |to|, not the full θ.
     pub fn repack(&self, packed: &[f64], to: &ParamSubset) -> Vec<f64> {
         let mut out = vec![0.0; to.len];
-        let mut to_off = 0usize;
-        let mut ti = 0usize;
+        self.add_packed_into(packed, 1.0, to, &mut out);
+        out
+    }
+    /// `out += alpha · packed`, where `packed` holds the entries of `self` and `out` those of
+    /// `to` (entries of `self` outside `to` are dropped). Costs the number of blocks and the
+    /// overlap, never |to| or the full θ: the way per-expression gradients are summed.
+    pub fn add_packed_into(&self, packed: &[f64], alpha: f64, to: &ParamSubset, out: &mut [f64]) {
         let mut k = 0usize;
         for b in &self.blocks {
-            for idx in b.clone() {
-                // Advance to the block of `to` holding idx.
-                while ti < to.blocks.len() && to.blocks[ti].end <= idx {
-                    to_off += to.blocks[ti].len();
-                    ti += 1;
-                }
-                if ti < to.blocks.len() && to.blocks[ti].start <= idx {
-                    out[to_off + idx - to.blocks[ti].start] = packed[k];
-                }
-                k += 1;
+            for (r, off) in to.overlaps(b.clone()) {
+                let src = &packed[k + r.start - b.start..k + r.end - b.start];
+                linalg::axpy(alpha, src, &mut out[off..off + r.len()]);
             }
+            k += b.len();
         }
-        out
+    }
+    /// The parts of the θ range `range` inside the subset: (θ sub-range, offset of its first
+    /// entry in the packed coordinates), in order.
+    pub fn overlaps(
+        &self,
+        range: Range<usize>,
+    ) -> impl Iterator<Item = (Range<usize>, usize)> + '_ {
+        let mut off = 0usize;
+        self.blocks.iter().filter_map(move |b| {
+            let here = off;
+            off += b.len();
+            let (s, e) = (b.start.max(range.start), b.end.min(range.end));
+            (s < e).then(|| (s..e, here + s - b.start))
+        })
     }
     /// Writes the packed vector into the subset's entries of `full`.
     pub fn scatter(&self, packed: &[f64], full: &mut [f64]) {
@@ -277,6 +290,28 @@ pub trait Rig: Send + Sync {
             .map(|k| crate::linalg::dot(j.col_as_slice(k), r))
             .collect()
     }
+    /// (∂R/∂c) δc (length M). Default: through the columns of
+    /// [`jacobian_c_cols`](Rig::jacobian_c_cols) where δc is nonzero.
+    fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64> {
+        let cols: Vec<usize> = (0..dc.len()).filter(|&i| dc[i] != 0.0).collect();
+        if cols.is_empty() {
+            return vec![0.0; self.n_outputs()];
+        }
+        let y: Vec<f64> = cols.iter().map(|&i| dc[i]).collect();
+        linalg::matvec(&self.jacobian_c_cols(c, theta, &cols), &y)
+    }
+    /// (∂R/∂c)ᵀ r for the controls with `mask[j] == true` only (0 elsewhere): what a caller
+    /// needs when only a few controls count (the γ2 term of fine-tuning). Default:
+    /// [`vjp_c`](Rig::vjp_c), masked.
+    fn vjp_c_masked(&self, c: &[f64], theta: &[f64], r: &[f64], mask: &[bool]) -> Vec<f64> {
+        let mut g = self.vjp_c(c, theta, r);
+        for (v, k) in g.iter_mut().zip(mask) {
+            if !k {
+                *v = 0.0;
+            }
+        }
+        g
+    }
     /// (∂R/∂c)ᵀ(∂R/∂c) (n×n). Default: through [`jacobian_c`](Rig::jacobian_c).
     fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
         crate::linalg::gram(&self.jacobian_c(c, theta))
@@ -310,7 +345,10 @@ pub trait Rig: Send + Sync {
         Mat::zeros(self.n_controls(), self.n_controls())
     }
     /// The parameter blocks of the internal columns (shapes, PSD controls) whose activation
-    /// depends on control `j`: freezing these freezes everything control j can move.
+    /// depends on control `j`: freezing these freezes everything control j can move. The
+    /// contract the per-expression subsets (Section 5.1) and
+    /// [`Tracker::prepare_reusing`](crate::tracker::Tracker::prepare_reusing) rely on: the
+    /// column ∂R/∂c_j depends on θ only through these blocks.
     fn control_param_blocks(&self, j: usize) -> ParamSubset;
     /// The parameter blocks of the internal columns that are active (nonzero activation) at c:
     /// the per-expression parameter subset of Section 5.1.

@@ -3,8 +3,10 @@
 //! min_c (1/N)‖R(c; θ) − v‖² + λ‖c‖₁   subject to   lo ≤ c ≤ hi     (N = number of points).
 //!
 //! For rigs affine in c the objective is a quadratic in c: [`prepare`](BoundedTracker) forms
-//! the n×n Gram matrix JᵀJ once per θ, and each frame costs one Jᵀ(v − R(0)) product plus the
-//! exact active-set solve ([`crate::optim::qp`]). Other rigs use projected Levenberg-Marquardt
+//! the dense Jacobian J and the n×n Gram matrix JᵀJ once per θ, and each frame costs one
+//! Jᵀ(v − R(0)) product plus the exact active-set solve ([`crate::optim::qp`]). `track_many`
+//! forms those products for all its targets as one matrix product (J is read once per batch
+//! instead of once per frame). Other rigs use projected Levenberg-Marquardt
 //! ([`crate::optim::lm`]) on the same subproblem. Both stop on the KKT residual
 //! (`kkt_tol`, relative to the problem scale), reported in every [`TrackResult`].
 //!
@@ -13,8 +15,8 @@
 //! rule, and the adjoint uses the same Hessian.
 
 use super::{
-    check_target, stationarity_vjp, Differentiability, PreparedTracker, TrackRequest, TrackResult,
-    Tracker,
+    check_target, stationarity_vjp, Differentiability, PreparedTracker, Reusable, TrackRequest,
+    TrackResult, Tracker,
 };
 use crate::error::Result;
 use crate::linalg;
@@ -22,6 +24,7 @@ use crate::optim::lm::{projected_lm, GaussNewtonProblem, LmOptions};
 use crate::optim::qp::{self, QpOptions, VarState};
 use crate::rig::{ParamSubset, Rig};
 use faer::Mat;
+use rayon::prelude::*;
 
 /// Options of the bounded tracker.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -63,9 +66,19 @@ struct Prepared<'a> {
     rig: &'a dyn Rig,
     theta: &'a [f64],
     opts: &'a BoundedOptions,
-    /// For affine rigs: R(0; θ) and JᵀJ.
-    affine: Option<(Vec<f64>, Mat<f64>)>,
+    /// For affine rigs: R(0; θ), J and JᵀJ.
+    affine: Option<Affine>,
 }
+
+/// The quadratic model of an affine rig: R(c; θ) = rest + J c.
+struct Affine {
+    rest: Vec<f64>,
+    jac: Mat<f64>,
+    gram: Mat<f64>,
+}
+
+/// Rows per block of the products of [`Prepared::linear_terms`].
+const ROWS: usize = 16384;
 
 impl Tracker for BoundedTracker {
     fn name(&self) -> String {
@@ -82,10 +95,7 @@ impl Tracker for BoundedTracker {
         rig: &'a dyn Rig,
         theta: &'a [f64],
     ) -> Result<Box<dyn PreparedTracker + 'a>> {
-        let affine = rig.is_affine_in_c().then(|| {
-            let zero = vec![0.0; rig.n_controls()];
-            (rig.eval(&zero, theta), rig.gram_c(&zero, theta))
-        });
+        let affine = rig.is_affine_in_c().then(|| Self::affine(rig, theta));
         Ok(Box::new(Prepared {
             rig,
             theta,
@@ -93,9 +103,91 @@ impl Tracker for BoundedTracker {
             affine,
         }))
     }
+    /// For affine rigs: only the columns of J of the controls whose parameter blocks meet
+    /// `changed` (and their rows and columns of JᵀJ) are recomputed — when those are at most
+    /// half of the controls; otherwise, and for other rigs, a fresh [`prepare`](Self::prepare).
+    fn prepare_reusing<'a>(
+        &'a self,
+        rig: &'a dyn Rig,
+        theta: &'a [f64],
+        reuse: Option<Reusable>,
+        changed: &ParamSubset,
+    ) -> Result<Box<dyn PreparedTracker + 'a>> {
+        let n = rig.n_controls();
+        let old = reuse
+            .and_then(|r| r.0.downcast::<Affine>().ok())
+            .filter(|a| {
+                rig.is_affine_in_c() && a.jac.nrows() == rig.n_outputs() && a.jac.ncols() == n
+            });
+        let Some(mut a) = old else {
+            return self.prepare(rig, theta);
+        };
+        let cols: Vec<usize> = (0..n)
+            .filter(|&j| !rig.control_param_blocks(j).intersect(changed).is_empty())
+            .collect();
+        if 2 * cols.len() > n {
+            return self.prepare(rig, theta);
+        }
+        let zero = vec![0.0; n];
+        a.rest = rig.eval(&zero, theta);
+        if !cols.is_empty() {
+            let jc = rig.jacobian_c_cols(&zero, theta, &cols);
+            for (t, &j) in cols.iter().enumerate() {
+                a.jac
+                    .col_as_slice_mut(j)
+                    .copy_from_slice(jc.col_as_slice(t));
+            }
+            let gc = a.jac.transpose() * &jc;
+            for (t, &j) in cols.iter().enumerate() {
+                for i in 0..n {
+                    a.gram[(i, j)] = gc[(i, t)];
+                    a.gram[(j, i)] = gc[(i, t)];
+                }
+            }
+        }
+        Ok(Box::new(Prepared {
+            rig,
+            theta,
+            opts: &self.opts,
+            affine: Some(*a),
+        }))
+    }
+}
+
+impl BoundedTracker {
+    /// The affine model afresh: R(0; θ), J and JᵀJ.
+    fn affine(rig: &dyn Rig, theta: &[f64]) -> Affine {
+        let zero = vec![0.0; rig.n_controls()];
+        let jac = rig.jacobian_c(&zero, theta);
+        Affine {
+            rest: rig.eval(&zero, theta),
+            gram: linalg::gram(&jac),
+            jac,
+        }
+    }
 }
 
 impl Prepared<'_> {
+    /// Jᵀ(v − R(0)) for every target (affine rigs): one matrix product for all targets, split
+    /// into fixed blocks of [`ROWS`] rows (in parallel) summed in order, so J is read once
+    /// for the whole batch and the result does not depend on the thread count.
+    fn linear_terms(a: &Affine, targets: &[&[f64]]) -> Vec<Vec<f64>> {
+        let (m, k) = (a.rest.len(), targets.len());
+        let starts: Vec<usize> = (0..m).step_by(ROWS).collect();
+        let parts: Vec<Mat<f64>> = starts
+            .par_iter()
+            .map(|&r0| {
+                let rows = ROWS.min(m - r0);
+                let d = Mat::from_fn(rows, k, |i, t| targets[t][r0 + i] - a.rest[r0 + i]);
+                a.jac.subrows(r0, rows).transpose() * &d
+            })
+            .collect();
+        let mut h = Mat::<f64>::zeros(a.jac.ncols(), k);
+        for p in &parts {
+            h += p;
+        }
+        (0..k).map(|t| h.col_as_slice(t).to_vec()).collect()
+    }
     fn box_bounds(&self, free: Option<&[bool]>) -> (Vec<f64>, Vec<f64>) {
         let b = self.rig.bounds();
         let mut l: Vec<f64> = b.iter().map(|x| x.0).collect();
@@ -155,6 +247,53 @@ impl GaussNewtonProblem for Lsq<'_> {
 impl PreparedTracker for Prepared<'_> {
     fn track(&self, req: &TrackRequest) -> Result<TrackResult> {
         check_target(self.rig, req.target)?;
+        let h = self
+            .affine
+            .as_ref()
+            .map(|a| Self::linear_terms(a, &[req.target]).remove(0));
+        self.solve(req, h)
+    }
+
+    fn into_reusable(self: Box<Self>) -> Option<Reusable> {
+        self.affine.map(|a| Reusable(Box::new(a)))
+    }
+
+    fn track_many(&self, reqs: &[TrackRequest]) -> Result<Vec<TrackResult>> {
+        for r in reqs {
+            check_target(self.rig, r.target)?;
+        }
+        let Some(a) = &self.affine else {
+            return reqs.par_iter().map(|r| self.solve(r, None)).collect();
+        };
+        let targets: Vec<&[f64]> = reqs.iter().map(|r| r.target).collect();
+        let hs = Self::linear_terms(a, &targets);
+        reqs.par_iter()
+            .zip(hs)
+            .map(|(r, h)| self.solve(r, Some(h)))
+            .collect()
+    }
+
+    fn rig(&self) -> &dyn Rig {
+        self.rig
+    }
+    fn theta(&self) -> &[f64] {
+        self.theta
+    }
+
+    fn tracker_vjp(
+        &self,
+        req: &TrackRequest,
+        result: &TrackResult,
+        w: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Option<Result<Vec<f64>>> {
+        Some(Ok(self.vjp(req, result, w, subset)))
+    }
+}
+
+impl Prepared<'_> {
+    /// Solves one checked request; `h` = Jᵀ(v − R(0)) for affine rigs.
+    fn solve(&self, req: &TrackRequest, h: Option<Vec<f64>>) -> Result<TrackResult> {
         super::check_prior(self.rig, req.prior.as_ref())?;
         let n = self.rig.n_controls();
         let inv_n = 1.0 / self.rig.n_points() as f64;
@@ -177,10 +316,10 @@ impl PreparedTracker for Prepared<'_> {
                 })
                 .collect()
         };
-        match &self.affine {
-            Some((rest, gram)) => {
-                let d = linalg::sub(req.target, rest);
-                let h = self.rig.vjp_c(&zero, self.theta, &d);
+        match (&self.affine, h) {
+            (Some(a), Some(h)) => {
+                let gram = &a.gram;
+                let d = linalg::sub(req.target, &a.rest);
                 let s = 2.0 * inv_n;
                 let w = req.prior.map_or(0.0, |p| p.weight);
                 let q_mat = Mat::from_fn(n, n, |i, j| {
@@ -219,7 +358,7 @@ impl PreparedTracker for Prepared<'_> {
                     kkt: r.kkt,
                 })
             }
-            None => {
+            _ => {
                 let mut p = Lsq {
                     rig: self.rig,
                     theta: self.theta,
@@ -249,25 +388,19 @@ impl PreparedTracker for Prepared<'_> {
         }
     }
 
-    fn rig(&self) -> &dyn Rig {
-        self.rig
-    }
-    fn theta(&self) -> &[f64] {
-        self.theta
-    }
-
-    fn tracker_vjp(
+    /// (∂T/∂θ)ᵀw (the exact adjoint, [`stationarity_vjp`]).
+    fn vjp(
         &self,
         req: &TrackRequest,
         result: &TrackResult,
         w: &[f64],
         subset: Option<&ParamSubset>,
-    ) -> Option<Result<Vec<f64>>> {
+    ) -> Vec<f64> {
         let c = &result.controls;
-        Some(Ok({
+        {
             let r = linalg::sub(&self.rig.eval(c, self.theta), req.target);
             let mut hess = match &self.affine {
-                Some((_, g)) => g.clone(),
+                Some(a) => a.gram.clone(),
                 None => {
                     let jac = self.rig.jacobian_c(c, self.theta);
                     let mut h = linalg::gram(&jac);
@@ -301,6 +434,6 @@ impl PreparedTracker for Prepared<'_> {
                 w,
                 subset,
             )
-        }))
+        }
     }
 }

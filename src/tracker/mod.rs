@@ -145,7 +145,25 @@ pub trait Tracker: Send + Sync {
         rig: &'a dyn Rig,
         theta: &'a [f64],
     ) -> Result<Box<dyn PreparedTracker + 'a>>;
+    /// [`prepare`](Tracker::prepare), reusing the work of an earlier prepared tracker of the
+    /// same rig ([`PreparedTracker::into_reusable`]) whose θ differs from `theta` only in
+    /// `changed`: fine-tuning changes a few controls' columns per step (stage 4: one), so
+    /// only their part of the factorisation needs redoing. Default: prepares afresh.
+    fn prepare_reusing<'a>(
+        &'a self,
+        rig: &'a dyn Rig,
+        theta: &'a [f64],
+        reuse: Option<Reusable>,
+        changed: &ParamSubset,
+    ) -> Result<Box<dyn PreparedTracker + 'a>> {
+        let _ = (reuse, changed);
+        self.prepare(rig, theta)
+    }
 }
+
+/// What a prepared tracker hands back for [`Tracker::prepare_reusing`]: owned data only (no
+/// borrow of θ), opaque to the caller.
+pub struct Reusable(pub Box<dyn std::any::Any + Send + Sync>);
 
 /// A tracker bound to one rig and one θ.
 pub trait PreparedTracker: Send + Sync {
@@ -155,6 +173,10 @@ pub trait PreparedTracker: Send + Sync {
     fn theta(&self) -> &[f64];
     /// Tracks one target.
     fn track(&self, req: &TrackRequest) -> Result<TrackResult>;
+    /// The work worth keeping for [`Tracker::prepare_reusing`] (default: none).
+    fn into_reusable(self: Box<Self>) -> Option<Reusable> {
+        None
+    }
     /// Tracks many independent targets (in parallel, results in order; identical for any
     /// thread count). Black boxes override this to send one batch.
     fn track_many(&self, reqs: &[TrackRequest]) -> Result<Vec<TrackResult>> {
@@ -287,7 +309,7 @@ pub fn stationarity_vjp(
     for (a, &i) in free.iter().enumerate() {
         y[i] = yf[a];
     }
-    let jy = linalg::matvec(&rig.jacobian_c_cols(c, theta, &free), &yf);
+    let jy = rig.jvp_c(c, theta, &y);
     let mut out = rig.vjp_theta(c, theta, &jy, subset);
     let mixed = rig.vjp_theta_mixed(c, theta, &y, r, subset);
     for (o, m) in out.iter_mut().zip(&mixed) {
