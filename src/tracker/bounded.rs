@@ -437,3 +437,64 @@ impl Prepared<'_> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rig::demo::demo_rig;
+
+    /// Reusing a preparation after changing one control's columns tracks like a fresh one.
+    #[test]
+    fn prepare_reusing_matches_a_fresh_preparation() {
+        let rig = demo_rig();
+        let n = rig.n_controls();
+        let theta0 = rig.params().to_vec();
+        let targets: Vec<Vec<f64>> = (0..4)
+            .map(|k| {
+                let c: Vec<f64> = (0..n)
+                    .map(|j| if (j + k) % 5 == 0 { 0.6 } else { 0.0 })
+                    .collect();
+                rig.eval(&c, &theta0)
+            })
+            .collect();
+        let reqs: Vec<TrackRequest> = targets.iter().map(|t| TrackRequest::new(t)).collect();
+        let tracker = BoundedTracker::default();
+        let j = 5;
+        let changed = rig.control_param_blocks(j);
+        let mut theta1 = theta0.clone();
+        let idx: Vec<usize> = changed.blocks().iter().flat_map(|b| b.clone()).collect();
+        for (t, &i) in idx.iter().enumerate() {
+            theta1[i] *= 1.0 + 0.3 * ((t as f64) * 0.7).sin();
+        }
+        let reuse = tracker.prepare(&rig, &theta0).unwrap().into_reusable();
+        assert!(reuse.is_some());
+        let reused = tracker
+            .prepare_reusing(&rig, &theta1, reuse, &changed)
+            .unwrap();
+        let fresh = tracker.prepare(&rig, &theta1).unwrap();
+        let a = reused.track_many(&reqs).unwrap();
+        let b = fresh.track_many(&reqs).unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            for (u, v) in x.controls.iter().zip(&y.controls) {
+                assert!((u - v).abs() < 1e-9, "{u} vs {v}");
+            }
+        }
+        // The change of θ mattered (the test would pass trivially otherwise).
+        let old = tracker
+            .prepare(&rig, &theta0)
+            .unwrap()
+            .track_many(&reqs)
+            .unwrap();
+        let diff: f64 = old
+            .iter()
+            .zip(&b)
+            .flat_map(|(x, y)| {
+                x.controls
+                    .iter()
+                    .zip(&y.controls)
+                    .map(|(u, v)| (u - v).abs())
+            })
+            .fold(0.0, f64::max);
+        assert!(diff > 1e-4, "θ change had no effect ({diff})");
+    }
+}
