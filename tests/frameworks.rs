@@ -252,6 +252,8 @@ fn pca_rig_derivatives_all_param_kinds() {
             phi[10..].iter().all(|a| a.abs() > 1e-3),
             "jaw angle nonzero"
         );
+        // A blend zone between jaw and head, for the fixed-θ Gauss-Newton matrix's ω terms.
+        assert!(rig.jaw_weights().iter().any(|&w| w > 0.0 && w < 1.0));
         let rep = check_rig(&rig, &c, rig.params(), 1e-5, 4, 9);
         assert!(rep.max() < 1e-6, "{kind:?}: {rep:?}");
         let r: Vec<f64> = (0..rig.n_outputs())

@@ -120,6 +120,17 @@ pub fn check_rig(
     let g = rig.gram_c(c, theta);
     let g_ref = linalg::gram(&jac);
     rep.gram_c = rel_err(&linalg::to_row_major(&g), &linalg::to_row_major(&g_ref));
+    // The rig at fixed θ (what trackers' inner loops use) against the plain products.
+    if let Some(f) = rig.fix_theta(theta) {
+        rep.gram_c = rep.gram_c.max(rel_err(
+            &linalg::to_row_major(&f.gauss_newton(c)),
+            &linalg::to_row_major(&g_ref),
+        ));
+        rep.vjp_c = rep
+            .vjp_c
+            .max(rel_err(&f.vjp_c(c, &r), &linalg::matvec_t(&jac, &r)));
+        rep.jacobian_c = rep.jacobian_c.max(rel_err(&f.eval(c), &rig.eval(c, theta)));
+    }
 
     let theta_scale = linalg::norm_inf(theta).max(1.0);
     let ht = h * theta_scale;

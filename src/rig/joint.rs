@@ -688,6 +688,67 @@ impl JointRig {
     }
 }
 
+/// The products of a [`JointRig`] at one θ on DOF output ([`Rig::fix_theta`]).
+struct FixedJoint<'a> {
+    rig: &'a JointRig,
+    theta: &'a [f64],
+    jtj: Mat<f64>,
+}
+
+impl super::FixedRig for FixedJoint<'_> {
+    fn eval(&self, c: &[f64]) -> Vec<f64> {
+        self.rig.eval(c, self.theta)
+    }
+    fn vjp_c(&self, c: &[f64], r: &[f64]) -> Vec<f64> {
+        self.rig.vjp_c(c, self.theta, r)
+    }
+    fn gauss_newton(&self, c: &[f64]) -> Mat<f64> {
+        super::basis_gauss_newton(&self.jtj, &self.rig.psd_jacobian(c), self.rig.names.len())
+    }
+}
+
+impl JointRig {
+    /// JᵀJ (PSD × PSD) from the sparse columns, row by row of the result (in parallel, each
+    /// row summed in a fixed order).
+    fn jtj(&self, theta: &[f64]) -> Mat<f64> {
+        let k = self.psd_ctrl.len();
+        // The rows of J: (column, value) per DOF.
+        let mut rows: Vec<Vec<(u32, f64)>> = vec![Vec::new(); self.q_rest.len()];
+        for i in 0..k {
+            for e in self.column_range(i) {
+                rows[self.row_idx[e] as usize].push((i as u32, theta[e]));
+            }
+        }
+        let g_rows: Vec<Vec<f64>> = (0..k)
+            .into_par_iter()
+            .map(|i| {
+                let mut out = vec![0.0; k];
+                for e in self.column_range(i) {
+                    let v = theta[e];
+                    for &(j, w) in &rows[self.row_idx[e] as usize] {
+                        out[j as usize] += v * w;
+                    }
+                }
+                out
+            })
+            .collect();
+        Mat::from_fn(k, k, |i, j| g_rows[i][j])
+    }
+    /// ∂p/∂c as (PSD column, control, value) triplets.
+    fn psd_jacobian(&self, c: &[f64]) -> Vec<(usize, usize, f64)> {
+        let mut out = Vec::new();
+        for i in 0..self.psd_ctrl.len() {
+            for &j in &self.psd_ctrl[i] {
+                let d = self.dpsd(i, j, c);
+                if d != 0.0 {
+                    out.push((i, j, d));
+                }
+            }
+        }
+        out
+    }
+}
+
 impl Rig for JointRig {
     fn control_names(&self) -> &[String] {
         &self.names
@@ -854,7 +915,23 @@ impl Rig for JointRig {
         g
     }
     fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        crate::linalg::gram(&self.jacobian_c(c, theta))
+        match self.output {
+            JointOutput::Dofs => {
+                super::basis_gauss_newton(&self.jtj(theta), &self.psd_jacobian(c), self.names.len())
+            }
+            JointOutput::Vertices => crate::linalg::gram(&self.jacobian_c(c, theta)),
+        }
+    }
+    /// DOF output: q = q_rest + J·p(c), so ∂q/∂c = J·∂p/∂c and the Gauss-Newton matrix is
+    /// (∂p/∂c)ᵀ(JᵀJ)(∂p/∂c) with the 814×814 JᵀJ formed once per θ.
+    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
+        (self.output == JointOutput::Dofs).then(|| {
+            Box::new(FixedJoint {
+                rig: self,
+                theta,
+                jtj: self.jtj(theta),
+            }) as Box<dyn super::FixedRig>
+        })
     }
     fn vjp_theta(
         &self,

@@ -168,6 +168,44 @@ impl ParamSubset {
     }
 }
 
+/// A rig at one fixed θ ([`Rig::fix_theta`]): the products a tracker's inner loop needs, each
+/// equal to the rig's own at that θ (checked by [`check::check_rig`]).
+pub trait FixedRig: Send + Sync {
+    /// R(c; θ).
+    fn eval(&self, c: &[f64]) -> Vec<f64>;
+    /// (∂R/∂c)ᵀ r.
+    fn vjp_c(&self, c: &[f64], r: &[f64]) -> Vec<f64>;
+    /// The Gauss-Newton matrix (∂R/∂c)ᵀ(∂R/∂c) at c (n×n), without forming ∂R/∂c.
+    fn gauss_newton(&self, c: &[f64]) -> Mat<f64>;
+}
+
+/// Φᵀ G Φ (n×n) for a k×k G and a sparse Φ = ∂φ/∂c given as (activation, control, value)
+/// triplets: the Gauss-Newton matrix of a rig R = R(0) + A·φ(c) with G = AᵀA. Costs
+/// nnz(Φ)·(k + n), never M.
+pub fn basis_gauss_newton(g: &Mat<f64>, phi: &[(usize, usize, f64)], n: usize) -> Mat<f64> {
+    let k = g.nrows();
+    // GΦ (k×n), column by column.
+    let mut gp = Mat::<f64>::zeros(k, n);
+    for &(i, j, v) in phi {
+        linalg::axpy(v, g.col_as_slice(i), gp.col_as_slice_mut(j));
+    }
+    let mut h = Mat::<f64>::zeros(n, n);
+    for &(i, j, v) in phi {
+        for b in 0..n {
+            h[(j, b)] += v * gp[(i, b)];
+        }
+    }
+    // Exactly symmetric.
+    for a in 0..n {
+        for b in 0..a {
+            let s = 0.5 * (h[(a, b)] + h[(b, a)]);
+            h[(a, b)] = s;
+            h[(b, a)] = s;
+        }
+    }
+    h
+}
+
 /// Mesh topology carried by a rig for export (faces as polygons, optional UVs).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Topology {
@@ -289,6 +327,13 @@ pub trait Rig: Send + Sync {
         (0..j.ncols())
             .map(|k| crate::linalg::dot(j.col_as_slice(k), r))
             .collect()
+    }
+    /// This rig at one fixed θ, with what it can precompute for that θ, for the inner loops of
+    /// trackers (many evaluations per frame): a joint rig's JᵀJ over its PSD layer, a PCA
+    /// rig's S_expr·B and weighted Gram matrices. Default: None (the plain methods serve).
+    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn FixedRig + 'a>> {
+        let _ = theta;
+        None
     }
     /// (∂R/∂c) δc (length M). Default: through the columns of
     /// [`jacobian_c_cols`](Rig::jacobian_c_cols) where δc is nonzero.

@@ -632,6 +632,223 @@ impl PcaRig {
     }
 }
 
+/// A [`PcaRig`] at one θ ([`Rig::fix_theta`]). With U = S_expr·B_expr (3V×n) and
+/// u0 = base + S_expr·g_expr formed once, u(s) = u0 + U s costs the active controls only, and
+/// ∂v/∂s = Q U + Jaw·B_jaw (Q = per-vertex (1 − w)I + wR, Jaw = the 3 jaw columns). The
+/// Gauss-Newton matrix never forms ∂v/∂s: with QᵢᵀQᵢ = I − ωᵢ(1 − cos t)(I − aaᵀ),
+/// ωᵢ = 2wᵢ(1 − wᵢ) (zero off the jaw's blend zone), R = rotation by t about a,
+///   (QU)ᵀ(QU) = G0 − b(t)·(t²·G1 − Σ_de φ_d φ_e G_de),   b(t) = (1 − cos t)/t²,
+/// G0 = UᵀU, G_de = Σᵢ ωᵢ U_{i,d}ᵀU_{i,e} (over the blend zone), G1 = Σ_d G_dd; the jaw terms
+/// add (QU)ᵀJaw·B_jaw (+ transpose) and B_jawᵀ(JawᵀJaw)B_jaw.
+struct FixedPca<'a> {
+    rig: &'a PcaRig,
+    theta: &'a [f64],
+    u0: Vec<f64>,
+    /// U, column-major 3V×n.
+    u: Mat<f64>,
+    g0: Mat<f64>,
+    /// G_de for (d, e) in (0,0), (0,1), (0,2), (1,1), (1,2), (2,2).
+    gde: Vec<Mat<f64>>,
+}
+
+/// Index of the pair (d, e) in [`FixedPca::gde`].
+fn pair(d: usize, e: usize) -> (usize, bool) {
+    let (a, b, t) = if d <= e { (d, e, false) } else { (e, d, true) };
+    ([0, 1, 2, 0, 3, 4, 0, 0, 5][3 * a + b], t)
+}
+
+impl<'a> FixedPca<'a> {
+    fn new(rig: &'a PcaRig, theta: &'a [f64]) -> Self {
+        let nv3 = rig.base.len();
+        let (k, k3, n) = (rig.k, rig.k + 3, rig.names.len());
+        let sb = rig.expr_basis(theta);
+        let b = rig.map(theta);
+        let s_mat = faer::MatRef::from_column_major_slice(sb, nv3, k);
+        let b_expr = faer::MatRef::from_column_major_slice(b, k3, n).subrows(0, k);
+        let u = s_mat * b_expr;
+        let mut u0 = rig.base.clone();
+        for (kk, &g) in rig.offset[..k].iter().enumerate() {
+            if g != 0.0 {
+                crate::linalg::axpy(g, &sb[kk * nv3..(kk + 1) * nv3], &mut u0);
+            }
+        }
+        let g0 = crate::linalg::gram(&u);
+        // The blend zone (0 < w < 1): per coordinate d, the rows of U times √ω.
+        let zone: Vec<usize> = (0..rig.wj.len())
+            .filter(|&i| rig.wj[i] > 0.0 && rig.wj[i] < 1.0)
+            .collect();
+        let rows: Vec<Mat<f64>> = (0..3)
+            .map(|d| {
+                Mat::from_fn(zone.len(), n, |z, j| {
+                    let i = zone[z];
+                    let w = rig.wj[i];
+                    (2.0 * w * (1.0 - w)).sqrt() * u[(3 * i + d, j)]
+                })
+            })
+            .collect();
+        let gde = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+            .iter()
+            .map(|&(d, e)| rows[d].transpose() * &rows[e])
+            .collect();
+        FixedPca {
+            rig,
+            theta,
+            u0,
+            u,
+            g0,
+            gde,
+        }
+    }
+    /// φ_jaw, u(s) and the rotation with its first derivatives.
+    fn state(&self, s: &[f64]) -> ([f64; 3], Vec<f64>, M3, [M3; 3]) {
+        let rig = self.rig;
+        let (k, k3) = (rig.k, rig.k + 3);
+        let b = rig.map(self.theta);
+        let mut w = [rig.offset[k], rig.offset[k + 1], rig.offset[k + 2]];
+        let mut u = self.u0.clone();
+        for (j, &sj) in s.iter().enumerate() {
+            if sj != 0.0 {
+                crate::linalg::axpy(sj, self.u.col_as_slice(j), &mut u);
+                for a in 0..3 {
+                    w[a] += sj * b[j * k3 + k + a];
+                }
+            }
+        }
+        let (r, d1, _) = rodrigues(w);
+        (w, u, r, d1)
+    }
+    /// The jaw rows of B: B_jaw[a][j].
+    fn b_jaw(&self) -> [Vec<f64>; 3] {
+        let rig = self.rig;
+        let (k, k3) = (rig.k, rig.k + 3);
+        let b = rig.map(self.theta);
+        std::array::from_fn(|a| (0..rig.names.len()).map(|j| b[j * k3 + k + a]).collect())
+    }
+    /// w_i M (u_i − j) per vertex.
+    fn jaw_col(&self, u: &[f64], m: &M3) -> Vec<f64> {
+        let rig = self.rig;
+        let mut out = vec![0.0; u.len()];
+        for (i, o) in out.chunks_exact_mut(3).enumerate() {
+            let w = rig.wj[i];
+            if w != 0.0 {
+                let d = [
+                    u[3 * i] - rig.jaw[0],
+                    u[3 * i + 1] - rig.jaw[1],
+                    u[3 * i + 2] - rig.jaw[2],
+                ];
+                let md = mv(m, &d);
+                for c in 0..3 {
+                    o[c] = w * md[c];
+                }
+            }
+        }
+        out
+    }
+    /// Qᵀx per vertex.
+    fn qt(&self, r: &M3, x: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; x.len()];
+        for (i, (o, xi)) in out.chunks_exact_mut(3).zip(x.chunks_exact(3)).enumerate() {
+            let w = self.rig.wj[i];
+            let rx = mtv(r, xi);
+            for d in 0..3 {
+                o[d] = (1.0 - w) * xi[d] + w * rx[d];
+            }
+        }
+        out
+    }
+}
+
+impl super::FixedRig for FixedPca<'_> {
+    fn eval(&self, c: &[f64]) -> Vec<f64> {
+        let (_, u, r, _) = self.state(c);
+        let rig = self.rig;
+        let mut out = u.clone();
+        for (i, o) in out.chunks_exact_mut(3).enumerate() {
+            let w = rig.wj[i];
+            if w != 0.0 {
+                let d = [
+                    u[3 * i] - rig.jaw[0],
+                    u[3 * i + 1] - rig.jaw[1],
+                    u[3 * i + 2] - rig.jaw[2],
+                ];
+                let rd = mv(&r, &d);
+                for a in 0..3 {
+                    o[a] += w * (rd[a] - d[a]);
+                }
+            }
+        }
+        out
+    }
+    fn vjp_c(&self, c: &[f64], res: &[f64]) -> Vec<f64> {
+        let (_, u, r, d1) = self.state(c);
+        let z = self.qt(&r, res);
+        let bj = self.b_jaw();
+        let jr: Vec<f64> = (0..3)
+            .map(|a| crate::linalg::dot(&self.jaw_col(&u, &d1[a]), res))
+            .collect();
+        (0..c.len())
+            .map(|j| {
+                crate::linalg::dot(self.u.col_as_slice(j), &z)
+                    + (0..3).map(|a| bj[a][j] * jr[a]).sum::<f64>()
+            })
+            .collect()
+    }
+    fn gauss_newton(&self, c: &[f64]) -> Mat<f64> {
+        let n = c.len();
+        let (w, u, r, d1) = self.state(c);
+        let t = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+        let bt = rodrigues_coeffs(t)[3];
+        // (QU)ᵀ(QU).
+        let mut h = self.g0.clone();
+        for p in 0..n {
+            for q in 0..n {
+                let mut s = t * (self.gde[0][(p, q)] + self.gde[3][(p, q)] + self.gde[5][(p, q)]);
+                for d in 0..3 {
+                    for e in 0..3 {
+                        let (ix, tr) = pair(d, e);
+                        let g = if tr {
+                            self.gde[ix][(q, p)]
+                        } else {
+                            self.gde[ix][(p, q)]
+                        };
+                        s -= w[d] * w[e] * g;
+                    }
+                }
+                h[(p, q)] -= bt * s;
+            }
+        }
+        // Jaw terms: X = (QU)ᵀJaw = Uᵀ(QᵀJaw) (n×3), then X·B_jaw + B_jawᵀXᵀ + B_jawᵀ(JawᵀJaw)B_jaw.
+        let jaw: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_col(&u, &d1[a])).collect();
+        let bj = self.b_jaw();
+        if bj.iter().any(|row| row.iter().any(|&x| x != 0.0)) {
+            let x: Vec<Vec<f64>> = (0..3)
+                .map(|a| {
+                    let q = self.qt(&r, &jaw[a]);
+                    (0..n)
+                        .map(|j| crate::linalg::dot(self.u.col_as_slice(j), &q))
+                        .collect()
+                })
+                .collect();
+            let jj: [[f64; 3]; 3] = std::array::from_fn(|a| {
+                std::array::from_fn(|b| crate::linalg::dot(&jaw[a], &jaw[b]))
+            });
+            for p in 0..n {
+                for q in 0..n {
+                    let mut s = 0.0;
+                    for a in 0..3 {
+                        s += x[a][p] * bj[a][q] + bj[a][p] * x[a][q];
+                        for b in 0..3 {
+                            s += bj[a][p] * jj[a][b] * bj[b][q];
+                        }
+                    }
+                    h[(p, q)] += s;
+                }
+            }
+        }
+        h
+    }
+}
+
 /// Index of the jaw joint in FLAME's kinematic tree (0 global, 1 neck, 2 jaw, 3/4 eyes).
 pub const FLAME_JAW: usize = 2;
 
@@ -708,6 +925,9 @@ impl Rig for PcaRig {
         self.base = u;
         Ok(())
     }
+    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
+        Some(Box::new(FixedPca::new(self, theta)))
+    }
     fn is_affine_in_c(&self) -> bool {
         // Affine only when θ cannot move the jaw and the map never drives it.
         let k3 = self.k + 3;
@@ -762,6 +982,32 @@ impl Rig for PcaRig {
                 }
             });
         Mat::from_fn(nv3, n, |i, j| buf[j * nv3 + i])
+    }
+    fn jvp_c(&self, c: &[f64], theta: &[f64], y: &[f64]) -> Vec<f64> {
+        // (∂v/∂φ)(B y): the expression part through Q, the jaw part through its 3 columns.
+        let st = self.state(c, theta);
+        let (k3, nv3) = (self.k + 3, self.base.len());
+        let b = self.map(theta);
+        let mut eta = vec![0.0; k3];
+        for (j, &yj) in y.iter().enumerate() {
+            if yj != 0.0 {
+                crate::linalg::axpy(yj, &b[j * k3..(j + 1) * k3], &mut eta);
+            }
+        }
+        let sb = self.expr_basis(theta);
+        let mut t = vec![0.0; nv3];
+        for k in 0..self.k {
+            if eta[k] != 0.0 {
+                crate::linalg::axpy(eta[k], &sb[k * nv3..(k + 1) * nv3], &mut t);
+            }
+        }
+        let mut out = self.q_apply(&st, &t, false);
+        for a in 0..3 {
+            if eta[self.k + a] != 0.0 {
+                crate::linalg::axpy(eta[self.k + a], &self.jaw_apply(&st, &st.d1[a]), &mut out);
+            }
+        }
+        out
     }
     fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
         let st = self.state(c, theta);

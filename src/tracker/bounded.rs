@@ -22,7 +22,7 @@ use crate::error::Result;
 use crate::linalg;
 use crate::optim::lm::{projected_lm, GaussNewtonProblem, LmOptions};
 use crate::optim::qp::{self, QpOptions, VarState};
-use crate::rig::{ParamSubset, Rig};
+use crate::rig::{FixedRig, ParamSubset, Rig};
 use faer::Mat;
 use rayon::prelude::*;
 
@@ -68,6 +68,8 @@ struct Prepared<'a> {
     opts: &'a BoundedOptions,
     /// For affine rigs: R(0; θ), J and JᵀJ.
     affine: Option<Affine>,
+    /// For other rigs: the rig at this θ with its precomputations ([`Rig::fix_theta`]).
+    fixed: Option<Box<dyn FixedRig + 'a>>,
 }
 
 /// The quadratic model of an affine rig: R(c; θ) = rest + J c.
@@ -96,11 +98,16 @@ impl Tracker for BoundedTracker {
         theta: &'a [f64],
     ) -> Result<Box<dyn PreparedTracker + 'a>> {
         let affine = rig.is_affine_in_c().then(|| Self::affine(rig, theta));
+        let fixed = match affine {
+            Some(_) => None,
+            None => rig.fix_theta(theta),
+        };
         Ok(Box::new(Prepared {
             rig,
             theta,
             opts: &self.opts,
             affine,
+            fixed,
         }))
     }
     /// For affine rigs: only the columns of J of the controls whose parameter blocks meet
@@ -150,6 +157,7 @@ impl Tracker for BoundedTracker {
             theta,
             opts: &self.opts,
             affine: Some(*a),
+            fixed: None,
         }))
     }
 }
@@ -210,17 +218,36 @@ struct Lsq<'a> {
     target: &'a [f64],
     inv_n: f64,
     prior: Option<super::Prior<'a>>,
+    /// The rig at this θ, when it offers one: JᵀJ and Jᵀr without a dense M×n Jacobian.
+    fixed: Option<&'a dyn FixedRig>,
+}
+
+impl Lsq<'_> {
+    fn eval(&self, c: &[f64]) -> Vec<f64> {
+        match self.fixed {
+            Some(f) => f.eval(c),
+            None => self.rig.eval(c, self.theta),
+        }
+    }
+}
+
+/// JᵀJ at c: from the rig at fixed θ when there is one, else the dense Jacobian.
+fn gauss_newton(rig: &dyn Rig, c: &[f64], theta: &[f64], fixed: Option<&dyn FixedRig>) -> Mat<f64> {
+    match fixed {
+        Some(f) => f.gauss_newton(c),
+        None => linalg::gram(&rig.jacobian_c(c, theta)),
+    }
 }
 
 impl GaussNewtonProblem for Lsq<'_> {
     fn model(&mut self, x: &[f64]) -> Result<(f64, Vec<f64>, Mat<f64>)> {
-        let r = linalg::sub(&self.rig.eval(x, self.theta), self.target);
-        let jac = self.rig.jacobian_c(x, self.theta);
-        let g: Vec<f64> = linalg::matvec_t(&jac, &r)
-            .iter()
-            .map(|v| 2.0 * self.inv_n * v)
-            .collect();
-        let mut h = linalg::gram(&jac);
+        let r = linalg::sub(&self.eval(x), self.target);
+        let jr = match self.fixed {
+            Some(f) => f.vjp_c(x, &r),
+            None => self.rig.vjp_c(x, self.theta, &r),
+        };
+        let g: Vec<f64> = jr.iter().map(|v| 2.0 * self.inv_n * v).collect();
+        let mut h = gauss_newton(self.rig, x, self.theta, self.fixed);
         let s = 2.0 * self.inv_n;
         for j in 0..h.ncols() {
             for i in 0..h.nrows() {
@@ -239,7 +266,7 @@ impl GaussNewtonProblem for Lsq<'_> {
         Ok((f, g, h))
     }
     fn value(&mut self, x: &[f64]) -> Result<f64> {
-        let r = linalg::sub(&self.rig.eval(x, self.theta), self.target);
+        let r = linalg::sub(&self.eval(x), self.target);
         Ok(self.inv_n * linalg::norm2(&r) + self.prior.map_or(0.0, |p| p.value(x)))
     }
 }
@@ -365,6 +392,7 @@ impl Prepared<'_> {
                     target: req.target,
                     inv_n,
                     prior: req.prior,
+                    fixed: self.fixed.as_deref(),
                 };
                 let o = LmOptions {
                     kkt_tol: self.opts.kkt_tol * 10.0,
@@ -402,8 +430,7 @@ impl Prepared<'_> {
             let mut hess = match &self.affine {
                 Some(a) => a.gram.clone(),
                 None => {
-                    let jac = self.rig.jacobian_c(c, self.theta);
-                    let mut h = linalg::gram(&jac);
+                    let mut h = gauss_newton(self.rig, c, self.theta, self.fixed.as_deref());
                     let rh = self.rig.residual_hessian_c(c, self.theta, &r);
                     h += &rh;
                     h
