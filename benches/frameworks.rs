@@ -4,6 +4,8 @@
 //! stage-1 fine-tuning iteration over the `metahuman-semantic` expressions and tracking
 //! throughput with the bounded tracker, for both frameworks.
 
+mod common;
+
 use criterion::{criterion_group, criterion_main, Criterion};
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::{finetune, FinetuneOptions};
@@ -42,6 +44,22 @@ fn pipeline(c: &mut Criterion, tag: &str, rig: &dyn Rig) {
             set.expressions.len()
         ),
         |b| b.iter(|| finetune(rig, &theta, &tracker, &set, &caps, &opts).expect("finetune")),
+    );
+    // One stage-1 optimiser step alone (issue 7's "one fine-tuning iteration").
+    c.bench_function(
+        &format!(
+            "{tag}_finetune_stage1_per_iteration_{}_expressions",
+            set.expressions.len()
+        ),
+        |b| {
+            b.iter_custom(|iters| {
+                let o = FinetuneOptions {
+                    stages: vec![1],
+                    ..FinetuneOptions::for_framework(rig.framework())
+                };
+                common::finetune_steps(rig, &theta, &tracker, &set, &caps, &o, iters)
+            })
+        },
     );
     let frames: Vec<Vec<f64>> = synth::range_of_motion(&set, 3, 7)
         .into_iter()

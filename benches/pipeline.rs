@@ -3,10 +3,12 @@
 //! and the optimiser step alone), all four stages with the default settings, and tracking
 //! frames with the bounded tracker (issue 5's performance goals).
 
+mod common;
+
 use criterion::{criterion_group, criterion_main, Criterion};
 use facecal::calibrate::{calibrate, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
-use facecal::finetune::{finetune, finetune_with, FinetuneOptions, Progress, RunControl};
+use facecal::finetune::{finetune, FinetuneOptions};
 use facecal::io::ImportOptions;
 use facecal::rig::Rig;
 use facecal::synth::{self, Performer, SynthOptions};
@@ -77,30 +79,11 @@ fn benches(c: &mut Criterion) {
     // c⁺, the error evaluations and the first objective evaluation) and step k, over k steps.
     c.bench_function("finetune_stage1_per_iteration_ict_22_expressions", |b| {
         b.iter_custom(|iters| {
-            let k = iters.max(1) as usize;
-            let start = std::cell::Cell::new(None::<std::time::Instant>);
-            let end = std::cell::Cell::new(None::<std::time::Instant>);
-            let progress = |p: &Progress| {
-                if p.iteration == 0 {
-                    start.set(Some(std::time::Instant::now()));
-                }
-                if p.iteration == k {
-                    end.set(Some(std::time::Instant::now()));
-                }
-            };
             let o = FinetuneOptions {
                 stages: vec![1],
                 ..FinetuneOptions::default()
-            }
-            .with_iterations(k);
-            let ctl = RunControl {
-                progress: Some(&progress),
-                ..Default::default()
             };
-            finetune_with(&rig, &theta, &tracker, &set, &caps, &o, &ctl).expect("finetune");
-            let elapsed = end.get().expect("k steps") - start.get().expect("step 0");
-            // Scale to `iters` steps (k = iters, so this is the measured time).
-            elapsed * (iters.max(1) as u32) / (k as u32)
+            common::finetune_steps(&rig, &theta, &tracker, &set, &caps, &o, iters)
         })
     });
     c.bench_function("track_128_frames_ict_bounded", |b| {

@@ -177,6 +177,13 @@ pub trait FixedRig: Send + Sync {
     fn vjp_c(&self, c: &[f64], r: &[f64]) -> Vec<f64>;
     /// The Gauss-Newton matrix (∂R/∂c)ᵀ(∂R/∂c) at c (n×n), without forming ∂R/∂c.
     fn gauss_newton(&self, c: &[f64]) -> Mat<f64>;
+    /// r = R(c) − target, (∂R/∂c)ᵀr and the Gauss-Newton matrix at c in one pass (what one
+    /// Levenberg-Marquardt model needs). Default: the three methods.
+    fn residual_model(&self, c: &[f64], target: &[f64]) -> (Vec<f64>, Vec<f64>, Mat<f64>) {
+        let r = linalg::sub(&self.eval(c), target);
+        let g = self.vjp_c(c, &r);
+        (r, g, self.gauss_newton(c))
+    }
 }
 
 /// Φᵀ G Φ (n×n) for a k×k G and a sparse Φ = ∂φ/∂c given as (activation, control, value)

@@ -651,6 +651,9 @@ struct FixedPca<'a> {
     gde: Vec<Mat<f64>>,
 }
 
+/// φ_jaw, u(s), R and ∂R/∂ω of a [`FixedPca`] at s.
+type FixedState = ([f64; 3], Vec<f64>, M3, [M3; 3]);
+
 /// Index of the pair (d, e) in [`FixedPca::gde`].
 fn pair(d: usize, e: usize) -> (usize, bool) {
     let (a, b, t) = if d <= e { (d, e, false) } else { (e, d, true) };
@@ -700,20 +703,22 @@ impl<'a> FixedPca<'a> {
         }
     }
     /// φ_jaw, u(s) and the rotation with its first derivatives.
-    fn state(&self, s: &[f64]) -> ([f64; 3], Vec<f64>, M3, [M3; 3]) {
+    fn state(&self, s: &[f64]) -> FixedState {
         let rig = self.rig;
         let (k, k3) = (rig.k, rig.k + 3);
         let b = rig.map(self.theta);
         let mut w = [rig.offset[k], rig.offset[k + 1], rig.offset[k + 2]];
-        let mut u = self.u0.clone();
         for (j, &sj) in s.iter().enumerate() {
             if sj != 0.0 {
-                crate::linalg::axpy(sj, self.u.col_as_slice(j), &mut u);
                 for a in 0..3 {
                     w[a] += sj * b[j * k3 + k + a];
                 }
             }
         }
+        // u = u0 + U s as one matrix-vector product.
+        let us = &self.u * Mat::from_fn(s.len(), 1, |j, _| s[j]);
+        let mut u = self.u0.clone();
+        crate::linalg::axpy(1.0, us.col_as_slice(0), &mut u);
         let (r, d1, _) = rodrigues(w);
         (w, u, r, d1)
     }
@@ -760,8 +765,29 @@ impl<'a> FixedPca<'a> {
 
 impl super::FixedRig for FixedPca<'_> {
     fn eval(&self, c: &[f64]) -> Vec<f64> {
-        let (_, u, r, _) = self.state(c);
+        self.skin(&self.state(c))
+    }
+    fn vjp_c(&self, c: &[f64], res: &[f64]) -> Vec<f64> {
+        let st = self.state(c);
+        self.products(&st, Some(res), false).0
+    }
+    fn gauss_newton(&self, c: &[f64]) -> Mat<f64> {
+        let st = self.state(c);
+        self.products(&st, None, true).1
+    }
+    fn residual_model(&self, c: &[f64], target: &[f64]) -> (Vec<f64>, Vec<f64>, Mat<f64>) {
+        let st = self.state(c);
+        let r = crate::linalg::sub(&self.skin(&st), target);
+        let (g, h) = self.products(&st, Some(&r), true);
+        (r, g, h)
+    }
+}
+
+impl FixedPca<'_> {
+    /// v from a state.
+    fn skin(&self, st: &FixedState) -> Vec<f64> {
         let rig = self.rig;
+        let u = &st.1;
         let mut out = u.clone();
         for (i, o) in out.chunks_exact_mut(3).enumerate() {
             let w = rig.wj[i];
@@ -771,7 +797,7 @@ impl super::FixedRig for FixedPca<'_> {
                     u[3 * i + 1] - rig.jaw[1],
                     u[3 * i + 2] - rig.jaw[2],
                 ];
-                let rd = mv(&r, &d);
+                let rd = mv(&st.2, &d);
                 for a in 0..3 {
                     o[a] += w * (rd[a] - d[a]);
                 }
@@ -779,23 +805,38 @@ impl super::FixedRig for FixedPca<'_> {
         }
         out
     }
-    fn vjp_c(&self, c: &[f64], res: &[f64]) -> Vec<f64> {
-        let (_, u, r, d1) = self.state(c);
-        let z = self.qt(&r, res);
+    /// (∂v/∂s)ᵀ res (when given) and the Gauss-Newton matrix (when `gn`), sharing one product
+    /// Uᵀ[Qᵀres, QᵀJaw] (n×4, one matrix product).
+    fn products(&self, st: &FixedState, res: Option<&[f64]>, gn: bool) -> (Vec<f64>, Mat<f64>) {
+        let n = self.rig.names.len();
+        let (w, u, r, d1) = st;
+        let jaw: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_col(u, &d1[a])).collect();
         let bj = self.b_jaw();
-        let jr: Vec<f64> = (0..3)
-            .map(|a| crate::linalg::dot(&self.jaw_col(&u, &d1[a]), res))
-            .collect();
-        (0..c.len())
-            .map(|j| {
-                crate::linalg::dot(self.u.col_as_slice(j), &z)
-                    + (0..3).map(|a| bj[a][j] * jr[a]).sum::<f64>()
-            })
-            .collect()
-    }
-    fn gauss_newton(&self, c: &[f64]) -> Mat<f64> {
-        let n = c.len();
-        let (w, u, r, d1) = self.state(c);
+        let jaw_driven = bj.iter().any(|row| row.iter().any(|&x| x != 0.0));
+        let mut cols: Vec<Vec<f64>> = Vec::new();
+        if let Some(res) = res {
+            cols.push(self.qt(r, res));
+        }
+        if gn && jaw_driven {
+            cols.extend(jaw.iter().map(|j| self.qt(r, j)));
+        }
+        let m = u.len();
+        let y = if cols.is_empty() {
+            Mat::<f64>::zeros(n, 0)
+        } else {
+            let z = Mat::from_fn(m, cols.len(), |i, t| cols[t][i]);
+            self.u.transpose() * &z
+        };
+        let mut g = Vec::new();
+        if let Some(res) = res {
+            let jr: Vec<f64> = (0..3).map(|a| crate::linalg::dot(&jaw[a], res)).collect();
+            g = (0..n)
+                .map(|j| y[(j, 0)] + (0..3).map(|a| bj[a][j] * jr[a]).sum::<f64>())
+                .collect();
+        }
+        if !gn {
+            return (g, Mat::zeros(0, 0));
+        }
         let t = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
         let bt = rodrigues_coeffs(t)[3];
         // (QU)ᵀ(QU).
@@ -806,29 +847,20 @@ impl super::FixedRig for FixedPca<'_> {
                 for d in 0..3 {
                     for e in 0..3 {
                         let (ix, tr) = pair(d, e);
-                        let g = if tr {
+                        let gv = if tr {
                             self.gde[ix][(q, p)]
                         } else {
                             self.gde[ix][(p, q)]
                         };
-                        s -= w[d] * w[e] * g;
+                        s -= w[d] * w[e] * gv;
                     }
                 }
                 h[(p, q)] -= bt * s;
             }
         }
-        // Jaw terms: X = (QU)ᵀJaw = Uᵀ(QᵀJaw) (n×3), then X·B_jaw + B_jawᵀXᵀ + B_jawᵀ(JawᵀJaw)B_jaw.
-        let jaw: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_col(&u, &d1[a])).collect();
-        let bj = self.b_jaw();
-        if bj.iter().any(|row| row.iter().any(|&x| x != 0.0)) {
-            let x: Vec<Vec<f64>> = (0..3)
-                .map(|a| {
-                    let q = self.qt(&r, &jaw[a]);
-                    (0..n)
-                        .map(|j| crate::linalg::dot(self.u.col_as_slice(j), &q))
-                        .collect()
-                })
-                .collect();
+        // Jaw terms: X = (QU)ᵀJaw (n×3), then X·B_jaw + B_jawᵀXᵀ + B_jawᵀ(JawᵀJaw)B_jaw.
+        if jaw_driven {
+            let off = usize::from(res.is_some());
             let jj: [[f64; 3]; 3] = std::array::from_fn(|a| {
                 std::array::from_fn(|b| crate::linalg::dot(&jaw[a], &jaw[b]))
             });
@@ -836,7 +868,7 @@ impl super::FixedRig for FixedPca<'_> {
                 for q in 0..n {
                     let mut s = 0.0;
                     for a in 0..3 {
-                        s += x[a][p] * bj[a][q] + bj[a][p] * x[a][q];
+                        s += y[(p, off + a)] * bj[a][q] + bj[a][p] * y[(q, off + a)];
                         for b in 0..3 {
                             s += bj[a][p] * jj[a][b] * bj[b][q];
                         }
@@ -845,7 +877,7 @@ impl super::FixedRig for FixedPca<'_> {
                 }
             }
         }
-        h
+        (g, h)
     }
 }
 

@@ -241,13 +241,15 @@ fn gauss_newton(rig: &dyn Rig, c: &[f64], theta: &[f64], fixed: Option<&dyn Fixe
 
 impl GaussNewtonProblem for Lsq<'_> {
     fn model(&mut self, x: &[f64]) -> Result<(f64, Vec<f64>, Mat<f64>)> {
-        let r = linalg::sub(&self.eval(x), self.target);
-        let jr = match self.fixed {
-            Some(f) => f.vjp_c(x, &r),
-            None => self.rig.vjp_c(x, self.theta, &r),
+        let (r, jr, mut h) = match self.fixed {
+            Some(f) => f.residual_model(x, self.target),
+            None => {
+                let r = linalg::sub(&self.eval(x), self.target);
+                let jr = self.rig.vjp_c(x, self.theta, &r);
+                (r, jr, gauss_newton(self.rig, x, self.theta, None))
+            }
         };
         let g: Vec<f64> = jr.iter().map(|v| 2.0 * self.inv_n * v).collect();
-        let mut h = gauss_newton(self.rig, x, self.theta, self.fixed);
         let s = 2.0 * self.inv_n;
         for j in 0..h.ncols() {
             for i in 0..h.nrows() {
