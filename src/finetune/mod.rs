@@ -28,7 +28,7 @@ use crate::expressions::ResolvedSet;
 use crate::implicit::{broyden, implicit_gradient, Dvhat, ImplicitOptions};
 use crate::linalg;
 use crate::optim::{self, IterInfo, Method, SgdOptions, StopReason, StopRule};
-use crate::rig::{ParamSubset, Rig};
+use crate::rig::{FixedRig, ParamSubset, Rig};
 use crate::tracker::{filter, Differentiability, TrackRequest, Tracker};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -251,6 +251,9 @@ struct Problem<'a> {
     v_plus: Vec<Vec<f64>>,
     primary: Vec<Vec<bool>>,
     asked: Vec<Vec<f64>>,
+    /// The animation rig at θ_R with its precomputations ([`Rig::fix_theta`]), for the γ2
+    /// term evaluated every step.
+    fixed_r: Option<Box<dyn FixedRig + 'a>>,
 }
 
 /// Which tracker variant and terms a (sub)stage uses.
@@ -372,11 +375,18 @@ impl Problem<'_> {
                             }
                         })
                         .collect();
-                    let rv = linalg::sub(&self.rig.eval(&c, self.theta_r), &self.v_plus[k]);
+                    let vr = match &self.fixed_r {
+                        Some(f) => f.eval(&c),
+                        None => self.rig.eval(&c, self.theta_r),
+                    };
+                    let rv = linalg::sub(&vr, &self.v_plus[k]);
                     let loss = v.opts.gamma1 * linalg::norm2(&e1)
                         + v.opts.gamma2 * linalg::norm2(&rv) / np;
                     let mut dl_dc: Vec<f64> = e1.iter().map(|x| 2.0 * v.opts.gamma1 * x).collect();
-                    let jr = self.rig.vjp_c_masked(&c, self.theta_r, &rv, keep);
+                    let jr = match &self.fixed_r {
+                        Some(f) => f.vjp_c(&c, &rv),
+                        None => self.rig.vjp_c_masked(&c, self.theta_r, &rv, keep),
+                    };
                     for j in 0..n {
                         if keep[j] {
                             dl_dc[j] += 2.0 * v.opts.gamma2 / np * jr[j];
@@ -627,6 +637,7 @@ pub fn finetune_with(
         v_plus,
         primary: primary.clone(),
         asked: set.expressions.iter().map(|e| e.controls.clone()).collect(),
+        fixed_r: rig.fix_theta(theta_r),
     };
     let any_primary: Vec<bool> = (0..n).map(|j| primary.iter().any(|h| h[j])).collect();
     let mut theta = ctl

@@ -310,53 +310,64 @@ impl BlendshapeRig {
         }
         g
     }
-    /// Writes alpha · r restricted to column k's support into `out` (the column's θ block).
-    fn gather_support(&self, k: usize, alpha: f64, r: &[f64], out: &mut [f64]) {
+    /// Writes Σ_t alpha_t · x_t restricted to column k's support into `out` (the column's θ
+    /// block); one or two terms.
+    fn gather_support(&self, k: usize, terms: &[(f64, &[f64])], out: &mut [f64]) {
+        let at = |i: usize| -> f64 {
+            match terms {
+                [(a, x)] => a * x[i],
+                [(a, x), (b, y)] => a * x[i] + b * y[i],
+                _ => terms.iter().map(|(a, x)| a * x[i]).sum(),
+            }
+        };
         match &self.columns[k].support {
             None => {
-                for (o, x) in out.iter_mut().zip(r) {
-                    *o = alpha * x;
+                for (i, o) in out.iter_mut().enumerate() {
+                    *o = at(i);
                 }
             }
             Some(s) => {
                 for (t, &v) in s.iter().enumerate() {
-                    let v = v as usize;
-                    out[3 * t] = alpha * r[3 * v];
-                    out[3 * t + 1] = alpha * r[3 * v + 1];
-                    out[3 * t + 2] = alpha * r[3 * v + 2];
+                    let v = 3 * v as usize;
+                    out[3 * t] = at(v);
+                    out[3 * t + 1] = at(v + 1);
+                    out[3 * t + 2] = at(v + 2);
                 }
             }
         }
     }
-    /// Per-column weights w_k → Σ_k w_k (r on support_k) packed into θ layout (or a subset).
-    /// With a subset only its entries are written: the cost is the subset's size, never θ's.
+    /// Per-column weights → Σ_k Σ_t w_t[k] (x_t on support_k) packed into θ layout (or a
+    /// subset), for one or two (weights, vector) terms. With a subset only its entries are
+    /// written: the cost is the subset's size, never θ's.
     fn column_weighted_gather(
         &self,
-        w: &[f64],
-        r: &[f64],
+        terms: &[(&[f64], &[f64])],
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
+        let live = |k: usize| terms.iter().any(|(w, _)| w[k] != 0.0);
+        let col_terms =
+            |k: usize| -> Vec<(f64, &[f64])> { terms.iter().map(|(w, x)| (w[k], *x)).collect() };
         let Some(s) = subset else {
             let mut full = vec![0.0; self.theta.len()];
-            for k in (0..self.columns.len()).filter(|&k| w[k] != 0.0) {
+            for k in (0..self.columns.len()).filter(|&k| live(k)) {
                 let range = self.column_range(k);
-                self.gather_support(k, w[k], r, &mut full[range]);
+                self.gather_support(k, &col_terms(k), &mut full[range]);
             }
             return full;
         };
         let mut out = vec![0.0; s.len()];
         let mut tmp = Vec::new();
-        for k in (0..self.columns.len()).filter(|&k| w[k] != 0.0) {
+        for k in (0..self.columns.len()).filter(|&k| live(k)) {
             let range = self.column_range(k);
             let parts: Vec<(std::ops::Range<usize>, usize)> = s.overlaps(range.clone()).collect();
             match parts.as_slice() {
                 [] => {}
                 [(part, off)] if *part == range => {
-                    self.gather_support(k, w[k], r, &mut out[*off..*off + range.len()]);
+                    self.gather_support(k, &col_terms(k), &mut out[*off..*off + range.len()]);
                 }
                 _ => {
                     tmp.resize(range.len(), 0.0);
-                    self.gather_support(k, w[k], r, &mut tmp);
+                    self.gather_support(k, &col_terms(k), &mut tmp);
                     for (part, off) in parts {
                         let src = &tmp[part.start - range.start..part.end - range.start];
                         out[off..off + part.len()].copy_from_slice(src);
@@ -365,6 +376,24 @@ impl BlendshapeRig {
             }
         }
         out
+    }
+    /// Column activations a_k(c) (the weights of (∂R/∂θ)ᵀλ).
+    fn activations(&self, c: &[f64]) -> Vec<f64> {
+        (0..self.columns.len())
+            .map(|k| self.activation(k, c))
+            .collect()
+    }
+    /// Σ_i ∂a_k/∂c_i y_i per column (the weights of the mixed product).
+    fn dactivations_y(&self, c: &[f64], y: &[f64]) -> Vec<f64> {
+        (0..self.columns.len())
+            .map(|k| {
+                self.columns[k]
+                    .controls
+                    .iter()
+                    .map(|&i| self.dactivation(k, i, c) * y[i])
+                    .sum()
+            })
+            .collect()
     }
 }
 
@@ -490,10 +519,7 @@ impl Rig for BlendshapeRig {
         lambda: &[f64],
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
-        let w: Vec<f64> = (0..self.columns.len())
-            .map(|k| self.activation(k, c))
-            .collect();
-        self.column_weighted_gather(&w, lambda, subset)
+        self.column_weighted_gather(&[(&self.activations(c), lambda)], subset)
     }
     fn jvp_theta(&self, c: &[f64], _theta: &[f64], dtheta: &[f64]) -> Vec<f64> {
         let mut out = vec![0.0; self.neutral.len()];
@@ -511,16 +537,19 @@ impl Rig for BlendshapeRig {
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
         // (∂R/∂c) y = Σ_k (Σ_i ∂a_k/∂c_i y_i) d_k, linear in the deltas.
-        let w: Vec<f64> = (0..self.columns.len())
-            .map(|k| {
-                self.columns[k]
-                    .controls
-                    .iter()
-                    .map(|&i| self.dactivation(k, i, c) * y[i])
-                    .sum()
-            })
-            .collect();
-        self.column_weighted_gather(&w, r, subset)
+        self.column_weighted_gather(&[(&self.dactivations_y(c, y), r)], subset)
+    }
+    fn vjp_theta_pair(
+        &self,
+        c: &[f64],
+        _theta: &[f64],
+        lambda: &[f64],
+        y: &[f64],
+        r: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64> {
+        let (a, dy) = (self.activations(c), self.dactivations_y(c, y));
+        self.column_weighted_gather(&[(&a, lambda), (&dy, r)], subset)
     }
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
         let n = self.names.len();

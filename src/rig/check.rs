@@ -130,6 +130,9 @@ pub fn check_rig(
             .vjp_c
             .max(rel_err(&f.vjp_c(c, &r), &linalg::matvec_t(&jac, &r)));
         rep.jacobian_c = rep.jacobian_c.max(rel_err(&f.eval(c), &rig.eval(c, theta)));
+        rep.jacobian_c = rep
+            .jacobian_c
+            .max(rel_err(&f.jvp_c(c, &dc), &linalg::matvec(&jac, &dc)));
     }
 
     let theta_scale = linalg::norm_inf(theta).max(1.0);
@@ -163,6 +166,10 @@ pub fn check_rig(
             linalg::dot(&mixed, &dth),
             (fp - fm) / (2.0 * ht),
         ));
+        // The fused pair against its two parts.
+        let pair = rig.vjp_theta_pair(c, theta, &lam, &y, &lam, None);
+        let sum: Vec<f64> = vjp.iter().zip(&mixed).map(|(a, b)| a + b).collect();
+        rep.vjp_theta_mixed = rep.vjp_theta_mixed.max(rel_err(&pair, &sum));
         // Subset restriction.
         let sub = rig.active_param_blocks(c);
         let packed = rig.vjp_theta(c, theta, &lam, Some(&sub));
@@ -198,5 +205,16 @@ pub fn check_rig(
     } else {
         rel_err(&an_h, &fd_h)
     };
+    // The fixed form's residual Hessian, when it has its own, against the rig's.
+    if let Some(h) = rig
+        .fix_theta(theta)
+        .and_then(|f| f.residual_hessian_c(c, &r))
+    {
+        let h_ref = rig.residual_hessian_c(c, theta, &r);
+        rep.residual_hessian_c = rep.residual_hessian_c.max(rel_err(
+            &linalg::to_row_major(&h),
+            &linalg::to_row_major(&h_ref),
+        ));
+    }
     rep
 }

@@ -702,6 +702,9 @@ impl super::FixedRig for FixedJoint<'_> {
     fn vjp_c(&self, c: &[f64], r: &[f64]) -> Vec<f64> {
         self.rig.vjp_c(c, self.theta, r)
     }
+    fn jvp_c(&self, c: &[f64], dc: &[f64]) -> Vec<f64> {
+        self.rig.jvp_c(c, self.theta, dc)
+    }
     fn gauss_newton(&self, c: &[f64]) -> Mat<f64> {
         super::basis_gauss_newton(&self.jtj, &self.rig.psd_jacobian(c), self.rig.names.len())
     }

@@ -175,6 +175,14 @@ pub trait FixedRig: Send + Sync {
     fn eval(&self, c: &[f64]) -> Vec<f64>;
     /// (∂R/∂c)ᵀ r.
     fn vjp_c(&self, c: &[f64], r: &[f64]) -> Vec<f64>;
+    /// (∂R/∂c) δc.
+    fn jvp_c(&self, c: &[f64], dc: &[f64]) -> Vec<f64>;
+    /// Σ_m r_m ∇²_c R_m when the fixed form has a faster one than
+    /// [`Rig::residual_hessian_c`] (default None).
+    fn residual_hessian_c(&self, c: &[f64], r: &[f64]) -> Option<Mat<f64>> {
+        let _ = (c, r);
+        None
+    }
     /// The Gauss-Newton matrix (∂R/∂c)ᵀ(∂R/∂c) at c (n×n), without forming ∂R/∂c.
     fn gauss_newton(&self, c: &[f64]) -> Mat<f64>;
     /// r = R(c) − target, (∂R/∂c)ᵀr and the Gauss-Newton matrix at c in one pass (what one
@@ -390,6 +398,25 @@ pub trait Rig: Send + Sync {
         r: &[f64],
         subset: Option<&ParamSubset>,
     ) -> Vec<f64>;
+    /// (∂R/∂θ)ᵀλ + ∂/∂θ[rᵀ(∂R/∂c)y] in one pass: the two θ-products of a tracker's exact
+    /// adjoint ([`crate::tracker::stationarity_vjp`]). Default: the two methods, summed.
+    #[allow(clippy::too_many_arguments)]
+    fn vjp_theta_pair(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        lambda: &[f64],
+        y: &[f64],
+        r: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64> {
+        let mut out = self.vjp_theta(c, theta, lambda, subset);
+        let mixed = self.vjp_theta_mixed(c, theta, y, r, subset);
+        for (o, m) in out.iter_mut().zip(&mixed) {
+            *o += m;
+        }
+        out
+    }
     /// Σ_m r_m ∇²_c R_m (n×n): the residual-curvature part of the tracker's Hessian.
     /// Zero for rigs affine in c.
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {

@@ -556,33 +556,55 @@ impl PcaRig {
         }
         out
     }
+    /// S_exprᵀ v for several v in one pass over S_expr (column k read once for all of them):
+    /// out[t][k] = S_kᵀ v_t. S_expr is the largest array (3V×K); the θ-products are
+    /// memory-bound on it.
+    fn basis_dots(&self, theta: &[f64], vs: &[&[f64]]) -> Vec<Vec<f64>> {
+        let sb = self.expr_basis(theta);
+        let nv3 = self.base.len();
+        let mut out = vec![vec![0.0; self.k]; vs.len()];
+        for k in 0..self.k {
+            let col = &sb[k * nv3..(k + 1) * nv3];
+            for (t, v) in vs.iter().enumerate() {
+                out[t][k] = crate::linalg::dot(col, v);
+            }
+        }
+        out
+    }
     /// (∂v/∂φ)ᵀ r and z = Qᵀ r.
     fn grad_phi(&self, st: &State, theta: &[f64], r: &[f64]) -> (Vec<f64>, Vec<f64>) {
         let z = self.q_apply(st, r, true);
-        let sb = self.expr_basis(theta);
-        let nv3 = self.base.len();
-        let mut g: Vec<f64> = (0..self.k)
-            .map(|k| crate::linalg::dot(&sb[k * nv3..(k + 1) * nv3], &z))
-            .collect();
+        let mut g = self.basis_dots(theta, &[&z]).remove(0);
+        self.push_jaw_grad(st, r, &mut g);
+        (z, g)
+    }
+    /// Appends the 3 jaw entries of (∂v/∂φ)ᵀ r.
+    fn push_jaw_grad(&self, st: &State, r: &[f64], g: &mut Vec<f64>) {
         for a in 0..3 {
             g.push(crate::linalg::dot(&self.jaw_apply(st, &st.d1[a]), r));
         }
-        (z, g)
     }
     /// Σ_m r_m ∇²_φ v_m ((K+3)², row-major) and the ρ_a = w ∂R/∂ω_aᵀ r vectors.
     fn hess_phi(&self, st: &State, theta: &[f64], r: &[f64]) -> (Vec<f64>, [Vec<f64>; 3]) {
-        let k3 = self.k + 3;
-        let nv3 = self.base.len();
-        let sb = self.expr_basis(theta);
-        let rho = [
+        let rho = self.jaw_adjoints(st, r);
+        let d = self.basis_dots(theta, &[&rho[0], &rho[1], &rho[2]]);
+        (self.hess_phi_from(st, r, &d), rho)
+    }
+    /// ρ_a = w ∂R/∂ω_aᵀ r.
+    fn jaw_adjoints(&self, st: &State, r: &[f64]) -> [Vec<f64>; 3] {
+        [
             self.jaw_adjoint(&st.d1[0], r),
             self.jaw_adjoint(&st.d1[1], r),
             self.jaw_adjoint(&st.d1[2], r),
-        ];
+        ]
+    }
+    /// [`hess_phi`](Self::hess_phi) from the dots S_kᵀρ_a (`d[a][k]`).
+    fn hess_phi_from(&self, st: &State, r: &[f64], d: &[Vec<f64>]) -> Vec<f64> {
+        let k3 = self.k + 3;
         let mut h = vec![0.0; k3 * k3];
         for k in 0..self.k {
             for a in 0..3 {
-                let v = crate::linalg::dot(&sb[k * nv3..(k + 1) * nv3], &rho[a]);
+                let v = d[a][k];
                 h[k * k3 + self.k + a] = v;
                 h[(self.k + a) * k3 + k] = v;
             }
@@ -593,7 +615,7 @@ impl PcaRig {
                     crate::linalg::dot(&self.jaw_apply(st, &st.d2[a][b]), r);
             }
         }
-        (h, rho)
+        h
     }
     /// Packed θ-vector over `subset` (or all of θ): `fe(k, i)` for S_expr entry (i, k),
     /// `fm(k, j)` for B entry (k, j).
@@ -651,8 +673,8 @@ struct FixedPca<'a> {
     gde: Vec<Mat<f64>>,
 }
 
-/// φ_jaw, u(s), R and ∂R/∂ω of a [`FixedPca`] at s.
-type FixedState = ([f64; 3], Vec<f64>, M3, [M3; 3]);
+/// φ_jaw, u(s), R, ∂R/∂ω and ∂²R/∂ω² of a [`FixedPca`] at s.
+type FixedState = ([f64; 3], Vec<f64>, M3, [M3; 3], [[M3; 3]; 3]);
 
 /// Index of the pair (d, e) in [`FixedPca::gde`].
 fn pair(d: usize, e: usize) -> (usize, bool) {
@@ -719,8 +741,8 @@ impl<'a> FixedPca<'a> {
         let us = &self.u * Mat::from_fn(s.len(), 1, |j, _| s[j]);
         let mut u = self.u0.clone();
         crate::linalg::axpy(1.0, us.col_as_slice(0), &mut u);
-        let (r, d1, _) = rodrigues(w);
-        (w, u, r, d1)
+        let (r, d1, d2) = rodrigues(w);
+        (w, u, r, d1, d2)
     }
     /// The jaw rows of B: B_jaw[a][j].
     fn b_jaw(&self) -> [Vec<f64>; 3] {
@@ -749,6 +771,18 @@ impl<'a> FixedPca<'a> {
         }
         out
     }
+    /// Q x per vertex: (1 − w) x + w R x.
+    fn q(&self, r: &M3, x: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; x.len()];
+        for (i, (o, xi)) in out.chunks_exact_mut(3).zip(x.chunks_exact(3)).enumerate() {
+            let w = self.rig.wj[i];
+            let rx = mv(r, xi);
+            for d in 0..3 {
+                o[d] = (1.0 - w) * xi[d] + w * rx[d];
+            }
+        }
+        out
+    }
     /// Qᵀx per vertex.
     fn qt(&self, r: &M3, x: &[f64]) -> Vec<f64> {
         let mut out = vec![0.0; x.len()];
@@ -770,6 +804,44 @@ impl super::FixedRig for FixedPca<'_> {
     fn vjp_c(&self, c: &[f64], res: &[f64]) -> Vec<f64> {
         let st = self.state(c);
         self.products(&st, Some(res), false).0
+    }
+    fn jvp_c(&self, c: &[f64], dc: &[f64]) -> Vec<f64> {
+        // Q(U δc) + Σ_a (B_jaw δc)_a Jaw_a.
+        let (_, u, r, d1, _) = self.state(c);
+        let ud = &self.u * Mat::from_fn(dc.len(), 1, |j, _| dc[j]);
+        let mut out = self.q(&r, ud.col_as_slice(0));
+        let bj = self.b_jaw();
+        for a in 0..3 {
+            let e: f64 = bj[a].iter().zip(dc).map(|(b, d)| b * d).sum();
+            if e != 0.0 {
+                crate::linalg::axpy(e, &self.jaw_col(&u, &d1[a]), &mut out);
+            }
+        }
+        out
+    }
+    fn residual_hessian_c(&self, c: &[f64], res: &[f64]) -> Option<Mat<f64>> {
+        // Bᵀ H_φ B with H_φ's expression-jaw block S_kᵀρ_a folded into X_a = Uᵀρ_a (one
+        // product on U instead of three passes over S_expr) and its jaw-jaw block.
+        let n = c.len();
+        let (_, u, _, d1, d2) = self.state(c);
+        let rig = self.rig;
+        let rho: Vec<Vec<f64>> = (0..3).map(|a| rig.jaw_adjoint(&d1[a], res)).collect();
+        let z = Mat::from_fn(res.len(), 3, |i, a| rho[a][i]);
+        let x = self.u.transpose() * &z;
+        let hjj: [[f64; 3]; 3] = std::array::from_fn(|a| {
+            std::array::from_fn(|b| crate::linalg::dot(&self.jaw_col(&u, &d2[a][b]), res))
+        });
+        let bj = self.b_jaw();
+        Some(Mat::from_fn(n, n, |i, j| {
+            let mut s = 0.0;
+            for a in 0..3 {
+                s += x[(i, a)] * bj[a][j] + bj[a][i] * x[(j, a)];
+                for b in 0..3 {
+                    s += bj[a][i] * hjj[a][b] * bj[b][j];
+                }
+            }
+            s
+        }))
     }
     fn gauss_newton(&self, c: &[f64]) -> Mat<f64> {
         let st = self.state(c);
@@ -809,7 +881,7 @@ impl FixedPca<'_> {
     /// Uᵀ[Qᵀres, QᵀJaw] (n×4, one matrix product).
     fn products(&self, st: &FixedState, res: Option<&[f64]>, gn: bool) -> (Vec<f64>, Mat<f64>) {
         let n = self.rig.names.len();
-        let (w, u, r, d1) = st;
+        let (w, u, r, d1, _) = st;
         let jaw: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_col(u, &d1[a])).collect();
         let bj = self.b_jaw();
         let jaw_driven = bj.iter().any(|row| row.iter().any(|&x| x != 0.0));
@@ -1127,6 +1199,48 @@ impl Rig for PcaRig {
             subset,
             |k, i| z[i] * eta[k] + z2[i] * st.phi[k],
             |k, j| g[k] * y[j] + heta[k] * c[j],
+        )
+    }
+    fn vjp_theta_pair(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        lambda: &[f64],
+        y: &[f64],
+        r: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64> {
+        // vjp_theta(λ) + vjp_theta_mixed(y, r) with one state and one pass over S_expr for
+        // all five of its products (Qᵀλ, Qᵀr, ρ_0..2).
+        let st = self.state(c, theta);
+        let k3 = self.k + 3;
+        let b = self.map(theta);
+        let mut eta = vec![0.0; k3];
+        for (j, &yj) in y.iter().enumerate() {
+            if yj != 0.0 {
+                crate::linalg::axpy(yj, &b[j * k3..(j + 1) * k3], &mut eta);
+            }
+        }
+        let zl = self.q_apply(&st, lambda, true);
+        let zr = self.q_apply(&st, r, true);
+        let rho = self.jaw_adjoints(&st, r);
+        let mut d = self.basis_dots(theta, &[&zl, &zr, &rho[0], &rho[1], &rho[2]]);
+        let h = self.hess_phi_from(&st, r, &d[2..]);
+        let mut gr = d.remove(1);
+        let mut gl = d.remove(0);
+        self.push_jaw_grad(&st, lambda, &mut gl);
+        self.push_jaw_grad(&st, r, &mut gr);
+        let mut z2 = vec![0.0; r.len()];
+        for a in 0..3 {
+            crate::linalg::axpy(eta[self.k + a], &rho[a], &mut z2);
+        }
+        let heta: Vec<f64> = (0..k3)
+            .map(|p| (0..k3).map(|q| h[p * k3 + q] * eta[q]).sum())
+            .collect();
+        self.per_entry(
+            subset,
+            |k, i| zl[i] * st.phi[k] + (zr[i] * eta[k] + z2[i] * st.phi[k]),
+            |k, j| gl[k] * c[j] + (gr[k] * y[j] + heta[k] * c[j]),
         )
     }
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {

@@ -428,12 +428,19 @@ impl Prepared<'_> {
     ) -> Vec<f64> {
         let c = &result.controls;
         {
-            let r = linalg::sub(&self.rig.eval(c, self.theta), req.target);
+            let fixed = self.fixed.as_deref();
+            let v = match fixed {
+                Some(f) => f.eval(c),
+                None => self.rig.eval(c, self.theta),
+            };
+            let r = linalg::sub(&v, req.target);
             let mut hess = match &self.affine {
                 Some(a) => a.gram.clone(),
                 None => {
-                    let mut h = gauss_newton(self.rig, c, self.theta, self.fixed.as_deref());
-                    let rh = self.rig.residual_hessian_c(c, self.theta, &r);
+                    let mut h = gauss_newton(self.rig, c, self.theta, fixed);
+                    let rh = fixed
+                        .and_then(|f| f.residual_hessian_c(c, &r))
+                        .unwrap_or_else(|| self.rig.residual_hessian_c(c, self.theta, &r));
                     h += &rh;
                     h
                 }
@@ -462,6 +469,7 @@ impl Prepared<'_> {
                 &result.moving(),
                 w,
                 subset,
+                fixed,
             )
         }
     }

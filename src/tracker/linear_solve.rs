@@ -171,6 +171,7 @@ impl PreparedTracker for Prepared<'_> {
             &result.moving(),
             w,
             subset,
+            None,
         )))
     }
 }

@@ -26,7 +26,7 @@ pub use spec::tracker_from_spec;
 use crate::error::Result;
 use crate::linalg;
 use crate::optim::qp::VarState;
-use crate::rig::{ParamSubset, Rig};
+use crate::rig::{FixedRig, ParamSubset, Rig};
 use faer::Mat;
 use rayon::prelude::*;
 
@@ -295,6 +295,7 @@ pub fn stationarity_vjp(
     moving: &[bool],
     w: &[f64],
     subset: Option<&ParamSubset>,
+    fixed: Option<&dyn FixedRig>,
 ) -> Vec<f64> {
     let free: Vec<usize> = (0..c.len()).filter(|&i| moving[i]).collect();
     let len = subset.map_or(rig.n_params(), |s| s.len());
@@ -309,11 +310,11 @@ pub fn stationarity_vjp(
     for (a, &i) in free.iter().enumerate() {
         y[i] = yf[a];
     }
-    let jy = rig.jvp_c(c, theta, &y);
-    let mut out = rig.vjp_theta(c, theta, &jy, subset);
-    let mixed = rig.vjp_theta_mixed(c, theta, &y, r, subset);
-    for (o, m) in out.iter_mut().zip(&mixed) {
-        *o = -(*o + m);
-    }
+    let jy = match fixed {
+        Some(f) => f.jvp_c(c, &y),
+        None => rig.jvp_c(c, theta, &y),
+    };
+    let mut out = rig.vjp_theta_pair(c, theta, &jy, &y, r, subset);
+    out.iter_mut().for_each(|o| *o = -*o);
     out
 }
