@@ -427,51 +427,49 @@ impl Prepared<'_> {
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
         let c = &result.controls;
-        {
-            let fixed = self.fixed.as_deref();
-            let v = match fixed {
-                Some(f) => f.eval(c),
-                None => self.rig.eval(c, self.theta),
-            };
-            let r = linalg::sub(&v, req.target);
-            let mut hess = match &self.affine {
-                Some(a) => a.gram.clone(),
-                None => {
-                    let mut h = gauss_newton(self.rig, c, self.theta, fixed);
-                    let rh = fixed
-                        .and_then(|f| f.residual_hessian_c(c, &r))
-                        .unwrap_or_else(|| self.rig.residual_hessian_c(c, self.theta, &r));
-                    h += &rh;
-                    h
-                }
-            };
-            // The prior's curvature 2W·I, times N/2 like the data term's JᵀJ (p does not
-            // depend on θ, so the mixed term is unchanged).
-            if let Some(p) = &req.prior {
-                let nw = p.weight * self.rig.n_points() as f64;
-                for i in 0..hess.nrows() {
-                    hess[(i, i)] += nw;
-                }
+        let fixed = self.fixed.as_deref();
+        let v = match fixed {
+            Some(f) => f.eval(c),
+            None => self.rig.eval(c, self.theta),
+        };
+        let r = linalg::sub(&v, req.target);
+        let mut hess = match &self.affine {
+            Some(a) => a.gram.clone(),
+            None => {
+                let mut h = gauss_newton(self.rig, c, self.theta, fixed);
+                let rh = fixed
+                    .and_then(|f| f.residual_hessian_c(c, &r))
+                    .unwrap_or_else(|| self.rig.residual_hessian_c(c, self.theta, &r));
+                h += &rh;
+                h
             }
-            // Guard the same way the QP does, so a singular JᵀJ has a defined answer.
-            let dmax = (0..hess.nrows())
-                .map(|i| hess[(i, i)])
-                .fold(0.0f64, f64::max);
+        };
+        // The prior's curvature 2W·I, times N/2 like the data term's JᵀJ (p does not
+        // depend on θ, so the mixed term is unchanged).
+        if let Some(p) = &req.prior {
+            let nw = p.weight * self.rig.n_points() as f64;
             for i in 0..hess.nrows() {
-                hess[(i, i)] += 1e-13 * dmax;
+                hess[(i, i)] += nw;
             }
-            stationarity_vjp(
-                self.rig,
-                self.theta,
-                c,
-                &r,
-                &hess,
-                &result.moving(),
-                w,
-                subset,
-                fixed,
-            )
         }
+        // Guard the same way the QP does, so a singular JᵀJ has a defined answer.
+        let dmax = (0..hess.nrows())
+            .map(|i| hess[(i, i)])
+            .fold(0.0f64, f64::max);
+        for i in 0..hess.nrows() {
+            hess[(i, i)] += 1e-13 * dmax;
+        }
+        stationarity_vjp(
+            self.rig,
+            self.theta,
+            c,
+            &r,
+            &hess,
+            &result.moving(),
+            w,
+            subset,
+            fixed,
+        )
     }
 }
 
