@@ -1176,30 +1176,9 @@ impl Rig for PcaRig {
         r: &[f64],
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
-        // f(θ) = rᵀ (∂v/∂φ) B y.  η = B y.
-        let st = self.state(c, theta);
-        let k3 = self.k + 3;
-        let b = self.map(theta);
-        let mut eta = vec![0.0; k3];
-        for (j, &yj) in y.iter().enumerate() {
-            if yj != 0.0 {
-                crate::linalg::axpy(yj, &b[j * k3..(j + 1) * k3], &mut eta);
-            }
-        }
-        let (z, g) = self.grad_phi(&st, theta, r);
-        let (h, rho) = self.hess_phi(&st, theta, r);
-        let mut z2 = vec![0.0; r.len()];
-        for a in 0..3 {
-            crate::linalg::axpy(eta[self.k + a], &rho[a], &mut z2);
-        }
-        let heta: Vec<f64> = (0..k3)
-            .map(|p| (0..k3).map(|q| h[p * k3 + q] * eta[q]).sum())
-            .collect();
-        self.per_entry(
-            subset,
-            |k, i| z[i] * eta[k] + z2[i] * st.phi[k],
-            |k, j| g[k] * y[j] + heta[k] * c[j],
-        )
+        // f(θ) = rᵀ (∂v/∂φ) B y: the pair with λ = 0 (exactly: every λ term is a zero added).
+        let zero = vec![0.0; r.len()];
+        self.vjp_theta_pair(c, theta, &zero, y, r, subset)
     }
     fn vjp_theta_pair(
         &self,
@@ -1211,7 +1190,7 @@ impl Rig for PcaRig {
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
         // vjp_theta(λ) + vjp_theta_mixed(y, r) with one state and one pass over S_expr for
-        // all five of its products (Qᵀλ, Qᵀr, ρ_0..2).
+        // all five of its products (Qᵀλ, Qᵀr, ρ_0..2); f(θ) = rᵀ(∂v/∂φ)By, η = By.
         let st = self.state(c, theta);
         let k3 = self.k + 3;
         let b = self.map(theta);
