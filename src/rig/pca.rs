@@ -507,33 +507,44 @@ impl PcaRig {
         State { phi, u, r, d1, d2 }
     }
     /// Q x per vertex: (1 − w) x + w R x.
-    fn q_apply(&self, st: &State, x: &[f64], transpose: bool) -> Vec<f64> {
+    fn q_apply(&self, r: &M3, x: &[f64], transpose: bool) -> Vec<f64> {
         let mut out = vec![0.0; x.len()];
         for (i, (o, xi)) in out.chunks_exact_mut(3).zip(x.chunks_exact(3)).enumerate() {
             let w = self.wj[i];
-            let rx = if transpose {
-                mtv(&st.r, xi)
-            } else {
-                mv(&st.r, xi)
-            };
+            let rx = if transpose { mtv(r, xi) } else { mv(r, xi) };
             for d in 0..3 {
                 o[d] = (1.0 - w) * xi[d] + w * rx[d];
             }
         }
         out
     }
+    /// The jaw skinning: v_i = u_i + w_i (R − I)(u_i − j).
+    fn skin_into(&self, u: &[f64], r: &M3, out: &mut [f64]) {
+        for (i, o) in out.chunks_exact_mut(3).enumerate() {
+            let w = self.wj[i];
+            let d = [
+                u[3 * i] - self.jaw[0],
+                u[3 * i + 1] - self.jaw[1],
+                u[3 * i + 2] - self.jaw[2],
+            ];
+            let rd = mv(r, &d);
+            for a in 0..3 {
+                o[a] = u[3 * i + a] + w * (rd[a] - d[a]);
+            }
+        }
+    }
     /// ∂v/∂φ_jaw,a: w_i · M (u_i − j) per vertex, for M = ∂R/∂ω_a (or any 3×3).
-    fn jaw_apply(&self, st: &State, m: &M3) -> Vec<f64> {
-        let mut out = vec![0.0; st.u.len()];
+    fn jaw_apply(&self, u: &[f64], m: &M3) -> Vec<f64> {
+        let mut out = vec![0.0; u.len()];
         for (i, o) in out.chunks_exact_mut(3).enumerate() {
             let w = self.wj[i];
             if w == 0.0 {
                 continue;
             }
             let d = [
-                st.u[3 * i] - self.jaw[0],
-                st.u[3 * i + 1] - self.jaw[1],
-                st.u[3 * i + 2] - self.jaw[2],
+                u[3 * i] - self.jaw[0],
+                u[3 * i + 1] - self.jaw[1],
+                u[3 * i + 2] - self.jaw[2],
             ];
             let md = mv(m, &d);
             for c in 0..3 {
@@ -573,7 +584,7 @@ impl PcaRig {
     }
     /// (∂v/∂φ)ᵀ r and z = Qᵀ r.
     fn grad_phi(&self, st: &State, theta: &[f64], r: &[f64]) -> (Vec<f64>, Vec<f64>) {
-        let z = self.q_apply(st, r, true);
+        let z = self.q_apply(&st.r, r, true);
         let mut g = self.basis_dots(theta, &[&z]).remove(0);
         self.push_jaw_grad(st, r, &mut g);
         (z, g)
@@ -581,7 +592,7 @@ impl PcaRig {
     /// Appends the 3 jaw entries of (∂v/∂φ)ᵀ r.
     fn push_jaw_grad(&self, st: &State, r: &[f64], g: &mut Vec<f64>) {
         for a in 0..3 {
-            g.push(crate::linalg::dot(&self.jaw_apply(st, &st.d1[a]), r));
+            g.push(crate::linalg::dot(&self.jaw_apply(&st.u, &st.d1[a]), r));
         }
     }
     /// Σ_m r_m ∇²_φ v_m ((K+3)², row-major) and the ρ_a = w ∂R/∂ω_aᵀ r vectors.
@@ -612,7 +623,7 @@ impl PcaRig {
         for a in 0..3 {
             for b in 0..3 {
                 h[(self.k + a) * k3 + self.k + b] =
-                    crate::linalg::dot(&self.jaw_apply(st, &st.d2[a][b]), r);
+                    crate::linalg::dot(&self.jaw_apply(&st.u, &st.d2[a][b]), r);
             }
         }
         h
@@ -751,50 +762,6 @@ impl<'a> FixedPca<'a> {
         let b = rig.map(self.theta);
         std::array::from_fn(|a| (0..rig.names.len()).map(|j| b[j * k3 + k + a]).collect())
     }
-    /// w_i M (u_i − j) per vertex.
-    fn jaw_col(&self, u: &[f64], m: &M3) -> Vec<f64> {
-        let rig = self.rig;
-        let mut out = vec![0.0; u.len()];
-        for (i, o) in out.chunks_exact_mut(3).enumerate() {
-            let w = rig.wj[i];
-            if w != 0.0 {
-                let d = [
-                    u[3 * i] - rig.jaw[0],
-                    u[3 * i + 1] - rig.jaw[1],
-                    u[3 * i + 2] - rig.jaw[2],
-                ];
-                let md = mv(m, &d);
-                for c in 0..3 {
-                    o[c] = w * md[c];
-                }
-            }
-        }
-        out
-    }
-    /// Q x per vertex: (1 − w) x + w R x.
-    fn q(&self, r: &M3, x: &[f64]) -> Vec<f64> {
-        let mut out = vec![0.0; x.len()];
-        for (i, (o, xi)) in out.chunks_exact_mut(3).zip(x.chunks_exact(3)).enumerate() {
-            let w = self.rig.wj[i];
-            let rx = mv(r, xi);
-            for d in 0..3 {
-                o[d] = (1.0 - w) * xi[d] + w * rx[d];
-            }
-        }
-        out
-    }
-    /// Qᵀx per vertex.
-    fn qt(&self, r: &M3, x: &[f64]) -> Vec<f64> {
-        let mut out = vec![0.0; x.len()];
-        for (i, (o, xi)) in out.chunks_exact_mut(3).zip(x.chunks_exact(3)).enumerate() {
-            let w = self.rig.wj[i];
-            let rx = mtv(r, xi);
-            for d in 0..3 {
-                o[d] = (1.0 - w) * xi[d] + w * rx[d];
-            }
-        }
-        out
-    }
 }
 
 impl super::FixedRig for FixedPca<'_> {
@@ -809,12 +776,12 @@ impl super::FixedRig for FixedPca<'_> {
         // Q(U δc) + Σ_a (B_jaw δc)_a Jaw_a.
         let (_, u, r, d1, _) = self.state(c);
         let ud = &self.u * Mat::from_fn(dc.len(), 1, |j, _| dc[j]);
-        let mut out = self.q(&r, ud.col_as_slice(0));
+        let mut out = self.rig.q_apply(&r, ud.col_as_slice(0), false);
         let bj = self.b_jaw();
         for a in 0..3 {
             let e: f64 = bj[a].iter().zip(dc).map(|(b, d)| b * d).sum();
             if e != 0.0 {
-                crate::linalg::axpy(e, &self.jaw_col(&u, &d1[a]), &mut out);
+                crate::linalg::axpy(e, &self.rig.jaw_apply(&u, &d1[a]), &mut out);
             }
         }
         out
@@ -829,7 +796,7 @@ impl super::FixedRig for FixedPca<'_> {
         let z = Mat::from_fn(res.len(), 3, |i, a| rho[a][i]);
         let x = self.u.transpose() * &z;
         let hjj: [[f64; 3]; 3] = std::array::from_fn(|a| {
-            std::array::from_fn(|b| crate::linalg::dot(&self.jaw_col(&u, &d2[a][b]), res))
+            std::array::from_fn(|b| crate::linalg::dot(&self.rig.jaw_apply(&u, &d2[a][b]), res))
         });
         let bj = self.b_jaw();
         Some(Mat::from_fn(n, n, |i, j| {
@@ -858,23 +825,8 @@ impl super::FixedRig for FixedPca<'_> {
 impl FixedPca<'_> {
     /// v from a state.
     fn skin(&self, st: &FixedState) -> Vec<f64> {
-        let rig = self.rig;
-        let u = &st.1;
-        let mut out = u.clone();
-        for (i, o) in out.chunks_exact_mut(3).enumerate() {
-            let w = rig.wj[i];
-            if w != 0.0 {
-                let d = [
-                    u[3 * i] - rig.jaw[0],
-                    u[3 * i + 1] - rig.jaw[1],
-                    u[3 * i + 2] - rig.jaw[2],
-                ];
-                let rd = mv(&st.2, &d);
-                for a in 0..3 {
-                    o[a] += w * (rd[a] - d[a]);
-                }
-            }
-        }
+        let mut out = vec![0.0; st.1.len()];
+        self.rig.skin_into(&st.1, &st.2, &mut out);
         out
     }
     /// (∂v/∂s)ᵀ res (when given) and the Gauss-Newton matrix (when `gn`), sharing one product
@@ -882,15 +834,15 @@ impl FixedPca<'_> {
     fn products(&self, st: &FixedState, res: Option<&[f64]>, gn: bool) -> (Vec<f64>, Mat<f64>) {
         let n = self.rig.names.len();
         let (w, u, r, d1, _) = st;
-        let jaw: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_col(u, &d1[a])).collect();
+        let jaw: Vec<Vec<f64>> = (0..3).map(|a| self.rig.jaw_apply(u, &d1[a])).collect();
         let bj = self.b_jaw();
         let jaw_driven = bj.iter().any(|row| row.iter().any(|&x| x != 0.0));
         let mut cols: Vec<Vec<f64>> = Vec::new();
         if let Some(res) = res {
-            cols.push(self.qt(r, res));
+            cols.push(self.rig.q_apply(r, res, true));
         }
         if gn && jaw_driven {
-            cols.extend(jaw.iter().map(|j| self.qt(r, j)));
+            cols.extend(jaw.iter().map(|j| self.rig.q_apply(r, j, true)));
         }
         let m = u.len();
         let y = if cols.is_empty() {
@@ -1045,18 +997,7 @@ impl Rig for PcaRig {
     }
     fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
         let st = self.state(c, theta);
-        for (i, o) in out.chunks_exact_mut(3).enumerate() {
-            let w = self.wj[i];
-            let d = [
-                st.u[3 * i] - self.jaw[0],
-                st.u[3 * i + 1] - self.jaw[1],
-                st.u[3 * i + 2] - self.jaw[2],
-            ];
-            let rd = mv(&st.r, &d);
-            for a in 0..3 {
-                o[a] = st.u[3 * i + a] + w * (rd[a] - d[a]);
-            }
-        }
+        self.skin_into(&st.u, &st.r, out);
     }
     fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
         use rayon::prelude::*;
@@ -1066,7 +1007,7 @@ impl Rig for PcaRig {
         let nv3 = self.base.len();
         let k3 = self.k + 3;
         let n = self.names.len();
-        let jaw_cols: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_apply(&st, &st.d1[a])).collect();
+        let jaw_cols: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_apply(&st.u, &st.d1[a])).collect();
         let mut buf = vec![0.0; nv3 * n];
         buf.par_chunks_mut(nv3.max(1))
             .enumerate()
@@ -1078,7 +1019,7 @@ impl Rig for PcaRig {
                         crate::linalg::axpy(bj[k], &sb[k * nv3..(k + 1) * nv3], &mut t);
                     }
                 }
-                col.copy_from_slice(&self.q_apply(&st, &t, false));
+                col.copy_from_slice(&self.q_apply(&st.r, &t, false));
                 for a in 0..3 {
                     if bj[self.k + a] != 0.0 {
                         crate::linalg::axpy(bj[self.k + a], &jaw_cols[a], col);
@@ -1105,10 +1046,10 @@ impl Rig for PcaRig {
                 crate::linalg::axpy(eta[k], &sb[k * nv3..(k + 1) * nv3], &mut t);
             }
         }
-        let mut out = self.q_apply(&st, &t, false);
+        let mut out = self.q_apply(&st.r, &t, false);
         for a in 0..3 {
             if eta[self.k + a] != 0.0 {
-                crate::linalg::axpy(eta[self.k + a], &self.jaw_apply(&st, &st.d1[a]), &mut out);
+                crate::linalg::axpy(eta[self.k + a], &self.jaw_apply(&st.u, &st.d1[a]), &mut out);
             }
         }
         out
@@ -1160,10 +1101,10 @@ impl Rig for PcaRig {
                 }
             }
         }
-        let mut dv = self.q_apply(&st, &du, false);
+        let mut dv = self.q_apply(&st.r, &du, false);
         for a in 0..3 {
             if dphi[self.k + a] != 0.0 {
-                crate::linalg::axpy(dphi[self.k + a], &self.jaw_apply(&st, &st.d1[a]), &mut dv);
+                crate::linalg::axpy(dphi[self.k + a], &self.jaw_apply(&st.u, &st.d1[a]), &mut dv);
             }
         }
         dv
@@ -1200,8 +1141,8 @@ impl Rig for PcaRig {
                 crate::linalg::axpy(yj, &b[j * k3..(j + 1) * k3], &mut eta);
             }
         }
-        let zl = self.q_apply(&st, lambda, true);
-        let zr = self.q_apply(&st, r, true);
+        let zl = self.q_apply(&st.r, lambda, true);
+        let zr = self.q_apply(&st.r, r, true);
         let rho = self.jaw_adjoints(&st, r);
         let mut d = self.basis_dots(theta, &[&zl, &zr, &rho[0], &rho[1], &rho[2]]);
         let h = self.hess_phi_from(&st, r, &d[2..]);
