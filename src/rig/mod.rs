@@ -124,13 +124,6 @@ impl ParamSubset {
             k += b.len();
         }
     }
-    /// Re-packs `packed` (entries of `self`) into the packed coordinates of `to`, which must
-    /// contain `self`; entries of `to` outside `self` are 0. Costs |to|, not the full θ.
-    pub fn repack(&self, packed: &[f64], to: &ParamSubset) -> Vec<f64> {
-        let mut out = vec![0.0; to.len];
-        self.add_packed_into(packed, 1.0, to, &mut out);
-        out
-    }
     /// `out += alpha · packed`, where `packed` holds the entries of `self` and `out` those of
     /// `to` (entries of `self` outside `to` are dropped). Costs the number of blocks and the
     /// overlap, never |to| or the full θ: the way per-expression gradients are summed.
@@ -400,7 +393,6 @@ pub trait Rig: Send + Sync {
     ) -> Vec<f64>;
     /// (∂R/∂θ)ᵀλ + ∂/∂θ[rᵀ(∂R/∂c)y] in one pass: the two θ-products of a tracker's exact
     /// adjoint ([`crate::tracker::stationarity_vjp`]). Default: the two methods, summed.
-    #[allow(clippy::too_many_arguments)]
     fn vjp_theta_pair(
         &self,
         c: &[f64],
@@ -479,12 +471,18 @@ mod tests {
     use super::*;
 
     #[test]
-    fn repack_matches_scatter_then_gather() {
+    fn add_packed_into_matches_scatter_then_gather() {
         let to = ParamSubset::from_blocks(vec![2..6, 9..14, 20..22]);
         let from = ParamSubset::from_blocks(vec![3..5, 10..13, 21..22]);
         let packed: Vec<f64> = (0..from.len()).map(|i| i as f64 + 1.0).collect();
         let mut full = vec![0.0; 30];
         from.scatter(&packed, &mut full);
-        assert_eq!(from.repack(&packed, &to), to.gather(&full));
+        let mut out = vec![0.0; to.len()];
+        from.add_packed_into(&packed, 1.0, &to, &mut out);
+        assert_eq!(out, to.gather(&full));
+        // Twice, scaled: the sum lands on the same entries.
+        from.add_packed_into(&packed, 0.5, &to, &mut out);
+        let want: Vec<f64> = to.gather(&full).iter().map(|x| 1.5 * x).collect();
+        assert_eq!(out, want);
     }
 }
