@@ -7,24 +7,13 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
 mod common;
-use common::{facecal, ok, p};
+use common::{demo_performer, facecal, ok, p};
 
 #[test]
 fn sigint_checkpoints_and_resume_finishes() {
     let tmp = tempfile::tempdir().unwrap();
     let d = tmp.path();
-    ok(&["rig", "demo", "-o", &p(d, "demo.rig")]);
-    ok(&[
-        "synth",
-        "performer",
-        "--rig",
-        &p(d, "demo.rig"),
-        "--seed",
-        "3",
-        "-o",
-        &p(d, "perf"),
-    ]);
-    let set = p(d, "perf/expressions.toml");
+    let set = demo_performer(d, 3);
     ok(&[
         "calibrate",
         "--rig",

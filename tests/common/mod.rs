@@ -27,3 +27,21 @@ pub fn ok(args: &[&str]) -> String {
 pub fn p(d: &Path, f: &str) -> String {
     d.join(f).to_str().unwrap().to_string()
 }
+
+/// `rig demo -o d/demo.rig`, then `synth performer --seed SEED -o d/perf` on it; returns the
+/// path of the performer's expression set (`d/perf/expressions.toml`).
+pub fn demo_performer(d: &Path, seed: u64) -> String {
+    ok(&["rig", "demo", "-o", &p(d, "demo.rig")]);
+    let seed = seed.to_string();
+    ok(&[
+        "synth",
+        "performer",
+        "--rig",
+        &p(d, "demo.rig"),
+        "--seed",
+        &seed,
+        "-o",
+        &p(d, "perf"),
+    ]);
+    p(d, "perf/expressions.toml")
+}
