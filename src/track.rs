@@ -111,9 +111,21 @@ pub fn track_sequence(
                 start
             };
             let mut out: Vec<FrameOut> = Vec::with_capacity(end - start);
+            // The chunk's frames (aligned when asked), read by the tracker together.
+            let aligned: Vec<Option<Vec<f64>>> = (first..end)
+                .map(|i| {
+                    (o.align && non_finite[i].is_none())
+                        .then(|| align_capture(&frames[i], &rest, o.align_points.clone()).0)
+                })
+                .collect();
+            let targets: Vec<&[f64]> = (first..end)
+                .map(|i| aligned[i - first].as_deref().unwrap_or(&frames[i]))
+                .collect();
+            let batch = prep.batch(&targets);
             // The previous tracked frame's controls: warm start and (with smoothing) prior.
             let mut warm: Option<Vec<f64>> = None;
-            for (i, f) in frames.iter().enumerate().take(end).skip(first) {
+            for i in first..end {
+                let f = targets[i - first];
                 if let Some(k) = non_finite[i] {
                     // Never tracked, never a warm start or prior.
                     out.push((
@@ -127,25 +139,22 @@ pub fn track_sequence(
                     ));
                     continue;
                 }
-                let f = if o.align {
-                    align_capture(f, &rest, o.align_points.clone()).0
-                } else {
-                    f.clone()
-                };
                 let prev = warm.clone();
                 let prior = prev.as_deref().filter(|_| o.smooth > 0.0).map(|p| Prior {
                     controls: p,
                     weight: o.smooth,
                 });
                 let attempt = |w: Option<&[f64]>| -> std::result::Result<(Vec<f64>, f64), String> {
-                    let r = prep
-                        .track(&TrackRequest {
-                            target: &f,
+                    let r = match &batch {
+                        Some(b) => b.track(i - first, w, prior),
+                        None => prep.track(&TrackRequest {
+                            target: f,
                             warm: w,
                             free: None,
                             prior,
-                        })
-                        .map_err(|e| e.to_string())?;
+                        }),
+                    }
+                    .map_err(|e| e.to_string())?;
                     if !r.converged {
                         return Err("did not converge".into());
                     }

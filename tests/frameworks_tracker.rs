@@ -147,3 +147,54 @@ fn bounded_tracker_joint_rig_dofs() {
 fn bounded_tracker_joint_rig_skinned() {
     joint_case(JointOutput::Vertices);
 }
+
+/// A PCA rig's frames read together (one product over U for all, `PreparedTracker::batch`)
+/// track like frames read one by one, and both recover the controls of noise-free frames.
+#[test]
+fn pca_frames_batched_like_one_by_one() {
+    let names: Vec<String> = [
+        "browDownL",
+        "eyeBlinkL",
+        "mouthFunnelUL",
+        "jawOpen",
+        "jawLeft",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let model = synth_flame(8, 200, 2, 8);
+    let b = synth_semantic_map(&names, 6, 2);
+    let rig = PcaRig::from_flame(&model, &b, None, names, &[0.3], PcaParams::Both).unwrap();
+    let theta = rig.params().to_vec();
+    let truth: Vec<Vec<f64>> = (0..6)
+        .map(|k| {
+            (0..5)
+                .map(|j| 0.1 + 0.8 * (((k * 5 + j) as f64) * 0.37).sin().abs())
+                .collect()
+        })
+        .collect();
+    let frames: Vec<Vec<f64>> = truth.iter().map(|c| rig.eval(c, &theta)).collect();
+    let tracker = BoundedTracker::new(BoundedOptions {
+        l1: 0.0,
+        ..Default::default()
+    });
+    let prep = tracker.prepare(&rig, &theta).unwrap();
+    let targets: Vec<&[f64]> = frames.iter().map(|f| f.as_slice()).collect();
+    let batch = prep
+        .batch(&targets)
+        .expect("the PCA rig has reduced frame models");
+    for (i, f) in frames.iter().enumerate() {
+        let a = batch.track(i, None, None).unwrap();
+        let b = prep.track(&TrackRequest::new(f)).unwrap();
+        assert!(a.converged && b.converged, "{a:?} {b:?}");
+        for ((x, y), t) in a.controls.iter().zip(&b.controls).zip(&truth[i]) {
+            assert!((x - y).abs() < 1e-9, "batched {x} vs one by one {y}");
+            assert!((x - t).abs() < 1e-6, "tracked {x} vs true {t}");
+        }
+        assert!(
+            a.residual < 1e-12 * linalg::norm2(f),
+            "residual {}",
+            a.residual
+        );
+    }
+}

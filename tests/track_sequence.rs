@@ -76,20 +76,40 @@ fn smoothing_lowers_jitter_and_zero_weight_is_the_old_tracker() {
     assert!(s0.failed.is_empty() && s0.non_finite.is_empty());
     let prep = tracker.prepare(&rig, &theta).unwrap();
     let mut reference = Vec::new();
+    let mut one_by_one = Vec::new();
     for ch in geo.chunks(32) {
-        let mut warm: Option<Vec<f64>> = None;
-        for f in ch {
-            let r = prep
+        // The chunk read together (what track_sequence does), and each frame on its own.
+        let targets: Vec<&[f64]> = ch.iter().map(|f| f.as_slice()).collect();
+        let batch = prep
+            .batch(&targets)
+            .expect("the bounded tracker batches an affine rig");
+        let (mut warm, mut warm1): (Option<Vec<f64>>, Option<Vec<f64>>) = (None, None);
+        for (i, f) in ch.iter().enumerate() {
+            let r = batch.track(i, warm.as_deref(), None).unwrap();
+            warm = Some(r.controls.clone());
+            reference.push(r.controls);
+            let r1 = prep
                 .track(&TrackRequest {
-                    warm: warm.as_deref(),
+                    warm: warm1.as_deref(),
                     ..TrackRequest::new(f)
                 })
                 .unwrap();
-            warm = Some(r.controls.clone());
-            reference.push(r.controls);
+            warm1 = Some(r1.controls.clone());
+            one_by_one.push(r1.controls);
         }
     }
     assert_eq!(c0, reference, "W = 0 must be the old tracker bit for bit");
+    // Batching changes only the rounding of Jᵀ(v − R(0)).
+    let diff = c0
+        .iter()
+        .flatten()
+        .zip(one_by_one.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        diff < 1e-9,
+        "batched vs per-frame tracking differ by {diff}"
+    );
 
     // The data term's curvature per control, to pick W on the problem's scale.
     let gram = rig.gram_c(&vec![0.0; rig.n_controls()], &theta);

@@ -20,6 +20,11 @@ pub trait GaussNewtonProblem {
     fn model(&mut self, x: &[f64]) -> Result<(f64, Vec<f64>, Mat<f64>)>;
     /// f(x) alone.
     fn value(&mut self, x: &[f64]) -> Result<f64>;
+    /// An absolute bound of the round-off of f (default 0: f is a sum of squares, exact to
+    /// its last digits). A reduced form that cancels large terms states its own.
+    fn value_roundoff(&self) -> f64 {
+        0.0
+    }
 }
 
 /// Options of [`projected_lm`].
@@ -134,7 +139,8 @@ pub fn projected_lm(
         let m = p.model(&z)?;
         let obj_z = m.0 + lambda * l1(&z);
         let kkt_z = qp::kkt_residual_from_grad(&m.1, lambda, l, u, &z);
-        if !(obj_z.is_finite() && obj_z <= obj + 1e-12 * obj.abs().max(1e-300) && kkt_z < kkt) {
+        let slack = 1e-12 * obj.abs().max(1e-300) + 2.0 * p.value_roundoff();
+        if !(obj_z.is_finite() && obj_z <= obj + slack && kkt_z < kkt) {
             break;
         }
         x = z;

@@ -133,6 +133,21 @@ pub fn check_rig(
         rep.jacobian_c = rep
             .jacobian_c
             .max(rel_err(&f.jvp_c(c, &dc), &linalg::matvec(&jac, &dc)));
+        // The reduced data term of the target R(c) − r: ‖r‖², Jᵀr and JᵀJ (the value within
+        // its stated round-off).
+        let target = linalg::sub(&rig.eval(c, theta), &r);
+        if let Some(fm) = f.frame_model(&target) {
+            let (val, jr, gn) = fm.model(c);
+            let want = linalg::norm2(&r);
+            let err = ((val - want).abs() - fm.value_roundoff()).max(0.0) / want.max(1e-300);
+            let err2 = (fm.value(c) - val).abs() / want.max(1e-300);
+            rep.jacobian_c = rep.jacobian_c.max(err).max(err2);
+            rep.vjp_c = rep.vjp_c.max(rel_err(&jr, &linalg::matvec_t(&jac, &r)));
+            rep.gram_c = rep.gram_c.max(rel_err(
+                &linalg::to_row_major(&gn),
+                &linalg::to_row_major(&g_ref),
+            ));
+        }
     }
 
     let theta_scale = linalg::norm_inf(theta).max(1.0);

@@ -185,6 +185,35 @@ pub trait FixedRig: Send + Sync {
         let g = self.vjp_c(c, &r);
         (r, g, self.gauss_newton(c))
     }
+    /// The data term of one target reduced to the controls, when the rig has such a form
+    /// (default None): after one pass over the target, ‖R(c) − target‖², (∂R/∂c)ᵀr and the
+    /// Gauss-Newton matrix cost O(n²) each, not O(M·n) ([`FrameModel`]).
+    fn frame_model(&self, target: &[f64]) -> Option<Box<dyn FrameModel + '_>> {
+        let _ = target;
+        None
+    }
+    /// [`frame_model`](Self::frame_model) for several targets, sharing the pass over the
+    /// rig's arrays when the rig can (one matrix product for all). Default: one by one.
+    fn frame_models(&self, targets: &[&[f64]]) -> Option<Vec<Box<dyn FrameModel + '_>>> {
+        targets.iter().map(|t| self.frame_model(t)).collect()
+    }
+    /// Forms now the per-θ part of [`frame_model`](Self::frame_model) that would otherwise be
+    /// formed on its first call (default: nothing). A tracker calls it once before tracking
+    /// frames in parallel, so the work runs with all threads instead of behind a lock.
+    fn prepare_frame_models(&self) {}
+}
+
+/// The least-squares data term ‖R(c) − v‖² of one target v at fixed θ, in a form whose cost
+/// does not depend on the number of outputs M ([`FixedRig::frame_model`]). Equal to the plain
+/// products up to round-off (checked by [`check::check_rig`]).
+pub trait FrameModel: Send + Sync {
+    /// ‖r‖², (∂R/∂c)ᵀr and (∂R/∂c)ᵀ(∂R/∂c) at c (r = R(c) − v).
+    fn model(&self, c: &[f64]) -> (f64, Vec<f64>, Mat<f64>);
+    /// ‖r‖² at c.
+    fn value(&self, c: &[f64]) -> f64;
+    /// An estimate of the absolute round-off of [`value`](Self::value): a reduced form sums
+    /// large terms that cancel, so its value is less exact than a sum of squared residuals.
+    fn value_roundoff(&self) -> f64;
 }
 
 /// Φᵀ G Φ (n×n) for a k×k G and a sparse Φ = ∂φ/∂c given as (activation, control, value)

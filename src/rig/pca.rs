@@ -19,6 +19,7 @@ use crate::error::{Error, Result};
 use faer::Mat;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use std::path::Path;
 
 type M3 = [[f64; 3]; 3];
@@ -680,17 +681,47 @@ struct FixedPca<'a> {
     /// U, column-major 3V×n.
     u: Mat<f64>,
     g0: Mat<f64>,
-    /// G_de for (d, e) in (0,0), (0,1), (0,2), (1,1), (1,2), (2,2).
-    gde: Vec<Mat<f64>>,
+    /// All G_de at once (3n×3n, block (d, e) = G_de): the Gram matrix of [√ω U_0 | √ω U_1 |
+    /// √ω U_2] over the blend zone, U_d = the rows of coordinate d.
+    gde: Mat<f64>,
+    /// The moments of the reduced frame models, formed on the first [`FixedRig::frame_model`].
+    moments: std::sync::OnceLock<Moments>,
 }
 
 /// φ_jaw, u(s), R, ∂R/∂ω and ∂²R/∂ω² of a [`FixedPca`] at s.
 type FixedState = ([f64; 3], Vec<f64>, M3, [M3; 3], [[M3; 3]; 3]);
 
-/// Index of the pair (d, e) in [`FixedPca::gde`].
-fn pair(d: usize, e: usize) -> (usize, bool) {
-    let (a, b, t) = if d <= e { (d, e, false) } else { (e, d, true) };
-    ([0, 1, 2, 0, 3, 4, 0, 0, 5][3 * a + b], t)
+/// The Gram matrix of [√ω U_0 | √ω U_1 | √ω U_2] (3n×3n, block (d, e) = Σᵢ ωᵢ U_idᵀU_ie) over
+/// the vertices where `sqrt_weight(w)` = √ω ≠ 0 (U_d = the rows of coordinate d of U), as one
+/// [`crate::linalg::gram`] (lower triangle, parallel in fixed blocks).
+fn zone_gram(u: &Mat<f64>, wj: &[f64], sqrt_weight: impl Fn(f64) -> f64) -> Mat<f64> {
+    let n = u.ncols();
+    let zone: Vec<usize> = (0..wj.len())
+        .filter(|&i| sqrt_weight(wj[i]) != 0.0)
+        .collect();
+    let rows = Mat::from_fn(zone.len(), 3 * n, |z, col| {
+        let i = zone[z];
+        sqrt_weight(wj[i]) * u[(3 * i + col / n, col % n)]
+    });
+    crate::linalg::gram(&rows)
+}
+
+/// G_de s for all nine (d, e) (index 3d + e) from a [`zone_gram`], times `scale`: for each e,
+/// the e-th block column times s (columns of s's zeros skipped).
+fn zone_mv(g3: &Mat<f64>, s: &[f64], scale: f64) -> Vec<Vec<f64>> {
+    let n = s.len();
+    let mut out = vec![vec![0.0; n]; 9];
+    for e in 0..3 {
+        for (j, &sj) in s.iter().enumerate() {
+            if sj != 0.0 {
+                let col = g3.col_as_slice(e * n + j);
+                for d in 0..3 {
+                    crate::linalg::axpy(scale * sj, &col[d * n..(d + 1) * n], &mut out[3 * d + e]);
+                }
+            }
+        }
+    }
+    out
 }
 
 impl<'a> FixedPca<'a> {
@@ -701,7 +732,28 @@ impl<'a> FixedPca<'a> {
         let b = rig.map(theta);
         let s_mat = faer::MatRef::from_column_major_slice(sb, nv3, k);
         let b_expr = faer::MatRef::from_column_major_slice(b, k3, n).subrows(0, k);
-        let u = s_mat * b_expr;
+        // U = S_expr·B_expr: a sparse map (each semantic control drives a few coefficients)
+        // costs 3V per nonzero, column by column; a dense one is one matrix product.
+        let nnz = (0..n)
+            .map(|j| b[j * k3..j * k3 + k].iter().filter(|&&x| x != 0.0).count())
+            .sum::<usize>();
+        let u = if 4 * nnz <= k * n {
+            let cols: Vec<Vec<f64>> = (0..n)
+                .into_par_iter()
+                .map(|j| {
+                    let mut col = vec![0.0; nv3];
+                    for (kk, &bk) in b[j * k3..j * k3 + k].iter().enumerate() {
+                        if bk != 0.0 {
+                            crate::linalg::axpy(bk, &sb[kk * nv3..(kk + 1) * nv3], &mut col);
+                        }
+                    }
+                    col
+                })
+                .collect();
+            Mat::from_fn(nv3, n, |i, j| cols[j][i])
+        } else {
+            s_mat * b_expr
+        };
         let mut u0 = rig.base.clone();
         for (kk, &g) in rig.offset[..k].iter().enumerate() {
             if g != 0.0 {
@@ -709,23 +761,8 @@ impl<'a> FixedPca<'a> {
             }
         }
         let g0 = crate::linalg::gram(&u);
-        // The blend zone (0 < w < 1): per coordinate d, the rows of U times √ω.
-        let zone: Vec<usize> = (0..rig.wj.len())
-            .filter(|&i| rig.wj[i] > 0.0 && rig.wj[i] < 1.0)
-            .collect();
-        let rows: Vec<Mat<f64>> = (0..3)
-            .map(|d| {
-                Mat::from_fn(zone.len(), n, |z, j| {
-                    let i = zone[z];
-                    let w = rig.wj[i];
-                    (2.0 * w * (1.0 - w)).sqrt() * u[(3 * i + d, j)]
-                })
-            })
-            .collect();
-        let gde = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
-            .iter()
-            .map(|&(d, e)| rows[d].transpose() * &rows[e])
-            .collect();
+        // The blend zone (0 < w < 1), ω = 2w(1 − w).
+        let gde = zone_gram(&u, &rig.wj, |w| (2.0 * w * (1.0 - w)).max(0.0).sqrt());
         FixedPca {
             rig,
             theta,
@@ -733,6 +770,7 @@ impl<'a> FixedPca<'a> {
             u,
             g0,
             gde,
+            moments: std::sync::OnceLock::new(),
         }
     }
     /// φ_jaw, u(s) and the rotation with its first derivatives.
@@ -820,6 +858,383 @@ impl super::FixedRig for FixedPca<'_> {
         let (g, h) = self.products(&st, Some(&r), true);
         (r, g, h)
     }
+    fn frame_model(&self, target: &[f64]) -> Option<Box<dyn super::FrameModel + '_>> {
+        self.frame_models(&[target]).and_then(|mut v| v.pop())
+    }
+    fn frame_models(&self, targets: &[&[f64]]) -> Option<Vec<Box<dyn super::FrameModel + '_>>> {
+        let m = self.moments.get_or_init(|| Moments::new(self));
+        Some(
+            PcaFrame::batch(self, m, targets)
+                .into_iter()
+                .map(|f| Box::new(f) as Box<dyn super::FrameModel>)
+                .collect(),
+        )
+    }
+    fn prepare_frame_models(&self) {
+        self.moments.get_or_init(|| Moments::new(self));
+    }
+}
+
+/// The per-θ half of the reduced frame models of a [`FixedPca`] ([`PcaFrame`]). With
+/// d_i = c0_i + U_i s (c0 = u0 − j: the vertex relative to the jaw joint before the jaw turns,
+/// U_i the vertex's 3 rows of U) and the vertex weights σ_i = w_i(1 − w_i), ρ_i = w_i²:
+///   G^ω_de = Σᵢ ωᵢ U_idᵀU_ie,  π^ω_de = Σᵢ ωᵢ c0_id U_ie,  κ^ω_de = Σᵢ ωᵢ c0_id c0_ie,
+/// so that D^ω_de(s) = Σᵢ ωᵢ d_id d_ie = κ^ω_de + π^ω_deᵀs + sᵀN^ω_de(s) and
+/// N^ω_de(s) = Σᵢ ωᵢ U_idᵀ d_ie = π^ω_ed + G^ω_de s. (G^σ = G_de/2 of [`FixedPca`].)
+struct Moments {
+    /// U's rows of coordinate e (V×n), e = 0, 1, 2: the per-target products.
+    ue: [Mat<f64>; 3],
+    c0: Vec<f64>,
+    /// Σᵢ qᵢ U_iᵀU_i with qᵢ = (1 − wᵢ)² + wᵢ² = 1 − 2σᵢ: G0 − 2 Σ_d G^σ_dd.
+    gq: Mat<f64>,
+    /// Σᵢ qᵢ U_iᵀc0_i and Σᵢ qᵢ‖c0_i‖².
+    pq: Vec<f64>,
+    kq: f64,
+    /// All G^ρ_de ([`zone_gram`] with √ρ = w).
+    gr: Mat<f64>,
+    /// For (d, e) = (0,0), (0,1), (0,2), (1,1), (1,2), (2,2): 2G^σ_dd, and 2(G^σ_de + G^σ_ed)
+    /// for d < e (what Σ_de (R + Rᵀ)_de G^σ_de sums with the weights (R_de + R_ed)/2).
+    gsym: Vec<(usize, usize, Mat<f64>)>,
+    /// π^σ_ed and π^ρ_ed at index 3d + e (the constant of N_de).
+    ps_t: Vec<Vec<f64>>,
+    pr_t: Vec<Vec<f64>>,
+    /// π^σ_de and π^ρ_de at index 3d + e.
+    ps: Vec<Vec<f64>>,
+    pr: Vec<Vec<f64>>,
+    ks: M3,
+    kr: M3,
+}
+
+impl Moments {
+    fn new(f: &FixedPca) -> Self {
+        let rig = f.rig;
+        let (nv, n) = (rig.wj.len(), f.u.ncols());
+        let c0: Vec<f64> = (0..3 * nv).map(|i| f.u0[i] - rig.jaw[i % 3]).collect();
+        let ue: [Mat<f64>; 3] =
+            std::array::from_fn(|e| Mat::from_fn(nv, n, |i, j| f.u[(3 * i + e, j)]));
+        let gr = zone_gram(&f.u, &rig.wj, |w| w);
+        let g = &f.gde;
+        let block = |d: usize, e: usize| g.submatrix(d * n, e * n, n, n).to_owned();
+        let gsym = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+            .iter()
+            .map(|&(d, e)| {
+                let m = if d == e {
+                    block(d, d)
+                } else {
+                    block(d, e) + block(e, d)
+                };
+                (d, e, m)
+            })
+            .collect();
+        let mut gq = f.g0.clone();
+        for d in 0..3 {
+            gq -= block(d, d);
+        }
+        // π: per coordinate e, one product of U_e with the six weighted columns ω c0_d.
+        let wts = |w: f64| [w * (1.0 - w), w * w];
+        let mut ps = vec![Vec::new(); 9];
+        let mut pr = vec![Vec::new(); 9];
+        for e in 0..3 {
+            let cols = Mat::from_fn(nv, 6, |i, col| {
+                wts(rig.wj[i])[col / 3] * c0[3 * i + col % 3]
+            });
+            let p = ue[e].transpose() * &cols;
+            for d in 0..3 {
+                ps[3 * d + e] = p.col_as_slice(d).to_vec();
+                pr[3 * d + e] = p.col_as_slice(3 + d).to_vec();
+            }
+        }
+        let kappa = |t: usize| -> M3 {
+            std::array::from_fn(|d| {
+                std::array::from_fn(|e| {
+                    (0..nv)
+                        .map(|i| wts(rig.wj[i])[t] * c0[3 * i + d] * c0[3 * i + e])
+                        .sum()
+                })
+            })
+        };
+        let transposed = |p: &[Vec<f64>]| -> Vec<Vec<f64>> {
+            (0..9).map(|ix| p[3 * (ix % 3) + ix / 3].clone()).collect()
+        };
+        let qc = Mat::from_fn(3 * nv, 1, |i, _| {
+            let w = rig.wj[i / 3];
+            (1.0 - 2.0 * w * (1.0 - w)) * c0[i]
+        });
+        let pq = (f.u.transpose() * &qc).col_as_slice(0).to_vec();
+        let kq = (0..3 * nv).map(|i| qc[(i, 0)] * c0[i]).sum();
+        let (ks, kr) = (kappa(0), kappa(1));
+        Moments {
+            ue,
+            c0,
+            gq,
+            pq,
+            kq,
+            gr,
+            gsym,
+            ps_t: transposed(&ps),
+            pr_t: transposed(&pr),
+            ps,
+            pr,
+            ks,
+            kr,
+        }
+    }
+}
+
+/// The reduced data term of one target z (relative to the jaw joint, z_i = v_i − j) on a
+/// [`FixedPca`] ([`super::FrameModel`]). With r_i = (1 − w_i) d_i + w_i R d_i − z_i,
+///   ‖r‖² = Σ_d D^q_dd + 2 Σ_de R_de (D^σ_de − T_de) − 2(zᵀc0 + hᵀs) + 2 Σ_d T_dd + ‖z‖²,
+/// T_de(s) = Σᵢ wᵢ z_id d_ie = τ_de + t_deᵀs, h = Uᵀz: the per-target products t_de, h (one
+/// pass over U) are formed here once; everything at s is O(n²). The gradient and the
+/// Gauss-Newton matrix follow from the same moments:
+///   Jᵀr = N^q + Σ_de R_de (N^σ_de + N^σ_ed − t_de) + Σ_a b_a Σ_de ∂R_de/∂φ_a (D^σ_de − T_de)
+///         − h + Σ_d t_dd,
+///   JᵀJ = G^q + Σ_de (R + Rᵀ)_de G^σ_de + X B_jaw + B_jawᵀXᵀ + B_jawᵀ K B_jaw,
+/// X_a = Σ_de (M_a)_de N^σ_de + (RᵀM_a)_de N^ρ_de, K_ab = Σ_de (M_aᵀM_b)_de D^ρ_de,
+/// M_a = ∂R/∂φ_a, b_a = the jaw rows of B.
+struct PcaFrame<'a> {
+    f: &'a FixedPca<'a>,
+    m: &'a Moments,
+    h: Vec<f64>,
+    /// t_de at index 3d + e.
+    t: Vec<Vec<f64>>,
+    tau: M3,
+    zc: f64,
+    zz: f64,
+}
+
+/// What [`PcaFrame`] evaluates at s.
+struct FrameAt {
+    r: M3,
+    d1: [M3; 3],
+    /// N^σ_de and N^ρ_de (N^ρ and D^ρ only with derivatives), index 3d + e.
+    ns: Vec<Vec<f64>>,
+    nr: Vec<Vec<f64>>,
+    ds: M3,
+    dr: M3,
+    tt: M3,
+    /// Σ_d D^q_dd and N^q.
+    dq: f64,
+    nq: Vec<f64>,
+}
+
+impl<'a> PcaFrame<'a> {
+    /// The frame models of several targets: per coordinate e, one matrix product
+    /// U_eᵀ[z_e, w∘z_0, w∘z_1, w∘z_2] over all targets (U read once for the batch).
+    fn batch(f: &'a FixedPca<'a>, m: &'a Moments, targets: &[&[f64]]) -> Vec<Self> {
+        let rig = f.rig;
+        let (nv, n, k) = (rig.wj.len(), f.u.ncols(), targets.len());
+        let z: Vec<Vec<f64>> = targets
+            .iter()
+            .map(|t| (0..3 * nv).map(|i| t[i] - rig.jaw[i % 3]).collect())
+            .collect();
+        let prods: Vec<Mat<f64>> = (0..3)
+            .map(|e| {
+                let zm = Mat::from_fn(nv, 4 * k, |i, col| {
+                    let (t, c) = (col / 4, col % 4);
+                    if c == 0 {
+                        z[t][3 * i + e]
+                    } else {
+                        rig.wj[i] * z[t][3 * i + c - 1]
+                    }
+                });
+                m.ue[e].transpose() * &zm
+            })
+            .collect();
+        z.into_iter()
+            .enumerate()
+            .map(|(t, z)| {
+                let mut h = vec![0.0; n];
+                let mut tv = vec![Vec::new(); 9];
+                for (e, p) in prods.iter().enumerate() {
+                    crate::linalg::axpy(1.0, p.col_as_slice(4 * t), &mut h);
+                    for d in 0..3 {
+                        tv[3 * d + e] = p.col_as_slice(4 * t + 1 + d).to_vec();
+                    }
+                }
+                let mut tau = [[0.0; 3]; 3];
+                for i in 0..nv {
+                    for d in 0..3 {
+                        for e in 0..3 {
+                            tau[d][e] += rig.wj[i] * z[3 * i + d] * m.c0[3 * i + e];
+                        }
+                    }
+                }
+                PcaFrame {
+                    f,
+                    m,
+                    h,
+                    t: tv,
+                    tau,
+                    zc: crate::linalg::dot(&z, &m.c0),
+                    zz: crate::linalg::norm2(&z),
+                }
+            })
+            .collect()
+    }
+
+    /// φ_jaw at s.
+    fn jaw(&self, s: &[f64]) -> [f64; 3] {
+        let rig = self.f.rig;
+        let (k, k3) = (rig.k, rig.k + 3);
+        let b = rig.map(self.f.theta);
+        let mut w = [rig.offset[k], rig.offset[k + 1], rig.offset[k + 2]];
+        for (j, &sj) in s.iter().enumerate() {
+            if sj != 0.0 {
+                for a in 0..3 {
+                    w[a] += sj * b[j * k3 + k + a];
+                }
+            }
+        }
+        w
+    }
+
+    /// The moments at s; N^ρ only when `derivs`.
+    fn at(&self, s: &[f64], derivs: bool) -> FrameAt {
+        let (f, m) = (self.f, self.m);
+        let (r, d1, _) = rodrigues(self.jaw(s));
+        let dot = crate::linalg::dot;
+        // N_de = π_ed + G_de s (G^σ = G_de/2 of the fixed rig).
+        let n_of = |g: &Mat<f64>, p_t: &[Vec<f64>], scale: f64| -> Vec<Vec<f64>> {
+            let mut v = zone_mv(g, s, scale);
+            for (x, p) in v.iter_mut().zip(p_t) {
+                crate::linalg::axpy(1.0, p, x);
+            }
+            v
+        };
+        let ns = n_of(&f.gde, &m.ps_t, 0.5);
+        let moments = |nn: &[Vec<f64>], p: &[Vec<f64>], k: &M3| -> M3 {
+            std::array::from_fn(|d| {
+                std::array::from_fn(|e| k[d][e] + dot(&p[3 * d + e], s) + dot(s, &nn[3 * d + e]))
+            })
+        };
+        let ds = moments(&ns, &m.ps, &m.ks);
+        let (nr, dr) = if derivs {
+            let nr = n_of(&m.gr, &m.pr_t, 1.0);
+            let dr = moments(&nr, &m.pr, &m.kr);
+            (nr, dr)
+        } else {
+            (Vec::new(), [[0.0; 3]; 3])
+        };
+        let tt: M3 = std::array::from_fn(|d| {
+            std::array::from_fn(|e| self.tau[d][e] + dot(&self.t[3 * d + e], s))
+        });
+        let mut nq = crate::linalg::matvec(&m.gq, s);
+        crate::linalg::axpy(1.0, &m.pq, &mut nq);
+        let dq = m.kq + dot(&m.pq, s) + dot(s, &nq);
+        FrameAt {
+            r,
+            d1,
+            ns,
+            nr,
+            ds,
+            dr,
+            tt,
+            dq,
+            nq,
+        }
+    }
+
+    fn value_at(&self, s: &[f64], a: &FrameAt) -> f64 {
+        let mut f = a.dq - 2.0 * (self.zc + crate::linalg::dot(&self.h, s)) + self.zz;
+        for d in 0..3 {
+            f += 2.0 * a.tt[d][d];
+            for e in 0..3 {
+                f += 2.0 * a.r[d][e] * (a.ds[d][e] - a.tt[d][e]);
+            }
+        }
+        f
+    }
+}
+
+impl super::FrameModel for PcaFrame<'_> {
+    fn value(&self, c: &[f64]) -> f64 {
+        self.value_at(c, &self.at(c, false))
+    }
+    fn value_roundoff(&self) -> f64 {
+        let m = self.m;
+        let mut big = self.zz + m.kq.abs() + 2.0 * self.zc.abs();
+        for d in 0..3 {
+            for e in 0..3 {
+                big += 2.0 * (m.ks[d][e].abs() + 2.0 * self.tau[d][e].abs());
+            }
+        }
+        64.0 * f64::EPSILON * big
+    }
+    fn model(&self, c: &[f64]) -> (f64, Vec<f64>, Mat<f64>) {
+        let n = c.len();
+        let a = self.at(c, true);
+        let value = self.value_at(c, &a);
+        let bj = self.f.b_jaw();
+        let r = &a.r;
+        // Jᵀr.
+        let mut g = a.nq.clone();
+        crate::linalg::axpy(-1.0, &self.h, &mut g);
+        for d in 0..3 {
+            crate::linalg::axpy(1.0, &self.t[4 * d], &mut g);
+            for e in 0..3 {
+                let (de, ed) = (3 * d + e, 3 * e + d);
+                for j in 0..n {
+                    g[j] += r[d][e] * (a.ns[de][j] + a.ns[ed][j] - self.t[de][j]);
+                }
+            }
+        }
+        for (ax, b) in bj.iter().enumerate() {
+            let mut coef = 0.0;
+            for d in 0..3 {
+                for e in 0..3 {
+                    coef += a.d1[ax][d][e] * (a.ds[d][e] - a.tt[d][e]);
+                }
+            }
+            crate::linalg::axpy(coef, b, &mut g);
+        }
+        // JᵀJ: G^q + Σ_de (R + Rᵀ)_de G^σ_de, column by column.
+        let mut hm = self.m.gq.clone();
+        for (d, e, gs) in &self.m.gsym {
+            let coef = 0.5 * (r[*d][*e] + r[*e][*d]);
+            for q in 0..n {
+                crate::linalg::axpy(coef, gs.col_as_slice(q), hm.col_as_slice_mut(q));
+            }
+        }
+        if bj.iter().any(|row| row.iter().any(|&x| x != 0.0)) {
+            // X B_jaw + B_jawᵀXᵀ + B_jawᵀ K B_jaw = Σ_a (Y_a b_aᵀ + b_a Y_aᵀ) with
+            // Y_a = X_a + ½ Σ_b K_ab b_b (K symmetric).
+            let tr = |m: &M3| -> M3 { std::array::from_fn(|i| std::array::from_fn(|j| m[j][i])) };
+            let rt = tr(r);
+            let kk: M3 = std::array::from_fn(|p| {
+                std::array::from_fn(|q| {
+                    let mm = mul(&tr(&a.d1[p]), &a.d1[q]);
+                    (0..9)
+                        .map(|ix| mm[ix / 3][ix % 3] * a.dr[ix / 3][ix % 3])
+                        .sum()
+                })
+            });
+            let y: Vec<Vec<f64>> = (0..3)
+                .map(|ax| {
+                    let rm = mul(&rt, &a.d1[ax]);
+                    let mut v = vec![0.0; n];
+                    for d in 0..3 {
+                        for e in 0..3 {
+                            crate::linalg::axpy(a.d1[ax][d][e], &a.ns[3 * d + e], &mut v);
+                            crate::linalg::axpy(rm[d][e], &a.nr[3 * d + e], &mut v);
+                        }
+                    }
+                    for bx in 0..3 {
+                        crate::linalg::axpy(0.5 * kk[ax][bx], &bj[bx], &mut v);
+                    }
+                    v
+                })
+                .collect();
+            for q in 0..n {
+                let col = hm.col_as_slice_mut(q);
+                for ax in 0..3 {
+                    crate::linalg::axpy(bj[ax][q], &y[ax], col);
+                    crate::linalg::axpy(y[ax][q], &bj[ax], col);
+                }
+            }
+        }
+        (value, g, hm)
+    }
 }
 
 impl FixedPca<'_> {
@@ -867,16 +1282,11 @@ impl FixedPca<'_> {
         let mut h = self.g0.clone();
         for p in 0..n {
             for q in 0..n {
-                let mut s = t * (self.gde[0][(p, q)] + self.gde[3][(p, q)] + self.gde[5][(p, q)]);
+                let g = &self.gde;
+                let mut s = t * (g[(p, q)] + g[(n + p, n + q)] + g[(2 * n + p, 2 * n + q)]);
                 for d in 0..3 {
                     for e in 0..3 {
-                        let (ix, tr) = pair(d, e);
-                        let gv = if tr {
-                            self.gde[ix][(q, p)]
-                        } else {
-                            self.gde[ix][(p, q)]
-                        };
-                        s -= w[d] * w[e] * gv;
+                        s -= w[d] * w[e] * g[(d * n + p, e * n + q)];
                     }
                 }
                 h[(p, q)] -= bt * s;
@@ -1000,7 +1410,6 @@ impl Rig for PcaRig {
         self.skin_into(&st.u, &st.r, out);
     }
     fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        use rayon::prelude::*;
         let st = self.state(c, theta);
         let b = self.map(theta);
         let sb = self.expr_basis(theta);

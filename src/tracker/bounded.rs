@@ -15,14 +15,14 @@
 //! rule, and the adjoint uses the same Hessian.
 
 use super::{
-    check_target, stationarity_vjp, Differentiability, PreparedTracker, Reusable, TrackRequest,
-    TrackResult, Tracker,
+    check_target, stationarity_vjp, Differentiability, PreparedTracker, Reusable, TargetBatch,
+    TrackRequest, TrackResult, Tracker,
 };
 use crate::error::Result;
 use crate::linalg;
 use crate::optim::lm::{projected_lm, GaussNewtonProblem, LmOptions};
 use crate::optim::qp::{self, QpOptions, VarState};
-use crate::rig::{FixedRig, ParamSubset, Rig};
+use crate::rig::{FixedRig, FrameModel, ParamSubset, Rig};
 use faer::Mat;
 use rayon::prelude::*;
 
@@ -102,6 +102,9 @@ impl Tracker for BoundedTracker {
             Some(_) => None,
             None => rig.fix_theta(theta),
         };
+        if let Some(f) = &fixed {
+            f.prepare_frame_models();
+        }
         Ok(Box::new(Prepared {
             rig,
             theta,
@@ -220,14 +223,22 @@ struct Lsq<'a> {
     prior: Option<super::Prior<'a>>,
     /// The rig at this θ, when it offers one: JᵀJ and Jᵀr without a dense M×n Jacobian.
     fixed: Option<&'a dyn FixedRig>,
+    /// The target's data term reduced to the controls, when the fixed rig has one: then no
+    /// step reads the M outputs.
+    frame: Option<&'a dyn FrameModel>,
 }
 
 impl Lsq<'_> {
-    fn eval(&self, c: &[f64]) -> Vec<f64> {
-        match self.fixed {
+    /// ‖R(c) − v‖².
+    fn data(&self, c: &[f64]) -> f64 {
+        if let Some(fm) = self.frame {
+            return fm.value(c);
+        }
+        let v = match self.fixed {
             Some(f) => f.eval(c),
             None => self.rig.eval(c, self.theta),
-        }
+        };
+        linalg::norm2(&linalg::sub(&v, self.target))
     }
 }
 
@@ -241,12 +252,20 @@ fn gauss_newton(rig: &dyn Rig, c: &[f64], theta: &[f64], fixed: Option<&dyn Fixe
 
 impl GaussNewtonProblem for Lsq<'_> {
     fn model(&mut self, x: &[f64]) -> Result<(f64, Vec<f64>, Mat<f64>)> {
-        let (r, jr, mut h) = match self.fixed {
-            Some(f) => f.residual_model(x, self.target),
-            None => {
-                let r = linalg::sub(&self.eval(x), self.target);
+        let (rr, jr, mut h) = match (self.frame, self.fixed) {
+            (Some(fm), _) => fm.model(x),
+            (None, Some(f)) => {
+                let (r, jr, h) = f.residual_model(x, self.target);
+                (linalg::norm2(&r), jr, h)
+            }
+            (None, None) => {
+                let r = linalg::sub(&self.rig.eval(x, self.theta), self.target);
                 let jr = self.rig.vjp_c(x, self.theta, &r);
-                (r, jr, gauss_newton(self.rig, x, self.theta, None))
+                (
+                    linalg::norm2(&r),
+                    jr,
+                    gauss_newton(self.rig, x, self.theta, None),
+                )
             }
         };
         let g: Vec<f64> = jr.iter().map(|v| 2.0 * self.inv_n * v).collect();
@@ -256,7 +275,7 @@ impl GaussNewtonProblem for Lsq<'_> {
                 h[(i, j)] *= s;
             }
         }
-        let mut f = self.inv_n * linalg::norm2(&r);
+        let mut f = self.inv_n * rr;
         let mut g = g;
         if let Some(p) = &self.prior {
             f += p.value(x);
@@ -268,19 +287,54 @@ impl GaussNewtonProblem for Lsq<'_> {
         Ok((f, g, h))
     }
     fn value(&mut self, x: &[f64]) -> Result<f64> {
-        let r = linalg::sub(&self.eval(x), self.target);
-        Ok(self.inv_n * linalg::norm2(&r) + self.prior.map_or(0.0, |p| p.value(x)))
+        Ok(self.inv_n * self.data(x) + self.prior.map_or(0.0, |p| p.value(x)))
+    }
+    fn value_roundoff(&self) -> f64 {
+        self.frame
+            .map_or(0.0, |fm| self.inv_n * fm.value_roundoff())
     }
 }
 
 impl PreparedTracker for Prepared<'_> {
     fn track(&self, req: &TrackRequest) -> Result<TrackResult> {
         check_target(self.rig, req.target)?;
-        let h = self
-            .affine
-            .as_ref()
-            .map(|a| Self::linear_terms(a, &[req.target]).remove(0));
-        self.solve(req, h)
+        self.solve(req, None, None)
+    }
+
+    /// Jᵀ(v − R(0)) for all targets in one product (affine rigs), or all reduced frame models
+    /// at once (rigs that have them).
+    fn batch<'b>(&'b self, targets: &[&'b [f64]]) -> Option<Box<dyn TargetBatch + 'b>> {
+        let usable: Vec<bool> = targets
+            .iter()
+            .map(|t| check_target(self.rig, t).is_ok())
+            .collect();
+        let ok: Vec<&[f64]> = targets
+            .iter()
+            .zip(&usable)
+            .filter(|(_, &u)| u)
+            .map(|(t, _)| *t)
+            .collect();
+        let fresh: Vec<Pre<'b>> = match (&self.affine, &self.fixed) {
+            (Some(a), _) => Self::linear_terms(a, &ok)
+                .into_iter()
+                .map(Pre::Linear)
+                .collect(),
+            (None, Some(f)) => f.frame_models(&ok)?.into_iter().map(Pre::Frame).collect(),
+            (None, None) => return None,
+        };
+        let mut fresh = fresh.into_iter();
+        let pre = usable
+            .iter()
+            .map(|&u| match u {
+                true => fresh.next().unwrap_or(Pre::None),
+                false => Pre::None,
+            })
+            .collect();
+        Some(Box::new(Batch {
+            prep: self,
+            targets: targets.to_vec(),
+            pre,
+        }))
     }
 
     fn into_reusable(self: Box<Self>) -> Option<Reusable> {
@@ -292,13 +346,13 @@ impl PreparedTracker for Prepared<'_> {
             check_target(self.rig, r.target)?;
         }
         let Some(a) = &self.affine else {
-            return reqs.par_iter().map(|r| self.solve(r, None)).collect();
+            return reqs.par_iter().map(|r| self.solve(r, None, None)).collect();
         };
         let targets: Vec<&[f64]> = reqs.iter().map(|r| r.target).collect();
         let hs = Self::linear_terms(a, &targets);
         reqs.par_iter()
             .zip(hs)
-            .map(|(r, h)| self.solve(r, Some(h)))
+            .map(|(r, h)| self.solve(r, Some(h), None))
             .collect()
     }
 
@@ -320,10 +374,59 @@ impl PreparedTracker for Prepared<'_> {
     }
 }
 
+/// What a [`Batch`] formed for one target.
+enum Pre<'a> {
+    /// Jᵀ(v − R(0)) (affine rigs).
+    Linear(Vec<f64>),
+    /// The reduced data term.
+    Frame(Box<dyn FrameModel + 'a>),
+    /// Nothing (the target is tracked, and fails, as a plain request).
+    None,
+}
+
+/// The bounded tracker's [`TargetBatch`].
+struct Batch<'a> {
+    prep: &'a Prepared<'a>,
+    targets: Vec<&'a [f64]>,
+    pre: Vec<Pre<'a>>,
+}
+
+impl TargetBatch for Batch<'_> {
+    fn track(
+        &self,
+        i: usize,
+        warm: Option<&[f64]>,
+        prior: Option<super::Prior>,
+    ) -> Result<TrackResult> {
+        let req = TrackRequest {
+            target: self.targets[i],
+            warm,
+            free: None,
+            prior,
+        };
+        match &self.pre[i] {
+            Pre::Linear(h) => self.prep.solve(&req, Some(h.clone()), None),
+            Pre::Frame(f) => self.prep.solve(&req, None, Some(f.as_ref())),
+            Pre::None => self.prep.track(&req),
+        }
+    }
+}
+
 impl Prepared<'_> {
-    /// Solves one checked request; `h` = Jᵀ(v − R(0)) for affine rigs.
-    fn solve(&self, req: &TrackRequest, h: Option<Vec<f64>>) -> Result<TrackResult> {
+    /// Solves one checked request; `h` = Jᵀ(v − R(0)) for affine rigs (formed here when
+    /// None), `frame` the target's reduced data term for other rigs (formed here when None and
+    /// the rig has one).
+    fn solve(
+        &self,
+        req: &TrackRequest,
+        h: Option<Vec<f64>>,
+        frame: Option<&dyn FrameModel>,
+    ) -> Result<TrackResult> {
         super::check_prior(self.rig, req.prior.as_ref())?;
+        let h = match (&self.affine, h) {
+            (Some(a), None) => Some(Self::linear_terms(a, &[req.target]).remove(0)),
+            (_, h) => h,
+        };
         let n = self.rig.n_controls();
         let inv_n = 1.0 / self.rig.n_points() as f64;
         let (l, u) = self.box_bounds(req.free);
@@ -388,6 +491,10 @@ impl Prepared<'_> {
                 })
             }
             _ => {
+                let own = match frame {
+                    Some(_) => None,
+                    None => self.fixed.as_ref().and_then(|f| f.frame_model(req.target)),
+                };
                 let mut p = Lsq {
                     rig: self.rig,
                     theta: self.theta,
@@ -395,6 +502,7 @@ impl Prepared<'_> {
                     inv_n,
                     prior: req.prior,
                     fixed: self.fixed.as_deref(),
+                    frame: frame.or(own.as_deref()),
                 };
                 let o = LmOptions {
                     kkt_tol: self.opts.kkt_tol * 10.0,

@@ -182,6 +182,14 @@ pub trait PreparedTracker: Send + Sync {
     fn track_many(&self, reqs: &[TrackRequest]) -> Result<Vec<TrackResult>> {
         reqs.par_iter().map(|r| self.track(r)).collect()
     }
+    /// Reads `targets` together for tracking them one by one later ([`TargetBatch`]), when
+    /// the tracker has per-target work worth sharing (default None: track each request).
+    /// Targets it cannot use (wrong length, not finite) are tracked, and fail, as in
+    /// [`track`](Self::track).
+    fn batch<'b>(&'b self, targets: &[&'b [f64]]) -> Option<Box<dyn TargetBatch + 'b>> {
+        let _ = targets;
+        None
+    }
     /// (∂T/∂θ)ᵀw exactly, when the tracker is differentiable; `None` otherwise. Restricted to
     /// `subset` (packed) when given.
     fn tracker_vjp(
@@ -212,6 +220,17 @@ pub trait PreparedTracker: Send + Sync {
             out
         }))
     }
+}
+
+/// Targets a prepared tracker has read together ([`PreparedTracker::batch`]): what depends on
+/// the target alone — Jᵀ(v − R(0)) of an affine rig, a rig's reduced frame model
+/// ([`crate::rig::FrameModel`]) — is formed for all of them in one pass over the rig's large
+/// arrays instead of one pass per target. A sequence still tracks its frames in order, each
+/// warm-started from the previous answer. Results depend on the batch's targets, not on the
+/// thread count.
+pub trait TargetBatch: Sync {
+    /// Tracks target `i` of the batch with the rest of a request (warm start, prior).
+    fn track(&self, i: usize, warm: Option<&[f64]>, prior: Option<Prior>) -> Result<TrackResult>;
 }
 
 /// The filtered tracker output T_H = H·T (Section 5.2): zero every control outside `keep`.
