@@ -25,10 +25,10 @@
 
 use crate::error::{Error, Result};
 use crate::expressions::ResolvedSet;
-use crate::implicit::{broyden, implicit_gradient, Dvhat, ImplicitOptions};
+use crate::implicit::{broyden, implicit_adjoint, implicit_gradient, Dvhat, ImplicitOptions};
 use crate::linalg;
 use crate::optim::{self, IterInfo, Method, SgdOptions, StopReason, StopRule};
-use crate::rig::{FixedRig, ParamSubset, Rig};
+use crate::rig::{FixedRig, PairTerm, ParamSubset, Rig};
 use crate::tracker::{filter, Differentiability, TrackRequest, Tracker};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -266,6 +266,13 @@ struct Variant {
     opts: StageOptions,
 }
 
+/// One expression's gradient: packed on its subset, or the pieces of the tracker's exact
+/// adjoint whose θ-product is formed with the other expressions' ([`Rig::vjp_theta_pair_sum`]).
+enum Grad {
+    Packed(ParamSubset, Vec<f64>),
+    Adjoint(ParamSubset, Vec<f64>, crate::tracker::Adjoint),
+}
+
 impl Problem<'_> {
     fn errors(&self, theta_t: &[f64], names: &[String]) -> Result<ControlErrors> {
         let prep = self.tracker.prepare(self.rig, theta_t)?;
@@ -360,7 +367,7 @@ impl Problem<'_> {
                 })
                 .collect();
             let tracked = prep.track_many(&reqs)?;
-            let parts: Vec<Result<(f64, ParamSubset, Vec<f64>)>> = (0..self.captures.len())
+            let parts: Vec<Result<(f64, Grad)>> = (0..self.captures.len())
                 .into_par_iter()
                 .map(|k| {
                     let keep = &v.keep[k];
@@ -403,6 +410,13 @@ impl Problem<'_> {
                         Some(keep.as_slice())
                     };
                     let io = ImplicitOptions::default();
+                    if self.dvhat == DvhatMode::Exact && !sub.is_empty() {
+                        // The θ-products of all expressions are formed together below.
+                        if let Some(a) = implicit_adjoint(prep.as_ref(), req, res, &dl_dc, keep_opt)
+                        {
+                            return Ok((loss, Grad::Adjoint(sub, res.controls.clone(), a?)));
+                        }
+                    }
                     let (gk, sub) = match self.dvhat {
                         DvhatMode::Exact | DvhatMode::ExactInverse => {
                             let dv = if self.dvhat == DvhatMode::Exact {
@@ -478,7 +492,7 @@ impl Problem<'_> {
                             )
                         }
                     };
-                    Ok((loss, sub, gk))
+                    Ok((loss, Grad::Packed(sub, gk)))
                 })
                 .collect();
             reuse = prep.into_reusable();
@@ -487,13 +501,34 @@ impl Problem<'_> {
             g.iter_mut().for_each(|x| *x = 0.0);
             let mut loss = 0.0;
             let inv_k = 1.0 / self.captures.len() as f64;
+            let mut adjoints = Vec::new();
             for p in parts {
                 // Into the coordinates of `train`, touching only the expression's subset (in
                 // expression order, so the sum does not depend on the thread count).
-                let (l, sub, gk) = p?;
+                let (l, grad) = p?;
                 loss += inv_k * l;
-                sub.add_packed_into(&gk, inv_k, &train, g);
+                match grad {
+                    Grad::Packed(sub, gk) => sub.add_packed_into(&gk, inv_k, &train, g),
+                    Grad::Adjoint(sub, c, a) => {
+                        if !a.is_zero() {
+                            adjoints.push((sub, c, a));
+                        }
+                    }
+                }
             }
+            // (∂T/∂θ)ᵀ∂ℓ/∂c = −vjp_theta_pair(c, θ, Jy, y, r) per expression: all at once.
+            let terms: Vec<PairTerm> = adjoints
+                .iter()
+                .map(|(sub, c, a)| PairTerm {
+                    c,
+                    lambda: &a.jy,
+                    y: &a.y,
+                    r: &a.r,
+                    subset: sub,
+                    alpha: -inv_k,
+                })
+                .collect();
+            self.rig.vjp_theta_pair_sum(theta, &terms, &train, g);
             for i in 0..x.len() {
                 let d = x[i] - x_r[i];
                 loss += v.opts.gamma_eps * d * d;

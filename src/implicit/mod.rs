@@ -97,16 +97,7 @@ pub fn implicit_gradient(
         return Ok(Vec::new());
     }
     let (rig, theta, c) = (tracker.rig(), tracker.theta(), &result.controls);
-    let mut moving = result.moving();
-    let mut g = dl_dc.to_vec();
-    if let Some(k) = keep {
-        for i in 0..g.len() {
-            if !k[i] {
-                g[i] = 0.0;
-                moving[i] = false;
-            }
-        }
-    }
+    let (g, moving) = filtered(result, dl_dc, keep);
     if let Dvhat::Exact = dvhat {
         return tracker.tracker_vjp(req, result, &g, subset).unwrap_or_else(|| {
             Err(Error::invalid(
@@ -129,6 +120,37 @@ pub fn implicit_gradient(
         linalg::axpy(1.0, &corr, &mut grad);
     }
     Ok(grad)
+}
+
+/// ∂ℓ/∂c and the moving controls under the filter H (`keep`): outside it both are off.
+fn filtered(result: &TrackResult, dl_dc: &[f64], keep: Option<&[bool]>) -> (Vec<f64>, Vec<bool>) {
+    let mut moving = result.moving();
+    let mut g = dl_dc.to_vec();
+    if let Some(k) = keep {
+        for i in 0..g.len() {
+            if !k[i] {
+                g[i] = 0.0;
+                moving[i] = false;
+            }
+        }
+    }
+    (g, moving)
+}
+
+/// The exact branch of [`implicit_gradient`] before its θ-product: the tracker's
+/// [`Adjoint`](crate::tracker::Adjoint) for the filtered ∂ℓ/∂c, so that
+/// (∂T_H/∂θ)ᵀ∂ℓ/∂c = −vjp_theta_pair(c, θ, Jy, y, r). Callers that sum many expressions form
+/// all the θ-products together ([`crate::rig::Rig::vjp_theta_pair_sum`]). None when the
+/// tracker's derivative is not a stationarity adjoint.
+pub fn implicit_adjoint(
+    tracker: &dyn PreparedTracker,
+    req: &TrackRequest,
+    result: &TrackResult,
+    dl_dc: &[f64],
+    keep: Option<&[bool]>,
+) -> Option<Result<crate::tracker::Adjoint>> {
+    let (g, _) = filtered(result, dl_dc, keep);
+    tracker.tracker_adjoint(req, result, &g)
 }
 
 /// Eq. 36b with an explicit (∂v̂/∂θ)ᵀλ: −(∂R/∂θ)ᵀλ + (∂v̂/∂θ)ᵀλ, using the tracker's exact

@@ -237,16 +237,17 @@ pub fn minimize(
     };
     let reason;
     let mut iterations = 0;
+    let mut grad_inf = linalg::norm_inf(&st.g);
     if !observer.observe(&IterInfo {
         iter: 0,
         value: st.f,
-        grad_inf: linalg::norm_inf(&st.g),
+        grad_inf,
         best_value: best_f,
     }) {
         reason = StopReason::Interrupted;
     } else {
         loop {
-            if linalg::norm_inf(&st.g) <= stop.grad_tol {
+            if grad_inf <= stop.grad_tol {
                 reason = StopReason::GradTol;
                 break;
             }
@@ -261,21 +262,30 @@ pub fn minimize(
             let f_prev = st.f;
             let outcome = match (method, lb.as_mut()) {
                 (Method::Sgd(o), _) => {
-                    let (x_prev, f_prev, g_prev) = (st.x.clone(), st.f, st.g.clone());
-                    for i in 0..n {
-                        momentum_buf[i] = o.momentum * momentum_buf[i] + st.g[i];
-                        st.x[i] -= lr * momentum_buf[i];
+                    // The previous iterate is kept only when a step may be undone; the gradient
+                    // buffer is reused (fine-tuning runs this on millions of parameters).
+                    let undo = o.backtrack.then(|| (st.x.clone(), st.f, st.g.clone()));
+                    if o.momentum == 0.0 {
+                        linalg::axpy(-lr, &st.g, &mut st.x);
+                    } else {
+                        for i in 0..n {
+                            momentum_buf[i] = o.momentum * momentum_buf[i] + st.g[i];
+                            st.x[i] -= lr * momentum_buf[i];
+                        }
                     }
-                    let mut g = vec![0.0; n];
-                    let x = st.x.clone();
-                    st.f = st.eval(obj, &x, &mut g)?;
+                    let mut g = std::mem::take(&mut st.g);
+                    g.iter_mut().for_each(|v| *v = 0.0);
+                    st.evaluations += 1;
+                    st.f = obj.value_grad(&st.x, &mut g)?;
                     st.g = g;
-                    if o.backtrack && (st.f > f_prev || st.f.is_nan()) {
-                        st.x = x_prev;
-                        st.f = f_prev;
-                        st.g = g_prev;
-                        momentum_buf.iter_mut().for_each(|m| *m = 0.0);
-                        lr *= 0.5;
+                    if let Some((x_prev, f_prev, g_prev)) = undo {
+                        if st.f > f_prev || st.f.is_nan() {
+                            st.x = x_prev;
+                            st.f = f_prev;
+                            st.g = g_prev;
+                            momentum_buf.iter_mut().for_each(|m| *m = 0.0);
+                            lr *= 0.5;
+                        }
                     }
                     StepOutcome::Moved
                 }
@@ -287,7 +297,17 @@ pub fn minimize(
                 reason = StopReason::LineSearchFailed;
                 break;
             }
-            if !st.f.is_finite() || st.g.iter().any(|v| !v.is_finite()) {
+            // One pass for finiteness and max |∇f|.
+            let mut finite = st.f.is_finite();
+            grad_inf = 0.0;
+            for v in &st.g {
+                if v.is_finite() {
+                    grad_inf = grad_inf.max(v.abs());
+                } else {
+                    finite = false;
+                }
+            }
+            if !finite {
                 reason = StopReason::NotFinite;
                 break;
             }
@@ -296,14 +316,14 @@ pub fn minimize(
                 best_f = st.f;
                 best_x.clone_from(&st.x);
             }
-            if linalg::norm_inf(&st.x) > stop.max_x_norm {
+            if stop.max_x_norm.is_finite() && linalg::norm_inf(&st.x) > stop.max_x_norm {
                 reason = StopReason::Diverged;
                 break;
             }
             if !observer.observe(&IterInfo {
                 iter: iterations,
                 value: st.f,
-                grad_inf: linalg::norm_inf(&st.g),
+                grad_inf,
                 best_value: best_f,
             }) {
                 reason = StopReason::Interrupted;

@@ -377,6 +377,31 @@ impl BlendshapeRig {
         }
         out
     }
+    /// out[e] += a·x[i(e)] + b·y[i(e)] over the column-local θ entries `entries` of column k
+    /// (entry e is coordinate e mod 3 of support vertex e / 3).
+    #[allow(clippy::too_many_arguments)]
+    fn accumulate_entries(
+        &self,
+        k: usize,
+        (a, x): (f64, &[f64]),
+        (b, y): (f64, &[f64]),
+        entries: std::ops::Range<usize>,
+        out: &mut [f64],
+    ) {
+        match &self.columns[k].support {
+            None => {
+                for e in entries {
+                    out[e] += a * x[e] + b * y[e];
+                }
+            }
+            Some(s) => {
+                for e in entries {
+                    let i = 3 * s[e / 3] as usize + e % 3;
+                    out[e] += a * x[i] + b * y[i];
+                }
+            }
+        }
+    }
     /// Column activations a_k(c) (the weights of (∂R/∂θ)ᵀλ).
     fn activations(&self, c: &[f64]) -> Vec<f64> {
         (0..self.columns.len())
@@ -550,6 +575,67 @@ impl Rig for BlendshapeRig {
     ) -> Vec<f64> {
         let (a, dy) = (self.activations(c), self.dactivations_y(c, y));
         self.column_weighted_gather(&[(&a, lambda), (&dy, r)], subset)
+    }
+    /// Per column (in parallel; each column's entries of `out` are its own): Σ_t α_t (a_k(c_t)
+    /// λ_t + ∂a_k·y_t r_t) on its support, the terms in order. One pass over θ for all terms,
+    /// instead of one packed vector per term summed afterwards.
+    fn vjp_theta_pair_sum(
+        &self,
+        _theta: &[f64],
+        terms: &[super::PairTerm<'_>],
+        to: &ParamSubset,
+        out: &mut [f64],
+    ) {
+        let weights: Vec<(Vec<f64>, Vec<f64>)> = terms
+            .par_iter()
+            .map(|t| (self.activations(t.c), self.dactivations_y(t.c, t.y)))
+            .collect();
+        type Part = (std::ops::Range<usize>, usize);
+        // The columns `to` meets, in θ order: their entries of `out` are disjoint spans in the
+        // same order, so `out` splits into one slice per column.
+        let mut cols: Vec<(usize, std::ops::Range<usize>, Vec<Part>)> = (0..self.columns.len())
+            .filter_map(|k| {
+                let range = self.column_range(k);
+                let parts: Vec<Part> = to.overlaps(range.clone()).collect();
+                (!parts.is_empty()).then_some((k, range, parts))
+            })
+            .collect();
+        cols.sort_by_key(|c| c.1.start);
+        let mut jobs = Vec::with_capacity(cols.len());
+        let mut rest: &mut [f64] = out;
+        let mut pos = 0;
+        for (k, range, parts) in &cols {
+            let lo = parts[0].1;
+            let last = parts.last().expect("nonempty");
+            let hi = last.1 + last.0.len();
+            let (_, tail) = std::mem::take(&mut rest).split_at_mut(lo - pos);
+            let (span, tail) = tail.split_at_mut(hi - lo);
+            rest = tail;
+            pos = hi;
+            jobs.push((*k, range.clone(), parts, lo, span));
+        }
+        jobs.into_par_iter()
+            .for_each(|(k, range, parts, lo, span)| {
+                let mut col = vec![0.0; range.len()];
+                let mut any = false;
+                for (t, (a, dy)) in terms.iter().zip(&weights) {
+                    let (wa, wb) = (t.alpha * a[k], t.alpha * dy[k]);
+                    if wa == 0.0 && wb == 0.0 {
+                        continue;
+                    }
+                    for (sr, _) in t.subset.overlaps(range.clone()) {
+                        let entries = sr.start - range.start..sr.end - range.start;
+                        self.accumulate_entries(k, (wa, t.lambda), (wb, t.r), entries, &mut col);
+                        any = true;
+                    }
+                }
+                if any {
+                    for (part, off) in parts {
+                        let src = &col[part.start - range.start..part.end - range.start];
+                        linalg::axpy(1.0, src, &mut span[off - lo..off - lo + part.len()]);
+                    }
+                }
+            });
     }
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
         let n = self.names.len();

@@ -197,6 +197,42 @@ pub fn check_rig(
         rep.subset = rep.subset.max(rel_err(&packed, &cut.gather(&vjp)));
         let packed = rig.vjp_theta_mixed(c, theta, &y, &lam, Some(&cut));
         rep.subset = rep.subset.max(rel_err(&packed, &cut.gather(&mixed)));
+        // The sum of pair products (two terms at other controls, one on the cutting subset)
+        // into a third subset, against the terms one by one.
+        let c2: Vec<f64> = c.iter().map(|v| 0.5 * v).collect();
+        let (lam2, y2, r2) = (randv(&mut rng, m), randv(&mut rng, n), randv(&mut rng, m));
+        let full = ParamSubset::from_blocks(std::iter::once(0..p).collect());
+        let terms = [
+            super::PairTerm {
+                c,
+                lambda: &lam,
+                y: &y,
+                r: &lam,
+                subset: &sub,
+                alpha: 0.7,
+            },
+            super::PairTerm {
+                c: &c2,
+                lambda: &lam2,
+                y: &y2,
+                r: &r2,
+                subset: &cut,
+                alpha: -1.3,
+            },
+        ];
+        let to = ParamSubset::from_blocks(
+            std::iter::once(p / 5..(4 * p / 5).max(p / 5 + 1).min(p)).collect(),
+        );
+        for target in [&to, &full] {
+            let mut want = vec![0.0; target.len()];
+            for t in &terms {
+                let g = rig.vjp_theta_pair(t.c, theta, t.lambda, t.y, t.r, Some(t.subset));
+                t.subset.add_packed_into(&g, t.alpha, target, &mut want);
+            }
+            let mut got = vec![0.0; target.len()];
+            rig.vjp_theta_pair_sum(theta, &terms, target, &mut got);
+            rep.subset = rep.subset.max(rel_err(&got, &want));
+        }
     }
 
     // Residual Hessian: d/dc [J(c)ᵀ r] with r fixed.

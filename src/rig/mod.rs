@@ -161,6 +161,23 @@ impl ParamSubset {
     }
 }
 
+/// One term of [`Rig::vjp_theta_pair_sum`]: α · (vjp_theta_pair(c, θ, λ, y, r) on `subset`).
+#[derive(Clone, Copy, Debug)]
+pub struct PairTerm<'a> {
+    /// Controls.
+    pub c: &'a [f64],
+    /// λ (length M) of (∂R/∂θ)ᵀλ.
+    pub lambda: &'a [f64],
+    /// y (length n) and r (length M) of ∂/∂θ[rᵀ(∂R/∂c)y].
+    pub y: &'a [f64],
+    /// See `y`.
+    pub r: &'a [f64],
+    /// The parameters the term is restricted to.
+    pub subset: &'a ParamSubset,
+    /// Its weight.
+    pub alpha: f64,
+}
+
 /// A rig at one fixed θ ([`Rig::fix_theta`]): the products a tracker's inner loop needs, each
 /// equal to the rig's own at that θ (checked by [`check::check_rig`]).
 pub trait FixedRig: Send + Sync {
@@ -437,6 +454,24 @@ pub trait Rig: Send + Sync {
             *o += m;
         }
         out
+    }
+    /// Σ_t α_t · [`vjp_theta_pair`](Rig::vjp_theta_pair)(c_t, θ, λ_t, y_t, r_t) on subset_t,
+    /// added into `out` (packed on `to`; entries of a subset_t outside `to` are dropped): the
+    /// sum of many tracker adjoints, e.g. fine-tuning's mean over expressions (Eq. 35/36b).
+    /// Default: term by term, in order. A rig may form all terms in one pass over θ instead
+    /// (blendshape rigs: per column, every expression at once, columns in parallel); the
+    /// result must not depend on the thread count.
+    fn vjp_theta_pair_sum(
+        &self,
+        theta: &[f64],
+        terms: &[PairTerm<'_>],
+        to: &ParamSubset,
+        out: &mut [f64],
+    ) {
+        for t in terms {
+            let g = self.vjp_theta_pair(t.c, theta, t.lambda, t.y, t.r, Some(t.subset));
+            t.subset.add_packed_into(&g, t.alpha, to, out);
+        }
     }
     /// Σ_m r_m ∇²_c R_m (n×n): the residual-curvature part of the tracker's Hessian.
     /// Zero for rigs affine in c.

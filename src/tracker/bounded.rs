@@ -15,8 +15,8 @@
 //! rule, and the adjoint uses the same Hessian.
 
 use super::{
-    check_target, stationarity_vjp, Differentiability, PreparedTracker, Reusable, TargetBatch,
-    TrackRequest, TrackResult, Tracker,
+    check_target, stationarity_adjoint, stationarity_vjp, Adjoint, Differentiability,
+    PreparedTracker, Reusable, TargetBatch, TrackRequest, TrackResult, Tracker,
 };
 use crate::error::Result;
 use crate::linalg;
@@ -370,7 +370,37 @@ impl PreparedTracker for Prepared<'_> {
         w: &[f64],
         subset: Option<&ParamSubset>,
     ) -> Option<Result<Vec<f64>>> {
-        Some(Ok(self.vjp(req, result, w, subset)))
+        let (c, r, hess) = self.adjoint_system(req, result);
+        Some(Ok(stationarity_vjp(
+            self.rig,
+            self.theta,
+            c,
+            &r,
+            &hess,
+            &result.moving(),
+            w,
+            subset,
+            self.fixed.as_deref(),
+        )))
+    }
+
+    fn tracker_adjoint(
+        &self,
+        req: &TrackRequest,
+        result: &TrackResult,
+        w: &[f64],
+    ) -> Option<Result<Adjoint>> {
+        let (c, r, hess) = self.adjoint_system(req, result);
+        Some(Ok(stationarity_adjoint(
+            self.rig,
+            self.theta,
+            c,
+            r,
+            &hess,
+            &result.moving(),
+            w,
+            self.fixed.as_deref(),
+        )))
     }
 }
 
@@ -526,14 +556,12 @@ impl Prepared<'_> {
         }
     }
 
-    /// (∂T/∂θ)ᵀw (the exact adjoint, [`stationarity_vjp`]).
-    fn vjp(
+    /// The controls, residual and Hessian of the exact adjoint ([`stationarity_vjp`]).
+    fn adjoint_system<'r>(
         &self,
         req: &TrackRequest,
-        result: &TrackResult,
-        w: &[f64],
-        subset: Option<&ParamSubset>,
-    ) -> Vec<f64> {
+        result: &'r TrackResult,
+    ) -> (&'r [f64], Vec<f64>, Mat<f64>) {
         let c = &result.controls;
         let fixed = self.fixed.as_deref();
         let v = match fixed {
@@ -567,17 +595,7 @@ impl Prepared<'_> {
         for i in 0..hess.nrows() {
             hess[(i, i)] += 1e-13 * dmax;
         }
-        stationarity_vjp(
-            self.rig,
-            self.theta,
-            c,
-            &r,
-            &hess,
-            &result.moving(),
-            w,
-            subset,
-            fixed,
-        )
+        (c, r, hess)
     }
 }
 

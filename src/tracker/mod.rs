@@ -202,6 +202,19 @@ pub trait PreparedTracker: Send + Sync {
         let _ = (req, result, w, subset);
         None
     }
+    /// The pieces of the exact adjoint for `w` ([`Adjoint`]), when the tracker's derivative is a
+    /// stationarity adjoint (default None): a caller summing many adjoints forms their
+    /// θ-products in one pass ([`Rig::vjp_theta_pair_sum`]). Then
+    /// [`tracker_vjp`](Self::tracker_vjp) equals −vjp_theta_pair(c, θ, Jy, y, r).
+    fn tracker_adjoint(
+        &self,
+        req: &TrackRequest,
+        result: &TrackResult,
+        w: &[f64],
+    ) -> Option<Result<Adjoint>> {
+        let _ = (req, result, w);
+        None
+    }
     /// (∂v̂/∂θ)ᵀλ for v̂ = R(T(v; θ); θ) (Eq. 5): (∂R/∂θ)ᵀλ + (∂T/∂θ)ᵀ(∂R/∂c)ᵀλ, exactly, when
     /// the tracker is differentiable; `None` otherwise.
     fn dvhat_vjp(
@@ -295,6 +308,61 @@ pub(crate) fn no_prior(name: &str, req: &TrackRequest) -> Result<()> {
     Ok(())
 }
 
+/// The θ-independent half of [`stationarity_vjp`]: y = H_FF⁻¹w_F (zero outside the moving
+/// controls F), Jy and the residual r, so that (∂T/∂θ)ᵀw = −vjp_theta_pair(c, θ, Jy, y, r).
+/// Empty vectors ([`is_zero`](Adjoint::is_zero)) when no control moves.
+#[derive(Clone, Debug)]
+pub struct Adjoint {
+    /// y (length n).
+    pub y: Vec<f64>,
+    /// (∂R/∂c) y (length M).
+    pub jy: Vec<f64>,
+    /// r = R(c; θ) − v (length M).
+    pub r: Vec<f64>,
+}
+
+impl Adjoint {
+    /// True when no control moves: the adjoint is zero.
+    pub fn is_zero(&self) -> bool {
+        self.y.is_empty()
+    }
+}
+
+/// [`Adjoint`] of [`stationarity_vjp`] (same arguments, without the θ-product's subset).
+#[allow(clippy::too_many_arguments)]
+pub fn stationarity_adjoint(
+    rig: &dyn Rig,
+    theta: &[f64],
+    c: &[f64],
+    r: Vec<f64>,
+    hess: &Mat<f64>,
+    moving: &[bool],
+    w: &[f64],
+    fixed: Option<&dyn FixedRig>,
+) -> Adjoint {
+    let free: Vec<usize> = (0..c.len()).filter(|&i| moving[i]).collect();
+    if free.is_empty() {
+        return Adjoint {
+            y: Vec::new(),
+            jy: Vec::new(),
+            r: Vec::new(),
+        };
+    }
+    let nf = free.len();
+    let hff = Mat::from_fn(nf, nf, |a, b| hess[(free[a], free[b])]);
+    let wf: Vec<f64> = free.iter().map(|&i| w[i]).collect();
+    let (yf, _) = linalg::sym_pinv_solve(&hff, &wf, 1e-12);
+    let mut y = vec![0.0; c.len()];
+    for (a, &i) in free.iter().enumerate() {
+        y[i] = yf[a];
+    }
+    let jy = match fixed {
+        Some(f) => f.jvp_c(c, &y),
+        None => rig.jvp_c(c, theta, &y),
+    };
+    Adjoint { y, jy, r }
+}
+
 /// The exact adjoint of a tracker defined by a stationarity condition (Eq. 8 made exact):
 ///
 /// at the answer c of min (1/N)‖R(c;θ) − v‖² + (damping, L1, bounds), the moving controls F
@@ -316,24 +384,11 @@ pub fn stationarity_vjp(
     subset: Option<&ParamSubset>,
     fixed: Option<&dyn FixedRig>,
 ) -> Vec<f64> {
-    let free: Vec<usize> = (0..c.len()).filter(|&i| moving[i]).collect();
-    let len = subset.map_or(rig.n_params(), |s| s.len());
-    if free.is_empty() {
-        return vec![0.0; len];
+    let a = stationarity_adjoint(rig, theta, c, r.to_vec(), hess, moving, w, fixed);
+    if a.is_zero() {
+        return vec![0.0; subset.map_or(rig.n_params(), |s| s.len())];
     }
-    let nf = free.len();
-    let hff = Mat::from_fn(nf, nf, |a, b| hess[(free[a], free[b])]);
-    let wf: Vec<f64> = free.iter().map(|&i| w[i]).collect();
-    let (yf, _) = linalg::sym_pinv_solve(&hff, &wf, 1e-12);
-    let mut y = vec![0.0; c.len()];
-    for (a, &i) in free.iter().enumerate() {
-        y[i] = yf[a];
-    }
-    let jy = match fixed {
-        Some(f) => f.jvp_c(c, &y),
-        None => rig.jvp_c(c, theta, &y),
-    };
-    let mut out = rig.vjp_theta_pair(c, theta, &jy, &y, r, subset);
+    let mut out = rig.vjp_theta_pair(c, theta, &a.jy, &a.y, &a.r, subset);
     out.iter_mut().for_each(|o| *o = -*o);
     out
 }
