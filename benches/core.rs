@@ -1,6 +1,10 @@
 //! Core benchmarks on a blendshape rig of ICT size (26,719 vertices × 53 controls):
 //! one bounded-tracker solve (prepared once per θ, as in tracking) and one implicit gradient.
 
+/// The allocator of the `facecal` binary (src/main.rs), so the benches time what users run.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use criterion::{criterion_group, criterion_main, Criterion};
 use facecal::implicit::{implicit_gradient, Dvhat, ImplicitOptions};
 use facecal::rig::{BlendshapeRig, Rig, Shape};

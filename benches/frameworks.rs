@@ -4,6 +4,10 @@
 //! stage-1 fine-tuning iteration over the `metahuman-semantic` expressions and tracking
 //! throughput with the bounded tracker, for both frameworks.
 
+/// The allocator of the `facecal` binary (src/main.rs), so the benches time what users run.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion};

@@ -1,6 +1,10 @@
 //! Benchmarks of the ICT-FaceKit import and of loading its rig file. Skipped (with a message)
 //! when the data is missing: `$FACECAL_ICT_DIR`, else `<repo>/../shared/data/ict-facekit`.
 
+/// The allocator of the `facecal` binary (src/main.rs), so the benches time what users run.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use criterion::{criterion_group, criterion_main, Criterion};
 use facecal::io::{import_rig, ImportOptions, RigFile, RigMeta};
 use std::path::PathBuf;

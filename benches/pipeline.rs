@@ -3,6 +3,10 @@
 //! and the optimiser step alone), all four stages with the default settings, and tracking
 //! frames with the bounded tracker (issue 5's performance goals).
 
+/// The allocator of the `facecal` binary (src/main.rs), so the benches time what users run.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion};
