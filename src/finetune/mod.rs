@@ -28,7 +28,7 @@ use crate::expressions::ResolvedSet;
 use crate::implicit::{broyden, implicit_adjoint, implicit_gradient, Dvhat, ImplicitOptions};
 use crate::linalg;
 use crate::optim::{self, IterInfo, Method, SgdOptions, StopReason, StopRule};
-use crate::rig::{FixedRig, PairTerm, ParamSubset, Rig};
+use crate::rig::{FixedRig, FrameModel, PairTerm, ParamSubset, Rig};
 use crate::tracker::{filter, Differentiability, TrackRequest, Tracker};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -253,7 +253,10 @@ struct Problem<'a> {
     asked: Vec<Vec<f64>>,
     /// The animation rig at θ_R with its precomputations ([`Rig::fix_theta`]), for the γ2
     /// term evaluated every step.
-    fixed_r: Option<Box<dyn FixedRig + 'a>>,
+    fixed_r: Option<&'a dyn FixedRig>,
+    /// ‖R(c; θ_R) − v⁺_k‖² reduced to the controls per expression, when the rig has such a
+    /// form ([`FixedRig::frame_models`]): γ2 then costs O(n²) per step, not a pass over M.
+    frames_r: Option<Vec<Box<dyn FrameModel + 'a>>>,
 }
 
 /// Which tracker variant and terms a (sub)stage uses.
@@ -382,18 +385,22 @@ impl Problem<'_> {
                             }
                         })
                         .collect();
-                    let vr = match &self.fixed_r {
-                        Some(f) => f.eval(&c),
-                        None => self.rig.eval(&c, self.theta_r),
+                    // ‖R(c; θ_R) − v⁺‖² and (∂R/∂c)ᵀ(R − v⁺) (only `keep` is used).
+                    let (rr, jr) = match (&self.frames_r, self.fixed_r) {
+                        (Some(fr), _) => fr[k].value_grad(&c),
+                        (None, Some(f)) => {
+                            let rv = linalg::sub(&f.eval(&c), &self.v_plus[k]);
+                            (linalg::norm2(&rv), f.vjp_c(&c, &rv))
+                        }
+                        (None, None) => {
+                            let rv = linalg::sub(&self.rig.eval(&c, self.theta_r), &self.v_plus[k]);
+                            let jr = self.rig.vjp_c_masked(&c, self.theta_r, &rv, keep);
+                            (linalg::norm2(&rv), jr)
+                        }
                     };
-                    let rv = linalg::sub(&vr, &self.v_plus[k]);
-                    let loss = v.opts.gamma1 * linalg::norm2(&e1)
-                        + v.opts.gamma2 * linalg::norm2(&rv) / np;
+                    let loss =
+                        v.opts.gamma1 * linalg::norm2(&e1) + v.opts.gamma2 * rr.max(0.0) / np;
                     let mut dl_dc: Vec<f64> = e1.iter().map(|x| 2.0 * v.opts.gamma1 * x).collect();
-                    let jr = match &self.fixed_r {
-                        Some(f) => f.vjp_c(&c, &rv),
-                        None => self.rig.vjp_c_masked(&c, self.theta_r, &rv, keep),
-                    };
                     for j in 0..n {
                         if keep[j] {
                             dl_dc[j] += 2.0 * v.opts.gamma2 / np * jr[j];
@@ -662,6 +669,11 @@ pub fn finetune_with(
             tracker.name()
         )));
     }
+    let fixed_r = rig.fix_theta(theta_r);
+    let frames_r = fixed_r.as_deref().and_then(|f| {
+        let targets: Vec<&[f64]> = v_plus.iter().map(|v| v.as_slice()).collect();
+        f.frame_models(&targets)
+    });
     let p = Problem {
         dvhat,
         rig,
@@ -672,7 +684,8 @@ pub fn finetune_with(
         v_plus,
         primary: primary.clone(),
         asked: set.expressions.iter().map(|e| e.controls.clone()).collect(),
-        fixed_r: rig.fix_theta(theta_r),
+        fixed_r: fixed_r.as_deref(),
+        frames_r,
     };
     let any_primary: Vec<bool> = (0..n).map(|j| primary.iter().any(|h| h[j])).collect();
     let mut theta = ctl

@@ -486,6 +486,11 @@ impl Rig for BlendshapeRig {
     fn is_affine_in_c(&self) -> bool {
         self.columns.len() == self.names.len()
     }
+    /// Without combination shapes: R(0) and JᵀJ once, reduced frame models ([`FixedAffine`]).
+    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
+        self.is_affine_in_c()
+            .then(|| Box::new(super::FixedAffine::new(self, theta)) as Box<dyn super::FixedRig>)
+    }
     fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
         out.copy_from_slice(&self.neutral);
         for k in 0..self.columns.len() {
