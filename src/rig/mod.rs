@@ -30,6 +30,7 @@ pub use pca::{PcaArrays, PcaParams, PcaRig};
 
 use crate::linalg;
 use faer::Mat;
+use rayon::prelude::*;
 use std::ops::Range;
 
 /// A set of parameter blocks (contiguous ranges of θ), sorted and disjoint.
@@ -542,9 +543,9 @@ pub trait Rig: Send + Sync {
     /// Σ_t α_t · [`vjp_theta_pair`](Rig::vjp_theta_pair)(c_t, θ, λ_t, y_t, r_t) on subset_t,
     /// added into `out` (packed on `to`; entries of a subset_t outside `to` are dropped): the
     /// sum of many tracker adjoints, e.g. fine-tuning's mean over expressions (Eq. 35/36b).
-    /// Default: term by term, in order. A rig may form all terms in one pass over θ instead
-    /// (blendshape rigs: per column, every expression at once, columns in parallel); the
-    /// result must not depend on the thread count.
+    /// Default: the terms' products in parallel, summed in order. A rig may form all terms in
+    /// one pass over θ instead (blendshape rigs: per column, every expression at once, columns
+    /// in parallel); the result must not depend on the thread count.
     fn vjp_theta_pair_sum(
         &self,
         theta: &[f64],
@@ -552,9 +553,12 @@ pub trait Rig: Send + Sync {
         to: &ParamSubset,
         out: &mut [f64],
     ) {
-        for t in terms {
-            let g = self.vjp_theta_pair(t.c, theta, t.lambda, t.y, t.r, Some(t.subset));
-            t.subset.add_packed_into(&g, t.alpha, to, out);
+        let parts: Vec<Vec<f64>> = terms
+            .par_iter()
+            .map(|t| self.vjp_theta_pair(t.c, theta, t.lambda, t.y, t.r, Some(t.subset)))
+            .collect();
+        for (t, g) in terms.iter().zip(&parts) {
+            t.subset.add_packed_into(g, t.alpha, to, out);
         }
     }
     /// Σ_m r_m ∇²_c R_m (n×n): the residual-curvature part of the tracker's Hessian.
