@@ -137,12 +137,10 @@ fn bounded_tracker_joint_rig_dofs() {
     joint_case(JointOutput::Dofs);
 }
 
-// Still ignored: with skinned output the finite difference through the tracker still moves with
-// the step (rel. 2e-4 at 1e-6, 6e-5 at 1e-5, 8e-6 at 3e-5): the polish steps (undamped
-// Gauss-Newton, without the residual curvature of the skinning) stop lowering the KKT residual
-// before the controls are converged to the precision a 1e-6 match needs. Run with
-// `cargo test --release --test frameworks_tracker -- --ignored --nocapture` (FDH=step).
-#[ignore]
+// Passes since the LM polish takes Newton steps with the residual curvature of the skinning
+// (`GaussNewtonProblem::residual_curvature`): relative error ≈ 5e-10. With Gauss-Newton polish
+// steps the FD moved with the step (2e-4 at 1e-6 … 8e-6 at 3e-5): they converge only linearly
+// at a nonzero residual and stopped lowering the KKT residual too early.
 #[test]
 fn bounded_tracker_joint_rig_skinned() {
     joint_case(JointOutput::Vertices);

@@ -25,6 +25,13 @@ pub trait GaussNewtonProblem {
     fn value_roundoff(&self) -> f64 {
         0.0
     }
+    /// The curvature f has beyond Gauss-Newton at x ((2/N)·Σ r_m ∇²R_m for a sum of squares),
+    /// when the problem knows it (default None). The polish then takes Newton steps, which
+    /// converge quadratically where Gauss-Newton's converge only linearly (residual ≠ 0).
+    fn residual_curvature(&mut self, x: &[f64]) -> Result<Option<Mat<f64>>> {
+        let _ = x;
+        Ok(None)
+    }
 }
 
 /// Options of [`projected_lm`].
@@ -130,6 +137,9 @@ pub fn projected_lm(
     while kkt > tol && polish < 8 {
         polish += 1;
         let mut q_mat = h.clone();
+        if let Some(rc) = p.residual_curvature(&x)? {
+            q_mat += &rc;
+        }
         for i in 0..n {
             q_mat[(i, i)] += 1e-14 * dmax.max(1e-300);
         }

@@ -293,6 +293,24 @@ impl GaussNewtonProblem for Lsq<'_> {
         self.frame
             .map_or(0.0, |fm| self.inv_n * fm.value_roundoff())
     }
+    fn residual_curvature(&mut self, x: &[f64]) -> Result<Option<Mat<f64>>> {
+        let v = match self.fixed {
+            Some(f) => f.eval(x),
+            None => self.rig.eval(x, self.theta),
+        };
+        let r = linalg::sub(&v, self.target);
+        let mut rh = self
+            .fixed
+            .and_then(|f| f.residual_hessian_c(x, &r))
+            .unwrap_or_else(|| self.rig.residual_hessian_c(x, self.theta, &r));
+        let s = 2.0 * self.inv_n;
+        for j in 0..rh.ncols() {
+            for i in 0..rh.nrows() {
+                rh[(i, j)] *= s;
+            }
+        }
+        Ok(Some(rh))
+    }
 }
 
 impl PreparedTracker for Prepared<'_> {
