@@ -435,6 +435,33 @@ fn pca_rig_rejects_bad_arrays() {
         jaw_weights: vec![0.0; 2],
         ..Default::default()
     };
-    let e = PcaRig::new(a, PcaParams::Expr).unwrap_err().to_string();
+    let e = PcaRig::new(a.clone(), PcaParams::Expr)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("expr_basis") && e.contains("3V × K"), "{e}");
+    // Jaw weights outside [0, 1] (beyond round-off) are rejected, round-off is clamped.
+    let ok = PcaArrays {
+        expr_basis: vec![0.0; 6],
+        ..a
+    };
+    for (w, bad) in [(1.5, true), (-0.2, true), (1.0 + 1e-9, false)] {
+        let r = PcaRig::new(
+            PcaArrays {
+                jaw_weights: vec![0.5, w],
+                ..ok.clone()
+            },
+            PcaParams::Expr,
+        );
+        match (r, bad) {
+            (Err(e), true) => {
+                let e = e.to_string();
+                assert!(
+                    e.contains("jaw weight of vertex 1") && e.contains("[0, 1]"),
+                    "{e}"
+                );
+            }
+            (Ok(rig), false) => assert_eq!(rig.jaw_weights()[1], 1.0),
+            (r, _) => panic!("weight {w}: {:?}", r.err()),
+        }
+    }
 }

@@ -4,10 +4,11 @@
 //! with the active-set QP ([`super::qp::solve`]), accepts it when the true objective decreases,
 //! and adapts the damping. Stops when the KKT residual of the true problem meets the tolerance.
 //! When the objective decrease is no longer resolvable in f64 before that (the LM loop finds
-//! no strictly decreasing step), a few undamped Gauss-Newton steps are tried that are accepted
-//! on a decrease of the KKT residual instead (with the objective not above its value by more
-//! than round-off): near a solution the KKT residual still resolves progress that the
-//! objective, quadratic in the distance, no longer can.
+//! no strictly decreasing step), a few undamped Newton steps (Gauss-Newton plus the residual
+//! curvature when the problem knows it, [`GaussNewtonProblem::residual_curvature`]) are tried
+//! that are accepted on a decrease of the KKT residual instead (with the objective not above
+//! its value by more than round-off): near a solution the KKT residual still resolves progress
+//! that the objective, quadratic in the distance, no longer can.
 
 use super::qp::{self, QpOptions};
 use crate::error::Result;
@@ -132,7 +133,7 @@ pub fn projected_lm(
         obj = f + lambda * l1(&x);
         kkt = qp::kkt_residual_from_grad(&g, lambda, l, u, &x);
     }
-    // Polish: undamped Gauss-Newton steps accepted on a KKT decrease (see the module docs).
+    // Polish: undamped Newton steps accepted on a KKT decrease (see the module docs).
     let mut polish = 0;
     while kkt > tol && polish < 8 {
         polish += 1;

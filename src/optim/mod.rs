@@ -231,6 +231,7 @@ pub fn minimize(
         Method::Sgd(_) => None,
     };
     let mut momentum_buf = vec![0.0; n];
+    let (mut undo_x, mut undo_g) = (Vec::new(), Vec::new());
     let mut lr = match method {
         Method::Sgd(o) => o.lr,
         Method::Lbfgs(_) => 0.0,
@@ -262,9 +263,14 @@ pub fn minimize(
             let f_prev = st.f;
             let outcome = match (method, lb.as_mut()) {
                 (Method::Sgd(o), _) => {
-                    // The previous iterate is kept only when a step may be undone; the gradient
-                    // buffer is reused (fine-tuning runs this on millions of parameters).
-                    let undo = o.backtrack.then(|| (st.x.clone(), st.f, st.g.clone()));
+                    // The previous iterate is kept (copied into buffers kept across steps, no
+                    // allocation) only when a step may be undone; the gradient buffer is reused
+                    // (fine-tuning runs this on millions of parameters).
+                    if o.backtrack {
+                        undo_x.clone_from(&st.x);
+                        undo_g.clone_from(&st.g);
+                    }
+                    let undo = o.backtrack.then_some(st.f);
                     if o.momentum == 0.0 {
                         linalg::axpy(-lr, &st.g, &mut st.x);
                     } else {
@@ -278,11 +284,11 @@ pub fn minimize(
                     st.evaluations += 1;
                     st.f = obj.value_grad(&st.x, &mut g)?;
                     st.g = g;
-                    if let Some((x_prev, f_prev, g_prev)) = undo {
+                    if let Some(f_prev) = undo {
                         if st.f > f_prev || st.f.is_nan() {
-                            st.x = x_prev;
+                            std::mem::swap(&mut st.x, &mut undo_x);
+                            std::mem::swap(&mut st.g, &mut undo_g);
                             st.f = f_prev;
-                            st.g = g_prev;
                             momentum_buf.iter_mut().for_each(|m| *m = 0.0);
                             lr *= 0.5;
                         }

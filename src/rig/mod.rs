@@ -284,7 +284,8 @@ pub trait FixedRig: Send + Sync {
     }
     /// The data term of one target reduced to the controls, when the rig has such a form
     /// (default None): after one pass over the target, ‖R(c) − target‖², (∂R/∂c)ᵀr and the
-    /// Gauss-Newton matrix cost O(n²) each, not O(M·n) ([`FrameModel`]).
+    /// Gauss-Newton matrix cost O(n²) each, not O(M·n) ([`FrameModel`]). The target must have
+    /// the rig's M outputs (callers check it: [`crate::tracker::check_target`]).
     fn frame_model(&self, target: &[f64]) -> Option<Box<dyn FrameModel + '_>> {
         let _ = target;
         None
@@ -469,7 +470,9 @@ pub trait Rig: Send + Sync {
     }
     /// This rig at one fixed θ, with what it can precompute for that θ, for the inner loops of
     /// trackers (many evaluations per frame): a joint rig's JᵀJ over its PSD layer, a PCA
-    /// rig's S_expr·B and weighted Gram matrices. Default: None (the plain methods serve).
+    /// rig's S_expr·B, weighted Gram matrices and frame models, a blendshape rig's R(0) and
+    /// JᵀJ ([`FixedAffine`], without combination shapes). Default: None (the plain methods
+    /// serve).
     fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn FixedRig + 'a>> {
         let _ = theta;
         None

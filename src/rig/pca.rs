@@ -282,6 +282,24 @@ impl PcaRig {
         {
             return Err(Error::invalid("PCA rig arrays must be finite"));
         }
+        // Skinning weights are a partition of unity: the jaw's share lies in [0, 1] (the
+        // fixed-θ Gram matrices weight vertices by w(1 − w) ≥ 0). Round-off of summed weights
+        // (within 1e-6) is clamped.
+        let tol = 1e-6;
+        if let Some(i) = a
+            .jaw_weights
+            .iter()
+            .position(|w| !(-tol..=1.0 + tol).contains(w))
+        {
+            return Err(Error::invalid(format!(
+                "jaw weight of vertex {i} is {}: expected a value in [0, 1]",
+                a.jaw_weights[i]
+            )));
+        }
+        let mut a = a;
+        a.jaw_weights
+            .iter_mut()
+            .for_each(|w| *w = w.clamp(0.0, 1.0));
         let mut base = a.template.clone();
         for (s, &b) in a.beta.iter().enumerate() {
             if b != 0.0 {
@@ -693,7 +711,8 @@ type FixedState = ([f64; 3], Vec<f64>, M3, [M3; 3], [[M3; 3]; 3]);
 
 /// The Gram matrix of [√ω U_0 | √ω U_1 | √ω U_2] (3n×3n, block (d, e) = Σᵢ ωᵢ U_idᵀU_ie) over
 /// the vertices where `sqrt_weight(w)` = √ω ≠ 0 (U_d = the rows of coordinate d of U), as one
-/// [`crate::linalg::gram`] (lower triangle, parallel in fixed blocks).
+/// [`crate::linalg::gram`] (the full symmetric matrix; computed as its lower triangle in
+/// fixed parallel blocks).
 fn zone_gram(u: &Mat<f64>, wj: &[f64], sqrt_weight: impl Fn(f64) -> f64) -> Mat<f64> {
     let n = u.ncols();
     let zone: Vec<usize> = (0..wj.len())
@@ -762,7 +781,7 @@ impl<'a> FixedPca<'a> {
         }
         let g0 = crate::linalg::gram(&u);
         // The blend zone (0 < w < 1), ω = 2w(1 − w).
-        let gde = zone_gram(&u, &rig.wj, |w| (2.0 * w * (1.0 - w)).max(0.0).sqrt());
+        let gde = zone_gram(&u, &rig.wj, |w| (2.0 * w * (1.0 - w)).sqrt());
         FixedPca {
             rig,
             theta,
@@ -1135,39 +1154,11 @@ impl<'a> PcaFrame<'a> {
         }
     }
 
-    fn value_at(&self, s: &[f64], a: &FrameAt) -> f64 {
-        let mut f = a.dq - 2.0 * (self.zc + crate::linalg::dot(&self.h, s)) + self.zz;
-        for d in 0..3 {
-            f += 2.0 * a.tt[d][d];
-            for e in 0..3 {
-                f += 2.0 * a.r[d][e] * (a.ds[d][e] - a.tt[d][e]);
-            }
-        }
-        f
-    }
-}
-
-impl super::FrameModel for PcaFrame<'_> {
-    fn value(&self, c: &[f64]) -> f64 {
-        self.value_at(c, &self.at(c, false))
-    }
-    fn value_roundoff(&self) -> f64 {
-        let m = self.m;
-        let mut big = self.zz + m.kq.abs() + 2.0 * self.zc.abs();
-        for d in 0..3 {
-            for e in 0..3 {
-                big += 2.0 * (m.ks[d][e].abs() + 2.0 * self.tau[d][e].abs());
-            }
-        }
-        64.0 * f64::EPSILON * big
-    }
-    fn model(&self, c: &[f64]) -> (f64, Vec<f64>, Mat<f64>) {
+    /// Jᵀr at s (see the struct docs).
+    fn grad_at(&self, c: &[f64], a: &FrameAt) -> Vec<f64> {
         let n = c.len();
-        let a = self.at(c, true);
-        let value = self.value_at(c, &a);
         let bj = self.f.b_jaw();
         let r = &a.r;
-        // Jᵀr.
         let mut g = a.nq.clone();
         crate::linalg::axpy(-1.0, &self.h, &mut g);
         for d in 0..3 {
@@ -1188,6 +1179,46 @@ impl super::FrameModel for PcaFrame<'_> {
             }
             crate::linalg::axpy(coef, b, &mut g);
         }
+        g
+    }
+
+    fn value_at(&self, s: &[f64], a: &FrameAt) -> f64 {
+        let mut f = a.dq - 2.0 * (self.zc + crate::linalg::dot(&self.h, s)) + self.zz;
+        for d in 0..3 {
+            f += 2.0 * a.tt[d][d];
+            for e in 0..3 {
+                f += 2.0 * a.r[d][e] * (a.ds[d][e] - a.tt[d][e]);
+            }
+        }
+        f
+    }
+}
+
+impl super::FrameModel for PcaFrame<'_> {
+    fn value(&self, c: &[f64]) -> f64 {
+        self.value_at(c, &self.at(c, false))
+    }
+    fn value_grad(&self, c: &[f64]) -> (f64, Vec<f64>) {
+        let a = self.at(c, false);
+        (self.value_at(c, &a), self.grad_at(c, &a))
+    }
+    fn value_roundoff(&self) -> f64 {
+        let m = self.m;
+        let mut big = self.zz + m.kq.abs() + 2.0 * self.zc.abs();
+        for d in 0..3 {
+            for e in 0..3 {
+                big += 2.0 * (m.ks[d][e].abs() + 2.0 * self.tau[d][e].abs());
+            }
+        }
+        64.0 * f64::EPSILON * big
+    }
+    fn model(&self, c: &[f64]) -> (f64, Vec<f64>, Mat<f64>) {
+        let n = c.len();
+        let a = self.at(c, true);
+        let value = self.value_at(c, &a);
+        let g = self.grad_at(c, &a);
+        let bj = self.f.b_jaw();
+        let r = &a.r;
         // JᵀJ: G^q + Σ_de (R + Rᵀ)_de G^σ_de, column by column.
         let mut hm = self.m.gq.clone();
         for (d, e, gs) in &self.m.gsym {

@@ -6,8 +6,10 @@
 //! the dense Jacobian J and the n×n Gram matrix JᵀJ once per θ, and each frame costs one
 //! Jᵀ(v − R(0)) product plus the exact active-set solve ([`crate::optim::qp`]). `track_many`
 //! forms those products for all its targets as one matrix product (J is read once per batch
-//! instead of once per frame). Other rigs use projected Levenberg-Marquardt
-//! ([`crate::optim::lm`]) on the same subproblem. Both stop on the KKT residual
+//! instead of once per frame); [`batch`](PreparedTracker::batch) does the same for a chunk of a
+//! sequence. Other rigs use projected Levenberg-Marquardt ([`crate::optim::lm`]) on the same
+//! subproblem, through the rig's reduced frame models when it has them
+//! ([`crate::rig::FixedRig::frame_model`]: no pass over the outputs inside the iterations). Both stop on the KKT residual
 //! (`kkt_tol`, relative to the problem scale), reported in every [`TrackResult`].
 //!
 //! A temporal prior ([`TrackRequest::prior`]) adds W‖c − p‖²: one more quadratic term, 2W·I in
@@ -224,7 +226,7 @@ struct Lsq<'a> {
     /// The rig at this θ, when it offers one: JᵀJ and Jᵀr without a dense M×n Jacobian.
     fixed: Option<&'a dyn FixedRig>,
     /// The target's data term reduced to the controls, when the fixed rig has one: then no
-    /// step reads the M outputs.
+    /// LM step reads the M outputs (a Newton polish step does, for the residual curvature).
     frame: Option<&'a dyn FrameModel>,
 }
 
@@ -364,7 +366,17 @@ impl PreparedTracker for Prepared<'_> {
             check_target(self.rig, r.target)?;
         }
         let Some(a) = &self.affine else {
-            return reqs.par_iter().map(|r| self.solve(r, None, None)).collect();
+            // All reduced frame models in one pass when the rig has them.
+            let targets: Vec<&[f64]> = reqs.iter().map(|r| r.target).collect();
+            let frames = self.fixed.as_ref().and_then(|f| f.frame_models(&targets));
+            return match frames {
+                Some(fm) => reqs
+                    .par_iter()
+                    .zip(&fm)
+                    .map(|(r, f)| self.solve(r, None, Some(f.as_ref())))
+                    .collect(),
+                None => reqs.par_iter().map(|r| self.solve(r, None, None)).collect(),
+            };
         };
         let targets: Vec<&[f64]> = reqs.iter().map(|r| r.target).collect();
         let hs = Self::linear_terms(a, &targets);
