@@ -101,10 +101,8 @@ fn joint_case(output: JointOutput) {
     assert!(rel(an, fd) < 1e-6, "{output:?}: implicit {an} vs fd {fd}");
 }
 
-// Passes since the projected LM polishes with Gauss-Newton steps accepted on a KKT decrease
-// (src/optim/lm.rs): relative errors 3e-9…5e-10.
-#[test]
-fn bounded_tracker_pca_rig() {
+/// A small semantic PCA rig (200 vertices, 5 controls, jaw driven) with θ = `kind`.
+fn small_pca(kind: PcaParams) -> PcaRig {
     let names: Vec<String> = [
         "browDownL",
         "eyeBlinkL",
@@ -117,8 +115,15 @@ fn bounded_tracker_pca_rig() {
     .collect();
     let model = synth_flame(8, 200, 2, 8);
     let b = synth_semantic_map(&names, 6, 2);
+    PcaRig::from_flame(&model, &b, None, names, &[0.3], kind).unwrap()
+}
+
+// Passes since the projected LM polishes with Newton steps accepted on a KKT decrease
+// (src/optim/lm.rs): relative errors 3e-9…5e-10.
+#[test]
+fn bounded_tracker_pca_rig() {
     for kind in [PcaParams::Expr, PcaParams::Map, PcaParams::Both] {
-        let rig = PcaRig::from_flame(&model, &b, None, names.clone(), &[0.3], kind).unwrap();
+        let rig = small_pca(kind);
         let c = [0.4, 0.6, 0.3, 0.5, 0.35];
         let target = noisy_target(&rig, &c, 1e-6, 6);
         let (an, fd) = compare(&tracker(), &rig, &target, 7);
@@ -150,19 +155,7 @@ fn bounded_tracker_joint_rig_skinned() {
 /// track like frames read one by one, and both recover the controls of noise-free frames.
 #[test]
 fn pca_frames_batched_like_one_by_one() {
-    let names: Vec<String> = [
-        "browDownL",
-        "eyeBlinkL",
-        "mouthFunnelUL",
-        "jawOpen",
-        "jawLeft",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    let model = synth_flame(8, 200, 2, 8);
-    let b = synth_semantic_map(&names, 6, 2);
-    let rig = PcaRig::from_flame(&model, &b, None, names, &[0.3], PcaParams::Both).unwrap();
+    let rig = small_pca(PcaParams::Both);
     let theta = rig.params().to_vec();
     let truth: Vec<Vec<f64>> = (0..6)
         .map(|k| {
