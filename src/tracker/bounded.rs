@@ -252,6 +252,19 @@ fn gauss_newton(rig: &dyn Rig, c: &[f64], theta: &[f64], fixed: Option<&dyn Fixe
     }
 }
 
+/// Σ r_m ∇²_c R_m at c: from the rig at fixed θ when it has a faster one, else the rig's.
+fn residual_hessian(
+    rig: &dyn Rig,
+    c: &[f64],
+    theta: &[f64],
+    fixed: Option<&dyn FixedRig>,
+    r: &[f64],
+) -> Mat<f64> {
+    fixed
+        .and_then(|f| f.residual_hessian_c(c, r))
+        .unwrap_or_else(|| rig.residual_hessian_c(c, theta, r))
+}
+
 impl GaussNewtonProblem for Lsq<'_> {
     fn model(&mut self, x: &[f64]) -> Result<(f64, Vec<f64>, Mat<f64>)> {
         let (rr, jr, mut h) = match (self.frame, self.fixed) {
@@ -301,10 +314,7 @@ impl GaussNewtonProblem for Lsq<'_> {
             None => self.rig.eval(x, self.theta),
         };
         let r = linalg::sub(&v, self.target);
-        let mut rh = self
-            .fixed
-            .and_then(|f| f.residual_hessian_c(x, &r))
-            .unwrap_or_else(|| self.rig.residual_hessian_c(x, self.theta, &r));
+        let mut rh = residual_hessian(self.rig, x, self.theta, self.fixed, &r);
         let s = 2.0 * self.inv_n;
         for j in 0..rh.ncols() {
             for i in 0..rh.nrows() {
@@ -334,15 +344,7 @@ impl PreparedTracker for Prepared<'_> {
             .filter(|(_, &u)| u)
             .map(|(t, _)| *t)
             .collect();
-        let fresh: Vec<Pre<'b>> = match (&self.affine, &self.fixed) {
-            (Some(a), _) => Self::linear_terms(a, &ok)
-                .into_iter()
-                .map(Pre::Linear)
-                .collect(),
-            (None, Some(f)) => f.frame_models(&ok)?.into_iter().map(Pre::Frame).collect(),
-            (None, None) => return None,
-        };
-        let mut fresh = fresh.into_iter();
+        let mut fresh = self.per_target(&ok)?.into_iter();
         let pre = usable
             .iter()
             .map(|&u| match u {
@@ -365,25 +367,15 @@ impl PreparedTracker for Prepared<'_> {
         for r in reqs {
             check_target(self.rig, r.target)?;
         }
-        let Some(a) = &self.affine else {
-            // All reduced frame models in one pass when the rig has them.
-            let targets: Vec<&[f64]> = reqs.iter().map(|r| r.target).collect();
-            let frames = self.fixed.as_ref().and_then(|f| f.frame_models(&targets));
-            return match frames {
-                Some(fm) => reqs
-                    .par_iter()
-                    .zip(&fm)
-                    .map(|(r, f)| self.solve(r, None, Some(f.as_ref())))
-                    .collect(),
-                None => reqs.par_iter().map(|r| self.solve(r, None, None)).collect(),
-            };
-        };
         let targets: Vec<&[f64]> = reqs.iter().map(|r| r.target).collect();
-        let hs = Self::linear_terms(a, &targets);
-        reqs.par_iter()
-            .zip(hs)
-            .map(|(r, h)| self.solve(r, Some(h), None))
-            .collect()
+        match self.per_target(&targets) {
+            Some(pre) => reqs
+                .par_iter()
+                .zip(&pre)
+                .map(|(r, p)| self.solve_pre(r, p))
+                .collect(),
+            None => reqs.par_iter().map(|r| self.solve(r, None, None)).collect(),
+        }
     }
 
     fn rig(&self) -> &dyn Rig {
@@ -405,7 +397,7 @@ impl PreparedTracker for Prepared<'_> {
             self.rig,
             self.theta,
             c,
-            &r,
+            r,
             &hess,
             &result.moving(),
             w,
@@ -465,9 +457,39 @@ impl TargetBatch for Batch<'_> {
             prior,
         };
         match &self.pre[i] {
-            Pre::Linear(h) => self.prep.solve(&req, Some(h.clone()), None),
-            Pre::Frame(f) => self.prep.solve(&req, None, Some(f.as_ref())),
             Pre::None => self.prep.track(&req),
+            p => self.prep.solve_pre(&req, p),
+        }
+    }
+}
+
+impl<'a> Prepared<'a> {
+    /// What depends on the (checked) targets alone, formed for all of them in one pass:
+    /// Jᵀ(v − R(0)) for affine rigs, the reduced frame models for rigs that have them (None
+    /// otherwise).
+    fn per_target(&'a self, targets: &[&[f64]]) -> Option<Vec<Pre<'a>>> {
+        match (&self.affine, &self.fixed) {
+            (Some(a), _) => Some(
+                Self::linear_terms(a, targets)
+                    .into_iter()
+                    .map(Pre::Linear)
+                    .collect(),
+            ),
+            (None, Some(f)) => Some(
+                f.frame_models(targets)?
+                    .into_iter()
+                    .map(Pre::Frame)
+                    .collect(),
+            ),
+            (None, None) => None,
+        }
+    }
+    /// [`solve`](Self::solve) with a target's [`Pre`].
+    fn solve_pre(&self, req: &TrackRequest, pre: &Pre) -> Result<TrackResult> {
+        match pre {
+            Pre::Linear(h) => self.solve(req, Some(h.clone()), None),
+            Pre::Frame(f) => self.solve(req, None, Some(f.as_ref())),
+            Pre::None => self.solve(req, None, None),
         }
     }
 }
@@ -603,10 +625,7 @@ impl Prepared<'_> {
             Some(a) => a.gram.clone(),
             None => {
                 let mut h = gauss_newton(self.rig, c, self.theta, fixed);
-                let rh = fixed
-                    .and_then(|f| f.residual_hessian_c(c, &r))
-                    .unwrap_or_else(|| self.rig.residual_hessian_c(c, self.theta, &r));
-                h += &rh;
+                h += &residual_hessian(self.rig, c, self.theta, fixed, &r);
                 h
             }
         };

@@ -166,7 +166,7 @@ impl PreparedTracker for Prepared<'_> {
             self.rig,
             self.theta,
             c,
-            &r,
+            r,
             &self.hess,
             &result.moving(),
             w,

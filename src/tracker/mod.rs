@@ -377,14 +377,14 @@ pub fn stationarity_vjp(
     rig: &dyn Rig,
     theta: &[f64],
     c: &[f64],
-    r: &[f64],
+    r: Vec<f64>,
     hess: &Mat<f64>,
     moving: &[bool],
     w: &[f64],
     subset: Option<&ParamSubset>,
     fixed: Option<&dyn FixedRig>,
 ) -> Vec<f64> {
-    let a = stationarity_adjoint(rig, theta, c, r.to_vec(), hess, moving, w, fixed);
+    let a = stationarity_adjoint(rig, theta, c, r, hess, moving, w, fixed);
     if a.is_zero() {
         return vec![0.0; subset.map_or(rig.n_params(), |s| s.len())];
     }
