@@ -17,6 +17,7 @@ pub mod calibrate;
 pub mod cli;
 pub mod demo;
 pub mod error;
+pub mod experiment;
 pub mod expressions;
 pub mod finetune;
 pub mod fit;

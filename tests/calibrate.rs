@@ -91,7 +91,8 @@ fn calibration_lowers_masked_error_and_recovers_expressions() {
             r.masked_after
         );
         // An expression whose controls no other expression uses is recovered to within the
-        // noise of its capture (RMS per vertex of isotropic noise σ is √3·σ).
+        // noise of its capture (RMS per vertex of isotropic noise σ is √3·σ): the calibrated
+        // expression is closer to the performer's true (noise-free) geometry than the capture.
         let exclusive = c.set.expressions.iter().enumerate().all(|(l, o)| {
             l == k
                 || o.controls
@@ -100,9 +101,29 @@ fn calibration_lowers_masked_error_and_recovers_expressions() {
                     .all(|(a, b)| *a == 0.0 || *b == 0.0)
         });
         if exclusive {
+            // The performer's geometry in the calibrated rig's rigid frame (static points).
+            let fixed = facecal::calibrate::static_points(&c.set, rig.n_points());
+            let truth = facecal::calibrate::align_capture(
+                &c.performer.geometry(&c.rig, &e.controls),
+                &rig.rest(rig.params()),
+                fixed,
+            )
+            .0;
+            let got = rig.eval(&e.controls, rig.params());
+            let mask = e.mask.as_ref().unwrap();
+            let err = (mask
+                .iter()
+                .map(|&p| {
+                    (0..3)
+                        .map(|d| (got[3 * p as usize + d] - truth[3 * p as usize + d]).powi(2))
+                        .sum::<f64>()
+                })
+                .sum::<f64>()
+                / mask.len() as f64)
+                .sqrt();
             assert!(
-                r.masked_after <= 1.5 * noise_rms,
-                "{}: {} vs noise {noise_rms}",
+                err <= noise_rms && r.masked_after <= 2.0 * noise_rms,
+                "{}: {err} from the truth, {} from the capture, vs noise {noise_rms}",
                 r.name,
                 r.masked_after
             );

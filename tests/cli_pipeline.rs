@@ -186,13 +186,16 @@ fn panel_brightness(img: &image::RgbImage, x0: u32, x1: u32) -> f64 {
 }
 
 #[test]
-fn demo_prints_the_three_rigs() {
+fn demo_prints_the_five_rigs() {
     let tmp = tempfile::tempdir().unwrap();
     let out = ok(&["demo", "-o", tmp.path().to_str().unwrap()]);
     for needle in [
-        "generic",
+        "template",
+        "fitted",
         "calibrated",
         "fine-tuned",
+        "true",
+        "capture noise",
         "control MAE",
         "geometry RMS",
         "retarget_speech.glb",
@@ -212,16 +215,16 @@ fn demo_prints_the_three_rigs() {
             .as_array()
             .unwrap()
             .iter()
-            .find(|s| s["rig"] == rig && s["performance"] == "rom")
+            .find(|s| s["rig"] == rig && s["take"] == "rom")
             .unwrap()["control_mae"]
             .as_f64()
             .unwrap()
     };
     assert!(
-        score("calibrated") < score("generic"),
-        "calibration must beat the generic rig"
+        score("calibrated") < score("fitted") && score("fitted") < score("template"),
+        "calibration must beat the fitted rig, which beats the template"
     );
-    // The report shows what the numbers say: the generic rig's heat-map panel is the
+    // The report shows what the numbers say: the template rig's heat-map panel is the
     // brightest (largest geometry error), and every figure of the page exists.
     let page = std::fs::read_to_string(tmp.path().join("index.html")).unwrap();
     for id in ["demo", "calibration", "finetune"] {
@@ -236,7 +239,7 @@ fn demo_prints_the_three_rigs() {
             .as_array()
             .unwrap()
             .iter()
-            .find(|s| s["rig"] == rig && s["performance"] == "rom")
+            .find(|s| s["rig"] == rig && s["take"] == "rom")
             .unwrap()["geometry_rms"]
             .as_f64()
             .unwrap()
@@ -244,10 +247,13 @@ fn demo_prints_the_three_rigs() {
     let img = image::open(tmp.path().join("demo_rom_heatmap.png"))
         .unwrap()
         .to_rgb8();
-    // Three 360-px panels side by side.
-    let b: Vec<f64> = (0..3)
+    // Five 360-px panels side by side: template, fitted, calibrated, fine-tuned, true.
+    let b: Vec<f64> = (0..5)
         .map(|k| panel_brightness(&img, 360 * k, 360 * (k + 1)))
         .collect();
-    assert!(geo("generic") > geo("calibrated"));
-    assert!(b[0] > b[1] && b[0] > b[2], "heat map brightness {b:?}");
+    assert!(geo("template") > geo("calibrated") && geo("fitted") > geo("calibrated"));
+    assert!(
+        b[1..].iter().all(|x| b[0] > *x) && b[1] > b[2],
+        "heat map brightness {b:?}"
+    );
 }

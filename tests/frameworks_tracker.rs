@@ -71,6 +71,7 @@ fn tracker() -> BoundedTracker {
         l1: 1e-6,
         kkt_tol: 1e-16,
         max_iters: 500,
+        ..Default::default()
     })
 }
 

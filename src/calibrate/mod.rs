@@ -12,12 +12,18 @@
 //!    it ([`Rig::fit_masked_exact`], blendshapes), else by L-BFGS (Section 4.2: 4 iterations,
 //!    tolerance_grad 1e-7).
 
+pub mod noise;
+pub mod smooth;
+
+pub use noise::NoiseEstimate;
+pub use smooth::{PriorOptions, PriorWeight, SmoothReport};
+
 use crate::error::{Error, Result};
-use crate::expressions::ResolvedSet;
+use crate::expressions::{region_of_control, ResolvedSet};
 use crate::linalg;
 use crate::optim::{self, lbfgs::LbfgsOptions, Method, NoObserver, StopRule};
 use crate::rig::{MaskedFit, OutputKind, ParamSubset, Rig};
-use crate::tracker::bounded::BoundedTracker;
+use crate::tracker::bounded::{BoundedOptions, BoundedTracker};
 use crate::tracker::{TrackRequest, Tracker};
 use faer::Mat;
 use serde::{Deserialize, Serialize};
@@ -49,6 +55,11 @@ pub struct CalibrateOptions {
     pub lbfgs_iters: usize,
     /// L-BFGS gradient tolerance (default 1e-7).
     pub lbfgs_grad_tol: f64,
+    /// The prior on the correction θ − θ0 ([`smooth`]; default: on, its weight by SURE).
+    /// `weight = { fixed = 0.0 }` is the exact interpolating solve.
+    pub prior: PriorOptions,
+    /// The capture noise σ per coordinate, when known (default: estimated, [`noise`]).
+    pub noise: Option<f64>,
 }
 
 impl Default for CalibrateOptions {
@@ -65,6 +76,8 @@ impl Default for CalibrateOptions {
             spurious_threshold: 0.05,
             lbfgs_iters: 4,
             lbfgs_grad_tol: 1e-7,
+            prior: PriorOptions::default(),
+            noise: None,
         }
     }
 }
@@ -145,6 +158,14 @@ pub struct CalibrationReport {
     pub neutral_replaced: bool,
     /// The options used.
     pub options: CalibrateOptions,
+    /// The capture noise estimated from the captures (None: no neutral or no vertices).
+    pub noise: Option<NoiseEstimate>,
+    /// The σ the prior's weights were set with (the estimate, or `options.noise`).
+    pub noise_used: f64,
+    /// The prior's solve of the expression shapes (None: no prior, or an iterative fit).
+    pub shapes_prior: Option<SmoothReport>,
+    /// The prior's solve of the neutral (None: the aligned capture as it is).
+    pub neutral_prior: Option<SmoothReport>,
 }
 
 /// Rigid transform y ≈ R x + t of 3-D points (Kabsch).
@@ -271,6 +292,7 @@ pub fn calibrate(
             captures.len(),
         ));
     }
+    let t_start = std::time::Instant::now();
     let m = rig.n_outputs();
     for (e, c) in set.expressions.iter().zip(captures) {
         if c.len() != m {
@@ -301,10 +323,17 @@ pub fn calibrate(
         .position(|e| e.controls.iter().all(|v| *v == 0.0));
     let mut aligned: Vec<Vec<f64>> = captures.to_vec();
     let mut alignments: Vec<Option<Alignment>> = vec![None; ne];
+    // Rigid frame: the points no control moves (back of the head, ears…) when there are
+    // enough of them, else the points outside the expression's mask.
+    let fixed = static_points(set, np);
+    let outside_mask = |k: usize| -> Option<Vec<usize>> {
+        set.expressions[k].mask.as_ref().map(|mk| {
+            let mut inside = vec![false; np];
+            mk.iter().for_each(|&p| inside[p as usize] = true);
+            (0..np).filter(|&p| !inside[p]).collect()
+        })
+    };
     if opts.align && vertices {
-        // Rigid frame: the points no control moves (back of the head, ears…) when there are
-        // enough of them, else the points outside the expression's mask.
-        let fixed = static_points(set, np);
         let reference_neutral = match neutral_idx {
             Some(k) => {
                 let (a, al) = align_capture(&captures[k], &rest0, fixed.clone());
@@ -318,22 +347,43 @@ pub fn calibrate(
             if Some(k) == neutral_idx {
                 continue;
             }
-            let outside: Option<Vec<usize>> = fixed.clone().or_else(|| {
-                set.expressions[k].mask.as_ref().map(|mk| {
-                    let mut inside = vec![false; np];
-                    mk.iter().for_each(|&p| inside[p as usize] = true);
-                    (0..np).filter(|&p| !inside[p]).collect()
-                })
-            });
+            let outside: Option<Vec<usize>> = fixed.clone().or_else(|| outside_mask(k));
             let (a, al) = align_capture(&captures[k], &reference_neutral, outside);
             aligned[k] = a;
             alignments[k] = Some(al);
         }
     }
+    // The capture noise, from the points that should not move.
+    let noise = if vertices {
+        capture_noise(set, &aligned, np)
+    } else {
+        None
+    };
+    let sigma = opts
+        .noise
+        .or(noise.as_ref().map(|n| n.sigma))
+        .unwrap_or(0.0);
+    let prior_on = opts.prior.weight != PriorWeight::Fixed(0.0);
+    // The mesh graph of the smoothness term (none without faces: the prior keeps only its
+    // magnitude term there).
+    let neighbours: Vec<Vec<u32>> = match (vertices, rig.topology()) {
+        (true, Some(t)) => t.neighbours(np),
+        _ => vec![Vec::new(); np],
+    };
     let mut neutral_replaced = false;
+    let mut neutral_prior = None;
+    let mut neutral_var = sigma * sigma;
     if opts.replace_neutral {
         if let Some(k) = neutral_idx {
-            if rig.set_rest(&aligned[k]).is_ok() {
+            let neutral = if prior_on && vertices && sigma > 0.0 {
+                let (n, rep) = smooth_neutral(&rest0, &aligned[k], &neighbours, sigma, opts);
+                neutral_var = sigma * sigma * rep.dof / rep.observations.max(1) as f64;
+                neutral_prior = Some(rep);
+                n
+            } else {
+                aligned[k].clone()
+            };
+            if rig.set_rest(&neutral).is_ok() {
                 neutral_replaced = true;
             }
         }
@@ -348,25 +398,41 @@ pub fn calibrate(
         .collect();
     let mut spurious: Vec<Vec<(String, f64)>> = vec![Vec::new(); ne];
     if opts.augment || opts.mask_mistakes {
-        let tracker = BoundedTracker::default();
+        // The asked-for controls may exceed their upper bounds (a performer's expression may
+        // be stronger than the template's) so that they, not other controls, explain it.
+        let tracker = BoundedTracker::new(BoundedOptions {
+            upper_scale: 2.0,
+            ..Default::default()
+        });
         let theta_now = rig.params().to_vec();
         let prep = tracker.prepare(&*rig, &theta_now)?;
-        for k in 0..ne {
+        let reqs: Vec<TrackRequest> = aligned.iter().map(|v| TrackRequest::new(v)).collect();
+        let tracked: Vec<Vec<f64>> = prep
+            .track_many(&reqs)?
+            .into_iter()
+            .map(|r| r.controls)
+            .collect();
+        drop(prep);
+        let aug = augment_controls(
+            &*rig,
+            &theta_now,
+            set,
+            &tracked,
+            sigma,
+            opts.spurious_threshold,
+        );
+        for (k, a) in aug.into_iter().enumerate() {
             let e = &set.expressions[k];
-            if Some(k) == neutral_idx {
-                continue;
-            }
-            let t = prep.track(&TrackRequest::new(&aligned[k]))?.controls;
-            let primary = e.primary();
-            for j in 0..t.len() {
-                if !primary[j] && !e.keep_zero[j] && t[j].abs() > opts.spurious_threshold {
-                    spurious[k].push((rig.control_names()[j].clone(), t[j]));
-                    if opts.augment {
-                        controls[k][j] = t[j];
-                    }
-                }
+            spurious[k] = a
+                .spurious
+                .iter()
+                .map(|&(j, v)| (rig.control_names()[j].clone(), v))
+                .collect();
+            if opts.augment {
+                controls[k] = a.controls;
             }
             if opts.mask_mistakes && !spurious[k].is_empty() {
+                let primary = e.primary();
                 let mut own = vec![false; np];
                 for j in 0..primary.len() {
                     if primary[j] {
@@ -376,13 +442,11 @@ pub fn calibrate(
                     }
                 }
                 let mut drop = vec![false; np];
-                for (name, _) in &spurious[k] {
-                    if let Some(j) = rig.control_index(name) {
-                        set.regions.moved[j]
-                            .iter()
-                            .filter(|&&p| !own[p as usize])
-                            .for_each(|&p| drop[p as usize] = true);
-                    }
+                for &(j, _) in &a.spurious {
+                    set.regions.moved[j]
+                        .iter()
+                        .filter(|&&p| !own[p as usize])
+                        .for_each(|&p| drop[p as usize] = true);
                 }
                 let base: Vec<u32> = masks[k].clone().unwrap_or_else(|| (0..np as u32).collect());
                 masks[k] = Some(base.into_iter().filter(|&p| !drop[p as usize]).collect());
@@ -456,9 +520,59 @@ pub fn calibrate(
         free: &free,
         reg,
     };
-    let (theta, method) = match rig.fit_masked_exact(&fit) {
-        Some(r) => (r?, "exact"),
-        None => (lbfgs_fit(&*rig, &fit, dim, opts)?, "lbfgs"),
+    // The residuals' noise: the capture's, plus the neutral's where it was replaced.
+    let residual_noise = if neutral_replaced {
+        (sigma * sigma + neutral_var).sqrt()
+    } else {
+        sigma
+    };
+    tracing::debug!(
+        "calibration: setup {:.2} s",
+        t_start.elapsed().as_secs_f64()
+    );
+    let (theta, method, shapes_prior) = match rig.linear_fit(&fit) {
+        Some(lf) => {
+            let lf = lf?;
+            tracing::debug!(
+                "calibration: linear fit {:.2} s",
+                t_start.elapsed().as_secs_f64()
+            );
+            let prior = if prior_on {
+                opts.prior
+            } else {
+                PriorOptions {
+                    weight: PriorWeight::Fixed(0.0),
+                    ..opts.prior
+                }
+            };
+            let (updates, rep) = smooth::solve(&lf, &neighbours, residual_noise, &prior, reg);
+            let mut theta = theta_start.clone();
+            for (i, d) in updates {
+                theta[i] += d;
+            }
+            if theta.iter().any(|x| !x.is_finite()) {
+                return Err(Error::numerical(
+                    "calibration produced non-finite parameters",
+                    "check the captures for NaN/Inf and raise the regulariser weight",
+                ));
+            }
+            (theta, "exact", prior_on.then_some(rep))
+        }
+        None if prior_on && vertices => {
+            // The prior on the rig's linearisation, then the framework's own fit to the
+            // denoised targets it gives.
+            let (pc, pt, pm, pw, rep) =
+                prior_targets(&*rig, &fit, &neighbours, residual_noise, &opts.prior);
+            let fit2 = MaskedFit {
+                controls: &pc,
+                targets: &pt,
+                masks: &pm,
+                weights: &pw,
+                ..fit
+            };
+            (lbfgs_fit(&*rig, &fit2, dim, opts)?, "lbfgs", Some(rep))
+        }
+        None => (lbfgs_fit(&*rig, &fit, dim, opts)?, "lbfgs", None),
     };
     rig.set_params(&theta);
     let expressions = (0..ne)
@@ -482,7 +596,337 @@ pub fn calibrate(
         free_parameters: free.len(),
         neutral_replaced,
         options: opts.clone(),
+        noise,
+        noise_used: sigma,
+        shapes_prior,
+        neutral_prior,
     })
+}
+
+/// The capture noise of `aligned` captures of `set` (flat xyz, the rig's points): against the
+/// neutral capture on the rig's static points, else outside each expression's mask
+/// ([`noise::estimate`]). `None` without a neutral expression or without samples.
+pub fn capture_noise(set: &ResolvedSet, aligned: &[Vec<f64>], np: usize) -> Option<NoiseEstimate> {
+    let k0 = set
+        .expressions
+        .iter()
+        .position(|e| e.controls.iter().all(|v| *v == 0.0))?;
+    let (pts, source): (Vec<Vec<usize>>, &str) = match static_points(set, np) {
+        Some(f) => (vec![f; aligned.len()], "static points"),
+        None => (
+            set.expressions
+                .iter()
+                .map(|e| match &e.mask {
+                    Some(mk) => {
+                        let mut inside = vec![false; np];
+                        mk.iter().for_each(|&p| inside[p as usize] = true);
+                        (0..np).filter(|&p| !inside[p]).collect()
+                    }
+                    None => Vec::new(),
+                })
+                .collect(),
+            "outside the masks",
+        ),
+    };
+    let refs: Vec<&[usize]> = pts.iter().map(|p| p.as_slice()).collect();
+    noise::estimate(aligned, k0, &refs, source)
+}
+
+/// Significance of a spurious control against the capture noise (a z-score).
+pub const SPURIOUS_Z: f64 = 5.0;
+
+/// One expression's c⁺ (Eq. 32) and the controls it added.
+#[derive(Clone, Debug)]
+pub struct Augmentation {
+    /// c⁺.
+    pub controls: Vec<f64>,
+    /// The controls added: (index, value).
+    pub spurious: Vec<(usize, f64)>,
+}
+
+/// Eq. 32, c⁺ = c + (I − H(c)) T(v; θ), from the controls `tracked` on each capture (one per
+/// expression of `set`, in order), keeping only the added controls that are significant
+/// against the capture noise and the template mismatch. A control j that the expression does
+/// not ask for (and does not list as interfering) is added when
+/// - |t_j| > `threshold` (an absolute floor),
+/// - it belongs to another face region than every asked-for control
+///   ([`crate::expressions::region_of_control`]: brows, eyes, nose, cheeks, mouth, jaw): the
+///   paper's mistake is a brow flexed while smiling, while the other controls of the same
+///   region that move with the asked-for ones are the performer's motion signature, which
+///   calibration must learn into the shapes, and
+/// - the motion it adds, Δ_j = R(t) − R(t with t_j = 0), moves the face *where the asked-for
+///   controls do not*: with F the points those move ([`crate::expressions::Regions`]),
+///   ‖Δ_j‖² outside F > z² σ² (z = [`SPURIOUS_Z`], σ the capture noise). Inside F, a
+///   performer's own version of the asked-for shapes (stronger, wider, mixed: the template
+///   mismatch) explains the same motion, and a control added there only bakes that mismatch
+///   into the wrong shape.
+pub fn augment_controls(
+    rig: &dyn Rig,
+    theta: &[f64],
+    set: &ResolvedSet,
+    tracked: &[Vec<f64>],
+    sigma: f64,
+    threshold: f64,
+) -> Vec<Augmentation> {
+    use rayon::prelude::*;
+    let np = rig.n_points();
+    let dim = (rig.n_outputs() / np.max(1)).max(1);
+    set.expressions
+        .par_iter()
+        .zip(tracked)
+        .map(|(e, t)| {
+            let mut controls = e.controls.clone();
+            let mut spurious = Vec::new();
+            let primary = e.primary();
+            if !primary.iter().any(|p| *p) {
+                return Augmentation { controls, spurious };
+            }
+            let mut own = vec![false; np];
+            for (j, _) in primary.iter().enumerate().filter(|(_, p)| **p) {
+                set.regions.moved[j]
+                    .iter()
+                    .filter(|&&p| (p as usize) < np)
+                    .for_each(|&p| own[p as usize] = true);
+            }
+            let names = rig.control_names();
+            let regions: Vec<&str> = (0..t.len())
+                .filter(|&j| primary[j])
+                .map(|j| region_of_control(&names[j]))
+                .collect();
+            let full = rig.eval(t, theta);
+            for j in 0..t.len() {
+                if primary[j]
+                    || e.keep_zero[j]
+                    || t[j].abs() <= threshold
+                    || regions.contains(&region_of_control(&names[j]))
+                {
+                    continue;
+                }
+                let mut without = t.clone();
+                without[j] = 0.0;
+                let other = rig.eval(&without, theta);
+                let outside: f64 = (0..np)
+                    .filter(|&p| !own[p])
+                    .map(|p| {
+                        (0..dim)
+                            .map(|d| (full[p * dim + d] - other[p * dim + d]).powi(2))
+                            .sum::<f64>()
+                    })
+                    .sum();
+                if outside > (SPURIOUS_Z * sigma).powi(2) && outside > 0.0 {
+                    spurious.push((j, t[j]));
+                    controls[j] = t[j];
+                }
+            }
+            Augmentation { controls, spurious }
+        })
+        .collect()
+}
+
+/// Targets of the prior for a rig whose fit is iterative (not linear in θ): the prior's solve
+/// ([`smooth::solve`]) on the rig's linearisation at θ0 — one column per control the
+/// expressions use, its shape S_j = R(e_j; θ0) − R(0; θ0) (the magnitude term from |S_j|),
+/// expression k activating column j by c_kj — gives smooth, noise-aware corrections Δ_j of
+/// every control's shape. The framework's fit then runs on the denoised geometry they imply:
+/// a pseudo-capture R(e_j; θ0) + Δ_j of every control alone (which also fixes how an
+/// expression that moves several controls is split between them) and each expression's
+/// R(c_k; θ0) + Σ_j c_kj Δ_j inside its mask.
+type Targets = (
+    Vec<Vec<f64>>,
+    Vec<Vec<f64>>,
+    Vec<Option<Vec<u32>>>,
+    Vec<f64>,
+    SmoothReport,
+);
+fn prior_targets(
+    rig: &dyn Rig,
+    fit: &MaskedFit,
+    neighbours: &[Vec<u32>],
+    residual_noise: f64,
+    prior: &PriorOptions,
+) -> Targets {
+    use rayon::prelude::*;
+    let n = rig.n_controls();
+    let m = rig.n_outputs();
+    let nv = m / 3;
+    let used: Vec<usize> = (0..n)
+        .filter(|&j| fit.controls.iter().any(|c| c[j] != 0.0))
+        .collect();
+    let zero = vec![0.0; n];
+    let rest = rig.eval(&zero, fit.theta0);
+    let unit = |j: usize| {
+        let mut e = zero.clone();
+        e[j] = 1.0;
+        e
+    };
+    let shapes: Vec<Vec<f64>> = used
+        .par_iter()
+        .map(|&j| linalg::sub(&rig.eval(&unit(j), fit.theta0), &rest))
+        .collect();
+    let columns = shapes
+        .iter()
+        .enumerate()
+        .map(|(u, s)| {
+            let norm: Vec<f64> = s
+                .chunks_exact(3)
+                .map(|x| (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt())
+                .collect();
+            let mx = norm.iter().cloned().fold(0.0, f64::max);
+            crate::rig::FitColumn {
+                support: (0..nv as u32).collect(),
+                offset: u * m,
+                magnitude: norm
+                    .iter()
+                    .map(|x| if mx > 0.0 { x / mx } else { 0.0 })
+                    .collect(),
+            }
+        })
+        .collect();
+    let expressions = (0..fit.controls.len())
+        .into_par_iter()
+        .map(|k| {
+            let mut mask = vec![fit.masks[k].is_none(); nv];
+            if let Some(idx) = &fit.masks[k] {
+                idx.iter()
+                    .filter(|&&p| (p as usize) < nv)
+                    .for_each(|&p| mask[p as usize] = true);
+            }
+            crate::rig::FitExpression {
+                weight: fit.weights[k],
+                activation: used.iter().map(|&j| fit.controls[k][j]).collect(),
+                mask,
+                residual: linalg::sub(&fit.targets[k], &rig.eval(&fit.controls[k], fit.theta0)),
+            }
+        })
+        .collect();
+    let lf = crate::rig::LinearFit {
+        n_vertices: nv,
+        columns,
+        expressions,
+    };
+    let (updates, rep) = smooth::solve(&lf, neighbours, residual_noise, prior, fit.reg);
+    let mut delta = vec![0.0; used.len() * m];
+    for (i, d) in updates {
+        delta[i] = d;
+    }
+    let mean_w = fit.weights.iter().sum::<f64>() / fit.weights.len().max(1) as f64;
+    let (mut controls, mut targets, mut masks, mut weights) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (u, &j) in used.iter().enumerate() {
+        let mut t = rest.clone();
+        linalg::axpy(1.0, &shapes[u], &mut t);
+        linalg::axpy(1.0, &delta[u * m..(u + 1) * m], &mut t);
+        controls.push(unit(j));
+        targets.push(t);
+        masks.push(None);
+        weights.push(mean_w);
+    }
+    for k in 0..fit.controls.len() {
+        let mut t = rig.eval(&fit.controls[k], fit.theta0);
+        for (u, &j) in used.iter().enumerate() {
+            let c = fit.controls[k][j];
+            if c != 0.0 {
+                linalg::axpy(c, &delta[u * m..(u + 1) * m], &mut t);
+            }
+        }
+        controls.push(fit.controls[k].clone());
+        targets.push(t);
+        masks.push(fit.masks[k].clone());
+        weights.push(fit.weights[k]);
+    }
+    (controls, targets, masks, weights, rep)
+}
+
+/// The captures with their noise removed by the prior, for fine-tuning: each capture v_k
+/// becomes R(c_k; θ) plus its residual r_k = v_k − R(c_k; θ) smoothed over the mesh (one
+/// column per capture over every vertex, no magnitude term, each capture's λ by SURE with the
+/// capture noise σ: [`smooth::solve`]). What the rig does not explain smoothly — a mistake, a
+/// combination corrective, the performer's own shape — stays; the white capture noise, which a
+/// tracking rig fine-tuned on it would otherwise learn, goes. `None` for rigs without vertices
+/// or faces, or at σ = 0.
+pub fn denoise_captures(
+    rig: &dyn Rig,
+    theta: &[f64],
+    controls: &[Vec<f64>],
+    captures: &[Vec<f64>],
+    sigma: f64,
+    prior: &PriorOptions,
+) -> Option<Vec<Vec<f64>>> {
+    use rayon::prelude::*;
+    let np = rig.n_points();
+    if sigma <= 0.0 || rig.output_kind() != OutputKind::Vertices || rig.n_outputs() != 3 * np {
+        return None;
+    }
+    let neighbours = rig.topology()?.neighbours(np);
+    let m = rig.n_outputs();
+    let k = captures.len();
+    let models: Vec<Vec<f64>> = controls.par_iter().map(|c| rig.eval(c, theta)).collect();
+    let fit = crate::rig::LinearFit {
+        n_vertices: np,
+        columns: (0..k)
+            .map(|u| crate::rig::FitColumn {
+                support: (0..np as u32).collect(),
+                offset: u * m,
+                magnitude: vec![1.0; np],
+            })
+            .collect(),
+        expressions: (0..k)
+            .map(|u| crate::rig::FitExpression {
+                weight: 1.0,
+                activation: (0..k).map(|w| if w == u { 1.0 } else { 0.0 }).collect(),
+                mask: vec![true; np],
+                residual: linalg::sub(&captures[u], &models[u]),
+            })
+            .collect(),
+    };
+    let prior = PriorOptions {
+        weight: PriorWeight::Auto,
+        magnitude_weight: 0.0,
+        ..*prior
+    };
+    let (updates, _) = smooth::solve(&fit, &neighbours, sigma, &prior, 0.0);
+    let mut out = models;
+    for (i, d) in updates {
+        out[i / m][i % m] += d;
+    }
+    Some(out)
+}
+
+/// The neutral: the template's rest plus the prior's smooth correction towards the aligned
+/// neutral capture (one column over every vertex, no magnitude term, λ by SURE with the
+/// capture noise σ).
+fn smooth_neutral(
+    rest: &[f64],
+    capture: &[f64],
+    neighbours: &[Vec<u32>],
+    sigma: f64,
+    opts: &CalibrateOptions,
+) -> (Vec<f64>, SmoothReport) {
+    let nv = rest.len() / 3;
+    let fit = crate::rig::LinearFit {
+        n_vertices: nv,
+        columns: vec![crate::rig::FitColumn {
+            support: (0..nv as u32).collect(),
+            offset: 0,
+            magnitude: vec![1.0; nv],
+        }],
+        expressions: vec![crate::rig::FitExpression {
+            weight: 1.0,
+            activation: vec![1.0],
+            mask: vec![true; nv],
+            residual: linalg::sub(capture, rest),
+        }],
+    };
+    let prior = PriorOptions {
+        magnitude_weight: 0.0,
+        ..opts.prior
+    };
+    let (updates, rep) = smooth::solve(&fit, neighbours, sigma, &prior, 0.0);
+    let mut out = rest.to_vec();
+    for (i, d) in updates {
+        out[i] += d;
+    }
+    (out, rep)
 }
 
 /// Eq. 33 by L-BFGS over the free parameters (rigs without an exact solve).

@@ -32,6 +32,15 @@ pub struct CalibrateArgs {
     /// The naive fit (no masks, no augmentation, template neutral kept) — for comparison only.
     #[arg(long)]
     pub naive: bool,
+    /// The prior on the correction to the template: `auto` (its weight by SURE from the
+    /// capture noise and the data; default), `none` (the exact interpolating solve), or a
+    /// fixed weight λ ≥ 0.
+    #[arg(long)]
+    pub prior: Option<String>,
+    /// The capture noise σ per coordinate in rig units, when known (default: estimated from
+    /// the captures' static points).
+    #[arg(long)]
+    pub noise: Option<f64>,
     /// TOML file of calibration options (any field of `CalibrateOptions`).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -148,6 +157,15 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     }
     opts.augment |= a.augment;
     opts.mask_mistakes |= a.mask_mistakes;
+    if let Some(p) = &a.prior {
+        opts.prior.weight = parse_prior(p)?;
+    }
+    if let Some(x) = a.noise {
+        if !(x.is_finite() && x >= 0.0) {
+            bail!("--noise {x}: expected a finite standard deviation ≥ 0 (rig units)");
+        }
+        opts.noise = Some(x);
+    }
     let set = ExpressionSet::load(&a.expressions)?.resolve(file.rig.as_rig())?;
     let captures = read_captures(&a.captures, &set, file.rig.as_rig().n_points())?;
     let t0 = std::time::Instant::now();
@@ -179,6 +197,19 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `auto`, `none` or a weight λ ≥ 0.
+pub fn parse_prior(s: &str) -> anyhow::Result<crate::calibrate::PriorWeight> {
+    use crate::calibrate::PriorWeight;
+    match s {
+        "auto" => Ok(PriorWeight::Auto),
+        "none" => Ok(PriorWeight::Fixed(0.0)),
+        x => match x.parse::<f64>() {
+            Ok(v) if v.is_finite() && v >= 0.0 => Ok(PriorWeight::Fixed(v)),
+            _ => bail!("--prior {x}: expected `auto`, `none` or a weight λ ≥ 0"),
+        },
+    }
+}
+
 fn print_report(r: &CalibrationReport, secs: f64, out: &Path) {
     println!(
         "Simon-Says calibration ({} solve, {} free parameters, {:.2} s)",
@@ -206,6 +237,28 @@ fn print_report(r: &CalibrationReport, secs: f64, out: &Path) {
         );
     }
     println!("neutral replaced by the capture: {}", r.neutral_replaced);
+    match &r.noise {
+        Some(n) => println!(
+            "capture noise: σ = {:.4} per coordinate (estimated on the {}, {} samples){}",
+            n.sigma,
+            n.source,
+            n.samples,
+            if r.options.noise.is_some() {
+                format!("; σ = {:.4} given", r.noise_used)
+            } else {
+                String::new()
+            }
+        ),
+        None => println!("capture noise: not estimated (no neutral capture or no vertices)"),
+    }
+    for (what, p) in [("shapes", &r.shapes_prior), ("neutral", &r.neutral_prior)] {
+        if let Some(p) = p {
+            println!(
+                "prior on the correction of the {what}: λ = {:.3} ({} unknowns, {:.0} effective parameters, residual noise {:.4})",
+                p.lambda, p.unknowns, p.dof, p.residual_noise
+            );
+        }
+    }
     println!("wrote {}", out.display());
 }
 

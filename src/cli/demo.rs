@@ -1,6 +1,7 @@
 //! `facecal demo`: the whole pipeline on the embedded demo rig (or `--rig`), in under a minute.
 
 use crate::demo::{self, DemoOptions};
+use crate::experiment::{RigScore, RIGS, TAKES};
 use crate::io::gltf::{write_gltf_dyn, write_gltf_with, GltfAnimation, Interpolation};
 use crate::io::{AnyRig, RigFile};
 use crate::rig::{demo::demo_rig, Rig};
@@ -24,6 +25,9 @@ pub struct DemoArgs {
     /// Fine-tuning iterations per stage.
     #[arg(long, default_value_t = 15)]
     pub iterations: usize,
+    /// Capture noise of the performer, standard deviation in rig units (default 0.005).
+    #[arg(long)]
+    pub noise: Option<f64>,
     /// Print JSON instead of tables.
     #[arg(long)]
     pub json: bool,
@@ -36,21 +40,48 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         None => AnyRig::Blendshape(demo_rig()),
     };
     let template: &dyn Rig = any.as_rig();
-    let boxed: Box<dyn Rig> = any.clone().into_boxed();
+    if let Some(x) = a.noise {
+        if !(x.is_finite() && x >= 0.0) {
+            anyhow::bail!("--noise {x}: expected a finite standard deviation ≥ 0 (rig units)");
+        }
+    }
     let o = DemoOptions {
         seed: a.seed,
         iterations: a.iterations,
+        noise: a.noise.unwrap_or(DemoOptions::default().noise),
         ..Default::default()
     };
     if !a.json {
         eprintln!("facecal demo: synthetic performer → calibrate → fine-tune → track → retarget (rig: {})", a.rig.as_ref().map_or("embedded demo rig".into(), |p| p.display().to_string()));
     }
     let t0 = std::time::Instant::now();
-    let res = demo::run(template, boxed, &o)?;
+    let steps = [
+        "synthetic performer",
+        "calibration",
+        "fine-tuning",
+        "tracking",
+    ];
+    let bar = crate::cli::progress_bar(steps.len() as u64, "{bar:20} {msg} ({elapsed})", a.json);
+    let res = demo::run(&any, &o, &|step| {
+        if let Some(i) = steps.iter().position(|s| *s == step) {
+            bar.set_position(i as u64);
+        }
+        bar.set_message(step.to_string());
+    })?;
+    bar.finish_and_clear();
     std::fs::create_dir_all(&a.output)
         .with_context(|| format!("{}: cannot create", a.output.display()))?;
     // Retarget the fine-tuned speech controls to a second identity of the same framework.
     let glb = a.output.join("retarget_speech.glb");
+    let speech = res
+        .controls("fine-tuned", "speech")
+        .or_else(|| res.controls("calibrated", "speech"))
+        .unwrap_or(&[]);
+    let anim = GltfAnimation {
+        frames: speech,
+        fps: 30.0,
+        interpolation: Interpolation::Linear,
+    };
     if let AnyRig::Blendshape(b) = &any {
         let other = Performer::new(
             b,
@@ -68,21 +99,11 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             .map(|(x, d)| x + d)
             .collect();
         target.set_neutral(rest)?;
-        let anim = GltfAnimation {
-            frames: &res.speech_controls,
-            fps: 30.0,
-            interpolation: Interpolation::Linear,
-        };
         write_gltf_with(&glb, &target, Some(&anim))?;
     } else {
-        let anim = GltfAnimation {
-            frames: &res.speech_controls,
-            fps: 30.0,
-            interpolation: Interpolation::Linear,
-        };
         write_gltf_dyn(&glb, template, Some(&anim))?;
     }
-    let json = serde_json::to_value(&res)?;
+    let json = serde_json::to_value(&res.trial)?;
     let report = a.output.join("demo.json");
     let text = serde_json::to_string_pretty(&json)?;
     crate::io::atomic_write(&report, |w| {
@@ -95,26 +116,53 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         println!("{text}");
         return Ok(());
     }
+    let t = &res.trial;
     println!(
         "\n{:<10} {:<11} {:>12} {:>13} {:>13}",
         "take", "rig", "control MAE", "spurious MAE", "geometry RMS"
     );
-    for s in &res.scores {
+    for take in TAKES {
+        for rig in RIGS {
+            if let Some(s) = t.score(rig, take) {
+                println!(
+                    "{:<10} {:<11} {:>12.4} {:>13.4} {:>13.4}",
+                    take, rig, s.control_mae, s.spurious_mae, s.geometry_rms
+                );
+            }
+        }
+    }
+    println!("\nexpression shapes, relative error against the performer's (‖S − S*‖ / ‖S*‖):");
+    for e in &t.shape_errors {
+        println!("  {:<11} {:.3}", e.rig, e.relative);
+    }
+    if let Some(n) = t.noise_estimate() {
         println!(
-            "{:<10} {:<11} {:>12.4} {:>13.4} {:>13.4}",
-            s.performance, s.rig, s.control_mae, s.spurious_mae, s.geometry_rms
+            "capture noise: σ = {:.4} estimated (true {:.4}); prior weight λ = {}",
+            n.sigma,
+            t.noise,
+            t.calibration
+                .shapes_prior
+                .as_ref()
+                .map_or("–".into(), |p| format!("{:.3}", p.lambda))
         );
     }
-    println!("\nfine-tuning, Simon-Says control error (L2 over expressions) per stage:");
-    for s in &res.finetune.stages {
-        println!(
-            "  stage {}: {:.4} → {:.4}",
-            s.stage,
-            s.before.total(),
-            s.after.total()
-        );
+    if let Some(ft) = &t.finetune {
+        println!("\nfine-tuning, Simon-Says control error (L2 over expressions) per stage:");
+        for s in &ft.stages {
+            println!(
+                "  stage {}: {:.4} → {:.4}{}",
+                s.stage,
+                s.before.total(),
+                s.after.total(),
+                if s.reverted {
+                    " (no gain: kept the previous θ_T)"
+                } else {
+                    ""
+                }
+            );
+        }
     }
-    for (k, v) in &res.seconds {
+    for (k, v) in &t.seconds {
         println!("  {k}: {v:.1} s");
     }
     println!(
@@ -136,41 +184,51 @@ fn write_report(
 ) -> anyhow::Result<PathBuf> {
     use crate::report::{sections, BarSeries, Bars, Chart, Figure, Report, Section, Table};
     let r = Report::create(dir)?;
-    let rigs = ["generic", "calibrated", "fine-tuned"];
-    let takes = ["rom", "speech"];
-    let score = |rig: &str, take: &str, f: fn(&demo::RigScore) -> f64| {
-        res.scores
-            .iter()
-            .find(|s| s.rig == rig && s.performance == take)
-            .map_or(f64::NAN, f)
-    };
-    let bars = |title: &str, y: &str, f: fn(&demo::RigScore) -> f64| {
+    let t = &res.trial;
+    let scored: Vec<&str> = RIGS
+        .iter()
+        .copied()
+        .filter(|rig| t.score(rig, "rom").is_some())
+        .collect();
+    // The template rig (the template's neutral) is far off; the bars show the others.
+    let charted: Vec<&str> = scored
+        .iter()
+        .copied()
+        .filter(|r| *r != "template")
+        .collect();
+    let bars = |title: &str, y: &str, f: fn(&RigScore) -> f64| {
         Chart::Bars(Bars {
             title: title.into(),
             y_label: y.into(),
-            categories: takes.iter().map(|t| t.to_string()).collect(),
-            series: rigs
+            categories: TAKES.iter().map(|t| t.to_string()).collect(),
+            series: charted
                 .iter()
                 .map(|rig| BarSeries {
                     name: rig.to_string(),
-                    values: takes.iter().map(|t| score(rig, t, f)).collect(),
+                    values: TAKES
+                        .iter()
+                        .map(|take| t.score(rig, take).map_or(f64::NAN, f))
+                        .collect(),
                 })
                 .collect(),
         })
     };
-    let run = |rig: &str, take: &str| {
-        res.runs
-            .iter()
-            .find(|x| x.rig == rig && x.performance == take)
-    };
     let mut figures = vec![
         Figure {
             file: "demo_control_mae.png".into(),
-            caption: "Semantic error: control MAE against the ground truth, per performance and \
-                      tracking rig (lower is better)."
+            caption: "Semantic error: control MAE against the ground truth, per take and \
+                      tracking rig (lower is better; the template rig with the template's \
+                      neutral is in the table only)."
                 .into(),
             chart: Some(bars("Control MAE", "mean absolute control error", |s| {
                 s.control_mae
+            })),
+        },
+        Figure {
+            file: "demo_spurious_mae.png".into(),
+            caption: "Spurious activations: MAE of the controls whose truth is 0.".into(),
+            chart: Some(bars("Spurious MAE", "mean absolute error, truth 0", |s| {
+                s.spurious_mae
             })),
         },
         Figure {
@@ -182,38 +240,60 @@ fn write_report(
                 s.geometry_rms
             })),
         },
+        Figure {
+            file: "demo_shape_error.png".into(),
+            caption: "Expression shapes: relative error ‖S − S*‖ / ‖S*‖ of each rig's shapes \
+                      against the performer's."
+                .into(),
+            chart: Some(Chart::Bars(Bars {
+                title: "Shape error".into(),
+                y_label: "relative error".into(),
+                categories: vec!["shapes".into()],
+                series: t
+                    .shape_errors
+                    .iter()
+                    .map(|e| BarSeries {
+                        name: e.rig.clone(),
+                        values: vec![e.relative],
+                    })
+                    .collect(),
+            })),
+        },
     ];
-    for take in takes {
-        let runs: Vec<(&str, &[Vec<f64>])> = rigs
+    let curve_rigs: Vec<&str> = charted.iter().copied().filter(|r| *r != "true").collect();
+    for take in TAKES {
+        let runs: Vec<(&str, &[Vec<f64>])> = curve_rigs
             .iter()
-            .filter_map(|rig| run(rig, take).map(|x| (*rig, x.controls.as_slice())))
+            .filter_map(|rig| res.controls(rig, take).map(|c| (*rig, c)))
             .collect();
-        let truth = if take == "rom" {
-            &res.rom_truth
-        } else {
-            &res.speech_truth
-        };
         figures.push(Figure {
             file: format!("demo_{take}_curves.png"),
             caption: format!(
-                "{take}: control curves of the three tracking rigs (solid) and the truth (dashed), \
+                "{take}: control curves of the tracking rigs (solid) and the truth (dashed), \
                  for the controls with the largest errors."
             ),
             chart: Some(Chart::Curves(sections::control_curves(
                 &format!("{take}: tracked vs truth"),
                 &res.names,
                 &runs,
-                Some(truth),
+                res.truth(take),
                 9,
             ))),
         });
-        let panels: Vec<(&str, Vec<f64>)> = rigs
+        let panels: Vec<(&str, Vec<f64>)> = scored
             .iter()
             .filter_map(|rig| {
-                run(rig, take)
+                t.runs
+                    .iter()
+                    .find(|x| x.rig == *rig && x.take == take)
                     .and_then(|x| x.eval.geometry.as_ref())
                     .map(|g| (*rig, g.per_point.clone()))
             })
+            .collect();
+        let tuned: Vec<(&str, Vec<f64>)> = panels
+            .iter()
+            .filter(|(r, _)| *r != "template")
+            .cloned()
             .collect();
         figures.extend(sections::heatmap_figure(
             &r,
@@ -223,59 +303,93 @@ fn write_report(
             template.params(),
             &panels,
         )?);
-        // The generic rig dominates the shared scale: calibrated vs fine-tuned on their own
-        // scale shows what fine-tuning costs in geometry.
+        // The template rig dominates the shared scale: the others on their own scale.
         figures.extend(sections::heatmap_figure(
             &r,
             &format!("demo_{take}_heatmap_tuned.png"),
-            &format!("{take}: calibrated vs fine-tuned"),
+            &format!("{take}: fitted, calibrated, fine-tuned and true rigs"),
             template,
             template.params(),
-            &panels[panels.len().saturating_sub(2)..],
+            &tuned,
         )?);
     }
-    let rows = res
-        .scores
-        .iter()
-        .map(|s| {
-            vec![
-                s.performance.clone(),
-                s.rig.clone(),
-                format!("{:.4}", s.control_mae),
-                format!("{:.4}", s.spurious_mae),
-                format!("{:.4}", s.geometry_rms),
-            ]
-        })
-        .collect();
-    let mut key_numbers: Vec<(String, String)> = res
-        .scores
-        .iter()
-        .map(|s| {
-            (
-                format!("{} control MAE, {}", s.performance, s.rig),
-                format!("{:.4}", s.control_mae),
-            )
-        })
-        .collect();
+    let mut rows = Vec::new();
+    for take in TAKES {
+        for rig in &scored {
+            if let Some(s) = t.score(rig, take) {
+                rows.push(vec![
+                    take.to_string(),
+                    rig.to_string(),
+                    format!("{:.4}", s.control_mae),
+                    format!("{:.4}", s.spurious_mae),
+                    format!("{:.4}", s.geometry_rms),
+                ]);
+            }
+        }
+    }
+    let mut key_numbers: Vec<(String, String)> = Vec::new();
+    for take in TAKES {
+        for rig in &scored {
+            if let Some(s) = t.score(rig, take) {
+                key_numbers.push((
+                    format!("{take} control MAE, {rig}"),
+                    format!("{:.4}", s.control_mae),
+                ));
+            }
+        }
+    }
+    if let (Some(c), Some(f)) = (
+        t.mean("calibrated", |s| s.control_mae),
+        t.mean("fitted", |s| s.control_mae),
+    ) {
+        key_numbers.push((
+            "calibrated / fitted control MAE".into(),
+            format!("{:.3}", c / f),
+        ));
+    }
+    if let (Some(c), Some(f)) = (
+        t.mean("fine-tuned", |s| s.control_mae),
+        t.mean("fitted", |s| s.control_mae),
+    ) {
+        key_numbers.push((
+            "fine-tuned / fitted control MAE".into(),
+            format!("{:.3}", c / f),
+        ));
+    }
+    if let Some(n) = t.noise_estimate() {
+        key_numbers.push((
+            "capture noise σ (estimated / true)".into(),
+            format!("{:.4} / {:.4}", n.sigma, t.noise),
+        ));
+    }
     key_numbers.push(("total seconds".into(), format!("{secs:.1}")));
     let demo = Section {
         id: "demo".into(),
         order: 0,
-        title: "facecal demo: generic vs calibrated vs fine-tuned".into(),
+        title: "facecal demo: template, fitted, calibrated, fine-tuned and true rigs".into(),
         command: crate::report::command_line(),
         key_numbers,
         tables: vec![
             Table {
-                title: "Tracking errors".into(),
+                title: "Tracking errors on the held-out takes".into(),
                 header: ["take", "rig", "control MAE", "spurious MAE", "geometry RMS"]
                     .map(String::from)
                     .to_vec(),
                 rows,
             },
             Table {
+                title: "Expression shapes: relative error against the performer's".into(),
+                header: vec!["rig".into(), "‖S − S*‖ / ‖S*‖".into()],
+                rows: t
+                    .shape_errors
+                    .iter()
+                    .map(|e| vec![e.rig.clone(), format!("{:.3}", e.relative)])
+                    .collect(),
+            },
+            Table {
                 title: "Seconds per step".into(),
                 header: vec!["step".into(), "seconds".into()],
-                rows: res
+                rows: t
                     .seconds
                     .iter()
                     .map(|(k, v)| vec![k.clone(), format!("{v:.2}")])
@@ -285,15 +399,17 @@ fn write_report(
         figures,
     };
     r.add(&sections::calibration(
-        &res.calibration,
-        lap(res, "calibration"),
+        &t.calibration,
+        lap(t, "calibration"),
     ))?;
-    r.add(&sections::finetune(&res.finetune, lap(res, "fine-tuning")))?;
+    if let Some(ft) = &t.finetune {
+        r.add(&sections::finetune(ft, lap(t, "fine-tuning")))?;
+    }
     Ok(r.add(&demo)?)
 }
 
-fn lap(res: &demo::DemoResult, step: &str) -> f64 {
-    res.seconds
+fn lap(t: &crate::experiment::TrialResult, step: &str) -> f64 {
+    t.seconds
         .iter()
         .find(|(k, _)| k == step)
         .map_or(0.0, |(_, v)| *v)

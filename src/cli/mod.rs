@@ -4,6 +4,7 @@
 pub mod calibrate;
 pub mod demo;
 pub mod eval;
+pub mod experiment;
 pub mod finetune;
 pub mod paper;
 pub mod report;
@@ -47,6 +48,9 @@ pub enum Command {
     Synth(synth::SynthCommand),
     /// Metrics of tracked controls against ground truth (Section 6.5).
     Eval(eval::EvalArgs),
+    /// The quality sweep: template / fitted / calibrated / fine-tuned / true rigs on synthetic
+    /// performers, over rigs × noise levels × seeds.
+    Experiment(experiment::ExperimentArgs),
     /// Drive a target rig with tracked controls (glTF animation, OBJ frames, controls).
     Retarget(retarget::RetargetArgs),
     /// Re-render the charts and index.html of a report folder (`--report DIR` of the commands).
@@ -85,9 +89,28 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Finetune(a) => finetune::run(a),
         Command::Synth(c) => synth::run(c),
         Command::Eval(a) => eval::run(a),
+        Command::Experiment(a) => experiment::run(a),
         Command::Retarget(a) => retarget::run(a),
         Command::Report(a) => report::run(a),
     }
+}
+
+/// A progress bar on stderr, drawn only on a terminal (indicatif hides it in pipes and CI) and
+/// never when `quiet` (`--json`).
+pub fn progress_bar(len: u64, template: &str, quiet: bool) -> indicatif::ProgressBar {
+    if quiet {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::with_draw_target(
+        Some(len),
+        indicatif::ProgressDrawTarget::stderr(),
+    );
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(template)
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.enable_steady_tick(std::time::Duration::from_millis(250));
+    bar
 }
 
 /// Adds a command's section to the report folder `dir` (if given) and says where it is.

@@ -66,8 +66,16 @@ pub struct FinetuneOptions {
     pub n_spurious: usize,
     /// Form c⁺ by Eq. 32 with the tracker on θ_R (default true).
     pub augment: bool,
-    /// A tracked control above this counts as spurious in c⁺ (default 0.05).
+    /// A tracked control above this may count as spurious in c⁺ (default 0.05; it must also
+    /// pass [`crate::calibrate::augment_controls`]'s significance test).
     pub spurious_threshold: f64,
+    /// The capture noise σ for that test and for denoising (default: estimated from the
+    /// captures).
+    pub noise: Option<f64>,
+    /// Fine-tune on the captures with their noise removed by calibration's prior
+    /// ([`crate::calibrate::denoise_captures`]; default true): a tracking rig fine-tuned on
+    /// noisy captures learns their noise.
+    pub denoise: bool,
     /// Source of ∂v̂/∂θ: None = automatic (exact for exact trackers, Broyden for black boxes,
     /// the exact-inverse assumption for other inexact trackers).
     pub dvhat: Option<DvhatMode>,
@@ -107,6 +115,8 @@ impl FinetuneOptions {
             n_spurious: 30,
             augment: true,
             spurious_threshold: 0.05,
+            noise: None,
+            denoise: true,
             dvhat: None,
         }
     }
@@ -639,20 +649,37 @@ pub fn finetune_with(
     let prep_r = tracker.prepare(rig, theta_r)?;
     let reqs: Vec<TrackRequest> = captures.iter().map(|v| TrackRequest::new(v)).collect();
     let tracked = prep_r.track_many(&reqs)?;
-    let mut c_plus = Vec::new();
-    for (e, t) in set.expressions.iter().zip(&tracked) {
-        let mut cp = e.controls.clone();
-        if opts.augment {
-            for j in 0..n {
-                if cp[j] == 0.0 && !e.keep_zero[j] && t.controls[j].abs() > opts.spurious_threshold
-                {
-                    cp[j] = t.controls[j];
-                }
-            }
-        }
-        c_plus.push(cp);
-    }
     drop(prep_r);
+    // The capture noise (given, or estimated from the captures): for the significance test of
+    // c⁺ and for denoising the captures.
+    let sigma = opts.noise.unwrap_or_else(|| {
+        (rig.output_kind() == crate::rig::OutputKind::Vertices)
+            .then(|| crate::calibrate::capture_noise(set, captures, rig.n_points()))
+            .flatten()
+            .map_or(0.0, |e| e.sigma)
+    });
+    let c_plus: Vec<Vec<f64>> = if opts.augment {
+        let t: Vec<Vec<f64>> = tracked.iter().map(|r| r.controls.clone()).collect();
+        crate::calibrate::augment_controls(rig, theta_r, set, &t, sigma, opts.spurious_threshold)
+            .into_iter()
+            .map(|a| a.controls)
+            .collect()
+    } else {
+        set.expressions.iter().map(|e| e.controls.clone()).collect()
+    };
+    let denoised = if opts.denoise {
+        crate::calibrate::denoise_captures(
+            rig,
+            theta_r,
+            &c_plus,
+            captures,
+            sigma,
+            &Default::default(),
+        )
+    } else {
+        None
+    };
+    let captures: &[Vec<f64>] = denoised.as_deref().unwrap_or(captures);
     let v_plus: Vec<Vec<f64>> = c_plus.iter().map(|c| rig.eval(c, theta_r)).collect();
     let primary: Vec<Vec<bool>> = c_plus
         .iter()

@@ -187,6 +187,7 @@ fn bounded_tracker_nonlinear_rig() {
         l1: 1e-4,
         kkt_tol: 1e-14,
         max_iters: 500,
+        ..Default::default()
     });
     let (an, fd, res) = compare(&tr, &rig, &target, Dvhat::Exact, None, 7);
     assert!(res.converged, "{res:?}");
@@ -216,6 +217,7 @@ fn bounded_tracker_with_a_temporal_prior() {
             l1: 1e-4,
             kkt_tol: tol,
             max_iters: 500,
+            ..Default::default()
         });
         let (an0, _, free) = compare(&tr, &rig, &target, Dvhat::Exact, None, seed + 2);
         let prior = crate::tracker::Prior {

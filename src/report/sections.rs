@@ -481,3 +481,177 @@ pub fn heatmap_figure(
         chart: None,
     }))
 }
+
+/// The quality sweep (`facecal experiment --report`): the summary table, control MAE per rig
+/// and noise level (bars), and the ratios to the fitted rig.
+pub fn experiment(
+    _r: &Report,
+    rows: &[crate::experiment::SummaryRow],
+    cells: &[crate::experiment::Cell],
+) -> Result<Section> {
+    use crate::experiment::{lookup, RIGS};
+    let opt = |v: Option<f64>| v.map_or("–".to_string(), f4);
+    let mut header: Vec<String> = vec!["rig".into(), "noise".into(), "seeds".into()];
+    header.extend(RIGS.iter().map(|r| format!("MAE {r}")));
+    header.extend(
+        [
+            "calibrated / fitted",
+            "fine-tuned / fitted",
+            "shape error calibrated / fitted",
+            "spurious MAE fitted",
+            "spurious MAE calibrated",
+            "spurious MAE fine-tuned",
+            "geometry RMS fitted",
+            "geometry RMS calibrated",
+            "geometry RMS fine-tuned",
+            "noise estimate / truth",
+        ]
+        .map(String::from),
+    );
+    let table_rows: Vec<Vec<String>> = rows
+        .iter()
+        .map(|row| {
+            let mut v = vec![
+                row.rig.clone(),
+                format!("{}", row.noise_level),
+                row.seeds.to_string(),
+            ];
+            v.extend(RIGS.iter().map(|r| opt(lookup(&row.control_mae, r))));
+            v.push(opt(lookup(&row.mae_ratio_to_fitted, "calibrated")));
+            v.push(opt(lookup(&row.mae_ratio_to_fitted, "fine-tuned")));
+            v.push(opt(lookup(&row.shape_ratio_to_fitted, "calibrated")));
+            for r in ["fitted", "calibrated", "fine-tuned"] {
+                v.push(opt(lookup(&row.spurious_mae, r)));
+            }
+            for r in ["fitted", "calibrated", "fine-tuned"] {
+                v.push(opt(lookup(&row.geometry_rms, r)));
+            }
+            v.push(if row.noise_estimate_ratio.is_finite() {
+                format!("{:.3}", row.noise_estimate_ratio)
+            } else {
+                "–".into()
+            });
+            v
+        })
+        .collect();
+    let mut levels: Vec<f64> = rows.iter().map(|r| r.noise_level).collect();
+    levels.dedup();
+    levels.sort_by(f64::total_cmp);
+    levels.dedup();
+    let mut rig_names: Vec<String> = Vec::new();
+    for r in rows {
+        if !rig_names.contains(&r.rig) {
+            rig_names.push(r.rig.clone());
+        }
+    }
+    let row_of =
+        |rig: &str, level: f64| rows.iter().find(|r| r.rig == rig && r.noise_level == level);
+    let mut figures = Vec::new();
+    for &level in &levels {
+        figures.push(Figure {
+            file: format!("experiment_mae_noise_{level}.png"),
+            caption: format!(
+                "Control MAE at noise {level} (relative to a 15 cm face), mean over seeds and \
+                 takes; the template rig (the template's neutral) is left out of the scale."
+            ),
+            chart: Some(Chart::Bars(Bars {
+                title: format!("Control MAE, noise {level}"),
+                y_label: "mean absolute control error".into(),
+                categories: rig_names.clone(),
+                series: ["fitted", "calibrated", "fine-tuned", "true"]
+                    .iter()
+                    .map(|t| BarSeries {
+                        name: t.to_string(),
+                        values: rig_names
+                            .iter()
+                            .map(|r| {
+                                row_of(r, level)
+                                    .and_then(|x| lookup(&x.control_mae, t))
+                                    .unwrap_or(f64::NAN)
+                            })
+                            .collect(),
+                    })
+                    .collect(),
+            })),
+        });
+    }
+    let cats: Vec<String> = rows
+        .iter()
+        .map(|r| format!("{} {}", r.rig, r.noise_level))
+        .collect();
+    figures.push(Figure {
+        file: "experiment_ratio_to_fitted.png".into(),
+        caption: "Control MAE relative to the fitted rig (mean of per-seed ratios; below 1: \
+                  better than the template's shapes on the captured neutral)."
+            .into(),
+        chart: Some(Chart::Bars(Bars {
+            title: "Control MAE / fitted rig".into(),
+            y_label: "ratio to the fitted rig".into(),
+            categories: cats,
+            series: ["calibrated", "fine-tuned", "true"]
+                .iter()
+                .map(|t| BarSeries {
+                    name: t.to_string(),
+                    values: rows
+                        .iter()
+                        .map(|r| lookup(&r.mae_ratio_to_fitted, t).unwrap_or(f64::NAN))
+                        .collect(),
+                })
+                .collect(),
+        })),
+    });
+    let mut key_numbers = vec![("trials".to_string(), cells.len().to_string())];
+    for row in rows {
+        if let Some(v) = lookup(&row.mae_ratio_to_fitted, "calibrated") {
+            key_numbers.push((
+                format!("{} noise {}: calibrated / fitted", row.rig, row.noise_level),
+                format!("{v:.3}"),
+            ));
+        }
+        if let Some(v) = lookup(&row.mae_ratio_to_fitted, "fine-tuned") {
+            key_numbers.push((
+                format!("{} noise {}: fine-tuned / fitted", row.rig, row.noise_level),
+                format!("{v:.3}"),
+            ));
+        }
+    }
+    let cell_rows = cells
+        .iter()
+        .map(|c| {
+            let t = &c.trial;
+            let mut v = vec![
+                c.rig.clone(),
+                format!("{}", c.noise_level),
+                t.seed.to_string(),
+            ];
+            v.extend(RIGS.iter().map(|r| opt(t.mean(r, |s| s.control_mae))));
+            v.push(opt(t.noise_estimate().map(|n| n.sigma)));
+            v.push(format!("{:.4}", t.noise));
+            v
+        })
+        .collect();
+    let mut cell_header: Vec<String> = vec!["rig".into(), "noise".into(), "seed".into()];
+    cell_header.extend(RIGS.iter().map(|r| format!("MAE {r}")));
+    cell_header.push("σ̂".into());
+    cell_header.push("σ".into());
+    Ok(Section {
+        id: "experiment".into(),
+        order: 5,
+        title: "facecal experiment: template / fitted / calibrated / fine-tuned / true rigs".into(),
+        command: super::command_line(),
+        key_numbers,
+        tables: vec![
+            Table {
+                title: "Summary (means over seeds; MAE over the rom and speech takes)".into(),
+                header,
+                rows: table_rows,
+            },
+            Table {
+                title: "Every trial".into(),
+                header: cell_header,
+                rows: cell_rows,
+            },
+        ],
+        figures,
+    })
+}

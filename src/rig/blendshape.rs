@@ -2,7 +2,7 @@
 //! deltas. Each delta lives on a support (a vertex subset, or every vertex), so a sparse shape
 //! costs only its support, and the rig is linear in θ — derivative products are plain gathers.
 
-use super::{MaskedFit, ParamSubset, Rig, Topology};
+use super::{FitColumn, FitExpression, LinearFit, MaskedFit, ParamSubset, Rig, Topology};
 use crate::error::{Error, Result};
 use crate::linalg;
 use faer::Mat;
@@ -741,16 +741,15 @@ impl Rig for BlendshapeRig {
         self.theta = theta;
         Ok(())
     }
-    fn fit_masked_exact(&self, fit: &MaskedFit) -> Option<Result<Vec<f64>>> {
-        Some(self.fit_exact(fit))
+    fn linear_fit(&self, fit: &MaskedFit) -> Option<Result<LinearFit>> {
+        Some(self.linear_fit_impl(fit))
     }
 }
 
 impl BlendshapeRig {
-    /// Eq. 33 for a blendshape rig, exactly: the rig is linear in its deltas, so the fit
-    /// separates per vertex into small normal equations over the shapes whose support holds the
-    /// vertex and the expressions whose mask holds it (one Cholesky per vertex pattern).
-    fn fit_exact(&self, fit: &MaskedFit) -> Result<Vec<f64>> {
+    /// Eq. 33 for a blendshape rig as a [`LinearFit`]: the rig is linear in its deltas, so the
+    /// unknowns are per-vertex corrections of the free columns that some expression activates.
+    fn linear_fit_impl(&self, fit: &MaskedFit) -> Result<LinearFit> {
         let nv = self.n_vertices();
         let ne = fit.controls.len();
         if fit.targets.len() != ne || fit.masks.len() != ne || fit.weights.len() != ne {
@@ -767,7 +766,7 @@ impl BlendshapeRig {
                 ));
             }
         }
-        let free_start: Vec<bool> = (0..self.columns.len())
+        let free_col: Vec<bool> = (0..self.columns.len())
             .map(|k| {
                 let r = self.column_range(k);
                 fit.free
@@ -776,144 +775,60 @@ impl BlendshapeRig {
                     .any(|b| b.start <= r.start && r.end <= b.end && r.start < r.end)
             })
             .collect();
-        let act: Vec<Vec<f64>> = fit
-            .controls
+        let act: Vec<Vec<f64>> = fit.controls.iter().map(|c| self.activations(c)).collect();
+        let unknown: Vec<usize> = (0..self.columns.len())
+            .filter(|&k| free_col[k] && (0..ne).any(|e| act[e][k] != 0.0))
+            .collect();
+        let columns = unknown
             .iter()
-            .map(|c| {
-                (0..self.columns.len())
-                    .map(|k| self.activation(k, c))
-                    .collect()
+            .map(|&k| {
+                let col = &self.columns[k];
+                let support: Vec<u32> = match &col.support {
+                    None => (0..nv as u32).collect(),
+                    Some(s) => s.clone(),
+                };
+                let d = &fit.theta0[self.column_range(k)];
+                let norm: Vec<f64> = d
+                    .chunks_exact(3)
+                    .map(|x| (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt())
+                    .collect();
+                let mx = norm.iter().cloned().fold(0.0, f64::max);
+                FitColumn {
+                    support,
+                    offset: col.offset,
+                    magnitude: norm
+                        .iter()
+                        .map(|x| if mx > 0.0 { x / mx } else { 0.0 })
+                        .collect(),
+                }
             })
             .collect();
-        let unknown: Vec<usize> = (0..self.columns.len())
-            .filter(|&k| free_start[k] && (0..ne).any(|e| act[e][k] != 0.0))
-            .collect();
-        let mut theta = fit.theta0.to_vec();
-        if unknown.is_empty() {
-            return Ok(theta);
-        }
-        // Targets minus everything that does not change.
-        let mut theta_z = fit.theta0.to_vec();
-        for &k in &unknown {
-            theta_z[self.column_range(k)]
-                .iter_mut()
-                .for_each(|x| *x = 0.0);
-        }
-        let rhs: Vec<Vec<f64>> = (0..ne)
-            .map(|e| linalg::sub(&fit.targets[e], &self.eval(&fit.controls[e], &theta_z)))
-            .collect();
-        let in_mask: Vec<Vec<bool>> = fit
-            .masks
-            .iter()
-            .map(|m| match m {
-                None => vec![true; nv],
-                Some(idx) => {
-                    let mut b = vec![false; nv];
+        let expressions = (0..ne)
+            .into_par_iter()
+            .map(|e| {
+                let mut mask = vec![fit.masks[e].is_none(); nv];
+                if let Some(idx) = &fit.masks[e] {
                     for &v in idx {
                         if (v as usize) < nv {
-                            b[v as usize] = true;
+                            mask[v as usize] = true;
                         }
                     }
-                    b
+                }
+                FitExpression {
+                    weight: fit.weights[e],
+                    activation: unknown.iter().map(|&k| act[e][k]).collect(),
+                    mask,
+                    residual: linalg::sub(
+                        &fit.targets[e],
+                        &self.eval(&fit.controls[e], fit.theta0),
+                    ),
                 }
             })
             .collect();
-        // slot[u][v] = position of vertex v in unknown column u's support.
-        let slots: Vec<Vec<u32>> = unknown
-            .iter()
-            .map(|&k| match &self.columns[k].support {
-                None => (0..nv as u32).collect(),
-                Some(s) => {
-                    let mut m = vec![u32::MAX; nv];
-                    for (t, &v) in s.iter().enumerate() {
-                        m[v as usize] = t as u32;
-                    }
-                    m
-                }
-            })
-            .collect();
-        let chunk = 512;
-        let results: Vec<Vec<(usize, [f64; 3])>> = (0..nv.div_ceil(chunk))
-            .into_par_iter()
-            .map(|ci| {
-                let mut out = Vec::new();
-                let mut cache: std::collections::HashMap<(Vec<bool>, Vec<usize>), Mat<f64>> =
-                    Default::default();
-                for v in ci * chunk..((ci + 1) * chunk).min(nv) {
-                    let cols: Vec<usize> = (0..unknown.len())
-                        .filter(|&u| slots[u][v] != u32::MAX)
-                        .collect();
-                    if cols.is_empty() {
-                        continue;
-                    }
-                    let rows: Vec<bool> = (0..ne)
-                        .map(|e| in_mask[e][v] && fit.weights[e] != 0.0)
-                        .collect();
-                    let nc = cols.len();
-                    let key = (rows.clone(), cols.clone());
-                    let inv = cache.entry(key).or_insert_with(|| {
-                        let mut n = Mat::<f64>::zeros(nc, nc);
-                        for e in 0..ne {
-                            if !rows[e] {
-                                continue;
-                            }
-                            for a in 0..nc {
-                                let xa = act[e][unknown[cols[a]]];
-                                if xa == 0.0 {
-                                    continue;
-                                }
-                                for b in 0..nc {
-                                    n[(a, b)] += fit.weights[e] * xa * act[e][unknown[cols[b]]];
-                                }
-                            }
-                        }
-                        for a in 0..nc {
-                            n[(a, a)] += fit.reg;
-                        }
-                        linalg::sym_solve_mat(&n, &Mat::identity(nc, nc), 1e-14)
-                    });
-                    let mut b = Mat::<f64>::zeros(nc, 3);
-                    for a in 0..nc {
-                        let k = unknown[cols[a]];
-                        let off = self.columns[k].offset + 3 * slots[cols[a]][v] as usize;
-                        for d in 0..3 {
-                            b[(a, d)] = fit.reg * fit.theta0[off + d];
-                        }
-                    }
-                    for e in 0..ne {
-                        if !rows[e] {
-                            continue;
-                        }
-                        for a in 0..nc {
-                            let xa = act[e][unknown[cols[a]]];
-                            if xa != 0.0 {
-                                for d in 0..3 {
-                                    b[(a, d)] += fit.weights[e] * xa * rhs[e][3 * v + d];
-                                }
-                            }
-                        }
-                    }
-                    let x = &*inv * &b;
-                    for a in 0..nc {
-                        let k = unknown[cols[a]];
-                        let off = self.columns[k].offset + 3 * slots[cols[a]][v] as usize;
-                        out.push((off, [x[(a, 0)], x[(a, 1)], x[(a, 2)]]));
-                    }
-                }
-                out
-            })
-            .collect();
-        for chunk in results {
-            for (off, x) in chunk {
-                theta[off..off + 3].copy_from_slice(&x);
-            }
-        }
-        if theta.iter().any(|x| !x.is_finite()) {
-            return Err(Error::numerical(
-                "calibration produced non-finite deltas",
-                "check the captures for NaN/Inf and raise the regulariser weight",
-            ));
-        }
-        Ok(theta)
+        Ok(LinearFit {
+            n_vertices: nv,
+            columns,
+            expressions,
+        })
     }
 }

@@ -362,6 +362,25 @@ impl Topology {
     pub fn n_faces(&self) -> usize {
         self.faces.len()
     }
+    /// The mesh graph: for each of `n_vertices` vertices, its neighbours along polygon edges
+    /// (sorted, unique; indices ≥ `n_vertices` are ignored).
+    pub fn neighbours(&self, n_vertices: usize) -> Vec<Vec<u32>> {
+        let mut nb: Vec<Vec<u32>> = vec![Vec::new(); n_vertices];
+        for f in &self.faces {
+            for k in 0..f.len() {
+                let (a, b) = (f[k], f[(k + 1) % f.len()]);
+                if a != b && (a as usize) < n_vertices && (b as usize) < n_vertices {
+                    nb[a as usize].push(b);
+                    nb[b as usize].push(a);
+                }
+            }
+        }
+        for l in nb.iter_mut() {
+            l.sort_unstable();
+            l.dedup();
+        }
+        nb
+    }
     /// Triangulation of the polygons (fan), for rendering and glTF export.
     pub fn triangles(&self) -> Vec<[u32; 3]> {
         let mut t = Vec::new();
@@ -394,6 +413,47 @@ pub struct MaskedFit<'a> {
     pub free: &'a ParamSubset,
     /// Regulariser weight ρ per parameter.
     pub reg: f64,
+}
+
+/// Eq. 33 for a rig linear in θ, laid out per vertex: R(c_k; θ0 + Δ) = R(c_k; θ0) +
+/// Σ_u a_ku Δ_u, where each unknown column u holds one correction 3-vector Δ_uv per vertex v of
+/// its support, at θ entries `offset + 3·slot .. + 3`. The fit is then
+/// min_Δ Σ_k w_k Σ_(v ∈ M_k) ‖Σ_u a_ku Δ_uv − r_kv‖², r_k = target_k − R(c_k; θ0): the three
+/// coordinates are independent problems with the same matrix, and without a prior the problem
+/// separates per vertex.
+#[derive(Clone, Debug)]
+pub struct LinearFit {
+    /// Vertices V.
+    pub n_vertices: usize,
+    /// The unknown columns.
+    pub columns: Vec<FitColumn>,
+    /// One entry per expression.
+    pub expressions: Vec<FitExpression>,
+}
+
+/// One unknown column of a [`LinearFit`].
+#[derive(Clone, Debug)]
+pub struct FitColumn {
+    /// Its vertex support (sorted); `slot` = position in it.
+    pub support: Vec<u32>,
+    /// θ offset of its first entry.
+    pub offset: usize,
+    /// The template's displacement |θ0| per support vertex relative to the column's largest
+    /// (in [0, 1]): where the template moves the skin.
+    pub magnitude: Vec<f64>,
+}
+
+/// One expression of a [`LinearFit`].
+#[derive(Clone, Debug)]
+pub struct FitExpression {
+    /// Weight w_k (0: the expression does not count).
+    pub weight: f64,
+    /// Activation a_ku of each unknown column.
+    pub activation: Vec<f64>,
+    /// Per vertex: inside the expression's mask.
+    pub mask: Vec<bool>,
+    /// r_k = target_k − R(c_k; θ0) (3·V).
+    pub residual: Vec<f64>,
 }
 
 /// What the outputs of a rig are.
@@ -604,9 +664,10 @@ pub trait Rig: Send + Sync {
         let _ = allowed;
         Ok(())
     }
-    /// Solves the masked least-squares fit of Eq. 33 *exactly*, when the framework can (a rig
-    /// linear in θ with a separable structure); `None` means "use the generic iterative path".
-    fn fit_masked_exact(&self, fit: &MaskedFit) -> Option<crate::Result<Vec<f64>>> {
+    /// The masked fit of Eq. 33 as a linear least-squares problem in per-vertex corrections
+    /// of θ ([`LinearFit`]), when the rig is linear in θ with one 3-vector of θ per vertex and
+    /// column (blendshape deltas); `None` means "use the generic iterative path".
+    fn linear_fit(&self, fit: &MaskedFit) -> Option<crate::Result<LinearFit>> {
         let _ = fit;
         None
     }

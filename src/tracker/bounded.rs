@@ -38,6 +38,9 @@ pub struct BoundedOptions {
     pub kkt_tol: f64,
     /// Maximum LM steps for rigs not affine in c (default 100).
     pub max_iters: usize,
+    /// Factor on every finite upper bound of the controls (default 1; calibration's Eq. 32
+    /// tracks with 2 so that a stronger-than-template expression stays in its own controls).
+    pub upper_scale: f64,
 }
 
 impl Default for BoundedOptions {
@@ -46,6 +49,7 @@ impl Default for BoundedOptions {
             l1: 1e-4,
             kkt_tol: 1e-10,
             max_iters: 100,
+            upper_scale: 1.0,
         }
     }
 }
@@ -204,7 +208,16 @@ impl Prepared<'_> {
     fn box_bounds(&self, free: Option<&[bool]>) -> (Vec<f64>, Vec<f64>) {
         let b = self.rig.bounds();
         let mut l: Vec<f64> = b.iter().map(|x| x.0).collect();
-        let mut u: Vec<f64> = b.iter().map(|x| x.1).collect();
+        let mut u: Vec<f64> = b
+            .iter()
+            .map(|x| {
+                if x.1.is_finite() && x.1 > 0.0 {
+                    x.1 * self.opts.upper_scale
+                } else {
+                    x.1
+                }
+            })
+            .collect();
         if let Some(f) = free {
             for i in 0..l.len() {
                 if !f[i] {

@@ -45,3 +45,29 @@ pub fn demo_performer(d: &Path, seed: u64) -> String {
     ]);
     p(d, "perf/expressions.toml")
 }
+
+/// The ICT-FaceKit folder: `$FACECAL_ICT_DIR`, else `<repo>/../shared/data/ict-facekit`.
+/// `None` (with a visible SKIPPED message) when it is missing, unless `FACECAL_REQUIRE_DATA=1`,
+/// which makes a missing data set a failure.
+pub fn ict_dir() -> Option<std::path::PathBuf> {
+    use std::io::Write;
+    let dir = std::env::var_os("FACECAL_ICT_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| {
+            std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ict-facekit")
+        });
+    if dir.join("generic_neutral_mesh.obj").is_file() {
+        return Some(dir);
+    }
+    assert!(
+        std::env::var("FACECAL_REQUIRE_DATA").as_deref() != Ok("1"),
+        "ICT data not found at {} and FACECAL_REQUIRE_DATA=1",
+        dir.display()
+    );
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED: ICT data not found at {}",
+        dir.display()
+    );
+    None
+}

@@ -1,0 +1,208 @@
+//! `facecal experiment`: the quality sweep over rigs × noise levels × seeds
+//! (library: [`crate::experiment`]).
+
+use crate::experiment::{self, lookup, SummaryRow, SweepOptions, RIGS};
+use anyhow::{bail, Context};
+use clap::Args;
+use std::path::PathBuf;
+
+/// Arguments of `facecal experiment`.
+#[derive(Args, Debug)]
+pub struct ExperimentArgs {
+    /// Rigs, comma separated: `demo`, `ict` (the ICT-FaceKit folder of --ict-dir; performers
+    /// on its identity meshes), `joint` (small synthetic joint rig), `pca` (synthetic semantic
+    /// FLAME-structured rig), or `.rig` files.
+    #[arg(long, value_delimiter = ',', default_value = "demo,ict,joint,pca")]
+    pub rigs: Vec<String>,
+    /// Seeds: a list (`1,2,3`) or a range (`1-5`).
+    #[arg(long, default_value = "1-5")]
+    pub seeds: String,
+    /// Capture noise levels, comma separated, as standard deviations relative to a 15 cm
+    /// face (scaled by each rig's face size).
+    #[arg(long, value_delimiter = ',', default_value = "0,0.005,0.02")]
+    pub noise: Vec<f64>,
+    /// Performers make no mistakes (default: three mistaken expressions each).
+    #[arg(long)]
+    pub no_mistakes: bool,
+    /// Fine-tuning iterations per stage (default: the framework's, 50 / 50 / 50 / 20).
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// Skip fine-tuning.
+    #[arg(long)]
+    pub no_finetune: bool,
+    /// Calibrate with the Eq. 32 augmentation (as `calibrate --augment`).
+    #[arg(long)]
+    pub augment: bool,
+    /// Calibrate with the spurious controls' regions masked out (as `calibrate --mask-mistakes`).
+    #[arg(long)]
+    pub mask_mistakes: bool,
+    /// The ICT-FaceKit folder (default: $FACECAL_ICT_DIR, else ../shared/data/ict-facekit).
+    #[arg(long)]
+    pub ict_dir: Option<PathBuf>,
+    /// Write every cell's results (JSON) here.
+    #[arg(short, long)]
+    pub output: Option<PathBuf>,
+    /// Add the sweep's section (tables, charts) to this report folder.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Parses `1,2,3` or `1-5`.
+pub fn parse_seeds(s: &str) -> anyhow::Result<Vec<u64>> {
+    let bad = || format!("--seeds {s}: expected a list like 1,2,3 or a range like 1-5");
+    let mut out = Vec::new();
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let (a, b): (u64, u64) = (
+                    a.trim().parse().with_context(bad)?,
+                    b.trim().parse().with_context(bad)?,
+                );
+                if b < a || b - a > 10_000 {
+                    bail!(bad());
+                }
+                out.extend(a..=b);
+            }
+            None => out.push(part.parse().with_context(bad)?),
+        }
+    }
+    if out.is_empty() {
+        bail!(bad());
+    }
+    Ok(out)
+}
+
+/// Runs `facecal experiment`.
+pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
+    let seeds = parse_seeds(&a.seeds)?;
+    if let Some(x) = a
+        .noise
+        .iter()
+        .find(|x| !(x.is_finite() && **x >= 0.0 && **x <= 1.0))
+    {
+        bail!("--noise {x}: expected levels in [0, 1] (a standard deviation relative to a 15 cm face)");
+    }
+    if a.noise.is_empty() {
+        bail!("--noise: expected at least one level");
+    }
+    if a.iterations == Some(0) {
+        bail!("--iterations 0: expected at least one iteration (or --no-finetune)");
+    }
+    if let Some(o) = &a.output {
+        let inputs: Vec<&std::path::Path> = a
+            .rigs
+            .iter()
+            .map(std::path::Path::new)
+            .filter(|p| p.exists())
+            .collect();
+        crate::io::refuse_overwrite_input(o, &inputs)?;
+    }
+    let ict_dir = a
+        .ict_dir
+        .clone()
+        .unwrap_or_else(experiment::default_ict_dir);
+    let mut rigs = Vec::new();
+    for name in &a.rigs {
+        let r = experiment::builtin_rig(name, &ict_dir).with_context(|| {
+            if name == "ict" {
+                format!(
+                    "rig `ict`: reading the ICT-FaceKit folder {} (set --ict-dir or FACECAL_ICT_DIR)",
+                    ict_dir.display()
+                )
+            } else {
+                format!("rig `{name}`")
+            }
+        })?;
+        rigs.push(r);
+    }
+    let o = SweepOptions {
+        seeds,
+        noise_levels: a.noise.clone(),
+        mistakes: if a.no_mistakes { 0 } else { 3 },
+        iterations: a.iterations,
+        skip_finetune: a.no_finetune,
+        augment: a.augment,
+        mask_mistakes: a.mask_mistakes,
+    };
+    let bar = crate::cli::progress_bar(
+        (rigs.len() * o.noise_levels.len() * o.seeds.len()) as u64,
+        "{bar:30} {pos}/{len} trials  {msg}  ({elapsed}, eta {eta})",
+        a.json,
+    );
+    let t0 = std::time::Instant::now();
+    let cells = experiment::sweep(&rigs, &o, &|done, _, label| {
+        bar.set_position(done as u64);
+        bar.set_message(label.to_string());
+    })?;
+    bar.finish_and_clear();
+    let rows = experiment::summarise(&cells);
+    if let Some(path) = &a.output {
+        let text = serde_json::to_string_pretty(&serde_json::json!({
+            "summary": rows,
+            "cells": cells,
+        }))?;
+        crate::io::atomic_write(path, |w| {
+            std::io::Write::write_all(w, text.as_bytes()).map_err(|e| crate::Error::io(path, e))
+        })?;
+    }
+    crate::cli::add_report(a.report.as_deref(), |r| {
+        crate::report::sections::experiment(r, &rows, &cells)
+    })?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    print_summary(&rows);
+    println!(
+        "\n{} trials in {:.1} s{}",
+        cells.len(),
+        t0.elapsed().as_secs_f64(),
+        a.output.as_ref().map_or(String::new(), |p| format!(
+            "; every cell in {}",
+            p.display()
+        ))
+    );
+    Ok(())
+}
+
+fn print_summary(rows: &[SummaryRow]) {
+    println!("control MAE (mean over seeds and the rom + speech takes), and per-seed ratios to the fitted rig:");
+    print!("{:<8} {:>6} {:>5}", "rig", "noise", "seeds");
+    for r in RIGS {
+        print!(" {r:>10}");
+    }
+    println!(
+        " {:>8} {:>8} {:>9} {:>6} {:>6}",
+        "cal/fit", "ft/fit", "shape c/f", "cal<f", "σ̂/σ"
+    );
+    for row in rows {
+        print!("{:<8} {:>6} {:>5}", row.rig, row.noise_level, row.seeds);
+        for r in RIGS {
+            match lookup(&row.control_mae, r) {
+                Some(v) => print!(" {v:>10.4}"),
+                None => print!(" {:>10}", "–"),
+            }
+        }
+        let f = |v: Option<f64>| v.map_or("–".to_string(), |x| format!("{x:.3}"));
+        let beats = row
+            .beats_fitted
+            .iter()
+            .find(|(r, _)| r == "calibrated")
+            .map_or(0, |x| x.1);
+        println!(
+            " {:>8} {:>8} {:>9} {:>6} {:>6}",
+            f(lookup(&row.mae_ratio_to_fitted, "calibrated")),
+            f(lookup(&row.mae_ratio_to_fitted, "fine-tuned")),
+            f(lookup(&row.shape_ratio_to_fitted, "calibrated")),
+            format!("{beats}/{}", row.seeds),
+            if row.noise_estimate_ratio.is_finite() {
+                format!("{:.2}", row.noise_estimate_ratio)
+            } else {
+                "–".into()
+            }
+        );
+    }
+}

@@ -1,0 +1,103 @@
+//! Semantics that hold on performers nobody tuned to (issue 14): synthetic performers on the
+//! demo rig (a random identity) and on the real ICT-FaceKit rig (its shipped identity meshes as
+//! neutrals), each with three mistaken captures and capture noise 0.02 relative to a 15 cm face
+//! on the Simon-Says captures and the held-out takes. On every seed:
+//! - the calibrated rig tracks the held-out range of motion and speech with a lower control
+//!   MAE than the fitted rig (the template's shapes on the captured neutral);
+//! - fine-tuning does not undo it (fine-tuned ≤ calibrated, and lower on the mean);
+//! - the Eq. 32 augmentation (`--augment`) does not make calibration worse.
+//!
+//! Printed with `cargo test --release --test quality -- --nocapture`. The ICT half skips with a
+//! visible message without the data (`FACECAL_REQUIRE_DATA=1` makes that a failure).
+
+mod common;
+
+use facecal::calibrate::CalibrateOptions;
+use facecal::experiment::REFERENCE_FACE_CM;
+use facecal::experiment::{builtin_rig, face_size, run_trial, SweepRig, TrialOptions};
+
+const NOISE_LEVEL: f64 = 0.02;
+const SEEDS: [u64; 3] = [1, 2, 3];
+
+fn trial(
+    r: &SweepRig,
+    seed: u64,
+    augment: bool,
+    finetune: bool,
+) -> facecal::experiment::TrialResult {
+    let rig = r.rig.as_rig();
+    let size = face_size(rig, &r.set.resolve(rig).unwrap());
+    let mut cal = CalibrateOptions::for_framework(rig.framework());
+    cal.augment = augment;
+    let o = TrialOptions {
+        seed,
+        noise: NOISE_LEVEL * size / REFERENCE_FACE_CM,
+        identity: (!r.identities.is_empty())
+            .then(|| r.identities[seed as usize % r.identities.len()].clone()),
+        calibrate: Some(cal),
+        skip_finetune: !finetune,
+        ..Default::default()
+    };
+    run_trial(&r.rig, &r.set, &o, &|_| {}).unwrap()
+}
+
+fn check(r: &SweepRig) {
+    let mae =
+        |t: &facecal::experiment::TrialResult, rig: &str| t.mean(rig, |s| s.control_mae).unwrap();
+    let (mut sum_cal, mut sum_ft) = (0.0, 0.0);
+    for seed in SEEDS {
+        let t = trial(r, seed, false, true);
+        let (fit, cal, ft) = (
+            mae(&t, "fitted"),
+            mae(&t, "calibrated"),
+            mae(&t, "fine-tuned"),
+        );
+        let aug = mae(&trial(r, seed, true, false), "calibrated");
+        eprintln!(
+            "{} seed {seed}: control MAE fitted {fit:.5}, calibrated {cal:.5} ({:.3}×), fine-tuned {ft:.5} ({:.3}×), calibrated with --augment {aug:.5}; noise σ̂/σ = {:.3}",
+            r.name,
+            cal / fit,
+            ft / fit,
+            t.noise_estimate().unwrap().sigma / t.noise
+        );
+        assert!(
+            cal < fit,
+            "{} seed {seed}: calibrated {cal} ≥ fitted {fit}",
+            r.name
+        );
+        assert!(
+            ft <= 1.01 * cal,
+            "{} seed {seed}: fine-tuned {ft} > calibrated {cal}",
+            r.name
+        );
+        assert!(
+            aug <= 1.01 * cal,
+            "{} seed {seed}: --augment {aug} > without {cal}",
+            r.name
+        );
+        let est = t.noise_estimate().unwrap().sigma;
+        assert!(
+            (est / t.noise - 1.0).abs() < 0.1,
+            "noise estimate {est} vs {}",
+            t.noise
+        );
+        sum_cal += cal;
+        sum_ft += ft;
+    }
+    assert!(
+        sum_ft < sum_cal,
+        "{}: fine-tuning does not pay on the mean: {sum_ft} vs {sum_cal}",
+        r.name
+    );
+}
+
+#[test]
+fn demo_rig_calibration_and_finetuning_beat_the_fitted_rig() {
+    check(&builtin_rig("demo", std::path::Path::new("")).unwrap());
+}
+
+#[test]
+fn ict_calibration_and_finetuning_beat_the_fitted_rig() {
+    let Some(dir) = common::ict_dir() else { return };
+    check(&builtin_rig("ict", &dir).unwrap());
+}
