@@ -1,7 +1,8 @@
 //! Pipeline benchmarks on the real ICT-FaceKit rig (skipped when the data is missing):
-//! one stage-1 fine-tuning iteration over the 22 `arkit` expressions (a whole `finetune` call,
-//! and the optimiser step alone), all four stages with the default settings, and tracking
-//! frames with the bounded tracker (issue 5's performance goals).
+//! calibration of the 22 `arkit` captures (noise estimate, the prior's λ search and solve, the
+//! neutral), one stage-1 fine-tuning iteration over them (a whole `finetune` call, and the
+//! optimiser step alone), all four stages with the default settings, and tracking frames with
+//! the bounded tracker.
 
 /// The allocator of the `facecal` binary (src/main.rs), so the benches time what users run.
 #[global_allocator]
@@ -21,6 +22,7 @@ use facecal::tracker::bounded::BoundedTracker;
 use std::path::PathBuf;
 
 type Prepared = (
+    facecal::rig::BlendshapeRig,
     facecal::rig::BlendshapeRig,
     Vec<f64>,
     facecal::expressions::ResolvedSet,
@@ -63,13 +65,23 @@ fn calibrated_ict() -> Option<Prepared> {
         .take(128)
         .collect();
     let frames: Vec<Vec<f64>> = truth.iter().map(|t| perf.geometry(&template, t)).collect();
-    Some((rig, theta, set, caps, frames))
+    Some((template, rig, theta, set, caps, frames))
 }
 
 fn benches(c: &mut Criterion) {
-    let Some((rig, theta, set, caps, frames)) = calibrated_ict() else {
+    let Some((template, rig, theta, set, caps, frames)) = calibrated_ict() else {
         return;
     };
+    let set0 = ExpressionSet::load("arkit")
+        .unwrap()
+        .resolve(&template)
+        .unwrap();
+    c.bench_function("calibrate_ict_22_expressions", |b| {
+        b.iter(|| {
+            let mut r = template.clone();
+            calibrate(&mut r, &set0, &caps, &CalibrateOptions::default()).expect("calibrate")
+        })
+    });
     let tracker = BoundedTracker::default();
     let opts = FinetuneOptions {
         stages: vec![1],
@@ -101,7 +113,7 @@ fn benches(c: &mut Criterion) {
 /// All four stages with the default settings (Section 5.5): one run takes about a minute, so
 /// criterion's minimum of 10 samples of one run each (about 10 minutes).
 fn four_stages(c: &mut Criterion) {
-    let Some((rig, theta, set, caps, _)) = calibrated_ict() else {
+    let Some((_, rig, theta, set, caps, _)) = calibrated_ict() else {
         return;
     };
     let tracker = BoundedTracker::default();

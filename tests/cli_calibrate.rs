@@ -228,3 +228,70 @@ fn calibrate_cli_and_bad_inputs() {
     ]);
     assert!(!out.status.success());
 }
+
+#[test]
+fn calibrate_reports_the_noise_and_the_prior_and_checks_its_options() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    setup(d);
+    let run = |extra: &[&str]| {
+        let mut a = vec![
+            "calibrate".to_string(),
+            "--rig".into(),
+            d.join("demo.rig").to_str().unwrap().into(),
+            "--captures".into(),
+            d.join("captures").to_str().unwrap().into(),
+            "-o".into(),
+            d.join("cal.rig").to_str().unwrap().into(),
+            "--json".into(),
+        ];
+        a.extend(extra.iter().map(|s| s.to_string()));
+        let args: Vec<&str> = a.iter().map(|s| s.as_str()).collect();
+        facecal(&args)
+    };
+    let json = |out: &std::process::Output| -> serde_json::Value {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    // The default: σ estimated (the captures' noise is SynthOptions' 0.005), a prior per shape
+    // group and on the neutral.
+    let auto = json(&run(&[]));
+    let sigma = auto["noise"]["sigma"].as_f64().unwrap();
+    assert!((sigma / 0.005 - 1.0).abs() < 0.1, "σ̂ = {sigma}");
+    assert_eq!(auto["noise"]["source"], "static points");
+    assert!(auto["shapes_prior"]["lambda"].as_f64().unwrap() > 0.0);
+    assert!(!auto["shapes_prior"]["groups"]
+        .as_array()
+        .unwrap()
+        .is_empty());
+    assert!(auto["neutral_prior"]["lambda"].as_f64().unwrap() > 0.0);
+    // `--prior none`: the exact interpolating solve, which fits the captures more closely
+    // (noise included).
+    let none = json(&run(&["--prior", "none"]));
+    assert!(none["shapes_prior"].is_null() && none["neutral_prior"].is_null());
+    let masked = |j: &serde_json::Value| -> f64 {
+        j["expressions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["masked_after"].as_f64().unwrap())
+            .sum()
+    };
+    assert!(masked(&none) < masked(&auto));
+    // A given σ is used; a fixed λ is used.
+    let given = json(&run(&["--noise", "0.02", "--prior", "3"]));
+    assert_eq!(given["noise_used"].as_f64().unwrap(), 0.02);
+    assert_eq!(given["shapes_prior"]["lambda"].as_f64().unwrap(), 3.0);
+    for (flag, value) in [("--prior", "-1"), ("--prior", "smooth"), ("--noise", "nan")] {
+        let out = run(&[&format!("{flag}={value}")]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(flag) && !err.contains("panicked"),
+            "{flag} {value}: {err}"
+        );
+    }
+}

@@ -101,3 +101,30 @@ fn ict_calibration_and_finetuning_beat_the_fitted_rig() {
     let Some(dir) = common::ict_dir() else { return };
     check(&builtin_rig("ict", &dir).unwrap());
 }
+
+#[test]
+fn semantic_pca_calibration_beats_the_fitted_rig_and_keeps_controls_apart() {
+    // The prior runs on the PCA rig's linearisation and the rig fits the denoised targets: the
+    // calibrated rig must not gain controls a tracker cannot tell apart (an L-BFGS fit to the
+    // raw captures can move the columns of co-activated controls identically).
+    let r = builtin_rig("pca", std::path::Path::new("")).unwrap();
+    for seed in [1, 2] {
+        let t = trial(&r, seed, false, false);
+        let mae = |rig: &str| t.mean(rig, |s| s.control_mae).unwrap();
+        eprintln!(
+            "pca seed {seed}: fitted {:.5}, calibrated {:.5}, true {:.5}",
+            mae("fitted"),
+            mae("calibrated"),
+            mae("true")
+        );
+        assert!(mae("calibrated") < mae("fitted"));
+        let cal = t.calibrated.as_ref().unwrap().as_rig();
+        let before = facecal::rig::diagnose::diagnose(r.rig.as_rig(), r.rig.as_rig().params());
+        let after = facecal::rig::diagnose::diagnose(cal, cal.params());
+        assert!(
+            after.len() <= before.len(),
+            "calibration made controls indistinguishable: {:?}",
+            after.iter().map(|i| &i.message).collect::<Vec<_>>()
+        );
+    }
+}

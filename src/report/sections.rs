@@ -86,6 +86,24 @@ pub fn calibration(r: &CalibrationReport, seconds: f64) -> Section {
                 "neutral replaced by the capture".into(),
                 r.neutral_replaced.to_string(),
             ),
+            (
+                "capture noise σ (estimated)".into(),
+                r.noise
+                    .as_ref()
+                    .map_or("–".into(), |n| format!("{:.4} ({})", n.sigma, n.source)),
+            ),
+            (
+                "prior weight λ, shapes / neutral".into(),
+                format!(
+                    "{} / {}",
+                    r.shapes_prior
+                        .as_ref()
+                        .map_or("none".into(), |p| format!("{:.3}", p.lambda)),
+                    r.neutral_prior
+                        .as_ref()
+                        .map_or("none".into(), |p| format!("{:.3}", p.lambda))
+                ),
+            ),
             ("seconds".into(), format!("{seconds:.2}")),
         ],
         tables: vec![Table {
