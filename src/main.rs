@@ -26,12 +26,7 @@ fn quiet_broken_pipe() {
 fn main() -> std::process::ExitCode {
     quiet_broken_pipe();
     let cli = facecal::cli::Cli::parse();
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cli.log));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
+    facecal::cli::progress::init_logging(&cli.log);
     match facecal::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) if e.downcast_ref::<facecal::cli::Interrupted>().is_some() => {

@@ -78,6 +78,19 @@ pub fn track_sequence(
     frames: &[Vec<f64>],
     o: &SequenceOptions,
 ) -> Result<(Vec<Vec<f64>>, SequenceSummary)> {
+    track_sequence_observed(rig, theta, tracker, frames, o, &|| {})
+}
+
+/// [`track_sequence`], calling `on_frame` once per tracked frame (from the worker threads,
+/// in no particular order), e.g. for a progress bar.
+pub fn track_sequence_observed(
+    rig: &dyn Rig,
+    theta: &[f64],
+    tracker: &dyn Tracker,
+    frames: &[Vec<f64>],
+    o: &SequenceOptions,
+    on_frame: &(dyn Fn() + Sync),
+) -> Result<(Vec<Vec<f64>>, SequenceSummary)> {
     let t0 = std::time::Instant::now();
     if !(o.smooth >= 0.0 && o.smooth.is_finite()) {
         return Err(Error::invalid(format!(
@@ -125,6 +138,9 @@ pub fn track_sequence(
             // The previous tracked frame's controls: warm start and (with smoothing) prior.
             let mut warm: Option<Vec<f64>> = None;
             for i in first..end {
+                if i > start {
+                    on_frame();
+                }
                 let f = targets[i - first];
                 if let Some(k) = non_finite[i] {
                     // Never tracked, never a warm start or prior.
@@ -176,6 +192,9 @@ pub fn track_sequence(
                         Err(e) => out.push((None, f64::NAN, Some(e), true)),
                     },
                 }
+            }
+            if end > start {
+                on_frame();
             }
             // The lead-in frames only built the prior.
             out.split_off(start - first)

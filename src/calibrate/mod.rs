@@ -317,6 +317,7 @@ pub fn calibrate(
     let rest0 = rig.rest(&theta0);
 
     // 1. Alignment: the neutral to the rig, every other capture to the aligned neutral.
+    tracing::info!("calibration: aligning {ne} captures");
     let neutral_idx = set
         .expressions
         .iter()
@@ -354,6 +355,7 @@ pub fn calibrate(
         }
     }
     // The capture noise, from the points that should not move.
+    tracing::info!("calibration: estimating the capture noise");
     let noise = if vertices {
         capture_noise(set, &aligned, np)
     } else {
@@ -376,6 +378,7 @@ pub fn calibrate(
     if opts.replace_neutral {
         if let Some(k) = neutral_idx {
             let neutral = if prior_on && vertices && sigma > 0.0 {
+                tracing::info!("calibration: denoising the captured neutral");
                 let (n, rep) = smooth_neutral(&rest0, &aligned[k], &neighbours, sigma, opts);
                 neutral_var = sigma * sigma * rep.dof / rep.observations.max(1) as f64;
                 neutral_prior = Some(rep);
@@ -390,6 +393,7 @@ pub fn calibrate(
     }
 
     // 2. Mistakes: Eq. 32.
+    tracing::info!("calibration: checking the captures for mistakes (Eq. 32)");
     let mut controls: Vec<Vec<f64>> = set.expressions.iter().map(|e| e.controls.clone()).collect();
     let mut masks: Vec<Option<Vec<u32>>> = set
         .expressions
@@ -497,6 +501,7 @@ pub fn calibrate(
         .collect();
 
     // 3. Eq. 33 over the parameters of the asked-for controls.
+    tracing::info!("calibration: fitting the shapes (Eq. 33)");
     let mut free = ParamSubset::default();
     for e in &set.expressions {
         free = free.union(&rig.active_param_blocks(&e.controls));

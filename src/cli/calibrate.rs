@@ -167,10 +167,16 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         opts.noise = Some(x);
     }
     let set = ExpressionSet::load(&a.expressions)?.resolve(file.rig.as_rig())?;
+    let bar = super::progress::steps("calibration", a.json);
+    bar.set_message(format!(
+        "calibration: reading {} captures",
+        set.expressions.len()
+    ));
     let captures = read_captures(&a.captures, &set, file.rig.as_rig().n_points())?;
     let t0 = std::time::Instant::now();
     let report = calibrate(file.rig.as_rig_mut(), &set, &captures, &opts)?;
     let secs = t0.elapsed().as_secs_f64();
+    bar.set_message(format!("calibration: writing {}", a.output.display()));
     file.meta.provenance.command = Some(format!(
         "facecal calibrate --rig {} --captures {} --expressions {}",
         a.rig.display(),
@@ -180,6 +186,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     // The parameter layout may have changed (widened supports): the old tracking θ is void.
     file.theta_tracking = None;
     file.save(&a.output)?;
+    drop(bar);
     if let Some(dir) = &a.report {
         write_report(dir, &report)?;
     }

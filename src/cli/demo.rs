@@ -61,14 +61,19 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         "fine-tuning",
         "tracking",
     ];
-    let bar = crate::cli::progress_bar(steps.len() as u64, "{bar:20} {msg} ({elapsed})", a.json);
+    let bar = crate::cli::progress::Cleared(crate::cli::progress_bar(
+        steps.len() as u64,
+        "{bar:20} {msg} ({elapsed})",
+        a.json,
+    ));
+    crate::cli::progress::follow_steps(&bar);
     let res = demo::run(&any, &o, &|step| {
         if let Some(i) = steps.iter().position(|s| *s == step) {
             bar.set_position(i as u64);
         }
         bar.set_message(step.to_string());
     })?;
-    bar.finish_and_clear();
+    drop(bar);
     std::fs::create_dir_all(&a.output)
         .with_context(|| format!("{}: cannot create", a.output.display()))?;
     // Retarget the fine-tuned speech controls to a second identity of the same framework.

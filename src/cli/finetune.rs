@@ -140,7 +140,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         x["checkpoint"] = serde_json::to_value(&c.info).unwrap_or_default();
         ck.meta.extra = x;
         ck.save(&ck_path)?;
-        eprintln!(
+        super::progress::eprint_line(&format!(
             "checkpoint written: {} (stages done {:?}{})",
             ck_path.display(),
             c.info.completed_stages,
@@ -148,19 +148,27 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
                 .stage
                 .map(|s| format!(", stage {s} at step {}", c.info.iteration))
                 .unwrap_or_default()
-        );
+        ));
         Ok(())
+    };
+    let bar = super::progress::steps("fine-tuning", a.json);
+    let on_step = |p: &crate::finetune::Progress| {
+        bar.set_message(format!(
+            "fine-tuning: stage {} · step {} · loss {:.4e}",
+            p.stage, p.iteration, p.loss
+        ));
     };
     let ctl = RunControl {
         cancel: Some(&cancel),
         checkpoint: Some(&write_checkpoint),
-        progress: None,
+        progress: Some(&on_step),
         resume,
     };
     let t0 = std::time::Instant::now();
     let (theta_t, report) =
         finetune_with(rig, &theta_r, tracker.as_ref(), &set, &aligned, &opts, &ctl)?;
     let secs = t0.elapsed().as_secs_f64();
+    bar.finish_and_clear();
     if let Some(info) = &report.interrupted {
         eprintln!(
             "interrupted in stage {} after {} steps: the best θ_T so far is in {}; rerun with --resume to continue",

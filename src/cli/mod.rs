@@ -7,6 +7,7 @@ pub mod eval;
 pub mod experiment;
 pub mod finetune;
 pub mod paper;
+pub mod progress;
 pub mod report;
 pub mod retarget;
 pub mod rig;
@@ -95,23 +96,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-/// A progress bar on stderr, drawn only on a terminal (indicatif hides it in pipes and CI) and
-/// never when `quiet` (`--json`).
-pub fn progress_bar(len: u64, template: &str, quiet: bool) -> indicatif::ProgressBar {
-    if quiet {
-        return indicatif::ProgressBar::hidden();
-    }
-    let bar = indicatif::ProgressBar::with_draw_target(
-        Some(len),
-        indicatif::ProgressDrawTarget::stderr(),
-    );
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(template)
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    bar.enable_steady_tick(std::time::Duration::from_millis(250));
-    bar
-}
+pub use progress::bar as progress_bar;
 
 /// Adds a command's section to the report folder `dir` (if given) and says where it is.
 pub(crate) fn add_report(

@@ -128,12 +128,20 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
     if let Some(x) = a.noise {
         o.noise = x;
     }
+    let bar = super::progress::steps("synthetic performer", a.json);
+    bar.set_message("synthetic performer: the face");
     let p = Performer::new(rig, identity.as_deref(), &o)?;
+    bar.set_message(format!(
+        "synthetic performer: {} Simon-Says captures",
+        resolved.expressions.len()
+    ));
     let (caps, mistakes) = synth::captures(rig, &p, &resolved, &o);
+    bar.set_message("synthetic performer: range of motion and speech");
     let rom = synth::range_of_motion(&resolved, o.seed, ROM_FRAMES_PER_RAMP);
     let speech = synth::speech(rig, o.seed, SPEECH_FRAMES);
     let rom_geo = synth::perform(rig, &p, &rom, o.noise, o.seed.wrapping_add(4000));
     let speech_geo = synth::perform(rig, &p, &speech, o.noise, o.seed.wrapping_add(5000));
+    bar.set_message("synthetic performer: the true rig");
     let mut truth_rig = file.rig.clone();
     synth::true_rig(truth_rig.as_rig_mut(), &p)
         .with_context(|| format!("{}: building the true rig", a.rig.display()))?;
@@ -163,6 +171,10 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
     });
     let names = rig.control_names().to_vec();
     let topo = rig.topology();
+    bar.set_message(format!(
+        "synthetic performer: writing {}",
+        a.output.display()
+    ));
     io::atomic_write_dir(&a.output, |tmp| {
         let cdir = tmp.join("captures");
         std::fs::create_dir(&cdir).map_err(|e| crate::Error::io(&cdir, e))?;
@@ -194,6 +206,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
         })?;
         truth_file.save(&tdir.join("performer.rig"))
     })?;
+    drop(bar);
     if a.json {
         let v = serde_json::json!({
             "output": a.output,

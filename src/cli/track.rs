@@ -3,7 +3,7 @@
 use crate::calibrate::static_points;
 use crate::expressions::Regions;
 use crate::io::{self, controls::ControlTable, RigFile};
-use crate::track::{track_sequence, SequenceOptions};
+use crate::track::{track_sequence_observed, SequenceOptions};
 use anyhow::Context;
 use clap::Args;
 use std::path::PathBuf;
@@ -104,7 +104,14 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
         smooth: a.smooth,
         lead_in: a.lead_in,
     };
-    let (controls, summary) = track_sequence(rig, &theta, tracker.as_ref(), &frames, &o)?;
+    let bar = super::progress::Cleared(super::progress::bar(
+        frames.len() as u64,
+        "{bar:30} {pos}/{len} frames  {per_sec}  eta {eta}",
+        a.json,
+    ));
+    let (controls, summary) =
+        track_sequence_observed(rig, &theta, tracker.as_ref(), &frames, &o, &|| bar.inc(1))?;
+    drop(bar);
     // Frames of another rig (or in other units / another frame) with the same vertex count
     // cannot be told from the header: flag a residual that is a sizeable part of the face.
     let rest = rig.rest(&theta);

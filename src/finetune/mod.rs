@@ -647,6 +647,10 @@ pub fn finetune_with(
     let names: Vec<String> = set.expressions.iter().map(|e| e.name.clone()).collect();
     // c⁺ (Eq. 32) from the tracker on θ_R, and v⁺ = R(c⁺; θ_R).
     let prep_r = tracker.prepare(rig, theta_r)?;
+    tracing::info!(
+        "fine-tuning: tracking the {} captures with the animation rig",
+        captures.len()
+    );
     let reqs: Vec<TrackRequest> = captures.iter().map(|v| TrackRequest::new(v)).collect();
     let tracked = prep_r.track_many(&reqs)?;
     drop(prep_r);
@@ -668,6 +672,7 @@ pub fn finetune_with(
         set.expressions.iter().map(|e| e.controls.clone()).collect()
     };
     let denoised = if opts.denoise {
+        tracing::info!("fine-tuning: denoising the captures");
         crate::calibrate::denoise_captures(
             rig,
             theta_r,
@@ -753,6 +758,7 @@ pub fn finetune_with(
             });
             break;
         }
+        tracing::info!("fine-tuning: stage {s}");
         let before = p.errors(&theta, &names)?;
         let theta_before = theta.clone();
         // The worst spurious controls over all expressions (against c_k).
@@ -841,6 +847,12 @@ pub fn finetune_with(
             after = before.clone();
         }
         let iteration = loss.len();
+        tracing::info!(
+            "fine-tuning: stage {s} done after {iteration} steps, Simon-Says control error {:.4} → {:.4}{}",
+            before.total(),
+            after.total(),
+            if reverted { " (no gain: kept the previous θ_T)" } else { "" }
+        );
         stages.push(StageReport {
             reverted,
             stage: s,
