@@ -208,19 +208,39 @@ pub fn lu_solve_mat(a: &Mat<f64>, b: &Mat<f64>) -> Option<Mat<f64>> {
     if a.ncols() != n || b.nrows() != n {
         return None;
     }
-    let lu = a.partial_piv_lu();
-    let u = lu.U();
+    // faer's factor and solve in place, without `PartialPivLu`'s copies of L and U: on the
+    // tiny systems of the linear examples those copies cost as much as the factorisation.
+    use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+    use faer::linalg::lu::partial_pivoting::{factor, solve};
+    let par = faer::Par::Seq;
+    let mut lu = a.clone();
+    let mut perm = vec![0usize; n];
+    let mut perm_inv = vec![0usize; n];
+    let mut mem = MemBuffer::new(StackReq::any_of(&[
+        factor::lu_in_place_scratch::<usize, f64>(n, n, par, Default::default()),
+        solve::solve_in_place_scratch::<usize, f64>(n, b.ncols(), par),
+    ]));
+    let stack = MemStack::new(&mut mem);
+    let (_, p) = factor::lu_in_place(
+        lu.as_mut(),
+        &mut perm,
+        &mut perm_inv,
+        par,
+        stack,
+        Default::default(),
+    );
     let mut umax = 0.0f64;
     let mut umin = f64::INFINITY;
     for i in 0..n {
-        umax = umax.max(u[(i, i)].abs());
-        umin = umin.min(u[(i, i)].abs());
+        umax = umax.max(lu[(i, i)].abs());
+        umin = umin.min(lu[(i, i)].abs());
     }
     if n > 0 && (umin <= 1e-14 * umax || umax == 0.0) {
         return None;
     }
     let mut x = b.clone();
-    faer::linalg::solvers::Solve::solve_in_place(&lu, x.as_mut());
+    // L is the unit lower triangle of `lu`, U its upper triangle: each solve reads only its own.
+    solve::solve_in_place(lu.as_ref(), lu.as_ref(), p, x.as_mut(), par, stack);
     (0..x.ncols())
         .all(|j| x.col_as_slice(j).iter().all(|v| v.is_finite()))
         .then_some(x)
@@ -314,5 +334,25 @@ mod tests {
             }
         }
         assert!(lu_solve(&from_row_major(2, 2, &[1.0, 2.0, 2.0, 4.0]), &[1.0, 1.0]).is_none());
+    }
+
+    #[test]
+    fn lu_solve_mat_pivots() {
+        // A zero leading pivot forces row exchanges; several right-hand sides at once.
+        let a = from_row_major(
+            4,
+            4,
+            &[
+                0.0, 2.0, -1.0, 3.0, 1.0, 1.0, 0.5, -2.0, 4.0, -1.0, 2.0, 0.0, -2.0, 3.0, 1.0, 1.0,
+            ],
+        );
+        let b = Mat::from_fn(4, 3, |i, j| (i as f64 + 1.0) * (j as f64 - 1.0) + 0.5);
+        let x = lu_solve_mat(&a, &b).unwrap();
+        let r = &(&a * &x) - &b;
+        for j in 0..3 {
+            for i in 0..4 {
+                assert!(r[(i, j)].abs() < 1e-12, "{r:?}");
+            }
+        }
     }
 }

@@ -48,8 +48,22 @@ struct Prepared<'a> {
     rest: Vec<f64>,
     /// c = S (v − rest).
     solve: Mat<f64>,
-    /// Tracker Hessian (×N/2) for the exact derivative: ÂᵀÂ + μI.
-    hess: Mat<f64>,
+    /// ∂R/∂c = Â.
+    a: Mat<f64>,
+    /// LM damping μ (0 for the other solves).
+    mu: f64,
+    /// Tracker Hessian (×N/2) for the exact derivative: ÂᵀÂ + μI, formed on first use (the
+    /// inverse and the pseudo-inverse do not need ÂᵀÂ to track).
+    hess: std::sync::OnceLock<Mat<f64>>,
+}
+
+/// ÂᵀÂ + μI.
+fn damped_gram(a: &Mat<f64>, mu: f64) -> Mat<f64> {
+    let mut g = linalg::gram(a);
+    for i in 0..g.nrows() {
+        g[(i, i)] += mu;
+    }
+    g
 }
 
 impl Tracker for LinearSolveTracker {
@@ -74,8 +88,7 @@ impl Tracker for LinearSolveTracker {
         let zero = vec![0.0; n];
         let a = rig.jacobian_c(&zero, theta);
         let m = a.nrows();
-        let gram = linalg::gram(&a);
-        let at = a.transpose().to_owned();
+        let hess = std::sync::OnceLock::new();
         let (solve, mu) = match self.method {
             LinearSolve::Inverse => {
                 if m != n {
@@ -97,29 +110,28 @@ impl Tracker for LinearSolveTracker {
                         "least squares needs M ≥ n, this rig is {m}×{n}"
                     )));
                 }
-                let s = linalg::lu_solve_mat(&gram, &at).ok_or_else(|| {
+                let gram = hess.get_or_init(|| damped_gram(&a, 0.0));
+                let s = linalg::lu_solve_mat(gram, &a.transpose().to_owned()).ok_or_else(|| {
                     Error::numerical("ÂᵀÂ is singular", "use the pseudo-inverse or LM")
                 })?;
                 (s, 0.0)
             }
             LinearSolve::PseudoInverse => (linalg::pinv(&a, 1e-12), 0.0),
             LinearSolve::LevenbergMarquardt { mu } => {
-                let mut g = gram.clone();
-                for i in 0..n {
-                    g[(i, i)] += mu;
-                }
-                (linalg::sym_solve_mat(&g, &at, 1e-14), mu)
+                let g = hess.get_or_init(|| damped_gram(&a, mu));
+                (
+                    linalg::sym_solve_mat(g, &a.transpose().to_owned(), 1e-14),
+                    mu,
+                )
             }
         };
-        let mut hess = gram;
-        for i in 0..n {
-            hess[(i, i)] += mu;
-        }
         Ok(Box::new(Prepared {
             rig,
             theta,
             rest: rig.eval(&zero, theta),
             solve,
+            a,
+            mu,
             hess,
         }))
     }
@@ -167,7 +179,7 @@ impl PreparedTracker for Prepared<'_> {
             self.theta,
             c,
             r,
-            &self.hess,
+            self.hess.get_or_init(|| damped_gram(&self.a, self.mu)),
             &result.moving(),
             w,
             subset,
