@@ -46,17 +46,72 @@ fn paper_linear_json_reproduces_section_3() {
         assert!(t2["gamma1"][k].is_number(), "table2 lacks {k}");
     }
 
+    // Every run reports its steps at the paper's residual tolerance beside the tight count.
+    assert_eq!(f(&j["stopping_rules"]["paper_tolerance"]), 4e-8);
+    let steps = |r: &Value| -> (u64, u64) {
+        let at = r["iters_paper_tol"]
+            .as_u64()
+            .unwrap_or_else(|| panic!("never reached the paper's tolerance: {r}"));
+        let tight = r["iters"].as_u64().unwrap();
+        assert!(at <= tight, "{r}");
+        (at, tight)
+    };
+    for t in ["table1", "table2"] {
+        for k in ["gamma1", "gamma2"] {
+            steps(&j[t][k]);
+        }
+    }
+
     // Table 3 (T1): both converge (the γ1 gradient without ∂v̂/∂θ is exact up to c̃'s
     // constant derivative here), with ∂v̂/∂θ in fewer steps.
     let t3 = &j["table3"];
-    assert!(f(&t3["gamma1_dvhat"]["residual"]) < 1e-12, "{t3}");
+    for k in ["gamma1", "gamma1_dvhat"] {
+        assert!(f(&t3[k]["residual"]) < 1e-12, "{t3}");
+        assert_eq!(t3[k]["stop"], "grad_tol", "{t3}");
+    }
     assert!(
-        t3["gamma1_dvhat"]["iters"].as_u64().unwrap() <= t3["gamma1"]["iters"].as_u64().unwrap()
+        steps(&t3["gamma1_dvhat"]).0 < steps(&t3["gamma1"]).0,
+        "{t3}"
     );
-    // Table 4 (T2): without ∂v̂/∂θ the search direction is wrong and the residual stays large.
+
+    // Table 4 (T2): both runs converge to the same residual; ∂v̂/∂θ makes it several times
+    // faster (the goal: ≥ 3 at the paper's tolerance).
     let t4 = &j["table4"];
-    assert!(f(&t4["gamma1_dvhat"]["residual"]) < 1e-12, "{t4}");
-    assert!(f(&t4["gamma1"]["residual"]) > 1e-3, "{t4}");
+    for k in ["gamma1", "gamma1_dvhat"] {
+        assert!(
+            f(&t4[k]["residual"]) < 1e-12,
+            "table4 {k} did not converge: {t4}"
+        );
+        assert_eq!(t4[k]["stop"], "grad_tol", "{t4}");
+    }
+    let (without, with) = (steps(&t4["gamma1"]), steps(&t4["gamma1_dvhat"]));
+    assert!(
+        without.0 as f64 >= 3.0 * with.0 as f64 && without.1 as f64 >= 3.0 * with.1 as f64,
+        "∂v̂/∂θ must save at least 3× the steps: {t4}"
+    );
+    let q = &j["ratios"]["table4_without_over_with_dvhat"];
+    assert!(
+        (f(&q["paper_tol"]) - without.0 as f64 / with.0 as f64).abs() < 1e-12,
+        "{q}"
+    );
+    // Why the γ1-only run is slow, not stuck: both runs end at the same Â, where the iteration
+    // θ ← θ − lr·g(θ) is a contraction with or without ∂v̂/∂θ; the difference is the longer
+    // detour through large ‖Â‖ on the way.
+    let a = &j["table4_analysis"];
+    assert!(f(&a["optimum_distance2"]) < 1e-12, "{a}");
+    for k in ["without_dvhat", "with_dvhat"] {
+        let rho = f(&a[k]["spectral_radius"]);
+        assert!(rho < 1.0, "{k}: spectral radius {rho}");
+        assert_eq!(a[k]["jacobian_eigenvalues"].as_array().unwrap().len(), 9);
+    }
+    assert!(
+        f(&a["max_theta_norm"][0]) > f(&a["max_theta_norm"][1]),
+        "{a}"
+    );
+    assert!(
+        a["detour_steps"][0].as_u64().unwrap() > 3 * a["detour_steps"][1].as_u64().unwrap(),
+        "{a}"
+    );
 
     // Tables 5/6: more random directions estimate ∂v̂/∂θ better; steepest descent converges in
     // fewer steps although its estimate is the worst; autodiff has zero estimate error.
@@ -85,8 +140,20 @@ fn paper_linear_json_reproduces_section_3() {
         );
         assert_eq!(e("autodiff"), 0.0);
         assert!(e("steepest_descent") > e("random_1"), "{t}: {r}");
-        let it = |k: &str| r[k]["iters"].as_u64().unwrap();
-        assert!(it("steepest_descent") < it("random_1"), "{t}: {r}");
+        let sd = steps(&r["steepest_descent"]);
+        for k in ["random_1", "random_10", "random_100", "autodiff"] {
+            let o = steps(&r[k]);
+            assert!(
+                sd.0 < o.0 && sd.1 < o.1,
+                "{t}: steepest descent vs {k}: {r}"
+            );
+        }
+        let key = format!("{t}_steepest_descent_over_autodiff");
+        let q = &j["ratios"][key.as_str()];
+        assert!(
+            f(&q["paper_tol"]) < 1.0 && f(&q["tight"]) < 1.0,
+            "{key}: {q}"
+        );
     }
 
     // Section 3.3: blow-up from Â₀ = I, success from Eq. 19.

@@ -3,11 +3,13 @@
 //! trackers T1/T2 (Eq. 23, 28), the implicit gradient (Eq. 12/36b), Broyden estimates (Eq. 3)
 //! and the outer optimiser loop. Data: Eq. 18-22.
 //!
-//! Stopping rule (the same for every table, as the paper's "many thousands of steps" suggest
-//! plain gradient descent): lr = 0.02, stop when max |∇| ≤ 1e-9 (of the gradient the method
-//! *uses*) or after 20,000 steps; divergence when ‖θ‖∞ > 1e3. L-BFGS is not used here: from
-//! Â₀ = I its first line searches of the γ1-only problem run into the Â → ∞ valley of
-//! Section 3.3 and never come back, which gradient descent avoids.
+//! Stopping rule (the same for every run, as the paper's "many thousands of steps" suggest
+//! plain gradient descent): lr = [`LR`] from Â₀ = I, stop when max |∇| ≤ [`GRAD_TOL`] (of the
+//! gradient the method *uses*) or after [`MAX_STEPS`] steps; divergence when ‖θ‖∞ > 1e3. Each
+//! run also reports the first step at which its residual measure falls below the paper's
+//! tolerance [`PAPER_RESIDUAL_TOL`], so its iteration counts compare with the supplement's.
+//! L-BFGS is not used here: from Â₀ = I its first line searches of the γ1-only problem run
+//! into the Â → ∞ valley of Section 3.3 and never come back, which gradient descent avoids.
 
 use crate::error::Result;
 use crate::implicit::broyden::{self, DirectionStream, Directions, LowRank};
@@ -56,6 +58,19 @@ fn col(m: &[f64], k: usize) -> Vec<f64> {
     (0..3).map(|i| m[i * 4 + k]).collect()
 }
 
+/// The residual level near which the supplement's runs of Tables 3-6 end (≈ 4e-8), far above
+/// our tight rule's ≈ 4e-18. Every run reports, beside its
+/// step count at [`GRAD_TOL`], the first step at which its residual measure falls below this
+/// value; those are the counts to compare with the supplement's.
+pub const PAPER_RESIDUAL_TOL: f64 = 4e-8;
+/// Learning rate of every gradient descent of Section 3.
+pub const LR: f64 = 0.02;
+/// The tight stopping rule: max |∇| of the gradient the method uses.
+pub const GRAD_TOL: f64 = 1e-9;
+/// Step budget of every run: well above the slowest converging run (Table 4 without ∂v̂/∂θ,
+/// about 30,000 steps), so that no converging run is cut short.
+pub const MAX_STEPS: usize = 100_000;
+
 /// Weights of the loss terms of Eq. 10.
 #[derive(Clone, Copy, Debug)]
 pub struct Gammas {
@@ -67,16 +82,16 @@ pub struct Gammas {
     pub g3: f64,
 }
 
+/// The γ1-only weights.
+const GAMMA1: Gammas = Gammas {
+    g1: 1.0,
+    g2: 0.0,
+    g3: 0.0,
+};
+
 /// The γ1-only and γ2-only rows of Tables 1-2.
 const SINGLE_TERMS: [(&str, Gammas); 2] = [
-    (
-        "gamma1",
-        Gammas {
-            g1: 1.0,
-            g2: 0.0,
-            g3: 0.0,
-        },
-    ),
+    ("gamma1", GAMMA1),
     (
         "gamma2",
         Gammas {
@@ -90,12 +105,56 @@ const SINGLE_TERMS: [(&str, Gammas); 2] = [
 /// Where ∂v̂/∂θ comes from in a fit.
 #[derive(Clone, Debug)]
 pub enum DvMode {
-    /// Exact-inverse assumption (∂v̂/∂θ = 0).
+    /// Exact-inverse assumption (∂v̂/∂θ = 0): Eq. 8 with its ∂v̂/∂θ term dropped.
     None,
-    /// Exact (auto-diff).
+    /// Exact (auto-diff): Eq. 26 for T1, Eq. 31 for T2.
     Exact,
     /// Broyden estimate (Eq. 3) with these directions; s chosen by L_Δ over `broyden::default_steps`.
     Broyden(Directions),
+}
+
+/// What a fit watches besides its own stopping rule.
+pub struct Watch<'a> {
+    /// The run's residual measure at θ, compared with [`PAPER_RESIDUAL_TOL`].
+    pub measure: &'a (dyn Fn(&[f64]) -> f64 + Sync),
+    /// Keep a [`TracePoint`] every this many steps, and the last step (0: no trace).
+    pub trace_every: usize,
+    /// In the trace, compare the gradient used with the exact one (trackers with an exact
+    /// derivative only).
+    pub compare_exact: bool,
+    /// Record L_Δ(s) of every finite-difference sub-iteration (Section 3.6, Figure 4): a
+    /// Broyden fit's own updates; a fit with the exact ∂v̂/∂θ probes one random direction per
+    /// pair and step without using the estimate.
+    pub l_delta: bool,
+}
+
+impl<'a> Watch<'a> {
+    /// Watches `measure` only.
+    pub fn measure(measure: &'a (dyn Fn(&[f64]) -> f64 + Sync)) -> Self {
+        Watch {
+            measure,
+            trace_every: 0,
+            compare_exact: false,
+            l_delta: false,
+        }
+    }
+}
+
+/// One recorded step of a fit.
+#[derive(Clone, Debug, Serialize)]
+pub struct TracePoint {
+    /// Step (0 = the start).
+    pub step: usize,
+    /// The run's residual measure.
+    pub residual: f64,
+    /// Â (row-major).
+    pub theta: Vec<f64>,
+    /// The tracked controls of every pair.
+    pub controls: Vec<Vec<f64>>,
+    /// cos∠(gradient used, exact gradient) (when compared).
+    pub cos_to_exact: Option<f64>,
+    /// ‖gradient used‖ / ‖exact gradient‖ (when compared).
+    pub norm_ratio_to_exact: Option<f64>,
 }
 
 /// The outcome of one fit.
@@ -105,14 +164,18 @@ pub struct Fit {
     pub theta: Vec<f64>,
     /// Steps taken.
     pub iters: usize,
+    /// First step at which the residual measure was below [`PAPER_RESIDUAL_TOL`].
+    pub iters_paper_tol: Option<usize>,
     /// Why it stopped.
     pub reason: StopReason,
     /// Mean over evaluations of Σ_k ‖∂v̂_k/∂θ‖²_F (the estimate used).
     pub mean_dvhat_norm: f64,
     /// Mean over evaluations of Σ_k ‖estimate − exact‖²_F (Eq. 27).
     pub mean_l_vhat_prime: f64,
-    /// L_Δ(s) of every finite-difference sub-iteration (Broyden only).
+    /// L_Δ(s) of every finite-difference sub-iteration (when the watch asks for it).
     pub l_delta: Vec<Vec<f64>>,
+    /// The recorded steps (see [`Watch`]).
+    pub trace: Vec<TracePoint>,
 }
 
 /// A fitting problem of Section 3.
@@ -141,7 +204,7 @@ impl Problem<'_> {
         &self.rig
     }
 
-    /// The loss terms (L_γ1, L_γ2, L_γ3) at θ.
+    /// The loss terms (L_γ1, L_γ2, L_γ3) of Eq. 10 at θ.
     pub fn terms(&self, theta: &[f64]) -> Result<[f64; 3]> {
         let rig = self.rig();
         let prep = self.tracker.prepare(rig, theta)?;
@@ -153,6 +216,25 @@ impl Problem<'_> {
             t[2] += linalg::norm2(&linalg::sub(&rig.eval(&ct, theta), v));
         }
         Ok(t)
+    }
+
+    /// The tracked controls T(v_k; θ) of every pair.
+    pub fn controls(&self, theta: &[f64]) -> Result<Vec<Vec<f64>>> {
+        let prep = self.tracker.prepare(self.rig(), theta)?;
+        self.pairs
+            .iter()
+            .map(|(_, v)| Ok(prep.track(&TrackRequest::new(v))?.controls))
+            .collect()
+    }
+
+    /// The loss of Eq. 10 and its gradient (Eq. 13-15) at θ, with ∂T/∂θ from Eq. 12: without
+    /// its ∂v̂/∂θ term (`exact = false`, the exact-inverse assumption) or with the tracker's
+    /// exact ∂v̂/∂θ (`exact = true`).
+    pub fn gradient(&self, theta: &[f64], exact: bool) -> Result<(f64, Vec<f64>)> {
+        let mode = if exact { Dvhat::Exact } else { Dvhat::None };
+        let mut g = vec![0.0; theta.len()];
+        let loss = self.loss_grad(theta, &vec![mode; self.pairs.len()], &mut g)?;
+        Ok((loss, g))
     }
 
     /// Exact ∂v̂_k/∂θ (dim × dim²) for the diagnostics of Tables 5-6 (tiny problem only).
@@ -230,7 +312,31 @@ impl Problem<'_> {
             .collect()
     }
 
-    /// Fits θ_T from θ0 with `method` and `stop`, ∂v̂/∂θ from `mode`.
+    /// v̂_k(θ + s·d) for every direction d, step s of `steps` and pair k (indexed
+    /// [direction][step][pair]), directions in parallel (one tracker preparation serves every
+    /// pair), collected in order.
+    fn vhats_along(
+        &self,
+        theta: &[f64],
+        directions: &[Vec<f64>],
+        steps: &[f64],
+    ) -> Result<Vec<Vec<Vec<Vec<f64>>>>> {
+        directions
+            .par_iter()
+            .map(|dir| {
+                steps
+                    .iter()
+                    .map(|&s| {
+                        let th: Vec<f64> = theta.iter().zip(dir).map(|(t, d)| t + s * d).collect();
+                        self.vhats(&th)
+                    })
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect()
+    }
+
+    /// Fits θ_T from θ0 with `method` and `stop`, ∂v̂/∂θ from `mode`, recording what `watch`
+    /// asks for.
     pub fn fit(
         &self,
         theta0: &[f64],
@@ -238,12 +344,38 @@ impl Problem<'_> {
         method: &Method,
         stop: &StopRule,
         seed: u64,
+        watch: &Watch,
     ) -> Result<Fit> {
         let p = theta0.len();
         let est: RefCell<Vec<LowRank>> = RefCell::new(vec![LowRank::zero(); self.pairs.len()]);
         let dirs = RefCell::new(DirectionStream::new(seed));
         let diag = RefCell::new((0usize, 0.0f64, 0.0f64, Vec::<Vec<f64>>::new()));
         let steps = broyden::default_steps();
+        // Gradient descent evaluates every iterate exactly once, in order: evaluation k is
+        // step k (0 = the start).
+        let step = std::cell::Cell::new(0usize);
+        let below = std::cell::Cell::new(None::<usize>);
+        let trace = RefCell::new(Vec::<TracePoint>::new());
+        let last = RefCell::new(None::<(usize, f64, Vec<f64>, Vec<f64>)>);
+        // The trace point of step k at θ, where the method used `grad`.
+        let point = |k: usize, residual: f64, theta: &[f64], grad: &[f64]| -> Result<TracePoint> {
+            let (cos, ratio) = if watch.compare_exact {
+                let (_, ge) = self.gradient(theta, true)?;
+                let (nu, ne) = (linalg::norm(grad), linalg::norm(&ge));
+                let c = linalg::dot(grad, &ge) / (nu * ne).max(1e-300);
+                (Some(c), Some(nu / ne.max(1e-300)))
+            } else {
+                (None, None)
+            };
+            Ok(TracePoint {
+                step: k,
+                residual,
+                theta: theta.to_vec(),
+                controls: self.controls(theta)?,
+                cos_to_exact: cos,
+                norm_ratio_to_exact: ratio,
+            })
+        };
         let mut obj = |theta: &[f64], grad: &mut [f64]| -> Result<f64> {
             let exact = match mode {
                 DvMode::None => None,
@@ -254,6 +386,18 @@ impl Problem<'_> {
                     self.loss_grad(theta, &vec![Dvhat::None; self.pairs.len()], grad)?
                 }
                 DvMode::Exact => {
+                    if watch.l_delta {
+                        let d = dirs.borrow_mut().next_unit(p);
+                        let v0 = self.vhats(theta)?;
+                        let all = self.vhats_along(theta, &[d], &steps)?;
+                        for k in 0..self.pairs.len() {
+                            let (_, ld, _) = broyden::finite_differences(&v0[k], &steps, |s| {
+                                let i = steps.iter().position(|x| *x == s).unwrap_or(0);
+                                Ok(all[0][i][k].clone())
+                            })?;
+                            diag.borrow_mut().3.push(ld);
+                        }
+                    }
                     self.loss_grad(theta, &vec![Dvhat::Exact; self.pairs.len()], grad)?
                 }
                 DvMode::Broyden(d) => {
@@ -277,21 +421,9 @@ impl Problem<'_> {
                             }
                         }
                     }
-                    // v̂ at θ + s·d for every direction and step, in parallel (one tracker
-                    // preparation serves every pair); the updates then run in order.
-                    let all: Vec<Vec<Vec<Vec<f64>>>> = directions
-                        .par_iter()
-                        .map(|dir| {
-                            steps
-                                .iter()
-                                .map(|&s| {
-                                    let th: Vec<f64> =
-                                        theta.iter().zip(dir).map(|(t, d)| t + s * d).collect();
-                                    self.vhats(&th)
-                                })
-                                .collect::<Result<Vec<_>>>()
-                        })
-                        .collect::<Result<Vec<_>>>()?;
+                    // v̂ at θ + s·d for every direction and step in parallel; the updates then
+                    // run in order.
+                    let all = self.vhats_along(theta, &directions, &steps)?;
                     for (dir, per_s) in directions.iter().zip(&all) {
                         for k in 0..self.pairs.len() {
                             let (fds, ld, best) =
@@ -300,7 +432,9 @@ impl Problem<'_> {
                                     Ok(per_s[i][k].clone())
                                 })?;
                             est.borrow_mut()[k].update(dir, &fds[best]);
-                            diag.borrow_mut().3.push(ld);
+                            if watch.l_delta {
+                                diag.borrow_mut().3.push(ld);
+                            }
                         }
                     }
                     for e in est.borrow_mut().iter_mut() {
@@ -333,11 +467,32 @@ impl Problem<'_> {
                 d.1 += norm;
                 d.2 += err;
             }
+            // What the watch asks for.
+            let k = step.get();
+            step.set(k + 1);
+            let residual = (watch.measure)(theta);
+            if below.get().is_none() && residual < PAPER_RESIDUAL_TOL {
+                below.set(Some(k));
+            }
+            if watch.trace_every > 0 {
+                if k % watch.trace_every == 0 {
+                    trace.borrow_mut().push(point(k, residual, theta, grad)?);
+                } else {
+                    // Only the last step off the grid is kept: copy, trace after the run.
+                    *last.borrow_mut() = Some((k, residual, theta.to_vec(), grad.to_vec()));
+                }
+            }
             Ok(loss)
         };
         let r = optim::minimize(&mut obj, theta0, method, stop, &mut NoObserver)?;
         let d = diag.into_inner();
         let cnt = d.0.max(1) as f64;
+        let mut trace = trace.into_inner();
+        if let Some((k, residual, theta, grad)) = last.into_inner() {
+            if trace.last().is_none_or(|t| t.step < k) {
+                trace.push(point(k, residual, &theta, &grad)?);
+            }
+        }
         Ok(Fit {
             // Divergence keeps the last iterate: it is what shows the blow-up.
             theta: if r.reason == StopReason::Diverged {
@@ -346,10 +501,12 @@ impl Problem<'_> {
                 r.best_x
             },
             iters: r.iterations,
+            iters_paper_tol: below.get(),
             reason: r.reason,
             mean_dvhat_norm: d.1 / cnt,
             mean_l_vhat_prime: d.2 / cnt,
             l_delta: d.3,
+            trace,
         })
     }
 }
@@ -389,8 +546,10 @@ pub struct Row1 {
     /// ‖Â − A‖²_F.
     #[serde(rename = "A_err")]
     pub a_err: f64,
-    /// Steps taken (0 for the direct method).
+    /// Steps taken to the tight rule (0 for the direct method).
     pub iters: usize,
+    /// First step with ‖Â − A‖²_F < [`PAPER_RESIDUAL_TOL`] (0 for the direct method).
+    pub iters_paper_tol: Option<usize>,
 }
 
 /// Table 2 row.
@@ -411,8 +570,10 @@ pub struct Row2 {
     /// ‖Â − A‖²_F.
     #[serde(rename = "A_err")]
     pub a_err: f64,
-    /// Steps taken.
+    /// Steps taken to the tight rule.
     pub iters: usize,
+    /// First step with ‖Â − Â₄‖²_F (γ1) or ‖Â − A‖²_F (γ2) < [`PAPER_RESIDUAL_TOL`].
+    pub iters_paper_tol: Option<usize>,
 }
 
 /// Tables 3/4 row.
@@ -420,8 +581,10 @@ pub struct Row2 {
 pub struct Row34 {
     /// ‖V − ÂC + ÂC̃‖²_F (Table 3) or ‖V − ÂC + Â²C̃‖²_F (Table 4).
     pub residual: f64,
-    /// Steps taken.
+    /// Steps taken to the tight rule.
     pub iters: usize,
+    /// First step with the residual < [`PAPER_RESIDUAL_TOL`].
+    pub iters_paper_tol: Option<usize>,
     /// Why the run stopped.
     pub stop: StopReason,
 }
@@ -429,8 +592,10 @@ pub struct Row34 {
 /// Tables 5/6 row.
 #[derive(Clone, Debug, Serialize)]
 pub struct Row56 {
-    /// Steps taken.
+    /// Steps taken to the tight rule.
     pub iters: usize,
+    /// First step with the residual < [`PAPER_RESIDUAL_TOL`].
+    pub iters_paper_tol: Option<usize>,
     /// μ(Σ_k ‖∂v̂_k/∂θ‖²_F).
     pub mean_dvhat_norm: f64,
     /// μ(L_v̂').
@@ -442,21 +607,72 @@ pub struct Row56 {
     pub stop: StopReason,
 }
 
+/// An iteration count ratio at both stopping rules.
+#[derive(Clone, Debug, Serialize)]
+pub struct Ratio {
+    /// At [`PAPER_RESIDUAL_TOL`] (None when a run never got there).
+    pub paper_tol: Option<f64>,
+    /// At the tight rule.
+    pub tight: f64,
+}
+
+/// The gradient-descent iteration θ ← θ − lr·g(θ) linearised at a fixed point θ*.
+#[derive(Clone, Debug, Serialize)]
+pub struct IterationSpectrum {
+    /// Eigenvalues [re, im] of J = ∂g/∂θ at θ* (central differences), by real part.
+    pub jacobian_eigenvalues: Vec<[f64; 2]>,
+    /// Spectral radius of the iteration matrix I − lr·J (< 1: θ* attracts the iteration).
+    pub spectral_radius: f64,
+}
+
+/// Why Table 4's γ1-only run is slow, not stuck: the iteration at the optimum and the path.
+#[derive(Clone, Debug, Serialize)]
+pub struct Table4Analysis {
+    /// θ* (row-major): where the run with ∂v̂/∂θ ends (residual ≈ 0).
+    pub optimum: Vec<f64>,
+    /// θ* where the γ1-only run ends.
+    pub optimum_without_dvhat: Vec<f64>,
+    /// ‖θ*_with − θ*_without‖²_F: both runs reach the same Â.
+    pub optimum_distance2: f64,
+    /// The learning rate.
+    pub lr: f64,
+    /// The γ1-only iteration (gradient without ∂v̂/∂θ) at θ*.
+    pub without_dvhat: IterationSpectrum,
+    /// The iteration with the exact ∂v̂/∂θ (the true gradient) at θ*.
+    pub with_dvhat: IterationSpectrum,
+    /// Largest ‖Â‖_F along the γ1-only run and along the run with ∂v̂/∂θ.
+    pub max_theta_norm: [f64; 2],
+    /// Largest residual along the two runs.
+    pub max_residual: [f64; 2],
+    /// Step after which the γ1-only run's ‖Â‖_F stays below twice its final value, and the
+    /// same for the run with ∂v̂/∂θ: the length of the detour through large ‖Â‖.
+    pub detour_steps: [usize; 2],
+    /// Median over the γ1-only run's recorded steps of cos∠(gradient used, exact gradient).
+    pub median_cos_to_exact: f64,
+    /// Median of ‖gradient used‖ / ‖exact gradient‖ over the same steps.
+    pub median_norm_ratio_to_exact: f64,
+}
+
 /// Everything `facecal paper linear` reports.
 #[derive(Clone, Debug, Serialize)]
 pub struct LinearReport {
     /// Table 1.
-    pub table1: std::collections::BTreeMap<String, Row1>,
+    pub table1: Table<Row1>,
     /// Table 2.
-    pub table2: std::collections::BTreeMap<String, Row2>,
+    pub table2: Table<Row2>,
     /// Table 3 (T1).
-    pub table3: std::collections::BTreeMap<String, Row34>,
+    pub table3: Table<Row34>,
     /// Table 4 (T2).
-    pub table4: std::collections::BTreeMap<String, Row34>,
+    pub table4: Table<Row34>,
     /// Table 5 (T1, Broyden).
-    pub table5: std::collections::BTreeMap<String, Row56>,
+    pub table5: Table<Row56>,
     /// Table 6 (T2, Broyden).
-    pub table6: std::collections::BTreeMap<String, Row56>,
+    pub table6: Table<Row56>,
+    /// Iteration ratios to compare with the supplement's: without / with ∂v̂/∂θ (Tables 3, 4)
+    /// and steepest descent / autodiff (Tables 5, 6).
+    pub ratios: Table<Ratio>,
+    /// Table 4's γ1-only run examined.
+    pub table4_analysis: Table4Analysis,
     /// Section 3.3.
     pub singularity: serde_json::Value,
     /// Figure 4.
@@ -465,16 +681,51 @@ pub struct LinearReport {
     pub stopping_rules: serde_json::Value,
 }
 
-/// Gradient descent and its stopping rule for Tables 3-6 and the singularity.
+/// One recorded descent of Section 3.3 (Figures 1-3).
+#[derive(Clone, Debug)]
+pub struct SingularityTrace {
+    /// The run's key (`scalar_start_one`, `start_identity`, `start_eq19`).
+    pub key: String,
+    /// Size of the square rig (1 or 2).
+    pub dim: usize,
+    /// The controls c_k of the pairs (the columns of C) the descent should reach.
+    pub controls: Vec<Vec<f64>>,
+    /// The rig Â that explains the pairs (row-major).
+    pub truth: Vec<f64>,
+    /// The recorded steps.
+    pub trace: Vec<TracePoint>,
+}
+
+/// The recorded paths of the runs the figures show.
+#[derive(Clone, Debug, Default)]
+pub struct Traces {
+    /// Figures 1-3: Section 3.3's runs (scalar from Â₀ = 1, Eq. 18 from Â₀ = I, from Eq. 19).
+    pub singularity: Vec<SingularityTrace>,
+    /// Table 4's two runs (γ1 only, with ∂v̂/∂θ).
+    pub table4: Vec<(String, Vec<TracePoint>)>,
+    /// Figure 4: L_Δ(s) of every finite-difference sub-iteration of the autodiff runs, T1, T2.
+    pub l_delta: [Vec<Vec<f64>>; 2],
+}
+
+/// `facecal paper linear`'s numbers and the traces of its figures.
+#[derive(Clone, Debug)]
+pub struct LinearRun {
+    /// The tables (printed, or `--json`).
+    pub report: LinearReport,
+    /// The figures' data (`--report`).
+    pub traces: Traces,
+}
+
+/// Gradient descent and the stopping rule of every run of Section 3.
 pub fn gd_stop() -> (Method, StopRule) {
     (
         Method::Sgd(SgdOptions {
-            lr: 0.02,
+            lr: LR,
             ..Default::default()
         }),
         StopRule {
-            max_iters: 20_000,
-            grad_tol: 1e-9,
+            max_iters: MAX_STEPS,
+            grad_tol: GRAD_TOL,
             max_x_norm: 1e3,
             ..Default::default()
         },
@@ -510,7 +761,8 @@ fn ctilde_matrix() -> Vec<Vec<f64>> {
     (0..3).map(|k| f(&col(&V, k)).unwrap_or_default()).collect()
 }
 
-/// Residual of Table 3 (power 1) or Table 4 (power 2): ‖V − ÂC + Â^p C̃‖²_F, three columns.
+/// Residual of Table 3 (power 1) or Table 4 (power 2): ‖V − ÂC + Â^p C̃‖²_F, three columns
+/// (what γ1 drives to zero with T1, Eq. 23, or T2, Eq. 28).
 pub fn perturbed_residual(theta: &[f64], power: u32) -> f64 {
     let a = linalg::from_row_major(3, 3, theta);
     let ct = ctilde_matrix();
@@ -538,79 +790,16 @@ fn perturbed(kind: PerturbKind) -> PerturbedTracker<LinearSolveTracker> {
 /// A table: row name → row.
 pub type Table<R> = std::collections::BTreeMap<String, R>;
 
-/// Tables 3/4 and 5/6 of one perturbed tracker, and its L_Δ samples.
-struct PerturbedTables {
-    t34: Table<Row34>,
-    t56: Table<Row56>,
-    sweeps: Vec<Vec<f64>>,
-}
-
 /// The γ1-only problem of Tables 3-6: the first three columns of C and V, θ_R = A.
 fn gamma1_problem(tracker: &dyn Tracker) -> Problem<'_> {
     Problem {
         tracker,
         pairs: pairs(&C, &V, 3),
         theta_r: A.to_vec(),
-        gammas: SINGLE_TERMS[0].1,
+        gammas: GAMMA1,
         rig: square_rig(3),
         dim: 3,
     }
-}
-
-/// Tables 3-6 for one perturbed tracker.
-fn perturbed_tables(kind: PerturbKind) -> Result<PerturbedTables> {
-    let tr = perturbed(kind);
-    let power = if kind == PerturbKind::T1 { 1 } else { 2 };
-    let prob = gamma1_problem(&tr);
-    let (m, stop) = gd_stop();
-    let mut t34 = std::collections::BTreeMap::new();
-    let mut t56 = std::collections::BTreeMap::new();
-    for (key, mode) in [("gamma1", DvMode::None), ("gamma1_dvhat", DvMode::Exact)] {
-        let f = prob.fit(&IDENTITY, &mode, &m, &stop, 0)?;
-        t34.insert(
-            key.to_string(),
-            Row34 {
-                residual: perturbed_residual(&f.theta, power),
-                iters: f.iters,
-                stop: f.reason,
-            },
-        );
-        if key == "gamma1_dvhat" {
-            t56.insert(
-                "autodiff".into(),
-                Row56 {
-                    iters: f.iters,
-                    mean_dvhat_norm: f.mean_dvhat_norm,
-                    mean_l_vhat_prime: f.mean_l_vhat_prime,
-                    residual: perturbed_residual(&f.theta, power),
-                    stop: f.reason,
-                },
-            );
-        }
-    }
-    let mut sweeps = Vec::new();
-    for (key, dirs) in [
-        ("random_1", Directions::Random(1)),
-        ("random_10", Directions::Random(10)),
-        ("random_100", Directions::Random(100)),
-        ("steepest_descent", Directions::SteepestDescent),
-    ] {
-        let f = prob.fit(&IDENTITY, &DvMode::Broyden(dirs), &m, &stop, 7)?;
-        if key == "random_1" {
-            sweeps = f.l_delta.clone();
-        }
-        t56.insert(
-            key.to_string(),
-            Row56 {
-                iters: f.iters,
-                mean_dvhat_norm: f.mean_dvhat_norm,
-                mean_l_vhat_prime: f.mean_l_vhat_prime,
-                residual: perturbed_residual(&f.theta, power),
-                stop: f.reason,
-            },
-        );
-    }
-    Ok(PerturbedTables { t34, t56, sweeps })
 }
 
 /// Median of each column of L_Δ samples.
@@ -633,112 +822,382 @@ fn median_columns(samples: &[Vec<f64>]) -> Vec<f64> {
         .collect()
 }
 
-/// Section 3.3: γ1 descent on Eq. 18 from Â₀ = I (blows up) and from Eq. 19 (converges), and
-/// the scalar case (c, v) = (1, −1) from Â₀ = 1.
-pub fn singularity() -> Result<serde_json::Value> {
-    let tr = inverse();
-    let (m, stop) = gd_stop();
-    let run = |dim: usize,
-               pairs: Vec<(Vec<f64>, Vec<f64>)>,
-               start: &[f64],
-               truth: &[f64]|
-     -> Result<serde_json::Value> {
-        let prob = Problem {
-            tracker: &tr,
-            pairs,
-            theta_r: truth.to_vec(),
-            gammas: Gammas {
-                g1: 1.0,
-                g2: 0.0,
-                g3: 0.0,
-            },
-            rig: square_rig(dim),
-            dim,
-        };
-        let f = prob.fit(start, &DvMode::None, &m, &stop, 0)?;
-        // The blow-up of Section 3.3 is slow under gradient descent (the gradient decays like
-        // 1/‖Â‖²): detect it as "no convergence while ‖Â‖ grows more than tenfold and the
-        // tracked controls shrink towards 0".
-        let growth = linalg::norm_inf(&f.theta) / linalg::norm_inf(start).max(1e-300);
-        let prep = tr.prepare(&prob.rig, &f.theta)?;
-        let mut c_norm = 0.0f64;
-        for (_, v) in &prob.pairs {
-            c_norm = c_norm.max(linalg::norm_inf(
-                &prep.track(&TrackRequest::new(v))?.controls,
-            ));
-        }
-        let diverged = matches!(f.reason, StopReason::Diverged | StopReason::NotFinite)
-            || (!f.reason.converged() && growth > 10.0);
-        Ok(serde_json::json!({
-            "diverged": diverged,
-            "stop": f.reason,
-            "iters": f.iters,
-            "A_err": frob2_diff(&f.theta, truth),
-            "theta_growth": growth,
-            "max_abs_tracked_control": c_norm,
-            "A_final": f.theta,
-            "L_gamma1": prob.terms(&f.theta).map(|t| t[0]).unwrap_or(f64::NAN),
-        }))
-    };
+fn median(mut v: Vec<f64>) -> f64 {
+    v.retain(|x| x.is_finite());
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+/// Section 3.3's runs: γ1 descent on the scalar (c, v) = (1, −1) from Â₀ = 1 (Figure 1), on
+/// Eq. 18 from Â₀ = I (Figure 2, both blow up) and from Eq. 19 (Figure 3, converges).
+struct SingularityCase {
+    key: &'static str,
+    dim: usize,
+    pairs: Vec<(Vec<f64>, Vec<f64>)>,
+    start: Vec<f64>,
+    truth: Vec<f64>,
+}
+
+fn singularity_cases() -> Vec<SingularityCase> {
     // Eq. 18: Â = −I, C = [[1, 1], [2, 1]], V = ÂC; columns are the pairs.
     let c18 = [[1.0, 2.0], [1.0, 1.0]];
     let p18: Vec<(Vec<f64>, Vec<f64>)> = c18
         .iter()
         .map(|c| (c.to_vec(), c.iter().map(|x| -x).collect()))
         .collect();
-    let truth = [-1.0, 0.0, 0.0, -1.0];
-    Ok(serde_json::json!({
-        "scalar_start_one": run(1, vec![(vec![1.0], vec![-1.0])], &[1.0], &[-1.0])?,
-        "start_identity": run(2, p18.clone(), &[1.0, 0.0, 0.0, 1.0], &truth)?,
-        "start_eq19": run(2, p18, &[1.0, 1.0, 0.0, 1.0], &truth)?,
-    }))
+    let truth = vec![-1.0, 0.0, 0.0, -1.0];
+    vec![
+        SingularityCase {
+            key: "scalar_start_one",
+            dim: 1,
+            pairs: vec![(vec![1.0], vec![-1.0])],
+            start: vec![1.0],
+            truth: vec![-1.0],
+        },
+        SingularityCase {
+            key: "start_identity",
+            dim: 2,
+            pairs: p18.clone(),
+            start: vec![1.0, 0.0, 0.0, 1.0],
+            truth: truth.clone(),
+        },
+        SingularityCase {
+            key: "start_eq19",
+            dim: 2,
+            pairs: p18,
+            start: vec![1.0, 1.0, 0.0, 1.0],
+            truth,
+        },
+    ]
 }
 
-/// Runs every experiment of Section 3.
-pub fn run_all() -> Result<LinearReport> {
-    let tr = inverse();
-    let (lm, lstop) = gd_stop();
-    // Table 1: all four columns, unperturbed V, from Â₀ = I.
-    let mut table1 = std::collections::BTreeMap::new();
-    let p1 = |g: Gammas| Problem {
-        tracker: &tr,
-        pairs: pairs(&C, &V, 4),
-        theta_r: A.to_vec(),
-        gammas: g,
-        rig: square_rig(3),
-        dim: 3,
+impl SingularityCase {
+    fn problem<'a>(&self, tr: &'a dyn Tracker) -> Problem<'a> {
+        Problem {
+            tracker: tr,
+            pairs: self.pairs.clone(),
+            theta_r: self.truth.clone(),
+            gammas: GAMMA1,
+            rig: square_rig(self.dim),
+            dim: self.dim,
+        }
+    }
+
+    fn fit(&self) -> Result<Fit> {
+        let tr = inverse();
+        let (m, stop) = gd_stop();
+        let truth = self.truth.clone();
+        let measure = move |th: &[f64]| frob2_diff(th, &truth);
+        let watch = Watch {
+            trace_every: 50,
+            ..Watch::measure(&measure)
+        };
+        self.problem(&tr)
+            .fit(&self.start, &DvMode::None, &m, &stop, 0, &watch)
+    }
+
+    fn row(&self, f: &Fit) -> Result<serde_json::Value> {
+        let tr = inverse();
+        let prob = self.problem(&tr);
+        // The blow-up of Section 3.3 is slow under gradient descent (the gradient decays like
+        // 1/‖Â‖²): detect it as "no convergence while ‖Â‖ grows more than tenfold and the
+        // tracked controls shrink towards 0".
+        let growth = linalg::norm_inf(&f.theta) / linalg::norm_inf(&self.start).max(1e-300);
+        let c_norm = prob
+            .controls(&f.theta)?
+            .iter()
+            .map(|c| linalg::norm_inf(c))
+            .fold(0.0f64, f64::max);
+        let diverged = matches!(f.reason, StopReason::Diverged | StopReason::NotFinite)
+            || (!f.reason.converged() && growth > 10.0);
+        Ok(serde_json::json!({
+            "diverged": diverged,
+            "stop": f.reason,
+            "iters": f.iters,
+            "iters_paper_tol": f.iters_paper_tol,
+            "A_err": frob2_diff(&f.theta, &self.truth),
+            "theta_growth": growth,
+            "max_abs_tracked_control": c_norm,
+            "A_final": f.theta,
+            "L_gamma1": prob.terms(&f.theta).map(|t| t[0]).unwrap_or(f64::NAN),
+        }))
+    }
+}
+
+/// One independent run of `paper linear`.
+enum Job {
+    /// Table 1 (unperturbed V) or 2 (V̂), one single-term row.
+    Direct { table: u8, key: &'static str },
+    /// Tables 3-6: T1 or T2, one source of ∂v̂/∂θ.
+    Perturbed { kind: PerturbKind, mode: DvMode },
+    /// Section 3.3.
+    Singularity(usize),
+}
+
+impl Job {
+    fn name(&self) -> String {
+        match self {
+            Job::Direct { table, key } => format!("table {table} {key}"),
+            Job::Perturbed { kind, mode } => format!("{kind:?} {}", mode_key(mode)),
+            Job::Singularity(i) => format!("Section 3.3 {}", singularity_cases()[*i].key),
+        }
+    }
+
+    fn run(&self) -> Result<Fit> {
+        let (m, stop) = gd_stop();
+        match self {
+            Job::Direct { table, key } => {
+                let g = SINGLE_TERMS
+                    .iter()
+                    .find(|(k, _)| k == key)
+                    .map_or(GAMMA1, |(_, g)| *g);
+                let v = if *table == 1 { &V } else { &V_HAT };
+                let tr = inverse();
+                let prob = Problem {
+                    tracker: &tr,
+                    pairs: pairs(&C, v, 4),
+                    theta_r: A.to_vec(),
+                    gammas: g,
+                    rig: square_rig(3),
+                    dim: 3,
+                };
+                // The solution each row is known to reach: A, or Â₄ for Table 2's γ1.
+                let target = if *table == 2 && *key == "gamma1" {
+                    direct_fit(&V_HAT, &C, 4)
+                } else {
+                    A.to_vec()
+                };
+                let measure = move |th: &[f64]| frob2_diff(th, &target);
+                prob.fit(
+                    &IDENTITY,
+                    &DvMode::None,
+                    &m,
+                    &stop,
+                    0,
+                    &Watch::measure(&measure),
+                )
+            }
+            Job::Perturbed { kind, mode } => {
+                let tr = perturbed(*kind);
+                let power = if *kind == PerturbKind::T1 { 1 } else { 2 };
+                let measure = move |th: &[f64]| perturbed_residual(th, power);
+                // Table 4's two runs are traced (the figure of residual and ‖Â‖ by step and
+                // the analysis of the γ1-only run); the exact runs probe L_Δ (Figure 4).
+                let table4 = *kind == PerturbKind::T2 && !matches!(mode, DvMode::Broyden(_));
+                let watch = Watch {
+                    measure: &measure,
+                    trace_every: if table4 { 50 } else { 0 },
+                    compare_exact: table4 && matches!(mode, DvMode::None),
+                    l_delta: matches!(mode, DvMode::Exact),
+                };
+                let seed = if matches!(mode, DvMode::Broyden(_)) {
+                    7
+                } else {
+                    0
+                };
+                gamma1_problem(&tr).fit(&IDENTITY, mode, &m, &stop, seed, &watch)
+            }
+            Job::Singularity(i) => singularity_cases()[*i].fit(),
+        }
+    }
+}
+
+fn mode_key(mode: &DvMode) -> &'static str {
+    match mode {
+        DvMode::None => "gamma1",
+        DvMode::Exact => "gamma1_dvhat",
+        DvMode::Broyden(Directions::Random(1)) => "random_1",
+        DvMode::Broyden(Directions::Random(10)) => "random_10",
+        DvMode::Broyden(Directions::Random(100)) => "random_100",
+        DvMode::Broyden(Directions::Random(_)) => "random",
+        DvMode::Broyden(Directions::SteepestDescent) => "steepest_descent",
+    }
+}
+
+/// Every run of `paper linear`, the slowest first (they run in parallel).
+fn jobs() -> Vec<Job> {
+    let mut out = Vec::new();
+    for d in [
+        Directions::Random(100),
+        Directions::Random(10),
+        Directions::Random(1),
+        Directions::SteepestDescent,
+    ] {
+        for kind in [PerturbKind::T1, PerturbKind::T2] {
+            out.push(Job::Perturbed {
+                kind,
+                mode: DvMode::Broyden(d.clone()),
+            });
+        }
+    }
+    for mode in [DvMode::None, DvMode::Exact] {
+        for kind in [PerturbKind::T1, PerturbKind::T2] {
+            out.push(Job::Perturbed {
+                kind,
+                mode: mode.clone(),
+            });
+        }
+    }
+    for table in [1, 2] {
+        for (key, _) in SINGLE_TERMS {
+            out.push(Job::Direct { table, key });
+        }
+    }
+    for i in 0..singularity_cases().len() {
+        out.push(Job::Singularity(i));
+    }
+    out
+}
+
+/// The number of independent runs of [`run_all`] (for a progress bar).
+pub fn run_count() -> usize {
+    jobs().len()
+}
+
+fn ratio(a: &Row34, b: &Row34) -> Ratio {
+    Ratio {
+        paper_tol: match (a.iters_paper_tol, b.iters_paper_tol) {
+            (Some(x), Some(y)) if y > 0 => Some(x as f64 / y as f64),
+            _ => None,
+        },
+        tight: a.iters as f64 / b.iters.max(1) as f64,
+    }
+}
+
+/// Central-difference Jacobian of θ ↦ ∇ (9×9) and the spectrum of θ ← θ − lr·∇ at θ.
+fn iteration_spectrum(prob: &Problem, theta: &[f64], exact: bool) -> Result<IterationSpectrum> {
+    let p = theta.len();
+    let h = 1e-6;
+    let mut j = Mat::<f64>::zeros(p, p);
+    for q in 0..p {
+        let mut tp = theta.to_vec();
+        let mut tm = theta.to_vec();
+        tp[q] += h;
+        tm[q] -= h;
+        let (_, gp) = prob.gradient(&tp, exact)?;
+        let (_, gm) = prob.gradient(&tm, exact)?;
+        for r in 0..p {
+            j[(r, q)] = (gp[r] - gm[r]) / (2.0 * h);
+        }
+    }
+    let ev = j
+        .eigenvalues()
+        .map_err(|e| crate::Error::numerical(format!("eigenvalues: {e:?}"), "none"))?;
+    let mut ev: Vec<[f64; 2]> = ev.iter().map(|z| [z.re, z.im]).collect();
+    ev.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+    let spectral_radius = ev
+        .iter()
+        .map(|[re, im]| ((1.0 - LR * re).powi(2) + (LR * im).powi(2)).sqrt())
+        .fold(0.0, f64::max);
+    Ok(IterationSpectrum {
+        jacobian_eigenvalues: ev,
+        spectral_radius,
+    })
+}
+
+/// The last step after which ‖Â‖_F stays below twice its final value.
+fn detour_end(trace: &[TracePoint]) -> usize {
+    let Some(fin) = trace.last() else { return 0 };
+    let lim = 2.0 * linalg::norm(&fin.theta);
+    trace
+        .iter()
+        .rev()
+        .find(|t| linalg::norm(&t.theta) > lim)
+        .map_or(0, |t| t.step)
+}
+
+fn table4_analysis(without: &Fit, with: &Fit) -> Result<Table4Analysis> {
+    let tr = perturbed(PerturbKind::T2);
+    let prob = gamma1_problem(&tr);
+    let max_of = |t: &[TracePoint], f: &dyn Fn(&TracePoint) -> f64| {
+        t.iter()
+            .map(f)
+            .filter(|x| x.is_finite())
+            .fold(0.0, f64::max)
     };
+    let norm = |t: &TracePoint| linalg::norm(&t.theta);
+    let res = |t: &TracePoint| t.residual;
+    Ok(Table4Analysis {
+        optimum: with.theta.clone(),
+        optimum_without_dvhat: without.theta.clone(),
+        optimum_distance2: frob2_diff(&with.theta, &without.theta),
+        lr: LR,
+        without_dvhat: iteration_spectrum(&prob, &with.theta, false)?,
+        with_dvhat: iteration_spectrum(&prob, &with.theta, true)?,
+        max_theta_norm: [max_of(&without.trace, &norm), max_of(&with.trace, &norm)],
+        max_residual: [max_of(&without.trace, &res), max_of(&with.trace, &res)],
+        detour_steps: [detour_end(&without.trace), detour_end(&with.trace)],
+        median_cos_to_exact: median(
+            without
+                .trace
+                .iter()
+                .filter_map(|t| t.cos_to_exact)
+                .collect(),
+        ),
+        median_norm_ratio_to_exact: median(
+            without
+                .trace
+                .iter()
+                .filter_map(|t| t.norm_ratio_to_exact)
+                .collect(),
+        ),
+    })
+}
+
+/// Runs every experiment of Section 3; the independent runs in parallel (each is serial and
+/// seeded, results collected in order: identical for any thread count). `done` is called with
+/// each run's name when it finishes.
+pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
+    let jobs = jobs();
+    let fits: Vec<Fit> = jobs
+        .par_iter()
+        .map(|j| {
+            let f = j.run();
+            done(&j.name());
+            f
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let find = |want: &dyn Fn(&Job) -> bool| -> &Fit {
+        let i = jobs.iter().position(want).unwrap_or(0);
+        &fits[i]
+    };
+
+    // Table 1: all four columns, unperturbed V, from Â₀ = I.
+    let tr = inverse();
     let all = Gammas {
         g1: 1.0,
         g2: 1.0,
         g3: 1.0,
     };
-    let direct = direct_fit(&V, &C, 4);
-    let row1 = |theta: &[f64], iters| -> Result<Row1> {
-        Ok(Row1 {
-            l_d: l_d(theta, &C, &V, 4),
-            l_gammas: p1(all).terms(theta)?.iter().sum(),
-            a_err: frob2_diff(theta, &A),
-            iters,
-        })
-    };
-    table1.insert("direct".into(), row1(&direct, 0)?);
-    for (key, g) in SINGLE_TERMS {
-        let f = p1(g).fit(&IDENTITY, &DvMode::None, &lm, &lstop, 0)?;
-        table1.insert(key.into(), row1(&f.theta, f.iters)?);
-    }
-    // Table 2: perturbed V̂, all four columns, from Â₀ = I; Â₄ = the direct least-squares fit.
-    let a4 = direct_fit(&V_HAT, &C, 4);
-    let p2 = |g: Gammas| Problem {
+    let prob = |v: &[f64]| Problem {
         tracker: &tr,
-        pairs: pairs(&C, &V_HAT, 4),
+        pairs: pairs(&C, v, 4),
         theta_r: A.to_vec(),
-        gammas: g,
+        gammas: all,
         rig: square_rig(3),
         dim: 3,
     };
-    let row2 = |theta: &[f64], iters| -> Result<Row2> {
-        let t = p2(all).terms(theta)?;
+    let p1 = prob(&V);
+    let row1 = |theta: &[f64], iters, at_tol| -> Result<Row1> {
+        Ok(Row1 {
+            l_d: l_d(theta, &C, &V, 4),
+            l_gammas: p1.terms(theta)?.iter().sum(),
+            a_err: frob2_diff(theta, &A),
+            iters,
+            iters_paper_tol: at_tol,
+        })
+    };
+    let mut table1 = Table::new();
+    table1.insert("direct".into(), row1(&direct_fit(&V, &C, 4), 0, Some(0))?);
+    // Table 2: perturbed V̂, all four columns, from Â₀ = I; Â₄ = the direct least-squares fit.
+    let a4 = direct_fit(&V_HAT, &C, 4);
+    let p2 = prob(&V_HAT);
+    let row2 = |theta: &[f64], iters, at_tol| -> Result<Row2> {
+        let t = p2.terms(theta)?;
         Ok(Row2 {
             l_d: l_d(theta, &C, &V_HAT, 4),
             l_gamma1: t[0],
@@ -746,45 +1205,166 @@ pub fn run_all() -> Result<LinearReport> {
             a_minus_a4: frob2_diff(theta, &a4),
             a_err: frob2_diff(theta, &A),
             iters,
+            iters_paper_tol: at_tol,
         })
     };
-    let mut table2 = std::collections::BTreeMap::new();
-    table2.insert("direct".into(), row2(&a4, 0)?);
-    for (key, g) in SINGLE_TERMS {
-        let f = p2(g).fit(&IDENTITY, &DvMode::None, &lm, &lstop, 0)?;
-        table2.insert(key.into(), row2(&f.theta, f.iters)?);
+    let mut table2 = Table::new();
+    table2.insert("direct".into(), row2(&a4, 0, Some(0))?);
+    for (key, _) in SINGLE_TERMS {
+        let f = find(&|j| matches!(j, Job::Direct { table: 1, key: k } if *k == key));
+        table1.insert(key.into(), row1(&f.theta, f.iters, f.iters_paper_tol)?);
+        let f = find(&|j| matches!(j, Job::Direct { table: 2, key: k } if *k == key));
+        table2.insert(key.into(), row2(&f.theta, f.iters, f.iters_paper_tol)?);
     }
-    let PerturbedTables {
-        t34: table3,
-        t56: table5,
-        sweeps: sweep1,
-    } = perturbed_tables(PerturbKind::T1)?;
-    let PerturbedTables {
-        t34: table4,
-        t56: table6,
-        sweeps: sweep2,
-    } = perturbed_tables(PerturbKind::T2)?;
+
+    // Tables 3-6.
+    let mut t34 = [Table::new(), Table::new()];
+    let mut t56 = [Table::new(), Table::new()];
+    let mut l_delta: [Vec<Vec<f64>>; 2] = [Vec::new(), Vec::new()];
+    let mut t4_fits = Vec::new();
+    for (ti, kind) in [PerturbKind::T1, PerturbKind::T2].into_iter().enumerate() {
+        let power = ti as u32 + 1;
+        for (j, f) in jobs.iter().zip(&fits) {
+            let Job::Perturbed { kind: k, mode } = j else {
+                continue;
+            };
+            if *k != kind {
+                continue;
+            }
+            let residual = perturbed_residual(&f.theta, power);
+            let key = mode_key(mode);
+            if !matches!(mode, DvMode::Broyden(_)) {
+                t34[ti].insert(
+                    key.into(),
+                    Row34 {
+                        residual,
+                        iters: f.iters,
+                        iters_paper_tol: f.iters_paper_tol,
+                        stop: f.reason,
+                    },
+                );
+                if kind == PerturbKind::T2 {
+                    t4_fits.push((key, f));
+                }
+            }
+            if !matches!(mode, DvMode::None) {
+                let key = if matches!(mode, DvMode::Exact) {
+                    "autodiff"
+                } else {
+                    key
+                };
+                t56[ti].insert(
+                    key.into(),
+                    Row56 {
+                        iters: f.iters,
+                        iters_paper_tol: f.iters_paper_tol,
+                        mean_dvhat_norm: f.mean_dvhat_norm,
+                        mean_l_vhat_prime: f.mean_l_vhat_prime,
+                        residual,
+                        stop: f.reason,
+                    },
+                );
+            }
+            if matches!(mode, DvMode::Exact) {
+                l_delta[ti] = f.l_delta.clone();
+            }
+        }
+    }
+    let [table3, table4] = t34;
+    let [table5, table6] = t56;
+    let mut ratios = Table::new();
+    for (name, t) in [("table3", &table3), ("table4", &table4)] {
+        ratios.insert(
+            format!("{name}_without_over_with_dvhat"),
+            ratio(&t["gamma1"], &t["gamma1_dvhat"]),
+        );
+    }
+    for (name, t) in [("table5", &table5), ("table6", &table6)] {
+        let row = |k: &str| Row34 {
+            residual: t[k].residual,
+            iters: t[k].iters,
+            iters_paper_tol: t[k].iters_paper_tol,
+            stop: t[k].stop,
+        };
+        ratios.insert(
+            format!("{name}_steepest_descent_over_autodiff"),
+            ratio(&row("steepest_descent"), &row("autodiff")),
+        );
+    }
+    let without = find(&|j| {
+        matches!(
+            j,
+            Job::Perturbed {
+                kind: PerturbKind::T2,
+                mode: DvMode::None
+            }
+        )
+    });
+    let with = find(&|j| {
+        matches!(
+            j,
+            Job::Perturbed {
+                kind: PerturbKind::T2,
+                mode: DvMode::Exact
+            }
+        )
+    });
+    let table4_analysis = table4_analysis(without, with)?;
+
+    // Section 3.3.
+    let mut singularity = serde_json::Map::new();
+    let mut sing_traces = Vec::new();
+    for (i, case) in singularity_cases().iter().enumerate() {
+        let f = find(&|j| matches!(j, Job::Singularity(k) if *k == i));
+        singularity.insert(case.key.into(), case.row(f)?);
+        sing_traces.push(SingularityTrace {
+            key: case.key.to_string(),
+            dim: case.dim,
+            controls: case.pairs.iter().map(|(c, _)| c.clone()).collect(),
+            truth: case.truth.clone(),
+            trace: f.trace.clone(),
+        });
+    }
     let steps = broyden::default_steps();
-    Ok(LinearReport {
+    let report = LinearReport {
         table1,
         table2,
         table3,
         table4,
         table5,
         table6,
-        singularity: singularity()?,
+        ratios,
+        table4_analysis,
+        singularity: serde_json::Value::Object(singularity),
         fd_sweep: serde_json::json!({
             "s": steps,
-            "L_delta": median_columns(&sweep2),
-            "L_delta_t1": median_columns(&sweep1),
-            "samples_t1": sweep1.len(),
-            "samples_t2": sweep2.len(),
-            "statistic": "median over every finite-difference sub-iteration of the random_1 runs",
+            "L_delta": median_columns(&l_delta[1]),
+            "L_delta_t1": median_columns(&l_delta[0]),
+            "samples_t1": l_delta[0].len(),
+            "samples_t2": l_delta[1].len(),
+            "statistic": "median over every finite-difference sub-iteration (one random direction per pair and step, along the autodiff runs of Tables 5/6)",
         }),
         stopping_rules: serde_json::json!({
-            "all_tables": "gradient descent lr = 0.02, stop when max|grad used| <= 1e-9 or after 20000 steps, diverged when max|theta| > 1e3; start A = I",
+            "all_runs": format!("gradient descent lr = {LR} from A = I (Section 3.3: its own starts), stop when max|grad used| <= {GRAD_TOL:e} or after {MAX_STEPS} steps, diverged when max|theta| > 1e3"),
+            "paper_tolerance": PAPER_RESIDUAL_TOL,
+            "paper_tolerance_measure": {
+                "table1": "|A_hat - A|_F^2",
+                "table2": "gamma1: |A_hat - A_4|_F^2, gamma2: |A_hat - A|_F^2",
+                "tables3_6": "the residual column",
+                "singularity": "|A_hat - A|_F^2",
+            },
+            "iters_paper_tol": "first step at which the measure is below paper_tolerance",
         }),
-    })
+    };
+    let traces = Traces {
+        singularity: sing_traces,
+        table4: t4_fits
+            .iter()
+            .map(|(k, f)| (k.to_string(), f.trace.clone()))
+            .collect(),
+        l_delta,
+    };
+    Ok(LinearRun { report, traces })
 }
 
 #[cfg(test)]
@@ -797,13 +1377,41 @@ mod tests {
         let prob = gamma1_problem(&tr);
         let (m, mut stop) = gd_stop();
         stop.max_iters = 30;
+        let measure = |th: &[f64]| perturbed_residual(th, 1);
         let f = prob.fit(
             &IDENTITY,
             &DvMode::Broyden(Directions::SteepestDescent),
             &m,
             &stop,
             7,
+            &Watch::measure(&measure),
         );
         assert!(f.is_ok(), "{f:?}");
+    }
+
+    #[test]
+    fn trace_and_tolerance_step_follow_the_iterates() {
+        // T2 with ∂v̂/∂θ, 40 steps: every 10th step and the last are traced, the first step's
+        // residual is the start's, and the residual measure never reaches the tolerance.
+        let tr = perturbed(PerturbKind::T2);
+        let prob = gamma1_problem(&tr);
+        let (m, mut stop) = gd_stop();
+        stop.max_iters = 43;
+        let measure = |th: &[f64]| perturbed_residual(th, 2);
+        let watch = Watch {
+            trace_every: 10,
+            compare_exact: true,
+            ..Watch::measure(&measure)
+        };
+        let f = prob
+            .fit(&IDENTITY, &DvMode::None, &m, &stop, 0, &watch)
+            .unwrap();
+        let steps: Vec<usize> = f.trace.iter().map(|t| t.step).collect();
+        assert_eq!(steps, vec![0, 10, 20, 30, 40, 43]);
+        assert_eq!(f.trace[0].residual, perturbed_residual(&IDENTITY, 2));
+        assert_eq!(f.trace[5].theta, f.theta);
+        assert_eq!(f.iters_paper_tol, None);
+        // At Â = I the two gradients differ only by the c̃ terms: nearly parallel.
+        assert!(f.trace[0].cos_to_exact.unwrap() > 0.99, "{:?}", f.trace[0]);
     }
 }

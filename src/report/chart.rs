@@ -1,8 +1,10 @@
-//! Charts as PNG: grouped bar charts (before/after per expression, Figures 8-15) and
-//! small-multiple line charts (per-frame control curves, tracked vs truth), drawn with
-//! `plotters` into an RGB buffer with the bundled DejaVu Sans font, encoded by `image`.
+//! Charts as PNG: grouped bar charts (before/after per expression, Figures 8-15),
+//! small-multiple line charts (per-frame control curves, tracked vs truth), trajectories
+//! colour-coded by step and heat maps (supplement Figures 1-4), drawn with `plotters` into an
+//! RGB buffer with the bundled DejaVu Sans font, encoded by `image`.
 
-use super::{Bars, Curves};
+use super::raster::colormap;
+use super::{Bars, Curves, Maps, Paths};
 use crate::error::{Error, Result};
 use plotters::prelude::*;
 use plotters::style::FontTransform;
@@ -218,6 +220,238 @@ pub fn render_curves(spec: &Curves, w: u32, h: u32) -> Result<Vec<u8>> {
             }
         }
         root.present().map_err(&e)?;
+    }
+    Ok(buf)
+}
+
+/// Rows and columns of a grid of `n` panels: up to three side by side, four as 2×2, else
+/// three per row.
+pub(crate) fn grid(n: usize) -> (usize, usize) {
+    let n = n.max(1);
+    let cols = if n == 4 { 2 } else { n.min(3) };
+    (n.div_ceil(cols), cols)
+}
+
+/// The finite range of the values, padded by 8% (a unit range around a single value).
+fn padded_range(v: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = v
+        .filter(|x| x.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+            (a.min(x), b.max(x))
+        });
+    if lo.is_finite() && hi > lo {
+        let pad = 0.08 * (hi - lo);
+        (lo - pad, hi + pad)
+    } else if lo.is_finite() {
+        (lo - 0.5, lo + 0.5)
+    } else {
+        (0.0, 1.0)
+    }
+}
+
+/// The finite range of the values, unpadded ((0, 1) when there is none; a unit range
+/// around a single value).
+fn color_range(v: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = v
+        .filter(|x| x.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+            (a.min(x), b.max(x))
+        });
+    if !lo.is_finite() {
+        (0.0, 1.0)
+    } else if hi > lo {
+        (lo, hi)
+    } else {
+        (lo - 0.5, lo + 0.5)
+    }
+}
+
+fn rgb(c: [u8; 3]) -> RGBColor {
+    RGBColor(c[0], c[1], c[2])
+}
+
+/// A vertical colour bar from `lo` (bottom) to `hi` (top) in the strip `area`, labelled with
+/// both ends (as powers of ten when `log`) and `label`.
+fn colorbar<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    (lo, hi): (f64, f64),
+    label: &str,
+    log: bool,
+    e: &impl Fn(DrawingAreaErrorKind<DB::ErrorType>) -> Error,
+) -> Result<()> {
+    let (w, h) = area.dim_in_pixel();
+    let (top, bottom) = (40i32, h as i32 - 40);
+    let (x0, x1) = (10i32, 30i32.min(w as i32));
+    let n = 100;
+    for k in 0..n {
+        let y1 = bottom - (bottom - top) * k / n;
+        let y0 = bottom - (bottom - top) * (k + 1) / n;
+        let c = rgb(colormap((k as f64 + 0.5) / n as f64));
+        area.draw(&Rectangle::new([(x0, y0), (x1, y1)], c.filled()))
+            .map_err(e)?;
+    }
+    let fmt = |v: f64| {
+        if log {
+            format!("1e{v:.0}")
+        } else if v.abs() >= 100.0 || v.fract() == 0.0 {
+            format!("{v:.0}")
+        } else {
+            format!("{v:.3}")
+        }
+    };
+    let font = ("sans-serif", 12).into_font();
+    area.draw(&Text::new(fmt(hi), (x0, top - 16), font.clone()))
+        .map_err(e)?;
+    area.draw(&Text::new(fmt(lo), (x0, bottom + 4), font.clone()))
+        .map_err(e)?;
+    area.draw(&Text::new(label.to_string(), (x0, bottom + 20), font))
+        .map_err(e)?;
+    Ok(())
+}
+
+/// Renders trajectories colour-coded by step (small multiples, one shared colour scale) into
+/// an RGB buffer.
+pub fn render_paths(spec: &Paths, w: u32, h: u32) -> Result<Vec<u8>> {
+    init_font()?;
+    for p in &spec.panels {
+        if p.y.len() != p.x.len() || p.step.len() != p.x.len() {
+            return Err(Error::shape(
+                format!("trajectory chart `{}`, panel `{}`", spec.title, p.title),
+                format!("{} y values and steps (one per x)", p.x.len()),
+                format!("{} y values, {} steps", p.y.len(), p.step.len()),
+            ));
+        }
+    }
+    let (lo, hi) = color_range(spec.panels.iter().flat_map(|p| p.step.iter().copied()));
+    let frac = |t: f64| (t - lo) / (hi - lo);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    let e = draw_err(&spec.title);
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(&e)?;
+        let root = root.titled(&spec.title, ("sans-serif", 20)).map_err(&e)?;
+        let (main, bar) = root.split_horizontally(w.saturating_sub(90));
+        let (rows, cols) = grid(spec.panels.len());
+        for (area, panel) in main.split_evenly((rows, cols)).iter().zip(&spec.panels) {
+            let mx = || panel.marks.iter();
+            let (x0, x1) = padded_range(panel.x.iter().copied().chain(mx().map(|m| m[0])));
+            let (y0, y1) = padded_range(panel.y.iter().copied().chain(mx().map(|m| m[1])));
+            let mut chart = ChartBuilder::on(area)
+                .caption(&panel.title, ("sans-serif", 14))
+                .margin(8)
+                .x_label_area_size(40)
+                .y_label_area_size(60)
+                .build_cartesian_2d(x0..x1, y0..y1)
+                .map_err(&e)?;
+            chart
+                .configure_mesh()
+                .x_labels(5)
+                .y_labels(5)
+                .x_desc(&panel.x_label)
+                .y_desc(&panel.y_label)
+                .light_line_style(RGBColor(238, 238, 238))
+                .label_style(("sans-serif", 11))
+                .draw()
+                .map_err(&e)?;
+            let pts: Vec<(f64, f64, f64)> = (0..panel.x.len())
+                .map(|i| (panel.x[i], panel.y[i], panel.step[i]))
+                .filter(|(x, y, _)| x.is_finite() && y.is_finite())
+                .collect();
+            chart
+                .draw_series(LineSeries::new(
+                    pts.iter().map(|p| (p.0, p.1)),
+                    RGBColor(190, 190, 190).stroke_width(1),
+                ))
+                .map_err(&e)?;
+            chart
+                .draw_series(
+                    pts.iter()
+                        .map(|&(x, y, t)| Circle::new((x, y), 3, rgb(colormap(frac(t))).filled())),
+                )
+                .map_err(&e)?;
+            chart
+                .draw_series(mx().map(|m| Cross::new((m[0], m[1]), 7, BLACK.stroke_width(2))))
+                .map_err(&e)?;
+        }
+        colorbar(&bar, (lo, hi), &spec.color_label, false, &e)?;
+        root.present().map_err(&e)?;
+    }
+    Ok(buf)
+}
+
+/// Renders heat maps side by side (row 0 at the top, one column per entry of
+/// `spec.columns`) with one shared log10 colour scale into an RGB buffer.
+pub fn render_maps(spec: &Maps, w: u32, h: u32) -> Result<Vec<u8>> {
+    init_font()?;
+    let nc = spec.columns.len();
+    for p in &spec.panels {
+        if let Some(r) = p.rows.iter().find(|r| r.len() != nc) {
+            return Err(Error::shape(
+                format!("heat map `{}`, panel `{}`", spec.title, p.title),
+                format!("{nc} values per row (one per column)"),
+                r.len(),
+            ));
+        }
+    }
+    let log = |v: f64| if v > 0.0 { v.log10() } else { f64::NAN };
+    let (lo, hi) = color_range(
+        spec.panels
+            .iter()
+            .flat_map(|p| p.rows.iter().flatten().map(|v| log(*v))),
+    );
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    let e = draw_err(&spec.title);
+    {
+        let full = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        full.fill(&WHITE).map_err(&e)?;
+        let root = full.titled(&spec.title, ("sans-serif", 20)).map_err(&e)?;
+        let (main, bar) = root.split_horizontally(w.saturating_sub(90));
+        let np = spec.panels.len().max(1);
+        let font = ("sans-serif", 12).into_font();
+        for (area, panel) in main.split_evenly((1, np)).iter().zip(&spec.panels) {
+            let nr = panel.rows.len().max(1) as f64;
+            let span = if panel.span > 0.0 { panel.span } else { nr };
+            let mut chart = ChartBuilder::on(area)
+                .caption(&panel.title, ("sans-serif", 14))
+                .margin(10)
+                .x_label_area_size(56)
+                .y_label_area_size(70)
+                .build_cartesian_2d(0f64..nc.max(1) as f64, 0f64..nr)
+                .map_err(&e)?;
+            chart
+                .configure_mesh()
+                .disable_mesh()
+                .x_labels(0)
+                .y_labels(6)
+                .y_label_formatter(&|y| format!("{:.0}", (nr - y) / nr * span))
+                .x_desc(&spec.x_label)
+                .y_desc(&spec.y_label)
+                .label_style(("sans-serif", 11))
+                .draw()
+                .map_err(&e)?;
+            chart
+                .draw_series(panel.rows.iter().enumerate().flat_map(|(i, row)| {
+                    let y1 = nr - i as f64;
+                    row.iter().enumerate().map(move |(j, v)| {
+                        let l = log(*v);
+                        let c = if l.is_finite() {
+                            rgb(colormap((l - lo) / (hi - lo)))
+                        } else {
+                            RGBColor(220, 220, 220)
+                        };
+                        Rectangle::new([(j as f64, y1 - 1.0), (j as f64 + 1.0, y1)], c.filled())
+                    })
+                }))
+                .map_err(&e)?;
+            for (j, name) in spec.columns.iter().enumerate() {
+                let (px, py) = chart.backend_coord(&(j as f64 + 0.5, 0.0));
+                let dx = 3 * name.chars().count() as i32;
+                full.draw(&Text::new(name.clone(), (px - dx, py + 6), font.clone()))
+                    .map_err(&e)?;
+            }
+        }
+        colorbar(&bar, (lo, hi), &spec.value_label, true, &e)?;
+        full.present().map_err(&e)?;
     }
     Ok(buf)
 }

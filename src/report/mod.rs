@@ -79,6 +79,69 @@ pub struct Curves {
     pub panels: Vec<Panel>,
 }
 
+/// One panel of trajectories: a path in the plane, each point coloured by its step.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PathPanel {
+    /// Title of the panel.
+    pub title: String,
+    /// Label of the x axis.
+    pub x_label: String,
+    /// Label of the y axis.
+    pub y_label: String,
+    /// x of each point (NaN = skipped).
+    #[serde(deserialize_with = "nan_vec")]
+    pub x: Vec<f64>,
+    /// y of each point.
+    #[serde(deserialize_with = "nan_vec")]
+    pub y: Vec<f64>,
+    /// The step of each point (its colour).
+    pub step: Vec<f64>,
+    /// Points marked with a black cross (e.g. the solution).
+    pub marks: Vec<[f64; 2]>,
+}
+
+/// Trajectories colour-coded by step (supplement Figures 1-3): small multiples of
+/// [`PathPanel`]s sharing one colour scale, the first step dark blue, the last yellow.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Paths {
+    /// Title above the grid.
+    pub title: String,
+    /// What the colour encodes (e.g. "step").
+    pub color_label: String,
+    /// The panels, row by row.
+    pub panels: Vec<PathPanel>,
+}
+
+/// One heat map: a matrix of values, row 0 at the top.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MapPanel {
+    /// Title of the panel.
+    pub title: String,
+    /// The rows (each as long as the figure's columns; NaN or ≤ 0 = no value).
+    pub rows: Vec<Vec<f64>>,
+    /// What the rows cover along the vertical axis, which is labelled 0 … `span` from the
+    /// top (the row count, or more when each row is a bin of several items).
+    pub span: f64,
+}
+
+/// Heat maps side by side with one shared logarithmic colour scale (supplement Figure 4):
+/// low values dark blue, high values yellow.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Maps {
+    /// Title above the maps.
+    pub title: String,
+    /// Names of the columns (under the maps).
+    pub columns: Vec<String>,
+    /// Label under the column names.
+    pub x_label: String,
+    /// Label of the vertical axis (what a row is).
+    pub y_label: String,
+    /// What the colour encodes (log10 of it is shown).
+    pub value_label: String,
+    /// The maps, left to right.
+    pub panels: Vec<MapPanel>,
+}
+
 /// The data of a chart that can be re-rendered.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
@@ -87,6 +150,10 @@ pub enum Chart {
     Bars(Bars),
     /// Small-multiple curves.
     Curves(Curves),
+    /// Trajectories colour-coded by step.
+    Paths(Paths),
+    /// Heat maps.
+    Maps(Maps),
 }
 
 impl Chart {
@@ -99,6 +166,11 @@ impl Chart {
                 let cols = if n <= 2 { n } else { 3 };
                 (1200, 50 + 230 * n.div_ceil(cols))
             }
+            Chart::Paths(p) => {
+                let (rows, cols) = chart::grid(p.panels.len());
+                (90 + 420 * cols as u32, 50 + 380 * rows as u32)
+            }
+            Chart::Maps(m) => (150 + 360 * m.panels.len().max(1) as u32, 760),
         }
     }
 
@@ -108,6 +180,8 @@ impl Chart {
         let buf = match self {
             Chart::Bars(b) => chart::render_bars(b, w, h)?,
             Chart::Curves(c) => chart::render_curves(c, w, h)?,
+            Chart::Paths(p) => chart::render_paths(p, w, h)?,
+            Chart::Maps(m) => chart::render_maps(m, w, h)?,
         };
         chart::encode_png(&buf, w, h)
     }
@@ -466,6 +540,62 @@ mod tests {
         let f = d.path().join("file");
         std::fs::write(&f, "").unwrap();
         assert!(Report::create(&f).is_err());
+    }
+
+    #[test]
+    fn paths_and_maps_render_and_check_shapes() {
+        let panel = |n: usize| PathPanel {
+            title: "column 1 of C".into(),
+            x_label: "c_11".into(),
+            y_label: "c_21".into(),
+            x: (0..n).map(|i| (i as f64 * 0.1).cos()).collect(),
+            y: (0..n).map(|i| (i as f64 * 0.1).sin()).collect(),
+            step: (0..n).map(|i| 10.0 * i as f64).collect(),
+            marks: vec![[0.0, 0.0]],
+        };
+        let mut p = Paths {
+            title: "descent".into(),
+            color_label: "step".into(),
+            panels: vec![panel(40), panel(40), panel(40), panel(40)],
+        };
+        let c = Chart::Paths(p.clone());
+        let img = image::load_from_memory(&c.render_png().unwrap())
+            .unwrap()
+            .to_rgb8();
+        assert_eq!(img.dimensions(), c.size());
+        // The first and the last step's colours are both there.
+        for t in [0.0, 1.0] {
+            let k = raster::colormap(t);
+            assert!(img.pixels().any(|px| px.0 == k), "colour {k:?} missing");
+        }
+        p.panels[1].step.pop();
+        let e = Chart::Paths(p).render_png().unwrap_err().to_string();
+        assert!(e.contains("column 1 of C"), "{e}");
+
+        let mut m = Maps {
+            title: "L".into(),
+            columns: vec!["1e-1".into(), "1e0".into(), "1e1".into()],
+            x_label: "s".into(),
+            y_label: "sub-iteration".into(),
+            value_label: "L".into(),
+            panels: vec![MapPanel {
+                title: "T1".into(),
+                rows: (0..20)
+                    .map(|i| vec![1e-8 * (i + 1) as f64, 1e-4, 0.0])
+                    .collect(),
+                span: 40.0,
+            }],
+        };
+        let c = Chart::Maps(m.clone());
+        let img = image::load_from_memory(&c.render_png().unwrap())
+            .unwrap()
+            .to_rgb8();
+        assert_eq!(img.dimensions(), c.size());
+        let lo = raster::colormap(0.0);
+        assert!(img.pixels().any(|px| px.0 == lo));
+        m.panels[0].rows[3].push(1.0);
+        let e = Chart::Maps(m).render_png().unwrap_err().to_string();
+        assert!(e.contains("3 values per row"), "{e}");
     }
 
     #[test]

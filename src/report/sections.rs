@@ -1,11 +1,15 @@
 //! The report sections of the pipeline's commands, built from their library reports.
 
 use super::raster::{render_heatmaps, HeatPanel};
-use super::{BarSeries, Bars, Chart, Curves, Figure, LineSeries, Panel, Report, Section, Table};
+use super::{
+    BarSeries, Bars, Chart, Curves, Figure, LineSeries, MapPanel, Maps, Panel, PathPanel, Paths,
+    Report, Section, Table,
+};
 use crate::calibrate::CalibrationReport;
 use crate::error::Result;
 use crate::finetune::FinetuneReport;
 use crate::metrics::EvalReport;
+use crate::paper::linear::TracePoint;
 use crate::rig::Rig;
 use crate::track::SequenceSummary;
 
@@ -672,4 +676,319 @@ pub fn experiment(
         ],
         figures,
     })
+}
+
+/// Every `every`-th point of a trace and its last, at most about `max` of them.
+fn thin<T>(v: &[T], max: usize) -> Vec<&T> {
+    if v.is_empty() {
+        return Vec::new();
+    }
+    let every = v.len().div_ceil(max.max(1)).max(1);
+    let mut out: Vec<&T> = v.iter().step_by(every).collect();
+    if (v.len() - 1) % every != 0 {
+        out.extend(v.last());
+    }
+    out
+}
+
+/// Rows of L_Δ samples, at most `max_rows`: consecutive samples binned, each bin's column the
+/// geometric mean of its positive values. Returns the rows and the samples per bin.
+fn bin_rows(samples: &[Vec<f64>], max_rows: usize) -> (Vec<Vec<f64>>, usize) {
+    let per = samples.len().div_ceil(max_rows.max(1)).max(1);
+    let rows = samples
+        .chunks(per)
+        .map(|chunk| {
+            let k = chunk.first().map_or(0, |s| s.len());
+            (0..k)
+                .map(|j| {
+                    let logs: Vec<f64> = chunk
+                        .iter()
+                        .map(|s| s[j])
+                        .filter(|x| *x > 0.0 && x.is_finite())
+                        .map(f64::log10)
+                        .collect();
+                    if logs.is_empty() {
+                        f64::NAN
+                    } else {
+                        10f64.powf(logs.iter().sum::<f64>() / logs.len() as f64)
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    (rows, per)
+}
+
+/// Figures 1-3: one descent of Section 3.3 as trajectories of the tracked controls (the
+/// columns of C) and of Â, colour-coded by step, the solution marked.
+fn singularity_paths(t: &crate::paper::linear::SingularityTrace, title: &str) -> Paths {
+    let pts = thin(&t.trace, 600);
+    let step: Vec<f64> = pts.iter().map(|p| p.step as f64).collect();
+    let panel =
+        |title: String, xl: String, yl: String, f: &dyn Fn(&TracePoint) -> [f64; 2], m| PathPanel {
+            title,
+            x_label: xl,
+            y_label: yl,
+            x: pts.iter().map(|p| f(p)[0]).collect(),
+            y: pts.iter().map(|p| f(p)[1]).collect(),
+            step: step.clone(),
+            marks: vec![m],
+        };
+    let panels = if t.dim == 1 {
+        vec![panel(
+            "tracked control C against Â".into(),
+            "C".into(),
+            "Â".into(),
+            &|p| [p.controls[0][0], p.theta[0]],
+            [t.controls[0][0], t.truth[0]],
+        )]
+    } else {
+        let n = t.dim;
+        let mut v = Vec::new();
+        for k in 0..t.controls.len() {
+            v.push(panel(
+                format!("column {} of C", k + 1),
+                format!("c_1{}", k + 1),
+                format!("c_2{}", k + 1),
+                &move |p| [p.controls[k][0], p.controls[k][1]],
+                [t.controls[k][0], t.controls[k][1]],
+            ));
+        }
+        for j in 0..n {
+            v.push(panel(
+                format!("column {} of Â", j + 1),
+                format!("Â_1{}", j + 1),
+                format!("Â_2{}", j + 1),
+                &move |p| [p.theta[j], p.theta[n + j]],
+                [t.truth[j], t.truth[n + j]],
+            ));
+        }
+        v
+    };
+    Paths {
+        title: title.into(),
+        color_label: "step".into(),
+        panels,
+    }
+}
+
+/// `facecal paper linear --report`: supplement Section 3's iteration counts and Figures 1-4,
+/// with the two Table 4 runs' residual and ‖Â‖ against the step.
+pub fn paper_linear(run: &crate::paper::linear::LinearRun, seconds: f64) -> Section {
+    use crate::paper::linear::PAPER_RESIDUAL_TOL;
+    let r = &run.report;
+    let at = |x: Option<usize>| x.map_or("–".to_string(), |n| n.to_string());
+    let mut figures = Vec::new();
+    let captions = [
+        (
+            "scalar_start_one",
+            "paper_linear_fig1.png",
+            "Figure 1: (c, v) = (1, −1) from Â₀ = 1",
+            "Section 3.3, γ1 descent on one pair from Â₀ = 1: the tracked control C goes to 0 \
+             while Â grows without bound (the cross marks the solution C = 1, Â = −1, which \
+             the descent cannot reach).",
+        ),
+        (
+            "start_identity",
+            "paper_linear_fig2.png",
+            "Figure 2: Eq. 18 from Â₀ = I",
+            "Section 3.3, Eq. 18 from Â₀ = I: both columns of C are driven towards 0 and every \
+             entry of Â grows (crosses: the solution C of Eq. 18 and Â = −I).",
+        ),
+        (
+            "start_eq19",
+            "paper_linear_fig3.png",
+            "Figure 3: Eq. 18 from the start of Eq. 19",
+            "Section 3.3, Eq. 18 from the start of Eq. 19: the origin is avoided and C and Â \
+             converge to the solution (crosses).",
+        ),
+    ];
+    for (key, file, title, caption) in captions {
+        if let Some(t) = run.traces.singularity.iter().find(|t| t.key == key) {
+            figures.push(Figure {
+                file: file.into(),
+                caption: format!("{caption} Colour: step, dark blue first, yellow last."),
+                chart: Some(Chart::Paths(singularity_paths(t, title))),
+            });
+        }
+    }
+    let s_names: Vec<String> = r.fd_sweep["s"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .map(|v| format!("{:.0e}", v.as_f64().unwrap_or(f64::NAN)))
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut map_panels = Vec::new();
+    let mut per_bin = Vec::new();
+    for (name, samples) in ["T1 (Eq. 23)", "T2 (Eq. 28)"]
+        .iter()
+        .zip(&run.traces.l_delta)
+    {
+        let (rows, per) = bin_rows(samples, 600);
+        per_bin.push(format!("{per} ({name}, {} sub-iterations)", samples.len()));
+        map_panels.push(MapPanel {
+            title: name.to_string(),
+            rows,
+            span: samples.len() as f64,
+        });
+    }
+    figures.push(Figure {
+        file: "paper_linear_fig4.png".into(),
+        caption: format!(
+            "Figure 4: L_Δ(s) of every finite-difference sub-iteration (one random direction \
+             per pair and step along the runs with the exact ∂v̂/∂θ of Tables 5/6), one row per \
+             sub-iteration from the top, one column per s; rows binned (geometric mean) by {}. \
+             Dark blue: insensitive to s; yellow: round-off (small s) or truncation (large s, \
+             T2 only, since T1's v̂ is linear in θ).",
+            per_bin.join(", ")
+        ),
+        chart: Some(Chart::Maps(Maps {
+            title: "Figure 4: L_Δ(s) per finite-difference sub-iteration".into(),
+            columns: s_names,
+            x_label: "s".into(),
+            y_label: "sub-iteration".into(),
+            value_label: "L_Δ".into(),
+            panels: map_panels,
+        })),
+    });
+    // Table 4's two runs against the step (every 50th step).
+    let t4 = &run.traces.table4;
+    let every = t4
+        .iter()
+        .find_map(|(_, t)| t.get(1).map(|p| p.step))
+        .unwrap_or(1)
+        .max(1);
+    let series = |f: &dyn Fn(&TracePoint) -> f64| -> Vec<LineSeries> {
+        t4.iter()
+            .enumerate()
+            .map(|(i, (k, t))| LineSeries {
+                name: if k == "gamma1" {
+                    "γ1 only".into()
+                } else {
+                    "γ1 & ∂v̂/∂θ".into()
+                },
+                y: t.iter().filter(|p| p.step % every == 0).map(f).collect(),
+                color: i,
+                dashed: false,
+            })
+            .collect()
+    };
+    figures.push(Figure {
+        file: "paper_linear_table4.png".into(),
+        caption: format!(
+            "Table 4's runs (T2, γ1 only, from Â₀ = I, gradient descent lr {}): log10 of the \
+             residual ‖V − ÂC + Â²C̃‖² and ‖Â‖_F against the step. Both converge; without \
+             ∂v̂/∂θ the path makes a longer detour through large ‖Â‖ before it settles.",
+            crate::paper::linear::LR
+        ),
+        chart: Some(Chart::Curves(Curves {
+            title: "Table 4: residual and ‖Â‖ against the step".into(),
+            x_label: format!("step ÷ {every}"),
+            panels: vec![
+                Panel {
+                    title: "log10 residual ‖V − ÂC + Â²C̃‖²".into(),
+                    series: series(&|p| p.residual.max(1e-300).log10()),
+                },
+                Panel {
+                    title: "‖Â‖_F".into(),
+                    series: series(&|p| crate::linalg::norm(&p.theta)),
+                },
+            ],
+        })),
+    });
+    let row34 = |t: &str, k: &str, row: &crate::paper::linear::Row34| {
+        vec![
+            t.to_string(),
+            k.to_string(),
+            format!("{:.3e}", row.residual),
+            at(row.iters_paper_tol),
+            row.iters.to_string(),
+        ]
+    };
+    let mut rows = Vec::new();
+    for (t, table) in [("3 (T1)", &r.table3), ("4 (T2)", &r.table4)] {
+        for (k, row) in table {
+            rows.push(row34(t, k, row));
+        }
+    }
+    for (t, table) in [("5 (T1)", &r.table5), ("6 (T2)", &r.table6)] {
+        for (k, row) in table {
+            rows.push(vec![
+                t.to_string(),
+                k.clone(),
+                format!("{:.3e}", row.residual),
+                at(row.iters_paper_tol),
+                row.iters.to_string(),
+            ]);
+        }
+    }
+    let ratio_rows = r
+        .ratios
+        .iter()
+        .map(|(k, q)| {
+            vec![
+                k.clone(),
+                q.paper_tol.map_or("–".into(), |x| format!("{x:.2}")),
+                format!("{:.2}", q.tight),
+            ]
+        })
+        .collect();
+    let t4r = &r.ratios["table4_without_over_with_dvhat"];
+    Section {
+        id: "paper_linear".into(),
+        order: 90,
+        title: "Supplement Section 3: the linear examples".into(),
+        command: super::command_line(),
+        key_numbers: vec![
+            (
+                "Table 4 steps to residual < paper tolerance, γ1 only / with ∂v̂/∂θ".into(),
+                format!(
+                    "{} / {} (tolerance {PAPER_RESIDUAL_TOL:e})",
+                    at(r.table4["gamma1"].iters_paper_tol),
+                    at(r.table4["gamma1_dvhat"].iters_paper_tol)
+                ),
+            ),
+            (
+                "Table 4 ratio without / with ∂v̂/∂θ (paper tolerance, tight rule)".into(),
+                format!(
+                    "{} / {:.2}",
+                    t4r.paper_tol.map_or("–".into(), |x| format!("{x:.2}")),
+                    t4r.tight
+                ),
+            ),
+            (
+                "spectral radius of the γ1-only iteration at the optimum (without / with ∂v̂/∂θ)"
+                    .into(),
+                format!(
+                    "{:.5} / {:.5}",
+                    r.table4_analysis.without_dvhat.spectral_radius,
+                    r.table4_analysis.with_dvhat.spectral_radius
+                ),
+            ),
+            ("time".into(), format!("{seconds:.1} s")),
+        ],
+        tables: vec![
+            Table {
+                title: "Tables 3-6: residual and steps".into(),
+                header: [
+                    "table",
+                    "run",
+                    "residual",
+                    "steps @ paper tol",
+                    "steps (tight)",
+                ]
+                .map(String::from)
+                .to_vec(),
+                rows,
+            },
+            Table {
+                title: "Iteration ratios".into(),
+                header: ["ratio", "@ paper tol", "tight"].map(String::from).to_vec(),
+                rows: ratio_rows,
+            },
+        ],
+        figures,
+    }
 }
