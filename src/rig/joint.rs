@@ -688,11 +688,19 @@ impl JointRig {
     }
 }
 
-/// The products of a [`JointRig`] at one θ on DOF output ([`Rig::fix_theta`]).
+/// The products of a [`JointRig`] at one θ ([`Rig::fix_theta`]): on DOF output JᵀJ, on the
+/// skinned mesh the skinning's moments, both formed once.
 struct FixedJoint<'a> {
     rig: &'a JointRig,
     theta: &'a [f64],
-    jtj: Mat<f64>,
+    curvature: FixedCurvature,
+}
+
+enum FixedCurvature {
+    /// DOF output: JᵀJ (PSD × PSD).
+    Dofs(Mat<f64>),
+    /// Skinned output: [`skin_moments`].
+    Skinned(Vec<(u32, u32, [f64; 16])>),
 }
 
 impl super::FixedRig for FixedJoint<'_> {
@@ -706,11 +714,134 @@ impl super::FixedRig for FixedJoint<'_> {
         self.rig.jvp_c(c, self.theta, dc)
     }
     fn gauss_newton(&self, c: &[f64]) -> Mat<f64> {
-        super::basis_gauss_newton(&self.jtj, &self.rig.psd_jacobian(c), self.rig.names.len())
+        match &self.curvature {
+            FixedCurvature::Dofs(jtj) => {
+                super::basis_gauss_newton(jtj, &self.rig.psd_jacobian(c), self.rig.names.len())
+            }
+            FixedCurvature::Skinned(m) => self.rig.skinned_gauss_newton(c, self.theta, m),
+        }
     }
 }
 
+/// The skinning's second moments M_kl = Σ_v w_vk w_vl x̃_v x̃_vᵀ (4×4, x̃ = [x; 1]) of every
+/// pair of joints k ≤ l that share a vertex, sorted by (k, l): with them the Gauss-Newton
+/// matrix of the skinned mesh needs no pass over the vertices ([`JointRig::skinned_gauss_newton`]).
+/// They depend on the rest mesh and the weights only, not on θ or c.
+fn skin_moments(skin: &Skin) -> Vec<(u32, u32, [f64; 16])> {
+    let mut map: std::collections::BTreeMap<(u32, u32), [f64; 16]> = Default::default();
+    for (v, inf) in skin.influences.iter().enumerate() {
+        let x = [
+            skin.rest[3 * v],
+            skin.rest[3 * v + 1],
+            skin.rest[3 * v + 2],
+            1.0,
+        ];
+        for &(k, wk) in inf {
+            for &(l, wl) in inf {
+                if k > l {
+                    continue;
+                }
+                let m = map.entry((k, l)).or_insert([0.0; 16]);
+                let w = wk * wl;
+                for i in 0..4 {
+                    for j in 0..4 {
+                        m[4 * i + j] += w * x[i] * x[j];
+                    }
+                }
+            }
+        }
+    }
+    map.into_iter().map(|((k, l), m)| (k, l, m)).collect()
+}
+
 impl JointRig {
+    /// The Gauss-Newton matrix (∂R/∂c)ᵀ(∂R/∂c) of the skinned mesh without forming the
+    /// 3V × n ∂R/∂c. Row r of vertex v moves by ∂v_r/∂c_j = Σ_k w_vk x̃_vᵀ B_kj[r] with
+    /// B_kj[r] = Σ_a D_ka[r] ∂q_ka/∂c_j (D_ka = ∂A_k/∂q_ka, 3×4), so
+    /// (∂R/∂c)ᵀ(∂R/∂c) = Σ_r B_rᵀ M B_r with M the 4J × 4J block-sparse matrix of the
+    /// skinning's moments M_kl ([`skin_moments`]): O(pairs·n + J·n²) instead of O(V·n²).
+    /// Columns are independent and the products have fixed shapes, so the result does not
+    /// depend on the thread count.
+    fn skinned_gauss_newton(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        moments: &[(u32, u32, [f64; 16])],
+    ) -> Mat<f64> {
+        let n = self.names.len();
+        let mq = self.q_rest.len();
+        let nj = self.n_joints();
+        let q = self.dofs(c, theta);
+        let aff = self.joint_affines(&q, true);
+        let dq = self.dq_dc(c, theta);
+        // Per joint l, the moments that multiply its block: (k, M_kl or M_lkᵀ) for the rows of k.
+        let mut adj: Vec<Vec<(usize, usize, bool)>> = vec![Vec::new(); nj];
+        for (p, &(k, l, _)) in moments.iter().enumerate() {
+            adj[l as usize].push((k as usize, p, false));
+            if k != l {
+                adj[k as usize].push((l as usize, p, true));
+            }
+        }
+        // Per control, the joints it moves.
+        let moved: Vec<Vec<usize>> = (0..n)
+            .map(|j| {
+                (0..nj)
+                    .filter(|&k| {
+                        dq[j * mq + DOFS_PER_JOINT * k..j * mq + DOFS_PER_JOINT * (k + 1)]
+                            .iter()
+                            .any(|x| *x != 0.0)
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut g = Mat::<f64>::zeros(n, n);
+        for r in 0..3 {
+            // Columns of B_r and M·B_r (4J each), one control per task.
+            let cols: Vec<(Vec<f64>, Vec<f64>)> = (0..n)
+                .into_par_iter()
+                .map(|j| {
+                    let mut b = vec![0.0; 4 * nj];
+                    let dqj = &dq[j * mq..(j + 1) * mq];
+                    for &k in &moved[j] {
+                        let d = &dqj[DOFS_PER_JOINT * k..DOFS_PER_JOINT * (k + 1)];
+                        for (a, &s) in d.iter().enumerate() {
+                            if s != 0.0 {
+                                for i in 0..4 {
+                                    b[4 * k + i] += s * aff[k].1[a][4 * r + i];
+                                }
+                            }
+                        }
+                    }
+                    // M·b over the moved joints' blocks only (M_kl for k ≤ l, M_lkᵀ else).
+                    let mut mb = vec![0.0; 4 * nj];
+                    for &l in &moved[j] {
+                        let bl = &b[4 * l..4 * l + 4];
+                        for &(k, p, transposed) in &adj[l] {
+                            let m = &moments[p].2;
+                            for i in 0..4 {
+                                let mut v = 0.0;
+                                for e in 0..4 {
+                                    let mie = if transposed {
+                                        m[4 * e + i]
+                                    } else {
+                                        m[4 * i + e]
+                                    };
+                                    v += mie * bl[e];
+                                }
+                                mb[4 * k + i] += v;
+                            }
+                        }
+                    }
+                    (b, mb)
+                })
+                .collect();
+            let bm = Mat::from_fn(4 * nj, n, |i, j| cols[j].0[i]);
+            let mbm = Mat::from_fn(4 * nj, n, |i, j| cols[j].1[i]);
+            g += bm.transpose() * &mbm;
+        }
+        // Exactly symmetric.
+        Mat::from_fn(n, n, |i, j| 0.5 * (g[(i, j)] + g[(j, i)]))
+    }
     /// JᵀJ (PSD × PSD) from the sparse columns, row by row of the result (in parallel, each
     /// row summed in a fixed order).
     fn jtj(&self, theta: &[f64]) -> Mat<f64> {
@@ -922,19 +1053,27 @@ impl Rig for JointRig {
             JointOutput::Dofs => {
                 super::basis_gauss_newton(&self.jtj(theta), &self.psd_jacobian(c), self.names.len())
             }
-            JointOutput::Vertices => crate::linalg::gram(&self.jacobian_c(c, theta)),
+            JointOutput::Vertices => match &self.skin {
+                Some(skin) => self.skinned_gauss_newton(c, theta, &skin_moments(skin)),
+                None => crate::linalg::gram(&self.jacobian_c(c, theta)),
+            },
         }
     }
     /// DOF output: q = q_rest + J·p(c), so ∂q/∂c = J·∂p/∂c and the Gauss-Newton matrix is
-    /// (∂p/∂c)ᵀ(JᵀJ)(∂p/∂c) with the 814×814 JᵀJ formed once per θ.
+    /// (∂p/∂c)ᵀ(JᵀJ)(∂p/∂c) with the 814×814 JᵀJ formed once per θ. Skinned output: the
+    /// Gauss-Newton matrix through the skinning's moments ([`skin_moments`]), never the dense
+    /// 3V × n ∂R/∂c.
     fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
-        (self.output == JointOutput::Dofs).then(|| {
-            Box::new(FixedJoint {
-                rig: self,
-                theta,
-                jtj: self.jtj(theta),
-            }) as Box<dyn super::FixedRig>
-        })
+        let curvature = match (&self.output, &self.skin) {
+            (JointOutput::Dofs, _) => FixedCurvature::Dofs(self.jtj(theta)),
+            (JointOutput::Vertices, Some(skin)) => FixedCurvature::Skinned(skin_moments(skin)),
+            (JointOutput::Vertices, None) => return None,
+        };
+        Some(Box::new(FixedJoint {
+            rig: self,
+            theta,
+            curvature,
+        }))
     }
     fn vjp_theta(
         &self,
