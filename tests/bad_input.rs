@@ -287,6 +287,10 @@ fn case(name: &str, args: &[&str], inputs: &[&str], output: &str, needles: &[&st
     }
 }
 
+fn strs(a: &[&str]) -> Vec<String> {
+    a.iter().map(|s| s.to_string()).collect()
+}
+
 fn hash_path(p: &Path, h: &mut DefaultHasher) {
     if p.is_dir() {
         let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
@@ -1089,6 +1093,182 @@ fn unwritable_outputs() {
             &[&rig, &rom3, &ctl],
             "",
             &["input"],
+        ));
+    }
+    // One rule for every output: files inside input folders, --expressions, --config, the
+    // other outputs, the checkpoint, a report folder that is a file (refused before -o is
+    // written), an input inside an output folder.
+    let neutral = fx.p("perf/captures/neutral.obj");
+    let new_in_caps = format!("{caps}/new.rig");
+    let cfg = fx.p("empty.toml");
+    let afile = fx.p("afile");
+    let okobj = fx.p("okobj");
+    let okobj_out = format!("{okobj}/r.rig");
+    let calib = |o: &str| -> Vec<String> {
+        [
+            "calibrate",
+            "--rig",
+            &rig,
+            "--captures",
+            &caps,
+            "--expressions",
+            &set,
+            "-o",
+            o,
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let mut clash: Vec<(&str, Vec<String>, Vec<&str>)> = vec![
+        (
+            "calibrate: -o is a capture inside the captures folder",
+            calib(&neutral),
+            vec!["neutral.obj", "--captures"],
+        ),
+        (
+            "calibrate: -o is a new file inside the captures folder",
+            calib(&new_in_caps),
+            vec!["new.rig", "inside the input folder"],
+        ),
+        (
+            "calibrate: -o is the expression set",
+            calib(&set),
+            vec!["expressions.toml", "--expressions"],
+        ),
+        (
+            "calibrate: --report is a regular file",
+            [
+                calib("{out}/cal.rig"),
+                vec!["--report".into(), afile.clone()],
+            ]
+            .concat(),
+            vec!["afile", "not a directory"],
+        ),
+        (
+            "track: -o and --npy are the same file",
+            strs(&[
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.csv",
+                "--npy",
+                "{out}/c.csv",
+            ]),
+            vec!["c.csv", "--npy", "-o"],
+        ),
+        (
+            "track: --glb is the rig",
+            strs(&[
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.csv",
+                "--glb",
+                &rig,
+            ]),
+            vec!["demo.rig", "--glb", "--rig"],
+        ),
+        (
+            "track: --report is a regular file",
+            strs(&[
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.csv",
+                "--report",
+                &afile,
+            ]),
+            vec!["afile"],
+        ),
+        (
+            "finetune: -o inside the captures folder",
+            strs(&[
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "-o",
+                &new_in_caps,
+                "--iterations",
+                "1",
+            ]),
+            vec!["new.rig", "--captures"],
+        ),
+        (
+            "finetune: -o is the --config file",
+            strs(&[
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "--config",
+                &cfg,
+                "-o",
+                &cfg,
+            ]),
+            vec!["empty.toml", "--config"],
+        ),
+        (
+            "eval: --report is a regular file",
+            strs(&[
+                "eval",
+                "--controls",
+                &ctl,
+                "--truth",
+                &ctl,
+                "--report",
+                &afile,
+            ]),
+            vec!["afile"],
+        ),
+        (
+            "rig import: -o inside the OBJ folder",
+            strs(&["rig", "import", &okobj, "-o", &okobj_out]),
+            vec!["r.rig", "okobj"],
+        ),
+    ];
+    let in_out_dir = fx.p("clash_dir");
+    std::fs::create_dir_all(&in_out_dir).unwrap();
+    let rig_in_dir = format!("{in_out_dir}/in.rig");
+    std::fs::copy(&rig, &rig_in_dir).unwrap();
+    clash.push((
+        "synth performer: the rig inside the output folder",
+        strs(&[
+            "synth",
+            "performer",
+            "--rig",
+            &rig_in_dir,
+            "--seed",
+            "1",
+            "-o",
+            &in_out_dir,
+        ]),
+        vec!["in.rig", "clash_dir"],
+    ));
+    for (name, args, needles) in &clash {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        cases.push(case(
+            name,
+            &args,
+            &[&rig, &caps, &set, &cfg, &afile, &okobj, &in_out_dir],
+            "",
+            needles,
         ));
     }
     run_matrix(cases);

@@ -140,7 +140,14 @@ pub fn read_captures(
 
 /// Runs `facecal calibrate`.
 pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
-    io::refuse_overwrite_input(&a.output, &[&a.rig, &a.captures])?;
+    io::OutputPlan::new()
+        .input("--rig", &a.rig)
+        .input("--captures", &a.captures)
+        .input_if_file("--expressions", &a.expressions)
+        .input_opt("--config", a.config.as_ref())
+        .output("-o", &a.output)
+        .report(a.report.as_ref(), &["calibration.json", "calibration.csv"])
+        .check()?;
     let mut file = RigFile::load(&a.rig)?;
     super::warn_rig_issues(&a.rig, file.rig.as_rig(), file.rig.as_rig().params());
     let framework = file.rig.framework();

@@ -35,6 +35,10 @@ pub struct DemoArgs {
 
 /// Runs `facecal demo`.
 pub fn run(a: DemoArgs) -> anyhow::Result<()> {
+    crate::io::OutputPlan::new()
+        .input_opt("--rig", a.rig.as_ref())
+        .report(Some(&a.output), &["demo.json", "retarget_speech.glb"])
+        .check()?;
     let any = match &a.rig {
         Some(p) => RigFile::load(p)?.rig,
         None => AnyRig::Blendshape(demo_rig()),

@@ -46,6 +46,14 @@ fn read_table(path: &Path, rig_names: Option<&[String]>) -> anyhow::Result<Contr
 
 /// Runs `facecal eval`.
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
+    crate::io::OutputPlan::new()
+        .input("--controls", &a.controls)
+        .input("--truth", &a.truth)
+        .input_opt("--rig", a.rig.as_ref())
+        .input_opt("--frames", a.frames.as_ref())
+        .input_opt("--classes", a.classes.as_ref())
+        .report(a.report.as_ref(), &[])
+        .check()?;
     if a.rig.is_some() != a.frames.is_some() {
         bail!("--rig and --frames go together (the geometry error needs both)");
     }

@@ -91,15 +91,14 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
     if a.iterations == Some(0) {
         bail!("--iterations 0: expected at least one iteration (or --no-finetune)");
     }
-    if let Some(o) = &a.output {
-        let inputs: Vec<&std::path::Path> = a
-            .rigs
-            .iter()
-            .map(std::path::Path::new)
-            .filter(|p| p.exists())
-            .collect();
-        crate::io::refuse_overwrite_input(o, &inputs)?;
+    let mut plan = crate::io::OutputPlan::new()
+        .input_opt("--ict-dir", a.ict_dir.as_ref())
+        .output_opt("-o", a.output.as_ref())
+        .report(a.report.as_ref(), &[]);
+    for r in &a.rigs {
+        plan = plan.input_if_file("--rigs", r);
     }
+    plan.check()?;
     let ict_dir = a
         .ict_dir
         .clone()

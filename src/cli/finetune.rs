@@ -64,9 +64,16 @@ pub fn checkpoint_path(output: &std::path::Path) -> PathBuf {
 
 /// Runs `facecal finetune`.
 pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
-    io::refuse_overwrite_input(&a.output, &[&a.rig, &a.captures])?;
     let ck_path = checkpoint_path(&a.output);
-    io::refuse_overwrite_input(&ck_path, &[&a.rig, &a.captures])?;
+    io::OutputPlan::new()
+        .input("--rig", &a.rig)
+        .input("--captures", &a.captures)
+        .input_if_file("--expressions", &a.expressions)
+        .input_opt("--config", a.config.as_ref())
+        .output("-o", &a.output)
+        .output("the checkpoint", &ck_path)
+        .report(a.report.as_ref(), &[])
+        .check()?;
     let mut file = RigFile::load(&a.rig)?;
     let rig = file.rig.as_rig();
     super::warn_rig_issues(&a.rig, rig, rig.params());

@@ -6,7 +6,7 @@ use crate::retarget::{retarget, ControlMap};
 use anyhow::bail;
 use clap::Args;
 use rayon::prelude::*;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Arguments of `facecal retarget`.
 #[derive(Args, Debug)]
@@ -37,14 +37,17 @@ pub struct RetargetArgs {
 
 /// Runs `facecal retarget`.
 pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
-    let mut inputs: Vec<&Path> = vec![&a.controls, &a.rig];
-    if let Some(p) = &a.map {
-        inputs.push(p);
+    let plan = io::OutputPlan::new()
+        .input("--controls", &a.controls)
+        .input("--rig", &a.rig)
+        .input_opt("--map", a.map.as_ref())
+        .input_opt("--source-rig", a.source_rig.as_ref());
+    if io::extension(&a.output).is_empty() {
+        plan.folder("-o", &a.output)
+    } else {
+        plan.output("-o", &a.output)
     }
-    if let Some(p) = &a.source_rig {
-        inputs.push(p);
-    }
-    io::refuse_overwrite_input(&a.output, &inputs)?;
+    .check()?;
     let ext = io::extension(&a.output);
     if !matches!(ext.as_str(), "" | "glb" | "gltf" | "csv" | "json" | "npy") {
         bail!(

@@ -230,6 +230,15 @@ fn command_line() -> String {
 }
 
 fn import(a: ImportArgs) -> anyhow::Result<()> {
+    io::OutputPlan::new()
+        .input("SRC", &a.src)
+        .input_opt("--neutral", a.neutral.as_ref())
+        .input_opt("--identity", a.identity.as_ref())
+        .input_opt("--semantic-map", a.semantic_map.as_ref())
+        .input_opt("--offset", a.offset.as_ref())
+        .input_opt("--control-names", a.control_names.as_ref())
+        .output("-o", &a.output)
+        .check()?;
     if io::extension(&a.src) == "npz" {
         return import_flame(a);
     }
@@ -244,34 +253,6 @@ fn import(a: ImportArgs) -> anyhow::Result<()> {
                 "{flag} applies to a FLAME-structured .npz model; `{}` is not one",
                 a.src.display()
             );
-        }
-    }
-    let mut inputs: Vec<&Path> = vec![&a.src];
-    if let Some(n) = &a.neutral {
-        inputs.push(n);
-    }
-    if let Some(i) = &a.identity {
-        inputs.push(i);
-    }
-    io::refuse_overwrite_input(&a.output, &inputs)?;
-    if a.src.is_dir() {
-        let parent = a
-            .output
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        let out = std::fs::canonicalize(parent)
-            .ok()
-            .map(|p| p.join(a.output.file_name().unwrap_or_default()));
-        let src = std::fs::canonicalize(&a.src).ok();
-        if let (Some(out), Some(src)) = (out, src) {
-            if out.starts_with(&src) && (out.exists() || io::extension(&out) == "obj") {
-                bail!(
-                    "refusing to write `{}`: it would overwrite or add a file read by the import of `{}`; choose another -o",
-                    a.output.display(),
-                    a.src.display()
-                );
-            }
         }
     }
     let opts = ImportOptions {
@@ -462,7 +443,15 @@ fn info(a: InfoArgs) -> anyhow::Result<()> {
 }
 
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
-    io::refuse_overwrite_input(&a.output, &[&a.rig, &a.controls])?;
+    let plan = io::OutputPlan::new()
+        .input("RIG", &a.rig)
+        .input("--controls", &a.controls);
+    if io::extension(&a.output) == "npy" {
+        plan.output("-o", &a.output)
+    } else {
+        plan.folder("-o", &a.output)
+    }
+    .check()?;
     let file = RigFile::load(&a.rig)?;
     let rig = file.rig.as_rig();
     let table = io::read_controls(&a.controls, rig.control_names())?;
@@ -517,11 +506,15 @@ fn exportable(file: &RigFile, path: &Path) -> anyhow::Result<(BlendshapeRig, boo
 }
 
 fn export(a: ExportArgs) -> anyhow::Result<()> {
-    let mut inputs: Vec<&Path> = vec![&a.rig];
-    if let Some(p) = &a.animation {
-        inputs.push(p);
+    let plan = io::OutputPlan::new()
+        .input("RIG", &a.rig)
+        .input_opt("--animation", a.animation.as_ref());
+    if io::extension(&a.output).is_empty() {
+        plan.folder("-o", &a.output)
+    } else {
+        plan.output("-o", &a.output)
     }
-    io::refuse_overwrite_input(&a.output, &inputs)?;
+    .check()?;
     let file = RigFile::load(&a.rig)?;
     let (rig, posed) = exportable(&file, &a.rig)?;
     if posed {
@@ -640,7 +633,11 @@ fn demo(a: DemoArgs) -> anyhow::Result<()> {
 }
 
 fn fit(a: FitArgs) -> anyhow::Result<()> {
-    io::refuse_overwrite_input(&a.output, &[&a.rig, &a.neutral])?;
+    io::OutputPlan::new()
+        .input("RIG", &a.rig)
+        .input("--neutral", &a.neutral)
+        .output("-o", &a.output)
+        .check()?;
     let warp = match a.warp.as_deref() {
         None | Some("none") => crate::fit::Warp::None,
         Some("rbf") => crate::fit::Warp::Rbf,
@@ -794,9 +791,11 @@ fn synth_flame(a: SynthFlameArgs) -> anyhow::Result<()> {
             map_path.display()
         );
     }
-    if map_path == a.output || names_path == a.output || map_path == names_path {
-        bail!("the model, the semantic map and the names need three different paths");
-    }
+    io::OutputPlan::new()
+        .output("-o", &a.output)
+        .output("--semantic-map-out", &map_path)
+        .output("--names-out", &names_path)
+        .check()?;
     let names: Vec<String> = (0..a.controls)
         .map(|k| {
             if k < METAHUMAN_N_PRIMARY {
@@ -882,14 +881,6 @@ fn import_flame(a: ImportArgs) -> anyhow::Result<()> {
     if a.neutral.is_some() || a.controls.is_some() || !a.exclude.is_empty() {
         bail!("--neutral, --controls and --exclude apply to OBJ folders, not to an .npz model");
     }
-    let mut inputs: Vec<&Path> = vec![&a.src, map_path, names_path];
-    if let Some(p) = &a.offset {
-        inputs.push(p);
-    }
-    if let Some(p) = &a.identity {
-        inputs.push(p);
-    }
-    io::refuse_overwrite_input(&a.output, &inputs)?;
     let kind = match a.theta.as_str() {
         "expr" => PcaParams::Expr,
         "map" => PcaParams::Map,

@@ -5,7 +5,7 @@ use crate::io::{self, ControlTable, RigFile, RigMeta};
 use crate::synth::{self, Performer, SynthOptions};
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// `facecal synth` subcommands.
 #[derive(Subcommand, Debug)]
@@ -58,32 +58,14 @@ const ROM_FRAMES_PER_RAMP: usize = 10;
 /// Frames of the speech sequence.
 const SPEECH_FRAMES: usize = 240;
 
-fn inside(path: &Path, dir: &Path) -> bool {
-    match (std::fs::canonicalize(path), std::fs::canonicalize(dir)) {
-        (Ok(p), Ok(d)) => p.starts_with(d),
-        _ => false,
-    }
-}
-
 fn performer(a: PerformerArgs) -> anyhow::Result<()> {
-    let mut inputs: Vec<&Path> = vec![&a.rig];
-    if let Some(p) = &a.identity {
-        inputs.push(p);
+    let mut plan = io::OutputPlan::new()
+        .input("--rig", &a.rig)
+        .input_opt("--identity", a.identity.as_ref());
+    if let Some(e) = &a.expressions {
+        plan = plan.input_if_file("--expressions", e);
     }
-    let set_path = a.expressions.as_ref().map(PathBuf::from);
-    if let Some(p) = set_path.as_ref().filter(|p| p.exists()) {
-        inputs.push(p);
-    }
-    io::refuse_overwrite_input(&a.output, &inputs)?;
-    for p in &inputs {
-        if inside(p, &a.output) {
-            bail!(
-                "refusing to write into `{}`: it holds the input `{}`; choose another -o",
-                a.output.display(),
-                p.display()
-            );
-        }
-    }
+    plan.folder("-o", &a.output).check()?;
     if let Some(x) = a.noise {
         if !(x.is_finite() && x >= 0.0) {
             bail!("--noise {x}: expected a finite standard deviation ≥ 0");

@@ -58,10 +58,14 @@ pub struct TrackArgs {
 
 /// Runs `facecal track`.
 pub fn run(a: TrackArgs) -> anyhow::Result<()> {
-    io::refuse_overwrite_input(&a.output, &[&a.rig, &a.frames])?;
-    for p in a.npy.iter().chain(&a.glb) {
-        io::refuse_overwrite_input(p, &[&a.rig, &a.frames])?;
-    }
+    io::OutputPlan::new()
+        .input("--rig", &a.rig)
+        .input("--frames", &a.frames)
+        .output("-o", &a.output)
+        .output_opt("--npy", a.npy.as_ref())
+        .output_opt("--glb", a.glb.as_ref())
+        .report(a.report.as_ref(), &[])
+        .check()?;
     if let Some(g) = &a.glb {
         if !matches!(io::extension(g).as_str(), "glb" | "gltf") {
             anyhow::bail!("--glb {}: expected a .glb or .gltf file", g.display());

@@ -6,7 +6,8 @@
 //!   ([`crate::Error::Parse`]); no reader panics on bad input;
 //! - every output is written atomically ([`atomic_write`]: a temporary file in the same
 //!   directory, then a rename), so a failure never leaves a partial output behind;
-//! - commands refuse to write over one of their inputs ([`refuse_overwrite_input`]).
+//! - a command checks all its outputs against all its inputs and each other before it writes
+//!   anything ([`OutputPlan`]).
 //!
 //! User documentation of the formats: `docs/formats.md`.
 
@@ -62,24 +63,7 @@ pub fn atomic_write<F>(path: &Path, write: F) -> Result<()>
 where
     F: FnOnce(&mut BufWriter<fs::File>) -> Result<()>,
 {
-    if path.is_dir() {
-        return Err(Error::parse(
-            path,
-            None,
-            "is a directory; expected a file path for the output",
-        ));
-    }
-    let dir = parent_dir(path);
-    if !dir.is_dir() {
-        return Err(Error::parse(
-            path,
-            None,
-            format!(
-                "cannot write the output: directory `{}` does not exist",
-                dir.display()
-            ),
-        ));
-    }
+    check_writable(path, OutputKind::File)?;
     let tmp = temp_sibling(path);
     let file = fs::OpenOptions::new()
         .write(true)
@@ -109,24 +93,7 @@ pub fn atomic_write_dir<F>(dir: &Path, write: F) -> Result<()>
 where
     F: FnOnce(&Path) -> Result<()>,
 {
-    if dir.exists() && !dir.is_dir() {
-        return Err(Error::parse(
-            dir,
-            None,
-            "exists and is not a directory; expected a folder path for the output",
-        ));
-    }
-    let parent = parent_dir(dir);
-    if !parent.is_dir() {
-        return Err(Error::parse(
-            dir,
-            None,
-            format!(
-                "cannot write the output: directory `{}` does not exist",
-                parent.display()
-            ),
-        ));
-    }
+    check_writable(dir, OutputKind::Folder)?;
     let tmp = temp_sibling(dir);
     fs::create_dir(&tmp).map_err(|e| Error::io(dir, e))?;
     let result = write(&tmp).and_then(|()| {
@@ -147,20 +114,257 @@ where
     result
 }
 
-/// Fails when `output` is one of `inputs` (same file after resolving links and `..`), or an
-/// input lies inside an output folder that would be written into.
-pub fn refuse_overwrite_input(output: &Path, inputs: &[&Path]) -> Result<()> {
-    let out = resolve(output);
-    for input in inputs {
-        let inp = resolve(input);
-        if inp == out {
-            return Err(Error::invalid(format!(
-                "refusing to write the output `{}`: it is an input of this command; choose another -o",
-                output.display()
-            )));
+/// How an output path is written.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum OutputKind {
+    /// One file, written by [`atomic_write`].
+    File,
+    /// A folder assembled by [`atomic_write_dir`]: anything inside it may be written.
+    Folder,
+    /// A report folder (`--report DIR`): created if needed, shared with other commands; it
+    /// receives `index.html`, `*.section.json`, PNG charts and the command's named files.
+    Report,
+}
+
+/// The one output-safety rule of every command: all the paths a command reads and writes,
+/// checked together by [`OutputPlan::check`] *before anything is written*.
+///
+/// A clash is refused with an error naming both paths:
+/// - an output is an input, a file inside an input folder (captures, frames, OBJ folders), or
+///   lies inside an input folder (writing there changes what the folder holds);
+/// - an input lies inside an output folder;
+/// - a report folder would receive a file that is an input (`index.html`, `*.section.json`,
+///   `*.png` or a named report file);
+/// - two outputs are the same path, or one lies inside an output folder.
+///
+/// Paths are compared after resolving links and `..`; an output that does not exist yet is
+/// its canonical parent plus its file name (the place [`atomic_write`]'s rename writes). An
+/// input is compared both as that place and as the file a link points to. Each output must be
+/// writable: a file output is not a folder and its folder exists; a folder output is not a
+/// regular file and its parent exists; a report folder is not a regular file.
+#[derive(Debug, Default)]
+pub struct OutputPlan {
+    inputs: Vec<(String, PathBuf)>,
+    outputs: Vec<(String, PathBuf, OutputKind, Vec<String>)>,
+}
+
+impl OutputPlan {
+    /// An empty plan.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// An input file or folder, `what` naming the argument (`--rig`, `--captures`).
+    pub fn input(mut self, what: &str, path: impl AsRef<Path>) -> Self {
+        self.inputs.push((what.into(), path.as_ref().to_path_buf()));
+        self
+    }
+
+    /// An optional input.
+    pub fn input_opt(self, what: &str, path: Option<impl AsRef<Path>>) -> Self {
+        match path {
+            Some(p) => self.input(what, p),
+            None => self,
         }
     }
-    Ok(())
+
+    /// An input given as a name or a path (`--expressions arkit` or a TOML file): an input
+    /// only when such a file exists.
+    pub fn input_if_file(self, what: &str, spec: &str) -> Self {
+        let p = Path::new(spec);
+        if p.is_file() {
+            self.input(what, p)
+        } else {
+            self
+        }
+    }
+
+    /// An output file (written by [`atomic_write`]).
+    pub fn output(mut self, what: &str, path: impl AsRef<Path>) -> Self {
+        let p = path.as_ref().to_path_buf();
+        self.outputs
+            .push((what.into(), p, OutputKind::File, Vec::new()));
+        self
+    }
+
+    /// An optional output file.
+    pub fn output_opt(self, what: &str, path: Option<impl AsRef<Path>>) -> Self {
+        match path {
+            Some(p) => self.output(what, p),
+            None => self,
+        }
+    }
+
+    /// An output folder (written by [`atomic_write_dir`]).
+    pub fn folder(mut self, what: &str, path: impl AsRef<Path>) -> Self {
+        let p = path.as_ref().to_path_buf();
+        self.outputs
+            .push((what.into(), p, OutputKind::Folder, Vec::new()));
+        self
+    }
+
+    /// An optional report folder, with the named files the command writes into it besides
+    /// the section, its charts and `index.html`.
+    pub fn report(mut self, path: Option<impl AsRef<Path>>, files: &[&str]) -> Self {
+        if let Some(p) = path {
+            let files = files.iter().map(|f| f.to_string()).collect();
+            let p = p.as_ref().to_path_buf();
+            self.outputs
+                .push(("--report".into(), p, OutputKind::Report, files));
+        }
+        self
+    }
+
+    /// Checks every output against every input and every other output (the rule above).
+    pub fn check(&self) -> Result<()> {
+        let clash = |what: &str, out: &Path, why: String| {
+            Error::invalid(format!(
+                "refusing to write {what} `{}`: {why}; choose another output path",
+                out.display()
+            ))
+        };
+        // Each input as the place its name resolves to and as the file it points to.
+        let inputs: Vec<(&str, &Path, PathBuf, PathBuf)> = self
+            .inputs
+            .iter()
+            .map(|(w, p)| (w.as_str(), p.as_path(), place(p), resolve(p)))
+            .collect();
+        let mut placed: Vec<(&str, &Path, PathBuf, OutputKind)> = Vec::new();
+        for (what, out, kind, files) in &self.outputs {
+            check_writable(out, *kind)?;
+            let o = place(out);
+            for (iw, ip, iplace, itarget) in &inputs {
+                let is_dir = itarget.is_dir();
+                let why = if o == *iplace || o == *itarget {
+                    Some(format!("it is the input {iw} `{}`", ip.display()))
+                } else if is_dir && o.starts_with(itarget) {
+                    Some(format!(
+                        "it lies inside the input folder {iw} `{}`",
+                        ip.display()
+                    ))
+                } else if *kind == OutputKind::Folder
+                    && (iplace.starts_with(&o) || itarget.starts_with(&o))
+                {
+                    Some(format!("the input {iw} `{}` lies inside it", ip.display()))
+                } else if *kind == OutputKind::Report
+                    && (iplace.parent() == Some(o.as_path())
+                        || itarget.parent() == Some(o.as_path()))
+                    && iplace
+                        .file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| is_report_file(n, files))
+                {
+                    Some(format!(
+                        "the report would overwrite the input {iw} `{}`",
+                        ip.display()
+                    ))
+                } else {
+                    None
+                };
+                if let Some(why) = why {
+                    return Err(clash(what, out, why));
+                }
+            }
+            for (pw, pp, po, pkind) in &placed {
+                let same = o == *po;
+                let inside = (*pkind == OutputKind::Folder && o.starts_with(po))
+                    || (*kind == OutputKind::Folder && po.starts_with(&o));
+                if same || inside {
+                    return Err(clash(
+                        what,
+                        out,
+                        format!(
+                            "it {} the output {pw} `{}`",
+                            if same { "is also" } else { "overlaps" },
+                            pp.display()
+                        ),
+                    ));
+                }
+            }
+            placed.push((what.as_str(), out.as_path(), o, *kind));
+        }
+        Ok(())
+    }
+}
+
+/// A file a report folder receives: `index.html`, a section, a chart, or a named file.
+fn is_report_file(name: &str, files: &[String]) -> bool {
+    name == "index.html"
+        || name.ends_with(".section.json")
+        || extension(Path::new(name)) == "png"
+        || files.iter().any(|f| f == name)
+}
+
+/// Whether `path` can receive an output of `kind` (see [`OutputPlan`]); the writers check the
+/// same before writing.
+fn check_writable(path: &Path, kind: OutputKind) -> Result<()> {
+    match kind {
+        OutputKind::File if path.is_dir() => Err(Error::parse(
+            path,
+            None,
+            "is a directory; expected a file path for the output",
+        )),
+        OutputKind::Folder | OutputKind::Report if path.exists() && !path.is_dir() => {
+            Err(Error::parse(
+                path,
+                None,
+                "exists and is not a directory; expected a folder path for the output",
+            ))
+        }
+        OutputKind::Report => {
+            // Created with its missing parents: the nearest existing ancestor must be a folder.
+            let mut a = parent_dir(path);
+            while !a.exists() {
+                match a.parent() {
+                    Some(p) if !p.as_os_str().is_empty() => a = p.to_path_buf(),
+                    _ => return Ok(()),
+                }
+            }
+            if a.is_dir() {
+                Ok(())
+            } else {
+                Err(Error::parse(
+                    path,
+                    None,
+                    format!(
+                        "cannot create the report folder: `{}` is not a directory",
+                        a.display()
+                    ),
+                ))
+            }
+        }
+        _ => {
+            let dir = parent_dir(path);
+            if dir.is_dir() {
+                Ok(())
+            } else {
+                Err(Error::parse(
+                    path,
+                    None,
+                    format!(
+                        "cannot write the output: directory `{}` does not exist",
+                        dir.display()
+                    ),
+                ))
+            }
+        }
+    }
+}
+
+/// Where a rename onto `path` writes: its canonical parent plus its file name (a link named
+/// `path` is replaced, not followed).
+fn place(path: &Path) -> PathBuf {
+    match (path.parent(), path.file_name()) {
+        (Some(parent), Some(name)) => {
+            let parent = if parent.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                parent
+            };
+            resolve(parent).join(name)
+        }
+        _ => resolve(path),
+    }
 }
 
 /// `path` made absolute and normalised as far as it exists (the missing tail is appended).
@@ -258,7 +462,36 @@ mod tests {
         let p = dir.path().join("in.obj");
         fs::write(&p, "v 0 0 0\n").unwrap();
         let alias = dir.path().join(".").join("in.obj");
-        assert!(refuse_overwrite_input(&alias, &[&p]).is_err());
-        assert!(refuse_overwrite_input(&dir.path().join("out.obj"), &[&p]).is_ok());
+        let plan = |out: &Path| {
+            OutputPlan::new()
+                .input("--in", &p)
+                .output("-o", out)
+                .check()
+        };
+        assert!(plan(&alias).is_err());
+        assert!(plan(&dir.path().join("out.obj")).is_ok());
+        // A file inside an input folder, an input inside an output folder, two equal outputs.
+        let d = dir.path();
+        let e = OutputPlan::new()
+            .input("--captures", d)
+            .output("-o", d.join("new.rig"));
+        assert!(e
+            .check()
+            .unwrap_err()
+            .to_string()
+            .contains("inside the input folder"));
+        let e = OutputPlan::new().input("--rig", &p).folder("-o", d);
+        assert!(e.check().unwrap_err().to_string().contains("in.obj"));
+        let o = d.join("x.csv");
+        let e = OutputPlan::new()
+            .output("-o", &o)
+            .output("--npy", &o)
+            .check();
+        assert!(e.unwrap_err().to_string().contains("--npy"));
+        // A report folder that is a regular file fails the check.
+        let e = OutputPlan::new()
+            .output("-o", d.join("a.rig"))
+            .report(Some(&p), &[]);
+        assert!(e.check().is_err());
     }
 }
