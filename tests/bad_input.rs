@@ -168,6 +168,33 @@ fn fixtures() -> &'static Fx {
             .collect();
         fx.write("ctl_unknown.csv", unknown.join("\n") + "\n");
         fx.write("ctl_dup.csv", "frame,jawOpen,jawOpen\n0,0.5,0.5\n");
+        // The frames of ctl.csv renumbered 100, 101, … and with one frame number twice.
+        let shifted: Vec<String> = ctl
+            .iter()
+            .enumerate()
+            .map(|(k, l)| {
+                if k == 0 {
+                    l.to_string()
+                } else {
+                    let (_, rest) = l.split_once(',').unwrap();
+                    format!("{},{rest}", 99 + k)
+                }
+            })
+            .collect();
+        fx.write("ctl_shifted.csv", shifted.join("\n") + "\n");
+        let twice: Vec<String> = ctl
+            .iter()
+            .enumerate()
+            .map(|(k, l)| {
+                if k == 2 {
+                    let (_, rest) = l.split_once(',').unwrap();
+                    format!("0,{rest}")
+                } else {
+                    l.to_string()
+                }
+            })
+            .collect();
+        fx.write("ctl_twice.csv", twice.join("\n") + "\n");
         fx.write("ctl_truncated.csv", format!("{header}\n0,0.5"));
         fx.write("ctl_text.csv", "frame,jawOpen\n0,abc\n");
         fx.write(
@@ -823,6 +850,27 @@ fn bad_control_tables() {
             needles,
         ));
     }
+    // eval matches rows by frame number: frames in only one table, a frame number twice.
+    let (shifted, twice) = (fx.p("ctl_shifted.csv"), fx.p("ctl_twice.csv"));
+    cases.push(case(
+        "eval: frames in only one of the tables",
+        &["eval", "--controls", &ctl, "--truth", &shifted],
+        &[&ctl, &shifted],
+        "",
+        &[
+            "ctl.csv",
+            "ctl_shifted.csv",
+            "frames only in",
+            "100, 101, 102",
+        ],
+    ));
+    cases.push(case(
+        "eval: a frame number twice",
+        &["eval", "--controls", &twice, "--truth", &ctl],
+        &[&ctl, &twice],
+        "",
+        &["ctl_twice.csv", "frame 0 appears twice"],
+    ));
     run_matrix(cases);
 }
 

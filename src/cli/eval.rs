@@ -44,6 +44,53 @@ fn read_table(path: &Path, rig_names: Option<&[String]>) -> anyhow::Result<Contr
     Ok(t)
 }
 
+/// For each row of `tracked`, the row of `truth` with the same frame number. Fails naming
+/// the frames present in only one of the two tables, or a frame number given twice.
+fn match_frames(
+    tracked_path: &Path,
+    tracked: &ControlTable,
+    truth_path: &Path,
+    truth: &ControlTable,
+) -> anyhow::Result<Vec<usize>> {
+    let index = |path: &Path, t: &ControlTable| {
+        let mut m = std::collections::HashMap::with_capacity(t.frame_ids.len());
+        for (i, &id) in t.frame_ids.iter().enumerate() {
+            if m.insert(id, i).is_some() {
+                bail!(
+                    "{}: frame {id} appears twice; expected each frame once",
+                    path.display()
+                );
+            }
+        }
+        Ok(m)
+    };
+    let (a, b) = (index(tracked_path, tracked)?, index(truth_path, truth)?);
+    let only = |t: &ControlTable, other: &std::collections::HashMap<i64, usize>| {
+        let ids: Vec<i64> = t
+            .frame_ids
+            .iter()
+            .copied()
+            .filter(|i| !other.contains_key(i))
+            .collect();
+        let mut s: Vec<String> = ids.iter().take(10).map(|i| i.to_string()).collect();
+        if ids.len() > 10 {
+            s.push(format!("… ({} in all)", ids.len()));
+        }
+        s.join(", ")
+    };
+    let (only_a, only_b) = (only(tracked, &b), only(truth, &a));
+    if !only_a.is_empty() || !only_b.is_empty() {
+        let mut msg = String::from("the tables hold different frames (matched by frame number):");
+        for (p, o) in [(tracked_path, &only_a), (truth_path, &only_b)] {
+            if !o.is_empty() {
+                msg += &format!(" frames only in {}: {o};", p.display());
+            }
+        }
+        bail!("{}", msg.trim_end_matches(';'));
+    }
+    Ok(tracked.frame_ids.iter().map(|id| b[id]).collect())
+}
+
 /// Runs `facecal eval`.
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     crate::io::OutputPlan::new()
@@ -65,15 +112,6 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let rig_names = rig.map(|r| r.control_names());
     let tracked = read_table(&a.controls, rig_names)?;
     let truth = read_table(&a.truth, rig_names)?;
-    if tracked.n_frames() != truth.n_frames() {
-        bail!(
-            "{} has {} frames but {} has {}; expected the same frames",
-            a.controls.display(),
-            tracked.n_frames(),
-            a.truth.display(),
-            truth.n_frames()
-        );
-    }
     let missing: Vec<&str> = truth
         .names
         .iter()
@@ -128,10 +166,10 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         .iter()
         .map(|n| truth.names.iter().position(|m| m == n).unwrap_or(0))
         .collect();
-    let truth_frames: Vec<Vec<f64>> = truth
-        .frames
+    let truth_rows = match_frames(&a.controls, &tracked, &a.truth, &truth)?;
+    let truth_frames: Vec<Vec<f64>> = truth_rows
         .iter()
-        .map(|row| perm.iter().map(|&k| row[k]).collect())
+        .map(|&i| perm.iter().map(|&k| truth.frames[i][k]).collect())
         .collect();
     let classes = match &a.classes {
         Some(p) => Classes::load(p, &tracked.names)?,
