@@ -190,3 +190,133 @@ fn pca_frames_batched_like_one_by_one() {
         );
     }
 }
+
+/// The paper's inexact tracker (Section 5.5: 50 L-BFGS iterations, L1 1e-4) on every built-in
+/// rig (the demo blendshape rig, the joint rig with DOF and skinned outputs, the semantic PCA
+/// rig): on exact and on noisy frames every frame has an answer (none replaced by its
+/// neighbours), the summary's residual is real, the answer after 50 iterations is within 0.01
+/// (control MAE) of its own optimum (3000 iterations), and its control MAE against the truth
+/// is within 0.015 of the exact bounded tracker's. Printed (`-- --nocapture`): demo 0.0357 /
+/// 0.0361 exact / noisy (bounded 0.0262 / 0.0264; the unclamped L1 optimum itself 0.029),
+/// joint DOFs 0.0166 (bounded 0.0154). The small joint-with-skinning and PCA test rigs move
+/// their vertices less than the 1e-4 L1 weight resolves: both trackers return 0 there.
+#[test]
+fn lbfgs_tracker_control_mae_on_every_rig() {
+    use facecal::track::{track_sequence, SequenceOptions};
+    use facecal::tracker::lbfgs::LbfgsTracker;
+    let mut joint_dofs = synth_joint_rig(SynthJointOptions::small(3)).unwrap();
+    joint_dofs.set_output(JointOutput::Dofs).unwrap();
+    let mut joint_verts = synth_joint_rig(SynthJointOptions::small(3)).unwrap();
+    joint_verts.set_output(JointOutput::Vertices).unwrap();
+    let rigs: Vec<(&str, Box<dyn Rig>)> = vec![
+        ("demo", Box::new(facecal::rig::demo::demo_rig())),
+        ("joint dofs", Box::new(joint_dofs)),
+        ("joint vertices", Box::new(joint_verts)),
+        ("pca", Box::new(small_pca(PcaParams::Expr))),
+    ];
+    for (name, rig) in &rigs {
+        let rig = rig.as_ref();
+        let n = rig.n_controls();
+        let size = {
+            let rest = rig.rest(rig.params());
+            (0..3)
+                .map(|d| {
+                    let it = rest.iter().skip(d).step_by(3);
+                    it.clone().cloned().fold(f64::NEG_INFINITY, f64::max)
+                        - it.cloned().fold(f64::INFINITY, f64::min)
+                })
+                .fold(0.0, f64::max)
+        };
+        // Fourteen frames: every seventh control at a time (never two that move the same
+        // vertices in opposite ways, like eyeBlink and eyeWide), inside the bounds.
+        let truth: Vec<Vec<f64>> = (0..14)
+            .map(|t| {
+                (0..n)
+                    .map(|j| {
+                        let (lo, hi) = rig.bounds()[j];
+                        if j % 7 == t % 7 {
+                            let x = 0.2 + 0.6 * (((t * 7 + j * 3) as f64) * 0.37).sin().abs();
+                            lo.max(0.0) + x * (hi.min(1.0) - lo.max(0.0))
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        for (noise, max_gap) in [(0.0, 0.01), (1e-3, 0.01)] {
+            let frames: Vec<Vec<f64>> = truth
+                .iter()
+                .enumerate()
+                .map(|(k, c)| noisy_target(rig, c, noise * size, 10 + k as u64))
+                .collect();
+            let lbfgs = LbfgsTracker::default();
+            let (c, s) = track_sequence(
+                rig,
+                rig.params(),
+                &lbfgs,
+                &frames,
+                &SequenceOptions::default(),
+            )
+            .unwrap();
+            let mae = |c: &[Vec<f64>]| {
+                c.iter()
+                    .flatten()
+                    .zip(truth.iter().flatten())
+                    .map(|(a, b)| (a - b).abs())
+                    .sum::<f64>()
+                    / (truth.len() * n) as f64
+            };
+            let (cb, _) = track_sequence(
+                rig,
+                rig.params(),
+                &BoundedTracker::default(),
+                &frames,
+                &SequenceOptions::default(),
+            )
+            .unwrap();
+            let long = LbfgsTracker {
+                opts: facecal::tracker::lbfgs::LbfgsTrackerOptions {
+                    max_iters: 3000,
+                    ..Default::default()
+                },
+            };
+            let (cl, _) = track_sequence(
+                rig,
+                rig.params(),
+                &long,
+                &frames,
+                &SequenceOptions::default(),
+            )
+            .unwrap();
+            let gap = c
+                .iter()
+                .flatten()
+                .zip(cl.iter().flatten())
+                .map(|(a, b)| (a - b).abs())
+                .sum::<f64>()
+                / (truth.len() * n) as f64;
+            eprintln!(
+                "{name}, noise {noise}·size: lbfgs control MAE {:.2e} (bounded {:.2e}, 3000 its {:.2e}, gap {gap:.2e}), mean residual {:.3e}",
+                mae(&c),
+                mae(&cb),
+                mae(&cl),
+                s.mean_residual
+            );
+            assert!(s.failed.is_empty(), "{name}: {:?}", s.failed);
+            assert!(s.mean_residual.is_finite(), "{name}");
+            if noise > 0.0 {
+                assert!(s.mean_residual > 0.0, "{name}: {}", s.mean_residual);
+            }
+            // Close to its own optimum (3000 iterations) and about as good as the exact bounded
+            // tracker (which also keeps the controls in their bounds).
+            assert!(gap < max_gap, "{name}, noise {noise}: gap {gap}");
+            assert!(
+                mae(&c) < mae(&cb) + 0.015,
+                "{name}, noise {noise}: MAE {} vs bounded {}",
+                mae(&c),
+                mae(&cb)
+            );
+        }
+    }
+}

@@ -170,6 +170,22 @@ pub struct OptResult {
     pub history: Vec<f64>,
 }
 
+impl OptResult {
+    /// True when the run has a usable answer: it converged, or it stopped at its step budget
+    /// or at a failed line search (the kink of a non-smooth term, e.g. an L1 penalty, where no
+    /// gradient tolerance is ever met) with a finite value below the start. A run fails when
+    /// it diverged, went non-finite, was interrupted or made no progress.
+    pub fn usable(&self) -> bool {
+        let start = self.history.first().copied().unwrap_or(f64::INFINITY);
+        self.best_value.is_finite()
+            && (self.reason.converged()
+                || (matches!(
+                    self.reason,
+                    StopReason::MaxIters | StopReason::LineSearchFailed
+                ) && self.best_value < start))
+    }
+}
+
 /// The mutable state of a run, shared by the step rules.
 pub(crate) struct State {
     pub x: Vec<f64>,

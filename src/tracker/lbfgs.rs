@@ -2,7 +2,12 @@
 //! on the mean squared per-vertex error + 1e-4·L1 on the controls, unconstrained.
 //!
 //! It is *inexact* on purpose: 50 iterations and a non-smooth L1 leave it short of the optimum,
-//! which is what the exact-inverse assumption and Broyden estimates of ∂v̂/∂θ are for.
+//! which is what the exact-inverse assumption and Broyden estimates of ∂v̂/∂θ are for. The L1
+//! kinks mean the gradient tolerance is rarely met: a run that stops at its iteration cap or
+//! at a failed line search with a finite objective below its start is an answer
+//! ([`crate::optim::OptResult::usable`]); only a non-finite objective or no progress is a
+//! failure. The objective is minimised divided by its starting value, so the first step and
+//! the tolerance do not depend on the rig's units.
 
 use super::{check_target, Differentiability, PreparedTracker, TrackRequest, TrackResult, Tracker};
 use crate::error::Result;
@@ -19,7 +24,8 @@ pub struct LbfgsTrackerOptions {
     pub l1: f64,
     /// Iterations (default 50).
     pub max_iters: usize,
-    /// Gradient tolerance, max-abs (default 1e-8).
+    /// Gradient tolerance, max-abs, on the objective divided by its value at the start
+    /// (default 1e-8).
     pub grad_tol: f64,
     /// Clamp the answer into the control bounds (default false, as the paper's tracker).
     pub clamp: bool,
@@ -93,7 +99,7 @@ impl PreparedTracker for Prepared<'_> {
             }
             c
         };
-        let mut obj = |z: &[f64], g: &mut [f64]| -> Result<f64> {
+        let obj = |z: &[f64], g: &mut [f64]| -> Result<f64> {
             let c = expand(z);
             let r = linalg::sub(&self.rig.eval(&c, self.theta), req.target);
             let jr = self.rig.vjp_c(&c, self.theta, &r);
@@ -116,13 +122,45 @@ impl PreparedTracker for Prepared<'_> {
             grad_tol: self.opts.grad_tol,
             ..Default::default()
         };
+        // The objective divided by its value at the start: the same minimiser, but L-BFGS's
+        // first step (min(1, 1/‖∇f‖₁)) and `grad_tol` no longer depend on the rig's units and
+        // size (a rig a tenth the size has an objective a hundred times smaller, and its first
+        // line search could find no decrease).
+        let mut g0 = vec![0.0; z0.len()];
+        let f0 = obj(&z0, &mut g0)?;
+        let scale = if f0.is_finite() && f0 > 0.0 {
+            1.0 / f0
+        } else {
+            1.0
+        };
+        let mut scaled = |z: &[f64], g: &mut [f64]| -> Result<f64> {
+            let f = obj(z, g)?;
+            g.iter_mut().for_each(|v| *v *= scale);
+            Ok(f * scale)
+        };
         let r = optim::minimize(
-            &mut obj,
+            &mut scaled,
             &z0,
             &Method::Lbfgs(LbfgsOptions::default()),
             &stop,
             &mut NoObserver,
         )?;
+        // The minimum-norm subgradient at the answer (of the scaled objective): a control at 0
+        // whose data gradient is within the L1 weight is stationary there.
+        let mut g = vec![0.0; z0.len()];
+        scaled(&r.best_x, &mut g)?;
+        let kkt = r
+            .best_x
+            .iter()
+            .zip(&g)
+            .map(|(&z, &gi)| {
+                if z == 0.0 {
+                    (gi.abs() - l1 * scale).max(0.0)
+                } else {
+                    gi.abs()
+                }
+            })
+            .fold(0.0, f64::max);
         let mut c = expand(&r.best_x);
         if self.opts.clamp {
             for (ci, b) in c.iter_mut().zip(self.rig.bounds()) {
@@ -135,10 +173,11 @@ impl PreparedTracker for Prepared<'_> {
                 + l1 * c.iter().map(|v| v.abs()).sum::<f64>()
                 + req.prior.map_or(0.0, |p| p.value(&c)),
             controls: c,
-            converged: r.reason.converged(),
+            // Inexact by design: its iteration cap with a decreased objective is its answer.
+            converged: r.usable() || kkt <= self.opts.grad_tol,
             iterations: r.iterations,
             residual: res,
-            kkt: f64::NAN,
+            kkt,
             state: (0..n)
                 .map(|i| {
                     if req.free.is_none_or(|f| f[i]) {
