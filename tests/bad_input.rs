@@ -157,6 +157,20 @@ fn fixtures() -> &'static Fx {
         let rig = fx.read("demo.rig");
         fx.write("truncated.rig", &rig[..rig.len() * 2 / 3]);
         fx.write("nan.rig", nan_rig(&rig));
+        // Frames of float16, with no frame, with a finite but absurd coordinate.
+        let f16_header = format!("{{'descr': '<f2', 'fortran_order': False, 'shape': (3, {nv}, 3), }}");
+        let pad = 64 - (10 + f16_header.len() + 1) % 64;
+        let mut f16 = b"\x93NUMPY\x01\x00".to_vec();
+        f16.extend(((f16_header.len() + pad + 1) as u16).to_le_bytes());
+        f16.extend(f16_header.as_bytes());
+        f16.extend(std::iter::repeat_n(b' ', pad));
+        f16.push(b'\n');
+        f16.extend(std::iter::repeat_n(0u8, 2 * 3 * m));
+        fx.write("f16.npy", f16);
+        write_npy_f64(&fx.dir.join("zero.npy"), &[0, nv, 3], &[]).unwrap();
+        let mut huge = rom.data[..3 * m].to_vec();
+        huge[m + 4] = 1e300;
+        write_npy_f64(&fx.dir.join("huge.npy"), &[3, nv, 3], &huge).unwrap();
         // Bad control tables.
         fx.write("ctl_nan.csv", format!("{header}\n{}\n", row("NaN")));
         fx.write("ctl_inf.csv", format!("{header}\n{}\n", row("inf")));
@@ -240,6 +254,20 @@ fn fixtures() -> &'static Fx {
         let mut nan_obj = jaw_text.clone();
         nan_obj.replace_range(first_v..line_end, "v nan 0 0");
         fx.captures_with("caps_nan", "jaw_open.obj", nan_obj.as_bytes());
+        let mut huge_obj = jaw_text.clone();
+        huge_obj.replace_range(first_v..line_end, "v 1e300 0 0");
+        fx.captures_with("caps_huge", "jaw_open.obj", huge_obj.as_bytes());
+        fx.captures_with("caps_both", "jaw_open.npy", b"");
+        write_npy_f64(
+            &fx.dir.join("caps_both/jaw_open.npy"),
+            &[nv, 3],
+            &rom.data[..m],
+        )
+        .unwrap();
+        fx.write(
+            "set_bounds.toml",
+            "[[expression]]\nname = \"neutral\"\ncontrols = {}\n[[expression]]\nname = \"jaw_open\"\ncontrols = { jawOpen = 7.5 }\n",
+        );
         let mut fewer = jaw_text.clone();
         fewer.replace_range(first_v..line_end + 1, "");
         let fewer: String = fewer
@@ -593,6 +621,12 @@ fn bad_geometry() {
             vec!["wrongv.npy", "8180"],
         ),
         ("topology mismatch", "topo_frames", vec!["f0.obj", "4"]),
+        (
+            "float16",
+            "f16.npy",
+            vec!["f16.npy", "<f2", "float32 or float64"],
+        ),
+        ("no frame", "zero.npy", vec!["zero.npy", "0"]),
     ];
     for (kind, file, needles) in &frames {
         let f = fx.p(file);
@@ -630,6 +664,16 @@ fn bad_geometry() {
         ("empty", "caps_empty", vec!["jaw_open.obj", "empty"]),
         ("truncated", "caps_truncated", vec!["jaw_open.obj"]),
         ("NaN", "caps_nan", vec!["jaw_open.obj", "finite"]),
+        (
+            "absurd coordinate",
+            "caps_huge",
+            vec!["jaw_open.obj", "1e300", "rig's size"],
+        ),
+        (
+            "two captures for one expression",
+            "caps_both",
+            vec!["jaw_open.obj", "jaw_open.npy", "two captures"],
+        ),
         (
             "wrong vertex count",
             "caps_wrongv",
@@ -675,6 +719,41 @@ fn bad_geometry() {
             needles,
         ));
     }
+    let huge = fx.p("huge.npy");
+    cases.push(case(
+        "track: a finite but absurd coordinate",
+        &[
+            "track",
+            "--rig",
+            &rig,
+            "--frames",
+            &huge,
+            "-o",
+            "{out}/c.csv",
+        ],
+        &[&rig, &huge],
+        "c.csv",
+        &["huge.npy", "frame 1", "1e300"],
+    ));
+    let bounds = fx.p("set_bounds.toml");
+    let caps = fx.p("perf/captures");
+    cases.push(case(
+        "calibrate: an expression strength outside the control's bounds",
+        &[
+            "calibrate",
+            "--rig",
+            &rig,
+            "--captures",
+            &caps,
+            "--expressions",
+            &bounds,
+            "-o",
+            "{out}/cal.rig",
+        ],
+        &[&rig, &caps, &bounds],
+        "cal.rig",
+        &["set_bounds.toml", "jaw_open", "jawOpen", "7.5", "bounds"],
+    ));
     let folders = [
         ("topology mismatch", "topo", vec!["jawOpen.obj", "face"]),
         ("wrong vertex count", "vcount", vec!["jawOpen.obj", "3"]),

@@ -52,15 +52,15 @@ pub struct CalibrateArgs {
     pub json: bool,
 }
 
-/// Reads one capture per expression of `set`; missing and unexpected captures are named.
-pub fn read_captures(
-    dir: &Path,
-    set: &ResolvedSet,
-    n_points: usize,
-) -> anyhow::Result<Vec<Vec<f64>>> {
+/// Reads one capture per expression of `set`; missing, doubled and unexpected captures are
+/// named, and so are coordinates far outside the rig (`rest`: its rest geometry,
+/// [`io::check_magnitude`]).
+pub fn read_captures(dir: &Path, set: &ResolvedSet, rest: &[f64]) -> anyhow::Result<Vec<Vec<f64>>> {
+    let n_points = rest.len() / 3;
     let names: Vec<&str> = set.expressions.iter().map(|e| e.name.as_str()).collect();
     let expect = 3 * n_points;
     let check = |name: &str, path: &Path, v: Vec<f64>| -> anyhow::Result<Vec<f64>> {
+        io::check_magnitude(path, &format!("capture `{name}`"), &v, rest)?;
         if v.len() != expect {
             bail!(
                 "{}: capture `{name}` has {} vertices, the rig has {n_points}",
@@ -71,12 +71,16 @@ pub fn read_captures(
         Ok(v)
     };
     if dir.is_file() && io::extension(dir) == "npz" {
+        let keys = io::npy::npz_names(dir)?;
+        let missing: Vec<&str> = names
+            .iter()
+            .copied()
+            .filter(|n| !keys.iter().any(|k| k == n))
+            .collect();
         let mut out = Vec::new();
-        let mut missing = Vec::new();
-        for n in &names {
-            match io::npy::read_array(dir, Some(n)) {
-                Ok(a) => out.push(check(n, dir, a.data)?),
-                Err(_) => missing.push(*n),
+        if missing.is_empty() {
+            for n in &names {
+                out.push(check(n, dir, io::npy::read_array(dir, Some(n))?.data)?);
             }
         }
         if !missing.is_empty() {
@@ -99,7 +103,13 @@ pub fn read_captures(
     for n in &names {
         let obj = dir.join(format!("{n}.obj"));
         let npy = dir.join(format!("{n}.npy"));
-        if obj.exists() {
+        if obj.exists() && npy.exists() {
+            bail!(
+                "two captures for the expression `{n}`: {} and {}; keep one",
+                obj.display(),
+                npy.display()
+            );
+        } else if obj.exists() {
             out.push(check(n, &obj, io::obj::read_mesh(&obj)?.positions)?);
         } else if npy.exists() {
             out.push(check(n, &npy, io::npy::read_array(&npy, None)?.data)?);
@@ -174,7 +184,8 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         opts.noise = Some(x);
     }
     let set = ExpressionSet::load(&a.expressions)?.resolve(file.rig.as_rig())?;
-    let captures = read_captures(&a.captures, &set, file.rig.as_rig().n_points())?;
+    let rest = file.rig.as_rig().rest(file.rig.as_rig().params());
+    let captures = read_captures(&a.captures, &set, &rest)?;
     let t0 = std::time::Instant::now();
     let report = calibrate(file.rig.as_rig_mut(), &set, &captures, &opts)?;
     let secs = t0.elapsed().as_secs_f64();

@@ -99,9 +99,9 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         opts = opts.with_iterations(n);
     }
     let set = ExpressionSet::load(&a.expressions)?.resolve(rig)?;
-    let caps = super::calibrate::read_captures(&a.captures, &set, rig.n_points())?;
     let theta_r = rig.params().to_vec();
     let rest = rig.rest(&theta_r);
+    let caps = super::calibrate::read_captures(&a.captures, &set, &rest)?;
     let fixed = static_points(&set, rig.n_points());
     let aligned: Vec<Vec<f64>> = caps
         .iter()

@@ -90,6 +90,16 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
                 rig.n_points()
             )
         })?;
+    let rest0 = rig.rest(&theta);
+    for (i, f) in frames.iter().enumerate() {
+        io::check_magnitude(&a.frames, &format!("frame {i}"), f, &rest0)?;
+    }
+    if frames.is_empty() {
+        anyhow::bail!(
+            "{}: holds 0 frames; expected at least one frame to track",
+            a.frames.display()
+        );
+    }
     let tracker = crate::tracker::tracker_from_spec(&a.tracker)?;
     let align_points = if a.align {
         let set = crate::expressions::ResolvedSet {
@@ -111,7 +121,7 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
     let (controls, summary) = track_sequence(rig, &theta, tracker.as_ref(), &frames, &o)?;
     // Frames of another rig (or in other units / another frame) with the same vertex count
     // cannot be told from the header: flag a residual that is a sizeable part of the face.
-    let rest = rig.rest(&theta);
+    let rest = &rest0;
     let size = (0..3)
         .map(|d| {
             let it = rest.iter().skip(d).step_by(3);

@@ -219,6 +219,17 @@ impl ExpressionSet {
             for (name, v) in &e.controls {
                 match rig.control_index(name) {
                     Some(i) => {
+                        let (lo, hi) = rig.bounds()[i];
+                        if !(lo..=hi).contains(v) {
+                            return Err(Error::parse(
+                                &self.source,
+                                Some(self.line_of(name, e.line)),
+                                format!(
+                                    "expression `{}`: strength {v} of control `{name}` is outside its bounds [{lo}, {hi}]",
+                                    e.name
+                                ),
+                            ));
+                        }
                         c[i] = *v;
                         any_known = true;
                     }

@@ -385,6 +385,42 @@ fn resolve(path: &Path) -> PathBuf {
     }
 }
 
+/// How far beyond the rig a coordinate may lie: [`check_magnitude`] rejects coordinates more
+/// than this many times the rig's bounding-box size from its centre.
+pub const MAX_EXTENT_FACTOR: f64 = 1e3;
+
+/// Rejects geometry (x, y, z triples) of `what` in `path` with a coordinate more than
+/// [`MAX_EXTENT_FACTOR`] × the bounding-box size of `reference` (the rig's rest geometry)
+/// from its centre: finite but absurd values (1e300) would turn every error and residual into
+/// inf or NaN. NaN/Inf are left to the caller (the readers reject them, `track` skips them).
+pub fn check_magnitude(path: &Path, what: &str, data: &[f64], reference: &[f64]) -> Result<()> {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for (k, &x) in reference.iter().enumerate() {
+        lo[k % 3] = lo[k % 3].min(x);
+        hi[k % 3] = hi[k % 3].max(x);
+    }
+    let size = (0..3).map(|d| hi[d] - lo[d]).fold(0.0, f64::max);
+    if !(size.is_finite() && size > 0.0) {
+        return Ok(());
+    }
+    let limit = MAX_EXTENT_FACTOR * size;
+    for (k, &x) in data.iter().enumerate() {
+        let d = k % 3;
+        if x.is_finite() && (x - 0.5 * (lo[d] + hi[d])).abs() > limit {
+            return Err(Error::parse(
+                path,
+                None,
+                format!(
+                    "{what}: vertex {} {}: {x:e} lies more than {MAX_EXTENT_FACTOR:e} × the rig's size ({size:.3}) from its centre; expected geometry in the rig's units",
+                    k / 3,
+                    ["x", "y", "z"][d]
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Natural order of strings: runs of digits compare as numbers, so `frame2` < `frame10`.
 /// Ties (e.g. `a01` vs `a1`) fall back to plain string order, so the order is total.
 pub fn natural_cmp(a: &str, b: &str) -> Ordering {

@@ -32,6 +32,14 @@ pub fn read_array(path: &Path, name: Option<&str>) -> Result<Array> {
     read_array_from(path, std::io::BufReader::new(f), name)
 }
 
+/// The array names of an `.npz` file.
+pub fn npz_names(path: &Path) -> Result<Vec<String>> {
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let z = npyz::npz::NpzArchive::new(std::io::BufReader::new(f))
+        .map_err(|e| Error::parse(path, None, format!("not a valid .npz archive: {e}")))?;
+    Ok(z.array_names().map(str::to_string).collect())
+}
+
 /// Parses an array from memory, `.npy` or `.npz` by the extension of `path` (which names the
 /// file in errors), as [`read_array`] does.
 pub fn parse_array_bytes(path: &Path, bytes: &[u8], name: Option<&str>) -> Result<Array> {
@@ -179,9 +187,17 @@ fn decode<R: Read>(
     let bad = |e: std::io::Error| {
         Error::parse(path, None, format!("{what}truncated or corrupt data: {e}"))
     };
+    // The dtype first: a float16 or integer array is named as such, not as truncated.
     let item = match dtype.get(1..) {
         Some("f8") => 8u128,
-        _ => 4,
+        Some("f4") => 4,
+        _ => {
+            return Err(Error::parse(
+                path,
+                None,
+                format!("{what}dtype `{dtype}`; expected float32 or float64"),
+            ))
+        }
     };
     let need = shape.iter().fold(item, |a, &d| a.saturating_mul(d as u128));
     if let Some(have) = data_bytes {
@@ -196,21 +212,14 @@ fn decode<R: Read>(
             ));
         }
     }
-    let data: Vec<f64> = match dtype.get(1..) {
-        Some("f8") => f.into_vec::<f64>().map_err(bad)?,
-        Some("f4") => f
-            .into_vec::<f32>()
+    let data: Vec<f64> = if item == 8 {
+        f.into_vec::<f64>().map_err(bad)?
+    } else {
+        f.into_vec::<f32>()
             .map_err(bad)?
             .into_iter()
             .map(f64::from)
-            .collect(),
-        _ => {
-            return Err(Error::parse(
-                path,
-                None,
-                format!("{what}dtype `{dtype}`; expected float32 or float64"),
-            ))
-        }
+            .collect()
     };
     let n: usize = shape.iter().product();
     if data.len() != n {
