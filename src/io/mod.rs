@@ -231,15 +231,17 @@ impl OutputPlan {
             .collect();
         let mut placed: Vec<(&str, &Path, PathBuf, OutputKind)> = Vec::new();
         for (what, out, kind, files) in &self.outputs {
-            check_writable(out, *kind)?;
             let o = place(out);
             for (iw, ip, iplace, itarget) in &inputs {
                 let is_dir = itarget.is_dir();
                 let why = if o == *iplace || o == *itarget {
-                    Some(format!("it is the input {iw} `{}`", ip.display()))
+                    Some(format!(
+                        "it would overwrite the input {iw} `{}`",
+                        ip.display()
+                    ))
                 } else if is_dir && o.starts_with(itarget) {
                     Some(format!(
-                        "it lies inside the input folder {iw} `{}`",
+                        "it would overwrite or add a file inside the input folder {iw} `{}`",
                         ip.display()
                     ))
                 } else if *kind == OutputKind::Folder
@@ -265,6 +267,8 @@ impl OutputPlan {
                     return Err(clash(what, out, why));
                 }
             }
+            // After the clashes: an output that is an input folder is named as that input.
+            check_writable(out, *kind)?;
             for (pw, pp, po, pkind) in &placed {
                 let same = o == *po;
                 let inside = (*pkind == OutputKind::Folder && o.starts_with(po))
