@@ -80,7 +80,11 @@ fn match_frames(
     };
     let (only_a, only_b) = (only(tracked, &b), only(truth, &a));
     if !only_a.is_empty() || !only_b.is_empty() {
-        let mut msg = String::from("the tables hold different frames (matched by frame number):");
+        let mut msg = format!(
+            "{} and {} hold different frames (rows are matched by frame number):",
+            tracked_path.display(),
+            truth_path.display()
+        );
         for (p, o) in [(tracked_path, &only_a), (truth_path, &only_b)] {
             if !o.is_empty() {
                 msg += &format!(" frames only in {}: {o};", p.display());
