@@ -54,6 +54,10 @@ pub const PROTOCOL_VERSION: u32 = 1;
 pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(60);
 /// Bytes of the process's stderr kept for error messages.
 const STDERR_KEEP: usize = 4096;
+/// The longest answer line facecal reads from a JSON-lines tracker (16 MiB; one frame's
+/// controls take a few kB): a tracker that writes more without a newline is stopped with an
+/// error instead of filling memory.
+pub const MAX_LINE_BYTES: usize = 16 << 20;
 /// Lines of stderr quoted in an error message.
 const STDERR_LINES: usize = 20;
 
@@ -439,9 +443,16 @@ impl ExternalTracker {
         let stderr = StderrTail::collect(child.stderr.take().expect("piped stderr"));
         let (tx, rx) = mpsc::channel();
         std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines() {
-                let stop = line.is_err();
-                if tx.send(line).is_err() || stop {
+            let mut r = BufReader::new(stdout);
+            loop {
+                let line = read_line_bounded(&mut r, MAX_LINE_BYTES);
+                let stop = !matches!(line, Ok(Some(_)));
+                let sent = match line {
+                    Ok(Some(l)) => tx.send(Ok(l)),
+                    Ok(None) => break,
+                    Err(e) => tx.send(Err(e)),
+                };
+                if sent.is_err() || stop {
                     break;
                 }
             }
@@ -838,8 +849,57 @@ impl PreparedTracker for Prepared<'_> {
     }
 }
 
+/// One line of `r` without its newline (`None` at the end of the stream), failing with
+/// `InvalidData` when the line exceeds `max` bytes (read in bounded chunks, never more).
+fn read_line_bounded(r: &mut impl BufRead, max: usize) -> std::io::Result<Option<String>> {
+    let mut buf = Vec::new();
+    loop {
+        let chunk = r.fill_buf()?;
+        if chunk.is_empty() {
+            return Ok((!buf.is_empty()).then(|| String::from_utf8_lossy(&buf).into_owned()));
+        }
+        let (take, done) = match chunk.iter().position(|&b| b == b'\n') {
+            Some(k) => (k + 1, true),
+            None => (chunk.len(), false),
+        };
+        buf.extend_from_slice(&chunk[..take]);
+        r.consume(take);
+        if buf.len() > max + 1 {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!(
+                    "an answer line longer than {max} bytes (MAX_LINE_BYTES) without a newline"
+                ),
+            ));
+        }
+        if done {
+            buf.pop();
+            if buf.last() == Some(&b'\r') {
+                buf.pop();
+            }
+            return Ok(Some(String::from_utf8_lossy(&buf).into_owned()));
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn answer_lines_are_bounded() {
+        let mut r = std::io::Cursor::new(b"{\"a\": 1}\r\nsecond".to_vec());
+        assert_eq!(
+            read_line_bounded(&mut r, 64).unwrap().unwrap(),
+            "{\"a\": 1}"
+        );
+        assert_eq!(read_line_bounded(&mut r, 64).unwrap().unwrap(), "second");
+        assert!(read_line_bounded(&mut r, 64).unwrap().is_none());
+        // An endless line: stopped after at most `max` (+ one buffer) bytes.
+        let mut endless = std::io::BufReader::with_capacity(16, std::io::repeat(b'x'));
+        let e = read_line_bounded(&mut endless, 1000).unwrap_err();
+        assert!(e.to_string().contains("longer than 1000 bytes"), "{e}");
+    }
+
     use super::*;
 
     #[test]
