@@ -110,6 +110,25 @@ fn sigint_checkpoints_and_resume_finishes() {
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 
+    // Resume with another expression set: refused, the checkpoint untouched.
+    let before = std::fs::read(&ck).unwrap();
+    let mut args = base.to_vec();
+    let other = p(d, "other.toml");
+    std::fs::write(
+        &other,
+        std::fs::read_to_string(&set).unwrap() + "\n# edited\n",
+    )
+    .unwrap();
+    let k = args.iter().position(|x| *x == "--expressions").unwrap();
+    args[k + 1] = &other;
+    args.push("--resume");
+    let out = facecal(&args);
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && e.contains("another expression set"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(&ck).unwrap(), before);
     // Resume: stage 1 is skipped, stage 2 starts from the checkpoint θ_T and finishes.
     let mut args = base.to_vec();
     args.extend(["--resume", "--iterations", "2", "--json"]);

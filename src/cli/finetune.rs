@@ -98,7 +98,8 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     if let Some(n) = a.iterations {
         opts = opts.with_iterations(n);
     }
-    let set = ExpressionSet::load(&a.expressions)?.resolve(rig)?;
+    let set_file = ExpressionSet::load(&a.expressions)?;
+    let set = set_file.resolve(rig)?;
     let theta_r = rig.params().to_vec();
     let rest = rig.rest(&theta_r);
     let caps = super::calibrate::read_captures(&a.captures, &set, &rest)?;
@@ -113,9 +114,18 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         "tracker": a.tracker,
         "expressions": a.expressions,
         "settings": serde_json::to_value(&opts)?,
+        "fingerprint": {
+            "captures": fingerprint(caps.iter().flatten().flat_map(|x| x.to_le_bytes())),
+            "expressions": fingerprint(set_file.text().bytes()),
+        },
     });
     let resume = if a.resume {
-        Some(load_checkpoint(&ck_path, &file, &a.tracker)?)
+        Some(load_checkpoint(
+            &ck_path,
+            &file,
+            &a.tracker,
+            &extra["fingerprint"],
+        )?)
     } else {
         None
     };
@@ -218,12 +228,22 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Loads `<output>.checkpoint` for `--resume`, checking it belongs to this animation rig and
-/// tracker.
+/// A 64-bit FNV-1a hash of `bytes` (hex), stable across runs and platforms: the fingerprint
+/// of the captures and the expression set a checkpoint was written for.
+fn fingerprint(bytes: impl IntoIterator<Item = u8>) -> String {
+    let h = bytes.into_iter().fold(0xcbf29ce484222325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x100000001b3)
+    });
+    format!("{h:016x}")
+}
+
+/// Loads `<output>.checkpoint` for `--resume`, checking it belongs to this animation rig,
+/// tracker, captures and expression set (their `fingerprint`s in `extra`).
 fn load_checkpoint(
     path: &std::path::Path,
     file: &RigFile,
     tracker: &str,
+    fingerprint: &serde_json::Value,
 ) -> anyhow::Result<Checkpoint> {
     if !path.is_file() {
         anyhow::bail!(
@@ -247,6 +267,18 @@ fn load_checkpoint(
         if t != tracker {
             anyhow::bail!(
                 "{}: the checkpoint was written with --tracker {t}, this run uses {tracker}",
+                path.display()
+            );
+        }
+    }
+    for (key, what) in [
+        ("captures", "other captures (--captures)"),
+        ("expressions", "another expression set (--expressions)"),
+    ] {
+        let stored = &extra["fingerprint"][key];
+        if !stored.is_null() && *stored != fingerprint[key] {
+            anyhow::bail!(
+                "{}: the checkpoint was written for {what}; resume with the run's own inputs or start afresh without --resume",
                 path.display()
             );
         }
