@@ -157,6 +157,20 @@ fn fixtures() -> &'static Fx {
         let rig = fx.read("demo.rig");
         fx.write("truncated.rig", &rig[..rig.len() * 2 / 3]);
         fx.write("nan.rig", nan_rig(&rig));
+        // Frames of float16, with no frame, with a finite but absurd coordinate.
+        let f16_header = format!("{{'descr': '<f2', 'fortran_order': False, 'shape': (3, {nv}, 3), }}");
+        let pad = 64 - (10 + f16_header.len() + 1) % 64;
+        let mut f16 = b"\x93NUMPY\x01\x00".to_vec();
+        f16.extend(((f16_header.len() + pad + 1) as u16).to_le_bytes());
+        f16.extend(f16_header.as_bytes());
+        f16.extend(std::iter::repeat_n(b' ', pad));
+        f16.push(b'\n');
+        f16.extend(std::iter::repeat_n(0u8, 2 * 3 * m));
+        fx.write("f16.npy", f16);
+        write_npy_f64(&fx.dir.join("zero.npy"), &[0, nv, 3], &[]).unwrap();
+        let mut huge = rom.data[..3 * m].to_vec();
+        huge[m + 4] = 1e300;
+        write_npy_f64(&fx.dir.join("huge.npy"), &[3, nv, 3], &huge).unwrap();
         // Bad control tables.
         fx.write("ctl_nan.csv", format!("{header}\n{}\n", row("NaN")));
         fx.write("ctl_inf.csv", format!("{header}\n{}\n", row("inf")));
@@ -168,6 +182,33 @@ fn fixtures() -> &'static Fx {
             .collect();
         fx.write("ctl_unknown.csv", unknown.join("\n") + "\n");
         fx.write("ctl_dup.csv", "frame,jawOpen,jawOpen\n0,0.5,0.5\n");
+        // The frames of ctl.csv renumbered 100, 101, … and with one frame number twice.
+        let shifted: Vec<String> = ctl
+            .iter()
+            .enumerate()
+            .map(|(k, l)| {
+                if k == 0 {
+                    l.to_string()
+                } else {
+                    let (_, rest) = l.split_once(',').unwrap();
+                    format!("{},{rest}", 99 + k)
+                }
+            })
+            .collect();
+        fx.write("ctl_shifted.csv", shifted.join("\n") + "\n");
+        let twice: Vec<String> = ctl
+            .iter()
+            .enumerate()
+            .map(|(k, l)| {
+                if k == 2 {
+                    let (_, rest) = l.split_once(',').unwrap();
+                    format!("0,{rest}")
+                } else {
+                    l.to_string()
+                }
+            })
+            .collect();
+        fx.write("ctl_twice.csv", twice.join("\n") + "\n");
         fx.write("ctl_truncated.csv", format!("{header}\n0,0.5"));
         fx.write("ctl_text.csv", "frame,jawOpen\n0,abc\n");
         fx.write(
@@ -213,6 +254,20 @@ fn fixtures() -> &'static Fx {
         let mut nan_obj = jaw_text.clone();
         nan_obj.replace_range(first_v..line_end, "v nan 0 0");
         fx.captures_with("caps_nan", "jaw_open.obj", nan_obj.as_bytes());
+        let mut huge_obj = jaw_text.clone();
+        huge_obj.replace_range(first_v..line_end, "v 1e300 0 0");
+        fx.captures_with("caps_huge", "jaw_open.obj", huge_obj.as_bytes());
+        fx.captures_with("caps_both", "jaw_open.npy", b"");
+        write_npy_f64(
+            &fx.dir.join("caps_both/jaw_open.npy"),
+            &[nv, 3],
+            &rom.data[..m],
+        )
+        .unwrap();
+        fx.write(
+            "set_bounds.toml",
+            "[[expression]]\nname = \"neutral\"\ncontrols = {}\n[[expression]]\nname = \"jaw_open\"\ncontrols = { jawOpen = 7.5 }\n",
+        );
         let mut fewer = jaw_text.clone();
         fewer.replace_range(first_v..line_end + 1, "");
         let fewer: String = fewer
@@ -285,6 +340,10 @@ fn case(name: &str, args: &[&str], inputs: &[&str], output: &str, needles: &[&st
         output: output.into(),
         needles: needles.iter().map(|s| s.to_string()).collect(),
     }
+}
+
+fn strs(a: &[&str]) -> Vec<String> {
+    a.iter().map(|s| s.to_string()).collect()
 }
 
 fn hash_path(p: &Path, h: &mut DefaultHasher) {
@@ -562,6 +621,12 @@ fn bad_geometry() {
             vec!["wrongv.npy", "8180"],
         ),
         ("topology mismatch", "topo_frames", vec!["f0.obj", "4"]),
+        (
+            "float16",
+            "f16.npy",
+            vec!["f16.npy", "<f2", "float32 or float64"],
+        ),
+        ("no frame", "zero.npy", vec!["zero.npy", "0"]),
     ];
     for (kind, file, needles) in &frames {
         let f = fx.p(file);
@@ -599,6 +664,16 @@ fn bad_geometry() {
         ("empty", "caps_empty", vec!["jaw_open.obj", "empty"]),
         ("truncated", "caps_truncated", vec!["jaw_open.obj"]),
         ("NaN", "caps_nan", vec!["jaw_open.obj", "finite"]),
+        (
+            "absurd coordinate",
+            "caps_huge",
+            vec!["jaw_open.obj", "1e300", "rig's size"],
+        ),
+        (
+            "two captures for one expression",
+            "caps_both",
+            vec!["jaw_open.obj", "jaw_open.npy", "two captures"],
+        ),
         (
             "wrong vertex count",
             "caps_wrongv",
@@ -644,6 +719,41 @@ fn bad_geometry() {
             needles,
         ));
     }
+    let huge = fx.p("huge.npy");
+    cases.push(case(
+        "track: a finite but absurd coordinate",
+        &[
+            "track",
+            "--rig",
+            &rig,
+            "--frames",
+            &huge,
+            "-o",
+            "{out}/c.csv",
+        ],
+        &[&rig, &huge],
+        "c.csv",
+        &["huge.npy", "frame 1", "1e300"],
+    ));
+    let bounds = fx.p("set_bounds.toml");
+    let caps = fx.p("perf/captures");
+    cases.push(case(
+        "calibrate: an expression strength outside the control's bounds",
+        &[
+            "calibrate",
+            "--rig",
+            &rig,
+            "--captures",
+            &caps,
+            "--expressions",
+            &bounds,
+            "-o",
+            "{out}/cal.rig",
+        ],
+        &[&rig, &caps, &bounds],
+        "cal.rig",
+        &["set_bounds.toml", "jaw_open", "jawOpen", "7.5", "bounds"],
+    ));
     let folders = [
         ("topology mismatch", "topo", vec!["jawOpen.obj", "face"]),
         ("wrong vertex count", "vcount", vec!["jawOpen.obj", "3"]),
@@ -819,6 +929,27 @@ fn bad_control_tables() {
             needles,
         ));
     }
+    // eval matches rows by frame number: frames in only one table, a frame number twice.
+    let (shifted, twice) = (fx.p("ctl_shifted.csv"), fx.p("ctl_twice.csv"));
+    cases.push(case(
+        "eval: frames in only one of the tables",
+        &["eval", "--controls", &ctl, "--truth", &shifted],
+        &[&ctl, &shifted],
+        "",
+        &[
+            "ctl.csv",
+            "ctl_shifted.csv",
+            "frames only in",
+            "100, 101, 102",
+        ],
+    ));
+    cases.push(case(
+        "eval: a frame number twice",
+        &["eval", "--controls", &twice, "--truth", &ctl],
+        &[&ctl, &twice],
+        "",
+        &["ctl_twice.csv", "frame 0 appears twice"],
+    ));
     run_matrix(cases);
 }
 
@@ -1089,6 +1220,182 @@ fn unwritable_outputs() {
             &[&rig, &rom3, &ctl],
             "",
             &["input"],
+        ));
+    }
+    // One rule for every output: files inside input folders, --expressions, --config, the
+    // other outputs, the checkpoint, a report folder that is a file (refused before -o is
+    // written), an input inside an output folder.
+    let neutral = fx.p("perf/captures/neutral.obj");
+    let new_in_caps = format!("{caps}/new.rig");
+    let cfg = fx.p("empty.toml");
+    let afile = fx.p("afile");
+    let okobj = fx.p("okobj");
+    let okobj_out = format!("{okobj}/r.rig");
+    let calib = |o: &str| -> Vec<String> {
+        [
+            "calibrate",
+            "--rig",
+            &rig,
+            "--captures",
+            &caps,
+            "--expressions",
+            &set,
+            "-o",
+            o,
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let mut clash: Vec<(&str, Vec<String>, Vec<&str>)> = vec![
+        (
+            "calibrate: -o is a capture inside the captures folder",
+            calib(&neutral),
+            vec!["neutral.obj", "--captures"],
+        ),
+        (
+            "calibrate: -o is a new file inside the captures folder",
+            calib(&new_in_caps),
+            vec!["new.rig", "inside the input folder"],
+        ),
+        (
+            "calibrate: -o is the expression set",
+            calib(&set),
+            vec!["expressions.toml", "--expressions"],
+        ),
+        (
+            "calibrate: --report is a regular file",
+            [
+                calib("{out}/cal.rig"),
+                vec!["--report".into(), afile.clone()],
+            ]
+            .concat(),
+            vec!["afile", "not a directory"],
+        ),
+        (
+            "track: -o and --npy are the same file",
+            strs(&[
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.csv",
+                "--npy",
+                "{out}/c.csv",
+            ]),
+            vec!["c.csv", "--npy", "-o"],
+        ),
+        (
+            "track: --glb is the rig",
+            strs(&[
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.csv",
+                "--glb",
+                &rig,
+            ]),
+            vec!["demo.rig", "--glb", "--rig"],
+        ),
+        (
+            "track: --report is a regular file",
+            strs(&[
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.csv",
+                "--report",
+                &afile,
+            ]),
+            vec!["afile"],
+        ),
+        (
+            "finetune: -o inside the captures folder",
+            strs(&[
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "-o",
+                &new_in_caps,
+                "--iterations",
+                "1",
+            ]),
+            vec!["new.rig", "--captures"],
+        ),
+        (
+            "finetune: -o is the --config file",
+            strs(&[
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "--config",
+                &cfg,
+                "-o",
+                &cfg,
+            ]),
+            vec!["empty.toml", "--config"],
+        ),
+        (
+            "eval: --report is a regular file",
+            strs(&[
+                "eval",
+                "--controls",
+                &ctl,
+                "--truth",
+                &ctl,
+                "--report",
+                &afile,
+            ]),
+            vec!["afile"],
+        ),
+        (
+            "rig import: -o inside the OBJ folder",
+            strs(&["rig", "import", &okobj, "-o", &okobj_out]),
+            vec!["r.rig", "okobj"],
+        ),
+    ];
+    let in_out_dir = fx.p("clash_dir");
+    std::fs::create_dir_all(&in_out_dir).unwrap();
+    let rig_in_dir = format!("{in_out_dir}/in.rig");
+    std::fs::copy(&rig, &rig_in_dir).unwrap();
+    clash.push((
+        "synth performer: the rig inside the output folder",
+        strs(&[
+            "synth",
+            "performer",
+            "--rig",
+            &rig_in_dir,
+            "--seed",
+            "1",
+            "-o",
+            &in_out_dir,
+        ]),
+        vec!["in.rig", "clash_dir"],
+    ));
+    for (name, args, needles) in &clash {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        cases.push(case(
+            name,
+            &args,
+            &[&rig, &caps, &set, &cfg, &afile, &okobj, &in_out_dir],
+            "",
+            needles,
         ));
     }
     run_matrix(cases);

@@ -58,10 +58,14 @@ pub struct TrackArgs {
 
 /// Runs `facecal track`.
 pub fn run(a: TrackArgs) -> anyhow::Result<()> {
-    io::refuse_overwrite_input(&a.output, &[&a.rig, &a.frames])?;
-    for p in a.npy.iter().chain(&a.glb) {
-        io::refuse_overwrite_input(p, &[&a.rig, &a.frames])?;
-    }
+    io::OutputPlan::new()
+        .input("--rig", &a.rig)
+        .input("--frames", &a.frames)
+        .output("-o", &a.output)
+        .output_opt("--npy", a.npy.as_ref())
+        .output_opt("--glb", a.glb.as_ref())
+        .report(a.report.as_ref(), &[])
+        .check()?;
     if let Some(g) = &a.glb {
         if !matches!(io::extension(g).as_str(), "glb" | "gltf") {
             anyhow::bail!("--glb {}: expected a .glb or .gltf file", g.display());
@@ -86,6 +90,16 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
                 rig.n_points()
             )
         })?;
+    let rest0 = rig.rest(&theta);
+    for (i, f) in frames.iter().enumerate() {
+        io::check_magnitude(&a.frames, &format!("frame {i}"), f, &rest0)?;
+    }
+    if frames.is_empty() {
+        anyhow::bail!(
+            "{}: holds 0 frames; expected at least one frame to track",
+            a.frames.display()
+        );
+    }
     let tracker = crate::tracker::tracker_from_spec(&a.tracker)?;
     let align_points = if a.align {
         let set = crate::expressions::ResolvedSet {
@@ -114,7 +128,7 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
     drop(bar);
     // Frames of another rig (or in other units / another frame) with the same vertex count
     // cannot be told from the header: flag a residual that is a sizeable part of the face.
-    let rest = rig.rest(&theta);
+    let rest = &rest0;
     let size = (0..3)
         .map(|d| {
             let it = rest.iter().skip(d).step_by(3);
