@@ -153,6 +153,8 @@ fn fixtures() -> &'static Fx {
         fx.write("empty.rig", b"");
         fx.write("empty.obj", b"");
         fx.write("empty.toml", b"");
+        fx.write("neg_lr.toml", b"lr = -1.0\n");
+        fx.write("typo.toml", b"[stage1]\ngama1 = 3.0\n");
         fx.write("garbage.rig", b"this is not a rig file at all\n");
         let rig = fx.read("demo.rig");
         fx.write("truncated.rig", &rig[..rig.len() * 2 / 3]);
@@ -1350,6 +1352,40 @@ fn unwritable_outputs() {
                 &cfg,
             ]),
             vec!["empty.toml", "--config"],
+        ),
+        (
+            "finetune: --config with a negative learning rate",
+            strs(&[
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "--config",
+                &fx.p("neg_lr.toml"),
+                "-o",
+                &fx.p("cfg_out.rig"),
+            ]),
+            vec!["`lr`", "-1"],
+        ),
+        (
+            "finetune: --config with a misspelt key",
+            strs(&[
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "--config",
+                &fx.p("typo.toml"),
+                "-o",
+                &fx.p("cfg_out.rig"),
+            ]),
+            vec!["typo.toml:2", "gama1"],
         ),
         (
             "eval: --report is a regular file",

@@ -167,10 +167,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         CalibrateOptions::for_framework(framework)
     };
     if let Some(cfg) = &a.config {
-        let text = std::fs::read_to_string(cfg)
-            .with_context(|| format!("{}: cannot read", cfg.display()))?;
-        opts = toml::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("{}: {}", cfg.display(), e.message()))?;
+        opts = super::config_over(&opts, cfg)?;
     }
     opts.augment |= a.augment;
     opts.mask_mistakes |= a.mask_mistakes;

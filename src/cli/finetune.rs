@@ -79,10 +79,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     super::warn_rig_issues(&a.rig, rig, rig.params());
     let mut opts = FinetuneOptions::for_framework(rig.framework());
     if let Some(cfg) = &a.config {
-        let text = std::fs::read_to_string(cfg)
-            .with_context(|| format!("{}: cannot read", cfg.display()))?;
-        opts = toml::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("{}: {}", cfg.display(), e.message()))?;
+        opts = super::config_over(&opts, cfg)?;
     }
     opts.stages = a.stages.clone();
     if let Some(d) = &a.dvhat {
@@ -98,6 +95,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     if let Some(n) = a.iterations {
         opts = opts.with_iterations(n);
     }
+    opts.validate()?;
     let set_file = ExpressionSet::load(&a.expressions)?;
     let set = set_file.resolve(rig)?;
     let theta_r = rig.params().to_vec();

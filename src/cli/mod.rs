@@ -111,3 +111,110 @@ pub(crate) fn add_report(
     }
     Ok(())
 }
+
+/// Options from a TOML config file (`--config FILE`) laid over the rig framework's preset:
+/// every key of the file replaces the preset's value (tables merge key by key), every key it
+/// leaves out keeps the preset's value — a partial config for a joint rig keeps the joint
+/// rig's learning rate. Unknown keys and wrong types are errors naming the file and line.
+pub(crate) fn config_over<T>(preset: &T, path: &std::path::Path) -> anyhow::Result<T>
+where
+    T: serde::Serialize + serde::de::DeserializeOwned,
+{
+    use anyhow::Context;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let line_of = |offset: usize| text[..offset.min(text.len())].matches('\n').count() + 1;
+    let user: toml::Table = text.parse().map_err(|e: toml::de::Error| {
+        let at = e
+            .span()
+            .map_or(String::new(), |s| format!(":{}", line_of(s.start)));
+        anyhow::anyhow!("{}{at}: {}", path.display(), e.message().trim())
+    })?;
+    let mut base = toml::Table::try_from(preset)
+        .map_err(|e| anyhow::anyhow!("the preset options are not TOML: {e}"))?;
+    fn merge(base: &mut toml::Table, over: toml::Table) {
+        for (k, v) in over {
+            match (base.get_mut(&k), v) {
+                (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+                (_, v) => {
+                    base.insert(k, v);
+                }
+            }
+        }
+    }
+    merge(&mut base, user);
+    // Parsed from text so that an error has a position: the merged line names the key,
+    // which is then found in the file.
+    let merged = toml::to_string(&base)
+        .map_err(|e| anyhow::anyhow!("the merged options are not TOML: {e}"))?;
+    toml::from_str(&merged).map_err(|e: toml::de::Error| {
+        let msg = e.message().trim().to_string();
+        let key = e
+            .span()
+            .and_then(|s| merged[..s.start.min(merged.len())].lines().last())
+            .and_then(|l| l.split('=').next())
+            .map(|k| k.trim().to_string())
+            .filter(|k| !k.is_empty() && !k.starts_with('['))
+            .or_else(|| msg.split('`').nth(1).map(str::to_string))
+            .unwrap_or_default();
+        let mut offset = 0;
+        let mut at = String::new();
+        for l in text.split_inclusive('\n') {
+            let t = l.trim_start();
+            if !key.is_empty()
+                && t.starts_with(&key)
+                && t[key.len()..].trim_start().starts_with('=')
+            {
+                at = format!(":{}", line_of(offset));
+                break;
+            }
+            offset += l.len();
+        }
+        anyhow::anyhow!("{}{at}: {msg}", path.display())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::config_over;
+    use crate::finetune::FinetuneOptions;
+
+    fn write(text: &str) -> tempfile::NamedTempFile {
+        let f = tempfile::NamedTempFile::new().unwrap();
+        std::fs::write(f.path(), text).unwrap();
+        f
+    }
+
+    #[test]
+    fn a_partial_config_keeps_the_framework_preset() {
+        let f = write("[stage1]\ngamma1 = 5000.0\n\n[stage4]\niters = 3\n");
+        let o = config_over(&FinetuneOptions::for_framework("joint"), f.path()).unwrap();
+        let joint = FinetuneOptions::for_framework("joint");
+        assert_eq!(o.lr, joint.lr);
+        assert_eq!(o.stage1.gamma1, 5000.0);
+        assert_eq!(o.stage1.gamma_eps, joint.stage1.gamma_eps);
+        assert_eq!(o.stage1.iters, joint.stage1.iters);
+        assert_eq!(o.stage4.iters, 3);
+        assert_eq!(o.stage4.gamma_eps, joint.stage4.gamma_eps);
+        assert_ne!(o.lr, FinetuneOptions::default().lr);
+    }
+
+    #[test]
+    fn config_errors_name_the_file_and_line() {
+        let f = write("lr = 0.5\n\n[stage1]\ngama1 = 3.0\n");
+        let e = config_over(&FinetuneOptions::for_framework("joint"), f.path())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(&format!("{}:4", f.path().display())), "{e}");
+        assert!(e.contains("gama1"), "{e}");
+        let f = write("lr = -0.1\n");
+        let o = config_over(&FinetuneOptions::default(), f.path()).unwrap();
+        let e = o.validate().unwrap_err().to_string();
+        assert!(e.contains("`lr`") && e.contains("-0.1"), "{e}");
+        let f = write("lr = \"fast\"\n");
+        let e = config_over(&FinetuneOptions::default(), f.path())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(":1"), "{e}");
+    }
+}

@@ -120,6 +120,46 @@ impl FinetuneOptions {
             dvhat: None,
         }
     }
+    /// Checks every value's range; the error names the field (e.g. `stage1.gamma_eps`).
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &str, v: f64, want: &str| {
+            Err(Error::invalid(format!(
+                "fine-tuning option `{field}` = {v}: expected {want}"
+            )))
+        };
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad("lr", self.lr, "a finite learning rate > 0");
+        }
+        for (name, st) in [
+            ("stage1", &self.stage1),
+            ("stage23", &self.stage23),
+            ("stage4", &self.stage4),
+        ] {
+            for (f, v) in [
+                ("gamma1", st.gamma1),
+                ("gamma2", st.gamma2),
+                ("gamma_eps", st.gamma_eps),
+            ] {
+                if !(v.is_finite() && v >= 0.0) {
+                    return bad(&format!("{name}.{f}"), v, "a finite weight ≥ 0");
+                }
+            }
+        }
+        if let Some(&s) = self.stages.iter().find(|s| !(1..=4).contains(*s)) {
+            return bad("stages", s as f64, "stages among 1, 2, 3, 4");
+        }
+        if !(self.spurious_threshold.is_finite() && self.spurious_threshold >= 0.0) {
+            return bad(
+                "spurious_threshold",
+                self.spurious_threshold,
+                "a finite control value ≥ 0",
+            );
+        }
+        if let Some(x) = self.noise.filter(|x| !(x.is_finite() && *x >= 0.0)) {
+            return bad("noise", x, "a finite standard deviation ≥ 0");
+        }
+        Ok(())
+    }
     /// Overrides every stage's iteration count.
     pub fn with_iterations(mut self, n: usize) -> Self {
         self.stage1.iters = n;
@@ -618,6 +658,7 @@ pub fn finetune_with(
     opts: &FinetuneOptions,
     ctl: &RunControl,
 ) -> Result<(Vec<f64>, FinetuneReport)> {
+    opts.validate()?;
     if let Some(r) = &ctl.resume {
         if r.theta_t.len() != theta_r.len() {
             return Err(Error::shape(
