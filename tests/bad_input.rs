@@ -155,6 +155,7 @@ fn fixtures() -> &'static Fx {
         fx.write("empty.toml", b"");
         fx.write("neg_lr.toml", b"lr = -1.0\n");
         fx.write("typo.toml", b"[stage1]\ngama1 = 3.0\n");
+        fx.write("bad_floor.toml", b"[prior]\nmagnitude_floor = 0.0\n");
         fx.write("garbage.rig", b"this is not a rig file at all\n");
         let rig = fx.read("demo.rig");
         fx.write("truncated.rig", &rig[..rig.len() * 2 / 3]);
@@ -1352,6 +1353,23 @@ fn unwritable_outputs() {
                 &cfg,
             ]),
             vec!["empty.toml", "--config"],
+        ),
+        (
+            "calibrate: --config with a zero magnitude floor",
+            strs(&[
+                "calibrate",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "--config",
+                &fx.p("bad_floor.toml"),
+                "-o",
+                &fx.p("cfg_out.rig"),
+            ]),
+            vec!["`prior.magnitude_floor`", "> 0"],
         ),
         (
             "finetune: --config with a negative learning rate",

@@ -83,6 +83,32 @@ impl Default for CalibrateOptions {
 }
 
 impl CalibrateOptions {
+    /// Checks every value's range; the error names the field (e.g. `prior.magnitude_floor`).
+    pub fn validate(&self) -> Result<()> {
+        let weight = |field: &str, v: f64, positive: bool| -> Result<()> {
+            if v.is_finite() && (v > 0.0 || (!positive && v == 0.0)) {
+                Ok(())
+            } else {
+                Err(Error::invalid(format!(
+                    "calibration option `{field}` = {v}: expected a finite value {}",
+                    if positive { "> 0" } else { "≥ 0" }
+                )))
+            }
+        };
+        weight("data_weight", self.data_weight, true)?;
+        weight("reg_weight", self.reg_weight, false)?;
+        weight("spurious_threshold", self.spurious_threshold, false)?;
+        weight("lbfgs_grad_tol", self.lbfgs_grad_tol, false)?;
+        weight("prior.magnitude_weight", self.prior.magnitude_weight, false)?;
+        weight("prior.magnitude_floor", self.prior.magnitude_floor, true)?;
+        if let PriorWeight::Fixed(l) = self.prior.weight {
+            weight("prior.weight", l, false)?;
+        }
+        if let Some(x) = self.noise {
+            weight("noise", x, false)?;
+        }
+        Ok(())
+    }
     /// The naive calibration the paper warns against: no masks, no augmentation, and the
     /// template's neutral kept (so the identity change is baked into every delta).
     pub fn naive() -> Self {
@@ -284,6 +310,7 @@ pub fn calibrate(
     captures: &[Vec<f64>],
     opts: &CalibrateOptions,
 ) -> Result<CalibrationReport> {
+    opts.validate()?;
     let ne = set.expressions.len();
     if captures.len() != ne {
         return Err(Error::shape(

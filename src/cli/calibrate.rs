@@ -180,6 +180,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         }
         opts.noise = Some(x);
     }
+    opts.validate()?;
     let set = ExpressionSet::load(&a.expressions)?.resolve(file.rig.as_rig())?;
     let bar = super::progress::steps("calibration", a.json);
     bar.set_message(format!(
