@@ -1250,6 +1250,27 @@ fn unwritable_outputs() {
         .map(|s| s.to_string())
         .collect()
     };
+    // `command` with `--config FILE` (a fixture) and a fresh output.
+    let with_config = |command: &str, file: &str| -> Vec<String> {
+        let cfg = fx.p(file);
+        let out = fx.p("cfg_out.rig");
+        [
+            command,
+            "--rig",
+            &rig,
+            "--captures",
+            &caps,
+            "--expressions",
+            &set,
+            "--config",
+            &cfg,
+            "-o",
+            &out,
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
     let mut clash: Vec<(&str, Vec<String>, Vec<&str>)> = vec![
         (
             "calibrate: -o is a capture inside the captures folder",
@@ -1356,53 +1377,17 @@ fn unwritable_outputs() {
         ),
         (
             "calibrate: --config with a zero magnitude floor",
-            strs(&[
-                "calibrate",
-                "--rig",
-                &rig,
-                "--captures",
-                &caps,
-                "--expressions",
-                &set,
-                "--config",
-                &fx.p("bad_floor.toml"),
-                "-o",
-                &fx.p("cfg_out.rig"),
-            ]),
+            with_config("calibrate", "bad_floor.toml"),
             vec!["`prior.magnitude_floor`", "> 0"],
         ),
         (
             "finetune: --config with a negative learning rate",
-            strs(&[
-                "finetune",
-                "--rig",
-                &rig,
-                "--captures",
-                &caps,
-                "--expressions",
-                &set,
-                "--config",
-                &fx.p("neg_lr.toml"),
-                "-o",
-                &fx.p("cfg_out.rig"),
-            ]),
+            with_config("finetune", "neg_lr.toml"),
             vec!["`lr`", "-1"],
         ),
         (
             "finetune: --config with a misspelt key",
-            strs(&[
-                "finetune",
-                "--rig",
-                &rig,
-                "--captures",
-                &caps,
-                "--expressions",
-                &set,
-                "--config",
-                &fx.p("typo.toml"),
-                "-o",
-                &fx.p("cfg_out.rig"),
-            ]),
+            with_config("finetune", "typo.toml"),
             vec!["typo.toml:2", "gama1"],
         ),
         (

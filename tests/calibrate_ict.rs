@@ -11,30 +11,9 @@ use facecal::rig::Rig;
 use facecal::synth::{self, Performer, SynthOptions};
 use facecal::tracker::bounded::BoundedTracker;
 use facecal::tracker::{TrackRequest, Tracker};
-use std::io::Write;
-use std::path::PathBuf;
 
-fn ict_dir() -> Option<PathBuf> {
-    let dir = std::env::var_os("FACECAL_ICT_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ict-facekit")
-        });
-    if dir.join("generic_neutral_mesh.obj").is_file() {
-        return Some(dir);
-    }
-    assert!(
-        std::env::var("FACECAL_REQUIRE_DATA").as_deref() != Ok("1"),
-        "ICT data not found at {} and FACECAL_REQUIRE_DATA=1",
-        dir.display()
-    );
-    let _ = writeln!(
-        std::io::stderr(),
-        "SKIPPED: ICT data not found at {}",
-        dir.display()
-    );
-    None
-}
+mod common;
+use common::ict_dir;
 
 #[test]
 fn ict_calibration() {

@@ -6,30 +6,9 @@ use facecal::fit::{fit_neutral, Warp};
 use facecal::io::{self, AnyRig, ImportOptions};
 use facecal::rig::Rig;
 use std::io::Write;
-use std::path::PathBuf;
 
-fn ict_dir() -> Option<PathBuf> {
-    let dir = std::env::var_os("FACECAL_ICT_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ict-facekit")
-        });
-    if dir.join("generic_neutral_mesh.obj").is_file() && dir.join("identity003.obj").is_file() {
-        return Some(dir);
-    }
-    if std::env::var("FACECAL_REQUIRE_DATA").as_deref() == Ok("1") {
-        panic!(
-            "ICT data not found at {} and FACECAL_REQUIRE_DATA=1",
-            dir.display()
-        );
-    }
-    let _ = writeln!(
-        std::io::stderr(),
-        "SKIPPED: ICT data not found at {}",
-        dir.display()
-    );
-    None
-}
+mod common;
+use common::ict_dir;
 
 #[test]
 fn ict_identity_fit_plain_and_rbf() {

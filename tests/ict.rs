@@ -5,33 +5,11 @@
 use facecal::io::{self, ImportOptions, RigFile, RigMeta};
 use facecal::rig::{BlendshapeRig, Rig};
 use rayon::prelude::*;
-use std::io::Write;
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-fn ict_dir() -> Option<PathBuf> {
-    let dir = std::env::var_os("FACECAL_ICT_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ict-facekit")
-        });
-    if dir.join("generic_neutral_mesh.obj").is_file() {
-        return Some(dir);
-    }
-    if std::env::var("FACECAL_REQUIRE_DATA").as_deref() == Ok("1") {
-        panic!(
-            "ICT data not found at {} and FACECAL_REQUIRE_DATA=1",
-            dir.display()
-        );
-    }
-    // Written to the real stderr (not the test harness's captured eprintln) so it is visible.
-    let _ = writeln!(
-        std::io::stderr(),
-        "SKIPPED: ICT data not found at {}",
-        dir.display()
-    );
-    None
-}
+mod common;
+use common::ict_dir;
 
 /// The rig, imported once per test binary.
 fn ict() -> Option<&'static (PathBuf, BlendshapeRig)> {

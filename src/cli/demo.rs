@@ -158,17 +158,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     if let Some(ft) = &t.finetune {
         println!("\nfine-tuning, Simon-Says control error (L2 over expressions) per stage:");
         for s in &ft.stages {
-            println!(
-                "  stage {}: {:.4} → {:.4}{}",
-                s.stage,
-                s.before.total(),
-                s.after.total(),
-                if s.reverted {
-                    " (no gain: kept the previous θ_T)"
-                } else {
-                    ""
-                }
-            );
+            println!("  stage {}: {}", s.stage, s.change());
         }
     }
     for (k, v) in &t.seconds {

@@ -214,17 +214,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
             a.tracker
         );
         for s in &report.stages {
-            println!(
-                "stage {}: Simon-Says control error {:.4} → {:.4}{}",
-                s.stage,
-                s.before.total(),
-                s.after.total(),
-                if s.reverted {
-                    " (no gain: kept the previous θ_T)"
-                } else {
-                    ""
-                }
-            );
+            println!("stage {}: Simon-Says control error {}", s.stage, s.change());
         }
         println!(
             "wrote {} (θ_T stored as its tracking parameters)",

@@ -59,10 +59,16 @@ pub fn plain() -> bool {
 /// A progress bar of `len` steps on stderr with an `indicatif` template; hidden when `quiet`
 /// (`--json`), in plain-log mode, and (by indicatif) when stderr is not a terminal.
 pub fn bar(len: u64, template: &str, quiet: bool) -> ProgressBar {
+    drawn(Some(len), template, quiet)
+}
+
+/// A bar (`len` steps) or a spinner (None) with `template`, ticking; hidden when `quiet` or
+/// in plain-log mode.
+fn drawn(len: Option<u64>, template: &str, quiet: bool) -> ProgressBar {
     if quiet || plain() {
         return ProgressBar::hidden();
     }
-    let bar = ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr());
+    let bar = ProgressBar::with_draw_target(len, ProgressDrawTarget::stderr());
     bar.set_style(
         ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
@@ -89,17 +95,7 @@ impl Drop for Cleared {
 /// A spinner that shows the library's steps as they come (`what` until the first), with the
 /// elapsed time; cleared when dropped. Messages name their step ("calibration: …").
 pub fn steps(what: &str, quiet: bool) -> Cleared {
-    let bar = if quiet || plain() {
-        ProgressBar::hidden()
-    } else {
-        let s = ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr());
-        s.set_style(
-            ProgressStyle::with_template("{spinner} {msg} ({elapsed})")
-                .unwrap_or_else(|_| ProgressStyle::default_spinner()),
-        );
-        s.enable_steady_tick(std::time::Duration::from_millis(250));
-        s
-    };
+    let bar = drawn(None, "{spinner} {msg} ({elapsed})", quiet);
     bar.set_message(what.to_string());
     follow_steps(&bar);
     Cleared(bar)
@@ -112,15 +108,19 @@ pub fn follow_steps(bar: &ProgressBar) {
     }
 }
 
-/// Prints a line on stderr without garbling the current bar.
-pub fn eprint_line(line: &str) {
-    let write = || {
-        let _ = writeln!(std::io::stderr(), "{line}");
-    };
+/// Runs `write` (a write to stderr) with the current bar, if drawn, taken off the screen.
+fn with_bar_suspended(write: impl FnOnce()) {
     match current() {
         Some(b) if !b.is_hidden() && !b.is_finished() => b.suspend(write),
         _ => write(),
     }
+}
+
+/// Prints a line on stderr without garbling the current bar.
+pub fn eprint_line(line: &str) {
+    with_bar_suspended(|| {
+        let _ = writeln!(std::io::stderr(), "{line}");
+    });
 }
 
 /// A log line, written to stderr in one piece with the current bar suspended.
@@ -138,13 +138,9 @@ impl Write for BarAwareStderr {
 
 impl Drop for BarAwareStderr {
     fn drop(&mut self) {
-        let write = || {
+        with_bar_suspended(|| {
             let _ = std::io::stderr().write_all(&self.0);
-        };
-        match current() {
-            Some(b) if !b.is_hidden() && !b.is_finished() => b.suspend(write),
-            _ => write(),
-        }
+        });
     }
 }
 

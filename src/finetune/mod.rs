@@ -209,6 +209,22 @@ pub struct StageReport {
     pub reverted: bool,
 }
 
+impl StageReport {
+    /// "before → after" of the Simon-Says control error, with "(no gain: …)" when reverted.
+    pub fn change(&self) -> String {
+        format!(
+            "{:.4} → {:.4}{}",
+            self.before.total(),
+            self.after.total(),
+            if self.reverted {
+                " (no gain: kept the previous θ_T)"
+            } else {
+                ""
+            }
+        )
+    }
+}
+
 /// Where a fine-tuning run stands (stored with a checkpoint's θ_T).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct CheckpointInfo {
@@ -888,13 +904,7 @@ pub fn finetune_with(
             after = before.clone();
         }
         let iteration = loss.len();
-        tracing::info!(
-            "fine-tuning: stage {s} done after {iteration} steps, Simon-Says control error {:.4} → {:.4}{}",
-            before.total(),
-            after.total(),
-            if reverted { " (no gain: kept the previous θ_T)" } else { "" }
-        );
-        stages.push(StageReport {
+        let report = StageReport {
             reverted,
             stage: s,
             before,
@@ -904,7 +914,12 @@ pub fn finetune_with(
                 .iter()
                 .map(|&j| rig.control_names()[j].clone())
                 .collect(),
-        });
+        };
+        tracing::info!(
+            "fine-tuning: stage {s} done after {iteration} steps, Simon-Says control error {}",
+            report.change()
+        );
+        stages.push(report);
         if stopped {
             interrupted = Some(CheckpointInfo {
                 completed_stages: completed.clone(),

@@ -355,38 +355,35 @@ fn check_writable(path: &Path, kind: OutputKind) -> Result<()> {
     }
 }
 
+/// `path` as (parent, file name), an empty parent read as ".".
+fn split_path(path: &Path) -> Option<(&Path, &std::ffi::OsStr)> {
+    let name = path.file_name()?;
+    let parent = path.parent()?;
+    Some((
+        if parent.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            parent
+        },
+        name,
+    ))
+}
+
 /// Where a rename onto `path` writes: its canonical parent plus its file name (a link named
 /// `path` is replaced, not followed).
 fn place(path: &Path) -> PathBuf {
-    match (path.parent(), path.file_name()) {
-        (Some(parent), Some(name)) => {
-            let parent = if parent.as_os_str().is_empty() {
-                Path::new(".")
-            } else {
-                parent
-            };
-            resolve(parent).join(name)
-        }
-        _ => resolve(path),
+    match split_path(path) {
+        Some((parent, name)) => resolve(parent).join(name),
+        None => resolve(path),
     }
 }
 
 /// `path` made absolute and normalised as far as it exists (the missing tail is appended).
 fn resolve(path: &Path) -> PathBuf {
-    if let Ok(p) = fs::canonicalize(path) {
-        return p;
-    }
-    match (path.parent(), path.file_name()) {
-        (Some(parent), Some(name)) => {
-            let parent = if parent.as_os_str().is_empty() {
-                Path::new(".")
-            } else {
-                parent
-            };
-            resolve(parent).join(name)
-        }
-        _ => path.to_path_buf(),
-    }
+    fs::canonicalize(path).unwrap_or_else(|_| match split_path(path) {
+        Some((parent, name)) => resolve(parent).join(name),
+        None => path.to_path_buf(),
+    })
 }
 
 /// How far beyond the rig a coordinate may lie: [`check_magnitude`] rejects coordinates more

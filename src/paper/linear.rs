@@ -802,26 +802,15 @@ fn gamma1_problem(tracker: &dyn Tracker) -> Problem<'_> {
     }
 }
 
-/// Median of each column of L_Δ samples.
+/// Median of each column of L_Δ samples ([`median`]).
 fn median_columns(samples: &[Vec<f64>]) -> Vec<f64> {
     let k = samples.first().map_or(0, |s| s.len());
     (0..k)
-        .map(|j| {
-            let mut col: Vec<f64> = samples
-                .iter()
-                .map(|s| s[j])
-                .filter(|x| x.is_finite())
-                .collect();
-            col.sort_by(f64::total_cmp);
-            if col.is_empty() {
-                f64::NAN
-            } else {
-                col[col.len() / 2]
-            }
-        })
+        .map(|j| median(samples.iter().map(|s| s[j]).collect()))
         .collect()
 }
 
+/// The upper median of the finite values (NaN when there are none).
 fn median(mut v: Vec<f64>) -> f64 {
     v.retain(|x| x.is_finite());
     v.sort_by(f64::total_cmp);

@@ -700,7 +700,7 @@ enum FixedCurvature {
     /// DOF output: JᵀJ (PSD × PSD).
     Dofs(Mat<f64>),
     /// Skinned output: [`skin_moments`].
-    Skinned(Vec<(u32, u32, [f64; 16])>),
+    Skinned(SkinMoments),
 }
 
 impl super::FixedRig for FixedJoint<'_> {
@@ -727,7 +727,7 @@ impl super::FixedRig for FixedJoint<'_> {
 /// pair of joints k ≤ l that share a vertex, sorted by (k, l): with them the Gauss-Newton
 /// matrix of the skinned mesh needs no pass over the vertices ([`JointRig::skinned_gauss_newton`]).
 /// They depend on the rest mesh and the weights only, not on θ or c.
-fn skin_moments(skin: &Skin) -> Vec<(u32, u32, [f64; 16])> {
+fn skin_moments(skin: &Skin, n_joints: usize) -> SkinMoments {
     let mut map: std::collections::BTreeMap<(u32, u32), [f64; 16]> = Default::default();
     for (v, inf) in skin.influences.iter().enumerate() {
         let x = [
@@ -751,7 +751,23 @@ fn skin_moments(skin: &Skin) -> Vec<(u32, u32, [f64; 16])> {
             }
         }
     }
-    map.into_iter().map(|((k, l), m)| (k, l, m)).collect()
+    let pairs: Vec<(u32, u32, [f64; 16])> = map.into_iter().map(|((k, l), m)| (k, l, m)).collect();
+    // Per joint l, the moments that multiply its block: (k, pair, transposed) for the rows
+    // of k (M_kl as stored when k ≤ l, M_lkᵀ otherwise).
+    let mut adj: Vec<Vec<(usize, usize, bool)>> = vec![Vec::new(); n_joints];
+    for (p, &(k, l, _)) in pairs.iter().enumerate() {
+        adj[l as usize].push((k as usize, p, false));
+        if k != l {
+            adj[k as usize].push((l as usize, p, true));
+        }
+    }
+    SkinMoments { pairs, adj }
+}
+
+/// [`skin_moments`]: the pairs (k ≤ l, M_kl) and, per joint, where its block enters.
+struct SkinMoments {
+    pairs: Vec<(u32, u32, [f64; 16])>,
+    adj: Vec<Vec<(usize, usize, bool)>>,
 }
 
 impl JointRig {
@@ -762,26 +778,13 @@ impl JointRig {
     /// skinning's moments M_kl ([`skin_moments`]): O(pairs·n + J·n²) instead of O(V·n²).
     /// Columns are independent and the products have fixed shapes, so the result does not
     /// depend on the thread count.
-    fn skinned_gauss_newton(
-        &self,
-        c: &[f64],
-        theta: &[f64],
-        moments: &[(u32, u32, [f64; 16])],
-    ) -> Mat<f64> {
+    fn skinned_gauss_newton(&self, c: &[f64], theta: &[f64], moments: &SkinMoments) -> Mat<f64> {
         let n = self.names.len();
         let mq = self.q_rest.len();
         let nj = self.n_joints();
         let q = self.dofs(c, theta);
         let aff = self.joint_affines(&q, true);
         let dq = self.dq_dc(c, theta);
-        // Per joint l, the moments that multiply its block: (k, M_kl or M_lkᵀ) for the rows of k.
-        let mut adj: Vec<Vec<(usize, usize, bool)>> = vec![Vec::new(); nj];
-        for (p, &(k, l, _)) in moments.iter().enumerate() {
-            adj[l as usize].push((k as usize, p, false));
-            if k != l {
-                adj[k as usize].push((l as usize, p, true));
-            }
-        }
         // Per control, the joints it moves.
         let moved: Vec<Vec<usize>> = (0..n)
             .map(|j| {
@@ -816,8 +819,8 @@ impl JointRig {
                     let mut mb = vec![0.0; 4 * nj];
                     for &l in &moved[j] {
                         let bl = &b[4 * l..4 * l + 4];
-                        for &(k, p, transposed) in &adj[l] {
-                            let m = &moments[p].2;
+                        for &(k, p, transposed) in &moments.adj[l] {
+                            let m = &moments.pairs[p].2;
                             for i in 0..4 {
                                 let mut v = 0.0;
                                 for e in 0..4 {
@@ -1054,7 +1057,9 @@ impl Rig for JointRig {
                 super::basis_gauss_newton(&self.jtj(theta), &self.psd_jacobian(c), self.names.len())
             }
             JointOutput::Vertices => match &self.skin {
-                Some(skin) => self.skinned_gauss_newton(c, theta, &skin_moments(skin)),
+                Some(skin) => {
+                    self.skinned_gauss_newton(c, theta, &skin_moments(skin, self.n_joints()))
+                }
                 None => crate::linalg::gram(&self.jacobian_c(c, theta)),
             },
         }
@@ -1066,7 +1071,9 @@ impl Rig for JointRig {
     fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
         let curvature = match (&self.output, &self.skin) {
             (JointOutput::Dofs, _) => FixedCurvature::Dofs(self.jtj(theta)),
-            (JointOutput::Vertices, Some(skin)) => FixedCurvature::Skinned(skin_moments(skin)),
+            (JointOutput::Vertices, Some(skin)) => {
+                FixedCurvature::Skinned(skin_moments(skin, self.n_joints()))
+            }
             (JointOutput::Vertices, None) => return None,
         };
         Some(Box::new(FixedJoint {
