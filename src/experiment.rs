@@ -1,6 +1,6 @@
 //! Controlled experiments: a synthetic performer nobody tuned to, its Simon-Says captures and
-//! held-out takes (a range of motion and speech, with the same capture noise), and the five rigs
-//! a user could track them with:
+//! held-out takes (a range of motion and speech, with the same capture noise), and the rigs
+//! a user could track them with, and two references:
 //!
 //! - `template`: the rig as shipped, with the template's neutral;
 //! - `fitted`: the template's shapes on the captured neutral (what a user gets without
@@ -9,7 +9,12 @@
 //! - `fine-tuned`: the calibrated rig with a tracking rig θ_T fine-tuned in four stages (Eq. 35);
 //! - `true`: the performer's own linear rig (θ*, the true neutral), where it exists — the
 //!   headroom; its errors come from what no rig of the framework can represent (response
-//!   curves, correctives) and from the noise of the takes.
+//!   curves, correctives) and from the noise of the takes;
+//! - `oracle`: [`synth::oracle_rig`], the performer's own geometry change for each control
+//!   alone (its mixing included) as a linear rig on the true neutral — the best a linear
+//!   tracking rig can do; a Simon-Says set whose expressions move several controls at once
+//!   (both sides of a face, four brow controls) shows only their sums, so calibration cannot
+//!   reach it in general.
 //!
 //! A [`Trial`] is one performer; [`sweep`] runs trials over rigs × noise levels × seeds and
 //! [`summarise`] reduces them to means and ratios against the fitted rig. `facecal experiment`
@@ -29,7 +34,14 @@ use crate::tracker::bounded::BoundedTracker;
 use serde::Serialize;
 
 /// The tracking rigs of a trial, in the order they are reported.
-pub const RIGS: [&str; 5] = ["template", "fitted", "calibrated", "fine-tuned", "true"];
+pub const RIGS: [&str; 6] = [
+    "template",
+    "fitted",
+    "calibrated",
+    "fine-tuned",
+    "true",
+    "oracle",
+];
 /// The held-out takes of a trial.
 pub const TAKES: [&str; 2] = ["rom", "speech"];
 /// Noise levels are given relative to a face of this size (cm): a level x on a rig whose face
@@ -306,6 +318,7 @@ pub fn run_trial(
     }
     let mut truth_rig = template.clone();
     synth::true_rig(truth_rig.as_rig_mut(), &perf)?;
+    let oracle: AnyRig = synth::oracle_rig(t_rig, &perf)?.into();
 
     progress("tracking");
     let t_params = t_rig.params().to_vec();
@@ -321,6 +334,8 @@ pub fn run_trial(
         rigs.push(("fine-tuned", cal_rig, &theta_t, &fixed_c));
     }
     rigs.push(("true", truth_rig.as_rig(), &true_params, &fixed_t));
+    let oracle_params = oracle.as_rig().params().to_vec();
+    rigs.push(("oracle", oracle.as_rig(), &oracle_params, &fixed_t));
     let mut scores = Vec::new();
     let mut runs = Vec::new();
     for (name, rig, th_t, points) in &rigs {
@@ -359,7 +374,7 @@ pub fn run_trial(
     let true_shapes = performer_shapes(t_rig, &perf, &used);
     let shape_errors = rigs
         .iter()
-        .filter(|(name, ..)| *name != "fine-tuned")
+        .filter(|(name, ..)| !matches!(*name, "fine-tuned" | "oracle"))
         .map(|(name, rig, th, _)| {
             let (relative, per) = shape_error(*rig, th, &used, &true_shapes, &face);
             ShapeError {
@@ -507,6 +522,8 @@ pub struct SweepOptions {
     pub augment: bool,
     /// Calibrate with the spurious controls' regions masked out (`calibrate --mask-mistakes`).
     pub mask_mistakes: bool,
+    /// Calibrate with the captured neutral smoothed (`calibrate --smooth-neutral`).
+    pub smooth_neutral: bool,
 }
 
 /// One cell of a sweep.
@@ -544,6 +561,7 @@ pub fn sweep(
                 let mut calibrate = CalibrateOptions::for_framework(r.rig.framework());
                 calibrate.augment = o.augment;
                 calibrate.mask_mistakes = o.mask_mistakes;
+                calibrate.prior.neutral = o.smooth_neutral;
                 let to = TrialOptions {
                     seed,
                     noise: level * size / REFERENCE_FACE_CM,

@@ -18,6 +18,7 @@ use crate::linalg;
 use crate::rig::Rig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::Serialize;
 
 /// How different the performer is from the rig.
@@ -125,7 +126,12 @@ impl Performer {
             mixing[i * n + i] = 1.0;
             for j in 0..n {
                 if i != j && regions[i] == regions[j] && rng.gen_bool(0.3) {
-                    mixing[i * n + j] = rng.gen_range(0.0..o.mixing);
+                    // (An empty range panics: no mixing is 0.)
+                    mixing[i * n + j] = if o.mixing > 0.0 {
+                        rng.gen_range(0.0..o.mixing)
+                    } else {
+                        0.0
+                    };
                 }
             }
         }
@@ -456,6 +462,39 @@ pub fn true_rig(rig: &mut dyn Rig, p: &Performer) -> Result<()> {
     rig.set_rest(&rest)
 }
 
+/// The best a linear rig can do for this performer: a blendshape rig on the performer's true
+/// neutral v*(0) whose shape j is the performer's own geometry change for control j alone,
+/// v*(e_j) − v*(0) — its same-region mixing and its scale included, its response curves and
+/// correctives not (a linear rig cannot hold them). No calibration from expressions that move
+/// several controls at once can do better than this in general: they show only the sum of
+/// their controls' shapes. The template's bounds and topology are kept. Vertex rigs only.
+pub fn oracle_rig(rig: &dyn Rig, p: &Performer) -> Result<crate::rig::BlendshapeRig> {
+    use crate::rig::blendshape::{BlendshapeRig, Shape};
+    let n = rig.n_controls();
+    if rig.output_kind() != crate::rig::OutputKind::Vertices {
+        return Err(Error::invalid(format!(
+            "the oracle rig needs vertex outputs; this {} rig has none",
+            rig.framework()
+        )));
+    }
+    let zero = vec![0.0; n];
+    let base = p.geometry(rig, &zero);
+    let shapes: Vec<Shape> = (0..n)
+        .into_par_iter()
+        .map(|j| {
+            let mut e = zero.clone();
+            e[j] = 1.0;
+            let d = linalg::sub(&p.geometry(rig, &e), &base);
+            // Points the control does not move keep exactly their value: a sparse shape.
+            Shape::from_dense(rig.control_names()[j].clone(), &d, Some(0.0))
+        })
+        .collect();
+    let mut out = BlendshapeRig::new(base, shapes)?;
+    out.set_bounds(rig.bounds().to_vec())?;
+    out.set_topology(rig.topology().cloned());
+    Ok(out)
+}
+
 /// The default expression set for a rig: `arkit` when the rig has all its controls, else
 /// `metahuman-semantic` when it has all of those, else one built from the rig's own controls
 /// ([`expressions_from_controls`]).
@@ -616,6 +655,68 @@ pub fn expressions_from_controls(rig: &dyn Rig) -> Result<crate::expressions::Ex
 mod tests {
     use super::*;
     use crate::rig::{BlendshapeRig, Shape};
+
+    /// The oracle holds each control's own geometry: with mixing, response curves and
+    /// correctives switched off the performer is linear, and the oracle reproduces it for any
+    /// controls; with mixing on, it still reproduces every single control at 1 (mixing
+    /// included) and differs from the performer's θ* rig there.
+    #[test]
+    fn the_oracle_is_the_performers_linear_rig() {
+        let demo = crate::rig::demo::demo_rig();
+        let n = demo.n_controls();
+        let linear = SynthOptions {
+            seed: 3,
+            mixing: 0.0,
+            response: 0.0,
+            correctives: 0,
+            ..Default::default()
+        };
+        let p = Performer::new(&demo, None, &linear).unwrap();
+        let o = oracle_rig(&demo, &p).unwrap();
+        assert_eq!(o.control_names(), demo.control_names());
+        assert_eq!(o.bounds(), demo.bounds());
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for _ in 0..3 {
+            let c: Vec<f64> = (0..n).map(|_| rng.gen_range(0.0..0.6)).collect();
+            let d = linalg::norm_inf(&linalg::sub(
+                &o.eval(&c, o.params()),
+                &p.geometry(&demo, &c),
+            ));
+            assert!(d < 1e-9, "linear performer: oracle off by {d}");
+        }
+        let mixed = Performer::new(
+            &demo,
+            None,
+            &SynthOptions {
+                seed: 3,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let o = oracle_rig(&demo, &mixed).unwrap();
+        let mut truth = demo.clone();
+        true_rig(&mut truth, &mixed).unwrap();
+        let (mut worst_oracle, mut worst_true) = (0.0f64, 0.0f64);
+        for j in 0..n {
+            let mut e = vec![0.0; n];
+            e[j] = 1.0;
+            let v = mixed.geometry(&demo, &e);
+            worst_oracle =
+                worst_oracle.max(linalg::norm_inf(&linalg::sub(&o.eval(&e, o.params()), &v)));
+            worst_true = worst_true.max(linalg::norm_inf(&linalg::sub(
+                &truth.eval(&e, truth.params()),
+                &v,
+            )));
+        }
+        assert!(
+            worst_oracle < 1e-9,
+            "oracle off by {worst_oracle} on a single control"
+        );
+        assert!(
+            worst_true > 1e-3,
+            "the θ* rig should miss the mixing ({worst_true})"
+        );
+    }
 
     #[test]
     fn default_sets() {

@@ -258,7 +258,7 @@ fn calibrate_reports_the_noise_and_the_prior_and_checks_its_options() {
         serde_json::from_slice(&out.stdout).unwrap()
     };
     // The default: σ estimated (the captures' noise is SynthOptions' 0.005), a prior per shape
-    // group and on the neutral.
+    // group, the neutral as captured.
     let auto = json(&run(&[]));
     let sigma = auto["noise"]["sigma"].as_f64().unwrap();
     assert!((sigma / 0.005 - 1.0).abs() < 0.1, "σ̂ = {sigma}");
@@ -268,7 +268,10 @@ fn calibrate_reports_the_noise_and_the_prior_and_checks_its_options() {
         .as_array()
         .unwrap()
         .is_empty());
-    assert!(auto["neutral_prior"]["lambda"].as_f64().unwrap() > 0.0);
+    assert!(auto["neutral_prior"].is_null());
+    // `--smooth-neutral`: the neutral gets the prior too.
+    let smoothed = json(&run(&["--smooth-neutral"]));
+    assert!(smoothed["neutral_prior"]["lambda"].as_f64().unwrap() > 0.0);
     // `--prior none`: the exact interpolating solve, which fits the captures more closely
     // (noise included).
     let none = json(&run(&["--prior", "none"]));

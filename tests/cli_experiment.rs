@@ -29,6 +29,7 @@ fn a_small_sweep_writes_its_table_cells_and_report() {
         "calibrated",
         "fine-tuned",
         "true",
+        "oracle",
         "cal/fit",
         "2 trials",
     ] {

@@ -186,7 +186,7 @@ fn panel_brightness(img: &image::RgbImage, x0: u32, x1: u32) -> f64 {
 }
 
 #[test]
-fn demo_prints_the_five_rigs() {
+fn demo_prints_the_six_rigs() {
     let tmp = tempfile::tempdir().unwrap();
     let out = ok(&["demo", "-o", tmp.path().to_str().unwrap()]);
     for needle in [
@@ -195,6 +195,7 @@ fn demo_prints_the_five_rigs() {
         "calibrated",
         "fine-tuned",
         "true",
+        "oracle",
         "capture noise",
         "control MAE",
         "geometry RMS",

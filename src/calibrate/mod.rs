@@ -404,7 +404,7 @@ pub fn calibrate(
     let mut neutral_var = sigma * sigma;
     if opts.replace_neutral {
         if let Some(k) = neutral_idx {
-            let neutral = if prior_on && vertices && sigma > 0.0 {
+            let neutral = if prior_on && opts.prior.neutral && vertices && sigma > 0.0 {
                 tracing::info!("calibration: denoising the captured neutral");
                 let (n, rep) = smooth_neutral(&rest0, &aligned[k], &neighbours, sigma, opts);
                 neutral_var = sigma * sigma * rep.dof / rep.observations.max(1) as f64;

@@ -37,6 +37,11 @@ pub struct CalibrateArgs {
     /// fixed weight λ ≥ 0.
     #[arg(long)]
     pub prior: Option<String>,
+    /// Also smooth the captured neutral with the prior (off by default: the smoothed
+    /// neutral's bias costs more tracking accuracy than the noise it removes; see
+    /// docs/pipeline.md). For a clean neutral mesh.
+    #[arg(long)]
+    pub smooth_neutral: bool,
     /// The capture noise σ per coordinate in rig units, when known (default: estimated from
     /// the captures' static points).
     #[arg(long)]
@@ -171,6 +176,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     }
     opts.augment |= a.augment;
     opts.mask_mistakes |= a.mask_mistakes;
+    opts.prior.neutral |= a.smooth_neutral;
     if let Some(p) = &a.prior {
         opts.prior.weight = parse_prior(p)?;
     }

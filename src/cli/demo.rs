@@ -259,7 +259,11 @@ fn write_report(
             })),
         },
     ];
-    let curve_rigs: Vec<&str> = charted.iter().copied().filter(|r| *r != "true").collect();
+    let curve_rigs: Vec<&str> = charted
+        .iter()
+        .copied()
+        .filter(|r| !matches!(*r, "true" | "oracle"))
+        .collect();
     for take in TAKES {
         let runs: Vec<(&str, &[Vec<f64>])> = curve_rigs
             .iter()

@@ -36,6 +36,9 @@ pub struct ExperimentArgs {
     /// Calibrate with the spurious controls' regions masked out (as `calibrate --mask-mistakes`).
     #[arg(long)]
     pub mask_mistakes: bool,
+    /// Calibrate with the captured neutral smoothed by the prior (as `calibrate --smooth-neutral`).
+    #[arg(long)]
+    pub smooth_neutral: bool,
     /// The ICT-FaceKit folder (default: $FACECAL_ICT_DIR, else ../shared/data/ict-facekit).
     #[arg(long)]
     pub ict_dir: Option<PathBuf>,
@@ -125,6 +128,7 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
         skip_finetune: a.no_finetune,
         augment: a.augment,
         mask_mistakes: a.mask_mistakes,
+        smooth_neutral: a.smooth_neutral,
     };
     let bar = crate::cli::progress_bar(
         (rigs.len() * o.noise_levels.len() * o.seeds.len()) as u64,
@@ -174,8 +178,8 @@ fn print_summary(rows: &[SummaryRow]) {
         print!(" {r:>10}");
     }
     println!(
-        " {:>8} {:>8} {:>9} {:>6} {:>6}",
-        "cal/fit", "ft/fit", "shape c/f", "cal<f", "σ̂/σ"
+        " {:>8} {:>8} {:>8} {:>9} {:>6} {:>6}",
+        "cal/fit", "ft/fit", "orc/fit", "shape c/f", "cal<f", "σ̂/σ"
     );
     for row in rows {
         print!("{:<8} {:>6} {:>5}", row.rig, row.noise_level, row.seeds);
@@ -192,9 +196,10 @@ fn print_summary(rows: &[SummaryRow]) {
             .find(|(r, _)| r == "calibrated")
             .map_or(0, |x| x.1);
         println!(
-            " {:>8} {:>8} {:>9} {:>6} {:>6}",
+            " {:>8} {:>8} {:>8} {:>9} {:>6} {:>6}",
             f(lookup(&row.mae_ratio_to_fitted, "calibrated")),
             f(lookup(&row.mae_ratio_to_fitted, "fine-tuned")),
+            f(lookup(&row.mae_ratio_to_fitted, "oracle")),
             f(lookup(&row.shape_ratio_to_fitted, "calibrated")),
             format!("{beats}/{}", row.seeds),
             if row.noise_estimate_ratio.is_finite() {

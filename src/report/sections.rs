@@ -580,7 +580,7 @@ pub fn experiment(
                 title: format!("Control MAE, noise {level}"),
                 y_label: "mean absolute control error".into(),
                 categories: rig_names.clone(),
-                series: ["fitted", "calibrated", "fine-tuned", "true"]
+                series: ["fitted", "calibrated", "fine-tuned", "true", "oracle"]
                     .iter()
                     .map(|t| BarSeries {
                         name: t.to_string(),
@@ -610,7 +610,7 @@ pub fn experiment(
             title: "Control MAE / fitted rig".into(),
             y_label: "ratio to the fitted rig".into(),
             categories: cats,
-            series: ["calibrated", "fine-tuned", "true"]
+            series: ["calibrated", "fine-tuned", "true", "oracle"]
                 .iter()
                 .map(|t| BarSeries {
                     name: t.to_string(),
