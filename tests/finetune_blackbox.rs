@@ -7,6 +7,7 @@ use facecal::finetune::{finetune, DvhatMode, FinetuneOptions};
 use facecal::rig::demo::demo_rig;
 use facecal::rig::Rig;
 use facecal::synth::{self, Performer, SynthOptions};
+use std::path::Path;
 
 fn setup() -> (
     facecal::rig::BlendshapeRig,
@@ -93,4 +94,69 @@ fn finetune_with_the_lbfgs_tracker_both_sources() {
         ..FinetuneOptions::default()
     };
     assert!(finetune(&rig, &theta_r, tracker.as_ref(), &set, &caps, &opts).is_err());
+}
+
+/// `facecal finetune` through a black box that crashes once, then works (issue 18): the run
+/// recovers (the failed batch is retried expression by expression on a fresh process) and
+/// writes the tracking rig; the crash happened (its marker exists).
+#[test]
+fn cli_finetune_survives_a_black_box_that_crashes_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |s: &str| dir.path().join(s).to_str().unwrap().to_string();
+    let run = |args: &[&str]| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_facecal"))
+            .args(args)
+            .output()
+            .unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(o.status.success(), "{args:?}: {text}");
+        text
+    };
+    run(&["rig", "demo", "-o", &p("demo.rig")]);
+    run(&[
+        "synth",
+        "performer",
+        "--rig",
+        &p("demo.rig"),
+        "--expressions",
+        "game-character",
+        "--seed",
+        "2",
+        "--no-mistakes",
+        "-o",
+        &p("perf"),
+    ]);
+    let marker = p("crashed");
+    let spec = format!(
+        "external?timeout=30:{} --crash-once {marker}",
+        env!("CARGO_BIN_EXE_facecal-blackbox-tracker")
+    );
+    let text = run(&[
+        "finetune",
+        "--rig",
+        &p("demo.rig"),
+        "--captures",
+        &p("perf/captures"),
+        "--expressions",
+        "game-character",
+        "--tracker",
+        &spec,
+        "--stages",
+        "2",
+        "--iterations",
+        "2",
+        "-o",
+        &p("track.rig"),
+    ]);
+    assert!(Path::new(&marker).exists(), "the black box never crashed");
+    assert!(Path::new(&p("track.rig")).is_file(), "{text}");
+    assert!(text.contains("stage 2"), "{text}");
+    assert!(
+        text.contains("retrying"),
+        "the retry is not reported: {text}"
+    );
 }

@@ -16,7 +16,9 @@
 //! Modes: with `--rig RIG --frames FRAMES.npy --out CONTROLS.npy [--warm W.npy] [--free F.npy]`
 //! it tracks one batch and exits (one shot); without `--rig` it serves JSON lines on
 //! stdin/stdout until stdin closes. Misbehaviour for tests: `--crash-after N` (exit 3 on the
-//! track request after N successful ones), `--hang` (never answer a track request),
+//! track request after N successful ones), `--crash-once MARKER` (exit 3 on the first track
+//! request of any process while the file MARKER does not exist, creating it: a tracker that
+//! crashes once, then works), `--hang` (never answer a track request),
 //! `--garbage` (answer / write something that is not JSON / not .npy), `--nan` (a NaN
 //! control), `--wrong-shape` (one column too many).
 
@@ -57,6 +59,10 @@ struct Args {
     /// Exit with status 3 on the track request after N successful ones.
     #[arg(long)]
     crash_after: Option<usize>,
+    /// Exit with status 3 on a track request when this file does not exist, after creating it
+    /// (so only the first request of all the processes sharing MARKER crashes).
+    #[arg(long, value_name = "MARKER")]
+    crash_once: Option<PathBuf>,
     /// Never answer track requests.
     #[arg(long)]
     hang: bool,
@@ -243,6 +249,21 @@ fn track_and_write(
     write_npy_f64(out, &[f, n], &c).map_err(|e| e.to_string())
 }
 
+/// `--crash-once MARKER`: crash (exit 3) when MARKER does not exist yet, creating it first.
+fn crash_once(args: &Args) {
+    if let Some(m) = &args.crash_once {
+        if std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(m)
+            .is_ok()
+        {
+            eprintln!("facecal-blackbox-tracker: crashing on purpose, once (--crash-once)");
+            std::process::exit(3);
+        }
+    }
+}
+
 fn hang() -> ! {
     loop {
         std::thread::sleep(std::time::Duration::from_secs(3600));
@@ -257,6 +278,7 @@ fn oneshot(args: &Args, rig: &Path) -> Result<(), String> {
         eprintln!("facecal-blackbox-tracker: crashing on purpose (--crash-after 0)");
         std::process::exit(3);
     }
+    crash_once(args);
     if args.hang {
         hang();
     }
@@ -311,6 +333,7 @@ fn serve(args: &Args) -> Result<(), String> {
                         );
                         std::process::exit(3);
                     }
+                    crash_once(args);
                     if args.hang {
                         hang();
                     }

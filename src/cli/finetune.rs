@@ -139,6 +139,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     // full rig file each time would cost seconds over a run, so those are written at most
     // every CHECKPOINT_EVERY. Stage ends and interruptions are always written.
     let last_write = std::cell::Cell::new(None::<std::time::Instant>);
+    let written = std::cell::Cell::new(false);
     let write_checkpoint = |c: &Checkpoint| -> crate::Result<()> {
         let routine = c.info.stage.is_some() && !c.info.interrupted;
         if routine
@@ -155,6 +156,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         x["checkpoint"] = serde_json::to_value(&c.info).unwrap_or_default();
         ck.meta.extra = x;
         ck.save(&ck_path)?;
+        written.set(true);
         super::progress::eprint_line(&format!(
             "checkpoint written: {} (stages done {:?}{})",
             ck_path.display(),
@@ -181,7 +183,19 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     };
     let t0 = std::time::Instant::now();
     let (theta_t, report) =
-        finetune_with(rig, &theta_r, tracker.as_ref(), &set, &aligned, &opts, &ctl)?;
+        match finetune_with(rig, &theta_r, tracker.as_ref(), &set, &aligned, &opts, &ctl) {
+            Ok(x) => x,
+            Err(e) => {
+                bar.finish_and_clear();
+                if written.get() {
+                    eprintln!(
+                        "the best θ_T so far is in {}; rerun with --resume to continue",
+                        ck_path.display()
+                    );
+                }
+                return Err(e.into());
+            }
+        };
     let secs = t0.elapsed().as_secs_f64();
     bar.finish_and_clear();
     if let Some(info) = &report.interrupted {
@@ -215,6 +229,12 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         );
         for s in &report.stages {
             println!("stage {}: Simon-Says control error {}", s.stage, s.change());
+            if !s.left_out.is_empty() {
+                println!(
+                    "  left out of some steps (the tracker failed on them twice): {}",
+                    s.left_out.join(", ")
+                );
+            }
         }
         println!(
             "wrote {} (θ_T stored as its tracking parameters)",

@@ -22,6 +22,14 @@
 //! handed to the caller after every stage, every stage-4 sub-stage and on interruption; a
 //! resumed run skips the completed stages and starts the current one from the checkpoint θ_T
 //! (with its full step budget).
+//!
+//! Tracker failures do not end a run (as in `track`, Section 5.5): an expression whose
+//! tracking fails (an error, e.g. a crashed black box, or non-finite controls) is tracked once
+//! more on its own; failing again, it is left out of that step (its loss term and gradient)
+//! with a `tracing` warning, and named in the stage's [`StageReport::left_out`]. A stage's
+//! control errors are compared over the expressions tracked both before and after. Only when
+//! the tracker fails on every expression does the run stop, and then the best θ_T so far is
+//! handed to the checkpoint sink first.
 
 use crate::error::{Error, Result};
 use crate::expressions::ResolvedSet;
@@ -29,7 +37,9 @@ use crate::implicit::{broyden, implicit_adjoint, implicit_gradient, Dvhat, Impli
 use crate::linalg;
 use crate::optim::{self, IterInfo, Method, SgdOptions, StopReason, StopRule};
 use crate::rig::{FixedRig, FrameModel, PairTerm, ParamSubset, Rig};
-use crate::tracker::{filter, Differentiability, TrackRequest, Tracker};
+use crate::tracker::{
+    filter, Differentiability, PreparedTracker, TrackRequest, TrackResult, Tracker,
+};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -178,15 +188,30 @@ pub struct ControlErrors {
     pub primary: Vec<f64>,
     /// ‖(T(v) − c)_spurious‖ per expression.
     pub spurious: Vec<f64>,
+    /// Expressions (indices) the tracker failed on twice: their entries are 0 and count in no
+    /// total.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub failed: Vec<usize>,
 }
 
 impl ControlErrors {
-    /// Σ of primary and spurious errors.
+    /// √ of the sum of the squared primary and spurious errors, over the expressions tracked.
     pub fn total(&self) -> f64 {
-        self.primary
-            .iter()
-            .chain(&self.spurious)
-            .map(|x| x * x)
+        self.total_except(&self.failed)
+    }
+
+    /// [`total`](Self::total) over the expressions tracked both here and in `other`: the
+    /// comparable part when the tracker failed on an expression in only one of them.
+    pub fn total_common(&self, other: &ControlErrors) -> f64 {
+        let mut skip = self.failed.clone();
+        skip.extend(&other.failed);
+        self.total_except(&skip)
+    }
+
+    fn total_except(&self, skip: &[usize]) -> f64 {
+        (0..self.primary.len())
+            .filter(|k| !skip.contains(k))
+            .map(|k| self.primary[k].powi(2) + self.spurious[k].powi(2))
             .sum::<f64>()
             .sqrt()
     }
@@ -207,6 +232,10 @@ pub struct StageReport {
     pub spurious_controls: Vec<String>,
     /// True when the stage did not lower the control error and its θ_T was discarded.
     pub reverted: bool,
+    /// Expressions left out of at least one step of the stage because the tracker failed on
+    /// them twice (an error or non-finite controls; each such step warned).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub left_out: Vec<String>,
 }
 
 impl StageReport {
@@ -323,6 +352,10 @@ struct Problem<'a> {
     /// ‖R(c; θ_R) − v⁺_k‖² reduced to the controls per expression, when the rig has such a
     /// form ([`FixedRig::frame_models`]): γ2 then costs O(n²) per step, not a pass over M.
     frames_r: Option<Vec<Box<dyn FrameModel + 'a>>>,
+    /// Expression names, for warnings.
+    names: &'a [String],
+    /// Expressions left out of a step since the set was last drained (one stage).
+    left_out: std::sync::Mutex<std::collections::BTreeSet<usize>>,
 }
 
 /// Which tracker variant and terms a (sub)stage uses.
@@ -342,14 +375,145 @@ enum Grad {
     Adjoint(ParamSubset, Vec<f64>, crate::tracker::Adjoint),
 }
 
+/// `tracker.prepare`, tried a second time when it fails (a black box that crashed while
+/// receiving the rig is restarted by its next request).
+fn prepare_retrying<'a>(
+    tracker: &'a dyn Tracker,
+    rig: &'a dyn Rig,
+    theta: &'a [f64],
+) -> Result<Box<dyn PreparedTracker + 'a>> {
+    tracker.prepare(rig, theta).or_else(|e| {
+        tracing::warn!("fine-tuning: preparing the tracker failed ({e}); retrying once");
+        tracker.prepare(rig, theta)
+    })
+}
+
+/// Tracks every request, surviving tracker failures as `track` does (Section 5.5): the batch
+/// first; each request whose answer failed (the batch's error, wrong-length or non-finite
+/// controls) is tracked once more on its own; one failing again is left out (`None`) with a
+/// warning naming its expression and `when`. An error only when every request failed.
+fn track_retrying(
+    prep: &dyn PreparedTracker,
+    reqs: &[TrackRequest],
+    names: &[String],
+    when: &str,
+) -> Result<Vec<Option<TrackResult>>> {
+    let n = prep.rig().n_controls();
+    let usable = |r: &Result<TrackResult>| -> Option<String> {
+        match r {
+            Err(e) => Some(e.to_string()),
+            Ok(r) if r.controls.len() != n => {
+                Some(format!("{} controls instead of {n}", r.controls.len()))
+            }
+            Ok(r) if r.controls.iter().any(|x| !x.is_finite()) => {
+                Some("non-finite controls".into())
+            }
+            Ok(_) => None,
+        }
+    };
+    let first: Vec<Result<TrackResult>> = match prep.track_many(reqs) {
+        Ok(v) if v.len() == reqs.len() => v.into_iter().map(Ok).collect(),
+        Ok(v) => {
+            let msg = format!("{} answers to {} requests", v.len(), reqs.len());
+            reqs.iter()
+                .map(|_| Err(Error::invalid(msg.clone())))
+                .collect()
+        }
+        Err(e) => {
+            tracing::warn!(
+                "fine-tuning ({when}): the tracker failed ({e}); retrying each expression once"
+            );
+            reqs.iter()
+                .map(|_| Err(Error::invalid(e.to_string())))
+                .collect()
+        }
+    };
+    // The retries, in parallel, collected in order (the same for any thread count).
+    let out: Vec<(Option<TrackResult>, Option<String>)> = first
+        .into_par_iter()
+        .zip(reqs.par_iter())
+        .map(|(r, req)| {
+            if usable(&r).is_none() {
+                return (r.ok(), None);
+            }
+            let again = prep.track(req);
+            match usable(&again) {
+                None => (again.ok(), None),
+                Some(msg) => (None, Some(msg)),
+            }
+        })
+        .collect();
+    let mut failed = 0;
+    let mut results = Vec::with_capacity(out.len());
+    for (k, (r, msg)) in out.into_iter().enumerate() {
+        if let Some(msg) = msg {
+            failed += 1;
+            tracing::warn!(
+                "fine-tuning ({when}): the tracker failed twice on expression `{}` ({msg}); left out",
+                names.get(k).map_or("?", |s| s.as_str())
+            );
+        }
+        results.push(r);
+    }
+    if !reqs.is_empty() && failed == reqs.len() {
+        return Err(Error::invalid(format!(
+            "fine-tuning ({when}): the tracker failed on every one of the {} expressions, twice",
+            reqs.len()
+        )));
+    }
+    Ok(results)
+}
+
 impl Problem<'_> {
-    fn errors(&self, theta_t: &[f64], names: &[String]) -> Result<ControlErrors> {
-        let prep = self.tracker.prepare(self.rig, theta_t)?;
+    /// [`track_retrying`] on the captures; the expressions left out are remembered for the
+    /// stage's report.
+    fn track_captures(
+        &self,
+        prep: &dyn PreparedTracker,
+        reqs: &[TrackRequest],
+        when: &str,
+    ) -> Result<Vec<Option<TrackResult>>> {
+        let res = track_retrying(prep, reqs, self.names, when)?;
+        self.leave_out(
+            res.iter()
+                .enumerate()
+                .filter(|r| r.1.is_none())
+                .map(|r| r.0),
+        );
+        Ok(res)
+    }
+
+    fn leave_out(&self, ks: impl IntoIterator<Item = usize>) {
+        if let Ok(mut s) = self.left_out.lock() {
+            s.extend(ks);
+        }
+    }
+
+    /// The expressions left out since the last call (names, in expression order).
+    fn drain_left_out(&self) -> Vec<String> {
+        self.left_out
+            .lock()
+            .map(|mut s| std::mem::take(&mut *s))
+            .unwrap_or_default()
+            .into_iter()
+            .map(|k| self.names[k].clone())
+            .collect()
+    }
+
+    fn errors(&self, theta_t: &[f64], names: &[String], when: &str) -> Result<ControlErrors> {
+        let prep = prepare_retrying(self.tracker, self.rig, theta_t)?;
         let reqs: Vec<TrackRequest> = self.captures.iter().map(|v| TrackRequest::new(v)).collect();
-        let res = prep.track_many(&reqs)?;
+        let res = self.track_captures(prep.as_ref(), &reqs, when)?;
         let mut primary = Vec::new();
         let mut spurious = Vec::new();
+        let mut failed = Vec::new();
         for (k, r) in res.iter().enumerate() {
+            let Some(r) = r else {
+                failed.push(k);
+                primary.push(0.0);
+                spurious.push(0.0);
+                continue;
+            };
             let (mut p, mut s) = (0.0, 0.0);
             for j in 0..r.controls.len() {
                 let e = (r.controls[j] - self.asked[k][j]).powi(2);
@@ -366,6 +530,7 @@ impl Problem<'_> {
             names: names.to_vec(),
             primary,
             spurious,
+            failed,
         })
     }
 
@@ -419,12 +584,24 @@ impl Problem<'_> {
         // θ changes only in `train` between evaluations: the tracker may reuse its last
         // preparation for the rest (stage 4: all but one control's columns).
         let mut reuse = None;
+        let mut evaluation = 0usize;
         let mut obj = |x: &[f64], g: &mut [f64]| -> Result<f64> {
             train.scatter(x, &mut theta_buf);
             let theta: &[f64] = &theta_buf;
-            let prep = self
+            evaluation += 1;
+            let when = format!("stage {stage}, evaluation {evaluation}");
+            let prep = match self
                 .tracker
-                .prepare_reusing(self.rig, theta, reuse.take(), &train)?;
+                .prepare_reusing(self.rig, theta, reuse.take(), &train)
+            {
+                Ok(p) => p,
+                Err(e) => {
+                    tracing::warn!(
+                        "fine-tuning ({when}): preparing the tracker failed ({e}); retrying once"
+                    );
+                    self.tracker.prepare(self.rig, theta)?
+                }
+            };
             // Every capture in one batch (trackers batch their per-frame products), then the
             // per-expression gradients in parallel.
             let reqs: Vec<TrackRequest> = (0..self.captures.len())
@@ -435,12 +612,16 @@ impl Problem<'_> {
                     prior: None,
                 })
                 .collect();
-            let tracked = prep.track_many(&reqs)?;
-            let parts: Vec<Result<(f64, Grad)>> = (0..self.captures.len())
+            let tracked = self.track_captures(prep.as_ref(), &reqs, &when)?;
+            let parts: Vec<Result<Option<(f64, Grad)>>> = (0..self.captures.len())
                 .into_par_iter()
                 .map(|k| {
                     let keep = &v.keep[k];
-                    let (req, res) = (&reqs[k], &tracked[k]);
+                    // An expression the tracker failed on twice is left out of this step.
+                    let Some(res) = &tracked[k] else {
+                        return Ok(None);
+                    };
+                    let req = &reqs[k];
                     let c = filter(&res.controls, keep);
                     let e1: Vec<f64> = (0..n)
                         .map(|j| {
@@ -487,7 +668,10 @@ impl Problem<'_> {
                         // The θ-products of all expressions are formed together below.
                         if let Some(a) = implicit_adjoint(prep.as_ref(), req, res, &dl_dc, keep_opt)
                         {
-                            return Ok((loss, Grad::Adjoint(sub, res.controls.clone(), a?)));
+                            return Ok(Some((
+                                loss,
+                                Grad::Adjoint(sub, res.controls.clone(), a?),
+                            )));
                         }
                     }
                     let (gk, sub) = match self.dvhat {
@@ -536,14 +720,31 @@ impl Problem<'_> {
                                     Some(s) => vec![s],
                                     None => broyden::default_steps(),
                                 };
-                                let (fds, _, best) =
+                                let fd = || {
                                     broyden::finite_differences(&vhat0, &steps, |s| {
                                         let mut th = theta.to_vec();
                                         sub.scatter_add(&d, s, &mut th);
                                         let p2 = self.tracker.prepare(self.rig, &th)?;
                                         let r2 = p2.track(req)?;
+                                        if r2.controls.iter().any(|x| !x.is_finite()) {
+                                            return Err(Error::invalid("non-finite controls"));
+                                        }
                                         Ok(self.rig.eval(&r2.controls, &th))
-                                    })?;
+                                    })
+                                };
+                                // A failed perturbed track is retried once, like the others;
+                                // failing again, the expression is left out of this step.
+                                let (fds, _, best) = match fd().or_else(|_| fd()) {
+                                    Ok(x) => x,
+                                    Err(e) => {
+                                        tracing::warn!(
+                                            "fine-tuning ({when}): the tracker failed twice on expression `{}` ({e}); left out",
+                                            self.names[k]
+                                        );
+                                        self.leave_out([k]);
+                                        return Ok(None);
+                                    }
+                                };
                                 if st.1.is_none() {
                                     st.1 = Some(steps[best]);
                                 }
@@ -565,7 +766,7 @@ impl Problem<'_> {
                             )
                         }
                     };
-                    Ok((loss, Grad::Packed(sub, gk)))
+                    Ok(Some((loss, Grad::Packed(sub, gk))))
                 })
                 .collect();
             reuse = prep.into_reusable();
@@ -575,10 +776,14 @@ impl Problem<'_> {
             let mut loss = 0.0;
             let inv_k = 1.0 / self.captures.len() as f64;
             let mut adjoints = Vec::new();
+            let mut used = 0;
             for p in parts {
                 // Into the coordinates of `train`, touching only the expression's subset (in
                 // expression order, so the sum does not depend on the thread count).
-                let (l, grad) = p?;
+                let Some((l, grad)) = p? else {
+                    continue;
+                };
+                used += 1;
                 loss += inv_k * l;
                 match grad {
                     Grad::Packed(sub, gk) => sub.add_packed_into(&gk, inv_k, &train, g),
@@ -588,6 +793,11 @@ impl Problem<'_> {
                         }
                     }
                 }
+            }
+            if used == 0 {
+                return Err(Error::invalid(format!(
+                    "fine-tuning ({when}): the tracker failed on every expression"
+                )));
             }
             // (∂T/∂θ)ᵀ∂ℓ/∂c = −vjp_theta_pair(c, θ, Jy, y, r) per expression: all at once.
             let terms: Vec<PairTerm> = adjoints
@@ -703,13 +913,19 @@ pub fn finetune_with(
     let n = rig.n_controls();
     let names: Vec<String> = set.expressions.iter().map(|e| e.name.clone()).collect();
     // c⁺ (Eq. 32) from the tracker on θ_R, and v⁺ = R(c⁺; θ_R).
-    let prep_r = tracker.prepare(rig, theta_r)?;
+    let prep_r = prepare_retrying(tracker, rig, theta_r)?;
     tracing::info!(
         "fine-tuning: tracking the {} captures with the animation rig",
         captures.len()
     );
     let reqs: Vec<TrackRequest> = captures.iter().map(|v| TrackRequest::new(v)).collect();
-    let tracked = prep_r.track_many(&reqs)?;
+    // An expression the tracker fails on here keeps its asked controls as c⁺ (nothing to
+    // augment them with).
+    let tracked: Vec<Vec<f64>> = track_retrying(prep_r.as_ref(), &reqs, &names, "c⁺")?
+        .into_iter()
+        .zip(&set.expressions)
+        .map(|(r, e)| r.map_or_else(|| e.controls.clone(), |r| r.controls))
+        .collect();
     drop(prep_r);
     // The capture noise (given, or estimated from the captures): for the significance test of
     // c⁺ and for denoising the captures.
@@ -720,11 +936,17 @@ pub fn finetune_with(
             .map_or(0.0, |e| e.sigma)
     });
     let c_plus: Vec<Vec<f64>> = if opts.augment {
-        let t: Vec<Vec<f64>> = tracked.iter().map(|r| r.controls.clone()).collect();
-        crate::calibrate::augment_controls(rig, theta_r, set, &t, sigma, opts.spurious_threshold)
-            .into_iter()
-            .map(|a| a.controls)
-            .collect()
+        crate::calibrate::augment_controls(
+            rig,
+            theta_r,
+            set,
+            &tracked,
+            sigma,
+            opts.spurious_threshold,
+        )
+        .into_iter()
+        .map(|a| a.controls)
+        .collect()
     } else {
         set.expressions.iter().map(|e| e.controls.clone()).collect()
     };
@@ -775,6 +997,8 @@ pub fn finetune_with(
         asked: set.expressions.iter().map(|e| e.controls.clone()).collect(),
         fixed_r: fixed_r.as_deref(),
         frames_r,
+        names: &names,
+        left_out: Default::default(),
     };
     let any_primary: Vec<bool> = (0..n).map(|j| primary.iter().any(|h| h[j])).collect();
     let mut theta = ctl
@@ -798,6 +1022,23 @@ pub fn finetune_with(
             None => Ok(()),
         }
     };
+    // A stage that fails (the tracker failing on every expression, twice, or an optimiser
+    // error) does not lose the best θ_T so far: it is checkpointed, as an interruption of that
+    // stage, before the error ends the run, so a resumed run continues from it.
+    let on_failure = |e: Error, theta: &[f64], completed: &[u8], s: u8| -> Error {
+        let info = CheckpointInfo {
+            completed_stages: completed.to_vec(),
+            stage: Some(s),
+            iteration: 0,
+            interrupted: true,
+        };
+        match checkpoint(theta, info) {
+            Ok(()) => e,
+            Err(c) => Error::invalid(format!(
+                "{e} (and the checkpoint of the best θ_T so far failed: {c})"
+            )),
+        }
+    };
     for &s in &opts.stages {
         if s == 1 && black_box {
             // Section 6.2: closed-source trackers have no decimated variant.
@@ -816,10 +1057,15 @@ pub fn finetune_with(
             break;
         }
         tracing::info!("fine-tuning: stage {s}");
-        let before = p.errors(&theta, &names)?;
+        p.drain_left_out();
+        let fail = |e: Error, theta: &[f64]| on_failure(e, theta, &completed, s);
+        let before = p
+            .errors(&theta, &names, &format!("stage {s}, before"))
+            .map_err(|e| fail(e, &theta))?;
         let theta_before = theta.clone();
         // The worst spurious controls over all expressions (against c_k).
-        let spurious = worst_spurious(&p, &theta, opts.n_spurious)?;
+        let spurious =
+            worst_spurious(&p, &theta, opts.n_spurious, s).map_err(|e| fail(e, &theta))?;
         let mut loss = Vec::new();
         let mut stopped = false;
         match s {
@@ -834,7 +1080,9 @@ pub fn finetune_with(
                         opts.stage23.clone()
                     },
                 };
-                let (t, l, i) = p.run(&theta, &v, opts.lr, s, ctl)?;
+                let (t, l, i) = p
+                    .run(&theta, &v, opts.lr, s, ctl)
+                    .map_err(|e| fail(e, &theta))?;
                 theta = t;
                 loss = l;
                 stopped = i;
@@ -850,7 +1098,9 @@ pub fn finetune_with(
                     trainable: any_primary.clone(),
                     opts: opts.stage23.clone(),
                 };
-                let (t, l, i) = p.run(&theta, &v, opts.lr, s, ctl)?;
+                let (t, l, i) = p
+                    .run(&theta, &v, opts.lr, s, ctl)
+                    .map_err(|e| fail(e, &theta))?;
                 theta = t;
                 loss = l;
                 stopped = i;
@@ -868,7 +1118,9 @@ pub fn finetune_with(
                         trainable,
                         opts: opts.stage4.clone(),
                     };
-                    let (t, l, i) = p.run(&theta, &v, opts.lr, s, ctl)?;
+                    let (t, l, i) = p
+                        .run(&theta, &v, opts.lr, s, ctl)
+                        .map_err(|e| fail(e, &theta))?;
                     theta = t;
                     loss.extend(l);
                     if i {
@@ -894,17 +1146,21 @@ pub fn finetune_with(
                 )))
             }
         }
-        let mut after = p.errors(&theta, &names)?;
+        let mut after = p
+            .errors(&theta, &names, &format!("stage {s}, after"))
+            .map_err(|e| fail(e, &theta))?;
         // Keep the best θ_T across stages too, by the Simon-Says control error of the full
         // tracker: a stage whose own objective improved but whose control error did not is
         // undone (reported as such). An interrupted stage is judged the same way.
-        let reverted = after.total() > before.total();
+        // Over the expressions tracked both before and after (a failed one counts in neither).
+        let reverted = after.total_common(&before) > before.total_common(&after);
         if reverted {
             theta = theta_before;
             after = before.clone();
         }
         let iteration = loss.len();
         let report = StageReport {
+            left_out: p.drain_left_out(),
             reverted,
             stage: s,
             before,
@@ -975,13 +1231,14 @@ pub fn finetune_with(
     ))
 }
 
-fn worst_spurious(p: &Problem, theta: &[f64], k: usize) -> Result<Vec<usize>> {
-    let prep = p.tracker.prepare(p.rig, theta)?;
+fn worst_spurious(p: &Problem, theta: &[f64], k: usize, stage: u8) -> Result<Vec<usize>> {
+    let prep = prepare_retrying(p.tracker, p.rig, theta)?;
     let reqs: Vec<TrackRequest> = p.captures.iter().map(|v| TrackRequest::new(v)).collect();
-    let res = prep.track_many(&reqs)?;
+    let res = p.track_captures(prep.as_ref(), &reqs, &format!("stage {stage}, spurious"))?;
     let n = p.rig.n_controls();
     let mut worst = vec![0.0f64; n];
     for (e, r) in res.iter().enumerate() {
+        let Some(r) = r else { continue };
         for j in 0..n {
             if p.asked[e][j] == 0.0 && !p.primary[e][j] {
                 worst[j] = worst[j].max((r.controls[j] - p.c_plus[e][j]).abs());
