@@ -129,6 +129,29 @@ fn sigint_checkpoints_and_resume_finishes() {
         "{e}"
     );
     assert_eq!(std::fs::read(&ck).unwrap(), before);
+    // Resume with other fine-tuning options: refused naming each field that differs, the
+    // checkpoint untouched (step budgets may differ: below).
+    let lr = p(d, "lr.toml");
+    std::fs::write(&lr, "lr = 0.02\n").unwrap();
+    for (extra, field) in [
+        (vec!["--config", &lr], "lr (checkpoint 0.01, this run 0.02)"),
+        (vec!["--dvhat", "exact-inverse"], "dvhat"),
+        (vec!["--stages", "1,2,3"], "stages"),
+    ] {
+        let mut args = base.to_vec();
+        if extra[0] == "--stages" {
+            args.truncate(args.len() - 2);
+        }
+        args.extend(extra);
+        args.push("--resume");
+        let out = facecal(&args);
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && e.contains("other fine-tuning options") && e.contains(field),
+            "{e}"
+        );
+        assert_eq!(std::fs::read(&ck).unwrap(), before);
+    }
     // Resume: stage 1 is skipped, stage 2 starts from the checkpoint θ_T and finishes.
     let mut args = base.to_vec();
     args.extend(["--resume", "--iterations", "2", "--json"]);

@@ -123,6 +123,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
             &file,
             &a.tracker,
             &extra["fingerprint"],
+            &extra["settings"],
         )?)
     } else {
         None
@@ -253,13 +254,54 @@ fn fingerprint(bytes: impl IntoIterator<Item = u8>) -> String {
     format!("{h:016x}")
 }
 
+/// The leaves of a JSON value by dotted path (`stage23.gamma1`), in key order.
+fn leaves(v: &serde_json::Value, prefix: &str, out: &mut Vec<(String, serde_json::Value)>) {
+    match v {
+        serde_json::Value::Object(m) => {
+            for (k, x) in m {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                leaves(x, &key, out);
+            }
+        }
+        other => out.push((prefix.to_string(), other.clone())),
+    }
+}
+
+/// The fine-tuning options that differ between a checkpoint's `settings` and this run's,
+/// as "field (checkpoint X, this run Y)". Step budgets (`*.iters`, `--iterations`) may differ:
+/// they say how long the rest of the run goes on, not what it optimises.
+fn settings_differences(stored: &serde_json::Value, now: &serde_json::Value) -> Vec<String> {
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    leaves(stored, "", &mut a);
+    leaves(now, "", &mut b);
+    let a: std::collections::BTreeMap<_, _> = a.into_iter().collect();
+    let b: std::collections::BTreeMap<_, _> = b.into_iter().collect();
+    let null = serde_json::Value::Null;
+    a.keys()
+        .chain(b.keys())
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .filter(|k| !k.ends_with(".iters"))
+        .filter_map(|k| {
+            let (x, y) = (a.get(k).unwrap_or(&null), b.get(k).unwrap_or(&null));
+            (x != y).then(|| format!("{k} (checkpoint {x}, this run {y})"))
+        })
+        .collect()
+}
+
 /// Loads `<output>.checkpoint` for `--resume`, checking it belongs to this animation rig,
-/// tracker, captures and expression set (their `fingerprint`s in `extra`).
+/// tracker, captures, expression set (their `fingerprint`s in `extra`) and fine-tuning
+/// options (`extra.settings`, but for step budgets: [`settings_differences`]).
 fn load_checkpoint(
     path: &std::path::Path,
     file: &RigFile,
     tracker: &str,
     fingerprint: &serde_json::Value,
+    settings: &serde_json::Value,
 ) -> anyhow::Result<Checkpoint> {
     if !path.is_file() {
         anyhow::bail!(
@@ -296,6 +338,16 @@ fn load_checkpoint(
             anyhow::bail!(
                 "{}: the checkpoint was written for {what}; resume with the run's own inputs or start afresh without --resume",
                 path.display()
+            );
+        }
+    }
+    if let Some(stored) = extra.get("settings").filter(|s| !s.is_null()) {
+        let diff = settings_differences(stored, settings);
+        if !diff.is_empty() {
+            anyhow::bail!(
+                "{}: the checkpoint was written with other fine-tuning options (--config, --stages, --dvhat): {}; resume with the run's own options or start afresh without --resume",
+                path.display(),
+                diff.join(", ")
             );
         }
     }
