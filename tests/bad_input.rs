@@ -279,6 +279,56 @@ fn fixtures() -> &'static Fx {
             .map(|l| format!("{l}\n"))
             .collect();
         fx.captures_with("caps_wrongv", "jaw_open.obj", fewer.as_bytes());
+        // Degenerate captures: jaw_open collapsed to one point; jaw_open a copy of the
+        // neutral; an .npz archive holding jaw_open twice.
+        let zero: String = jaw_text
+            .lines()
+            .map(|l| if l.starts_with("v ") { "v 0 0 0" } else { l })
+            .map(|l| format!("{l}\n"))
+            .collect();
+        fx.captures_with("caps_zero", "jaw_open.obj", zero.as_bytes());
+        fx.captures_with("caps_same", "jaw_open.obj", &fx.read("perf/captures/neutral.obj"));
+        let mut arrays: Vec<(String, Vec<f64>)> = Vec::new();
+        let mut names: Vec<_> = std::fs::read_dir(fx.dir.join("perf/captures"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        names.sort();
+        for p in names {
+            let stem = p.file_stem().unwrap().to_str().unwrap().to_string();
+            arrays.push((stem, facecal::io::read_mesh(&p).unwrap().positions));
+        }
+        let jaw_again = arrays.iter().find(|a| a.0 == "jaw_open").unwrap().clone();
+        arrays.push(jaw_again);
+        let shape = [nv, 3];
+        let views: Vec<(&str, &[usize], &[f64])> = arrays
+            .iter()
+            .map(|(n, d)| (n.as_str(), &shape[..], d.as_slice()))
+            .collect();
+        facecal::io::npy::write_npz_f64(&fx.dir.join("caps_dup.npz"), &views).unwrap();
+        // Rig files with a NaN UV, an absurd θ entry, an absurd neutral vertex.
+        fx.write("nan_uv.rig", patch_tensor(&rig, "uvs", 7, &f32::NAN.to_le_bytes()));
+        fx.write("huge_theta.rig", patch_tensor(&rig, "theta", 11, &3e299f64.to_le_bytes()));
+        fx.write("huge_neutral.rig", patch_tensor(&rig, "neutral", 4, &1e300f64.to_le_bytes()));
+        // OBJ rig folders with a NaN UV and a UV beyond f32; a GLB with a NaN TEXCOORD_0.
+        const QUAD_UV: &str = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nf 1/1 2/2 3/3 4/4\n";
+        fx.write("nanuv/neutral.obj", QUAD_UV.replace("vt 1 1", "vt nan 1"));
+        fx.write("nanuv/jawOpen.obj", QUAD_UV.replace("v 1 1 0", "v 1 1 1"));
+        fx.write("hugeuv/neutral.obj", QUAD_UV.replace("vt 1 1", "vt 1e300 1"));
+        fx.write("hugeuv/jawOpen.obj", QUAD_UV.replace("v 1 1 0", "v 1 1 1"));
+        fx.write("nan_uv.glb", nan_uv_glb());
+        // A finetune checkpoint written with another learning rate (for --resume).
+        let mut ck = facecal::io::RigFile::load(&fx.dir.join("demo.rig")).unwrap();
+        ck.theta_tracking = Some(facecal::rig::Rig::params(ck.rig.as_rig()).to_vec());
+        let mut settings = facecal::finetune::FinetuneOptions::for_framework("blendshape");
+        settings.lr = 0.5;
+        ck.meta.extra = serde_json::json!({
+            "tracker": "bounded",
+            "settings": serde_json::to_value(&settings).unwrap(),
+            "checkpoint": {"completed_stages": [1], "stage": null, "iteration": 0, "interrupted": false},
+        });
+        std::fs::create_dir_all(fx.dir.join("resume")).unwrap();
+        ck.save(&fx.dir.join("resume/t.rig.checkpoint")).unwrap();
         // An OBJ rig folder whose shape has another face list than the neutral; one with a
         // shape of a different vertex count; one with a NaN.
         const QUAD: &str = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n";
@@ -304,6 +354,47 @@ fn fixtures() -> &'static Fx {
         fx.write("afile", "x");
         fx
     })
+}
+
+/// Rig file bytes with element `index` of tensor `name` overwritten by `value` (its bytes).
+fn patch_tensor(bytes: &[u8], name: &str, index: usize, value: &[u8]) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let start = 8 + n + header[name]["data_offsets"][0].as_u64().unwrap() as usize;
+    let at = start + index * value.len();
+    let mut out = bytes.to_vec();
+    out[at..at + value.len()].copy_from_slice(value);
+    out
+}
+
+/// A GLB of one triangle whose TEXCOORD_0 holds a NaN.
+fn nan_uv_glb() -> Vec<u8> {
+    let mut bin: Vec<u8> = Vec::new();
+    for x in [0f32, 0., 0., 1., 0., 0., 0., 1., 0.] {
+        bin.extend(x.to_le_bytes());
+    }
+    for x in [0f32, 0., 1., 0., f32::NAN, 1.] {
+        bin.extend(x.to_le_bytes());
+    }
+    let json = format!(
+        r#"{{"asset":{{"version":"2.0"}},"buffers":[{{"byteLength":{}}}],"bufferViews":[{{"buffer":0,"byteOffset":0,"byteLength":36}},{{"buffer":0,"byteOffset":36,"byteLength":24}}],"accessors":[{{"bufferView":0,"componentType":5126,"count":3,"type":"VEC3","min":[0,0,0],"max":[1,1,0]}},{{"bufferView":1,"componentType":5126,"count":3,"type":"VEC2"}}],"meshes":[{{"primitives":[{{"attributes":{{"POSITION":0,"TEXCOORD_0":1}},"targets":[{{"POSITION":0}}]}}]}}],"nodes":[{{"mesh":0}}],"scenes":[{{"nodes":[0]}}],"scene":0}}"#,
+        bin.len()
+    );
+    let mut j = json.into_bytes();
+    while j.len() % 4 != 0 {
+        j.push(b' ');
+    }
+    let total = 12 + 8 + j.len() + 8 + bin.len();
+    let mut out = b"glTF".to_vec();
+    out.extend(2u32.to_le_bytes());
+    out.extend((total as u32).to_le_bytes());
+    out.extend((j.len() as u32).to_le_bytes());
+    out.extend(b"JSON");
+    out.extend(j);
+    out.extend((bin.len() as u32).to_le_bytes());
+    out.extend(b"BIN\0");
+    out.extend(bin);
+    out
 }
 
 /// The demo rig file with one value of its first f64 tensor set to NaN.
@@ -465,6 +556,17 @@ fn bad_rig_files() {
         ("truncated", "truncated.rig", vec!["truncated.rig"]),
         ("garbage", "garbage.rig", vec!["garbage.rig"]),
         ("nan", "nan.rig", vec!["nan.rig", "finite"]),
+        ("NaN UV", "nan_uv.rig", vec!["nan_uv.rig", "UV 3", "uvs"]),
+        (
+            "absurd θ",
+            "huge_theta.rig",
+            vec!["huge_theta.rig", "θ[11]", "3e299", "rig's size"],
+        ),
+        (
+            "absurd neutral",
+            "huge_neutral.rig",
+            vec!["huge_neutral.rig", "vertex 1", "1e300"],
+        ),
     ];
     for (kind, file, needles) in &bad {
         let rig = fx.p(file);
@@ -682,6 +784,26 @@ fn bad_geometry() {
             "caps_wrongv",
             vec!["jaw_open.obj", "8180"],
         ),
+        (
+            "collapsed",
+            "caps_zero",
+            vec!["jaw_open.obj", "capture `jaw_open`", "collapsed"],
+        ),
+        (
+            "neutral copied as an expression",
+            "caps_same",
+            vec![
+                "jaw_open.obj",
+                "identical to the neutral",
+                "neutral.obj",
+                "jawOpen",
+            ],
+        ),
+        (
+            "npz with a key twice",
+            "caps_dup.npz",
+            vec!["caps_dup.npz", "`jaw_open` twice"],
+        ),
     ];
     for (kind, dir, needles) in &captures {
         let d = fx.p(dir);
@@ -740,6 +862,28 @@ fn bad_geometry() {
     ));
     let bounds = fx.p("set_bounds.toml");
     let caps = fx.p("perf/captures");
+    let resume = fx.p("resume");
+    let resumed_out = fx.p("resume/t.rig");
+    cases.push(case(
+        "finetune --resume: a checkpoint written with other options",
+        &[
+            "finetune",
+            "--rig",
+            &rig,
+            "--captures",
+            &caps,
+            "--expressions",
+            &set,
+            "-o",
+            &resumed_out,
+            "--resume",
+            "--iterations",
+            "1",
+        ],
+        &[&rig, &caps, &resume],
+        "",
+        &["t.rig.checkpoint", "lr (checkpoint 0.5, this run 0.01)"],
+    ));
     cases.push(case(
         "calibrate: an expression strength outside the control's bounds",
         &[
@@ -763,6 +907,21 @@ fn bad_geometry() {
         ("Inf", "nanobj", vec!["jawOpen.obj", "finite"]),
         ("empty shape", "emptyobj", vec!["jawOpen.obj", "empty"]),
         ("missing", "no_such_folder", vec!["no_such_folder"]),
+        (
+            "NaN UV",
+            "nanuv",
+            vec!["neutral.obj", "texture u", "finite"],
+        ),
+        (
+            "UV beyond f32",
+            "hugeuv",
+            vec!["neutral.obj", "1e300", "f32"],
+        ),
+        (
+            "NaN UV (GLB)",
+            "nan_uv.glb",
+            vec!["nan_uv.glb", "TEXCOORD_0", "finite"],
+        ),
     ];
     for (kind, dir, needles) in &folders {
         let d = fx.p(dir);
@@ -791,6 +950,11 @@ fn bad_geometry() {
             "wrong vertex count",
             "caps_wrongv/jaw_open.obj",
             vec!["jaw_open.obj", "8180"],
+        ),
+        (
+            "collapsed",
+            "caps_zero/jaw_open.obj",
+            vec!["jaw_open.obj", "collapsed"],
         ),
     ];
     for (kind, file, needles) in &neutrals {

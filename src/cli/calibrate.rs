@@ -54,22 +54,83 @@ pub struct CalibrateArgs {
 
 /// Reads one capture per expression of `set`; missing, doubled and unexpected captures are
 /// named, and so are coordinates far outside the rig (`rest`: its rest geometry,
-/// [`io::check_magnitude`]).
-pub fn read_captures(dir: &Path, set: &ResolvedSet, rest: &[f64]) -> anyhow::Result<Vec<Vec<f64>>> {
+/// [`io::check_magnitude`]) and degenerate captures: a collapsed mesh
+/// ([`io::check_not_collapsed`]) and a capture identical to the neutral's for an expression
+/// that asks for controls. The last is an error, not a warning: calibration would learn that
+/// those controls move nothing (a zero shape), fine-tuning would teach the tracker to return
+/// them for a neutral face; such a capture is a copied file or a missed take, to be captured
+/// again or its expression removed from the set.
+/// `controls` names the rig's controls (for that message).
+pub fn read_captures(
+    dir: &Path,
+    set: &ResolvedSet,
+    rest: &[f64],
+    controls: &[String],
+) -> anyhow::Result<Vec<Vec<f64>>> {
+    let caps = read_capture_files(dir, set, rest)?;
+    let size = io::robust_box(rest).map_or(0.0, |b| b.1);
+    for ((path, v), e) in caps.iter().zip(&set.expressions) {
+        io::check_not_collapsed(path, &format!("capture `{}`", e.name), v, size)?;
+    }
+    // Identical within float precision (1e-7 × the rig's size): a real take always differs
+    // by the performer's motion and the capture noise.
+    let neutral = set
+        .expressions
+        .iter()
+        .position(|e| e.controls.iter().all(|c| *c == 0.0));
+    if let Some(k0) = neutral {
+        let (p0, v0) = &caps[k0];
+        for ((path, v), e) in caps.iter().zip(&set.expressions) {
+            let asked: Vec<String> = e
+                .controls
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| **c != 0.0)
+                .map(|(j, c)| format!("{} = {c}", controls.get(j).map_or("?", |s| s.as_str())))
+                .collect();
+            if asked.is_empty() || v.len() != v0.len() {
+                continue;
+            }
+            let diff = v
+                .iter()
+                .zip(v0)
+                .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+            if diff <= 1e-7 * size {
+                bail!(
+                    "{}: capture `{}` is identical to the neutral capture `{}` ({}) though the expression asks for {}; a copied file or a missed take? Capture it again or remove the expression from the set",
+                    path.display(),
+                    e.name,
+                    set.expressions[k0].name,
+                    p0.display(),
+                    asked.join(", ")
+                );
+            }
+        }
+    }
+    Ok(caps.into_iter().map(|c| c.1).collect())
+}
+
+/// [`read_captures`] without the checks across captures: each capture with its file.
+fn read_capture_files(
+    dir: &Path,
+    set: &ResolvedSet,
+    rest: &[f64],
+) -> anyhow::Result<Vec<(std::path::PathBuf, Vec<f64>)>> {
     let n_points = rest.len() / 3;
     let names: Vec<&str> = set.expressions.iter().map(|e| e.name.as_str()).collect();
     let expect = 3 * n_points;
-    let check = |name: &str, path: &Path, v: Vec<f64>| -> anyhow::Result<Vec<f64>> {
-        io::check_magnitude(path, &format!("capture `{name}`"), &v, rest)?;
-        if v.len() != expect {
-            bail!(
-                "{}: capture `{name}` has {} vertices, the rig has {n_points}",
-                path.display(),
-                v.len() / 3
-            );
-        }
-        Ok(v)
-    };
+    let check =
+        |name: &str, path: &Path, v: Vec<f64>| -> anyhow::Result<(std::path::PathBuf, Vec<f64>)> {
+            io::check_magnitude(path, &format!("capture `{name}`"), &v, rest)?;
+            if v.len() != expect {
+                bail!(
+                    "{}: capture `{name}` has {} vertices, the rig has {n_points}",
+                    path.display(),
+                    v.len() / 3
+                );
+            }
+            Ok((path.to_path_buf(), v))
+        };
     if dir.is_file() && io::extension(dir) == "npz" {
         let keys = io::npy::npz_names(dir)?;
         let missing: Vec<&str> = names
@@ -188,7 +249,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         set.expressions.len()
     ));
     let rest = file.rig.as_rig().rest(file.rig.as_rig().params());
-    let captures = read_captures(&a.captures, &set, &rest)?;
+    let captures = read_captures(&a.captures, &set, &rest, file.rig.as_rig().control_names())?;
     let t0 = std::time::Instant::now();
     let report = calibrate(file.rig.as_rig_mut(), &set, &captures, &opts)?;
     let secs = t0.elapsed().as_secs_f64();

@@ -100,7 +100,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     let set = set_file.resolve(rig)?;
     let theta_r = rig.params().to_vec();
     let rest = rig.rest(&theta_r);
-    let caps = super::calibrate::read_captures(&a.captures, &set, &rest)?;
+    let caps = super::calibrate::read_captures(&a.captures, &set, &rest, rig.control_names())?;
     let fixed = static_points(&set, rig.n_points());
     let aligned: Vec<Vec<f64>> = caps
         .iter()

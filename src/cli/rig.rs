@@ -645,6 +645,11 @@ fn fit(a: FitArgs) -> anyhow::Result<()> {
     };
     let mut file = RigFile::load(&a.rig)?;
     let mesh = io::read_mesh(&a.neutral)?;
+    {
+        let r = file.rig.as_rig();
+        let size = io::robust_box(&r.rest(r.params())).map_or(0.0, |b| b.1);
+        io::check_not_collapsed(&a.neutral, "the neutral", &mesh.positions, size)?;
+    }
     let report = crate::fit::fit_neutral(&mut file.rig, &mesh.positions, warp)
         .with_context(|| format!("fitting {} to {}", a.rig.display(), a.neutral.display()))?;
     file.meta.provenance.command = Some(command_line());

@@ -91,6 +91,8 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
                     rig.n_points()
                 );
             }
+            let size = io::robust_box(&rig.rest(rig.params())).map_or(0.0, |b| b.1);
+            io::check_not_collapsed(p, "the identity", &m.positions, size)?;
             Some(m.positions)
         }
         None => None,

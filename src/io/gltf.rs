@@ -762,7 +762,18 @@ pub fn parse_gltf_rig(path: &Path, bytes: &[u8], base: Option<&Path>) -> Result<
             )?;
         }
         match r.read_tex_coords(0) {
-            Some(tc) => texcoords.extend(tc.into_f32().map(|[s, t]| [s, 1.0 - t])),
+            Some(tc) => {
+                let at = texcoords.len();
+                texcoords.extend(tc.into_f32().map(|[s, t]| [s, 1.0 - t]));
+                if let Some(k) = texcoords[at..]
+                    .iter()
+                    .position(|uv| !(uv[0].is_finite() && uv[1].is_finite()))
+                {
+                    return Err(perr(format!(
+                        "{what}: TEXCOORD_0 {k} is not finite; expected texture coordinates"
+                    )));
+                }
+            }
             None => all_uv = false,
         }
         for (k, t) in r.read_morph_targets().enumerate() {

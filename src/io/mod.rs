@@ -422,6 +422,103 @@ pub fn check_magnitude(path: &Path, what: &str, data: &[f64], reference: &[f64])
     Ok(())
 }
 
+/// The centre and size of geometry (x, y, z triples) that a few stray coordinates cannot
+/// distort: per axis the median and the range between the 1st and 99th percentiles; the size
+/// is the largest range. None without finite coordinates.
+pub fn robust_box(points: &[f64]) -> Option<([f64; 3], f64)> {
+    let mut centre = [0.0; 3];
+    let mut size = 0.0f64;
+    for (d, c) in centre.iter_mut().enumerate() {
+        let mut a: Vec<f64> = points
+            .iter()
+            .skip(d)
+            .step_by(3)
+            .copied()
+            .filter(|x| x.is_finite())
+            .collect();
+        if a.is_empty() {
+            return None;
+        }
+        a.sort_by(f64::total_cmp);
+        let q = |p: f64| a[((a.len() - 1) as f64 * p).round() as usize];
+        *c = q(0.5);
+        size = size.max(q(0.99) - q(0.01));
+    }
+    Some((centre, size))
+}
+
+/// Rejects rig parameters θ (`what`: "θ", "θ_T") of the rig file `path` with an entry beyond
+/// [`MAX_EXTENT_FACTOR`] × the rig's size plus the distance of its centre from the origin
+/// (size and centre of its rest geometry `rest` by [`robust_box`]), and rest geometry with a
+/// coordinate beyond [`MAX_EXTENT_FACTOR`] × that size from the centre. Every framework's
+/// parameters are positions, offsets, angles, weights or scales, all far inside that limit;
+/// 3e299 is a corrupt file, not a rig. A rig whose rest geometry has no extent is not checked
+/// (nothing to measure against).
+pub fn check_params(path: &Path, what: &str, theta: &[f64], rest: &[f64]) -> Result<()> {
+    let Some((centre, size)) = robust_box(rest) else {
+        return Ok(());
+    };
+    if !(size.is_finite() && size > 0.0) {
+        return Ok(());
+    }
+    let reach = centre.iter().fold(0.0f64, |m, c| m.max(c.abs()));
+    let limit = MAX_EXTENT_FACTOR * size + reach;
+    if let Some(k) = theta.iter().position(|x| x.abs() > limit) {
+        return Err(Error::parse(
+            path,
+            None,
+            format!(
+                "{what}[{k}] (tensor `theta{}`) is {:e}, beyond {limit:.3e} ({MAX_EXTENT_FACTOR:e} × the rig's size {size:.3} plus its distance from the origin); a corrupt or mis-scaled rig file",
+                if what == "θ_T" { "_tracking" } else { "" },
+                theta[k]
+            ),
+        ));
+    }
+    if let Some(k) = rest
+        .iter()
+        .enumerate()
+        .position(|(k, x)| (x - centre[k % 3]).abs() > MAX_EXTENT_FACTOR * size)
+    {
+        return Err(Error::parse(
+            path,
+            None,
+            format!(
+                "rest geometry ({what}): vertex {} {} is {:e}, more than {MAX_EXTENT_FACTOR:e} × the rig's size ({size:.3}) from its centre; a corrupt or mis-scaled rig file",
+                k / 3,
+                ["x", "y", "z"][k % 3],
+                rest[k]
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Rejects a degenerate mesh (x, y, z triples) of `what` in `path`: all vertices within
+/// 1e-6 × `rig_size` of one point (a collapsed, e.g. all-zero, capture or neutral), which
+/// would calibrate or fit a rig onto a point.
+pub fn check_not_collapsed(path: &Path, what: &str, data: &[f64], rig_size: f64) -> Result<()> {
+    if data.len() < 6 || !(rig_size.is_finite() && rig_size > 0.0) {
+        return Ok(());
+    }
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for (k, &x) in data.iter().enumerate() {
+        lo[k % 3] = lo[k % 3].min(x);
+        hi[k % 3] = hi[k % 3].max(x);
+    }
+    let extent = (0..3).map(|d| hi[d] - lo[d]).fold(0.0, f64::max);
+    if extent <= 1e-6 * rig_size {
+        return Err(Error::parse(
+            path,
+            None,
+            format!(
+                "{what}: all {} vertices lie within {extent:e} of one point (the mesh collapsed, e.g. all zeros); expected a face of about the rig's size ({rig_size:.3})",
+                data.len() / 3
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Natural order of strings: runs of digits compare as numbers, so `frame2` < `frame10`.
 /// Ties (e.g. `a01` vs `a1`) fall back to plain string order, so the order is total.
 pub fn natural_cmp(a: &str, b: &str) -> Ordering {

@@ -32,12 +32,59 @@ pub fn read_array(path: &Path, name: Option<&str>) -> Result<Array> {
     read_array_from(path, std::io::BufReader::new(f), name)
 }
 
-/// The array names of an `.npz` file.
+/// The array names of an `.npz` file. An archive holding one name twice (two zip entries
+/// `a.npy`, or `a` and `a.npy`) is an error naming the key: the zip reader would silently
+/// keep one of them.
 pub fn npz_names(path: &Path) -> Result<Vec<String>> {
-    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let z = npyz::npz::NpzArchive::new(std::io::BufReader::new(f))
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    if let Some(entries) = zip_entry_names(&bytes) {
+        let mut seen = std::collections::HashSet::new();
+        for e in &entries {
+            let key = e.strip_suffix(".npy").unwrap_or(e);
+            if !seen.insert(key.to_string()) {
+                return Err(Error::parse(
+                    path,
+                    None,
+                    format!(
+                        "the archive holds the array `{key}` twice; expected one entry per key"
+                    ),
+                ));
+            }
+        }
+    }
+    let z = npyz::npz::NpzArchive::new(std::io::Cursor::new(&bytes))
         .map_err(|e| Error::parse(path, None, format!("not a valid .npz archive: {e}")))?;
     Ok(z.array_names().map(str::to_string).collect())
+}
+
+/// The entry names of a zip archive's central directory, in order, duplicates kept (None when
+/// it cannot be read here, e.g. zip64; the zip reader then judges the archive).
+fn zip_entry_names(b: &[u8]) -> Option<Vec<String>> {
+    let u16_at = |i: usize| {
+        b.get(i..i + 2)
+            .map(|s| u16::from_le_bytes([s[0], s[1]]) as usize)
+    };
+    let u32_at = |i: usize| {
+        b.get(i..i + 4)
+            .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize)
+    };
+    // The end-of-central-directory record: 22 bytes + a comment of up to 65535 bytes.
+    let lowest = b.len().saturating_sub(22 + 65535);
+    let eocd = (lowest..=b.len().checked_sub(22)?)
+        .rev()
+        .find(|&i| b[i..i + 4] == [0x50, 0x4b, 0x05, 0x06])?;
+    let count = u16_at(eocd + 10)?;
+    let mut at = u32_at(eocd + 16)?;
+    let mut names = Vec::with_capacity(count);
+    for _ in 0..count {
+        if b.get(at..at + 4)? != [0x50, 0x4b, 0x01, 0x02] {
+            return None;
+        }
+        let (n, x, c) = (u16_at(at + 28)?, u16_at(at + 30)?, u16_at(at + 32)?);
+        names.push(String::from_utf8_lossy(b.get(at + 46..at + 46 + n)?).into_owned());
+        at += 46 + n + x + c;
+    }
+    Some(names)
 }
 
 /// Parses an array from memory, `.npy` or `.npz` by the extension of `path` (which names the

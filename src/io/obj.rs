@@ -122,6 +122,12 @@ pub fn parse_obj(path: &Path, bytes: &[u8]) -> Result<Mesh> {
                     Some(t) => parse_finite(t).map_err(|m| err(format!("texture v: {m}")))?,
                     None => 0.0,
                 };
+                // Stored as f32: a finite f64 beyond its range would become infinite.
+                if !((u as f32).is_finite() && (v as f32).is_finite()) {
+                    return Err(err(format!(
+                        "texture coordinate ({u:e}, {v:e}) is beyond the f32 range; expected a UV (usually 0-1)"
+                    )));
+                }
                 uvs.push([u as f32, v as f32]);
             }
             "f" => {
@@ -295,6 +301,16 @@ pub fn check_topology(t: &Topology, nv: usize) -> std::result::Result<(), String
                 "face {k} uses vertex {v}; the mesh has {nv} vertices"
             ));
         }
+    }
+    if let Some(k) = t
+        .uvs
+        .iter()
+        .position(|uv| !(uv[0].is_finite() && uv[1].is_finite()))
+    {
+        return Err(format!(
+            "UV {k} (`uvs` row {k}) is ({}, {}); expected finite texture coordinates",
+            t.uvs[k][0], t.uvs[k][1]
+        ));
     }
     if !t.face_uvs.is_empty() {
         if t.face_uvs.len() != t.faces.len() {

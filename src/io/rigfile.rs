@@ -774,6 +774,17 @@ impl RigFile {
                 },
             );
         }
+        // Finite but absurd parameters (3e299) would make every error inf or NaN downstream.
+        {
+            let r = rig.as_rig();
+            if r.output_kind() == crate::rig::OutputKind::Vertices {
+                let rest = r.rest(r.params());
+                crate::io::check_params(path, "θ", r.params(), &rest)?;
+                if let Some(tt) = &theta_tracking {
+                    crate::io::check_params(path, "θ_T", tt, &rest)?;
+                }
+            }
+        }
         Ok(RigFile {
             rig,
             meta: h.meta,
