@@ -567,6 +567,34 @@ pub fn extension(path: &Path) -> String {
 mod tests {
     use super::*;
 
+    /// The box ignores a stray coordinate; θ and rest geometry beyond the limit are named;
+    /// every built-in rig passes; a collapsed mesh is refused, a small one is not.
+    #[test]
+    fn params_and_collapse_checks() {
+        let p = Path::new("r.rig");
+        let mut pts: Vec<f64> = (0..300).map(|k| (k % 17) as f64).collect();
+        pts[4] = 1e300;
+        let (c, size) = robust_box(&pts).unwrap();
+        assert!(
+            size <= 16.0 && c.iter().all(|x| x.abs() < 17.0),
+            "{c:?} {size}"
+        );
+        let e = check_params(p, "θ", &[0.0, 3e299], &pts)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("θ[1]") && e.contains("r.rig"), "{e}");
+        let e = check_params(p, "θ", &[0.0], &pts).unwrap_err().to_string();
+        assert!(e.contains("vertex 1 y"), "{e}");
+        let rig = crate::rig::demo::demo_rig();
+        use crate::rig::Rig;
+        check_params(p, "θ", rig.params(), &rig.rest(rig.params())).unwrap();
+        let e = check_not_collapsed(p, "capture `x`", &[0.0; 30], 15.0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("collapsed") && e.contains("capture `x`"), "{e}");
+        check_not_collapsed(p, "capture `x`", &[0.0, 0.0, 0.0, 0.1, 0.0, 0.0], 15.0).unwrap();
+    }
+
     #[test]
     fn natural_sort() {
         let mut v = vec!["frame10", "frame2", "frame1", "frame02", "a", "frame"];

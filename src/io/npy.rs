@@ -397,6 +397,25 @@ pub fn write_npz_f64(path: &Path, arrays: &[(&str, &[usize], &[f64])]) -> Result
 mod tests {
     use super::*;
 
+    /// The central directory lists every entry, duplicates included; an archive with a key
+    /// twice (`a.npy` twice, or `a` and `a.npy`) is refused naming it.
+    #[test]
+    fn npz_with_a_key_twice_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let ok = dir.path().join("ok.npz");
+        write_npz_f64(&ok, &[("a", &[2], &[1.0, 2.0]), ("b", &[1], &[3.0])]).unwrap();
+        assert_eq!(
+            zip_entry_names(&std::fs::read(&ok).unwrap()).unwrap(),
+            ["a.npy", "b.npy"]
+        );
+        assert_eq!(npz_names(&ok).unwrap().len(), 2);
+        let dup = dir.path().join("dup.npz");
+        write_npz_f64(&dup, &[("a", &[1], &[1.0]), ("a", &[1], &[2.0])]).unwrap();
+        let e = npz_names(&dup).unwrap_err().to_string();
+        assert!(e.contains("dup.npz") && e.contains("`a` twice"), "{e}");
+        assert!(zip_entry_names(b"not a zip").is_none());
+    }
+
     fn fortran_file(dir: &Path, typestr: &str, shape: &[u64], bytes: &[u8]) -> std::path::PathBuf {
         // Hand-made .npy v1.0 with fortran_order True.
         let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
