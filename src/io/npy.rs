@@ -32,12 +32,59 @@ pub fn read_array(path: &Path, name: Option<&str>) -> Result<Array> {
     read_array_from(path, std::io::BufReader::new(f), name)
 }
 
-/// The array names of an `.npz` file.
+/// The array names of an `.npz` file. An archive holding one name twice (two zip entries
+/// `a.npy`, or `a` and `a.npy`) is an error naming the key: the zip reader would silently
+/// keep one of them.
 pub fn npz_names(path: &Path) -> Result<Vec<String>> {
-    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let z = npyz::npz::NpzArchive::new(std::io::BufReader::new(f))
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    if let Some(entries) = zip_entry_names(&bytes) {
+        let mut seen = std::collections::HashSet::new();
+        for e in &entries {
+            let key = e.strip_suffix(".npy").unwrap_or(e);
+            if !seen.insert(key.to_string()) {
+                return Err(Error::parse(
+                    path,
+                    None,
+                    format!(
+                        "the archive holds the array `{key}` twice; expected one entry per key"
+                    ),
+                ));
+            }
+        }
+    }
+    let z = npyz::npz::NpzArchive::new(std::io::Cursor::new(&bytes))
         .map_err(|e| Error::parse(path, None, format!("not a valid .npz archive: {e}")))?;
     Ok(z.array_names().map(str::to_string).collect())
+}
+
+/// The entry names of a zip archive's central directory, in order, duplicates kept (None when
+/// it cannot be read here, e.g. zip64; the zip reader then judges the archive).
+fn zip_entry_names(b: &[u8]) -> Option<Vec<String>> {
+    let u16_at = |i: usize| {
+        b.get(i..i + 2)
+            .map(|s| u16::from_le_bytes([s[0], s[1]]) as usize)
+    };
+    let u32_at = |i: usize| {
+        b.get(i..i + 4)
+            .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize)
+    };
+    // The end-of-central-directory record: 22 bytes + a comment of up to 65535 bytes.
+    let lowest = b.len().saturating_sub(22 + 65535);
+    let eocd = (lowest..=b.len().checked_sub(22)?)
+        .rev()
+        .find(|&i| b[i..i + 4] == [0x50, 0x4b, 0x05, 0x06])?;
+    let count = u16_at(eocd + 10)?;
+    let mut at = u32_at(eocd + 16)?;
+    let mut names = Vec::with_capacity(count);
+    for _ in 0..count {
+        if b.get(at..at + 4)? != [0x50, 0x4b, 0x01, 0x02] {
+            return None;
+        }
+        let (n, x, c) = (u16_at(at + 28)?, u16_at(at + 30)?, u16_at(at + 32)?);
+        names.push(String::from_utf8_lossy(b.get(at + 46..at + 46 + n)?).into_owned());
+        at += 46 + n + x + c;
+    }
+    Some(names)
 }
 
 /// Parses an array from memory, `.npy` or `.npz` by the extension of `path` (which names the
@@ -349,6 +396,25 @@ pub fn write_npz_f64(path: &Path, arrays: &[(&str, &[usize], &[f64])]) -> Result
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The central directory lists every entry, duplicates included; an archive with a key
+    /// twice (`a.npy` twice, or `a` and `a.npy`) is refused naming it.
+    #[test]
+    fn npz_with_a_key_twice_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let ok = dir.path().join("ok.npz");
+        write_npz_f64(&ok, &[("a", &[2], &[1.0, 2.0]), ("b", &[1], &[3.0])]).unwrap();
+        assert_eq!(
+            zip_entry_names(&std::fs::read(&ok).unwrap()).unwrap(),
+            ["a.npy", "b.npy"]
+        );
+        assert_eq!(npz_names(&ok).unwrap().len(), 2);
+        let dup = dir.path().join("dup.npz");
+        write_npz_f64(&dup, &[("a", &[1], &[1.0]), ("a", &[1], &[2.0])]).unwrap();
+        let e = npz_names(&dup).unwrap_err().to_string();
+        assert!(e.contains("dup.npz") && e.contains("`a` twice"), "{e}");
+        assert!(zip_entry_names(b"not a zip").is_none());
+    }
 
     fn fortran_file(dir: &Path, typestr: &str, shape: &[u64], bytes: &[u8]) -> std::path::PathBuf {
         // Hand-made .npy v1.0 with fortran_order True.
