@@ -296,6 +296,13 @@ fn fixtures() -> &'static Fx {
         );
         fx.write("okobj/neutral.obj", QUAD);
         fx.write("okobj/jawOpen.obj", "v 0 0 0\nv 1 0 0\nv 1 1 1\nv 0 1 0\nf 1 2 3 4\n");
+        // glTF assets (JSON only: these fail before any buffer is read).
+        let mesh = r#""meshes":[{"name":"Wolf3D_Head","primitives":[{"attributes":{"POSITION":0},"targets":[{"POSITION":0}]}]}]"#;
+        fx.write(
+            "draco.gltf",
+            format!(r#"{{"asset":{{"version":"2.0"}},"extensionsUsed":["KHR_draco_mesh_compression"],"extensionsRequired":["KHR_draco_mesh_compression"],{mesh}}}"#),
+        );
+        fx.write("head.gltf", format!(r#"{{"asset":{{"version":"2.0"}},{mesh}}}"#));
         fx.write("emptyobj/neutral.obj", QUAD);
         fx.write("emptyobj/jawOpen.obj", "");
         // Frames as an OBJ folder with another topology than the rig.
@@ -770,6 +777,40 @@ fn bad_geometry() {
             &format!("rig import: {kind}"),
             &["rig", "import", &d, "-o", "{out}/r.rig"],
             &[&d],
+            "r.rig",
+            needles,
+        ));
+    }
+    let gltf_cases = [
+        (
+            "a required geometry extension facecal cannot decode",
+            vec!["draco.gltf"],
+            vec![
+                "draco.gltf",
+                "extensionsRequired[0]",
+                "KHR_draco_mesh_compression",
+            ],
+        ),
+        (
+            "--mesh naming no mesh",
+            vec!["head.gltf", "--mesh", "EyeLeft"],
+            vec!["head.gltf", "--mesh EyeLeft", "Wolf3D_Head"],
+        ),
+        (
+            "--units not a length unit",
+            vec!["okobj", "--units", "furlong"],
+            vec!["--units furlong", "`m`, `cm` or `mm`"],
+        ),
+    ];
+    for (kind, args, needles) in &gltf_cases {
+        let src = fx.p(args[0]);
+        let mut a = vec!["rig", "import", src.as_str()];
+        a.extend(&args[1..]);
+        a.extend(["-o", "{out}/r.rig"]);
+        cases.push(case(
+            &format!("rig import: {kind}"),
+            &a,
+            &[&src],
             "r.rig",
             needles,
         ));

@@ -70,11 +70,11 @@ fn rig_file_with_a_non_finite_parameter_is_refused() {
 
 /// Found by `cargo fuzz run gltf`: a primitive whose POSITION names a missing accessor made
 /// the glTF crate's validation index out of bounds (a panic); it is a parse error naming the
-/// field.
+/// field. (The reader now checks every index itself; the primitive has a morph target so that
+/// the POSITION accessor is reached.)
 #[test]
 fn gltf_position_accessor_out_of_range_is_an_error() {
-    let json =
-        br#"{"asset":{"version":"2.0"},"meshes":[{"primitives":[{"attributes":{"POSITION":5}}]}]}"#;
+    let json = br#"{"asset":{"version":"2.0"},"meshes":[{"primitives":[{"attributes":{"POSITION":5},"targets":[{"POSITION":5}]}]}]}"#;
     for name in ["bad.gltf", "bad.glb"] {
         let e = facecal::io::gltf::parse_gltf_rig(Path::new(name), json, None)
             .unwrap_err()
@@ -113,19 +113,21 @@ fn npy_header_with_deep_nesting_is_refused_quickly() {
 
 /// Found by the second and third `cargo fuzz run gltf`: indices of a float accessor, and a
 /// TEXCOORD_0 accessor of a type the glTF crate's reader does not expect, made it hit
-/// `unreachable!`; both are parse errors naming the file and the accessor.
+/// `unreachable!`. Float indices are a parse error naming the file and the accessor; an int16
+/// TEXCOORD_0 (valid under KHR_mesh_quantization) now reads, its UVs left out.
 #[test]
 fn gltf_accessors_of_unexpected_types_are_errors() {
-    let crashes: [&[u8]; 2] = [
-        include_bytes!("../fuzz/corpus/gltf/crash-6847d8e5cc82788ae0b4c5a663492e52ccaea4bc"),
-        include_bytes!("../fuzz/corpus/gltf/crash-e1495f7bf47fe97466ca3bab6796afbed5d01151"),
-    ];
-    for crash in crashes {
-        let e = facecal::io::gltf::parse_gltf_rig(Path::new("crash.glb"), crash, None)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("crash.glb") && e.contains("accessor"), "{e}");
-    }
+    use facecal::rig::Rig;
+    let crash =
+        include_bytes!("../fuzz/corpus/gltf/crash-6847d8e5cc82788ae0b4c5a663492e52ccaea4bc");
+    let e = facecal::io::gltf::parse_gltf_rig(Path::new("crash.glb"), crash, None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("crash.glb") && e.contains("accessor"), "{e}");
+    let crash =
+        include_bytes!("../fuzz/corpus/gltf/crash-e1495f7bf47fe97466ca3bab6796afbed5d01151");
+    let rig = facecal::io::gltf::parse_gltf_rig(Path::new("crash.glb"), crash, None).unwrap();
+    assert!(rig.topology().is_none_or(|t| t.uvs.is_empty()));
     // Found by the fourth run: a relative buffer URI that does not percent-decode to UTF-8
     // (the glTF crate unwraps the decoding).
     let crash =

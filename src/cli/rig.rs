@@ -16,7 +16,7 @@ pub enum RigCommand {
     /// Import a rig: an OBJ blendshape folder (neutral + one OBJ per control), a glTF file
     /// with morph targets, or a FLAME-structured .npz with a semantic map (a semantic PCA rig);
     /// writes a `.rig` file.
-    Import(ImportArgs),
+    Import(Box<ImportArgs>),
     /// Describe a rig file.
     Info(InfoArgs),
     /// Evaluate a rig on each row of a control table.
@@ -156,6 +156,14 @@ pub struct ImportArgs {
     /// when it has at least 300 directions, as FLAME, else 0).
     #[arg(long)]
     pub shape_dims: Option<usize>,
+    /// glTF: the mesh to import, by mesh or node name (default: the mesh whose morph targets
+    /// move the most vertices, never an eye).
+    #[arg(long)]
+    pub mesh: Option<String>,
+    /// The source's length unit, `m`, `cm` or `mm`, overriding the format's (glTF: m by its
+    /// spec); geometry in m or mm is converted to cm, the unit of the pipeline's defaults.
+    #[arg(long)]
+    pub units: Option<String>,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -214,7 +222,7 @@ pub struct DemoArgs {
 /// Runs a `rig` subcommand.
 pub fn run(cmd: RigCommand) -> anyhow::Result<()> {
     match cmd {
-        RigCommand::Import(a) => import(a),
+        RigCommand::Import(a) => import(*a),
         RigCommand::Info(a) => info(a),
         RigCommand::Eval(a) => eval(a),
         RigCommand::Export(a) => export(a),
@@ -261,10 +269,12 @@ fn import(a: ImportArgs) -> anyhow::Result<()> {
         exclude: a.exclude.clone(),
         identity: a.identity.clone(),
         progress: true,
+        mesh: a.mesh.clone(),
+        units: a.units.clone(),
     };
     let t0 = std::time::Instant::now();
     let (rig, report) = io::import_rig(&a.src, &opts)?;
-    let meta = RigMeta {
+    let mut meta = RigMeta {
         units: report.units.clone(),
         provenance: io::rigfile::Provenance {
             source: Some(a.src.display().to_string()),
@@ -273,6 +283,7 @@ fn import(a: ImportArgs) -> anyhow::Result<()> {
         },
         ..Default::default()
     };
+    meta.extra["import"] = import_record(&report);
     let file = RigFile::new(rig, meta);
     file.save(&a.output)?;
     let secs = t0.elapsed().as_secs_f64();
@@ -317,9 +328,51 @@ fn import(a: ImportArgs) -> anyhow::Result<()> {
         if let Some(n) = &report.neutral {
             println!("neutral: {}", n.display());
         }
+        if let Some(g) = &report.gltf {
+            println!(
+                "mesh: {} ({} primitive{}{})",
+                g.mesh,
+                g.primitives.len(),
+                if g.primitives.len() == 1 { "" } else { "s" },
+                g.node
+                    .as_ref()
+                    .map(|n| format!(", world transform of node {n}"))
+                    .unwrap_or_default()
+            );
+        }
+        if let Some(u) = &report.source_units {
+            println!("source units: {u}; rig units: {}", report.units);
+        }
+        for n in &report.notes {
+            println!("note: {n}");
+        }
         println!("wrote {}", a.output.display());
     }
     Ok(())
+}
+
+/// What `rig import` keeps in the rig file's `extra.import`: the source's unit and the
+/// conversion, the notes, and for glTF the mesh, node, world matrix and vertex map of the
+/// merged primitives.
+fn import_record(report: &io::ImportReport) -> serde_json::Value {
+    let mut v = serde_json::json!({
+        "source_format": report.source_format,
+        "source_units": report.source_units,
+        "scale": report.scale,
+        "notes": report.notes,
+    });
+    if let Some(g) = &report.gltf {
+        v["gltf"] = serde_json::json!({
+            "mesh": g.mesh,
+            "mesh_index": g.mesh_index,
+            "node": g.node,
+            "node_index": g.node_index,
+            "world_matrix": g.world_matrix,
+            "primitives": g.primitives,
+            "ignored_extensions": g.ignored_extensions,
+        });
+    }
+    v
 }
 
 /// The JSON description printed by `rig info --json`.
@@ -429,6 +482,21 @@ fn info(a: InfoArgs) -> anyhow::Result<()> {
     println!("  units      {}", file.meta.units);
     if let Some(s) = &file.meta.provenance.source {
         println!("  source     {s}");
+    }
+    if let Some(im) = file.meta.extra.get("import") {
+        if let Some(u) = im["source_units"].as_str() {
+            println!("  source units {u} (lengths ×{})", im["scale"]);
+        }
+        if let Some(g) = im.get("gltf") {
+            println!(
+                "  glTF mesh  {} ({} primitives)",
+                g["mesh"].as_str().unwrap_or("?"),
+                g["primitives"].as_array().map_or(0, Vec::len)
+            );
+        }
+        for n in im["notes"].as_array().into_iter().flatten() {
+            println!("  note       {}", n.as_str().unwrap_or_default());
+        }
     }
     if file.theta_tracking.is_some() {
         println!("  has a tracking θ (theta_tracking)");

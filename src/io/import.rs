@@ -34,6 +34,28 @@ pub struct ImportOptions {
     pub identity: Option<PathBuf>,
     /// Draw a progress bar on stderr (only when stderr is a terminal and import takes > 1 s).
     pub progress: bool,
+    /// glTF: the mesh to read (a mesh or node name; default: the mesh whose morph targets
+    /// move the most vertices, never an eye).
+    pub mesh: Option<String>,
+    /// The source's length unit (`m`, `cm` or `mm`), overriding what the format says (glTF:
+    /// metres by its spec; an OBJ folder: cm for ICT-FaceKit, else unknown). A source in m or
+    /// mm is converted to cm.
+    pub units: Option<String>,
+}
+
+/// Rig vertices are stored in this unit whenever the source's unit is known: the unit the
+/// pipeline's length defaults (tracker L1 weight, noise levels relative to a 15 cm face) are
+/// tuned in.
+pub const RIG_UNIT: &str = "cm";
+
+/// Centimetres per `unit` (`m`, `cm`, `mm`), or `None` for another name.
+pub fn cm_per(unit: &str) -> Option<f64> {
+    match unit {
+        "m" => Some(100.0),
+        "cm" => Some(1.0),
+        "mm" => Some(0.1),
+        _ => None,
+    }
 }
 
 /// What an import found, for the command's summary.
@@ -51,8 +73,17 @@ pub struct ImportReport {
     pub excluded: Vec<String>,
     /// Files skipped because they look like identities.
     pub skipped_identities: Vec<String>,
-    /// Units guessed for the geometry.
+    /// Units of the rig's geometry (after any conversion).
     pub units: String,
+    /// The source's unit, when known (glTF: `m`), and how it was known.
+    pub source_units: Option<String>,
+    /// Factor applied to every length (source unit → `units`); 1 when nothing was converted.
+    pub scale: f64,
+    /// glTF: the mesh, node, vertex map and extensions read.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gltf: Option<crate::io::gltf::read::GltfSource>,
+    /// What was ignored, assumed or converted.
+    pub notes: Vec<String>,
 }
 
 /// Imports a rig from `src` (an OBJ folder, or a `.gltf`/`.glb` file).
@@ -73,15 +104,43 @@ pub fn import_rig(src: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig, Im
                         "--neutral and --controls apply to OBJ folders; a glTF file names its own targets",
                     ));
                 }
-                let mut r = crate::io::gltf::read_gltf_rig(src)?;
+                let bytes = std::fs::read(src).map_err(|e| Error::io(src, e))?;
+                let (mut r, g) = crate::io::gltf::read::parse_gltf(
+                    src,
+                    &bytes,
+                    src.parent(),
+                    &crate::io::gltf::read::GltfReadOptions {
+                        mesh: opts.mesh.clone(),
+                    },
+                )?;
                 let excluded = apply_exclude_gltf(&mut r, &opts.exclude, src)?;
+                // glTF lengths are metres (glTF 2.0, 3.4); facecal's own exports carry the
+                // rig's units, which the file does not name.
+                let (units, source_units) = if g.written_by_facecal() {
+                    ("unknown".to_string(), None)
+                } else {
+                    (
+                        "m".to_string(),
+                        Some("m (glTF 2.0 lengths are metres)".to_string()),
+                    )
+                };
+                let mut notes = g.notes.clone();
+                if !g.ignored_extensions.is_empty() {
+                    notes.push(format!(
+                        "extensions ignored (facecal reads geometry and morph targets only): {}",
+                        g.ignored_extensions.join(", ")
+                    ));
+                }
                 (
                     r,
                     ImportReport {
                         source_format: "gltf".into(),
                         controls_from: "glTF morph targets".into(),
                         excluded,
-                        units: "unknown".into(),
+                        units,
+                        source_units,
+                        notes,
+                        gltf: Some(g),
                         ..Default::default()
                     },
                 )
@@ -101,7 +160,42 @@ pub fn import_rig(src: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig, Im
         rig.set_neutral(m.positions)?;
         report.neutral = Some(id.clone());
     }
+    if let Some(u) = &opts.units {
+        if cm_per(u).is_none() {
+            return Err(Error::invalid(format!(
+                "--units {u}: expected `m`, `cm` or `mm`"
+            )));
+        }
+        report.units = u.clone();
+        report.source_units = Some(format!("{u} (--units)"));
+    }
+    report.scale = 1.0;
+    if let Some(f) = cm_per(&report.units) {
+        if f != 1.0 {
+            scale_rig(&mut rig, f)?;
+            report.notes.push(format!(
+                "lengths converted from {} to {RIG_UNIT} (×{f}), the unit of the pipeline's length defaults",
+                report.units
+            ));
+            tracing::info!(
+                "{}: lengths converted from {} to {RIG_UNIT} (×{f})",
+                src.display(),
+                report.units
+            );
+        }
+        report.scale = f;
+        report.units = RIG_UNIT.into();
+    }
     Ok((rig, report))
+}
+
+/// Multiplies every length of a blendshape rig (neutral and deltas) by `f`.
+pub fn scale_rig(rig: &mut BlendshapeRig, f: f64) -> Result<()> {
+    let neutral: Vec<f64> = rig.neutral().iter().map(|x| x * f).collect();
+    rig.set_neutral(neutral)?;
+    let theta: Vec<f64> = rig.params().iter().map(|x| x * f).collect();
+    rig.set_params(&theta);
+    Ok(())
 }
 
 fn apply_exclude_gltf(

@@ -11,6 +11,9 @@
 //! Texture coordinates are flipped to glTF's convention (t = 1 − v). Combination shapes
 //! cannot be expressed as morph targets and are left out (with a warning).
 
+pub mod meshopt;
+pub mod read;
+
 use crate::error::{Error, Result};
 use crate::io::{atomic_write, extension};
 use crate::rig::{BlendshapeRig, Rig, Shape, Topology};
@@ -613,8 +616,8 @@ fn base64(data: &[u8]) -> String {
     s
 }
 
-/// Reads a blendshape rig from a glTF 2.0 file: the first mesh with morph targets; shapes =
-/// its targets, names from the mesh's `extras.targetNames` (else `target_0`, …).
+/// Reads a blendshape rig from a glTF 2.0 file (the mesh [`read::parse_gltf`] picks by
+/// default, in the file's coordinates and units).
 pub fn read_gltf_rig(path: &Path) -> Result<BlendshapeRig> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     parse_gltf_rig(path, &bytes, path.parent())
@@ -624,284 +627,7 @@ pub fn read_gltf_rig(path: &Path) -> Result<BlendshapeRig> {
 /// in errors, external buffers are read relative to `base` (`None`: only embedded buffers and
 /// `data:` URIs are allowed).
 pub fn parse_gltf_rig(path: &Path, bytes: &[u8], base: Option<&Path>) -> Result<BlendshapeRig> {
-    let perr = |m: String| Error::parse(path, None, m);
-    let invalid = |e: gltf::Error| match e {
-        gltf::Error::Io(io) => Error::io(path, io),
-        e => perr(format!("not a valid glTF 2.0 file: {e}")),
-    };
-    let g = gltf::Gltf::from_slice_without_validation(bytes).map_err(invalid)?;
-    // gltf-json 1.4 indexes each primitive's POSITION accessor without a bounds check while
-    // validating (a panic on a bad index, found by fuzzing): check those indices first.
-    let root = g.document.into_json();
-    let position = gltf::json::validation::Checked::Valid(gltf::json::mesh::Semantic::Positions);
-    for (mi, m) in root.meshes.iter().enumerate() {
-        for (pi, p) in m.primitives.iter().enumerate() {
-            if let Some(a) = p.attributes.get(&position) {
-                if a.value() >= root.accessors.len() {
-                    return Err(perr(format!(
-                        "meshes[{mi}].primitives[{pi}].attributes.POSITION is accessor {}; the file has {} accessors",
-                        a.value(),
-                        root.accessors.len()
-                    )));
-                }
-            }
-        }
-    }
-    // gltf 1.4 unwraps the percent-decoding of a relative buffer URI (a panic on one that does
-    // not decode to UTF-8, found by fuzzing): check those URIs first.
-    for (bi, b) in root.buffers.iter().enumerate() {
-        if let Some(u) = b.uri.as_deref() {
-            if !u.contains(':') && !percent_decodes_to_utf8(u) {
-                return Err(perr(format!(
-                    "buffers[{bi}].uri is not a valid percent-encoded UTF-8 path"
-                )));
-            }
-        }
-    }
-    let document = gltf::Document::from_json(root).map_err(invalid)?;
-    let g = gltf::Gltf {
-        document,
-        blob: g.blob,
-    };
-    let buffers = gltf::import_buffers(&g.document, base, g.blob.clone())
-        .map_err(|e| perr(format!("cannot load its buffers: {e}")))?;
-    let doc = &g.document;
-    if doc.meshes().len() == 0 {
-        return Err(perr(
-            "has no mesh; expected a mesh with morph targets".into(),
-        ));
-    }
-    let mesh = doc
-        .meshes()
-        .find(|m| m.primitives().any(|p| p.morph_targets().len() > 0))
-        .ok_or_else(|| {
-            perr("has no morph targets; expected a mesh with one morph target per control".into())
-        })?;
-    let mi = mesh.index();
-    let get = |b: gltf::Buffer| buffers.get(b.index()).map(|d| &d.0[..]);
-    let prims: Vec<gltf::Primitive> = mesh.primitives().collect();
-    let n_targets = prims[0].morph_targets().len();
-    let mut positions: Vec<f64> = Vec::new();
-    let mut deltas: Vec<Vec<f64>> = vec![Vec::new(); n_targets];
-    let mut faces: Vec<Vec<u32>> = Vec::new();
-    let mut texcoords: Vec<[f32; 2]> = Vec::new();
-    let mut all_uv = true;
-    for (pi, p) in prims.iter().enumerate() {
-        let what = format!("mesh {mi} primitive {pi}");
-        if p.morph_targets().len() != n_targets {
-            return Err(perr(format!(
-                "{what} has {} morph targets; expected {n_targets}",
-                p.morph_targets().len()
-            )));
-        }
-        // The gltf crate hits `unreachable!` reading an accessor of a component type its typed
-        // readers do not expect (found by `cargo fuzz run gltf`, for indices and TEXCOORD_0):
-        // check the type first.
-        use gltf::accessor::DataType;
-        let check_type = |a: &gltf::Accessor, attr: &str, allowed: &[DataType]| -> Result<()> {
-            if allowed.contains(&a.data_type()) {
-                Ok(())
-            } else {
-                Err(perr(format!(
-                    "{what}: {attr} accessor {} holds {:?}; expected one of {allowed:?}",
-                    a.index(),
-                    a.data_type()
-                )))
-            }
-        };
-        let r = p.reader(get);
-        let pos: Vec<[f32; 3]> = r
-            .read_positions()
-            .ok_or_else(|| perr(format!("{what} has no POSITION attribute")))?
-            .collect();
-        let base = (positions.len() / 3) as u32;
-        let count = pos.len();
-        for q in &pos {
-            if q.iter().any(|x| !x.is_finite()) {
-                return Err(perr(format!("{what}: a POSITION is not finite")));
-            }
-            positions.extend(q.iter().map(|&x| x as f64));
-        }
-        match p.mode() {
-            gltf::mesh::Mode::Triangles => {
-                if let Some(a) = p.indices() {
-                    check_type(&a, "indices", &[DataType::U8, DataType::U16, DataType::U32])?;
-                }
-                let idx: Vec<u32> = match r.read_indices() {
-                    Some(i) => i.into_u32().collect(),
-                    None => (0..count as u32).collect(),
-                };
-                if idx.len() % 3 != 0 {
-                    return Err(perr(format!(
-                        "{what}: {} indices is not a multiple of 3",
-                        idx.len()
-                    )));
-                }
-                if let Some(&bad) = idx.iter().find(|&&i| i as usize >= count) {
-                    return Err(perr(format!(
-                        "{what}: index {bad} is out of range ({count} vertices)"
-                    )));
-                }
-                faces.extend(
-                    idx.chunks_exact(3)
-                        .map(|t| t.iter().map(|&i| i + base).collect()),
-                );
-            }
-            gltf::mesh::Mode::Points => {}
-            m => {
-                return Err(perr(format!(
-                    "{what} has mode {m:?}; expected TRIANGLES or POINTS"
-                )))
-            }
-        }
-        if let Some(a) = p.get(&gltf::Semantic::TexCoords(0)) {
-            check_type(
-                &a,
-                "TEXCOORD_0",
-                &[DataType::U8, DataType::U16, DataType::F32],
-            )?;
-        }
-        match r.read_tex_coords(0) {
-            Some(tc) => texcoords.extend(tc.into_f32().map(|[s, t]| [s, 1.0 - t])),
-            None => all_uv = false,
-        }
-        for (k, t) in r.read_morph_targets().enumerate() {
-            let d = &mut deltas[k];
-            match t.0 {
-                Some(it) => {
-                    let before = d.len();
-                    for q in it {
-                        d.extend(q.iter().map(|&x| x as f64));
-                    }
-                    if d.len() - before != 3 * count {
-                        return Err(perr(format!(
-                            "{what}: morph target {k} has a different vertex count"
-                        )));
-                    }
-                }
-                None => d.extend(std::iter::repeat_n(0.0, 3 * count)),
-            }
-            if d.iter().any(|x| !x.is_finite()) {
-                return Err(perr(format!("{what}: morph target {k} is not finite")));
-            }
-        }
-    }
-    // Names and facecal's vertex map from the mesh extras.
-    let extras: serde_json::Value = match mesh.extras() {
-        Some(raw) => {
-            serde_json::from_str(raw.get()).map_err(|e| perr(format!("mesh {mi} extras: {e}")))?
-        }
-        None => serde_json::Value::Null,
-    };
-    let names: Vec<String> = match extras.get("targetNames") {
-        Some(serde_json::Value::Array(a)) => {
-            if a.len() != n_targets {
-                return Err(perr(format!(
-                    "mesh {mi} extras.targetNames has {} names; expected {n_targets} (one per morph target)",
-                    a.len()
-                )));
-            }
-            a.iter()
-                .enumerate()
-                .map(|(k, v)| {
-                    v.as_str().map(str::to_string).ok_or_else(|| {
-                        perr(format!("mesh {mi} extras.targetNames[{k}] is not a string"))
-                    })
-                })
-                .collect::<Result<_>>()?
-        }
-        Some(_) => {
-            return Err(perr(format!(
-                "mesh {mi} extras.targetNames is not an array of names"
-            )))
-        }
-        None => (0..n_targets).map(|k| format!("target_{k}")).collect(),
-    };
-    let uvs = if all_uv { texcoords } else { Vec::new() };
-    let read_u32 = |key: &str| -> Result<Option<Vec<u32>>> {
-        let Some(ai) = extras
-            .get("facecal")
-            .and_then(|f| f.get(key))
-            .and_then(|v| v.as_u64())
-        else {
-            return Ok(None);
-        };
-        let acc = doc
-            .accessors()
-            .nth(ai as usize)
-            .ok_or_else(|| perr(format!("extras.facecal.{key}: no accessor {ai}")))?;
-        let v = gltf::accessor::Iter::<u32>::new(acc, get)
-            .ok_or_else(|| perr(format!("extras.facecal.{key}: accessor {ai} is unreadable")))?
-            .collect();
-        Ok(Some(v))
-    };
-    if prims.len() == 1 {
-        if let Some(ar) = read_u32("faceArities")? {
-            faces = unfan(&faces, &ar).ok_or_else(|| {
-                perr("extras.facecal.faceArities does not match the triangles".into())
-            })?;
-        }
-    }
-    let map = if prims.len() == 1 {
-        read_u32("sourceVertex")?
-    } else {
-        None
-    };
-    let (positions, deltas, topology) = match map {
-        Some(src) => {
-            let nv = extras["facecal"]["nVertices"].as_u64().unwrap_or(0) as usize;
-            let ng = positions.len() / 3;
-            if src.len() != ng || src.iter().any(|&v| v as usize >= nv) {
-                return Err(perr(format!(
-                    "extras.facecal.sourceVertex: expected {ng} vertex numbers below nVertices = {nv}"
-                )));
-            }
-            let merge = |x: &[f64]| {
-                let mut out = vec![0.0; 3 * nv];
-                for (g, &v) in src.iter().enumerate() {
-                    out[3 * v as usize..3 * v as usize + 3].copy_from_slice(&x[3 * g..3 * g + 3]);
-                }
-                out
-            };
-            let topo = Topology {
-                faces: faces
-                    .iter()
-                    .map(|f| f.iter().map(|&g| src[g as usize]).collect())
-                    .collect(),
-                face_uvs: if uvs.is_empty() {
-                    Vec::new()
-                } else {
-                    faces.clone()
-                },
-                uvs,
-            };
-            (
-                merge(&positions),
-                deltas.iter().map(|d| merge(d)).collect::<Vec<_>>(),
-                Some(topo),
-            )
-        }
-        _ => {
-            let topo = (!faces.is_empty()).then(|| Topology {
-                face_uvs: if uvs.is_empty() {
-                    Vec::new()
-                } else {
-                    faces.clone()
-                },
-                faces,
-                uvs,
-            });
-            (positions, deltas, topo)
-        }
-    };
-    let shapes = names
-        .into_iter()
-        .zip(&deltas)
-        .map(|(n, d)| Shape::from_dense(n, d, Some(0.0)))
-        .collect();
-    let mut rig = BlendshapeRig::new(positions, shapes).map_err(|e| perr(format!("{e}")))?;
-    rig.set_topology(topology);
-    Ok(rig)
+    read::parse_gltf(path, bytes, base, &read::GltfReadOptions::default()).map(|(r, _)| r)
 }
 
 /// Re-forms the polygons of a fan triangulation: a polygon of arity a became the a − 2
@@ -926,26 +652,6 @@ fn unfan(tris: &[Vec<u32>], arities: &[u32]) -> Option<Vec<Vec<u32>>> {
         t += k;
     }
     (t == tris.len()).then_some(out)
-}
-
-/// Whether `%XX` percent-decoding of `u` gives valid UTF-8 (a malformed `%` stays literal).
-fn percent_decodes_to_utf8(u: &str) -> bool {
-    let b = u.as_bytes();
-    let mut out = Vec::with_capacity(b.len());
-    let mut i = 0;
-    while i < b.len() {
-        let hex = |c: u8| (c as char).to_digit(16);
-        if b[i] == b'%' && i + 2 < b.len() {
-            if let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
-                out.push((h * 16 + l) as u8);
-                i += 3;
-                continue;
-            }
-        }
-        out.push(b[i]);
-        i += 1;
-    }
-    std::str::from_utf8(&out).is_ok()
 }
 
 #[cfg(test)]

@@ -1,0 +1,1420 @@
+//! Reading a blendshape rig from a glTF 2.0 asset as artists ship it.
+//!
+//! The reader works on the JSON itself (not on a validated document), so that parts facecal
+//! never reads (materials, textures, images, skins, animations) cannot block an import:
+//!
+//! - **Extensions.** `KHR_mesh_quantization` (integer and normalized accessors for positions,
+//!   UVs and morph targets) and `EXT_meshopt_compression` (compressed buffer views) are
+//!   decoded. Extensions that change only appearance or the scene around the face (materials,
+//!   textures, lights, VRM metadata, …) are ignored with a note. A *required* extension that
+//!   changes geometry and is not supported (`KHR_draco_mesh_compression`, …) is an error naming
+//!   it; an unknown required extension is read past with a warning.
+//! - **Mesh.** `--mesh NAME` (a mesh or node name) picks the mesh; by default the mesh whose
+//!   morph targets move the most vertices, never one named like an eye unless nothing else has
+//!   targets.
+//! - **World space.** Positions are transformed by the world matrix of the first node (in scene
+//!   order) that instances the mesh (its node hierarchy's matrices / TRS); morph target deltas
+//!   by its linear part (they rotate and scale, never translate). A negative determinant flips
+//!   the polygons' winding back.
+//! - **Primitives** are merged into one vertex list: primitives sharing a POSITION accessor
+//!   share their vertices, the others are appended in order; [`GltfSource::primitives`] is the
+//!   vertex map (the first rig vertex and the count of each primitive).
+//!
+//! Every index into the document is checked: a bad file is an error naming the file and the
+//! JSON field, never a panic.
+
+use super::meshopt;
+use crate::error::{Error, Result};
+use crate::rig::{BlendshapeRig, Shape, Topology};
+use serde_json::Value;
+use std::collections::HashMap;
+use std::path::Path;
+use std::rc::Rc;
+
+/// Options of [`parse_gltf`].
+#[derive(Clone, Debug, Default)]
+pub struct GltfReadOptions {
+    /// Mesh to read: a mesh name, or the name of a node that instances a mesh.
+    pub mesh: Option<String>,
+}
+
+/// One primitive's place in the merged vertex list.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct PrimitiveMap {
+    /// Index of the primitive in its mesh.
+    pub primitive: usize,
+    /// First rig vertex of its vertices.
+    pub first_vertex: usize,
+    /// Number of its vertices.
+    pub vertices: usize,
+}
+
+/// A mesh with morph targets that the file offers.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct MeshCandidate {
+    /// Mesh name (or `mesh <i>` when unnamed).
+    pub name: String,
+    /// Index in `meshes`.
+    pub index: usize,
+    /// Morph targets.
+    pub targets: usize,
+    /// Vertices moved by at least one target.
+    pub moved_vertices: usize,
+}
+
+/// Where the rig came from inside the file.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct GltfSource {
+    /// Name of the mesh read (or `mesh <i>`).
+    pub mesh: String,
+    /// Its index in `meshes`.
+    pub mesh_index: usize,
+    /// The node whose world transform was applied (none: the mesh is instanced by no node).
+    pub node: Option<String>,
+    /// That node's index.
+    pub node_index: Option<usize>,
+    /// World matrix applied (column-major 4 × 4, as glTF writes matrices).
+    pub world_matrix: Vec<f64>,
+    /// The vertex map of the merged primitives.
+    pub primitives: Vec<PrimitiveMap>,
+    /// Extensions the file uses that facecal does not need (appearance, scene), ignored.
+    pub ignored_extensions: Vec<String>,
+    /// Every mesh with morph targets, with the vertices its targets move.
+    pub candidates: Vec<MeshCandidate>,
+    /// `asset.generator`.
+    pub generator: Option<String>,
+    /// Notes for the import summary (what was ignored or assumed).
+    pub notes: Vec<String>,
+}
+
+impl GltfSource {
+    /// Whether the file was written by facecal (`rig export`): its positions are in the rig's
+    /// own units, not metres.
+    pub fn written_by_facecal(&self) -> bool {
+        self.generator
+            .as_deref()
+            .is_some_and(|g| g.starts_with("facecal"))
+    }
+}
+
+/// Extensions decoded by the reader.
+pub const SUPPORTED_EXTENSIONS: &[&str] = &["KHR_mesh_quantization", "EXT_meshopt_compression"];
+
+/// Extensions that change the geometry facecal reads and that it cannot decode.
+pub const UNSUPPORTED_GEOMETRY_EXTENSIONS: &[&str] = &[
+    "KHR_draco_mesh_compression",
+    "KHR_meshopt_compression",
+    "EXT_mesh_gpu_instancing",
+];
+
+/// Whether an extension changes only what facecal never reads (appearance, lights, metadata).
+pub fn is_ignorable_extension(name: &str) -> bool {
+    const PREFIXES: &[&str] = &[
+        "KHR_materials_",
+        "KHR_texture_",
+        "EXT_texture_",
+        "MSFT_texture_",
+        "KHR_lights_",
+        "EXT_lights_",
+        "KHR_xmp",
+        "KHR_animation_pointer",
+        "KHR_node_visibility",
+        "MSFT_lod",
+        "MSFT_packing_",
+        "VRM",
+        "VRMC_",
+        "EXT_materials_",
+        "ADOBE_materials_",
+        "KHR_techniques_",
+    ];
+    PREFIXES.iter().any(|p| name.starts_with(p))
+}
+
+/// A field path for messages, e.g. `accessors[3].count`.
+struct Ctx<'a> {
+    path: &'a Path,
+}
+
+impl Ctx<'_> {
+    fn err(&self, m: impl Into<String>) -> Error {
+        Error::parse(self.path, None, m.into())
+    }
+}
+
+fn get<'v>(v: &'v Value, key: &str) -> Option<&'v Value> {
+    v.get(key).filter(|x| !x.is_null())
+}
+
+struct Doc<'a> {
+    cx: Ctx<'a>,
+    root: Value,
+    buffers: Vec<Option<Rc<Vec<u8>>>>,
+    decoded: HashMap<usize, Rc<Vec<u8>>>,
+}
+
+/// Bytes of one view: (data, start, length, byteStride).
+type ViewBytes = (Rc<Vec<u8>>, usize, usize, Option<usize>);
+
+impl<'a> Doc<'a> {
+    fn array(&self, key: &str) -> &[Value] {
+        self.root
+            .get(key)
+            .and_then(Value::as_array)
+            .map_or(&[], Vec::as_slice)
+    }
+    fn item(&self, key: &str, i: usize, field: &str) -> Result<&Value> {
+        self.array(key).get(i).ok_or_else(|| {
+            self.cx.err(format!(
+                "{field} is {i}; the file has {} {key}",
+                self.array(key).len()
+            ))
+        })
+    }
+    fn usize_of(&self, v: &Value, key: &str, field: &str) -> Result<Option<usize>> {
+        match get(v, key) {
+            None => Ok(None),
+            Some(x) => x.as_u64().map(|u| Some(u as usize)).ok_or_else(|| {
+                self.cx
+                    .err(format!("{field}.{key} is {x}; expected an index"))
+            }),
+        }
+    }
+    fn need_usize(&self, v: &Value, key: &str, field: &str) -> Result<usize> {
+        self.usize_of(v, key, field)?
+            .ok_or_else(|| self.cx.err(format!("{field} has no `{key}`")))
+    }
+
+    fn buffer(&self, bi: usize, field: &str) -> Result<Rc<Vec<u8>>> {
+        match self.buffers.get(bi) {
+            Some(Some(b)) => Ok(b.clone()),
+            Some(None) => Err(self.cx.err(format!(
+                "{field}: buffer {bi} has no data (no uri, not the GLB's binary chunk)"
+            ))),
+            None => Err(self.cx.err(format!(
+                "{field} is buffer {bi}; the file has {} buffers",
+                self.buffers.len()
+            ))),
+        }
+    }
+
+    /// The bytes of `bufferViews[vi]`, decoded when meshopt-compressed.
+    fn view(&mut self, vi: usize, field: &str) -> Result<ViewBytes> {
+        let f = format!("bufferViews[{vi}]");
+        let v = self.item("bufferViews", vi, field)?.clone();
+        let stride = self.usize_of(&v, "byteStride", &f)?;
+        if let Some(ext) = v.pointer("/extensions/EXT_meshopt_compression") {
+            if let Some(d) = self.decoded.get(&vi) {
+                return Ok((d.clone(), 0, d.len(), stride));
+            }
+            let fe = format!("{f}.extensions.EXT_meshopt_compression");
+            let bi = self.need_usize(ext, "buffer", &fe)?;
+            let off = self.usize_of(ext, "byteOffset", &fe)?.unwrap_or(0);
+            let len = self.need_usize(ext, "byteLength", &fe)?;
+            let c = meshopt::Compressed {
+                count: self.need_usize(ext, "count", &fe)?,
+                stride: self.need_usize(ext, "byteStride", &fe)?,
+                mode: get(ext, "mode")
+                    .and_then(Value::as_str)
+                    .ok_or_else(|| self.cx.err(format!("{fe} has no string `mode`")))?
+                    .to_string(),
+                filter: get(ext, "filter")
+                    .and_then(Value::as_str)
+                    .unwrap_or("NONE")
+                    .to_string(),
+            };
+            let buf = self.buffer(bi, &format!("{fe}.buffer"))?;
+            let src = off
+                .checked_add(len)
+                .and_then(|e| buf.get(off..e))
+                .ok_or_else(|| {
+                    self.cx.err(format!(
+                        "{fe}: bytes {off}..{off}+{len} lie outside buffer {bi} ({} bytes)",
+                        buf.len()
+                    ))
+                })?;
+            let out = meshopt::decode(&c, src).map_err(|m| self.cx.err(format!("{fe}: {m}")))?;
+            let out = Rc::new(out);
+            self.decoded.insert(vi, out.clone());
+            let n = out.len();
+            return Ok((out, 0, n, Some(c.stride)));
+        }
+        let bi = self.need_usize(&v, "buffer", &f)?;
+        let off = self.usize_of(&v, "byteOffset", &f)?.unwrap_or(0);
+        let len = self.need_usize(&v, "byteLength", &f)?;
+        let buf = self.buffer(bi, &format!("{f}.buffer"))?;
+        if off.checked_add(len).is_none_or(|e| e > buf.len()) {
+            return Err(self.cx.err(format!(
+                "{f}: bytes {off}..{off}+{len} lie outside buffer {bi} ({} bytes)",
+                buf.len()
+            )));
+        }
+        Ok((buf, off, len, stride))
+    }
+
+    /// Reads `accessors[ai]` as f64, `count × components` values (normalized integers mapped
+    /// to [−1, 1] / [0, 1] as glTF defines; sparse substitution applied).
+    fn accessor(&mut self, ai: usize, field: &str) -> Result<(Vec<f64>, usize, Component)> {
+        let f = format!("accessors[{ai}]");
+        let a = self.item("accessors", ai, field)?.clone();
+        let count = self.need_usize(&a, "count", &f)?;
+        let ct = self.need_usize(&a, "componentType", &f)?;
+        let comp = Component::from_code(ct).ok_or_else(|| {
+            self.cx
+                .err(format!("{f}.componentType {ct} is not a glTF type"))
+        })?;
+        let ty = get(&a, "type").and_then(Value::as_str).unwrap_or("");
+        let nc = match ty {
+            "SCALAR" => 1,
+            "VEC2" => 2,
+            "VEC3" => 3,
+            "VEC4" => 4,
+            "MAT2" => 4,
+            "MAT3" => 9,
+            "MAT4" => 16,
+            other => {
+                return Err(self.cx.err(format!(
+                    "{f}.type `{other}`; expected SCALAR, VEC2…VEC4, MAT2…MAT4"
+                )))
+            }
+        };
+        let normalized = get(&a, "normalized")
+            .and_then(Value::as_bool)
+            .unwrap_or(false);
+        if normalized && !comp.normalizable() {
+            return Err(self.cx.err(format!(
+                "{f} is normalized with componentType {ct}; only 8- and 16-bit integers can be"
+            )));
+        }
+        let esize = comp.size() * nc;
+        let mut out = match self.usize_of(&a, "bufferView", &f)? {
+            Some(vi) => {
+                let off = self.usize_of(&a, "byteOffset", &f)?.unwrap_or(0);
+                let (data, start, len, stride) = self.view(vi, &format!("{f}.bufferView"))?;
+                let stride = stride.unwrap_or(esize);
+                if stride < esize {
+                    return Err(self.cx.err(format!(
+                        "bufferViews[{vi}].byteStride {stride} is smaller than {f}'s element ({esize} bytes)"
+                    )));
+                }
+                let need = match count {
+                    0 => Some(0),
+                    n => (n - 1)
+                        .checked_mul(stride)
+                        .and_then(|x| x.checked_add(esize))
+                        .and_then(|x| x.checked_add(off)),
+                };
+                if need.is_none_or(|n| n > len) {
+                    return Err(self.cx.err(format!(
+                        "{f}: {count} elements of {esize} bytes (stride {stride}, offset {off}) do not fit in bufferViews[{vi}] ({len} bytes)"
+                    )));
+                }
+                let bytes = &data[start + off..start + len];
+                let mut out = Vec::with_capacity(count * nc);
+                for i in 0..count {
+                    let e = &bytes[i * stride..i * stride + esize];
+                    for c in 0..nc {
+                        out.push(comp.read(&e[c * comp.size()..], normalized));
+                    }
+                }
+                out
+            }
+            None => {
+                if count > MAX_IMPLICIT_ELEMENTS {
+                    return Err(self.cx.err(format!(
+                        "{f}: count {count} without a bufferView; at most {MAX_IMPLICIT_ELEMENTS}"
+                    )));
+                }
+                vec![0.0; count * nc]
+            }
+        };
+        if let Some(sp) = get(&a, "sparse").cloned() {
+            let fs = format!("{f}.sparse");
+            let n = self.need_usize(&sp, "count", &fs)?;
+            let ind =
+                get(&sp, "indices").ok_or_else(|| self.cx.err(format!("{fs} has no `indices`")))?;
+            let val =
+                get(&sp, "values").ok_or_else(|| self.cx.err(format!("{fs} has no `values`")))?;
+            let ict = self.need_usize(ind, "componentType", &format!("{fs}.indices"))?;
+            let icomp = match Component::from_code(ict) {
+                Some(c @ (Component::U8 | Component::U16 | Component::U32)) => c,
+                _ => {
+                    return Err(self.cx.err(format!(
+                        "{fs}.indices.componentType {ict}; expected 5121, 5123 or 5125"
+                    )))
+                }
+            };
+            let read_block = |doc: &mut Self,
+                              obj: &Value,
+                              sub: &str,
+                              c: Component,
+                              k: usize,
+                              norm: bool|
+             -> Result<Vec<f64>> {
+                let fo = format!("{fs}.{sub}");
+                let vi = doc.need_usize(obj, "bufferView", &fo)?;
+                let off = doc.usize_of(obj, "byteOffset", &fo)?.unwrap_or(0);
+                let (data, start, len, _) = doc.view(vi, &format!("{fo}.bufferView"))?;
+                let size = c.size() * k;
+                if n.checked_mul(size)
+                    .and_then(|x| x.checked_add(off))
+                    .is_none_or(|e| e > len)
+                {
+                    return Err(doc.cx.err(format!(
+                        "{fo}: {n} elements of {size} bytes do not fit in bufferViews[{vi}] ({len} bytes)"
+                    )));
+                }
+                let b = &data[start + off..start + off + n * size];
+                Ok((0..n * k)
+                    .map(|j| c.read(&b[j * c.size()..], norm))
+                    .collect())
+            };
+            let idx = read_block(self, ind, "indices", icomp, 1, false)?;
+            let vals = read_block(self, val, "values", comp, nc, normalized)?;
+            for (j, &i) in idx.iter().enumerate() {
+                let i = i as usize;
+                if i >= count {
+                    return Err(self.cx.err(format!(
+                        "{fs}.indices[{j}] is {i}; the accessor has {count} elements"
+                    )));
+                }
+                out[i * nc..(i + 1) * nc].copy_from_slice(&vals[j * nc..(j + 1) * nc]);
+            }
+        }
+        Ok((out, nc, comp))
+    }
+}
+
+/// Largest accessor without a bufferView (all zeros, maybe sparse) the reader allocates.
+const MAX_IMPLICIT_ELEMENTS: usize = 1 << 26;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Component {
+    I8,
+    U8,
+    I16,
+    U16,
+    U32,
+    F32,
+}
+
+impl Component {
+    fn from_code(c: usize) -> Option<Self> {
+        Some(match c {
+            5120 => Self::I8,
+            5121 => Self::U8,
+            5122 => Self::I16,
+            5123 => Self::U16,
+            5125 => Self::U32,
+            5126 => Self::F32,
+            _ => return None,
+        })
+    }
+    fn size(self) -> usize {
+        match self {
+            Self::I8 | Self::U8 => 1,
+            Self::I16 | Self::U16 => 2,
+            Self::U32 | Self::F32 => 4,
+        }
+    }
+    fn normalizable(self) -> bool {
+        !matches!(self, Self::U32 | Self::F32)
+    }
+    fn is_integer(self) -> bool {
+        self != Self::F32
+    }
+    /// One component from little-endian bytes (glTF's normalization when `norm`).
+    fn read(self, b: &[u8], norm: bool) -> f64 {
+        match self {
+            Self::I8 => {
+                let x = b[0] as i8 as f64;
+                if norm {
+                    (x / 127.0).max(-1.0)
+                } else {
+                    x
+                }
+            }
+            Self::U8 => {
+                let x = b[0] as f64;
+                if norm {
+                    x / 255.0
+                } else {
+                    x
+                }
+            }
+            Self::I16 => {
+                let x = i16::from_le_bytes([b[0], b[1]]) as f64;
+                if norm {
+                    (x / 32767.0).max(-1.0)
+                } else {
+                    x
+                }
+            }
+            Self::U16 => {
+                let x = u16::from_le_bytes([b[0], b[1]]) as f64;
+                if norm {
+                    x / 65535.0
+                } else {
+                    x
+                }
+            }
+            Self::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+            Self::F32 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+        }
+    }
+}
+
+/// Splits a GLB into its JSON and binary chunks; a file not starting with `glTF` is JSON.
+fn split_glb<'b>(cx: &Ctx, bytes: &'b [u8]) -> Result<(&'b [u8], Option<&'b [u8]>)> {
+    if bytes.len() < 4 || &bytes[..4] != b"glTF" {
+        return Ok((bytes, None));
+    }
+    let u32_at = |o: usize| -> Option<usize> {
+        bytes
+            .get(o..o + 4)
+            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+    };
+    let bad = |m: &str| cx.err(format!("not a valid GLB file: {m}"));
+    if u32_at(4) != Some(2) {
+        return Err(bad("version is not 2"));
+    }
+    let total = u32_at(8).ok_or_else(|| bad("truncated header"))?;
+    let end = total.min(bytes.len());
+    let mut at = 12;
+    let (mut json, mut bin) = (None, None);
+    while at + 8 <= end {
+        let (len, kind) = (u32_at(at).unwrap_or(0), u32_at(at + 4).unwrap_or(0));
+        let body = bytes
+            .get(at + 8..)
+            .and_then(|b| b.get(..len))
+            .ok_or_else(|| bad("a chunk runs past the end of the file"))?;
+        match kind {
+            0x4E4F_534A if json.is_none() => json = Some(body),
+            0x004E_4942 if bin.is_none() => bin = Some(body),
+            _ => {}
+        }
+        at += 8 + len;
+    }
+    Ok((json.ok_or_else(|| bad("no JSON chunk"))?, bin))
+}
+
+fn base64_decode(s: &str) -> Option<Vec<u8>> {
+    let val = |c: u8| -> Option<u32> {
+        Some(match c {
+            b'A'..=b'Z' => c - b'A',
+            b'a'..=b'z' => c - b'a' + 26,
+            b'0'..=b'9' => c - b'0' + 52,
+            b'+' | b'-' => 62,
+            b'/' | b'_' => 63,
+            _ => return None,
+        } as u32)
+    };
+    let s: Vec<u8> = s
+        .bytes()
+        .filter(|c| !c.is_ascii_whitespace() && *c != b'=')
+        .collect();
+    let mut out = Vec::with_capacity(s.len() * 3 / 4);
+    for ch in s.chunks(4) {
+        if ch.len() == 1 {
+            return None;
+        }
+        let mut n = 0u32;
+        for (k, &c) in ch.iter().enumerate() {
+            n |= val(c)? << (18 - 6 * k);
+        }
+        out.push((n >> 16) as u8);
+        if ch.len() > 2 {
+            out.push((n >> 8) as u8);
+        }
+        if ch.len() > 3 {
+            out.push(n as u8);
+        }
+    }
+    Some(out)
+}
+
+fn load_buffers(
+    cx: &Ctx,
+    root: &Value,
+    bin: Option<&[u8]>,
+    base: Option<&Path>,
+) -> Result<Vec<Option<Rc<Vec<u8>>>>> {
+    let list = root
+        .get("buffers")
+        .and_then(Value::as_array)
+        .map_or(&[][..], Vec::as_slice);
+    let mut out = Vec::with_capacity(list.len());
+    for (bi, b) in list.iter().enumerate() {
+        let f = format!("buffers[{bi}]");
+        let data = match get(b, "uri").map(|u| u.as_str()) {
+            Some(None) => return Err(cx.err(format!("{f}.uri is not a string"))),
+            Some(Some(u)) if u.starts_with("data:") => {
+                let payload = u
+                    .split_once(";base64,")
+                    .map(|(_, p)| p)
+                    .ok_or_else(|| cx.err(format!("{f}.uri is a data URI without base64")))?;
+                Some(
+                    base64_decode(payload)
+                        .ok_or_else(|| cx.err(format!("{f}.uri: invalid base64")))?,
+                )
+            }
+            Some(Some(u)) => {
+                let Some(base) = base else {
+                    return Err(cx.err(format!(
+                        "{f}.uri `{u}` names an external file; only embedded buffers can be read here"
+                    )));
+                };
+                let rel = percent_decode(u).ok_or_else(|| {
+                    cx.err(format!("{f}.uri is not a valid percent-encoded UTF-8 path"))
+                })?;
+                let p = base.join(rel);
+                Some(std::fs::read(&p).map_err(|e| Error::io(&p, e))?)
+            }
+            None if bi == 0 => bin.map(<[u8]>::to_vec),
+            None => None,
+        };
+        if let (Some(d), Some(n)) = (&data, b.get("byteLength").and_then(Value::as_u64)) {
+            if (d.len() as u64) < n {
+                return Err(cx.err(format!(
+                    "{f}: byteLength is {n} but only {} bytes are present",
+                    d.len()
+                )));
+            }
+        }
+        out.push(data.map(Rc::new));
+    }
+    Ok(out)
+}
+
+fn percent_decode(u: &str) -> Option<String> {
+    let b = u.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        let hex = |c: u8| (c as char).to_digit(16);
+        if b[i] == b'%' && i + 2 < b.len() {
+            if let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
+                out.push((h * 16 + l) as u8);
+                i += 3;
+                continue;
+            }
+        }
+        out.push(b[i]);
+        i += 1;
+    }
+    String::from_utf8(out).ok()
+}
+
+/// 4 × 4 matrix, row-major.
+type Mat4 = [[f64; 4]; 4];
+
+const IDENTITY: Mat4 = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+];
+
+fn mat_mul(a: &Mat4, b: &Mat4) -> Mat4 {
+    let mut c = [[0.0; 4]; 4];
+    for (i, row) in c.iter_mut().enumerate() {
+        for (j, x) in row.iter_mut().enumerate() {
+            *x = (0..4).map(|k| a[i][k] * b[k][j]).sum();
+        }
+    }
+    c
+}
+
+fn numbers(cx: &Ctx, v: &Value, n: usize, field: &str) -> Result<Vec<f64>> {
+    let a = v
+        .as_array()
+        .filter(|a| a.len() == n)
+        .ok_or_else(|| cx.err(format!("{field} is not an array of {n} numbers")))?;
+    a.iter()
+        .map(|x| {
+            x.as_f64()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| cx.err(format!("{field} holds `{x}`; expected a finite number")))
+        })
+        .collect()
+}
+
+/// The local matrix of `nodes[i]` (its `matrix`, else T · R · S).
+fn local_matrix(cx: &Ctx, node: &Value, i: usize) -> Result<Mat4> {
+    let f = format!("nodes[{i}]");
+    if let Some(m) = get(node, "matrix") {
+        let m = numbers(cx, m, 16, &format!("{f}.matrix"))?;
+        let mut out = [[0.0; 4]; 4];
+        for c in 0..4 {
+            for r in 0..4 {
+                out[r][c] = m[4 * c + r];
+            }
+        }
+        return Ok(out);
+    }
+    let t = match get(node, "translation") {
+        Some(v) => numbers(cx, v, 3, &format!("{f}.translation"))?,
+        None => vec![0.0; 3],
+    };
+    let q = match get(node, "rotation") {
+        Some(v) => numbers(cx, v, 4, &format!("{f}.rotation"))?,
+        None => vec![0.0, 0.0, 0.0, 1.0],
+    };
+    let s = match get(node, "scale") {
+        Some(v) => numbers(cx, v, 3, &format!("{f}.scale"))?,
+        None => vec![1.0; 3],
+    };
+    let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if n < 1e-12 {
+        return Err(cx.err(format!("{f}.rotation is a zero quaternion")));
+    }
+    let (x, y, z, w) = (q[0] / n, q[1] / n, q[2] / n, q[3] / n);
+    let r = [
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - z * w),
+            2.0 * (x * z + y * w),
+        ],
+        [
+            2.0 * (x * y + z * w),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - x * w),
+        ],
+        [
+            2.0 * (x * z - y * w),
+            2.0 * (y * z + x * w),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
+    ];
+    let mut m = IDENTITY;
+    for i in 0..3 {
+        for j in 0..3 {
+            m[i][j] = r[i][j] * s[j];
+        }
+        m[i][3] = t[i];
+    }
+    Ok(m)
+}
+
+/// The node that instances mesh `mi` (first in scene order, else in index order) and its
+/// world matrix.
+fn mesh_node(cx: &Ctx, root: &Value, mi: usize) -> Result<Option<(usize, Mat4)>> {
+    let nodes = root
+        .get("nodes")
+        .and_then(Value::as_array)
+        .map_or(&[][..], Vec::as_slice);
+    let mut parent: Vec<Option<usize>> = vec![None; nodes.len()];
+    for (i, n) in nodes.iter().enumerate() {
+        for (k, c) in get(n, "children")
+            .and_then(Value::as_array)
+            .map_or(&[][..], Vec::as_slice)
+            .iter()
+            .enumerate()
+        {
+            let c = c
+                .as_u64()
+                .map(|c| c as usize)
+                .filter(|&c| c < nodes.len())
+                .ok_or_else(|| {
+                    cx.err(format!(
+                        "nodes[{i}].children[{k}] is {c}; the file has {} nodes",
+                        nodes.len()
+                    ))
+                })?;
+            if parent[c].is_some() || c == i {
+                return Err(cx.err(format!(
+                    "nodes[{i}].children[{k}]: node {c} has two parents (the node hierarchy must be a forest)"
+                )));
+            }
+            parent[c] = Some(i);
+        }
+    }
+    let instances = |i: usize| nodes[i].get("mesh").and_then(Value::as_u64) == Some(mi as u64);
+    // Scene order: depth first from the default scene's roots.
+    let scene = root.get("scene").and_then(Value::as_u64).unwrap_or(0) as usize;
+    let mut found = None;
+    if let Some(roots) = root
+        .get("scenes")
+        .and_then(|s| s.get(scene))
+        .and_then(|s| s.get("nodes"))
+        .and_then(Value::as_array)
+    {
+        let mut stack: Vec<usize> = roots
+            .iter()
+            .rev()
+            .filter_map(|r| r.as_u64().map(|r| r as usize))
+            .filter(|&r| r < nodes.len())
+            .collect();
+        let mut seen = vec![false; nodes.len()];
+        while let Some(i) = stack.pop() {
+            if std::mem::replace(&mut seen[i], true) {
+                continue;
+            }
+            if instances(i) {
+                found = Some(i);
+                break;
+            }
+            if let Some(ch) = get(&nodes[i], "children").and_then(Value::as_array) {
+                stack.extend(
+                    ch.iter()
+                        .rev()
+                        .filter_map(|c| c.as_u64().map(|c| c as usize)),
+                );
+            }
+        }
+    }
+    let Some(ni) = found.or_else(|| (0..nodes.len()).find(|&i| instances(i))) else {
+        return Ok(None);
+    };
+    let mut m = IDENTITY;
+    let mut at = Some(ni);
+    let mut depth = 0;
+    while let Some(i) = at {
+        m = mat_mul(&local_matrix(cx, &nodes[i], i)?, &m);
+        at = parent[i];
+        depth += 1;
+        if depth > nodes.len() {
+            return Err(cx.err("the node hierarchy has a cycle"));
+        }
+    }
+    Ok(Some((ni, m)))
+}
+
+/// A mesh's merged data before it becomes a rig.
+struct MeshData {
+    positions: Vec<f64>,
+    deltas: Vec<Vec<f64>>,
+    faces: Vec<Vec<u32>>,
+    uvs: Option<Vec<[f32; 2]>>,
+    primitives: Vec<PrimitiveMap>,
+    single_primitive: bool,
+}
+
+fn mesh_name(m: &Value, mi: usize) -> String {
+    m.get("name")
+        .and_then(Value::as_str)
+        .map_or_else(|| format!("mesh {mi}"), str::to_string)
+}
+
+fn prim_targets(p: &Value) -> &[Value] {
+    p.get("targets")
+        .and_then(Value::as_array)
+        .map_or(&[][..], Vec::as_slice)
+}
+
+/// A vertex block: its POSITION accessor and its targets' POSITION accessors.
+type BlockKey = (usize, Vec<Option<usize>>);
+
+fn read_mesh(doc: &mut Doc, mi: usize, notes: &mut Vec<String>) -> Result<MeshData> {
+    let mesh = doc.array("meshes")[mi].clone();
+    let prims = mesh
+        .get("primitives")
+        .and_then(Value::as_array)
+        .cloned()
+        .unwrap_or_default();
+    if prims.is_empty() {
+        return Err(doc.cx.err(format!("meshes[{mi}] has no primitives")));
+    }
+    let n_targets = prim_targets(&prims[0]).len();
+    let mut positions: Vec<f64> = Vec::new();
+    let mut deltas: Vec<Vec<f64>> = vec![Vec::new(); n_targets];
+    let mut faces: Vec<Vec<u32>> = Vec::new();
+    let mut texcoords: Vec<[f32; 2]> = Vec::new();
+    let mut all_uv = true;
+    let mut maps = Vec::new();
+    // POSITION accessor + target accessors → first vertex of the block.
+    let mut blocks: HashMap<BlockKey, (usize, usize)> = HashMap::new();
+    for (pi, p) in prims.iter().enumerate() {
+        let what = format!("meshes[{mi}].primitives[{pi}]");
+        let targets = prim_targets(p);
+        if targets.len() != n_targets {
+            return Err(doc.cx.err(format!(
+                "{what} has {} morph targets; expected {n_targets} (as primitive 0)",
+                targets.len()
+            )));
+        }
+        let pos_ai = p
+            .pointer("/attributes/POSITION")
+            .ok_or_else(|| doc.cx.err(format!("{what} has no POSITION attribute")))?
+            .as_u64()
+            .ok_or_else(|| {
+                doc.cx
+                    .err(format!("{what}.attributes.POSITION is not an index"))
+            })? as usize;
+        let mut tkeys = Vec::with_capacity(n_targets);
+        for (k, t) in targets.iter().enumerate() {
+            tkeys.push(doc.usize_of(t, "POSITION", &format!("{what}.targets[{k}]"))?);
+        }
+        let key = (pos_ai, tkeys.clone());
+        let (base, count) = match blocks.get(&key) {
+            Some(&b) => b,
+            None => {
+                let (pos, nc, _) = doc.accessor(pos_ai, &format!("{what}.attributes.POSITION"))?;
+                if nc != 3 {
+                    return Err(doc.cx.err(format!(
+                        "{what}.attributes.POSITION: accessor {pos_ai} is not VEC3"
+                    )));
+                }
+                let count = pos.len() / 3;
+                let base = positions.len() / 3;
+                positions.extend_from_slice(&pos);
+                for (k, tk) in tkeys.iter().enumerate() {
+                    let d = &mut deltas[k];
+                    match tk {
+                        Some(ai) => {
+                            let (t, nc, _) =
+                                doc.accessor(*ai, &format!("{what}.targets[{k}].POSITION"))?;
+                            if nc != 3 || t.len() != 3 * count {
+                                return Err(doc.cx.err(format!(
+                                    "{what}.targets[{k}].POSITION: accessor {ai} has {} VEC{nc} elements; expected {count} VEC3 (the POSITION count)",
+                                    t.len() / nc.max(1)
+                                )));
+                            }
+                            d.extend_from_slice(&t);
+                        }
+                        None => d.extend(std::iter::repeat_n(0.0, 3 * count)),
+                    }
+                }
+                match p.pointer("/attributes/TEXCOORD_0").and_then(Value::as_u64) {
+                    Some(ai) => {
+                        let ai = ai as usize;
+                        let normalized = doc
+                            .array("accessors")
+                            .get(ai)
+                            .and_then(|a| a.get("normalized"))
+                            .and_then(Value::as_bool)
+                            .unwrap_or(false);
+                        let (uv, nc, comp) =
+                            doc.accessor(ai, &format!("{what}.attributes.TEXCOORD_0"))?;
+                        if nc != 2 || uv.len() != 2 * count {
+                            return Err(doc.cx.err(format!(
+                                "{what}.attributes.TEXCOORD_0: accessor {ai} is not {count} VEC2 elements"
+                            )));
+                        }
+                        if comp.is_integer() && !normalized {
+                            // Quantized UVs need KHR_texture_transform to mean anything.
+                            all_uv = false;
+                        }
+                        texcoords
+                            .extend(uv.chunks_exact(2).map(|c| [c[0] as f32, 1.0 - c[1] as f32]));
+                    }
+                    None => all_uv = false,
+                }
+                blocks.insert(key, (base, count));
+                (base, count)
+            }
+        };
+        maps.push(PrimitiveMap {
+            primitive: pi,
+            first_vertex: base,
+            vertices: count,
+        });
+        let mode = doc.usize_of(p, "mode", &what)?.unwrap_or(4);
+        if mode == 0 {
+            continue;
+        }
+        if !(4..=6).contains(&mode) {
+            return Err(doc.cx.err(format!(
+                "{what} has mode {mode}; expected TRIANGLES (4), TRIANGLE_STRIP (5), TRIANGLE_FAN (6) or POINTS (0)"
+            )));
+        }
+        let idx: Vec<u32> = match doc.usize_of(p, "indices", &what)? {
+            Some(ai) => {
+                let (v, nc, comp) = doc.accessor(ai, &format!("{what}.indices"))?;
+                if nc != 1 || !matches!(comp, Component::U8 | Component::U16 | Component::U32) {
+                    return Err(doc.cx.err(format!(
+                        "{what}.indices: accessor {ai} holds {comp:?} VEC{nc}; expected unsigned integer scalars"
+                    )));
+                }
+                v.into_iter().map(|x| x as u32).collect()
+            }
+            None => (0..count as u32).collect(),
+        };
+        if let Some(&bad) = idx.iter().find(|&&i| i as usize >= count) {
+            return Err(doc.cx.err(format!(
+                "{what}: index {bad} is out of range ({count} vertices)"
+            )));
+        }
+        let tris: Vec<[u32; 3]> = match mode {
+            4 => {
+                if idx.len() % 3 != 0 {
+                    return Err(doc.cx.err(format!(
+                        "{what}: {} indices is not a multiple of 3",
+                        idx.len()
+                    )));
+                }
+                idx.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect()
+            }
+            5 => (2..idx.len())
+                .map(|k| {
+                    if k % 2 == 0 {
+                        [idx[k - 2], idx[k - 1], idx[k]]
+                    } else {
+                        [idx[k - 1], idx[k - 2], idx[k]]
+                    }
+                })
+                .collect(),
+            _ => (2..idx.len())
+                .map(|k| [idx[0], idx[k - 1], idx[k]])
+                .collect(),
+        };
+        let b = base as u32;
+        faces.extend(tris.iter().map(|t| t.iter().map(|&i| i + b).collect()));
+    }
+    if !all_uv && !texcoords.is_empty() {
+        notes.push(format!(
+            "meshes[{mi}]: UVs left out (missing on a primitive, or quantized without normalization)"
+        ));
+    }
+    Ok(MeshData {
+        positions,
+        deltas,
+        faces,
+        uvs: all_uv.then_some(texcoords),
+        primitives: maps,
+        single_primitive: prims.len() == 1,
+    })
+}
+
+fn moved_vertices(d: &MeshData) -> usize {
+    let nv = d.positions.len() / 3;
+    (0..nv)
+        .filter(|&v| {
+            d.deltas
+                .iter()
+                .any(|t| t[3 * v..3 * v + 3].iter().any(|&x| x != 0.0))
+        })
+        .count()
+}
+
+fn looks_like_an_eye(name: &str) -> bool {
+    name.to_ascii_lowercase().contains("eye")
+}
+
+/// Parses a glTF / GLB asset into a rig and what was read (see the module doc); `path`
+/// names the file in errors, external buffers are read relative to `base` (`None`: only the
+/// GLB chunk and `data:` URIs).
+pub fn parse_gltf(
+    path: &Path,
+    bytes: &[u8],
+    base: Option<&Path>,
+    opts: &GltfReadOptions,
+) -> Result<(BlendshapeRig, GltfSource)> {
+    let cx = Ctx { path };
+    let (json, bin) = split_glb(&cx, bytes)?;
+    let root: Value = serde_json::from_slice(json).map_err(|e| {
+        Error::parse(
+            path,
+            Some(e.line()),
+            format!("not a valid glTF 2.0 file: {e}"),
+        )
+    })?;
+    if !root.is_object() {
+        return Err(cx.err("not a valid glTF 2.0 file: the JSON is not an object"));
+    }
+    let version = root.pointer("/asset/version").and_then(Value::as_str);
+    if !version.is_some_and(|v| v.starts_with("2.")) {
+        return Err(cx.err(format!(
+            "not a valid glTF 2.0 file: asset.version is {}; expected \"2.0\"",
+            version.map_or("missing".into(), |v| format!("\"{v}\""))
+        )));
+    }
+    let mut src = GltfSource {
+        generator: root
+            .pointer("/asset/generator")
+            .and_then(Value::as_str)
+            .map(str::to_string),
+        ..Default::default()
+    };
+    // Extensions.
+    let names = |key: &str| -> Vec<String> {
+        root.get(key)
+            .and_then(Value::as_array)
+            .map(|a| {
+                a.iter()
+                    .filter_map(|x| x.as_str().map(str::to_string))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let required = names("extensionsRequired");
+    for (k, e) in required.iter().enumerate() {
+        if UNSUPPORTED_GEOMETRY_EXTENSIONS.contains(&e.as_str()) {
+            return Err(cx.err(format!(
+                "extensionsRequired[{k}] = \"{e}\": this extension changes the geometry and facecal cannot decode it; re-export the asset without it (facecal reads KHR_mesh_quantization and EXT_meshopt_compression)"
+            )));
+        }
+        if !SUPPORTED_EXTENSIONS.contains(&e.as_str()) && !is_ignorable_extension(e) {
+            tracing::warn!(
+                "{}: required extension {e} is unknown to facecal and ignored; if it changes positions, indices or morph targets the import is wrong",
+                path.display()
+            );
+            src.notes
+                .push(format!("unknown required extension {e} ignored"));
+        }
+    }
+    let mut used = names("extensionsUsed");
+    for e in &required {
+        if !used.contains(e) {
+            used.push(e.clone());
+        }
+    }
+    for e in &used {
+        if SUPPORTED_EXTENSIONS.contains(&e.as_str()) {
+            continue;
+        }
+        if !required.contains(e) && UNSUPPORTED_GEOMETRY_EXTENSIONS.contains(&e.as_str()) {
+            src.notes.push(format!(
+                "{e} is used but not required: the uncompressed fallback geometry is read"
+            ));
+        }
+        tracing::info!(
+            "{}: glTF extension {e} ignored (facecal reads geometry and morph targets only)",
+            path.display()
+        );
+        src.ignored_extensions.push(e.clone());
+    }
+    let buffers = load_buffers(&cx, &root, bin, base)?;
+    let mut doc = Doc {
+        cx,
+        root,
+        buffers,
+        decoded: HashMap::new(),
+    };
+    let meshes = doc.array("meshes").to_vec();
+    if meshes.is_empty() {
+        return Err(doc
+            .cx
+            .err("has no mesh; expected a mesh with morph targets"));
+    }
+    let with_targets: Vec<usize> = (0..meshes.len())
+        .filter(|&i| {
+            meshes[i]
+                .get("primitives")
+                .and_then(Value::as_array)
+                .is_some_and(|ps| ps.iter().any(|p| !prim_targets(p).is_empty()))
+        })
+        .collect();
+    if with_targets.is_empty() {
+        return Err(doc
+            .cx
+            .err("has no morph targets; expected a mesh with one morph target per control"));
+    }
+    let node_name = |root: &Value, ni: usize| -> Option<String> {
+        root.get("nodes")
+            .and_then(|n| n.get(ni))
+            .and_then(|n| n.get("name"))
+            .and_then(Value::as_str)
+            .map(str::to_string)
+    };
+    let mut notes = Vec::new();
+    let (mi, data) = if let Some(want) = &opts.mesh {
+        let by_node = doc
+            .array("nodes")
+            .iter()
+            .find(|n| n.get("name").and_then(Value::as_str) == Some(want))
+            .and_then(|n| n.get("mesh").and_then(Value::as_u64))
+            .map(|m| m as usize);
+        let mi = (0..meshes.len())
+            .find(|&i| mesh_name(&meshes[i], i) == *want)
+            .or(by_node)
+            .ok_or_else(|| {
+                doc.cx.err(format!(
+                    "--mesh {want}: no mesh or node of that name; meshes with morph targets: {}",
+                    with_targets
+                        .iter()
+                        .map(|&i| mesh_name(&meshes[i], i))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ))
+            })?;
+        if !with_targets.contains(&mi) {
+            return Err(doc.cx.err(format!(
+                "--mesh {want}: mesh {mi} has no morph targets; meshes with morph targets: {}",
+                with_targets
+                    .iter()
+                    .map(|&i| mesh_name(&meshes[i], i))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )));
+        }
+        let d = read_mesh(&mut doc, mi, &mut notes)?;
+        src.candidates.push(MeshCandidate {
+            name: mesh_name(&meshes[mi], mi),
+            index: mi,
+            targets: d.deltas.len(),
+            moved_vertices: moved_vertices(&d),
+        });
+        (mi, d)
+    } else {
+        let mut best: Option<(usize, MeshData, bool, usize)> = None;
+        for &mi in &with_targets {
+            let d = read_mesh(&mut doc, mi, &mut notes)?;
+            let moved = moved_vertices(&d);
+            let node =
+                mesh_node(&doc.cx, &doc.root, mi)?.and_then(|(n, _)| node_name(&doc.root, n));
+            let eye = looks_like_an_eye(&mesh_name(&meshes[mi], mi))
+                || node.as_deref().is_some_and(looks_like_an_eye);
+            src.candidates.push(MeshCandidate {
+                name: mesh_name(&meshes[mi], mi),
+                index: mi,
+                targets: d.deltas.len(),
+                moved_vertices: moved,
+            });
+            let better = match &best {
+                None => true,
+                Some((_, _, beye, bmoved)) => (*beye && !eye) || (*beye == eye && moved > *bmoved),
+            };
+            if better {
+                best = Some((mi, d, eye, moved));
+            }
+        }
+        let (mi, d, _, _) = best.ok_or_else(|| doc.cx.err("has no morph targets"))?;
+        if with_targets.len() > 1 {
+            notes.push(format!(
+                "{} meshes have morph targets; read `{}` (its targets move the most vertices; --mesh NAME picks another)",
+                with_targets.len(),
+                mesh_name(&meshes[mi], mi)
+            ));
+        }
+        (mi, d)
+    };
+    src.notes.extend(notes);
+    src.mesh = mesh_name(&meshes[mi], mi);
+    src.mesh_index = mi;
+    src.primitives = data.primitives.clone();
+    let mesh = meshes[mi].clone();
+    let MeshData {
+        mut positions,
+        mut deltas,
+        mut faces,
+        uvs,
+        single_primitive,
+        ..
+    } = data;
+    let n_targets = deltas.len();
+    // World space.
+    let world = match mesh_node(&doc.cx, &doc.root, mi)? {
+        Some((ni, m)) => {
+            src.node = node_name(&doc.root, ni);
+            src.node_index = Some(ni);
+            m
+        }
+        None => {
+            src.notes.push(format!(
+                "mesh `{}` is instanced by no node; its own coordinates are used",
+                src.mesh
+            ));
+            IDENTITY
+        }
+    };
+    src.world_matrix = (0..16).map(|k| world[k % 4][k / 4]).collect();
+    if world != IDENTITY {
+        for p in positions.chunks_exact_mut(3) {
+            let q = [p[0], p[1], p[2]];
+            for r in 0..3 {
+                p[r] = world[r][0] * q[0] + world[r][1] * q[1] + world[r][2] * q[2] + world[r][3];
+            }
+        }
+        for d in &mut deltas {
+            for p in d.chunks_exact_mut(3) {
+                let q = [p[0], p[1], p[2]];
+                for r in 0..3 {
+                    p[r] = world[r][0] * q[0] + world[r][1] * q[1] + world[r][2] * q[2];
+                }
+            }
+        }
+        let det = world[0][0] * (world[1][1] * world[2][2] - world[1][2] * world[2][1])
+            - world[0][1] * (world[1][0] * world[2][2] - world[1][2] * world[2][0])
+            + world[0][2] * (world[1][0] * world[2][1] - world[1][1] * world[2][0]);
+        if det < 0.0 {
+            for f in &mut faces {
+                f.reverse();
+            }
+        }
+    }
+    if positions.iter().any(|x| !x.is_finite()) {
+        return Err(doc
+            .cx
+            .err(format!("meshes[{mi}]: a POSITION is not finite")));
+    }
+    for (k, d) in deltas.iter().enumerate() {
+        if d.iter().any(|x| !x.is_finite()) {
+            return Err(doc
+                .cx
+                .err(format!("meshes[{mi}]: morph target {k} is not finite")));
+        }
+    }
+    // Names: the mesh's extras.targetNames, else the first primitive's.
+    let extras = mesh.get("extras").cloned().unwrap_or(Value::Null);
+    let names_from = |v: &Value, field: &str| -> Result<Option<Vec<String>>> {
+        match v.get("targetNames") {
+            None | Some(Value::Null) => Ok(None),
+            Some(Value::Array(a)) => {
+                if a.len() != n_targets {
+                    return Err(doc.cx.err(format!(
+                        "{field}.targetNames has {} names; expected {n_targets} (one per morph target)",
+                        a.len()
+                    )));
+                }
+                a.iter()
+                    .enumerate()
+                    .map(|(k, v)| {
+                        v.as_str().map(str::to_string).ok_or_else(|| {
+                            doc.cx
+                                .err(format!("{field}.targetNames[{k}] is not a string"))
+                        })
+                    })
+                    .collect::<Result<Vec<_>>>()
+                    .map(Some)
+            }
+            Some(_) => Err(doc
+                .cx
+                .err(format!("{field}.targetNames is not an array of names"))),
+        }
+    };
+    let prim0_extras = mesh
+        .pointer("/primitives/0/extras")
+        .cloned()
+        .unwrap_or(Value::Null);
+    let names = match names_from(&extras, &format!("meshes[{mi}].extras"))? {
+        Some(n) => n,
+        None => names_from(&prim0_extras, &format!("meshes[{mi}].primitives[0].extras"))?
+            .unwrap_or_else(|| (0..n_targets).map(|k| format!("target_{k}")).collect()),
+    };
+    let uvs = uvs.unwrap_or_default();
+    // facecal's own vertex map (rig export).
+    let fc = extras.get("facecal").cloned().unwrap_or(Value::Null);
+    let read_u32 = |doc: &mut Doc, key: &str| -> Result<Option<Vec<u32>>> {
+        let Some(ai) = fc.get(key).and_then(Value::as_u64) else {
+            return Ok(None);
+        };
+        let (v, nc, comp) =
+            doc.accessor(ai as usize, &format!("meshes[{mi}].extras.facecal.{key}"))?;
+        if nc != 1 || !comp.is_integer() {
+            return Err(doc.cx.err(format!(
+                "extras.facecal.{key}: accessor {ai} is not a scalar integer accessor"
+            )));
+        }
+        Ok(Some(v.into_iter().map(|x| x as u32).collect()))
+    };
+    if single_primitive {
+        if let Some(ar) = read_u32(&mut doc, "faceArities")? {
+            faces = super::unfan(&faces, &ar).ok_or_else(|| {
+                doc.cx
+                    .err("extras.facecal.faceArities does not match the triangles")
+            })?;
+        }
+    }
+    let map = if single_primitive {
+        read_u32(&mut doc, "sourceVertex")?
+    } else {
+        None
+    };
+    let (positions, deltas, topology) = match map {
+        Some(srcv) => {
+            let nv = fc["nVertices"].as_u64().unwrap_or(0) as usize;
+            let ng = positions.len() / 3;
+            if srcv.len() != ng || srcv.iter().any(|&v| v as usize >= nv) {
+                return Err(doc.cx.err(format!(
+                    "extras.facecal.sourceVertex: expected {ng} vertex numbers below nVertices = {nv}"
+                )));
+            }
+            let merge = |x: &[f64]| {
+                let mut out = vec![0.0; 3 * nv];
+                for (g, &v) in srcv.iter().enumerate() {
+                    out[3 * v as usize..3 * v as usize + 3].copy_from_slice(&x[3 * g..3 * g + 3]);
+                }
+                out
+            };
+            let topo = Topology {
+                faces: faces
+                    .iter()
+                    .map(|f| f.iter().map(|&g| srcv[g as usize]).collect())
+                    .collect(),
+                face_uvs: if uvs.is_empty() {
+                    Vec::new()
+                } else {
+                    faces.clone()
+                },
+                uvs,
+            };
+            (
+                merge(&positions),
+                deltas.iter().map(|d| merge(d)).collect::<Vec<_>>(),
+                Some(topo),
+            )
+        }
+        None => {
+            let topo = (!faces.is_empty()).then(|| Topology {
+                face_uvs: if uvs.is_empty() {
+                    Vec::new()
+                } else {
+                    faces.clone()
+                },
+                faces,
+                uvs,
+            });
+            (positions, deltas, topo)
+        }
+    };
+    let shapes = names
+        .into_iter()
+        .zip(&deltas)
+        .map(|(n, d)| Shape::from_dense(n, d, Some(0.0)))
+        .collect();
+    let mut rig = BlendshapeRig::new(positions, shapes).map_err(|e| doc.cx.err(format!("{e}")))?;
+    rig.set_topology(topology);
+    Ok((rig, src))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn base64_decodes_what_the_writer_encodes() {
+        for s in [
+            &b""[..],
+            b"f",
+            b"fo",
+            b"foo",
+            b"foobar",
+            &[0, 255, 7, 128, 9],
+        ] {
+            assert_eq!(base64_decode(&super::super::base64(s)).unwrap(), s);
+        }
+        assert!(base64_decode("Z").is_none());
+        assert!(base64_decode("Zm9v!").is_none());
+    }
+
+    #[test]
+    fn trs_matches_the_matrix() {
+        let cx = Ctx {
+            path: Path::new("t.gltf"),
+        };
+        let s = std::f64::consts::FRAC_1_SQRT_2;
+        let n = serde_json::json!({"translation": [1, 2, 3], "rotation": [0, 0, s, s], "scale": [2, 2, 2]});
+        let m = local_matrix(&cx, &n, 0).unwrap();
+        // 90° about z, scale 2, then translate: x ↦ (1, 2 + 2, 3).
+        let p = [1.0, 0.0, 0.0];
+        let q: Vec<f64> = (0..3)
+            .map(|r| (0..3).map(|c| m[r][c] * p[c]).sum::<f64>() + m[r][3])
+            .collect();
+        assert!(
+            (q[0] - 1.0).abs() < 1e-12 && (q[1] - 4.0).abs() < 1e-12 && (q[2] - 3.0).abs() < 1e-12,
+            "{q:?}"
+        );
+        let mat: Vec<f64> = (0..16).map(|k| m[k % 4][k / 4]).collect();
+        let m2 = local_matrix(&cx, &serde_json::json!({ "matrix": mat }), 0).unwrap();
+        assert_eq!(m, m2);
+    }
+
+    #[test]
+    fn normalized_components_follow_the_spec() {
+        assert_eq!(Component::I16.read(&(-32768i16).to_le_bytes(), true), -1.0);
+        assert_eq!(Component::I16.read(&32767i16.to_le_bytes(), true), 1.0);
+        assert_eq!(Component::U8.read(&[255], true), 1.0);
+        assert_eq!(Component::I8.read(&[0x81], true), -1.0);
+        assert_eq!(Component::U16.read(&7u16.to_le_bytes(), false), 7.0);
+    }
+}

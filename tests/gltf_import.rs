@@ -1,0 +1,704 @@
+//! glTF import of assets as artists ship them, on fixtures built here with gltf-json (no
+//! downloads): KHR_mesh_quantization and EXT_meshopt_compression morph targets with texture
+//! extensions that must not block the import, an eye-first multi-mesh avatar, a
+//! multi-primitive face in metres under a node hierarchy.
+
+use facecal::io::gltf::read::{parse_gltf, GltfReadOptions, GltfSource};
+use facecal::io::{import_rig, ImportOptions};
+use facecal::rig::{BlendshapeRig, Rig};
+use gltf_json as json;
+use json::validation::Checked::Valid;
+use json::validation::USize64;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+
+use json::accessor::{ComponentType as C, Type as T};
+
+/// A GLB under construction: the JSON model and the binary chunk.
+struct Glb {
+    root: json::Root,
+    bin: Vec<u8>,
+}
+
+impl Glb {
+    fn new() -> Self {
+        Glb {
+            root: json::Root {
+                asset: json::Asset {
+                    version: "2.0".into(),
+                    generator: Some("a test exporter".into()),
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+            bin: Vec::new(),
+        }
+    }
+    fn view(&mut self, bytes: &[u8], stride: Option<usize>) -> json::Index<json::buffer::View> {
+        while self.bin.len() % 4 != 0 {
+            self.bin.push(0);
+        }
+        let off = self.bin.len();
+        self.bin.extend_from_slice(bytes);
+        self.root.push(json::buffer::View {
+            buffer: json::Index::new(0),
+            byte_length: USize64::from(bytes.len()),
+            byte_offset: Some(USize64::from(off)),
+            byte_stride: stride.map(json::buffer::Stride),
+            name: None,
+            target: None,
+            extensions: None,
+            extras: Default::default(),
+        })
+    }
+    fn accessor(
+        &mut self,
+        view: json::Index<json::buffer::View>,
+        count: usize,
+        ct: C,
+        ty: T,
+        normalized: bool,
+        minmax: Option<([f64; 3], [f64; 3])>,
+    ) -> json::Index<json::Accessor> {
+        let (min, max) = match minmax {
+            Some((a, b)) => (
+                Some(json::Value::from(a.to_vec())),
+                Some(json::Value::from(b.to_vec())),
+            ),
+            None => (None, None),
+        };
+        self.root.push(json::Accessor {
+            buffer_view: Some(view),
+            byte_offset: Some(USize64(0)),
+            count: USize64::from(count),
+            component_type: Valid(json::accessor::GenericComponentType(ct)),
+            extensions: None,
+            extras: Default::default(),
+            type_: Valid(ty),
+            min,
+            max,
+            name: None,
+            normalized,
+            sparse: None,
+        })
+    }
+    fn mesh(
+        &mut self,
+        name: &str,
+        prims: Vec<json::mesh::Primitive>,
+        target_names: &[&str],
+    ) -> json::Index<json::Mesh> {
+        let extras = serde_json::json!({ "targetNames": target_names }).to_string();
+        self.root.push(json::Mesh {
+            extensions: None,
+            extras: Some(serde_json::value::RawValue::from_string(extras).unwrap()),
+            name: Some(name.into()),
+            primitives: prims,
+            weights: None,
+        })
+    }
+    fn node(&mut self, n: json::Node) -> json::Index<json::Node> {
+        self.root.push(n)
+    }
+    /// The document as a JSON value (to add what gltf-json cannot express) and the GLB bytes.
+    fn value(&self) -> serde_json::Value {
+        serde_json::to_value(&self.root).unwrap()
+    }
+    fn bytes(&self, mut v: serde_json::Value) -> Vec<u8> {
+        let mut bin = self.bin.clone();
+        while bin.len() % 4 != 0 {
+            bin.push(0);
+        }
+        if v["buffers"].as_array().is_none_or(|b| b.is_empty()) {
+            v["buffers"] = serde_json::json!([{ "byteLength": bin.len() }]);
+        } else {
+            v["buffers"][0]["byteLength"] = bin.len().into();
+        }
+        let mut js = serde_json::to_vec(&v).unwrap();
+        while js.len() % 4 != 0 {
+            js.push(b' ');
+        }
+        let total = 12 + 8 + js.len() + 8 + bin.len();
+        let mut out = Vec::new();
+        out.extend_from_slice(b"glTF");
+        out.extend_from_slice(&2u32.to_le_bytes());
+        out.extend_from_slice(&(total as u32).to_le_bytes());
+        out.extend_from_slice(&(js.len() as u32).to_le_bytes());
+        out.extend_from_slice(b"JSON");
+        out.extend_from_slice(&js);
+        out.extend_from_slice(&(bin.len() as u32).to_le_bytes());
+        out.extend_from_slice(b"BIN\0");
+        out.extend_from_slice(&bin);
+        out
+    }
+}
+
+fn prim(
+    pos: json::Index<json::Accessor>,
+    indices: Option<json::Index<json::Accessor>>,
+    targets: &[json::Index<json::Accessor>],
+) -> json::mesh::Primitive {
+    let mut attributes = BTreeMap::new();
+    attributes.insert(Valid(json::mesh::Semantic::Positions), pos);
+    json::mesh::Primitive {
+        attributes,
+        extensions: None,
+        extras: Default::default(),
+        indices,
+        material: None,
+        mode: Valid(json::mesh::Mode::Triangles),
+        targets: Some(
+            targets
+                .iter()
+                .map(|&t| json::mesh::MorphTarget {
+                    positions: Some(t),
+                    normals: None,
+                    tangents: None,
+                })
+                .collect(),
+        ),
+    }
+}
+
+fn f32_bytes(x: &[f32]) -> Vec<u8> {
+    x.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+fn i16_bytes(x: &[i16]) -> Vec<u8> {
+    x.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// A 3 × 3 grid, 8 triangles.
+fn grid_triangles() -> Vec<u16> {
+    let mut t = Vec::new();
+    for i in 0..2u16 {
+        for j in 0..2u16 {
+            let a = 3 * i + j;
+            t.extend([a, a + 3, a + 1, a + 1, a + 3, a + 4]);
+        }
+    }
+    t
+}
+
+/// Quantized positions (int16, stride 8: xyz + padding, as gltfpack writes them) of the grid.
+fn quantized_grid() -> Vec<i16> {
+    let mut q = Vec::new();
+    for i in 0..3i16 {
+        for j in 0..3i16 {
+            q.extend([100 * i, 100 * j, 10 * i * j, 0]);
+        }
+    }
+    q
+}
+
+/// Two targets, int16 normalized (stride 8): jawOpen moves vertex 4 by 0.5 in z, the other
+/// moves vertices 0 and 8 by −1 / +1 in x.
+fn quantized_targets() -> [Vec<i16>; 2] {
+    let mut a = vec![0i16; 36];
+    a[4 * 4 + 2] = 16384;
+    let mut b = vec![0i16; 36];
+    b[0] = -32767;
+    b[8 * 4] = 32767;
+    [a, b]
+}
+
+/// The dequantizing node: scale 1e-3 (positions in metres), then a translation.
+fn quant_node(mesh: json::Index<json::Mesh>) -> json::Node {
+    json::Node {
+        mesh: Some(mesh),
+        name: Some("Head".into()),
+        scale: Some([0.001; 3]),
+        translation: Some([0.01, 0.02, 0.03]),
+        ..Default::default()
+    }
+}
+
+/// A KHR_mesh_quantization face; `meshopt` compresses its views with EXT_meshopt_compression.
+/// Both also carry a KHR_texture_basisu texture (no `source`) and a material extension.
+fn quantized_face(meshopt: bool) -> Vec<u8> {
+    let mut g = Glb::new();
+    let q = quantized_grid();
+    let [ta, tb] = quantized_targets();
+    let tri = grid_triangles();
+    let plain: [Vec<u8>; 4] = [
+        i16_bytes(&q),
+        i16_bytes(&ta),
+        i16_bytes(&tb),
+        tri.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    ];
+    let pv = g.view(&plain[0], Some(8));
+    let av = g.view(&plain[1], Some(8));
+    let bv = g.view(&plain[2], Some(8));
+    let iv = g.view(&plain[3], None);
+    let pa = g.accessor(
+        pv,
+        9,
+        C::I16,
+        T::Vec3,
+        false,
+        Some(([0.0; 3], [200.0, 200.0, 40.0])),
+    );
+    let aa = g.accessor(
+        av,
+        9,
+        C::I16,
+        T::Vec3,
+        true,
+        Some(([0.0; 3], [0.0, 0.0, 0.5])),
+    );
+    let ba = g.accessor(
+        bv,
+        9,
+        C::I16,
+        T::Vec3,
+        true,
+        Some(([-1.0, 0.0, 0.0], [1.0, 0.0, 0.0])),
+    );
+    let ia = g.accessor(iv, tri.len(), C::U16, T::Scalar, false, None);
+    let mesh = g.mesh(
+        "face",
+        vec![prim(pa, Some(ia), &[aa, ba])],
+        &["jawOpen", "mouthSmileLeft"],
+    );
+    let node = g.node(quant_node(mesh));
+    g.root.push(json::Scene {
+        extensions: None,
+        extras: Default::default(),
+        name: None,
+        nodes: vec![node],
+    });
+    let mut v = g.value();
+    v["scene"] = 0.into();
+    v["textures"] =
+        serde_json::json!([{ "extensions": { "KHR_texture_basisu": { "source": 0 } } }]);
+    v["images"] = serde_json::json!([{ "uri": "face.ktx2", "mimeType": "image/ktx2" }]);
+    v["materials"] = serde_json::json!([{ "extensions": { "KHR_materials_emissive_strength": { "emissiveStrength": 2.0 } } }]);
+    let mut required = vec!["KHR_mesh_quantization", "KHR_texture_basisu"];
+    if meshopt {
+        // The compressed streams go into buffer 0 (the GLB chunk); the views keep their plain
+        // layout over a fallback buffer 1 that has no data.
+        let mut bin = Vec::new();
+        let mut fallback_len = 0;
+        for (k, p) in plain.iter().enumerate() {
+            let (enc, stride, count, mode) = if k < 3 {
+                let el: Vec<[u8; 8]> = p.chunks_exact(8).map(|c| c.try_into().unwrap()).collect();
+                (
+                    facecal::io::gltf::meshopt::encode_attributes(&el),
+                    8,
+                    9,
+                    "ATTRIBUTES",
+                )
+            } else {
+                let idx: Vec<u32> = tri.iter().map(|&i| i as u32).collect();
+                (
+                    facecal::io::gltf::meshopt::encode_triangles(&idx, 9),
+                    2,
+                    tri.len(),
+                    "TRIANGLES",
+                )
+            };
+            while bin.len() % 4 != 0 {
+                bin.push(0);
+            }
+            let off = bin.len();
+            bin.extend_from_slice(&enc);
+            let view = &mut v["bufferViews"][k];
+            view["buffer"] = 1.into();
+            view["byteOffset"] = fallback_len.into();
+            fallback_len += p.len().div_ceil(4) * 4;
+            view["extensions"] = serde_json::json!({ "EXT_meshopt_compression": {
+                "buffer": 0, "byteOffset": off, "byteLength": enc.len(),
+                "byteStride": stride, "count": count, "mode": mode } });
+        }
+        let g2 = Glb {
+            root: json::Root::default(),
+            bin,
+        };
+        v["buffers"] = serde_json::json!([{ "byteLength": 0 },
+            { "byteLength": fallback_len, "extensions": { "EXT_meshopt_compression": { "fallback": true } } }]);
+        required.push("EXT_meshopt_compression");
+        v["extensionsUsed"] = serde_json::json!(required
+            .iter()
+            .chain(&["KHR_materials_emissive_strength"])
+            .collect::<Vec<_>>());
+        v["extensionsRequired"] = serde_json::json!(required);
+        return g2.bytes(v);
+    }
+    v["extensionsUsed"] = serde_json::json!(required
+        .iter()
+        .chain(&["KHR_materials_emissive_strength"])
+        .collect::<Vec<_>>());
+    v["extensionsRequired"] = serde_json::json!(required);
+    g.bytes(v)
+}
+
+fn read(
+    bytes: &[u8],
+    name: &str,
+    mesh: Option<&str>,
+) -> facecal::Result<(BlendshapeRig, GltfSource)> {
+    parse_gltf(
+        Path::new(name),
+        bytes,
+        None,
+        &GltfReadOptions {
+            mesh: mesh.map(str::to_string),
+        },
+    )
+}
+
+fn close(a: &[f64], b: &[f64], tol: f64) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol)
+}
+
+/// What the quantized face must decode to, in metres.
+fn expected_quantized() -> (Vec<f64>, [Vec<f64>; 2]) {
+    let q = quantized_grid();
+    let pos: Vec<f64> = q
+        .chunks_exact(4)
+        .flat_map(|c| {
+            [
+                0.001 * c[0] as f64 + 0.01,
+                0.001 * c[1] as f64 + 0.02,
+                0.001 * c[2] as f64 + 0.03,
+            ]
+        })
+        .collect();
+    let t = quantized_targets().map(|t| {
+        t.chunks_exact(4)
+            .flat_map(|c| [0, 1, 2].map(|k| 0.001 * (c[k] as f64 / 32767.0).max(-1.0)))
+            .collect::<Vec<f64>>()
+    });
+    (pos, t)
+}
+
+#[test]
+fn quantized_and_meshopt_morph_targets_decode_in_world_space() {
+    let (pos, t) = expected_quantized();
+    for meshopt in [false, true] {
+        let bytes = quantized_face(meshopt);
+        let (rig, src) =
+            read(&bytes, "q.glb", None).unwrap_or_else(|e| panic!("meshopt {meshopt}: {e}"));
+        assert_eq!(rig.control_names(), ["jawOpen", "mouthSmileLeft"]);
+        assert!(close(rig.neutral(), &pos, 1e-8), "meshopt {meshopt}");
+        for (k, tk) in t.iter().enumerate() {
+            assert!(
+                close(&rig.column_dense(k, rig.params()), tk, 1e-10),
+                "meshopt {meshopt} target {k}"
+            );
+        }
+        assert_eq!(rig.topology().unwrap().n_faces(), 8);
+        assert!(
+            src.ignored_extensions
+                .contains(&"KHR_texture_basisu".to_string()),
+            "{src:?}"
+        );
+        assert!(src
+            .ignored_extensions
+            .contains(&"KHR_materials_emissive_strength".to_string()));
+        assert_eq!(src.node.as_deref(), Some("Head"));
+    }
+}
+
+#[test]
+fn import_converts_gltf_metres_to_cm_and_records_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("q.glb");
+    std::fs::write(&p, quantized_face(true)).unwrap();
+    let (rig, rep) = import_rig(&p, &ImportOptions::default()).unwrap();
+    let (pos, _) = expected_quantized();
+    let cm: Vec<f64> = pos.iter().map(|x| 100.0 * x).collect();
+    assert!(close(rig.neutral(), &cm, 1e-6));
+    assert_eq!(rep.units, "cm");
+    assert_eq!(rep.scale, 100.0);
+    // --units overrides the format's unit.
+    let (rig_mm, rep) = import_rig(
+        &p,
+        &ImportOptions {
+            units: Some("mm".into()),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(close(
+        rig_mm.neutral(),
+        &pos.iter().map(|x| 0.1 * x).collect::<Vec<_>>(),
+        1e-8
+    ));
+    assert_eq!(rep.scale, 0.1);
+    // Through the binary: the rig records cm, where the lengths came from, what was ignored.
+    let rig_path = dir.path().join("q.rig");
+    let o = Command::new(env!("CARGO_BIN_EXE_facecal"))
+        .args(["rig", "import"])
+        .arg(&p)
+        .arg("-o")
+        .arg(&rig_path)
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        out.contains("KHR_texture_basisu") && out.contains("×100"),
+        "{out}"
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_facecal"))
+        .args(["rig", "info", "--json"])
+        .arg(&rig_path)
+        .output()
+        .unwrap();
+    let info: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(info["units"], "cm");
+    assert_eq!(info["extra"]["import"]["scale"], 100.0);
+    assert_eq!(info["extra"]["import"]["gltf"]["mesh"], "face");
+    assert!(info["extra"]["import"]["gltf"]["ignored_extensions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|e| e == "KHR_texture_basisu"));
+}
+
+/// A Ready Player Me–like avatar: `EyeLeft` first (its targets move all its vertices, more
+/// than the head's), teeth, then the head; an eye is never the default.
+fn avatar() -> Vec<u8> {
+    let mut g = Glb::new();
+    let mut meshes = Vec::new();
+    // (name, vertices, moved vertices)
+    for (name, nv, moved) in [
+        ("EyeLeft", 10usize, 10usize),
+        ("Wolf3D_Teeth", 5, 3),
+        ("Wolf3D_Head", 8, 6),
+        ("EyeRight", 10, 10),
+    ] {
+        let pos: Vec<f32> = (0..nv)
+            .flat_map(|i| [i as f32 * 0.01, (i % 3) as f32 * 0.01, 0.0])
+            .collect();
+        let mut d = vec![0f32; 3 * nv];
+        for v in 0..moved {
+            d[3 * v + 2] = 0.001;
+        }
+        let pv = g.view(&f32_bytes(&pos), None);
+        let dv = g.view(&f32_bytes(&d), None);
+        let pa = g.accessor(
+            pv,
+            nv,
+            C::F32,
+            T::Vec3,
+            false,
+            Some(([0.0; 3], [0.1, 0.02, 0.0])),
+        );
+        let da = g.accessor(
+            dv,
+            nv,
+            C::F32,
+            T::Vec3,
+            false,
+            Some(([0.0; 3], [0.0, 0.0, 0.001])),
+        );
+        let mut p = prim(pa, None, &[da]);
+        p.mode = Valid(json::mesh::Mode::Points);
+        let m = g.mesh(name, vec![p], &["eyeBlinkLeft"]);
+        meshes.push(g.node(json::Node {
+            mesh: Some(m),
+            name: Some(format!("{name}_node")),
+            ..Default::default()
+        }));
+    }
+    g.root.push(json::Scene {
+        extensions: None,
+        extras: Default::default(),
+        name: None,
+        nodes: meshes,
+    });
+    let v = g.value();
+    g.bytes(v)
+}
+
+#[test]
+fn the_default_mesh_is_the_face_never_an_eye() {
+    let bytes = avatar();
+    let (rig, src) = read(&bytes, "avatar.glb", None).unwrap();
+    assert_eq!(src.mesh, "Wolf3D_Head");
+    assert_eq!(rig.n_vertices(), 8);
+    assert_eq!(src.candidates.len(), 4);
+    // --mesh picks by mesh or node name.
+    let (rig, src) = read(&bytes, "avatar.glb", Some("EyeLeft")).unwrap();
+    assert_eq!((src.mesh.as_str(), rig.n_vertices()), ("EyeLeft", 10));
+    let (_, src) = read(&bytes, "avatar.glb", Some("Wolf3D_Teeth_node")).unwrap();
+    assert_eq!(src.mesh, "Wolf3D_Teeth");
+    let e = read(&bytes, "avatar.glb", Some("Nope"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("avatar.glb") && e.contains("Nope") && e.contains("Wolf3D_Head"),
+        "{e}"
+    );
+}
+
+/// A face in metres under a hierarchy (root: 90° about x and scale 0.5; child: a
+/// translation), one mesh of three primitives: two with their own vertices, a third sharing
+/// the first's POSITION accessor (as VRoid writes its face).
+#[test]
+fn multi_primitive_face_under_node_transforms() {
+    let mut g = Glb::new();
+    let pa: Vec<f32> = vec![0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.1, 0.0];
+    let da: Vec<f32> = vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.02, 0.0];
+    let pb: Vec<f32> = vec![0.0, 0.0, 0.1, 0.1, 0.0, 0.1, 0.0, 0.1, 0.1, 0.1, 0.1, 0.1];
+    let db: Vec<f32> = vec![0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let acc = |g: &mut Glb, x: &[f32], n: usize| {
+        let v = g.view(&f32_bytes(x), None);
+        let lo = [0, 1, 2].map(|k| {
+            x.iter()
+                .skip(k)
+                .step_by(3)
+                .fold(f64::INFINITY, |a, &b| a.min(b as f64))
+        });
+        let hi = [0, 1, 2].map(|k| {
+            x.iter()
+                .skip(k)
+                .step_by(3)
+                .fold(f64::NEG_INFINITY, |a, &b| a.max(b as f64))
+        });
+        g.accessor(v, n, C::F32, T::Vec3, false, Some((lo, hi)))
+    };
+    let (a_p, a_d) = (acc(&mut g, &pa, 3), acc(&mut g, &da, 3));
+    let (b_p, b_d) = (acc(&mut g, &pb, 4), acc(&mut g, &db, 4));
+    let ia = g.view(
+        &[0u16, 1, 2, 0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect::<Vec<u8>>()[..6],
+        None,
+    );
+    let ia = g.accessor(ia, 3, C::U16, T::Scalar, false, None);
+    let ib = g.view(
+        &[0u16, 1, 2, 1, 3, 2]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect::<Vec<u8>>(),
+        None,
+    );
+    let ib = g.accessor(ib, 6, C::U16, T::Scalar, false, None);
+    let mesh = g.mesh(
+        "Face",
+        vec![
+            prim(a_p, Some(ia), &[a_d]),
+            prim(b_p, Some(ib), &[b_d]),
+            prim(a_p, Some(ia), &[a_d]),
+        ],
+        &["jawOpen"],
+    );
+    let child = g.node(json::Node {
+        mesh: Some(mesh),
+        name: Some("face_node".into()),
+        translation: Some([1.0, 2.0, 3.0]),
+        ..Default::default()
+    });
+    let s = std::f32::consts::FRAC_1_SQRT_2;
+    let root = g.node(json::Node {
+        children: Some(vec![child]),
+        name: Some("Armature".into()),
+        rotation: Some(json::scene::UnitQuaternion([s, 0.0, 0.0, s])),
+        scale: Some([0.5; 3]),
+        ..Default::default()
+    });
+    g.root.push(json::Scene {
+        extensions: None,
+        extras: Default::default(),
+        name: None,
+        nodes: vec![root],
+    });
+    let v = g.value();
+    let bytes = g.bytes(v);
+    let (rig, src) = read(&bytes, "face.glb", None).unwrap();
+    // Shared vertices are not duplicated: 3 + 4.
+    assert_eq!(rig.n_vertices(), 7);
+    assert_eq!(
+        src.primitives
+            .iter()
+            .map(|p| (p.first_vertex, p.vertices))
+            .collect::<Vec<_>>(),
+        [(0, 3), (3, 4), (0, 3)]
+    );
+    assert_eq!(rig.topology().unwrap().n_faces(), 1 + 2 + 1);
+    // World: p ↦ 0.5 · Rx(90°) · (p + (1, 2, 3)); Rx(90°)(x, y, z) = (x, −z, y).
+    let world = |p: [f64; 3]| [0.5 * p[0], -0.5 * p[2], 0.5 * p[1]];
+    let n = rig.neutral();
+    let all: Vec<f32> = pa.iter().chain(&pb).copied().collect();
+    for v in 0..7 {
+        let p = [0, 1, 2].map(|k| all[3 * v + k] as f64 + [1.0, 2.0, 3.0][k]);
+        let w = world(p);
+        assert!(
+            close(&n[3 * v..3 * v + 3], &w, 1e-6),
+            "vertex {v}: {:?} vs {w:?}",
+            &n[3 * v..3 * v + 3]
+        );
+    }
+    // Deltas rotate and scale, never translate.
+    let d = rig.column_dense(0, rig.params());
+    assert!(
+        close(&d[6..9], &world([0.0, 0.02, 0.0]), 1e-7),
+        "{:?}",
+        &d[6..9]
+    );
+    assert!(
+        close(&d[9..12], &world([0.01, 0.0, 0.0]), 1e-7),
+        "{:?}",
+        &d[9..12]
+    );
+    assert!(close(&d[0..6], &[0.0; 6], 0.0));
+}
+
+/// Required extensions: geometry ones facecal cannot decode are an error naming them;
+/// appearance ones are not.
+#[test]
+fn unsupported_geometry_extensions_are_errors_naming_them() {
+    let bytes = avatar();
+    let json_len = u32::from_le_bytes(bytes[12..16].try_into().unwrap()) as usize;
+    let mut v: serde_json::Value = serde_json::from_slice(&bytes[20..20 + json_len]).unwrap();
+    let bin = bytes[20 + json_len + 8..].to_vec();
+    v["extensionsUsed"] = serde_json::json!(["KHR_draco_mesh_compression"]);
+    v["extensionsRequired"] = serde_json::json!(["KHR_draco_mesh_compression"]);
+    let g = Glb {
+        root: json::Root::default(),
+        bin,
+    };
+    let e = read(&g.bytes(v.clone()), "draco.glb", None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("draco.glb") && e.contains("KHR_draco_mesh_compression"),
+        "{e}"
+    );
+    // Used but not required: the fallback geometry is read, with a note.
+    v["extensionsRequired"] = serde_json::json!([]);
+    let (_, src) = read(&g.bytes(v.clone()), "draco.glb", None).unwrap();
+    assert!(
+        src.notes.iter().any(|n| n.contains("fallback")),
+        "{:?}",
+        src.notes
+    );
+    v["extensionsRequired"] = serde_json::json!(["EXT_texture_webp", "VRMC_vrm"]);
+    v["extensionsUsed"] = serde_json::json!(["EXT_texture_webp", "VRMC_vrm"]);
+    let (_, src) = read(&g.bytes(v), "webp.glb", None).unwrap();
+    assert_eq!(src.ignored_extensions, ["EXT_texture_webp", "VRMC_vrm"]);
+}
+
+/// Corrupting the fixtures (every byte of the meshopt GLB changed in turn, every truncation)
+/// gives a rig or an error naming the file, never a panic.
+#[test]
+fn corrupted_assets_are_errors_never_panics() {
+    for bytes in [quantized_face(true), quantized_face(false), avatar()] {
+        for k in 0..bytes.len() {
+            for x in [0x00u8, 0xff, bytes[k] ^ 0x5a] {
+                let mut b = bytes.clone();
+                b[k] = x;
+                if let Err(e) = read(&b, "bad.glb", None) {
+                    assert!(e.to_string().contains("bad.glb"), "{e}");
+                }
+            }
+        }
+        for n in (0..bytes.len()).step_by(7) {
+            assert!(read(&bytes[..n], "cut.glb", None).is_err());
+        }
+    }
+}
