@@ -13,6 +13,7 @@
 // Numeric kernels index several arrays in lock-step; ranges read better than zips there.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
+pub mod arkit;
 pub mod calibrate;
 pub mod cli;
 pub mod demo;

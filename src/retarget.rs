@@ -94,6 +94,10 @@ impl ControlMap {
 pub struct RetargetReport {
     /// (source, target) per routed source column.
     pub routes: Vec<(String, String)>,
+    /// (source, target, weight) of the routes found through the ARKit alias table
+    /// ([`crate::arkit`]): a name spelled another way (`browDownLeft` → `browDown_L`), a half
+    /// onto the whole shape (averaged: weight 1/2), a whole onto both halves.
+    pub aliased: Vec<(String, String, f64)>,
     /// Target controls no source drives (held at 0).
     pub undriven: Vec<String>,
     /// Number of values clamped to the target's bounds.
@@ -160,27 +164,48 @@ pub fn retarget(
             }
         }
     }
-    let mut route = Vec::with_capacity(source_names.len());
+    let mut route: Vec<Vec<(usize, f64)>> = Vec::with_capacity(source_names.len());
     let mut report = RetargetReport::default();
+    // Source names neither mapped nor target controls go through the ARKit alias table.
+    let unrouted: Vec<String> = source_names
+        .iter()
+        .filter(|s| {
+            map.is_none_or(|m| !m.pairs.iter().any(|p| &p.0 == *s))
+                && target.control_index(s).is_none()
+        })
+        .cloned()
+        .collect();
+    let auto = crate::arkit::auto_map(&unrouted, target.control_names());
     for s in source_names {
         let mapped = map.and_then(|m| m.pairs.iter().find(|p| &p.0 == s).map(|p| p.1.clone()));
         let t = match mapped {
             Some(t) => t,
             None if target.control_index(s).is_some() => s.clone(),
             None => {
-                return Err(Error::invalid(format!(
-                    "source control `{s}` is neither mapped{} nor a control of the target rig; add it to the map (`{s} = \"<target control>\"`)",
-                    map.map(|m| format!(" in {}", m.path.display())).unwrap_or_else(|| " (no --map)".into())
-                )))
+                let k = unrouted.iter().position(|u| u == s).unwrap_or(0);
+                let r = auto.get(k).cloned().unwrap_or_default();
+                if r.is_empty() {
+                    return Err(Error::invalid(format!(
+                        "source control `{s}` is neither mapped{} nor a control of the target rig (under any ARKit spelling); add it to the map (`{s} = \"<target control>\"`)",
+                        map.map(|m| format!(" in {}", m.path.display())).unwrap_or_else(|| " (no --map)".into())
+                    )));
+                }
+                for &(j, w) in &r {
+                    let t = target.control_names()[j].clone();
+                    report.routes.push((s.clone(), t.clone()));
+                    report.aliased.push((s.clone(), t, w));
+                }
+                route.push(r);
+                continue;
             }
         };
         let j = target.control_index(&t).unwrap_or(0);
-        route.push(j);
+        route.push(vec![(j, 1.0)]);
         report.routes.push((s.clone(), t));
     }
     let n = target.n_controls();
     report.undriven = (0..n)
-        .filter(|j| !route.contains(j))
+        .filter(|j| !route.iter().flatten().any(|(k, _)| k == j))
         .map(|j| target.control_names()[j].clone())
         .collect();
     let bounds = target.bounds();
@@ -194,8 +219,10 @@ pub fn retarget(
             ));
         }
         let mut c = vec![0.0; n];
-        for (&j, v) in route.iter().zip(row) {
-            c[j] += v;
+        for (r, v) in route.iter().zip(row) {
+            for &(j, w) in r {
+                c[j] += w * v;
+            }
         }
         for (j, x) in c.iter_mut().enumerate() {
             let y = x.clamp(bounds[j].0, bounds[j].1);

@@ -467,7 +467,7 @@ pub fn default_expression_set(rig: &dyn Rig) -> Result<crate::expressions::Expre
             .expressions
             .iter()
             .flat_map(|e| e.controls.iter())
-            .all(|(c, _)| rig.control_index(c).is_some());
+            .all(|(c, _)| !crate::arkit::resolve(c, rig.control_names()).is_empty());
         if all {
             return Ok(set);
         }

@@ -44,6 +44,28 @@ fn read_table(path: &Path, rig_names: Option<&[String]>) -> anyhow::Result<Contr
     Ok(t)
 }
 
+/// Renames each name of `names` that `other` lacks to the one name of `other` (itself absent
+/// from `names`) with the same ARKit shape and side; returns the (from, to) pairs.
+fn alias_columns(names: &mut [String], other: &[String]) -> Vec<(String, String)> {
+    use crate::arkit::key;
+    let mut out = Vec::new();
+    let snapshot = names.to_vec();
+    for n in names.iter_mut() {
+        let Some(k) = key(n).filter(|_| !other.contains(n)) else {
+            continue;
+        };
+        let same: Vec<&String> = other
+            .iter()
+            .filter(|o| !snapshot.contains(o) && key(o) == Some(k))
+            .collect();
+        if let [m] = same[..] {
+            out.push((n.clone(), m.clone()));
+            *n = m.clone();
+        }
+    }
+    out
+}
+
 /// For each row of `tracked`, the row of `truth` with the same frame number. Fails naming
 /// the frames present in only one of the two tables, or a frame number given twice.
 fn match_frames(
@@ -115,7 +137,21 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let rig = file.as_ref().map(|f| f.rig.as_rig());
     let rig_names = rig.map(|r| r.control_names());
     let tracked = read_table(&a.controls, rig_names)?;
-    let truth = read_table(&a.truth, rig_names)?;
+    let mut truth = read_table(&a.truth, rig_names)?;
+    // A truth table in another ARKit spelling (Apple's `browDownLeft` against `browDown_L`):
+    // its columns take the tracked table's names, one to one (crate::arkit).
+    let renamed = alias_columns(&mut truth.names, &tracked.names);
+    if !renamed.is_empty() {
+        tracing::info!(
+            "{}: ARKit columns matched by spelling: {}",
+            a.truth.display(),
+            renamed
+                .iter()
+                .map(|(f, t)| format!("{f} → {t}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
     let missing: Vec<&str> = truth
         .names
         .iter()

@@ -128,6 +128,21 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
             io::write_geometry_sequence(&a.output, &geo, rig.topology())?;
         }
     }
+    if !report.aliased.is_empty() {
+        tracing::info!(
+            "ARKit names mapped automatically: {}",
+            report
+                .aliased
+                .iter()
+                .map(|(s, t, w)| if *w == 1.0 {
+                    format!("{s} → {t}")
+                } else {
+                    format!("{s} → {t} (×{w})")
+                })
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
     if a.json {
         let v = serde_json::json!({
             "output": a.output,
@@ -151,6 +166,22 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
             },
             a.output.display()
         );
+        if !report.aliased.is_empty() {
+            println!(
+                "ARKit names mapped automatically ({} routes): {}",
+                report.aliased.len(),
+                report
+                    .aliased
+                    .iter()
+                    .map(|(s, t, w)| if *w == 1.0 {
+                        format!("{s} → {t}")
+                    } else {
+                        format!("{s} → {t} (×{w})")
+                    })
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
     }
     Ok(())
 }

@@ -217,49 +217,52 @@ impl ExpressionSet {
         for e in &self.expressions {
             let mut c = vec![0.0; n];
             for (name, v) in &e.controls {
-                match rig.control_index(name) {
-                    Some(i) => {
-                        let (lo, hi) = rig.bounds()[i];
-                        if !(lo..=hi).contains(v) {
-                            return Err(Error::parse(
-                                &self.source,
-                                Some(self.line_of(name, e.line)),
-                                format!(
-                                    "expression `{}`: strength {v} of control `{name}` is outside its bounds [{lo}, {hi}]",
-                                    e.name
-                                ),
-                            ));
-                        }
-                        c[i] = *v;
-                        any_known = true;
-                    }
-                    None => {
-                        let line = self.line_of(name, e.line);
+                // Exact name, else the rig's spelling of the same ARKit shape (crate::arkit).
+                let found = crate::arkit::resolve(name, rig.control_names());
+                if found.is_empty() {
+                    let line = self.line_of(name, e.line);
+                    return Err(Error::parse(
+                        &self.source,
+                        Some(line),
+                        format!(
+                            "expression `{}`: the rig has no control `{name}`{}",
+                            e.name,
+                            suggest(name, rig.control_names())
+                        ),
+                    ));
+                }
+                for i in found {
+                    let (lo, hi) = rig.bounds()[i];
+                    if !(lo..=hi).contains(v) {
                         return Err(Error::parse(
                             &self.source,
-                            Some(line),
+                            Some(self.line_of(name, e.line)),
                             format!(
-                                "expression `{}`: the rig has no control `{name}`{}",
-                                e.name,
-                                suggest(name, rig.control_names())
+                                "expression `{}`: strength {v} of control `{name}` is outside its bounds [{lo}, {hi}]",
+                                e.name
                             ),
                         ));
                     }
+                    c[i] = *v;
+                    any_known = true;
                 }
             }
             let mut keep = vec![false; n];
             for name in &e.keep {
-                let i = rig.control_index(name).ok_or_else(|| {
-                    Error::parse(
+                let found = crate::arkit::resolve(name, rig.control_names());
+                if found.is_empty() {
+                    return Err(Error::parse(
                         &self.source,
                         Some(self.line_of(name, e.line)),
                         format!(
                             "expression `{}`: `keep` names unknown control `{name}`",
                             e.name
                         ),
-                    )
-                })?;
-                keep[i] = true;
+                    ));
+                }
+                for i in found {
+                    keep[i] = true;
+                }
             }
             let mask = match &e.mask {
                 MaskSpec::Auto => {
