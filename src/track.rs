@@ -68,6 +68,74 @@ pub struct SequenceSummary {
     pub mean_residual: f64,
     /// Max residual.
     pub max_residual: f64,
+    /// Without `align`: whether the frames look rigidly moved off the rig ([`rigid_check`]).
+    pub rigid_check: Option<RigidCheck>,
+}
+
+/// Frames sampled by [`rigid_check`].
+pub const RIGID_CHECK_FRAMES: usize = 16;
+
+/// A sign that tracked frames are not in the rig's rigid frame (head motion, another
+/// placement) and need `--align`: on up to [`RIGID_CHECK_FRAMES`] evenly spaced finite frames,
+/// the RMS distance of each frame to the rig at its tracked controls, R(c_f), before and after
+/// the best rigid alignment of the frame onto R(c_f) (Kabsch over every point).
+#[derive(Clone, Debug, Serialize)]
+pub struct RigidCheck {
+    /// Frames sampled.
+    pub sampled: usize,
+    /// Mean over the sampled frames of the RMS distance to R(c_f).
+    pub rms: f64,
+    /// The same after the best rigid alignment of each frame.
+    pub rms_aligned: f64,
+    /// `rms_aligned` < `rms` / 2 and `rms` above 1e-4 of the rig's size: a rigid motion
+    /// explains most of the residual, which `--align` would remove.
+    pub misaligned: bool,
+}
+
+/// [`RigidCheck`] of `frames` tracked as `controls` on `rig` under θ; `None` for a rig whose
+/// outputs are not the frames' points.
+pub fn rigid_check(
+    rig: &dyn Rig,
+    theta: &[f64],
+    frames: &[Vec<f64>],
+    controls: &[Vec<f64>],
+) -> Option<RigidCheck> {
+    let m = rig.n_outputs();
+    if rig.output_kind() != crate::rig::OutputKind::Vertices || m % 3 != 0 || m < 9 {
+        return None;
+    }
+    let ok: Vec<usize> = (0..frames.len().min(controls.len()))
+        .filter(|&i| frames[i].len() == m && frames[i].iter().all(|x| x.is_finite()))
+        .collect();
+    if ok.is_empty() {
+        return None;
+    }
+    let k = ok.len().min(RIGID_CHECK_FRAMES);
+    let picks: Vec<usize> = (0..k).map(|j| ok[j * ok.len() / k]).collect();
+    let pairs: Vec<(f64, f64)> = picks
+        .par_iter()
+        .map(|&i| {
+            let r = rig.eval(&controls[i], theta);
+            let (_, a) = align_capture(&frames[i], &r, None);
+            (a.rms_before, a.rms_after)
+        })
+        .collect();
+    let rms = pairs.iter().map(|p| p.0).sum::<f64>() / k as f64;
+    let rms_aligned = pairs.iter().map(|p| p.1).sum::<f64>() / k as f64;
+    let rest = rig.rest(theta);
+    let size = (0..3)
+        .map(|d| {
+            let it = rest.iter().skip(d).step_by(3);
+            it.clone().cloned().fold(f64::NEG_INFINITY, f64::max)
+                - it.cloned().fold(f64::INFINITY, f64::min)
+        })
+        .fold(0.0, f64::max);
+    Some(RigidCheck {
+        sampled: k,
+        rms,
+        rms_aligned,
+        misaligned: rms.is_finite() && rms > 1e-4 * size && rms_aligned < 0.5 * rms,
+    })
 }
 
 /// Tracks every frame with `tracker` on `rig` under θ.
@@ -250,12 +318,23 @@ pub fn track_sequence_observed(
             res.iter().sum::<f64>() / res.len() as f64
         },
         max_residual: res.iter().cloned().fold(0.0, f64::max),
+        rigid_check: None,
     };
-    Ok((
-        controls
-            .into_iter()
-            .map(|c| c.unwrap_or_else(|| vec![0.0; n]))
-            .collect(),
-        summary,
-    ))
+    let controls: Vec<Vec<f64>> = controls
+        .into_iter()
+        .map(|c| c.unwrap_or_else(|| vec![0.0; n]))
+        .collect();
+    let mut summary = summary;
+    if !o.align {
+        summary.rigid_check = rigid_check(rig, theta, frames, &controls);
+        if let Some(c) = summary.rigid_check.as_ref().filter(|c| c.misaligned) {
+            tracing::warn!(
+                "the frames do not look like they are in the rig's rigid frame: on {} sampled frames the RMS distance to the tracked rig is {:.3e}, {:.3e} after the best rigid alignment; track with --align",
+                c.sampled,
+                c.rms,
+                c.rms_aligned
+            );
+        }
+    }
+    Ok((controls, summary))
 }

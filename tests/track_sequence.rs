@@ -383,3 +383,43 @@ fn track_cli_nan_frames_bad_shapes_and_glb() {
         assert!(!out.status.success() && e.contains(want), "{e}");
     }
 }
+
+/// Frames under head motion (a rotation of a few degrees and a translation per frame) are
+/// flagged as not in the rig's rigid frame when tracked without `align`; the same frames in
+/// place, or with `align`, are not.
+#[test]
+fn head_motion_without_align_is_flagged() {
+    let rig = facecal::rig::demo::demo_rig();
+    let theta = rig.params().to_vec();
+    let (_, geo) = noisy_sequence(&rig, 24, 0.005);
+    let tracker = BoundedTracker::default();
+    let o = SequenceOptions::default();
+    let (_, s) = track_sequence(&rig, &theta, &tracker, &geo, &o).unwrap();
+    let c = s.rigid_check.expect("a vertex rig is checked");
+    assert!(!c.misaligned, "{c:?}");
+    let moved: Vec<Vec<f64>> = geo
+        .iter()
+        .enumerate()
+        .map(|(t, f)| {
+            let (s, co) = (0.05 + 0.01 * t as f64).sin_cos();
+            f.chunks_exact(3)
+                .flat_map(|p| {
+                    [
+                        co * p[0] + s * p[2] + 0.5,
+                        p[1] - 0.3,
+                        -s * p[0] + co * p[2],
+                    ]
+                })
+                .collect()
+        })
+        .collect();
+    let (_, s) = track_sequence(&rig, &theta, &tracker, &moved, &o).unwrap();
+    let c = s.rigid_check.unwrap();
+    assert!(c.misaligned && c.rms_aligned < 0.5 * c.rms, "{c:?}");
+    let aligned = SequenceOptions {
+        align: true,
+        ..SequenceOptions::default()
+    };
+    let (_, s) = track_sequence(&rig, &theta, &tracker, &moved, &aligned).unwrap();
+    assert!(s.rigid_check.is_none());
+}

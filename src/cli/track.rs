@@ -199,6 +199,12 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
             summary.mean_residual,
             summary.max_residual
         );
+        if let Some(c) = summary.rigid_check.as_ref().filter(|c| c.misaligned) {
+            println!(
+                "warning: the frames are not in the rig's rigid frame (RMS {:.3e} to the tracked rig, {:.3e} after a rigid alignment, on {} frames): track with --align",
+                c.rms, c.rms_aligned, c.sampled
+            );
+        }
         if !summary.restarted.is_empty() {
             println!("restarted from zero: {:?}", summary.restarted);
         }
