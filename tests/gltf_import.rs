@@ -161,6 +161,23 @@ fn prim(
     }
 }
 
+/// Per-axis (min, max) of xyz triples, as glTF requires of POSITION accessors.
+fn bounds3(x: &[f32]) -> ([f64; 3], [f64; 3]) {
+    let lo = [0, 1, 2].map(|k| {
+        x.iter()
+            .skip(k)
+            .step_by(3)
+            .fold(f64::INFINITY, |a, &b| a.min(b as f64))
+    });
+    let hi = [0, 1, 2].map(|k| {
+        x.iter()
+            .skip(k)
+            .step_by(3)
+            .fold(f64::NEG_INFINITY, |a, &b| a.max(b as f64))
+    });
+    (lo, hi)
+}
+
 fn f32_bytes(x: &[f32]) -> Vec<u8> {
     x.iter().flat_map(|v| v.to_le_bytes()).collect()
 }
@@ -478,22 +495,8 @@ fn avatar() -> Vec<u8> {
         }
         let pv = g.view(&f32_bytes(&pos), None);
         let dv = g.view(&f32_bytes(&d), None);
-        let pa = g.accessor(
-            pv,
-            nv,
-            C::F32,
-            T::Vec3,
-            false,
-            Some(([0.0; 3], [0.1, 0.02, 0.0])),
-        );
-        let da = g.accessor(
-            dv,
-            nv,
-            C::F32,
-            T::Vec3,
-            false,
-            Some(([0.0; 3], [0.0, 0.0, 0.001])),
-        );
+        let pa = g.accessor(pv, nv, C::F32, T::Vec3, false, Some(bounds3(&pos)));
+        let da = g.accessor(dv, nv, C::F32, T::Vec3, false, Some(bounds3(&d)));
         let mut p = prim(pa, None, &[da]);
         p.mode = Valid(json::mesh::Mode::Points);
         let m = g.mesh(name, vec![p], &["eyeBlinkLeft"]);
@@ -700,5 +703,169 @@ fn corrupted_assets_are_errors_never_panics() {
         for n in (0..bytes.len()).step_by(7) {
             assert!(read(&bytes[..n], "cut.glb", None).is_err());
         }
+    }
+}
+
+fn facecal(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_facecal"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn glb_json(bytes: &[u8]) -> (serde_json::Value, Vec<u8>) {
+    let n = u32::from_le_bytes(bytes[12..16].try_into().unwrap()) as usize;
+    let v = serde_json::from_slice(&bytes[20..20 + n]).unwrap();
+    let bin = bytes.get(20 + n + 8..).unwrap_or_default().to_vec();
+    (v, bin)
+}
+
+/// `retarget` and `track --glb` onto a rig imported from glTF write the original asset (every
+/// mesh, material, texture and node, the binary chunk's old bytes unchanged) plus one animation
+/// of the original node's morph weights; an output that is the asset, or of another kind, is
+/// refused before anything is written.
+#[test]
+fn animations_drop_into_the_original_asset() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |f: &str| dir.path().join(f).to_str().unwrap().to_string();
+    let original = quantized_face(true);
+    std::fs::write(p("q.glb"), &original).unwrap();
+    let o = facecal(&["rig", "import", &p("q.glb"), "-o", &p("q.rig")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    std::fs::write(
+        p("c.csv"),
+        "frame,jawOpen,mouthSmileLeft\n0,0,0\n1,0.5,0.25\n2,1,0\n",
+    )
+    .unwrap();
+    let o = facecal(&[
+        "retarget",
+        "--controls",
+        &p("c.csv"),
+        "--rig",
+        &p("q.rig"),
+        "-o",
+        &p("anim.glb"),
+    ]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.contains("original asset"), "{out}");
+    let (before, bin0) = glb_json(&original);
+    let (after, bin1) = glb_json(&std::fs::read(p("anim.glb")).unwrap());
+    for key in [
+        "meshes",
+        "materials",
+        "textures",
+        "images",
+        "nodes",
+        "scenes",
+        "extensionsRequired",
+    ] {
+        assert_eq!(before[key], after[key], "{key}");
+    }
+    assert_eq!(&bin1[..bin0.len()], &bin0[..]);
+    let anim = after["animations"]
+        .as_array()
+        .unwrap()
+        .last()
+        .unwrap()
+        .clone();
+    assert_eq!(
+        anim["channels"][0]["target"],
+        serde_json::json!({"node": 0, "path": "weights"})
+    );
+    let wa = &after["accessors"][anim["samplers"][0]["output"].as_u64().unwrap() as usize];
+    let view = &after["bufferViews"][wa["bufferView"].as_u64().unwrap() as usize];
+    let off = view["byteOffset"].as_u64().unwrap() as usize;
+    let w: Vec<f32> = bin1[off..off + 24]
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    assert_eq!(w, [0.0, 0.0, 0.5, 0.25, 1.0, 0.0]);
+    // The written asset imports again to the same rig.
+    let (a, _) = read(&std::fs::read(p("anim.glb")).unwrap(), "anim.glb", None).unwrap();
+    let (b, _) = read(&original, "q.glb", None).unwrap();
+    assert_eq!(a.neutral(), b.neutral());
+    // track --glb writes into it too.
+    let o = facecal(&[
+        "rig",
+        "eval",
+        &p("q.rig"),
+        "--controls",
+        &p("c.csv"),
+        "-o",
+        &p("f.npy"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = facecal(&[
+        "track",
+        "--rig",
+        &p("q.rig"),
+        "--frames",
+        &p("f.npy"),
+        "-o",
+        &p("t.csv"),
+        "--glb",
+        &p("t.glb"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (t, _) = glb_json(&std::fs::read(p("t.glb")).unwrap());
+    assert_eq!(t["materials"], before["materials"]);
+    assert_eq!(t["animations"].as_array().unwrap().len(), 1);
+    // Refused before writing: the asset itself, another kind of file.
+    for (bad, needle) in [(p("q.glb"), "q.glb"), (p("anim.gltf"), ".glb")] {
+        let o = facecal(&[
+            "retarget",
+            "--controls",
+            &p("c.csv"),
+            "--rig",
+            &p("q.rig"),
+            "-o",
+            &bad,
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(needle), "{err}");
+        let o = facecal(&[
+            "track",
+            "--rig",
+            &p("q.rig"),
+            "--frames",
+            &p("f.npy"),
+            "-o",
+            &p("t2.csv"),
+            "--glb",
+            &bad,
+        ]);
+        assert!(!o.status.success());
+        assert!(!dir.path().join("t2.csv").exists());
+    }
+    assert_eq!(std::fs::read(p("q.glb")).unwrap(), original);
+    assert!(!dir.path().join("anim.gltf").exists());
+    if let Ok(script) = std::env::var("FACECAL_GLTF_VALIDATOR") {
+        // The avatar (no texture files to resolve) through the same path, validated.
+        std::fs::write(p("avatar.glb"), avatar()).unwrap();
+        let o = facecal(&["rig", "import", &p("avatar.glb"), "-o", &p("avatar.rig")]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::write(p("b.csv"), "frame,eyeBlinkLeft\n0,0\n1,1\n").unwrap();
+        let o = facecal(&[
+            "retarget",
+            "--controls",
+            &p("b.csv"),
+            "--rig",
+            &p("avatar.rig"),
+            "-o",
+            &p("avatar_anim.glb"),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v = Command::new("node")
+            .arg(&script)
+            .arg(p("avatar_anim.glb"))
+            .output()
+            .unwrap();
+        assert!(
+            v.status.success(),
+            "{}{}",
+            String::from_utf8_lossy(&v.stdout),
+            String::from_utf8_lossy(&v.stderr)
+        );
     }
 }

@@ -85,6 +85,11 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
         None => None,
     };
     let target = RigFile::load(&a.rig)?;
+    if matches!(ext.as_str(), "glb" | "gltf") {
+        if let Some(asset) = io::gltf::original::OriginalAsset::from_meta(&target.meta) {
+            io::gltf::original::check_output(&asset, &a.output)?;
+        }
+    }
     let rig = target.rig.as_rig();
     let (frames, report) = retarget(
         &table.names,
@@ -108,7 +113,15 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
                 fps,
                 interpolation: io::gltf::Interpolation::Linear,
             };
-            io::gltf::write_gltf_rig(&a.output, &target.rig, rig.params(), Some(&anim))?;
+            if let Some(o) =
+                io::gltf::write_gltf_animation(&a.output, &target, rig.params(), &anim)?
+            {
+                println!(
+                    "the animation drives node {} of the original asset {} (every mesh, material and node kept)",
+                    o.node_index,
+                    o.path.display()
+                );
+            }
         }
         "csv" | "json" | "npy" => {
             let mut t = ControlTable::new(rig.control_names().to_vec(), frames.clone());

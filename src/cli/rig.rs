@@ -284,6 +284,12 @@ fn import(a: ImportArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     meta.extra["import"] = import_record(&report);
+    if report.gltf.is_some() {
+        // The original asset, for exports that write into it (io::gltf::original).
+        if let Ok(abs) = std::fs::canonicalize(&a.src) {
+            meta.extra["import"]["gltf"]["asset"] = abs.display().to_string().into();
+        }
+    }
     let file = RigFile::new(rig, meta);
     file.save(&a.output)?;
     let secs = t0.elapsed().as_secs_f64();

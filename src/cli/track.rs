@@ -75,6 +75,12 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
         anyhow::bail!("--fps {}: expected a positive number", a.fps);
     }
     let file = RigFile::load(&a.rig)?;
+    if let (Some(g), Some(asset)) = (
+        &a.glb,
+        io::gltf::original::OriginalAsset::from_meta(&file.meta),
+    ) {
+        io::gltf::original::check_output(&asset, g)?;
+    }
     let rig = file.rig.as_rig();
     let theta = file
         .theta_tracking
@@ -157,7 +163,7 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
             fps: a.fps,
             interpolation: io::gltf::Interpolation::Linear,
         };
-        io::gltf::write_gltf_rig(p, &file.rig, &theta, Some(&anim))?;
+        io::gltf::write_gltf_animation(p, &file, &theta, &anim)?;
     }
     super::add_report(a.report.as_deref(), |r| {
         let mut s = crate::report::sections::track(rig.control_names(), &controls, &summary);

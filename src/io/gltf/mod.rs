@@ -12,6 +12,7 @@
 //! cannot be expressed as morph targets and are left out (with a warning).
 
 pub mod meshopt;
+pub mod original;
 pub mod read;
 
 use crate::error::{Error, Result};
@@ -147,6 +148,36 @@ pub fn write_gltf_rig(
         crate::io::AnyRig::Blendshape(b) => write_gltf_with(path, b, animation),
         other => write_gltf_dyn(path, other.as_rig(), animation),
     }
+}
+
+/// Writes the animation of `file`'s rig under `theta` as glTF: into a copy of the original
+/// asset when the rig was imported from glTF and that file is still there
+/// ([`original::write_into_original`]: every mesh, material, node and animation kept, the new
+/// animation driving the original node), else the rig alone ([`write_gltf_rig`]). Returns the
+/// original asset used, if any. The one writer behind `retarget -o anim.glb` and `track --glb`.
+pub fn write_gltf_animation(
+    path: &Path,
+    file: &crate::io::RigFile,
+    theta: &[f64],
+    animation: &GltfAnimation,
+) -> Result<Option<original::OriginalAsset>> {
+    if let Some(asset) = original::OriginalAsset::from_meta(&file.meta) {
+        if asset.path.is_file() {
+            original::write_into_original(
+                &asset,
+                file.rig.as_rig().control_names(),
+                animation,
+                path,
+            )?;
+            return Ok(Some(asset));
+        }
+        tracing::warn!(
+            "the rig's original asset {} is not there any more; writing the rig's own mesh",
+            asset.path.display()
+        );
+    }
+    write_gltf_rig(path, &file.rig, theta, Some(animation))?;
+    Ok(None)
 }
 
 /// An affine vertex rig as a [`BlendshapeRig`] with the same neutral, shapes (sparse),

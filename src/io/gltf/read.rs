@@ -497,6 +497,15 @@ fn split_glb<'b>(cx: &Ctx, bytes: &'b [u8]) -> Result<(&'b [u8], Option<&'b [u8]
     Ok((json.ok_or_else(|| bad("no JSON chunk"))?, bin))
 }
 
+/// The JSON and binary chunks of a GLB (`bytes` not starting with `glTF`: all JSON, no binary);
+/// `path` names the file in errors.
+pub(crate) fn split_glb_bytes<'b>(
+    path: &Path,
+    bytes: &'b [u8],
+) -> Result<(&'b [u8], Option<&'b [u8]>)> {
+    split_glb(&Ctx { path }, bytes)
+}
+
 fn base64_decode(s: &str) -> Option<Vec<u8>> {
     let val = |c: u8| -> Option<u32> {
         Some(match c {
