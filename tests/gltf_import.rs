@@ -465,6 +465,9 @@ fn import_converts_gltf_metres_to_cm_and_records_it() {
         .unwrap();
     let info: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(info["units"], "cm");
+    // The grid spans 0.2 m in x and y, 0.04 m in z: 20 × 20 × 4 cm.
+    let size: Vec<f64> = serde_json::from_value(info["size"].clone()).unwrap();
+    assert!(close(&size, &[20.0, 20.0, 4.0], 1e-5), "{size:?}");
     assert_eq!(info["extra"]["import"]["scale"], 100.0);
     assert_eq!(info["extra"]["import"]["gltf"]["mesh"], "face");
     assert!(info["extra"]["import"]["gltf"]["ignored_extensions"]

@@ -381,6 +381,24 @@ fn import_record(report: &io::ImportReport) -> serde_json::Value {
     v
 }
 
+/// The extent of a vertex rig's rest geometry along x, y and z (its bounding box, in the rig's
+/// units); `None` for a rig without vertices.
+fn rig_size(rig: &dyn crate::rig::Rig) -> Option<[f64; 3]> {
+    if rig.output_kind() != crate::rig::OutputKind::Vertices || rig.n_outputs() % 3 != 0 {
+        return None;
+    }
+    let rest = rig.rest(rig.params());
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in rest.chunks_exact(3) {
+        for d in 0..3 {
+            lo[d] = lo[d].min(p[d]);
+            hi[d] = hi[d].max(p[d]);
+        }
+    }
+    (!rest.is_empty()).then(|| [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]])
+}
+
 /// The JSON description printed by `rig info --json`.
 pub fn describe(file: &RigFile) -> serde_json::Value {
     let rig = file.rig.as_rig();
@@ -400,6 +418,7 @@ pub fn describe(file: &RigFile) -> serde_json::Value {
         "parameters": rig.n_params(),
         "bounds": bounds,
         "units": file.meta.units,
+        "size": rig_size(rig),
         "provenance": file.meta.provenance,
         "theta_tracking": file.theta_tracking.is_some(),
         "extra": file.meta.extra,
@@ -486,6 +505,9 @@ fn info(a: InfoArgs) -> anyhow::Result<()> {
         println!("  stored deltas {:.1}% of dense", 100.0 * f);
     }
     println!("  units      {}", file.meta.units);
+    if let Some([x, y, z]) = rig_size(rig) {
+        println!("  size       {x:.4} × {y:.4} × {z:.4} (bounding box, x × y × z)");
+    }
     if let Some(s) = &file.meta.provenance.source {
         println!("  source     {s}");
     }
