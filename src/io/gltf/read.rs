@@ -297,7 +297,7 @@ impl<'a> Doc<'a> {
                     )));
                 }
                 let need = match count {
-                    0 => Some(0),
+                    0 => Some(off),
                     n => (n - 1)
                         .checked_mul(stride)
                         .and_then(|x| x.checked_add(esize))
@@ -1416,6 +1416,18 @@ mod tests {
         let mat: Vec<f64> = (0..16).map(|k| m[k % 4][k / 4]).collect();
         let m2 = local_matrix(&cx, &serde_json::json!({ "matrix": mat }), 0).unwrap();
         assert_eq!(m, m2);
+    }
+
+    #[test]
+    fn an_empty_accessor_past_its_view_is_an_error() {
+        let js = br#"{"asset":{"version":"2.0"},"buffers":[{"byteLength":4,"uri":"data:application/octet-stream;base64,AAAAAA=="}],
+            "bufferViews":[{"buffer":0,"byteLength":4}],
+            "accessors":[{"bufferView":0,"byteOffset":64,"componentType":5126,"count":0,"type":"VEC3"}],
+            "meshes":[{"primitives":[{"attributes":{"POSITION":0},"targets":[{"POSITION":0}]}]}]}"#;
+        let e = parse_gltf(Path::new("e.gltf"), js, None, &GltfReadOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("e.gltf") && e.contains("accessors[0]"), "{e}");
     }
 
     #[test]
