@@ -872,3 +872,52 @@ fn animations_drop_into_the_original_asset() {
         );
     }
 }
+
+/// Every number of the fixtures' JSON (indices, offsets, counts, strides, component types,
+/// modes) replaced in turn by other values: a rig or an error naming the file, never a panic.
+#[test]
+fn forged_json_numbers_are_errors_never_panics() {
+    fn paths(v: &serde_json::Value, at: String, out: &mut Vec<String>) {
+        match v {
+            serde_json::Value::Number(_) => out.push(at),
+            serde_json::Value::Array(a) => {
+                for (k, x) in a.iter().enumerate() {
+                    paths(x, format!("{at}/{k}"), out);
+                }
+            }
+            serde_json::Value::Object(o) => {
+                for (k, x) in o {
+                    paths(x, format!("{at}/{k}"), out);
+                }
+            }
+            _ => {}
+        }
+    }
+    for bytes in [quantized_face(true), quantized_face(false), avatar()] {
+        let (v, bin) = glb_json(&bytes);
+        let mut all = Vec::new();
+        paths(&v, String::new(), &mut all);
+        for p in &all {
+            for x in [
+                serde_json::json!(0),
+                serde_json::json!(1),
+                serde_json::json!(-1),
+                serde_json::json!(3),
+                serde_json::json!(5126),
+                serde_json::json!(4_294_967_295u64),
+                serde_json::json!(16_000_000),
+                serde_json::json!(1e300),
+            ] {
+                let mut w = v.clone();
+                *w.pointer_mut(p).unwrap() = x;
+                let g = Glb {
+                    root: json::Root::default(),
+                    bin: bin.clone(),
+                };
+                if let Err(e) = read(&g.bytes(w), "forged.glb", None) {
+                    assert!(e.to_string().contains("forged.glb"), "{p}: {e}");
+                }
+            }
+        }
+    }
+}

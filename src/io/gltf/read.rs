@@ -232,6 +232,16 @@ impl<'a> Doc<'a> {
                         buf.len()
                     ))
                 })?;
+            // meshopt's codecs expand at most 64× (16 zero bytes from a 2-bit header): a larger
+            // count is forged, refused before the decoder allocates it.
+            if c.count.saturating_mul(c.stride) > 64 * src.len() + 4096 {
+                return Err(self.cx.err(format!(
+                    "{fe}: count {} × byteStride {} is more than its {} compressed bytes can hold",
+                    c.count,
+                    c.stride,
+                    src.len()
+                )));
+            }
             let out = meshopt::decode(&c, src).map_err(|m| self.cx.err(format!("{fe}: {m}")))?;
             let out = Rc::new(out);
             self.decoded.insert(vi, out.clone());
@@ -319,9 +329,10 @@ impl<'a> Doc<'a> {
                 out
             }
             None => {
-                if count > MAX_IMPLICIT_ELEMENTS {
+                if count.saturating_mul(nc) > MAX_IMPLICIT_VALUES {
                     return Err(self.cx.err(format!(
-                        "{f}: count {count} without a bufferView; at most {MAX_IMPLICIT_ELEMENTS}"
+                        "{f}: count {count} without a bufferView; at most {} elements",
+                        MAX_IMPLICIT_VALUES / nc
                     )));
                 }
                 vec![0.0; count * nc]
@@ -384,8 +395,9 @@ impl<'a> Doc<'a> {
     }
 }
 
-/// Largest accessor without a bufferView (all zeros, maybe sparse) the reader allocates.
-const MAX_IMPLICIT_ELEMENTS: usize = 1 << 26;
+/// Largest accessor without a bufferView (all zeros, maybe sparse) the reader allocates, in
+/// values (16.7 M: 5.6 M vertices).
+const MAX_IMPLICIT_VALUES: usize = 1 << 24;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Component {
