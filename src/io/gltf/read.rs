@@ -911,6 +911,12 @@ fn read_mesh(doc: &mut Doc, mi: usize, notes: &mut Vec<String>) -> Result<MeshDa
                                 "{what}.attributes.TEXCOORD_0: accessor {ai} is not {count} VEC2 elements"
                             )));
                         }
+                        if let Some(k) = uv.iter().position(|x| !x.is_finite()) {
+                            return Err(doc.cx.err(format!(
+                                "{what}: TEXCOORD_0 {} is not finite; expected texture coordinates",
+                                k / 2
+                            )));
+                        }
                         if comp.is_integer() && !normalized {
                             // Quantized UVs need KHR_texture_transform to mean anything.
                             all_uv = false;
@@ -1440,6 +1446,33 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("e.gltf") && e.contains("accessors[0]"), "{e}");
+    }
+
+    #[test]
+    fn non_finite_texture_coordinates_are_an_error() {
+        // POSITION 3 × (0,0,0); TEXCOORD_0 (NaN, 0) then 2 × (0, 0).
+        let mut bin: Vec<u8> = vec![0; 36];
+        bin.extend(f32::NAN.to_le_bytes());
+        bin.extend([0u8; 20]);
+        let uri = super::super::base64(&bin);
+        let js = format!(
+            r#"{{"asset":{{"version":"2.0"}},"buffers":[{{"byteLength":60,"uri":"data:application/octet-stream;base64,{uri}"}}],
+            "bufferViews":[{{"buffer":0,"byteLength":36}},{{"buffer":0,"byteOffset":36,"byteLength":24}}],
+            "accessors":[{{"bufferView":0,"componentType":5126,"count":3,"type":"VEC3"}},{{"bufferView":1,"componentType":5126,"count":3,"type":"VEC2"}}],
+            "meshes":[{{"primitives":[{{"attributes":{{"POSITION":0,"TEXCOORD_0":1}},"targets":[{{"POSITION":0}}]}}]}}]}}"#
+        );
+        let e = parse_gltf(
+            Path::new("uv.gltf"),
+            js.as_bytes(),
+            None,
+            &GltfReadOptions::default(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("uv.gltf") && e.contains("TEXCOORD_0 0 is not finite"),
+            "{e}"
+        );
     }
 
     #[test]
