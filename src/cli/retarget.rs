@@ -85,6 +85,11 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
         None => None,
     };
     let target = RigFile::load(&a.rig)?;
+    if matches!(ext.as_str(), "glb" | "gltf") {
+        if let Some(asset) = io::gltf::original::OriginalAsset::from_meta(&target.meta) {
+            io::gltf::original::check_output(&asset, &a.output)?;
+        }
+    }
     let rig = target.rig.as_rig();
     let (frames, report) = retarget(
         &table.names,
@@ -108,7 +113,15 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
                 fps,
                 interpolation: io::gltf::Interpolation::Linear,
             };
-            io::gltf::write_gltf_rig(&a.output, &target.rig, rig.params(), Some(&anim))?;
+            if let Some(o) =
+                io::gltf::write_gltf_animation(&a.output, &target, rig.params(), &anim)?
+            {
+                println!(
+                    "the animation drives node {} of the original asset {} (every mesh, material and node kept)",
+                    o.node_index,
+                    o.path.display()
+                );
+            }
         }
         "csv" | "json" | "npy" => {
             let mut t = ControlTable::new(rig.control_names().to_vec(), frames.clone());
@@ -127,6 +140,21 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
             let geo: Vec<Vec<f64>> = frames.par_iter().map(|c| rig.eval(c, theta)).collect();
             io::write_geometry_sequence(&a.output, &geo, rig.topology())?;
         }
+    }
+    if !report.aliased.is_empty() {
+        tracing::info!(
+            "ARKit names mapped automatically: {}",
+            report
+                .aliased
+                .iter()
+                .map(|(s, t, w)| if *w == 1.0 {
+                    format!("{s} → {t}")
+                } else {
+                    format!("{s} → {t} (×{w})")
+                })
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
     }
     if a.json {
         let v = serde_json::json!({
@@ -151,6 +179,22 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
             },
             a.output.display()
         );
+        if !report.aliased.is_empty() {
+            println!(
+                "ARKit names mapped automatically ({} routes): {}",
+                report.aliased.len(),
+                report
+                    .aliased
+                    .iter()
+                    .map(|(s, t, w)| if *w == 1.0 {
+                        format!("{s} → {t}")
+                    } else {
+                        format!("{s} → {t} (×{w})")
+                    })
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
     }
     Ok(())
 }

@@ -75,6 +75,12 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
         anyhow::bail!("--fps {}: expected a positive number", a.fps);
     }
     let file = RigFile::load(&a.rig)?;
+    if let (Some(g), Some(asset)) = (
+        &a.glb,
+        io::gltf::original::OriginalAsset::from_meta(&file.meta),
+    ) {
+        io::gltf::original::check_output(&asset, g)?;
+    }
     let rig = file.rig.as_rig();
     let theta = file
         .theta_tracking
@@ -157,7 +163,7 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
             fps: a.fps,
             interpolation: io::gltf::Interpolation::Linear,
         };
-        io::gltf::write_gltf_rig(p, &file.rig, &theta, Some(&anim))?;
+        io::gltf::write_gltf_animation(p, &file, &theta, &anim)?;
     }
     super::add_report(a.report.as_deref(), |r| {
         let mut s = crate::report::sections::track(rig.control_names(), &controls, &summary);
@@ -199,6 +205,12 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
             summary.mean_residual,
             summary.max_residual
         );
+        if let Some(c) = summary.rigid_check.as_ref().filter(|c| c.misaligned) {
+            println!(
+                "warning: the frames are not in the rig's rigid frame (RMS {:.3e} to the tracked rig, {:.3e} after a rigid alignment, on {} frames): track with --align",
+                c.rms, c.rms_aligned, c.sampled
+            );
+        }
         if !summary.restarted.is_empty() {
             println!("restarted from zero: {:?}", summary.restarted);
         }
