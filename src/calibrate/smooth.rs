@@ -55,7 +55,7 @@ pub struct PriorOptions {
     /// the tracker as expression, while the white capture noise it removes mostly is not (the
     /// shapes are smooth). Measured by `facecal experiment --noise 0.02` (seeds 1-5):
     /// calibrated/fitted control MAE 1.085 with it, 1.018 without on the joint rig, 0.858 vs
-    /// 0.846 on the demo rig, no change on ICT and PCA. The neutral's noise still counts
+    /// 0.846 on the demo rig, 0.523 vs 0.522 on PCA, 0.586 vs 0.599 on ICT (where it helps). The neutral's noise still counts
     /// where it matters: it is part of every shape's residual, which the shapes' prior
     /// smooths. Turn it on for a clean neutral mesh (export, retargeting onto the performer).
     pub neutral: bool,
