@@ -91,8 +91,10 @@ fn calibration_lowers_masked_error_and_recovers_expressions() {
             r.masked_after
         );
         // An expression whose controls no other expression uses is recovered to within the
-        // noise of its capture (RMS per vertex of isotropic noise σ is √3·σ): the calibrated
-        // expression is closer to the performer's true (noise-free) geometry than the capture.
+        // noise of one capture (RMS per vertex of isotropic noise σ is √3·σ): the calibrated
+        // expression's *shape* R(c) − R(0) is closer to the performer's true (noise-free)
+        // change from its neutral than a capture's difference to the neutral capture (√2
+        // times that noise). The rest itself is the neutral as captured, noise included.
         let exclusive = c.set.expressions.iter().enumerate().all(|(l, o)| {
             l == k
                 || o.controls
@@ -103,13 +105,22 @@ fn calibration_lowers_masked_error_and_recovers_expressions() {
         if exclusive {
             // The performer's geometry in the calibrated rig's rigid frame (static points).
             let fixed = facecal::calibrate::static_points(&c.set, rig.n_points());
-            let truth = facecal::calibrate::align_capture(
+            let rest = rig.rest(rig.params());
+            let n = c.rig.n_controls();
+            let true_neutral = facecal::calibrate::align_capture(
+                &c.performer.geometry(&c.rig, &vec![0.0; n]),
+                &rest,
+                fixed.clone(),
+            )
+            .0;
+            let truth_expr = facecal::calibrate::align_capture(
                 &c.performer.geometry(&c.rig, &e.controls),
-                &rig.rest(rig.params()),
+                &rest,
                 fixed,
             )
             .0;
-            let got = rig.eval(&e.controls, rig.params());
+            let truth = facecal::linalg::sub(&truth_expr, &true_neutral);
+            let got = facecal::linalg::sub(&rig.eval(&e.controls, rig.params()), &rest);
             let mask = e.mask.as_ref().unwrap();
             let err = (mask
                 .iter()
