@@ -87,15 +87,10 @@ pub struct Performer {
 }
 
 fn face_size(rest: &[f64]) -> f64 {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in rest.chunks_exact(3) {
-        for d in 0..3 {
-            lo[d] = lo[d].min(p[d]);
-            hi[d] = hi[d].max(p[d]);
-        }
-    }
-    (0..3).map(|d| hi[d] - lo[d]).fold(0.0, f64::max).max(1e-9)
+    linalg::extent3(rest)
+        .into_iter()
+        .fold(0.0, f64::max)
+        .max(1e-9)
 }
 
 impl Performer {

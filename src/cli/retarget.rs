@@ -144,16 +144,7 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
     if !report.aliased.is_empty() {
         tracing::info!(
             "ARKit names mapped automatically: {}",
-            report
-                .aliased
-                .iter()
-                .map(|(s, t, w)| if *w == 1.0 {
-                    format!("{s} → {t}")
-                } else {
-                    format!("{s} → {t} (×{w})")
-                })
-                .collect::<Vec<_>>()
-                .join(", ")
+            alias_map(&report.aliased)
         );
     }
     if a.json {
@@ -183,18 +174,24 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
             println!(
                 "ARKit names mapped automatically ({} routes): {}",
                 report.aliased.len(),
-                report
-                    .aliased
-                    .iter()
-                    .map(|(s, t, w)| if *w == 1.0 {
-                        format!("{s} → {t}")
-                    } else {
-                        format!("{s} → {t} (×{w})")
-                    })
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                alias_map(&report.aliased)
             );
         }
     }
     Ok(())
+}
+
+/// The automatic ARKit map as printed: `source → target`, with the weight when it is not 1.
+fn alias_map(aliased: &[(String, String, f64)]) -> String {
+    aliased
+        .iter()
+        .map(|(s, t, w)| {
+            if *w == 1.0 {
+                format!("{s} → {t}")
+            } else {
+                format!("{s} → {t} (×{w})")
+            }
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
 }

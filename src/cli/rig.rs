@@ -388,15 +388,7 @@ fn rig_size(rig: &dyn crate::rig::Rig) -> Option<[f64; 3]> {
         return None;
     }
     let rest = rig.rest(rig.params());
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in rest.chunks_exact(3) {
-        for d in 0..3 {
-            lo[d] = lo[d].min(p[d]);
-            hi[d] = hi[d].max(p[d]);
-        }
-    }
-    (!rest.is_empty()).then(|| [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]])
+    (!rest.is_empty()).then(|| crate::linalg::extent3(&rest))
 }
 
 /// The JSON description printed by `rig info --json`.
