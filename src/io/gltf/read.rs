@@ -518,39 +518,19 @@ pub(crate) fn split_glb_bytes<'b>(
     split_glb(&Ctx { path }, bytes)
 }
 
+/// A `data:` URI's base64 payload, read leniently as writers produce it: whitespace, padding
+/// and the URL-safe alphabet allowed, trailing bits ignored (the `base64` crate).
 fn base64_decode(s: &str) -> Option<Vec<u8>> {
-    let val = |c: u8| -> Option<u32> {
-        Some(match c {
-            b'A'..=b'Z' => c - b'A',
-            b'a'..=b'z' => c - b'a' + 26,
-            b'0'..=b'9' => c - b'0' + 52,
-            b'+' | b'-' => 62,
-            b'/' | b'_' => 63,
-            _ => return None,
-        } as u32)
-    };
-    let s: Vec<u8> = s
-        .bytes()
-        .filter(|c| !c.is_ascii_whitespace() && *c != b'=')
+    let s: String = s
+        .chars()
+        .filter(|c| !c.is_ascii_whitespace() && *c != '=')
+        .map(|c| match c {
+            '-' => '+',
+            '_' => '/',
+            c => c,
+        })
         .collect();
-    let mut out = Vec::with_capacity(s.len() * 3 / 4);
-    for ch in s.chunks(4) {
-        if ch.len() == 1 {
-            return None;
-        }
-        let mut n = 0u32;
-        for (k, &c) in ch.iter().enumerate() {
-            n |= val(c)? << (18 - 6 * k);
-        }
-        out.push((n >> 16) as u8);
-        if ch.len() > 2 {
-            out.push((n >> 8) as u8);
-        }
-        if ch.len() > 3 {
-            out.push(n as u8);
-        }
-    }
-    Some(out)
+    ::base64::decode_config(s, ::base64::STANDARD_NO_PAD.decode_allow_trailing_bits(true)).ok()
 }
 
 fn load_buffers(
