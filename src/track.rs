@@ -242,8 +242,8 @@ pub fn track_sequence_observed(
                     if !r.converged {
                         return Err("did not converge".into());
                     }
-                    if r.controls.iter().any(|x| !x.is_finite()) {
-                        return Err("non-finite controls".into());
+                    if let Some(why) = r.unusable(n) {
+                        return Err(why);
                     }
                     Ok((r.controls, r.residual))
                 };

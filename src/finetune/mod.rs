@@ -402,13 +402,7 @@ fn track_retrying(
     let usable = |r: &Result<TrackResult>| -> Option<String> {
         match r {
             Err(e) => Some(e.to_string()),
-            Ok(r) if r.controls.len() != n => {
-                Some(format!("{} controls instead of {n}", r.controls.len()))
-            }
-            Ok(r) if r.controls.iter().any(|x| !x.is_finite()) => {
-                Some("non-finite controls".into())
-            }
-            Ok(_) => None,
+            Ok(r) => r.unusable(n),
         }
     };
     let first: Vec<Result<TrackResult>> = match prep.track_many(reqs) {

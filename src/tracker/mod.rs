@@ -97,6 +97,17 @@ pub struct TrackResult {
 }
 
 impl TrackResult {
+    /// Why this answer cannot be used for a rig of `n` controls (wrong length, non-finite
+    /// controls), or None: the one check of `track` and `finetune` before they retry.
+    pub fn unusable(&self, n: usize) -> Option<String> {
+        if self.controls.len() != n {
+            Some(format!("{} controls instead of {n}", self.controls.len()))
+        } else if self.controls.iter().any(|x| !x.is_finite()) {
+            Some("non-finite controls".into())
+        } else {
+            None
+        }
+    }
     /// Indices of the controls that sit at a bound or at zero (they do not move under small
     /// changes of θ, so implicit differentiation leaves them out).
     pub fn active_bounds(&self) -> Vec<usize> {

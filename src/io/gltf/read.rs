@@ -530,7 +530,11 @@ fn base64_decode(s: &str) -> Option<Vec<u8>> {
             c => c,
         })
         .collect();
-    ::base64::decode_config(s, ::base64::STANDARD_NO_PAD.decode_allow_trailing_bits(true)).ok()
+    ::base64::decode_config(
+        s,
+        ::base64::STANDARD_NO_PAD.decode_allow_trailing_bits(true),
+    )
+    .ok()
 }
 
 fn load_buffers(
