@@ -921,3 +921,207 @@ fn forged_json_numbers_are_errors_never_panics() {
         }
     }
 }
+
+/// A three-vertex face skinned to two joints of an armature (rotated 90° about x, scale 0.5),
+/// its own node translated by (1, 2, 3) (which glTF ignores for a skinned mesh). Joint 1 sits
+/// `lift` above joint 0; with `ibm` its inverse bind matrix takes that lift back (the bind
+/// pose), without it the skin is posed. Vertex 0 follows joint 0, vertex 1 joint 1, vertex 2
+/// both by halves.
+fn skinned_face(lift: f32, ibm: bool) -> Vec<u8> {
+    let mut g = Glb::new();
+    let p: Vec<f32> = vec![0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.1, 0.0];
+    let d: Vec<f32> = vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.02, 0.0];
+    let pv = g.view(&f32_bytes(&p), None);
+    let pa = g.accessor(pv, 3, C::F32, T::Vec3, false, Some(bounds3(&p)));
+    let dv = g.view(&f32_bytes(&d), None);
+    let da = g.accessor(dv, 3, C::F32, T::Vec3, false, Some(bounds3(&d)));
+    let jv = g.view(&[0u8, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0], None);
+    let ja = g.accessor(jv, 3, C::U8, T::Vec4, false, None);
+    let w: Vec<f32> = vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.5, 0.5, 0.0, 0.0];
+    let wv = g.view(&f32_bytes(&w), None);
+    let wa = g.accessor(wv, 3, C::F32, T::Vec4, false, None);
+    #[rustfmt::skip]
+    let m: Vec<f32> = [
+        1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, -lift, 0.0, 1.0,
+    ]
+    .to_vec();
+    let mv = g.view(&f32_bytes(&m), None);
+    let ma = g.accessor(mv, 2, C::F32, T::Mat4, false, None);
+    let mesh = g.mesh("Head", vec![prim(pa, None, &[da])], &["jawOpen"]);
+    let face = g.node(json::Node {
+        mesh: Some(mesh),
+        name: Some("Head".into()),
+        translation: Some([1.0, 2.0, 3.0]),
+        ..Default::default()
+    });
+    let j0 = g.node(json::Node {
+        name: Some("root_joint".into()),
+        ..Default::default()
+    });
+    let j1 = g.node(json::Node {
+        name: Some("jaw_joint".into()),
+        translation: Some([0.0, lift, 0.0]),
+        ..Default::default()
+    });
+    let s = std::f32::consts::FRAC_1_SQRT_2;
+    let arm = g.node(json::Node {
+        children: Some(vec![j0, j1]),
+        name: Some("Armature".into()),
+        rotation: Some(json::scene::UnitQuaternion([s, 0.0, 0.0, s])),
+        scale: Some([0.5; 3]),
+        ..Default::default()
+    });
+    g.root.push(json::Scene {
+        extensions: None,
+        extras: Default::default(),
+        name: None,
+        nodes: vec![face, arm],
+    });
+    let mut v = g.value();
+    let (face, j0, j1) = (face.value(), j0.value(), j1.value());
+    v["nodes"][face]["skin"] = 0.into();
+    let attrs = &mut v["meshes"][0]["primitives"][0]["attributes"];
+    attrs["JOINTS_0"] = ja.value().into();
+    attrs["WEIGHTS_0"] = wa.value().into();
+    v["skins"] = serde_json::json!([{ "joints": [j0, j1] }]);
+    if ibm {
+        v["skins"][0]["inverseBindMatrices"] = ma.value().into();
+    }
+    g.bytes(v)
+}
+
+/// A skinned face is placed by its joints, never by its own node's transform: at the bind
+/// pose by the joints' common matrix, in a posed file vertex by vertex.
+#[test]
+fn skinned_faces_are_placed_by_their_joints() {
+    // Armature: p ↦ 0.5 · Rx(90°) p; Rx(90°)(x, y, z) = (x, −z, y).
+    let arm = |p: [f64; 3]| [0.5 * p[0], -0.5 * p[2], 0.5 * p[1]];
+    let p = [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0]];
+    let lift = 0.2f64;
+    for (ibm, shift) in [(true, [0.0, 0.0, 0.0]), (false, [0.0, lift, 0.5 * lift])] {
+        let (rig, src) = read(&skinned_face(lift as f32, ibm), "head.glb", None).unwrap();
+        let n = rig.neutral();
+        for v in 0..3 {
+            let want = arm([p[v][0], p[v][1] + shift[v], p[v][2]]);
+            assert!(
+                close(&n[3 * v..3 * v + 3], &want, 1e-6),
+                "bind pose {ibm}, vertex {v}: {:?} vs {want:?}",
+                &n[3 * v..3 * v + 3]
+            );
+        }
+        let d = rig.column_dense(0, rig.params());
+        assert!(close(&d[6..9], &arm([0.0, 0.02, 0.0]), 1e-7), "{d:?}");
+        let said = if ibm { "bind pose" } else { "posed" };
+        assert!(
+            src.notes.iter().any(|m| m.contains(said)),
+            "{:?}",
+            src.notes
+        );
+    }
+    // A joint slot past the skin's joints is an error naming it, not a panic.
+    let bytes = skinned_face(0.2, true);
+    let (mut v, bin) = glb_json(&bytes);
+    v["skins"][0]["joints"] = serde_json::json!([v["skins"][0]["joints"][0]]);
+    let mut g = Glb::new();
+    g.bin = bin;
+    let e = read(&g.bytes(v), "head.glb", None).unwrap_err().to_string();
+    assert!(e.contains("skins[0]") && e.contains("joint 1"), "{e}");
+}
+
+/// The Blender to check exports with: `FACECAL_BLENDER`, else `blender` on the PATH; None when
+/// neither runs (the check then skips visibly, unless `FACECAL_REQUIRE_BLENDER` is set).
+fn blender() -> Option<String> {
+    let bin = std::env::var("FACECAL_BLENDER").unwrap_or_else(|_| "blender".into());
+    let ok = Command::new(&bin)
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok && std::env::var_os("FACECAL_REQUIRE_BLENDER").is_some() {
+        panic!("FACECAL_REQUIRE_BLENDER is set but `{bin} --version` does not run");
+    }
+    ok.then_some(bin)
+}
+
+/// `retarget` onto rigs imported from an eye-first avatar and from a skinned face writes
+/// assets that Blender opens with every object of the original (meshes by their node names,
+/// the armature) and the face's shape keys animated.
+#[test]
+fn retargeted_assets_open_in_blender_with_their_shape_keys_animated() {
+    let Some(bin) = blender() else {
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED: Blender not found (set FACECAL_BLENDER or put `blender` on the PATH)"
+        );
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let p = |f: &str| dir.path().join(f).to_str().unwrap().to_string();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/blender-check-glb.py");
+    // (name, asset, control, face node, other objects)
+    type Case<'a> = (&'a str, Vec<u8>, &'a str, &'a str, &'a [&'a str]);
+    let cases: [Case; 2] = [
+        (
+            "avatar",
+            avatar(),
+            "eyeBlinkLeft",
+            "Wolf3D_Head_node",
+            &["EyeLeft_node", "Wolf3D_Teeth_node", "EyeRight_node"],
+        ),
+        (
+            "head",
+            skinned_face(0.2, true),
+            "jawOpen",
+            "Head",
+            &["Armature"],
+        ),
+    ];
+    for (name, bytes, control, face, others) in cases {
+        std::fs::write(p(&format!("{name}.glb")), bytes).unwrap();
+        let rig = p(&format!("{name}.rig"));
+        let o = facecal(&["rig", "import", &p(&format!("{name}.glb")), "-o", &rig]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let csv = p(&format!("{name}.csv"));
+        std::fs::write(&csv, format!("frame,{control}\n0,0\n1,1\n2,0.5\n3,0\n")).unwrap();
+        let out = p(&format!("{name}_anim.glb"));
+        let o = facecal(&["retarget", "--controls", &csv, "--rig", &rig, "-o", &out]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let b = Command::new(&bin)
+            .args(["-b", "--factory-startup", "--python", script, "--", &out])
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&b.stdout);
+        let line = text
+            .lines()
+            .find_map(|l| l.strip_prefix("FACECAL_BLENDER "))
+            .unwrap_or_else(|| {
+                panic!(
+                    "{name}: Blender printed no result:\n{text}{}",
+                    String::from_utf8_lossy(&b.stderr)
+                )
+            });
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let objects = v["objects"].as_array().unwrap();
+        let by_name = |n: &str| objects.iter().find(|o| o["name"] == n);
+        for n in others {
+            assert!(by_name(n).is_some(), "{name}: no object {n} in {objects:?}");
+        }
+        // Blender names a skinned mesh's object `Head.001` when its node `Head` stays an empty.
+        let f = objects
+            .iter()
+            .find(|o| {
+                let n = o["name"].as_str().unwrap_or("");
+                o["type"] == "MESH" && (n == face || n.starts_with(&format!("{face}.")))
+            })
+            .unwrap_or_else(|| panic!("{name}: no mesh object {face} in {objects:?}"));
+        assert_eq!(f["shape_keys"], 1, "{name}: {f}");
+        assert!(f["action"].is_string(), "{name}: {f}");
+        let range = f["value_range"].as_f64().unwrap();
+        assert!(
+            (range - 1.0).abs() < 1e-6,
+            "{name}: keyed values span {range}: {f}"
+        );
+        assert!(f["evaluated_range"].as_f64().unwrap() > 0.1, "{name}: {f}");
+    }
+}

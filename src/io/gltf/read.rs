@@ -1,7 +1,7 @@
 //! Reading a blendshape rig from a glTF 2.0 asset as artists ship it.
 //!
 //! The reader works on the JSON itself (not on a validated document), so that parts facecal
-//! never reads (materials, textures, images, skins, animations) cannot block an import:
+//! never reads (materials, textures, images, animations) cannot block an import:
 //!
 //! - **Extensions.** `KHR_mesh_quantization` (integer and normalized accessors for positions,
 //!   UVs and morph targets) and `EXT_meshopt_compression` (compressed buffer views) are
@@ -16,6 +16,12 @@
 //!   order) that instances the mesh (its node hierarchy's matrices / TRS); morph target deltas
 //!   by its linear part (they rotate and scale, never translate). A negative determinant flips
 //!   the polygons' winding back.
+//! - **Skins.** A skinned mesh is placed by its joints, not by its own node (glTF 2.0, 3.7.3):
+//!   each joint's matrix is its world matrix times its inverse bind matrix. At the bind pose
+//!   (every joint matrix the same, as most assets ship) that one matrix places the mesh; in a
+//!   posed file every vertex is skinned by its `JOINTS_n`/`WEIGHTS_n` blend of them, and its
+//!   morph deltas by the blend's linear part. A skin without weights on every primitive is
+//!   noted and the node's transform is used.
 //! - **Primitives** are merged into one vertex list: primitives sharing a POSITION accessor
 //!   share their vertices, the others are appended in order; [`GltfSource::primitives`] is the
 //!   vertex map (the first rig vertex and the count of each primitive).
@@ -73,7 +79,9 @@ pub struct GltfSource {
     pub node: Option<String>,
     /// That node's index.
     pub node_index: Option<usize>,
-    /// World matrix applied (column-major 4 × 4, as glTF writes matrices).
+    /// World matrix applied (column-major 4 × 4, as glTF writes matrices): the node's, or a
+    /// skin's common joint matrix at the bind pose. For a posed skin (each vertex its own
+    /// matrix, see `notes`) the node's.
     pub world_matrix: Vec<f64>,
     /// The vertex map of the merged primitives.
     pub primitives: Vec<PrimitiveMap>,
@@ -700,13 +708,9 @@ fn local_matrix(cx: &Ctx, node: &Value, i: usize) -> Result<Mat4> {
     Ok(m)
 }
 
-/// The node that instances mesh `mi` (first in scene order, else in index order) and its
-/// world matrix.
-fn mesh_node(cx: &Ctx, root: &Value, mi: usize) -> Result<Option<(usize, Mat4)>> {
-    let nodes = root
-        .get("nodes")
-        .and_then(Value::as_array)
-        .map_or(&[][..], Vec::as_slice);
+/// The parent of every node (None for roots); an error for a child index out of range, a
+/// node with two parents or a node that is its own child.
+fn node_parents(cx: &Ctx, nodes: &[Value]) -> Result<Vec<Option<usize>>> {
     let mut parent: Vec<Option<usize>> = vec![None; nodes.len()];
     for (i, n) in nodes.iter().enumerate() {
         for (k, c) in get(n, "children")
@@ -733,6 +737,36 @@ fn mesh_node(cx: &Ctx, root: &Value, mi: usize) -> Result<Option<(usize, Mat4)>>
             parent[c] = Some(i);
         }
     }
+    Ok(parent)
+}
+
+/// The world matrix of node `ni`: the product of its ancestors' local matrices and its own.
+fn world_of(cx: &Ctx, nodes: &[Value], parent: &[Option<usize>], ni: usize) -> Result<Mat4> {
+    let mut m = IDENTITY;
+    let mut at = Some(ni);
+    let mut depth = 0;
+    while let Some(i) = at {
+        m = mat_mul(&local_matrix(cx, &nodes[i], i)?, &m);
+        at = parent[i];
+        depth += 1;
+        if depth > nodes.len() {
+            return Err(cx.err("the node hierarchy has a cycle"));
+        }
+    }
+    Ok(m)
+}
+
+fn nodes_of(root: &Value) -> &[Value] {
+    root.get("nodes")
+        .and_then(Value::as_array)
+        .map_or(&[][..], Vec::as_slice)
+}
+
+/// The node that instances mesh `mi` (first in scene order, else in index order) and its
+/// world matrix.
+fn mesh_node(cx: &Ctx, root: &Value, mi: usize) -> Result<Option<(usize, Mat4)>> {
+    let nodes = nodes_of(root);
+    let parent = node_parents(cx, nodes)?;
     let instances = |i: usize| nodes[i].get("mesh").and_then(Value::as_u64) == Some(mi as u64);
     // Scene order: depth first from the default scene's roots.
     let scene = root.get("scene").and_then(Value::as_u64).unwrap_or(0) as usize;
@@ -770,18 +804,181 @@ fn mesh_node(cx: &Ctx, root: &Value, mi: usize) -> Result<Option<(usize, Mat4)>>
     let Some(ni) = found.or_else(|| (0..nodes.len()).find(|&i| instances(i))) else {
         return Ok(None);
     };
-    let mut m = IDENTITY;
-    let mut at = Some(ni);
-    let mut depth = 0;
-    while let Some(i) = at {
-        m = mat_mul(&local_matrix(cx, &nodes[i], i)?, &m);
-        at = parent[i];
-        depth += 1;
-        if depth > nodes.len() {
-            return Err(cx.err("the node hierarchy has a cycle"));
+    Ok(Some((ni, world_of(cx, nodes, &parent, ni)?)))
+}
+
+/// Per vertex, the (joint slot, weight) pairs of its `JOINTS_n` / `WEIGHTS_n` attributes.
+type SkinWeights = Vec<Vec<(usize, f64)>>;
+
+/// How the skin of node `ni` places the mesh: None when the node has no skin; else one matrix
+/// per vertex, or `Uniform` when every joint matrix (joint world · inverse bind matrix) is
+/// the same, as at the bind pose of most assets. glTF ignores the transform of a skinned
+/// mesh's own node: only the joints place it.
+enum Skinning {
+    Uniform(Mat4),
+    PerVertex(Vec<Mat4>),
+}
+
+fn skinning(
+    doc: &mut Doc,
+    ni: usize,
+    weights: Option<&SkinWeights>,
+    notes: &mut Vec<String>,
+) -> Result<Option<Skinning>> {
+    let root = doc.root.clone();
+    let nodes = nodes_of(&root);
+    let Some(si) = doc.usize_of(&nodes[ni], "skin", &format!("nodes[{ni}]"))? else {
+        return Ok(None);
+    };
+    let skin = doc.item("skins", si, &format!("nodes[{ni}].skin"))?.clone();
+    let f = format!("skins[{si}]");
+    let joints: Vec<usize> = get(&skin, "joints")
+        .and_then(Value::as_array)
+        .ok_or_else(|| {
+            doc.cx
+                .err(format!("{f}.joints is not an array of node indices"))
+        })?
+        .iter()
+        .enumerate()
+        .map(|(k, j)| {
+            j.as_u64()
+                .map(|j| j as usize)
+                .filter(|&j| j < nodes.len())
+                .ok_or_else(|| {
+                    doc.cx.err(format!(
+                        "{f}.joints[{k}] is {j}; expected a node index below {}",
+                        nodes.len()
+                    ))
+                })
+        })
+        .collect::<Result<_>>()?;
+    if joints.is_empty() {
+        return Err(doc.cx.err(format!("{f}.joints is empty")));
+    }
+    let ibm: Vec<Mat4> = match doc.usize_of(&skin, "inverseBindMatrices", &f)? {
+        None => vec![IDENTITY; joints.len()],
+        Some(ai) => {
+            let (v, nc, _) = doc.accessor(ai, &format!("{f}.inverseBindMatrices"))?;
+            if nc != 16 || v.len() / 16 < joints.len() {
+                return Err(doc.cx.err(format!(
+                    "{f}.inverseBindMatrices: accessor {ai} holds {} MAT4; expected {} (one per joint)",
+                    v.len() / nc.max(1),
+                    joints.len()
+                )));
+            }
+            v.chunks_exact(16)
+                .take(joints.len())
+                .map(|m| {
+                    let mut out = [[0.0; 4]; 4];
+                    for c in 0..4 {
+                        for r in 0..4 {
+                            out[r][c] = m[4 * c + r];
+                        }
+                    }
+                    out
+                })
+                .collect()
+        }
+    };
+    let parent = node_parents(&doc.cx, nodes)?;
+    let mats: Vec<Mat4> = joints
+        .iter()
+        .zip(&ibm)
+        .map(|(&j, b)| Ok(mat_mul(&world_of(&doc.cx, nodes, &parent, j)?, b)))
+        .collect::<Result<_>>()?;
+    let Some(weights) = weights else {
+        notes.push(format!(
+            "{f}: the mesh has no JOINTS_0/WEIGHTS_0 on every primitive; it is placed by its node's transform"
+        ));
+        return Ok(None);
+    };
+    if let Some((v, &(k, _))) = weights
+        .iter()
+        .enumerate()
+        .find_map(|(v, w)| w.iter().find(|(k, _)| *k >= joints.len()).map(|p| (v, p)))
+    {
+        return Err(doc.cx.err(format!(
+            "vertex {v}: joint {k} of JOINTS_n is not in {f}.joints ({} joints)",
+            joints.len()
+        )));
+    }
+    let scale = mats
+        .iter()
+        .flat_map(|m| m.iter().flatten())
+        .fold(0.0f64, |a, x| a.max(x.abs()))
+        .max(1e-300);
+    let mut used = vec![false; joints.len()];
+    weights.iter().flatten().for_each(|&(k, _)| used[k] = true);
+    let first = (0..joints.len()).find(|&k| used[k]).unwrap_or(0);
+    let uniform = (0..joints.len()).filter(|&k| used[k]).all(|k| {
+        (0..4).all(|r| (0..4).all(|c| (mats[k][r][c] - mats[first][r][c]).abs() <= 1e-9 * scale))
+    });
+    if uniform {
+        notes.push(format!(
+            "{f}: the mesh is at its bind pose; placed by its joints' common matrix (its node's own transform is ignored, as glTF specifies)"
+        ));
+        return Ok(Some(Skinning::Uniform(mats[first])));
+    }
+    notes.push(format!(
+        "{f}: the skin is posed (its joints' matrices differ); every vertex is skinned in the file's pose"
+    ));
+    let per = weights
+        .iter()
+        .enumerate()
+        .map(|(v, w)| {
+            let total: f64 = w.iter().map(|p| p.1).sum();
+            if total <= 0.0 {
+                return Err(doc.cx.err(format!(
+                    "vertex {v}: its skin weights sum to {total}; expected a positive sum"
+                )));
+            }
+            let mut m = [[0.0; 4]; 4];
+            for &(k, x) in w {
+                for r in 0..4 {
+                    for c in 0..4 {
+                        m[r][c] += x / total * mats[k][r][c];
+                    }
+                }
+            }
+            Ok(m)
+        })
+        .collect::<Result<_>>()?;
+    Ok(Some(Skinning::PerVertex(per)))
+}
+
+/// Places the merged mesh in world space: positions by `m(v)`, deltas by its linear part; a
+/// negative determinant (at the first vertex) flips the polygons' winding back.
+fn place(
+    positions: &mut [f64],
+    deltas: &mut [Vec<f64>],
+    faces: &mut [Vec<u32>],
+    m: &dyn Fn(usize) -> Mat4,
+) {
+    for (v, p) in positions.chunks_exact_mut(3).enumerate() {
+        let w = m(v);
+        let q = [p[0], p[1], p[2]];
+        for r in 0..3 {
+            p[r] = w[r][0] * q[0] + w[r][1] * q[1] + w[r][2] * q[2] + w[r][3];
         }
     }
-    Ok(Some((ni, m)))
+    for d in deltas.iter_mut() {
+        for (v, p) in d.chunks_exact_mut(3).enumerate() {
+            let w = m(v);
+            let q = [p[0], p[1], p[2]];
+            for r in 0..3 {
+                p[r] = w[r][0] * q[0] + w[r][1] * q[1] + w[r][2] * q[2];
+            }
+        }
+    }
+    let w = m(0);
+    let det = w[0][0] * (w[1][1] * w[2][2] - w[1][2] * w[2][1])
+        - w[0][1] * (w[1][0] * w[2][2] - w[1][2] * w[2][0])
+        + w[0][2] * (w[1][0] * w[2][1] - w[1][1] * w[2][0]);
+    if det < 0.0 {
+        for f in faces.iter_mut() {
+            f.reverse();
+        }
+    }
 }
 
 /// A mesh's merged data before it becomes a rig.
@@ -792,6 +989,8 @@ struct MeshData {
     uvs: Option<Vec<[f32; 2]>>,
     primitives: Vec<PrimitiveMap>,
     single_primitive: bool,
+    /// Skin weights of every vertex (None when a primitive has no JOINTS_0/WEIGHTS_0).
+    skin: Option<SkinWeights>,
 }
 
 fn mesh_name(m: &Value, mi: usize) -> String {
@@ -825,6 +1024,7 @@ fn read_mesh(doc: &mut Doc, mi: usize, notes: &mut Vec<String>) -> Result<MeshDa
     let mut faces: Vec<Vec<u32>> = Vec::new();
     let mut texcoords: Vec<[f32; 2]> = Vec::new();
     let mut all_uv = true;
+    let mut skin: Option<SkinWeights> = Some(Vec::new());
     let mut maps = Vec::new();
     // POSITION accessor + target accessors → first vertex of the block.
     let mut blocks: HashMap<BlockKey, (usize, usize)> = HashMap::new();
@@ -910,6 +1110,12 @@ fn read_mesh(doc: &mut Doc, mi: usize, notes: &mut Vec<String>) -> Result<MeshDa
                     }
                     None => all_uv = false,
                 }
+                if let Some(sk) = &mut skin {
+                    match read_skin_weights(doc, p, &what, count)? {
+                        Some(w) => sk.extend(w),
+                        None => skin = None,
+                    }
+                }
                 blocks.insert(key, (base, count));
                 (base, count)
             }
@@ -983,7 +1189,54 @@ fn read_mesh(doc: &mut Doc, mi: usize, notes: &mut Vec<String>) -> Result<MeshDa
         uvs: all_uv.then_some(texcoords),
         primitives: maps,
         single_primitive: prims.len() == 1,
+        skin,
     })
+}
+
+/// The (joint slot, weight) pairs of every vertex of primitive `p` from its `JOINTS_n` /
+/// `WEIGHTS_n` attribute sets (None without `JOINTS_0` and `WEIGHTS_0`).
+fn read_skin_weights(
+    doc: &mut Doc,
+    p: &Value,
+    what: &str,
+    count: usize,
+) -> Result<Option<SkinWeights>> {
+    let mut out: SkinWeights = vec![Vec::new(); count];
+    for set in 0.. {
+        let (jk, wk) = (format!("JOINTS_{set}"), format!("WEIGHTS_{set}"));
+        let attr = |k: &str| {
+            p.get("attributes")
+                .and_then(|a| a.get(k))
+                .and_then(Value::as_u64)
+        };
+        let (Some(ja), Some(wa)) = (attr(&jk), attr(&wk)) else {
+            if set == 0 {
+                return Ok(None);
+            }
+            break;
+        };
+        let (j, jn, jc) = doc.accessor(ja as usize, &format!("{what}.attributes.{jk}"))?;
+        let (w, wn, _) = doc.accessor(wa as usize, &format!("{what}.attributes.{wk}"))?;
+        if jn != 4 || wn != 4 || j.len() != 4 * count || w.len() != 4 * count || !jc.is_integer() {
+            return Err(doc.cx.err(format!(
+                "{what}.attributes.{jk}/{wk}: expected {count} VEC4 each (joints as unsigned integers)"
+            )));
+        }
+        for v in 0..count {
+            for i in 0..4 {
+                let x = w[4 * v + i];
+                if !x.is_finite() || x < 0.0 {
+                    return Err(doc.cx.err(format!(
+                        "{what}.attributes.{wk}: vertex {v} has weight {x}; expected a finite weight ≥ 0"
+                    )));
+                }
+                if x > 0.0 {
+                    out[v].push((j[4 * v + i] as usize, x));
+                }
+            }
+        }
+    }
+    Ok(Some(out))
 }
 
 fn moved_vertices(d: &MeshData) -> usize {
@@ -1200,48 +1453,38 @@ pub fn parse_gltf(
         mut faces,
         uvs,
         single_primitive,
+        skin,
         ..
     } = data;
     let n_targets = deltas.len();
-    // World space.
-    let world = match mesh_node(&doc.cx, &doc.root, mi)? {
+    // World space: the instancing node's world matrix, or the skin's joints for a skinned
+    // mesh (whose own node transform glTF ignores).
+    let (world, skinned) = match mesh_node(&doc.cx, &doc.root, mi)? {
         Some((ni, m)) => {
             src.node = node_name(&doc.root, ni);
             src.node_index = Some(ni);
-            m
+            let mut notes = Vec::new();
+            let sk = skinning(&mut doc, ni, skin.as_ref(), &mut notes)?;
+            src.notes.extend(notes);
+            match sk {
+                None => (m, None),
+                Some(Skinning::Uniform(u)) => (u, None),
+                Some(Skinning::PerVertex(per)) => (m, Some(per)),
+            }
         }
         None => {
             src.notes.push(format!(
                 "mesh `{}` is instanced by no node; its own coordinates are used",
                 src.mesh
             ));
-            IDENTITY
+            (IDENTITY, None)
         }
     };
     src.world_matrix = (0..16).map(|k| world[k % 4][k / 4]).collect();
-    if world != IDENTITY {
-        for p in positions.chunks_exact_mut(3) {
-            let q = [p[0], p[1], p[2]];
-            for r in 0..3 {
-                p[r] = world[r][0] * q[0] + world[r][1] * q[1] + world[r][2] * q[2] + world[r][3];
-            }
-        }
-        for d in &mut deltas {
-            for p in d.chunks_exact_mut(3) {
-                let q = [p[0], p[1], p[2]];
-                for r in 0..3 {
-                    p[r] = world[r][0] * q[0] + world[r][1] * q[1] + world[r][2] * q[2];
-                }
-            }
-        }
-        let det = world[0][0] * (world[1][1] * world[2][2] - world[1][2] * world[2][1])
-            - world[0][1] * (world[1][0] * world[2][2] - world[1][2] * world[2][0])
-            + world[0][2] * (world[1][0] * world[2][1] - world[1][1] * world[2][0]);
-        if det < 0.0 {
-            for f in &mut faces {
-                f.reverse();
-            }
-        }
+    match &skinned {
+        Some(per) => place(&mut positions, &mut deltas, &mut faces, &|v| per[v]),
+        None if world != IDENTITY => place(&mut positions, &mut deltas, &mut faces, &|_| world),
+        None => {}
     }
     if positions.iter().any(|x| !x.is_finite()) {
         return Err(doc
