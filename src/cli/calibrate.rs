@@ -176,7 +176,7 @@ fn read_capture_files(
                 npy.display()
             );
         } else if obj.exists() {
-            out.push(check(n, &obj, io::obj::read_mesh(&obj)?.positions)?);
+            out.push(check(n, &obj, io::read_mesh(&obj)?.positions)?);
         } else if npy.exists() {
             out.push(check(n, &npy, io::npy::read_array(&npy, None)?.data)?);
         } else {

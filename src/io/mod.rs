@@ -23,9 +23,9 @@ pub use controls::{read_controls, write_controls, ControlTable};
 
 pub use import::{import_rig, ImportOptions, ImportReport};
 pub use npy::{read_array, write_npy_f64, Array};
-pub use obj::{read_mesh, write_obj, Mesh};
+pub use obj::{write_obj, Mesh};
 pub use rigfile::{AnyRig, RigFile, RigMeta};
-pub use sequence::{read_geometry_sequence, write_geometry_sequence};
+pub use sequence::{read_geometry_sequence, read_mesh, write_geometry_sequence};
 
 use crate::error::{Error, Result};
 use std::cmp::Ordering;

@@ -33,24 +33,6 @@ impl Mesh {
     }
 }
 
-/// Reads a mesh: OBJ (by content; any extension but `.npy`), or the first frame of an `.npy`
-/// geometry array (no topology).
-pub fn read_mesh(path: &Path) -> Result<Mesh> {
-    match crate::io::extension(path).as_str() {
-        "npy" | "npz" => {
-            let frames = crate::io::sequence::read_array_frames(path, None)?;
-            match frames.into_iter().next() {
-                Some(positions) => Ok(Mesh {
-                    positions,
-                    topology: None,
-                }),
-                None => Err(Error::parse(path, None, "holds no frame; expected a mesh")),
-            }
-        }
-        _ => read_obj(path),
-    }
-}
-
 /// Reads an OBJ file. Errors (with file and line): unreadable or empty file, invalid UTF-8,
 /// unknown statement, missing or malformed numbers, NaN/Inf, face indices out of range,
 /// faces with fewer than 3 corners, a file with no vertex.

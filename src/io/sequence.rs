@@ -7,6 +7,24 @@ use crate::rig::Topology;
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
+/// Reads a mesh: OBJ (by content; any extension but `.npy`), or the first frame of an `.npy`
+/// geometry array (no topology).
+pub fn read_mesh(path: &Path) -> Result<obj::Mesh> {
+    match extension(path).as_str() {
+        "npy" | "npz" => {
+            let frames = read_array_frames(path, None)?;
+            match frames.into_iter().next() {
+                Some(positions) => Ok(obj::Mesh {
+                    positions,
+                    topology: None,
+                }),
+                None => Err(Error::parse(path, None, "holds no frame; expected a mesh")),
+            }
+        }
+        _ => obj::read_obj(path),
+    }
+}
+
 /// The OBJ files of a folder, in natural order of their names.
 pub fn obj_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut files = Vec::new();

@@ -3,11 +3,33 @@
 //! colour-coded by step and heat maps (supplement Figures 1-4), drawn with `plotters` into an
 //! RGB buffer with the bundled DejaVu Sans font, encoded by `image`.
 
-use super::raster::colormap;
 use super::{Bars, Curves, Maps, Paths};
 use crate::error::{Error, Result};
 use plotters::prelude::*;
 use plotters::style::FontTransform;
+
+/// Viridis, by five stops.
+pub(crate) fn colormap(t: f64) -> [u8; 3] {
+    const S: [[f64; 3]; 5] = [
+        [68.0, 1.0, 84.0],
+        [59.0, 82.0, 139.0],
+        [33.0, 145.0, 140.0],
+        [94.0, 201.0, 98.0],
+        [253.0, 231.0, 37.0],
+    ];
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    } * 4.0;
+    let i = (t.floor() as usize).min(3);
+    let f = t - i as f64;
+    let mut c = [0u8; 3];
+    for k in 0..3 {
+        c[k] = (S[i][k] * (1.0 - f) + S[i + 1][k] * f).round() as u8;
+    }
+    c
+}
 
 /// The bundled font (DejaVu Sans, free license in assets/fonts/DejaVuSans-LICENSE.txt), so
 /// charts have text on machines without any system font.

@@ -565,7 +565,7 @@ mod tests {
         assert_eq!(img.dimensions(), c.size());
         // The first and the last step's colours are both there.
         for t in [0.0, 1.0] {
-            let k = raster::colormap(t);
+            let k = chart::colormap(t);
             assert!(img.pixels().any(|px| px.0 == k), "colour {k:?} missing");
         }
         p.panels[1].step.pop();
@@ -591,7 +591,7 @@ mod tests {
             .unwrap()
             .to_rgb8();
         assert_eq!(img.dimensions(), c.size());
-        let lo = raster::colormap(0.0);
+        let lo = chart::colormap(0.0);
         assert!(img.pixels().any(|px| px.0 == lo));
         m.panels[0].rows[3].push(1.0);
         let e = Chart::Maps(m).render_png().unwrap_err().to_string();

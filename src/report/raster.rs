@@ -2,7 +2,7 @@
 //! (orthographic, +y up, camera on +z), z-buffered, Lambert-shaded, coloured per pixel by the
 //! barycentric interpolation of a per-vertex value. Several panels share one colour scale.
 
-use super::chart::{encode_png, palette};
+use super::chart::{colormap, encode_png, palette};
 use crate::error::{Error, Result};
 use plotters::prelude::*;
 
@@ -14,29 +14,6 @@ pub struct HeatPanel<'a> {
     pub points: &'a [f64],
     /// One value per vertex (e.g. mean error over the frames).
     pub values: &'a [f64],
-}
-
-/// Viridis, by five stops.
-pub(crate) fn colormap(t: f64) -> [u8; 3] {
-    const S: [[f64; 3]; 5] = [
-        [68.0, 1.0, 84.0],
-        [59.0, 82.0, 139.0],
-        [33.0, 145.0, 140.0],
-        [94.0, 201.0, 98.0],
-        [253.0, 231.0, 37.0],
-    ];
-    let t = if t.is_finite() {
-        t.clamp(0.0, 1.0)
-    } else {
-        0.0
-    } * 4.0;
-    let i = (t.floor() as usize).min(3);
-    let f = t - i as f64;
-    let mut c = [0u8; 3];
-    for k in 0..3 {
-        c[k] = (S[i][k] * (1.0 - f) + S[i + 1][k] * f).round() as u8;
-    }
-    c
 }
 
 /// Rasterises one panel into `buf` (RGB, row stride `stride` pixels) at (`ox`, `oy`), size `s`.
