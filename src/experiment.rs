@@ -698,8 +698,9 @@ pub fn default_ict_dir() -> std::path::PathBuf {
 /// FLAME-structured rig: 2,000 vertices, 50 expression directions, 97 MetaHuman-style
 /// controls); else a `.rig` file.
 pub fn builtin_rig(name: &str, ict_dir: &std::path::Path) -> Result<SweepRig> {
-    use crate::rig::pca::{synth_flame, synth_semantic_map};
-    use crate::rig::{synth_joint_rig, JointOutput, PcaParams, PcaRig, SynthJointOptions};
+    use crate::rig::{JointOutput, PcaParams, PcaRig};
+    use crate::synth::flame::{synth_flame, synth_semantic_map};
+    use crate::synth::joint::{synth_joint_rig, SynthJointOptions};
     let (rig, identities): (AnyRig, Vec<Vec<f64>>) = match name {
         "demo" => (crate::rig::demo::demo_rig().into(), Vec::new()),
         "ict" => {
@@ -729,7 +730,7 @@ pub fn builtin_rig(name: &str, ict_dir: &std::path::Path) -> Result<SweepRig> {
             (r.into(), Vec::new())
         }
         "pca" => {
-            use crate::rig::joint::{METAHUMAN_CONTROLS, METAHUMAN_N_PRIMARY};
+            use crate::synth::joint::{METAHUMAN_CONTROLS, METAHUMAN_N_PRIMARY};
             let names: Vec<String> = METAHUMAN_CONTROLS[..METAHUMAN_N_PRIMARY]
                 .iter()
                 .map(|s| s.to_string())

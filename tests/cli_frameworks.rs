@@ -282,7 +282,8 @@ fn pca_rig_from_the_command_line() {
 
 #[test]
 fn bad_flame_inputs_are_clear_errors() {
-    use facecal::rig::pca::{synth_flame as model_of, write_flame_npz};
+    use facecal::io::flame::write_flame_npz;
+    use facecal::synth::flame::synth_flame as model_of;
     let tmp = tempfile::tempdir().unwrap();
     let d = tmp.path();
     let [model, map, names] = synth_flame(d);

@@ -2,8 +2,8 @@
 //! finite differences, sizes of Section 5.1, per-expression subsets, FLAME NPZ input.
 
 use facecal::rig::check::check_rig;
-use facecal::rig::joint::METAHUMAN_CONTROLS;
-use facecal::rig::{synth_joint_rig, JointOutput, JointRig, Rig, SynthJointOptions};
+use facecal::rig::{JointOutput, JointRig, Rig};
+use facecal::synth::joint::{synth_joint_rig, SynthJointOptions, METAHUMAN_CONTROLS};
 
 /// Controls in the interior, every combination active and away from its clamp.
 fn interior_c(rig: &dyn Rig) -> Vec<f64> {
@@ -177,11 +177,10 @@ fn joint_rig_metahuman_scale_sizes_and_subsets() {
 
 // ---------------------------------------------------------------- semantic FLAME (PcaRig)
 
-use facecal::rig::pca::{
-    read_flame_npz, rodrigues, rodrigues_coeffs, synth_flame, synth_semantic_map, write_flame_npz,
-    FlameModel,
-};
+use facecal::io::flame::{read_flame_npz, write_flame_npz};
+use facecal::rig::pca::{rodrigues, rodrigues_coeffs, FlameModel};
 use facecal::rig::{PcaParams, PcaRig};
+use facecal::synth::flame::{synth_flame, synth_semantic_map};
 
 const PCA_NAMES: [&str; 8] = [
     "browDownL",

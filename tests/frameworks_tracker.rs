@@ -3,8 +3,9 @@
 
 use facecal::implicit::{implicit_gradient, Dvhat, ImplicitOptions};
 use facecal::linalg;
-use facecal::rig::pca::{synth_flame, synth_semantic_map};
-use facecal::rig::{synth_joint_rig, JointOutput, PcaParams, PcaRig, Rig, SynthJointOptions};
+use facecal::rig::{JointOutput, PcaParams, PcaRig, Rig};
+use facecal::synth::flame::{synth_flame, synth_semantic_map};
+use facecal::synth::joint::{synth_joint_rig, SynthJointOptions};
 use facecal::tracker::bounded::{BoundedOptions, BoundedTracker};
 use facecal::tracker::{TrackRequest, Tracker};
 use rand::{Rng, SeedableRng};

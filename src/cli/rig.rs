@@ -783,7 +783,8 @@ fn meta_for(source: String) -> RigMeta {
 }
 
 fn synth_joint(a: SynthJointArgs) -> anyhow::Result<()> {
-    use crate::rig::{synth_joint_rig, JointOutput, SynthJointOptions};
+    use crate::rig::JointOutput;
+    use crate::synth::joint::{synth_joint_rig, SynthJointOptions};
     let output = match a.output_kind.as_str() {
         "dofs" => JointOutput::Dofs,
         "vertices" => JointOutput::Vertices,
@@ -859,8 +860,9 @@ fn sibling(model: &Path, suffix: &str) -> PathBuf {
 }
 
 fn synth_flame(a: SynthFlameArgs) -> anyhow::Result<()> {
-    use crate::rig::joint::{METAHUMAN_CONTROLS, METAHUMAN_N_PRIMARY};
-    use crate::rig::pca::{synth_flame, synth_semantic_map, write_flame_npz};
+    use crate::io::flame::write_flame_npz;
+    use crate::synth::flame::{synth_flame, synth_semantic_map};
+    use crate::synth::joint::{METAHUMAN_CONTROLS, METAHUMAN_N_PRIMARY};
     if io::extension(&a.output) != "npz" {
         bail!("{}: expected a .npz output path", a.output.display());
     }
@@ -963,7 +965,7 @@ fn read_names(path: &Path) -> anyhow::Result<Vec<String>> {
 }
 
 fn import_flame(a: ImportArgs) -> anyhow::Result<()> {
-    use crate::rig::pca::read_flame_npz;
+    use crate::io::flame::read_flame_npz;
     use crate::rig::{PcaParams, PcaRig};
     let (Some(map_path), Some(names_path)) = (&a.semantic_map, &a.control_names) else {
         bail!(

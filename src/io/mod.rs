@@ -12,6 +12,7 @@
 //! User documentation of the formats: `docs/formats.md`.
 
 pub mod controls;
+pub mod flame;
 pub mod gltf;
 pub mod import;
 pub mod npy;

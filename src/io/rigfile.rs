@@ -1217,13 +1217,14 @@ pub(crate) mod tests {
     }
 
     fn small_joint(output: JointOutput) -> JointRig {
-        let mut j = crate::rig::synth_joint_rig(crate::rig::SynthJointOptions::small(3)).unwrap();
+        let mut j =
+            crate::synth::synth_joint_rig(crate::synth::SynthJointOptions::small(3)).unwrap();
         j.set_output(output).unwrap();
         j
     }
 
     fn small_pca(kind: PcaParams) -> PcaRig {
-        use crate::rig::pca::{synth_flame, synth_semantic_map};
+        use crate::synth::flame::{synth_flame, synth_semantic_map};
         let model = synth_flame(4, 300, 4, 6);
         let names: Vec<String> = ["jawOpen", "mouthLeft", "browDownL", "browDownR"]
             .iter()

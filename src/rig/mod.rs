@@ -22,9 +22,7 @@ pub mod linear;
 pub mod pca;
 
 pub use blendshape::{BlendshapeRig, Combination, Shape};
-pub use joint::{
-    synth_joint_rig, JointControl, JointMatrix, JointOutput, JointRig, SynthJointOptions,
-};
+pub use joint::{JointControl, JointMatrix, JointOutput, JointRig};
 pub use linear::LinearRig;
 pub use pca::{PcaArrays, PcaParams, PcaRig};
 

@@ -11,6 +11,9 @@
 //! f per-control nonlinear response curves, δ_identity a smooth change of the neutral, and
 //! combination correctives κ_ij. Everything is built from [`Rig`] products, so it works for
 //! every framework. Deterministic per seed.
+//!
+//! Synthetic rigs and models live here too: [`joint`] (the MetaHuman-scale joint rig of
+//! Section 5.1) and [`flame`] (a FLAME-structured model and semantic map, Section 6.3).
 
 use crate::error::{Error, Result};
 use crate::expressions::{region_of_control, ResolvedSet};
@@ -20,6 +23,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
+
+pub mod flame;
+pub mod joint;
+
+pub use flame::{synth_flame, synth_semantic_map};
+pub use joint::{synth_joint_rig, SynthJointOptions, METAHUMAN_CONTROLS, METAHUMAN_N_PRIMARY};
 
 /// How different the performer is from the rig.
 #[derive(Clone, Debug, Serialize)]

@@ -1,0 +1,319 @@
+//! FLAME-structured NPZ models (Section 6.3): the reader and the writer of [`FlameModel`].
+
+use crate::error::{Error, Result};
+use crate::rig::pca::FlameModel;
+use std::path::Path;
+
+fn npz_err(path: &Path, msg: impl Into<String>) -> Error {
+    Error::parse(path, None, msg)
+}
+
+/// Reads one array as f64 (C order) with its shape; floats and integers of any size.
+fn read_array<R: std::io::Read + std::io::Seek>(
+    npz: &mut npyz::npz::NpzArchive<R>,
+    path: &Path,
+    key: &str,
+) -> Result<(Vec<f64>, Vec<usize>)> {
+    use npyz::{DType, TypeChar};
+    let npy = npz
+        .by_name(key)
+        .map_err(|e| npz_err(path, format!("array `{key}`: {e}")))?
+        .ok_or_else(|| npz_err(path, format!("missing key `{key}`")))?;
+    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+    let fortran = npy.order() == npyz::Order::Fortran;
+    let ts = match npy.dtype() {
+        DType::Plain(ts) => ts,
+        other => {
+            return Err(npz_err(
+                path,
+                format!("array `{key}`: unsupported dtype {other:?}"),
+            ))
+        }
+    };
+    let bad = |e: std::io::Error| npz_err(path, format!("array `{key}`: {e}"));
+    let data: Vec<f64> = match (ts.type_char(), ts.size_field()) {
+        (TypeChar::Float, 8) => npy.into_vec::<f64>().map_err(bad)?,
+        (TypeChar::Float, 4) => npy
+            .into_vec::<f32>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Int, 8) => npy
+            .into_vec::<i64>()
+            .map_err(bad)?
+            .into_iter()
+            .map(|x| x as f64)
+            .collect(),
+        (TypeChar::Int, 4) => npy
+            .into_vec::<i32>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        (TypeChar::Uint, 8) => npy
+            .into_vec::<u64>()
+            .map_err(bad)?
+            .into_iter()
+            .map(|x| x as f64)
+            .collect(),
+        (TypeChar::Uint, 4) => npy
+            .into_vec::<u32>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        _ => {
+            return Err(npz_err(
+                path,
+                format!("array `{key}`: unsupported dtype {ts}"),
+            ))
+        }
+    };
+    let data = if fortran && shape.len() > 1 {
+        // Fortran → C order.
+        let total = data.len();
+        let mut out = vec![0.0; total];
+        let mut idx = vec![0usize; shape.len()];
+        for (c_pos, o) in out.iter_mut().enumerate() {
+            let mut rem = c_pos;
+            for d in (0..shape.len()).rev() {
+                idx[d] = rem % shape[d];
+                rem /= shape[d];
+            }
+            let mut f_pos = 0;
+            for d in (0..shape.len()).rev() {
+                f_pos = f_pos * shape[d] + idx[d];
+            }
+            *o = data[f_pos];
+        }
+        out
+    } else {
+        data
+    };
+    Ok((data, shape))
+}
+
+fn expect_shape(
+    path: &Path,
+    key: &str,
+    shape: &[usize],
+    expected: &[Option<usize>],
+    what: &str,
+) -> Result<()> {
+    let ok = shape.len() == expected.len()
+        && shape
+            .iter()
+            .zip(expected)
+            .all(|(s, e)| e.is_none_or(|e| e == *s));
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::shape(
+            format!("{}: `{key}`", path.display()),
+            what,
+            format!("{shape:?}"),
+        ))
+    }
+}
+
+/// Reads a FLAME-structured NPZ (Section 6.3): keys `v_template` (V,3), `shapedirs` (V,3,D),
+/// `posedirs` (V,3,P), `J_regressor` (J,V), `weights` (V,J), `kintree_table` (2,J) with parent
+/// −1 or 2³²−1 for the root, `f` (F,3). `n_shape` is the number of identity directions at the
+/// start of `shapedirs`; None means 300 when D ≥ 300 (FLAME), else 0. Errors name the key and
+/// the expected shape; a kintree that is not a tree is rejected.
+pub fn read_flame_npz(path: impl AsRef<Path>, n_shape: Option<usize>) -> Result<FlameModel> {
+    let path = path.as_ref();
+    let mut npz = npyz::npz::NpzArchive::open(path).map_err(|e| Error::io(path, e))?;
+    let (v_template, sh) = read_array(&mut npz, path, "v_template")?;
+    expect_shape(path, "v_template", &sh, &[None, Some(3)], "(V, 3)")?;
+    let nv = sh[0];
+    let (shapedirs, sh) = read_array(&mut npz, path, "shapedirs")?;
+    expect_shape(
+        path,
+        "shapedirs",
+        &sh,
+        &[Some(nv), Some(3), None],
+        &format!("(V = {nv}, 3, D) like v_template"),
+    )?;
+    let n_dirs = sh[2];
+    let n_shape = n_shape.unwrap_or(if n_dirs >= 300 { 300 } else { 0 });
+    if n_shape > n_dirs {
+        return Err(Error::shape(
+            format!("{}: `shapedirs` identity directions", path.display()),
+            format!("at most D = {n_dirs}"),
+            n_shape,
+        ));
+    }
+    let (posedirs, sh) = read_array(&mut npz, path, "posedirs")?;
+    expect_shape(
+        path,
+        "posedirs",
+        &sh,
+        &[Some(nv), Some(3), None],
+        &format!("(V = {nv}, 3, P) like v_template"),
+    )?;
+    let n_pose = sh[2];
+    let (j_regressor, sh) = read_array(&mut npz, path, "J_regressor")?;
+    expect_shape(
+        path,
+        "J_regressor",
+        &sh,
+        &[None, Some(nv)],
+        &format!("(J, V = {nv}) like v_template"),
+    )?;
+    let nj = sh[0];
+    let (weights, sh) = read_array(&mut npz, path, "weights")?;
+    expect_shape(
+        path,
+        "weights",
+        &sh,
+        &[Some(nv), Some(nj)],
+        &format!("(V = {nv}, J = {nj}) like v_template and J_regressor"),
+    )?;
+    let (kt, sh) = read_array(&mut npz, path, "kintree_table")?;
+    expect_shape(
+        path,
+        "kintree_table",
+        &sh,
+        &[Some(2), Some(nj)],
+        &format!("(2, J = {nj}) like J_regressor"),
+    )?;
+    let (f, sh) = read_array(&mut npz, path, "f")?;
+    expect_shape(path, "f", &sh, &[None, Some(3)], "(F, 3)")?;
+    if n_pose != 9 * nj.saturating_sub(1) && n_pose != 0 {
+        return Err(Error::shape(
+            format!("{}: `posedirs`", path.display()),
+            format!(
+                "(V, 3, 9·(J−1) = {}) for J = {nj} joints",
+                9 * nj.saturating_sub(1)
+            ),
+            format!("(V, 3, {n_pose})"),
+        ));
+    }
+    // Kinematic tree: row 0 parents, row 1 joint ids.
+    let not_tree = |m: String| npz_err(path, format!("`kintree_table` is not a tree: {m}"));
+    let mut parents = vec![None; nj];
+    let mut seen = vec![false; nj];
+    for i in 0..nj {
+        let id = kt[nj + i];
+        if id < 0.0 || id.fract() != 0.0 || id as usize >= nj || seen[id as usize] {
+            return Err(not_tree(format!(
+                "joint id {id} in column {i} is not a permutation of 0..{nj}"
+            )));
+        }
+        seen[id as usize] = true;
+        let p = kt[i];
+        parents[id as usize] = if p < 0.0 || p == 4_294_967_295.0 || p >= 1.8e19 {
+            None
+        } else if p.fract() == 0.0 && (p as usize) < nj {
+            Some(p as usize)
+        } else {
+            return Err(not_tree(format!(
+                "parent {p} of joint {id} is out of range"
+            )));
+        };
+    }
+    let roots = parents.iter().filter(|p| p.is_none()).count();
+    if roots != 1 {
+        return Err(not_tree(format!("{roots} roots, expected exactly one")));
+    }
+    for j in 0..nj {
+        let mut a = parents[j];
+        let mut steps = 0;
+        while let Some(x) = a {
+            steps += 1;
+            if steps > nj {
+                return Err(not_tree(format!("joint {j} is on a cycle")));
+            }
+            a = parents[x];
+        }
+    }
+    let mut faces = Vec::with_capacity(f.len() / 3);
+    for t in f.chunks_exact(3) {
+        if t.iter().any(|&x| x < 0.0 || x as usize >= nv) {
+            return Err(npz_err(
+                path,
+                format!("`f`: face {t:?} indexes a vertex outside 0..{nv}"),
+            ));
+        }
+        faces.push([t[0] as u32, t[1] as u32, t[2] as u32]);
+    }
+    Ok(FlameModel {
+        v_template,
+        shapedirs,
+        n_dirs,
+        n_shape,
+        posedirs,
+        n_pose,
+        j_regressor,
+        weights,
+        parents,
+        faces,
+    })
+}
+
+/// Writes a [`FlameModel`] as a FLAME-structured NPZ (f64 arrays, `f` as uint32,
+/// `kintree_table` as int64 with −1 for the root), atomically (uncompressed).
+pub fn write_flame_npz(path: impl AsRef<Path>, m: &FlameModel) -> Result<()> {
+    use npyz::WriterBuilder;
+    let path = path.as_ref();
+    let io = |e: std::io::Error| Error::io(path, e);
+    let mut buf = std::io::Cursor::new(Vec::new());
+    {
+        let mut npz = npyz::npz::NpzWriter::new(&mut buf);
+        let opts = || {
+            npyz::zip::write::FileOptions::default()
+                .compression_method(npyz::zip::CompressionMethod::Stored)
+        };
+        let (nv, nj) = (m.n_vertices() as u64, m.n_joints() as u64);
+        let f64s: [(&str, &[f64], Vec<u64>); 5] = [
+            ("v_template", &m.v_template, vec![nv, 3]),
+            ("shapedirs", &m.shapedirs, vec![nv, 3, m.n_dirs as u64]),
+            ("posedirs", &m.posedirs, vec![nv, 3, m.n_pose as u64]),
+            ("J_regressor", &m.j_regressor, vec![nj, nv]),
+            ("weights", &m.weights, vec![nv, nj]),
+        ];
+        for (key, data, shape) in f64s {
+            let mut w = npz
+                .array::<f64>(key, opts())
+                .map_err(io)?
+                .default_dtype()
+                .shape(&shape)
+                .begin_nd()
+                .map_err(io)?;
+            w.extend(data.iter().copied()).map_err(io)?;
+            w.finish().map_err(io)?;
+        }
+        let kt: Vec<i64> = m
+            .parents
+            .iter()
+            .map(|p| p.map_or(-1, |x| x as i64))
+            .chain((0..m.n_joints()).map(|j| j as i64))
+            .collect();
+        let mut w = npz
+            .array::<i64>("kintree_table", opts())
+            .map_err(io)?
+            .default_dtype()
+            .shape(&[2, nj])
+            .begin_nd()
+            .map_err(io)?;
+        w.extend(kt).map_err(io)?;
+        w.finish().map_err(io)?;
+        let mut w = npz
+            .array::<u32>("f", opts())
+            .map_err(io)?
+            .default_dtype()
+            .shape(&[m.faces.len() as u64, 3])
+            .begin_nd()
+            .map_err(io)?;
+        w.extend(m.faces.iter().flatten().copied()).map_err(io)?;
+        w.finish().map_err(io)?;
+        npz.zip_writer()
+            .finish()
+            .map_err(|e| Error::parse(path, None, format!("writing the archive: {e}")))?;
+    }
+    super::atomic_write(path, |w| {
+        std::io::Write::write_all(w, buf.get_ref()).map_err(io)
+    })
+}
