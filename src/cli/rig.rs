@@ -941,31 +941,8 @@ fn synth_flame(a: SynthFlameArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Reads a names file: one name a line, blank lines and `#` comments ignored.
-fn read_names(path: &Path) -> anyhow::Result<Vec<String>> {
-    let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, e))?;
-    let mut names: Vec<String> = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let n = line.trim();
-        if n.is_empty() || n.starts_with('#') {
-            continue;
-        }
-        if names.iter().any(|m| m == n) {
-            bail!("{}:{}: duplicate control name `{n}`", path.display(), i + 1);
-        }
-        names.push(n.to_string());
-    }
-    if names.is_empty() {
-        bail!(
-            "{}: holds no control name; expected one name a line",
-            path.display()
-        );
-    }
-    Ok(names)
-}
-
 fn import_flame(a: ImportArgs) -> anyhow::Result<()> {
-    use crate::io::flame::read_flame_npz;
+    use crate::io::flame::{read_flame_inputs, FlameInputs, FlameSources};
     use crate::rig::{PcaParams, PcaRig};
     let (Some(map_path), Some(names_path)) = (&a.semantic_map, &a.control_names) else {
         bail!(
@@ -982,81 +959,29 @@ fn import_flame(a: ImportArgs) -> anyhow::Result<()> {
         "both" => PcaParams::Both,
         other => bail!("--theta {other}: expected `expr`, `map` or `both`"),
     };
-    let to_cm = match a.model_units.as_str() {
-        "m" => 100.0,
-        "cm" => 1.0,
-        "mm" => 0.1,
-        other => bail!("--model-units {other}: expected `m`, `cm` or `mm`"),
+    let Some(to_cm) = crate::io::flame::cm_per_unit(&a.model_units) else {
+        bail!(
+            "--model-units {}: expected `m`, `cm` or `mm`",
+            a.model_units
+        );
     };
     let t0 = std::time::Instant::now();
-    let mut model = read_flame_npz(&a.src, a.shape_dims)?;
-    // Lengths to cm: the template and the directions (the regressor, weights and the semantic
-    // map are unitless; jaw angles are radians).
-    for x in model
-        .v_template
-        .iter_mut()
-        .chain(model.shapedirs.iter_mut())
-        .chain(model.posedirs.iter_mut())
-    {
-        *x *= to_cm;
-    }
-    let names = read_names(names_path)?;
-    let b = io::npy::read_array(map_path, None)?;
-    let n = names.len();
-    let k_max = model.n_expr();
-    let expect = format!(
-        "(K+3, {n}): K ≤ {k_max} expression coefficients of the model plus 3 jaw rows, one column per name in {}",
-        names_path.display()
-    );
-    if b.shape.len() != 2 {
-        bail!(
-            "{}: semantic map has shape {:?}; expected {expect}",
-            map_path.display(),
-            b.shape
-        );
-    }
-    let (rows, cols) = (b.shape[0], b.shape[1]);
-    if cols != n || rows < 3 || rows - 3 > k_max {
-        let hint = if rows == n && cols >= 3 && cols - 3 <= k_max {
-            " (it looks transposed)"
-        } else {
-            ""
-        };
-        bail!(
-            "{}: semantic map has shape ({rows}, {cols}); expected {expect}{hint}",
-            map_path.display()
-        );
-    }
-    let map = faer::Mat::from_fn(rows, cols, |r, c| b.data[r * cols + c]);
-    let offset = match &a.offset {
-        Some(p) => {
-            let g = io::npy::read_array(p, None)?;
-            if g.data.len() != rows || g.shape.len() > 2 {
-                bail!(
-                    "{}: offset has shape {:?}; expected ({rows},) like the semantic map's rows",
-                    p.display(),
-                    g.shape
-                );
-            }
-            Some(g.data)
-        }
-        None => None,
-    };
-    let beta = match &a.identity {
-        Some(p) => {
-            let g = io::npy::read_array(p, None)?;
-            if g.data.len() > model.n_shape || g.shape.len() > 2 {
-                bail!(
-                    "{}: identity β has shape {:?}; expected (S,) with S ≤ {} (the model's shape directions)",
-                    p.display(),
-                    g.shape,
-                    model.n_shape
-                );
-            }
-            g.data
-        }
-        None => Vec::new(),
-    };
+    let FlameInputs {
+        model,
+        names,
+        map,
+        offset,
+        beta,
+    } = read_flame_inputs(&FlameSources {
+        model: &a.src,
+        shape_dims: a.shape_dims,
+        cm_per_unit: to_cm,
+        semantic_map: map_path,
+        control_names: names_path,
+        offset: a.offset.as_deref(),
+        identity: a.identity.as_deref(),
+    })?;
+    let rows = map.nrows();
     let rig = PcaRig::from_flame(&model, &map, offset.as_deref(), names, &beta, kind)
         .with_context(|| format!("building the semantic PCA rig from {}", a.src.display()))?;
     let mut meta = meta_for(a.src.display().to_string());

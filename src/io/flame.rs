@@ -1,7 +1,11 @@
-//! FLAME-structured NPZ models (Section 6.3): the reader and the writer of [`FlameModel`].
+//! FLAME-structured NPZ models (Section 6.3): the reader and the writer of
+//! [`FlameModel`], and the inputs of its import as a semantic
+//! [`PcaRig`](crate::rig::PcaRig) (units, the semantic map,
+//! its offset and the identity β, each checked against the model).
 
 use crate::error::{Error, Result};
 use crate::rig::pca::FlameModel;
+use faer::Mat;
 use std::path::Path;
 
 fn npz_err(path: &Path, msg: impl Into<String>) -> Error {
@@ -315,5 +319,172 @@ pub fn write_flame_npz(path: impl AsRef<Path>, m: &FlameModel) -> Result<()> {
     }
     super::atomic_write(path, |w| {
         std::io::Write::write_all(w, buf.get_ref()).map_err(io)
+    })
+}
+
+/// Centimetres per unit of a model's lengths: `m` 100, `cm` 1, `mm` 0.1; None for other units.
+pub fn cm_per_unit(units: &str) -> Option<f64> {
+    match units {
+        "m" => Some(100.0),
+        "cm" => Some(1.0),
+        "mm" => Some(0.1),
+        _ => None,
+    }
+}
+
+/// Scales a model's lengths by `factor` (e.g. [`cm_per_unit`]): the template and the shape,
+/// expression and pose directions. The regressor and the weights are unitless.
+pub fn scale_lengths(model: &mut FlameModel, factor: f64) {
+    for x in model
+        .v_template
+        .iter_mut()
+        .chain(model.shapedirs.iter_mut())
+        .chain(model.posedirs.iter_mut())
+    {
+        *x *= factor;
+    }
+}
+
+/// Reads a names file: one name a line, blank lines and `#` comments ignored; a duplicate name
+/// or a file without any name is an error naming the file (and line).
+pub fn read_control_names(path: &Path) -> Result<Vec<String>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut names: Vec<String> = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let n = line.trim();
+        if n.is_empty() || n.starts_with('#') {
+            continue;
+        }
+        if names.iter().any(|m| m == n) {
+            return Err(Error::parse(
+                path,
+                Some(i + 1),
+                format!("duplicate control name `{n}`"),
+            ));
+        }
+        names.push(n.to_string());
+    }
+    if names.is_empty() {
+        return Err(Error::parse(
+            path,
+            None,
+            "holds no control name; expected one name a line",
+        ));
+    }
+    Ok(names)
+}
+
+/// The files of a semantic FLAME import (Section 6.3).
+#[derive(Clone, Copy, Debug)]
+pub struct FlameSources<'a> {
+    /// The FLAME-structured NPZ ([`read_flame_npz`]).
+    pub model: &'a Path,
+    /// Identity directions at the start of `shapedirs` (None: [`read_flame_npz`]'s default).
+    pub shape_dims: Option<usize>,
+    /// Centimetres per model unit ([`cm_per_unit`]).
+    pub cm_per_unit: f64,
+    /// The semantic map B, `.npy` of shape (K+3, n).
+    pub semantic_map: &'a Path,
+    /// The n control names, one a line ([`read_control_names`]).
+    pub control_names: &'a Path,
+    /// The offset g, `.npy` of K+3 values.
+    pub offset: Option<&'a Path>,
+    /// The identity β, `.npy` of at most S values.
+    pub identity: Option<&'a Path>,
+}
+
+/// What [`read_flame_inputs`] read, checked against each other: the arguments of
+/// [`PcaRig::from_flame`](crate::rig::PcaRig::from_flame).
+#[derive(Clone, Debug)]
+pub struct FlameInputs {
+    /// The model, its lengths in cm.
+    pub model: FlameModel,
+    /// The semantic control names (n).
+    pub names: Vec<String>,
+    /// B, (K+3) × n with K ≤ the model's expression directions.
+    pub map: Mat<f64>,
+    /// g, K+3 values.
+    pub offset: Option<Vec<f64>>,
+    /// β, at most the model's shape directions.
+    pub beta: Vec<f64>,
+}
+
+/// Reads the model (its lengths scaled to cm; jaw angles are radians), the names, the
+/// semantic map, the offset and the identity of a semantic FLAME import; a map of the wrong
+/// shape (with a hint when it looks transposed), an offset or identity of the wrong length is
+/// an error naming the file and the expected shape.
+pub fn read_flame_inputs(src: &FlameSources) -> Result<FlameInputs> {
+    let mut model = read_flame_npz(src.model, src.shape_dims)?;
+    scale_lengths(&mut model, src.cm_per_unit);
+    let names = read_control_names(src.control_names)?;
+    let map_path = src.semantic_map;
+    let b = super::npy::read_array(map_path, None)?;
+    let n = names.len();
+    let k_max = model.n_expr();
+    let expect = format!(
+        "(K+3, {n}): K ≤ {k_max} expression coefficients of the model plus 3 jaw rows, one column per name in {}",
+        src.control_names.display()
+    );
+    if b.shape.len() != 2 {
+        return Err(Error::parse(
+            map_path,
+            None,
+            format!("semantic map has shape {:?}; expected {expect}", b.shape),
+        ));
+    }
+    let (rows, cols) = (b.shape[0], b.shape[1]);
+    if cols != n || rows < 3 || rows - 3 > k_max {
+        let hint = if rows == n && cols >= 3 && cols - 3 <= k_max {
+            " (it looks transposed)"
+        } else {
+            ""
+        };
+        return Err(Error::parse(
+            map_path,
+            None,
+            format!("semantic map has shape ({rows}, {cols}); expected {expect}{hint}"),
+        ));
+    }
+    let map = Mat::from_fn(rows, cols, |r, c| b.data[r * cols + c]);
+    let offset = match src.offset {
+        Some(p) => {
+            let g = super::npy::read_array(p, None)?;
+            if g.data.len() != rows || g.shape.len() > 2 {
+                return Err(Error::parse(
+                    p,
+                    None,
+                    format!(
+                        "offset has shape {:?}; expected ({rows},) like the semantic map's rows",
+                        g.shape
+                    ),
+                ));
+            }
+            Some(g.data)
+        }
+        None => None,
+    };
+    let beta = match src.identity {
+        Some(p) => {
+            let g = super::npy::read_array(p, None)?;
+            if g.data.len() > model.n_shape || g.shape.len() > 2 {
+                return Err(Error::parse(
+                    p,
+                    None,
+                    format!(
+                        "identity β has shape {:?}; expected (S,) with S ≤ {} (the model's shape directions)",
+                        g.shape, model.n_shape
+                    ),
+                ));
+            }
+            g.data
+        }
+        None => Vec::new(),
+    };
+    Ok(FlameInputs {
+        model,
+        names,
+        map,
+        offset,
+        beta,
     })
 }
