@@ -28,6 +28,10 @@
 //! kept on disk), and the `rig` request is only sent when the loaded θ differs from the one of
 //! the prepared tracker being used — so the Broyden loop's alternation of θ and θ + s·d costs
 //! one rig file write per new θ and one `rig` request per switch.
+//!
+//! Files: this one holds the tracker and its rig-file cache; `protocol.rs` what is said (the
+//! messages, arguments and arrays, and their checks); `process.rs` how (spawning, pipes,
+//! bounded answer lines, stderr, timeouts).
 
 mod process;
 mod protocol;

@@ -21,6 +21,7 @@ pub const PROTOCOL_VERSION: u32 = 1;
 /// controls take a few kB): a tracker that writes more without a newline is stopped with an
 /// error instead of filling memory.
 pub const MAX_LINE_BYTES: usize = 16 << 20;
+
 /// How facecal talks to the tracker process.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
