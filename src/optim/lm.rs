@@ -9,6 +9,12 @@
 //! that are accepted on a decrease of the KKT residual instead (with the objective not above
 //! its value by more than round-off): near a solution the KKT residual still resolves progress
 //! that the objective, quadratic in the distance, no longer can.
+//!
+//! The same Newton step is tried inside the loop once Gauss-Newton has become undamped and
+//! slow (a step leaving more than half the KKT residual): at a nonzero residual Gauss-Newton
+//! converges only linearly, and on the skinned MetaHuman-scale joint rig it used the whole
+//! 100-step budget for a KKT factor of ~0.9 per step; with the Newton step a frame takes ~20
+//! steps to the same answer.
 
 use super::qp::{self, QpOptions};
 use crate::error::Result;
@@ -73,9 +79,51 @@ pub struct LmResult {
     pub grad: Vec<f64>,
 }
 
+/// One undamped Newton step from x (Gauss-Newton `h` plus the residual curvature when the
+/// problem knows it), taken when it lowers the KKT residual without raising the objective
+/// beyond round-off: the new point, its model, objective and KKT residual; None otherwise.
+#[allow(clippy::too_many_arguments)]
+#[allow(clippy::type_complexity)]
+fn newton_step(
+    p: &mut dyn GaussNewtonProblem,
+    x: &[f64],
+    g: &[f64],
+    h: &Mat<f64>,
+    dmax: f64,
+    lambda: f64,
+    l: &[f64],
+    u: &[f64],
+    obj: f64,
+    kkt: f64,
+) -> Result<Option<(Vec<f64>, (f64, Vec<f64>, Mat<f64>), f64, f64)>> {
+    let n = x.len();
+    let mut q_mat = h.clone();
+    if let Some(rc) = p.residual_curvature(x)? {
+        q_mat += &rc;
+    }
+    for i in 0..n {
+        q_mat[(i, i)] += 1e-14 * dmax.max(1e-300);
+    }
+    let qx = linalg::matvec(&q_mat, x);
+    let q: Vec<f64> = (0..n).map(|i| g[i] - qx[i]).collect();
+    let z = qp::solve(&q_mat, &q, lambda, l, u, x, &QpOptions::default()).x;
+    let m = p.model(&z)?;
+    let obj_z = m.0 + lambda * l1(&z);
+    let kkt_z = qp::kkt_residual_from_grad(&m.1, lambda, l, u, &z);
+    let slack = 1e-12 * obj.abs().max(1e-300) + 2.0 * p.value_roundoff();
+    Ok((obj_z.is_finite() && obj_z <= obj + slack && kkt_z < kkt).then_some((z, m, obj_z, kkt_z)))
+}
+
 fn l1(x: &[f64]) -> f64 {
     x.iter().map(|v| v.abs()).sum()
 }
+
+/// The smallest damping: steps are then plain Gauss-Newton steps.
+const MU_FLOOR: f64 = 1e-15;
+
+/// An undamped Gauss-Newton step that leaves more than this fraction of the KKT residual is
+/// slow (linear convergence at a nonzero residual): the next step tries Newton.
+const SLOW: f64 = 0.5;
 
 /// Projected LM from x0 (clamped into the box).
 pub fn projected_lm(
@@ -113,7 +161,7 @@ pub fn projected_lm(
             if obj_new.is_finite() && obj_new < obj {
                 x = z;
                 accepted = true;
-                mu = (mu / 3.0).max(1e-15);
+                mu = (mu / 3.0).max(MU_FLOOR);
                 break;
             }
             mu *= 4.0;
@@ -131,29 +179,32 @@ pub fn projected_lm(
         h = m.2;
         dmax = (0..n).map(|i| h[(i, i)]).fold(0.0f64, f64::max);
         obj = f + lambda * l1(&x);
+        let kkt_before = kkt;
         kkt = qp::kkt_residual_from_grad(&g, lambda, l, u, &x);
+        // Undamped Gauss-Newton converging only linearly (a nonzero residual): a Newton step
+        // with the residual curvature converges quadratically from here.
+        if kkt > tol && mu <= MU_FLOOR && kkt > SLOW * kkt_before {
+            if let Some((z, m, obj_z, kkt_z)) =
+                newton_step(p, &x, &g, &h, dmax, lambda, l, u, obj, kkt)?
+            {
+                x = z;
+                f = m.0;
+                g = m.1;
+                h = m.2;
+                dmax = (0..n).map(|i| h[(i, i)]).fold(0.0f64, f64::max);
+                obj = obj_z;
+                kkt = kkt_z;
+            }
+        }
     }
     // Polish: undamped Newton steps accepted on a KKT decrease (see the module docs).
     let mut polish = 0;
     while kkt > tol && polish < 8 {
         polish += 1;
-        let mut q_mat = h.clone();
-        if let Some(rc) = p.residual_curvature(&x)? {
-            q_mat += &rc;
-        }
-        for i in 0..n {
-            q_mat[(i, i)] += 1e-14 * dmax.max(1e-300);
-        }
-        let qx = linalg::matvec(&q_mat, &x);
-        let q: Vec<f64> = (0..n).map(|i| g[i] - qx[i]).collect();
-        let z = qp::solve(&q_mat, &q, lambda, l, u, &x, &qp_opts).x;
-        let m = p.model(&z)?;
-        let obj_z = m.0 + lambda * l1(&z);
-        let kkt_z = qp::kkt_residual_from_grad(&m.1, lambda, l, u, &z);
-        let slack = 1e-12 * obj.abs().max(1e-300) + 2.0 * p.value_roundoff();
-        if !(obj_z.is_finite() && obj_z <= obj + slack && kkt_z < kkt) {
+        let Some((z, m, obj_z, kkt_z)) = newton_step(p, &x, &g, &h, dmax, lambda, l, u, obj, kkt)?
+        else {
             break;
-        }
+        };
         x = z;
         f = m.0;
         g = m.1;
