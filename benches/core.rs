@@ -83,7 +83,8 @@ fn benches(c: &mut Criterion) {
                 &res_d,
                 &g,
                 None,
-                Dvhat::Exact,
+                &Dvhat::Exact,
+                None,
                 Some(&sub_d),
                 &ImplicitOptions::default(),
             )
@@ -102,7 +103,8 @@ fn benches(c: &mut Criterion) {
                     &res,
                     &g,
                     None,
-                    dv,
+                    &dv,
+                    None,
                     Some(&subset),
                     &ImplicitOptions::default(),
                 )

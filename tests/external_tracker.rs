@@ -2,7 +2,7 @@
 //! `facecal-blackbox-tracker` (both modes), its failure modes, and a black-box implicit
 //! gradient through it.
 
-use facecal::implicit::broyden::{finite_differences, DirectionStream, LowRank};
+use facecal::implicit::broyden::{finite_differences, DirectionStream, Directions, LowRank};
 use facecal::implicit::{implicit_gradient, Dvhat, ImplicitOptions};
 use facecal::rig::{demo::demo_rig, BlendshapeRig, ParamSubset, Rig, Shape};
 use facecal::tracker::bounded::{BoundedOptions, BoundedTracker};
@@ -264,7 +264,8 @@ fn black_box_implicit_gradient_agrees_with_finite_differences() {
         &res,
         &w,
         None,
-        Dvhat::Estimate(&est),
+        &Dvhat::Broyden(Directions::SteepestDescent),
+        Some(&est),
         None,
         &ImplicitOptions::default(),
     )
@@ -317,7 +318,8 @@ fn black_box_gradient_on_a_demo_expression_is_finite() {
         &res,
         &dl_dc,
         None,
-        Dvhat::Estimate(&est),
+        &Dvhat::Broyden(Directions::SteepestDescent),
+        Some(&est),
         Some(&sub),
         &ImplicitOptions::default(),
     )

@@ -3,7 +3,9 @@
 
 use facecal::calibrate::{align_capture, calibrate, static_points, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
-use facecal::finetune::{finetune, DvhatMode, FinetuneOptions};
+use facecal::finetune::{finetune, FinetuneOptions};
+use facecal::implicit::broyden::Directions;
+use facecal::implicit::Dvhat;
 use facecal::rig::demo::demo_rig;
 use facecal::rig::Rig;
 use facecal::synth::{self, Performer, SynthOptions};
@@ -74,11 +76,11 @@ fn finetune_with_the_lbfgs_tracker_both_sources() {
     let (rig, set, caps) = setup();
     let tracker = facecal::tracker::tracker_from_spec("lbfgs").unwrap();
     let theta_r = rig.params().to_vec();
-    for dv in [DvhatMode::ExactInverse, DvhatMode::Broyden] {
+    for dv in [Dvhat::None, Dvhat::Broyden(Directions::SteepestDescent)] {
         let opts = FinetuneOptions {
             n_spurious: 2,
             stages: vec![1, 2],
-            dvhat: Some(dv),
+            dvhat: Some(dv.clone()),
             ..FinetuneOptions::default()
         }
         .with_iterations(3);
@@ -90,7 +92,7 @@ fn finetune_with_the_lbfgs_tracker_both_sources() {
     }
     // An exact derivative cannot be asked of an inexact tracker.
     let opts = FinetuneOptions {
-        dvhat: Some(DvhatMode::Exact),
+        dvhat: Some(Dvhat::Exact),
         ..FinetuneOptions::default()
     };
     assert!(finetune(&rig, &theta_r, tracker.as_ref(), &set, &caps, &opts).is_err());

@@ -29,7 +29,8 @@ fn compare(tracker: &dyn Tracker, rig: &dyn Rig, target: &[f64], seed: u64) -> (
         &res,
         &g,
         None,
-        Dvhat::Exact,
+        &Dvhat::Exact,
+        None,
         None,
         &ImplicitOptions::default(),
     )

@@ -33,7 +33,8 @@ pub struct FinetuneArgs {
     #[arg(long)]
     pub iterations: Option<usize>,
     /// Source of ∂v̂/∂θ: exact, exact-inverse or broyden (default: exact for the bounded
-    /// tracker, Broyden for black boxes, the exact-inverse assumption for lbfgs).
+    /// tracker, Broyden for black boxes, the exact-inverse assumption for lbfgs);
+    /// broyden-random-K updates along K random directions instead of the steepest descent.
     #[arg(long)]
     pub dvhat: Option<String>,
     /// TOML file of fine-tuning options (any field of `FinetuneOptions`).
@@ -83,14 +84,12 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     }
     opts.stages = a.stages.clone();
     if let Some(d) = &a.dvhat {
-        opts.dvhat = Some(match d.as_str() {
-            "exact" => crate::finetune::DvhatMode::Exact,
-            "exact-inverse" => crate::finetune::DvhatMode::ExactInverse,
-            "broyden" => crate::finetune::DvhatMode::Broyden,
-            other => {
-                anyhow::bail!("--dvhat: `{other}` is not one of exact, exact-inverse, broyden")
+        match d.parse::<crate::implicit::Dvhat>() {
+            Ok(v) => opts.dvhat = Some(v),
+            Err(_) => {
+                anyhow::bail!("--dvhat: `{d}` is not one of exact, exact-inverse, broyden")
             }
-        });
+        }
     }
     if let Some(n) = a.iterations {
         opts = opts.with_iterations(n);

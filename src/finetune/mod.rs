@@ -33,16 +33,18 @@
 
 use crate::error::{Error, Result};
 use crate::expressions::ResolvedSet;
-use crate::implicit::{broyden, implicit_adjoint, implicit_gradient, Dvhat, ImplicitOptions};
+use crate::implicit::broyden::{self, Directions};
+use crate::implicit::{implicit_adjoint, implicit_gradient, Dvhat, ImplicitOptions};
 use crate::linalg;
 use crate::optim::{self, IterInfo, Method, SgdOptions, StopReason, StopRule};
 use crate::rig::{FixedRig, FrameModel, PairTerm, ParamSubset, Rig};
 use crate::tracker::{
-    filter, Differentiability, PreparedTracker, TrackRequest, TrackResult, Tracker,
+    filter, Differentiability, PreparedTracker, Reusable, TrackRequest, TrackResult, Tracker,
 };
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
 
 /// Settings of one stage.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -86,9 +88,11 @@ pub struct FinetuneOptions {
     /// ([`crate::calibrate::denoise_captures`]; default true): a tracking rig fine-tuned on
     /// noisy captures learns their noise.
     pub denoise: bool,
-    /// Source of ∂v̂/∂θ: None = automatic (exact for exact trackers, Broyden for black boxes,
+    /// Source of ∂v̂/∂θ (`exact`, `exact-inverse`, `broyden`: Broyden estimates along the
+    /// steepest-descent direction, s chosen by L_Δ once per stage, or `broyden-random-K`):
+    /// None = automatic (exact for exact trackers, steepest-descent Broyden for black boxes,
     /// the exact-inverse assumption for other inexact trackers).
-    pub dvhat: Option<DvhatMode>,
+    pub dvhat: Option<Dvhat>,
 }
 
 impl Default for FinetuneOptions {
@@ -324,20 +328,8 @@ pub struct FinetuneReport {
     pub options: FinetuneOptions,
 }
 
-/// Where ∂v̂/∂θ comes from during fine-tuning.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum DvhatMode {
-    /// The tracker's exact derivative (exact trackers).
-    Exact,
-    /// ∂v̂/∂θ = 0: assume the tracker inverts the rig exactly.
-    ExactInverse,
-    /// Broyden estimates (Eq. 3), steepest-descent directions, s chosen by L_Δ once per stage.
-    Broyden,
-}
-
 struct Problem<'a> {
-    dvhat: DvhatMode,
+    dvhat: Dvhat,
     rig: &'a dyn Rig,
     theta_r: &'a [f64],
     tracker: &'a dyn Tracker,
@@ -538,281 +530,12 @@ impl Problem<'_> {
         stage: u8,
         ctl: &RunControl,
     ) -> Result<(Vec<f64>, Vec<f64>, bool)> {
-        let n = self.rig.n_controls();
-        let np = self.rig.n_points() as f64;
-        let ctrl_blocks: Vec<ParamSubset> =
-            (0..n).map(|j| self.rig.control_param_blocks(j)).collect();
-        let mut train = ParamSubset::default();
-        for (j, b) in ctrl_blocks.iter().enumerate() {
-            if v.trainable[j] {
-                train = train.union(b);
-            }
-        }
-        // Frozen columns: those of every non-trainable control (a combination column of a
-        // trainable and a frozen control stays frozen).
-        let mut frozen = ParamSubset::default();
-        for (j, b) in ctrl_blocks.iter().enumerate() {
-            if !v.trainable[j] {
-                frozen = frozen.union(b);
-            }
-        }
-        let train = train.minus(&frozen);
+        let train = self.trained_columns(&v.trainable);
         if train.is_empty() {
             return Ok((theta_t0.to_vec(), Vec::new(), false));
         }
         let x0 = train.gather(theta_t0);
-        let x_r = train.gather(self.theta_r);
-        // Broyden estimates (one per expression) live across the steps of the (sub)stage, on a
-        // fixed per-expression subset: the trainable columns active in c⁺.
-        let fixed_sub: Vec<ParamSubset> = self
-            .c_plus
-            .iter()
-            .map(|c| self.rig.active_param_blocks(c).intersect(&train))
-            .collect();
-        let broyden_state: Vec<std::sync::Mutex<(broyden::LowRank, Option<f64>)>> =
-            (0..self.captures.len())
-                .map(|_| std::sync::Mutex::new((broyden::LowRank::zero(), None)))
-                .collect();
-        // θ_T outside `train` stays at θ_T0: one buffer, only the trained entries rewritten.
-        let mut theta_buf = theta_t0.to_vec();
-        // θ changes only in `train` between evaluations: the tracker may reuse its last
-        // preparation for the rest (stage 4: all but one control's columns).
-        let mut reuse = None;
-        let mut evaluation = 0usize;
-        let mut obj = |x: &[f64], g: &mut [f64]| -> Result<f64> {
-            train.scatter(x, &mut theta_buf);
-            let theta: &[f64] = &theta_buf;
-            evaluation += 1;
-            let when = format!("stage {stage}, evaluation {evaluation}");
-            let prep = match self
-                .tracker
-                .prepare_reusing(self.rig, theta, reuse.take(), &train)
-            {
-                Ok(p) => p,
-                Err(e) => {
-                    tracing::warn!(
-                        "fine-tuning ({when}): preparing the tracker failed ({e}); retrying once"
-                    );
-                    self.tracker.prepare(self.rig, theta)?
-                }
-            };
-            // Every capture in one batch (trackers batch their per-frame products), then the
-            // per-expression gradients in parallel.
-            let reqs: Vec<TrackRequest> = (0..self.captures.len())
-                .map(|k| TrackRequest {
-                    target: &self.captures[k],
-                    warm: None,
-                    free: if v.decimated { Some(&v.keep[k]) } else { None },
-                    prior: None,
-                })
-                .collect();
-            let tracked = self.track_captures(prep.as_ref(), &reqs, &when)?;
-            let parts: Vec<Result<Option<(f64, Grad)>>> = (0..self.captures.len())
-                .into_par_iter()
-                .map(|k| {
-                    let keep = &v.keep[k];
-                    // An expression the tracker failed on twice is left out of this step.
-                    let Some(res) = &tracked[k] else {
-                        return Ok(None);
-                    };
-                    let req = &reqs[k];
-                    let c = filter(&res.controls, keep);
-                    let e1: Vec<f64> = (0..n)
-                        .map(|j| {
-                            if keep[j] {
-                                c[j] - self.c_plus[k][j]
-                            } else {
-                                0.0
-                            }
-                        })
-                        .collect();
-                    // ‖R(c; θ_R) − v⁺‖² and (∂R/∂c)ᵀ(R − v⁺) (only `keep` is used).
-                    let (rr, jr) = match (&self.frames_r, self.fixed_r) {
-                        (Some(fr), _) => fr[k].value_grad(&c),
-                        (None, Some(f)) => {
-                            let rv = linalg::sub(&f.eval(&c), &self.v_plus[k]);
-                            (linalg::norm2(&rv), f.vjp_c(&c, &rv))
-                        }
-                        (None, None) => {
-                            let rv = linalg::sub(&self.rig.eval(&c, self.theta_r), &self.v_plus[k]);
-                            let jr = self.rig.vjp_c_masked(&c, self.theta_r, &rv, keep);
-                            (linalg::norm2(&rv), jr)
-                        }
-                    };
-                    let loss =
-                        v.opts.gamma1 * linalg::norm2(&e1) + v.opts.gamma2 * rr.max(0.0) / np;
-                    let mut dl_dc: Vec<f64> = e1.iter().map(|x| 2.0 * v.opts.gamma1 * x).collect();
-                    for j in 0..n {
-                        if keep[j] {
-                            dl_dc[j] += 2.0 * v.opts.gamma2 / np * jr[j];
-                        }
-                    }
-                    // Section 5.1: only the trainable columns active at the tracked controls.
-                    let sub = self
-                        .rig
-                        .active_param_blocks(&res.controls)
-                        .intersect(&train);
-                    let keep_opt = if v.decimated {
-                        None
-                    } else {
-                        Some(keep.as_slice())
-                    };
-                    let io = ImplicitOptions::default();
-                    if self.dvhat == DvhatMode::Exact && !sub.is_empty() {
-                        // The θ-products of all expressions are formed together below.
-                        if let Some(a) = implicit_adjoint(prep.as_ref(), req, res, &dl_dc, keep_opt)
-                        {
-                            return Ok(Some((
-                                loss,
-                                Grad::Adjoint(sub, res.controls.clone(), a?),
-                            )));
-                        }
-                    }
-                    let (gk, sub) = match self.dvhat {
-                        DvhatMode::Exact | DvhatMode::ExactInverse => {
-                            let dv = if self.dvhat == DvhatMode::Exact {
-                                Dvhat::Exact
-                            } else {
-                                Dvhat::None
-                            };
-                            (
-                                implicit_gradient(
-                                    prep.as_ref(),
-                                    req,
-                                    res,
-                                    &dl_dc,
-                                    keep_opt,
-                                    dv,
-                                    Some(&sub),
-                                    &io,
-                                )?,
-                                sub,
-                            )
-                        }
-                        DvhatMode::Broyden => {
-                            // Section 2: a steepest-descent Broyden update of ∂v̂_k/∂θ per step,
-                            // warm-started across steps, on the expression's fixed subset.
-                            let sub = fixed_sub[k].clone();
-                            let mut st = broyden_state[k]
-                                .lock()
-                                .map_err(|_| Error::invalid("Broyden state poisoned"))?;
-                            let vhat0 = self.rig.eval(&res.controls, theta);
-                            let pred = implicit_gradient(
-                                prep.as_ref(),
-                                req,
-                                res,
-                                &dl_dc,
-                                keep_opt,
-                                Dvhat::Estimate(&st.0),
-                                Some(&sub),
-                                &io,
-                            )?;
-                            let nrm = linalg::norm(&pred);
-                            if nrm > 0.0 && !sub.is_empty() {
-                                let d: Vec<f64> = pred.iter().map(|x| -x / nrm).collect();
-                                let steps = match st.1 {
-                                    Some(s) => vec![s],
-                                    None => broyden::default_steps(),
-                                };
-                                let fd = || {
-                                    broyden::finite_differences(&vhat0, &steps, |s| {
-                                        let mut th = theta.to_vec();
-                                        sub.scatter_add(&d, s, &mut th);
-                                        let p2 = self.tracker.prepare(self.rig, &th)?;
-                                        let r2 = p2.track(req)?;
-                                        if r2.controls.iter().any(|x| !x.is_finite()) {
-                                            return Err(Error::invalid("non-finite controls"));
-                                        }
-                                        Ok(self.rig.eval(&r2.controls, &th))
-                                    })
-                                };
-                                // A failed perturbed track is retried once, like the others;
-                                // failing again, the expression is left out of this step.
-                                let (fds, _, best) = match fd().or_else(|_| fd()) {
-                                    Ok(x) => x,
-                                    Err(e) => {
-                                        tracing::warn!(
-                                            "fine-tuning ({when}): the tracker failed twice on expression `{}` ({e}); left out",
-                                            self.names[k]
-                                        );
-                                        self.leave_out([k]);
-                                        return Ok(None);
-                                    }
-                                };
-                                if st.1.is_none() {
-                                    st.1 = Some(steps[best]);
-                                }
-                                st.0.update(&d, &fds[best]);
-                                st.0.compress(16);
-                            }
-                            (
-                                implicit_gradient(
-                                    prep.as_ref(),
-                                    req,
-                                    res,
-                                    &dl_dc,
-                                    keep_opt,
-                                    Dvhat::Estimate(&st.0),
-                                    Some(&sub),
-                                    &io,
-                                )?,
-                                sub,
-                            )
-                        }
-                    };
-                    Ok(Some((loss, Grad::Packed(sub, gk))))
-                })
-                .collect();
-            reuse = prep.into_reusable();
-            // Mean over expressions (PyTorch's default reduction), so the learning rate does
-            // not depend on the size of the expression set.
-            g.iter_mut().for_each(|x| *x = 0.0);
-            let mut loss = 0.0;
-            let inv_k = 1.0 / self.captures.len() as f64;
-            let mut adjoints = Vec::new();
-            let mut used = 0;
-            for p in parts {
-                // Into the coordinates of `train`, touching only the expression's subset (in
-                // expression order, so the sum does not depend on the thread count).
-                let Some((l, grad)) = p? else {
-                    continue;
-                };
-                used += 1;
-                loss += inv_k * l;
-                match grad {
-                    Grad::Packed(sub, gk) => sub.add_packed_into(&gk, inv_k, &train, g),
-                    Grad::Adjoint(sub, c, a) => {
-                        if !a.is_zero() {
-                            adjoints.push((sub, c, a));
-                        }
-                    }
-                }
-            }
-            if used == 0 {
-                return Err(Error::invalid(format!(
-                    "fine-tuning ({when}): the tracker failed on every expression"
-                )));
-            }
-            // (∂T/∂θ)ᵀ∂ℓ/∂c = −vjp_theta_pair(c, θ, Jy, y, r) per expression: all at once.
-            let terms: Vec<PairTerm> = adjoints
-                .iter()
-                .map(|(sub, c, a)| PairTerm {
-                    c,
-                    lambda: &a.jy,
-                    y: &a.y,
-                    r: &a.r,
-                    subset: sub,
-                    alpha: -inv_k,
-                })
-                .collect();
-            self.rig.vjp_theta_pair_sum(theta, &terms, &train, g);
-            for i in 0..x.len() {
-                let d = x[i] - x_r[i];
-                loss += v.opts.gamma_eps * d * d;
-                g[i] += 2.0 * v.opts.gamma_eps * d;
-            }
-            Ok(loss)
-        };
+        let mut obj = StageObjective::new(self, v, stage, train, theta_t0);
         let stop = StopRule {
             max_iters: v.opts.iters,
             grad_tol: 0.0,
@@ -842,8 +565,356 @@ impl Problem<'_> {
             &mut observer,
         )?;
         let mut theta = theta_t0.to_vec();
-        train.scatter(&r.best_x, &mut theta);
+        obj.train.scatter(&r.best_x, &mut theta);
         Ok((theta, r.history, r.reason == StopReason::Interrupted))
+    }
+
+    /// The columns a (sub)stage trains: those of the `trainable` controls, less the columns of
+    /// every other control (a combination column of a trainable and a frozen control stays
+    /// frozen).
+    fn trained_columns(&self, trainable: &[bool]) -> ParamSubset {
+        let mut train = ParamSubset::default();
+        let mut frozen = ParamSubset::default();
+        for (j, &t) in trainable.iter().enumerate() {
+            let b = self.rig.control_param_blocks(j);
+            if t {
+                train = train.union(&b);
+            } else {
+                frozen = frozen.union(&b);
+            }
+        }
+        train.minus(&frozen)
+    }
+
+    /// v̂(θ + s·d) for the request of one expression: θ moved by s·d on `sub` (Broyden's
+    /// finite differences, Eq. 3), the tracker prepared afresh there.
+    fn perturbed_vhat(
+        &self,
+        theta: &[f64],
+        sub: &ParamSubset,
+        d: &[f64],
+        s: f64,
+        req: &TrackRequest,
+    ) -> Result<Vec<f64>> {
+        let mut th = theta.to_vec();
+        sub.scatter_add(d, s, &mut th);
+        let p2 = self.tracker.prepare(self.rig, &th)?;
+        let r2 = p2.track(req)?;
+        if r2.controls.iter().any(|x| !x.is_finite()) {
+            return Err(Error::invalid("non-finite controls"));
+        }
+        Ok(self.rig.eval(&r2.controls, &th))
+    }
+}
+
+/// One expression's Broyden estimate of ∂v̂_k/∂θ (Section 2), kept across the steps of a
+/// (sub)stage on a fixed subset: the trainable columns active in c⁺_k.
+struct BroydenTerm {
+    sub: ParamSubset,
+    est: broyden::Estimator,
+    stream: broyden::DirectionStream,
+}
+
+/// The loss of Eq. 35 of one (sub)stage as a function of x = θ_T on the trained columns: the
+/// mean over the expressions of their terms ([`StageObjective::term`]: γ1 and γ2, with their
+/// gradients through the tracker by Eq. 36b) plus γε‖x − x_R‖².
+struct StageObjective<'p, 'a> {
+    p: &'p Problem<'a>,
+    v: &'p Variant,
+    stage: u8,
+    /// The trained columns (the coordinates of x).
+    train: ParamSubset,
+    /// θ_R on `train`.
+    x_r: Vec<f64>,
+    /// Per expression, with [`Dvhat::Broyden`] (empty otherwise).
+    broyden: Vec<Mutex<BroydenTerm>>,
+    /// θ_T: outside `train` it stays at the stage's start, only the trained entries are
+    /// rewritten.
+    theta: Vec<f64>,
+    /// θ changes only in `train` between evaluations: the tracker may reuse its last
+    /// preparation for the rest (stage 4: all but one control's columns).
+    reuse: Option<Reusable>,
+    evaluation: usize,
+}
+
+impl<'p, 'a> StageObjective<'p, 'a> {
+    fn new(
+        p: &'p Problem<'a>,
+        v: &'p Variant,
+        stage: u8,
+        train: ParamSubset,
+        theta_t0: &[f64],
+    ) -> Self {
+        let broyden = match p.dvhat {
+            Dvhat::Broyden(_) => p
+                .c_plus
+                .iter()
+                .enumerate()
+                .map(|(k, c)| {
+                    Mutex::new(BroydenTerm {
+                        sub: p.rig.active_param_blocks(c).intersect(&train),
+                        est: broyden::Estimator::new(broyden::default_steps(), true, 16),
+                        stream: broyden::DirectionStream::new(k as u64),
+                    })
+                })
+                .collect(),
+            _ => Vec::new(),
+        };
+        StageObjective {
+            p,
+            v,
+            stage,
+            x_r: train.gather(p.theta_r),
+            train,
+            broyden,
+            theta: theta_t0.to_vec(),
+            reuse: None,
+            evaluation: 0,
+        }
+    }
+
+    /// Expression k's term of Eq. 35 at the tracked `res` and its gradient on its parameter
+    /// subset; None when the expression is left out of this evaluation (the tracker failed on
+    /// it twice).
+    fn term(
+        &self,
+        k: usize,
+        prep: &dyn PreparedTracker,
+        req: &TrackRequest,
+        res: Option<&TrackResult>,
+        when: &str,
+    ) -> Result<Option<(f64, Grad)>> {
+        let Some(res) = res else {
+            return Ok(None);
+        };
+        let (loss, dl_dc) = self.control_loss(k, res);
+        let grad = self.gradient(k, prep, req, res, &dl_dc, when)?;
+        Ok(grad.map(|g| (loss, g)))
+    }
+
+    /// γ1‖c − c⁺_k‖² + γ2 mean‖R(c; θ_R) − v⁺_k‖² over the controls c the variant keeps, and
+    /// its derivative ∂ℓ/∂c.
+    fn control_loss(&self, k: usize, res: &TrackResult) -> (f64, Vec<f64>) {
+        let (p, opts, keep) = (self.p, &self.v.opts, &self.v.keep[k]);
+        let n = p.rig.n_controls();
+        let np = p.rig.n_points() as f64;
+        let c = filter(&res.controls, keep);
+        let e1: Vec<f64> = (0..n)
+            .map(|j| if keep[j] { c[j] - p.c_plus[k][j] } else { 0.0 })
+            .collect();
+        // ‖R(c; θ_R) − v⁺‖² and (∂R/∂c)ᵀ(R − v⁺) (only `keep` is used).
+        let (rr, jr) = match (&p.frames_r, p.fixed_r) {
+            (Some(fr), _) => fr[k].value_grad(&c),
+            (None, Some(f)) => {
+                let rv = linalg::sub(&f.eval(&c), &p.v_plus[k]);
+                (linalg::norm2(&rv), f.vjp_c(&c, &rv))
+            }
+            (None, None) => {
+                let rv = linalg::sub(&p.rig.eval(&c, p.theta_r), &p.v_plus[k]);
+                let jr = p.rig.vjp_c_masked(&c, p.theta_r, &rv, keep);
+                (linalg::norm2(&rv), jr)
+            }
+        };
+        let loss = opts.gamma1 * linalg::norm2(&e1) + opts.gamma2 * rr.max(0.0) / np;
+        let mut dl_dc: Vec<f64> = e1.iter().map(|x| 2.0 * opts.gamma1 * x).collect();
+        for j in 0..n {
+            if keep[j] {
+                dl_dc[j] += 2.0 * opts.gamma2 / np * jr[j];
+            }
+        }
+        (loss, dl_dc)
+    }
+
+    /// (∂T/∂θ)ᵀ∂ℓ/∂c for expression k (Eq. 36b) with the problem's source of ∂v̂/∂θ.
+    fn gradient(
+        &self,
+        k: usize,
+        prep: &dyn PreparedTracker,
+        req: &TrackRequest,
+        res: &TrackResult,
+        dl_dc: &[f64],
+        when: &str,
+    ) -> Result<Option<Grad>> {
+        let keep = (!self.v.decimated).then_some(self.v.keep[k].as_slice());
+        if let Dvhat::Broyden(directions) = &self.p.dvhat {
+            return self.broyden_gradient(k, directions, prep, req, res, dl_dc, keep, when);
+        }
+        // Section 5.1: only the trainable columns active at the tracked controls.
+        let sub = (self.p.rig)
+            .active_param_blocks(&res.controls)
+            .intersect(&self.train);
+        if self.p.dvhat == Dvhat::Exact && !sub.is_empty() {
+            // The θ-products of all expressions are formed together ([`Self::sum_terms`]).
+            if let Some(a) = implicit_adjoint(prep, req, res, dl_dc, keep) {
+                return Ok(Some(Grad::Adjoint(sub, res.controls.clone(), a?)));
+            }
+        }
+        let io = ImplicitOptions::default();
+        let gk = implicit_gradient(
+            prep,
+            req,
+            res,
+            dl_dc,
+            keep,
+            &self.p.dvhat,
+            None,
+            Some(&sub),
+            &io,
+        )?;
+        Ok(Some(Grad::Packed(sub, gk)))
+    }
+
+    /// [`Self::gradient`] with a Broyden estimate (Section 2): one update of ∂v̂_k/∂θ per
+    /// step along `directions`, warm-started across steps, on the expression's fixed subset.
+    fn broyden_gradient(
+        &self,
+        k: usize,
+        directions: &broyden::Directions,
+        prep: &dyn PreparedTracker,
+        req: &TrackRequest,
+        res: &TrackResult,
+        dl_dc: &[f64],
+        keep: Option<&[bool]>,
+        when: &str,
+    ) -> Result<Option<Grad>> {
+        let mut guard = self.broyden[k]
+            .lock()
+            .map_err(|_| Error::invalid("Broyden state poisoned"))?;
+        let BroydenTerm { sub, est, stream } = &mut *guard;
+        let sub: &ParamSubset = sub;
+        let theta: &[f64] = &self.theta;
+        let vhat0 = self.p.rig.eval(&res.controls, theta);
+        let io = ImplicitOptions::default();
+        let gradient = |b: &broyden::LowRank| {
+            implicit_gradient(
+                prep,
+                req,
+                res,
+                dl_dc,
+                keep,
+                &self.p.dvhat,
+                Some(b),
+                Some(sub),
+                &io,
+            )
+        };
+        let dirs = if sub.is_empty() {
+            Vec::new()
+        } else {
+            directions.pick(stream, sub.len(), || gradient(&est.b))?
+        };
+        if !dirs.is_empty() {
+            let vhat = |i: usize, s: f64| self.p.perturbed_vhat(theta, sub, &dirs[i], s, req);
+            // A failed perturbed track is retried once, like the others; failing again, the
+            // expression is left out of this step.
+            if let Err(e) = est
+                .update(&dirs, &vhat0, vhat)
+                .or_else(|_| est.update(&dirs, &vhat0, vhat))
+            {
+                tracing::warn!(
+                    "fine-tuning ({when}): the tracker failed twice on expression `{}` ({e}); left out",
+                    self.p.names[k]
+                );
+                self.p.leave_out([k]);
+                return Ok(None);
+            }
+        }
+        Ok(Some(Grad::Packed(sub.clone(), gradient(&est.b)?)))
+    }
+
+    /// The mean over expressions of their terms (PyTorch's default reduction, so the learning
+    /// rate does not depend on the size of the expression set), their gradients summed into
+    /// `g` on `train` in expression order (the same for any thread count).
+    fn sum_terms(
+        &self,
+        parts: Vec<Result<Option<(f64, Grad)>>>,
+        when: &str,
+        g: &mut [f64],
+    ) -> Result<f64> {
+        g.iter_mut().for_each(|x| *x = 0.0);
+        let mut loss = 0.0;
+        let inv_k = 1.0 / self.p.captures.len() as f64;
+        let mut adjoints = Vec::new();
+        let mut used = 0;
+        for part in parts {
+            // Into the coordinates of `train`, touching only the expression's subset.
+            let Some((l, grad)) = part? else {
+                continue;
+            };
+            used += 1;
+            loss += inv_k * l;
+            match grad {
+                Grad::Packed(sub, gk) => sub.add_packed_into(&gk, inv_k, &self.train, g),
+                Grad::Adjoint(sub, c, a) => {
+                    if !a.is_zero() {
+                        adjoints.push((sub, c, a));
+                    }
+                }
+            }
+        }
+        if used == 0 {
+            return Err(Error::invalid(format!(
+                "fine-tuning ({when}): the tracker failed on every expression"
+            )));
+        }
+        // (∂T/∂θ)ᵀ∂ℓ/∂c = −vjp_theta_pair(c, θ, Jy, y, r) per expression: all at once.
+        let terms: Vec<PairTerm> = adjoints
+            .iter()
+            .map(|(sub, c, a)| PairTerm {
+                c,
+                lambda: &a.jy,
+                y: &a.y,
+                r: &a.r,
+                subset: sub,
+                alpha: -inv_k,
+            })
+            .collect();
+        (self.p.rig).vjp_theta_pair_sum(&self.theta, &terms, &self.train, g);
+        Ok(loss)
+    }
+}
+
+impl optim::Objective for StageObjective<'_, '_> {
+    /// Eq. 35 and its gradient at x: every capture tracked in one batch (trackers batch their
+    /// per-frame products), the expressions' terms in parallel, then γε‖x − x_R‖².
+    fn value_grad(&mut self, x: &[f64], g: &mut [f64]) -> Result<f64> {
+        self.train.scatter(x, &mut self.theta);
+        self.evaluation += 1;
+        let when = format!("stage {}, evaluation {}", self.stage, self.evaluation);
+        let (p, v) = (self.p, self.v);
+        let prep =
+            match (p.tracker).prepare_reusing(p.rig, &self.theta, self.reuse.take(), &self.train) {
+                Ok(prep) => prep,
+                Err(e) => {
+                    tracing::warn!(
+                        "fine-tuning ({when}): preparing the tracker failed ({e}); retrying once"
+                    );
+                    p.tracker.prepare(p.rig, &self.theta)?
+                }
+            };
+        let reqs: Vec<TrackRequest> = (0..p.captures.len())
+            .map(|k| TrackRequest {
+                target: &p.captures[k],
+                warm: None,
+                free: if v.decimated { Some(&v.keep[k]) } else { None },
+                prior: None,
+            })
+            .collect();
+        let tracked = p.track_captures(prep.as_ref(), &reqs, &when)?;
+        let this = &*self;
+        let parts: Vec<Result<Option<(f64, Grad)>>> = (0..p.captures.len())
+            .into_par_iter()
+            .map(|k| this.term(k, prep.as_ref(), &reqs[k], tracked[k].as_ref(), &when))
+            .collect();
+        let loss = this.sum_terms(parts, &when, g);
+        self.reuse = prep.into_reusable();
+        let mut loss = loss?;
+        for i in 0..x.len() {
+            let d = x[i] - self.x_r[i];
+            loss += v.opts.gamma_eps * d * d;
+            g[i] += 2.0 * v.opts.gamma_eps * d;
+        }
+        Ok(loss)
     }
 }
 
@@ -963,12 +1034,15 @@ pub fn finetune_with(
         .iter()
         .map(|c| c.iter().map(|x| *x != 0.0).collect())
         .collect();
-    let dvhat = opts.dvhat.unwrap_or(match tracker.differentiability() {
-        Differentiability::Exact => DvhatMode::Exact,
-        Differentiability::BlackBox => DvhatMode::Broyden,
-        Differentiability::Inexact => DvhatMode::ExactInverse,
-    });
-    if dvhat == DvhatMode::Exact && tracker.differentiability() != Differentiability::Exact {
+    let dvhat = opts
+        .dvhat
+        .clone()
+        .unwrap_or(match tracker.differentiability() {
+            Differentiability::Exact => Dvhat::Exact,
+            Differentiability::BlackBox => Dvhat::Broyden(Directions::SteepestDescent),
+            Differentiability::Inexact => Dvhat::None,
+        });
+    if dvhat == Dvhat::Exact && tracker.differentiability() != Differentiability::Exact {
         return Err(Error::invalid(format!(
             "tracker `{}` has no exact derivative: use dvhat = \"broyden\" or \"exact-inverse\"",
             tracker.name()

@@ -172,12 +172,92 @@ pub fn finite_differences(
 }
 
 /// How update directions are chosen.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Directions {
     /// k random unit directions per optimisation step.
     Random(usize),
     /// One direction along the current (estimated) steepest-descent direction.
     SteepestDescent,
+}
+
+impl Directions {
+    /// The update directions of one optimisation step in a parameter space of dimension `p`:
+    /// k unit directions from `stream`, or the unit steepest-descent direction −g/‖g‖ of the
+    /// gradient `predicted` with the current estimates (none when it is zero).
+    pub fn pick(
+        &self,
+        stream: &mut DirectionStream,
+        p: usize,
+        predicted: impl FnOnce() -> Result<Vec<f64>>,
+    ) -> Result<Vec<Vec<f64>>> {
+        Ok(match self {
+            Directions::Random(k) => (0..*k).map(|_| stream.next_unit(p)).collect(),
+            Directions::SteepestDescent => {
+                let g = predicted()?;
+                let nrm = linalg::norm(&g);
+                if nrm > 0.0 {
+                    vec![g.iter().map(|x| -x / nrm).collect()]
+                } else {
+                    Vec::new()
+                }
+            }
+        })
+    }
+}
+
+/// One Broyden estimate B ≈ ∂v̂/∂θ and how it is updated (Eq. 3): the steps s tried per
+/// direction (chosen by L_Δ, Section 3.6) and the rank cap. Fine-tuning and `paper linear`
+/// both update their estimates through [`Estimator::update`].
+#[derive(Clone, Debug)]
+pub struct Estimator {
+    /// The estimate B (zero at first, the paper's initial guess).
+    pub b: LowRank,
+    steps: Vec<f64>,
+    keep_step: bool,
+    max_rank: usize,
+}
+
+impl Estimator {
+    /// The zero estimate, updated with the steps of `steps`; with `keep_step` the step chosen
+    /// at the first update is the only one tried afterwards. [`LowRank::compress`] caps the
+    /// rank at `max_rank` after every update.
+    pub fn new(steps: Vec<f64>, keep_step: bool, max_rank: usize) -> Self {
+        Estimator {
+            b: LowRank::zero(),
+            steps,
+            keep_step,
+            max_rank,
+        }
+    }
+
+    /// Eq. 3 along each unit direction of `dirs` in turn, then the rank cap: `vhat(i, s)` is
+    /// v̂(θ + s·dirs[i]) and `v0` is v̂(θ); the finite difference of the step with the smallest
+    /// L_Δ is used. Returns L_Δ(s) per direction. Every finite difference is formed before the
+    /// estimate changes, so on an error of `vhat` it is left as it was.
+    pub fn update(
+        &mut self,
+        dirs: &[Vec<f64>],
+        v0: &[f64],
+        mut vhat: impl FnMut(usize, f64) -> Result<Vec<f64>>,
+    ) -> Result<Vec<Vec<f64>>> {
+        let mut steps = self.steps.clone();
+        let mut found = Vec::with_capacity(dirs.len());
+        for i in 0..dirs.len() {
+            let (mut fds, ld, best) = finite_differences(v0, &steps, |s| vhat(i, s))?;
+            if self.keep_step {
+                steps = vec![steps[best]];
+            }
+            found.push((fds.swap_remove(best), ld));
+        }
+        self.steps = steps;
+        let mut lds = Vec::with_capacity(dirs.len());
+        for (d, (fd, ld)) in dirs.iter().zip(found) {
+            self.b.update(d, &fd);
+            lds.push(ld);
+        }
+        self.b.compress(self.max_rank);
+        Ok(lds)
+    }
 }
 
 /// Options of the Broyden estimator.

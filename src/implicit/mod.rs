@@ -12,7 +12,8 @@
 //! where J_c keeps only the controls that move: not at a bound or held at zero by the L1 term,
 //! and, for the filtered tracker T_H, inside H (Section 5.2: "using the normal equations on
 //! ∂R/∂c·H"). The source of (∂v̂/∂θ)ᵀλ is a [`Dvhat`]: none (the exact-inverse assumption),
-//! exact (differentiable trackers), or a Broyden estimate ([`broyden`], Eq. 1-4).
+//! exact (differentiable trackers), or a Broyden estimate ([`broyden`], Eq. 1-4), the one
+//! choice of fine-tuning and `paper linear`.
 
 pub mod broyden;
 
@@ -21,15 +22,62 @@ use crate::linalg;
 use crate::rig::{ParamSubset, Rig};
 use crate::tracker::{PreparedTracker, TrackRequest, TrackResult};
 
-/// Where (∂v̂/∂θ)ᵀλ comes from.
-#[derive(Clone, Copy)]
-pub enum Dvhat<'a> {
+/// Where ∂v̂/∂θ (the last term of Eq. 36b) comes from: the one choice of fine-tuning
+/// ([`crate::finetune::FinetuneOptions::dvhat`]) and of `paper linear`'s fits. Written as
+/// `exact-inverse`, `exact`, `broyden` (steepest-descent directions) or `broyden-random-K`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Dvhat {
     /// ∂v̂/∂θ = 0: assume the tracker inverts the rig exactly (v̂ = v).
     None,
     /// The tracker's own exact derivative (trackers with [`crate::tracker::Differentiability::Exact`]).
     Exact,
-    /// A low-rank estimate (Broyden, Eq. 3), in the coordinates of the same parameter subset.
-    Estimate(&'a broyden::LowRank),
+    /// Low-rank Broyden estimates (Eq. 3, [`broyden::Estimator`]) updated along these
+    /// directions, in the coordinates of the parameter subset differentiated.
+    Broyden(broyden::Directions),
+}
+
+impl std::fmt::Display for Dvhat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Dvhat::None => f.write_str("exact-inverse"),
+            Dvhat::Exact => f.write_str("exact"),
+            Dvhat::Broyden(broyden::Directions::SteepestDescent) => f.write_str("broyden"),
+            Dvhat::Broyden(broyden::Directions::Random(k)) => write!(f, "broyden-random-{k}"),
+        }
+    }
+}
+
+impl std::str::FromStr for Dvhat {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let random = s
+            .strip_prefix("broyden-random-")
+            .and_then(|k| k.parse::<usize>().ok());
+        Ok(match (s, random) {
+            ("exact-inverse", _) => Dvhat::None,
+            ("exact", _) => Dvhat::Exact,
+            ("broyden", _) => Dvhat::Broyden(broyden::Directions::SteepestDescent),
+            (_, Some(k)) => Dvhat::Broyden(broyden::Directions::Random(k)),
+            _ => {
+                return Err(Error::invalid(format!(
+                    "`{s}` is not one of exact, exact-inverse, broyden"
+                )))
+            }
+        })
+    }
+}
+
+impl serde::Serialize for Dvhat {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Dvhat {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
 }
 
 /// Options of [`implicit_gradient`].
@@ -80,14 +128,17 @@ pub fn adjoint(
 /// `keep` is the filter H of T_H (None = the full tracker): outside it the output is zeroed, so
 /// ∂ℓ/∂c is masked and those controls leave the normal equations. With [`Dvhat::Exact`] the
 /// result is the exact derivative (∂T_H/∂θ)ᵀ∂ℓ/∂c from the tracker's own adjoint — the limit
-/// of Eq. 36b with the true ∂v̂/∂θ. Restricted to `subset` (packed) when given.
+/// of Eq. 36b with the true ∂v̂/∂θ. With [`Dvhat::Broyden`] ∂v̂/∂θ is the current `estimate`
+/// (None: the zero estimate); the other sources ignore it. Restricted to `subset` (packed)
+/// when given.
 pub fn implicit_gradient(
     tracker: &dyn PreparedTracker,
     req: &TrackRequest,
     result: &TrackResult,
     dl_dc: &[f64],
     keep: Option<&[bool]>,
-    dvhat: Dvhat<'_>,
+    dvhat: &Dvhat,
+    estimate: Option<&broyden::LowRank>,
     subset: Option<&ParamSubset>,
     opts: &ImplicitOptions,
 ) -> Result<Vec<f64>> {
@@ -108,7 +159,7 @@ pub fn implicit_gradient(
     let lambda = adjoint(rig, c, theta, &g, &moving, opts);
     let mut grad = rig.vjp_theta(c, theta, &lambda, subset);
     grad.iter_mut().for_each(|v| *v = -*v);
-    if let Dvhat::Estimate(b) = dvhat {
+    if let (Dvhat::Broyden(_), Some(b)) = (dvhat, estimate) {
         if b.rank() > 0 && b.w[0].len() != grad.len() {
             return Err(Error::shape(
                 "Broyden estimate of ∂v̂/∂θ (parameters)",

@@ -101,7 +101,8 @@ fn compare_with(
         &res,
         &g,
         keep,
-        dvhat,
+        &dvhat,
+        None,
         None,
         &ImplicitOptions::default(),
     )
@@ -324,7 +325,8 @@ fn eq36b_with_exact_dvhat_matches_exact_adjoint() {
         &res,
         &g,
         None,
-        Dvhat::Exact,
+        &Dvhat::Exact,
+        None,
         Some(&sub),
         &ImplicitOptions::default(),
     )

@@ -12,10 +12,10 @@
 //! into the Â → ∞ valley of Section 3.3 and never come back, which gradient descent avoids.
 
 use crate::error::Result;
-use crate::implicit::broyden::{self, DirectionStream, Directions, LowRank};
+use crate::implicit::broyden::{self, DirectionStream, Directions, Estimator};
 use crate::implicit::{implicit_gradient, Dvhat, ImplicitOptions};
 use crate::linalg;
-use crate::optim::{self, Method, NoObserver, SgdOptions, StopReason, StopRule};
+use crate::optim::{self, Method, NoObserver, OptResult, SgdOptions, StopReason, StopRule};
 use crate::rig::{LinearRig, Rig};
 use crate::tracker::linear_solve::{LinearSolve, LinearSolveTracker};
 use crate::tracker::perturbed::{PerturbKind, Perturbation, PerturbedTracker};
@@ -23,7 +23,6 @@ use crate::tracker::{TrackRequest, Tracker};
 use faer::Mat;
 use rayon::prelude::*;
 use serde::Serialize;
-use std::cell::RefCell;
 use std::sync::Arc;
 
 /// C of Eq. 20 (3×4, row-major).
@@ -101,17 +100,6 @@ const SINGLE_TERMS: [(&str, Gammas); 2] = [
         },
     ),
 ];
-
-/// Where ∂v̂/∂θ comes from in a fit.
-#[derive(Clone, Debug)]
-pub enum DvMode {
-    /// Exact-inverse assumption (∂v̂/∂θ = 0): Eq. 8 with its ∂v̂/∂θ term dropped.
-    None,
-    /// Exact (auto-diff): Eq. 26 for T1, Eq. 31 for T2.
-    Exact,
-    /// Broyden estimate (Eq. 3) with these directions; s chosen by L_Δ over `broyden::default_steps`.
-    Broyden(Directions),
-}
 
 /// What a fit watches besides its own stopping rule.
 pub struct Watch<'a> {
@@ -233,7 +221,7 @@ impl Problem<'_> {
     pub fn gradient(&self, theta: &[f64], exact: bool) -> Result<(f64, Vec<f64>)> {
         let mode = if exact { Dvhat::Exact } else { Dvhat::None };
         let mut g = vec![0.0; theta.len()];
-        let loss = self.loss_grad(theta, &vec![mode; self.pairs.len()], &mut g)?;
+        let loss = self.loss_grad(theta, &mode, &[], &mut g)?;
         Ok((loss, g))
     }
 
@@ -261,8 +249,15 @@ impl Problem<'_> {
         Ok(out)
     }
 
-    /// Loss and gradient at θ with the given ∂v̂/∂θ sources per pair.
-    fn loss_grad(&self, theta: &[f64], dv: &[Dvhat<'_>], grad: &mut [f64]) -> Result<f64> {
+    /// Loss and gradient at θ with ∂v̂/∂θ from `dvhat` (with Broyden: pair k's estimate
+    /// `est[k]`).
+    fn loss_grad(
+        &self,
+        theta: &[f64],
+        dvhat: &Dvhat,
+        est: &[Estimator],
+        grad: &mut [f64],
+    ) -> Result<f64> {
         let rig = self.rig();
         let prep = self.tracker.prepare(rig, theta)?;
         let g = self.gammas;
@@ -293,7 +288,8 @@ impl Problem<'_> {
                 &res,
                 &dl_dc,
                 None,
-                dv[k],
+                dvhat,
+                est.get(k).map(|e| &e.b),
                 None,
                 &ImplicitOptions::default(),
             )?;
@@ -340,159 +336,190 @@ impl Problem<'_> {
     pub fn fit(
         &self,
         theta0: &[f64],
-        mode: &DvMode,
+        mode: &Dvhat,
         method: &Method,
         stop: &StopRule,
         seed: u64,
         watch: &Watch,
     ) -> Result<Fit> {
-        let p = theta0.len();
-        let est: RefCell<Vec<LowRank>> = RefCell::new(vec![LowRank::zero(); self.pairs.len()]);
-        let dirs = RefCell::new(DirectionStream::new(seed));
-        let diag = RefCell::new((0usize, 0.0f64, 0.0f64, Vec::<Vec<f64>>::new()));
-        let steps = broyden::default_steps();
-        // Gradient descent evaluates every iterate exactly once, in order: evaluation k is
-        // step k (0 = the start).
-        let step = std::cell::Cell::new(0usize);
-        let below = std::cell::Cell::new(None::<usize>);
-        let trace = RefCell::new(Vec::<TracePoint>::new());
-        let last = RefCell::new(None::<(usize, f64, Vec<f64>, Vec<f64>)>);
-        // The trace point of step k at θ, where the method used `grad`.
-        let point = |k: usize, residual: f64, theta: &[f64], grad: &[f64]| -> Result<TracePoint> {
-            let (cos, ratio) = if watch.compare_exact {
-                let (_, ge) = self.gradient(theta, true)?;
-                let (nu, ne) = (linalg::norm(grad), linalg::norm(&ge));
-                let c = linalg::dot(grad, &ge) / (nu * ne).max(1e-300);
-                (Some(c), Some(nu / ne.max(1e-300)))
-            } else {
-                (None, None)
-            };
-            Ok(TracePoint {
-                step: k,
-                residual,
-                theta: theta.to_vec(),
-                controls: self.controls(theta)?,
-                cos_to_exact: cos,
-                norm_ratio_to_exact: ratio,
-            })
-        };
-        let mut obj = |theta: &[f64], grad: &mut [f64]| -> Result<f64> {
-            let exact = match mode {
-                DvMode::None => None,
-                _ => self.exact_dvhat(theta).ok(),
-            };
-            let loss = match mode {
-                DvMode::None => {
-                    self.loss_grad(theta, &vec![Dvhat::None; self.pairs.len()], grad)?
-                }
-                DvMode::Exact => {
-                    if watch.l_delta {
-                        let d = dirs.borrow_mut().next_unit(p);
-                        let v0 = self.vhats(theta)?;
-                        let all = self.vhats_along(theta, &[d], &steps)?;
-                        for k in 0..self.pairs.len() {
-                            let (_, ld, _) = broyden::finite_differences(&v0[k], &steps, |s| {
-                                let i = steps.iter().position(|x| *x == s).unwrap_or(0);
-                                Ok(all[0][i][k].clone())
-                            })?;
-                            diag.borrow_mut().3.push(ld);
-                        }
-                    }
-                    self.loss_grad(theta, &vec![Dvhat::Exact; self.pairs.len()], grad)?
-                }
-                DvMode::Broyden(d) => {
-                    let v0 = self.vhats(theta)?;
-                    let mut directions: Vec<Vec<f64>> = Vec::new();
-                    match d {
-                        Directions::Random(k) => {
-                            for _ in 0..*k {
-                                directions.push(dirs.borrow_mut().next_unit(p));
-                            }
-                        }
-                        Directions::SteepestDescent => {
-                            // Predictor: the gradient with the current estimates.
-                            let e = est.borrow();
-                            let dv: Vec<Dvhat> = e.iter().map(Dvhat::Estimate).collect();
-                            let mut g0 = vec![0.0; p];
-                            self.loss_grad(theta, &dv, &mut g0)?;
-                            let nrm = linalg::norm(&g0);
-                            if nrm > 0.0 {
-                                directions.push(g0.iter().map(|x| -x / nrm).collect());
-                            }
-                        }
-                    }
-                    // v̂ at θ + s·d for every direction and step in parallel; the updates then
-                    // run in order.
-                    let all = self.vhats_along(theta, &directions, &steps)?;
-                    for (dir, per_s) in directions.iter().zip(&all) {
-                        for k in 0..self.pairs.len() {
-                            let (fds, ld, best) =
-                                broyden::finite_differences(&v0[k], &steps, |s| {
-                                    let i = steps.iter().position(|x| *x == s).unwrap_or(0);
-                                    Ok(per_s[i][k].clone())
-                                })?;
-                            est.borrow_mut()[k].update(dir, &fds[best]);
-                            if watch.l_delta {
-                                diag.borrow_mut().3.push(ld);
-                            }
-                        }
-                    }
-                    for e in est.borrow_mut().iter_mut() {
-                        e.compress(p.min(3 * p));
-                    }
-                    let e = est.borrow();
-                    let dv: Vec<Dvhat> = e.iter().map(Dvhat::Estimate).collect();
-                    self.loss_grad(theta, &dv, grad)?
-                }
-            };
-            // Diagnostics of Tables 5-6.
-            if let Some(ex) = exact {
-                let mut d = diag.borrow_mut();
-                let (norm, err) = match mode {
-                    DvMode::Broyden(_) => {
-                        let e = est.borrow();
-                        let mut nrm = 0.0;
-                        let mut err = 0.0;
-                        for k in 0..ex.len() {
-                            let b = e[k].dense(self.dim, p);
-                            nrm += linalg::frob2(&b);
-                            err += linalg::frob2(&(&b - &ex[k]));
-                        }
-                        (nrm, err)
-                    }
-                    DvMode::Exact => (ex.iter().map(linalg::frob2).sum(), 0.0),
-                    DvMode::None => (0.0, ex.iter().map(linalg::frob2).sum()),
-                };
-                d.0 += 1;
-                d.1 += norm;
-                d.2 += err;
-            }
-            // What the watch asks for.
-            let k = step.get();
-            step.set(k + 1);
-            let residual = (watch.measure)(theta);
-            if below.get().is_none() && residual < PAPER_RESIDUAL_TOL {
-                below.set(Some(k));
-            }
-            if watch.trace_every > 0 {
-                if k % watch.trace_every == 0 {
-                    trace.borrow_mut().push(point(k, residual, theta, grad)?);
-                } else {
-                    // Only the last step off the grid is kept: copy, trace after the run.
-                    *last.borrow_mut() = Some((k, residual, theta.to_vec(), grad.to_vec()));
-                }
-            }
-            Ok(loss)
-        };
+        let mut obj = FitObjective::new(self, mode, watch, seed, theta0.len());
         let r = optim::minimize(&mut obj, theta0, method, stop, &mut NoObserver)?;
-        let d = diag.into_inner();
-        let cnt = d.0.max(1) as f64;
-        let mut trace = trace.into_inner();
-        if let Some((k, residual, theta, grad)) = last.into_inner() {
-            if trace.last().is_none_or(|t| t.step < k) {
-                trace.push(point(k, residual, &theta, &grad)?);
+        obj.finish(r)
+    }
+}
+
+/// The loss of Eq. 10 during one [`Problem::fit`], with its ∂v̂/∂θ source and what the fit
+/// watches: Broyden estimates (one per pair), the diagnostics of Tables 5-6, the trace.
+struct FitObjective<'f, 'a> {
+    prob: &'f Problem<'a>,
+    mode: &'f Dvhat,
+    watch: &'f Watch<'f>,
+    /// The step grid of every finite difference.
+    steps: Vec<f64>,
+    /// Per pair, with [`Dvhat::Broyden`].
+    est: Vec<Estimator>,
+    dirs: DirectionStream,
+    /// Evaluations with the exact ∂v̂/∂θ at hand, and the sums of Σ_k ‖estimate‖²_F and
+    /// Σ_k ‖estimate − exact‖²_F over them.
+    diag_count: usize,
+    norm_sum: f64,
+    err_sum: f64,
+    l_delta: Vec<Vec<f64>>,
+    /// Gradient descent evaluates every iterate exactly once, in order: evaluation k is step
+    /// k (0 = the start).
+    step: usize,
+    below: Option<usize>,
+    trace: Vec<TracePoint>,
+    /// The last step off the trace grid (step, residual, θ, gradient used).
+    last: Option<(usize, f64, Vec<f64>, Vec<f64>)>,
+}
+
+/// v̂_k(θ + s·d_i) of pair k, step s of `steps` and direction i, from `all` (indexed as
+/// [`Problem::vhats_along`]).
+fn lookup(steps: &[f64], all: &[Vec<Vec<Vec<f64>>>], i: usize, k: usize, s: f64) -> Vec<f64> {
+    let j = steps.iter().position(|x| *x == s).unwrap_or(0);
+    all[i][j][k].clone()
+}
+
+impl<'f, 'a> FitObjective<'f, 'a> {
+    fn new(
+        prob: &'f Problem<'a>,
+        mode: &'f Dvhat,
+        watch: &'f Watch<'f>,
+        seed: u64,
+        p: usize,
+    ) -> Self {
+        let steps = broyden::default_steps();
+        FitObjective {
+            prob,
+            mode,
+            watch,
+            est: vec![Estimator::new(steps.clone(), false, p); prob.pairs.len()],
+            steps,
+            dirs: DirectionStream::new(seed),
+            diag_count: 0,
+            norm_sum: 0.0,
+            err_sum: 0.0,
+            l_delta: Vec::new(),
+            step: 0,
+            below: None,
+            trace: Vec::new(),
+            last: None,
+        }
+    }
+
+    /// Section 3.6's probe of the exact runs: L_Δ(s) along one random direction per pair.
+    fn probe_l_delta(&mut self, theta: &[f64]) -> Result<()> {
+        let d = self.dirs.next_unit(theta.len());
+        let v0 = self.prob.vhats(theta)?;
+        let all = self.prob.vhats_along(theta, &[d], &self.steps)?;
+        let steps = &self.steps;
+        for (k, v0k) in v0.iter().enumerate() {
+            let (_, ld, _) =
+                broyden::finite_differences(v0k, steps, |s| Ok(lookup(steps, &all, 0, k, s)))?;
+            self.l_delta.push(ld);
+        }
+        Ok(())
+    }
+
+    /// One Broyden update of every pair's estimate (Eq. 3) along the directions of `d`.
+    fn update_estimates(&mut self, theta: &[f64], d: &Directions) -> Result<()> {
+        let p = theta.len();
+        let v0 = self.prob.vhats(theta)?;
+        // Steepest descent: the predictor is the gradient with the current estimates.
+        let (prob, mode, est) = (self.prob, self.mode, &self.est);
+        let directions = d.pick(&mut self.dirs, p, || {
+            let mut g0 = vec![0.0; p];
+            prob.loss_grad(theta, mode, est, &mut g0)?;
+            Ok(g0)
+        })?;
+        // v̂ at θ + s·d for every direction and step in parallel; the updates then run in
+        // order.
+        let all = self.prob.vhats_along(theta, &directions, &self.steps)?;
+        let steps = &self.steps;
+        let mut lds = Vec::with_capacity(v0.len());
+        for (k, (est, v0k)) in self.est.iter_mut().zip(&v0).enumerate() {
+            lds.push(est.update(&directions, v0k, |i, s| Ok(lookup(steps, &all, i, k, s)))?);
+        }
+        if self.watch.l_delta {
+            for i in 0..directions.len() {
+                self.l_delta.extend(lds.iter().map(|l| l[i].clone()));
             }
         }
+        Ok(())
+    }
+
+    /// Adds Σ_k ‖∂v̂_k/∂θ used‖²_F and Σ_k ‖used − exact‖²_F (Eq. 27) to the diagnostics of
+    /// Tables 5-6.
+    fn record_dvhat(&mut self, exact: &[Mat<f64>], p: usize) {
+        let (norm, err) = match self.mode {
+            Dvhat::Broyden(_) => {
+                let (mut nrm, mut err) = (0.0, 0.0);
+                for (e, ex) in self.est.iter().zip(exact) {
+                    let b = e.b.dense(self.prob.dim, p);
+                    nrm += linalg::frob2(&b);
+                    err += linalg::frob2(&(&b - ex));
+                }
+                (nrm, err)
+            }
+            Dvhat::Exact => (exact.iter().map(linalg::frob2).sum(), 0.0),
+            Dvhat::None => (0.0, exact.iter().map(linalg::frob2).sum()),
+        };
+        self.diag_count += 1;
+        self.norm_sum += norm;
+        self.err_sum += err;
+    }
+
+    /// The trace point of step k at θ, where the method used `grad`.
+    fn point(&self, k: usize, residual: f64, theta: &[f64], grad: &[f64]) -> Result<TracePoint> {
+        let (cos, ratio) = if self.watch.compare_exact {
+            let (_, ge) = self.prob.gradient(theta, true)?;
+            let (nu, ne) = (linalg::norm(grad), linalg::norm(&ge));
+            let c = linalg::dot(grad, &ge) / (nu * ne).max(1e-300);
+            (Some(c), Some(nu / ne.max(1e-300)))
+        } else {
+            (None, None)
+        };
+        Ok(TracePoint {
+            step: k,
+            residual,
+            theta: theta.to_vec(),
+            controls: self.prob.controls(theta)?,
+            cos_to_exact: cos,
+            norm_ratio_to_exact: ratio,
+        })
+    }
+
+    /// What the watch asks for at this step: the residual against the paper's tolerance and
+    /// the trace.
+    fn watch_step(&mut self, theta: &[f64], grad: &[f64]) -> Result<()> {
+        let k = self.step;
+        self.step += 1;
+        let residual = (self.watch.measure)(theta);
+        if self.below.is_none() && residual < PAPER_RESIDUAL_TOL {
+            self.below = Some(k);
+        }
+        if self.watch.trace_every > 0 {
+            if k % self.watch.trace_every == 0 {
+                let pt = self.point(k, residual, theta, grad)?;
+                self.trace.push(pt);
+            } else {
+                // Only the last step off the grid is kept: copy, trace after the run.
+                self.last = Some((k, residual, theta.to_vec(), grad.to_vec()));
+            }
+        }
+        Ok(())
+    }
+
+    /// The fit's outcome from the optimiser's.
+    fn finish(mut self, r: OptResult) -> Result<Fit> {
+        if let Some((k, residual, theta, grad)) = self.last.take() {
+            if self.trace.last().is_none_or(|t| t.step < k) {
+                let pt = self.point(k, residual, &theta, &grad)?;
+                self.trace.push(pt);
+            }
+        }
+        let cnt = self.diag_count.max(1) as f64;
         Ok(Fit {
             // Divergence keeps the last iterate: it is what shows the blow-up.
             theta: if r.reason == StopReason::Diverged {
@@ -501,13 +528,38 @@ impl Problem<'_> {
                 r.best_x
             },
             iters: r.iterations,
-            iters_paper_tol: below.get(),
+            iters_paper_tol: self.below,
             reason: r.reason,
-            mean_dvhat_norm: d.1 / cnt,
-            mean_l_vhat_prime: d.2 / cnt,
-            l_delta: d.3,
-            trace,
+            mean_dvhat_norm: self.norm_sum / cnt,
+            mean_l_vhat_prime: self.err_sum / cnt,
+            l_delta: self.l_delta,
+            trace: self.trace,
         })
+    }
+}
+
+impl optim::Objective for FitObjective<'_, '_> {
+    /// Eq. 10 and its gradient (Eq. 13-15 through Eq. 12) with the fit's ∂v̂/∂θ.
+    fn value_grad(&mut self, theta: &[f64], grad: &mut [f64]) -> Result<f64> {
+        let exact = match self.mode {
+            Dvhat::None => None,
+            _ => self.prob.exact_dvhat(theta).ok(),
+        };
+        match self.mode {
+            Dvhat::None => {}
+            Dvhat::Exact => {
+                if self.watch.l_delta {
+                    self.probe_l_delta(theta)?;
+                }
+            }
+            Dvhat::Broyden(d) => self.update_estimates(theta, d)?,
+        }
+        let loss = self.prob.loss_grad(theta, self.mode, &self.est, grad)?;
+        if let Some(ex) = exact {
+            self.record_dvhat(&ex, theta.len());
+        }
+        self.watch_step(theta, grad)?;
+        Ok(loss)
     }
 }
 
@@ -886,7 +938,7 @@ impl SingularityCase {
             ..Watch::measure(&measure)
         };
         self.problem(&tr)
-            .fit(&self.start, &DvMode::None, &m, &stop, 0, &watch)
+            .fit(&self.start, &Dvhat::None, &m, &stop, 0, &watch)
     }
 
     fn row(&self, f: &Fit) -> Result<serde_json::Value> {
@@ -922,7 +974,7 @@ enum Job {
     /// Table 1 (unperturbed V) or 2 (V̂), one single-term row.
     Direct { table: u8, key: &'static str },
     /// Tables 3-6: T1 or T2, one source of ∂v̂/∂θ.
-    Perturbed { kind: PerturbKind, mode: DvMode },
+    Perturbed { kind: PerturbKind, mode: Dvhat },
     /// Section 3.3.
     Singularity(usize),
 }
@@ -963,7 +1015,7 @@ impl Job {
                 let measure = move |th: &[f64]| frob2_diff(th, &target);
                 prob.fit(
                     &IDENTITY,
-                    &DvMode::None,
+                    &Dvhat::None,
                     &m,
                     &stop,
                     0,
@@ -976,14 +1028,14 @@ impl Job {
                 let measure = move |th: &[f64]| perturbed_residual(th, power);
                 // Table 4's two runs are traced (the figure of residual and ‖Â‖ by step and
                 // the analysis of the γ1-only run); the exact runs probe L_Δ (Figure 4).
-                let table4 = *kind == PerturbKind::T2 && !matches!(mode, DvMode::Broyden(_));
+                let table4 = *kind == PerturbKind::T2 && !matches!(mode, Dvhat::Broyden(_));
                 let watch = Watch {
                     measure: &measure,
                     trace_every: if table4 { 50 } else { 0 },
-                    compare_exact: table4 && matches!(mode, DvMode::None),
-                    l_delta: matches!(mode, DvMode::Exact),
+                    compare_exact: table4 && matches!(mode, Dvhat::None),
+                    l_delta: matches!(mode, Dvhat::Exact),
                 };
-                let seed = if matches!(mode, DvMode::Broyden(_)) {
+                let seed = if matches!(mode, Dvhat::Broyden(_)) {
                     7
                 } else {
                     0
@@ -995,15 +1047,15 @@ impl Job {
     }
 }
 
-fn mode_key(mode: &DvMode) -> &'static str {
+fn mode_key(mode: &Dvhat) -> &'static str {
     match mode {
-        DvMode::None => "gamma1",
-        DvMode::Exact => "gamma1_dvhat",
-        DvMode::Broyden(Directions::Random(1)) => "random_1",
-        DvMode::Broyden(Directions::Random(10)) => "random_10",
-        DvMode::Broyden(Directions::Random(100)) => "random_100",
-        DvMode::Broyden(Directions::Random(_)) => "random",
-        DvMode::Broyden(Directions::SteepestDescent) => "steepest_descent",
+        Dvhat::None => "gamma1",
+        Dvhat::Exact => "gamma1_dvhat",
+        Dvhat::Broyden(Directions::Random(1)) => "random_1",
+        Dvhat::Broyden(Directions::Random(10)) => "random_10",
+        Dvhat::Broyden(Directions::Random(100)) => "random_100",
+        Dvhat::Broyden(Directions::Random(_)) => "random",
+        Dvhat::Broyden(Directions::SteepestDescent) => "steepest_descent",
     }
 }
 
@@ -1019,11 +1071,11 @@ fn jobs() -> Vec<Job> {
         for kind in [PerturbKind::T1, PerturbKind::T2] {
             out.push(Job::Perturbed {
                 kind,
-                mode: DvMode::Broyden(d.clone()),
+                mode: Dvhat::Broyden(d.clone()),
             });
         }
     }
-    for mode in [DvMode::None, DvMode::Exact] {
+    for mode in [Dvhat::None, Dvhat::Exact] {
         for kind in [PerturbKind::T1, PerturbKind::T2] {
             out.push(Job::Perturbed {
                 kind,
@@ -1222,7 +1274,7 @@ pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
             }
             let residual = perturbed_residual(&f.theta, power);
             let key = mode_key(mode);
-            if !matches!(mode, DvMode::Broyden(_)) {
+            if !matches!(mode, Dvhat::Broyden(_)) {
                 t34[ti].insert(
                     key.into(),
                     Row34 {
@@ -1236,8 +1288,8 @@ pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
                     t4_fits.push((key, f));
                 }
             }
-            if !matches!(mode, DvMode::None) {
-                let key = if matches!(mode, DvMode::Exact) {
+            if !matches!(mode, Dvhat::None) {
+                let key = if matches!(mode, Dvhat::Exact) {
                     "autodiff"
                 } else {
                     key
@@ -1254,7 +1306,7 @@ pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
                     },
                 );
             }
-            if matches!(mode, DvMode::Exact) {
+            if matches!(mode, Dvhat::Exact) {
                 l_delta[ti] = f.l_delta.clone();
             }
         }
@@ -1285,7 +1337,7 @@ pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
             j,
             Job::Perturbed {
                 kind: PerturbKind::T2,
-                mode: DvMode::None
+                mode: Dvhat::None
             }
         )
     });
@@ -1294,7 +1346,7 @@ pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
             j,
             Job::Perturbed {
                 kind: PerturbKind::T2,
-                mode: DvMode::Exact
+                mode: Dvhat::Exact
             }
         )
     });
@@ -1369,7 +1421,7 @@ mod tests {
         let measure = |th: &[f64]| perturbed_residual(th, 1);
         let f = prob.fit(
             &IDENTITY,
-            &DvMode::Broyden(Directions::SteepestDescent),
+            &Dvhat::Broyden(Directions::SteepestDescent),
             &m,
             &stop,
             7,
@@ -1393,7 +1445,7 @@ mod tests {
             ..Watch::measure(&measure)
         };
         let f = prob
-            .fit(&IDENTITY, &DvMode::None, &m, &stop, 0, &watch)
+            .fit(&IDENTITY, &Dvhat::None, &m, &stop, 0, &watch)
             .unwrap();
         let steps: Vec<usize> = f.trace.iter().map(|t| t.step).collect();
         assert_eq!(steps, vec![0, 10, 20, 30, 40, 43]);
