@@ -78,23 +78,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     let mut file = RigFile::load(&a.rig)?;
     let rig = file.rig.as_rig();
     super::warn_rig_issues(&a.rig, rig, rig.params());
-    let mut opts = FinetuneOptions::for_framework(rig.framework());
-    if let Some(cfg) = &a.config {
-        opts = super::config_over(&opts, cfg)?;
-    }
-    opts.stages = a.stages.clone();
-    if let Some(d) = &a.dvhat {
-        match d.parse::<crate::implicit::Dvhat>() {
-            Ok(v) => opts.dvhat = Some(v),
-            Err(_) => {
-                anyhow::bail!("--dvhat: `{d}` is not one of exact, exact-inverse, broyden")
-            }
-        }
-    }
-    if let Some(n) = a.iterations {
-        opts = opts.with_iterations(n);
-    }
-    opts.validate()?;
+    let opts = options(&a, rig.framework())?;
     let set_file = ExpressionSet::load(&a.expressions)?;
     let set = set_file.resolve(rig)?;
     let theta_r = rig.params().to_vec();
@@ -127,14 +111,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    // Ctrl-C / SIGTERM only raise the flag; the optimiser's observer stops at the next step.
-    // A second one, while the flag is already up, ends the process at once (status 130).
-    let cancel = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register_conditional_shutdown(sig, 130, cancel.clone())
-            .and_then(|_| signal_hook::flag::register(sig, cancel.clone()))
-            .with_context(|| format!("cannot install the handler of signal {sig}"))?;
-    }
+    let cancel = cancel_flag()?;
     // Within stage 4 a checkpoint comes after every spurious control's sub-stage; writing a
     // full rig file each time would cost seconds over a run, so those are written at most
     // every CHECKPOINT_EVERY. Stage ends and interruptions are always written.
@@ -218,8 +195,52 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     super::add_report(a.report.as_deref(), |_| {
         Ok(crate::report::sections::finetune(&report, secs))
     })?;
+    print_report(&a, &report, secs)
+}
+
+/// The fine-tuning options of a run: the framework's defaults, then `--config`, `--stages`,
+/// `--dvhat` and `--iterations`.
+fn options(a: &FinetuneArgs, framework: &str) -> anyhow::Result<FinetuneOptions> {
+    let mut opts = FinetuneOptions::for_framework(framework);
+    if let Some(cfg) = &a.config {
+        opts = super::config_over(&opts, cfg)?;
+    }
+    opts.stages = a.stages.clone();
+    if let Some(d) = &a.dvhat {
+        match d.parse::<crate::implicit::Dvhat>() {
+            Ok(v) => opts.dvhat = Some(v),
+            Err(_) => {
+                anyhow::bail!("--dvhat: `{d}` is not one of exact, exact-inverse, broyden")
+            }
+        }
+    }
+    if let Some(n) = a.iterations {
+        opts = opts.with_iterations(n);
+    }
+    opts.validate()?;
+    Ok(opts)
+}
+
+/// Ctrl-C / SIGTERM only raise the flag; the optimiser's observer stops at the next step.
+/// A second one, while the flag is already up, ends the process at once (status 130).
+fn cancel_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    let cancel = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register_conditional_shutdown(sig, 130, cancel.clone())
+            .and_then(|_| signal_hook::flag::register(sig, cancel.clone()))
+            .with_context(|| format!("cannot install the handler of signal {sig}"))?;
+    }
+    Ok(cancel)
+}
+
+/// Prints the report of a finished run (`--json` or the text summary).
+fn print_report(
+    a: &FinetuneArgs,
+    report: &crate::finetune::FinetuneReport,
+    secs: f64,
+) -> anyhow::Result<()> {
     if a.json {
-        let mut j = serde_json::to_value(&report)?;
+        let mut j = serde_json::to_value(report)?;
         j["seconds"] = serde_json::json!(secs);
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {

@@ -950,6 +950,85 @@ pub fn finetune_with(
     ctl: &RunControl,
 ) -> Result<(Vec<f64>, FinetuneReport)> {
     opts.validate()?;
+    check_inputs(rig, theta_r, set, captures, ctl)?;
+    let names: Vec<String> = set.expressions.iter().map(|e| e.name.clone()).collect();
+    let Targets { c_plus, denoised } = targets(rig, theta_r, tracker, set, captures, opts, &names)?;
+    let captures: &[Vec<f64>] = denoised.as_deref().unwrap_or(captures);
+    let v_plus: Vec<Vec<f64>> = c_plus.iter().map(|c| rig.eval(c, theta_r)).collect();
+    let primary: Vec<Vec<bool>> = c_plus
+        .iter()
+        .map(|c| c.iter().map(|x| *x != 0.0).collect())
+        .collect();
+    let dvhat = dvhat_source(tracker, opts)?;
+    let fixed_r = rig.fix_theta(theta_r);
+    let frames_r = fixed_r.as_deref().and_then(|f| {
+        let targets: Vec<&[f64]> = v_plus.iter().map(|v| v.as_slice()).collect();
+        f.frame_models(&targets)
+    });
+    let p = Problem {
+        dvhat,
+        rig,
+        theta_r,
+        tracker,
+        captures,
+        c_plus: c_plus.clone(),
+        v_plus,
+        primary,
+        asked: set.expressions.iter().map(|e| e.controls.clone()).collect(),
+        fixed_r: fixed_r.as_deref(),
+        frames_r,
+        names: &names,
+        left_out: Default::default(),
+    };
+    let mut run = Stages::new(&p, opts, ctl);
+    run.all()?;
+    let Stages {
+        theta,
+        stages,
+        resumed_stages,
+        interrupted,
+        ..
+    } = run;
+    if theta.iter().any(|x| !x.is_finite()) {
+        return Err(Error::numerical(
+            "fine-tuning produced a non-finite θ_T",
+            "lower the learning rate",
+        ));
+    }
+    let c_plus_report = names
+        .iter()
+        .zip(&c_plus)
+        .map(|(nm, c)| {
+            (
+                nm.clone(),
+                c.iter()
+                    .enumerate()
+                    .filter(|(_, v)| **v != 0.0)
+                    .map(|(j, v)| (rig.control_names()[j].clone(), *v))
+                    .collect(),
+            )
+        })
+        .collect();
+    Ok((
+        theta,
+        FinetuneReport {
+            stages,
+            resumed_stages,
+            interrupted,
+            c_plus: c_plus_report,
+            options: opts.clone(),
+        },
+    ))
+}
+
+/// The checkpoint to resume from and the captures fit the rig and the expression set.
+fn check_inputs(
+    rig: &dyn Rig,
+    theta_r: &[f64],
+    set: &ResolvedSet,
+    captures: &[Vec<f64>],
+    ctl: &RunControl,
+) -> Result<()> {
     if let Some(r) = &ctl.resume {
         if r.theta_t.len() != theta_r.len() {
             return Err(Error::shape(
@@ -975,9 +1054,28 @@ pub fn finetune_with(
             ));
         }
     }
-    let n = rig.n_controls();
-    let names: Vec<String> = set.expressions.iter().map(|e| e.name.clone()).collect();
-    // c⁺ (Eq. 32) from the tracker on θ_R, and v⁺ = R(c⁺; θ_R).
+    Ok(())
+}
+
+/// What fine-tuning aims at, from the captures: see [`targets`].
+struct Targets {
+    /// c⁺ per expression.
+    c_plus: Vec<Vec<f64>>,
+    /// The captures with their noise removed (with [`FinetuneOptions::denoise`]).
+    denoised: Option<Vec<Vec<f64>>>,
+}
+
+/// c⁺ per expression (Eq. 32, from the tracker on θ_R; the asked controls without
+/// augmentation) and, with [`FinetuneOptions::denoise`], the captures with their noise removed.
+fn targets(
+    rig: &dyn Rig,
+    theta_r: &[f64],
+    tracker: &dyn Tracker,
+    set: &ResolvedSet,
+    captures: &[Vec<f64>],
+    opts: &FinetuneOptions,
+    names: &[String],
+) -> Result<Targets> {
     let prep_r = prepare_retrying(tracker, rig, theta_r)?;
     tracing::info!(
         "fine-tuning: tracking the {} captures with the animation rig",
@@ -986,7 +1084,7 @@ pub fn finetune_with(
     let reqs: Vec<TrackRequest> = captures.iter().map(|v| TrackRequest::new(v)).collect();
     // An expression the tracker fails on here keeps its asked controls as c⁺ (nothing to
     // augment them with).
-    let tracked: Vec<Vec<f64>> = track_retrying(prep_r.as_ref(), &reqs, &names, "c⁺")?
+    let tracked: Vec<Vec<f64>> = track_retrying(prep_r.as_ref(), &reqs, names, "c⁺")?
         .into_iter()
         .zip(&set.expressions)
         .map(|(r, e)| r.map_or_else(|| e.controls.clone(), |r| r.controls))
@@ -1028,12 +1126,13 @@ pub fn finetune_with(
     } else {
         None
     };
-    let captures: &[Vec<f64>] = denoised.as_deref().unwrap_or(captures);
-    let v_plus: Vec<Vec<f64>> = c_plus.iter().map(|c| rig.eval(c, theta_r)).collect();
-    let primary: Vec<Vec<bool>> = c_plus
-        .iter()
-        .map(|c| c.iter().map(|x| *x != 0.0).collect())
-        .collect();
+    Ok(Targets { c_plus, denoised })
+}
+
+/// The source of ∂v̂/∂θ of a run: the option, or by the tracker's differentiability (exact
+/// for exact trackers, steepest-descent Broyden for black boxes, the exact-inverse assumption
+/// for the others).
+fn dvhat_source(tracker: &dyn Tracker, opts: &FinetuneOptions) -> Result<Dvhat> {
     let dvhat = opts
         .dvhat
         .clone()
@@ -1048,182 +1147,126 @@ pub fn finetune_with(
             tracker.name()
         )));
     }
-    let fixed_r = rig.fix_theta(theta_r);
-    let frames_r = fixed_r.as_deref().and_then(|f| {
-        let targets: Vec<&[f64]> = v_plus.iter().map(|v| v.as_slice()).collect();
-        f.frame_models(&targets)
-    });
-    let p = Problem {
-        dvhat,
-        rig,
-        theta_r,
-        tracker,
-        captures,
-        c_plus: c_plus.clone(),
-        v_plus,
-        primary: primary.clone(),
-        asked: set.expressions.iter().map(|e| e.controls.clone()).collect(),
-        fixed_r: fixed_r.as_deref(),
-        frames_r,
-        names: &names,
-        left_out: Default::default(),
-    };
-    let any_primary: Vec<bool> = (0..n).map(|j| primary.iter().any(|h| h[j])).collect();
-    let mut theta = ctl
-        .resume
-        .as_ref()
-        .map_or_else(|| theta_r.to_vec(), |r| r.theta_t.clone());
-    let mut completed: Vec<u8> = ctl
-        .resume
-        .as_ref()
-        .map_or_else(Vec::new, |r| r.info.completed_stages.clone());
-    let resumed_stages = completed.clone();
-    let mut stages = Vec::new();
-    let mut interrupted = None;
-    let black_box = tracker.differentiability() == Differentiability::BlackBox;
-    let checkpoint = |theta: &[f64], info: CheckpointInfo| -> Result<()> {
-        match ctl.checkpoint {
+    Ok(dvhat)
+}
+
+/// The stages of one run (Section 5.2) and where the run stands: θ_T, the stages completed
+/// (checkpointed after each), the reports.
+struct Stages<'r, 'a> {
+    p: &'r Problem<'a>,
+    opts: &'r FinetuneOptions,
+    ctl: &'r RunControl<'r>,
+    /// The controls primary in some expression's c⁺: the columns stages 1-3 train.
+    any_primary: Vec<bool>,
+    theta: Vec<f64>,
+    completed: Vec<u8>,
+    resumed_stages: Vec<u8>,
+    stages: Vec<StageReport>,
+    interrupted: Option<CheckpointInfo>,
+}
+
+impl<'r, 'a> Stages<'r, 'a> {
+    /// At θ_R, or at the checkpoint θ_T of a resumed run with its completed stages.
+    fn new(p: &'r Problem<'a>, opts: &'r FinetuneOptions, ctl: &'r RunControl<'r>) -> Self {
+        let n = p.rig.n_controls();
+        let resume = ctl.resume.as_ref();
+        let completed = resume.map_or_else(Vec::new, |r| r.info.completed_stages.clone());
+        Stages {
+            p,
+            opts,
+            ctl,
+            any_primary: (0..n).map(|j| p.primary.iter().any(|h| h[j])).collect(),
+            theta: resume.map_or_else(|| p.theta_r.to_vec(), |r| r.theta_t.clone()),
+            resumed_stages: completed.clone(),
+            completed,
+            stages: Vec::new(),
+            interrupted: None,
+        }
+    }
+
+    /// Runs the stages asked for, from the first one not completed, until one is interrupted;
+    /// the interruption is checkpointed.
+    fn all(&mut self) -> Result<()> {
+        let black_box = self.p.tracker.differentiability() == Differentiability::BlackBox;
+        for &s in &self.opts.stages {
+            if s == 1 && black_box {
+                // Section 6.2: closed-source trackers have no decimated variant.
+                continue;
+            }
+            if self.resumed_stages.contains(&s) {
+                continue;
+            }
+            if self.ctl.cancelled() {
+                self.interrupted = Some(self.info(Some(s), 0, true));
+                break;
+            }
+            if self.stage(s)? {
+                break;
+            }
+        }
+        if let Some(info) = &self.interrupted {
+            self.checkpoint(info.clone())?;
+        }
+        Ok(())
+    }
+
+    /// Where the run stands, with the stages completed so far.
+    fn info(&self, stage: Option<u8>, iteration: usize, interrupted: bool) -> CheckpointInfo {
+        CheckpointInfo {
+            completed_stages: self.completed.clone(),
+            stage,
+            iteration,
+            interrupted,
+        }
+    }
+
+    /// Hands θ_T and `info` to the checkpoint sink.
+    fn checkpoint(&self, info: CheckpointInfo) -> Result<()> {
+        match self.ctl.checkpoint {
             Some(f) => f(&Checkpoint {
-                theta_t: theta.to_vec(),
+                theta_t: self.theta.clone(),
                 info,
             }),
             None => Ok(()),
         }
-    };
-    // A stage that fails (the tracker failing on every expression, twice, or an optimiser
-    // error) does not lose the best θ_T so far: it is checkpointed, as an interruption of that
-    // stage, before the error ends the run, so a resumed run continues from it.
-    let on_failure = |e: Error, theta: &[f64], completed: &[u8], s: u8| -> Error {
-        let info = CheckpointInfo {
-            completed_stages: completed.to_vec(),
-            stage: Some(s),
-            iteration: 0,
-            interrupted: true,
-        };
-        match checkpoint(theta, info) {
+    }
+
+    /// A stage that fails (the tracker failing on every expression, twice, or an optimiser
+    /// error) does not lose the best θ_T so far: it is checkpointed, as an interruption of
+    /// stage `s`, before the error `e` ends the run, so a resumed run continues from it.
+    fn failed(&self, e: Error, s: u8) -> Error {
+        match self.checkpoint(self.info(Some(s), 0, true)) {
             Ok(()) => e,
             Err(c) => Error::invalid(format!(
                 "{e} (and the checkpoint of the best θ_T so far failed: {c})"
             )),
         }
-    };
-    for &s in &opts.stages {
-        if s == 1 && black_box {
-            // Section 6.2: closed-source trackers have no decimated variant.
-            continue;
-        }
-        if resumed_stages.contains(&s) {
-            continue;
-        }
-        if ctl.cancelled() {
-            interrupted = Some(CheckpointInfo {
-                completed_stages: completed.clone(),
-                stage: Some(s),
-                iteration: 0,
-                interrupted: true,
-            });
-            break;
-        }
+    }
+
+    /// Stage `s`: the Simon-Says control errors before and after, the optimisation, and the
+    /// stage undone when it did not lower them. True when the run was interrupted.
+    fn stage(&mut self, s: u8) -> Result<bool> {
         tracing::info!("fine-tuning: stage {s}");
+        let p = self.p;
         p.drain_left_out();
-        let fail = |e: Error, theta: &[f64]| on_failure(e, theta, &completed, s);
         let before = p
-            .errors(&theta, &names, &format!("stage {s}, before"))
-            .map_err(|e| fail(e, &theta))?;
-        let theta_before = theta.clone();
+            .errors(&self.theta, p.names, &format!("stage {s}, before"))
+            .map_err(|e| self.failed(e, s))?;
+        let theta_before = self.theta.clone();
         // The worst spurious controls over all expressions (against c_k).
-        let spurious =
-            worst_spurious(&p, &theta, opts.n_spurious, s).map_err(|e| fail(e, &theta))?;
-        let mut loss = Vec::new();
-        let mut stopped = false;
-        match s {
-            1 | 2 => {
-                let v = Variant {
-                    decimated: s == 1,
-                    keep: primary.clone(),
-                    trainable: any_primary.clone(),
-                    opts: if s == 1 {
-                        opts.stage1.clone()
-                    } else {
-                        opts.stage23.clone()
-                    },
-                };
-                let (t, l, i) = p
-                    .run(&theta, &v, opts.lr, s, ctl)
-                    .map_err(|e| fail(e, &theta))?;
-                theta = t;
-                loss = l;
-                stopped = i;
-            }
-            3 => {
-                let keep: Vec<Vec<bool>> = primary
-                    .iter()
-                    .map(|h| (0..n).map(|j| h[j] || spurious.contains(&j)).collect())
-                    .collect();
-                let v = Variant {
-                    decimated: false,
-                    keep,
-                    trainable: any_primary.clone(),
-                    opts: opts.stage23.clone(),
-                };
-                let (t, l, i) = p
-                    .run(&theta, &v, opts.lr, s, ctl)
-                    .map_err(|e| fail(e, &theta))?;
-                theta = t;
-                loss = l;
-                stopped = i;
-            }
-            4 => {
-                for (q, &sj) in spurious.iter().enumerate() {
-                    let keep: Vec<Vec<bool>> = primary
-                        .iter()
-                        .map(|h| (0..n).map(|j| h[j] || j == sj).collect())
-                        .collect();
-                    let trainable: Vec<bool> = (0..n).map(|j| j == sj).collect();
-                    let v = Variant {
-                        decimated: false,
-                        keep,
-                        trainable,
-                        opts: opts.stage4.clone(),
-                    };
-                    let (t, l, i) = p
-                        .run(&theta, &v, opts.lr, s, ctl)
-                        .map_err(|e| fail(e, &theta))?;
-                    theta = t;
-                    loss.extend(l);
-                    if i {
-                        stopped = true;
-                        break;
-                    }
-                    if q + 1 < spurious.len() {
-                        checkpoint(
-                            &theta,
-                            CheckpointInfo {
-                                completed_stages: completed.clone(),
-                                stage: Some(4),
-                                iteration: loss.len(),
-                                interrupted: false,
-                            },
-                        )?;
-                    }
-                }
-            }
-            other => {
-                return Err(Error::invalid(format!(
-                    "unknown fine-tuning stage {other} (stages are 1-4)"
-                )))
-            }
-        }
+        let spurious = worst_spurious(p, &self.theta, self.opts.n_spurious, s)
+            .map_err(|e| self.failed(e, s))?;
+        let (loss, stopped) = self.optimise(s, &spurious)?;
         let mut after = p
-            .errors(&theta, &names, &format!("stage {s}, after"))
-            .map_err(|e| fail(e, &theta))?;
+            .errors(&self.theta, p.names, &format!("stage {s}, after"))
+            .map_err(|e| self.failed(e, s))?;
         // Keep the best θ_T across stages too, by the Simon-Says control error of the full
         // tracker: a stage whose own objective improved but whose control error did not is
         // undone (reported as such). An interrupted stage is judged the same way.
         // Over the expressions tracked both before and after (a failed one counts in neither).
         let reverted = after.total_common(&before) > before.total_common(&after);
         if reverted {
-            theta = theta_before;
+            self.theta = theta_before;
             after = before.clone();
         }
         let iteration = loss.len();
@@ -1236,67 +1279,92 @@ pub fn finetune_with(
             loss,
             spurious_controls: spurious
                 .iter()
-                .map(|&j| rig.control_names()[j].clone())
+                .map(|&j| p.rig.control_names()[j].clone())
                 .collect(),
         };
         tracing::info!(
             "fine-tuning: stage {s} done after {iteration} steps, Simon-Says control error {}",
             report.change()
         );
-        stages.push(report);
+        self.stages.push(report);
         if stopped {
-            interrupted = Some(CheckpointInfo {
-                completed_stages: completed.clone(),
-                stage: Some(s),
-                iteration,
-                interrupted: true,
-            });
-            break;
+            self.interrupted = Some(self.info(Some(s), iteration, true));
+            return Ok(true);
         }
-        completed.push(s);
-        checkpoint(
-            &theta,
-            CheckpointInfo {
-                completed_stages: completed.clone(),
-                stage: None,
-                iteration: 0,
-                interrupted: false,
-            },
-        )?;
+        self.completed.push(s);
+        self.checkpoint(self.info(None, 0, false))?;
+        Ok(false)
     }
-    if let Some(info) = &interrupted {
-        checkpoint(&theta, info.clone())?;
+
+    /// The optimisation of stage `s` from θ_T (left at its best): the loss history and
+    /// whether it was interrupted.
+    fn optimise(&mut self, s: u8, spurious: &[usize]) -> Result<(Vec<f64>, bool)> {
+        let (p, opts) = (self.p, self.opts);
+        let n = p.rig.n_controls();
+        match s {
+            1 | 2 => {
+                let v = Variant {
+                    decimated: s == 1,
+                    keep: p.primary.clone(),
+                    trainable: self.any_primary.clone(),
+                    opts: if s == 1 {
+                        opts.stage1.clone()
+                    } else {
+                        opts.stage23.clone()
+                    },
+                };
+                self.sub_stage(&v, s)
+            }
+            3 => {
+                let keep: Vec<Vec<bool>> = (p.primary.iter())
+                    .map(|h| (0..n).map(|j| h[j] || spurious.contains(&j)).collect())
+                    .collect();
+                let v = Variant {
+                    decimated: false,
+                    keep,
+                    trainable: self.any_primary.clone(),
+                    opts: opts.stage23.clone(),
+                };
+                self.sub_stage(&v, s)
+            }
+            4 => {
+                let mut loss = Vec::new();
+                for (q, &sj) in spurious.iter().enumerate() {
+                    let keep: Vec<Vec<bool>> = (p.primary.iter())
+                        .map(|h| (0..n).map(|j| h[j] || j == sj).collect())
+                        .collect();
+                    let v = Variant {
+                        decimated: false,
+                        keep,
+                        trainable: (0..n).map(|j| j == sj).collect(),
+                        opts: opts.stage4.clone(),
+                    };
+                    let (l, stopped) = self.sub_stage(&v, s)?;
+                    loss.extend(l);
+                    if stopped {
+                        return Ok((loss, true));
+                    }
+                    if q + 1 < spurious.len() {
+                        self.checkpoint(self.info(Some(4), loss.len(), false))?;
+                    }
+                }
+                Ok((loss, false))
+            }
+            other => Err(Error::invalid(format!(
+                "unknown fine-tuning stage {other} (stages are 1-4)"
+            ))),
+        }
     }
-    if theta.iter().any(|x| !x.is_finite()) {
-        return Err(Error::numerical(
-            "fine-tuning produced a non-finite θ_T",
-            "lower the learning rate",
-        ));
+
+    /// One (sub)stage of stage `s` from θ_T ([`Problem::run`]); θ_T becomes its best.
+    fn sub_stage(&mut self, v: &Variant, s: u8) -> Result<(Vec<f64>, bool)> {
+        let (theta, loss, stopped) = self
+            .p
+            .run(&self.theta, v, self.opts.lr, s, self.ctl)
+            .map_err(|e| self.failed(e, s))?;
+        self.theta = theta;
+        Ok((loss, stopped))
     }
-    let c_plus_report = names
-        .iter()
-        .zip(&c_plus)
-        .map(|(nm, c)| {
-            (
-                nm.clone(),
-                c.iter()
-                    .enumerate()
-                    .filter(|(_, v)| **v != 0.0)
-                    .map(|(j, v)| (rig.control_names()[j].clone(), *v))
-                    .collect(),
-            )
-        })
-        .collect();
-    Ok((
-        theta,
-        FinetuneReport {
-            stages,
-            resumed_stages,
-            interrupted,
-            c_plus: c_plus_report,
-            options: opts.clone(),
-        },
-    ))
 }
 
 fn worst_spurious(p: &Problem, theta: &[f64], k: usize, stage: u8) -> Result<Vec<usize>> {

@@ -1202,11 +1202,92 @@ pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
             f
         })
         .collect::<Result<Vec<_>>>()?;
-    let find = |want: &dyn Fn(&Job) -> bool| -> &Fit {
-        let i = jobs.iter().position(want).unwrap_or(0);
-        &fits[i]
+    let runs = Runs { jobs, fits };
+    let (table1, table2) = tables_1_2(&runs)?;
+    let t = tables_3_6(&runs);
+    let [table3, table4] = t.t34;
+    let [table5, table6] = t.t56;
+    let ratios = ratios(&table3, &table4, &table5, &table6);
+    let without = runs.find(&|j| {
+        matches!(
+            j,
+            Job::Perturbed {
+                kind: PerturbKind::T2,
+                mode: Dvhat::None
+            }
+        )
+    });
+    let with = runs.find(&|j| {
+        matches!(
+            j,
+            Job::Perturbed {
+                kind: PerturbKind::T2,
+                mode: Dvhat::Exact
+            }
+        )
+    });
+    let table4_analysis = table4_analysis(without, with)?;
+    let (singularity, sing_traces) = singularity(&runs)?;
+    let l_delta = t.l_delta;
+    let steps = broyden::default_steps();
+    let report = LinearReport {
+        table1,
+        table2,
+        table3,
+        table4,
+        table5,
+        table6,
+        ratios,
+        table4_analysis,
+        singularity: serde_json::Value::Object(singularity),
+        fd_sweep: serde_json::json!({
+            "s": steps,
+            "L_delta": median_columns(&l_delta[1]),
+            "L_delta_t1": median_columns(&l_delta[0]),
+            "samples_t1": l_delta[0].len(),
+            "samples_t2": l_delta[1].len(),
+            "statistic": "median over every finite-difference sub-iteration (one random direction per pair and step, along the autodiff runs of Tables 5/6)",
+        }),
+        stopping_rules: serde_json::json!({
+            "all_runs": format!("gradient descent lr = {LR} from A = I (Section 3.3: its own starts), stop when max|grad used| <= {GRAD_TOL:e} or after {MAX_STEPS} steps, diverged when max|theta| > 1e3"),
+            "paper_tolerance": PAPER_RESIDUAL_TOL,
+            "paper_tolerance_measure": {
+                "table1": "|A_hat - A|_F^2",
+                "table2": "gamma1: |A_hat - A_4|_F^2, gamma2: |A_hat - A|_F^2",
+                "tables3_6": "the residual column",
+                "singularity": "|A_hat - A|_F^2",
+            },
+            "iters_paper_tol": "first step at which the measure is below paper_tolerance",
+        }),
     };
+    let traces = Traces {
+        singularity: sing_traces,
+        table4: t
+            .t4_fits
+            .iter()
+            .map(|(k, f)| (k.to_string(), f.trace.clone()))
+            .collect(),
+        l_delta,
+    };
+    Ok(LinearRun { report, traces })
+}
 
+/// Every job of `paper linear` with its fit.
+struct Runs {
+    jobs: Vec<Job>,
+    fits: Vec<Fit>,
+}
+
+impl Runs {
+    /// The fit of the first job that is `want`ed.
+    fn find(&self, want: &dyn Fn(&Job) -> bool) -> &Fit {
+        let i = self.jobs.iter().position(want).unwrap_or(0);
+        &self.fits[i]
+    }
+}
+
+/// Tables 1 and 2.
+fn tables_1_2(runs: &Runs) -> Result<(Table<Row1>, Table<Row2>)> {
     // Table 1: all four columns, unperturbed V, from Â₀ = I.
     let tr = inverse();
     let all = Gammas {
@@ -1252,20 +1333,31 @@ pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
     let mut table2 = Table::new();
     table2.insert("direct".into(), row2(&a4, 0, Some(0))?);
     for (key, _) in SINGLE_TERMS {
-        let f = find(&|j| matches!(j, Job::Direct { table: 1, key: k } if *k == key));
+        let f = runs.find(&|j| matches!(j, Job::Direct { table: 1, key: k } if *k == key));
         table1.insert(key.into(), row1(&f.theta, f.iters, f.iters_paper_tol)?);
-        let f = find(&|j| matches!(j, Job::Direct { table: 2, key: k } if *k == key));
+        let f = runs.find(&|j| matches!(j, Job::Direct { table: 2, key: k } if *k == key));
         table2.insert(key.into(), row2(&f.theta, f.iters, f.iters_paper_tol)?);
     }
+    Ok((table1, table2))
+}
 
-    // Tables 3-6.
+/// Tables 3-6 (T1, T2), the L_Δ samples of Figure 4 and Table 4's fits.
+struct Tables36<'r> {
+    t34: [Table<Row34>; 2],
+    t56: [Table<Row56>; 2],
+    l_delta: [Vec<Vec<f64>>; 2],
+    t4_fits: Vec<(&'static str, &'r Fit)>,
+}
+
+/// Tables 3-6 from the perturbed runs.
+fn tables_3_6(runs: &Runs) -> Tables36<'_> {
     let mut t34 = [Table::new(), Table::new()];
     let mut t56 = [Table::new(), Table::new()];
     let mut l_delta: [Vec<Vec<f64>>; 2] = [Vec::new(), Vec::new()];
     let mut t4_fits = Vec::new();
     for (ti, kind) in [PerturbKind::T1, PerturbKind::T2].into_iter().enumerate() {
         let power = ti as u32 + 1;
-        for (j, f) in jobs.iter().zip(&fits) {
+        for (j, f) in runs.jobs.iter().zip(&runs.fits) {
             let Job::Perturbed { kind: k, mode } = j else {
                 continue;
             };
@@ -1311,16 +1403,29 @@ pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
             }
         }
     }
-    let [table3, table4] = t34;
-    let [table5, table6] = t56;
+    Tables36 {
+        t34,
+        t56,
+        l_delta,
+        t4_fits,
+    }
+}
+
+/// The iteration ratios of Tables 3-6.
+fn ratios(
+    table3: &Table<Row34>,
+    table4: &Table<Row34>,
+    table5: &Table<Row56>,
+    table6: &Table<Row56>,
+) -> Table<Ratio> {
     let mut ratios = Table::new();
-    for (name, t) in [("table3", &table3), ("table4", &table4)] {
+    for (name, t) in [("table3", table3), ("table4", table4)] {
         ratios.insert(
             format!("{name}_without_over_with_dvhat"),
             ratio(&t["gamma1"], &t["gamma1_dvhat"]),
         );
     }
-    for (name, t) in [("table5", &table5), ("table6", &table6)] {
+    for (name, t) in [("table5", table5), ("table6", table6)] {
         let row = |k: &str| Row34 {
             residual: t[k].residual,
             iters: t[k].iters,
@@ -1332,31 +1437,20 @@ pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
             ratio(&row("steepest_descent"), &row("autodiff")),
         );
     }
-    let without = find(&|j| {
-        matches!(
-            j,
-            Job::Perturbed {
-                kind: PerturbKind::T2,
-                mode: Dvhat::None
-            }
-        )
-    });
-    let with = find(&|j| {
-        matches!(
-            j,
-            Job::Perturbed {
-                kind: PerturbKind::T2,
-                mode: Dvhat::Exact
-            }
-        )
-    });
-    let table4_analysis = table4_analysis(without, with)?;
+    ratios
+}
 
-    // Section 3.3.
+/// Section 3.3: the rows and traces of the singularity cases.
+fn singularity(
+    runs: &Runs,
+) -> Result<(
+    serde_json::Map<String, serde_json::Value>,
+    Vec<SingularityTrace>,
+)> {
     let mut singularity = serde_json::Map::new();
     let mut sing_traces = Vec::new();
     for (i, case) in singularity_cases().iter().enumerate() {
-        let f = find(&|j| matches!(j, Job::Singularity(k) if *k == i));
+        let f = runs.find(&|j| matches!(j, Job::Singularity(k) if *k == i));
         singularity.insert(case.key.into(), case.row(f)?);
         sing_traces.push(SingularityTrace {
             key: case.key.to_string(),
@@ -1366,46 +1460,7 @@ pub fn run_all(done: &(dyn Fn(&str) + Sync)) -> Result<LinearRun> {
             trace: f.trace.clone(),
         });
     }
-    let steps = broyden::default_steps();
-    let report = LinearReport {
-        table1,
-        table2,
-        table3,
-        table4,
-        table5,
-        table6,
-        ratios,
-        table4_analysis,
-        singularity: serde_json::Value::Object(singularity),
-        fd_sweep: serde_json::json!({
-            "s": steps,
-            "L_delta": median_columns(&l_delta[1]),
-            "L_delta_t1": median_columns(&l_delta[0]),
-            "samples_t1": l_delta[0].len(),
-            "samples_t2": l_delta[1].len(),
-            "statistic": "median over every finite-difference sub-iteration (one random direction per pair and step, along the autodiff runs of Tables 5/6)",
-        }),
-        stopping_rules: serde_json::json!({
-            "all_runs": format!("gradient descent lr = {LR} from A = I (Section 3.3: its own starts), stop when max|grad used| <= {GRAD_TOL:e} or after {MAX_STEPS} steps, diverged when max|theta| > 1e3"),
-            "paper_tolerance": PAPER_RESIDUAL_TOL,
-            "paper_tolerance_measure": {
-                "table1": "|A_hat - A|_F^2",
-                "table2": "gamma1: |A_hat - A_4|_F^2, gamma2: |A_hat - A|_F^2",
-                "tables3_6": "the residual column",
-                "singularity": "|A_hat - A|_F^2",
-            },
-            "iters_paper_tol": "first step at which the measure is below paper_tolerance",
-        }),
-    };
-    let traces = Traces {
-        singularity: sing_traces,
-        table4: t4_fits
-            .iter()
-            .map(|(k, f)| (k.to_string(), f.trace.clone()))
-            .collect(),
-        l_delta,
-    };
-    Ok(LinearRun { report, traces })
+    Ok((singularity, sing_traces))
 }
 
 #[cfg(test)]
