@@ -112,39 +112,14 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         None
     };
     let cancel = cancel_flag()?;
-    // Within stage 4 a checkpoint comes after every spurious control's sub-stage; writing a
-    // full rig file each time would cost seconds over a run, so those are written at most
-    // every CHECKPOINT_EVERY. Stage ends and interruptions are always written.
-    let last_write = std::cell::Cell::new(None::<std::time::Instant>);
-    let written = std::cell::Cell::new(false);
-    let write_checkpoint = |c: &Checkpoint| -> crate::Result<()> {
-        let routine = c.info.stage.is_some() && !c.info.interrupted;
-        if routine
-            && last_write
-                .get()
-                .is_some_and(|t| t.elapsed() < CHECKPOINT_EVERY)
-        {
-            return Ok(());
-        }
-        last_write.set(Some(std::time::Instant::now()));
-        let mut ck = file.clone();
-        ck.theta_tracking = Some(c.theta_t.clone());
-        let mut x = extra.clone();
-        x["checkpoint"] = serde_json::to_value(&c.info).unwrap_or_default();
-        ck.meta.extra = x;
-        ck.save(&ck_path)?;
-        written.set(true);
-        super::progress::eprint_line(&format!(
-            "checkpoint written: {} (stages done {:?}{})",
-            ck_path.display(),
-            c.info.completed_stages,
-            c.info
-                .stage
-                .map(|s| format!(", stage {s} at step {}", c.info.iteration))
-                .unwrap_or_default()
-        ));
-        Ok(())
+    let writer = CheckpointWriter {
+        file: &file,
+        extra: &extra,
+        path: &ck_path,
+        last_write: std::cell::Cell::new(None),
+        written: std::cell::Cell::new(false),
     };
+    let write_checkpoint = |c: &Checkpoint| writer.write(c);
     let bar = super::progress::steps("fine-tuning", a.json);
     let on_step = |p: &crate::finetune::Progress| {
         bar.set_message(format!(
@@ -164,7 +139,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
             Ok(x) => x,
             Err(e) => {
                 bar.finish_and_clear();
-                if written.get() {
+                if writer.written.get() {
                     eprintln!(
                         "the best θ_T so far is in {}; rerun with --resume to continue",
                         ck_path.display()
@@ -196,6 +171,47 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         Ok(crate::report::sections::finetune(&report, secs))
     })?;
     print_report(&a, &report, secs)
+}
+
+/// Writes the checkpoints of a run: the rig with the checkpoint's θ_T as its tracking
+/// parameters and the run's settings and progress in its metadata.
+struct CheckpointWriter<'f> {
+    file: &'f RigFile,
+    extra: &'f serde_json::Value,
+    path: &'f std::path::Path,
+    last_write: std::cell::Cell<Option<std::time::Instant>>,
+    /// True once a checkpoint was written.
+    written: std::cell::Cell<bool>,
+}
+
+impl CheckpointWriter<'_> {
+    /// Within stage 4 a checkpoint comes after every spurious control's sub-stage; writing a
+    /// full rig file each time would cost seconds over a run, so those are written at most
+    /// every CHECKPOINT_EVERY. Stage ends and interruptions are always written.
+    fn write(&self, c: &Checkpoint) -> crate::Result<()> {
+        let routine = c.info.stage.is_some() && !c.info.interrupted;
+        if routine && (self.last_write.get()).is_some_and(|t| t.elapsed() < CHECKPOINT_EVERY) {
+            return Ok(());
+        }
+        self.last_write.set(Some(std::time::Instant::now()));
+        let mut ck = self.file.clone();
+        ck.theta_tracking = Some(c.theta_t.clone());
+        let mut x = self.extra.clone();
+        x["checkpoint"] = serde_json::to_value(&c.info).unwrap_or_default();
+        ck.meta.extra = x;
+        ck.save(self.path)?;
+        self.written.set(true);
+        super::progress::eprint_line(&format!(
+            "checkpoint written: {} (stages done {:?}{})",
+            self.path.display(),
+            c.info.completed_stages,
+            c.info
+                .stage
+                .map(|s| format!(", stage {s} at step {}", c.info.iteration))
+                .unwrap_or_default()
+        ));
+        Ok(())
+    }
 }
 
 /// The fine-tuning options of a run: the framework's defaults, then `--config`, `--stages`,
