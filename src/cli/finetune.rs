@@ -33,7 +33,8 @@ pub struct FinetuneArgs {
     #[arg(long)]
     pub iterations: Option<usize>,
     /// Source of ∂v̂/∂θ: exact, exact-inverse or broyden (default: exact for the bounded
-    /// tracker, Broyden for black boxes, the exact-inverse assumption for lbfgs).
+    /// tracker, Broyden for black boxes, the exact-inverse assumption for lbfgs);
+    /// broyden-random-K updates along K random directions instead of the steepest descent.
     #[arg(long)]
     pub dvhat: Option<String>,
     /// TOML file of fine-tuning options (any field of `FinetuneOptions`).
@@ -77,25 +78,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     let mut file = RigFile::load(&a.rig)?;
     let rig = file.rig.as_rig();
     super::warn_rig_issues(&a.rig, rig, rig.params());
-    let mut opts = FinetuneOptions::for_framework(rig.framework());
-    if let Some(cfg) = &a.config {
-        opts = super::config_over(&opts, cfg)?;
-    }
-    opts.stages = a.stages.clone();
-    if let Some(d) = &a.dvhat {
-        opts.dvhat = Some(match d.as_str() {
-            "exact" => crate::finetune::DvhatMode::Exact,
-            "exact-inverse" => crate::finetune::DvhatMode::ExactInverse,
-            "broyden" => crate::finetune::DvhatMode::Broyden,
-            other => {
-                anyhow::bail!("--dvhat: `{other}` is not one of exact, exact-inverse, broyden")
-            }
-        });
-    }
-    if let Some(n) = a.iterations {
-        opts = opts.with_iterations(n);
-    }
-    opts.validate()?;
+    let opts = options(&a, rig.framework())?;
     let set_file = ExpressionSet::load(&a.expressions)?;
     let set = set_file.resolve(rig)?;
     let theta_r = rig.params().to_vec();
@@ -128,47 +111,15 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    // Ctrl-C / SIGTERM only raise the flag; the optimiser's observer stops at the next step.
-    // A second one, while the flag is already up, ends the process at once (status 130).
-    let cancel = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register_conditional_shutdown(sig, 130, cancel.clone())
-            .and_then(|_| signal_hook::flag::register(sig, cancel.clone()))
-            .with_context(|| format!("cannot install the handler of signal {sig}"))?;
-    }
-    // Within stage 4 a checkpoint comes after every spurious control's sub-stage; writing a
-    // full rig file each time would cost seconds over a run, so those are written at most
-    // every CHECKPOINT_EVERY. Stage ends and interruptions are always written.
-    let last_write = std::cell::Cell::new(None::<std::time::Instant>);
-    let written = std::cell::Cell::new(false);
-    let write_checkpoint = |c: &Checkpoint| -> crate::Result<()> {
-        let routine = c.info.stage.is_some() && !c.info.interrupted;
-        if routine
-            && last_write
-                .get()
-                .is_some_and(|t| t.elapsed() < CHECKPOINT_EVERY)
-        {
-            return Ok(());
-        }
-        last_write.set(Some(std::time::Instant::now()));
-        let mut ck = file.clone();
-        ck.theta_tracking = Some(c.theta_t.clone());
-        let mut x = extra.clone();
-        x["checkpoint"] = serde_json::to_value(&c.info).unwrap_or_default();
-        ck.meta.extra = x;
-        ck.save(&ck_path)?;
-        written.set(true);
-        super::progress::eprint_line(&format!(
-            "checkpoint written: {} (stages done {:?}{})",
-            ck_path.display(),
-            c.info.completed_stages,
-            c.info
-                .stage
-                .map(|s| format!(", stage {s} at step {}", c.info.iteration))
-                .unwrap_or_default()
-        ));
-        Ok(())
+    let cancel = cancel_flag()?;
+    let writer = CheckpointWriter {
+        file: &file,
+        extra: &extra,
+        path: &ck_path,
+        last_write: std::cell::Cell::new(None),
+        written: std::cell::Cell::new(false),
     };
+    let write_checkpoint = |c: &Checkpoint| writer.write(c);
     let bar = super::progress::steps("fine-tuning", a.json);
     let on_step = |p: &crate::finetune::Progress| {
         bar.set_message(format!(
@@ -188,7 +139,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
             Ok(x) => x,
             Err(e) => {
                 bar.finish_and_clear();
-                if written.get() {
+                if writer.written.get() {
                     eprintln!(
                         "the best θ_T so far is in {}; rerun with --resume to continue",
                         ck_path.display()
@@ -219,8 +170,93 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     super::add_report(a.report.as_deref(), |_| {
         Ok(crate::report::sections::finetune(&report, secs))
     })?;
+    print_report(&a, &report, secs)
+}
+
+/// Writes the checkpoints of a run: the rig with the checkpoint's θ_T as its tracking
+/// parameters and the run's settings and progress in its metadata.
+struct CheckpointWriter<'f> {
+    file: &'f RigFile,
+    extra: &'f serde_json::Value,
+    path: &'f std::path::Path,
+    last_write: std::cell::Cell<Option<std::time::Instant>>,
+    /// True once a checkpoint was written.
+    written: std::cell::Cell<bool>,
+}
+
+impl CheckpointWriter<'_> {
+    /// Within stage 4 a checkpoint comes after every spurious control's sub-stage; writing a
+    /// full rig file each time would cost seconds over a run, so those are written at most
+    /// every CHECKPOINT_EVERY. Stage ends and interruptions are always written.
+    fn write(&self, c: &Checkpoint) -> crate::Result<()> {
+        let routine = c.info.stage.is_some() && !c.info.interrupted;
+        if routine && (self.last_write.get()).is_some_and(|t| t.elapsed() < CHECKPOINT_EVERY) {
+            return Ok(());
+        }
+        self.last_write.set(Some(std::time::Instant::now()));
+        let mut ck = self.file.clone();
+        ck.theta_tracking = Some(c.theta_t.clone());
+        let mut x = self.extra.clone();
+        x["checkpoint"] = serde_json::to_value(&c.info).unwrap_or_default();
+        ck.meta.extra = x;
+        ck.save(self.path)?;
+        self.written.set(true);
+        super::progress::eprint_line(&format!(
+            "checkpoint written: {} (stages done {:?}{})",
+            self.path.display(),
+            c.info.completed_stages,
+            c.info
+                .stage
+                .map(|s| format!(", stage {s} at step {}", c.info.iteration))
+                .unwrap_or_default()
+        ));
+        Ok(())
+    }
+}
+
+/// The fine-tuning options of a run: the framework's defaults, then `--config`, `--stages`,
+/// `--dvhat` and `--iterations`.
+fn options(a: &FinetuneArgs, framework: &str) -> anyhow::Result<FinetuneOptions> {
+    let mut opts = FinetuneOptions::for_framework(framework);
+    if let Some(cfg) = &a.config {
+        opts = super::config_over(&opts, cfg)?;
+    }
+    opts.stages = a.stages.clone();
+    if let Some(d) = &a.dvhat {
+        match d.parse::<crate::implicit::Dvhat>() {
+            Ok(v) => opts.dvhat = Some(v),
+            Err(_) => {
+                anyhow::bail!("--dvhat: `{d}` is not one of exact, exact-inverse, broyden")
+            }
+        }
+    }
+    if let Some(n) = a.iterations {
+        opts = opts.with_iterations(n);
+    }
+    opts.validate()?;
+    Ok(opts)
+}
+
+/// Ctrl-C / SIGTERM only raise the flag; the optimiser's observer stops at the next step.
+/// A second one, while the flag is already up, ends the process at once (status 130).
+fn cancel_flag() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    let cancel = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register_conditional_shutdown(sig, 130, cancel.clone())
+            .and_then(|_| signal_hook::flag::register(sig, cancel.clone()))
+            .with_context(|| format!("cannot install the handler of signal {sig}"))?;
+    }
+    Ok(cancel)
+}
+
+/// Prints the report of a finished run (`--json` or the text summary).
+fn print_report(
+    a: &FinetuneArgs,
+    report: &crate::finetune::FinetuneReport,
+    secs: f64,
+) -> anyhow::Result<()> {
     if a.json {
-        let mut j = serde_json::to_value(&report)?;
+        let mut j = serde_json::to_value(report)?;
         j["seconds"] = serde_json::json!(secs);
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
