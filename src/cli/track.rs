@@ -193,9 +193,18 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         println!(
-            "tracked {} frames at {:.0} fps with `{}` ({}); mean residual {:.3e}, max {:.3e}",
+            "tracked {} frames at {} fps with `{}` ({}); mean residual {:.3e}, max {:.3e}",
             summary.frames,
-            summary.fps,
+            // About three significant digits: a slow rig's 0.356 fps is not "0 fps".
+            {
+                let decimals = match summary.fps {
+                    f if f >= 100.0 => 0,
+                    f if f >= 10.0 => 1,
+                    f if f >= 1.0 => 2,
+                    _ => 3,
+                };
+                format!("{:.*}", decimals, summary.fps)
+            },
             a.tracker,
             if file.theta_tracking.is_some() {
                 "tracking rig θ_T"

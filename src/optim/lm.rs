@@ -79,11 +79,18 @@ pub struct LmResult {
     pub grad: Vec<f64>,
 }
 
+fn diag_max(h: &Mat<f64>) -> f64 {
+    (0..h.nrows()).map(|i| h[(i, i)]).fold(0.0f64, f64::max)
+}
+
+/// A point of the iteration: x, ∇f, the Gauss-Newton curvature, f + λ‖x‖₁ and the KKT
+/// residual.
+type Point = (Vec<f64>, Vec<f64>, Mat<f64>, f64, f64);
+
 /// One undamped Newton step from x (Gauss-Newton `h` plus the residual curvature when the
 /// problem knows it), taken when it lowers the KKT residual without raising the objective
-/// beyond round-off: the new point, its model, objective and KKT residual; None otherwise.
+/// beyond round-off: the new point; None otherwise.
 #[allow(clippy::too_many_arguments)]
-#[allow(clippy::type_complexity)]
 fn newton_step(
     p: &mut dyn GaussNewtonProblem,
     x: &[f64],
@@ -95,7 +102,7 @@ fn newton_step(
     u: &[f64],
     obj: f64,
     kkt: f64,
-) -> Result<Option<(Vec<f64>, (f64, Vec<f64>, Mat<f64>), f64, f64)>> {
+) -> Result<Option<Point>> {
     let n = x.len();
     let mut q_mat = h.clone();
     if let Some(rc) = p.residual_curvature(x)? {
@@ -111,7 +118,8 @@ fn newton_step(
     let obj_z = m.0 + lambda * l1(&z);
     let kkt_z = qp::kkt_residual_from_grad(&m.1, lambda, l, u, &z);
     let slack = 1e-12 * obj.abs().max(1e-300) + 2.0 * p.value_roundoff();
-    Ok((obj_z.is_finite() && obj_z <= obj + slack && kkt_z < kkt).then_some((z, m, obj_z, kkt_z)))
+    Ok((obj_z.is_finite() && obj_z <= obj + slack && kkt_z < kkt)
+        .then_some((z, m.1, m.2, obj_z, kkt_z)))
 }
 
 fn l1(x: &[f64]) -> f64 {
@@ -184,16 +192,9 @@ pub fn projected_lm(
         // Undamped Gauss-Newton converging only linearly (a nonzero residual): a Newton step
         // with the residual curvature converges quadratically from here.
         if kkt > tol && mu <= MU_FLOOR && kkt > SLOW * kkt_before {
-            if let Some((z, m, obj_z, kkt_z)) =
-                newton_step(p, &x, &g, &h, dmax, lambda, l, u, obj, kkt)?
-            {
-                x = z;
-                f = m.0;
-                g = m.1;
-                h = m.2;
-                dmax = (0..n).map(|i| h[(i, i)]).fold(0.0f64, f64::max);
-                obj = obj_z;
-                kkt = kkt_z;
+            if let Some(step) = newton_step(p, &x, &g, &h, dmax, lambda, l, u, obj, kkt)? {
+                (x, g, h, obj, kkt) = step;
+                dmax = diag_max(&h);
             }
         }
     }
@@ -201,17 +202,11 @@ pub fn projected_lm(
     let mut polish = 0;
     while kkt > tol && polish < 8 {
         polish += 1;
-        let Some((z, m, obj_z, kkt_z)) = newton_step(p, &x, &g, &h, dmax, lambda, l, u, obj, kkt)?
-        else {
+        let Some(step) = newton_step(p, &x, &g, &h, dmax, lambda, l, u, obj, kkt)? else {
             break;
         };
-        x = z;
-        f = m.0;
-        g = m.1;
-        h = m.2;
-        dmax = (0..n).map(|i| h[(i, i)]).fold(0.0f64, f64::max);
-        obj = obj_z;
-        kkt = kkt_z;
+        (x, g, h, obj, kkt) = step;
+        dmax = diag_max(&h);
     }
     let _ = f;
     Ok(LmResult {
