@@ -112,7 +112,7 @@ pub fn retarget(
     frames: &[Vec<f64>],
     target: &dyn Rig,
     map: Option<&ControlMap>,
-    source_framework: Option<&str>,
+    source_framework: Option<crate::rig::Framework>,
 ) -> Result<(Vec<Vec<f64>>, RetargetReport)> {
     let tf = target.framework();
     if let Some(sf) = source_framework {
@@ -134,7 +134,7 @@ pub fn retarget(
                     Some(tf)
                 };
                 if let Some(o) = other {
-                    if o != fw {
+                    if o.name() != fw.as_str() {
                         return Err(m.err(
                             0,
                             format!("field `{side}_framework`: the map is for {fw} rigs, the {side} rig is a {o} rig; retargeting across frameworks is not supported"),
@@ -262,9 +262,15 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("m.toml:2") && e.contains("nope"), "{e}");
-        let e = retarget(&names, &frames, &rig, None, Some("linear"))
-            .unwrap_err()
-            .to_string();
+        let e = retarget(
+            &names,
+            &frames,
+            &rig,
+            None,
+            Some(crate::rig::Framework::Linear),
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("framework"), "{e}");
     }
 }

@@ -119,16 +119,17 @@ impl CalibrateOptions {
             ..Default::default()
         }
     }
-    /// The Section 4.2 defaults of a framework ("blendshape", "joint", "pca").
-    pub fn for_framework(framework: &str) -> Self {
+    /// The Section 4.2 defaults of a framework.
+    pub fn for_framework(framework: crate::rig::Framework) -> Self {
+        use crate::rig::Framework;
         let mut o = CalibrateOptions::default();
         match framework {
-            "joint" => o.reg_weight = 10.0,
-            "pca" => {
+            Framework::Joint => o.reg_weight = 10.0,
+            Framework::Pca => {
                 o.reg_weight = 5.0;
                 o.data_weight = 100.0;
             }
-            _ => {}
+            Framework::Blendshape | Framework::Linear => {}
         }
         o
     }

@@ -216,7 +216,7 @@ impl CheckpointWriter<'_> {
 
 /// The fine-tuning options of a run: the framework's defaults, then `--config`, `--stages`,
 /// `--dvhat` and `--iterations`.
-fn options(a: &FinetuneArgs, framework: &str) -> anyhow::Result<FinetuneOptions> {
+fn options(a: &FinetuneArgs, framework: crate::rig::Framework) -> anyhow::Result<FinetuneOptions> {
     let mut opts = FinetuneOptions::for_framework(framework);
     if let Some(cfg) = &a.config {
         opts = super::config_over(&opts, cfg)?;

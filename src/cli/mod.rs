@@ -177,7 +177,9 @@ where
 #[cfg(test)]
 mod tests {
     use super::config_over;
+    use crate::calibrate::CalibrateOptions;
     use crate::finetune::FinetuneOptions;
+    use crate::rig::Framework;
 
     fn write(text: &str) -> tempfile::NamedTempFile {
         let f = tempfile::NamedTempFile::new().unwrap();
@@ -188,8 +190,8 @@ mod tests {
     #[test]
     fn a_partial_config_keeps_the_framework_preset() {
         let f = write("[stage1]\ngamma1 = 5000.0\n\n[stage4]\niters = 3\n");
-        let o = config_over(&FinetuneOptions::for_framework("joint"), f.path()).unwrap();
-        let joint = FinetuneOptions::for_framework("joint");
+        let o = config_over(&FinetuneOptions::for_framework(Framework::Joint), f.path()).unwrap();
+        let joint = FinetuneOptions::for_framework(Framework::Joint);
         assert_eq!(o.lr, joint.lr);
         assert_eq!(o.stage1.gamma1, 5000.0);
         assert_eq!(o.stage1.gamma_eps, joint.stage1.gamma_eps);
@@ -200,9 +202,29 @@ mod tests {
     }
 
     #[test]
+    fn a_partial_calibration_config_keeps_the_pca_preset() {
+        let f = write("[prior]\nmagnitude_weight = 1e-4\n");
+        let o = config_over(&CalibrateOptions::for_framework(Framework::Pca), f.path()).unwrap();
+        let pca = CalibrateOptions::for_framework(Framework::Pca);
+        assert_eq!(o.prior.magnitude_weight, 1e-4);
+        assert_eq!(
+            (o.reg_weight, o.data_weight),
+            (pca.reg_weight, pca.data_weight)
+        );
+        assert_eq!(o.prior.magnitude_floor, pca.prior.magnitude_floor);
+        assert_ne!(o.data_weight, CalibrateOptions::default().data_weight);
+        let f = write("lr = 0.5\n");
+        let o = config_over(&FinetuneOptions::for_framework(Framework::Pca), f.path()).unwrap();
+        let pca = FinetuneOptions::for_framework(Framework::Pca);
+        assert_eq!(o.lr, 0.5);
+        assert_eq!(o.stage1.gamma_eps, pca.stage1.gamma_eps);
+        assert_eq!(o.stage4.iters, pca.stage4.iters);
+    }
+
+    #[test]
     fn config_errors_name_the_file_and_line() {
         let f = write("lr = 0.5\n\n[stage1]\ngama1 = 3.0\n");
-        let e = config_over(&FinetuneOptions::for_framework("joint"), f.path())
+        let e = config_over(&FinetuneOptions::for_framework(Framework::Joint), f.path())
             .unwrap_err()
             .to_string();
         assert!(e.contains(&format!("{}:4", f.path().display())), "{e}");

@@ -97,14 +97,14 @@ pub struct FinetuneOptions {
 
 impl Default for FinetuneOptions {
     fn default() -> Self {
-        FinetuneOptions::for_framework("blendshape")
+        FinetuneOptions::for_framework(crate::rig::Framework::Blendshape)
     }
 }
 
 impl FinetuneOptions {
     /// Section 5.5's settings: MetaHuman for joint rigs, the game character for the others.
-    pub fn for_framework(framework: &str) -> Self {
-        let joint = framework == "joint";
+    pub fn for_framework(framework: crate::rig::Framework) -> Self {
+        let joint = framework == crate::rig::Framework::Joint;
         FinetuneOptions {
             lr: if joint { 1e-1 } else { 1e-2 },
             stages: vec![1, 2, 3, 4],

@@ -116,8 +116,8 @@ impl AnyRig {
             _ => None,
         }
     }
-    /// Framework name ("blendshape", "linear").
-    pub fn framework(&self) -> &'static str {
+    /// The rig's framework.
+    pub fn framework(&self) -> crate::rig::Framework {
         self.as_rig().framework()
     }
 }
@@ -520,7 +520,7 @@ impl RigFile {
         let header = Header {
             format: FORMAT_NAME.into(),
             format_version: FORMAT_VERSION,
-            framework: rig.framework().into(),
+            framework: rig.framework().name().into(),
             controls: rig.control_names().to_vec(),
             bounds: rig
                 .bounds()

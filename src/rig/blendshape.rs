@@ -477,8 +477,8 @@ impl Rig for BlendshapeRig {
     fn set_params(&mut self, theta: &[f64]) {
         self.theta.copy_from_slice(theta);
     }
-    fn framework(&self) -> &'static str {
-        "blendshape"
+    fn framework(&self) -> super::Framework {
+        super::Framework::Blendshape
     }
     fn as_any(&self) -> Option<&dyn std::any::Any> {
         Some(self)

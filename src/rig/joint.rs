@@ -918,8 +918,8 @@ impl Rig for JointRig {
     fn set_params(&mut self, theta: &[f64]) {
         self.theta.copy_from_slice(theta);
     }
-    fn framework(&self) -> &'static str {
-        "joint"
+    fn framework(&self) -> super::Framework {
+        super::Framework::Joint
     }
     fn as_any(&self) -> Option<&dyn std::any::Any> {
         Some(self)

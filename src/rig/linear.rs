@@ -91,8 +91,8 @@ impl Rig for LinearRig {
     fn set_params(&mut self, theta: &[f64]) {
         self.theta.copy_from_slice(theta);
     }
-    fn framework(&self) -> &'static str {
-        "linear"
+    fn framework(&self) -> super::Framework {
+        super::Framework::Linear
     }
     fn as_any(&self) -> Option<&dyn std::any::Any> {
         Some(self)

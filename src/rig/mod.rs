@@ -464,6 +464,44 @@ pub enum OutputKind {
     Generic,
 }
 
+/// A rig framework (Section 5): what a rig is, for its defaults and its name in files.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Framework {
+    /// [`LinearRig`]: R = rest + J c.
+    Linear,
+    /// [`BlendshapeRig`] (ARKit / ICT style).
+    Blendshape,
+    /// [`JointRig`] (MetaHuman style).
+    Joint,
+    /// [`PcaRig`] (semantic FLAME).
+    Pca,
+}
+
+impl Framework {
+    /// Its name in reports and rig files ("linear", "blendshape", "joint", "pca").
+    pub fn name(self) -> &'static str {
+        match self {
+            Framework::Linear => "linear",
+            Framework::Blendshape => "blendshape",
+            Framework::Joint => "joint",
+            Framework::Pca => "pca",
+        }
+    }
+}
+
+impl std::fmt::Display for Framework {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl PartialEq<&str> for Framework {
+    fn eq(&self, other: &&str) -> bool {
+        self.name() == *other
+    }
+}
+
 /// The rig interface: R(c; θ) and its derivative products.
 ///
 /// Conventions: `c` has length [`n_controls`](Rig::n_controls), `theta` length
@@ -495,8 +533,9 @@ pub trait Rig: Send + Sync {
     fn params(&self) -> &[f64];
     /// Replaces the rig's own parameters.
     fn set_params(&mut self, theta: &[f64]);
-    /// A short name of the framework ("linear", "blendshape", …), for reports and files.
-    fn framework(&self) -> &'static str;
+    /// The rig's framework: its presets ([`crate::finetune::FinetuneOptions::for_framework`],
+    /// [`crate::calibrate::CalibrateOptions::for_framework`]) and its name in reports and files.
+    fn framework(&self) -> Framework;
     /// True when R is affine in c (so ∂R/∂c does not depend on c).
     fn is_affine_in_c(&self) -> bool {
         false

@@ -1365,8 +1365,8 @@ impl Rig for PcaRig {
     fn set_params(&mut self, theta: &[f64]) {
         self.theta.copy_from_slice(theta);
     }
-    fn framework(&self) -> &'static str {
-        "pca"
+    fn framework(&self) -> super::Framework {
+        super::Framework::Pca
     }
     fn as_any(&self) -> Option<&dyn std::any::Any> {
         Some(self)
