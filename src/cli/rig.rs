@@ -67,7 +67,11 @@ pub struct SynthJointArgs {
     #[arg(long, default_value_t = 2026)]
     pub seed: u64,
     /// What the rig outputs: `vertices` (the skinned mesh; needed by `synth performer`,
-    /// `calibrate`, `track`) or `dofs` (the 9·joints DOFs, as the paper's implementation).
+    /// `calibrate`, `finetune` and `track` on mesh captures; at MetaHuman scale it tracks a
+    /// range of motion at ≈ 1.1 frames/s on 2 cores, the small rig at ≈ 1,000 frames/s) or `dofs`
+    /// (the 9·joints DOFs, as the paper's implementation: tracking ≈ 320 frames/s, one
+    /// stage-1 fine-tuning step ≈ 254 ms at MetaHuman scale; it cannot make mesh captures).
+    /// Measured as docs/frameworks.md says.
     #[arg(long = "output", default_value = "vertices")]
     pub output_kind: String,
     /// Length unit scale: the generator's face is 1.5 units wide; the default 10 makes it a
