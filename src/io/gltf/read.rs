@@ -825,8 +825,9 @@ fn skinning(
     weights: Option<&SkinWeights>,
     notes: &mut Vec<String>,
 ) -> Result<Option<Skinning>> {
-    let root = doc.root.clone();
-    let nodes = nodes_of(&root);
+    // The nodes alone (the accessor reads below borrow the document mutably).
+    let nodes: Vec<Value> = nodes_of(&doc.root).to_vec();
+    let nodes = nodes.as_slice();
     let Some(si) = doc.usize_of(&nodes[ni], "skin", &format!("nodes[{ni}]"))? else {
         return Ok(None);
     };
@@ -898,7 +899,7 @@ fn skinning(
         .find_map(|(v, w)| w.iter().find(|(k, _)| *k >= joints.len()).map(|p| (v, p)))
     {
         return Err(doc.cx.err(format!(
-            "vertex {v}: joint {k} of JOINTS_n is not in {f}.joints ({} joints)",
+            "vertex {v}: joint {k} of its JOINTS_n is not in {f}.joints ({} joints)",
             joints.len()
         )));
     }
@@ -929,7 +930,7 @@ fn skinning(
             let total: f64 = w.iter().map(|p| p.1).sum();
             if total <= 0.0 {
                 return Err(doc.cx.err(format!(
-                    "vertex {v}: its skin weights sum to {total}; expected a positive sum"
+                    "{f}: vertex {v}: its WEIGHTS_n sum to {total}; expected a positive sum"
                 )));
             }
             let mut m = [[0.0; 4]; 4];
@@ -1217,9 +1218,10 @@ fn read_skin_weights(
         };
         let (j, jn, jc) = doc.accessor(ja as usize, &format!("{what}.attributes.{jk}"))?;
         let (w, wn, _) = doc.accessor(wa as usize, &format!("{what}.attributes.{wk}"))?;
-        if jn != 4 || wn != 4 || j.len() != 4 * count || w.len() != 4 * count || !jc.is_integer() {
+        let unsigned = matches!(jc, Component::U8 | Component::U16);
+        if jn != 4 || wn != 4 || j.len() != 4 * count || w.len() != 4 * count || !unsigned {
             return Err(doc.cx.err(format!(
-                "{what}.attributes.{jk}/{wk}: expected {count} VEC4 each (joints as unsigned integers)"
+                "{what}.attributes.{jk}/{wk}: expected {count} VEC4 each (joints as unsigned 8- or 16-bit integers)"
             )));
         }
         for v in 0..count {
