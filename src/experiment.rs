@@ -524,6 +524,8 @@ pub struct SweepOptions {
     pub mask_mistakes: bool,
     /// Calibrate with the captured neutral smoothed (`calibrate --smooth-neutral`).
     pub smooth_neutral: bool,
+    /// Calibrate with the neutral capture alone as the neutral (`calibrate --no-pool-neutral`).
+    pub no_pool_neutral: bool,
 }
 
 /// One cell of a sweep.
@@ -562,6 +564,7 @@ pub fn sweep(
                 calibrate.augment = o.augment;
                 calibrate.mask_mistakes = o.mask_mistakes;
                 calibrate.prior.neutral = o.smooth_neutral;
+                calibrate.pool_neutral = !o.no_pool_neutral;
                 let to = TrialOptions {
                     seed,
                     noise: level * size / REFERENCE_FACE_CM,

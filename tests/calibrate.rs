@@ -247,3 +247,47 @@ fn mask_mistakes_drops_the_mistaken_regions() {
         }
     }
 }
+
+#[test]
+fn the_neutral_pooled_from_every_capture_is_closer_to_the_performers() {
+    // Mistakes included: the agreement test keeps the points they move out of the pool.
+    let c = case(3);
+    let n = c.rig.n_controls();
+    let fixed = facecal::calibrate::static_points(&c.set, c.rig.n_points());
+    let error_of_rest = |pool: bool| {
+        let mut rig = c.rig.clone();
+        let opts = CalibrateOptions {
+            pool_neutral: pool,
+            ..Default::default()
+        };
+        let rep = calibrate(&mut rig, &c.set, &c.captures, &opts).unwrap();
+        let rest = rig.rest(rig.params());
+        let truth = facecal::calibrate::align_capture(
+            &c.performer.geometry(&c.rig, &vec![0.0; n]),
+            &rest,
+            fixed.clone(),
+        )
+        .0;
+        let rms = (facecal::linalg::norm2(&facecal::linalg::sub(&rest, &truth))
+            / rest.len() as f64)
+            .sqrt();
+        (rms, rep)
+    };
+    let (alone, rep_alone) = error_of_rest(false);
+    let (pooled, rep) = error_of_rest(true);
+    let p = rep.neutral_pool.as_ref().expect("pooled");
+    eprintln!(
+        "neutral error per coordinate: capture alone {alone:.5}, pooled {pooled:.5} ({:.1} captures per point, σ {:.5} → {:.5}, {} samples kept out)",
+        p.mean_captures, c.opts.noise, p.sigma, p.rejected
+    );
+    assert!(rep_alone.neutral_pool.is_none());
+    assert!((alone / c.opts.noise - 1.0).abs() < 0.15, "{alone}");
+    assert!(pooled < 0.5 * alone, "pooled {pooled} vs {alone}");
+    // What the report claims is what the rest shows (within 25 %).
+    assert!(
+        (pooled / p.sigma - 1.0).abs() < 0.25,
+        "{pooled} vs {}",
+        p.sigma
+    );
+    assert!(p.rejected > 0, "the mistakes' points are kept out");
+}

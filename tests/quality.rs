@@ -128,3 +128,31 @@ fn semantic_pca_calibration_beats_the_fitted_rig_and_keeps_controls_apart() {
         );
     }
 }
+
+#[test]
+fn joint_rig_calibration_beats_the_fitted_rig() {
+    // The small joint rig (150 vertices) gains from calibration at this noise only because
+    // the neutral is pooled from every capture: the neutral capture alone carries as much
+    // noise as each expression, and on so few vertices the prior cannot remove it.
+    let r = builtin_rig("joint", std::path::Path::new("")).unwrap();
+    for seed in SEEDS {
+        let t = trial(&r, seed, false, false);
+        let mae = |rig: &str| t.mean(rig, |s| s.control_mae).unwrap();
+        let pool = t
+            .calibration
+            .neutral_pool
+            .as_ref()
+            .expect("a pooled neutral");
+        eprintln!(
+            "joint seed {seed}: fitted {:.5}, calibrated {:.5}, true {:.5}; neutral pooled from {:.1} captures, σ {:.4} → {:.4}",
+            mae("fitted"),
+            mae("calibrated"),
+            mae("true"),
+            pool.mean_captures,
+            t.noise,
+            pool.sigma
+        );
+        assert!(mae("calibrated") < mae("fitted"), "joint seed {seed}");
+        assert!(pool.mean_captures > 5.0 && pool.sigma < 0.5 * t.noise);
+    }
+}

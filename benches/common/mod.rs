@@ -37,3 +37,13 @@ pub fn finetune_steps(
     finetune_with(rig, theta, tracker, set, caps, &o, &ctl).expect("finetune");
     end.get().expect("k steps") - start.get().expect("step 0")
 }
+
+/// The process's peak resident memory so far in MB (Linux `VmHWM`; None elsewhere), printed by
+/// the benches next to their timings (criterion measures time only).
+#[allow(dead_code)]
+pub fn peak_memory_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}

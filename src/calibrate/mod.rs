@@ -12,9 +12,11 @@
 //!    it ([`Rig::fit_masked_exact`], blendshapes), else by L-BFGS (Section 4.2: 4 iterations,
 //!    tolerance_grad 1e-7).
 
+pub mod neutral;
 pub mod noise;
 pub mod smooth;
 
+pub use neutral::PooledNeutral;
 pub use noise::NoiseEstimate;
 pub use smooth::{PriorOptions, PriorWeight, SmoothReport};
 
@@ -43,6 +45,9 @@ pub struct CalibrateOptions {
     pub align: bool,
     /// Replace the rig's rest output by the aligned neutral capture (default true).
     pub replace_neutral: bool,
+    /// Average into that neutral, point by point, every capture that does not move the point
+    /// (default true; [`neutral`]): the neutral's noise drops by √(captures pooled).
+    pub pool_neutral: bool,
     /// Use the expressions' masks (default true; false = the naive fit on every point).
     pub use_masks: bool,
     /// Eq. 32 augmentation (default false).
@@ -70,6 +75,7 @@ impl Default for CalibrateOptions {
             reg_mean: true,
             align: true,
             replace_neutral: true,
+            pool_neutral: true,
             use_masks: true,
             augment: false,
             mask_mistakes: false,
@@ -193,6 +199,8 @@ pub struct CalibrationReport {
     pub shapes_prior: Option<SmoothReport>,
     /// The prior's solve of the neutral (None: the aligned capture as it is).
     pub neutral_prior: Option<SmoothReport>,
+    /// The neutral pooled from every capture (None: the neutral capture alone).
+    pub neutral_pool: Option<PooledNeutral>,
 }
 
 /// Rigid transform y ≈ R x + t of 3-D points (Kabsch).
@@ -304,7 +312,8 @@ pub fn align_capture(
     (aligned, al)
 }
 
-/// Calibrates `rig` in place to the captures (one per expression of `set`, same order).
+/// Calibrates `rig` in place to the captures (one per expression of `set`, same order):
+/// alignment, the capture noise, the neutral, the mistakes (Eq. 32), then Eq. 33.
 pub fn calibrate(
     rig: &mut dyn Rig,
     set: &ResolvedSet,
@@ -312,6 +321,160 @@ pub fn calibrate(
     opts: &CalibrateOptions,
 ) -> Result<CalibrationReport> {
     opts.validate()?;
+    check_captures(&*rig, set, captures)?;
+    let t_start = std::time::Instant::now();
+    let ne = set.expressions.len();
+    let dim = (rig.n_outputs() / rig.n_points()).max(1);
+    let vertices = rig.output_kind() == OutputKind::Vertices && dim == 3;
+    let np = rig.n_points();
+    let theta0 = rig.params().to_vec();
+    let rest0 = rig.rest(&theta0);
+
+    // 1. Alignment; the capture noise, from the points that should not move.
+    let (aligned, alignments, neutral_idx) =
+        align_captures(set, captures, &rest0, opts.align && vertices);
+    tracing::info!("calibration: estimating the capture noise");
+    let noise = vertices.then(|| capture_noise(set, &aligned, np)).flatten();
+    let sigma = opts
+        .noise
+        .or(noise.as_ref().map(|n| n.sigma))
+        .unwrap_or(0.0);
+    let prior_on = opts.prior.weight != PriorWeight::Fixed(0.0);
+    // The mesh graph of the smoothness term (none without faces: the prior keeps only its
+    // magnitude term there).
+    let neighbours: Vec<Vec<u32>> = match (vertices, rig.topology()) {
+        (true, Some(t)) => t.neighbours(np),
+        _ => vec![Vec::new(); np],
+    };
+    let neutral = match (opts.replace_neutral, neutral_idx) {
+        (true, Some(k)) => {
+            let ctx = NeutralContext {
+                set,
+                aligned: &aligned,
+                theta0: &theta0,
+                rest0: &rest0,
+                neighbours: &neighbours,
+                smooth: prior_on && opts.prior.neutral && vertices,
+                pool: opts.pool_neutral && vertices,
+            };
+            replace_neutral(rig, &ctx, k, sigma, opts)
+        }
+        _ => NeutralOutcome::unchanged(sigma),
+    };
+
+    // 2. Mistakes: Eq. 32.
+    let (controls, masks, spurious) = find_mistakes(&*rig, set, &aligned, sigma, opts)?;
+    let allowed = allowed_points(&*rig, set, &masks);
+    rig.widen_for_fit(&allowed)?;
+    // Errors before.
+    let theta_start = rig.params().to_vec();
+    let asked: Vec<&[f64]> = set
+        .expressions
+        .iter()
+        .map(|e| e.controls.as_slice())
+        .collect();
+    let before = fit_errors(&*rig, &asked, &theta_start, &aligned, &masks);
+
+    // 3. Eq. 33 over the parameters of the asked-for controls.
+    tracing::info!("calibration: fitting the shapes (Eq. 33)");
+    let (free, reg) = free_parameters(&*rig, set, opts);
+    let weights: Vec<f64> = set
+        .expressions
+        .iter()
+        .map(|e| e.weight * opts.data_weight)
+        .collect();
+    let fit = MaskedFit {
+        controls: &controls,
+        targets: &aligned,
+        masks: &masks,
+        weights: &weights,
+        theta0: &theta_start,
+        free: &free,
+        reg,
+    };
+    // The residuals' noise: the capture's, plus the neutral's where it was replaced.
+    let residual_noise = if neutral.replaced {
+        (sigma * sigma + neutral.variance).sqrt()
+    } else {
+        sigma
+    };
+    tracing::debug!(
+        "calibration: setup {:.2} s",
+        t_start.elapsed().as_secs_f64()
+    );
+    let prior = (neighbours.as_slice(), residual_noise, prior_on);
+    let (theta, method, shapes_prior) = fit_shapes(&*rig, &fit, dim, vertices, prior, opts)?;
+    rig.set_params(&theta);
+    let used: Vec<&[f64]> = controls.iter().map(|c| c.as_slice()).collect();
+    let after = fit_errors(&*rig, &used, &theta, &aligned, &masks);
+    let expressions = (0..ne)
+        .map(|k| ExpressionReport {
+            name: set.expressions[k].name.clone(),
+            masked_before: before[k].0,
+            masked_after: after[k].0,
+            whole_before: before[k].1,
+            whole_after: after[k].1,
+            alignment: alignments[k].clone(),
+            spurious: spurious[k].clone(),
+            mask_points: masks[k].as_ref().map_or(np, |m| m.len()),
+        })
+        .collect();
+    Ok(CalibrationReport {
+        expressions,
+        method: method.into(),
+        free_parameters: free.len(),
+        neutral_replaced: neutral.replaced,
+        options: opts.clone(),
+        noise,
+        noise_used: sigma,
+        shapes_prior,
+        neutral_prior: neutral.prior,
+        neutral_pool: neutral.pool,
+    })
+}
+
+/// RMS per-point error of the rig at `theta` and `controls[k]` against each aligned capture:
+/// (inside the mask, over every point).
+fn fit_errors(
+    rig: &dyn Rig,
+    controls: &[&[f64]],
+    theta: &[f64],
+    aligned: &[Vec<f64>],
+    masks: &[Option<Vec<u32>>],
+) -> Vec<(f64, f64)> {
+    let dim = (rig.n_outputs() / rig.n_points()).max(1);
+    (0..controls.len())
+        .map(|k| {
+            let r = rig.eval(controls[k], theta);
+            (
+                rms(&r, &aligned[k], masks[k].as_deref(), dim),
+                rms(&r, &aligned[k], None, dim),
+            )
+        })
+        .collect()
+}
+
+/// The parameters Eq. 33 frees (those of every asked-for control) and the regulariser's
+/// weight over them (a mean with `reg_mean`).
+fn free_parameters(
+    rig: &dyn Rig,
+    set: &ResolvedSet,
+    opts: &CalibrateOptions,
+) -> (ParamSubset, f64) {
+    let mut free = ParamSubset::default();
+    for e in &set.expressions {
+        free = free.union(&rig.active_param_blocks(&e.controls));
+    }
+    let reg = if opts.reg_mean {
+        opts.reg_weight / free.len().max(1) as f64
+    } else {
+        opts.reg_weight
+    };
+    (free, reg)
+}
+
+/// The captures: one per expression, each of the rig's size and finite.
+fn check_captures(rig: &dyn Rig, set: &ResolvedSet, captures: &[Vec<f64>]) -> Result<()> {
     let ne = set.expressions.len();
     if captures.len() != ne {
         return Err(Error::shape(
@@ -320,7 +483,6 @@ pub fn calibrate(
             captures.len(),
         ));
     }
-    let t_start = std::time::Instant::now();
     let m = rig.n_outputs();
     for (e, c) in set.expressions.iter().zip(captures) {
         if c.len() != m {
@@ -338,13 +500,20 @@ pub fn calibrate(
             )));
         }
     }
-    let dim = (m / rig.n_points()).max(1);
-    let vertices = rig.output_kind() == OutputKind::Vertices && dim == 3;
-    let np = rig.n_points();
-    let theta0 = rig.params().to_vec();
-    let rest0 = rig.rest(&theta0);
+    Ok(())
+}
 
-    // 1. Alignment: the neutral to the rig, every other capture to the aligned neutral.
+/// Step 1, alignment: the neutral to the rig's rest `rest0`, every other capture to the
+/// aligned neutral (the captures as they are when `align` is false). Returns the aligned
+/// captures, their alignments and the neutral expression's index.
+fn align_captures(
+    set: &ResolvedSet,
+    captures: &[Vec<f64>],
+    rest0: &[f64],
+    align: bool,
+) -> (Vec<Vec<f64>>, Vec<Option<Alignment>>, Option<usize>) {
+    let ne = set.expressions.len();
+    let np = rest0.len() / 3;
     tracing::info!("calibration: aligning {ne} captures");
     let neutral_idx = set
         .expressions
@@ -362,15 +531,15 @@ pub fn calibrate(
             (0..np).filter(|&p| !inside[p]).collect()
         })
     };
-    if opts.align && vertices {
+    if align {
         let reference_neutral = match neutral_idx {
             Some(k) => {
-                let (a, al) = align_capture(&captures[k], &rest0, fixed.clone());
+                let (a, al) = align_capture(&captures[k], rest0, fixed.clone());
                 aligned[k] = a.clone();
                 alignments[k] = Some(al);
                 a
             }
-            None => rest0.clone(),
+            None => rest0.to_vec(),
         };
         for k in 0..ne {
             if Some(k) == neutral_idx {
@@ -382,45 +551,102 @@ pub fn calibrate(
             alignments[k] = Some(al);
         }
     }
-    // The capture noise, from the points that should not move.
-    tracing::info!("calibration: estimating the capture noise");
-    let noise = if vertices {
-        capture_noise(set, &aligned, np)
-    } else {
-        None
-    };
-    let sigma = opts
-        .noise
-        .or(noise.as_ref().map(|n| n.sigma))
-        .unwrap_or(0.0);
-    let prior_on = opts.prior.weight != PriorWeight::Fixed(0.0);
-    // The mesh graph of the smoothness term (none without faces: the prior keeps only its
-    // magnitude term there).
-    let neighbours: Vec<Vec<u32>> = match (vertices, rig.topology()) {
-        (true, Some(t)) => t.neighbours(np),
-        _ => vec![Vec::new(); np],
-    };
-    let mut neutral_replaced = false;
-    let mut neutral_prior = None;
-    let mut neutral_var = sigma * sigma;
-    if opts.replace_neutral {
-        if let Some(k) = neutral_idx {
-            let neutral = if prior_on && opts.prior.neutral && vertices && sigma > 0.0 {
-                tracing::info!("calibration: denoising the captured neutral");
-                let (n, rep) = smooth_neutral(&rest0, &aligned[k], &neighbours, sigma, opts);
-                neutral_var = sigma * sigma * rep.dof / rep.observations.max(1) as f64;
-                neutral_prior = Some(rep);
-                n
-            } else {
-                aligned[k].clone()
-            };
-            if rig.set_rest(&neutral).is_ok() {
-                neutral_replaced = true;
-            }
+    (aligned, alignments, neutral_idx)
+}
+
+/// What the neutral step needs besides the rig.
+struct NeutralContext<'a> {
+    set: &'a ResolvedSet,
+    aligned: &'a [Vec<f64>],
+    theta0: &'a [f64],
+    rest0: &'a [f64],
+    neighbours: &'a [Vec<u32>],
+    /// Smooth the neutral with the prior (`prior.neutral`).
+    smooth: bool,
+    /// Pool it from every capture ([`neutral`]).
+    pool: bool,
+}
+
+/// The neutral step's outcome.
+struct NeutralOutcome {
+    replaced: bool,
+    /// Per-coordinate variance of the rig's new neutral.
+    variance: f64,
+    prior: Option<SmoothReport>,
+    pool: Option<PooledNeutral>,
+}
+
+impl NeutralOutcome {
+    fn unchanged(sigma: f64) -> Self {
+        NeutralOutcome {
+            replaced: false,
+            variance: sigma * sigma,
+            prior: None,
+            pool: None,
         }
     }
+}
 
-    // 2. Mistakes: Eq. 32.
+/// The rig's rest becomes the aligned neutral capture `k`, pooled from every capture that
+/// does not move a point ([`neutral::pool`]) and, when asked, smoothed by the prior.
+fn replace_neutral(
+    rig: &mut dyn Rig,
+    ctx: &NeutralContext,
+    k: usize,
+    sigma: f64,
+    opts: &CalibrateOptions,
+) -> NeutralOutcome {
+    let mut out = NeutralOutcome::unchanged(sigma);
+    let mut base = ctx.aligned[k].clone();
+    let mut sigma_n = sigma;
+    if ctx.pool && sigma > 0.0 {
+        tracing::info!("calibration: pooling the neutral from every capture");
+        let rig_ref: &dyn Rig = &*rig;
+        let displacement: Vec<Vec<f64>> = {
+            use rayon::prelude::*;
+            ctx.set
+                .expressions
+                .par_iter()
+                .map(|e| linalg::sub(&rig_ref.eval(&e.controls, ctx.theta0), ctx.rest0))
+                .collect()
+        };
+        if let Some(p) = neutral::pool(ctx.aligned, k, &displacement, sigma) {
+            base = p.neutral.clone();
+            sigma_n = p.sigma;
+            out.pool = Some(p);
+        }
+    }
+    out.variance = sigma_n * sigma_n;
+    let neutral = if ctx.smooth && sigma_n > 0.0 {
+        tracing::info!("calibration: denoising the captured neutral");
+        let (n, rep) = smooth_neutral(ctx.rest0, &base, ctx.neighbours, sigma_n, opts);
+        out.variance = sigma_n * sigma_n * rep.dof / rep.observations.max(1) as f64;
+        out.prior = Some(rep);
+        n
+    } else {
+        base
+    };
+    out.replaced = rig.set_rest(&neutral).is_ok();
+    out
+}
+
+/// Step 2, Eq. 32: the controls each capture is fitted with (c, or c⁺ with `augment`), its
+/// mask (the expression's, less the spurious controls' regions with `mask_mistakes`) and the
+/// spurious controls found.
+type Mistakes = (
+    Vec<Vec<f64>>,
+    Vec<Option<Vec<u32>>>,
+    Vec<Vec<(String, f64)>>,
+);
+fn find_mistakes(
+    rig: &dyn Rig,
+    set: &ResolvedSet,
+    aligned: &[Vec<f64>],
+    sigma: f64,
+    opts: &CalibrateOptions,
+) -> Result<Mistakes> {
+    let ne = set.expressions.len();
+    let np = rig.n_points();
     tracing::info!("calibration: checking the captures for mistakes (Eq. 32)");
     let mut controls: Vec<Vec<f64>> = set.expressions.iter().map(|e| e.controls.clone()).collect();
     let mut masks: Vec<Option<Vec<u32>>> = set
@@ -437,7 +663,7 @@ pub fn calibrate(
             ..Default::default()
         });
         let theta_now = rig.params().to_vec();
-        let prep = tracker.prepare(&*rig, &theta_now)?;
+        let prep = tracker.prepare(rig, &theta_now)?;
         let reqs: Vec<TrackRequest> = aligned.iter().map(|v| TrackRequest::new(v)).collect();
         let tracked: Vec<Vec<f64>> = prep
             .track_many(&reqs)?
@@ -446,7 +672,7 @@ pub fn calibrate(
             .collect();
         drop(prep);
         let aug = augment_controls(
-            &*rig,
+            rig,
             &theta_now,
             set,
             &tracked,
@@ -486,10 +712,20 @@ pub fn calibrate(
         }
     }
 
-    // Let each asked-for control reach the masked points of its expressions, inside its own
-    // region (a smile may not learn jaw motion from a phoneme that also opens the jaw).
+    Ok((controls, masks, spurious))
+}
+
+/// Let each asked-for control reach the masked points of its expressions, inside its own
+/// region (a smile may not learn jaw motion from a phoneme that also opens the jaw).
+fn allowed_points(
+    rig: &dyn Rig,
+    set: &ResolvedSet,
+    masks: &[Option<Vec<u32>>],
+) -> Vec<Option<Vec<u32>>> {
+    let ne = set.expressions.len();
+    let np = rig.n_points();
     let n = rig.n_controls();
-    let allowed: Vec<Option<Vec<u32>>> = (0..n)
+    (0..n)
         .map(|j| {
             let users: Vec<usize> = (0..ne)
                 .filter(|&k| set.expressions[k].controls[j] != 0.0)
@@ -502,7 +738,7 @@ pub fn calibrate(
             }
             let mut e = vec![0.0; n];
             e[j] = 1.0;
-            let region = set.regions.of_controls(&*rig, &e);
+            let region = set.regions.of_controls(rig, &e);
             let mut in_region = vec![false; np];
             region.iter().for_each(|&p| in_region[p as usize] = true);
             let mut pts: Vec<u32> = users
@@ -514,60 +750,27 @@ pub fn calibrate(
             pts.dedup();
             Some(pts)
         })
-        .collect();
-    rig.widen_for_fit(&allowed)?;
-    // Errors before.
-    let theta_start = rig.params().to_vec();
-    let before: Vec<(f64, f64)> = (0..ne)
-        .map(|k| {
-            let r = rig.eval(&set.expressions[k].controls, &theta_start);
-            (
-                rms(&r, &aligned[k], masks[k].as_deref(), dim),
-                rms(&r, &aligned[k], None, dim),
-            )
-        })
-        .collect();
+        .collect()
+}
 
-    // 3. Eq. 33 over the parameters of the asked-for controls.
-    tracing::info!("calibration: fitting the shapes (Eq. 33)");
-    let mut free = ParamSubset::default();
-    for e in &set.expressions {
-        free = free.union(&rig.active_param_blocks(&e.controls));
-    }
-    let reg = if opts.reg_mean {
-        opts.reg_weight / free.len().max(1) as f64
-    } else {
-        opts.reg_weight
-    };
-    let weights: Vec<f64> = set
-        .expressions
-        .iter()
-        .map(|e| e.weight * opts.data_weight)
-        .collect();
-    let fit = MaskedFit {
-        controls: &controls,
-        targets: &aligned,
-        masks: &masks,
-        weights: &weights,
-        theta0: &theta_start,
-        free: &free,
-        reg,
-    };
-    // The residuals' noise: the capture's, plus the neutral's where it was replaced.
-    let residual_noise = if neutral_replaced {
-        (sigma * sigma + neutral_var).sqrt()
-    } else {
-        sigma
-    };
-    tracing::debug!(
-        "calibration: setup {:.2} s",
-        t_start.elapsed().as_secs_f64()
-    );
-    let (theta, method, shapes_prior) = match rig.linear_fit(&fit) {
+/// Step 3, Eq. 33: the exact solve with the prior where the rig has one, else the prior's
+/// targets fitted by L-BFGS (rigs not linear in θ, with vertices), else L-BFGS on the
+/// captures. `prior` is (the mesh graph, the residuals' noise, whether the prior is on).
+fn fit_shapes(
+    rig: &dyn Rig,
+    fit: &MaskedFit,
+    dim: usize,
+    vertices: bool,
+    prior: (&[Vec<u32>], f64, bool),
+    opts: &CalibrateOptions,
+) -> Result<(Vec<f64>, &'static str, Option<SmoothReport>)> {
+    let (neighbours, residual_noise, prior_on) = prior;
+    let t_start = std::time::Instant::now();
+    Ok(match rig.linear_fit(fit) {
         Some(lf) => {
             let lf = lf?;
             tracing::debug!(
-                "calibration: linear fit {:.2} s",
+                "calibration: linear system {:.2} s",
                 t_start.elapsed().as_secs_f64()
             );
             let prior = if prior_on {
@@ -578,8 +781,8 @@ pub fn calibrate(
                     ..opts.prior
                 }
             };
-            let (updates, rep) = smooth::solve(&lf, &neighbours, residual_noise, &prior, reg);
-            let mut theta = theta_start.clone();
+            let (updates, rep) = smooth::solve(&lf, neighbours, residual_noise, &prior, fit.reg);
+            let mut theta = fit.theta0.to_vec();
             for (i, d) in updates {
                 theta[i] += d;
             }
@@ -595,44 +798,17 @@ pub fn calibrate(
             // The prior on the rig's linearisation, then the framework's own fit to the
             // denoised targets it gives.
             let (pc, pt, pm, pw, rep) =
-                prior_targets(&*rig, &fit, &neighbours, residual_noise, &opts.prior);
+                prior_targets(rig, fit, neighbours, residual_noise, &opts.prior);
             let fit2 = MaskedFit {
                 controls: &pc,
                 targets: &pt,
                 masks: &pm,
                 weights: &pw,
-                ..fit
+                ..*fit
             };
-            (lbfgs_fit(&*rig, &fit2, dim, opts)?, "lbfgs", Some(rep))
+            (lbfgs_fit(rig, &fit2, dim, opts)?, "lbfgs", Some(rep))
         }
-        None => (lbfgs_fit(&*rig, &fit, dim, opts)?, "lbfgs", None),
-    };
-    rig.set_params(&theta);
-    let expressions = (0..ne)
-        .map(|k| {
-            let r = rig.eval(&controls[k], &theta);
-            ExpressionReport {
-                name: set.expressions[k].name.clone(),
-                masked_before: before[k].0,
-                masked_after: rms(&r, &aligned[k], masks[k].as_deref(), dim),
-                whole_before: before[k].1,
-                whole_after: rms(&r, &aligned[k], None, dim),
-                alignment: alignments[k].clone(),
-                spurious: spurious[k].clone(),
-                mask_points: masks[k].as_ref().map_or(np, |m| m.len()),
-            }
-        })
-        .collect();
-    Ok(CalibrationReport {
-        expressions,
-        method: method.into(),
-        free_parameters: free.len(),
-        neutral_replaced,
-        options: opts.clone(),
-        noise,
-        noise_used: sigma,
-        shapes_prior,
-        neutral_prior,
+        None => (lbfgs_fit(rig, fit, dim, opts)?, "lbfgs", None),
     })
 }
 

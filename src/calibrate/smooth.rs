@@ -165,6 +165,70 @@ struct System<'a> {
     chunks: Vec<(usize, usize)>,
 }
 
+/// slot_of[u][v]: the slot of vertex v in column u (u32::MAX: not in the support). Entries
+/// where the template barely moves (m < MIN_MAGNITUDE) and no expression that activates the
+/// column sees the vertex have nothing to learn from: their correction stays 0 (the
+/// correction decays there anyway, see `magnitude_weight`).
+fn column_slots(fit: &LinearFit) -> Vec<Vec<u32>> {
+    let nv = fit.n_vertices;
+    fit.columns
+        .iter()
+        .enumerate()
+        .map(|(u, c)| {
+            let mut seen = vec![false; nv];
+            for x in fit.expressions.iter().filter(|x| x.weight != 0.0) {
+                if x.activation[u] != 0.0 {
+                    seen.iter_mut().zip(&x.mask).for_each(|(s, m)| *s |= *m);
+                }
+            }
+            let mut m = vec![u32::MAX; nv];
+            for (t, &v) in c.support.iter().enumerate() {
+                let v = v as usize;
+                if v < nv && (seen[v] || c.magnitude[t] >= MIN_MAGNITUDE) {
+                    m[v] = t as u32;
+                }
+            }
+            m
+        })
+        .collect()
+}
+
+/// The per-vertex blocks of the normal equations' data term, Σ_k w_k a_k a_kᵀ over the
+/// expressions whose mask holds the vertex (row-major, at each block's offset).
+fn normal_blocks(
+    fit: &LinearFit,
+    col: &[u32],
+    blocks: &[(usize, usize, usize)],
+    vblk: &[usize],
+) -> Vec<f64> {
+    let nv = fit.n_vertices;
+    (0..nv)
+        .into_par_iter()
+        .flat_map_iter(|v| {
+            let mut n = Vec::new();
+            for &(e0, nc, _) in &blocks[vblk[v]..vblk[v + 1]] {
+                let mut blk = vec![0.0; nc * nc];
+                for x in &fit.expressions {
+                    if x.weight == 0.0 || !x.mask[v] {
+                        continue;
+                    }
+                    for a in 0..nc {
+                        let xa = x.activation[col[e0 + a] as usize];
+                        if xa == 0.0 {
+                            continue;
+                        }
+                        for b in 0..nc {
+                            blk[a * nc + b] += x.weight * xa * x.activation[col[e0 + b] as usize];
+                        }
+                    }
+                }
+                n.extend(blk);
+            }
+            n
+        })
+        .collect()
+}
+
 impl<'a> System<'a> {
     fn new(
         fit: &'a LinearFit,
@@ -173,31 +237,7 @@ impl<'a> System<'a> {
         ridge: f64,
     ) -> System<'a> {
         let nv = fit.n_vertices;
-        // slot_of[u][v]: slot of vertex v in column u (u32::MAX: not in the support).
-        // Entries where the template barely moves (m < MIN_MAGNITUDE) and no expression that
-        // activates the column sees the vertex have nothing to learn from: their correction
-        // stays 0 (the correction decays there anyway, see `magnitude_weight`).
-        let slot_of: Vec<Vec<u32>> = fit
-            .columns
-            .iter()
-            .enumerate()
-            .map(|(u, c)| {
-                let mut seen = vec![false; nv];
-                for x in fit.expressions.iter().filter(|x| x.weight != 0.0) {
-                    if x.activation[u] != 0.0 {
-                        seen.iter_mut().zip(&x.mask).for_each(|(s, m)| *s |= *m);
-                    }
-                }
-                let mut m = vec![u32::MAX; nv];
-                for (t, &v) in c.support.iter().enumerate() {
-                    let v = v as usize;
-                    if v < nv && (seen[v] || c.magnitude[t] >= MIN_MAGNITUDE) {
-                        m[v] = t as u32;
-                    }
-                }
-                m
-            })
-            .collect();
+        let slot_of = column_slots(fit);
         // Groups of columns activated together by some expression.
         let nu = fit.columns.len();
         let mut group = vec![0usize; nu];
@@ -260,32 +300,7 @@ impl<'a> System<'a> {
                 diag.push(neighbours[v].len() as f64 + eta);
             }
         }
-        let normal: Vec<f64> = (0..nv)
-            .into_par_iter()
-            .flat_map_iter(|v| {
-                let mut n = Vec::new();
-                for &(e0, nc, _) in &blocks[vblk[v]..vblk[v + 1]] {
-                    let mut blk = vec![0.0; nc * nc];
-                    for x in &fit.expressions {
-                        if x.weight == 0.0 || !x.mask[v] {
-                            continue;
-                        }
-                        for a in 0..nc {
-                            let xa = x.activation[col[e0 + a] as usize];
-                            if xa == 0.0 {
-                                continue;
-                            }
-                            for b in 0..nc {
-                                blk[a * nc + b] +=
-                                    x.weight * xa * x.activation[col[e0 + b] as usize];
-                            }
-                        }
-                    }
-                    n.extend(blk);
-                }
-                n
-            })
-            .collect();
+        let normal = normal_blocks(fit, &col, &blocks, &vblk);
         let ws: Vec<f64> = fit
             .expressions
             .iter()
@@ -778,44 +793,8 @@ fn solve_group(
     if ne == 0 {
         return (Vec::new(), report);
     }
-    // Observations: masked points an unknown column reaches.
-    let reach: Vec<Vec<bool>> = fit
-        .expressions
-        .iter()
-        .map(|x| {
-            (0..nv)
-                .map(|v| {
-                    x.weight > 0.0
-                        && x.mask[v]
-                        && (sys.vstart[v]..sys.vstart[v + 1])
-                            .any(|e| x.activation[sys.col[e] as usize] != 0.0)
-                })
-                .collect()
-        })
-        .collect();
+    let (reach, probes, trace_w) = observations(fit, &sys);
     report.observations = 3 * reach.iter().flatten().filter(|b| **b).count();
-    let trace_w: f64 = fit
-        .expressions
-        .iter()
-        .zip(&reach)
-        .map(|(x, r)| 3.0 * x.weight * r.iter().filter(|b| **b).count() as f64)
-        .sum();
-    // One Rademacher probe z on the observations' x coordinates: the three coordinates share
-    // one matrix, so tr(W S) of all three is three times that of one.
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5e1f);
-    let probes: Vec<Vec<f64>> = reach
-        .iter()
-        .map(|r| {
-            let mut z = vec![0.0; 3 * nv];
-            for v in 0..nv {
-                let s: bool = rng.gen();
-                if r[v] {
-                    z[3 * v] = if s { 1.0 } else { -1.0 };
-                }
-            }
-            z
-        })
-        .collect();
     let data: Vec<&[f64]> = fit
         .expressions
         .iter()
@@ -869,98 +848,7 @@ fn solve_group(
             });
             l
         }
-        PriorWeight::Auto => {
-            // The residual noise SURE works with: the captures' noise, or, when larger, what
-            // the nearly unregularised fit leaves unexplained per remaining degree of freedom
-            // (s² = RSS/(tr W − dof), the regression estimate of σ²): no rig of the framework
-            // reproduces a performer exactly (response curves, correctives, mistakes), and
-            // that mismatch is fitted as if it were noise.
-            let (lo_l, hi_l) = (LAMBDA_GRID.1, LAMBDA_GRID.0);
-            let (rss0, df0) = evaluate(lo_l, &mut x, &mut report.iterations, SEARCH_TOL);
-            let s2 = s2_capture.max(rss0 / (trace_w - df0).max(1.0));
-            report.residual_noise = s2.sqrt();
-            report.curve.push(CurvePoint {
-                lambda: lo_l,
-                sure: sure(rss0, df0, s2),
-                rss: rss0,
-                dof: df0,
-            });
-            x.iter_mut().for_each(|v| *v = 0.0);
-            // Decades from λ = 100 down until SURE rises (up instead when the first is best),
-            // then the half decades on either side of the best, then a parabola in log λ
-            // through the best three; warm-started solves to SEARCH_TOL, the last to FINAL_TOL.
-            let mut tried: Vec<CurvePoint> = Vec::new();
-            let mut eval = |l: f64, x: &mut Vec<f64>, it: &mut usize| -> f64 {
-                let (rss, df) = evaluate(l, x, it, SEARCH_TOL);
-                let v = sure(rss, df, s2);
-                tried.push(CurvePoint {
-                    lambda: l,
-                    sure: v,
-                    rss,
-                    dof: df,
-                });
-                v
-            };
-            let mut best = (eval(100.0, &mut x, &mut report.iterations), 100.0);
-            let mut best_x = x.clone();
-            for dir in [0.1, 10.0] {
-                let mut l = best.1 * dir;
-                let mut moved = false;
-                while (lo_l..=hi_l).contains(&l) {
-                    let v = eval(l, &mut x, &mut report.iterations);
-                    if v >= best.0 {
-                        break;
-                    }
-                    best = (v, l);
-                    best_x.copy_from_slice(&x);
-                    moved = true;
-                    l *= dir;
-                }
-                if moved {
-                    break;
-                }
-                x.copy_from_slice(&best_x);
-            }
-            let l0 = best.1;
-            let mut vals = vec![(l0, best.0)];
-            for f in [10f64.sqrt(), 1.0 / 10f64.sqrt()] {
-                let l = l0 * f;
-                if (lo_l..=hi_l).contains(&l) {
-                    let mut x2 = best_x.clone();
-                    let v = eval(l, &mut x2, &mut report.iterations);
-                    vals.push((l, v));
-                    if v < best.0 {
-                        best = (v, l);
-                        best_x = x2;
-                    }
-                }
-            }
-            if vals.len() == 3 {
-                // log10 λ of the three points: l0, l0 + 0.5, l0 − 0.5.
-                let (f1, fu, fd) = (vals[0].1, vals[1].1, vals[2].1);
-                let den = fu - 2.0 * f1 + fd;
-                if den > 0.0 {
-                    let t = (0.5 * (fd - fu) / den).clamp(-1.0, 1.0);
-                    let l = 10f64.powf(l0.log10() + 0.5 * t);
-                    let mut x2 = best_x.clone();
-                    let v = eval(l, &mut x2, &mut report.iterations);
-                    if v < best.0 {
-                        best = (v, l);
-                        best_x = x2;
-                    }
-                }
-            }
-            x = best_x;
-            report.curve.extend(tried);
-            let (rss, df) = evaluate(best.1, &mut x, &mut report.iterations, FINAL_TOL);
-            report.curve.push(CurvePoint {
-                lambda: best.1,
-                sure: sure(rss, df, s2),
-                rss,
-                dof: df,
-            });
-            best.1
-        }
+        PriorWeight::Auto => sure_search(&evaluate, &mut x, &mut report, s2_capture, trace_w),
     };
     tracing::debug!(
         "prior: λ = {lambda:.3} after {} solves, {} iterations, {:.2} s",
@@ -984,6 +872,155 @@ fn solve_group(
         }
     }
     (updates, report)
+}
+
+/// Per expression, the masked points an unknown column reaches (the observations); one
+/// Rademacher probe on their x coordinates (the three coordinates share one matrix, so
+/// tr(W S) of all three is three times that of one); and tr W over all coordinates.
+type Observations = (Vec<Vec<bool>>, Vec<Vec<f64>>, f64);
+fn observations(fit: &LinearFit, sys: &System) -> Observations {
+    let nv = fit.n_vertices;
+    let reach: Vec<Vec<bool>> = fit
+        .expressions
+        .iter()
+        .map(|x| {
+            (0..nv)
+                .map(|v| {
+                    x.weight > 0.0
+                        && x.mask[v]
+                        && (sys.vstart[v]..sys.vstart[v + 1])
+                            .any(|e| x.activation[sys.col[e] as usize] != 0.0)
+                })
+                .collect()
+        })
+        .collect();
+    let trace_w: f64 = fit
+        .expressions
+        .iter()
+        .zip(&reach)
+        .map(|(x, r)| 3.0 * x.weight * r.iter().filter(|b| **b).count() as f64)
+        .sum();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5e1f);
+    let probes: Vec<Vec<f64>> = reach
+        .iter()
+        .map(|r| {
+            let mut z = vec![0.0; 3 * nv];
+            for v in 0..nv {
+                let s: bool = rng.gen();
+                if r[v] {
+                    z[3 * v] = if s { 1.0 } else { -1.0 };
+                }
+            }
+            z
+        })
+        .collect();
+    (reach, probes, trace_w)
+}
+
+/// Residual sums and tr(W S) of a solve at λ: `(λ, x, iterations, tolerance) → (rss, tr)`.
+type Evaluate<'a> = dyn Fn(f64, &mut Vec<f64>, &mut usize, f64) -> (f64, f64) + 'a;
+
+/// The automatic λ of [`solve_group`]: the minimiser of SURE over [`LAMBDA_GRID`], with the
+/// residual noise variance the larger of `s2_capture` and the regression estimate; `x` ends
+/// as the solve at that λ, every λ tried goes into `report.curve`.
+fn sure_search(
+    evaluate: &Evaluate,
+    x: &mut Vec<f64>,
+    report: &mut SmoothReport,
+    s2_capture: f64,
+    trace_w: f64,
+) -> f64 {
+    let sure = |rss: f64, tr: f64, s2: f64| rss - s2 * trace_w + 2.0 * s2 * tr;
+    // The residual noise SURE works with: the captures' noise, or, when larger, what
+    // the nearly unregularised fit leaves unexplained per remaining degree of freedom
+    // (s² = RSS/(tr W − dof), the regression estimate of σ²): no rig of the framework
+    // reproduces a performer exactly (response curves, correctives, mistakes), and
+    // that mismatch is fitted as if it were noise.
+    let (lo_l, hi_l) = (LAMBDA_GRID.1, LAMBDA_GRID.0);
+    let (rss0, df0) = evaluate(lo_l, x, &mut report.iterations, SEARCH_TOL);
+    let s2 = s2_capture.max(rss0 / (trace_w - df0).max(1.0));
+    report.residual_noise = s2.sqrt();
+    report.curve.push(CurvePoint {
+        lambda: lo_l,
+        sure: sure(rss0, df0, s2),
+        rss: rss0,
+        dof: df0,
+    });
+    x.iter_mut().for_each(|v| *v = 0.0);
+    // Decades from λ = 100 down until SURE rises (up instead when the first is best),
+    // then the half decades on either side of the best, then a parabola in log λ
+    // through the best three; warm-started solves to SEARCH_TOL, the last to FINAL_TOL.
+    let mut tried: Vec<CurvePoint> = Vec::new();
+    let mut eval = |l: f64, x: &mut Vec<f64>, it: &mut usize| -> f64 {
+        let (rss, df) = evaluate(l, x, it, SEARCH_TOL);
+        let v = sure(rss, df, s2);
+        tried.push(CurvePoint {
+            lambda: l,
+            sure: v,
+            rss,
+            dof: df,
+        });
+        v
+    };
+    let mut best = (eval(100.0, x, &mut report.iterations), 100.0);
+    let mut best_x = x.clone();
+    for dir in [0.1, 10.0] {
+        let mut l = best.1 * dir;
+        let mut moved = false;
+        while (lo_l..=hi_l).contains(&l) {
+            let v = eval(l, x, &mut report.iterations);
+            if v >= best.0 {
+                break;
+            }
+            best = (v, l);
+            best_x.copy_from_slice(x);
+            moved = true;
+            l *= dir;
+        }
+        if moved {
+            break;
+        }
+        x.copy_from_slice(&best_x);
+    }
+    let l0 = best.1;
+    let mut vals = vec![(l0, best.0)];
+    for f in [10f64.sqrt(), 1.0 / 10f64.sqrt()] {
+        let l = l0 * f;
+        if (lo_l..=hi_l).contains(&l) {
+            let mut x2 = best_x.clone();
+            let v = eval(l, &mut x2, &mut report.iterations);
+            vals.push((l, v));
+            if v < best.0 {
+                best = (v, l);
+                best_x = x2;
+            }
+        }
+    }
+    if vals.len() == 3 {
+        // log10 λ of the three points: l0, l0 + 0.5, l0 − 0.5.
+        let (f1, fu, fd) = (vals[0].1, vals[1].1, vals[2].1);
+        let den = fu - 2.0 * f1 + fd;
+        if den > 0.0 {
+            let t = (0.5 * (fd - fu) / den).clamp(-1.0, 1.0);
+            let l = 10f64.powf(l0.log10() + 0.5 * t);
+            let mut x2 = best_x.clone();
+            let v = eval(l, &mut x2, &mut report.iterations);
+            if v < best.0 {
+                best = (v, l);
+                best_x = x2;
+            }
+        }
+    }
+    *x = best_x;
+    report.curve.extend(tried);
+    let (rss, df) = evaluate(best.1, x, &mut report.iterations, FINAL_TOL);
+    report.curve.push(CurvePoint {
+        lambda: best.1,
+        sure: sure(rss, df, s2),
+        rss,
+        dof: df,
+    });
+    best.1
 }
 
 #[cfg(test)]

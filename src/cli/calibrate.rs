@@ -42,6 +42,10 @@ pub struct CalibrateArgs {
     /// docs/pipeline.md). For a clean neutral mesh.
     #[arg(long)]
     pub smooth_neutral: bool,
+    /// The rig's new neutral is the neutral capture alone (default: every capture that does
+    /// not move a point is averaged into the neutral there; see docs/pipeline.md).
+    #[arg(long)]
+    pub no_pool_neutral: bool,
     /// The capture noise σ per coordinate in rig units, when known (default: estimated from
     /// the captures' static points).
     #[arg(long)]
@@ -238,6 +242,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     opts.augment |= a.augment;
     opts.mask_mistakes |= a.mask_mistakes;
     opts.prior.neutral |= a.smooth_neutral;
+    opts.pool_neutral &= !a.no_pool_neutral;
     if let Some(p) = &a.prior {
         opts.prior.weight = parse_prior(p)?;
     }
@@ -340,6 +345,12 @@ fn print_report(r: &CalibrationReport, secs: f64, out: &Path) {
             }
         ),
         None => println!("capture noise: not estimated (no neutral capture or no vertices)"),
+    }
+    if let Some(p) = &r.neutral_pool {
+        println!(
+            "neutral pooled from {:.1} captures per point on average: noise σ = {:.4} ({} point samples kept out as moving)",
+            p.mean_captures, p.sigma, p.rejected
+        );
     }
     for (what, p) in [("shapes", &r.shapes_prior), ("neutral", &r.neutral_prior)] {
         if let Some(p) = p {

@@ -155,6 +155,12 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
                 .map_or("–".into(), |p| format!("{:.3}", p.lambda))
         );
     }
+    if let Some(p) = &t.calibration.neutral_pool {
+        println!(
+            "neutral: pooled from {:.1} captures per point, noise σ = {:.4}",
+            p.mean_captures, p.sigma
+        );
+    }
     if let Some(ft) = &t.finetune {
         println!("\nfine-tuning, Simon-Says control error (L2 over expressions) per stage:");
         for s in &ft.stages {

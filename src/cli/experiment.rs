@@ -39,6 +39,9 @@ pub struct ExperimentArgs {
     /// Calibrate with the captured neutral smoothed by the prior (as `calibrate --smooth-neutral`).
     #[arg(long)]
     pub smooth_neutral: bool,
+    /// Calibrate with the neutral capture alone as the neutral (as `calibrate --no-pool-neutral`).
+    #[arg(long)]
+    pub no_pool_neutral: bool,
     /// The ICT-FaceKit folder (default: $FACECAL_ICT_DIR, else ../shared/data/ict-facekit).
     #[arg(long)]
     pub ict_dir: Option<PathBuf>,
@@ -129,6 +132,7 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
         augment: a.augment,
         mask_mistakes: a.mask_mistakes,
         smooth_neutral: a.smooth_neutral,
+        no_pool_neutral: a.no_pool_neutral,
     };
     let bar = crate::cli::progress_bar(
         (rigs.len() * o.noise_levels.len() * o.seeds.len()) as u64,

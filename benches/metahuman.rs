@@ -1,0 +1,106 @@
+//! Benches of the skinned MetaHuman-scale joint rig, as `facecal rig synth-joint
+//! --metahuman-scale` writes it (174 controls, 814 PSD controls, 870 joints, a skinned
+//! 26,719-vertex face, vertex output, a 15 cm face): tracking throughput with the bounded
+//! tracker on range-of-motion frames, and one stage-1 fine-tuning step over the
+//! `metahuman-semantic` expressions (issue 16's goals: ≥ 200 frames/s, < 1 s per step, peak
+//! memory < 2 GB). Peak memory (VmHWM) is printed after each bench. All four default stages
+//! (50 + 50 + 50 + 20 steps) are not benched: at the per-step cost measured here they run far
+//! beyond a bench's time (docs/frameworks.md gives the numbers).
+//!
+//! `cargo bench --bench metahuman` (about 10 minutes on 2 cores); `-- track` for the tracking
+//! bench alone.
+
+/// The allocator of the `facecal` binary (src/main.rs), so the benches time what users run.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+mod common;
+
+use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
+use facecal::expressions::ExpressionSet;
+use facecal::finetune::FinetuneOptions;
+use facecal::rig::{JointOutput, JointRig, Rig};
+use facecal::synth::joint::{synth_joint_rig, SynthJointOptions};
+use facecal::synth::{self, Performer, SynthOptions};
+use facecal::track::{track_sequence, SequenceOptions};
+use facecal::tracker::bounded::BoundedTracker;
+
+/// The rig of `facecal rig synth-joint --metahuman-scale` (seed 2026, unit scale 10).
+fn skinned_rig() -> JointRig {
+    let mut o = SynthJointOptions::metahuman_scale();
+    o.with_mesh = true;
+    o.seed = 2026;
+    let mut rig = synth_joint_rig(o).expect("synth");
+    rig.set_output(JointOutput::Vertices).expect("vertices");
+    rig.scale_units(10.0).expect("units");
+    rig
+}
+
+fn report_memory(what: &str) {
+    if let Some(mb) = common::peak_memory_mb() {
+        eprintln!("{what}: peak memory {mb:.0} MB");
+    }
+}
+
+fn benches(c: &mut Criterion) {
+    let rig = skinned_rig();
+    let set = ExpressionSet::load("metahuman-semantic")
+        .unwrap()
+        .resolve(&rig)
+        .unwrap();
+    let o = SynthOptions {
+        seed: 1,
+        head_rotation_deg: 0.0,
+        head_translation: 0.0,
+        ..Default::default()
+    };
+    let perf = Performer::new(&rig, None, &o).unwrap();
+    let theta = rig.params().to_vec();
+    let tracker = BoundedTracker::default();
+    // Eight frames per sample: at about one frame per second a larger batch only lengthens
+    // the bench. Throughput = 8 / the time printed.
+    let frames: Vec<Vec<f64>> = synth::range_of_motion(&set, 3, 7)
+        .into_iter()
+        .skip(10)
+        .take(8)
+        .map(|t| perf.geometry(&rig, &t))
+        .collect();
+    let mut g = c.benchmark_group("metahuman_skinned");
+    g.sample_size(10).sampling_mode(SamplingMode::Flat);
+    g.throughput(criterion::Throughput::Elements(frames.len() as u64));
+    g.bench_function("track_8_rom_frames_bounded", |b| {
+        b.iter(|| {
+            track_sequence(&rig, &theta, &tracker, &frames, &SequenceOptions::default())
+                .expect("track")
+        })
+    });
+    report_memory("track");
+    let (caps, _) = synth::captures(&rig, &perf, &set, &o);
+    let opts = FinetuneOptions {
+        stages: vec![1],
+        ..FinetuneOptions::for_framework(rig.framework())
+    };
+    g.throughput(criterion::Throughput::Elements(1));
+    g.bench_function(
+        format!(
+            "finetune_stage1_per_iteration_{}_expressions",
+            set.expressions.len()
+        ),
+        |b| {
+            b.iter_custom(|iters| {
+                common::finetune_steps(&rig, &theta, &tracker, &set, &caps, &opts, iters)
+            })
+        },
+    );
+    report_memory("stage-1 step");
+    g.finish();
+}
+
+criterion_group! {
+    name = metahuman;
+    config = Criterion::default()
+        .warm_up_time(std::time::Duration::from_millis(1))
+        .measurement_time(std::time::Duration::from_secs(1));
+    targets = benches
+}
+criterion_main!(metahuman);
