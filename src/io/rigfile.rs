@@ -332,155 +332,13 @@ impl RigFile {
     /// Serialises to the file's bytes.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let rig = self.rig.as_rig();
-        let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+        let mut tensors: Vec<TensorData> = Vec::new();
         let p = rig.n_params();
         tensors.push(("theta".into(), Dtype::F64, vec![p], f64_bytes(rig.params())));
-        let mut columns = None;
-        let mut topology = None;
-        let mut joint = None;
-        let mut pca = None;
-        match &self.rig {
-            AnyRig::Blendshape(b) => {
-                let v = b.n_vertices();
-                tensors.push((
-                    "neutral".into(),
-                    Dtype::F64,
-                    vec![v, 3],
-                    f64_bytes(b.neutral()),
-                ));
-                let mut cols = Vec::with_capacity(b.n_columns());
-                let mut supports: Vec<u32> = Vec::new();
-                for k in 0..b.n_columns() {
-                    let s = b.column_support(k);
-                    if let Some(s) = s {
-                        supports.extend_from_slice(s);
-                    }
-                    cols.push(ColumnHeader {
-                        controls: b.column_controls(k).to_vec(),
-                        support: s.map(|s| s.len()),
-                    });
-                }
-                tensors.push((
-                    "supports".into(),
-                    Dtype::U32,
-                    vec![supports.len()],
-                    u32_bytes(supports.into_iter()),
-                ));
-                columns = Some(cols);
-                topology = b.topology().map(|t| push_topology(t, &mut tensors));
-            }
-            AnyRig::Joint(j) => {
-                let nj = j.n_joints();
-                let rest: Vec<f64> = j.joint_rest().iter().flatten().copied().collect();
-                tensors.push((
-                    "joint_rest".into(),
-                    Dtype::F64,
-                    vec![nj, 3],
-                    f64_bytes(&rest),
-                ));
-                tensors.push((
-                    "rest_dofs".into(),
-                    Dtype::F64,
-                    vec![j.rest_dofs().len()],
-                    f64_bytes(j.rest_dofs()),
-                ));
-                let cp: Vec<u8> = j
-                    .col_ptr()
-                    .iter()
-                    .flat_map(|&x| (x as u64).to_le_bytes())
-                    .collect();
-                tensors.push(("col_ptr".into(), Dtype::U64, vec![j.col_ptr().len()], cp));
-                tensors.push((
-                    "row_idx".into(),
-                    Dtype::U32,
-                    vec![j.row_idx().len()],
-                    u32_bytes(j.row_idx().iter().copied()),
-                ));
-                let skin = match (j.rest_vertices(), j.influences()) {
-                    (Some(rv), Some(inf)) => {
-                        tensors.push((
-                            "skin_rest".into(),
-                            Dtype::F64,
-                            vec![rv.len() / 3, 3],
-                            f64_bytes(rv),
-                        ));
-                        tensors.push((
-                            "skin_counts".into(),
-                            Dtype::U32,
-                            vec![inf.len()],
-                            u32_bytes(inf.iter().map(|i| i.len() as u32)),
-                        ));
-                        let total: usize = inf.iter().map(|i| i.len()).sum();
-                        tensors.push((
-                            "skin_joints".into(),
-                            Dtype::U32,
-                            vec![total],
-                            u32_bytes(inf.iter().flatten().map(|&(k, _)| k)),
-                        ));
-                        let w: Vec<f64> = inf.iter().flatten().map(|&(_, w)| w).collect();
-                        tensors.push((
-                            "skin_weights".into(),
-                            Dtype::F64,
-                            vec![total],
-                            f64_bytes(&w),
-                        ));
-                        topology = j.skin_topology().map(|t| push_topology(t, &mut tensors));
-                        true
-                    }
-                    _ => false,
-                };
-                joint = Some(JointHeader {
-                    tweaker: (0..j.n_controls()).map(|k| j.is_tweaker(k)).collect(),
-                    combinations: j.combinations(),
-                    n_joints: nj,
-                    output: j.output(),
-                    skin,
-                });
-            }
-            AnyRig::Pca(r) => {
-                let th = r.params();
-                let v = r.n_vertices();
-                tensors.push(("base".into(), Dtype::F64, vec![v, 3], f64_bytes(r.base())));
-                match r.param_kind() {
-                    PcaParams::Map => {
-                        let e = r.expr_basis(th);
-                        tensors.push((
-                            "expr_basis".into(),
-                            Dtype::F64,
-                            vec![e.len()],
-                            f64_bytes(e),
-                        ));
-                    }
-                    PcaParams::Expr => {
-                        let m = r.map(th);
-                        tensors.push(("map".into(), Dtype::F64, vec![m.len()], f64_bytes(m)));
-                    }
-                    PcaParams::Both => {}
-                }
-                tensors.push((
-                    "map_offset".into(),
-                    Dtype::F64,
-                    vec![r.offset().len()],
-                    f64_bytes(r.offset()),
-                ));
-                tensors.push((
-                    "jaw_joint".into(),
-                    Dtype::F64,
-                    vec![3],
-                    f64_bytes(&r.jaw_joint()),
-                ));
-                tensors.push((
-                    "jaw_weights".into(),
-                    Dtype::F64,
-                    vec![v],
-                    f64_bytes(r.jaw_weights()),
-                ));
-                topology = r.topology().map(|t| push_topology(t, &mut tensors));
-                pca = Some(PcaHeader {
-                    params: r.param_kind(),
-                    n_expr: r.n_expr(),
-                });
-            }
+        let fw = match &self.rig {
+            AnyRig::Blendshape(b) => push_blendshape(b, &mut tensors),
+            AnyRig::Joint(j) => push_joint(j, &mut tensors),
+            AnyRig::Pca(r) => push_pca(r, &mut tensors),
             AnyRig::Linear(l) => {
                 let offset = l.rest(l.params());
                 tensors.push((
@@ -489,8 +347,9 @@ impl RigFile {
                     vec![offset.len()],
                     f64_bytes(&offset),
                 ));
+                FrameworkHeader::default()
             }
-        }
+        };
         if let Some(tt) = &self.theta_tracking {
             if tt.len() != p {
                 return Err(Error::shape("theta_tracking", p, tt.len()));
@@ -529,10 +388,10 @@ impl RigFile {
                 .collect(),
             n_outputs: rig.n_outputs(),
             n_params: p,
-            columns,
-            joint,
-            pca,
-            topology,
+            columns: fw.columns,
+            joint: fw.joint,
+            pca: fw.pca,
+            topology: fw.topology,
             has_theta_tracking: self.theta_tracking.is_some(),
             extra_arrays: self.extra_arrays.keys().cloned().collect(),
             meta,
@@ -560,191 +419,18 @@ impl RigFile {
     /// Parses a rig file from memory; `path` names the file in errors.
     pub fn from_bytes(path: &Path, bytes: &[u8]) -> Result<Self> {
         let perr = |m: String| Error::parse(path, None, m);
-        if bytes.is_empty() {
-            return Err(perr("is empty; expected a facecal rig file".into()));
-        }
-        let (_, st_meta) = SafeTensors::read_metadata(bytes).map_err(|e| {
-            perr(format!(
-                "not a facecal rig file (bad safetensors header: {e:?})"
-            ))
-        })?;
-        let st = SafeTensors::deserialize(bytes).map_err(|e| {
-            perr(format!(
-                "not a facecal rig file (corrupt safetensors data: {e:?})"
-            ))
-        })?;
-        let json = st_meta
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get("facecal"))
-            .ok_or_else(|| perr("has no `facecal` metadata; not a facecal rig file".into()))?;
-        let value: serde_json::Value = serde_json::from_str(json)
-            .map_err(|e| perr(format!("metadata `facecal` is not valid JSON: {e}")))?;
-        // Check the format and version before the rest of the schema, so that a newer file
-        // gets the "newer version" message rather than a schema complaint.
-        match value.get("format").and_then(|v| v.as_str()) {
-            Some(FORMAT_NAME) => {}
-            other => {
-                return Err(perr(format!(
-                    "field `format` is {other:?}; expected \"{FORMAT_NAME}\""
-                )))
-            }
-        }
-        match value.get("format_version").and_then(|v| v.as_u64()) {
-            Some(v) if v >= 1 && v <= FORMAT_VERSION as u64 => {}
-            Some(v) if v > FORMAT_VERSION as u64 => {
-                return Err(perr(format!(
-                    "field `format_version` is {v}, newer than this facecal reads ({FORMAT_VERSION}); upgrade facecal"
-                )))
-            }
-            other => {
-                return Err(perr(format!(
-                    "field `format_version` is {other:?}; expected an integer from 1 to {FORMAT_VERSION}"
-                )))
-            }
-        }
-        let h: Header =
-            serde_json::from_value(value).map_err(|e| perr(format!("metadata `facecal`: {e}")))?;
-        if !FRAMEWORKS.contains(&h.framework.as_str()) {
-            return Err(perr(format!(
-                "field `framework` is \"{}\"; this facecal knows {}",
-                h.framework,
-                FRAMEWORKS.join(", ")
-            )));
-        }
-        let n = h.controls.len();
-        if h.bounds.len() != n {
-            return Err(perr(format!(
-                "field `bounds` has {} entries; expected {n} (one per control)",
-                h.bounds.len()
-            )));
-        }
-        let bounds: Vec<(f64, f64)> = h
-            .bounds
-            .iter()
-            .map(|[lo, hi]| (lo.unwrap_or(f64::NEG_INFINITY), hi.unwrap_or(f64::INFINITY)))
-            .collect();
-        if let Some(k) = bounds
-            .iter()
-            .position(|b| b.0 > b.1 || b.0.is_nan() || b.1.is_nan())
-        {
-            return Err(perr(format!(
-                "field `bounds[{k}]` of `{}`: lower exceeds upper",
-                h.controls[k]
-            )));
-        }
+        let (st, h) = read_header(path, bytes)?;
+        let bounds = read_bounds(path, &h)?;
         if !h.meta.extra.is_object() {
             return Err(perr("field `extra` must be a JSON object".into()));
         }
         let t = Tensors { st: &st, path };
         let theta = t.f64("theta", Some(&[h.n_params]))?;
-        let ctx = |e: Error| perr(format!("{e}"));
         let rig: AnyRig = match h.framework.as_str() {
-            "blendshape" => {
-                if h.n_outputs % 3 != 0 {
-                    return Err(perr(format!(
-                        "field `n_outputs` is {}; expected 3·vertices",
-                        h.n_outputs
-                    )));
-                }
-                let v = h.n_outputs / 3;
-                let neutral = t.f64("neutral", Some(&[v, 3]))?;
-                let cols = h
-                    .columns
-                    .as_ref()
-                    .ok_or_else(|| perr("field `columns` is missing".into()))?;
-                if cols.len() < n {
-                    return Err(perr(format!(
-                        "field `columns` has {} entries; expected at least {n}",
-                        cols.len()
-                    )));
-                }
-                let supports = t.u32("supports", None)?;
-                let mut s_at = 0usize;
-                let mut th_at = 0usize;
-                let mut shapes = Vec::with_capacity(n);
-                let mut combos = Vec::new();
-                for (k, c) in cols.iter().enumerate() {
-                    let len = c.support.unwrap_or(v);
-                    let support = match c.support {
-                        Some(s) => {
-                            let Some(sl) = supports.get(s_at..s_at + s) else {
-                                return Err(perr(format!(
-                                    "tensor `supports` is too short for column {k}"
-                                )));
-                            };
-                            s_at += s;
-                            Some(sl.to_vec())
-                        }
-                        None => None,
-                    };
-                    let Some(d) = theta.get(th_at..th_at + 3 * len) else {
-                        return Err(perr(format!(
-                            "tensor `theta` is too short for column {k} (support {len})"
-                        )));
-                    };
-                    th_at += 3 * len;
-                    if k < n {
-                        if c.controls != [k] {
-                            return Err(perr(format!(
-                                "field `columns[{k}].controls` is {:?}; expected [{k}]",
-                                c.controls
-                            )));
-                        }
-                        shapes.push(Shape {
-                            name: h.controls[k].clone(),
-                            support,
-                            deltas: d.to_vec(),
-                        });
-                    } else {
-                        combos.push(Combination {
-                            controls: c.controls.clone(),
-                            support,
-                            deltas: d.to_vec(),
-                        });
-                    }
-                }
-                if s_at != supports.len() {
-                    return Err(perr(format!(
-                        "tensor `supports` has {} entries; the columns use {s_at}",
-                        supports.len()
-                    )));
-                }
-                if th_at != theta.len() {
-                    return Err(perr(format!(
-                        "tensor `theta` has {} entries; the columns use {th_at}",
-                        theta.len()
-                    )));
-                }
-                let mut b = BlendshapeRig::new(neutral, shapes).map_err(ctx)?;
-                for (k, c) in combos.into_iter().enumerate() {
-                    b.add_combination(c)
-                        .map_err(|e| perr(format!("column {}: {e}", n + k)))?;
-                }
-                b.set_bounds(bounds).map_err(ctx)?;
-                if let Some(th) = &h.topology {
-                    b.set_topology(Some(read_topology(&t, th, v)?));
-                }
-                AnyRig::Blendshape(b)
-            }
+            "blendshape" => AnyRig::Blendshape(read_blendshape(&h, &t, &theta, bounds)?),
             "joint" => AnyRig::Joint(read_joint(&h, &t, theta, bounds)?),
             "pca" => AnyRig::Pca(read_pca(&h, &t, &theta, bounds)?),
-            _ => {
-                let m = h.n_outputs;
-                let offset = t.f64("offset", Some(&[m]))?;
-                if theta.len() != m * n {
-                    return Err(perr(format!(
-                        "tensor `theta` has {} entries; expected {m}·{n}",
-                        theta.len()
-                    )));
-                }
-                AnyRig::Linear(
-                    LinearRig::new(m, n, &theta)
-                        .with_offset(offset)
-                        .with_bounds(bounds)
-                        .with_names(h.controls.clone()),
-                )
-            }
+            _ => AnyRig::Linear(read_linear(&h, &t, &theta, bounds)?),
         };
         if rig.as_rig().n_outputs() != h.n_outputs {
             return Err(perr(format!(
@@ -794,10 +480,379 @@ impl RigFile {
     }
 }
 
-fn push_topology(
-    t: &Topology,
-    tensors: &mut Vec<(String, Dtype, Vec<usize>, Vec<u8>)>,
-) -> TopologyHeader {
+/// A tensor to write: name, dtype, shape and its little-endian bytes.
+type TensorData = (String, Dtype, Vec<usize>, Vec<u8>);
+
+/// The framework's parts of the [`Header`] (its arrays are tensors).
+#[derive(Default)]
+struct FrameworkHeader {
+    columns: Option<Vec<ColumnHeader>>,
+    topology: Option<TopologyHeader>,
+    joint: Option<JointHeader>,
+    pca: Option<PcaHeader>,
+}
+
+/// A blendshape rig's tensors (neutral, column supports, topology) and its columns.
+fn push_blendshape(b: &BlendshapeRig, tensors: &mut Vec<TensorData>) -> FrameworkHeader {
+    let v = b.n_vertices();
+    tensors.push((
+        "neutral".into(),
+        Dtype::F64,
+        vec![v, 3],
+        f64_bytes(b.neutral()),
+    ));
+    let mut cols = Vec::with_capacity(b.n_columns());
+    let mut supports: Vec<u32> = Vec::new();
+    for k in 0..b.n_columns() {
+        let s = b.column_support(k);
+        if let Some(s) = s {
+            supports.extend_from_slice(s);
+        }
+        cols.push(ColumnHeader {
+            controls: b.column_controls(k).to_vec(),
+            support: s.map(|s| s.len()),
+        });
+    }
+    tensors.push((
+        "supports".into(),
+        Dtype::U32,
+        vec![supports.len()],
+        u32_bytes(supports.into_iter()),
+    ));
+    FrameworkHeader {
+        columns: Some(cols),
+        topology: b.topology().map(|t| push_topology(t, tensors)),
+        ..Default::default()
+    }
+}
+
+/// A joint rig's tensors (rest joints and DOFs, the sparse skinning structure, the skinned
+/// mesh) and its structure.
+fn push_joint(j: &JointRig, tensors: &mut Vec<TensorData>) -> FrameworkHeader {
+    let nj = j.n_joints();
+    let rest: Vec<f64> = j.joint_rest().iter().flatten().copied().collect();
+    tensors.push((
+        "joint_rest".into(),
+        Dtype::F64,
+        vec![nj, 3],
+        f64_bytes(&rest),
+    ));
+    tensors.push((
+        "rest_dofs".into(),
+        Dtype::F64,
+        vec![j.rest_dofs().len()],
+        f64_bytes(j.rest_dofs()),
+    ));
+    let cp: Vec<u8> = j
+        .col_ptr()
+        .iter()
+        .flat_map(|&x| (x as u64).to_le_bytes())
+        .collect();
+    tensors.push(("col_ptr".into(), Dtype::U64, vec![j.col_ptr().len()], cp));
+    tensors.push((
+        "row_idx".into(),
+        Dtype::U32,
+        vec![j.row_idx().len()],
+        u32_bytes(j.row_idx().iter().copied()),
+    ));
+    let mut topology = None;
+    let skin = match (j.rest_vertices(), j.influences()) {
+        (Some(rv), Some(inf)) => {
+            tensors.push((
+                "skin_rest".into(),
+                Dtype::F64,
+                vec![rv.len() / 3, 3],
+                f64_bytes(rv),
+            ));
+            tensors.push((
+                "skin_counts".into(),
+                Dtype::U32,
+                vec![inf.len()],
+                u32_bytes(inf.iter().map(|i| i.len() as u32)),
+            ));
+            let total: usize = inf.iter().map(|i| i.len()).sum();
+            tensors.push((
+                "skin_joints".into(),
+                Dtype::U32,
+                vec![total],
+                u32_bytes(inf.iter().flatten().map(|&(k, _)| k)),
+            ));
+            let w: Vec<f64> = inf.iter().flatten().map(|&(_, w)| w).collect();
+            tensors.push((
+                "skin_weights".into(),
+                Dtype::F64,
+                vec![total],
+                f64_bytes(&w),
+            ));
+            topology = j.skin_topology().map(|t| push_topology(t, tensors));
+            true
+        }
+        _ => false,
+    };
+    FrameworkHeader {
+        topology,
+        joint: Some(JointHeader {
+            tweaker: (0..j.n_controls()).map(|k| j.is_tweaker(k)).collect(),
+            combinations: j.combinations(),
+            n_joints: nj,
+            output: j.output(),
+            skin,
+        }),
+        ..Default::default()
+    }
+}
+
+/// A PCA rig's tensors (base, the basis or map not in θ, jaw, topology) and its structure.
+fn push_pca(r: &PcaRig, tensors: &mut Vec<TensorData>) -> FrameworkHeader {
+    let th = r.params();
+    let v = r.n_vertices();
+    tensors.push(("base".into(), Dtype::F64, vec![v, 3], f64_bytes(r.base())));
+    match r.param_kind() {
+        PcaParams::Map => {
+            let e = r.expr_basis(th);
+            tensors.push(("expr_basis".into(), Dtype::F64, vec![e.len()], f64_bytes(e)));
+        }
+        PcaParams::Expr => {
+            let m = r.map(th);
+            tensors.push(("map".into(), Dtype::F64, vec![m.len()], f64_bytes(m)));
+        }
+        PcaParams::Both => {}
+    }
+    tensors.push((
+        "map_offset".into(),
+        Dtype::F64,
+        vec![r.offset().len()],
+        f64_bytes(r.offset()),
+    ));
+    tensors.push((
+        "jaw_joint".into(),
+        Dtype::F64,
+        vec![3],
+        f64_bytes(&r.jaw_joint()),
+    ));
+    tensors.push((
+        "jaw_weights".into(),
+        Dtype::F64,
+        vec![v],
+        f64_bytes(r.jaw_weights()),
+    ));
+    FrameworkHeader {
+        topology: r.topology().map(|t| push_topology(t, tensors)),
+        pca: Some(PcaHeader {
+            params: r.param_kind(),
+            n_expr: r.n_expr(),
+        }),
+        ..Default::default()
+    }
+}
+
+/// The safetensors container and its `facecal` header, the format, version and framework
+/// checked.
+fn read_header<'b>(path: &Path, bytes: &'b [u8]) -> Result<(SafeTensors<'b>, Header)> {
+    let perr = |m: String| Error::parse(path, None, m);
+    if bytes.is_empty() {
+        return Err(perr("is empty; expected a facecal rig file".into()));
+    }
+    let (_, st_meta) = SafeTensors::read_metadata(bytes).map_err(|e| {
+        perr(format!(
+            "not a facecal rig file (bad safetensors header: {e:?})"
+        ))
+    })?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| {
+        perr(format!(
+            "not a facecal rig file (corrupt safetensors data: {e:?})"
+        ))
+    })?;
+    let json = st_meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("facecal"))
+        .ok_or_else(|| perr("has no `facecal` metadata; not a facecal rig file".into()))?;
+    let value: serde_json::Value = serde_json::from_str(json)
+        .map_err(|e| perr(format!("metadata `facecal` is not valid JSON: {e}")))?;
+    // Check the format and version before the rest of the schema, so that a newer file
+    // gets the "newer version" message rather than a schema complaint.
+    match value.get("format").and_then(|v| v.as_str()) {
+        Some(FORMAT_NAME) => {}
+        other => {
+            return Err(perr(format!(
+                "field `format` is {other:?}; expected \"{FORMAT_NAME}\""
+            )))
+        }
+    }
+    match value.get("format_version").and_then(|v| v.as_u64()) {
+        Some(v) if v >= 1 && v <= FORMAT_VERSION as u64 => {}
+        Some(v) if v > FORMAT_VERSION as u64 => {
+            return Err(perr(format!(
+                "field `format_version` is {v}, newer than this facecal reads ({FORMAT_VERSION}); upgrade facecal"
+            )))
+        }
+        other => {
+            return Err(perr(format!(
+                "field `format_version` is {other:?}; expected an integer from 1 to {FORMAT_VERSION}"
+            )))
+        }
+    }
+    let h: Header =
+        serde_json::from_value(value).map_err(|e| perr(format!("metadata `facecal`: {e}")))?;
+    if !FRAMEWORKS.contains(&h.framework.as_str()) {
+        return Err(perr(format!(
+            "field `framework` is \"{}\"; this facecal knows {}",
+            h.framework,
+            FRAMEWORKS.join(", ")
+        )));
+    }
+    Ok((st, h))
+}
+
+/// The controls' bounds (a missing bound is infinite), one per control, lower ≤ upper.
+fn read_bounds(path: &Path, h: &Header) -> Result<Vec<(f64, f64)>> {
+    let perr = |m: String| Error::parse(path, None, m);
+    let n = h.controls.len();
+    if h.bounds.len() != n {
+        return Err(perr(format!(
+            "field `bounds` has {} entries; expected {n} (one per control)",
+            h.bounds.len()
+        )));
+    }
+    let bounds: Vec<(f64, f64)> = h
+        .bounds
+        .iter()
+        .map(|[lo, hi]| (lo.unwrap_or(f64::NEG_INFINITY), hi.unwrap_or(f64::INFINITY)))
+        .collect();
+    if let Some(k) = bounds
+        .iter()
+        .position(|b| b.0 > b.1 || b.0.is_nan() || b.1.is_nan())
+    {
+        return Err(perr(format!(
+            "field `bounds[{k}]` of `{}`: lower exceeds upper",
+            h.controls[k]
+        )));
+    }
+    Ok(bounds)
+}
+
+/// A blendshape rig: its columns (shapes, then combinations) cut from θ and `supports`.
+fn read_blendshape(
+    h: &Header,
+    t: &Tensors,
+    theta: &[f64],
+    bounds: Vec<(f64, f64)>,
+) -> Result<BlendshapeRig> {
+    let perr = |m: String| Error::parse(t.path, None, m);
+    let ctx = |e: Error| perr(format!("{e}"));
+    let n = h.controls.len();
+    if h.n_outputs % 3 != 0 {
+        return Err(perr(format!(
+            "field `n_outputs` is {}; expected 3·vertices",
+            h.n_outputs
+        )));
+    }
+    let v = h.n_outputs / 3;
+    let neutral = t.f64("neutral", Some(&[v, 3]))?;
+    let cols = h
+        .columns
+        .as_ref()
+        .ok_or_else(|| perr("field `columns` is missing".into()))?;
+    if cols.len() < n {
+        return Err(perr(format!(
+            "field `columns` has {} entries; expected at least {n}",
+            cols.len()
+        )));
+    }
+    let supports = t.u32("supports", None)?;
+    let mut s_at = 0usize;
+    let mut th_at = 0usize;
+    let mut shapes = Vec::with_capacity(n);
+    let mut combos = Vec::new();
+    for (k, c) in cols.iter().enumerate() {
+        let len = c.support.unwrap_or(v);
+        let support = match c.support {
+            Some(s) => {
+                let Some(sl) = supports.get(s_at..s_at + s) else {
+                    return Err(perr(format!(
+                        "tensor `supports` is too short for column {k}"
+                    )));
+                };
+                s_at += s;
+                Some(sl.to_vec())
+            }
+            None => None,
+        };
+        let Some(d) = theta.get(th_at..th_at + 3 * len) else {
+            return Err(perr(format!(
+                "tensor `theta` is too short for column {k} (support {len})"
+            )));
+        };
+        th_at += 3 * len;
+        if k < n {
+            if c.controls != [k] {
+                return Err(perr(format!(
+                    "field `columns[{k}].controls` is {:?}; expected [{k}]",
+                    c.controls
+                )));
+            }
+            shapes.push(Shape {
+                name: h.controls[k].clone(),
+                support,
+                deltas: d.to_vec(),
+            });
+        } else {
+            combos.push(Combination {
+                controls: c.controls.clone(),
+                support,
+                deltas: d.to_vec(),
+            });
+        }
+    }
+    if s_at != supports.len() {
+        return Err(perr(format!(
+            "tensor `supports` has {} entries; the columns use {s_at}",
+            supports.len()
+        )));
+    }
+    if th_at != theta.len() {
+        return Err(perr(format!(
+            "tensor `theta` has {} entries; the columns use {th_at}",
+            theta.len()
+        )));
+    }
+    let mut b = BlendshapeRig::new(neutral, shapes).map_err(ctx)?;
+    for (k, c) in combos.into_iter().enumerate() {
+        b.add_combination(c)
+            .map_err(|e| perr(format!("column {}: {e}", n + k)))?;
+    }
+    b.set_bounds(bounds).map_err(ctx)?;
+    if let Some(th) = &h.topology {
+        b.set_topology(Some(read_topology(t, th, v)?));
+    }
+    Ok(b)
+}
+
+/// A linear rig: A (row-major) is θ, the offset its own tensor.
+fn read_linear(
+    h: &Header,
+    t: &Tensors,
+    theta: &[f64],
+    bounds: Vec<(f64, f64)>,
+) -> Result<LinearRig> {
+    let perr = |m: String| Error::parse(t.path, None, m);
+    let n = h.controls.len();
+    let m = h.n_outputs;
+    let offset = t.f64("offset", Some(&[m]))?;
+    if theta.len() != m * n {
+        return Err(perr(format!(
+            "tensor `theta` has {} entries; expected {m}·{n}",
+            theta.len()
+        )));
+    }
+    Ok(LinearRig::new(m, n, theta)
+        .with_offset(offset)
+        .with_bounds(bounds)
+        .with_names(h.controls.clone()))
+}
+
+fn push_topology(t: &Topology, tensors: &mut Vec<TensorData>) -> TopologyHeader {
     let arities = u32_bytes(t.faces.iter().map(|f| f.len() as u32));
     let flat = u32_bytes(t.faces.iter().flatten().copied());
     let n_corners: usize = t.faces.iter().map(|f| f.len()).sum();

@@ -45,6 +45,36 @@ pub struct GltfAnimation<'a> {
     pub interpolation: Interpolation,
 }
 
+impl GltfAnimation<'_> {
+    /// Checks the fps (positive) and the frames (at least one, each of `n` controls).
+    fn check(&self, n: usize) -> Result<()> {
+        if !(self.fps > 0.0 && self.fps.is_finite()) {
+            return Err(Error::invalid(format!(
+                "animation fps is {}; expected a positive number",
+                self.fps
+            )));
+        }
+        if self.frames.is_empty() {
+            return Err(Error::invalid("the animation has no frame"));
+        }
+        if let Some(k) = self.frames.iter().position(|f| f.len() != n) {
+            return Err(Error::shape(
+                format!("animation frame {k}"),
+                n,
+                self.frames[k].len(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The keyframe times in seconds (frame k at k / fps).
+    fn times(&self) -> Vec<f32> {
+        (0..self.frames.len())
+            .map(|k| (k as f64 / self.fps) as f32)
+            .collect()
+    }
+}
+
 /// Writes `rig` as glTF (`.glb` binary, or `.gltf` JSON with the buffer embedded as a data
 /// URI), with an optional animation (frames × controls, fps; LINEAR interpolation).
 pub fn write_gltf(
@@ -266,6 +296,254 @@ impl Builder {
     }
 }
 
+/// The parts of [`gltf_bytes`]'s document, each appended to the binary buffer in the order
+/// they are called.
+impl Builder {
+    /// The POSITION accessor: the neutral at glTF vertex `g` (rig vertex `src[g]`).
+    fn positions(&mut self, neutral: &[f64], src: &[u32]) -> json::Index<json::Accessor> {
+        use json::accessor::{ComponentType as C, Type as T};
+        let pos: Vec<[f32; 3]> = src
+            .iter()
+            .map(|&v| {
+                let v = v as usize;
+                [
+                    neutral[3 * v] as f32,
+                    neutral[3 * v + 1] as f32,
+                    neutral[3 * v + 2] as f32,
+                ]
+            })
+            .collect();
+        let pv = self.view(
+            &f32_bytes(pos.iter().flatten().copied()),
+            Some(json::buffer::Target::ArrayBuffer),
+        );
+        self.accessor(
+            Some(pv),
+            src.len(),
+            C::F32,
+            T::Vec3,
+            Some(min_max3(pos.iter().copied())),
+            None,
+        )
+    }
+
+    /// The TEXCOORD_0 accessor (V flipped to glTF's convention; (0, 0) without a UV).
+    fn texcoords(&mut self, t: &Topology, uv_of: &[Option<u32>]) -> json::Index<json::Accessor> {
+        use json::accessor::{ComponentType as C, Type as T};
+        let uv: Vec<f32> = uv_of
+            .iter()
+            .flat_map(|u| match u {
+                Some(u) => {
+                    let [s, v] = t.uvs[*u as usize];
+                    [s, 1.0 - v]
+                }
+                None => [0.0, 0.0],
+            })
+            .collect();
+        let uvv = self.view(
+            &f32_bytes(uv.into_iter()),
+            Some(json::buffer::Target::ArrayBuffer),
+        );
+        self.accessor(Some(uvv), uv_of.len(), C::F32, T::Vec2, None, None)
+    }
+
+    /// The triangle index accessor (none without triangles).
+    fn indices(&mut self, tris: &[[u32; 3]]) -> Option<json::Index<json::Accessor>> {
+        use json::accessor::{ComponentType as C, Type as T};
+        if tris.is_empty() {
+            return None;
+        }
+        let iv = self.view(
+            &u32_bytes(tris.iter().flatten().copied()),
+            Some(json::buffer::Target::ElementArrayBuffer),
+        );
+        Some(self.accessor(Some(iv), 3 * tris.len(), C::U32, T::Scalar, None, None))
+    }
+
+    /// One morph target of dense rig deltas `d`: a sparse accessor over the glTF vertices
+    /// whose rig vertex moves.
+    fn morph_target(&mut self, d: &[f64], src: &[u32]) -> json::mesh::MorphTarget {
+        use json::accessor::{ComponentType as C, Type as T};
+        let ng = src.len();
+        let mut idx = Vec::new();
+        let mut val: Vec<[f32; 3]> = Vec::new();
+        for (g, &v) in src.iter().enumerate() {
+            let v = v as usize;
+            let x = [d[3 * v] as f32, d[3 * v + 1] as f32, d[3 * v + 2] as f32];
+            if x != [0.0; 3] {
+                idx.push(g as u32);
+                val.push(x);
+            }
+        }
+        if idx.is_empty() {
+            idx.push(0);
+            val.push([0.0; 3]);
+        }
+        let (mut lo, mut hi) = min_max3(val.iter().copied());
+        if idx.len() < ng {
+            for k in 0..3 {
+                lo[k] = lo[k].min(0.0);
+                hi[k] = hi[k].max(0.0);
+            }
+        }
+        let iv = self.view(&u32_bytes(idx.iter().copied()), None);
+        let vv = self.view(&f32_bytes(val.iter().flatten().copied()), None);
+        let sparse = json::accessor::sparse::Sparse {
+            count: USize64::from(idx.len()),
+            indices: json::accessor::sparse::Indices {
+                buffer_view: iv,
+                byte_offset: USize64(0),
+                component_type: Valid(json::accessor::IndexComponentType(C::U32)),
+                extensions: None,
+                extras: Default::default(),
+            },
+            values: json::accessor::sparse::Values {
+                buffer_view: vv,
+                byte_offset: USize64(0),
+                extensions: None,
+                extras: Default::default(),
+            },
+            extensions: None,
+            extras: Default::default(),
+        };
+        let a = self.accessor(None, ng, C::F32, T::Vec3, Some((lo, hi)), Some(sparse));
+        json::mesh::MorphTarget {
+            positions: Some(a),
+            normals: None,
+            tangents: None,
+        }
+    }
+
+    /// The mesh's extras: the target names and facecal's own vertex map (`sourceVertex`
+    /// when the glTF vertices are split, `faceArities` for polygons).
+    fn mesh_extras(
+        &mut self,
+        rig: &BlendshapeRig,
+        src: &[u32],
+        split: bool,
+    ) -> Result<Box<serde_json::value::RawValue>> {
+        use json::accessor::{ComponentType as C, Type as T};
+        let mut extras = serde_json::json!({ "targetNames": rig.control_names() });
+        let mut fc = serde_json::Map::new();
+        if split {
+            let sv = self.view(&u32_bytes(src.iter().copied()), None);
+            let sa = self.accessor(Some(sv), src.len(), C::U32, T::Scalar, None, None);
+            fc.insert("sourceVertex".into(), sa.value().into());
+            fc.insert("nVertices".into(), rig.n_vertices().into());
+        }
+        if let Some(t) = rig
+            .topology()
+            .filter(|t| t.faces.iter().any(|f| f.len() != 3))
+        {
+            let av = self.view(&u32_bytes(t.faces.iter().map(|f| f.len() as u32)), None);
+            let aa = self.accessor(Some(av), t.faces.len(), C::U32, T::Scalar, None, None);
+            fc.insert("faceArities".into(), aa.value().into());
+        }
+        if !fc.is_empty() {
+            extras["facecal"] = serde_json::Value::Object(fc);
+        }
+        serde_json::value::RawValue::from_string(extras.to_string())
+            .map_err(|e| Error::invalid(format!("glTF extras: {e}")))
+    }
+
+    /// The animation of `node`'s morph weights (checked by [`GltfAnimation::check`]).
+    fn animation(&mut self, an: &GltfAnimation, node: json::Index<json::Node>) {
+        use json::accessor::{ComponentType as C, Type as T};
+        let times = an.times();
+        let tv = self.view(&f32_bytes(times.iter().copied()), None);
+        let last = *times.last().unwrap_or(&0.0);
+        let ta = self.accessor(
+            Some(tv),
+            times.len(),
+            C::F32,
+            T::Scalar,
+            Some((vec![0.0], vec![last])),
+            None,
+        );
+        let w: Vec<f32> = an.frames.iter().flatten().map(|&x| x as f32).collect();
+        let wv = self.view(&f32_bytes(w.iter().copied()), None);
+        let wa = self.accessor(Some(wv), w.len(), C::F32, T::Scalar, None, None);
+        self.root.push(json::Animation {
+            extensions: None,
+            extras: Default::default(),
+            channels: vec![json::animation::Channel {
+                sampler: json::Index::new(0),
+                target: json::animation::Target {
+                    extensions: None,
+                    extras: Default::default(),
+                    node,
+                    path: Valid(json::animation::Property::MorphTargetWeights),
+                },
+                extensions: None,
+                extras: Default::default(),
+            }],
+            name: Some("controls".into()),
+            samplers: vec![json::animation::Sampler {
+                extensions: None,
+                extras: Default::default(),
+                input: ta,
+                interpolation: Valid(match an.interpolation {
+                    Interpolation::Linear => json::animation::Interpolation::Linear,
+                    Interpolation::Step => json::animation::Interpolation::Step,
+                }),
+                output: wa,
+            }],
+        });
+    }
+
+    /// The file: the asset header and the one buffer (embedded as a `data:` URI, or the GLB
+    /// binary chunk).
+    fn finish(mut self, binary: bool) -> Result<Vec<u8>> {
+        while self.bin.len() % 4 != 0 {
+            self.bin.push(0);
+        }
+        self.root.asset = json::Asset {
+            generator: Some(format!("facecal {}", env!("CARGO_PKG_VERSION"))),
+            version: "2.0".into(),
+            ..Default::default()
+        };
+        let uri = (!binary)
+            .then(|| format!("data:application/octet-stream;base64,{}", base64(&self.bin)));
+        self.root.push(json::Buffer {
+            byte_length: USize64::from(self.bin.len()),
+            name: None,
+            uri,
+            extensions: None,
+            extras: Default::default(),
+        });
+        let js = self
+            .root
+            .to_vec()
+            .map_err(|e| Error::invalid(format!("glTF JSON: {e}")))?;
+        if !binary {
+            return Ok(js);
+        }
+        Ok(glb(js, Some(&self.bin)))
+    }
+}
+
+/// A GLB container: the JSON chunk (padded with spaces) and, when given, the binary chunk
+/// (already padded to 4 bytes).
+fn glb(mut js: Vec<u8>, bin: Option<&[u8]>) -> Vec<u8> {
+    while js.len() % 4 != 0 {
+        js.push(b' ');
+    }
+    let total = 12 + 8 + js.len() + bin.map_or(0, |b| 8 + b.len());
+    let mut out = Vec::with_capacity(total);
+    out.extend_from_slice(b"glTF");
+    out.extend_from_slice(&2u32.to_le_bytes());
+    out.extend_from_slice(&(total as u32).to_le_bytes());
+    out.extend_from_slice(&(js.len() as u32).to_le_bytes());
+    out.extend_from_slice(b"JSON");
+    out.extend_from_slice(&js);
+    if let Some(bin) = bin {
+        out.extend_from_slice(&(bin.len() as u32).to_le_bytes());
+        out.extend_from_slice(b"BIN\0");
+        out.extend_from_slice(bin);
+    }
+    out
+}
+
 fn f32_bytes(x: impl Iterator<Item = f32>) -> Vec<u8> {
     x.flat_map(|v| v.to_le_bytes()).collect()
 }
@@ -361,140 +639,32 @@ fn gltf_bytes(
     let topo = rig.topology();
     let (src, uv_of, tris) = split_vertices(nv, topo);
     let split = src.len() != nv || src.iter().enumerate().any(|(g, &v)| g as u32 != v);
-    let ng = src.len();
-    let neutral = rig.neutral();
     let mut b = Builder {
         root: json::Root::default(),
         bin: Vec::new(),
     };
-    use json::accessor::{ComponentType as C, Type as T};
-
-    let pos: Vec<[f32; 3]> = src
-        .iter()
-        .map(|&v| {
-            let v = v as usize;
-            [
-                neutral[3 * v] as f32,
-                neutral[3 * v + 1] as f32,
-                neutral[3 * v + 2] as f32,
-            ]
-        })
-        .collect();
-    let pv = b.view(
-        &f32_bytes(pos.iter().flatten().copied()),
-        Some(json::buffer::Target::ArrayBuffer),
-    );
-    let pos_acc = b.accessor(
-        Some(pv),
-        ng,
-        C::F32,
-        T::Vec3,
-        Some(min_max3(pos.iter().copied())),
-        None,
-    );
     let mut attributes = BTreeMap::new();
-    attributes.insert(Valid(json::mesh::Semantic::Positions), pos_acc);
+    attributes.insert(
+        Valid(json::mesh::Semantic::Positions),
+        b.positions(rig.neutral(), &src),
+    );
     if let Some(t) = topo.filter(|t| !t.face_uvs.is_empty()) {
-        let uv: Vec<f32> = uv_of
-            .iter()
-            .flat_map(|u| match u {
-                Some(u) => {
-                    let [s, v] = t.uvs[*u as usize];
-                    [s, 1.0 - v]
-                }
-                None => [0.0, 0.0],
-            })
-            .collect();
-        let uvv = b.view(
-            &f32_bytes(uv.into_iter()),
-            Some(json::buffer::Target::ArrayBuffer),
+        attributes.insert(
+            Valid(json::mesh::Semantic::TexCoords(0)),
+            b.texcoords(t, &uv_of),
         );
-        let uva = b.accessor(Some(uvv), ng, C::F32, T::Vec2, None, None);
-        attributes.insert(Valid(json::mesh::Semantic::TexCoords(0)), uva);
     }
-    let indices = if tris.is_empty() {
-        None
-    } else {
-        let iv = b.view(
-            &u32_bytes(tris.iter().flatten().copied()),
-            Some(json::buffer::Target::ElementArrayBuffer),
-        );
-        Some(b.accessor(Some(iv), 3 * tris.len(), C::U32, T::Scalar, None, None))
-    };
+    let indices = b.indices(&tris);
     // Morph targets: sparse accessors over the glTF vertices whose rig vertex moves.
     let theta = rig.params();
     let mut targets = Vec::with_capacity(n);
     for j in 0..n {
-        let d = rig.column_dense(j, theta);
-        let mut idx = Vec::new();
-        let mut val: Vec<[f32; 3]> = Vec::new();
-        for (g, &v) in src.iter().enumerate() {
-            let v = v as usize;
-            let x = [d[3 * v] as f32, d[3 * v + 1] as f32, d[3 * v + 2] as f32];
-            if x != [0.0; 3] {
-                idx.push(g as u32);
-                val.push(x);
-            }
-        }
-        if idx.is_empty() {
-            idx.push(0);
-            val.push([0.0; 3]);
-        }
-        let (mut lo, mut hi) = min_max3(val.iter().copied());
-        if idx.len() < ng {
-            for k in 0..3 {
-                lo[k] = lo[k].min(0.0);
-                hi[k] = hi[k].max(0.0);
-            }
-        }
-        let iv = b.view(&u32_bytes(idx.iter().copied()), None);
-        let vv = b.view(&f32_bytes(val.iter().flatten().copied()), None);
-        let sparse = json::accessor::sparse::Sparse {
-            count: USize64::from(idx.len()),
-            indices: json::accessor::sparse::Indices {
-                buffer_view: iv,
-                byte_offset: USize64(0),
-                component_type: Valid(json::accessor::IndexComponentType(C::U32)),
-                extensions: None,
-                extras: Default::default(),
-            },
-            values: json::accessor::sparse::Values {
-                buffer_view: vv,
-                byte_offset: USize64(0),
-                extensions: None,
-                extras: Default::default(),
-            },
-            extensions: None,
-            extras: Default::default(),
-        };
-        let a = b.accessor(None, ng, C::F32, T::Vec3, Some((lo, hi)), Some(sparse));
-        targets.push(json::mesh::MorphTarget {
-            positions: Some(a),
-            normals: None,
-            tangents: None,
-        });
+        targets.push(b.morph_target(&rig.column_dense(j, theta), &src));
     }
-    let mut extras = serde_json::json!({ "targetNames": rig.control_names() });
-    let mut fc = serde_json::Map::new();
-    if split {
-        let sv = b.view(&u32_bytes(src.iter().copied()), None);
-        let sa = b.accessor(Some(sv), ng, C::U32, T::Scalar, None, None);
-        fc.insert("sourceVertex".into(), sa.value().into());
-        fc.insert("nVertices".into(), nv.into());
-    }
-    if let Some(t) = topo.filter(|t| t.faces.iter().any(|f| f.len() != 3)) {
-        let av = b.view(&u32_bytes(t.faces.iter().map(|f| f.len() as u32)), None);
-        let aa = b.accessor(Some(av), t.faces.len(), C::U32, T::Scalar, None, None);
-        fc.insert("faceArities".into(), aa.value().into());
-    }
-    if !fc.is_empty() {
-        extras["facecal"] = serde_json::Value::Object(fc);
-    }
-    let raw = serde_json::value::RawValue::from_string(extras.to_string())
-        .map_err(|e| Error::invalid(format!("glTF extras: {e}")))?;
+    let extras = b.mesh_extras(rig, &src, split)?;
     let mesh = b.root.push(json::Mesh {
         extensions: None,
-        extras: Some(raw),
+        extras: Some(extras),
         name: Some("facecal_rig".into()),
         primitives: vec![json::mesh::Primitive {
             attributes,
@@ -524,103 +694,10 @@ fn gltf_bytes(
     });
     b.root.scene = Some(scene);
     if let Some(an) = animation {
-        if !(an.fps > 0.0 && an.fps.is_finite()) {
-            return Err(Error::invalid(format!(
-                "animation fps is {}; expected a positive number",
-                an.fps
-            )));
-        }
-        if an.frames.is_empty() {
-            return Err(Error::invalid("the animation has no frame"));
-        }
-        if let Some(k) = an.frames.iter().position(|f| f.len() != n) {
-            return Err(Error::shape(
-                format!("animation frame {k}"),
-                n,
-                an.frames[k].len(),
-            ));
-        }
-        let times: Vec<f32> = (0..an.frames.len())
-            .map(|k| (k as f64 / an.fps) as f32)
-            .collect();
-        let tv = b.view(&f32_bytes(times.iter().copied()), None);
-        let last = *times.last().unwrap_or(&0.0);
-        let ta = b.accessor(
-            Some(tv),
-            times.len(),
-            C::F32,
-            T::Scalar,
-            Some((vec![0.0], vec![last])),
-            None,
-        );
-        let w: Vec<f32> = an.frames.iter().flatten().map(|&x| x as f32).collect();
-        let wv = b.view(&f32_bytes(w.iter().copied()), None);
-        let wa = b.accessor(Some(wv), w.len(), C::F32, T::Scalar, None, None);
-        b.root.push(json::Animation {
-            extensions: None,
-            extras: Default::default(),
-            channels: vec![json::animation::Channel {
-                sampler: json::Index::new(0),
-                target: json::animation::Target {
-                    extensions: None,
-                    extras: Default::default(),
-                    node,
-                    path: Valid(json::animation::Property::MorphTargetWeights),
-                },
-                extensions: None,
-                extras: Default::default(),
-            }],
-            name: Some("controls".into()),
-            samplers: vec![json::animation::Sampler {
-                extensions: None,
-                extras: Default::default(),
-                input: ta,
-                interpolation: Valid(match an.interpolation {
-                    Interpolation::Linear => json::animation::Interpolation::Linear,
-                    Interpolation::Step => json::animation::Interpolation::Step,
-                }),
-                output: wa,
-            }],
-        });
+        an.check(n)?;
+        b.animation(an, node);
     }
-    while b.bin.len() % 4 != 0 {
-        b.bin.push(0);
-    }
-    b.root.asset = json::Asset {
-        generator: Some(format!("facecal {}", env!("CARGO_PKG_VERSION"))),
-        version: "2.0".into(),
-        ..Default::default()
-    };
-    let uri = (!binary).then(|| format!("data:application/octet-stream;base64,{}", base64(&b.bin)));
-    b.root.push(json::Buffer {
-        byte_length: USize64::from(b.bin.len()),
-        name: None,
-        uri,
-        extensions: None,
-        extras: Default::default(),
-    });
-    let mut js = b
-        .root
-        .to_vec()
-        .map_err(|e| Error::invalid(format!("glTF JSON: {e}")))?;
-    if !binary {
-        return Ok(js);
-    }
-    while js.len() % 4 != 0 {
-        js.push(b' ');
-    }
-    let total = 12 + 8 + js.len() + 8 + b.bin.len();
-    let mut out = Vec::with_capacity(total);
-    out.extend_from_slice(b"glTF");
-    out.extend_from_slice(&2u32.to_le_bytes());
-    out.extend_from_slice(&(total as u32).to_le_bytes());
-    out.extend_from_slice(&(js.len() as u32).to_le_bytes());
-    out.extend_from_slice(b"JSON");
-    out.extend_from_slice(&js);
-    out.extend_from_slice(&(b.bin.len() as u32).to_le_bytes());
-    out.extend_from_slice(b"BIN\0");
-    out.extend_from_slice(&b.bin);
-    Ok(out)
+    b.finish(binary)
 }
 
 /// Standard base64 with padding (the `base64` crate the `gltf` crate already brings).

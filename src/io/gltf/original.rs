@@ -59,19 +59,20 @@ pub fn check_output(asset: &OriginalAsset, out: &Path) -> Result<()> {
         .input("the rig's original glTF asset", &asset.path)
         .output("the animation", out)
         .check()?;
-    let want = if std::fs::read(&asset.path)
+    let is_glb = std::fs::read(&asset.path)
         .map_err(|e| Error::io(&asset.path, e))?
-        .starts_with(b"glTF")
-    {
-        "glb"
-    } else {
-        "gltf"
-    };
+        .starts_with(b"glTF");
+    check_kind(&asset.path, is_glb, out)
+}
+
+/// `out` has the extension of the original asset `src` (`.glb` when `is_glb`).
+fn check_kind(src: &Path, is_glb: bool, out: &Path) -> Result<()> {
+    let want = if is_glb { "glb" } else { "gltf" };
     if crate::io::extension(out) != want {
         return Err(Error::invalid(format!(
             "{}: the rig's original asset {} is a .{want}; write the animation into a .{want} (or export the rig alone with `rig export`)",
             out.display(),
-            asset.path.display()
+            src.display()
         )));
     }
     Ok(())
@@ -91,16 +92,107 @@ pub fn write_into_original(
     let bytes = std::fs::read(src).map_err(|e| Error::io(src, e))?;
     let (json_bytes, bin) = split_glb_bytes(src, &bytes)?;
     let is_glb = bytes.starts_with(b"glTF");
-    let want = if is_glb { "glb" } else { "gltf" };
-    if crate::io::extension(out) != want {
-        return Err(Error::invalid(format!(
-            "{}: the rig's original asset {} is a .{want}; write the animation into a .{want} (or export the rig alone with `rig export`)",
-            out.display(),
-            src.display()
-        )));
-    }
+    check_kind(src, is_glb, out)?;
     let mut root: Value = serde_json::from_slice(json_bytes)
         .map_err(|e| perr(format!("not a valid glTF 2.0 file: {e}")))?;
+    let route = target_route(asset, &root, control_names)?;
+    anim.check(control_names.len())?;
+    // The new binary data: times, then weights (frames × targets, in target order).
+    let times = anim.times();
+    let weights: Vec<f32> = anim
+        .frames
+        .iter()
+        .flat_map(|f| route.iter().map(move |r| r.map_or(0.0, |j| f[j] as f32)))
+        .collect();
+    let mut data: Vec<u8> = times.iter().flat_map(|t| t.to_le_bytes()).collect();
+    let weights_at = data.len();
+    data.extend(weights.iter().flat_map(|w| w.to_le_bytes()));
+    // Where it goes: the end of the GLB chunk (buffer 0 without a uri), else a new buffer.
+    let buffers = root
+        .get("buffers")
+        .and_then(Value::as_array)
+        .cloned()
+        .unwrap_or_default();
+    let glb_buffer = is_glb && buffers.first().is_some_and(|b| b.get("uri").is_none());
+    let mut new_bin = bin.map(<[u8]>::to_vec).unwrap_or_default();
+    let (buffer, base) = if glb_buffer {
+        // Buffer 0's declared length may be shorter than the padded chunk.
+        let declared = buffers[0]
+            .get("byteLength")
+            .and_then(Value::as_u64)
+            .unwrap_or(0) as usize;
+        new_bin.truncate(declared.min(new_bin.len()));
+        while new_bin.len() % 4 != 0 {
+            new_bin.push(0);
+        }
+        let base = new_bin.len();
+        new_bin.extend_from_slice(&data);
+        root["buffers"][0]["byteLength"] = new_bin.len().into();
+        (0, base)
+    } else {
+        let uri = format!(
+            "data:application/octet-stream;base64,{}",
+            super::base64(&data)
+        );
+        let b = push(
+            src,
+            &mut root,
+            "buffers",
+            json!({ "byteLength": data.len(), "uri": uri }),
+        )?;
+        (b, 0)
+    };
+    let tv = push(
+        src,
+        &mut root,
+        "bufferViews",
+        json!({ "buffer": buffer, "byteOffset": base, "byteLength": weights_at }),
+    )?;
+    let wv = push(
+        src,
+        &mut root,
+        "bufferViews",
+        json!({ "buffer": buffer, "byteOffset": base + weights_at, "byteLength": data.len() - weights_at }),
+    )?;
+    let last = *times.last().unwrap_or(&0.0);
+    let ta = push(
+        src,
+        &mut root,
+        "accessors",
+        json!({ "bufferView": tv, "componentType": 5126, "count": times.len(), "type": "SCALAR",
+                "min": [0.0], "max": [last] }),
+    )?;
+    let wa = push(
+        src,
+        &mut root,
+        "accessors",
+        json!({ "bufferView": wv, "componentType": 5126, "count": weights.len(), "type": "SCALAR" }),
+    )?;
+    push(
+        src,
+        &mut root,
+        "animations",
+        json!({
+            "name": "facecal",
+            "channels": [{ "sampler": 0, "target": { "node": asset.node_index, "path": "weights" } }],
+            "samplers": [{ "input": ta, "output": wa, "interpolation": match anim.interpolation {
+                Interpolation::Linear => "LINEAR",
+                Interpolation::Step => "STEP",
+            } }],
+        }),
+    )?;
+    let bytes = file_bytes(src, &root, &buffers, is_glb, new_bin)?;
+    atomic_write(out, |w| w.write_all(&bytes).map_err(|e| Error::io(out, e)))
+}
+
+/// For each morph target of the asset's mesh (named by its `targetNames`), the rig control
+/// that drives it; an error when the node no longer instances the mesh or no name matches.
+fn target_route(
+    asset: &OriginalAsset,
+    root: &Value,
+    control_names: &[String],
+) -> Result<Vec<Option<usize>>> {
+    let perr = |m: String| Error::parse(&asset.path, None, m);
     let mesh = root
         .get("meshes")
         .and_then(|m| m.get(asset.mesh_index))
@@ -143,157 +235,53 @@ pub fn write_into_original(
             names.join(", ")
         )));
     }
-    if !(anim.fps > 0.0 && anim.fps.is_finite()) {
-        return Err(Error::invalid(format!(
-            "animation fps is {}; expected a positive number",
-            anim.fps
-        )));
-    }
-    if anim.frames.is_empty() {
-        return Err(Error::invalid("the animation has no frame"));
-    }
-    if let Some(k) = anim
-        .frames
-        .iter()
-        .position(|f| f.len() != control_names.len())
-    {
-        return Err(Error::shape(
-            format!("animation frame {k}"),
-            control_names.len(),
-            anim.frames[k].len(),
-        ));
-    }
-    // The new binary data: times, then weights (frames × targets, in target order).
-    let times: Vec<f32> = (0..anim.frames.len())
-        .map(|k| (k as f64 / anim.fps) as f32)
-        .collect();
-    let weights: Vec<f32> = anim
-        .frames
-        .iter()
-        .flat_map(|f| route.iter().map(move |r| r.map_or(0.0, |j| f[j] as f32)))
-        .collect();
-    let mut data: Vec<u8> = times.iter().flat_map(|t| t.to_le_bytes()).collect();
-    let weights_at = data.len();
-    data.extend(weights.iter().flat_map(|w| w.to_le_bytes()));
-    // Where it goes: the end of the GLB chunk (buffer 0 without a uri), else a new buffer.
-    let buffers = root
-        .get("buffers")
-        .and_then(Value::as_array)
-        .cloned()
-        .unwrap_or_default();
-    let glb_buffer = is_glb && buffers.first().is_some_and(|b| b.get("uri").is_none());
-    let mut new_bin = bin.map(<[u8]>::to_vec).unwrap_or_default();
-    let (buffer, base) = if glb_buffer {
-        // Buffer 0's declared length may be shorter than the padded chunk.
-        let declared = buffers[0]
-            .get("byteLength")
-            .and_then(Value::as_u64)
-            .unwrap_or(0) as usize;
-        new_bin.truncate(declared.min(new_bin.len()));
-        while new_bin.len() % 4 != 0 {
-            new_bin.push(0);
-        }
-        let base = new_bin.len();
-        new_bin.extend_from_slice(&data);
-        root["buffers"][0]["byteLength"] = new_bin.len().into();
-        (0, base)
-    } else {
-        let uri = format!(
-            "data:application/octet-stream;base64,{}",
-            super::base64(&data)
-        );
-        let list = root
-            .as_object_mut()
-            .ok_or_else(|| perr("the JSON is not an object".into()))?
-            .entry("buffers")
-            .or_insert_with(|| json!([]));
-        let arr = list
-            .as_array_mut()
-            .ok_or_else(|| perr("`buffers` is not an array".into()))?;
-        arr.push(json!({ "byteLength": data.len(), "uri": uri }));
-        (arr.len() - 1, 0)
-    };
-    let push = |root: &mut Value, key: &str, v: Value| -> Result<usize> {
-        let list = root
-            .as_object_mut()
-            .ok_or_else(|| perr("the JSON is not an object".into()))?
-            .entry(key)
-            .or_insert_with(|| json!([]));
-        let arr = list
-            .as_array_mut()
-            .ok_or_else(|| perr(format!("`{key}` is not an array")))?;
-        arr.push(v);
-        Ok(arr.len() - 1)
-    };
-    let tv = push(
-        &mut root,
-        "bufferViews",
-        json!({ "buffer": buffer, "byteOffset": base, "byteLength": weights_at }),
-    )?;
-    let wv = push(
-        &mut root,
-        "bufferViews",
-        json!({ "buffer": buffer, "byteOffset": base + weights_at, "byteLength": data.len() - weights_at }),
-    )?;
-    let last = *times.last().unwrap_or(&0.0);
-    let ta = push(
-        &mut root,
-        "accessors",
-        json!({ "bufferView": tv, "componentType": 5126, "count": times.len(), "type": "SCALAR",
-                "min": [0.0], "max": [last] }),
-    )?;
-    let wa = push(
-        &mut root,
-        "accessors",
-        json!({ "bufferView": wv, "componentType": 5126, "count": weights.len(), "type": "SCALAR" }),
-    )?;
-    push(
-        &mut root,
-        "animations",
-        json!({
-            "name": "facecal",
-            "channels": [{ "sampler": 0, "target": { "node": asset.node_index, "path": "weights" } }],
-            "samplers": [{ "input": ta, "output": wa, "interpolation": match anim.interpolation {
-                Interpolation::Linear => "LINEAR",
-                Interpolation::Step => "STEP",
-            } }],
-        }),
-    )?;
-    let mut js =
-        serde_json::to_vec(&root).map_err(|e| Error::invalid(format!("glTF JSON: {e}")))?;
-    let bytes = if is_glb {
-        while js.len() % 4 != 0 {
-            js.push(b' ');
-        }
+    Ok(route)
+}
+
+/// Appends `v` to the top-level array `key` of `root` (created when missing); its index.
+fn push(src: &Path, root: &mut Value, key: &str, v: Value) -> Result<usize> {
+    let perr = |m: String| Error::parse(src, None, m);
+    let list = root
+        .as_object_mut()
+        .ok_or_else(|| perr("the JSON is not an object".into()))?
+        .entry(key)
+        .or_insert_with(|| json!([]));
+    let arr = list
+        .as_array_mut()
+        .ok_or_else(|| perr(format!("`{key}` is not an array")))?;
+    arr.push(v);
+    Ok(arr.len() - 1)
+}
+
+/// The written file: a GLB with the new binary chunk, or the `.gltf` JSON (whose buffers must
+/// all be embedded).
+fn file_bytes(
+    src: &Path,
+    root: &Value,
+    buffers: &[Value],
+    is_glb: bool,
+    mut new_bin: Vec<u8>,
+) -> Result<Vec<u8>> {
+    let js = serde_json::to_vec(root).map_err(|e| Error::invalid(format!("glTF JSON: {e}")))?;
+    if is_glb {
         while new_bin.len() % 4 != 0 {
             new_bin.push(0);
         }
         let with_bin = !new_bin.is_empty();
-        let total = 12 + 8 + js.len() + if with_bin { 8 + new_bin.len() } else { 0 };
-        let mut o = Vec::with_capacity(total);
-        o.extend_from_slice(b"glTF");
-        o.extend_from_slice(&2u32.to_le_bytes());
-        o.extend_from_slice(&(total as u32).to_le_bytes());
-        o.extend_from_slice(&(js.len() as u32).to_le_bytes());
-        o.extend_from_slice(b"JSON");
-        o.extend_from_slice(&js);
-        if with_bin {
-            o.extend_from_slice(&(new_bin.len() as u32).to_le_bytes());
-            o.extend_from_slice(b"BIN\0");
-            o.extend_from_slice(&new_bin);
-        }
-        o
-    } else {
-        if let Some(u) = buffers
-            .iter()
-            .filter_map(|b| b.get("uri").and_then(Value::as_str))
-            .find(|u| !u.starts_with("data:"))
-        {
-            return Err(perr(format!(
+        return Ok(super::glb(js, with_bin.then_some(&new_bin[..])));
+    }
+    if let Some(u) = buffers
+        .iter()
+        .filter_map(|b| b.get("uri").and_then(Value::as_str))
+        .find(|u| !u.starts_with("data:"))
+    {
+        return Err(Error::parse(
+            src,
+            None,
+            format!(
                 "a buffer lives in the external file `{u}`: write into a .gltf only from an asset whose buffers are embedded (or convert it to .glb)"
-            )));
-        }
-        js
-    };
-    atomic_write(out, |w| w.write_all(&bytes).map_err(|e| Error::io(out, e)))
+            ),
+        ));
+    }
+    Ok(js)
 }

@@ -1267,9 +1267,94 @@ pub fn parse_gltf(
 ) -> Result<(BlendshapeRig, GltfSource)> {
     let cx = Ctx { path };
     let (json, bin) = split_glb(&cx, bytes)?;
+    let root = parse_root(&cx, json)?;
+    let mut src = GltfSource {
+        generator: root
+            .pointer("/asset/generator")
+            .and_then(Value::as_str)
+            .map(str::to_string),
+        ..Default::default()
+    };
+    check_extensions(&cx, &root, &mut src)?;
+    let buffers = load_buffers(&cx, &root, bin, base)?;
+    let mut doc = Doc {
+        cx,
+        root,
+        buffers,
+        decoded: HashMap::new(),
+    };
+    let meshes = doc.array("meshes").to_vec();
+    let (mi, data) = choose_mesh(&mut doc, &meshes, opts, &mut src)?;
+    src.mesh = mesh_name(&meshes[mi], mi);
+    src.mesh_index = mi;
+    src.primitives = data.primitives.clone();
+    let mesh = meshes[mi].clone();
+    let MeshData {
+        mut positions,
+        mut deltas,
+        mut faces,
+        uvs,
+        single_primitive,
+        skin,
+        ..
+    } = data;
+    let n_targets = deltas.len();
+    let (world, skinned) = world_placement(&mut doc, mi, skin.as_ref(), &mut src)?;
+    src.world_matrix = (0..16).map(|k| world[k % 4][k / 4]).collect();
+    match &skinned {
+        Some(per) => place(&mut positions, &mut deltas, &mut faces, &|v| per[v]),
+        None if world != IDENTITY => place(&mut positions, &mut deltas, &mut faces, &|_| world),
+        None => {}
+    }
+    check_finite(&doc.cx, mi, &positions, &deltas)?;
+    let names = target_names(&doc.cx, &mesh, mi, n_targets)?;
+    let uvs = uvs.unwrap_or_default();
+    // facecal's own vertex map (rig export).
+    let extras = mesh.get("extras").cloned().unwrap_or(Value::Null);
+    let fc = extras.get("facecal").cloned().unwrap_or(Value::Null);
+    if single_primitive {
+        if let Some(ar) = facecal_u32(&mut doc, &fc, mi, "faceArities")? {
+            faces = super::unfan(&faces, &ar).ok_or_else(|| {
+                doc.cx
+                    .err("extras.facecal.faceArities does not match the triangles")
+            })?;
+        }
+    }
+    let map = if single_primitive {
+        facecal_u32(&mut doc, &fc, mi, "sourceVertex")?
+    } else {
+        None
+    };
+    let (positions, deltas, topology) = match map {
+        Some(srcv) => merge_source_vertices(&doc.cx, &fc, &srcv, &positions, &deltas, &faces, uvs)?,
+        None => {
+            let topo = (!faces.is_empty()).then(|| Topology {
+                face_uvs: if uvs.is_empty() {
+                    Vec::new()
+                } else {
+                    faces.clone()
+                },
+                faces,
+                uvs,
+            });
+            (positions, deltas, topo)
+        }
+    };
+    let shapes = names
+        .into_iter()
+        .zip(&deltas)
+        .map(|(n, d)| Shape::from_dense(n, d, Some(0.0)))
+        .collect();
+    let mut rig = BlendshapeRig::new(positions, shapes).map_err(|e| doc.cx.err(format!("{e}")))?;
+    rig.set_topology(topology);
+    Ok((rig, src))
+}
+
+/// The JSON root of a glTF file, checked to be an object of `asset.version` 2.x.
+fn parse_root(cx: &Ctx, json: &[u8]) -> Result<Value> {
     let root: Value = serde_json::from_slice(json).map_err(|e| {
         Error::parse(
-            path,
+            cx.path,
             Some(e.line()),
             format!("not a valid glTF 2.0 file: {e}"),
         )
@@ -1284,14 +1369,13 @@ pub fn parse_gltf(
             version.map_or("missing".into(), |v| format!("\"{v}\""))
         )));
     }
-    let mut src = GltfSource {
-        generator: root
-            .pointer("/asset/generator")
-            .and_then(Value::as_str)
-            .map(str::to_string),
-        ..Default::default()
-    };
-    // Extensions.
+    Ok(root)
+}
+
+/// Checks the file's extensions: a required one that changes the geometry and is not
+/// supported is an error; unknown required ones and ignored used ones go into `src`.
+fn check_extensions(cx: &Ctx, root: &Value, src: &mut GltfSource) -> Result<()> {
+    let path = cx.path;
     let names = |key: &str| -> Vec<String> {
         root.get(key)
             .and_then(Value::as_array)
@@ -1339,14 +1423,26 @@ pub fn parse_gltf(
         );
         src.ignored_extensions.push(e.clone());
     }
-    let buffers = load_buffers(&cx, &root, bin, base)?;
-    let mut doc = Doc {
-        cx,
-        root,
-        buffers,
-        decoded: HashMap::new(),
-    };
-    let meshes = doc.array("meshes").to_vec();
+    Ok(())
+}
+
+fn node_name(root: &Value, ni: usize) -> Option<String> {
+    root.get("nodes")
+        .and_then(|n| n.get(ni))
+        .and_then(|n| n.get("name"))
+        .and_then(Value::as_str)
+        .map(str::to_string)
+}
+
+/// The mesh to read and its data: `opts.mesh`, else the mesh whose targets move the most
+/// vertices (not an eye unless only eyes have targets); every mesh read is a candidate in
+/// `src`.
+fn choose_mesh(
+    doc: &mut Doc,
+    meshes: &[Value],
+    opts: &GltfReadOptions,
+    src: &mut GltfSource,
+) -> Result<(usize, MeshData)> {
     if meshes.is_empty() {
         return Err(doc
             .cx
@@ -1365,108 +1461,117 @@ pub fn parse_gltf(
             .cx
             .err("has no morph targets; expected a mesh with one morph target per control"));
     }
-    let node_name = |root: &Value, ni: usize| -> Option<String> {
-        root.get("nodes")
-            .and_then(|n| n.get(ni))
-            .and_then(|n| n.get("name"))
-            .and_then(Value::as_str)
-            .map(str::to_string)
-    };
     let mut notes = Vec::new();
-    let (mi, data) = if let Some(want) = &opts.mesh {
-        let by_node = doc
-            .array("nodes")
+    let chosen = match &opts.mesh {
+        Some(want) => named_mesh(doc, meshes, &with_targets, want, &mut notes, src)?,
+        None => busiest_mesh(doc, meshes, &with_targets, &mut notes, src)?,
+    };
+    src.notes.extend(notes);
+    Ok(chosen)
+}
+
+/// `--mesh want`: the mesh of that name, or the mesh of the node of that name.
+fn named_mesh(
+    doc: &mut Doc,
+    meshes: &[Value],
+    with_targets: &[usize],
+    want: &str,
+    notes: &mut Vec<String>,
+    src: &mut GltfSource,
+) -> Result<(usize, MeshData)> {
+    let offered = || {
+        with_targets
             .iter()
-            .find(|n| n.get("name").and_then(Value::as_str) == Some(want))
-            .and_then(|n| n.get("mesh").and_then(Value::as_u64))
-            .map(|m| m as usize);
-        let mi = (0..meshes.len())
-            .find(|&i| mesh_name(&meshes[i], i) == *want)
-            .or(by_node)
-            .ok_or_else(|| {
-                doc.cx.err(format!(
-                    "--mesh {want}: no mesh or node of that name; meshes with morph targets: {}",
-                    with_targets
-                        .iter()
-                        .map(|&i| mesh_name(&meshes[i], i))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ))
-            })?;
-        if !with_targets.contains(&mi) {
-            return Err(doc.cx.err(format!(
-                "--mesh {want}: mesh {mi} has no morph targets; meshes with morph targets: {}",
-                with_targets
-                    .iter()
-                    .map(|&i| mesh_name(&meshes[i], i))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            )));
-        }
-        let d = read_mesh(&mut doc, mi, &mut notes)?;
+            .map(|&i| mesh_name(&meshes[i], i))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let by_node = doc
+        .array("nodes")
+        .iter()
+        .find(|n| n.get("name").and_then(Value::as_str) == Some(want))
+        .and_then(|n| n.get("mesh").and_then(Value::as_u64))
+        .map(|m| m as usize);
+    let mi = (0..meshes.len())
+        .find(|&i| mesh_name(&meshes[i], i) == *want)
+        .or(by_node)
+        .ok_or_else(|| {
+            doc.cx.err(format!(
+                "--mesh {want}: no mesh or node of that name; meshes with morph targets: {}",
+                offered()
+            ))
+        })?;
+    if !with_targets.contains(&mi) {
+        return Err(doc.cx.err(format!(
+            "--mesh {want}: mesh {mi} has no morph targets; meshes with morph targets: {}",
+            offered()
+        )));
+    }
+    let d = read_mesh(doc, mi, notes)?;
+    src.candidates.push(MeshCandidate {
+        name: mesh_name(&meshes[mi], mi),
+        index: mi,
+        targets: d.deltas.len(),
+        moved_vertices: moved_vertices(&d),
+    });
+    Ok((mi, d))
+}
+
+/// The mesh whose targets move the most vertices, an eye only when nothing else has targets.
+fn busiest_mesh(
+    doc: &mut Doc,
+    meshes: &[Value],
+    with_targets: &[usize],
+    notes: &mut Vec<String>,
+    src: &mut GltfSource,
+) -> Result<(usize, MeshData)> {
+    let mut best: Option<(usize, MeshData, bool, usize)> = None;
+    for &mi in with_targets {
+        let d = read_mesh(doc, mi, notes)?;
+        let moved = moved_vertices(&d);
+        let node = mesh_node(&doc.cx, &doc.root, mi)?.and_then(|(n, _)| node_name(&doc.root, n));
+        let eye = looks_like_an_eye(&mesh_name(&meshes[mi], mi))
+            || node.as_deref().is_some_and(looks_like_an_eye);
         src.candidates.push(MeshCandidate {
             name: mesh_name(&meshes[mi], mi),
             index: mi,
             targets: d.deltas.len(),
-            moved_vertices: moved_vertices(&d),
+            moved_vertices: moved,
         });
-        (mi, d)
-    } else {
-        let mut best: Option<(usize, MeshData, bool, usize)> = None;
-        for &mi in &with_targets {
-            let d = read_mesh(&mut doc, mi, &mut notes)?;
-            let moved = moved_vertices(&d);
-            let node =
-                mesh_node(&doc.cx, &doc.root, mi)?.and_then(|(n, _)| node_name(&doc.root, n));
-            let eye = looks_like_an_eye(&mesh_name(&meshes[mi], mi))
-                || node.as_deref().is_some_and(looks_like_an_eye);
-            src.candidates.push(MeshCandidate {
-                name: mesh_name(&meshes[mi], mi),
-                index: mi,
-                targets: d.deltas.len(),
-                moved_vertices: moved,
-            });
-            let better = match &best {
-                None => true,
-                Some((_, _, beye, bmoved)) => (*beye && !eye) || (*beye == eye && moved > *bmoved),
-            };
-            if better {
-                best = Some((mi, d, eye, moved));
-            }
+        let better = match &best {
+            None => true,
+            Some((_, _, beye, bmoved)) => (*beye && !eye) || (*beye == eye && moved > *bmoved),
+        };
+        if better {
+            best = Some((mi, d, eye, moved));
         }
-        let (mi, d, _, _) = best.ok_or_else(|| doc.cx.err("has no morph targets"))?;
-        if with_targets.len() > 1 {
-            notes.push(format!(
-                "{} meshes have morph targets; read `{}` (its targets move the most vertices; --mesh NAME picks another)",
-                with_targets.len(),
-                mesh_name(&meshes[mi], mi)
-            ));
-        }
-        (mi, d)
-    };
-    src.notes.extend(notes);
-    src.mesh = mesh_name(&meshes[mi], mi);
-    src.mesh_index = mi;
-    src.primitives = data.primitives.clone();
-    let mesh = meshes[mi].clone();
-    let MeshData {
-        mut positions,
-        mut deltas,
-        mut faces,
-        uvs,
-        single_primitive,
-        skin,
-        ..
-    } = data;
-    let n_targets = deltas.len();
-    // World space: the instancing node's world matrix, or the skin's joints for a skinned
-    // mesh (whose own node transform glTF ignores).
-    let (world, skinned) = match mesh_node(&doc.cx, &doc.root, mi)? {
+    }
+    let (mi, d, _, _) = best.ok_or_else(|| doc.cx.err("has no morph targets"))?;
+    if with_targets.len() > 1 {
+        notes.push(format!(
+            "{} meshes have morph targets; read `{}` (its targets move the most vertices; --mesh NAME picks another)",
+            with_targets.len(),
+            mesh_name(&meshes[mi], mi)
+        ));
+    }
+    Ok((mi, d))
+}
+
+/// World space: the instancing node's world matrix, or the skin's joints for a skinned
+/// mesh (whose own node transform glTF ignores): (the matrix, per-vertex matrices of a
+/// posed skin). Records the node in `src`.
+fn world_placement(
+    doc: &mut Doc,
+    mi: usize,
+    skin: Option<&SkinWeights>,
+    src: &mut GltfSource,
+) -> Result<(Mat4, Option<Vec<Mat4>>)> {
+    Ok(match mesh_node(&doc.cx, &doc.root, mi)? {
         Some((ni, m)) => {
             src.node = node_name(&doc.root, ni);
             src.node_index = Some(ni);
             let mut notes = Vec::new();
-            let sk = skinning(&mut doc, ni, skin.as_ref(), &mut notes)?;
+            let sk = skinning(doc, ni, skin, &mut notes)?;
             src.notes.extend(notes);
             match sk {
                 None => (m, None),
@@ -1481,146 +1586,127 @@ pub fn parse_gltf(
             ));
             (IDENTITY, None)
         }
-    };
-    src.world_matrix = (0..16).map(|k| world[k % 4][k / 4]).collect();
-    match &skinned {
-        Some(per) => place(&mut positions, &mut deltas, &mut faces, &|v| per[v]),
-        None if world != IDENTITY => place(&mut positions, &mut deltas, &mut faces, &|_| world),
-        None => {}
-    }
+    })
+}
+
+fn check_finite(cx: &Ctx, mi: usize, positions: &[f64], deltas: &[Vec<f64>]) -> Result<()> {
     if positions.iter().any(|x| !x.is_finite()) {
-        return Err(doc
-            .cx
-            .err(format!("meshes[{mi}]: a POSITION is not finite")));
+        return Err(cx.err(format!("meshes[{mi}]: a POSITION is not finite")));
     }
     for (k, d) in deltas.iter().enumerate() {
         if d.iter().any(|x| !x.is_finite()) {
-            return Err(doc
-                .cx
-                .err(format!("meshes[{mi}]: morph target {k} is not finite")));
+            return Err(cx.err(format!("meshes[{mi}]: morph target {k} is not finite")));
         }
     }
-    // Names: the mesh's extras.targetNames, else the first primitive's.
+    Ok(())
+}
+
+/// The target names: the mesh's extras.targetNames, else the first primitive's, else
+/// `target_<k>`.
+fn target_names(cx: &Ctx, mesh: &Value, mi: usize, n_targets: usize) -> Result<Vec<String>> {
     let extras = mesh.get("extras").cloned().unwrap_or(Value::Null);
-    let names_from = |v: &Value, field: &str| -> Result<Option<Vec<String>>> {
-        match v.get("targetNames") {
-            None | Some(Value::Null) => Ok(None),
-            Some(Value::Array(a)) => {
-                if a.len() != n_targets {
-                    return Err(doc.cx.err(format!(
-                        "{field}.targetNames has {} names; expected {n_targets} (one per morph target)",
-                        a.len()
-                    )));
-                }
-                a.iter()
-                    .enumerate()
-                    .map(|(k, v)| {
-                        v.as_str().map(str::to_string).ok_or_else(|| {
-                            doc.cx
-                                .err(format!("{field}.targetNames[{k}] is not a string"))
-                        })
-                    })
-                    .collect::<Result<Vec<_>>>()
-                    .map(Some)
-            }
-            Some(_) => Err(doc
-                .cx
-                .err(format!("{field}.targetNames is not an array of names"))),
-        }
-    };
     let prim0_extras = mesh
         .pointer("/primitives/0/extras")
         .cloned()
         .unwrap_or(Value::Null);
-    let names = match names_from(&extras, &format!("meshes[{mi}].extras"))? {
-        Some(n) => n,
-        None => names_from(&prim0_extras, &format!("meshes[{mi}].primitives[0].extras"))?
+    Ok(
+        match names_from(cx, &extras, &format!("meshes[{mi}].extras"), n_targets)? {
+            Some(n) => n,
+            None => names_from(
+                cx,
+                &prim0_extras,
+                &format!("meshes[{mi}].primitives[0].extras"),
+                n_targets,
+            )?
             .unwrap_or_else(|| (0..n_targets).map(|k| format!("target_{k}")).collect()),
-    };
-    let uvs = uvs.unwrap_or_default();
-    // facecal's own vertex map (rig export).
-    let fc = extras.get("facecal").cloned().unwrap_or(Value::Null);
-    let read_u32 = |doc: &mut Doc, key: &str| -> Result<Option<Vec<u32>>> {
-        let Some(ai) = fc.get(key).and_then(Value::as_u64) else {
-            return Ok(None);
-        };
-        let (v, nc, comp) =
-            doc.accessor(ai as usize, &format!("meshes[{mi}].extras.facecal.{key}"))?;
-        if nc != 1 || !comp.is_integer() {
-            return Err(doc.cx.err(format!(
-                "extras.facecal.{key}: accessor {ai} is not a scalar integer accessor"
-            )));
-        }
-        Ok(Some(v.into_iter().map(|x| x as u32).collect()))
-    };
-    if single_primitive {
-        if let Some(ar) = read_u32(&mut doc, "faceArities")? {
-            faces = super::unfan(&faces, &ar).ok_or_else(|| {
-                doc.cx
-                    .err("extras.facecal.faceArities does not match the triangles")
-            })?;
-        }
-    }
-    let map = if single_primitive {
-        read_u32(&mut doc, "sourceVertex")?
-    } else {
-        None
-    };
-    let (positions, deltas, topology) = match map {
-        Some(srcv) => {
-            let nv = fc["nVertices"].as_u64().unwrap_or(0) as usize;
-            let ng = positions.len() / 3;
-            if srcv.len() != ng || srcv.iter().any(|&v| v as usize >= nv) {
-                return Err(doc.cx.err(format!(
-                    "extras.facecal.sourceVertex: expected {ng} vertex numbers below nVertices = {nv}"
+        },
+    )
+}
+
+/// `v.targetNames` (`field` names `v` in errors), one per morph target.
+fn names_from(cx: &Ctx, v: &Value, field: &str, n_targets: usize) -> Result<Option<Vec<String>>> {
+    match v.get("targetNames") {
+        None | Some(Value::Null) => Ok(None),
+        Some(Value::Array(a)) => {
+            if a.len() != n_targets {
+                return Err(cx.err(format!(
+                    "{field}.targetNames has {} names; expected {n_targets} (one per morph target)",
+                    a.len()
                 )));
             }
-            let merge = |x: &[f64]| {
-                let mut out = vec![0.0; 3 * nv];
-                for (g, &v) in srcv.iter().enumerate() {
-                    out[3 * v as usize..3 * v as usize + 3].copy_from_slice(&x[3 * g..3 * g + 3]);
-                }
-                out
-            };
-            let topo = Topology {
-                faces: faces
-                    .iter()
-                    .map(|f| f.iter().map(|&g| srcv[g as usize]).collect())
-                    .collect(),
-                face_uvs: if uvs.is_empty() {
-                    Vec::new()
-                } else {
-                    faces.clone()
-                },
-                uvs,
-            };
-            (
-                merge(&positions),
-                deltas.iter().map(|d| merge(d)).collect::<Vec<_>>(),
-                Some(topo),
-            )
+            a.iter()
+                .enumerate()
+                .map(|(k, v)| {
+                    v.as_str()
+                        .map(str::to_string)
+                        .ok_or_else(|| cx.err(format!("{field}.targetNames[{k}] is not a string")))
+                })
+                .collect::<Result<Vec<_>>>()
+                .map(Some)
         }
-        None => {
-            let topo = (!faces.is_empty()).then(|| Topology {
-                face_uvs: if uvs.is_empty() {
-                    Vec::new()
-                } else {
-                    faces.clone()
-                },
-                faces,
-                uvs,
-            });
-            (positions, deltas, topo)
-        }
+        Some(_) => Err(cx.err(format!("{field}.targetNames is not an array of names"))),
+    }
+}
+
+/// `extras.facecal.<key>` of mesh `mi` (`fc`): a scalar integer accessor, if present.
+fn facecal_u32(doc: &mut Doc, fc: &Value, mi: usize, key: &str) -> Result<Option<Vec<u32>>> {
+    let Some(ai) = fc.get(key).and_then(Value::as_u64) else {
+        return Ok(None);
     };
-    let shapes = names
-        .into_iter()
-        .zip(&deltas)
-        .map(|(n, d)| Shape::from_dense(n, d, Some(0.0)))
-        .collect();
-    let mut rig = BlendshapeRig::new(positions, shapes).map_err(|e| doc.cx.err(format!("{e}")))?;
-    rig.set_topology(topology);
-    Ok((rig, src))
+    let (v, nc, comp) = doc.accessor(ai as usize, &format!("meshes[{mi}].extras.facecal.{key}"))?;
+    if nc != 1 || !comp.is_integer() {
+        return Err(doc.cx.err(format!(
+            "extras.facecal.{key}: accessor {ai} is not a scalar integer accessor"
+        )));
+    }
+    Ok(Some(v.into_iter().map(|x| x as u32).collect()))
+}
+
+/// Positions, morph deltas and topology of the rig to build.
+type Geometry = (Vec<f64>, Vec<Vec<f64>>, Option<Topology>);
+
+/// Positions, deltas and topology merged back onto the source vertices of a facecal export
+/// (`extras.facecal.sourceVertex` = `srcv`, `fc` the `extras.facecal` object).
+fn merge_source_vertices(
+    cx: &Ctx,
+    fc: &Value,
+    srcv: &[u32],
+    positions: &[f64],
+    deltas: &[Vec<f64>],
+    faces: &[Vec<u32>],
+    uvs: Vec<[f32; 2]>,
+) -> Result<Geometry> {
+    let nv = fc["nVertices"].as_u64().unwrap_or(0) as usize;
+    let ng = positions.len() / 3;
+    if srcv.len() != ng || srcv.iter().any(|&v| v as usize >= nv) {
+        return Err(cx.err(format!(
+            "extras.facecal.sourceVertex: expected {ng} vertex numbers below nVertices = {nv}"
+        )));
+    }
+    let merge = |x: &[f64]| {
+        let mut out = vec![0.0; 3 * nv];
+        for (g, &v) in srcv.iter().enumerate() {
+            out[3 * v as usize..3 * v as usize + 3].copy_from_slice(&x[3 * g..3 * g + 3]);
+        }
+        out
+    };
+    let topo = Topology {
+        faces: faces
+            .iter()
+            .map(|f| f.iter().map(|&g| srcv[g as usize]).collect())
+            .collect(),
+        face_uvs: if uvs.is_empty() {
+            Vec::new()
+        } else {
+            faces.to_vec()
+        },
+        uvs,
+    };
+    Ok((
+        merge(positions),
+        deltas.iter().map(|d| merge(d)).collect::<Vec<_>>(),
+        Some(topo),
+    ))
 }
 
 #[cfg(test)]
