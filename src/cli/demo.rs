@@ -1,9 +1,10 @@
 //! `facecal demo`: the whole pipeline on the embedded demo rig (or `--rig`), in under a minute.
 
 use crate::demo::{self, DemoOptions};
-use crate::experiment::{RigScore, RIGS, TAKES};
+use crate::experiment::{RigScore, TrialResult, RIGS, TAKES};
 use crate::io::gltf::{write_gltf_dyn, write_gltf_with, GltfAnimation, Interpolation};
 use crate::io::{AnyRig, RigFile};
+use crate::report::{sections, BarSeries, Bars, Chart, Figure, Report, Table};
 use crate::rig::{demo::demo_rig, Rig};
 use crate::synth::{Performer, SynthOptions};
 use anyhow::Context;
@@ -82,36 +83,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         .with_context(|| format!("{}: cannot create", a.output.display()))?;
     // Retarget the fine-tuned speech controls to a second identity of the same framework.
     let glb = a.output.join("retarget_speech.glb");
-    let speech = res
-        .controls("fine-tuned", "speech")
-        .or_else(|| res.controls("calibrated", "speech"))
-        .unwrap_or(&[]);
-    let anim = GltfAnimation {
-        frames: speech,
-        fps: 30.0,
-        interpolation: Interpolation::Linear,
-    };
-    if let AnyRig::Blendshape(b) = &any {
-        let other = Performer::new(
-            b,
-            None,
-            &SynthOptions {
-                seed: a.seed + 100,
-                ..Default::default()
-            },
-        )?;
-        let mut target = b.clone();
-        let rest: Vec<f64> = target
-            .neutral()
-            .iter()
-            .zip(&other.identity)
-            .map(|(x, d)| x + d)
-            .collect();
-        target.set_neutral(rest)?;
-        write_gltf_with(&glb, &target, Some(&anim))?;
-    } else {
-        write_gltf_dyn(&glb, template, Some(&anim))?;
-    }
+    write_retarget(&glb, &any, &res, a.seed)?;
     let json = serde_json::to_value(&res.trial)?;
     let report = a.output.join("demo.json");
     let text = serde_json::to_string_pretty(&json)?;
@@ -125,7 +97,53 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         println!("{text}");
         return Ok(());
     }
-    let t = &res.trial;
+    print_summary(&res.trial, &html, &glb, t0.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The retargeted animation: the fine-tuned (else calibrated) speech controls on a second
+/// identity of the same framework (a blendshape rig's neutral moved to another performer's).
+fn write_retarget(
+    glb: &std::path::Path,
+    any: &AnyRig,
+    res: &demo::DemoResult,
+    seed: u64,
+) -> anyhow::Result<()> {
+    let speech = res
+        .controls("fine-tuned", "speech")
+        .or_else(|| res.controls("calibrated", "speech"))
+        .unwrap_or(&[]);
+    let anim = GltfAnimation {
+        frames: speech,
+        fps: 30.0,
+        interpolation: Interpolation::Linear,
+    };
+    if let AnyRig::Blendshape(b) = any {
+        let other = Performer::new(
+            b,
+            None,
+            &SynthOptions {
+                seed: seed + 100,
+                ..Default::default()
+            },
+        )?;
+        let mut target = b.clone();
+        let rest: Vec<f64> = target
+            .neutral()
+            .iter()
+            .zip(&other.identity)
+            .map(|(x, d)| x + d)
+            .collect();
+        target.set_neutral(rest)?;
+        write_gltf_with(glb, &target, Some(&anim))?;
+    } else {
+        write_gltf_dyn(glb, any.as_rig(), Some(&anim))?;
+    }
+    Ok(())
+}
+
+/// The tables of `facecal demo` on stdout.
+fn print_summary(t: &TrialResult, html: &std::path::Path, glb: &std::path::Path, secs: f64) {
     println!(
         "\n{:<10} {:<11} {:>12} {:>13} {:>13}",
         "take", "rig", "control MAE", "spurious MAE", "geometry RMS"
@@ -168,9 +186,8 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         "\nreport: {}  animation (second identity): {}  total {:.1} s",
         html.display(),
         glb.display(),
-        t0.elapsed().as_secs_f64()
+        secs
     );
-    Ok(())
 }
 
 /// The demo's report: its own section (scores, curves, heat maps) plus the calibration and
@@ -181,7 +198,7 @@ fn write_report(
     template: &dyn Rig,
     secs: f64,
 ) -> anyhow::Result<PathBuf> {
-    use crate::report::{sections, BarSeries, Bars, Chart, Figure, Report, Section, Table};
+    use crate::report::Section;
     let r = Report::create(dir)?;
     let t = &res.trial;
     let scored: Vec<&str> = RIGS
@@ -195,6 +212,36 @@ fn write_report(
         .copied()
         .filter(|r| *r != "template")
         .collect();
+    let mut figures = score_figures(t, &charted);
+    let curve_rigs: Vec<&str> = charted
+        .iter()
+        .copied()
+        .filter(|r| !matches!(*r, "true" | "oracle"))
+        .collect();
+    for take in TAKES {
+        figures.extend(take_figures(&r, res, template, &scored, &curve_rigs, take)?);
+    }
+    let demo = Section {
+        id: "demo".into(),
+        order: 0,
+        title: "facecal demo: template, fitted, calibrated, fine-tuned and true rigs".into(),
+        command: crate::report::command_line(),
+        key_numbers: key_numbers(t, &scored, secs),
+        tables: tables(t, &scored),
+        figures,
+    };
+    r.add(&sections::calibration(
+        &t.calibration,
+        lap(t, "calibration"),
+    ))?;
+    if let Some(ft) = &t.finetune {
+        r.add(&sections::finetune(ft, lap(t, "fine-tuning")))?;
+    }
+    Ok(r.add(&demo)?)
+}
+
+/// The bar charts of the scores per take and rig (`charted`), and of the shape errors.
+fn score_figures(t: &TrialResult, charted: &[&str]) -> Vec<Figure> {
     let bars = |title: &str, y: &str, f: fn(&RigScore) -> f64| {
         Chart::Bars(Bars {
             title: title.into(),
@@ -212,7 +259,7 @@ fn write_report(
                 .collect(),
         })
     };
-    let mut figures = vec![
+    vec![
         Figure {
             file: "demo_control_mae.png".into(),
             caption: "Semantic error: control MAE against the ground truth, per take and \
@@ -258,81 +305,78 @@ fn write_report(
                     .collect(),
             })),
         },
-    ];
-    let curve_rigs: Vec<&str> = charted
+    ]
+}
+
+/// The figures of one take: control curves of `curve_rigs` against the truth, and heat
+/// maps of the geometry error per vertex of the `scored` rigs (all, and without the template).
+fn take_figures(
+    r: &Report,
+    res: &demo::DemoResult,
+    template: &dyn Rig,
+    scored: &[&str],
+    curve_rigs: &[&str],
+    take: &str,
+) -> anyhow::Result<Vec<Figure>> {
+    let t = &res.trial;
+    let runs: Vec<(&str, &[Vec<f64>])> = curve_rigs
         .iter()
-        .copied()
-        .filter(|r| !matches!(*r, "true" | "oracle"))
+        .filter_map(|rig| res.controls(rig, take).map(|c| (*rig, c)))
         .collect();
-    for take in TAKES {
-        let runs: Vec<(&str, &[Vec<f64>])> = curve_rigs
-            .iter()
-            .filter_map(|rig| res.controls(rig, take).map(|c| (*rig, c)))
-            .collect();
-        figures.push(Figure {
-            file: format!("demo_{take}_curves.png"),
-            caption: format!(
-                "{take}: control curves of the tracking rigs (solid) and the truth (dashed), \
-                 for the controls with the largest errors."
-            ),
-            chart: Some(Chart::Curves(sections::control_curves(
-                &format!("{take}: tracked vs truth"),
-                &res.names,
-                &runs,
-                res.truth(take),
-                9,
-            ))),
-        });
-        let panels: Vec<(&str, Vec<f64>)> = scored
-            .iter()
-            .filter_map(|rig| {
-                t.runs
-                    .iter()
-                    .find(|x| x.rig == *rig && x.take == take)
-                    .and_then(|x| x.eval.geometry.as_ref())
-                    .map(|g| (*rig, g.per_point.clone()))
-            })
-            .collect();
-        let tuned: Vec<(&str, Vec<f64>)> = panels
-            .iter()
-            .filter(|(r, _)| *r != "template")
-            .cloned()
-            .collect();
-        figures.extend(sections::heatmap_figure(
-            &r,
-            &format!("demo_{take}_heatmap.png"),
-            &format!("{take}: geometry error per vertex"),
-            template,
-            template.params(),
-            &panels,
-        )?);
-        // The template rig dominates the shared scale: the others on their own scale.
-        figures.extend(sections::heatmap_figure(
-            &r,
-            &format!("demo_{take}_heatmap_tuned.png"),
-            &format!("{take}: fitted, calibrated, fine-tuned and true rigs"),
-            template,
-            template.params(),
-            &tuned,
-        )?);
-    }
-    let mut rows = Vec::new();
-    for take in TAKES {
-        for rig in &scored {
-            if let Some(s) = t.score(rig, take) {
-                rows.push(vec![
-                    take.to_string(),
-                    rig.to_string(),
-                    format!("{:.4}", s.control_mae),
-                    format!("{:.4}", s.spurious_mae),
-                    format!("{:.4}", s.geometry_rms),
-                ]);
-            }
-        }
-    }
+    let mut figures = vec![Figure {
+        file: format!("demo_{take}_curves.png"),
+        caption: format!(
+            "{take}: control curves of the tracking rigs (solid) and the truth (dashed), \
+             for the controls with the largest errors."
+        ),
+        chart: Some(Chart::Curves(sections::control_curves(
+            &format!("{take}: tracked vs truth"),
+            &res.names,
+            &runs,
+            res.truth(take),
+            9,
+        ))),
+    }];
+    let panels: Vec<(&str, Vec<f64>)> = scored
+        .iter()
+        .filter_map(|rig| {
+            t.runs
+                .iter()
+                .find(|x| x.rig == *rig && x.take == take)
+                .and_then(|x| x.eval.geometry.as_ref())
+                .map(|g| (*rig, g.per_point.clone()))
+        })
+        .collect();
+    let tuned: Vec<(&str, Vec<f64>)> = panels
+        .iter()
+        .filter(|(r, _)| *r != "template")
+        .cloned()
+        .collect();
+    figures.extend(sections::heatmap_figure(
+        r,
+        &format!("demo_{take}_heatmap.png"),
+        &format!("{take}: geometry error per vertex"),
+        template,
+        template.params(),
+        &panels,
+    )?);
+    // The template rig dominates the shared scale: the others on their own scale.
+    figures.extend(sections::heatmap_figure(
+        r,
+        &format!("demo_{take}_heatmap_tuned.png"),
+        &format!("{take}: fitted, calibrated, fine-tuned and true rigs"),
+        template,
+        template.params(),
+        &tuned,
+    )?);
+    Ok(figures)
+}
+
+/// The key numbers: control MAE per take and rig, the ratios to the fitted rig, the noise.
+fn key_numbers(t: &TrialResult, scored: &[&str], secs: f64) -> Vec<(String, String)> {
     let mut key_numbers: Vec<(String, String)> = Vec::new();
     for take in TAKES {
-        for rig in &scored {
+        for rig in scored {
             if let Some(s) = t.score(rig, take) {
                 key_numbers.push((
                     format!("{take} control MAE, {rig}"),
@@ -366,52 +410,55 @@ fn write_report(
         ));
     }
     key_numbers.push(("total seconds".into(), format!("{secs:.1}")));
-    let demo = Section {
-        id: "demo".into(),
-        order: 0,
-        title: "facecal demo: template, fitted, calibrated, fine-tuned and true rigs".into(),
-        command: crate::report::command_line(),
-        key_numbers,
-        tables: vec![
-            Table {
-                title: "Tracking errors on the held-out takes".into(),
-                header: ["take", "rig", "control MAE", "spurious MAE", "geometry RMS"]
-                    .map(String::from)
-                    .to_vec(),
-                rows,
-            },
-            Table {
-                title: "Expression shapes: relative error against the performer's".into(),
-                header: vec!["rig".into(), "‖S − S*‖ / ‖S*‖".into()],
-                rows: t
-                    .shape_errors
-                    .iter()
-                    .map(|e| vec![e.rig.clone(), format!("{:.3}", e.relative)])
-                    .collect(),
-            },
-            Table {
-                title: "Seconds per step".into(),
-                header: vec!["step".into(), "seconds".into()],
-                rows: t
-                    .seconds
-                    .iter()
-                    .map(|(k, v)| vec![k.clone(), format!("{v:.2}")])
-                    .collect(),
-            },
-        ],
-        figures,
-    };
-    r.add(&sections::calibration(
-        &t.calibration,
-        lap(t, "calibration"),
-    ))?;
-    if let Some(ft) = &t.finetune {
-        r.add(&sections::finetune(ft, lap(t, "fine-tuning")))?;
-    }
-    Ok(r.add(&demo)?)
+    key_numbers
 }
 
-fn lap(t: &crate::experiment::TrialResult, step: &str) -> f64 {
+/// The tables: the tracking errors, the shape errors, the seconds per step.
+fn tables(t: &TrialResult, scored: &[&str]) -> Vec<Table> {
+    let mut rows = Vec::new();
+    for take in TAKES {
+        for rig in scored {
+            if let Some(s) = t.score(rig, take) {
+                rows.push(vec![
+                    take.to_string(),
+                    rig.to_string(),
+                    format!("{:.4}", s.control_mae),
+                    format!("{:.4}", s.spurious_mae),
+                    format!("{:.4}", s.geometry_rms),
+                ]);
+            }
+        }
+    }
+    vec![
+        Table {
+            title: "Tracking errors on the held-out takes".into(),
+            header: ["take", "rig", "control MAE", "spurious MAE", "geometry RMS"]
+                .map(String::from)
+                .to_vec(),
+            rows,
+        },
+        Table {
+            title: "Expression shapes: relative error against the performer's".into(),
+            header: vec!["rig".into(), "‖S − S*‖ / ‖S*‖".into()],
+            rows: t
+                .shape_errors
+                .iter()
+                .map(|e| vec![e.rig.clone(), format!("{:.3}", e.relative)])
+                .collect(),
+        },
+        Table {
+            title: "Seconds per step".into(),
+            header: vec!["step".into(), "seconds".into()],
+            rows: t
+                .seconds
+                .iter()
+                .map(|(k, v)| vec![k.clone(), format!("{v:.2}")])
+                .collect(),
+        },
+    ]
+}
+
+fn lap(t: &TrialResult, step: &str) -> f64 {
     t.seconds
         .iter()
         .find(|(k, _)| k == step)

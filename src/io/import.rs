@@ -273,43 +273,8 @@ fn import_obj_folder(dir: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig,
             "holds no .obj file; expected a neutral OBJ and one OBJ per control",
         ));
     }
-    // The neutral.
-    let neutral_path = match &opts.neutral {
-        Some(p) if p.exists() => p.clone(),
-        Some(p) if dir.join(p).exists() => dir.join(p),
-        Some(p) => {
-            return Err(Error::io(
-                p,
-                std::io::Error::new(std::io::ErrorKind::NotFound, "--neutral: no such file"),
-            ))
-        }
-        None => ["generic_neutral_mesh.obj", "neutral.obj"]
-            .iter()
-            .map(|n| dir.join(n))
-            .find(|p| p.is_file())
-            .ok_or_else(|| {
-                Error::parse(
-                    dir,
-                    None,
-                    "has no `generic_neutral_mesh.obj` or `neutral.obj`; name the neutral with --neutral FILE",
-                )
-            })?,
-    };
-    let neutral_canon =
-        std::fs::canonicalize(&neutral_path).map_err(|e| Error::io(&neutral_path, e))?;
-    // Candidate shape files: every other OBJ that is not an identity.
-    let mut candidates: Vec<(String, PathBuf)> = Vec::new();
-    for p in &objs {
-        if std::fs::canonicalize(p).ok().as_ref() == Some(&neutral_canon) {
-            continue;
-        }
-        let stem = file_stem(p);
-        if looks_like_identity(&stem) {
-            report.skipped_identities.push(stem);
-            continue;
-        }
-        candidates.push((stem, p.clone()));
-    }
+    let neutral_path = neutral_of(dir, opts)?;
+    let candidates = shape_candidates(&objs, &neutral_path, &mut report)?;
     let find = |name: &str, listed_in: &str| -> Result<PathBuf> {
         candidates
             .iter()
@@ -325,67 +290,7 @@ fn import_obj_folder(dir: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig,
                 )
             })
     };
-    let mut bounds = None;
-    let mut names: Vec<String> = if let Some(c) = &opts.controls {
-        report.controls_from = "--controls".into();
-        c.clone()
-    } else if dir.join(CONTROLS_FILE).is_file() {
-        let p = dir.join(CONTROLS_FILE);
-        let text = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
-        let cf: ControlsFile = serde_json::from_str(&text).map_err(|e| {
-            Error::parse(
-                &p,
-                Some(e.line()),
-                format!("{e}; expected {{\"controls\": [names]}}"),
-            )
-        })?;
-        report.controls_from = CONTROLS_FILE.into();
-        if let Some(u) = &cf.units {
-            report.units = u.clone();
-        }
-        bounds = cf.bounds;
-        cf.controls
-    } else if dir.join("vertex_indices.json").is_file() {
-        let p = dir.join("vertex_indices.json");
-        let text = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
-        let v: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| Error::parse(&p, Some(e.line()), format!("not valid JSON: {e}")))?;
-        let list = v
-            .get("expressions")
-            .and_then(|e| e.as_array())
-            .ok_or_else(|| {
-                Error::parse(
-                    &p,
-                    None,
-                    "has no array field `expressions`; expected the control names",
-                )
-            })?;
-        let mut names = Vec::with_capacity(list.len());
-        for (k, e) in list.iter().enumerate() {
-            names.push(
-                e.as_str()
-                    .ok_or_else(|| {
-                        Error::parse(
-                            &p,
-                            None,
-                            format!("field `expressions[{k}]` is not a string"),
-                        )
-                    })?
-                    .to_string(),
-            );
-        }
-        for (s, _) in &candidates {
-            if !names.contains(s) {
-                report.extra_controls.push(s.clone());
-            }
-        }
-        names.extend(report.extra_controls.iter().cloned());
-        report.controls_from = "vertex_indices.json (\"expressions\") + other shape files".into();
-        names
-    } else {
-        report.controls_from = "file names".into();
-        candidates.iter().map(|(s, _)| s.clone()).collect()
-    };
+    let (mut names, mut bounds) = folder_controls(dir, opts, &candidates, &mut report)?;
     {
         let mut seen = std::collections::HashSet::new();
         for n in &names {
@@ -432,8 +337,157 @@ fn import_obj_folder(dir: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig,
     for n in &names {
         paths.push(find(n, &report.controls_from)?);
     }
+    let mut rig = read_shapes(&names, &paths, opts.progress)?;
+    if let Some(b) = bounds {
+        rig.set_bounds(
+            b.iter()
+                .map(|[l, h]| (l.unwrap_or(f64::NEG_INFINITY), h.unwrap_or(f64::INFINITY)))
+                .collect(),
+        )?;
+    }
+    if report.units.is_empty() {
+        report.units = if dir.join("vertex_indices.json").is_file() {
+            "cm".into()
+        } else {
+            "unknown".into()
+        };
+    }
+    report.neutral = Some(neutral_path);
+    Ok((rig, report))
+}
+
+/// The folder's neutral OBJ: `--neutral` (a path, or a file in the folder), else
+/// `generic_neutral_mesh.obj` or `neutral.obj`.
+fn neutral_of(dir: &Path, opts: &ImportOptions) -> Result<PathBuf> {
+    Ok(match &opts.neutral {
+        Some(p) if p.exists() => p.clone(),
+        Some(p) if dir.join(p).exists() => dir.join(p),
+        Some(p) => {
+            return Err(Error::io(
+                p,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "--neutral: no such file"),
+            ))
+        }
+        None => ["generic_neutral_mesh.obj", "neutral.obj"]
+            .iter()
+            .map(|n| dir.join(n))
+            .find(|p| p.is_file())
+            .ok_or_else(|| {
+                Error::parse(
+                    dir,
+                    None,
+                    "has no `generic_neutral_mesh.obj` or `neutral.obj`; name the neutral with --neutral FILE",
+                )
+            })?,
+    })
+}
+
+/// Candidate shape files (stem, path): every OBJ but the neutral that is not an identity
+/// (those go into `report.skipped_identities`).
+fn shape_candidates(
+    objs: &[PathBuf],
+    neutral_path: &Path,
+    report: &mut ImportReport,
+) -> Result<Vec<(String, PathBuf)>> {
+    let neutral_canon =
+        std::fs::canonicalize(neutral_path).map_err(|e| Error::io(neutral_path, e))?;
+    let mut candidates: Vec<(String, PathBuf)> = Vec::new();
+    for p in objs {
+        if std::fs::canonicalize(p).ok().as_ref() == Some(&neutral_canon) {
+            continue;
+        }
+        let stem = file_stem(p);
+        if looks_like_identity(&stem) {
+            report.skipped_identities.push(stem);
+            continue;
+        }
+        candidates.push((stem, p.clone()));
+    }
+    Ok(candidates)
+}
+
+/// Bounds of the controls from the controls file, [lower, upper] (none: unbounded).
+type FileBounds = Option<Vec<[Option<f64>; 2]>>;
+
+/// The control names (and bounds) of a folder: `--controls`, else the controls file, else
+/// ICT-FaceKit's `vertex_indices.json` plus the other shape files, else the file names.
+/// Where they came from goes into `report`.
+fn folder_controls(
+    dir: &Path,
+    opts: &ImportOptions,
+    candidates: &[(String, PathBuf)],
+    report: &mut ImportReport,
+) -> Result<(Vec<String>, FileBounds)> {
+    let mut bounds = None;
+    let names: Vec<String> = if let Some(c) = &opts.controls {
+        report.controls_from = "--controls".into();
+        c.clone()
+    } else if dir.join(CONTROLS_FILE).is_file() {
+        let p = dir.join(CONTROLS_FILE);
+        let text = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
+        let cf: ControlsFile = serde_json::from_str(&text).map_err(|e| {
+            Error::parse(
+                &p,
+                Some(e.line()),
+                format!("{e}; expected {{\"controls\": [names]}}"),
+            )
+        })?;
+        report.controls_from = CONTROLS_FILE.into();
+        if let Some(u) = &cf.units {
+            report.units = u.clone();
+        }
+        bounds = cf.bounds;
+        cf.controls
+    } else if dir.join("vertex_indices.json").is_file() {
+        let mut names = vertex_indices_expressions(&dir.join("vertex_indices.json"))?;
+        for (s, _) in candidates {
+            if !names.contains(s) {
+                report.extra_controls.push(s.clone());
+            }
+        }
+        names.extend(report.extra_controls.iter().cloned());
+        report.controls_from = "vertex_indices.json (\"expressions\") + other shape files".into();
+        names
+    } else {
+        report.controls_from = "file names".into();
+        candidates.iter().map(|(s, _)| s.clone()).collect()
+    };
+    Ok((names, bounds))
+}
+
+/// The `expressions` array of ICT-FaceKit's `vertex_indices.json`.
+fn vertex_indices_expressions(p: &Path) -> Result<Vec<String>> {
+    let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| Error::parse(p, Some(e.line()), format!("not valid JSON: {e}")))?;
+    let list = v
+        .get("expressions")
+        .and_then(|e| e.as_array())
+        .ok_or_else(|| {
+            Error::parse(
+                p,
+                None,
+                "has no array field `expressions`; expected the control names",
+            )
+        })?;
+    let mut names = Vec::with_capacity(list.len());
+    for (k, e) in list.iter().enumerate() {
+        names.push(
+            e.as_str()
+                .ok_or_else(|| {
+                    Error::parse(p, None, format!("field `expressions[{k}]` is not a string"))
+                })?
+                .to_string(),
+        );
+    }
+    Ok(names)
+}
+
+/// The rig of the neutral `paths[0]` and one shape per name (`paths[1..]`), with the
+/// neutral's topology; every file is parsed in parallel.
+fn read_shapes(names: &[String], paths: &[PathBuf], progress: bool) -> Result<BlendshapeRig> {
     // Parse every file in parallel; order of the results is the order of `paths`.
-    let meshes = read_all(&paths, opts.progress);
+    let meshes = read_all(paths, progress);
     let mut it = meshes.into_iter();
     let neutral = it
         .next()
@@ -456,23 +510,8 @@ fn import_obj_folder(dir: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig,
         })
         .collect::<Result<_>>()?;
     let mut rig = BlendshapeRig::new(neutral.positions, shapes)?;
-    if let Some(b) = bounds {
-        rig.set_bounds(
-            b.iter()
-                .map(|[l, h]| (l.unwrap_or(f64::NEG_INFINITY), h.unwrap_or(f64::INFINITY)))
-                .collect(),
-        )?;
-    }
     rig.set_topology(neutral.topology);
-    if report.units.is_empty() {
-        report.units = if dir.join("vertex_indices.json").is_file() {
-            "cm".into()
-        } else {
-            "unknown".into()
-        };
-    }
-    report.neutral = Some(neutral_path);
-    Ok((rig, report))
+    Ok(rig)
 }
 
 /// Checks that a mesh matches a rig's vertex count and (when both have faces) face list.

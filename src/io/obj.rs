@@ -59,11 +59,7 @@ pub fn parse_obj(path: &Path, bytes: &[u8]) -> Result<Mesh> {
         )
     })?;
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
-    let mut positions: Vec<f64> = Vec::new();
-    let mut uvs: Vec<[f32; 2]> = Vec::new();
-    let mut faces: Vec<Vec<u32>> = Vec::new();
-    let mut face_uvs: Vec<Vec<u32>> = Vec::new();
-    let mut faces_without_uv = 0usize;
+    let mut obj = ObjState::default();
     let n_lines = text.lines().count();
     let unterminated = !text.ends_with('\n');
     for (k, raw) in text.lines().enumerate() {
@@ -84,72 +80,9 @@ pub fn parse_obj(path: &Path, bytes: &[u8]) -> Result<Mesh> {
             Error::parse(path, Some(lineno), format!("{msg}{cut}"))
         };
         match tag {
-            "v" => {
-                for axis in ["x", "y", "z"] {
-                    let tok = it.next().ok_or_else(|| {
-                        err(format!(
-                            "vertex has no {axis} coordinate; expected `v x y z` (truncated file?)"
-                        ))
-                    })?;
-                    positions
-                        .push(parse_finite(tok).map_err(|m| err(format!("vertex {axis}: {m}")))?);
-                }
-            }
-            "vt" => {
-                let u = it
-                    .next()
-                    .ok_or_else(|| err("texture coordinate has no u; expected `vt u v`".into()))?;
-                let u = parse_finite(u).map_err(|m| err(format!("texture u: {m}")))?;
-                let v = match it.next() {
-                    Some(t) => parse_finite(t).map_err(|m| err(format!("texture v: {m}")))?,
-                    None => 0.0,
-                };
-                // Stored as f32: a finite f64 beyond its range would become infinite.
-                if !((u as f32).is_finite() && (v as f32).is_finite()) {
-                    return Err(err(format!(
-                        "texture coordinate ({u:e}, {v:e}) is beyond the f32 range; expected a UV (usually 0-1)"
-                    )));
-                }
-                uvs.push([u as f32, v as f32]);
-            }
-            "f" => {
-                let nv = positions.len() / 3;
-                let mut f = Vec::with_capacity(4);
-                let mut fu = Vec::with_capacity(4);
-                let mut corners = 0usize;
-                for tok in it {
-                    corners += 1;
-                    let mut parts = tok.split('/');
-                    let vi = parts.next().unwrap_or("");
-                    f.push(
-                        resolve_index(vi, nv)
-                            .map_err(|m| err(format!("face corner `{tok}`: vertex {m}")))?,
-                    );
-                    match parts.next() {
-                        Some(t) if !t.is_empty() => fu.push(
-                            resolve_index(t, uvs.len())
-                                .map_err(|m| err(format!("face corner `{tok}`: texture {m}")))?,
-                        ),
-                        _ => {}
-                    }
-                }
-                if corners < 3 {
-                    return Err(err(format!(
-                        "face has {corners} corner(s); expected at least 3 (truncated file?)"
-                    )));
-                }
-                if !fu.is_empty() && fu.len() != f.len() {
-                    return Err(err(
-                        "face gives texture indices for some corners only; expected all or none"
-                            .into(),
-                    ));
-                }
-                if fu.is_empty() {
-                    faces_without_uv += 1;
-                }
-                faces.push(f);
-                face_uvs.push(fu);
-            }
+            "v" => obj.vertex(it, &err)?,
+            "vt" => obj.texcoord(it, &err)?,
+            "f" => obj.face(it, &err)?,
             "vn" | "vp" | "l" | "p" | "g" | "o" | "s" | "usemtl" | "mtllib" | "cstype" | "deg"
             | "bmat" | "step" | "curv" | "curv2" | "surf" | "parm" | "trim" | "hole" | "scrv"
             | "sp" | "end" | "con" | "mg" | "lod" | "bevel" | "c_interp" | "d_interp"
@@ -162,40 +95,141 @@ pub fn parse_obj(path: &Path, bytes: &[u8]) -> Result<Mesh> {
             }
         }
     }
-    if positions.is_empty() {
-        return Err(Error::parse(
-            path,
-            None,
-            "has no vertex (`v` line); expected an OBJ mesh",
-        ));
-    }
-    let topology = if faces.is_empty() {
-        None
-    } else if faces_without_uv > 0 {
-        if faces_without_uv < faces.len() {
-            tracing::warn!(
-                "{}: {} of {} faces have no texture coordinates; UVs dropped",
-                path.display(),
-                faces_without_uv,
-                faces.len()
-            );
+    obj.finish(path)
+}
+
+/// What [`parse_obj`] has read so far.
+#[derive(Default)]
+struct ObjState {
+    positions: Vec<f64>,
+    uvs: Vec<[f32; 2]>,
+    faces: Vec<Vec<u32>>,
+    face_uvs: Vec<Vec<u32>>,
+    faces_without_uv: usize,
+}
+
+/// An error at the current line.
+type LineErr<'a> = &'a dyn Fn(String) -> Error;
+
+impl ObjState {
+    /// `v x y z`.
+    fn vertex<'t>(&mut self, mut it: impl Iterator<Item = &'t str>, err: LineErr) -> Result<()> {
+        for axis in ["x", "y", "z"] {
+            let tok = it.next().ok_or_else(|| {
+                err(format!(
+                    "vertex has no {axis} coordinate; expected `v x y z` (truncated file?)"
+                ))
+            })?;
+            self.positions
+                .push(parse_finite(tok).map_err(|m| err(format!("vertex {axis}: {m}")))?);
         }
-        Some(Topology {
-            faces,
-            uvs: Vec::new(),
-            face_uvs: Vec::new(),
-        })
-    } else {
-        Some(Topology {
-            faces,
+        Ok(())
+    }
+
+    /// `vt u [v]`.
+    fn texcoord<'t>(&mut self, mut it: impl Iterator<Item = &'t str>, err: LineErr) -> Result<()> {
+        let u = it
+            .next()
+            .ok_or_else(|| err("texture coordinate has no u; expected `vt u v`".into()))?;
+        let u = parse_finite(u).map_err(|m| err(format!("texture u: {m}")))?;
+        let v = match it.next() {
+            Some(t) => parse_finite(t).map_err(|m| err(format!("texture v: {m}")))?,
+            None => 0.0,
+        };
+        // Stored as f32: a finite f64 beyond its range would become infinite.
+        if !((u as f32).is_finite() && (v as f32).is_finite()) {
+            return Err(err(format!(
+                "texture coordinate ({u:e}, {v:e}) is beyond the f32 range; expected a UV (usually 0-1)"
+            )));
+        }
+        self.uvs.push([u as f32, v as f32]);
+        Ok(())
+    }
+
+    /// `f v[/vt[/vn]] …`, at least 3 corners, texture indices on all corners or none.
+    fn face<'t>(&mut self, it: impl Iterator<Item = &'t str>, err: LineErr) -> Result<()> {
+        let nv = self.positions.len() / 3;
+        let mut f = Vec::with_capacity(4);
+        let mut fu = Vec::with_capacity(4);
+        let mut corners = 0usize;
+        for tok in it {
+            corners += 1;
+            let mut parts = tok.split('/');
+            let vi = parts.next().unwrap_or("");
+            f.push(
+                resolve_index(vi, nv)
+                    .map_err(|m| err(format!("face corner `{tok}`: vertex {m}")))?,
+            );
+            match parts.next() {
+                Some(t) if !t.is_empty() => fu.push(
+                    resolve_index(t, self.uvs.len())
+                        .map_err(|m| err(format!("face corner `{tok}`: texture {m}")))?,
+                ),
+                _ => {}
+            }
+        }
+        if corners < 3 {
+            return Err(err(format!(
+                "face has {corners} corner(s); expected at least 3 (truncated file?)"
+            )));
+        }
+        if !fu.is_empty() && fu.len() != f.len() {
+            return Err(err(
+                "face gives texture indices for some corners only; expected all or none".into(),
+            ));
+        }
+        if fu.is_empty() {
+            self.faces_without_uv += 1;
+        }
+        self.faces.push(f);
+        self.face_uvs.push(fu);
+        Ok(())
+    }
+
+    /// The mesh: UVs kept only when every face has them.
+    fn finish(self, path: &Path) -> Result<Mesh> {
+        let ObjState {
+            positions,
             uvs,
+            faces,
             face_uvs,
+            faces_without_uv,
+        } = self;
+        if positions.is_empty() {
+            return Err(Error::parse(
+                path,
+                None,
+                "has no vertex (`v` line); expected an OBJ mesh",
+            ));
+        }
+        let topology = if faces.is_empty() {
+            None
+        } else if faces_without_uv > 0 {
+            if faces_without_uv < faces.len() {
+                tracing::warn!(
+                    "{}: {} of {} faces have no texture coordinates; UVs dropped",
+                    path.display(),
+                    faces_without_uv,
+                    faces.len()
+                );
+            }
+            Some(Topology {
+                faces,
+                uvs: Vec::new(),
+                face_uvs: Vec::new(),
+            })
+        } else {
+            Some(Topology {
+                faces,
+                uvs,
+                face_uvs,
+            })
+        };
+        Ok(Mesh {
+            positions,
+            topology,
         })
-    };
-    Ok(Mesh {
-        positions,
-        topology,
-    })
+    }
 }
 
 fn parse_finite(tok: &str) -> std::result::Result<f64, String> {

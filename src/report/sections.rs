@@ -511,8 +511,26 @@ pub fn experiment(
     rows: &[crate::experiment::SummaryRow],
     cells: &[crate::experiment::Cell],
 ) -> Result<Section> {
+    Ok(Section {
+        id: "experiment".into(),
+        order: 5,
+        title: "facecal experiment: template / fitted / calibrated / fine-tuned / true rigs".into(),
+        command: super::command_line(),
+        key_numbers: experiment_key_numbers(rows, cells),
+        tables: vec![summary_table(rows), trials_table(cells)],
+        figures: experiment_figures(rows),
+    })
+}
+
+/// A value to 4 decimals, "–" for none.
+fn opt4(v: Option<f64>) -> String {
+    v.map_or("–".to_string(), f4)
+}
+
+/// The summary table of the sweep: one row per rig and noise level.
+fn summary_table(rows: &[crate::experiment::SummaryRow]) -> Table {
     use crate::experiment::{lookup, RIGS};
-    let opt = |v: Option<f64>| v.map_or("–".to_string(), f4);
+    let opt = opt4;
     let mut header: Vec<String> = vec!["rig".into(), "noise".into(), "seeds".into()];
     header.extend(RIGS.iter().map(|r| format!("MAE {r}")));
     header.extend(
@@ -556,6 +574,16 @@ pub fn experiment(
             v
         })
         .collect();
+    Table {
+        title: "Summary (means over seeds; MAE over the rom and speech takes)".into(),
+        header,
+        rows: table_rows,
+    }
+}
+
+/// Control MAE per rig at each noise level, and the ratios to the fitted rig (bars).
+fn experiment_figures(rows: &[crate::experiment::SummaryRow]) -> Vec<Figure> {
+    use crate::experiment::lookup;
     let mut levels: Vec<f64> = rows.iter().map(|r| r.noise_level).collect();
     levels.dedup();
     levels.sort_by(f64::total_cmp);
@@ -622,6 +650,15 @@ pub fn experiment(
                 .collect(),
         })),
     });
+    figures
+}
+
+/// The trial count and every row's calibrated / fitted and fine-tuned / fitted ratios.
+fn experiment_key_numbers(
+    rows: &[crate::experiment::SummaryRow],
+    cells: &[crate::experiment::Cell],
+) -> Vec<(String, String)> {
+    use crate::experiment::lookup;
     let mut key_numbers = vec![("trials".to_string(), cells.len().to_string())];
     for row in rows {
         if let Some(v) = lookup(&row.mae_ratio_to_fitted, "calibrated") {
@@ -637,6 +674,13 @@ pub fn experiment(
             ));
         }
     }
+    key_numbers
+}
+
+/// One row per trial: its MAE per rig and the noise, estimated and true.
+fn trials_table(cells: &[crate::experiment::Cell]) -> Table {
+    use crate::experiment::RIGS;
+    let opt = opt4;
     let cell_rows = cells
         .iter()
         .map(|c| {
@@ -656,26 +700,11 @@ pub fn experiment(
     cell_header.extend(RIGS.iter().map(|r| format!("MAE {r}")));
     cell_header.push("σ̂".into());
     cell_header.push("σ".into());
-    Ok(Section {
-        id: "experiment".into(),
-        order: 5,
-        title: "facecal experiment: template / fitted / calibrated / fine-tuned / true rigs".into(),
-        command: super::command_line(),
-        key_numbers,
-        tables: vec![
-            Table {
-                title: "Summary (means over seeds; MAE over the rom and speech takes)".into(),
-                header,
-                rows: table_rows,
-            },
-            Table {
-                title: "Every trial".into(),
-                header: cell_header,
-                rows: cell_rows,
-            },
-        ],
-        figures,
-    })
+    Table {
+        title: "Every trial".into(),
+        header: cell_header,
+        rows: cell_rows,
+    }
 }
 
 /// Every `every`-th point of a trace and its last, at most about `max` of them.
@@ -777,153 +806,11 @@ fn singularity_paths(t: &crate::paper::linear::SingularityTrace, title: &str) ->
 pub fn paper_linear(run: &crate::paper::linear::LinearRun, seconds: f64) -> Section {
     use crate::paper::linear::PAPER_RESIDUAL_TOL;
     let r = &run.report;
-    let at = |x: Option<usize>| x.map_or("–".to_string(), |n| n.to_string());
-    let mut figures = Vec::new();
-    let captions = [
-        (
-            "scalar_start_one",
-            "paper_linear_fig1.png",
-            "Figure 1: (c, v) = (1, −1) from Â₀ = 1",
-            "Section 3.3, γ1 descent on one pair from Â₀ = 1: the tracked control C goes to 0 \
-             while Â grows without bound (the cross marks the solution C = 1, Â = −1, which \
-             the descent cannot reach).",
-        ),
-        (
-            "start_identity",
-            "paper_linear_fig2.png",
-            "Figure 2: Eq. 18 from Â₀ = I",
-            "Section 3.3, Eq. 18 from Â₀ = I: both columns of C are driven towards 0 and every \
-             entry of Â grows (crosses: the solution C of Eq. 18 and Â = −I).",
-        ),
-        (
-            "start_eq19",
-            "paper_linear_fig3.png",
-            "Figure 3: Eq. 18 from the start of Eq. 19",
-            "Section 3.3, Eq. 18 from the start of Eq. 19: the origin is avoided and C and Â \
-             converge to the solution (crosses).",
-        ),
-    ];
-    for (key, file, title, caption) in captions {
-        if let Some(t) = run.traces.singularity.iter().find(|t| t.key == key) {
-            figures.push(Figure {
-                file: file.into(),
-                caption: format!("{caption} Colour: step, dark blue first, yellow last."),
-                chart: Some(Chart::Paths(singularity_paths(t, title))),
-            });
-        }
-    }
-    let s_names: Vec<String> = r.fd_sweep["s"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .map(|v| format!("{:.0e}", v.as_f64().unwrap_or(f64::NAN)))
-                .collect()
-        })
-        .unwrap_or_default();
-    let mut map_panels = Vec::new();
-    let mut per_bin = Vec::new();
-    for (name, samples) in ["T1 (Eq. 23)", "T2 (Eq. 28)"]
-        .iter()
-        .zip(&run.traces.l_delta)
-    {
-        let (rows, per) = bin_rows(samples, 600);
-        per_bin.push(format!("{per} ({name}, {} sub-iterations)", samples.len()));
-        map_panels.push(MapPanel {
-            title: name.to_string(),
-            rows,
-            span: samples.len() as f64,
-        });
-    }
-    figures.push(Figure {
-        file: "paper_linear_fig4.png".into(),
-        caption: format!(
-            "Figure 4: L_Δ(s) of every finite-difference sub-iteration (one random direction \
-             per pair and step along the runs with the exact ∂v̂/∂θ of Tables 5/6), one row per \
-             sub-iteration from the top, one column per s; rows binned (geometric mean) by {}. \
-             Dark blue: insensitive to s; yellow: round-off (small s) or truncation (large s, \
-             T2 only, since T1's v̂ is linear in θ).",
-            per_bin.join(", ")
-        ),
-        chart: Some(Chart::Maps(Maps {
-            title: "Figure 4: L_Δ(s) per finite-difference sub-iteration".into(),
-            columns: s_names,
-            x_label: "s".into(),
-            y_label: "sub-iteration".into(),
-            value_label: "L_Δ".into(),
-            panels: map_panels,
-        })),
-    });
-    // Table 4's two runs against the step (every 50th step).
-    let t4 = &run.traces.table4;
-    let every = t4
-        .iter()
-        .find_map(|(_, t)| t.get(1).map(|p| p.step))
-        .unwrap_or(1)
-        .max(1);
-    let series = |f: &dyn Fn(&TracePoint) -> f64| -> Vec<LineSeries> {
-        t4.iter()
-            .enumerate()
-            .map(|(i, (k, t))| LineSeries {
-                name: if k == "gamma1" {
-                    "γ1 only".into()
-                } else {
-                    "γ1 & ∂v̂/∂θ".into()
-                },
-                y: t.iter().filter(|p| p.step % every == 0).map(f).collect(),
-                color: i,
-                dashed: false,
-            })
-            .collect()
-    };
-    figures.push(Figure {
-        file: "paper_linear_table4.png".into(),
-        caption: format!(
-            "Table 4's runs (T2, γ1 only, from Â₀ = I, gradient descent lr {}): log10 of the \
-             residual ‖V − ÂC + Â²C̃‖² and ‖Â‖_F against the step. Both converge; without \
-             ∂v̂/∂θ the path makes a longer detour through large ‖Â‖ before it settles.",
-            crate::paper::linear::LR
-        ),
-        chart: Some(Chart::Curves(Curves {
-            title: "Table 4: residual and ‖Â‖ against the step".into(),
-            x_label: format!("step ÷ {every}"),
-            panels: vec![
-                Panel {
-                    title: "log10 residual ‖V − ÂC + Â²C̃‖²".into(),
-                    series: series(&|p| p.residual.max(1e-300).log10()),
-                },
-                Panel {
-                    title: "‖Â‖_F".into(),
-                    series: series(&|p| crate::linalg::norm(&p.theta)),
-                },
-            ],
-        })),
-    });
-    let row34 = |t: &str, k: &str, row: &crate::paper::linear::Row34| {
-        vec![
-            t.to_string(),
-            k.to_string(),
-            format!("{:.3e}", row.residual),
-            at(row.iters_paper_tol),
-            row.iters.to_string(),
-        ]
-    };
-    let mut rows = Vec::new();
-    for (t, table) in [("3 (T1)", &r.table3), ("4 (T2)", &r.table4)] {
-        for (k, row) in table {
-            rows.push(row34(t, k, row));
-        }
-    }
-    for (t, table) in [("5 (T1)", &r.table5), ("6 (T2)", &r.table6)] {
-        for (k, row) in table {
-            rows.push(vec![
-                t.to_string(),
-                k.clone(),
-                format!("{:.3e}", row.residual),
-                at(row.iters_paper_tol),
-                row.iters.to_string(),
-            ]);
-        }
-    }
+    let at = or_dash;
+    let mut figures = singularity_figures(run);
+    figures.push(fd_sweep_figure(run));
+    figures.push(table4_figure(run));
+    let rows = linear_rows(r);
     let ratio_rows = r
         .ratios
         .iter()
@@ -991,4 +878,174 @@ pub fn paper_linear(run: &crate::paper::linear::LinearRun, seconds: f64) -> Sect
         ],
         figures,
     }
+}
+
+/// "–" for none.
+fn or_dash(x: Option<usize>) -> String {
+    x.map_or("–".to_string(), |n| n.to_string())
+}
+
+/// Figures 1-3: the singularity runs' paths.
+fn singularity_figures(run: &crate::paper::linear::LinearRun) -> Vec<Figure> {
+    let mut figures = Vec::new();
+    let captions = [
+        (
+            "scalar_start_one",
+            "paper_linear_fig1.png",
+            "Figure 1: (c, v) = (1, −1) from Â₀ = 1",
+            "Section 3.3, γ1 descent on one pair from Â₀ = 1: the tracked control C goes to 0 \
+             while Â grows without bound (the cross marks the solution C = 1, Â = −1, which \
+             the descent cannot reach).",
+        ),
+        (
+            "start_identity",
+            "paper_linear_fig2.png",
+            "Figure 2: Eq. 18 from Â₀ = I",
+            "Section 3.3, Eq. 18 from Â₀ = I: both columns of C are driven towards 0 and every \
+             entry of Â grows (crosses: the solution C of Eq. 18 and Â = −I).",
+        ),
+        (
+            "start_eq19",
+            "paper_linear_fig3.png",
+            "Figure 3: Eq. 18 from the start of Eq. 19",
+            "Section 3.3, Eq. 18 from the start of Eq. 19: the origin is avoided and C and Â \
+             converge to the solution (crosses).",
+        ),
+    ];
+    for (key, file, title, caption) in captions {
+        if let Some(t) = run.traces.singularity.iter().find(|t| t.key == key) {
+            figures.push(Figure {
+                file: file.into(),
+                caption: format!("{caption} Colour: step, dark blue first, yellow last."),
+                chart: Some(Chart::Paths(singularity_paths(t, title))),
+            });
+        }
+    }
+    figures
+}
+
+/// Figure 4: L_Δ(s) of every finite-difference sub-iteration.
+fn fd_sweep_figure(run: &crate::paper::linear::LinearRun) -> Figure {
+    let r = &run.report;
+    let s_names: Vec<String> = r.fd_sweep["s"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .map(|v| format!("{:.0e}", v.as_f64().unwrap_or(f64::NAN)))
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut map_panels = Vec::new();
+    let mut per_bin = Vec::new();
+    for (name, samples) in ["T1 (Eq. 23)", "T2 (Eq. 28)"]
+        .iter()
+        .zip(&run.traces.l_delta)
+    {
+        let (rows, per) = bin_rows(samples, 600);
+        per_bin.push(format!("{per} ({name}, {} sub-iterations)", samples.len()));
+        map_panels.push(MapPanel {
+            title: name.to_string(),
+            rows,
+            span: samples.len() as f64,
+        });
+    }
+    Figure {
+        file: "paper_linear_fig4.png".into(),
+        caption: format!(
+            "Figure 4: L_Δ(s) of every finite-difference sub-iteration (one random direction \
+             per pair and step along the runs with the exact ∂v̂/∂θ of Tables 5/6), one row per \
+             sub-iteration from the top, one column per s; rows binned (geometric mean) by {}. \
+             Dark blue: insensitive to s; yellow: round-off (small s) or truncation (large s, \
+             T2 only, since T1's v̂ is linear in θ).",
+            per_bin.join(", ")
+        ),
+        chart: Some(Chart::Maps(Maps {
+            title: "Figure 4: L_Δ(s) per finite-difference sub-iteration".into(),
+            columns: s_names,
+            x_label: "s".into(),
+            y_label: "sub-iteration".into(),
+            value_label: "L_Δ".into(),
+            panels: map_panels,
+        })),
+    }
+}
+
+/// Table 4's two runs against the step (every 50th step).
+fn table4_figure(run: &crate::paper::linear::LinearRun) -> Figure {
+    let t4 = &run.traces.table4;
+    let every = t4
+        .iter()
+        .find_map(|(_, t)| t.get(1).map(|p| p.step))
+        .unwrap_or(1)
+        .max(1);
+    let series = |f: &dyn Fn(&TracePoint) -> f64| -> Vec<LineSeries> {
+        t4.iter()
+            .enumerate()
+            .map(|(i, (k, t))| LineSeries {
+                name: if k == "gamma1" {
+                    "γ1 only".into()
+                } else {
+                    "γ1 & ∂v̂/∂θ".into()
+                },
+                y: t.iter().filter(|p| p.step % every == 0).map(f).collect(),
+                color: i,
+                dashed: false,
+            })
+            .collect()
+    };
+    Figure {
+        file: "paper_linear_table4.png".into(),
+        caption: format!(
+            "Table 4's runs (T2, γ1 only, from Â₀ = I, gradient descent lr {}): log10 of the \
+             residual ‖V − ÂC + Â²C̃‖² and ‖Â‖_F against the step. Both converge; without \
+             ∂v̂/∂θ the path makes a longer detour through large ‖Â‖ before it settles.",
+            crate::paper::linear::LR
+        ),
+        chart: Some(Chart::Curves(Curves {
+            title: "Table 4: residual and ‖Â‖ against the step".into(),
+            x_label: format!("step ÷ {every}"),
+            panels: vec![
+                Panel {
+                    title: "log10 residual ‖V − ÂC + Â²C̃‖²".into(),
+                    series: series(&|p| p.residual.max(1e-300).log10()),
+                },
+                Panel {
+                    title: "‖Â‖_F".into(),
+                    series: series(&|p| crate::linalg::norm(&p.theta)),
+                },
+            ],
+        })),
+    }
+}
+
+/// The rows of Tables 3-6: residual and steps of every run.
+fn linear_rows(r: &crate::paper::linear::LinearReport) -> Vec<Vec<String>> {
+    let at = or_dash;
+    let row34 = |t: &str, k: &str, row: &crate::paper::linear::Row34| {
+        vec![
+            t.to_string(),
+            k.to_string(),
+            format!("{:.3e}", row.residual),
+            at(row.iters_paper_tol),
+            row.iters.to_string(),
+        ]
+    };
+    let mut rows = Vec::new();
+    for (t, table) in [("3 (T1)", &r.table3), ("4 (T2)", &r.table4)] {
+        for (k, row) in table {
+            rows.push(row34(t, k, row));
+        }
+    }
+    for (t, table) in [("5 (T1)", &r.table5), ("6 (T2)", &r.table6)] {
+        for (k, row) in table {
+            rows.push(vec![
+                t.to_string(),
+                k.clone(),
+                format!("{:.3e}", row.residual),
+                at(row.iters_paper_tol),
+                row.iters.to_string(),
+            ]);
+        }
+    }
+    rows
 }
