@@ -247,35 +247,13 @@ pub fn run_trial(
     };
     let perf = Performer::new(t_rig, o.identity.as_deref(), &so)?;
     let (caps, mistakes) = synth::captures(t_rig, &perf, &resolved, &so);
-    let rom_truth = synth::range_of_motion(&resolved, o.seed, o.rom_frames_per_ramp);
-    let speech_truth = synth::speech(t_rig, o.seed, o.speech_frames);
-    let takes = Takes {
-        frames: vec![
-            synth::perform(t_rig, &perf, &rom_truth, o.noise, o.seed.wrapping_add(4000)),
-            synth::perform(
-                t_rig,
-                &perf,
-                &speech_truth,
-                o.noise,
-                o.seed.wrapping_add(5000),
-            ),
-        ],
-        truth: vec![rom_truth, speech_truth],
-    };
+    let takes = held_out_takes(t_rig, &perf, &resolved, o);
     lap("synthetic performer", &mut seconds);
 
     // The fitted rig: the template's shapes on the captured neutral (aligned to the
     // template's frame on the static points).
     let fixed_t = static_points(&resolved, t_rig.n_points());
-    let neutral_idx = resolved
-        .expressions
-        .iter()
-        .position(|e| e.controls.iter().all(|v| *v == 0.0))
-        .ok_or_else(|| Error::invalid("the expression set has no neutral expression"))?;
-    let rest_t = t_rig.rest(t_rig.params());
-    let mut fitted = template.clone();
-    let neutral = align_capture(&caps[neutral_idx], &rest_t, fixed_t.clone()).0;
-    crate::fit::fit_neutral(&mut fitted, &neutral, crate::fit::Warp::None)?;
+    let fitted = fitted_rig(template, &resolved, &caps, &fixed_t)?;
 
     progress("calibration");
     let mut cal = template.clone();
@@ -294,24 +272,8 @@ pub fn run_trial(
     let mut ft_report = None;
     if !o.skip_finetune {
         progress("fine-tuning");
-        let rest_r = cal_rig.rest(&theta_r);
-        let aligned: Vec<Vec<f64>> = caps
-            .iter()
-            .map(|c| align_capture(c, &rest_r, fixed_c.clone()).0)
-            .collect();
-        let fo = o
-            .finetune
-            .clone()
-            .unwrap_or_else(|| FinetuneOptions::for_framework(cal_rig.framework()));
-        let (th, rep) = finetune_with(
-            cal_rig,
-            &theta_r,
-            &tracker,
-            &set_cal,
-            &aligned,
-            &fo,
-            &RunControl::default(),
-        )?;
+        let (th, rep) =
+            finetune_calibrated(cal_rig, &theta_r, &tracker, &set_cal, &caps, &fixed_c, o)?;
         theta_t = th;
         ft_report = Some(rep);
         lap("fine-tuning", &mut seconds);
@@ -324,7 +286,6 @@ pub fn run_trial(
     let t_params = t_rig.params().to_vec();
     let f_params = fitted.as_rig().params().to_vec();
     let true_params = truth_rig.as_rig().params().to_vec();
-    type Scored<'r> = (&'r str, &'r dyn Rig, &'r [f64], &'r Option<Vec<usize>>);
     let mut rigs: Vec<Scored> = vec![
         ("template", t_rig, &t_params, &fixed_t),
         ("fitted", fitted.as_rig(), &f_params, &fixed_t),
@@ -336,58 +297,9 @@ pub fn run_trial(
     rigs.push(("true", truth_rig.as_rig(), &true_params, &fixed_t));
     let oracle_params = oracle.as_rig().params().to_vec();
     rigs.push(("oracle", oracle.as_rig(), &oracle_params, &fixed_t));
-    let mut scores = Vec::new();
-    let mut runs = Vec::new();
-    for (name, rig, th_t, points) in &rigs {
-        for (ti, take) in TAKES.iter().enumerate() {
-            let run = track_take(
-                name,
-                take,
-                *rig,
-                th_t,
-                &tracker,
-                &takes.frames[ti],
-                &takes.truth[ti],
-                points,
-            )?;
-            scores.push(RigScore {
-                rig: name.to_string(),
-                take: take.to_string(),
-                control_mae: run.eval.mae,
-                spurious_mae: run.eval.spurious.mae,
-                geometry_rms: run.eval.geometry.as_ref().map_or(f64::NAN, |g| g.rms_mean),
-                per_control_mae: run.eval.per_control.iter().map(|c| c.mae).collect(),
-            });
-            if o.keep_runs {
-                runs.push(run);
-            }
-        }
-    }
+    let (scores, runs) = score_rigs(&rigs, &tracker, &takes, o.keep_runs)?;
     lap("tracking", &mut seconds);
-    let used: Vec<usize> = (0..t_rig.n_controls())
-        .filter(|&j| resolved.expressions.iter().any(|e| e.controls[j] != 0.0))
-        .collect();
-    let face: Vec<usize> = match resolved.regions.get("face") {
-        Some(f) if !f.is_empty() => f.iter().map(|&p| p as usize).collect(),
-        _ => (0..t_rig.n_points()).collect(),
-    };
-    let true_shapes = performer_shapes(t_rig, &perf, &used);
-    let shape_errors = rigs
-        .iter()
-        .filter(|(name, ..)| !matches!(*name, "fine-tuned" | "oracle"))
-        .map(|(name, rig, th, _)| {
-            let (relative, per) = shape_error(*rig, th, &used, &true_shapes, &face);
-            ShapeError {
-                rig: name.to_string(),
-                relative,
-                per_control: used
-                    .iter()
-                    .zip(per)
-                    .map(|(&j, e)| (t_rig.control_names()[j].clone(), e))
-                    .collect(),
-            }
-        })
-        .collect();
+    let shape_errors = shape_errors(t_rig, &perf, &resolved, &rigs);
     Ok(TrialResult {
         seed: o.seed,
         noise: o.noise,
@@ -410,6 +322,155 @@ pub fn run_trial(
         theta_t,
         calibrated: Some(cal),
     })
+}
+
+/// A rig to score: (name, rig, θ_T, the static points its frames are aligned on).
+type Scored<'r> = (&'r str, &'r dyn Rig, &'r [f64], &'r Option<Vec<usize>>);
+
+/// The held-out takes of the performer: a range of motion and speech, with their truth.
+fn held_out_takes(
+    t_rig: &dyn Rig,
+    perf: &Performer,
+    resolved: &ResolvedSet,
+    o: &TrialOptions,
+) -> Takes {
+    let rom_truth = synth::range_of_motion(resolved, o.seed, o.rom_frames_per_ramp);
+    let speech_truth = synth::speech(t_rig, o.seed, o.speech_frames);
+    Takes {
+        frames: vec![
+            synth::perform(t_rig, perf, &rom_truth, o.noise, o.seed.wrapping_add(4000)),
+            synth::perform(
+                t_rig,
+                perf,
+                &speech_truth,
+                o.noise,
+                o.seed.wrapping_add(5000),
+            ),
+        ],
+        truth: vec![rom_truth, speech_truth],
+    }
+}
+
+/// The fitted rig: the template's shapes on the captured neutral (aligned to the template's
+/// frame on the static points `fixed_t`).
+fn fitted_rig(
+    template: &AnyRig,
+    resolved: &ResolvedSet,
+    caps: &[Vec<f64>],
+    fixed_t: &Option<Vec<usize>>,
+) -> Result<AnyRig> {
+    let t_rig = template.as_rig();
+    let neutral_idx = resolved
+        .expressions
+        .iter()
+        .position(|e| e.controls.iter().all(|v| *v == 0.0))
+        .ok_or_else(|| Error::invalid("the expression set has no neutral expression"))?;
+    let rest_t = t_rig.rest(t_rig.params());
+    let mut fitted = template.clone();
+    let neutral = align_capture(&caps[neutral_idx], &rest_t, fixed_t.clone()).0;
+    crate::fit::fit_neutral(&mut fitted, &neutral, crate::fit::Warp::None)?;
+    Ok(fitted)
+}
+
+/// Fine-tunes the tracker of the calibrated rig (θ_R = `theta_r`) on the captures aligned
+/// to its frame on `fixed_c`: (θ_T, the report).
+fn finetune_calibrated(
+    cal_rig: &dyn Rig,
+    theta_r: &[f64],
+    tracker: &BoundedTracker,
+    set_cal: &ResolvedSet,
+    caps: &[Vec<f64>],
+    fixed_c: &Option<Vec<usize>>,
+    o: &TrialOptions,
+) -> Result<(Vec<f64>, FinetuneReport)> {
+    let rest_r = cal_rig.rest(theta_r);
+    let aligned: Vec<Vec<f64>> = caps
+        .iter()
+        .map(|c| align_capture(c, &rest_r, fixed_c.clone()).0)
+        .collect();
+    let fo = o
+        .finetune
+        .clone()
+        .unwrap_or_else(|| FinetuneOptions::for_framework(cal_rig.framework()));
+    finetune_with(
+        cal_rig,
+        theta_r,
+        tracker,
+        set_cal,
+        &aligned,
+        &fo,
+        &RunControl::default(),
+    )
+}
+
+/// Every rig tracks every take: the scores, and the runs when `keep_runs`.
+fn score_rigs(
+    rigs: &[Scored],
+    tracker: &BoundedTracker,
+    takes: &Takes,
+    keep_runs: bool,
+) -> Result<(Vec<RigScore>, Vec<TrackedRun>)> {
+    let mut scores = Vec::new();
+    let mut runs = Vec::new();
+    for (name, rig, th_t, points) in rigs {
+        for (ti, take) in TAKES.iter().enumerate() {
+            let run = track_take(
+                name,
+                take,
+                *rig,
+                th_t,
+                tracker,
+                &takes.frames[ti],
+                &takes.truth[ti],
+                points,
+            )?;
+            scores.push(RigScore {
+                rig: name.to_string(),
+                take: take.to_string(),
+                control_mae: run.eval.mae,
+                spurious_mae: run.eval.spurious.mae,
+                geometry_rms: run.eval.geometry.as_ref().map_or(f64::NAN, |g| g.rms_mean),
+                per_control_mae: run.eval.per_control.iter().map(|c| c.mae).collect(),
+            });
+            if keep_runs {
+                runs.push(run);
+            }
+        }
+    }
+    Ok((scores, runs))
+}
+
+/// The expression shapes of the rigs (but the fine-tuned and oracle ones) against the
+/// performer's, over the controls the set uses and the face region.
+fn shape_errors(
+    t_rig: &dyn Rig,
+    perf: &Performer,
+    resolved: &ResolvedSet,
+    rigs: &[Scored],
+) -> Vec<ShapeError> {
+    let used: Vec<usize> = (0..t_rig.n_controls())
+        .filter(|&j| resolved.expressions.iter().any(|e| e.controls[j] != 0.0))
+        .collect();
+    let face: Vec<usize> = match resolved.regions.get("face") {
+        Some(f) if !f.is_empty() => f.iter().map(|&p| p as usize).collect(),
+        _ => (0..t_rig.n_points()).collect(),
+    };
+    let true_shapes = performer_shapes(t_rig, perf, &used);
+    rigs.iter()
+        .filter(|(name, ..)| !matches!(*name, "fine-tuned" | "oracle"))
+        .map(|(name, rig, th, _)| {
+            let (relative, per) = shape_error(*rig, th, &used, &true_shapes, &face);
+            ShapeError {
+                rig: name.to_string(),
+                relative,
+                per_control: used
+                    .iter()
+                    .zip(per)
+                    .map(|(&j, e)| (t_rig.control_names()[j].clone(), e))
+                    .collect(),
+            }
+        })
+        .collect()
 }
 
 /// Tracks one take with one rig (frames aligned to the rig's rigid frame on `points`) and

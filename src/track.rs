@@ -17,7 +17,7 @@
 use crate::calibrate::align_capture;
 use crate::error::{Error, Result};
 use crate::rig::Rig;
-use crate::tracker::{Prior, TrackRequest, Tracker};
+use crate::tracker::{PreparedTracker, Prior, TrackRequest, Tracker};
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -180,94 +180,18 @@ pub fn track_sequence_observed(
         .iter()
         .map(|f| f.iter().position(|x| !x.is_finite()))
         .collect();
-    type FrameOut = (Option<Vec<f64>>, f64, Option<String>, bool);
+    let job = ChunkJob {
+        prep: prep.as_ref(),
+        frames,
+        non_finite: &non_finite,
+        rest: &rest,
+        o,
+        n,
+        chunk,
+        on_frame,
+    };
     let starts: Vec<usize> = (0..frames.len()).step_by(chunk).collect();
-    let chunks: Vec<Vec<FrameOut>> = starts
-        .par_iter()
-        .map(|&start| {
-            let end = (start + chunk).min(frames.len());
-            let first = if o.smooth > 0.0 {
-                start.saturating_sub(o.lead_in)
-            } else {
-                start
-            };
-            let mut out: Vec<FrameOut> = Vec::with_capacity(end - start);
-            // The chunk's frames (aligned when asked), read by the tracker together.
-            let aligned: Vec<Option<Vec<f64>>> = (first..end)
-                .map(|i| {
-                    (o.align && non_finite[i].is_none())
-                        .then(|| align_capture(&frames[i], &rest, o.align_points.clone()).0)
-                })
-                .collect();
-            let targets: Vec<&[f64]> = (first..end)
-                .map(|i| aligned[i - first].as_deref().unwrap_or(&frames[i]))
-                .collect();
-            let batch = prep.batch(&targets);
-            // The previous tracked frame's controls: warm start and (with smoothing) prior.
-            let mut warm: Option<Vec<f64>> = None;
-            for i in first..end {
-                if i > start {
-                    on_frame();
-                }
-                let f = targets[i - first];
-                if let Some(k) = non_finite[i] {
-                    // Never tracked, never a warm start or prior.
-                    out.push((
-                        None,
-                        f64::NAN,
-                        Some(format!(
-                            "vertex {} has a non-finite coordinate; frame skipped",
-                            k / 3
-                        )),
-                        false,
-                    ));
-                    continue;
-                }
-                let prev = warm.clone();
-                let prior = prev.as_deref().filter(|_| o.smooth > 0.0).map(|p| Prior {
-                    controls: p,
-                    weight: o.smooth,
-                });
-                let attempt = |w: Option<&[f64]>| -> std::result::Result<(Vec<f64>, f64), String> {
-                    let r = match &batch {
-                        Some(b) => b.track(i - first, w, prior),
-                        None => prep.track(&TrackRequest {
-                            target: f,
-                            warm: w,
-                            free: None,
-                            prior,
-                        }),
-                    }
-                    .map_err(|e| e.to_string())?;
-                    if !r.converged {
-                        return Err("did not converge".into());
-                    }
-                    if let Some(why) = r.unusable(n) {
-                        return Err(why);
-                    }
-                    Ok((r.controls, r.residual))
-                };
-                match attempt(prev.as_deref()) {
-                    Ok((c, res)) => {
-                        warm = Some(c.clone());
-                        out.push((Some(c), res, None, false));
-                    }
-                    Err(_) => match attempt(None) {
-                        Ok((c, res)) => {
-                            warm = Some(c.clone());
-                            out.push((Some(c), res, None, true));
-                        }
-                        Err(e) => out.push((None, f64::NAN, Some(e), true)),
-                    },
-                }
-            }
-            if end > start {
-                on_frame();
-            }
-            // The lead-in frames only built the prior.
-            out.split_off(start - first)
-        })
-        .collect();
+    let chunks: Vec<Vec<FrameOut>> = starts.par_iter().map(|&start| job.run(start)).collect();
     let flat: Vec<FrameOut> = chunks.into_iter().flatten().collect();
     let mut controls: Vec<Option<Vec<f64>>> = flat.iter().map(|x| x.0.clone()).collect();
     let mut failed = Vec::new();
@@ -292,17 +216,7 @@ pub fn track_sequence_observed(
             "check the tracker (spec, program, timeout) and that the frames belong to this rig",
         ));
     }
-    // Replace failed frames by the average of their nearest good neighbours.
-    let good: Vec<Option<Vec<f64>>> = controls.clone();
-    for (i, _) in &failed {
-        let prev = (0..*i).rev().find_map(|j| good[j].clone());
-        let next = (*i + 1..good.len()).find_map(|j| good[j].clone());
-        controls[*i] = Some(match (prev, next) {
-            (Some(a), Some(b)) => a.iter().zip(&b).map(|(x, y)| 0.5 * (x + y)).collect(),
-            (Some(a), None) | (None, Some(a)) => a,
-            (None, None) => vec![0.0; n],
-        });
-    }
+    fill_failed(&mut controls, &failed, n);
     let res: Vec<f64> = flat.iter().map(|x| x.1).filter(|x| x.is_finite()).collect();
     let summary = SequenceSummary {
         frames: frames.len(),
@@ -337,4 +251,124 @@ pub fn track_sequence_observed(
         }
     }
     Ok((controls, summary))
+}
+
+/// One frame's outcome: (controls, residual, why it failed, whether it was restarted cold).
+type FrameOut = (Option<Vec<f64>>, f64, Option<String>, bool);
+
+/// What tracking one chunk of a sequence reads.
+struct ChunkJob<'a> {
+    prep: &'a dyn PreparedTracker,
+    frames: &'a [Vec<f64>],
+    /// Per frame, its first non-finite coordinate.
+    non_finite: &'a [Option<usize>],
+    rest: &'a [f64],
+    o: &'a SequenceOptions,
+    n: usize,
+    chunk: usize,
+    on_frame: &'a (dyn Fn() + Sync),
+}
+
+impl ChunkJob<'_> {
+    /// Tracks the chunk of frames from `start` in order (each warm-started from the previous
+    /// one, retried cold once on failure); with smoothing, the lead-in frames before it build
+    /// the prior first.
+    fn run(&self, start: usize) -> Vec<FrameOut> {
+        let (frames, o) = (self.frames, self.o);
+        let end = (start + self.chunk).min(frames.len());
+        let first = if o.smooth > 0.0 {
+            start.saturating_sub(o.lead_in)
+        } else {
+            start
+        };
+        let mut out: Vec<FrameOut> = Vec::with_capacity(end - start);
+        // The chunk's frames (aligned when asked), read by the tracker together.
+        let aligned: Vec<Option<Vec<f64>>> = (first..end)
+            .map(|i| {
+                (o.align && self.non_finite[i].is_none())
+                    .then(|| align_capture(&frames[i], self.rest, o.align_points.clone()).0)
+            })
+            .collect();
+        let targets: Vec<&[f64]> = (first..end)
+            .map(|i| aligned[i - first].as_deref().unwrap_or(&frames[i]))
+            .collect();
+        let batch = self.prep.batch(&targets);
+        // The previous tracked frame's controls: warm start and (with smoothing) prior.
+        let mut warm: Option<Vec<f64>> = None;
+        for i in first..end {
+            if i > start {
+                (self.on_frame)();
+            }
+            let f = targets[i - first];
+            if let Some(k) = self.non_finite[i] {
+                // Never tracked, never a warm start or prior.
+                out.push((
+                    None,
+                    f64::NAN,
+                    Some(format!(
+                        "vertex {} has a non-finite coordinate; frame skipped",
+                        k / 3
+                    )),
+                    false,
+                ));
+                continue;
+            }
+            let prev = warm.clone();
+            let prior = prev.as_deref().filter(|_| o.smooth > 0.0).map(|p| Prior {
+                controls: p,
+                weight: o.smooth,
+            });
+            let attempt = |w: Option<&[f64]>| -> std::result::Result<(Vec<f64>, f64), String> {
+                let r = match &batch {
+                    Some(b) => b.track(i - first, w, prior),
+                    None => self.prep.track(&TrackRequest {
+                        target: f,
+                        warm: w,
+                        free: None,
+                        prior,
+                    }),
+                }
+                .map_err(|e| e.to_string())?;
+                if !r.converged {
+                    return Err("did not converge".into());
+                }
+                if let Some(why) = r.unusable(self.n) {
+                    return Err(why);
+                }
+                Ok((r.controls, r.residual))
+            };
+            match attempt(prev.as_deref()) {
+                Ok((c, res)) => {
+                    warm = Some(c.clone());
+                    out.push((Some(c), res, None, false));
+                }
+                Err(_) => match attempt(None) {
+                    Ok((c, res)) => {
+                        warm = Some(c.clone());
+                        out.push((Some(c), res, None, true));
+                    }
+                    Err(e) => out.push((None, f64::NAN, Some(e), true)),
+                },
+            }
+        }
+        if end > start {
+            (self.on_frame)();
+        }
+        // The lead-in frames only built the prior.
+        out.split_off(start - first)
+    }
+}
+
+/// Replaces failed frames by the average of their nearest good neighbours.
+fn fill_failed(controls: &mut [Option<Vec<f64>>], failed: &[(usize, String)], n: usize) {
+    let good: Vec<Option<Vec<f64>>> = controls.to_vec();
+    for (i, _) in failed {
+        let prev = (0..*i).rev().find_map(|j| good[j].clone());
+        let next = (*i + 1..good.len()).find_map(|j| good[j].clone());
+        controls[*i] = Some(match (prev, next) {
+            (Some(a), Some(b)) => a.iter().zip(&b).map(|(x, y)| 0.5 * (x + y)).collect(),
+            (Some(a), None) | (None, Some(a)) => a,
+            (None, None) => vec![0.0; n],
+        });
+    }
 }

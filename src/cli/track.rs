@@ -3,7 +3,8 @@
 use crate::calibrate::static_points;
 use crate::expressions::Regions;
 use crate::io::{self, controls::ControlTable, RigFile};
-use crate::track::{track_sequence_observed, SequenceOptions};
+use crate::rig::Rig;
+use crate::track::{track_sequence_observed, SequenceOptions, SequenceSummary};
 use anyhow::Context;
 use clap::Args;
 use std::path::PathBuf;
@@ -88,6 +89,37 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| rig.params().to_vec());
     super::warn_rig_issues(&a.rig, rig, &theta);
     // NaN/Inf frames are kept: the tracker reports and skips them.
+    let (frames, rest0) = read_frames(&a, rig, &theta)?;
+    let tracker = crate::tracker::tracker_from_spec(&a.tracker)?;
+    let o = sequence_options(&a, rig);
+    let bar = super::progress::Cleared(super::progress::bar(
+        frames.len() as u64,
+        "{bar:30} {pos}/{len} frames  {per_sec}  eta {eta}",
+        a.json,
+    ));
+    let (controls, summary) =
+        track_sequence_observed(rig, &theta, tracker.as_ref(), &frames, &o, &|| bar.inc(1))?;
+    drop(bar);
+    warn_residual(&a, &rest0, &summary);
+    write_outputs(&a, &file, &theta, &controls)?;
+    super::add_report(a.report.as_deref(), |r| {
+        track_section(r, &a, rig, &controls, &frames, &summary)
+    })?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        print_summary(&a, &file, &summary);
+    }
+    Ok(())
+}
+
+/// The frames to track (NaN/Inf frames kept: the tracker reports and skips them), each of
+/// a sensible magnitude against the rest pose; and that rest pose.
+fn read_frames(
+    a: &TrackArgs,
+    rig: &dyn Rig,
+    theta: &[f64],
+) -> anyhow::Result<(Vec<Vec<f64>>, Vec<f64>)> {
     let frames = io::sequence::read_geometry_sequence_with(&a.frames, rig.n_points(), true)
         .with_context(|| {
             format!(
@@ -96,7 +128,7 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
                 rig.n_points()
             )
         })?;
-    let rest0 = rig.rest(&theta);
+    let rest0 = rig.rest(theta);
     for (i, f) in frames.iter().enumerate() {
         io::check_magnitude(&a.frames, &format!("frame {i}"), f, &rest0)?;
     }
@@ -106,7 +138,11 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
             a.frames.display()
         );
     }
-    let tracker = crate::tracker::tracker_from_spec(&a.tracker)?;
+    Ok((frames, rest0))
+}
+
+/// The sequence options of the flags (`--align`: on the rig's derived static points).
+fn sequence_options(a: &TrackArgs, rig: &dyn Rig) -> SequenceOptions {
     let align_points = if a.align {
         let set = crate::expressions::ResolvedSet {
             name: String::new(),
@@ -117,24 +153,18 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    let o = SequenceOptions {
+    SequenceOptions {
         chunk: a.chunk,
         align: a.align,
         align_points,
         smooth: a.smooth,
         lead_in: a.lead_in,
-    };
-    let bar = super::progress::Cleared(super::progress::bar(
-        frames.len() as u64,
-        "{bar:30} {pos}/{len} frames  {per_sec}  eta {eta}",
-        a.json,
-    ));
-    let (controls, summary) =
-        track_sequence_observed(rig, &theta, tracker.as_ref(), &frames, &o, &|| bar.inc(1))?;
-    drop(bar);
-    // Frames of another rig (or in other units / another frame) with the same vertex count
-    // cannot be told from the header: flag a residual that is a sizeable part of the face.
-    let rest = &rest0;
+    }
+}
+
+/// Frames of another rig (or in other units / another frame) with the same vertex count
+/// cannot be told from the header: flags a residual that is a sizeable part of the face.
+fn warn_residual(a: &TrackArgs, rest: &[f64], summary: &SequenceSummary) {
     let size = (0..3)
         .map(|d| {
             let it = rest.iter().skip(d).step_by(3);
@@ -151,7 +181,17 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
             a.rig.display()
         );
     }
-    let table = ControlTable::new(rig.control_names().to_vec(), controls.clone());
+}
+
+/// The control table, and the `--npy` and `--glb` outputs.
+fn write_outputs(
+    a: &TrackArgs,
+    file: &RigFile,
+    theta: &[f64],
+    controls: &[Vec<f64>],
+) -> anyhow::Result<()> {
+    let rig = file.rig.as_rig();
+    let table = ControlTable::new(rig.control_names().to_vec(), controls.to_vec());
     io::controls::write_controls(&a.output, &table)?;
     if let Some(p) = &a.npy {
         let flat: Vec<f64> = controls.iter().flatten().copied().collect();
@@ -159,76 +199,85 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
     }
     if let Some(p) = &a.glb {
         let anim = io::gltf::GltfAnimation {
-            frames: &controls,
+            frames: controls,
             fps: a.fps,
             interpolation: io::gltf::Interpolation::Linear,
         };
-        io::gltf::write_gltf_animation(p, &file, &theta, &anim)?;
-    }
-    super::add_report(a.report.as_deref(), |r| {
-        let mut s = crate::report::sections::track(rig.control_names(), &controls, &summary);
-        if !a.align {
-            // R(T(v; θ_T); θ_R) against the frames, per vertex.
-            // Frames that are not finite (reported and skipped by the tracker) are left out.
-            let (c, f): (Vec<Vec<f64>>, Vec<Vec<f64>>) = controls
-                .iter()
-                .zip(&frames)
-                .filter(|(_, f)| f.iter().all(|x| x.is_finite()))
-                .map(|(c, f)| (c.clone(), f.clone()))
-                .unzip();
-            let g = crate::metrics::geometry_error(rig, &c, &f)?;
-            let fig = crate::report::sections::heatmap_figure(
-                r,
-                "track_geometry_error.png",
-                "Geometry error of the tracked frames",
-                rig,
-                rig.params(),
-                &[("R(T(v))", g.per_point)],
-            )?;
-            s.figures.extend(fig);
-        }
-        Ok(s)
-    })?;
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
-    } else {
-        println!(
-            "tracked {} frames at {} fps with `{}` ({}); mean residual {:.3e}, max {:.3e}",
-            summary.frames,
-            // About three significant digits: a slow rig's 0.356 fps is not "0 fps".
-            {
-                let decimals = match summary.fps {
-                    f if f >= 100.0 => 0,
-                    f if f >= 10.0 => 1,
-                    f if f >= 1.0 => 2,
-                    _ => 3,
-                };
-                format!("{:.*}", decimals, summary.fps)
-            },
-            a.tracker,
-            if file.theta_tracking.is_some() {
-                "tracking rig θ_T"
-            } else {
-                "the rig's θ"
-            },
-            summary.mean_residual,
-            summary.max_residual
-        );
-        if let Some(c) = summary.rigid_check.as_ref().filter(|c| c.misaligned) {
-            println!(
-                "warning: the frames are not in the rig's rigid frame (RMS {:.3e} to the tracked rig, {:.3e} after a rigid alignment, on {} frames): track with --align",
-                c.rms, c.rms_aligned, c.sampled
-            );
-        }
-        if !summary.restarted.is_empty() {
-            println!("restarted from zero: {:?}", summary.restarted);
-        }
-        for (i, e) in &summary.failed {
-            println!("frame {i} failed ({e}); replaced by the average of its neighbours");
-        }
-        for p in std::iter::once(&a.output).chain(&a.npy).chain(&a.glb) {
-            println!("wrote {}", p.display());
-        }
+        io::gltf::write_gltf_animation(p, file, theta, &anim)?;
     }
     Ok(())
+}
+
+/// The report section: the tracked controls and (unaligned frames) the geometry error.
+fn track_section(
+    r: &crate::report::Report,
+    a: &TrackArgs,
+    rig: &dyn Rig,
+    controls: &[Vec<f64>],
+    frames: &[Vec<f64>],
+    summary: &SequenceSummary,
+) -> crate::Result<crate::report::Section> {
+    let mut s = crate::report::sections::track(rig.control_names(), controls, summary);
+    if !a.align {
+        // R(T(v; θ_T); θ_R) against the frames, per vertex.
+        // Frames that are not finite (reported and skipped by the tracker) are left out.
+        let (c, f): (Vec<Vec<f64>>, Vec<Vec<f64>>) = controls
+            .iter()
+            .zip(frames)
+            .filter(|(_, f)| f.iter().all(|x| x.is_finite()))
+            .map(|(c, f)| (c.clone(), f.clone()))
+            .unzip();
+        let g = crate::metrics::geometry_error(rig, &c, &f)?;
+        let fig = crate::report::sections::heatmap_figure(
+            r,
+            "track_geometry_error.png",
+            "Geometry error of the tracked frames",
+            rig,
+            rig.params(),
+            &[("R(T(v))", g.per_point)],
+        )?;
+        s.figures.extend(fig);
+    }
+    Ok(s)
+}
+
+/// The summary on stdout.
+fn print_summary(a: &TrackArgs, file: &RigFile, summary: &SequenceSummary) {
+    println!(
+        "tracked {} frames at {} fps with `{}` ({}); mean residual {:.3e}, max {:.3e}",
+        summary.frames,
+        // About three significant digits: a slow rig's 0.356 fps is not "0 fps".
+        {
+            let decimals = match summary.fps {
+                f if f >= 100.0 => 0,
+                f if f >= 10.0 => 1,
+                f if f >= 1.0 => 2,
+                _ => 3,
+            };
+            format!("{:.*}", decimals, summary.fps)
+        },
+        a.tracker,
+        if file.theta_tracking.is_some() {
+            "tracking rig θ_T"
+        } else {
+            "the rig's θ"
+        },
+        summary.mean_residual,
+        summary.max_residual
+    );
+    if let Some(c) = summary.rigid_check.as_ref().filter(|c| c.misaligned) {
+        println!(
+            "warning: the frames are not in the rig's rigid frame (RMS {:.3e} to the tracked rig, {:.3e} after a rigid alignment, on {} frames): track with --align",
+            c.rms, c.rms_aligned, c.sampled
+        );
+    }
+    if !summary.restarted.is_empty() {
+        println!("restarted from zero: {:?}", summary.restarted);
+    }
+    for (i, e) in &summary.failed {
+        println!("frame {i} failed ({e}); replaced by the average of its neighbours");
+    }
+    for p in std::iter::once(&a.output).chain(&a.npy).chain(&a.glb) {
+        println!("wrote {}", p.display());
+    }
 }
