@@ -3,6 +3,7 @@
 
 use crate::io::{self, controls::read_controls_raw, ControlTable, RigFile};
 use crate::metrics::{self, Classes, EvalReport};
+use crate::rig::Rig;
 use anyhow::bail;
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -152,38 +153,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
                 .join(", ")
         );
     }
-    let missing: Vec<&str> = truth
-        .names
-        .iter()
-        .filter(|n| !tracked.names.contains(n))
-        .map(|s| s.as_str())
-        .collect();
-    let extra: Vec<&str> = tracked
-        .names
-        .iter()
-        .filter(|n| !truth.names.contains(n))
-        .map(|s| s.as_str())
-        .collect();
-    if !missing.is_empty() || !extra.is_empty() {
-        let mut msg = String::from("the control sets differ:");
-        if !missing.is_empty() {
-            msg += &format!(
-                " in {} but not in {}: {};",
-                a.truth.display(),
-                a.controls.display(),
-                missing.join(", ")
-            );
-        }
-        if !extra.is_empty() {
-            msg += &format!(
-                " in {} but not in {}: {};",
-                a.controls.display(),
-                a.truth.display(),
-                extra.join(", ")
-            );
-        }
-        bail!("{}", msg.trim_end_matches(';'));
-    }
+    check_same_controls(&a, &tracked, &truth)?;
     if let Some(r) = rig {
         let unknown: Vec<&str> = tracked
             .names
@@ -217,30 +187,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     };
     let mut report = metrics::evaluate(&tracked.names, &tracked.frames, &truth_frames, &classes)?;
     if let (Some(r), Some(fp)) = (rig, &a.frames) {
-        let geo = io::read_geometry_sequence(fp, r.n_points())?;
-        if geo.len() != tracked.n_frames() {
-            bail!(
-                "{} has {} geometry frames but {} has {} control frames",
-                fp.display(),
-                geo.len(),
-                a.controls.display(),
-                tracked.n_frames()
-            );
-        }
-        let full: Vec<Vec<f64>> = tracked
-            .frames
-            .iter()
-            .map(|row| {
-                let mut c = vec![0.0; r.n_controls()];
-                for (name, v) in tracked.names.iter().zip(row) {
-                    if let Some(j) = r.control_index(name) {
-                        c[j] = *v;
-                    }
-                }
-                c
-            })
-            .collect();
-        report.geometry = Some(metrics::geometry_error(r, &full, &geo)?);
+        report.geometry = Some(geometry(&a, r, fp, &tracked)?);
     }
     super::add_report(a.report.as_deref(), |rep| {
         let mut s = crate::report::sections::eval(
@@ -270,6 +217,81 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         print_table(&report);
     }
     Ok(())
+}
+
+/// The tracked and the truth tables hold the same controls (errors name those in one only).
+fn check_same_controls(
+    a: &EvalArgs,
+    tracked: &ControlTable,
+    truth: &ControlTable,
+) -> anyhow::Result<()> {
+    let missing: Vec<&str> = truth
+        .names
+        .iter()
+        .filter(|n| !tracked.names.contains(n))
+        .map(|s| s.as_str())
+        .collect();
+    let extra: Vec<&str> = tracked
+        .names
+        .iter()
+        .filter(|n| !truth.names.contains(n))
+        .map(|s| s.as_str())
+        .collect();
+    if !missing.is_empty() || !extra.is_empty() {
+        let mut msg = String::from("the control sets differ:");
+        if !missing.is_empty() {
+            msg += &format!(
+                " in {} but not in {}: {};",
+                a.truth.display(),
+                a.controls.display(),
+                missing.join(", ")
+            );
+        }
+        if !extra.is_empty() {
+            msg += &format!(
+                " in {} but not in {}: {};",
+                a.controls.display(),
+                a.truth.display(),
+                extra.join(", ")
+            );
+        }
+        bail!("{}", msg.trim_end_matches(';'));
+    }
+    Ok(())
+}
+
+/// The geometry error of the tracked controls on `r` (by name; the others 0) against the
+/// frames `fp`.
+fn geometry(
+    a: &EvalArgs,
+    r: &dyn Rig,
+    fp: &Path,
+    tracked: &ControlTable,
+) -> anyhow::Result<metrics::GeometryError> {
+    let geo = io::read_geometry_sequence(fp, r.n_points())?;
+    if geo.len() != tracked.n_frames() {
+        bail!(
+            "{} has {} geometry frames but {} has {} control frames",
+            fp.display(),
+            geo.len(),
+            a.controls.display(),
+            tracked.n_frames()
+        );
+    }
+    let full: Vec<Vec<f64>> = tracked
+        .frames
+        .iter()
+        .map(|row| {
+            let mut c = vec![0.0; r.n_controls()];
+            for (name, v) in tracked.names.iter().zip(row) {
+                if let Some(j) = r.control_index(name) {
+                    c[j] = *v;
+                }
+            }
+            c
+        })
+        .collect();
+    Ok(metrics::geometry_error(r, &full, &geo)?)
 }
 
 fn print_table(r: &EvalReport) {

@@ -81,6 +81,15 @@ mod facecal_tables {
             crate::paper::linear::GRAD_TOL,
             crate::paper::linear::PAPER_RESIDUAL_TOL
         );
+        print_tables_1_2(r);
+        print_tables_3_6(r);
+        print_ratios(r);
+        print_singularity_and_fd(r);
+        println!("\nStopping rules: {}", r.stopping_rules);
+    }
+
+    /// Tables 1 and 2 (unperturbed and perturbed V̂, from Â = I).
+    fn print_tables_1_2(r: &LinearReport) {
         println!("Table 1: all four columns of C, unperturbed V, from Â = I (measure ‖Â−A‖²)");
         println!(
             "{:<10} {:>11} {:>11} {:>11} {:>6} {:>6}",
@@ -118,6 +127,10 @@ mod facecal_tables {
                 row.iters
             );
         }
+    }
+
+    /// Tables 3-6 (T1 and T2, without and with ∂v̂/∂θ estimates).
+    fn print_tables_3_6(r: &LinearReport) {
         for (title, t) in [
             ("Table 3: T1 (Eq. 23), residual ‖V − ÂC + ÂC̃‖²", &r.table3),
             ("Table 4: T2 (Eq. 28), residual ‖V − ÂC + Â²C̃‖²", &r.table4),
@@ -160,6 +173,10 @@ mod facecal_tables {
                 );
             }
         }
+    }
+
+    /// The iteration ratios and the analysis of Table 4's γ1-only iteration at the optimum.
+    fn print_ratios(r: &LinearReport) {
         println!("\nIteration ratios (at the paper's tolerance / at the tight rule):");
         for (k, q) in &r.ratios {
             println!(
@@ -210,6 +227,10 @@ mod facecal_tables {
             a.median_cos_to_exact,
             a.median_norm_ratio_to_exact
         );
+    }
+
+    /// Section 3.3's singularity runs and Figure 4's L_Δ(s).
+    fn print_singularity_and_fd(r: &LinearReport) {
         println!("\nSection 3.3 (∞·0 singularity), γ1 descent:");
         for k in ["scalar_start_one", "start_identity", "start_eq19"] {
             let s = &r.singularity[k];
@@ -244,6 +265,5 @@ mod facecal_tables {
                 e(l2.get(i).and_then(|v| v.as_f64()).unwrap_or(f64::NAN))
             );
         }
-        println!("\nStopping rules: {}", r.stopping_rules);
     }
 }

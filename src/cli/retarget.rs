@@ -106,41 +106,7 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
         )
     })?;
     let fps = a.fps.or(table.fps).unwrap_or(30.0);
-    match ext.as_str() {
-        "glb" | "gltf" => {
-            let anim = io::gltf::GltfAnimation {
-                frames: &frames,
-                fps,
-                interpolation: io::gltf::Interpolation::Linear,
-            };
-            if let Some(o) =
-                io::gltf::write_gltf_animation(&a.output, &target, rig.params(), &anim)?
-            {
-                println!(
-                    "the animation drives node {} of the original asset {} (every mesh, material and node kept)",
-                    o.node_index,
-                    o.path.display()
-                );
-            }
-        }
-        "csv" | "json" | "npy" => {
-            let mut t = ControlTable::new(rig.control_names().to_vec(), frames.clone());
-            t.frame_ids = table.frame_ids.clone();
-            t.fps = a.fps.or(table.fps);
-            io::write_controls(&a.output, &t)?;
-        }
-        _ => {
-            if rig.output_kind() != crate::rig::OutputKind::Vertices {
-                bail!(
-                    "the target is a {} rig without vertices: write the controls (.csv) instead",
-                    rig.framework()
-                );
-            }
-            let theta = rig.params();
-            let geo: Vec<Vec<f64>> = frames.par_iter().map(|c| rig.eval(c, theta)).collect();
-            io::write_geometry_sequence(&a.output, &geo, rig.topology())?;
-        }
-    }
+    write_output(&a, &target, &frames, &table, fps)?;
     if !report.aliased.is_empty() {
         tracing::info!(
             "ARKit names mapped automatically: {}",
@@ -176,6 +142,53 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
                 report.aliased.len(),
                 alias_map(&report.aliased)
             );
+        }
+    }
+    Ok(())
+}
+
+/// Writes the retargeted `frames` to `-o`: a glTF animation (into the original asset when
+/// there is one), a control table, or one OBJ per frame.
+fn write_output(
+    a: &RetargetArgs,
+    target: &RigFile,
+    frames: &[Vec<f64>],
+    table: &ControlTable,
+    fps: f64,
+) -> anyhow::Result<()> {
+    let rig = target.rig.as_rig();
+    match io::extension(&a.output).as_str() {
+        "glb" | "gltf" => {
+            let anim = io::gltf::GltfAnimation {
+                frames,
+                fps,
+                interpolation: io::gltf::Interpolation::Linear,
+            };
+            if let Some(o) = io::gltf::write_gltf_animation(&a.output, target, rig.params(), &anim)?
+            {
+                println!(
+                    "the animation drives node {} of the original asset {} (every mesh, material and node kept)",
+                    o.node_index,
+                    o.path.display()
+                );
+            }
+        }
+        "csv" | "json" | "npy" => {
+            let mut t = ControlTable::new(rig.control_names().to_vec(), frames.to_vec());
+            t.frame_ids = table.frame_ids.clone();
+            t.fps = a.fps.or(table.fps);
+            io::write_controls(&a.output, &t)?;
+        }
+        _ => {
+            if rig.output_kind() != crate::rig::OutputKind::Vertices {
+                bail!(
+                    "the target is a {} rig without vertices: write the controls (.csv) instead",
+                    rig.framework()
+                );
+            }
+            let theta = rig.params();
+            let geo: Vec<Vec<f64>> = frames.par_iter().map(|c| rig.eval(c, theta)).collect();
+            io::write_geometry_sequence(&a.output, &geo, rig.topology())?;
         }
     }
     Ok(())
