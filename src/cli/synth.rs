@@ -81,20 +81,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
         );
     }
     let identity = match &a.identity {
-        Some(p) => {
-            let m = io::read_mesh(p)?;
-            if m.n_vertices() != rig.n_points() {
-                bail!(
-                    "{}: {} vertices; expected the rig's {} (same topology)",
-                    p.display(),
-                    m.n_vertices(),
-                    rig.n_points()
-                );
-            }
-            let size = io::robust_box(&rig.rest(rig.params())).map_or(0.0, |b| b.1);
-            io::check_not_collapsed(p, "the identity", &m.positions, size)?;
-            Some(m.positions)
-        }
+        Some(p) => Some(read_identity(p, rig)?),
         None => None,
     };
     let set = match &a.expressions {
@@ -126,25 +113,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
     let rom_geo = synth::perform(rig, &p, &rom, o.noise, o.seed.wrapping_add(4000));
     let speech_geo = synth::perform(rig, &p, &speech, o.noise, o.seed.wrapping_add(5000));
     bar.set_message("synthetic performer: the true rig");
-    let mut truth_rig = file.rig.clone();
-    synth::true_rig(truth_rig.as_rig_mut(), &p)
-        .with_context(|| format!("{}: building the true rig", a.rig.display()))?;
-    let truth_file = RigFile::new(
-        truth_rig,
-        RigMeta {
-            units: file.meta.units.clone(),
-            provenance: io::rigfile::Provenance {
-                source: Some(format!(
-                    "facecal synth performer: the true rig of seed {} for {}",
-                    a.seed,
-                    a.rig.file_name().unwrap_or_default().to_string_lossy()
-                )),
-                command: None,
-                facecal_version: String::new(),
-            },
-            ..Default::default()
-        },
-    );
+    let truth_file = true_rig_file(&a, &file, &p)?;
     let perf_json = serde_json::json!({
         "seed": a.seed,
         "rig": a.rig.file_name().map(|n| n.to_string_lossy().into_owned()),
@@ -213,4 +182,43 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// A person's neutral (`--identity`): the rig's vertex count, not collapsed.
+fn read_identity(p: &std::path::Path, rig: &dyn crate::rig::Rig) -> anyhow::Result<Vec<f64>> {
+    let m = io::read_mesh(p)?;
+    if m.n_vertices() != rig.n_points() {
+        bail!(
+            "{}: {} vertices; expected the rig's {} (same topology)",
+            p.display(),
+            m.n_vertices(),
+            rig.n_points()
+        );
+    }
+    let size = io::robust_box(&rig.rest(rig.params())).map_or(0.0, |b| b.1);
+    io::check_not_collapsed(p, "the identity", &m.positions, size)?;
+    Ok(m.positions)
+}
+
+/// The performer's true rig as a rig file (the template's units, its provenance named).
+fn true_rig_file(a: &PerformerArgs, file: &RigFile, p: &Performer) -> anyhow::Result<RigFile> {
+    let mut truth_rig = file.rig.clone();
+    synth::true_rig(truth_rig.as_rig_mut(), p)
+        .with_context(|| format!("{}: building the true rig", a.rig.display()))?;
+    Ok(RigFile::new(
+        truth_rig,
+        RigMeta {
+            units: file.meta.units.clone(),
+            provenance: io::rigfile::Provenance {
+                source: Some(format!(
+                    "facecal synth performer: the true rig of seed {} for {}",
+                    a.seed,
+                    a.rig.file_name().unwrap_or_default().to_string_lossy()
+                )),
+                command: None,
+                facecal_version: String::new(),
+            },
+            ..Default::default()
+        },
+    ))
 }
