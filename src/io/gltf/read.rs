@@ -1020,12 +1020,14 @@ fn read_mesh(doc: &mut Doc, mi: usize, notes: &mut Vec<String>) -> Result<MeshDa
         return Err(doc.cx.err(format!("meshes[{mi}] has no primitives")));
     }
     let n_targets = prim_targets(&prims[0]).len();
-    let mut positions: Vec<f64> = Vec::new();
-    let mut deltas: Vec<Vec<f64>> = vec![Vec::new(); n_targets];
+    let mut m = Merged {
+        positions: Vec::new(),
+        deltas: vec![Vec::new(); n_targets],
+        texcoords: Vec::new(),
+        all_uv: true,
+        skin: Some(Vec::new()),
+    };
     let mut faces: Vec<Vec<u32>> = Vec::new();
-    let mut texcoords: Vec<[f32; 2]> = Vec::new();
-    let mut all_uv = true;
-    let mut skin: Option<SkinWeights> = Some(Vec::new());
     let mut maps = Vec::new();
     // POSITION accessor + target accessors → first vertex of the block.
     let mut blocks: HashMap<BlockKey, (usize, usize)> = HashMap::new();
@@ -1054,71 +1056,9 @@ fn read_mesh(doc: &mut Doc, mi: usize, notes: &mut Vec<String>) -> Result<MeshDa
         let (base, count) = match blocks.get(&key) {
             Some(&b) => b,
             None => {
-                let (pos, nc, _) = doc.accessor(pos_ai, &format!("{what}.attributes.POSITION"))?;
-                if nc != 3 {
-                    return Err(doc.cx.err(format!(
-                        "{what}.attributes.POSITION: accessor {pos_ai} is not VEC3"
-                    )));
-                }
-                let count = pos.len() / 3;
-                let base = positions.len() / 3;
-                positions.extend_from_slice(&pos);
-                for (k, tk) in tkeys.iter().enumerate() {
-                    let d = &mut deltas[k];
-                    match tk {
-                        Some(ai) => {
-                            let (t, nc, _) =
-                                doc.accessor(*ai, &format!("{what}.targets[{k}].POSITION"))?;
-                            if nc != 3 || t.len() != 3 * count {
-                                return Err(doc.cx.err(format!(
-                                    "{what}.targets[{k}].POSITION: accessor {ai} has {} VEC{nc} elements; expected {count} VEC3 (the POSITION count)",
-                                    t.len() / nc.max(1)
-                                )));
-                            }
-                            d.extend_from_slice(&t);
-                        }
-                        None => d.extend(std::iter::repeat_n(0.0, 3 * count)),
-                    }
-                }
-                match p.pointer("/attributes/TEXCOORD_0").and_then(Value::as_u64) {
-                    Some(ai) => {
-                        let ai = ai as usize;
-                        let normalized = doc
-                            .array("accessors")
-                            .get(ai)
-                            .and_then(|a| a.get("normalized"))
-                            .and_then(Value::as_bool)
-                            .unwrap_or(false);
-                        let (uv, nc, comp) =
-                            doc.accessor(ai, &format!("{what}.attributes.TEXCOORD_0"))?;
-                        if nc != 2 || uv.len() != 2 * count {
-                            return Err(doc.cx.err(format!(
-                                "{what}.attributes.TEXCOORD_0: accessor {ai} is not {count} VEC2 elements"
-                            )));
-                        }
-                        if let Some(k) = uv.iter().position(|x| !x.is_finite()) {
-                            return Err(doc.cx.err(format!(
-                                "{what}: TEXCOORD_0 {} is not finite; expected texture coordinates",
-                                k / 2
-                            )));
-                        }
-                        if comp.is_integer() && !normalized {
-                            // Quantized UVs need KHR_texture_transform to mean anything.
-                            all_uv = false;
-                        }
-                        texcoords
-                            .extend(uv.chunks_exact(2).map(|c| [c[0] as f32, 1.0 - c[1] as f32]));
-                    }
-                    None => all_uv = false,
-                }
-                if let Some(sk) = &mut skin {
-                    match read_skin_weights(doc, p, &what, count)? {
-                        Some(w) => sk.extend(w),
-                        None => skin = None,
-                    }
-                }
-                blocks.insert(key, (base, count));
-                (base, count)
+                let b = m.append_block(doc, p, &what, pos_ai, &tkeys)?;
+                blocks.insert(key, b);
+                b
             }
         };
         maps.push(PrimitiveMap {
@@ -1126,72 +1066,185 @@ fn read_mesh(doc: &mut Doc, mi: usize, notes: &mut Vec<String>) -> Result<MeshDa
             first_vertex: base,
             vertices: count,
         });
-        let mode = doc.usize_of(p, "mode", &what)?.unwrap_or(4);
-        if mode == 0 {
+        let Some(tris) = triangles(doc, p, &what, count)? else {
             continue;
-        }
-        if !(4..=6).contains(&mode) {
-            return Err(doc.cx.err(format!(
-                "{what} has mode {mode}; expected TRIANGLES (4), TRIANGLE_STRIP (5), TRIANGLE_FAN (6) or POINTS (0)"
-            )));
-        }
-        let idx: Vec<u32> = match doc.usize_of(p, "indices", &what)? {
-            Some(ai) => {
-                let (v, nc, comp) = doc.accessor(ai, &format!("{what}.indices"))?;
-                if nc != 1 || !matches!(comp, Component::U8 | Component::U16 | Component::U32) {
-                    return Err(doc.cx.err(format!(
-                        "{what}.indices: accessor {ai} holds {comp:?} VEC{nc}; expected unsigned integer scalars"
-                    )));
-                }
-                v.into_iter().map(|x| x as u32).collect()
-            }
-            None => (0..count as u32).collect(),
-        };
-        if let Some(&bad) = idx.iter().find(|&&i| i as usize >= count) {
-            return Err(doc.cx.err(format!(
-                "{what}: index {bad} is out of range ({count} vertices)"
-            )));
-        }
-        let tris: Vec<[u32; 3]> = match mode {
-            4 => {
-                if idx.len() % 3 != 0 {
-                    return Err(doc.cx.err(format!(
-                        "{what}: {} indices is not a multiple of 3",
-                        idx.len()
-                    )));
-                }
-                idx.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect()
-            }
-            5 => (2..idx.len())
-                .map(|k| {
-                    if k % 2 == 0 {
-                        [idx[k - 2], idx[k - 1], idx[k]]
-                    } else {
-                        [idx[k - 1], idx[k - 2], idx[k]]
-                    }
-                })
-                .collect(),
-            _ => (2..idx.len())
-                .map(|k| [idx[0], idx[k - 1], idx[k]])
-                .collect(),
         };
         let b = base as u32;
         faces.extend(tris.iter().map(|t| t.iter().map(|&i| i + b).collect()));
     }
-    if !all_uv && !texcoords.is_empty() {
+    if !m.all_uv && !m.texcoords.is_empty() {
         notes.push(format!(
             "meshes[{mi}]: UVs left out (missing on a primitive, or quantized without normalization)"
         ));
     }
     Ok(MeshData {
-        positions,
-        deltas,
+        positions: m.positions,
+        deltas: m.deltas,
         faces,
-        uvs: all_uv.then_some(texcoords),
+        uvs: m.all_uv.then_some(m.texcoords),
         primitives: maps,
         single_primitive: prims.len() == 1,
-        skin,
+        skin: m.skin,
     })
+}
+
+/// The vertex blocks of a mesh's primitives, merged.
+struct Merged {
+    positions: Vec<f64>,
+    deltas: Vec<Vec<f64>>,
+    texcoords: Vec<[f32; 2]>,
+    /// Whether every block has usable UVs.
+    all_uv: bool,
+    skin: Option<SkinWeights>,
+}
+
+impl Merged {
+    /// Appends the vertex block of primitive `p` (POSITION accessor `pos_ai`, its targets'
+    /// POSITION accessors `tkeys`, its UVs and skin weights): (first vertex, count).
+    fn append_block(
+        &mut self,
+        doc: &mut Doc,
+        p: &Value,
+        what: &str,
+        pos_ai: usize,
+        tkeys: &[Option<usize>],
+    ) -> Result<(usize, usize)> {
+        let (pos, nc, _) = doc.accessor(pos_ai, &format!("{what}.attributes.POSITION"))?;
+        if nc != 3 {
+            return Err(doc.cx.err(format!(
+                "{what}.attributes.POSITION: accessor {pos_ai} is not VEC3"
+            )));
+        }
+        let count = pos.len() / 3;
+        let base = self.positions.len() / 3;
+        self.positions.extend_from_slice(&pos);
+        for (k, tk) in tkeys.iter().enumerate() {
+            let d = &mut self.deltas[k];
+            match tk {
+                Some(ai) => {
+                    let (t, nc, _) = doc.accessor(*ai, &format!("{what}.targets[{k}].POSITION"))?;
+                    if nc != 3 || t.len() != 3 * count {
+                        return Err(doc.cx.err(format!(
+                            "{what}.targets[{k}].POSITION: accessor {ai} has {} VEC{nc} elements; expected {count} VEC3 (the POSITION count)",
+                            t.len() / nc.max(1)
+                        )));
+                    }
+                    d.extend_from_slice(&t);
+                }
+                None => d.extend(std::iter::repeat_n(0.0, 3 * count)),
+            }
+        }
+        match texcoords(doc, p, what, count)? {
+            Some((uv, usable)) => {
+                if !usable {
+                    self.all_uv = false;
+                }
+                self.texcoords.extend(uv);
+            }
+            None => self.all_uv = false,
+        }
+        if let Some(sk) = &mut self.skin {
+            match read_skin_weights(doc, p, what, count)? {
+                Some(w) => sk.extend(w),
+                None => self.skin = None,
+            }
+        }
+        Ok((base, count))
+    }
+}
+
+/// The TEXCOORD_0 of primitive `p` (V flipped) and whether they are usable (quantized UVs
+/// need KHR_texture_transform to mean anything); None without TEXCOORD_0.
+fn texcoords(
+    doc: &mut Doc,
+    p: &Value,
+    what: &str,
+    count: usize,
+) -> Result<Option<(Vec<[f32; 2]>, bool)>> {
+    let Some(ai) = p.pointer("/attributes/TEXCOORD_0").and_then(Value::as_u64) else {
+        return Ok(None);
+    };
+    let ai = ai as usize;
+    let normalized = doc
+        .array("accessors")
+        .get(ai)
+        .and_then(|a| a.get("normalized"))
+        .and_then(Value::as_bool)
+        .unwrap_or(false);
+    let (uv, nc, comp) = doc.accessor(ai, &format!("{what}.attributes.TEXCOORD_0"))?;
+    if nc != 2 || uv.len() != 2 * count {
+        return Err(doc.cx.err(format!(
+            "{what}.attributes.TEXCOORD_0: accessor {ai} is not {count} VEC2 elements"
+        )));
+    }
+    if let Some(k) = uv.iter().position(|x| !x.is_finite()) {
+        return Err(doc.cx.err(format!(
+            "{what}: TEXCOORD_0 {} is not finite; expected texture coordinates",
+            k / 2
+        )));
+    }
+    let usable = !comp.is_integer() || normalized;
+    Ok(Some((
+        uv.chunks_exact(2)
+            .map(|c| [c[0] as f32, 1.0 - c[1] as f32])
+            .collect(),
+        usable,
+    )))
+}
+
+/// The triangles of primitive `p` (`count` vertices) in its own vertex numbers, from its
+/// mode (TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN) and indices; None for POINTS.
+fn triangles(doc: &mut Doc, p: &Value, what: &str, count: usize) -> Result<Option<Vec<[u32; 3]>>> {
+    let mode = doc.usize_of(p, "mode", what)?.unwrap_or(4);
+    if mode == 0 {
+        return Ok(None);
+    }
+    if !(4..=6).contains(&mode) {
+        return Err(doc.cx.err(format!(
+            "{what} has mode {mode}; expected TRIANGLES (4), TRIANGLE_STRIP (5), TRIANGLE_FAN (6) or POINTS (0)"
+        )));
+    }
+    let idx: Vec<u32> = match doc.usize_of(p, "indices", what)? {
+        Some(ai) => {
+            let (v, nc, comp) = doc.accessor(ai, &format!("{what}.indices"))?;
+            if nc != 1 || !matches!(comp, Component::U8 | Component::U16 | Component::U32) {
+                return Err(doc.cx.err(format!(
+                    "{what}.indices: accessor {ai} holds {comp:?} VEC{nc}; expected unsigned integer scalars"
+                )));
+            }
+            v.into_iter().map(|x| x as u32).collect()
+        }
+        None => (0..count as u32).collect(),
+    };
+    if let Some(&bad) = idx.iter().find(|&&i| i as usize >= count) {
+        return Err(doc.cx.err(format!(
+            "{what}: index {bad} is out of range ({count} vertices)"
+        )));
+    }
+    let tris: Vec<[u32; 3]> = match mode {
+        4 => {
+            if idx.len() % 3 != 0 {
+                return Err(doc.cx.err(format!(
+                    "{what}: {} indices is not a multiple of 3",
+                    idx.len()
+                )));
+            }
+            idx.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect()
+        }
+        5 => (2..idx.len())
+            .map(|k| {
+                if k % 2 == 0 {
+                    [idx[k - 2], idx[k - 1], idx[k]]
+                } else {
+                    [idx[k - 1], idx[k - 2], idx[k]]
+                }
+            })
+            .collect(),
+        _ => (2..idx.len())
+            .map(|k| [idx[0], idx[k - 1], idx[k]])
+            .collect(),
+    };
+    Ok(Some(tris))
 }
 
 /// The (joint slot, weight) pairs of every vertex of primitive `p` from its `JOINTS_n` /
