@@ -2,7 +2,7 @@
 //! deltas. Each delta lives on a support (a vertex subset, or every vertex), so a sparse shape
 //! costs only its support, and the rig is linear in θ — derivative products are plain gathers.
 
-use super::{FitColumn, FitExpression, LinearFit, MaskedFit, ParamSubset, Rig, Topology};
+use super::{FitColumn, FitExpression, Inputs, LinearFit, MaskedFit, ParamSubset, Rig, Topology};
 use crate::error::{Error, Result};
 use crate::linalg;
 use faer::Mat;
@@ -75,11 +75,9 @@ pub struct Combination {
 /// A blendshape rig. See the module docs.
 #[derive(Clone, Debug)]
 pub struct BlendshapeRig {
-    names: Vec<String>,
-    bounds: Vec<(f64, f64)>,
+    inputs: Inputs,
     neutral: Vec<f64>,
     columns: Vec<Column>,
-    theta: Vec<f64>,
     topology: Option<Topology>,
 }
 
@@ -115,18 +113,16 @@ impl BlendshapeRig {
         }
         let n = names.len();
         Ok(BlendshapeRig {
-            names,
-            bounds: vec![(0.0, 1.0); n],
+            inputs: Inputs::new(names, vec![(0.0, 1.0); n], theta),
             neutral,
             columns,
-            theta,
             topology: None,
         })
     }
 
     /// Adds a combination (corrective) shape; its deltas are appended to θ.
     pub fn add_combination(&mut self, combo: Combination) -> Result<()> {
-        let n = self.names.len();
+        let n = self.inputs.names.len();
         let mut ctrl = combo.controls.clone();
         ctrl.sort_unstable();
         ctrl.dedup();
@@ -138,7 +134,7 @@ impl BlendshapeRig {
         }
         let label = ctrl
             .iter()
-            .map(|&i| self.names[i].as_str())
+            .map(|&i| self.inputs.names[i].as_str())
             .collect::<Vec<_>>()
             .join("*");
         check_support(
@@ -150,16 +146,20 @@ impl BlendshapeRig {
         self.columns.push(Column {
             controls: ctrl,
             support: combo.support,
-            offset: self.theta.len(),
+            offset: self.inputs.theta.len(),
         });
-        self.theta.extend_from_slice(&combo.deltas);
+        self.inputs.theta.extend_from_slice(&combo.deltas);
         Ok(())
     }
 
     /// Sets the control bounds.
     pub fn set_bounds(&mut self, bounds: Vec<(f64, f64)>) -> Result<()> {
-        if bounds.len() != self.names.len() {
-            return Err(Error::shape("bounds", self.names.len(), bounds.len()));
+        if bounds.len() != self.inputs.names.len() {
+            return Err(Error::shape(
+                "bounds",
+                self.inputs.names.len(),
+                bounds.len(),
+            ));
         }
         if let Some((i, _)) = bounds
             .iter()
@@ -168,10 +168,10 @@ impl BlendshapeRig {
         {
             return Err(Error::invalid(format!(
                 "bounds of `{}`: lower must not exceed upper",
-                self.names[i]
+                self.inputs.names[i]
             )));
         }
-        self.bounds = bounds;
+        self.inputs.bounds = bounds;
         Ok(())
     }
     /// Attaches mesh topology.
@@ -196,11 +196,11 @@ impl BlendshapeRig {
     }
     /// Number of combination shapes.
     pub fn n_combinations(&self) -> usize {
-        self.columns.len() - self.names.len()
+        self.columns.len() - self.inputs.names.len()
     }
     /// Controls of combination `k`.
     pub fn combination_controls(&self, k: usize) -> &[usize] {
-        &self.columns[self.names.len() + k].controls
+        &self.columns[self.inputs.names.len() + k].controls
     }
     /// Number of internal columns (shapes + combinations).
     pub fn n_columns(&self) -> usize {
@@ -293,7 +293,7 @@ impl BlendshapeRig {
     /// (∂R/∂c)ᵀ r, only for the controls in `mask` when given: a column none of whose
     /// controls is in the mask costs nothing.
     fn vjp_c_impl(&self, c: &[f64], theta: &[f64], r: &[f64], mask: Option<&[bool]>) -> Vec<f64> {
-        let mut g = vec![0.0; self.names.len()];
+        let mut g = vec![0.0; self.inputs.names.len()];
         for k in 0..self.columns.len() {
             let ctrl = &self.columns[k].controls;
             let mut dk = None;
@@ -348,7 +348,7 @@ impl BlendshapeRig {
         let col_terms =
             |k: usize| -> Vec<(f64, &[f64])> { terms.iter().map(|(w, x)| (w[k], *x)).collect() };
         let Some(s) = subset else {
-            let mut full = vec![0.0; self.theta.len()];
+            let mut full = vec![0.0; self.inputs.theta.len()];
             for k in (0..self.columns.len()).filter(|&k| live(k)) {
                 let range = self.column_range(k);
                 self.gather_support(k, &col_terms(k), &mut full[range]);
@@ -460,22 +460,22 @@ fn check_support(name: &str, support: Option<&[u32]>, n_deltas: usize, nv: usize
 
 impl Rig for BlendshapeRig {
     fn control_names(&self) -> &[String] {
-        &self.names
+        &self.inputs.names
     }
     fn bounds(&self) -> &[(f64, f64)] {
-        &self.bounds
+        &self.inputs.bounds
     }
     fn n_outputs(&self) -> usize {
         self.neutral.len()
     }
     fn n_params(&self) -> usize {
-        self.theta.len()
+        self.inputs.theta.len()
     }
     fn params(&self) -> &[f64] {
-        &self.theta
+        &self.inputs.theta
     }
     fn set_params(&mut self, theta: &[f64]) {
-        self.theta.copy_from_slice(theta);
+        self.inputs.theta.copy_from_slice(theta);
     }
     fn framework(&self) -> super::Framework {
         super::Framework::Blendshape
@@ -484,7 +484,7 @@ impl Rig for BlendshapeRig {
         Some(self)
     }
     fn is_affine_in_c(&self) -> bool {
-        self.columns.len() == self.names.len()
+        self.columns.len() == self.inputs.names.len()
     }
     /// Without combination shapes: R(0) and JᵀJ once, reduced frame models ([`FixedAffine`]).
     fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
@@ -498,7 +498,7 @@ impl Rig for BlendshapeRig {
         }
     }
     fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        let n = self.names.len();
+        let n = self.inputs.names.len();
         let mut j = Mat::<f64>::zeros(self.neutral.len(), n);
         for k in 0..self.columns.len() {
             for &i in &self.columns[k].controls {
@@ -643,7 +643,7 @@ impl Rig for BlendshapeRig {
             });
     }
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
-        let n = self.names.len();
+        let n = self.inputs.names.len();
         let mut h = Mat::<f64>::zeros(n, n);
         for k in n..self.columns.len() {
             let ctrl = &self.columns[k].controls;
@@ -679,19 +679,19 @@ impl Rig for BlendshapeRig {
         self.set_neutral(rest.to_vec())
     }
     fn widen_for_fit(&mut self, allowed: &[Option<Vec<u32>>]) -> Result<()> {
-        if allowed.len() != self.names.len() {
+        if allowed.len() != self.inputs.names.len() {
             return Err(Error::shape(
                 "allowed points per control",
-                self.names.len(),
+                self.inputs.names.len(),
                 allowed.len(),
             ));
         }
         let nv = self.n_vertices();
-        let mut theta = Vec::with_capacity(self.theta.len());
+        let mut theta = Vec::with_capacity(self.inputs.theta.len());
         let mut columns = self.columns.clone();
         for k in 0..self.columns.len() {
             let old = &self.columns[k];
-            let old_d = &self.theta[self.column_range(k)];
+            let old_d = &self.inputs.theta[self.column_range(k)];
             let mut want: Option<Vec<bool>> = old.support.as_ref().map(|s| {
                 let mut w = vec![false; nv];
                 s.iter().for_each(|&v| w[v as usize] = true);
@@ -738,7 +738,7 @@ impl Rig for BlendshapeRig {
             theta.extend_from_slice(&d);
         }
         self.columns = columns;
-        self.theta = theta;
+        self.inputs.theta = theta;
         Ok(())
     }
     fn linear_fit(&self, fit: &MaskedFit) -> Option<Result<LinearFit>> {

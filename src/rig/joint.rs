@@ -21,7 +21,7 @@
 //! layer, and (for skinned output) smooth in q through A_k(q_k), whose first and second
 //! derivatives are formed in closed form ([`affine_deriv`]).
 
-use super::{OutputKind, ParamSubset, Rig, Topology};
+use super::{Inputs, OutputKind, ParamSubset, Rig, Topology};
 use crate::error::{Error, Result};
 use faer::Mat;
 use rayon::prelude::*;
@@ -134,9 +134,8 @@ struct Skin {
 /// A joint rig. See the module docs.
 #[derive(Clone, Debug)]
 pub struct JointRig {
-    names: Vec<String>,
+    inputs: Inputs,
     tweaker: Vec<bool>,
-    bounds: Vec<(f64, f64)>,
     /// Raw controls of each PSD column (one for the raw columns, ≥ 2 for combinations).
     psd_ctrl: Vec<Vec<usize>>,
     /// Per raw control, the PSD columns whose activation depends on it.
@@ -145,7 +144,6 @@ pub struct JointRig {
     q_rest: Vec<f64>,
     col_ptr: Vec<usize>,
     row_idx: Vec<u32>,
-    theta: Vec<f64>,
     output: JointOutput,
     skin: Option<Skin>,
     topology: Option<Topology>,
@@ -258,16 +256,14 @@ impl JointRig {
             }
         }
         Ok(JointRig {
-            names,
+            inputs: Inputs::new(names, vec![(0.0, 1.0); n], values),
             tweaker,
-            bounds: vec![(0.0, 1.0); n],
             psd_ctrl,
             control_cols,
             joint_rest,
             q_rest: vec![0.0; m],
             col_ptr,
             row_idx,
-            theta: values,
             output: JointOutput::Dofs,
             skin: None,
             topology: None,
@@ -343,8 +339,12 @@ impl JointRig {
     }
     /// Sets the control bounds.
     pub fn set_bounds(&mut self, bounds: Vec<(f64, f64)>) -> Result<()> {
-        if bounds.len() != self.names.len() {
-            return Err(Error::shape("bounds", self.names.len(), bounds.len()));
+        if bounds.len() != self.inputs.names.len() {
+            return Err(Error::shape(
+                "bounds",
+                self.inputs.names.len(),
+                bounds.len(),
+            ));
         }
         if bounds
             .iter()
@@ -352,7 +352,7 @@ impl JointRig {
         {
             return Err(Error::invalid("bounds: lower must not exceed upper"));
         }
-        self.bounds = bounds;
+        self.inputs.bounds = bounds;
         Ok(())
     }
     /// True when raw control `j` is a tweaker (Section 5.1).
@@ -385,7 +385,7 @@ impl JointRig {
     }
     /// Number of nonzeros of J (= P).
     pub fn nnz(&self) -> usize {
-        self.theta.len()
+        self.inputs.theta.len()
     }
     /// Column pointers of J (CSC).
     pub fn col_ptr(&self) -> &[usize] {
@@ -428,7 +428,7 @@ impl JointRig {
                 *q *= s;
             }
         }
-        for (t, &r) in self.theta.iter_mut().zip(&self.row_idx) {
+        for (t, &r) in self.inputs.theta.iter_mut().zip(&self.row_idx) {
             if r as usize % DOFS_PER_JOINT < 3 {
                 *t *= s;
             }
@@ -449,7 +449,7 @@ impl JointRig {
     }
     /// The combinations: raw controls of PSD columns n, n+1, … (each ≥ 2 controls).
     pub fn combinations(&self) -> Vec<Vec<usize>> {
-        self.psd_ctrl[self.names.len()..].to_vec()
+        self.psd_ctrl[self.inputs.names.len()..].to_vec()
     }
 
     /// PSD activations p(c) (Section 5.1): raw controls, then clamped products.
@@ -525,7 +525,7 @@ impl JointRig {
     /// ∂q/∂c (9·joints × n), column-major.
     fn dq_dc(&self, c: &[f64], theta: &[f64]) -> Vec<f64> {
         let m = self.q_rest.len();
-        let mut d = vec![0.0; m * self.names.len()];
+        let mut d = vec![0.0; m * self.inputs.names.len()];
         for i in 0..self.psd_ctrl.len() {
             for &j in &self.psd_ctrl[i] {
                 let a = self.dpsd(i, j, c);
@@ -664,7 +664,7 @@ impl JointRig {
     }
     /// Packed θ-vector f(i, row) over the entries of `subset` (or all of θ).
     fn per_entry(&self, subset: Option<&ParamSubset>, f: impl Fn(usize, usize) -> f64) -> Vec<f64> {
-        let full = std::slice::from_ref(&(0..self.theta.len())).to_vec();
+        let full = std::slice::from_ref(&(0..self.inputs.theta.len())).to_vec();
         let blocks: &[Range<usize>] = match subset {
             Some(s) => s.blocks(),
             None => &full,
@@ -713,9 +713,11 @@ impl super::FixedRig for FixedJoint<'_> {
     }
     fn gauss_newton(&self, c: &[f64]) -> Mat<f64> {
         match &self.curvature {
-            FixedCurvature::Dofs(jtj) => {
-                super::basis_gauss_newton(jtj, &self.rig.psd_jacobian(c), self.rig.names.len())
-            }
+            FixedCurvature::Dofs(jtj) => super::basis_gauss_newton(
+                jtj,
+                &self.rig.psd_jacobian(c),
+                self.rig.inputs.names.len(),
+            ),
             FixedCurvature::Skinned(m) => self.rig.skinned_gauss_newton(c, self.theta, m),
         }
     }
@@ -777,7 +779,7 @@ impl JointRig {
     /// Columns are independent and the products have fixed shapes, so the result does not
     /// depend on the thread count.
     fn skinned_gauss_newton(&self, c: &[f64], theta: &[f64], moments: &SkinMoments) -> Mat<f64> {
-        let n = self.names.len();
+        let n = self.inputs.names.len();
         let mq = self.q_rest.len();
         let nj = self.n_joints();
         let q = self.dofs(c, theta);
@@ -886,10 +888,10 @@ impl JointRig {
 
 impl Rig for JointRig {
     fn control_names(&self) -> &[String] {
-        &self.names
+        &self.inputs.names
     }
     fn bounds(&self) -> &[(f64, f64)] {
-        &self.bounds
+        &self.inputs.bounds
     }
     fn n_outputs(&self) -> usize {
         match self.output {
@@ -910,13 +912,13 @@ impl Rig for JointRig {
         }
     }
     fn n_params(&self) -> usize {
-        self.theta.len()
+        self.inputs.theta.len()
     }
     fn params(&self) -> &[f64] {
-        &self.theta
+        &self.inputs.theta
     }
     fn set_params(&mut self, theta: &[f64]) {
-        self.theta.copy_from_slice(theta);
+        self.inputs.theta.copy_from_slice(theta);
     }
     fn framework(&self) -> super::Framework {
         super::Framework::Joint
@@ -939,7 +941,7 @@ impl Rig for JointRig {
                 "joint rig rest output: entry {k} is not finite"
             )));
         }
-        let q0 = self.dofs(&vec![0.0; self.names.len()], &self.theta);
+        let q0 = self.dofs(&vec![0.0; self.inputs.names.len()], &self.inputs.theta);
         match (self.output, self.skin.as_mut()) {
             (JointOutput::Vertices, Some(skin)) => {
                 let aff: Vec<Aff> = (0..self.joint_rest.len())
@@ -975,7 +977,7 @@ impl Rig for JointRig {
         }
     }
     fn is_affine_in_c(&self) -> bool {
-        self.output == JointOutput::Dofs && self.psd_ctrl.len() == self.names.len()
+        self.output == JointOutput::Dofs && self.psd_ctrl.len() == self.inputs.names.len()
     }
     fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
         let q = self.dofs(c, theta);
@@ -992,7 +994,7 @@ impl Rig for JointRig {
         }
     }
     fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        let n = self.names.len();
+        let n = self.inputs.names.len();
         let mq = self.q_rest.len();
         let dq = self.dq_dc(c, theta);
         match (&self.output, &self.skin) {
@@ -1041,7 +1043,7 @@ impl Rig for JointRig {
         let q = self.dofs(c, theta);
         let gq = self.grad_q(&q, r);
         let gp = self.jt(&gq, theta);
-        let mut g = vec![0.0; self.names.len()];
+        let mut g = vec![0.0; self.inputs.names.len()];
         for (i, &gpi) in gp.iter().enumerate() {
             for &j in &self.psd_ctrl[i] {
                 g[j] += self.dpsd(i, j, c) * gpi;
@@ -1051,9 +1053,11 @@ impl Rig for JointRig {
     }
     fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
         match self.output {
-            JointOutput::Dofs => {
-                super::basis_gauss_newton(&self.jtj(theta), &self.psd_jacobian(c), self.names.len())
-            }
+            JointOutput::Dofs => super::basis_gauss_newton(
+                &self.jtj(theta),
+                &self.psd_jacobian(c),
+                self.inputs.names.len(),
+            ),
             JointOutput::Vertices => match &self.skin {
                 Some(skin) => {
                     self.skinned_gauss_newton(c, theta, &skin_moments(skin, self.n_joints()))
@@ -1147,7 +1151,7 @@ impl Rig for JointRig {
         self.per_entry(subset, |i, row| gq[row] * u[i] + hw[row] * p[i])
     }
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
-        let n = self.names.len();
+        let n = self.inputs.names.len();
         let q = self.dofs(c, theta);
         let gq = self.grad_q(&q, r);
         let gp = self.jt(&gq, theta);

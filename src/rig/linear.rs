@@ -1,17 +1,15 @@
 //! `LinearRig`: v = b + A c with θ = the entries of A, row-major (the rig of Section 3).
 
-use super::{OutputKind, ParamSubset, Rig};
+use super::{Inputs, OutputKind, ParamSubset, Rig};
 use crate::linalg;
 use faer::Mat;
 
 /// v = b + A(θ) c, A of any shape M×n, θ = A row-major (so ∂v/∂θ = blockdiag(cᵀ), Eq. 12).
 #[derive(Clone, Debug)]
 pub struct LinearRig {
-    names: Vec<String>,
-    bounds: Vec<(f64, f64)>,
+    inputs: Inputs,
     n_outputs: usize,
     offset: Vec<f64>,
-    theta: Vec<f64>,
 }
 
 impl LinearRig {
@@ -23,11 +21,13 @@ impl LinearRig {
             "A has the wrong size"
         );
         LinearRig {
-            names: (0..n_controls).map(|i| format!("c{i}")).collect(),
-            bounds: vec![(f64::NEG_INFINITY, f64::INFINITY); n_controls],
+            inputs: Inputs::new(
+                (0..n_controls).map(|i| format!("c{i}")).collect(),
+                vec![(f64::NEG_INFINITY, f64::INFINITY); n_controls],
+                a_row_major.to_vec(),
+            ),
             n_outputs,
             offset: vec![0.0; n_outputs],
-            theta: a_row_major.to_vec(),
         }
     }
     /// The same rig with an offset b.
@@ -38,22 +38,22 @@ impl LinearRig {
     }
     /// The same rig with bounds on the controls.
     pub fn with_bounds(mut self, bounds: Vec<(f64, f64)>) -> Self {
-        assert_eq!(bounds.len(), self.names.len());
-        self.bounds = bounds;
+        assert_eq!(bounds.len(), self.inputs.names.len());
+        self.inputs.bounds = bounds;
         self
     }
     /// The same rig with control names (one per control; used by the rig file loader).
     pub fn with_names(mut self, names: Vec<String>) -> Self {
-        assert_eq!(names.len(), self.names.len(), "one name per control");
-        self.names = names;
+        assert_eq!(names.len(), self.inputs.names.len(), "one name per control");
+        self.inputs.names = names;
         self
     }
     /// A(θ) as a dense matrix.
     pub fn matrix(&self, theta: &[f64]) -> Mat<f64> {
-        linalg::from_row_major(self.n_outputs, self.names.len(), theta)
+        linalg::from_row_major(self.n_outputs, self.inputs.names.len(), theta)
     }
     fn n(&self) -> usize {
-        self.names.len()
+        self.inputs.names.len()
     }
     fn row_block(&self, j: usize) -> ParamSubset {
         // Column j of A: entries i·n + j. One block per row.
@@ -68,10 +68,10 @@ impl LinearRig {
 
 impl Rig for LinearRig {
     fn control_names(&self) -> &[String] {
-        &self.names
+        &self.inputs.names
     }
     fn bounds(&self) -> &[(f64, f64)] {
-        &self.bounds
+        &self.inputs.bounds
     }
     fn n_outputs(&self) -> usize {
         self.n_outputs
@@ -83,13 +83,13 @@ impl Rig for LinearRig {
         OutputKind::Generic
     }
     fn n_params(&self) -> usize {
-        self.theta.len()
+        self.inputs.theta.len()
     }
     fn params(&self) -> &[f64] {
-        &self.theta
+        &self.inputs.theta
     }
     fn set_params(&mut self, theta: &[f64]) {
-        self.theta.copy_from_slice(theta);
+        self.inputs.theta.copy_from_slice(theta);
     }
     fn framework(&self) -> super::Framework {
         super::Framework::Linear
@@ -118,7 +118,7 @@ impl Rig for LinearRig {
     ) -> Vec<f64> {
         // ∂v_i/∂A_ij = c_j  ⇒  (∂R/∂θ)ᵀλ = λ cᵀ (row-major).
         let n = self.n();
-        let mut full = vec![0.0; self.theta.len()];
+        let mut full = vec![0.0; self.inputs.theta.len()];
         for i in 0..self.n_outputs {
             for j in 0..n {
                 full[i * n + j] = lambda[i] * c[j];

@@ -160,6 +160,60 @@ impl ParamSubset {
     }
 }
 
+/// A rig's inputs besides c's values: the n control names and bounds, and the P parameters θ
+/// (the rig's own, [`Rig::params`]). Every framework holds one, so names, bounds and θ are
+/// kept in one place.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Inputs {
+    pub(in crate::rig) names: Vec<String>,
+    pub(in crate::rig) bounds: Vec<(f64, f64)>,
+    pub(in crate::rig) theta: Vec<f64>,
+}
+
+impl Inputs {
+    /// n controls named `names` with `bounds` (one pair per name), and parameters θ.
+    pub(in crate::rig) fn new(
+        names: Vec<String>,
+        bounds: Vec<(f64, f64)>,
+        theta: Vec<f64>,
+    ) -> Self {
+        debug_assert_eq!(names.len(), bounds.len(), "one bound per control");
+        Inputs {
+            names,
+            bounds,
+            theta,
+        }
+    }
+    /// Control names, in order.
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+    /// Lower and upper bound of each control.
+    pub fn bounds(&self) -> &[(f64, f64)] {
+        &self.bounds
+    }
+    /// Number of controls n.
+    pub fn n_controls(&self) -> usize {
+        self.names.len()
+    }
+    /// The parameters θ.
+    pub fn params(&self) -> &[f64] {
+        &self.theta
+    }
+    /// Number of parameters P.
+    pub fn n_params(&self) -> usize {
+        self.theta.len()
+    }
+    /// Replaces θ (same length P).
+    pub fn set_params(&mut self, theta: &[f64]) {
+        self.theta.copy_from_slice(theta);
+    }
+    /// Index of a control by name.
+    pub fn index(&self, name: &str) -> Option<usize> {
+        self.names.iter().position(|n| n == name)
+    }
+}
+
 /// A rig affine in c at one θ, R(c) = R(0) + Jc ([`Rig::fix_theta`] of affine rigs): R(0) and
 /// JᵀJ formed once, the rig's own (sparse) products otherwise, and reduced frame models
 /// ‖R(c) − v‖² = cᵀGc − 2hᵀc + ‖v − R(0)‖², (∂R/∂c)ᵀr = Gc − h, h = Jᵀ(v − R(0)) formed

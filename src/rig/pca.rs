@@ -14,7 +14,7 @@
 //! it is nonlinear in φ_jaw, whose Rodrigues derivatives (first and second) are analytic with
 //! series expansions near zero angle ([`rodrigues`]).
 
-use super::{ParamSubset, Rig, Topology};
+use super::{Inputs, ParamSubset, Rig, Topology};
 use crate::error::{Error, Result};
 use faer::Mat;
 use rayon::prelude::*;
@@ -193,8 +193,7 @@ pub struct PcaArrays {
 /// The semantic FLAME rig. See the module docs.
 #[derive(Clone, Debug)]
 pub struct PcaRig {
-    names: Vec<String>,
-    bounds: Vec<(f64, f64)>,
+    inputs: Inputs,
     base: Vec<f64>,
     expr: Vec<f64>,
     map: Vec<f64>,
@@ -203,7 +202,6 @@ pub struct PcaRig {
     jaw: [f64; 3],
     wj: Vec<f64>,
     kind: PcaParams,
-    theta: Vec<f64>,
     topology: Option<Topology>,
 }
 
@@ -309,8 +307,7 @@ impl PcaRig {
             a.offset
         };
         let mut rig = PcaRig {
-            bounds: vec![(0.0, 1.0); n],
-            names: a.names,
+            inputs: Inputs::new(a.names, vec![(0.0, 1.0); n], Vec::new()),
             base,
             expr: a.expr_basis,
             map: a.map,
@@ -319,10 +316,9 @@ impl PcaRig {
             jaw: a.jaw_joint,
             wj: a.jaw_weights,
             kind,
-            theta: Vec::new(),
             topology: a.topology,
         };
-        rig.theta = match kind {
+        rig.inputs.theta = match kind {
             PcaParams::Expr => rig.expr.clone(),
             PcaParams::Map => rig.map.clone(),
             PcaParams::Both => [rig.expr.as_slice(), rig.map.as_slice()].concat(),
@@ -435,10 +431,14 @@ impl PcaRig {
 
     /// Sets the control bounds.
     pub fn set_bounds(&mut self, bounds: Vec<(f64, f64)>) -> Result<()> {
-        if bounds.len() != self.names.len() {
-            return Err(Error::shape("bounds", self.names.len(), bounds.len()));
+        if bounds.len() != self.inputs.names.len() {
+            return Err(Error::shape(
+                "bounds",
+                self.inputs.names.len(),
+                bounds.len(),
+            ));
         }
-        self.bounds = bounds;
+        self.inputs.bounds = bounds;
         Ok(())
     }
     /// Which arrays θ holds.
@@ -655,7 +655,7 @@ impl PcaRig {
         let nv3 = self.base.len();
         let k3 = self.k + 3;
         let off = self.map_offset();
-        let full = std::slice::from_ref(&(0..self.theta.len())).to_vec();
+        let full = std::slice::from_ref(&(0..self.inputs.theta.len())).to_vec();
         let blocks = subset.map_or(full.as_slice(), |s| s.blocks());
         let mut out = Vec::with_capacity(blocks.iter().map(|b| b.len()).sum());
         for b in blocks {
@@ -743,7 +743,7 @@ fn zone_mv(g3: &Mat<f64>, s: &[f64], scale: f64) -> Vec<Vec<f64>> {
 impl<'a> FixedPca<'a> {
     fn new(rig: &'a PcaRig, theta: &'a [f64]) -> Self {
         let nv3 = rig.base.len();
-        let (k, k3, n) = (rig.k, rig.k + 3, rig.names.len());
+        let (k, k3, n) = (rig.k, rig.k + 3, rig.inputs.names.len());
         let sb = rig.expr_basis(theta);
         let b = rig.map(theta);
         let s_mat = faer::MatRef::from_column_major_slice(sb, nv3, k);
@@ -814,7 +814,11 @@ impl<'a> FixedPca<'a> {
         let rig = self.rig;
         let (k, k3) = (rig.k, rig.k + 3);
         let b = rig.map(self.theta);
-        std::array::from_fn(|a| (0..rig.names.len()).map(|j| b[j * k3 + k + a]).collect())
+        std::array::from_fn(|a| {
+            (0..rig.inputs.names.len())
+                .map(|j| b[j * k3 + k + a])
+                .collect()
+        })
     }
 }
 
@@ -1275,7 +1279,7 @@ impl FixedPca<'_> {
     /// (∂v/∂s)ᵀ res (when given) and the Gauss-Newton matrix (when `gn`), sharing one product
     /// Uᵀ[Qᵀres, QᵀJaw] (n×4, one matrix product).
     fn products(&self, st: &FixedState, res: Option<&[f64]>, gn: bool) -> (Vec<f64>, Mat<f64>) {
-        let n = self.rig.names.len();
+        let n = self.rig.inputs.names.len();
         let (w, u, r, d1, _) = st;
         let jaw: Vec<Vec<f64>> = (0..3).map(|a| self.rig.jaw_apply(u, &d1[a])).collect();
         let bj = self.b_jaw();
@@ -1348,22 +1352,22 @@ pub const FLAME_JAW: usize = 2;
 
 impl Rig for PcaRig {
     fn control_names(&self) -> &[String] {
-        &self.names
+        &self.inputs.names
     }
     fn bounds(&self) -> &[(f64, f64)] {
-        &self.bounds
+        &self.inputs.bounds
     }
     fn n_outputs(&self) -> usize {
         self.base.len()
     }
     fn n_params(&self) -> usize {
-        self.theta.len()
+        self.inputs.theta.len()
     }
     fn params(&self) -> &[f64] {
-        &self.theta
+        &self.inputs.theta
     }
     fn set_params(&mut self, theta: &[f64]) {
-        self.theta.copy_from_slice(theta);
+        self.inputs.theta.copy_from_slice(theta);
     }
     fn framework(&self) -> super::Framework {
         super::Framework::Pca
@@ -1387,8 +1391,8 @@ impl Rig for PcaRig {
                 "PCA rig rest output: entry {k} is not finite"
             )));
         }
-        let theta = self.theta.clone();
-        let st = self.state(&vec![0.0; self.names.len()], &theta);
+        let theta = self.inputs.theta.clone();
+        let st = self.state(&vec![0.0; self.inputs.names.len()], &theta);
         let mut u = vec![0.0; rest.len()];
         for (i, (ui, vi)) in u.chunks_exact_mut(3).zip(rest.chunks_exact(3)).enumerate() {
             let w = self.wj[i];
@@ -1427,7 +1431,7 @@ impl Rig for PcaRig {
         let k3 = self.k + 3;
         self.kind == PcaParams::Expr
             && self.offset[self.k..].iter().all(|&g| g == 0.0)
-            && (0..self.names.len()).all(|j| {
+            && (0..self.inputs.names.len()).all(|j| {
                 self.map[j * k3 + self.k..(j + 1) * k3]
                     .iter()
                     .all(|&b| b == 0.0)
@@ -1443,7 +1447,7 @@ impl Rig for PcaRig {
         let sb = self.expr_basis(theta);
         let nv3 = self.base.len();
         let k3 = self.k + 3;
-        let n = self.names.len();
+        let n = self.inputs.names.len();
         let jaw_cols: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_apply(&st.u, &st.d1[a])).collect();
         let mut buf = vec![0.0; nv3 * n];
         buf.par_chunks_mut(nv3.max(1))
@@ -1496,7 +1500,7 @@ impl Rig for PcaRig {
         let (_, g) = self.grad_phi(&st, theta, r);
         let b = self.map(theta);
         let k3 = self.k + 3;
-        (0..self.names.len())
+        (0..self.inputs.names.len())
             .map(|j| crate::linalg::dot(&b[j * k3..(j + 1) * k3], &g))
             .collect()
     }
@@ -1604,7 +1608,7 @@ impl Rig for PcaRig {
         let st = self.state(c, theta);
         let (h, _) = self.hess_phi(&st, theta, r);
         let k3 = self.k + 3;
-        let n = self.names.len();
+        let n = self.inputs.names.len();
         let b = self.map(theta);
         // H B (k3 × n), then Bᵀ (H B).
         let mut hb = vec![0.0; k3 * n];
@@ -1619,7 +1623,7 @@ impl Rig for PcaRig {
         })
     }
     fn control_param_blocks(&self, j: usize) -> ParamSubset {
-        let b = self.map(&self.theta);
+        let b = self.map(&self.inputs.theta);
         let k3 = self.k + 3;
         let mut blocks = Vec::new();
         if self.has_expr() {
@@ -1635,9 +1639,11 @@ impl Rig for PcaRig {
         ParamSubset::from_blocks(blocks)
     }
     fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
-        let b = self.map(&self.theta);
+        let b = self.map(&self.inputs.theta);
         let k3 = self.k + 3;
-        let active: Vec<usize> = (0..self.names.len()).filter(|&j| c[j] != 0.0).collect();
+        let active: Vec<usize> = (0..self.inputs.names.len())
+            .filter(|&j| c[j] != 0.0)
+            .collect();
         let mut blocks = Vec::new();
         if self.has_expr() {
             for k in 0..self.k {
