@@ -7,7 +7,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use facecal::implicit::{implicit_gradient, Dvhat, ImplicitOptions};
-use facecal::rig::{BlendshapeRig, Rig, Shape};
+use facecal::rig::{BlendshapeRig, RigExt, Shape};
 use facecal::tracker::bounded::BoundedTracker;
 use facecal::tracker::{TrackRequest, Tracker};
 use rand::{Rng, SeedableRng};

@@ -13,7 +13,7 @@ mod common;
 use criterion::{criterion_group, criterion_main, Criterion};
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::{finetune, FinetuneOptions};
-use facecal::rig::{JointOutput, PcaParams, PcaRig, Rig};
+use facecal::rig::{JointOutput, PcaParams, PcaRig, Rig, RigExt};
 use facecal::synth::flame::{synth_flame, synth_semantic_map};
 use facecal::synth::joint::{synth_joint_rig, SynthJointOptions, METAHUMAN_CONTROLS};
 use facecal::synth::{self, Performer, SynthOptions};

@@ -15,7 +15,7 @@ use facecal::calibrate::{calibrate, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::{finetune, FinetuneOptions};
 use facecal::io::ImportOptions;
-use facecal::rig::Rig;
+use facecal::rig::RigExt;
 use facecal::synth::{self, Performer, SynthOptions};
 use facecal::track::{track_sequence, SequenceOptions};
 use facecal::tracker::bounded::BoundedTracker;

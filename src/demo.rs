@@ -8,6 +8,7 @@ use crate::error::Result;
 use crate::experiment::{run_trial, TrialOptions, TrialResult};
 use crate::finetune::FinetuneOptions;
 use crate::io::AnyRig;
+use crate::rig::RigExt;
 use crate::synth::{self, SynthOptions};
 
 /// Demo settings.

@@ -27,7 +27,7 @@ use crate::expressions::{ExpressionSet, ResolvedSet};
 use crate::finetune::{finetune_with, FinetuneOptions, FinetuneReport, RunControl};
 use crate::io::AnyRig;
 use crate::metrics::{self, Classes, EvalReport};
-use crate::rig::{OutputKind, Rig};
+use crate::rig::{OutputKind, Rig, RigExt};
 use crate::synth::{self, Performer, SynthOptions};
 use crate::track::{track_sequence, SequenceOptions};
 use crate::tracker::bounded::BoundedTracker;

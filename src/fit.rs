@@ -14,6 +14,7 @@
 use crate::error::{Error, Result};
 use crate::io::AnyRig;
 use crate::linalg;
+use crate::rig::RigExt;
 use faer::Mat;
 use rayon::prelude::*;
 
@@ -281,7 +282,7 @@ pub fn fit_neutral(rig: &mut AnyRig, neutral: &[f64], warp: Warp) -> Result<FitR
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rig::Rig;
+    use crate::rig::RigExt;
 
     #[test]
     fn rbf_reproduces_an_affine_warp() {

@@ -16,7 +16,7 @@
 //! - false activations: entries with `t_fj > 0.1` while `g_fj < 0.01`.
 
 use crate::error::{Error, Result};
-use crate::rig::Rig;
+use crate::rig::{Rig, RigExt};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::path::Path;

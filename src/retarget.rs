@@ -14,7 +14,7 @@
 //! bounds.
 
 use crate::error::{Error, Result};
-use crate::rig::Rig;
+use crate::rig::{Rig, RigExt};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

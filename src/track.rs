@@ -16,7 +16,7 @@
 
 use crate::calibrate::align_capture;
 use crate::error::{Error, Result};
-use crate::rig::Rig;
+use crate::rig::{Rig, RigExt};
 use crate::tracker::{Prior, TrackRequest, Tracker};
 use rayon::prelude::*;
 use serde::Serialize;

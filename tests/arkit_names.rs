@@ -6,7 +6,7 @@
 use facecal::arkit;
 use facecal::expressions::ExpressionSet;
 use facecal::io::{RigFile, RigMeta};
-use facecal::rig::{demo::demo_rig, BlendshapeRig, Rig, Shape};
+use facecal::rig::{demo::demo_rig, BlendshapeRig, RigExt, Shape};
 use std::process::Command;
 
 /// The demo rig (ICT spellings) respelled: `apple` → Apple's names, else facecap's `_L`/`_R`;

@@ -319,7 +319,7 @@ fn fixtures() -> &'static Fx {
         fx.write("nan_uv.glb", nan_uv_glb());
         // A finetune checkpoint written with another learning rate (for --resume).
         let mut ck = facecal::io::RigFile::load(&fx.dir.join("demo.rig")).unwrap();
-        ck.theta_tracking = Some(facecal::rig::Rig::params(ck.rig.as_rig()).to_vec());
+        ck.theta_tracking = Some(facecal::rig::RigExt::params(ck.rig.as_rig()).to_vec());
         let mut settings = facecal::finetune::FinetuneOptions::for_framework(facecal::rig::Framework::Blendshape);
         settings.lr = 0.5;
         ck.meta.extra = serde_json::json!({

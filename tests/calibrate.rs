@@ -6,7 +6,7 @@
 use facecal::calibrate::{calibrate, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
 use facecal::rig::demo::demo_rig;
-use facecal::rig::{BlendshapeRig, Rig};
+use facecal::rig::{BlendshapeRig, Rig, RigExt};
 use facecal::synth::{self, Performer, SynthOptions};
 use facecal::tracker::bounded::BoundedTracker;
 use facecal::tracker::{TrackRequest, Tracker};

@@ -2,7 +2,7 @@
 
 use facecal::expressions::ExpressionSet;
 use facecal::rig::demo::demo_rig;
-use facecal::rig::Rig;
+use facecal::rig::RigExt;
 use facecal::synth::{self, Performer, SynthOptions};
 use std::path::Path;
 use std::process::Command;

@@ -4,7 +4,7 @@
 
 use facecal::implicit::broyden::{finite_differences, DirectionStream, Directions, LowRank};
 use facecal::implicit::{implicit_gradient, Dvhat, ImplicitOptions};
-use facecal::rig::{demo::demo_rig, BlendshapeRig, ParamSubset, Rig, Shape};
+use facecal::rig::{demo::demo_rig, BlendshapeRig, ParamSubset, Rig, RigExt, Shape};
 use facecal::tracker::bounded::{BoundedOptions, BoundedTracker};
 use facecal::tracker::external::{ExternalOptions, ExternalTracker, Mode};
 use facecal::tracker::{tracker_from_spec, TrackRequest, Tracker};

@@ -7,7 +7,7 @@ use facecal::calibrate::{align_capture, calibrate, static_points, CalibrateOptio
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::{finetune, FinetuneOptions};
 use facecal::rig::demo::demo_rig;
-use facecal::rig::Rig;
+use facecal::rig::{Rig, RigExt};
 use facecal::synth::{self, Performer, SynthOptions};
 use facecal::tracker::bounded::BoundedTracker;
 use facecal::tracker::{TrackRequest, Tracker};

@@ -7,7 +7,7 @@ use facecal::finetune::{finetune, FinetuneOptions};
 use facecal::implicit::broyden::Directions;
 use facecal::implicit::Dvhat;
 use facecal::rig::demo::demo_rig;
-use facecal::rig::Rig;
+use facecal::rig::RigExt;
 use facecal::synth::{self, Performer, SynthOptions};
 use std::path::Path;
 

@@ -4,7 +4,7 @@
 
 use facecal::fit::{fit_neutral, Warp};
 use facecal::io::{self, AnyRig, ImportOptions};
-use facecal::rig::Rig;
+use facecal::rig::RigExt;
 use std::io::Write;
 
 mod common;

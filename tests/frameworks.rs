@@ -2,7 +2,7 @@
 //! finite differences, sizes of Section 5.1, per-expression subsets, FLAME NPZ input.
 
 use facecal::rig::check::check_rig;
-use facecal::rig::{JointOutput, JointRig, Rig};
+use facecal::rig::{JointOutput, JointRig, Rig, RigExt};
 use facecal::synth::joint::{synth_joint_rig, SynthJointOptions, METAHUMAN_CONTROLS};
 
 /// Controls in the interior, every combination active and away from its clamp.

@@ -3,7 +3,7 @@
 
 use facecal::implicit::{implicit_gradient, Dvhat, ImplicitOptions};
 use facecal::linalg;
-use facecal::rig::{JointOutput, PcaParams, PcaRig, Rig};
+use facecal::rig::{JointOutput, PcaParams, PcaRig, Rig, RigExt};
 use facecal::synth::flame::{synth_flame, synth_semantic_map};
 use facecal::synth::joint::{synth_joint_rig, SynthJointOptions};
 use facecal::tracker::bounded::{BoundedOptions, BoundedTracker};

@@ -13,7 +13,7 @@
 
 use facecal::expressions::{ExpressionSet, MaskSpec};
 use facecal::io::controls::{parse_controls, parse_controls_raw};
-use facecal::rig::Rig;
+use facecal::rig::RigExt;
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestRng, TestRunner};
 use std::path::Path;

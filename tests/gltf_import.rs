@@ -5,7 +5,7 @@
 
 use facecal::io::gltf::read::{parse_gltf, GltfReadOptions, GltfSource};
 use facecal::io::{import_rig, ImportOptions};
-use facecal::rig::{BlendshapeRig, Rig};
+use facecal::rig::{BlendshapeRig, RigExt};
 use gltf_json as json;
 use json::validation::Checked::Valid;
 use json::validation::USize64;

@@ -3,7 +3,7 @@
 //! prints `SKIPPED` and passes.
 
 use facecal::io::gltf::{write_gltf_with, GltfAnimation, Interpolation};
-use facecal::rig::Rig;
+use facecal::rig::RigExt;
 use std::io::Write;
 use std::path::Path;
 use std::process::Command;

@@ -3,7 +3,7 @@
 //! passes, unless `FACECAL_REQUIRE_DATA=1` (CI), where it fails.
 
 use facecal::io::{self, ImportOptions, RigFile, RigMeta};
-use facecal::rig::{BlendshapeRig, Rig};
+use facecal::rig::{BlendshapeRig, RigExt};
 use rayon::prelude::*;
 use std::path::PathBuf;
 use std::sync::OnceLock;

@@ -1,6 +1,7 @@
 //! Robustness: readers return errors, never panic, on arbitrary or corrupted input.
 
 use facecal::io::{obj, RigFile, RigMeta};
+use facecal::rig::RigExt;
 use proptest::prelude::*;
 use std::path::Path;
 
@@ -53,7 +54,6 @@ proptest! {
 /// message says why and what to do; nothing is left at the output path.
 #[test]
 fn rig_file_with_a_non_finite_parameter_is_refused() {
-    use facecal::rig::Rig;
     let dir = tempfile::tempdir().unwrap();
     let mut rig = facecal::rig::demo::demo_rig();
     let mut theta = rig.params().to_vec();
@@ -117,7 +117,6 @@ fn npy_header_with_deep_nesting_is_refused_quickly() {
 /// TEXCOORD_0 (valid under KHR_mesh_quantization) now reads, its UVs left out.
 #[test]
 fn gltf_accessors_of_unexpected_types_are_errors() {
-    use facecal::rig::Rig;
     let crash =
         include_bytes!("../fuzz/corpus/gltf/crash-6847d8e5cc82788ae0b4c5a663492e52ccaea4bc");
     let e = facecal::io::gltf::parse_gltf_rig(Path::new("crash.glb"), crash, None)

@@ -15,6 +15,7 @@ mod common;
 use facecal::calibrate::CalibrateOptions;
 use facecal::experiment::REFERENCE_FACE_CM;
 use facecal::experiment::{builtin_rig, face_size, run_trial, SweepRig, TrialOptions};
+use facecal::rig::RigExt;
 
 const NOISE_LEVEL: f64 = 0.02;
 const SEEDS: [u64; 3] = [1, 2, 3];

@@ -2,7 +2,7 @@
 //! relative error < 1e-6).
 
 use facecal::rig::check::check_rig;
-use facecal::rig::{BlendshapeRig, Combination, LinearRig, Rig, Shape};
+use facecal::rig::{BlendshapeRig, Combination, LinearRig, Rig, RigExt, Shape};
 use rand::{Rng, SeedableRng};
 
 fn random_blendshape(seed: u64, combos: bool) -> BlendshapeRig {

@@ -1,7 +1,7 @@
 //! Sequence tracking (issue 5): temporal smoothness (`--smooth`), NaN frames, bad frame
 //! files, and the glTF animation of `facecal track --glb`.
 
-use facecal::rig::Rig;
+use facecal::rig::{Rig, RigExt};
 use facecal::track::{track_sequence, SequenceOptions};
 use facecal::tracker::bounded::BoundedTracker;
 use facecal::tracker::{TrackRequest, Tracker};

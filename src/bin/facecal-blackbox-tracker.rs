@@ -29,7 +29,7 @@ use clap::Parser;
 use facecal::io::npy::{read_array, write_npy_f64};
 use facecal::io::rigfile::RigFile;
 use facecal::linalg;
-use facecal::rig::Rig;
+use facecal::rig::{Rig, RigExt};
 use faer::Mat;
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};

@@ -22,7 +22,7 @@ use crate::error::{Error, Result};
 use crate::expressions::{region_of_control, ResolvedSet};
 use crate::linalg;
 use crate::optim::{self, lbfgs::LbfgsOptions, Method, NoObserver, StopRule};
-use crate::rig::{MaskedFit, OutputKind, ParamSubset, Rig};
+use crate::rig::{MaskedFit, OutputKind, ParamSubset, Rig, RigExt};
 use crate::tracker::bounded::{BoundedOptions, BoundedTracker};
 use crate::tracker::{TrackRequest, Tracker};
 use faer::Mat;

@@ -3,6 +3,7 @@
 use crate::calibrate::{calibrate, CalibrateOptions, CalibrationReport};
 use crate::expressions::{ExpressionSet, ResolvedSet};
 use crate::io::{self, RigFile};
+use crate::rig::RigExt;
 use anyhow::{bail, Context};
 use clap::Args;
 use std::path::{Path, PathBuf};

@@ -4,7 +4,7 @@ use crate::demo::{self, DemoOptions};
 use crate::experiment::{RigScore, RIGS, TAKES};
 use crate::io::gltf::{write_gltf_dyn, write_gltf_with, GltfAnimation, Interpolation};
 use crate::io::{AnyRig, RigFile};
-use crate::rig::{demo::demo_rig, Rig};
+use crate::rig::{demo::demo_rig, Rig, RigExt};
 use crate::synth::{Performer, SynthOptions};
 use anyhow::Context;
 use clap::Args;

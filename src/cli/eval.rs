@@ -3,6 +3,7 @@
 
 use crate::io::{self, controls::read_controls_raw, ControlTable, RigFile};
 use crate::metrics::{self, Classes, EvalReport};
+use crate::rig::RigExt;
 use anyhow::bail;
 use clap::Args;
 use std::path::{Path, PathBuf};

@@ -4,6 +4,7 @@ use crate::calibrate::{align_capture, static_points};
 use crate::expressions::ExpressionSet;
 use crate::finetune::{finetune_with, Checkpoint, CheckpointInfo, FinetuneOptions, RunControl};
 use crate::io::{self, RigFile};
+use crate::rig::RigExt;
 use anyhow::Context;
 use clap::Args;
 use std::path::PathBuf;

@@ -3,6 +3,7 @@
 
 use crate::io::{self, controls::read_controls_raw, ControlTable, RigFile};
 use crate::retarget::{retarget, ControlMap};
+use crate::rig::RigExt;
 use anyhow::bail;
 use clap::Args;
 use rayon::prelude::*;

@@ -4,7 +4,7 @@
 //! File formats: `docs/formats.md`.
 
 use crate::io::{self, AnyRig, ImportOptions, RigFile, RigMeta};
-use crate::rig::{BlendshapeRig, Rig};
+use crate::rig::{BlendshapeRig, RigExt};
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
 use rayon::prelude::*;

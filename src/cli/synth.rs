@@ -2,6 +2,7 @@
 
 use crate::expressions::ExpressionSet;
 use crate::io::{self, ControlTable, RigFile, RigMeta};
+use crate::rig::RigExt;
 use crate::synth::{self, Performer, SynthOptions};
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};

@@ -3,6 +3,7 @@
 use crate::calibrate::static_points;
 use crate::expressions::Regions;
 use crate::io::{self, controls::ControlTable, RigFile};
+use crate::rig::RigExt;
 use crate::track::{track_sequence_observed, SequenceOptions};
 use anyhow::Context;
 use clap::Args;

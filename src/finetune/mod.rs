@@ -37,7 +37,7 @@ use crate::implicit::broyden::{self, Directions};
 use crate::implicit::{implicit_adjoint, implicit_gradient, Dvhat, ImplicitOptions};
 use crate::linalg;
 use crate::optim::{self, IterInfo, Method, SgdOptions, StopReason, StopRule};
-use crate::rig::{FixedRig, FrameModel, PairTerm, ParamSubset, Rig};
+use crate::rig::{FixedRig, FrameModel, PairTerm, ParamSubset, Rig, RigExt};
 use crate::tracker::{
     filter, Differentiability, PreparedTracker, Reusable, TrackRequest, TrackResult, Tracker,
 };

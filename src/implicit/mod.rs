@@ -19,7 +19,7 @@ pub mod broyden;
 
 use crate::error::{Error, Result};
 use crate::linalg;
-use crate::rig::{ParamSubset, Rig};
+use crate::rig::{ParamSubset, Rig, RigExt};
 use crate::tracker::{PreparedTracker, TrackRequest, TrackResult};
 
 /// Where ∂v̂/∂θ (the last term of Eq. 36b) comes from: the one choice of fine-tuning

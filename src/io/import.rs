@@ -15,7 +15,7 @@
 
 use crate::error::{Error, Result};
 use crate::io::{extension, obj};
-use crate::rig::{BlendshapeRig, Rig, Shape, Topology};
+use crate::rig::{BlendshapeRig, RigExt, Shape, Topology};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};

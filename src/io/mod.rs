@@ -587,7 +587,7 @@ mod tests {
         let e = check_params(p, "θ", &[0.0], &pts).unwrap_err().to_string();
         assert!(e.contains("vertex 1 y"), "{e}");
         let rig = crate::rig::demo::demo_rig();
-        use crate::rig::Rig;
+        use crate::rig::RigExt;
         check_params(p, "θ", rig.params(), &rig.rest(rig.params())).unwrap();
         let e = check_not_collapsed(p, "capture `x`", &[0.0; 30], 15.0)
             .unwrap_err()

@@ -40,7 +40,7 @@ use crate::error::{Error, Result};
 use crate::io::{atomic_write, npy::Array, obj::check_topology};
 use crate::rig::{
     BlendshapeRig, Combination, JointControl, JointMatrix, JointOutput, JointRig, LinearRig,
-    PcaArrays, PcaParams, PcaRig, Rig, Shape, Topology,
+    PcaArrays, PcaParams, PcaRig, Rig, RigExt, Shape, Topology,
 };
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};

@@ -16,7 +16,7 @@ use crate::implicit::broyden::{self, DirectionStream, Directions, Estimator};
 use crate::implicit::{implicit_gradient, Dvhat, ImplicitOptions};
 use crate::linalg;
 use crate::optim::{self, Method, NoObserver, OptResult, SgdOptions, StopReason, StopRule};
-use crate::rig::{LinearRig, Rig};
+use crate::rig::{LinearRig, Rig, RigExt};
 use crate::tracker::linear_solve::{LinearSolve, LinearSolveTracker};
 use crate::tracker::perturbed::{PerturbKind, Perturbation, PerturbedTracker};
 use crate::tracker::{TrackRequest, Tracker};

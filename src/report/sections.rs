@@ -10,7 +10,7 @@ use crate::error::Result;
 use crate::finetune::FinetuneReport;
 use crate::metrics::EvalReport;
 use crate::paper::linear::TracePoint;
-use crate::rig::Rig;
+use crate::rig::{Rig, RigExt};
 use crate::track::SequenceSummary;
 
 fn f4(x: f64) -> String {

@@ -2,7 +2,10 @@
 //! deltas. Each delta lives on a support (a vertex subset, or every vertex), so a sparse shape
 //! costs only its support, and the rig is linear in θ — derivative products are plain gathers.
 
-use super::{FitColumn, FitExpression, Inputs, LinearFit, MaskedFit, ParamSubset, Rig, Topology};
+use super::{
+    Capabilities, Curvature, FitColumn, FitExpression, Inputs, LinearFit, MaskedFit, Outputs,
+    ParamSubset, Rig, RigExt, Topology,
+};
 use crate::error::{Error, Result};
 use crate::linalg;
 use faer::Mat;
@@ -459,66 +462,41 @@ fn check_support(name: &str, support: Option<&[u32]>, n_deltas: usize, nv: usize
 }
 
 impl Rig for BlendshapeRig {
-    fn control_names(&self) -> &[String] {
-        &self.inputs.names
+    fn inputs(&self) -> &Inputs {
+        &self.inputs
     }
-    fn bounds(&self) -> &[(f64, f64)] {
-        &self.inputs.bounds
+    fn inputs_mut(&mut self) -> &mut Inputs {
+        &mut self.inputs
     }
-    fn n_outputs(&self) -> usize {
-        self.neutral.len()
-    }
-    fn n_params(&self) -> usize {
-        self.inputs.theta.len()
-    }
-    fn params(&self) -> &[f64] {
-        &self.inputs.theta
-    }
-    fn set_params(&mut self, theta: &[f64]) {
-        self.inputs.theta.copy_from_slice(theta);
+    fn outputs(&self) -> Outputs<'_> {
+        Outputs::vertices(self.neutral.len(), self.topology.as_ref())
     }
     fn framework(&self) -> super::Framework {
         super::Framework::Blendshape
     }
-    fn as_any(&self) -> Option<&dyn std::any::Any> {
+    /// Affine without combination shapes; else the exact curvature of the combinations.
+    fn curvature(&self) -> Curvature<'_> {
+        if self.columns.len() == self.inputs.names.len() {
+            Curvature::Affine
+        } else {
+            Curvature::Exact(self)
+        }
+    }
+    fn capabilities(&self) -> Capabilities<'_> {
+        Capabilities {
+            fast: Some(self),
+            calibration: Some(self),
+            any: Some(self),
+        }
+    }
+    fn calibration_mut(&mut self) -> Option<&mut dyn super::Calibration> {
         Some(self)
-    }
-    fn is_affine_in_c(&self) -> bool {
-        self.columns.len() == self.inputs.names.len()
-    }
-    /// Without combination shapes: R(0) and JᵀJ once, reduced frame models ([`FixedAffine`]).
-    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
-        self.is_affine_in_c()
-            .then(|| Box::new(super::FixedAffine::new(self, theta)) as Box<dyn super::FixedRig>)
     }
     fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
         out.copy_from_slice(&self.neutral);
         for k in 0..self.columns.len() {
             self.add_column(k, self.activation(k, c), theta, out);
         }
-    }
-    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        let n = self.inputs.names.len();
-        let mut j = Mat::<f64>::zeros(self.neutral.len(), n);
-        for k in 0..self.columns.len() {
-            for &i in &self.columns[k].controls {
-                let a = self.dactivation(k, i, c);
-                self.add_column(k, a, theta, j.col_as_slice_mut(i));
-            }
-        }
-        j
-    }
-    fn jacobian_c_cols(&self, c: &[f64], theta: &[f64], cols: &[usize]) -> Mat<f64> {
-        let mut j = Mat::<f64>::zeros(self.neutral.len(), cols.len());
-        for k in 0..self.columns.len() {
-            for (a, &i) in cols.iter().enumerate() {
-                if self.columns[k].controls.contains(&i) {
-                    let d = self.dactivation(k, i, c);
-                    self.add_column(k, d, theta, j.col_as_slice_mut(a));
-                }
-            }
-        }
-        j
     }
     fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
         self.vjp_c_impl(c, theta, r, None)
@@ -535,12 +513,6 @@ impl Rig for BlendshapeRig {
             self.add_column(k, w, theta, &mut out);
         }
         out
-    }
-    fn vjp_c_masked(&self, c: &[f64], theta: &[f64], r: &[f64], mask: &[bool]) -> Vec<f64> {
-        self.vjp_c_impl(c, theta, r, Some(mask))
-    }
-    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        linalg::gram(&self.jacobian_c(c, theta))
     }
     fn vjp_theta(
         &self,
@@ -568,6 +540,51 @@ impl Rig for BlendshapeRig {
     ) -> Vec<f64> {
         // (∂R/∂c) y = Σ_k (Σ_i ∂a_k/∂c_i y_i) d_k, linear in the deltas.
         self.column_weighted_gather(&[(&self.dactivations_y(c, y), r)], subset)
+    }
+    fn control_param_blocks(&self, j: usize) -> ParamSubset {
+        ParamSubset::from_blocks(
+            (0..self.columns.len())
+                .filter(|&k| self.columns[k].controls.contains(&j))
+                .map(|k| self.column_range(k))
+                .collect(),
+        )
+    }
+}
+
+impl super::FastProducts for BlendshapeRig {
+    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        let n = self.inputs.names.len();
+        let mut j = Mat::<f64>::zeros(self.neutral.len(), n);
+        for k in 0..self.columns.len() {
+            for &i in &self.columns[k].controls {
+                let a = self.dactivation(k, i, c);
+                self.add_column(k, a, theta, j.col_as_slice_mut(i));
+            }
+        }
+        j
+    }
+    fn jacobian_c_cols(&self, c: &[f64], theta: &[f64], cols: &[usize]) -> Mat<f64> {
+        let mut j = Mat::<f64>::zeros(self.neutral.len(), cols.len());
+        for k in 0..self.columns.len() {
+            for (a, &i) in cols.iter().enumerate() {
+                if self.columns[k].controls.contains(&i) {
+                    let d = self.dactivation(k, i, c);
+                    self.add_column(k, d, theta, j.col_as_slice_mut(a));
+                }
+            }
+        }
+        j
+    }
+    fn vjp_c_masked(&self, c: &[f64], theta: &[f64], r: &[f64], mask: &[bool]) -> Vec<f64> {
+        self.vjp_c_impl(c, theta, r, Some(mask))
+    }
+    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        linalg::gram(&super::FastProducts::jacobian_c(self, c, theta))
+    }
+    /// Without combination shapes: R(0) and JᵀJ once, reduced frame models ([`FixedAffine`]).
+    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
+        self.is_affine_in_c()
+            .then(|| Box::new(super::FixedAffine::new(self, theta)) as Box<dyn super::FixedRig>)
     }
     fn vjp_theta_pair(
         &self,
@@ -642,6 +659,17 @@ impl Rig for BlendshapeRig {
                 }
             });
     }
+    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
+        ParamSubset::from_blocks(
+            (0..self.columns.len())
+                .filter(|&k| self.activation(k, c) != 0.0)
+                .map(|k| self.column_range(k))
+                .collect(),
+        )
+    }
+}
+
+impl super::ResidualCurvature for BlendshapeRig {
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
         let n = self.inputs.names.len();
         let mut h = Mat::<f64>::zeros(n, n);
@@ -656,25 +684,9 @@ impl Rig for BlendshapeRig {
         }
         h
     }
-    fn control_param_blocks(&self, j: usize) -> ParamSubset {
-        ParamSubset::from_blocks(
-            (0..self.columns.len())
-                .filter(|&k| self.columns[k].controls.contains(&j))
-                .map(|k| self.column_range(k))
-                .collect(),
-        )
-    }
-    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
-        ParamSubset::from_blocks(
-            (0..self.columns.len())
-                .filter(|&k| self.activation(k, c) != 0.0)
-                .map(|k| self.column_range(k))
-                .collect(),
-        )
-    }
-    fn topology(&self) -> Option<&Topology> {
-        self.topology.as_ref()
-    }
+}
+
+impl super::Calibration for BlendshapeRig {
     fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
         self.set_neutral(rest.to_vec())
     }

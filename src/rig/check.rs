@@ -1,7 +1,7 @@
 //! A finite-difference gradient checker for every derivative product of a [`Rig`]
 //! (in the spirit of Ceres' GradientChecker). Used by the tests of every framework.
 
-use super::{ParamSubset, Rig};
+use super::{ParamSubset, Rig, RigExt};
 use crate::linalg;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

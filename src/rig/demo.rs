@@ -344,7 +344,7 @@ pub fn demo_rig() -> BlendshapeRig {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rig::Rig;
+    use crate::rig::RigExt;
 
     #[test]
     fn demo_rig_is_a_face_with_independent_symmetric_shapes() {

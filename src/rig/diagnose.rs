@@ -4,6 +4,7 @@
 //! (∂R/∂c)ᵀ(∂R/∂c) at the middle of the control bounds, never from the dense Jacobian alone.
 
 use super::Rig;
+use crate::rig::RigExt;
 
 /// Relative tolerance: a column norm below `ZERO · (largest column norm)` is zero; a cosine
 /// above `1 − PARALLEL` makes two columns parallel.

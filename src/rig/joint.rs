@@ -21,7 +21,9 @@
 //! layer, and (for skinned output) smooth in q through A_k(q_k), whose first and second
 //! derivatives are formed in closed form ([`affine_deriv`]).
 
-use super::{Inputs, OutputKind, ParamSubset, Rig, Topology};
+use super::{
+    Capabilities, Curvature, Inputs, OutputKind, Outputs, ParamSubset, Rig, RigExt, Topology,
+};
 use crate::error::{Error, Result};
 use faer::Mat;
 use rayon::prelude::*;
@@ -887,97 +889,48 @@ impl JointRig {
 }
 
 impl Rig for JointRig {
-    fn control_names(&self) -> &[String] {
-        &self.inputs.names
+    fn inputs(&self) -> &Inputs {
+        &self.inputs
     }
-    fn bounds(&self) -> &[(f64, f64)] {
-        &self.inputs.bounds
+    fn inputs_mut(&mut self) -> &mut Inputs {
+        &mut self.inputs
     }
-    fn n_outputs(&self) -> usize {
+    fn outputs(&self) -> Outputs<'_> {
         match self.output {
-            JointOutput::Dofs => self.q_rest.len(),
-            JointOutput::Vertices => 3 * self.n_vertices(),
+            JointOutput::Dofs => Outputs {
+                len: self.q_rest.len(),
+                kind: OutputKind::Generic,
+                points: self.n_joints().max(1),
+                topology: None,
+            },
+            JointOutput::Vertices => Outputs {
+                len: 3 * self.n_vertices(),
+                kind: OutputKind::Vertices,
+                points: self.n_vertices().max(1),
+                topology: self.topology.as_ref(),
+            },
         }
-    }
-    fn n_points(&self) -> usize {
-        match self.output {
-            JointOutput::Dofs => self.n_joints().max(1),
-            JointOutput::Vertices => self.n_vertices().max(1),
-        }
-    }
-    fn output_kind(&self) -> OutputKind {
-        match self.output {
-            JointOutput::Dofs => OutputKind::Generic,
-            JointOutput::Vertices => OutputKind::Vertices,
-        }
-    }
-    fn n_params(&self) -> usize {
-        self.inputs.theta.len()
-    }
-    fn params(&self) -> &[f64] {
-        &self.inputs.theta
-    }
-    fn set_params(&mut self, theta: &[f64]) {
-        self.inputs.theta.copy_from_slice(theta);
     }
     fn framework(&self) -> super::Framework {
         super::Framework::Joint
     }
-    fn as_any(&self) -> Option<&dyn std::any::Any> {
+    /// Affine with DOF output and no combination (product) PSD columns; else exact.
+    fn curvature(&self) -> Curvature<'_> {
+        if self.output == JointOutput::Dofs && self.psd_ctrl.len() == self.inputs.names.len() {
+            Curvature::Affine
+        } else {
+            Curvature::Exact(self)
+        }
+    }
+    fn capabilities(&self) -> Capabilities<'_> {
+        Capabilities {
+            fast: Some(self),
+            calibration: Some(self),
+            any: Some(self),
+        }
+    }
+    fn calibration_mut(&mut self) -> Option<&mut dyn super::Calibration> {
         Some(self)
-    }
-    /// DOF output: q_rest = `rest` (J·p(0) = 0). Vertex output: the skin's rest mesh is
-    /// solved per vertex from Σ_k w_k A_k(q_rest) x̃ = rest (exact; the joints stay).
-    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
-        if rest.len() != self.n_outputs() {
-            return Err(Error::shape(
-                "joint rig rest output",
-                self.n_outputs(),
-                rest.len(),
-            ));
-        }
-        if let Some(k) = rest.iter().position(|x| !x.is_finite()) {
-            return Err(Error::invalid(format!(
-                "joint rig rest output: entry {k} is not finite"
-            )));
-        }
-        let q0 = self.dofs(&vec![0.0; self.inputs.names.len()], &self.inputs.theta);
-        match (self.output, self.skin.as_mut()) {
-            (JointOutput::Vertices, Some(skin)) => {
-                let aff: Vec<Aff> = (0..self.joint_rest.len())
-                    .map(|k| affine_deriv(&q0[9 * k..9 * k + 9], &self.joint_rest[k], &[]))
-                    .collect();
-                for (v, target) in rest.chunks_exact(3).enumerate() {
-                    let mut m = [[0.0; 3]; 3];
-                    let mut b = [target[0], target[1], target[2]];
-                    for &(k, w) in &skin.influences[v] {
-                        let a = &aff[k as usize];
-                        for r in 0..3 {
-                            for c in 0..3 {
-                                m[r][c] += w * a[4 * r + c];
-                            }
-                            b[r] -= w * a[4 * r + 3];
-                        }
-                    }
-                    let x = crate::linalg::solve3(&m, b).ok_or_else(|| {
-                        Error::invalid(format!(
-                            "joint rig: vertex {v}'s skinning transform at rest is singular (weights {:?}); cannot set its rest position",
-                            skin.influences[v]
-                        ))
-                    })?;
-                    skin.rest[3 * v..3 * v + 3].copy_from_slice(&x);
-                }
-                Ok(())
-            }
-            _ => {
-                // q(0) = q_rest + J·p(0) and p(0) = 0 (raw controls 0, products 0).
-                self.q_rest = rest.to_vec();
-                Ok(())
-            }
-        }
-    }
-    fn is_affine_in_c(&self) -> bool {
-        self.output == JointOutput::Dofs && self.psd_ctrl.len() == self.inputs.names.len()
     }
     fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
         let q = self.dofs(c, theta);
@@ -993,52 +946,6 @@ impl Rig for JointRig {
             _ => out.copy_from_slice(&q),
         }
     }
-    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        let n = self.inputs.names.len();
-        let mq = self.q_rest.len();
-        let dq = self.dq_dc(c, theta);
-        match (&self.output, &self.skin) {
-            (JointOutput::Vertices, Some(skin)) => {
-                let q = self.dofs(c, theta);
-                let aff = self.joint_affines(&q, true);
-                let nj = self.n_joints();
-                let m = 3 * self.n_vertices();
-                let mut buf = vec![0.0; m * n];
-                buf.par_chunks_mut(m.max(1))
-                    .enumerate()
-                    .for_each(|(j, col)| {
-                        // dA_k/dc_j for every joint.
-                        let dqj = &dq[j * mq..(j + 1) * mq];
-                        let mut da = vec![[0.0; 12]; nj];
-                        for k in 0..nj {
-                            for a in 0..DOFS_PER_JOINT {
-                                let s = dqj[DOFS_PER_JOINT * k + a];
-                                if s != 0.0 {
-                                    for e in 0..12 {
-                                        da[k][e] += s * aff[k].1[a][e];
-                                    }
-                                }
-                            }
-                        }
-                        for (v, ov) in col.chunks_exact_mut(3).enumerate() {
-                            let x = &skin.rest[3 * v..3 * v + 3];
-                            for &(k, w) in &skin.influences[v] {
-                                let a = &da[k as usize];
-                                for r in 0..3 {
-                                    ov[r] += w
-                                        * (a[4 * r] * x[0]
-                                            + a[4 * r + 1] * x[1]
-                                            + a[4 * r + 2] * x[2]
-                                            + a[4 * r + 3]);
-                                }
-                            }
-                        }
-                    });
-                Mat::from_fn(m, n, |i, j| buf[j * m + i])
-            }
-            _ => Mat::from_fn(mq, n, |i, j| dq[j * mq + i]),
-        }
-    }
     fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
         let q = self.dofs(c, theta);
         let gq = self.grad_q(&q, r);
@@ -1051,38 +958,8 @@ impl Rig for JointRig {
         }
         g
     }
-    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        match self.output {
-            JointOutput::Dofs => super::basis_gauss_newton(
-                &self.jtj(theta),
-                &self.psd_jacobian(c),
-                self.inputs.names.len(),
-            ),
-            JointOutput::Vertices => match &self.skin {
-                Some(skin) => {
-                    self.skinned_gauss_newton(c, theta, &skin_moments(skin, self.n_joints()))
-                }
-                None => crate::linalg::gram(&self.jacobian_c(c, theta)),
-            },
-        }
-    }
-    /// DOF output: q = q_rest + J·p(c), so ∂q/∂c = J·∂p/∂c and the Gauss-Newton matrix is
-    /// (∂p/∂c)ᵀ(JᵀJ)(∂p/∂c) with the 814×814 JᵀJ formed once per θ. Skinned output: the
-    /// Gauss-Newton matrix through the skinning's moments ([`skin_moments`]), never the dense
-    /// 3V × n ∂R/∂c.
-    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
-        let curvature = match (&self.output, &self.skin) {
-            (JointOutput::Dofs, _) => FixedCurvature::Dofs(self.jtj(theta)),
-            (JointOutput::Vertices, Some(skin)) => {
-                FixedCurvature::Skinned(skin_moments(skin, self.n_joints()))
-            }
-            (JointOutput::Vertices, None) => return None,
-        };
-        Some(Box::new(FixedJoint {
-            rig: self,
-            theta,
-            curvature,
-        }))
+    fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64> {
+        super::jvp_c_by_columns(self, c, theta, dc)
     }
     fn vjp_theta(
         &self,
@@ -1150,6 +1027,107 @@ impl Rig for JointRig {
         let p = self.psd(c);
         self.per_entry(subset, |i, row| gq[row] * u[i] + hw[row] * p[i])
     }
+    fn control_param_blocks(&self, j: usize) -> ParamSubset {
+        ParamSubset::from_blocks(
+            self.control_cols[j]
+                .iter()
+                .map(|&i| self.column_range(i))
+                .collect(),
+        )
+    }
+}
+
+impl super::FastProducts for JointRig {
+    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        let n = self.inputs.names.len();
+        let mq = self.q_rest.len();
+        let dq = self.dq_dc(c, theta);
+        match (&self.output, &self.skin) {
+            (JointOutput::Vertices, Some(skin)) => {
+                let q = self.dofs(c, theta);
+                let aff = self.joint_affines(&q, true);
+                let nj = self.n_joints();
+                let m = 3 * self.n_vertices();
+                let mut buf = vec![0.0; m * n];
+                buf.par_chunks_mut(m.max(1))
+                    .enumerate()
+                    .for_each(|(j, col)| {
+                        // dA_k/dc_j for every joint.
+                        let dqj = &dq[j * mq..(j + 1) * mq];
+                        let mut da = vec![[0.0; 12]; nj];
+                        for k in 0..nj {
+                            for a in 0..DOFS_PER_JOINT {
+                                let s = dqj[DOFS_PER_JOINT * k + a];
+                                if s != 0.0 {
+                                    for e in 0..12 {
+                                        da[k][e] += s * aff[k].1[a][e];
+                                    }
+                                }
+                            }
+                        }
+                        for (v, ov) in col.chunks_exact_mut(3).enumerate() {
+                            let x = &skin.rest[3 * v..3 * v + 3];
+                            for &(k, w) in &skin.influences[v] {
+                                let a = &da[k as usize];
+                                for r in 0..3 {
+                                    ov[r] += w
+                                        * (a[4 * r] * x[0]
+                                            + a[4 * r + 1] * x[1]
+                                            + a[4 * r + 2] * x[2]
+                                            + a[4 * r + 3]);
+                                }
+                            }
+                        }
+                    });
+                Mat::from_fn(m, n, |i, j| buf[j * m + i])
+            }
+            _ => Mat::from_fn(mq, n, |i, j| dq[j * mq + i]),
+        }
+    }
+    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        match self.output {
+            JointOutput::Dofs => super::basis_gauss_newton(
+                &self.jtj(theta),
+                &self.psd_jacobian(c),
+                self.inputs.names.len(),
+            ),
+            JointOutput::Vertices => match &self.skin {
+                Some(skin) => {
+                    self.skinned_gauss_newton(c, theta, &skin_moments(skin, self.n_joints()))
+                }
+                None => crate::linalg::gram(&super::FastProducts::jacobian_c(self, c, theta)),
+            },
+        }
+    }
+    /// DOF output: q = q_rest + J·p(c), so ∂q/∂c = J·∂p/∂c and the Gauss-Newton matrix is
+    /// (∂p/∂c)ᵀ(JᵀJ)(∂p/∂c) with the 814×814 JᵀJ formed once per θ. Skinned output: the
+    /// Gauss-Newton matrix through the skinning's moments ([`skin_moments`]), never the dense
+    /// 3V × n ∂R/∂c.
+    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
+        let curvature = match (&self.output, &self.skin) {
+            (JointOutput::Dofs, _) => FixedCurvature::Dofs(self.jtj(theta)),
+            (JointOutput::Vertices, Some(skin)) => {
+                FixedCurvature::Skinned(skin_moments(skin, self.n_joints()))
+            }
+            (JointOutput::Vertices, None) => return None,
+        };
+        Some(Box::new(FixedJoint {
+            rig: self,
+            theta,
+            curvature,
+        }))
+    }
+    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
+        ParamSubset::from_blocks(
+            (0..self.psd_ctrl.len())
+                .filter(|&i| self.psd_value(i, c) != 0.0)
+                .map(|i| self.column_range(i))
+                .collect(),
+        )
+    }
+}
+
+impl super::ResidualCurvature for JointRig {
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
         let n = self.inputs.names.len();
         let q = self.dofs(c, theta);
@@ -1202,26 +1180,57 @@ impl Rig for JointRig {
         }
         h
     }
-    fn control_param_blocks(&self, j: usize) -> ParamSubset {
-        ParamSubset::from_blocks(
-            self.control_cols[j]
-                .iter()
-                .map(|&i| self.column_range(i))
-                .collect(),
-        )
-    }
-    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
-        ParamSubset::from_blocks(
-            (0..self.psd_ctrl.len())
-                .filter(|&i| self.psd_value(i, c) != 0.0)
-                .map(|i| self.column_range(i))
-                .collect(),
-        )
-    }
-    fn topology(&self) -> Option<&Topology> {
-        match self.output {
-            JointOutput::Vertices => self.topology.as_ref(),
-            JointOutput::Dofs => None,
+}
+
+impl super::Calibration for JointRig {
+    /// DOF output: q_rest = `rest` (J·p(0) = 0). Vertex output: the skin's rest mesh is
+    /// solved per vertex from Σ_k w_k A_k(q_rest) x̃ = rest (exact; the joints stay).
+    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
+        if rest.len() != self.n_outputs() {
+            return Err(Error::shape(
+                "joint rig rest output",
+                self.n_outputs(),
+                rest.len(),
+            ));
+        }
+        if let Some(k) = rest.iter().position(|x| !x.is_finite()) {
+            return Err(Error::invalid(format!(
+                "joint rig rest output: entry {k} is not finite"
+            )));
+        }
+        let q0 = self.dofs(&vec![0.0; self.inputs.names.len()], &self.inputs.theta);
+        match (self.output, self.skin.as_mut()) {
+            (JointOutput::Vertices, Some(skin)) => {
+                let aff: Vec<Aff> = (0..self.joint_rest.len())
+                    .map(|k| affine_deriv(&q0[9 * k..9 * k + 9], &self.joint_rest[k], &[]))
+                    .collect();
+                for (v, target) in rest.chunks_exact(3).enumerate() {
+                    let mut m = [[0.0; 3]; 3];
+                    let mut b = [target[0], target[1], target[2]];
+                    for &(k, w) in &skin.influences[v] {
+                        let a = &aff[k as usize];
+                        for r in 0..3 {
+                            for c in 0..3 {
+                                m[r][c] += w * a[4 * r + c];
+                            }
+                            b[r] -= w * a[4 * r + 3];
+                        }
+                    }
+                    let x = crate::linalg::solve3(&m, b).ok_or_else(|| {
+                        Error::invalid(format!(
+                            "joint rig: vertex {v}'s skinning transform at rest is singular (weights {:?}); cannot set its rest position",
+                            skin.influences[v]
+                        ))
+                    })?;
+                    skin.rest[3 * v..3 * v + 3].copy_from_slice(&x);
+                }
+                Ok(())
+            }
+            _ => {
+                // q(0) = q_rest + J·p(0) and p(0) = 0 (raw controls 0, products 0).
+                self.q_rest = rest.to_vec();
+                Ok(())
+            }
         }
     }
 }

@@ -1,6 +1,6 @@
 //! `LinearRig`: v = b + A c with θ = the entries of A, row-major (the rig of Section 3).
 
-use super::{Inputs, OutputKind, ParamSubset, Rig};
+use super::{Capabilities, Curvature, Inputs, OutputKind, Outputs, ParamSubset, Rig};
 use crate::linalg;
 use faer::Mat;
 
@@ -67,38 +67,32 @@ impl LinearRig {
 }
 
 impl Rig for LinearRig {
-    fn control_names(&self) -> &[String] {
-        &self.inputs.names
+    fn inputs(&self) -> &Inputs {
+        &self.inputs
     }
-    fn bounds(&self) -> &[(f64, f64)] {
-        &self.inputs.bounds
+    fn inputs_mut(&mut self) -> &mut Inputs {
+        &mut self.inputs
     }
-    fn n_outputs(&self) -> usize {
-        self.n_outputs
-    }
-    fn n_points(&self) -> usize {
-        1
-    }
-    fn output_kind(&self) -> OutputKind {
-        OutputKind::Generic
-    }
-    fn n_params(&self) -> usize {
-        self.inputs.theta.len()
-    }
-    fn params(&self) -> &[f64] {
-        &self.inputs.theta
-    }
-    fn set_params(&mut self, theta: &[f64]) {
-        self.inputs.theta.copy_from_slice(theta);
+    fn outputs(&self) -> Outputs<'_> {
+        Outputs {
+            len: self.n_outputs,
+            kind: OutputKind::Generic,
+            points: 1,
+            topology: None,
+        }
     }
     fn framework(&self) -> super::Framework {
         super::Framework::Linear
     }
-    fn as_any(&self) -> Option<&dyn std::any::Any> {
-        Some(self)
+    fn curvature(&self) -> Curvature<'_> {
+        Curvature::Affine
     }
-    fn is_affine_in_c(&self) -> bool {
-        true
+    fn capabilities(&self) -> Capabilities<'_> {
+        Capabilities {
+            fast: Some(self),
+            calibration: None,
+            any: Some(self),
+        }
     }
     fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
         let n = self.n();
@@ -106,8 +100,11 @@ impl Rig for LinearRig {
             out[i] = self.offset[i] + linalg::dot(&theta[i * n..(i + 1) * n], c);
         }
     }
-    fn jacobian_c(&self, _c: &[f64], theta: &[f64]) -> Mat<f64> {
-        self.matrix(theta)
+    fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
+        super::vjp_c_by_jacobian(self, c, theta, r)
+    }
+    fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64> {
+        super::jvp_c_by_columns(self, c, theta, dc)
     }
     fn vjp_theta(
         &self,
@@ -148,6 +145,12 @@ impl Rig for LinearRig {
     }
     fn control_param_blocks(&self, j: usize) -> ParamSubset {
         self.row_block(j)
+    }
+}
+
+impl super::FastProducts for LinearRig {
+    fn jacobian_c(&self, _c: &[f64], theta: &[f64]) -> Mat<f64> {
+        self.matrix(theta)
     }
     fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
         let mut s = ParamSubset::default();

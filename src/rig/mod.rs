@@ -5,11 +5,16 @@
 //! Code above this module never asks which framework a rig is: it only uses this trait.
 //!
 //! Derivatives are offered as products, never as M×P matrices:
-//! - ∂R/∂c as a dense M×n matrix ([`Rig::jacobian_c`]) — n is small (≤ a few hundred);
+//! - (∂R/∂c)ᵀr and (∂R/∂c)δc ([`Rig::vjp_c`], [`Rig::jvp_c`]), and ∂R/∂c as a dense M×n
+//!   matrix ([`RigExt::jacobian_c`]) — n is small (≤ a few hundred);
 //! - (∂R/∂θ)ᵀλ ([`Rig::vjp_theta`]), optionally restricted to a [`ParamSubset`];
 //! - (∂R/∂θ)δθ ([`Rig::jvp_theta`]);
 //! - the second-order products the exact tracker derivative needs
-//!   ([`Rig::vjp_theta_mixed`], [`Rig::residual_hessian_c`]).
+//!   ([`Rig::vjp_theta_mixed`], and the residual curvature of [`Rig::curvature`]).
+//!
+//! [`Rig`] holds what every rig must provide; what a rig may offer beyond it (faster
+//! products, calibration support, downcasting) is in [`Capabilities`], and [`RigExt`] builds
+//! the conveniences on top for every rig, using a capability when the rig offers it.
 //!
 //! [`check`] holds the finite-difference gradient checker every framework is tested with.
 
@@ -161,7 +166,7 @@ impl ParamSubset {
 }
 
 /// A rig's inputs besides c's values: the n control names and bounds, and the P parameters θ
-/// (the rig's own, [`Rig::params`]). Every framework holds one, so names, bounds and θ are
+/// (the rig's own, [`RigExt::params`]). Every framework holds one, so names, bounds and θ are
 /// kept in one place.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Inputs {
@@ -214,7 +219,7 @@ impl Inputs {
     }
 }
 
-/// A rig affine in c at one θ, R(c) = R(0) + Jc ([`Rig::fix_theta`] of affine rigs): R(0) and
+/// A rig affine in c at one θ, R(c) = R(0) + Jc ([`FastProducts::fix_theta`] of affine rigs): R(0) and
 /// JᵀJ formed once, the rig's own (sparse) products otherwise, and reduced frame models
 /// ‖R(c) − v‖² = cᵀGc − 2hᵀc + ‖v − R(0)‖², (∂R/∂c)ᵀr = Gc − h, h = Jᵀ(v − R(0)) formed
 /// once per target.
@@ -293,7 +298,7 @@ impl FrameModel for AffineFrame<'_> {
     }
 }
 
-/// One term of [`Rig::vjp_theta_pair_sum`]: α · (vjp_theta_pair(c, θ, λ, y, r) on `subset`).
+/// One term of [`RigExt::vjp_theta_pair_sum`]: α · (vjp_theta_pair(c, θ, λ, y, r) on `subset`).
 #[derive(Clone, Copy, Debug)]
 pub struct PairTerm<'a> {
     /// Controls.
@@ -310,7 +315,7 @@ pub struct PairTerm<'a> {
     pub alpha: f64,
 }
 
-/// A rig at one fixed θ ([`Rig::fix_theta`]): the products a tracker's inner loop needs, each
+/// A rig at one fixed θ ([`RigExt::fix_theta`]): the products a tracker's inner loop needs, each
 /// equal to the rig's own at that θ (checked by [`check::check_rig`]).
 pub trait FixedRig: Send + Sync {
     /// R(c; θ).
@@ -320,7 +325,7 @@ pub trait FixedRig: Send + Sync {
     /// (∂R/∂c) δc.
     fn jvp_c(&self, c: &[f64], dc: &[f64]) -> Vec<f64>;
     /// Σ_m r_m ∇²_c R_m when the fixed form has a faster one than
-    /// [`Rig::residual_hessian_c`] (default None).
+    /// [`RigExt::residual_hessian_c`] (default None).
     fn residual_hessian_c(&self, c: &[f64], r: &[f64]) -> Option<Mat<f64>> {
         let _ = (c, r);
         None
@@ -556,104 +561,184 @@ impl PartialEq<&str> for Framework {
     }
 }
 
-/// The rig interface: R(c; θ) and its derivative products.
-///
-/// Conventions: `c` has length [`n_controls`](Rig::n_controls), `theta` length
-/// [`n_params`](Rig::n_params), outputs length [`n_outputs`](Rig::n_outputs). `theta` is passed
-/// explicitly so that one rig structure serves both the animation rig θ_R and the tracking rig
-/// θ_T; [`params`](Rig::params) are the rig's own θ.
-pub trait Rig: Send + Sync {
-    /// Control names, in order.
-    fn control_names(&self) -> &[String];
-    /// Number of controls n.
-    fn n_controls(&self) -> usize {
-        self.control_names().len()
-    }
-    /// Lower and upper bound of each control.
-    fn bounds(&self) -> &[(f64, f64)];
+/// What a rig's outputs are ([`Rig::outputs`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Outputs<'a> {
     /// Number of outputs M.
-    fn n_outputs(&self) -> usize;
-    /// Number of "points" the outputs are grouped in (vertices); used for *mean* per-point errors.
-    fn n_points(&self) -> usize {
-        (self.n_outputs() / 3).max(1)
-    }
+    pub len: usize,
     /// What the outputs are.
-    fn output_kind(&self) -> OutputKind {
-        OutputKind::Vertices
-    }
-    /// Number of parameters P.
-    fn n_params(&self) -> usize;
-    /// The rig's own parameters θ.
-    fn params(&self) -> &[f64];
-    /// Replaces the rig's own parameters.
-    fn set_params(&mut self, theta: &[f64]);
-    /// The rig's framework: its presets ([`crate::finetune::FinetuneOptions::for_framework`],
-    /// [`crate::calibrate::CalibrateOptions::for_framework`]) and its name in reports and files.
-    fn framework(&self) -> Framework;
-    /// True when R is affine in c (so ∂R/∂c does not depend on c).
-    fn is_affine_in_c(&self) -> bool {
-        false
-    }
+    pub kind: OutputKind,
+    /// Number of "points" the outputs are grouped in (vertices); used for *mean* per-point
+    /// errors.
+    pub points: usize,
+    /// Mesh topology, when the outputs are the vertices of a mesh.
+    pub topology: Option<&'a Topology>,
+}
 
-    /// R(c; θ) written into `out` (length M).
-    fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]);
-    /// R(c; θ).
-    fn eval(&self, c: &[f64], theta: &[f64]) -> Vec<f64> {
-        let mut out = vec![0.0; self.n_outputs()];
-        self.eval_into(c, theta, &mut out);
-        out
+impl<'a> Outputs<'a> {
+    /// `len` outputs that are the xyz of `len / 3` vertices, with the mesh's topology if any.
+    pub fn vertices(len: usize, topology: Option<&'a Topology>) -> Self {
+        Outputs {
+            len,
+            kind: OutputKind::Vertices,
+            points: (len / 3).max(1),
+            topology,
+        }
     }
-    /// ∂R/∂c at (c, θ): dense M×n.
-    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64>;
+}
+
+/// The residual curvature Σ_m r_m ∇²_c R_m a rig offers ([`Rig::curvature`]): the
+/// second-order part of a tracker's Hessian. A rig that is not affine in c says which it
+/// has: the exact term, or none (and why).
+#[derive(Clone, Copy)]
+pub enum Curvature<'a> {
+    /// R is affine in c (∂R/∂c does not depend on c): the term is zero.
+    Affine,
+    /// R is not affine in c; the exact term.
+    Exact(&'a dyn ResidualCurvature),
+    /// R is not affine in c and offers no second-order product (the reason): callers use the
+    /// Gauss-Newton matrix alone, as if the term were zero.
+    Unavailable(&'static str),
+}
+
+/// The exact residual curvature of a rig that is not affine in c ([`Curvature::Exact`]).
+pub trait ResidualCurvature: Send + Sync {
+    /// Σ_m r_m ∇²_c R_m at (c, θ) (n×n).
+    fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64>;
+}
+
+/// What a rig offers beyond the core products of [`Rig`] ([`Rig::capabilities`]). Each
+/// `None` means the derived default of [`RigExt`] serves.
+#[derive(Clone, Copy, Default)]
+pub struct Capabilities<'a> {
+    /// Faster (or exact, rig-specific) forms of the derived products.
+    pub fast: Option<&'a dyn FastProducts>,
+    /// The read side of calibration support (the linear form of Eq. 33); the write side is
+    /// [`Rig::calibration_mut`].
+    pub calibration: Option<&'a dyn Calibration>,
+    /// The concrete rig, for code that must recover the framework's type (writing a rig behind
+    /// `&dyn Rig` to a `.rig` file for an external tracker). `None`: not recoverable.
+    pub any: Option<&'a dyn std::any::Any>,
+}
+
+/// Products a rig can form faster than their defaults (each default is what [`RigExt`] uses
+/// for a rig without this capability). Reached through [`RigExt`], which calls these when the
+/// rig offers them ([`Capabilities::fast`]); every one is checked by [`check::check_rig`].
+pub trait FastProducts: Rig {
+    /// ∂R/∂c at (c, θ): dense M×n. Default: n products [`Rig::jvp_c`] with unit vectors.
+    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        jacobian_c_by_jvp(self, c, theta)
+    }
     /// The columns `cols` of ∂R/∂c (M×|cols|): cheaper than the whole Jacobian when only a few
     /// controls move (decimated and filtered trackers). Default: through
-    /// [`jacobian_c`](Rig::jacobian_c).
+    /// [`RigExt::jacobian_c`].
     fn jacobian_c_cols(&self, c: &[f64], theta: &[f64], cols: &[usize]) -> Mat<f64> {
-        let j = self.jacobian_c(c, theta);
-        Mat::from_fn(j.nrows(), cols.len(), |i, a| j[(i, cols[a])])
+        jacobian_c_cols_by_jacobian(self, c, theta, cols)
     }
-    /// (∂R/∂c)ᵀ r (length n). Default: through [`jacobian_c`](Rig::jacobian_c).
-    fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
-        let j = self.jacobian_c(c, theta);
-        (0..j.ncols())
-            .map(|k| crate::linalg::dot(j.col_as_slice(k), r))
-            .collect()
+    /// (∂R/∂c)ᵀ r for the controls with `mask[j] == true` only (0 elsewhere): what a caller
+    /// needs when only a few controls count (the γ2 term of fine-tuning). Default:
+    /// [`Rig::vjp_c`], masked.
+    fn vjp_c_masked(&self, c: &[f64], theta: &[f64], r: &[f64], mask: &[bool]) -> Vec<f64> {
+        vjp_c_masked_by_vjp(self, c, theta, r, mask)
+    }
+    /// (∂R/∂c)ᵀ(∂R/∂c) (n×n). Default: through [`RigExt::jacobian_c`].
+    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        linalg::gram(&RigExt::jacobian_c(self, c, theta))
     }
     /// This rig at one fixed θ, with what it can precompute for that θ, for the inner loops of
     /// trackers (many evaluations per frame): a joint rig's JᵀJ over its PSD layer, a PCA
     /// rig's S_expr·B, weighted Gram matrices and frame models, a blendshape rig's R(0) and
-    /// JᵀJ ([`FixedAffine`], without combination shapes). Default: None (the plain methods
+    /// JᵀJ ([`FixedAffine`], without combination shapes). Default: None (the plain products
     /// serve).
     fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn FixedRig + 'a>> {
         let _ = theta;
         None
     }
-    /// (∂R/∂c) δc (length M). Default: through the columns of
-    /// [`jacobian_c_cols`](Rig::jacobian_c_cols) where δc is nonzero.
-    fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64> {
-        let cols: Vec<usize> = (0..dc.len()).filter(|&i| dc[i] != 0.0).collect();
-        if cols.is_empty() {
-            return vec![0.0; self.n_outputs()];
-        }
-        let y: Vec<f64> = cols.iter().map(|&i| dc[i]).collect();
-        linalg::matvec(&self.jacobian_c_cols(c, theta, &cols), &y)
+    /// (∂R/∂θ)ᵀλ + ∂/∂θ[rᵀ(∂R/∂c)y] in one pass: the two θ-products of a tracker's exact
+    /// adjoint ([`crate::tracker::stationarity_vjp`]). Default: [`Rig::vjp_theta`] and
+    /// [`Rig::vjp_theta_mixed`], summed.
+    fn vjp_theta_pair(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        lambda: &[f64],
+        y: &[f64],
+        r: &[f64],
+        subset: Option<&ParamSubset>,
+    ) -> Vec<f64> {
+        vjp_theta_pair_by_parts(self, c, theta, lambda, y, r, subset)
     }
-    /// (∂R/∂c)ᵀ r for the controls with `mask[j] == true` only (0 elsewhere): what a caller
-    /// needs when only a few controls count (the γ2 term of fine-tuning). Default:
-    /// [`vjp_c`](Rig::vjp_c), masked.
-    fn vjp_c_masked(&self, c: &[f64], theta: &[f64], r: &[f64], mask: &[bool]) -> Vec<f64> {
-        let mut g = self.vjp_c(c, theta, r);
-        for (v, k) in g.iter_mut().zip(mask) {
-            if !k {
-                *v = 0.0;
-            }
-        }
-        g
+    /// Σ_t α_t · [`RigExt::vjp_theta_pair`](c_t, θ, λ_t, y_t, r_t) on subset_t, added into
+    /// `out` (packed on `to`; entries of a subset_t outside `to` are dropped): the sum of many
+    /// tracker adjoints, e.g. fine-tuning's mean over expressions (Eq. 35/36b). Default: the
+    /// terms' products in parallel, summed in order. A rig may form all terms in one pass over
+    /// θ instead (blendshape rigs: per column, every expression at once, columns in parallel);
+    /// the result must not depend on the thread count.
+    fn vjp_theta_pair_sum(
+        &self,
+        theta: &[f64],
+        terms: &[PairTerm<'_>],
+        to: &ParamSubset,
+        out: &mut [f64],
+    ) {
+        vjp_theta_pair_sum_by_terms(self, theta, terms, to, out)
     }
-    /// (∂R/∂c)ᵀ(∂R/∂c) (n×n). Default: through [`jacobian_c`](Rig::jacobian_c).
-    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        crate::linalg::gram(&self.jacobian_c(c, theta))
+    /// The parameter blocks of the internal columns that are active (nonzero activation) at c:
+    /// the per-expression parameter subset of Section 5.1. Default: the union of
+    /// [`Rig::control_param_blocks`] over the nonzero controls.
+    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
+        active_param_blocks_by_controls(self, c)
     }
+}
+
+/// Calibration support ([`Rig::calibration_mut`], [`Capabilities::calibration`]): what
+/// Simon-Says calibration (Eq. 32/33) may do to a rig beyond replacing θ.
+pub trait Calibration {
+    /// Replaces the rest output R(0; θ) (a blendshape rig's neutral) — what Simon-Says
+    /// calibration does with the performer's neutral capture.
+    fn set_rest(&mut self, rest: &[f64]) -> crate::Result<()>;
+    /// Lets the rig extend its parameterisation so that the fit of Eq. 33 can move, for each
+    /// control j, the points `allowed[j]` (None = every point; a blendshape rig widens the
+    /// support of its sparse shapes; new entries start at 0). Default: nothing to do.
+    fn widen_for_fit(&mut self, allowed: &[Option<Vec<u32>>]) -> crate::Result<()> {
+        let _ = allowed;
+        Ok(())
+    }
+    /// The masked fit of Eq. 33 as a linear least-squares problem in per-vertex corrections
+    /// of θ ([`LinearFit`]), when the rig is linear in θ with one 3-vector of θ per vertex and
+    /// column (blendshape deltas); `None` means "use the generic iterative path".
+    fn linear_fit(&self, fit: &MaskedFit) -> Option<crate::Result<LinearFit>> {
+        let _ = fit;
+        None
+    }
+}
+
+/// The rig interface: R(c; θ) and its derivative products, what every rig must provide.
+///
+/// Conventions: `c` has length [`n_controls`](RigExt::n_controls), `theta` length
+/// [`n_params`](RigExt::n_params), outputs length [`n_outputs`](RigExt::n_outputs). `theta` is
+/// passed explicitly so that one rig structure serves both the animation rig θ_R and the
+/// tracking rig θ_T; [`params`](RigExt::params) are the rig's own θ.
+///
+/// What a rig may offer beyond this is in [`Rig::capabilities`] ([`FastProducts`], the read
+/// side of [`Calibration`], downcasting) and [`Rig::calibration_mut`]; the conveniences built
+/// on top (n_controls, eval, jacobian_c, …) are [`RigExt`]'s, for every rig.
+pub trait Rig: Send + Sync {
+    /// Control names and bounds, and the rig's own parameters θ.
+    fn inputs(&self) -> &Inputs;
+    /// The same, to replace θ ([`RigExt::set_params`]).
+    fn inputs_mut(&mut self) -> &mut Inputs;
+    /// What the outputs are: M, their kind, the points they are grouped in, the topology.
+    fn outputs(&self) -> Outputs<'_>;
+    /// The rig's framework: its presets ([`crate::finetune::FinetuneOptions::for_framework`],
+    /// [`crate::calibrate::CalibrateOptions::for_framework`]) and its name in reports and files.
+    fn framework(&self) -> Framework;
+    /// R(c; θ) written into `out` (length M).
+    fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]);
+    /// (∂R/∂c)ᵀ r (length n).
+    fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64>;
+    /// (∂R/∂c) δc (length M).
+    fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64>;
     /// (∂R/∂θ)ᵀ λ at (c, θ). With `subset`, only the subset's entries, packed in block order;
     /// without, all P entries.
     fn vjp_theta(
@@ -676,8 +761,132 @@ pub trait Rig: Send + Sync {
         r: &[f64],
         subset: Option<&ParamSubset>,
     ) -> Vec<f64>;
-    /// (∂R/∂θ)ᵀλ + ∂/∂θ[rᵀ(∂R/∂c)y] in one pass: the two θ-products of a tracker's exact
-    /// adjoint ([`crate::tracker::stationarity_vjp`]). Default: the two methods, summed.
+    /// The parameter blocks of the internal columns (shapes, PSD controls) whose activation
+    /// depends on control `j`: freezing these freezes everything control j can move. The
+    /// contract the per-expression subsets (Section 5.1) and
+    /// [`Tracker::prepare_reusing`](crate::tracker::Tracker::prepare_reusing) rely on: the
+    /// column ∂R/∂c_j depends on θ only through these blocks.
+    fn control_param_blocks(&self, j: usize) -> ParamSubset;
+    /// Whether R is affine in c and, if not, its residual curvature Σ_m r_m ∇²_c R_m or why
+    /// it has none ([`Curvature`]).
+    fn curvature(&self) -> Curvature<'_>;
+    /// What the rig offers beyond these products ([`Capabilities`]). Default: nothing.
+    fn capabilities(&self) -> Capabilities<'_> {
+        Capabilities::default()
+    }
+    /// Calibration support, for changing the rig ([`Calibration`]); `None`: the rig's rest
+    /// output is not a free quantity and its parameterisation is fixed. Default: None.
+    fn calibration_mut(&mut self) -> Option<&mut dyn Calibration> {
+        None
+    }
+}
+
+/// The conveniences every [`Rig`] has, built from its core products and its
+/// [`capabilities`](Rig::capabilities): a capability the rig offers is used, else the
+/// default of [`FastProducts`] / [`Calibration`] serves.
+pub trait RigExt: Rig {
+    /// Control names, in order.
+    fn control_names(&self) -> &[String] {
+        self.inputs().names()
+    }
+    /// Number of controls n.
+    fn n_controls(&self) -> usize {
+        self.inputs().n_controls()
+    }
+    /// Lower and upper bound of each control.
+    fn bounds(&self) -> &[(f64, f64)] {
+        self.inputs().bounds()
+    }
+    /// Index of a control by name.
+    fn control_index(&self, name: &str) -> Option<usize> {
+        self.inputs().index(name)
+    }
+    /// Number of parameters P.
+    fn n_params(&self) -> usize {
+        self.inputs().n_params()
+    }
+    /// The rig's own parameters θ.
+    fn params(&self) -> &[f64] {
+        self.inputs().params()
+    }
+    /// Replaces the rig's own parameters.
+    fn set_params(&mut self, theta: &[f64]) {
+        self.inputs_mut().set_params(theta)
+    }
+    /// Number of outputs M.
+    fn n_outputs(&self) -> usize {
+        self.outputs().len
+    }
+    /// Number of "points" the outputs are grouped in (vertices); used for *mean* per-point
+    /// errors.
+    fn n_points(&self) -> usize {
+        self.outputs().points
+    }
+    /// What the outputs are.
+    fn output_kind(&self) -> OutputKind {
+        self.outputs().kind
+    }
+    /// Mesh topology, when the outputs are the vertices of a mesh.
+    fn topology(&self) -> Option<&Topology> {
+        self.outputs().topology
+    }
+    /// True when R is affine in c (so ∂R/∂c does not depend on c): [`Curvature::Affine`].
+    fn is_affine_in_c(&self) -> bool {
+        matches!(self.curvature(), Curvature::Affine)
+    }
+    /// Σ_m r_m ∇²_c R_m (n×n): the residual-curvature part of the tracker's Hessian. Zero for
+    /// rigs affine in c and for rigs without it ([`Curvature::Unavailable`]).
+    fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
+        match self.curvature() {
+            Curvature::Exact(h) => h.residual_hessian_c(c, theta, r),
+            Curvature::Affine | Curvature::Unavailable(_) => {
+                Mat::zeros(self.n_controls(), self.n_controls())
+            }
+        }
+    }
+    /// R(c; θ).
+    fn eval(&self, c: &[f64], theta: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; self.n_outputs()];
+        self.eval_into(c, theta, &mut out);
+        out
+    }
+    /// The rest output R(0; θ) (the neutral face).
+    fn rest(&self, theta: &[f64]) -> Vec<f64> {
+        self.eval(&vec![0.0; self.n_controls()], theta)
+    }
+    /// [`FastProducts::jacobian_c`].
+    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        match self.capabilities().fast {
+            Some(f) => f.jacobian_c(c, theta),
+            None => jacobian_c_by_jvp(self, c, theta),
+        }
+    }
+    /// [`FastProducts::jacobian_c_cols`].
+    fn jacobian_c_cols(&self, c: &[f64], theta: &[f64], cols: &[usize]) -> Mat<f64> {
+        match self.capabilities().fast {
+            Some(f) => f.jacobian_c_cols(c, theta, cols),
+            None => jacobian_c_cols_by_jacobian(self, c, theta, cols),
+        }
+    }
+    /// [`FastProducts::vjp_c_masked`].
+    fn vjp_c_masked(&self, c: &[f64], theta: &[f64], r: &[f64], mask: &[bool]) -> Vec<f64> {
+        match self.capabilities().fast {
+            Some(f) => f.vjp_c_masked(c, theta, r, mask),
+            None => vjp_c_masked_by_vjp(self, c, theta, r, mask),
+        }
+    }
+    /// [`FastProducts::gram_c`].
+    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        match self.capabilities().fast {
+            Some(f) => f.gram_c(c, theta),
+            None => linalg::gram(&self.jacobian_c(c, theta)),
+        }
+    }
+    /// [`FastProducts::fix_theta`].
+    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn FixedRig + 'a>> {
+        self.capabilities().fast.and_then(|f| f.fix_theta(theta))
+    }
+    /// [`FastProducts::vjp_theta_pair`].
     fn vjp_theta_pair(
         &self,
         c: &[f64],
@@ -687,19 +896,12 @@ pub trait Rig: Send + Sync {
         r: &[f64],
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
-        let mut out = self.vjp_theta(c, theta, lambda, subset);
-        let mixed = self.vjp_theta_mixed(c, theta, y, r, subset);
-        for (o, m) in out.iter_mut().zip(&mixed) {
-            *o += m;
+        match self.capabilities().fast {
+            Some(f) => f.vjp_theta_pair(c, theta, lambda, y, r, subset),
+            None => vjp_theta_pair_by_parts(self, c, theta, lambda, y, r, subset),
         }
-        out
     }
-    /// Σ_t α_t · [`vjp_theta_pair`](Rig::vjp_theta_pair)(c_t, θ, λ_t, y_t, r_t) on subset_t,
-    /// added into `out` (packed on `to`; entries of a subset_t outside `to` are dropped): the
-    /// sum of many tracker adjoints, e.g. fine-tuning's mean over expressions (Eq. 35/36b).
-    /// Default: the terms' products in parallel, summed in order. A rig may form all terms in
-    /// one pass over θ instead (blendshape rigs: per column, every expression at once, columns
-    /// in parallel); the result must not depend on the thread count.
+    /// [`FastProducts::vjp_theta_pair_sum`] (Eq. 35/36b).
     fn vjp_theta_pair_sum(
         &self,
         theta: &[f64],
@@ -707,70 +909,163 @@ pub trait Rig: Send + Sync {
         to: &ParamSubset,
         out: &mut [f64],
     ) {
-        let parts: Vec<Vec<f64>> = terms
-            .par_iter()
-            .map(|t| self.vjp_theta_pair(t.c, theta, t.lambda, t.y, t.r, Some(t.subset)))
-            .collect();
-        for (t, g) in terms.iter().zip(&parts) {
-            t.subset.add_packed_into(g, t.alpha, to, out);
+        match self.capabilities().fast {
+            Some(f) => f.vjp_theta_pair_sum(theta, terms, to, out),
+            None => vjp_theta_pair_sum_by_terms(self, theta, terms, to, out),
         }
     }
-    /// Σ_m r_m ∇²_c R_m (n×n): the residual-curvature part of the tracker's Hessian.
-    /// Zero for rigs affine in c.
-    fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
-        let _ = (c, theta, r);
-        Mat::zeros(self.n_controls(), self.n_controls())
+    /// [`FastProducts::active_param_blocks`] (Section 5.1).
+    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
+        match self.capabilities().fast {
+            Some(f) => f.active_param_blocks(c),
+            None => active_param_blocks_by_controls(self, c),
+        }
     }
-    /// The parameter blocks of the internal columns (shapes, PSD controls) whose activation
-    /// depends on control `j`: freezing these freezes everything control j can move. The
-    /// contract the per-expression subsets (Section 5.1) and
-    /// [`Tracker::prepare_reusing`](crate::tracker::Tracker::prepare_reusing) rely on: the
-    /// column ∂R/∂c_j depends on θ only through these blocks.
-    fn control_param_blocks(&self, j: usize) -> ParamSubset;
-    /// The parameter blocks of the internal columns that are active (nonzero activation) at c:
-    /// the per-expression parameter subset of Section 5.1.
-    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset;
-    /// Mesh topology, when the outputs are the vertices of a mesh.
-    fn topology(&self) -> Option<&Topology> {
-        None
-    }
-    /// The rest output R(0; θ) (the neutral face).
-    fn rest(&self, theta: &[f64]) -> Vec<f64> {
-        self.eval(&vec![0.0; self.n_controls()], theta)
-    }
-    /// Replaces the rest output R(0; θ) (a blendshape rig's neutral) — what Simon-Says
-    /// calibration does with the performer's neutral capture. Rigs whose rest output is not a
-    /// free quantity return an error naming the framework.
+    /// [`Calibration::set_rest`]; a rig without calibration support returns an error naming
+    /// the framework.
     fn set_rest(&mut self, rest: &[f64]) -> crate::Result<()> {
-        let _ = rest;
-        Err(crate::Error::invalid(format!(
-            "a {} rig cannot replace its rest output",
-            self.framework()
-        )))
+        let framework = self.framework();
+        match self.calibration_mut() {
+            Some(cal) => cal.set_rest(rest),
+            None => Err(crate::Error::invalid(format!(
+                "a {framework} rig cannot replace its rest output"
+            ))),
+        }
     }
-    /// Lets the rig extend its parameterisation so that the fit of Eq. 33 can move, for each
-    /// control j, the points `allowed[j]` (None = every point; a blendshape rig widens the
-    /// support of its sparse shapes; new entries start at 0). Default: nothing to do.
+    /// [`Calibration::widen_for_fit`] (Eq. 33); nothing to do without calibration support.
     fn widen_for_fit(&mut self, allowed: &[Option<Vec<u32>>]) -> crate::Result<()> {
-        let _ = allowed;
-        Ok(())
+        match self.calibration_mut() {
+            Some(cal) => cal.widen_for_fit(allowed),
+            None => Ok(()),
+        }
     }
-    /// The masked fit of Eq. 33 as a linear least-squares problem in per-vertex corrections
-    /// of θ ([`LinearFit`]), when the rig is linear in θ with one 3-vector of θ per vertex and
-    /// column (blendshape deltas); `None` means "use the generic iterative path".
+    /// [`Calibration::linear_fit`] (Eq. 33); `None` without calibration support.
     fn linear_fit(&self, fit: &MaskedFit) -> Option<crate::Result<LinearFit>> {
-        let _ = fit;
-        None
+        self.capabilities()
+            .calibration
+            .and_then(|cal| cal.linear_fit(fit))
     }
-    /// Index of a control by name.
-    fn control_index(&self, name: &str) -> Option<usize> {
-        self.control_names().iter().position(|n| n == name)
-    }
-    /// The concrete rig, for code that must recover the framework's type (writing a rig behind
-    /// `&dyn Rig` to a `.rig` file for an external tracker). `None`: not recoverable.
+    /// [`Capabilities::any`].
     fn as_any(&self) -> Option<&dyn std::any::Any> {
-        None
+        self.capabilities().any
     }
+}
+
+impl<R: Rig + ?Sized> RigExt for R {}
+
+/// ∂R/∂c from n products (∂R/∂c)e_j.
+fn jacobian_c_by_jvp<R: Rig + ?Sized>(rig: &R, c: &[f64], theta: &[f64]) -> Mat<f64> {
+    let n = rig.n_controls();
+    let cols: Vec<Vec<f64>> = (0..n)
+        .map(|j| {
+            let mut e = vec![0.0; n];
+            e[j] = 1.0;
+            rig.jvp_c(c, theta, &e)
+        })
+        .collect();
+    Mat::from_fn(rig.n_outputs(), n, |i, j| cols[j][i])
+}
+
+/// The columns `cols` of [`RigExt::jacobian_c`].
+fn jacobian_c_cols_by_jacobian<R: Rig + ?Sized>(
+    rig: &R,
+    c: &[f64],
+    theta: &[f64],
+    cols: &[usize],
+) -> Mat<f64> {
+    let j = rig.jacobian_c(c, theta);
+    Mat::from_fn(j.nrows(), cols.len(), |i, a| j[(i, cols[a])])
+}
+
+/// [`Rig::vjp_c`], zero outside `mask`.
+fn vjp_c_masked_by_vjp<R: Rig + ?Sized>(
+    rig: &R,
+    c: &[f64],
+    theta: &[f64],
+    r: &[f64],
+    mask: &[bool],
+) -> Vec<f64> {
+    let mut g = rig.vjp_c(c, theta, r);
+    for (v, k) in g.iter_mut().zip(mask) {
+        if !k {
+            *v = 0.0;
+        }
+    }
+    g
+}
+
+/// [`Rig::vjp_theta`] + [`Rig::vjp_theta_mixed`].
+fn vjp_theta_pair_by_parts<R: Rig + ?Sized>(
+    rig: &R,
+    c: &[f64],
+    theta: &[f64],
+    lambda: &[f64],
+    y: &[f64],
+    r: &[f64],
+    subset: Option<&ParamSubset>,
+) -> Vec<f64> {
+    let mut out = rig.vjp_theta(c, theta, lambda, subset);
+    let mixed = rig.vjp_theta_mixed(c, theta, y, r, subset);
+    for (o, m) in out.iter_mut().zip(&mixed) {
+        *o += m;
+    }
+    out
+}
+
+/// The terms' [`RigExt::vjp_theta_pair`] in parallel, summed in order.
+fn vjp_theta_pair_sum_by_terms<R: Rig + ?Sized>(
+    rig: &R,
+    theta: &[f64],
+    terms: &[PairTerm<'_>],
+    to: &ParamSubset,
+    out: &mut [f64],
+) {
+    let parts: Vec<Vec<f64>> = terms
+        .par_iter()
+        .map(|t| rig.vjp_theta_pair(t.c, theta, t.lambda, t.y, t.r, Some(t.subset)))
+        .collect();
+    for (t, g) in terms.iter().zip(&parts) {
+        t.subset.add_packed_into(g, t.alpha, to, out);
+    }
+}
+
+/// The union of [`Rig::control_param_blocks`] over the nonzero controls of `c`.
+fn active_param_blocks_by_controls<R: Rig + ?Sized>(rig: &R, c: &[f64]) -> ParamSubset {
+    let blocks = (0..c.len())
+        .filter(|&j| c[j] != 0.0)
+        .flat_map(|j| rig.control_param_blocks(j).blocks().to_vec())
+        .collect();
+    ParamSubset::from_blocks(blocks)
+}
+
+/// (∂R/∂c)ᵀr through the columns of [`RigExt::jacobian_c`], for a rig whose
+/// [`FastProducts::jacobian_c`] is its own (not built from `vjp_c`).
+pub(in crate::rig) fn vjp_c_by_jacobian<R: Rig + ?Sized>(
+    rig: &R,
+    c: &[f64],
+    theta: &[f64],
+    r: &[f64],
+) -> Vec<f64> {
+    let j = rig.jacobian_c(c, theta);
+    (0..j.ncols())
+        .map(|k| linalg::dot(j.col_as_slice(k), r))
+        .collect()
+}
+
+/// (∂R/∂c)δc through the columns of [`RigExt::jacobian_c_cols`] where δc is nonzero, for a
+/// rig whose [`FastProducts::jacobian_c`] is its own (not built from `jvp_c`).
+pub(in crate::rig) fn jvp_c_by_columns<R: Rig + ?Sized>(
+    rig: &R,
+    c: &[f64],
+    theta: &[f64],
+    dc: &[f64],
+) -> Vec<f64> {
+    let cols: Vec<usize> = (0..dc.len()).filter(|&i| dc[i] != 0.0).collect();
+    if cols.is_empty() {
+        return vec![0.0; rig.n_outputs()];
+    }
+    let y: Vec<f64> = cols.iter().map(|&i| dc[i]).collect();
+    linalg::matvec(&rig.jacobian_c_cols(c, theta, &cols), &y)
 }
 
 #[cfg(test)]

@@ -14,7 +14,7 @@
 //! it is nonlinear in φ_jaw, whose Rodrigues derivatives (first and second) are analytic with
 //! series expansions near zero angle ([`rodrigues`]).
 
-use super::{Inputs, ParamSubset, Rig, Topology};
+use super::{Capabilities, Curvature, Inputs, Outputs, ParamSubset, Rig, RigExt, Topology};
 use crate::error::{Error, Result};
 use faer::Mat;
 use rayon::prelude::*;
@@ -1351,123 +1351,47 @@ impl FixedPca<'_> {
 pub const FLAME_JAW: usize = 2;
 
 impl Rig for PcaRig {
-    fn control_names(&self) -> &[String] {
-        &self.inputs.names
+    fn inputs(&self) -> &Inputs {
+        &self.inputs
     }
-    fn bounds(&self) -> &[(f64, f64)] {
-        &self.inputs.bounds
+    fn inputs_mut(&mut self) -> &mut Inputs {
+        &mut self.inputs
     }
-    fn n_outputs(&self) -> usize {
-        self.base.len()
-    }
-    fn n_params(&self) -> usize {
-        self.inputs.theta.len()
-    }
-    fn params(&self) -> &[f64] {
-        &self.inputs.theta
-    }
-    fn set_params(&mut self, theta: &[f64]) {
-        self.inputs.theta.copy_from_slice(theta);
+    fn outputs(&self) -> Outputs<'_> {
+        Outputs::vertices(self.base.len(), self.topology.as_ref())
     }
     fn framework(&self) -> super::Framework {
         super::Framework::Pca
     }
-    fn as_any(&self) -> Option<&dyn std::any::Any> {
-        Some(self)
-    }
-    /// Replaces the identity base so that R(0; θ) = `rest`: per vertex, u solves
-    /// ((1 − w) I + w R(g_jaw)) u = rest + w (R − I) j, then base = u − S_expr g_expr
-    /// (exact; the jaw joint stays where it was regressed).
-    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
-        if rest.len() != self.base.len() {
-            return Err(Error::shape(
-                "PCA rig rest output",
-                self.base.len(),
-                rest.len(),
-            ));
-        }
-        if let Some(k) = rest.iter().position(|x| !x.is_finite()) {
-            return Err(Error::invalid(format!(
-                "PCA rig rest output: entry {k} is not finite"
-            )));
-        }
-        let theta = self.inputs.theta.clone();
-        let st = self.state(&vec![0.0; self.inputs.names.len()], &theta);
-        let mut u = vec![0.0; rest.len()];
-        for (i, (ui, vi)) in u.chunks_exact_mut(3).zip(rest.chunks_exact(3)).enumerate() {
-            let w = self.wj[i];
-            let mut q = [[0.0; 3]; 3];
-            let mut b = [0.0; 3];
-            for r in 0..3 {
-                for c in 0..3 {
-                    let id = if r == c { 1.0 } else { 0.0 };
-                    q[r][c] = (1.0 - w) * id + w * st.r[r][c];
-                    b[r] += w * (st.r[r][c] - id) * self.jaw[c];
-                }
-                b[r] += vi[r];
-            }
-            let x = crate::linalg::solve3(&q, b).ok_or_else(|| {
-                Error::invalid(format!(
-                    "PCA rig: vertex {i}'s jaw transform at rest is singular; cannot set its rest position"
-                ))
-            })?;
-            ui.copy_from_slice(&x);
-        }
-        let nv3 = self.base.len();
-        let sb = self.expr_basis(&theta).to_vec();
-        for k in 0..self.k {
-            if st.phi[k] != 0.0 {
-                crate::linalg::axpy(-st.phi[k], &sb[k * nv3..(k + 1) * nv3], &mut u);
-            }
-        }
-        self.base = u;
-        Ok(())
-    }
-    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
-        Some(Box::new(FixedPca::new(self, theta)))
-    }
-    fn is_affine_in_c(&self) -> bool {
-        // Affine only when θ cannot move the jaw and the map never drives it.
+    /// Affine only when θ cannot move the jaw and the map never drives it; else exact.
+    fn curvature(&self) -> Curvature<'_> {
         let k3 = self.k + 3;
-        self.kind == PcaParams::Expr
+        let affine = self.kind == PcaParams::Expr
             && self.offset[self.k..].iter().all(|&g| g == 0.0)
             && (0..self.inputs.names.len()).all(|j| {
                 self.map[j * k3 + self.k..(j + 1) * k3]
                     .iter()
                     .all(|&b| b == 0.0)
-            })
+            });
+        if affine {
+            Curvature::Affine
+        } else {
+            Curvature::Exact(self)
+        }
+    }
+    fn capabilities(&self) -> Capabilities<'_> {
+        Capabilities {
+            fast: Some(self),
+            calibration: Some(self),
+            any: Some(self),
+        }
+    }
+    fn calibration_mut(&mut self) -> Option<&mut dyn super::Calibration> {
+        Some(self)
     }
     fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
         let st = self.state(c, theta);
         self.skin_into(&st.u, &st.r, out);
-    }
-    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        let st = self.state(c, theta);
-        let b = self.map(theta);
-        let sb = self.expr_basis(theta);
-        let nv3 = self.base.len();
-        let k3 = self.k + 3;
-        let n = self.inputs.names.len();
-        let jaw_cols: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_apply(&st.u, &st.d1[a])).collect();
-        let mut buf = vec![0.0; nv3 * n];
-        buf.par_chunks_mut(nv3.max(1))
-            .enumerate()
-            .for_each(|(j, col)| {
-                let bj = &b[j * k3..(j + 1) * k3];
-                let mut t = vec![0.0; nv3];
-                for k in 0..self.k {
-                    if bj[k] != 0.0 {
-                        crate::linalg::axpy(bj[k], &sb[k * nv3..(k + 1) * nv3], &mut t);
-                    }
-                }
-                col.copy_from_slice(&self.q_apply(&st.r, &t, false));
-                for a in 0..3 {
-                    if bj[self.k + a] != 0.0 {
-                        crate::linalg::axpy(bj[self.k + a], &jaw_cols[a], col);
-                    }
-                }
-            });
-        Mat::from_fn(nv3, n, |i, j| buf[j * nv3 + i])
     }
     fn jvp_c(&self, c: &[f64], theta: &[f64], y: &[f64]) -> Vec<f64> {
         // (∂v/∂φ)(B y): the expression part through Q, the jaw part through its 3 columns.
@@ -1562,6 +1486,56 @@ impl Rig for PcaRig {
         let zero = vec![0.0; r.len()];
         self.vjp_theta_pair(c, theta, &zero, y, r, subset)
     }
+    fn control_param_blocks(&self, j: usize) -> ParamSubset {
+        let b = self.map(&self.inputs.theta);
+        let k3 = self.k + 3;
+        let mut blocks = Vec::new();
+        if self.has_expr() {
+            for k in 0..self.k {
+                if b[j * k3 + k] != 0.0 {
+                    blocks.push(self.expr_block(k));
+                }
+            }
+        }
+        if self.has_map() {
+            blocks.push(self.map_block(j));
+        }
+        ParamSubset::from_blocks(blocks)
+    }
+}
+
+impl super::FastProducts for PcaRig {
+    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        let st = self.state(c, theta);
+        let b = self.map(theta);
+        let sb = self.expr_basis(theta);
+        let nv3 = self.base.len();
+        let k3 = self.k + 3;
+        let n = self.inputs.names.len();
+        let jaw_cols: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_apply(&st.u, &st.d1[a])).collect();
+        let mut buf = vec![0.0; nv3 * n];
+        buf.par_chunks_mut(nv3.max(1))
+            .enumerate()
+            .for_each(|(j, col)| {
+                let bj = &b[j * k3..(j + 1) * k3];
+                let mut t = vec![0.0; nv3];
+                for k in 0..self.k {
+                    if bj[k] != 0.0 {
+                        crate::linalg::axpy(bj[k], &sb[k * nv3..(k + 1) * nv3], &mut t);
+                    }
+                }
+                col.copy_from_slice(&self.q_apply(&st.r, &t, false));
+                for a in 0..3 {
+                    if bj[self.k + a] != 0.0 {
+                        crate::linalg::axpy(bj[self.k + a], &jaw_cols[a], col);
+                    }
+                }
+            });
+        Mat::from_fn(nv3, n, |i, j| buf[j * nv3 + i])
+    }
+    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
+        Some(Box::new(FixedPca::new(self, theta)))
+    }
     fn vjp_theta_pair(
         &self,
         c: &[f64],
@@ -1604,40 +1578,6 @@ impl Rig for PcaRig {
             |k, j| gl[k] * c[j] + (gr[k] * y[j] + heta[k] * c[j]),
         )
     }
-    fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
-        let st = self.state(c, theta);
-        let (h, _) = self.hess_phi(&st, theta, r);
-        let k3 = self.k + 3;
-        let n = self.inputs.names.len();
-        let b = self.map(theta);
-        // H B (k3 × n), then Bᵀ (H B).
-        let mut hb = vec![0.0; k3 * n];
-        for j in 0..n {
-            let bj = &b[j * k3..(j + 1) * k3];
-            for p in 0..k3 {
-                hb[j * k3 + p] = (0..k3).map(|q| h[p * k3 + q] * bj[q]).sum();
-            }
-        }
-        Mat::from_fn(n, n, |i, j| {
-            crate::linalg::dot(&b[i * k3..(i + 1) * k3], &hb[j * k3..(j + 1) * k3])
-        })
-    }
-    fn control_param_blocks(&self, j: usize) -> ParamSubset {
-        let b = self.map(&self.inputs.theta);
-        let k3 = self.k + 3;
-        let mut blocks = Vec::new();
-        if self.has_expr() {
-            for k in 0..self.k {
-                if b[j * k3 + k] != 0.0 {
-                    blocks.push(self.expr_block(k));
-                }
-            }
-        }
-        if self.has_map() {
-            blocks.push(self.map_block(j));
-        }
-        ParamSubset::from_blocks(blocks)
-    }
     fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
         let b = self.map(&self.inputs.theta);
         let k3 = self.k + 3;
@@ -1657,8 +1597,77 @@ impl Rig for PcaRig {
         }
         ParamSubset::from_blocks(blocks)
     }
-    fn topology(&self) -> Option<&Topology> {
-        self.topology.as_ref()
+}
+
+impl super::ResidualCurvature for PcaRig {
+    fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
+        let st = self.state(c, theta);
+        let (h, _) = self.hess_phi(&st, theta, r);
+        let k3 = self.k + 3;
+        let n = self.inputs.names.len();
+        let b = self.map(theta);
+        // H B (k3 × n), then Bᵀ (H B).
+        let mut hb = vec![0.0; k3 * n];
+        for j in 0..n {
+            let bj = &b[j * k3..(j + 1) * k3];
+            for p in 0..k3 {
+                hb[j * k3 + p] = (0..k3).map(|q| h[p * k3 + q] * bj[q]).sum();
+            }
+        }
+        Mat::from_fn(n, n, |i, j| {
+            crate::linalg::dot(&b[i * k3..(i + 1) * k3], &hb[j * k3..(j + 1) * k3])
+        })
+    }
+}
+
+impl super::Calibration for PcaRig {
+    /// Replaces the identity base so that R(0; θ) = `rest`: per vertex, u solves
+    /// ((1 − w) I + w R(g_jaw)) u = rest + w (R − I) j, then base = u − S_expr g_expr
+    /// (exact; the jaw joint stays where it was regressed).
+    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
+        if rest.len() != self.base.len() {
+            return Err(Error::shape(
+                "PCA rig rest output",
+                self.base.len(),
+                rest.len(),
+            ));
+        }
+        if let Some(k) = rest.iter().position(|x| !x.is_finite()) {
+            return Err(Error::invalid(format!(
+                "PCA rig rest output: entry {k} is not finite"
+            )));
+        }
+        let theta = self.inputs.theta.clone();
+        let st = self.state(&vec![0.0; self.inputs.names.len()], &theta);
+        let mut u = vec![0.0; rest.len()];
+        for (i, (ui, vi)) in u.chunks_exact_mut(3).zip(rest.chunks_exact(3)).enumerate() {
+            let w = self.wj[i];
+            let mut q = [[0.0; 3]; 3];
+            let mut b = [0.0; 3];
+            for r in 0..3 {
+                for c in 0..3 {
+                    let id = if r == c { 1.0 } else { 0.0 };
+                    q[r][c] = (1.0 - w) * id + w * st.r[r][c];
+                    b[r] += w * (st.r[r][c] - id) * self.jaw[c];
+                }
+                b[r] += vi[r];
+            }
+            let x = crate::linalg::solve3(&q, b).ok_or_else(|| {
+                Error::invalid(format!(
+                    "PCA rig: vertex {i}'s jaw transform at rest is singular; cannot set its rest position"
+                ))
+            })?;
+            ui.copy_from_slice(&x);
+        }
+        let nv3 = self.base.len();
+        let sb = self.expr_basis(&theta).to_vec();
+        for k in 0..self.k {
+            if st.phi[k] != 0.0 {
+                crate::linalg::axpy(-st.phi[k], &sb[k * nv3..(k + 1) * nv3], &mut u);
+            }
+        }
+        self.base = u;
+        Ok(())
     }
 }
 

@@ -18,7 +18,7 @@
 use crate::error::{Error, Result};
 use crate::expressions::{region_of_control, ResolvedSet};
 use crate::linalg;
-use crate::rig::Rig;
+use crate::rig::{Rig, RigExt};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;

@@ -24,7 +24,7 @@ use crate::error::Result;
 use crate::linalg;
 use crate::optim::lm::{projected_lm, GaussNewtonProblem, LmOptions};
 use crate::optim::qp::{self, QpOptions, VarState};
-use crate::rig::{FixedRig, FrameModel, ParamSubset, Rig};
+use crate::rig::{FixedRig, FrameModel, ParamSubset, Rig, RigExt};
 use faer::Mat;
 use rayon::prelude::*;
 

@@ -14,7 +14,7 @@ use crate::error::Result;
 use crate::linalg;
 use crate::optim::qp::VarState;
 use crate::optim::{self, lbfgs::LbfgsOptions, Method, NoObserver, StopRule};
-use crate::rig::Rig;
+use crate::rig::{Rig, RigExt};
 
 /// Options of the L-BFGS tracker (defaults: Section 5.5).
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]

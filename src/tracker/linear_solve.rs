@@ -8,7 +8,7 @@ use super::{
 use crate::error::{Error, Result};
 use crate::linalg;
 use crate::optim::qp::VarState;
-use crate::rig::{ParamSubset, Rig};
+use crate::rig::{ParamSubset, Rig, RigExt};
 use faer::Mat;
 
 /// How Âc = v is solved.

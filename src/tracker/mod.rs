@@ -26,7 +26,7 @@ pub use spec::tracker_from_spec;
 use crate::error::Result;
 use crate::linalg;
 use crate::optim::qp::VarState;
-use crate::rig::{FixedRig, ParamSubset, Rig};
+use crate::rig::{FixedRig, ParamSubset, Rig, RigExt};
 use faer::Mat;
 use rayon::prelude::*;
 

@@ -5,7 +5,7 @@
 use super::{Differentiability, PreparedTracker, TrackRequest, TrackResult, Tracker};
 use crate::error::{Error, Result};
 use crate::linalg;
-use crate::rig::{ParamSubset, Rig};
+use crate::rig::{ParamSubset, Rig, RigExt};
 use std::sync::Arc;
 
 /// The perturbation c̃ as a function of the target (None = no perturbation for that target).

@@ -17,7 +17,7 @@ pub mod read;
 
 use crate::error::{Error, Result};
 use crate::io::{atomic_write, extension};
-use crate::rig::{BlendshapeRig, Rig, Shape, Topology};
+use crate::rig::{BlendshapeRig, Rig, RigExt, Shape, Topology};
 use gltf_json as json;
 use json::validation::Checked::Valid;
 use json::validation::USize64;

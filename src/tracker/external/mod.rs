@@ -45,7 +45,7 @@ use super::Tracker;
 use super::{residual, Differentiability, PreparedTracker, TrackRequest, TrackResult};
 use crate::error::{Error, Result};
 use crate::io::npy::{read_array, write_npy_f64};
-use crate::rig::Rig;
+use crate::rig::{Rig, RigExt};
 use process::{Process, TempDir, WAIT};
 use std::collections::hash_map::DefaultHasher;
 use std::hash::{Hash, Hasher};

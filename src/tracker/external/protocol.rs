@@ -11,7 +11,7 @@
 use crate::error::{Error, Result};
 use crate::io::npy::Array;
 use crate::io::rigfile::{AnyRig, RigFile, RigMeta};
-use crate::rig::Rig;
+use crate::rig::{Rig, RigExt};
 use crate::tracker::{check_target, TrackRequest};
 use std::path::{Path, PathBuf};
 
