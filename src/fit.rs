@@ -1,7 +1,7 @@
 //! Fitting a rig to a person's neutral (same topology).
 //!
 //! - [`Warp::None`]: the neutral is swapped for the person's and every delta is carried over
-//!   unchanged ([`Rig::set_rest`]).
+//!   unchanged ([`RigExt::set_rest`](crate::rig::RigExt::set_rest)).
 //! - [`Warp::Rbf`]: a smooth volumetric warp w(x) from the template neutral to the person's is
 //!   fitted on a farthest-point subsample of neutral vertices (polyharmonic spline φ(r) = r³
 //!   plus an affine part, in coordinates centred on the face and scaled by its size; solved

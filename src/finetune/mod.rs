@@ -338,7 +338,7 @@ struct Problem<'a> {
     v_plus: Vec<Vec<f64>>,
     primary: Vec<Vec<bool>>,
     asked: Vec<Vec<f64>>,
-    /// The animation rig at θ_R with its precomputations ([`Rig::fix_theta`]), for the γ2
+    /// The animation rig at θ_R with its precomputations ([`RigExt::fix_theta`]), for the γ2
     /// term evaluated every step.
     fixed_r: Option<&'a dyn FixedRig>,
     /// ‖R(c; θ_R) − v⁺_k‖² reduced to the controls per expression, when the rig has such a
@@ -361,7 +361,7 @@ struct Variant {
 }
 
 /// One expression's gradient: packed on its subset, or the pieces of the tracker's exact
-/// adjoint whose θ-product is formed with the other expressions' ([`Rig::vjp_theta_pair_sum`]).
+/// adjoint whose θ-product is formed with the other expressions' ([`RigExt::vjp_theta_pair_sum`]).
 enum Grad {
     Packed(ParamSubset, Vec<f64>),
     Adjoint(ParamSubset, Vec<f64>, crate::tracker::Adjoint),

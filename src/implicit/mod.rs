@@ -191,7 +191,7 @@ fn filtered(result: &TrackResult, dl_dc: &[f64], keep: Option<&[bool]>) -> (Vec<
 /// The exact branch of [`implicit_gradient`] before its θ-product: the tracker's
 /// [`Adjoint`](crate::tracker::Adjoint) for the filtered ∂ℓ/∂c, so that
 /// (∂T_H/∂θ)ᵀ∂ℓ/∂c = −vjp_theta_pair(c, θ, Jy, y, r). Callers that sum many expressions form
-/// all the θ-products together ([`crate::rig::Rig::vjp_theta_pair_sum`]). None when the
+/// all the θ-products together ([`crate::rig::RigExt::vjp_theta_pair_sum`]). None when the
 /// tracker's derivative is not a stationarity adjoint.
 pub fn implicit_adjoint(
     tracker: &dyn PreparedTracker,

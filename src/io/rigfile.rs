@@ -96,7 +96,7 @@ impl AnyRig {
         }
     }
     /// The rig behind `&dyn Rig` as an [`AnyRig`] (a clone), when its framework is one the
-    /// file can hold ([`Rig::as_any`]).
+    /// file can hold ([`RigExt::as_any`](crate::rig::RigExt::as_any)).
     pub fn from_dyn(rig: &dyn Rig) -> Option<AnyRig> {
         let any = rig.as_any()?;
         if let Some(r) = any.downcast_ref::<BlendshapeRig>() {

@@ -9,7 +9,8 @@ use rand_chacha::ChaCha8Rng;
 /// Largest relative error of each derivative product against central finite differences.
 #[derive(Clone, Debug, Default)]
 pub struct CheckReport {
-    /// ∂R/∂c (dense) against FD in c.
+    /// ∂R/∂c (dense) against FD in c; (∂R/∂c)δc, the columns of ∂R/∂c and the rig at fixed
+    /// θ against it.
     pub jacobian_c: f64,
     /// (∂R/∂c)ᵀr against the dense Jacobian.
     pub vjp_c: f64,
@@ -107,6 +108,15 @@ pub fn check_rig(
         &rig.jvp_c(c, theta, &dc),
         &linalg::matvec(&jac, &dc),
     ));
+    // The columns of ∂R/∂c of every other control against the dense Jacobian.
+    let cols: Vec<usize> = (0..n).filter(|j| j % 2 == 1).collect();
+    let (jc, jr) = (&rig.jacobian_c_cols(c, theta, &cols), &jac);
+    let (got, want): (Vec<f64>, Vec<f64>) = cols
+        .iter()
+        .enumerate()
+        .flat_map(|(t, &j)| (0..m).map(move |i| (jc[(i, t)], jr[(i, j)])))
+        .unzip();
+    rep.jacobian_c = rep.jacobian_c.max(rel_err(&got, &want));
     // The masked product against the full one (every other control).
     let mask: Vec<bool> = (0..n).map(|j| j % 2 == 0).collect();
     let masked_ref: Vec<f64> = full_vjp_c

@@ -444,7 +444,7 @@ impl JointRig {
     pub fn rest_dofs(&self) -> &[f64] {
         &self.q_rest
     }
-    /// The skinned mesh's topology, whatever the selected output ([`Rig::topology`] gives it
+    /// The skinned mesh's topology, whatever the selected output ([`RigExt::topology`](super::RigExt::topology) gives it
     /// only for vertex output).
     pub fn skin_topology(&self) -> Option<&Topology> {
         self.topology.as_ref()
@@ -688,7 +688,7 @@ impl JointRig {
     }
 }
 
-/// The products of a [`JointRig`] at one θ ([`Rig::fix_theta`]): on DOF output JᵀJ, on the
+/// The products of a [`JointRig`] at one θ ([`FastProducts::fix_theta`](super::FastProducts::fix_theta)): on DOF output JᵀJ, on the
 /// skinned mesh the skinning's moments, both formed once.
 struct FixedJoint<'a> {
     rig: &'a JointRig,

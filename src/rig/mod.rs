@@ -1072,6 +1072,100 @@ pub(in crate::rig) fn jvp_c_by_columns<R: Rig + ?Sized>(
 mod tests {
     use super::*;
 
+    /// A rig with the core products only (a linear rig's) and no capabilities: every default
+    /// of [`RigExt`] serves.
+    struct CoreOnly(LinearRig);
+
+    impl Rig for CoreOnly {
+        fn inputs(&self) -> &Inputs {
+            self.0.inputs()
+        }
+        fn inputs_mut(&mut self) -> &mut Inputs {
+            self.0.inputs_mut()
+        }
+        fn outputs(&self) -> Outputs<'_> {
+            self.0.outputs()
+        }
+        fn framework(&self) -> Framework {
+            Framework::Linear
+        }
+        fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
+            self.0.eval_into(c, theta, out)
+        }
+        fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
+            self.0.vjp_c(c, theta, r)
+        }
+        fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64> {
+            self.0.jvp_c(c, theta, dc)
+        }
+        fn vjp_theta(
+            &self,
+            c: &[f64],
+            theta: &[f64],
+            lambda: &[f64],
+            subset: Option<&ParamSubset>,
+        ) -> Vec<f64> {
+            self.0.vjp_theta(c, theta, lambda, subset)
+        }
+        fn jvp_theta(&self, c: &[f64], theta: &[f64], dtheta: &[f64]) -> Vec<f64> {
+            self.0.jvp_theta(c, theta, dtheta)
+        }
+        fn vjp_theta_mixed(
+            &self,
+            c: &[f64],
+            theta: &[f64],
+            y: &[f64],
+            r: &[f64],
+            subset: Option<&ParamSubset>,
+        ) -> Vec<f64> {
+            self.0.vjp_theta_mixed(c, theta, y, r, subset)
+        }
+        fn control_param_blocks(&self, j: usize) -> ParamSubset {
+            self.0.control_param_blocks(j)
+        }
+        fn curvature(&self) -> Curvature<'_> {
+            Curvature::Unavailable("a test rig")
+        }
+    }
+
+    #[test]
+    fn a_rig_without_capabilities_gets_the_defaults_and_they_check() {
+        let a: Vec<f64> = (0..15).map(|i| ((i * 7 % 5) as f64 - 2.0) * 0.3).collect();
+        let rig = CoreOnly(LinearRig::new(5, 3, &a));
+        let theta = rig.params().to_vec();
+        let c = [0.4, 0.0, -0.7];
+        let rep = check::check_rig(&rig, &c, &theta, 1e-6, 4, 3);
+        assert!(rep.max() < 1e-6, "{rep:?}");
+        // The defaults agree with the linear rig's own products.
+        assert_eq!(
+            rig.jacobian_c(&c, &theta),
+            RigExt::jacobian_c(&rig.0, &c, &theta)
+        );
+        assert_eq!(
+            rig.active_param_blocks(&c),
+            RigExt::active_param_blocks(&rig.0, &c)
+        );
+        assert!(rig.fix_theta(&theta).is_none() && rig.as_any().is_none());
+        assert!(!rig.is_affine_in_c());
+        assert_eq!(
+            rig.residual_hessian_c(&c, &theta, &[1.0; 5]),
+            Mat::<f64>::zeros(3, 3)
+        );
+        let mut rig = rig;
+        assert!(rig.set_rest(&[0.0; 5]).is_err());
+        assert!(rig
+            .linear_fit(&MaskedFit {
+                controls: &[],
+                targets: &[],
+                masks: &[],
+                weights: &[],
+                theta0: &theta,
+                free: &ParamSubset::full(theta.len()),
+                reg: 0.0,
+            })
+            .is_none());
+    }
+
     #[test]
     fn add_packed_into_matches_scatter_then_gather() {
         let to = ParamSubset::from_blocks(vec![2..6, 9..14, 20..22]);

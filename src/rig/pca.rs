@@ -681,7 +681,7 @@ impl PcaRig {
     }
 }
 
-/// A [`PcaRig`] at one θ ([`Rig::fix_theta`]). With U = S_expr·B_expr (3V×n) and
+/// A [`PcaRig`] at one θ ([`FastProducts::fix_theta`](super::FastProducts::fix_theta)). With U = S_expr·B_expr (3V×n) and
 /// u0 = base + S_expr·g_expr formed once, u(s) = u0 + U s costs the active controls only, and
 /// ∂v/∂s = Q U + Jaw·B_jaw (Q = per-vertex (1 − w)I + wR, Jaw = the 3 jaw columns). The
 /// Gauss-Newton matrix never forms ∂v/∂s: with QᵢᵀQᵢ = I − ωᵢ(1 − cos t)(I − aaᵀ),

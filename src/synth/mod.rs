@@ -457,7 +457,7 @@ pub fn perform(
 }
 
 /// The rig the performer would be if it were exactly of the rig's framework: the same rig with
-/// θ = θ* and the neutral = rest + identity offset (Rig::set_params / Rig::set_rest). Mixing,
+/// θ = θ* and the neutral = rest + identity offset (RigExt::set_params / RigExt::set_rest). Mixing,
 /// response curves and correctives are not representable and stay hidden.
 pub fn true_rig(rig: &mut dyn Rig, p: &Performer) -> Result<()> {
     rig.set_params(&p.theta);

@@ -74,7 +74,7 @@ struct Prepared<'a> {
     opts: &'a BoundedOptions,
     /// For affine rigs: R(0; θ), J and JᵀJ.
     affine: Option<Affine>,
-    /// For other rigs: the rig at this θ with its precomputations ([`Rig::fix_theta`]).
+    /// For other rigs: the rig at this θ with its precomputations ([`RigExt::fix_theta`]).
     fixed: Option<Box<dyn FixedRig + 'a>>,
 }
 

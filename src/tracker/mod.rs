@@ -215,7 +215,7 @@ pub trait PreparedTracker: Send + Sync {
     }
     /// The pieces of the exact adjoint for `w` ([`Adjoint`]), when the tracker's derivative is a
     /// stationarity adjoint (default None): a caller summing many adjoints forms their
-    /// θ-products in one pass ([`Rig::vjp_theta_pair_sum`]). Then
+    /// θ-products in one pass ([`RigExt::vjp_theta_pair_sum`]). Then
     /// [`tracker_vjp`](Self::tracker_vjp) equals −vjp_theta_pair(c, θ, Jy, y, r).
     fn tracker_adjoint(
         &self,
