@@ -19,7 +19,7 @@ mod common;
 use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::FinetuneOptions;
-use facecal::rig::{JointOutput, JointRig, Rig};
+use facecal::rig::{JointOutput, JointRig, Rig, RigExt};
 use facecal::synth::joint::{synth_joint_rig, SynthJointOptions};
 use facecal::synth::{self, Performer, SynthOptions};
 use facecal::track::{track_sequence, SequenceOptions};

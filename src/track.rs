@@ -16,7 +16,7 @@
 
 use crate::calibrate::align_capture;
 use crate::error::{Error, Result};
-use crate::rig::Rig;
+use crate::rig::{Rig, RigExt};
 use crate::tracker::{PreparedTracker, Prior, TrackRequest, Tracker};
 use rayon::prelude::*;
 use serde::Serialize;

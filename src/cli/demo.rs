@@ -5,7 +5,7 @@ use crate::experiment::{RigScore, TrialResult, RIGS, TAKES};
 use crate::io::gltf::{write_gltf_dyn, write_gltf_with, GltfAnimation, Interpolation};
 use crate::io::{AnyRig, RigFile};
 use crate::report::{sections, BarSeries, Bars, Chart, Figure, Report, Table};
-use crate::rig::{demo::demo_rig, Rig};
+use crate::rig::{demo::demo_rig, Rig, RigExt};
 use crate::synth::{Performer, SynthOptions};
 use anyhow::Context;
 use clap::Args;

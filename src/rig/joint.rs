@@ -21,7 +21,9 @@
 //! layer, and (for skinned output) smooth in q through A_k(q_k), whose first and second
 //! derivatives are formed in closed form ([`affine_deriv`]).
 
-use super::{OutputKind, ParamSubset, Rig, Topology};
+use super::{
+    Capabilities, Curvature, Inputs, OutputKind, Outputs, ParamSubset, Rig, RigExt, Topology,
+};
 use crate::error::{Error, Result};
 use faer::Mat;
 use rayon::prelude::*;
@@ -134,9 +136,8 @@ struct Skin {
 /// A joint rig. See the module docs.
 #[derive(Clone, Debug)]
 pub struct JointRig {
-    names: Vec<String>,
+    inputs: Inputs,
     tweaker: Vec<bool>,
-    bounds: Vec<(f64, f64)>,
     /// Raw controls of each PSD column (one for the raw columns, ≥ 2 for combinations).
     psd_ctrl: Vec<Vec<usize>>,
     /// Per raw control, the PSD columns whose activation depends on it.
@@ -145,7 +146,6 @@ pub struct JointRig {
     q_rest: Vec<f64>,
     col_ptr: Vec<usize>,
     row_idx: Vec<u32>,
-    theta: Vec<f64>,
     output: JointOutput,
     skin: Option<Skin>,
     topology: Option<Topology>,
@@ -258,16 +258,14 @@ impl JointRig {
             }
         }
         Ok(JointRig {
-            names,
+            inputs: Inputs::new(names, vec![(0.0, 1.0); n], values),
             tweaker,
-            bounds: vec![(0.0, 1.0); n],
             psd_ctrl,
             control_cols,
             joint_rest,
             q_rest: vec![0.0; m],
             col_ptr,
             row_idx,
-            theta: values,
             output: JointOutput::Dofs,
             skin: None,
             topology: None,
@@ -343,8 +341,12 @@ impl JointRig {
     }
     /// Sets the control bounds.
     pub fn set_bounds(&mut self, bounds: Vec<(f64, f64)>) -> Result<()> {
-        if bounds.len() != self.names.len() {
-            return Err(Error::shape("bounds", self.names.len(), bounds.len()));
+        if bounds.len() != self.inputs.names.len() {
+            return Err(Error::shape(
+                "bounds",
+                self.inputs.names.len(),
+                bounds.len(),
+            ));
         }
         if bounds
             .iter()
@@ -352,7 +354,7 @@ impl JointRig {
         {
             return Err(Error::invalid("bounds: lower must not exceed upper"));
         }
-        self.bounds = bounds;
+        self.inputs.bounds = bounds;
         Ok(())
     }
     /// True when raw control `j` is a tweaker (Section 5.1).
@@ -385,7 +387,7 @@ impl JointRig {
     }
     /// Number of nonzeros of J (= P).
     pub fn nnz(&self) -> usize {
-        self.theta.len()
+        self.inputs.theta.len()
     }
     /// Column pointers of J (CSC).
     pub fn col_ptr(&self) -> &[usize] {
@@ -428,7 +430,7 @@ impl JointRig {
                 *q *= s;
             }
         }
-        for (t, &r) in self.theta.iter_mut().zip(&self.row_idx) {
+        for (t, &r) in self.inputs.theta.iter_mut().zip(&self.row_idx) {
             if r as usize % DOFS_PER_JOINT < 3 {
                 *t *= s;
             }
@@ -442,14 +444,14 @@ impl JointRig {
     pub fn rest_dofs(&self) -> &[f64] {
         &self.q_rest
     }
-    /// The skinned mesh's topology, whatever the selected output ([`Rig::topology`] gives it
+    /// The skinned mesh's topology, whatever the selected output ([`RigExt::topology`](super::RigExt::topology) gives it
     /// only for vertex output).
     pub fn skin_topology(&self) -> Option<&Topology> {
         self.topology.as_ref()
     }
     /// The combinations: raw controls of PSD columns n, n+1, … (each ≥ 2 controls).
     pub fn combinations(&self) -> Vec<Vec<usize>> {
-        self.psd_ctrl[self.names.len()..].to_vec()
+        self.psd_ctrl[self.inputs.names.len()..].to_vec()
     }
 
     /// PSD activations p(c) (Section 5.1): raw controls, then clamped products.
@@ -525,7 +527,7 @@ impl JointRig {
     /// ∂q/∂c (9·joints × n), column-major.
     fn dq_dc(&self, c: &[f64], theta: &[f64]) -> Vec<f64> {
         let m = self.q_rest.len();
-        let mut d = vec![0.0; m * self.names.len()];
+        let mut d = vec![0.0; m * self.inputs.names.len()];
         for i in 0..self.psd_ctrl.len() {
             for &j in &self.psd_ctrl[i] {
                 let a = self.dpsd(i, j, c);
@@ -664,7 +666,7 @@ impl JointRig {
     }
     /// Packed θ-vector f(i, row) over the entries of `subset` (or all of θ).
     fn per_entry(&self, subset: Option<&ParamSubset>, f: impl Fn(usize, usize) -> f64) -> Vec<f64> {
-        let full = std::slice::from_ref(&(0..self.theta.len())).to_vec();
+        let full = std::slice::from_ref(&(0..self.inputs.theta.len())).to_vec();
         let blocks: &[Range<usize>] = match subset {
             Some(s) => s.blocks(),
             None => &full,
@@ -686,7 +688,7 @@ impl JointRig {
     }
 }
 
-/// The products of a [`JointRig`] at one θ ([`Rig::fix_theta`]): on DOF output JᵀJ, on the
+/// The products of a [`JointRig`] at one θ ([`FastProducts::fix_theta`](super::FastProducts::fix_theta)): on DOF output JᵀJ, on the
 /// skinned mesh the skinning's moments, both formed once.
 struct FixedJoint<'a> {
     rig: &'a JointRig,
@@ -713,9 +715,11 @@ impl super::FixedRig for FixedJoint<'_> {
     }
     fn gauss_newton(&self, c: &[f64]) -> Mat<f64> {
         match &self.curvature {
-            FixedCurvature::Dofs(jtj) => {
-                super::basis_gauss_newton(jtj, &self.rig.psd_jacobian(c), self.rig.names.len())
-            }
+            FixedCurvature::Dofs(jtj) => super::basis_gauss_newton(
+                jtj,
+                &self.rig.psd_jacobian(c),
+                self.rig.inputs.names.len(),
+            ),
             FixedCurvature::Skinned(m) => self.rig.skinned_gauss_newton(c, self.theta, m),
         }
     }
@@ -777,7 +781,7 @@ impl JointRig {
     /// Columns are independent and the products have fixed shapes, so the result does not
     /// depend on the thread count.
     fn skinned_gauss_newton(&self, c: &[f64], theta: &[f64], moments: &SkinMoments) -> Mat<f64> {
-        let n = self.names.len();
+        let n = self.inputs.names.len();
         let mq = self.q_rest.len();
         let nj = self.n_joints();
         let q = self.dofs(c, theta);
@@ -885,97 +889,48 @@ impl JointRig {
 }
 
 impl Rig for JointRig {
-    fn control_names(&self) -> &[String] {
-        &self.names
+    fn inputs(&self) -> &Inputs {
+        &self.inputs
     }
-    fn bounds(&self) -> &[(f64, f64)] {
-        &self.bounds
+    fn inputs_mut(&mut self) -> &mut Inputs {
+        &mut self.inputs
     }
-    fn n_outputs(&self) -> usize {
+    fn outputs(&self) -> Outputs<'_> {
         match self.output {
-            JointOutput::Dofs => self.q_rest.len(),
-            JointOutput::Vertices => 3 * self.n_vertices(),
+            JointOutput::Dofs => Outputs {
+                len: self.q_rest.len(),
+                kind: OutputKind::Generic,
+                points: self.n_joints().max(1),
+                topology: None,
+            },
+            JointOutput::Vertices => Outputs {
+                len: 3 * self.n_vertices(),
+                kind: OutputKind::Vertices,
+                points: self.n_vertices().max(1),
+                topology: self.topology.as_ref(),
+            },
         }
-    }
-    fn n_points(&self) -> usize {
-        match self.output {
-            JointOutput::Dofs => self.n_joints().max(1),
-            JointOutput::Vertices => self.n_vertices().max(1),
-        }
-    }
-    fn output_kind(&self) -> OutputKind {
-        match self.output {
-            JointOutput::Dofs => OutputKind::Generic,
-            JointOutput::Vertices => OutputKind::Vertices,
-        }
-    }
-    fn n_params(&self) -> usize {
-        self.theta.len()
-    }
-    fn params(&self) -> &[f64] {
-        &self.theta
-    }
-    fn set_params(&mut self, theta: &[f64]) {
-        self.theta.copy_from_slice(theta);
     }
     fn framework(&self) -> super::Framework {
         super::Framework::Joint
     }
-    fn as_any(&self) -> Option<&dyn std::any::Any> {
+    /// Affine with DOF output and no combination (product) PSD columns; else exact.
+    fn curvature(&self) -> Curvature<'_> {
+        if self.output == JointOutput::Dofs && self.psd_ctrl.len() == self.inputs.names.len() {
+            Curvature::Affine
+        } else {
+            Curvature::Exact(self)
+        }
+    }
+    fn capabilities(&self) -> Capabilities<'_> {
+        Capabilities {
+            fast: Some(self),
+            calibration: Some(self),
+            any: Some(self),
+        }
+    }
+    fn calibration_mut(&mut self) -> Option<&mut dyn super::Calibration> {
         Some(self)
-    }
-    /// DOF output: q_rest = `rest` (J·p(0) = 0). Vertex output: the skin's rest mesh is
-    /// solved per vertex from Σ_k w_k A_k(q_rest) x̃ = rest (exact; the joints stay).
-    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
-        if rest.len() != self.n_outputs() {
-            return Err(Error::shape(
-                "joint rig rest output",
-                self.n_outputs(),
-                rest.len(),
-            ));
-        }
-        if let Some(k) = rest.iter().position(|x| !x.is_finite()) {
-            return Err(Error::invalid(format!(
-                "joint rig rest output: entry {k} is not finite"
-            )));
-        }
-        let q0 = self.dofs(&vec![0.0; self.names.len()], &self.theta);
-        match (self.output, self.skin.as_mut()) {
-            (JointOutput::Vertices, Some(skin)) => {
-                let aff: Vec<Aff> = (0..self.joint_rest.len())
-                    .map(|k| affine_deriv(&q0[9 * k..9 * k + 9], &self.joint_rest[k], &[]))
-                    .collect();
-                for (v, target) in rest.chunks_exact(3).enumerate() {
-                    let mut m = [[0.0; 3]; 3];
-                    let mut b = [target[0], target[1], target[2]];
-                    for &(k, w) in &skin.influences[v] {
-                        let a = &aff[k as usize];
-                        for r in 0..3 {
-                            for c in 0..3 {
-                                m[r][c] += w * a[4 * r + c];
-                            }
-                            b[r] -= w * a[4 * r + 3];
-                        }
-                    }
-                    let x = crate::linalg::solve3(&m, b).ok_or_else(|| {
-                        Error::invalid(format!(
-                            "joint rig: vertex {v}'s skinning transform at rest is singular (weights {:?}); cannot set its rest position",
-                            skin.influences[v]
-                        ))
-                    })?;
-                    skin.rest[3 * v..3 * v + 3].copy_from_slice(&x);
-                }
-                Ok(())
-            }
-            _ => {
-                // q(0) = q_rest + J·p(0) and p(0) = 0 (raw controls 0, products 0).
-                self.q_rest = rest.to_vec();
-                Ok(())
-            }
-        }
-    }
-    fn is_affine_in_c(&self) -> bool {
-        self.output == JointOutput::Dofs && self.psd_ctrl.len() == self.names.len()
     }
     fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
         let q = self.dofs(c, theta);
@@ -991,57 +946,11 @@ impl Rig for JointRig {
             _ => out.copy_from_slice(&q),
         }
     }
-    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        let n = self.names.len();
-        let mq = self.q_rest.len();
-        let dq = self.dq_dc(c, theta);
-        match (&self.output, &self.skin) {
-            (JointOutput::Vertices, Some(skin)) => {
-                let q = self.dofs(c, theta);
-                let aff = self.joint_affines(&q, true);
-                let nj = self.n_joints();
-                let m = 3 * self.n_vertices();
-                let mut buf = vec![0.0; m * n];
-                buf.par_chunks_mut(m.max(1))
-                    .enumerate()
-                    .for_each(|(j, col)| {
-                        // dA_k/dc_j for every joint.
-                        let dqj = &dq[j * mq..(j + 1) * mq];
-                        let mut da = vec![[0.0; 12]; nj];
-                        for k in 0..nj {
-                            for a in 0..DOFS_PER_JOINT {
-                                let s = dqj[DOFS_PER_JOINT * k + a];
-                                if s != 0.0 {
-                                    for e in 0..12 {
-                                        da[k][e] += s * aff[k].1[a][e];
-                                    }
-                                }
-                            }
-                        }
-                        for (v, ov) in col.chunks_exact_mut(3).enumerate() {
-                            let x = &skin.rest[3 * v..3 * v + 3];
-                            for &(k, w) in &skin.influences[v] {
-                                let a = &da[k as usize];
-                                for r in 0..3 {
-                                    ov[r] += w
-                                        * (a[4 * r] * x[0]
-                                            + a[4 * r + 1] * x[1]
-                                            + a[4 * r + 2] * x[2]
-                                            + a[4 * r + 3]);
-                                }
-                            }
-                        }
-                    });
-                Mat::from_fn(m, n, |i, j| buf[j * m + i])
-            }
-            _ => Mat::from_fn(mq, n, |i, j| dq[j * mq + i]),
-        }
-    }
     fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
         let q = self.dofs(c, theta);
         let gq = self.grad_q(&q, r);
         let gp = self.jt(&gq, theta);
-        let mut g = vec![0.0; self.names.len()];
+        let mut g = vec![0.0; self.inputs.names.len()];
         for (i, &gpi) in gp.iter().enumerate() {
             for &j in &self.psd_ctrl[i] {
                 g[j] += self.dpsd(i, j, c) * gpi;
@@ -1049,36 +958,8 @@ impl Rig for JointRig {
         }
         g
     }
-    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        match self.output {
-            JointOutput::Dofs => {
-                super::basis_gauss_newton(&self.jtj(theta), &self.psd_jacobian(c), self.names.len())
-            }
-            JointOutput::Vertices => match &self.skin {
-                Some(skin) => {
-                    self.skinned_gauss_newton(c, theta, &skin_moments(skin, self.n_joints()))
-                }
-                None => crate::linalg::gram(&self.jacobian_c(c, theta)),
-            },
-        }
-    }
-    /// DOF output: q = q_rest + J·p(c), so ∂q/∂c = J·∂p/∂c and the Gauss-Newton matrix is
-    /// (∂p/∂c)ᵀ(JᵀJ)(∂p/∂c) with the 814×814 JᵀJ formed once per θ. Skinned output: the
-    /// Gauss-Newton matrix through the skinning's moments ([`skin_moments`]), never the dense
-    /// 3V × n ∂R/∂c.
-    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
-        let curvature = match (&self.output, &self.skin) {
-            (JointOutput::Dofs, _) => FixedCurvature::Dofs(self.jtj(theta)),
-            (JointOutput::Vertices, Some(skin)) => {
-                FixedCurvature::Skinned(skin_moments(skin, self.n_joints()))
-            }
-            (JointOutput::Vertices, None) => return None,
-        };
-        Some(Box::new(FixedJoint {
-            rig: self,
-            theta,
-            curvature,
-        }))
+    fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64> {
+        super::jvp_c_by_columns(self, c, theta, dc)
     }
     fn vjp_theta(
         &self,
@@ -1146,8 +1027,109 @@ impl Rig for JointRig {
         let p = self.psd(c);
         self.per_entry(subset, |i, row| gq[row] * u[i] + hw[row] * p[i])
     }
+    fn control_param_blocks(&self, j: usize) -> ParamSubset {
+        ParamSubset::from_blocks(
+            self.control_cols[j]
+                .iter()
+                .map(|&i| self.column_range(i))
+                .collect(),
+        )
+    }
+}
+
+impl super::FastProducts for JointRig {
+    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        let n = self.inputs.names.len();
+        let mq = self.q_rest.len();
+        let dq = self.dq_dc(c, theta);
+        match (&self.output, &self.skin) {
+            (JointOutput::Vertices, Some(skin)) => {
+                let q = self.dofs(c, theta);
+                let aff = self.joint_affines(&q, true);
+                let nj = self.n_joints();
+                let m = 3 * self.n_vertices();
+                let mut buf = vec![0.0; m * n];
+                buf.par_chunks_mut(m.max(1))
+                    .enumerate()
+                    .for_each(|(j, col)| {
+                        // dA_k/dc_j for every joint.
+                        let dqj = &dq[j * mq..(j + 1) * mq];
+                        let mut da = vec![[0.0; 12]; nj];
+                        for k in 0..nj {
+                            for a in 0..DOFS_PER_JOINT {
+                                let s = dqj[DOFS_PER_JOINT * k + a];
+                                if s != 0.0 {
+                                    for e in 0..12 {
+                                        da[k][e] += s * aff[k].1[a][e];
+                                    }
+                                }
+                            }
+                        }
+                        for (v, ov) in col.chunks_exact_mut(3).enumerate() {
+                            let x = &skin.rest[3 * v..3 * v + 3];
+                            for &(k, w) in &skin.influences[v] {
+                                let a = &da[k as usize];
+                                for r in 0..3 {
+                                    ov[r] += w
+                                        * (a[4 * r] * x[0]
+                                            + a[4 * r + 1] * x[1]
+                                            + a[4 * r + 2] * x[2]
+                                            + a[4 * r + 3]);
+                                }
+                            }
+                        }
+                    });
+                Mat::from_fn(m, n, |i, j| buf[j * m + i])
+            }
+            _ => Mat::from_fn(mq, n, |i, j| dq[j * mq + i]),
+        }
+    }
+    fn gram_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        match self.output {
+            JointOutput::Dofs => super::basis_gauss_newton(
+                &self.jtj(theta),
+                &self.psd_jacobian(c),
+                self.inputs.names.len(),
+            ),
+            JointOutput::Vertices => match &self.skin {
+                Some(skin) => {
+                    self.skinned_gauss_newton(c, theta, &skin_moments(skin, self.n_joints()))
+                }
+                None => crate::linalg::gram(&super::FastProducts::jacobian_c(self, c, theta)),
+            },
+        }
+    }
+    /// DOF output: q = q_rest + J·p(c), so ∂q/∂c = J·∂p/∂c and the Gauss-Newton matrix is
+    /// (∂p/∂c)ᵀ(JᵀJ)(∂p/∂c) with the 814×814 JᵀJ formed once per θ. Skinned output: the
+    /// Gauss-Newton matrix through the skinning's moments ([`skin_moments`]), never the dense
+    /// 3V × n ∂R/∂c.
+    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
+        let curvature = match (&self.output, &self.skin) {
+            (JointOutput::Dofs, _) => FixedCurvature::Dofs(self.jtj(theta)),
+            (JointOutput::Vertices, Some(skin)) => {
+                FixedCurvature::Skinned(skin_moments(skin, self.n_joints()))
+            }
+            (JointOutput::Vertices, None) => return None,
+        };
+        Some(Box::new(FixedJoint {
+            rig: self,
+            theta,
+            curvature,
+        }))
+    }
+    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
+        ParamSubset::from_blocks(
+            (0..self.psd_ctrl.len())
+                .filter(|&i| self.psd_value(i, c) != 0.0)
+                .map(|i| self.column_range(i))
+                .collect(),
+        )
+    }
+}
+
+impl super::ResidualCurvature for JointRig {
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
-        let n = self.names.len();
+        let n = self.inputs.names.len();
         let q = self.dofs(c, theta);
         let gq = self.grad_q(&q, r);
         let gp = self.jt(&gq, theta);
@@ -1198,26 +1180,57 @@ impl Rig for JointRig {
         }
         h
     }
-    fn control_param_blocks(&self, j: usize) -> ParamSubset {
-        ParamSubset::from_blocks(
-            self.control_cols[j]
-                .iter()
-                .map(|&i| self.column_range(i))
-                .collect(),
-        )
-    }
-    fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
-        ParamSubset::from_blocks(
-            (0..self.psd_ctrl.len())
-                .filter(|&i| self.psd_value(i, c) != 0.0)
-                .map(|i| self.column_range(i))
-                .collect(),
-        )
-    }
-    fn topology(&self) -> Option<&Topology> {
-        match self.output {
-            JointOutput::Vertices => self.topology.as_ref(),
-            JointOutput::Dofs => None,
+}
+
+impl super::Calibration for JointRig {
+    /// DOF output: q_rest = `rest` (J·p(0) = 0). Vertex output: the skin's rest mesh is
+    /// solved per vertex from Σ_k w_k A_k(q_rest) x̃ = rest (exact; the joints stay).
+    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
+        if rest.len() != self.n_outputs() {
+            return Err(Error::shape(
+                "joint rig rest output",
+                self.n_outputs(),
+                rest.len(),
+            ));
+        }
+        if let Some(k) = rest.iter().position(|x| !x.is_finite()) {
+            return Err(Error::invalid(format!(
+                "joint rig rest output: entry {k} is not finite"
+            )));
+        }
+        let q0 = self.dofs(&vec![0.0; self.inputs.names.len()], &self.inputs.theta);
+        match (self.output, self.skin.as_mut()) {
+            (JointOutput::Vertices, Some(skin)) => {
+                let aff: Vec<Aff> = (0..self.joint_rest.len())
+                    .map(|k| affine_deriv(&q0[9 * k..9 * k + 9], &self.joint_rest[k], &[]))
+                    .collect();
+                for (v, target) in rest.chunks_exact(3).enumerate() {
+                    let mut m = [[0.0; 3]; 3];
+                    let mut b = [target[0], target[1], target[2]];
+                    for &(k, w) in &skin.influences[v] {
+                        let a = &aff[k as usize];
+                        for r in 0..3 {
+                            for c in 0..3 {
+                                m[r][c] += w * a[4 * r + c];
+                            }
+                            b[r] -= w * a[4 * r + 3];
+                        }
+                    }
+                    let x = crate::linalg::solve3(&m, b).ok_or_else(|| {
+                        Error::invalid(format!(
+                            "joint rig: vertex {v}'s skinning transform at rest is singular (weights {:?}); cannot set its rest position",
+                            skin.influences[v]
+                        ))
+                    })?;
+                    skin.rest[3 * v..3 * v + 3].copy_from_slice(&x);
+                }
+                Ok(())
+            }
+            _ => {
+                // q(0) = q_rest + J·p(0) and p(0) = 0 (raw controls 0, products 0).
+                self.q_rest = rest.to_vec();
+                Ok(())
+            }
         }
     }
 }

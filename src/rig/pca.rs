@@ -14,7 +14,7 @@
 //! it is nonlinear in φ_jaw, whose Rodrigues derivatives (first and second) are analytic with
 //! series expansions near zero angle ([`rodrigues`]).
 
-use super::{ParamSubset, Rig, Topology};
+use super::{Capabilities, Curvature, Inputs, Outputs, ParamSubset, Rig, RigExt, Topology};
 use crate::error::{Error, Result};
 use faer::Mat;
 use rayon::prelude::*;
@@ -193,8 +193,7 @@ pub struct PcaArrays {
 /// The semantic FLAME rig. See the module docs.
 #[derive(Clone, Debug)]
 pub struct PcaRig {
-    names: Vec<String>,
-    bounds: Vec<(f64, f64)>,
+    inputs: Inputs,
     base: Vec<f64>,
     expr: Vec<f64>,
     map: Vec<f64>,
@@ -203,7 +202,6 @@ pub struct PcaRig {
     jaw: [f64; 3],
     wj: Vec<f64>,
     kind: PcaParams,
-    theta: Vec<f64>,
     topology: Option<Topology>,
 }
 
@@ -309,8 +307,7 @@ impl PcaRig {
             a.offset
         };
         let mut rig = PcaRig {
-            bounds: vec![(0.0, 1.0); n],
-            names: a.names,
+            inputs: Inputs::new(a.names, vec![(0.0, 1.0); n], Vec::new()),
             base,
             expr: a.expr_basis,
             map: a.map,
@@ -319,10 +316,9 @@ impl PcaRig {
             jaw: a.jaw_joint,
             wj: a.jaw_weights,
             kind,
-            theta: Vec::new(),
             topology: a.topology,
         };
-        rig.theta = match kind {
+        rig.inputs.theta = match kind {
             PcaParams::Expr => rig.expr.clone(),
             PcaParams::Map => rig.map.clone(),
             PcaParams::Both => [rig.expr.as_slice(), rig.map.as_slice()].concat(),
@@ -435,10 +431,14 @@ impl PcaRig {
 
     /// Sets the control bounds.
     pub fn set_bounds(&mut self, bounds: Vec<(f64, f64)>) -> Result<()> {
-        if bounds.len() != self.names.len() {
-            return Err(Error::shape("bounds", self.names.len(), bounds.len()));
+        if bounds.len() != self.inputs.names.len() {
+            return Err(Error::shape(
+                "bounds",
+                self.inputs.names.len(),
+                bounds.len(),
+            ));
         }
-        self.bounds = bounds;
+        self.inputs.bounds = bounds;
         Ok(())
     }
     /// Which arrays θ holds.
@@ -655,7 +655,7 @@ impl PcaRig {
         let nv3 = self.base.len();
         let k3 = self.k + 3;
         let off = self.map_offset();
-        let full = std::slice::from_ref(&(0..self.theta.len())).to_vec();
+        let full = std::slice::from_ref(&(0..self.inputs.theta.len())).to_vec();
         let blocks = subset.map_or(full.as_slice(), |s| s.blocks());
         let mut out = Vec::with_capacity(blocks.iter().map(|b| b.len()).sum());
         for b in blocks {
@@ -681,7 +681,7 @@ impl PcaRig {
     }
 }
 
-/// A [`PcaRig`] at one θ ([`Rig::fix_theta`]). With U = S_expr·B_expr (3V×n) and
+/// A [`PcaRig`] at one θ ([`FastProducts::fix_theta`](super::FastProducts::fix_theta)). With U = S_expr·B_expr (3V×n) and
 /// u0 = base + S_expr·g_expr formed once, u(s) = u0 + U s costs the active controls only, and
 /// ∂v/∂s = Q U + Jaw·B_jaw (Q = per-vertex (1 − w)I + wR, Jaw = the 3 jaw columns). The
 /// Gauss-Newton matrix never forms ∂v/∂s: with QᵢᵀQᵢ = I − ωᵢ(1 − cos t)(I − aaᵀ),
@@ -743,7 +743,7 @@ fn zone_mv(g3: &Mat<f64>, s: &[f64], scale: f64) -> Vec<Vec<f64>> {
 impl<'a> FixedPca<'a> {
     fn new(rig: &'a PcaRig, theta: &'a [f64]) -> Self {
         let nv3 = rig.base.len();
-        let (k, k3, n) = (rig.k, rig.k + 3, rig.names.len());
+        let (k, k3, n) = (rig.k, rig.k + 3, rig.inputs.names.len());
         let sb = rig.expr_basis(theta);
         let b = rig.map(theta);
         let s_mat = faer::MatRef::from_column_major_slice(sb, nv3, k);
@@ -814,7 +814,11 @@ impl<'a> FixedPca<'a> {
         let rig = self.rig;
         let (k, k3) = (rig.k, rig.k + 3);
         let b = rig.map(self.theta);
-        std::array::from_fn(|a| (0..rig.names.len()).map(|j| b[j * k3 + k + a]).collect())
+        std::array::from_fn(|a| {
+            (0..rig.inputs.names.len())
+                .map(|j| b[j * k3 + k + a])
+                .collect()
+        })
     }
 }
 
@@ -1275,7 +1279,7 @@ impl FixedPca<'_> {
     /// (∂v/∂s)ᵀ res (when given) and the Gauss-Newton matrix (when `gn`), sharing one product
     /// Uᵀ[Qᵀres, QᵀJaw] (n×4, one matrix product).
     fn products(&self, st: &FixedState, res: Option<&[f64]>, gn: bool) -> (Vec<f64>, Mat<f64>) {
-        let n = self.rig.names.len();
+        let n = self.rig.inputs.names.len();
         let (w, u, r, d1, _) = st;
         let jaw: Vec<Vec<f64>> = (0..3).map(|a| self.rig.jaw_apply(u, &d1[a])).collect();
         let bj = self.b_jaw();
@@ -1347,123 +1351,47 @@ impl FixedPca<'_> {
 pub const FLAME_JAW: usize = 2;
 
 impl Rig for PcaRig {
-    fn control_names(&self) -> &[String] {
-        &self.names
+    fn inputs(&self) -> &Inputs {
+        &self.inputs
     }
-    fn bounds(&self) -> &[(f64, f64)] {
-        &self.bounds
+    fn inputs_mut(&mut self) -> &mut Inputs {
+        &mut self.inputs
     }
-    fn n_outputs(&self) -> usize {
-        self.base.len()
-    }
-    fn n_params(&self) -> usize {
-        self.theta.len()
-    }
-    fn params(&self) -> &[f64] {
-        &self.theta
-    }
-    fn set_params(&mut self, theta: &[f64]) {
-        self.theta.copy_from_slice(theta);
+    fn outputs(&self) -> Outputs<'_> {
+        Outputs::vertices(self.base.len(), self.topology.as_ref())
     }
     fn framework(&self) -> super::Framework {
         super::Framework::Pca
     }
-    fn as_any(&self) -> Option<&dyn std::any::Any> {
-        Some(self)
-    }
-    /// Replaces the identity base so that R(0; θ) = `rest`: per vertex, u solves
-    /// ((1 − w) I + w R(g_jaw)) u = rest + w (R − I) j, then base = u − S_expr g_expr
-    /// (exact; the jaw joint stays where it was regressed).
-    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
-        if rest.len() != self.base.len() {
-            return Err(Error::shape(
-                "PCA rig rest output",
-                self.base.len(),
-                rest.len(),
-            ));
-        }
-        if let Some(k) = rest.iter().position(|x| !x.is_finite()) {
-            return Err(Error::invalid(format!(
-                "PCA rig rest output: entry {k} is not finite"
-            )));
-        }
-        let theta = self.theta.clone();
-        let st = self.state(&vec![0.0; self.names.len()], &theta);
-        let mut u = vec![0.0; rest.len()];
-        for (i, (ui, vi)) in u.chunks_exact_mut(3).zip(rest.chunks_exact(3)).enumerate() {
-            let w = self.wj[i];
-            let mut q = [[0.0; 3]; 3];
-            let mut b = [0.0; 3];
-            for r in 0..3 {
-                for c in 0..3 {
-                    let id = if r == c { 1.0 } else { 0.0 };
-                    q[r][c] = (1.0 - w) * id + w * st.r[r][c];
-                    b[r] += w * (st.r[r][c] - id) * self.jaw[c];
-                }
-                b[r] += vi[r];
-            }
-            let x = crate::linalg::solve3(&q, b).ok_or_else(|| {
-                Error::invalid(format!(
-                    "PCA rig: vertex {i}'s jaw transform at rest is singular; cannot set its rest position"
-                ))
-            })?;
-            ui.copy_from_slice(&x);
-        }
-        let nv3 = self.base.len();
-        let sb = self.expr_basis(&theta).to_vec();
-        for k in 0..self.k {
-            if st.phi[k] != 0.0 {
-                crate::linalg::axpy(-st.phi[k], &sb[k * nv3..(k + 1) * nv3], &mut u);
-            }
-        }
-        self.base = u;
-        Ok(())
-    }
-    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
-        Some(Box::new(FixedPca::new(self, theta)))
-    }
-    fn is_affine_in_c(&self) -> bool {
-        // Affine only when θ cannot move the jaw and the map never drives it.
+    /// Affine only when θ cannot move the jaw and the map never drives it; else exact.
+    fn curvature(&self) -> Curvature<'_> {
         let k3 = self.k + 3;
-        self.kind == PcaParams::Expr
+        let affine = self.kind == PcaParams::Expr
             && self.offset[self.k..].iter().all(|&g| g == 0.0)
-            && (0..self.names.len()).all(|j| {
+            && (0..self.inputs.names.len()).all(|j| {
                 self.map[j * k3 + self.k..(j + 1) * k3]
                     .iter()
                     .all(|&b| b == 0.0)
-            })
+            });
+        if affine {
+            Curvature::Affine
+        } else {
+            Curvature::Exact(self)
+        }
+    }
+    fn capabilities(&self) -> Capabilities<'_> {
+        Capabilities {
+            fast: Some(self),
+            calibration: Some(self),
+            any: Some(self),
+        }
+    }
+    fn calibration_mut(&mut self) -> Option<&mut dyn super::Calibration> {
+        Some(self)
     }
     fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
         let st = self.state(c, theta);
         self.skin_into(&st.u, &st.r, out);
-    }
-    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
-        let st = self.state(c, theta);
-        let b = self.map(theta);
-        let sb = self.expr_basis(theta);
-        let nv3 = self.base.len();
-        let k3 = self.k + 3;
-        let n = self.names.len();
-        let jaw_cols: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_apply(&st.u, &st.d1[a])).collect();
-        let mut buf = vec![0.0; nv3 * n];
-        buf.par_chunks_mut(nv3.max(1))
-            .enumerate()
-            .for_each(|(j, col)| {
-                let bj = &b[j * k3..(j + 1) * k3];
-                let mut t = vec![0.0; nv3];
-                for k in 0..self.k {
-                    if bj[k] != 0.0 {
-                        crate::linalg::axpy(bj[k], &sb[k * nv3..(k + 1) * nv3], &mut t);
-                    }
-                }
-                col.copy_from_slice(&self.q_apply(&st.r, &t, false));
-                for a in 0..3 {
-                    if bj[self.k + a] != 0.0 {
-                        crate::linalg::axpy(bj[self.k + a], &jaw_cols[a], col);
-                    }
-                }
-            });
-        Mat::from_fn(nv3, n, |i, j| buf[j * nv3 + i])
     }
     fn jvp_c(&self, c: &[f64], theta: &[f64], y: &[f64]) -> Vec<f64> {
         // (∂v/∂φ)(B y): the expression part through Q, the jaw part through its 3 columns.
@@ -1496,7 +1424,7 @@ impl Rig for PcaRig {
         let (_, g) = self.grad_phi(&st, theta, r);
         let b = self.map(theta);
         let k3 = self.k + 3;
-        (0..self.names.len())
+        (0..self.inputs.names.len())
             .map(|j| crate::linalg::dot(&b[j * k3..(j + 1) * k3], &g))
             .collect()
     }
@@ -1558,6 +1486,56 @@ impl Rig for PcaRig {
         let zero = vec![0.0; r.len()];
         self.vjp_theta_pair(c, theta, &zero, y, r, subset)
     }
+    fn control_param_blocks(&self, j: usize) -> ParamSubset {
+        let b = self.map(&self.inputs.theta);
+        let k3 = self.k + 3;
+        let mut blocks = Vec::new();
+        if self.has_expr() {
+            for k in 0..self.k {
+                if b[j * k3 + k] != 0.0 {
+                    blocks.push(self.expr_block(k));
+                }
+            }
+        }
+        if self.has_map() {
+            blocks.push(self.map_block(j));
+        }
+        ParamSubset::from_blocks(blocks)
+    }
+}
+
+impl super::FastProducts for PcaRig {
+    fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
+        let st = self.state(c, theta);
+        let b = self.map(theta);
+        let sb = self.expr_basis(theta);
+        let nv3 = self.base.len();
+        let k3 = self.k + 3;
+        let n = self.inputs.names.len();
+        let jaw_cols: Vec<Vec<f64>> = (0..3).map(|a| self.jaw_apply(&st.u, &st.d1[a])).collect();
+        let mut buf = vec![0.0; nv3 * n];
+        buf.par_chunks_mut(nv3.max(1))
+            .enumerate()
+            .for_each(|(j, col)| {
+                let bj = &b[j * k3..(j + 1) * k3];
+                let mut t = vec![0.0; nv3];
+                for k in 0..self.k {
+                    if bj[k] != 0.0 {
+                        crate::linalg::axpy(bj[k], &sb[k * nv3..(k + 1) * nv3], &mut t);
+                    }
+                }
+                col.copy_from_slice(&self.q_apply(&st.r, &t, false));
+                for a in 0..3 {
+                    if bj[self.k + a] != 0.0 {
+                        crate::linalg::axpy(bj[self.k + a], &jaw_cols[a], col);
+                    }
+                }
+            });
+        Mat::from_fn(nv3, n, |i, j| buf[j * nv3 + i])
+    }
+    fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
+        Some(Box::new(FixedPca::new(self, theta)))
+    }
     fn vjp_theta_pair(
         &self,
         c: &[f64],
@@ -1600,44 +1578,12 @@ impl Rig for PcaRig {
             |k, j| gl[k] * c[j] + (gr[k] * y[j] + heta[k] * c[j]),
         )
     }
-    fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
-        let st = self.state(c, theta);
-        let (h, _) = self.hess_phi(&st, theta, r);
-        let k3 = self.k + 3;
-        let n = self.names.len();
-        let b = self.map(theta);
-        // H B (k3 × n), then Bᵀ (H B).
-        let mut hb = vec![0.0; k3 * n];
-        for j in 0..n {
-            let bj = &b[j * k3..(j + 1) * k3];
-            for p in 0..k3 {
-                hb[j * k3 + p] = (0..k3).map(|q| h[p * k3 + q] * bj[q]).sum();
-            }
-        }
-        Mat::from_fn(n, n, |i, j| {
-            crate::linalg::dot(&b[i * k3..(i + 1) * k3], &hb[j * k3..(j + 1) * k3])
-        })
-    }
-    fn control_param_blocks(&self, j: usize) -> ParamSubset {
-        let b = self.map(&self.theta);
-        let k3 = self.k + 3;
-        let mut blocks = Vec::new();
-        if self.has_expr() {
-            for k in 0..self.k {
-                if b[j * k3 + k] != 0.0 {
-                    blocks.push(self.expr_block(k));
-                }
-            }
-        }
-        if self.has_map() {
-            blocks.push(self.map_block(j));
-        }
-        ParamSubset::from_blocks(blocks)
-    }
     fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
-        let b = self.map(&self.theta);
+        let b = self.map(&self.inputs.theta);
         let k3 = self.k + 3;
-        let active: Vec<usize> = (0..self.names.len()).filter(|&j| c[j] != 0.0).collect();
+        let active: Vec<usize> = (0..self.inputs.names.len())
+            .filter(|&j| c[j] != 0.0)
+            .collect();
         let mut blocks = Vec::new();
         if self.has_expr() {
             for k in 0..self.k {
@@ -1651,8 +1597,77 @@ impl Rig for PcaRig {
         }
         ParamSubset::from_blocks(blocks)
     }
-    fn topology(&self) -> Option<&Topology> {
-        self.topology.as_ref()
+}
+
+impl super::ResidualCurvature for PcaRig {
+    fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
+        let st = self.state(c, theta);
+        let (h, _) = self.hess_phi(&st, theta, r);
+        let k3 = self.k + 3;
+        let n = self.inputs.names.len();
+        let b = self.map(theta);
+        // H B (k3 × n), then Bᵀ (H B).
+        let mut hb = vec![0.0; k3 * n];
+        for j in 0..n {
+            let bj = &b[j * k3..(j + 1) * k3];
+            for p in 0..k3 {
+                hb[j * k3 + p] = (0..k3).map(|q| h[p * k3 + q] * bj[q]).sum();
+            }
+        }
+        Mat::from_fn(n, n, |i, j| {
+            crate::linalg::dot(&b[i * k3..(i + 1) * k3], &hb[j * k3..(j + 1) * k3])
+        })
+    }
+}
+
+impl super::Calibration for PcaRig {
+    /// Replaces the identity base so that R(0; θ) = `rest`: per vertex, u solves
+    /// ((1 − w) I + w R(g_jaw)) u = rest + w (R − I) j, then base = u − S_expr g_expr
+    /// (exact; the jaw joint stays where it was regressed).
+    fn set_rest(&mut self, rest: &[f64]) -> Result<()> {
+        if rest.len() != self.base.len() {
+            return Err(Error::shape(
+                "PCA rig rest output",
+                self.base.len(),
+                rest.len(),
+            ));
+        }
+        if let Some(k) = rest.iter().position(|x| !x.is_finite()) {
+            return Err(Error::invalid(format!(
+                "PCA rig rest output: entry {k} is not finite"
+            )));
+        }
+        let theta = self.inputs.theta.clone();
+        let st = self.state(&vec![0.0; self.inputs.names.len()], &theta);
+        let mut u = vec![0.0; rest.len()];
+        for (i, (ui, vi)) in u.chunks_exact_mut(3).zip(rest.chunks_exact(3)).enumerate() {
+            let w = self.wj[i];
+            let mut q = [[0.0; 3]; 3];
+            let mut b = [0.0; 3];
+            for r in 0..3 {
+                for c in 0..3 {
+                    let id = if r == c { 1.0 } else { 0.0 };
+                    q[r][c] = (1.0 - w) * id + w * st.r[r][c];
+                    b[r] += w * (st.r[r][c] - id) * self.jaw[c];
+                }
+                b[r] += vi[r];
+            }
+            let x = crate::linalg::solve3(&q, b).ok_or_else(|| {
+                Error::invalid(format!(
+                    "PCA rig: vertex {i}'s jaw transform at rest is singular; cannot set its rest position"
+                ))
+            })?;
+            ui.copy_from_slice(&x);
+        }
+        let nv3 = self.base.len();
+        let sb = self.expr_basis(&theta).to_vec();
+        for k in 0..self.k {
+            if st.phi[k] != 0.0 {
+                crate::linalg::axpy(-st.phi[k], &sb[k * nv3..(k + 1) * nv3], &mut u);
+            }
+        }
+        self.base = u;
+        Ok(())
     }
 }
 

@@ -26,7 +26,7 @@ pub use spec::tracker_from_spec;
 use crate::error::Result;
 use crate::linalg;
 use crate::optim::qp::VarState;
-use crate::rig::{FixedRig, ParamSubset, Rig};
+use crate::rig::{FixedRig, ParamSubset, Rig, RigExt};
 use faer::Mat;
 use rayon::prelude::*;
 
@@ -215,7 +215,7 @@ pub trait PreparedTracker: Send + Sync {
     }
     /// The pieces of the exact adjoint for `w` ([`Adjoint`]), when the tracker's derivative is a
     /// stationarity adjoint (default None): a caller summing many adjoints forms their
-    /// θ-products in one pass ([`Rig::vjp_theta_pair_sum`]). Then
+    /// θ-products in one pass ([`RigExt::vjp_theta_pair_sum`]). Then
     /// [`tracker_vjp`](Self::tracker_vjp) equals −vjp_theta_pair(c, θ, Jy, y, r).
     fn tracker_adjoint(
         &self,
