@@ -49,15 +49,14 @@ pub struct PriorOptions {
     pub magnitude_weight: f64,
     /// ε: the magnitude floor (default 0.05).
     pub magnitude_floor: f64,
-    /// Also smooth the captured neutral before it replaces the rig's rest (default false).
-    /// Off by default because it costs control accuracy: SURE picks the λ that brings the
-    /// neutral closest to the noise-free one, but the smooth bias that λ leaves is read by
-    /// the tracker as expression, while the white capture noise it removes mostly is not (the
-    /// shapes are smooth). Measured by `facecal experiment --noise 0.02` (seeds 1-5):
-    /// calibrated/fitted control MAE 1.085 with it, 1.018 without on the joint rig, 0.858 vs
-    /// 0.846 on the demo rig, 0.523 vs 0.522 on PCA, 0.586 vs 0.599 on ICT (where it helps). The neutral's noise still counts
-    /// where it matters: it is part of every shape's residual, which the shapes' prior
-    /// smooths. Turn it on for a clean neutral mesh (export, retargeting onto the performer).
+    /// Also smooth the (pooled) neutral before it replaces the rig's rest (default false).
+    /// Off by default: SURE picks the λ that brings the neutral closest to the noise-free one,
+    /// but the smooth bias that λ leaves is read by the tracker as expression, while the white
+    /// noise it removes mostly is not (the shapes are smooth). Measured by `facecal experiment
+    /// --noise 0.02 --no-finetune --smooth-neutral` (seeds 1-5), calibrated/fitted control MAE
+    /// with it vs without: demo 0.869 vs 0.871, ICT 0.584 vs 0.583, joint 0.899 vs 0.891, PCA
+    /// 0.485 vs 0.496. Turn it on for a clean neutral mesh (export, retargeting onto the
+    /// performer).
     pub neutral: bool,
 }
 
