@@ -88,11 +88,13 @@ fn benches(c: &mut Criterion) {
         ),
         |b| {
             b.iter_custom(|iters| {
-                common::finetune_steps(&rig, &theta, &tracker, &set, &caps, &opts, iters)
+                let d = common::finetune_steps(&rig, &theta, &tracker, &set, &caps, &opts, iters);
+                // Outside the timed steps; the peak only grows, so the last line counts.
+                report_memory("stage-1 step");
+                d
             })
         },
     );
-    report_memory("stage-1 step");
     g.finish();
 }
 
