@@ -483,11 +483,7 @@ impl Rig for BlendshapeRig {
         }
     }
     fn capabilities(&self) -> Capabilities<'_> {
-        Capabilities {
-            fast: Some(self),
-            calibration: Some(self),
-            any: Some(self),
-        }
+        Capabilities::all(self)
     }
     fn calibration_mut(&mut self) -> Option<&mut dyn super::Calibration> {
         Some(self)

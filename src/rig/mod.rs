@@ -621,6 +621,17 @@ pub struct Capabilities<'a> {
     pub any: Option<&'a dyn std::any::Any>,
 }
 
+impl<'a> Capabilities<'a> {
+    /// Every capability, all offered by `rig` itself (the blendshape, joint and PCA rigs).
+    pub fn all<R: FastProducts + Calibration + 'static>(rig: &'a R) -> Self {
+        Capabilities {
+            fast: Some(rig),
+            calibration: Some(rig),
+            any: Some(rig),
+        }
+    }
+}
+
 /// Products a rig can form faster than their defaults (each default is what [`RigExt`] uses
 /// for a rig without this capability). Reached through [`RigExt`], which calls these when the
 /// rig offers them ([`Capabilities::fast`]); every one is checked by [`check::check_rig`].

@@ -1380,11 +1380,7 @@ impl Rig for PcaRig {
         }
     }
     fn capabilities(&self) -> Capabilities<'_> {
-        Capabilities {
-            fast: Some(self),
-            calibration: Some(self),
-            any: Some(self),
-        }
+        Capabilities::all(self)
     }
     fn calibration_mut(&mut self) -> Option<&mut dyn super::Calibration> {
         Some(self)
