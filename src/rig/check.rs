@@ -59,6 +59,10 @@ fn rel_err_scalar(a: f64, b: f64) -> f64 {
     (a - b).abs() / a.abs().max(b.abs()).max(1e-300)
 }
 
+fn randv(rng: &mut ChaCha8Rng, k: usize) -> Vec<f64> {
+    (0..k).map(|_| rng.gen_range(-1.0..1.0)).collect()
+}
+
 /// Checks every derivative of `rig` at controls `c` and parameters `theta` against central
 /// finite differences with step `h` (relative to the scale of the perturbed variable),
 /// in `n_dirs` random directions drawn from `seed`.
@@ -71,99 +75,150 @@ pub fn check_rig(
     seed: u64,
 ) -> CheckReport {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let (n, m, p) = (rig.n_controls(), rig.n_outputs(), rig.n_params());
+    let (n, m) = (rig.n_controls(), rig.n_outputs());
+    let ck = Checker { rig, c, theta };
     let mut rep = CheckReport::default();
-    let randv = |rng: &mut ChaCha8Rng, k: usize| -> Vec<f64> {
-        (0..k).map(|_| rng.gen_range(-1.0..1.0)).collect()
-    };
 
-    // ∂R/∂c column by column.
     let jac = rig.jacobian_c(c, theta);
-    let mut fd = vec![0.0; m * n];
-    let mut an = vec![0.0; m * n];
-    for j in 0..n {
-        let mut cp = c.to_vec();
-        let mut cm = c.to_vec();
-        cp[j] += h;
-        cm[j] -= h;
-        let rp = rig.eval(&cp, theta);
-        let rm = rig.eval(&cm, theta);
-        for i in 0..m {
-            fd[j * m + i] = (rp[i] - rm[i]) / (2.0 * h);
-            an[j * m + i] = jac[(i, j)];
-        }
-    }
-    rep.jacobian_c = rel_err(&an, &fd);
-
+    rep.jacobian_c = ck.jacobian_c_fd(&jac, h);
     let r = randv(&mut rng, m);
-    let full_vjp_c = rig.vjp_c(c, theta, &r);
-    rep.vjp_c = rel_err(&full_vjp_c, &linalg::matvec_t(&jac, &r));
-    // (∂R/∂c)δc against the dense Jacobian, for a δc with zeros (every third control).
+    // (∂R/∂c)δc is checked for a δc with zeros (every third control).
     let dc: Vec<f64> = randv(&mut rng, n)
         .into_iter()
         .enumerate()
         .map(|(j, v)| if j % 3 == 1 { 0.0 } else { v })
         .collect();
-    rep.jacobian_c = rep.jacobian_c.max(rel_err(
-        &rig.jvp_c(c, theta, &dc),
-        &linalg::matvec(&jac, &dc),
-    ));
-    // The columns of ∂R/∂c of every other control against the dense Jacobian.
-    let cols: Vec<usize> = (0..n).filter(|j| j % 2 == 1).collect();
-    let (jc, jr) = (&rig.jacobian_c_cols(c, theta, &cols), &jac);
-    let (got, want): (Vec<f64>, Vec<f64>) = cols
-        .iter()
-        .enumerate()
-        .flat_map(|(t, &j)| (0..m).map(move |i| (jc[(i, t)], jr[(i, j)])))
-        .unzip();
-    rep.jacobian_c = rep.jacobian_c.max(rel_err(&got, &want));
-    // The masked product against the full one (every other control).
-    let mask: Vec<bool> = (0..n).map(|j| j % 2 == 0).collect();
-    let masked_ref: Vec<f64> = full_vjp_c
-        .iter()
-        .zip(&mask)
-        .map(|(v, k)| if *k { *v } else { 0.0 })
-        .collect();
-    rep.vjp_c = rep
-        .vjp_c
-        .max(rel_err(&rig.vjp_c_masked(c, theta, &r, &mask), &masked_ref));
-    let g = rig.gram_c(c, theta);
-    let g_ref = linalg::gram(&jac);
-    rep.gram_c = rel_err(&linalg::to_row_major(&g), &linalg::to_row_major(&g_ref));
-    // The rig at fixed θ (what trackers' inner loops use) against the plain products.
-    if let Some(f) = rig.fix_theta(theta) {
-        rep.gram_c = rep.gram_c.max(rel_err(
-            &linalg::to_row_major(&f.gauss_newton(c)),
-            &linalg::to_row_major(&g_ref),
-        ));
-        rep.vjp_c = rep
-            .vjp_c
-            .max(rel_err(&f.vjp_c(c, &r), &linalg::matvec_t(&jac, &r)));
-        rep.jacobian_c = rep.jacobian_c.max(rel_err(&f.eval(c), &rig.eval(c, theta)));
-        rep.jacobian_c = rep
-            .jacobian_c
-            .max(rel_err(&f.jvp_c(c, &dc), &linalg::matvec(&jac, &dc)));
-        // The reduced data term of the target R(c) − r: ‖r‖², Jᵀr and JᵀJ (the value within
-        // its stated round-off).
-        let target = linalg::sub(&rig.eval(c, theta), &r);
-        if let Some(fm) = f.frame_model(&target) {
-            let (val, jr, gn) = fm.model(c);
-            let want = linalg::norm2(&r);
-            let err = ((val - want).abs() - fm.value_roundoff()).max(0.0) / want.max(1e-300);
-            let err2 = (fm.value(c) - val).abs() / want.max(1e-300);
-            rep.jacobian_c = rep.jacobian_c.max(err).max(err2);
-            rep.vjp_c = rep.vjp_c.max(rel_err(&jr, &linalg::matvec_t(&jac, &r)));
-            rep.gram_c = rep.gram_c.max(rel_err(
-                &linalg::to_row_major(&gn),
-                &linalg::to_row_major(&g_ref),
-            ));
-        }
-    }
+    let g_ref = ck.control_products(&jac, &r, &dc, &mut rep);
+    ck.fixed_theta(&jac, &g_ref, &r, &dc, &mut rep);
 
     let theta_scale = linalg::norm_inf(theta).max(1.0);
     let ht = h * theta_scale;
     for _ in 0..n_dirs {
-        let dth = randv(&mut rng, p);
+        ck.theta_direction(ht, &mut rng, &mut rep);
+    }
+
+    rep.residual_hessian_c = ck.residual_hessian_fd(h, &r);
+    ck.fixed_residual_hessian(&r, &mut rep);
+    rep
+}
+
+/// The rig and the point (c, θ) that [`check_rig`] checks its products at.
+struct Checker<'a> {
+    rig: &'a dyn Rig,
+    c: &'a [f64],
+    theta: &'a [f64],
+}
+
+impl Checker<'_> {
+    /// ∂R/∂c column by column against central differences in c.
+    fn jacobian_c_fd(&self, jac: &faer::Mat<f64>, h: f64) -> f64 {
+        let (rig, c, theta) = (self.rig, self.c, self.theta);
+        let (n, m) = (rig.n_controls(), rig.n_outputs());
+        let mut fd = vec![0.0; m * n];
+        let mut an = vec![0.0; m * n];
+        for j in 0..n {
+            let mut cp = c.to_vec();
+            let mut cm = c.to_vec();
+            cp[j] += h;
+            cm[j] -= h;
+            let rp = rig.eval(&cp, theta);
+            let rm = rig.eval(&cm, theta);
+            for i in 0..m {
+                fd[j * m + i] = (rp[i] - rm[i]) / (2.0 * h);
+                an[j * m + i] = jac[(i, j)];
+            }
+        }
+        rel_err(&an, &fd)
+    }
+
+    /// (∂R/∂c)ᵀr, (∂R/∂c)δc, the columns of ∂R/∂c, the masked product and the Gram matrix
+    /// against the dense Jacobian. Returns the reference Gram matrix.
+    fn control_products(
+        &self,
+        jac: &faer::Mat<f64>,
+        r: &[f64],
+        dc: &[f64],
+        rep: &mut CheckReport,
+    ) -> faer::Mat<f64> {
+        let (rig, c, theta) = (self.rig, self.c, self.theta);
+        let (n, m) = (rig.n_controls(), rig.n_outputs());
+        let full_vjp_c = rig.vjp_c(c, theta, r);
+        rep.vjp_c = rel_err(&full_vjp_c, &linalg::matvec_t(jac, r));
+        rep.jacobian_c = rep
+            .jacobian_c
+            .max(rel_err(&rig.jvp_c(c, theta, dc), &linalg::matvec(jac, dc)));
+        // The columns of ∂R/∂c of every other control against the dense Jacobian.
+        let cols: Vec<usize> = (0..n).filter(|j| j % 2 == 1).collect();
+        let (jc, jr) = (&rig.jacobian_c_cols(c, theta, &cols), jac);
+        let (got, want): (Vec<f64>, Vec<f64>) = cols
+            .iter()
+            .enumerate()
+            .flat_map(|(t, &j)| (0..m).map(move |i| (jc[(i, t)], jr[(i, j)])))
+            .unzip();
+        rep.jacobian_c = rep.jacobian_c.max(rel_err(&got, &want));
+        // The masked product against the full one (every other control).
+        let mask: Vec<bool> = (0..n).map(|j| j % 2 == 0).collect();
+        let masked_ref: Vec<f64> = full_vjp_c
+            .iter()
+            .zip(&mask)
+            .map(|(v, k)| if *k { *v } else { 0.0 })
+            .collect();
+        rep.vjp_c = rep
+            .vjp_c
+            .max(rel_err(&rig.vjp_c_masked(c, theta, r, &mask), &masked_ref));
+        let g = rig.gram_c(c, theta);
+        let g_ref = linalg::gram(jac);
+        rep.gram_c = rel_err(&linalg::to_row_major(&g), &linalg::to_row_major(&g_ref));
+        g_ref
+    }
+
+    /// The rig at fixed θ (what trackers' inner loops use) against the plain products.
+    fn fixed_theta(
+        &self,
+        jac: &faer::Mat<f64>,
+        g_ref: &faer::Mat<f64>,
+        r: &[f64],
+        dc: &[f64],
+        rep: &mut CheckReport,
+    ) {
+        let (rig, c, theta) = (self.rig, self.c, self.theta);
+        let Some(f) = rig.fix_theta(theta) else {
+            return;
+        };
+        rep.gram_c = rep.gram_c.max(rel_err(
+            &linalg::to_row_major(&f.gauss_newton(c)),
+            &linalg::to_row_major(g_ref),
+        ));
+        rep.vjp_c = rep
+            .vjp_c
+            .max(rel_err(&f.vjp_c(c, r), &linalg::matvec_t(jac, r)));
+        rep.jacobian_c = rep.jacobian_c.max(rel_err(&f.eval(c), &rig.eval(c, theta)));
+        rep.jacobian_c = rep
+            .jacobian_c
+            .max(rel_err(&f.jvp_c(c, dc), &linalg::matvec(jac, dc)));
+        // The reduced data term of the target R(c) − r: ‖r‖², Jᵀr and JᵀJ (the value within
+        // its stated round-off).
+        let target = linalg::sub(&rig.eval(c, theta), r);
+        if let Some(fm) = f.frame_model(&target) {
+            let (val, jr, gn) = fm.model(c);
+            let want = linalg::norm2(r);
+            let err = ((val - want).abs() - fm.value_roundoff()).max(0.0) / want.max(1e-300);
+            let err2 = (fm.value(c) - val).abs() / want.max(1e-300);
+            rep.jacobian_c = rep.jacobian_c.max(err).max(err2);
+            rep.vjp_c = rep.vjp_c.max(rel_err(&jr, &linalg::matvec_t(jac, r)));
+            rep.gram_c = rep.gram_c.max(rel_err(
+                &linalg::to_row_major(&gn),
+                &linalg::to_row_major(g_ref),
+            ));
+        };
+    }
+
+    /// The θ products in one random direction δθ (step `ht`): JVP, VJP, mixed, the fused
+    /// pair and the subset restrictions.
+    fn theta_direction(&self, ht: f64, rng: &mut ChaCha8Rng, rep: &mut CheckReport) {
+        let (rig, c, theta) = (self.rig, self.c, self.theta);
+        let (n, m, p) = (rig.n_controls(), rig.n_outputs(), rig.n_params());
+        let dth = randv(rng, p);
         let tp: Vec<f64> = theta.iter().zip(&dth).map(|(t, d)| t + ht * d).collect();
         let tm: Vec<f64> = theta.iter().zip(&dth).map(|(t, d)| t - ht * d).collect();
         let rp = rig.eval(c, &tp);
@@ -176,14 +231,14 @@ pub fn check_rig(
         rep.jvp_theta = rep
             .jvp_theta
             .max(rel_err(&rig.jvp_theta(c, theta, &dth), &fd_dir));
-        let lam = randv(&mut rng, m);
+        let lam = randv(rng, m);
         let vjp = rig.vjp_theta(c, theta, &lam, None);
         rep.vjp_theta = rep.vjp_theta.max(rel_err_scalar(
             linalg::dot(&vjp, &dth),
             linalg::dot(&lam, &fd_dir),
         ));
         // Mixed: d/dθ [rᵀ J(c;θ) y] = d/dθ [yᵀ vjp_c(c, θ, r)].
-        let y = randv(&mut rng, n);
+        let y = randv(rng, n);
         let fp = linalg::dot(&y, &rig.vjp_c(c, &tp, &lam));
         let fm = linalg::dot(&y, &rig.vjp_c(c, &tm, &lam));
         let mixed = rig.vjp_theta_mixed(c, theta, &y, &lam, None);
@@ -207,18 +262,32 @@ pub fn check_rig(
         rep.subset = rep.subset.max(rel_err(&packed, &cut.gather(&vjp)));
         let packed = rig.vjp_theta_mixed(c, theta, &y, &lam, Some(&cut));
         rep.subset = rep.subset.max(rel_err(&packed, &cut.gather(&mixed)));
-        // The sum of pair products (two terms at other controls, one on the cutting subset)
-        // into a third subset, against the terms one by one.
+        self.pair_sum(rng, &lam, &y, &sub, &cut, rep);
+    }
+
+    /// The sum of pair products (two terms at other controls, one on the cutting subset)
+    /// into a third subset, against the terms one by one.
+    fn pair_sum(
+        &self,
+        rng: &mut ChaCha8Rng,
+        lam: &[f64],
+        y: &[f64],
+        sub: &ParamSubset,
+        cut: &ParamSubset,
+        rep: &mut CheckReport,
+    ) {
+        let (rig, c, theta) = (self.rig, self.c, self.theta);
+        let (n, m, p) = (rig.n_controls(), rig.n_outputs(), rig.n_params());
         let c2: Vec<f64> = c.iter().map(|v| 0.5 * v).collect();
-        let (lam2, y2, r2) = (randv(&mut rng, m), randv(&mut rng, n), randv(&mut rng, m));
+        let (lam2, y2, r2) = (randv(rng, m), randv(rng, n), randv(rng, m));
         let full = ParamSubset::from_blocks(std::iter::once(0..p).collect());
         let terms = [
             super::PairTerm {
                 c,
-                lambda: &lam,
-                y: &y,
-                r: &lam,
-                subset: &sub,
+                lambda: lam,
+                y,
+                r: lam,
+                subset: sub,
                 alpha: 0.7,
             },
             super::PairTerm {
@@ -226,7 +295,7 @@ pub fn check_rig(
                 lambda: &lam2,
                 y: &y2,
                 r: &r2,
-                subset: &cut,
+                subset: cut,
                 alpha: -1.3,
             },
         ];
@@ -245,37 +314,44 @@ pub fn check_rig(
         }
     }
 
-    // Residual Hessian: d/dc [J(c)ᵀ r] with r fixed.
-    let hess = rig.residual_hessian_c(c, theta, &r);
-    let mut fd_h = vec![0.0; n * n];
-    let mut an_h = vec![0.0; n * n];
-    for j in 0..n {
-        let mut cp = c.to_vec();
-        let mut cm = c.to_vec();
-        cp[j] += h;
-        cm[j] -= h;
-        let gp = rig.vjp_c(&cp, theta, &r);
-        let gm = rig.vjp_c(&cm, theta, &r);
-        for i in 0..n {
-            fd_h[j * n + i] = (gp[i] - gm[i]) / (2.0 * h);
-            an_h[j * n + i] = hess[(i, j)];
+    /// Residual Hessian: d/dc [J(c)ᵀ r] with r fixed, against central differences in c.
+    fn residual_hessian_fd(&self, h: f64, r: &[f64]) -> f64 {
+        let (rig, c, theta) = (self.rig, self.c, self.theta);
+        let n = rig.n_controls();
+        let hess = rig.residual_hessian_c(c, theta, r);
+        let mut fd_h = vec![0.0; n * n];
+        let mut an_h = vec![0.0; n * n];
+        for j in 0..n {
+            let mut cp = c.to_vec();
+            let mut cm = c.to_vec();
+            cp[j] += h;
+            cm[j] -= h;
+            let gp = rig.vjp_c(&cp, theta, r);
+            let gm = rig.vjp_c(&cm, theta, r);
+            for i in 0..n {
+                fd_h[j * n + i] = (gp[i] - gm[i]) / (2.0 * h);
+                an_h[j * n + i] = hess[(i, j)];
+            }
+        }
+        if linalg::norm_inf(&fd_h) < 1e-12 && linalg::norm_inf(&an_h) < 1e-12 {
+            0.0
+        } else {
+            rel_err(&an_h, &fd_h)
         }
     }
-    rep.residual_hessian_c = if linalg::norm_inf(&fd_h) < 1e-12 && linalg::norm_inf(&an_h) < 1e-12 {
-        0.0
-    } else {
-        rel_err(&an_h, &fd_h)
-    };
-    // The fixed form's residual Hessian, when it has its own, against the rig's.
-    if let Some(h) = rig
-        .fix_theta(theta)
-        .and_then(|f| f.residual_hessian_c(c, &r))
-    {
-        let h_ref = rig.residual_hessian_c(c, theta, &r);
-        rep.residual_hessian_c = rep.residual_hessian_c.max(rel_err(
-            &linalg::to_row_major(&h),
-            &linalg::to_row_major(&h_ref),
-        ));
+
+    /// The fixed form's residual Hessian, when it has its own, against the rig's.
+    fn fixed_residual_hessian(&self, r: &[f64], rep: &mut CheckReport) {
+        let (rig, c, theta) = (self.rig, self.c, self.theta);
+        if let Some(h) = rig
+            .fix_theta(theta)
+            .and_then(|f| f.residual_hessian_c(c, r))
+        {
+            let h_ref = rig.residual_hessian_c(c, theta, r);
+            rep.residual_hessian_c = rep.residual_hessian_c.max(rel_err(
+                &linalg::to_row_major(&h),
+                &linalg::to_row_major(&h_ref),
+            ));
+        }
     }
-    rep
 }

@@ -191,8 +191,28 @@ pub fn demo_mesh() -> (Vec<[f64; 3]>, Topology) {
 pub fn demo_rig() -> BlendshapeRig {
     let (pts, topo) = demo_mesh();
     let mut shapes: Vec<Shape> = Vec::with_capacity(CONTROLS.len());
+    push_paired_shapes(&pts, &mut shapes);
+    push_mouth_shapes(&pts, &mut shapes);
+    push_jaw_shapes(&pts, &mut shapes);
+    debug_assert_eq!(
+        shapes.iter().map(|s| s.name.as_str()).collect::<Vec<_>>(),
+        CONTROLS
+    );
+    let neutral: Vec<f64> = pts.iter().flatten().copied().collect();
+    // The shapes are built here with distinct names and matching sizes, so this cannot fail.
+    let mut rig = match BlendshapeRig::new(neutral, shapes) {
+        Ok(r) => r,
+        Err(e) => unreachable!("demo rig construction: {e}"),
+    };
+    rig.set_topology(Some(topo));
+    rig
+}
+
+/// The left/right pairs (brows, eyes, cheeks, nose, mouth corners and lips): `<name>_L` from
+/// its terms, `<name>_R` its mirror.
+fn push_paired_shapes(pts: &[[f64; 3]], shapes: &mut Vec<Shape>) {
     let mut pair = |name: &str, terms: &[Term]| {
-        let d = terms_delta(&pts, terms);
+        let d = terms_delta(pts, terms);
         let r = mirror(&d);
         shapes.push(Shape::from_dense(format!("{name}_L"), &d, Some(0.0)));
         shapes.push(Shape::from_dense(format!("{name}_R"), &r, Some(0.0)));
@@ -276,37 +296,46 @@ pub fn demo_rig() -> BlendshapeRig {
         "mouthDimple",
         &[((2.6, -4.1), (0.8, 0.8), [0.1, 0.0, -0.25])],
     );
+}
+
+/// The centred mouth shapes (pucker, funnel, rolls, close).
+fn push_mouth_shapes(pts: &[[f64; 3]], shapes: &mut Vec<Shape>) {
     let mut single = |name: &str, d: Vec<f64>| shapes.push(Shape::from_dense(name, &d, Some(0.0)));
     single(
         "mouthPucker",
-        field_delta(&pts, |p| {
+        field_delta(pts, |p| {
             let w = blob(p[0], p[1], (0.0, -4.25), (2.6, 1.0));
             [-0.35 * p[0] * w, 0.0, 0.5 * w]
         }),
     );
     single(
         "mouthFunnel",
-        field_delta(&pts, |p| {
+        field_delta(pts, |p| {
             let w = blob(p[0], p[1], (0.0, -4.25), (2.2, 1.1));
             [-0.15 * p[0] * w, 0.4 * (p[1] + 4.25) * w, 0.35 * w]
         }),
     );
     single(
         "mouthRollLower",
-        terms_delta(&pts, &[((0.0, -4.6), (2.2, 0.45), [0.0, 0.15, -0.3])]),
+        terms_delta(pts, &[((0.0, -4.6), (2.2, 0.45), [0.0, 0.15, -0.3])]),
     );
     single(
         "mouthRollUpper",
-        terms_delta(&pts, &[((0.0, -3.9), (2.2, 0.45), [0.0, -0.15, -0.3])]),
+        terms_delta(pts, &[((0.0, -3.9), (2.2, 0.45), [0.0, -0.15, -0.3])]),
     );
     single(
         "mouthClose",
-        terms_delta(&pts, &[((0.0, -4.7), (2.4, 0.6), [0.0, 0.3, 0.0])]),
+        terms_delta(pts, &[((0.0, -4.7), (2.4, 0.6), [0.0, 0.3, 0.0])]),
     );
+}
+
+/// The jaw: open (a rotation about the hinge), forward, and sideways.
+fn push_jaw_shapes(pts: &[[f64; 3]], shapes: &mut Vec<Shape>) {
+    let mut single = |name: &str, d: Vec<f64>| shapes.push(Shape::from_dense(name, &d, Some(0.0)));
     let (angle, pivot) = (15f64.to_radians(), (-1.5, -3.0)); // jaw hinge (y, z), axis along x
     single(
         "jawOpen",
-        field_delta(&pts, |p| {
+        field_delta(pts, |p| {
             let m = jaw_mask(p[0], p[1]);
             let (dy, dz) = (p[1] - pivot.0, p[2] - pivot.1);
             let (s, c) = angle.sin_cos();
@@ -317,28 +346,16 @@ pub fn demo_rig() -> BlendshapeRig {
     );
     single(
         "jawForward",
-        field_delta(&pts, |p| [0.0, 0.0, 0.6 * jaw_mask(p[0], p[1])]),
+        field_delta(pts, |p| [0.0, 0.0, 0.6 * jaw_mask(p[0], p[1])]),
     );
     // Sideways, with the slight drop of a real jaw (so jawLeft + jawRight is not zero).
-    let left = field_delta(&pts, |p| {
+    let left = field_delta(pts, |p| {
         let m = jaw_mask(p[0], p[1]);
         [0.6 * m, -0.08 * m, 0.05 * m * p[0] / 6.0]
     });
     let right = mirror(&left);
     single("jawLeft", left);
     single("jawRight", right);
-    debug_assert_eq!(
-        shapes.iter().map(|s| s.name.as_str()).collect::<Vec<_>>(),
-        CONTROLS
-    );
-    let neutral: Vec<f64> = pts.iter().flatten().copied().collect();
-    // The shapes are built here with distinct names and matching sizes, so this cannot fail.
-    let mut rig = match BlendshapeRig::new(neutral, shapes) {
-        Ok(r) => r,
-        Err(e) => unreachable!("demo rig construction: {e}"),
-    };
-    rig.set_topology(Some(topo));
-    rig
 }
 
 #[cfg(test)]

@@ -354,10 +354,44 @@ fn mirror_column(lay: &Layout, col: &[(usize, usize, f64)]) -> Vec<(usize, usize
 pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let lay = make_joints(opts.n_joints, &mut rng);
-    let n = opts.controls.len();
     let names: Vec<&str> = opts.controls.iter().map(|c| c.name.as_str()).collect();
-    // Per control: side, partner index, full span, anchor.
-    let info: Vec<(Side, Option<usize>, bool)> = names
+    let info = control_info(&names);
+    let anchors = place_anchors(&names, &info, &mut rng);
+    let pool = combination_pool(&opts.controls, &names, &info, &mut rng);
+    let (combos, combo_pair) = pick_combinations(pool, &info, opts.n_combinations);
+    let weight = budgets(&opts.controls, &info, &combo_pair, &mut rng);
+    let unit = opts.target_nnz as f64 / weight.iter().sum::<f64>().max(1e-300);
+    let cols = gen_columns(
+        &mut rng,
+        &lay,
+        &info,
+        &anchors,
+        (&combos, &combo_pair),
+        &weight,
+        unit,
+    );
+    let matrix = pack_columns(&cols);
+    let mut rig = JointRig::new(opts.controls.clone(), combos, lay.pos.clone(), matrix)?;
+    if opts.with_mesh {
+        let (rest, faces) = face_mesh(opts.n_vertices);
+        let influences = skin_weights(&rest, &lay.pos);
+        rig.set_skin(
+            rest,
+            influences,
+            Some(Topology {
+                faces,
+                ..Default::default()
+            }),
+        )?;
+    }
+    Ok(rig)
+}
+
+/// Per control: side, partner index, full span.
+type ControlInfo = (Side, Option<usize>, bool);
+
+fn control_info(names: &[&str]) -> Vec<ControlInfo> {
+    names
         .iter()
         .map(|nm| {
             let (s, partner, full) = side_of(nm);
@@ -367,7 +401,12 @@ pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
                 None => (Side::C, None, full),
             }
         })
-        .collect();
+        .collect()
+}
+
+/// The anchor of each control in its region (a right control mirrors its left partner).
+fn place_anchors(names: &[&str], info: &[ControlInfo], rng: &mut ChaCha8Rng) -> Vec<[f64; 2]> {
+    let n = names.len();
     let mut anchors = vec![[0.0, 0.0]; n];
     for j in 0..n {
         let (s, partner, full) = info[j];
@@ -386,9 +425,23 @@ pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
             anchors[p] = [-x, y];
         }
     }
-    // Combinations: canonical (left or centre) sets, each added with its mirror.
-    let primary: Vec<usize> = (0..n).filter(|&j| !opts.controls[j].tweaker).collect();
-    let mirror_ctrl = |j: usize| info[j].1.unwrap_or(j);
+    anchors
+}
+
+fn mirror_ctrl(info: &[ControlInfo], j: usize) -> usize {
+    info[j].1.unwrap_or(j)
+}
+
+/// Candidate combinations: canonical (left or centre) sets, each added with its mirror;
+/// same-region triples of left primaries, and tweaker × primary pairs; shuffled.
+fn combination_pool(
+    controls: &[JointControl],
+    names: &[&str],
+    info: &[ControlInfo],
+    rng: &mut ChaCha8Rng,
+) -> Vec<Vec<usize>> {
+    let n = controls.len();
+    let primary: Vec<usize> = (0..n).filter(|&j| !controls[j].tweaker).collect();
     let mut pool: Vec<Vec<usize>> = Vec::new();
     for (x, &a) in primary.iter().enumerate() {
         for &b in &primary[x + 1..] {
@@ -397,8 +450,8 @@ pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
             let near = ra == rb || (ra.min(rb) == 4 && ra.max(rb) == 5);
             if !near || sa == Side::R || sb == Side::R {
                 if near
-                    && ((sa == Side::L && mirror_ctrl(a) == b)
-                        || (sb == Side::L && mirror_ctrl(b) == a))
+                    && ((sa == Side::L && mirror_ctrl(info, a) == b)
+                        || (sb == Side::L && mirror_ctrl(info, b) == a))
                 {
                     pool.push(vec![a, b]);
                 }
@@ -424,7 +477,7 @@ pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
         }
     }
     for j in 0..n {
-        if opts.controls[j].tweaker && info[j].0 != Side::R {
+        if controls[j].tweaker && info[j].0 != Side::R {
             for &a in &primary {
                 if region_of(names[a]) == region_of(names[j]) && info[a].0 == info[j].0 {
                     pool.push(vec![a, j]);
@@ -437,15 +490,25 @@ pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
         let k = rng.gen_range(0..=i);
         pool.swap(i, k);
     }
+    pool
+}
+
+/// The first `n_combinations` distinct sets of the pool, each with its mirror; per combo the
+/// index of its mirror combo when added second.
+fn pick_combinations(
+    pool: Vec<Vec<usize>>,
+    info: &[ControlInfo],
+    n_combinations: usize,
+) -> (Vec<Vec<usize>>, Vec<Option<usize>>) {
     let mut combos: Vec<Vec<usize>> = Vec::new();
     let mut combo_pair: Vec<Option<usize>> = Vec::new(); // index of the mirror combo (if added second)
     for set in pool {
-        if combos.len() >= opts.n_combinations {
+        if combos.len() >= n_combinations {
             break;
         }
         let mut s = set.clone();
         s.sort_unstable();
-        let mut m: Vec<usize> = s.iter().map(|&j| mirror_ctrl(j)).collect();
+        let mut m: Vec<usize> = s.iter().map(|&j| mirror_ctrl(info, j)).collect();
         m.sort_unstable();
         if combos.contains(&s) || combos.contains(&m) {
             continue;
@@ -453,7 +516,7 @@ pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
         if m == s {
             combos.push(s);
             combo_pair.push(None);
-        } else if combos.len() + 2 <= opts.n_combinations {
+        } else if combos.len() + 2 <= n_combinations {
             combos.push(s);
             combo_pair.push(None);
             let first = combos.len() - 1;
@@ -461,49 +524,73 @@ pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
             combo_pair.push(Some(first));
         }
     }
-    // Budgets: weight 1.6 primary, 0.5 tweaker, 1.0 combination, × a shared random factor.
-    let n_psd = n + combos.len();
+    (combos, combo_pair)
+}
+
+/// Budgets: weight 1.6 primary, 0.5 tweaker, 1.0 combination, × a shared random factor.
+fn budgets(
+    controls: &[JointControl],
+    info: &[ControlInfo],
+    combo_pair: &[Option<usize>],
+    rng: &mut ChaCha8Rng,
+) -> Vec<f64> {
+    let n = controls.len();
+    let n_psd = n + combo_pair.len();
     let mut weight = vec![0.0; n_psd];
     for j in 0..n {
         if info[j].0 == Side::R {
             continue;
         }
-        let f = rng.gen_range(0.6..1.4) * if opts.controls[j].tweaker { 0.5 } else { 1.6 };
+        let f = rng.gen_range(0.6..1.4) * if controls[j].tweaker { 0.5 } else { 1.6 };
         weight[j] = f;
         if let Some(p) = info[j].1 {
             weight[p] = f;
         }
     }
-    for k in 0..combos.len() {
+    for k in 0..combo_pair.len() {
         weight[n + k] = match combo_pair[k] {
             Some(first) => weight[n + first],
             None => rng.gen_range(0.6..1.4),
         };
     }
-    let unit = opts.target_nnz as f64 / weight.iter().sum::<f64>().max(1e-300);
-    // Columns.
-    let mut cols: Vec<Vec<(usize, usize, f64)>> = vec![Vec::new(); n_psd];
-    let col_kind = |set: &[usize]| -> (ColKind, bool) {
-        // (kind, is the right-side mirror that copies its partner)
-        let mut m: Vec<usize> = set.iter().map(|&j| mirror_ctrl(j)).collect();
-        m.sort_unstable();
-        if m == set {
-            (ColKind::Symmetric, false)
-        } else if set.iter().any(|&j| info[j].2) {
-            (ColKind::Full, false)
-        } else {
-            (ColKind::Left, false)
-        }
-    };
+    weight
+}
+
+/// The kind of a PSD column of a control set.
+fn col_kind(info: &[ControlInfo], set: &[usize]) -> ColKind {
+    let mut m: Vec<usize> = set.iter().map(|&j| mirror_ctrl(info, j)).collect();
+    m.sort_unstable();
+    if m == set {
+        ColKind::Symmetric
+    } else if set.iter().any(|&j| info[j].2) {
+        ColKind::Full
+    } else {
+        ColKind::Left
+    }
+}
+
+/// The PSD columns: controls first, then combinations; a right control or a mirror combo
+/// copies its partner's column mirrored.
+fn gen_columns(
+    rng: &mut ChaCha8Rng,
+    lay: &Layout,
+    info: &[ControlInfo],
+    anchors: &[[f64; 2]],
+    (combos, combo_pair): (&[Vec<usize>], &[Option<usize>]),
+    weight: &[f64],
+    unit: f64,
+) -> Vec<Vec<(usize, usize, f64)>> {
+    let n = info.len();
+    let mut cols: Vec<Vec<(usize, usize, f64)>> = vec![Vec::new(); n + combos.len()];
     for j in 0..n {
         if info[j].0 == Side::R {
             continue;
         }
-        let (kind, _) = col_kind(&[j]);
+        let kind = col_kind(info, &[j]);
         let budget = (weight[j] * unit).round() as usize;
-        let col = gen_column(&mut rng, &lay, kind, anchors[j], budget);
+        let col = gen_column(rng, lay, kind, anchors[j], budget);
         if let Some(p) = info[j].1 {
-            cols[p] = mirror_column(&lay, &col);
+            cols[p] = mirror_column(lay, &col);
         }
         cols[j] = col;
     }
@@ -512,7 +599,7 @@ pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
             continue;
         }
         let set = &combos[k];
-        let (kind, _) = col_kind(set);
+        let kind = col_kind(info, set);
         let mut anchor = [0.0, 0.0];
         for &j in set {
             anchor[0] += anchors[j][0] / set.len() as f64;
@@ -522,17 +609,22 @@ pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
             anchor[0] = anchor[0].abs();
         }
         let budget = (weight[n + k] * unit).round() as usize;
-        let col = gen_column(&mut rng, &lay, kind, anchor, budget);
+        let col = gen_column(rng, lay, kind, anchor, budget);
         if let Some(m) = (0..combos.len()).find(|&x| combo_pair[x] == Some(k)) {
-            cols[n + m] = mirror_column(&lay, &col);
+            cols[n + m] = mirror_column(lay, &col);
         }
         cols[n + k] = col;
     }
+    cols
+}
+
+/// The columns as a sparse matrix (rows sorted, duplicates dropped).
+fn pack_columns(cols: &[Vec<(usize, usize, f64)>]) -> JointMatrix {
     let mut matrix = JointMatrix {
         col_ptr: vec![0],
         ..Default::default()
     };
-    for col in &mut cols {
+    for col in cols {
         let mut rows: Vec<(u32, f64)> = col
             .iter()
             .map(|&(k, a, v)| ((DOFS_PER_JOINT * k + a) as u32, v))
@@ -545,20 +637,7 @@ pub fn synth_joint_rig(opts: SynthJointOptions) -> Result<JointRig> {
         }
         matrix.col_ptr.push(matrix.row_idx.len());
     }
-    let mut rig = JointRig::new(opts.controls.clone(), combos, lay.pos.clone(), matrix)?;
-    if opts.with_mesh {
-        let (rest, faces) = face_mesh(opts.n_vertices);
-        let influences = skin_weights(&rest, &lay.pos);
-        rig.set_skin(
-            rest,
-            influences,
-            Some(Topology {
-                faces,
-                ..Default::default()
-            }),
-        )?;
-    }
-    Ok(rig)
+    matrix
 }
 
 /// A face-like open surface of exactly `nv` vertices (a grid on the depth field `face_z`),
