@@ -274,13 +274,35 @@ impl<'a> Doc<'a> {
     fn accessor(&mut self, ai: usize, field: &str) -> Result<(Vec<f64>, usize, Component)> {
         let f = format!("accessors[{ai}]");
         let a = self.item("accessors", ai, field)?.clone();
-        let count = self.need_usize(&a, "count", &f)?;
-        let ct = self.need_usize(&a, "componentType", &f)?;
+        let lay = self.accessor_layout(&a, &f)?;
+        let mut out = match self.usize_of(&a, "bufferView", &f)? {
+            Some(vi) => self.accessor_view(&a, &f, vi, lay)?,
+            None => {
+                let (count, nc) = (lay.count, lay.nc);
+                if count.saturating_mul(nc) > MAX_IMPLICIT_VALUES {
+                    return Err(self.cx.err(format!(
+                        "{f}: count {count} without a bufferView; at most {} elements",
+                        MAX_IMPLICIT_VALUES / nc
+                    )));
+                }
+                vec![0.0; count * nc]
+            }
+        };
+        if let Some(sp) = get(&a, "sparse").cloned() {
+            self.accessor_sparse(&sp, &f, lay, &mut out)?;
+        }
+        Ok((out, lay.nc, lay.comp))
+    }
+
+    /// An accessor's count, component type, components per element and normalization.
+    fn accessor_layout(&self, a: &Value, f: &str) -> Result<AccessorLayout> {
+        let count = self.need_usize(a, "count", f)?;
+        let ct = self.need_usize(a, "componentType", f)?;
         let comp = Component::from_code(ct).ok_or_else(|| {
             self.cx
                 .err(format!("{f}.componentType {ct} is not a glTF type"))
         })?;
-        let ty = get(&a, "type").and_then(Value::as_str).unwrap_or("");
+        let ty = get(a, "type").and_then(Value::as_str).unwrap_or("");
         let nc = match ty {
             "SCALAR" => 1,
             "VEC2" => 2,
@@ -295,7 +317,7 @@ impl<'a> Doc<'a> {
                 )))
             }
         };
-        let normalized = get(&a, "normalized")
+        let normalized = get(a, "normalized")
             .and_then(Value::as_bool)
             .unwrap_or(false);
         if normalized && !comp.normalizable() {
@@ -303,109 +325,143 @@ impl<'a> Doc<'a> {
                 "{f} is normalized with componentType {ct}; only 8- and 16-bit integers can be"
             )));
         }
+        Ok(AccessorLayout {
+            count,
+            comp,
+            nc,
+            normalized,
+        })
+    }
+
+    /// An accessor's values read from its buffer view `vi`.
+    fn accessor_view(
+        &mut self,
+        a: &Value,
+        f: &str,
+        vi: usize,
+        lay: AccessorLayout,
+    ) -> Result<Vec<f64>> {
+        let AccessorLayout {
+            count,
+            comp,
+            nc,
+            normalized,
+            ..
+        } = lay;
         let esize = comp.size() * nc;
-        let mut out = match self.usize_of(&a, "bufferView", &f)? {
-            Some(vi) => {
-                let off = self.usize_of(&a, "byteOffset", &f)?.unwrap_or(0);
-                let (data, start, len, stride) = self.view(vi, &format!("{f}.bufferView"))?;
-                let stride = stride.unwrap_or(esize);
-                if stride < esize {
-                    return Err(self.cx.err(format!(
-                        "bufferViews[{vi}].byteStride {stride} is smaller than {f}'s element ({esize} bytes)"
-                    )));
-                }
-                let need = match count {
-                    0 => Some(off),
-                    n => (n - 1)
-                        .checked_mul(stride)
-                        .and_then(|x| x.checked_add(esize))
-                        .and_then(|x| x.checked_add(off)),
-                };
-                if need.is_none_or(|n| n > len) {
-                    return Err(self.cx.err(format!(
-                        "{f}: {count} elements of {esize} bytes (stride {stride}, offset {off}) do not fit in bufferViews[{vi}] ({len} bytes)"
-                    )));
-                }
-                let bytes = &data[start + off..start + len];
-                let mut out = Vec::with_capacity(count * nc);
-                for i in 0..count {
-                    let e = &bytes[i * stride..i * stride + esize];
-                    for c in 0..nc {
-                        out.push(comp.read(&e[c * comp.size()..], normalized));
-                    }
-                }
-                out
-            }
-            None => {
-                if count.saturating_mul(nc) > MAX_IMPLICIT_VALUES {
-                    return Err(self.cx.err(format!(
-                        "{f}: count {count} without a bufferView; at most {} elements",
-                        MAX_IMPLICIT_VALUES / nc
-                    )));
-                }
-                vec![0.0; count * nc]
-            }
+        let off = self.usize_of(a, "byteOffset", f)?.unwrap_or(0);
+        let (data, start, len, stride) = self.view(vi, &format!("{f}.bufferView"))?;
+        let stride = stride.unwrap_or(esize);
+        if stride < esize {
+            return Err(self.cx.err(format!(
+                "bufferViews[{vi}].byteStride {stride} is smaller than {f}'s element ({esize} bytes)"
+            )));
+        }
+        let need = match count {
+            0 => Some(off),
+            n => (n - 1)
+                .checked_mul(stride)
+                .and_then(|x| x.checked_add(esize))
+                .and_then(|x| x.checked_add(off)),
         };
-        if let Some(sp) = get(&a, "sparse").cloned() {
-            let fs = format!("{f}.sparse");
-            let n = self.need_usize(&sp, "count", &fs)?;
-            let ind =
-                get(&sp, "indices").ok_or_else(|| self.cx.err(format!("{fs} has no `indices`")))?;
-            let val =
-                get(&sp, "values").ok_or_else(|| self.cx.err(format!("{fs} has no `values`")))?;
-            let ict = self.need_usize(ind, "componentType", &format!("{fs}.indices"))?;
-            let icomp = match Component::from_code(ict) {
-                Some(c @ (Component::U8 | Component::U16 | Component::U32)) => c,
-                _ => {
-                    return Err(self.cx.err(format!(
-                        "{fs}.indices.componentType {ict}; expected 5121, 5123 or 5125"
-                    )))
-                }
-            };
-            let read_block = |doc: &mut Self,
-                              obj: &Value,
-                              sub: &str,
-                              c: Component,
-                              k: usize,
-                              norm: bool|
-             -> Result<Vec<f64>> {
-                let fo = format!("{fs}.{sub}");
-                let vi = doc.need_usize(obj, "bufferView", &fo)?;
-                let off = doc.usize_of(obj, "byteOffset", &fo)?.unwrap_or(0);
-                let (data, start, len, _) = doc.view(vi, &format!("{fo}.bufferView"))?;
-                let size = c.size() * k;
-                if n.checked_mul(size)
-                    .and_then(|x| x.checked_add(off))
-                    .is_none_or(|e| e > len)
-                {
-                    return Err(doc.cx.err(format!(
-                        "{fo}: {n} elements of {size} bytes do not fit in bufferViews[{vi}] ({len} bytes)"
-                    )));
-                }
-                let b = &data[start + off..start + off + n * size];
-                Ok((0..n * k)
-                    .map(|j| c.read(&b[j * c.size()..], norm))
-                    .collect())
-            };
-            let idx = read_block(self, ind, "indices", icomp, 1, false)?;
-            let vals = read_block(self, val, "values", comp, nc, normalized)?;
-            for (j, &i) in idx.iter().enumerate() {
-                let i = i as usize;
-                if i >= count {
-                    return Err(self.cx.err(format!(
-                        "{fs}.indices[{j}] is {i}; the accessor has {count} elements"
-                    )));
-                }
-                out[i * nc..(i + 1) * nc].copy_from_slice(&vals[j * nc..(j + 1) * nc]);
+        if need.is_none_or(|n| n > len) {
+            return Err(self.cx.err(format!(
+                "{f}: {count} elements of {esize} bytes (stride {stride}, offset {off}) do not fit in bufferViews[{vi}] ({len} bytes)"
+            )));
+        }
+        let bytes = &data[start + off..start + len];
+        let mut out = Vec::with_capacity(count * nc);
+        for i in 0..count {
+            let e = &bytes[i * stride..i * stride + esize];
+            for c in 0..nc {
+                out.push(comp.read(&e[c * comp.size()..], normalized));
             }
         }
-        Ok((out, nc, comp))
+        Ok(out)
+    }
+
+    /// An accessor's sparse substitution `sp` applied to its values `out`.
+    fn accessor_sparse(
+        &mut self,
+        sp: &Value,
+        f: &str,
+        lay: AccessorLayout,
+        out: &mut [f64],
+    ) -> Result<()> {
+        let AccessorLayout {
+            count,
+            comp,
+            nc,
+            normalized,
+            ..
+        } = lay;
+        let fs = format!("{f}.sparse");
+        let n = self.need_usize(sp, "count", &fs)?;
+        let ind =
+            get(sp, "indices").ok_or_else(|| self.cx.err(format!("{fs} has no `indices`")))?;
+        let val = get(sp, "values").ok_or_else(|| self.cx.err(format!("{fs} has no `values`")))?;
+        let ict = self.need_usize(ind, "componentType", &format!("{fs}.indices"))?;
+        let icomp = match Component::from_code(ict) {
+            Some(c @ (Component::U8 | Component::U16 | Component::U32)) => c,
+            _ => {
+                return Err(self.cx.err(format!(
+                    "{fs}.indices.componentType {ict}; expected 5121, 5123 or 5125"
+                )))
+            }
+        };
+        let read_block = |doc: &mut Self,
+                          obj: &Value,
+                          sub: &str,
+                          c: Component,
+                          k: usize,
+                          norm: bool|
+         -> Result<Vec<f64>> {
+            let fo = format!("{fs}.{sub}");
+            let vi = doc.need_usize(obj, "bufferView", &fo)?;
+            let off = doc.usize_of(obj, "byteOffset", &fo)?.unwrap_or(0);
+            let (data, start, len, _) = doc.view(vi, &format!("{fo}.bufferView"))?;
+            let size = c.size() * k;
+            if n.checked_mul(size)
+                .and_then(|x| x.checked_add(off))
+                .is_none_or(|e| e > len)
+            {
+                return Err(doc.cx.err(format!(
+                    "{fo}: {n} elements of {size} bytes do not fit in bufferViews[{vi}] ({len} bytes)"
+                )));
+            }
+            let b = &data[start + off..start + off + n * size];
+            Ok((0..n * k)
+                .map(|j| c.read(&b[j * c.size()..], norm))
+                .collect())
+        };
+        let idx = read_block(self, ind, "indices", icomp, 1, false)?;
+        let vals = read_block(self, val, "values", comp, nc, normalized)?;
+        for (j, &i) in idx.iter().enumerate() {
+            let i = i as usize;
+            if i >= count {
+                return Err(self.cx.err(format!(
+                    "{fs}.indices[{j}] is {i}; the accessor has {count} elements"
+                )));
+            }
+            out[i * nc..(i + 1) * nc].copy_from_slice(&vals[j * nc..(j + 1) * nc]);
+        }
+        Ok(())
     }
 }
 
 /// Largest accessor without a bufferView (all zeros, maybe sparse) the reader allocates, in
 /// values (16.7 M: 5.6 M vertices).
 const MAX_IMPLICIT_VALUES: usize = 1 << 24;
+
+/// The layout of an accessor's elements.
+#[derive(Clone, Copy, Debug)]
+struct AccessorLayout {
+    count: usize,
+    comp: Component,
+    /// Components per element.
+    nc: usize,
+    normalized: bool,
+}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Component {
