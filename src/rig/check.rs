@@ -102,6 +102,34 @@ pub fn check_rig(
     rep
 }
 
+/// Central differences in c with step `h`, control by control (n of them): the `rows`
+/// entries of (f(c + h eⱼ) − f(c − h eⱼ)) / 2h per control, with the analytic `an(i, j)` in
+/// the same order. Returns (analytic, finite differences).
+fn fd_columns(
+    c: &[f64],
+    h: f64,
+    n: usize,
+    rows: usize,
+    f: impl Fn(&[f64]) -> Vec<f64>,
+    an: impl Fn(usize, usize) -> f64,
+) -> (Vec<f64>, Vec<f64>) {
+    let mut fd = vec![0.0; rows * n];
+    let mut a = vec![0.0; rows * n];
+    for j in 0..n {
+        let mut cp = c.to_vec();
+        let mut cm = c.to_vec();
+        cp[j] += h;
+        cm[j] -= h;
+        let gp = f(&cp);
+        let gm = f(&cm);
+        for i in 0..rows {
+            fd[j * rows + i] = (gp[i] - gm[i]) / (2.0 * h);
+            a[j * rows + i] = an(i, j);
+        }
+    }
+    (a, fd)
+}
+
 /// The rig and the point (c, θ) that [`check_rig`] checks its products at.
 struct Checker<'a> {
     rig: &'a dyn Rig,
@@ -114,20 +142,7 @@ impl Checker<'_> {
     fn jacobian_c_fd(&self, jac: &faer::Mat<f64>, h: f64) -> f64 {
         let (rig, c, theta) = (self.rig, self.c, self.theta);
         let (n, m) = (rig.n_controls(), rig.n_outputs());
-        let mut fd = vec![0.0; m * n];
-        let mut an = vec![0.0; m * n];
-        for j in 0..n {
-            let mut cp = c.to_vec();
-            let mut cm = c.to_vec();
-            cp[j] += h;
-            cm[j] -= h;
-            let rp = rig.eval(&cp, theta);
-            let rm = rig.eval(&cm, theta);
-            for i in 0..m {
-                fd[j * m + i] = (rp[i] - rm[i]) / (2.0 * h);
-                an[j * m + i] = jac[(i, j)];
-            }
-        }
+        let (an, fd) = fd_columns(c, h, n, m, |cx| rig.eval(cx, theta), |i, j| jac[(i, j)]);
         rel_err(&an, &fd)
     }
 
@@ -319,20 +334,14 @@ impl Checker<'_> {
         let (rig, c, theta) = (self.rig, self.c, self.theta);
         let n = rig.n_controls();
         let hess = rig.residual_hessian_c(c, theta, r);
-        let mut fd_h = vec![0.0; n * n];
-        let mut an_h = vec![0.0; n * n];
-        for j in 0..n {
-            let mut cp = c.to_vec();
-            let mut cm = c.to_vec();
-            cp[j] += h;
-            cm[j] -= h;
-            let gp = rig.vjp_c(&cp, theta, r);
-            let gm = rig.vjp_c(&cm, theta, r);
-            for i in 0..n {
-                fd_h[j * n + i] = (gp[i] - gm[i]) / (2.0 * h);
-                an_h[j * n + i] = hess[(i, j)];
-            }
-        }
+        let (an_h, fd_h) = fd_columns(
+            c,
+            h,
+            n,
+            n,
+            |cx| rig.vjp_c(cx, theta, r),
+            |i, j| hess[(i, j)],
+        );
         if linalg::norm_inf(&fd_h) < 1e-12 && linalg::norm_inf(&an_h) < 1e-12 {
             0.0
         } else {

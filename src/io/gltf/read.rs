@@ -341,13 +341,7 @@ impl<'a> Doc<'a> {
         vi: usize,
         lay: AccessorLayout,
     ) -> Result<Vec<f64>> {
-        let AccessorLayout {
-            count,
-            comp,
-            nc,
-            normalized,
-            ..
-        } = lay;
+        let (count, comp, nc, normalized) = lay.parts();
         let esize = comp.size() * nc;
         let off = self.usize_of(a, "byteOffset", f)?.unwrap_or(0);
         let (data, start, len, stride) = self.view(vi, &format!("{f}.bufferView"))?;
@@ -388,13 +382,7 @@ impl<'a> Doc<'a> {
         lay: AccessorLayout,
         out: &mut [f64],
     ) -> Result<()> {
-        let AccessorLayout {
-            count,
-            comp,
-            nc,
-            normalized,
-            ..
-        } = lay;
+        let (count, comp, nc, normalized) = lay.parts();
         let fs = format!("{f}.sparse");
         let n = self.need_usize(sp, "count", &fs)?;
         let ind =
@@ -461,6 +449,13 @@ struct AccessorLayout {
     /// Components per element.
     nc: usize,
     normalized: bool,
+}
+
+impl AccessorLayout {
+    /// (count, component, components per element, normalized).
+    fn parts(self) -> (usize, Component, usize, bool) {
+        (self.count, self.comp, self.nc, self.normalized)
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
