@@ -402,8 +402,8 @@ pub fn calibrate(
         "calibration: setup {:.2} s",
         t_start.elapsed().as_secs_f64()
     );
-    let prior = (neighbours.as_slice(), residual_noise, prior_on);
-    let (theta, method, shapes_prior) = fit_shapes(&*rig, &fit, dim, vertices, prior, opts)?;
+    let (theta, method, shapes_prior) =
+        fit_shapes(&*rig, &fit, vertices, &neighbours, residual_noise, opts)?;
     rig.set_params(&theta);
     let used: Vec<&[f64]> = controls.iter().map(|c| c.as_slice()).collect();
     let after = fit_errors(&*rig, &used, &theta, &aligned, &masks);
@@ -755,16 +755,17 @@ fn allowed_points(
 
 /// Step 3, Eq. 33: the exact solve with the prior where the rig has one, else the prior's
 /// targets fitted by L-BFGS (rigs not linear in θ, with vertices), else L-BFGS on the
-/// captures. `prior` is (the mesh graph, the residuals' noise, whether the prior is on).
+/// captures; the prior on the mesh graph `neighbours` with the residuals' noise.
 fn fit_shapes(
     rig: &dyn Rig,
     fit: &MaskedFit,
-    dim: usize,
     vertices: bool,
-    prior: (&[Vec<u32>], f64, bool),
+    neighbours: &[Vec<u32>],
+    residual_noise: f64,
     opts: &CalibrateOptions,
 ) -> Result<(Vec<f64>, &'static str, Option<SmoothReport>)> {
-    let (neighbours, residual_noise, prior_on) = prior;
+    let prior_on = opts.prior.weight != PriorWeight::Fixed(0.0);
+    let dim = (rig.n_outputs() / rig.n_points()).max(1);
     let t_start = std::time::Instant::now();
     Ok(match rig.linear_fit(fit) {
         Some(lf) => {
@@ -773,15 +774,9 @@ fn fit_shapes(
                 "calibration: linear system {:.2} s",
                 t_start.elapsed().as_secs_f64()
             );
-            let prior = if prior_on {
-                opts.prior
-            } else {
-                PriorOptions {
-                    weight: PriorWeight::Fixed(0.0),
-                    ..opts.prior
-                }
-            };
-            let (updates, rep) = smooth::solve(&lf, neighbours, residual_noise, &prior, fit.reg);
+            // Off (`weight = fixed 0`), the same solve is the exact interpolating one.
+            let (updates, rep) =
+                smooth::solve(&lf, neighbours, residual_noise, &opts.prior, fit.reg);
             let mut theta = fit.theta0.to_vec();
             for (i, d) in updates {
                 theta[i] += d;
