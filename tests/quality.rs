@@ -157,3 +157,61 @@ fn joint_rig_calibration_beats_the_fitted_rig() {
         assert!(pool.mean_captures > 5.0 && pool.sigma < 0.5 * t.noise);
     }
 }
+
+#[test]
+fn ict_calibrated_with_one_sided_expressions_tracks_speech_at_half_the_fitted_error() {
+    // `arkit` asks for left and right together, so calibration sees only their sum, and never
+    // for mouthLeft/Right, mouthDimple, mouthShrug or the gazes, which speech moves one at a
+    // time. `arkit-full` isolates each of them. The speech take does not depend on the set
+    // (the range of motion ramps the set's expressions), so it compares the two.
+    let Some(dir) = common::ict_dir() else { return };
+    let arkit = builtin_rig("ict", &dir).unwrap();
+    let mut full = arkit.clone();
+    full.set = facecal::expressions::ExpressionSet::load("arkit-full").unwrap();
+    let seed = 2;
+    let run = |r: &SweepRig| {
+        let rig = r.rig.as_rig();
+        let size = face_size(rig, &r.set.resolve(rig).unwrap());
+        let o = TrialOptions {
+            seed,
+            noise: NOISE_LEVEL * size / REFERENCE_FACE_CM,
+            identity: Some(r.identities[seed as usize % r.identities.len()].clone()),
+            calibrate: Some(CalibrateOptions::for_framework(rig.framework())),
+            skip_finetune: true,
+            rom_frames_per_ramp: 3,
+            ..Default::default()
+        };
+        let t = run_trial(&r.rig, &r.set, &o, &|_| {}).unwrap();
+        let speech = |rig: &str| t.score(rig, "speech").unwrap().control_mae;
+        (
+            speech("fitted"),
+            speech("calibrated"),
+            t.shape_error("calibrated").unwrap() / t.shape_error("fitted").unwrap(),
+        )
+    };
+    let (fit, cal_arkit, _) = run(&arkit);
+    let (fit_full, cal_full, shape_full) = run(&full);
+    eprintln!(
+        "ict seed {seed}, speech control MAE: fitted {fit:.5} ({fit_full:.5} on arkit-full's neutral); calibrated with arkit {cal_arkit:.5} ({:.3}×), with arkit-full {cal_full:.5} ({:.3}×); arkit-full shape error {shape_full:.3}× the fitted rig's",
+        cal_arkit / fit,
+        cal_full / fit_full
+    );
+    // The fitted rigs differ only by the neutral capture's noise (the mistakes are drawn
+    // first, from the same stream).
+    assert!(
+        (fit_full / fit - 1.0).abs() < 0.05,
+        "fitted {fit_full} vs {fit}"
+    );
+    assert!(
+        cal_full < 0.5 * fit_full,
+        "arkit-full {cal_full} vs fitted {fit_full}"
+    );
+    assert!(
+        cal_full < 0.6 * cal_arkit,
+        "arkit-full {cal_full} vs arkit {cal_arkit}"
+    );
+    assert!(
+        shape_full < 0.5,
+        "shape error {shape_full}× the fitted rig's"
+    );
+}

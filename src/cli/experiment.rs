@@ -42,6 +42,11 @@ pub struct ExperimentArgs {
     /// Calibrate with the neutral capture alone as the neutral (as `calibrate --no-pool-neutral`).
     #[arg(long)]
     pub no_pool_neutral: bool,
+    /// The Simon-Says expression set of every rig: a built-in name or a TOML file (default:
+    /// each rig's own, `arkit` on the demo and ICT rigs). The range-of-motion take ramps the
+    /// set's expressions, so it follows the set; the speech take does not.
+    #[arg(long)]
+    pub expressions: Option<String>,
     /// The ICT-FaceKit folder (default: $FACECAL_ICT_DIR, else ../shared/data/ict-facekit).
     #[arg(long)]
     pub ict_dir: Option<PathBuf>,
@@ -104,6 +109,9 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
     for r in &a.rigs {
         plan = plan.input_if_file("--rigs", r);
     }
+    if let Some(e) = &a.expressions {
+        plan = plan.input_if_file("--expressions", e);
+    }
     plan.check()?;
     let ict_dir = a
         .ict_dir
@@ -122,6 +130,15 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
             }
         })?;
         rigs.push(r);
+    }
+    if let Some(e) = &a.expressions {
+        let set = crate::expressions::ExpressionSet::load(e)
+            .with_context(|| format!("--expressions {e}"))?;
+        for r in &mut rigs {
+            set.resolve(r.rig.as_rig())
+                .with_context(|| format!("--expressions {e} on rig `{}`", r.name))?;
+            r.set = set.clone();
+        }
     }
     let o = SweepOptions {
         seeds,

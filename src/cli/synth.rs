@@ -166,6 +166,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
             "output": a.output,
             "expression_set": set.name,
             "captures": resolved.expressions.iter().map(|e| &e.name).collect::<Vec<_>>(),
+            "left_out": resolved.skipped,
             "rom_frames": rom.len(),
             "speech_frames": speech.len(),
             "mistakes": mistakes,
@@ -181,6 +182,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
             speech.len(),
             mistakes.len()
         );
+        super::calibrate::print_left_out(&resolved);
     }
     Ok(())
 }

@@ -147,6 +147,7 @@ fn sequence_options(a: &TrackArgs, rig: &dyn Rig) -> SequenceOptions {
         let set = crate::expressions::ResolvedSet {
             name: String::new(),
             expressions: Vec::new(),
+            skipped: Vec::new(),
             regions: Regions::derive(rig),
         };
         static_points(&set, rig.n_points())

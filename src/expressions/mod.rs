@@ -1,16 +1,19 @@
 //! Simon-Says expression sets (Section 4): named expressions with their controls, masks and
-//! weights, shipped built in (`arkit`, `metahuman-semantic`, `game-character`) and
-//! user-definable as TOML; named face regions derived automatically from the rig.
+//! weights, shipped built in (`arkit`, `arkit-full`, `metahuman-semantic`, `game-character`)
+//! and user-definable as TOML; named face regions derived automatically from the rig.
 //!
 //! TOML layout:
 //! ```toml
 //! name = "my-set"
+//! optional = false                  # optional: the default of every expression's `optional`
 //! [[expression]]
 //! name = "jaw_open"                 # snake_case, unique
 //! controls = ["jawOpen"]            # each at 1 — or a table: { jawOpen = 0.25, mouthClose = 0.5 }
 //! mask = "jaw"                      # optional: a region, "auto" (default), or a .txt/.npy index file
 //! weight = 1.0                      # optional (default 1)
 //! keep = ["mouthClose"]             # optional: interfering controls `--augment` must leave at 0
+//! optional = true                   # optional: left out on a rig that lacks one of its controls
+//!                                   # (default false: an error naming the control)
 //! ```
 
 use crate::error::{Error, Result};
@@ -20,8 +23,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The built-in sets: (name, TOML text).
-pub const BUILTIN: [(&str, &str); 3] = [
+pub const BUILTIN: [(&str, &str); 4] = [
     ("arkit", include_str!("builtin/arkit.toml")),
+    ("arkit-full", include_str!("builtin/arkit-full.toml")),
     (
         "metahuman-semantic",
         include_str!("builtin/metahuman-semantic.toml"),
@@ -36,6 +40,9 @@ pub const BUILTIN: [(&str, &str); 3] = [
 #[serde(deny_unknown_fields)]
 struct SetFile {
     name: Option<String>,
+    /// The default of every expression's `optional` (default false).
+    #[serde(default)]
+    optional: bool,
     #[serde(default)]
     expression: Vec<ExprFile>,
 }
@@ -56,6 +63,7 @@ struct ExprFile {
     weight: Option<f64>,
     #[serde(default)]
     keep: Vec<String>,
+    optional: Option<bool>,
 }
 
 /// Where an expression's mask comes from.
@@ -82,6 +90,8 @@ pub struct Expression {
     pub weight: f64,
     /// Interfering controls that augmentation (Eq. 32) must leave at zero.
     pub keep: Vec<String>,
+    /// Left out (not an error) on a rig that lacks one of its controls.
+    pub optional: bool,
     /// 1-based line of the expression's `name =` in its file (for messages).
     pub line: usize,
 }
@@ -189,6 +199,7 @@ impl ExpressionSet {
                 mask,
                 weight,
                 keep: ef.keep,
+                optional: ef.optional.unwrap_or(file.optional),
                 line,
             });
         }
@@ -213,8 +224,21 @@ impl ExpressionSet {
         let regions = Regions::derive(rig);
         let n = rig.n_controls();
         let mut out = Vec::new();
+        let mut skipped = Vec::new();
         let mut any_known = false;
         for e in &self.expressions {
+            if e.optional
+                && e.controls
+                    .iter()
+                    .any(|(name, _)| crate::arkit::resolve(name, rig.control_names()).is_empty())
+            {
+                tracing::info!(
+                    "expression `{}` left out: the rig lacks one of its controls",
+                    e.name
+                );
+                skipped.push(e.name.clone());
+                continue;
+            }
             let mut c = vec![0.0; n];
             for (name, v) in &e.controls {
                 // Exact name, else the rig's spelling of the same ARKit shape (crate::arkit).
@@ -306,6 +330,7 @@ impl ExpressionSet {
         Ok(ResolvedSet {
             name: self.name.clone(),
             expressions: out,
+            skipped,
             regions,
         })
     }
@@ -407,6 +432,8 @@ pub struct ResolvedSet {
     pub name: String,
     /// Expressions.
     pub expressions: Vec<ResolvedExpression>,
+    /// The optional expressions left out, since the rig lacks one of their controls.
+    pub skipped: Vec<String>,
     /// The rig's regions.
     pub regions: Regions,
 }
@@ -551,6 +578,20 @@ mod tests {
         assert_eq!(m.expressions.len(), 22);
         let g = ExpressionSet::load("game-character").unwrap();
         assert_eq!(g.expressions.len(), 15);
+        // Every ARKit shape but tongueOut and mouthClose alone, one side at a time.
+        let f = ExpressionSet::load("arkit-full").unwrap();
+        assert_eq!(f.expressions.len(), 50);
+        let asked: std::collections::BTreeSet<&str> = f
+            .expressions
+            .iter()
+            .flat_map(|e| e.controls.iter().map(|(n, _)| n.as_str()))
+            .collect();
+        assert_eq!(asked.len(), 51, "{asked:?}");
+        assert!(f
+            .expressions
+            .iter()
+            .filter(|e| e.controls.len() == 1)
+            .all(|e| e.controls[0].1 == 1.0));
     }
 
     /// Parsing is linear in the set's size (32k expressions parsed in 22.7 s when every name
@@ -596,5 +637,35 @@ mod tests {
         assert!(e.to_string().contains("set.toml:"), "{e}");
         let e = ExpressionSet::load("no-such-set").unwrap_err();
         assert!(e.to_string().contains("arkit"), "{e}");
+    }
+
+    /// An optional expression naming a control the rig lacks is left out and listed; without
+    /// `optional` it is an error naming the control and the line.
+    #[test]
+    fn optional_expressions_are_left_out_on_rigs_without_their_controls() {
+        let rig = crate::rig::demo::demo_rig();
+        let text = "optional = true\n[[expression]]\nname = \"neutral\"\ncontrols = []\n[[expression]]\nname = \"jaw_open\"\ncontrols = [\"jawOpen\"]\n[[expression]]\nname = \"mouth_left\"\ncontrols = [\"mouthLeft\"]\n";
+        let set = ExpressionSet::parse(text, Path::new("set.toml")).unwrap();
+        let r = set.resolve(&rig).unwrap();
+        let names: Vec<&str> = r.expressions.iter().map(|e| e.name.as_str()).collect();
+        assert_eq!(names, ["neutral", "jaw_open"]);
+        assert_eq!(r.skipped, ["mouth_left"]);
+        let strict = text.replacen("optional = true\n", "", 1);
+        let e = ExpressionSet::parse(&strict, Path::new("set.toml"))
+            .unwrap()
+            .resolve(&rig)
+            .unwrap_err();
+        assert!(
+            e.to_string().contains("set.toml:9") && e.to_string().contains("`mouthLeft`"),
+            "{e}"
+        );
+        // The demo rig (41 shapes: no gazes, no mouthLeft/Right, no mouthShrug) keeps the
+        // rest of `arkit-full`.
+        let full = ExpressionSet::load("arkit-full")
+            .unwrap()
+            .resolve(&rig)
+            .unwrap();
+        assert_eq!(full.expressions.len(), 42);
+        assert_eq!(full.skipped.len(), 8, "{:?}", full.skipped);
     }
 }
