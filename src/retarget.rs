@@ -114,6 +114,28 @@ pub fn retarget(
     map: Option<&ControlMap>,
     source_framework: Option<crate::rig::Framework>,
 ) -> Result<(Vec<Vec<f64>>, RetargetReport)> {
+    check_frameworks(target, map, source_framework)?;
+    if let Some(m) = map {
+        check_map_entries(m, source_names, target)?;
+    }
+    let mut report = RetargetReport::default();
+    let route = routes(source_names, target, map, &mut report)?;
+    let n = target.n_controls();
+    report.undriven = (0..n)
+        .filter(|j| !route.iter().flatten().any(|(k, _)| k == j))
+        .map(|j| target.control_names()[j].clone())
+        .collect();
+    let out = apply_routes(frames, source_names.len(), &route, target, &mut report)?;
+    Ok((out, report))
+}
+
+/// The source rig's framework (when known) and the map's declared frameworks must be the
+/// target's.
+fn check_frameworks(
+    target: &dyn Rig,
+    map: Option<&ControlMap>,
+    source_framework: Option<crate::rig::Framework>,
+) -> Result<()> {
     let tf = target.framework();
     if let Some(sf) = source_framework {
         if sf != tf {
@@ -143,29 +165,44 @@ pub fn retarget(
                 }
             }
         }
-        for (s, t, line) in &m.pairs {
-            if !source_names.contains(s) {
-                return Err(m.err(
-                    *line,
-                    format!(
-                        "map entry `{s}`: not a source control (source controls: {})",
-                        source_names.join(", ")
-                    ),
-                ));
-            }
-            if target.control_index(t).is_none() {
-                return Err(m.err(
-                    *line,
-                    format!(
-                        "map entry `{s} = \"{t}\"`: the target rig has no control `{t}` (known: {})",
-                        target.control_names().join(", ")
-                    ),
-                ));
-            }
+    }
+    Ok(())
+}
+
+/// Every map entry names a source control and a control of the target rig.
+fn check_map_entries(m: &ControlMap, source_names: &[String], target: &dyn Rig) -> Result<()> {
+    for (s, t, line) in &m.pairs {
+        if !source_names.contains(s) {
+            return Err(m.err(
+                *line,
+                format!(
+                    "map entry `{s}`: not a source control (source controls: {})",
+                    source_names.join(", ")
+                ),
+            ));
+        }
+        if target.control_index(t).is_none() {
+            return Err(m.err(
+                *line,
+                format!(
+                    "map entry `{s} = \"{t}\"`: the target rig has no control `{t}` (known: {})",
+                    target.control_names().join(", ")
+                ),
+            ));
         }
     }
+    Ok(())
+}
+
+/// The (target control, weight) pairs each source control drives: its map entry, the target
+/// control of the same name, or its ARKit aliases (recorded in `report`).
+fn routes(
+    source_names: &[String],
+    target: &dyn Rig,
+    map: Option<&ControlMap>,
+    report: &mut RetargetReport,
+) -> Result<Vec<Vec<(usize, f64)>>> {
     let mut route: Vec<Vec<(usize, f64)>> = Vec::with_capacity(source_names.len());
-    let mut report = RetargetReport::default();
     // Source names neither mapped nor target controls go through the ARKit alias table.
     let unrouted: Vec<String> = source_names
         .iter()
@@ -203,18 +240,26 @@ pub fn retarget(
         route.push(vec![(j, 1.0)]);
         report.routes.push((s.clone(), t));
     }
+    Ok(route)
+}
+
+/// One row of target controls per source frame: the routed sum of the frame's values, clamped
+/// to the target's bounds (clamps counted in `report`).
+fn apply_routes(
+    frames: &[Vec<f64>],
+    n_source: usize,
+    route: &[Vec<(usize, f64)>],
+    target: &dyn Rig,
+    report: &mut RetargetReport,
+) -> Result<Vec<Vec<f64>>> {
     let n = target.n_controls();
-    report.undriven = (0..n)
-        .filter(|j| !route.iter().flatten().any(|(k, _)| k == j))
-        .map(|j| target.control_names()[j].clone())
-        .collect();
     let bounds = target.bounds();
     let mut out = Vec::with_capacity(frames.len());
     for (f, row) in frames.iter().enumerate() {
-        if row.len() != source_names.len() {
+        if row.len() != n_source {
             return Err(Error::shape(
                 format!("source frame {f}"),
-                source_names.len(),
+                n_source,
                 row.len(),
             ));
         }
@@ -233,7 +278,7 @@ pub fn retarget(
         }
         out.push(c);
     }
-    Ok((out, report))
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -60,18 +60,7 @@ const ROM_FRAMES_PER_RAMP: usize = 10;
 const SPEECH_FRAMES: usize = 240;
 
 fn performer(a: PerformerArgs) -> anyhow::Result<()> {
-    let mut plan = io::OutputPlan::new()
-        .input("--rig", &a.rig)
-        .input_opt("--identity", a.identity.as_ref());
-    if let Some(e) = &a.expressions {
-        plan = plan.input_if_file("--expressions", e);
-    }
-    plan.folder("-o", &a.output).check()?;
-    if let Some(x) = a.noise {
-        if !(x.is_finite() && x >= 0.0) {
-            bail!("--noise {x}: expected a finite standard deviation ≥ 0");
-        }
-    }
+    check_performer_args(&a)?;
     let file = RigFile::load(&a.rig)?;
     let rig = file.rig.as_rig();
     if rig.output_kind() != crate::rig::OutputKind::Vertices {
@@ -90,16 +79,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
         None => synth::default_expression_set(rig)?,
     };
     let resolved = set.resolve(rig)?;
-    let mut o = SynthOptions {
-        seed: a.seed,
-        ..Default::default()
-    };
-    if a.no_mistakes {
-        o.mistakes = 0;
-    }
-    if let Some(x) = a.noise {
-        o.noise = x;
-    }
+    let o = synth_options(&a);
     let bar = super::progress::steps("synthetic performer", a.json);
     bar.set_message("synthetic performer: the face");
     let p = Performer::new(rig, identity.as_deref(), &o)?;
@@ -129,38 +109,120 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
         "synthetic performer: writing {}",
         a.output.display()
     ));
-    io::atomic_write_dir(&a.output, |tmp| {
+    write_performer(
+        &a.output,
+        &PerformerFiles {
+            set: &set,
+            resolved: &resolved,
+            caps: &caps,
+            topology: topo,
+            names: &names,
+            rom: &rom,
+            rom_geo: &rom_geo,
+            speech: &speech,
+            speech_geo: &speech_geo,
+            performer_json: &perf_json,
+            truth_file: &truth_file,
+        },
+    )?;
+    drop(bar);
+    print_summary(&a, &set, &resolved, caps.len(), &rom, &speech, &mistakes)?;
+    Ok(())
+}
+
+/// The inputs and the output folder are usable, `--noise` a finite value ≥ 0.
+fn check_performer_args(a: &PerformerArgs) -> anyhow::Result<()> {
+    let mut plan = io::OutputPlan::new()
+        .input("--rig", &a.rig)
+        .input_opt("--identity", a.identity.as_ref());
+    if let Some(e) = &a.expressions {
+        plan = plan.input_if_file("--expressions", e);
+    }
+    plan.folder("-o", &a.output).check()?;
+    if let Some(x) = a.noise {
+        if !(x.is_finite() && x >= 0.0) {
+            bail!("--noise {x}: expected a finite standard deviation ≥ 0");
+        }
+    }
+    Ok(())
+}
+
+/// The synthetic options of `--seed`, `--no-mistakes` and `--noise`.
+fn synth_options(a: &PerformerArgs) -> SynthOptions {
+    let mut o = SynthOptions {
+        seed: a.seed,
+        ..Default::default()
+    };
+    if a.no_mistakes {
+        o.mistakes = 0;
+    }
+    if let Some(x) = a.noise {
+        o.noise = x;
+    }
+    o
+}
+
+/// What `synth performer` writes.
+struct PerformerFiles<'a> {
+    set: &'a ExpressionSet,
+    resolved: &'a crate::expressions::ResolvedSet,
+    caps: &'a [Vec<f64>],
+    topology: Option<&'a crate::rig::Topology>,
+    names: &'a [String],
+    rom: &'a [Vec<f64>],
+    rom_geo: &'a [Vec<f64>],
+    speech: &'a [Vec<f64>],
+    speech_geo: &'a [Vec<f64>],
+    performer_json: &'a serde_json::Value,
+    truth_file: &'a RigFile,
+}
+
+/// Writes the performer folder atomically: `captures/`, `expressions.toml`, the range of
+/// motion and speech with their true controls, `truth/` (performer.json, performer.rig).
+fn write_performer(output: &std::path::Path, out: &PerformerFiles) -> crate::Result<()> {
+    io::atomic_write_dir(output, |tmp| {
         let cdir = tmp.join("captures");
         std::fs::create_dir(&cdir).map_err(|e| crate::Error::io(&cdir, e))?;
-        for (e, v) in resolved.expressions.iter().zip(&caps) {
-            io::write_obj(&cdir.join(format!("{}.obj", e.name)), v, topo)?;
+        for (e, v) in out.resolved.expressions.iter().zip(out.caps) {
+            io::write_obj(&cdir.join(format!("{}.obj", e.name)), v, out.topology)?;
         }
         let sp = tmp.join("expressions.toml");
         io::atomic_write(&sp, |w| {
-            std::io::Write::write_all(w, set.text().as_bytes())
+            std::io::Write::write_all(w, out.set.text().as_bytes())
                 .map_err(|e| crate::Error::io(&sp, e))
         })?;
-        io::write_geometry_sequence(&tmp.join("rom.npy"), &rom_geo, None)?;
+        io::write_geometry_sequence(&tmp.join("rom.npy"), out.rom_geo, None)?;
         io::write_controls(
             &tmp.join("rom_truth.csv"),
-            &ControlTable::new(names.clone(), rom.clone()),
+            &ControlTable::new(out.names.to_vec(), out.rom.to_vec()),
         )?;
-        io::write_geometry_sequence(&tmp.join("speech.npy"), &speech_geo, None)?;
+        io::write_geometry_sequence(&tmp.join("speech.npy"), out.speech_geo, None)?;
         io::write_controls(
             &tmp.join("speech_truth.csv"),
-            &ControlTable::new(names.clone(), speech.clone()),
+            &ControlTable::new(out.names.to_vec(), out.speech.to_vec()),
         )?;
         let tdir = tmp.join("truth");
         std::fs::create_dir(&tdir).map_err(|e| crate::Error::io(&tdir, e))?;
         let pj = tdir.join("performer.json");
-        let text = serde_json::to_string_pretty(&perf_json)
+        let text = serde_json::to_string_pretty(out.performer_json)
             .map_err(|e| crate::Error::invalid(format!("performer.json: {e}")))?;
         io::atomic_write(&pj, |w| {
             std::io::Write::write_all(w, text.as_bytes()).map_err(|e| crate::Error::io(&pj, e))
         })?;
-        truth_file.save(&tdir.join("performer.rig"))
-    })?;
-    drop(bar);
+        out.truth_file.save(&tdir.join("performer.rig"))
+    })
+}
+
+/// Prints the summary (as JSON with `--json`).
+fn print_summary(
+    a: &PerformerArgs,
+    set: &ExpressionSet,
+    resolved: &crate::expressions::ResolvedSet,
+    n_captures: usize,
+    rom: &[Vec<f64>],
+    speech: &[Vec<f64>],
+    mistakes: &[synth::Mistake],
+) -> anyhow::Result<()> {
     if a.json {
         let v = serde_json::json!({
             "output": a.output,
@@ -175,7 +237,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
         println!(
             "wrote {}: {} captures ({}), {} ROM frames, {} speech frames, {} injected mistakes (truth/)",
             a.output.display(),
-            caps.len(),
+            n_captures,
             set.name,
             rom.len(),
             speech.len(),

@@ -195,7 +195,26 @@ pub fn read_flame_npz(path: impl AsRef<Path>, n_shape: Option<usize>) -> Result<
             format!("(V, 3, {n_pose})"),
         ));
     }
-    // Kinematic tree: row 0 parents, row 1 joint ids.
+    let parents = kintree_parents(path, &kt, nj)?;
+    let faces = faces(path, &f, nv)?;
+    Ok(FlameModel {
+        v_template,
+        shapedirs,
+        n_dirs,
+        n_shape,
+        posedirs,
+        n_pose,
+        j_regressor,
+        weights,
+        parents,
+        faces,
+    })
+}
+
+/// The parent of each joint from `kintree_table` (2×J, row 0 parents, row 1 joint ids; a
+/// parent −1 or 2³²−1 is the root): an error unless the ids are a permutation of 0..J and the
+/// parents form one tree.
+fn kintree_parents(path: &Path, kt: &[f64], nj: usize) -> Result<Vec<Option<usize>>> {
     let not_tree = |m: String| npz_err(path, format!("`kintree_table` is not a tree: {m}"));
     let mut parents = vec![None; nj];
     let mut seen = vec![false; nj];
@@ -233,6 +252,11 @@ pub fn read_flame_npz(path: impl AsRef<Path>, n_shape: Option<usize>) -> Result<
             a = parents[x];
         }
     }
+    Ok(parents)
+}
+
+/// The triangles of `f` (F×3), each index checked against the `nv` vertices.
+fn faces(path: &Path, f: &[f64], nv: usize) -> Result<Vec<[u32; 3]>> {
     let mut faces = Vec::with_capacity(f.len() / 3);
     for t in f.chunks_exact(3) {
         if t.iter().any(|&x| x < 0.0 || x as usize >= nv) {
@@ -243,18 +267,7 @@ pub fn read_flame_npz(path: impl AsRef<Path>, n_shape: Option<usize>) -> Result<
         }
         faces.push([t[0] as u32, t[1] as u32, t[2] as u32]);
     }
-    Ok(FlameModel {
-        v_template,
-        shapedirs,
-        n_dirs,
-        n_shape,
-        posedirs,
-        n_pose,
-        j_regressor,
-        weights,
-        parents,
-        faces,
-    })
+    Ok(faces)
 }
 
 /// Writes a [`FlameModel`] as a FLAME-structured NPZ (f64 arrays, `f` as uint32,

@@ -223,35 +223,11 @@ pub fn minimize(
     stop: &StopRule,
     observer: &mut dyn Observer,
 ) -> Result<OptResult> {
-    let n = x0.len();
-    let mut st = State {
-        x: x0.to_vec(),
-        f: 0.0,
-        g: vec![0.0; n],
-        evaluations: 0,
-    };
-    let mut g0 = vec![0.0; n];
-    st.f = st.eval(obj, x0, &mut g0)?;
-    st.g = g0;
-    if !st.f.is_finite() || st.g.iter().any(|v| !v.is_finite()) {
-        return Err(Error::numerical(
-            "the objective is not finite at the starting point",
-            "check the inputs for NaN/Inf and the starting parameters",
-        ));
-    }
+    let mut st = start(obj, x0)?;
     let mut best_x = st.x.clone();
     let mut best_f = st.f;
     let mut history = vec![st.f];
-    let mut lb = match method {
-        Method::Lbfgs(o) => Some(lbfgs::Lbfgs::new(o.clone())),
-        Method::Sgd(_) => None,
-    };
-    let mut momentum_buf = vec![0.0; n];
-    let (mut undo_x, mut undo_g) = (Vec::new(), Vec::new());
-    let mut lr = match method {
-        Method::Sgd(o) => o.lr,
-        Method::Lbfgs(_) => 0.0,
-    };
+    let mut stepper = Stepper::new(method, x0.len());
     let reason;
     let mut iterations = 0;
     let mut grad_inf = linalg::norm_inf(&st.g);
@@ -264,75 +240,22 @@ pub fn minimize(
         reason = StopReason::Interrupted;
     } else {
         loop {
-            if grad_inf <= stop.grad_tol {
-                reason = StopReason::GradTol;
-                break;
-            }
-            if st.f <= stop.value_target {
-                reason = StopReason::ValueTarget;
-                break;
-            }
-            if iterations >= stop.max_iters {
-                reason = StopReason::MaxIters;
+            if let Some(r) = stop.before_step(st.f, grad_inf, iterations) {
+                reason = r;
                 break;
             }
             let f_prev = st.f;
-            let outcome = match (method, lb.as_mut()) {
-                (Method::Sgd(o), _) => {
-                    // The previous iterate is kept (copied into buffers kept across steps, no
-                    // allocation) only when a step may be undone; the gradient buffer is reused
-                    // (fine-tuning runs this on millions of parameters).
-                    if o.backtrack {
-                        undo_x.clone_from(&st.x);
-                        undo_g.clone_from(&st.g);
-                    }
-                    let undo = o.backtrack.then_some(st.f);
-                    if o.momentum == 0.0 {
-                        linalg::axpy(-lr, &st.g, &mut st.x);
-                    } else {
-                        for i in 0..n {
-                            momentum_buf[i] = o.momentum * momentum_buf[i] + st.g[i];
-                            st.x[i] -= lr * momentum_buf[i];
-                        }
-                    }
-                    let mut g = std::mem::take(&mut st.g);
-                    g.iter_mut().for_each(|v| *v = 0.0);
-                    st.evaluations += 1;
-                    st.f = obj.value_grad(&st.x, &mut g)?;
-                    st.g = g;
-                    if let Some(f_prev) = undo {
-                        if st.f > f_prev || st.f.is_nan() {
-                            std::mem::swap(&mut st.x, &mut undo_x);
-                            std::mem::swap(&mut st.g, &mut undo_g);
-                            st.f = f_prev;
-                            momentum_buf.iter_mut().for_each(|m| *m = 0.0);
-                            lr *= 0.5;
-                        }
-                    }
-                    StepOutcome::Moved
-                }
-                (Method::Lbfgs(_), Some(l)) => l.step(&mut st, obj)?,
-                (Method::Lbfgs(_), None) => unreachable!("L-BFGS state is created with the method"),
-            };
+            let outcome = stepper.step(&mut st, obj)?;
             iterations += 1;
             if matches!(outcome, StepOutcome::Failed) {
                 reason = StopReason::LineSearchFailed;
                 break;
             }
-            // One pass for finiteness and max |∇f|.
-            let mut finite = st.f.is_finite();
-            grad_inf = 0.0;
-            for v in &st.g {
-                if v.is_finite() {
-                    grad_inf = grad_inf.max(v.abs());
-                } else {
-                    finite = false;
-                }
-            }
-            if !finite {
+            let Some(gi) = finite_grad_inf(&st) else {
                 reason = StopReason::NotFinite;
                 break;
-            }
+            };
+            grad_inf = gi;
             history.push(st.f);
             if st.f < best_f {
                 best_f = st.f;
@@ -368,6 +291,135 @@ pub fn minimize(
         reason,
         history,
     })
+}
+
+/// The state at the starting point `x0`; an error when f or ∇f is not finite there.
+fn start(obj: &mut dyn Objective, x0: &[f64]) -> Result<State> {
+    let n = x0.len();
+    let mut st = State {
+        x: x0.to_vec(),
+        f: 0.0,
+        g: vec![0.0; n],
+        evaluations: 0,
+    };
+    let mut g0 = vec![0.0; n];
+    st.f = st.eval(obj, x0, &mut g0)?;
+    st.g = g0;
+    if !st.f.is_finite() || st.g.iter().any(|v| !v.is_finite()) {
+        return Err(Error::numerical(
+            "the objective is not finite at the starting point",
+            "check the inputs for NaN/Inf and the starting parameters",
+        ));
+    }
+    Ok(st)
+}
+
+/// max |∇f| of the state, or None when f or ∇f is not finite (one pass for both).
+fn finite_grad_inf(st: &State) -> Option<f64> {
+    let mut finite = st.f.is_finite();
+    let mut grad_inf = 0.0f64;
+    for v in &st.g {
+        if v.is_finite() {
+            grad_inf = grad_inf.max(v.abs());
+        } else {
+            finite = false;
+        }
+    }
+    finite.then_some(grad_inf)
+}
+
+impl StopRule {
+    /// The rule that fires before a step is taken (gradient, value target, step budget), if
+    /// any.
+    fn before_step(&self, f: f64, grad_inf: f64, iterations: usize) -> Option<StopReason> {
+        if grad_inf <= self.grad_tol {
+            Some(StopReason::GradTol)
+        } else if f <= self.value_target {
+            Some(StopReason::ValueTarget)
+        } else if iterations >= self.max_iters {
+            Some(StopReason::MaxIters)
+        } else {
+            None
+        }
+    }
+}
+
+/// A method with the state it keeps across steps.
+enum Stepper<'m> {
+    Sgd(Sgd<'m>),
+    Lbfgs(lbfgs::Lbfgs),
+}
+
+impl<'m> Stepper<'m> {
+    fn new(method: &'m Method, n: usize) -> Self {
+        match method {
+            Method::Sgd(o) => Stepper::Sgd(Sgd {
+                opts: o,
+                lr: o.lr,
+                momentum_buf: vec![0.0; n],
+                undo_x: Vec::new(),
+                undo_g: Vec::new(),
+            }),
+            Method::Lbfgs(o) => Stepper::Lbfgs(lbfgs::Lbfgs::new(o.clone())),
+        }
+    }
+    /// One step of the method from the state.
+    fn step(&mut self, st: &mut State, obj: &mut dyn Objective) -> Result<StepOutcome> {
+        match self {
+            Stepper::Sgd(s) => s.step(st, obj),
+            Stepper::Lbfgs(l) => l.step(st, obj),
+        }
+    }
+}
+
+/// SGD's state across steps: the learning rate (halved by a backtrack), the momentum buffer
+/// and the buffers of the iterate a backtrack restores.
+struct Sgd<'m> {
+    opts: &'m SgdOptions,
+    lr: f64,
+    momentum_buf: Vec<f64>,
+    undo_x: Vec<f64>,
+    undo_g: Vec<f64>,
+}
+
+impl Sgd<'_> {
+    /// x ← x − lr·(∇f + momentum buffer), undone (and lr halved) when it raises f and
+    /// `backtrack` is on.
+    fn step(&mut self, st: &mut State, obj: &mut dyn Objective) -> Result<StepOutcome> {
+        let o = self.opts;
+        let lr = self.lr;
+        // The previous iterate is kept (copied into buffers kept across steps, no
+        // allocation) only when a step may be undone; the gradient buffer is reused
+        // (fine-tuning runs this on millions of parameters).
+        if o.backtrack {
+            self.undo_x.clone_from(&st.x);
+            self.undo_g.clone_from(&st.g);
+        }
+        let undo = o.backtrack.then_some(st.f);
+        if o.momentum == 0.0 {
+            linalg::axpy(-lr, &st.g, &mut st.x);
+        } else {
+            for i in 0..st.x.len() {
+                self.momentum_buf[i] = o.momentum * self.momentum_buf[i] + st.g[i];
+                st.x[i] -= lr * self.momentum_buf[i];
+            }
+        }
+        let mut g = std::mem::take(&mut st.g);
+        g.iter_mut().for_each(|v| *v = 0.0);
+        st.evaluations += 1;
+        st.f = obj.value_grad(&st.x, &mut g)?;
+        st.g = g;
+        if let Some(f_prev) = undo {
+            if st.f > f_prev || st.f.is_nan() {
+                std::mem::swap(&mut st.x, &mut self.undo_x);
+                std::mem::swap(&mut st.g, &mut self.undo_g);
+                st.f = f_prev;
+                self.momentum_buf.iter_mut().for_each(|m| *m = 0.0);
+                self.lr *= 0.5;
+            }
+        }
+        Ok(StepOutcome::Moved)
+    }
 }
 
 #[cfg(test)]

@@ -186,7 +186,14 @@ pub fn solve(
     opts: &QpOptions,
 ) -> QpResult {
     let n = q.len();
-    let vars: Vec<Var> = (0..n).map(|i| Var::new(l[i], u[i], lambda)).collect();
+    let p = Problem {
+        q_mat,
+        q,
+        lambda,
+        l,
+        u,
+        vars: (0..n).map(|i| Var::new(l[i], u[i], lambda)).collect(),
+    };
     let mut dmax = 0.0f64;
     for i in 0..n {
         dmax = dmax.max(q_mat[(i, i)].abs());
@@ -198,138 +205,181 @@ pub fn solve(
 
     // Start: clamp, and fix every variable that sits on a breakpoint.
     let mut x: Vec<f64> = (0..n).map(|i| x0[i].clamp(l[i], u[i])).collect();
-    let mut fixed: Vec<bool> = (0..n).map(|i| vars[i].is_bp(x[i])).collect();
+    let mut fixed: Vec<bool> = (0..n).map(|i| p.vars[i].is_bp(x[i])).collect();
     let mut iterations = 0;
     let mut converged = false;
     while iterations < max_iters {
         iterations += 1;
         let free: Vec<usize> = (0..n).filter(|&i| !fixed[i]).collect();
-        if !free.is_empty() {
-            // Subspace minimiser: Q_FF z = −(q_F + lin_F + Q_FX x_X).
-            let nf = free.len();
-            let mut qff = Mat::<f64>::zeros(nf, nf);
-            let mut rhs = vec![0.0; nf];
-            for (a, &i) in free.iter().enumerate() {
-                let mut r = -(q[i] + vars[i].lin(x[i], 1.0, lambda));
-                for j in 0..n {
-                    if fixed[j] {
-                        r -= q_mat[(i, j)] * x[j];
-                    }
-                }
-                rhs[a] = r;
-                for (b, &j) in free.iter().enumerate() {
-                    qff[(a, b)] = q_mat[(i, j)];
-                }
-                qff[(a, a)] += ridge;
-            }
-            let z = match qff.llt(Side::Lower) {
-                Ok(llt) => {
-                    let mut zz = Mat::from_fn(nf, 1, |i, _| rhs[i]);
-                    faer::linalg::solvers::Solve::solve_in_place(&llt, zz.as_mut());
-                    zz.col_as_slice(0).to_vec()
-                }
-                Err(_) => linalg::sym_pinv_solve(&qff, &rhs, 1e-14).0,
-            };
-            // Walk towards z until the first breakpoint.
-            let mut alpha = 1.0;
-            let mut block: Option<(usize, f64)> = None;
-            for (a, &i) in free.iter().enumerate() {
-                let d = z[a] - x[i];
-                let (lo, hi) = vars[i].interval(x[i]);
-                if d > 0.0 && z[a] > hi {
-                    let t = (hi - x[i]) / d;
-                    if t < alpha {
-                        alpha = t;
-                        block = Some((i, hi));
-                    }
-                } else if d < 0.0 && z[a] < lo {
-                    let t = (lo - x[i]) / d;
-                    if t < alpha {
-                        alpha = t;
-                        block = Some((i, lo));
-                    }
-                }
-            }
-            for (a, &i) in free.iter().enumerate() {
-                x[i] += alpha * (z[a] - x[i]);
-                let (lo, hi) = vars[i].interval(x[i]);
-                x[i] = x[i].clamp(lo.max(l[i]), hi.min(u[i]));
-            }
-            if let Some((i, b)) = block {
-                x[i] = b;
-                fixed[i] = true;
-                // Other variables that landed on a breakpoint at the same time.
-                for &j in &free {
-                    let s = vars[j].snap(x[j], 1e-15 * x[j].abs().max(1.0));
-                    if vars[j].is_bp(s) {
-                        x[j] = s;
-                        fixed[j] = true;
-                    }
-                }
-                continue;
-            }
+        if !free.is_empty() && p.subspace_step(&free, ridge, &mut x, &mut fixed) {
+            continue;
         }
-        // Subspace optimal: release the fixed variable that violates optimality most.
-        let g = grad(q_mat, q, &x);
-        let mut worst: Option<(usize, f64, f64)> = None;
-        for i in 0..n {
-            if !fixed[i] {
-                continue;
-            }
-            let (viol, dir) = violation(&vars[i], x[i], g[i], lambda);
-            if viol > tol && worst.is_none_or(|w| viol > w.1) {
-                worst = Some((i, viol, dir));
-            }
-        }
-        match worst {
-            None => {
-                converged = true;
-                break;
-            }
-            Some((i, _, dir)) => {
-                // Nudge into the chosen interval so its sign is known; the next solve sets it.
-                let (lo, hi) = if dir > 0.0 {
-                    (x[i], vars[i].interval(x[i] + 1e-300).1)
-                } else {
-                    (vars[i].interval(x[i] - 1e-300).0, x[i])
-                };
-                let mid = if dir > 0.0 {
-                    if hi.is_finite() {
-                        x[i] + 1e-9 * (hi - x[i])
-                    } else {
-                        x[i] + 1e-9 * x[i].abs().max(1e-12)
-                    }
-                } else if lo.is_finite() {
-                    x[i] - 1e-9 * (x[i] - lo)
-                } else {
-                    x[i] - 1e-9 * x[i].abs().max(1e-12)
-                };
-                x[i] = mid;
-                fixed[i] = false;
-            }
+        if !p.release_worst(tol, &mut x, &mut fixed) {
+            converged = true;
+            break;
         }
     }
     let kkt = kkt_residual(q_mat, q, lambda, l, u, &x);
     let converged = converged && kkt <= tol.max(1e3 * ridge * linalg::norm_inf(&x));
-    let state = (0..n)
-        .map(|i| {
-            if x[i] == l[i] {
-                VarState::Lower
-            } else if x[i] == u[i] {
-                VarState::Upper
-            } else if x[i] == 0.0 && vars[i].is_bp(0.0) {
-                VarState::Zero
-            } else {
-                VarState::Free
-            }
-        })
-        .collect();
     QpResult {
+        state: p.states(&x),
         x,
-        state,
         iterations,
         kkt,
         converged,
+    }
+}
+
+/// The data of one [`solve`]: Q, q, λ, the box and each variable's breakpoints.
+struct Problem<'a> {
+    q_mat: &'a Mat<f64>,
+    q: &'a [f64],
+    lambda: f64,
+    l: &'a [f64],
+    u: &'a [f64],
+    vars: Vec<Var>,
+}
+
+impl Problem<'_> {
+    /// The minimiser z of the free subspace: Q_FF z = −(q_F + lin_F + Q_FX x_X), with `ridge`
+    /// on Q_FF's diagonal (Cholesky, or a pseudo-inverse when Q_FF is not positive definite).
+    fn subspace_minimiser(
+        &self,
+        free: &[usize],
+        ridge: f64,
+        x: &[f64],
+        fixed: &[bool],
+    ) -> Vec<f64> {
+        let (q_mat, n) = (self.q_mat, self.q.len());
+        let nf = free.len();
+        let mut qff = Mat::<f64>::zeros(nf, nf);
+        let mut rhs = vec![0.0; nf];
+        for (a, &i) in free.iter().enumerate() {
+            let mut r = -(self.q[i] + self.vars[i].lin(x[i], 1.0, self.lambda));
+            for j in 0..n {
+                if fixed[j] {
+                    r -= q_mat[(i, j)] * x[j];
+                }
+            }
+            rhs[a] = r;
+            for (b, &j) in free.iter().enumerate() {
+                qff[(a, b)] = q_mat[(i, j)];
+            }
+            qff[(a, a)] += ridge;
+        }
+        match qff.llt(Side::Lower) {
+            Ok(llt) => {
+                let mut zz = Mat::from_fn(nf, 1, |i, _| rhs[i]);
+                faer::linalg::solvers::Solve::solve_in_place(&llt, zz.as_mut());
+                zz.col_as_slice(0).to_vec()
+            }
+            Err(_) => linalg::sym_pinv_solve(&qff, &rhs, 1e-14).0,
+        }
+    }
+
+    /// One subspace step: walks the free variables towards the subspace minimiser until the
+    /// first breakpoint met, and fixes the variable that blocked (and any other that landed on
+    /// a breakpoint with it). True when a variable blocked the walk.
+    fn subspace_step(&self, free: &[usize], ridge: f64, x: &mut [f64], fixed: &mut [bool]) -> bool {
+        let (vars, l, u) = (&self.vars, self.l, self.u);
+        let z = self.subspace_minimiser(free, ridge, x, fixed);
+        // Walk towards z until the first breakpoint.
+        let mut alpha = 1.0;
+        let mut block: Option<(usize, f64)> = None;
+        for (a, &i) in free.iter().enumerate() {
+            let d = z[a] - x[i];
+            let (lo, hi) = vars[i].interval(x[i]);
+            if d > 0.0 && z[a] > hi {
+                let t = (hi - x[i]) / d;
+                if t < alpha {
+                    alpha = t;
+                    block = Some((i, hi));
+                }
+            } else if d < 0.0 && z[a] < lo {
+                let t = (lo - x[i]) / d;
+                if t < alpha {
+                    alpha = t;
+                    block = Some((i, lo));
+                }
+            }
+        }
+        for (a, &i) in free.iter().enumerate() {
+            x[i] += alpha * (z[a] - x[i]);
+            let (lo, hi) = vars[i].interval(x[i]);
+            x[i] = x[i].clamp(lo.max(l[i]), hi.min(u[i]));
+        }
+        let Some((i, b)) = block else {
+            return false;
+        };
+        x[i] = b;
+        fixed[i] = true;
+        // Other variables that landed on a breakpoint at the same time.
+        for &j in free {
+            let s = vars[j].snap(x[j], 1e-15 * x[j].abs().max(1.0));
+            if vars[j].is_bp(s) {
+                x[j] = s;
+                fixed[j] = true;
+            }
+        }
+        true
+    }
+
+    /// With the subspace optimal: releases the fixed variable whose one-sided derivative
+    /// violates optimality most (by more than `tol`), nudged into the interval it moves into.
+    /// False when none does (the KKT conditions hold).
+    fn release_worst(&self, tol: f64, x: &mut [f64], fixed: &mut [bool]) -> bool {
+        let vars = &self.vars;
+        let g = grad(self.q_mat, self.q, x);
+        let mut worst: Option<(usize, f64, f64)> = None;
+        for i in 0..x.len() {
+            if !fixed[i] {
+                continue;
+            }
+            let (viol, dir) = violation(&vars[i], x[i], g[i], self.lambda);
+            if viol > tol && worst.is_none_or(|w| viol > w.1) {
+                worst = Some((i, viol, dir));
+            }
+        }
+        let Some((i, _, dir)) = worst else {
+            return false;
+        };
+        // Nudge into the chosen interval so its sign is known; the next solve sets it.
+        let (lo, hi) = if dir > 0.0 {
+            (x[i], vars[i].interval(x[i] + 1e-300).1)
+        } else {
+            (vars[i].interval(x[i] - 1e-300).0, x[i])
+        };
+        let mid = if dir > 0.0 {
+            if hi.is_finite() {
+                x[i] + 1e-9 * (hi - x[i])
+            } else {
+                x[i] + 1e-9 * x[i].abs().max(1e-12)
+            }
+        } else if lo.is_finite() {
+            x[i] - 1e-9 * (x[i] - lo)
+        } else {
+            x[i] - 1e-9 * x[i].abs().max(1e-12)
+        };
+        x[i] = mid;
+        fixed[i] = false;
+        true
+    }
+
+    /// Where each variable of `x` ended.
+    fn states(&self, x: &[f64]) -> Vec<VarState> {
+        (0..x.len())
+            .map(|i| {
+                if x[i] == self.l[i] {
+                    VarState::Lower
+                } else if x[i] == self.u[i] {
+                    VarState::Upper
+                } else if x[i] == 0.0 && self.vars[i].is_bp(0.0) {
+                    VarState::Zero
+                } else {
+                    VarState::Free
+                }
+            })
+            .collect()
     }
 }
 

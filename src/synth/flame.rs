@@ -13,6 +13,29 @@ use rand_chacha::ChaCha8Rng;
 pub fn synth_flame(seed: u64, n_vertices: usize, n_shape: usize, n_expr: usize) -> FlameModel {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let nv = n_vertices.max(4);
+    let (v, faces) = head_mesh(nv);
+    let nd = n_shape + n_expr;
+    let shapedirs = shape_dirs(&mut rng, &v, n_shape, n_expr);
+    let nj = 5;
+    let j_regressor = joint_regressor(&v);
+    let weights = skin_weights(&v);
+    FlameModel {
+        v_template: v,
+        shapedirs,
+        n_dirs: nd,
+        n_shape,
+        posedirs: vec![0.0; 3 * nv * 9 * (nj - 1)],
+        n_pose: 9 * (nj - 1),
+        j_regressor,
+        weights,
+        parents: vec![None, Some(0), Some(1), Some(1), Some(1)],
+        faces,
+    }
+}
+
+/// A head of `nv` vertices on a latitude-longitude grid of 100 columns (narrower sides, a chin
+/// and a nose bump on the front, +z) and its triangles.
+fn head_mesh(nv: usize) -> (Vec<f64>, Vec<[u32; 3]>) {
     let cols = 100.min(nv);
     let rows = nv.div_ceil(cols).max(2);
     let mut v = Vec::with_capacity(3 * nv);
@@ -41,6 +64,14 @@ pub fn synth_flame(seed: u64, n_vertices: usize, n_shape: usize, n_expr: usize) 
             }
         }
     }
+    (v, faces)
+}
+
+/// `n_shape` identity and `n_expr` expression directions ((3V)×D, D = n_shape + n_expr, row
+/// major), each the sum of three Gaussian bumps of random centre, direction and width
+/// (expression bumps on the front of the face).
+fn shape_dirs(rng: &mut ChaCha8Rng, v: &[f64], n_shape: usize, n_expr: usize) -> Vec<f64> {
+    let nv = v.len() / 3;
     let nd = n_shape + n_expr;
     let mut shapedirs = vec![0.0; 3 * nv * nd];
     for d in 0..nd {
@@ -78,7 +109,13 @@ pub fn synth_flame(seed: u64, n_vertices: usize, n_shape: usize, n_expr: usize) 
             }
         }
     }
-    let nj = 5;
+    shapedirs
+}
+
+/// The joint regressor (5×V): each joint the mean of the 8 vertices nearest its place (global,
+/// neck, jaw, eyes).
+fn joint_regressor(v: &[f64]) -> Vec<f64> {
+    let (nv, nj) = (v.len() / 3, 5);
     let targets = [
         [0.0, -0.1, -0.01],
         [0.0, -0.08, 0.0],
@@ -102,6 +139,13 @@ pub fn synth_flame(seed: u64, n_vertices: usize, n_shape: usize, n_expr: usize) 
             j_regressor[j * nv + i] = 1.0 / k as f64;
         }
     }
+    j_regressor
+}
+
+/// Skinning weights (V×5): the jaw on the lower front face, the eyes around them, a little of
+/// the global joint under the chin, the neck the rest.
+fn skin_weights(v: &[f64]) -> Vec<f64> {
+    let (nv, nj) = (v.len() / 3, 5);
     let sig = |x: f64| 1.0 / (1.0 + (-x).exp());
     let mut weights = vec![0.0; nv * nj];
     for i in 0..nv {
@@ -123,18 +167,7 @@ pub fn synth_flame(seed: u64, n_vertices: usize, n_shape: usize, n_expr: usize) 
         weights[i * nj + 3] = el;
         weights[i * nj + 4] = er;
     }
-    FlameModel {
-        v_template: v,
-        shapedirs,
-        n_dirs: nd,
-        n_shape,
-        posedirs: vec![0.0; 3 * nv * 9 * (nj - 1)],
-        n_pose: 9 * (nj - 1),
-        j_regressor,
-        weights,
-        parents: vec![None, Some(0), Some(1), Some(1), Some(1)],
-        faces,
-    }
+    weights
 }
 
 /// A random-but-deterministic sparse semantic map B ((K+3) × n) for the given semantic

@@ -870,6 +870,8 @@ enum Skinning {
     PerVertex(Vec<Mat4>),
 }
 
+/// The skin of node `ni` ([`Skinning`]), from its joints, their inverse bind matrices and the
+/// mesh's skin weights; notes say how the mesh was placed.
 fn skinning(
     doc: &mut Doc,
     ni: usize,
@@ -884,54 +886,8 @@ fn skinning(
     };
     let skin = doc.item("skins", si, &format!("nodes[{ni}].skin"))?.clone();
     let f = format!("skins[{si}]");
-    let joints: Vec<usize> = get(&skin, "joints")
-        .and_then(Value::as_array)
-        .ok_or_else(|| {
-            doc.cx
-                .err(format!("{f}.joints is not an array of node indices"))
-        })?
-        .iter()
-        .enumerate()
-        .map(|(k, j)| {
-            j.as_u64()
-                .map(|j| j as usize)
-                .filter(|&j| j < nodes.len())
-                .ok_or_else(|| {
-                    doc.cx.err(format!(
-                        "{f}.joints[{k}] is {j}; expected a node index below {}",
-                        nodes.len()
-                    ))
-                })
-        })
-        .collect::<Result<_>>()?;
-    if joints.is_empty() {
-        return Err(doc.cx.err(format!("{f}.joints is empty")));
-    }
-    let ibm: Vec<Mat4> = match doc.usize_of(&skin, "inverseBindMatrices", &f)? {
-        None => vec![IDENTITY; joints.len()],
-        Some(ai) => {
-            let (v, nc, _) = doc.accessor(ai, &format!("{f}.inverseBindMatrices"))?;
-            if nc != 16 || v.len() / 16 < joints.len() {
-                return Err(doc.cx.err(format!(
-                    "{f}.inverseBindMatrices: accessor {ai} holds {} MAT4; expected {} (one per joint)",
-                    v.len() / nc.max(1),
-                    joints.len()
-                )));
-            }
-            v.chunks_exact(16)
-                .take(joints.len())
-                .map(|m| {
-                    let mut out = [[0.0; 4]; 4];
-                    for c in 0..4 {
-                        for r in 0..4 {
-                            out[r][c] = m[4 * c + r];
-                        }
-                    }
-                    out
-                })
-                .collect()
-        }
-    };
+    let joints = skin_joints(doc, &skin, &f, nodes.len())?;
+    let ibm = inverse_bind_matrices(doc, &skin, &f, joints.len())?;
     let parent = node_parents(&doc.cx, nodes)?;
     let mats: Vec<Mat4> = joints
         .iter()
@@ -954,27 +910,108 @@ fn skinning(
             joints.len()
         )));
     }
+    if let Some(m) = common_matrix(&mats, weights) {
+        notes.push(format!(
+            "{f}: the mesh is at its bind pose; placed by its joints' common matrix (its node's own transform is ignored, as glTF specifies)"
+        ));
+        return Ok(Some(Skinning::Uniform(m)));
+    }
+    notes.push(format!(
+        "{f}: the skin is posed (its joints' matrices differ); every vertex is skinned in the file's pose"
+    ));
+    Ok(Some(Skinning::PerVertex(per_vertex_matrices(
+        doc, &f, &mats, weights,
+    )?)))
+}
+
+/// The node indices of a skin's `joints` (non-empty, each below `n_nodes`).
+fn skin_joints(doc: &Doc, skin: &Value, f: &str, n_nodes: usize) -> Result<Vec<usize>> {
+    let joints: Vec<usize> = get(skin, "joints")
+        .and_then(Value::as_array)
+        .ok_or_else(|| {
+            doc.cx
+                .err(format!("{f}.joints is not an array of node indices"))
+        })?
+        .iter()
+        .enumerate()
+        .map(|(k, j)| {
+            j.as_u64()
+                .map(|j| j as usize)
+                .filter(|&j| j < n_nodes)
+                .ok_or_else(|| {
+                    doc.cx.err(format!(
+                        "{f}.joints[{k}] is {j}; expected a node index below {}",
+                        n_nodes
+                    ))
+                })
+        })
+        .collect::<Result<_>>()?;
+    if joints.is_empty() {
+        return Err(doc.cx.err(format!("{f}.joints is empty")));
+    }
+    Ok(joints)
+}
+
+/// A skin's inverse bind matrices (identity when it has none), one per joint.
+fn inverse_bind_matrices(
+    doc: &mut Doc,
+    skin: &Value,
+    f: &str,
+    n_joints: usize,
+) -> Result<Vec<Mat4>> {
+    Ok(match doc.usize_of(skin, "inverseBindMatrices", f)? {
+        None => vec![IDENTITY; n_joints],
+        Some(ai) => {
+            let (v, nc, _) = doc.accessor(ai, &format!("{f}.inverseBindMatrices"))?;
+            if nc != 16 || v.len() / 16 < n_joints {
+                return Err(doc.cx.err(format!(
+                    "{f}.inverseBindMatrices: accessor {ai} holds {} MAT4; expected {} (one per joint)",
+                    v.len() / nc.max(1),
+                    n_joints
+                )));
+            }
+            v.chunks_exact(16)
+                .take(n_joints)
+                .map(|m| {
+                    let mut out = [[0.0; 4]; 4];
+                    for c in 0..4 {
+                        for r in 0..4 {
+                            out[r][c] = m[4 * c + r];
+                        }
+                    }
+                    out
+                })
+                .collect()
+        }
+    })
+}
+
+/// The matrix of the joints the weights use when all of them are the same (to 1e-9 of the
+/// largest entry), else None.
+fn common_matrix(mats: &[Mat4], weights: &SkinWeights) -> Option<Mat4> {
     let scale = mats
         .iter()
         .flat_map(|m| m.iter().flatten())
         .fold(0.0f64, |a, x| a.max(x.abs()))
         .max(1e-300);
-    let mut used = vec![false; joints.len()];
+    let mut used = vec![false; mats.len()];
     weights.iter().flatten().for_each(|&(k, _)| used[k] = true);
-    let first = (0..joints.len()).find(|&k| used[k]).unwrap_or(0);
-    let uniform = (0..joints.len()).filter(|&k| used[k]).all(|k| {
+    let first = (0..mats.len()).find(|&k| used[k]).unwrap_or(0);
+    let uniform = (0..mats.len()).filter(|&k| used[k]).all(|k| {
         (0..4).all(|r| (0..4).all(|c| (mats[k][r][c] - mats[first][r][c]).abs() <= 1e-9 * scale))
     });
-    if uniform {
-        notes.push(format!(
-            "{f}: the mesh is at its bind pose; placed by its joints' common matrix (its node's own transform is ignored, as glTF specifies)"
-        ));
-        return Ok(Some(Skinning::Uniform(mats[first])));
-    }
-    notes.push(format!(
-        "{f}: the skin is posed (its joints' matrices differ); every vertex is skinned in the file's pose"
-    ));
-    let per = weights
+    uniform.then(|| mats[first])
+}
+
+/// One matrix per vertex: the joints' matrices averaged with the vertex's normalised weights
+/// (an error when they do not sum to a positive value).
+fn per_vertex_matrices(
+    doc: &Doc,
+    f: &str,
+    mats: &[Mat4],
+    weights: &SkinWeights,
+) -> Result<Vec<Mat4>> {
+    weights
         .iter()
         .enumerate()
         .map(|(v, w)| {
@@ -994,8 +1031,7 @@ fn skinning(
             }
             Ok(m)
         })
-        .collect::<Result<_>>()?;
-    Ok(Some(Skinning::PerVertex(per)))
+        .collect()
 }
 
 /// Places the merged mesh in world space: positions by `m(v)`, deltas by its linear part; a
