@@ -18,6 +18,7 @@
 //!
 //! [`check`] holds the finite-difference gradient checker every framework is tested with.
 
+pub mod affine;
 pub mod blendshape;
 pub mod check;
 pub mod demo;
@@ -26,6 +27,7 @@ pub mod joint;
 pub mod linear;
 pub mod pca;
 
+pub use affine::{AffineFrame, AffineModel, FixedAffine};
 pub use blendshape::{BlendshapeRig, Combination, Shape};
 pub use joint::{JointControl, JointMatrix, JointOutput, JointRig};
 pub use linear::LinearRig;
@@ -216,85 +218,6 @@ impl Inputs {
     /// Index of a control by name.
     pub fn index(&self, name: &str) -> Option<usize> {
         self.names.iter().position(|n| n == name)
-    }
-}
-
-/// A rig affine in c at one θ, R(c) = R(0) + Jc ([`FastProducts::fix_theta`] of affine rigs): R(0) and
-/// JᵀJ formed once, the rig's own (sparse) products otherwise, and reduced frame models
-/// ‖R(c) − v‖² = cᵀGc − 2hᵀc + ‖v − R(0)‖², (∂R/∂c)ᵀr = Gc − h, h = Jᵀ(v − R(0)) formed
-/// once per target.
-pub struct FixedAffine<'a> {
-    rig: &'a dyn Rig,
-    theta: &'a [f64],
-    rest: Vec<f64>,
-    gram: Mat<f64>,
-}
-
-impl<'a> FixedAffine<'a> {
-    /// `rig` (affine in c) at θ.
-    pub fn new(rig: &'a dyn Rig, theta: &'a [f64]) -> Self {
-        let zero = vec![0.0; rig.n_controls()];
-        FixedAffine {
-            rig,
-            theta,
-            rest: rig.eval(&zero, theta),
-            gram: rig.gram_c(&zero, theta),
-        }
-    }
-}
-
-impl FixedRig for FixedAffine<'_> {
-    fn eval(&self, c: &[f64]) -> Vec<f64> {
-        self.rig.eval(c, self.theta)
-    }
-    fn vjp_c(&self, c: &[f64], r: &[f64]) -> Vec<f64> {
-        self.rig.vjp_c(c, self.theta, r)
-    }
-    fn jvp_c(&self, c: &[f64], dc: &[f64]) -> Vec<f64> {
-        self.rig.jvp_c(c, self.theta, dc)
-    }
-    fn gauss_newton(&self, _c: &[f64]) -> Mat<f64> {
-        self.gram.clone()
-    }
-    fn frame_model(&self, target: &[f64]) -> Option<Box<dyn FrameModel + '_>> {
-        let d = linalg::sub(target, &self.rest);
-        let zero = vec![0.0; self.rig.n_controls()];
-        Some(Box::new(AffineFrame {
-            gram: &self.gram,
-            h: self.rig.vjp_c(&zero, self.theta, &d),
-            dd: linalg::norm2(&d),
-        }))
-    }
-}
-
-/// The reduced data term of one target on a [`FixedAffine`].
-struct AffineFrame<'a> {
-    gram: &'a Mat<f64>,
-    h: Vec<f64>,
-    dd: f64,
-}
-
-impl AffineFrame<'_> {
-    fn value_with(&self, c: &[f64], gc: &[f64]) -> f64 {
-        linalg::dot(c, gc) - 2.0 * linalg::dot(&self.h, c) + self.dd
-    }
-}
-
-impl FrameModel for AffineFrame<'_> {
-    fn model(&self, c: &[f64]) -> (f64, Vec<f64>, Mat<f64>) {
-        let (v, g) = self.value_grad(c);
-        (v, g, self.gram.clone())
-    }
-    fn value(&self, c: &[f64]) -> f64 {
-        self.value_with(c, &linalg::matvec(self.gram, c))
-    }
-    fn value_grad(&self, c: &[f64]) -> (f64, Vec<f64>) {
-        let gc = linalg::matvec(self.gram, c);
-        let v = self.value_with(c, &gc);
-        (v, linalg::sub(&gc, &self.h))
-    }
-    fn value_roundoff(&self) -> f64 {
-        64.0 * f64::EPSILON * self.dd
     }
 }
 

@@ -3,8 +3,9 @@
 //! min_c (1/N)‖R(c; θ) − v‖² + λ‖c‖₁   subject to   lo ≤ c ≤ hi     (N = number of points).
 //!
 //! For rigs affine in c the objective is a quadratic in c: [`prepare`](BoundedTracker) forms
-//! the dense Jacobian J and the n×n Gram matrix JᵀJ once per θ, and each frame costs one
-//! Jᵀ(v − R(0)) product plus the exact active-set solve ([`crate::optim::qp`]). `track_many`
+//! the dense Jacobian J and the n×n Gram matrix JᵀJ once per θ (the one affine fast path,
+//! [`crate::rig::AffineModel`]), and each frame costs one Jᵀ(v − R(0)) product plus the exact
+//! active-set solve ([`crate::optim::qp`]). `track_many`
 //! forms those products for all its targets as one matrix product (J is read once per batch
 //! instead of once per frame); [`batch`](PreparedTracker::batch) does the same for a chunk of a
 //! sequence. Other rigs use projected Levenberg-Marquardt ([`crate::optim::lm`]) on the same
@@ -24,7 +25,7 @@ use crate::error::Result;
 use crate::linalg;
 use crate::optim::lm::{projected_lm, GaussNewtonProblem, LmOptions};
 use crate::optim::qp::{self, QpOptions, VarState};
-use crate::rig::{FixedRig, FrameModel, ParamSubset, Rig, RigExt};
+use crate::rig::{AffineModel, FixedRig, FrameModel, ParamSubset, Rig, RigExt};
 use faer::Mat;
 use rayon::prelude::*;
 
@@ -72,21 +73,11 @@ struct Prepared<'a> {
     rig: &'a dyn Rig,
     theta: &'a [f64],
     opts: &'a BoundedOptions,
-    /// For affine rigs: R(0; θ), J and JᵀJ.
-    affine: Option<Affine>,
+    /// For affine rigs: R(0; θ), the dense J and JᵀJ.
+    affine: Option<AffineModel>,
     /// For other rigs: the rig at this θ with its precomputations ([`RigExt::fix_theta`]).
     fixed: Option<Box<dyn FixedRig + 'a>>,
 }
-
-/// The quadratic model of an affine rig: R(c; θ) = rest + J c.
-struct Affine {
-    rest: Vec<f64>,
-    jac: Mat<f64>,
-    gram: Mat<f64>,
-}
-
-/// Rows per block of the products of [`Prepared::linear_terms`].
-const ROWS: usize = 16384;
 
 impl Tracker for BoundedTracker {
     fn name(&self) -> String {
@@ -103,7 +94,7 @@ impl Tracker for BoundedTracker {
         rig: &'a dyn Rig,
         theta: &'a [f64],
     ) -> Result<Box<dyn PreparedTracker + 'a>> {
-        let affine = rig.is_affine_in_c().then(|| Self::affine(rig, theta));
+        let affine = rig.is_affine_in_c().then(|| AffineModel::dense(rig, theta));
         let fixed = match affine {
             Some(_) => None,
             None => rig.fix_theta(theta),
@@ -131,10 +122,8 @@ impl Tracker for BoundedTracker {
     ) -> Result<Box<dyn PreparedTracker + 'a>> {
         let n = rig.n_controls();
         let old = reuse
-            .and_then(|r| r.0.downcast::<Affine>().ok())
-            .filter(|a| {
-                rig.is_affine_in_c() && a.jac.nrows() == rig.n_outputs() && a.jac.ncols() == n
-            });
+            .and_then(|r| r.0.downcast::<AffineModel>().ok())
+            .filter(|a| rig.is_affine_in_c() && a.has_dense_jacobian(rig.n_outputs(), n));
         let Some(mut a) = old else {
             return self.prepare(rig, theta);
         };
@@ -144,23 +133,7 @@ impl Tracker for BoundedTracker {
         if 2 * cols.len() > n {
             return self.prepare(rig, theta);
         }
-        let zero = vec![0.0; n];
-        a.rest = rig.eval(&zero, theta);
-        if !cols.is_empty() {
-            let jc = rig.jacobian_c_cols(&zero, theta, &cols);
-            for (t, &j) in cols.iter().enumerate() {
-                a.jac
-                    .col_as_slice_mut(j)
-                    .copy_from_slice(jc.col_as_slice(t));
-            }
-            let gc = a.jac.transpose() * &jc;
-            for (t, &j) in cols.iter().enumerate() {
-                for i in 0..n {
-                    a.gram[(i, j)] = gc[(i, t)];
-                    a.gram[(j, i)] = gc[(i, t)];
-                }
-            }
-        }
+        a.update_columns(rig, theta, &cols);
         Ok(Box::new(Prepared {
             rig,
             theta,
@@ -171,40 +144,7 @@ impl Tracker for BoundedTracker {
     }
 }
 
-impl BoundedTracker {
-    /// The affine model afresh: R(0; θ), J and JᵀJ.
-    fn affine(rig: &dyn Rig, theta: &[f64]) -> Affine {
-        let zero = vec![0.0; rig.n_controls()];
-        let jac = rig.jacobian_c(&zero, theta);
-        Affine {
-            rest: rig.eval(&zero, theta),
-            gram: linalg::gram(&jac),
-            jac,
-        }
-    }
-}
-
 impl Prepared<'_> {
-    /// Jᵀ(v − R(0)) for every target (affine rigs): one matrix product for all targets, split
-    /// into fixed blocks of [`ROWS`] rows (in parallel) summed in order, so J is read once
-    /// for the whole batch and the result does not depend on the thread count.
-    fn linear_terms(a: &Affine, targets: &[&[f64]]) -> Vec<Vec<f64>> {
-        let (m, k) = (a.rest.len(), targets.len());
-        let starts: Vec<usize> = (0..m).step_by(ROWS).collect();
-        let parts: Vec<Mat<f64>> = starts
-            .par_iter()
-            .map(|&r0| {
-                let rows = ROWS.min(m - r0);
-                let d = Mat::from_fn(rows, k, |i, t| targets[t][r0 + i] - a.rest[r0 + i]);
-                a.jac.subrows(r0, rows).transpose() * &d
-            })
-            .collect();
-        let mut h = Mat::<f64>::zeros(a.jac.ncols(), k);
-        for p in &parts {
-            h += p;
-        }
-        (0..k).map(|t| h.col_as_slice(t).to_vec()).collect()
-    }
     fn box_bounds(&self, free: Option<&[bool]>) -> (Vec<f64>, Vec<f64>) {
         let b = self.rig.bounds();
         let mut l: Vec<f64> = b.iter().map(|x| x.0).collect();
@@ -483,7 +423,7 @@ impl<'a> Prepared<'a> {
     fn per_target(&'a self, targets: &[&[f64]]) -> Option<Vec<Pre<'a>>> {
         match (&self.affine, &self.fixed) {
             (Some(a), _) => Some(
-                Self::linear_terms(a, targets)
+                a.linear_terms(self.rig, self.theta, targets)
                     .into_iter()
                     .map(Pre::Linear)
                     .collect(),
@@ -519,7 +459,10 @@ impl Prepared<'_> {
     ) -> Result<TrackResult> {
         super::check_prior(self.rig, req.prior.as_ref())?;
         let h = match (&self.affine, h) {
-            (Some(a), None) => Some(Self::linear_terms(a, &[req.target]).remove(0)),
+            (Some(a), None) => Some(
+                a.linear_terms(self.rig, self.theta, &[req.target])
+                    .remove(0),
+            ),
             (_, h) => h,
         };
         let n = self.rig.n_controls();
@@ -546,7 +489,6 @@ impl Prepared<'_> {
         match (&self.affine, h) {
             (Some(a), Some(h)) => {
                 let gram = &a.gram;
-                let d = linalg::sub(req.target, &a.rest);
                 let s = 2.0 * inv_n;
                 let w = req.prior.map_or(0.0, |p| p.weight);
                 let q_mat = Mat::from_fn(n, n, |i, j| {
@@ -567,12 +509,8 @@ impl Prepared<'_> {
                         ..Default::default()
                     },
                 );
-                // Data term from the quadratic form: (xᵀGx − 2hᵀx + ‖d‖²)/N.
-                let gx = linalg::matvec(gram, &r.x);
-                let data = ((linalg::dot(&r.x, &gx) - 2.0 * linalg::dot(&h, &r.x)
-                    + linalg::norm2(&d))
-                    * inv_n)
-                    .max(0.0);
+                // Data term from the quadratic form: (xᵀGx − 2hᵀx + ‖v − R(0)‖²)/N.
+                let data = (a.frame(req.target, h).value(&r.x) * inv_n).max(0.0);
                 let l1: f64 = r.x.iter().map(|v| v.abs()).sum();
                 let pr = req.prior.map_or(0.0, |p| p.value(&r.x));
                 Ok(TrackResult {
