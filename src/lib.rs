@@ -5,7 +5,8 @@
 //! material. Layout, bottom up:
 //!
 //! - [`rig`]: the [`rig::Rig`] trait and its frameworks (linear, blendshape, …);
-//! - [`optim`]: the one optimisation loop (SGD, L-BFGS) and the exact bounded-L1 QP;
+//! - [`optim`]: the one optimisation loop (SGD, L-BFGS), and the bounded tracker's solvers
+//!   (the exact bounded-L1 QP, projected Levenberg-Marquardt);
 //! - [`tracker`]: geometry → controls behind the [`tracker::Tracker`] trait;
 //! - [`implicit`]: ∂ℓ/∂c → ∂ℓ/∂θ through the tracker (Eq. 8/36b) and Broyden estimates (Eq. 1-4);
 //! - [`paper`]: the paper's linear examples (Section 3), end to end.

@@ -1,5 +1,13 @@
 //! Projected Levenberg-Marquardt for  min f(x) + λ‖x‖₁,  l ≤ x ≤ u,  f a sum of squares.
 //!
+//! A solver of the bounded tracker's subproblem, as the QP is: not a descent loop of
+//! [`super::minimize`] (whose step rules are for smooth unconstrained objectives), but a
+//! sequence of exact bounded-L1 QPs ending on the KKT residual of this problem. Its step
+//! control is fixed: damping ×1/3 on an accepted step (down to `MU_FLOOR`), ×4 and a retry
+//! on a rejected one (30 tries a step), a Newton step when Gauss-Newton is slow (`SLOW`), and
+//! at most 8 polishing Newton steps; the caller sets the tolerance, the step budget and the
+//! initial damping ([`LmOptions`]).
+//!
 //! Each step minimises the damped Gauss-Newton model of f plus the exact L1 and bound terms
 //! with the active-set QP ([`super::qp::solve`]), accepts it when the true objective decreases,
 //! and adapts the damping. Stops when the KKT residual of the true problem meets the tolerance.

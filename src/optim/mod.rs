@@ -3,8 +3,12 @@
 //! Following argmin's split, a method ([`Method`]: SGD / gradient descent, L-BFGS) only knows
 //! how to take one step; [`minimize`] owns the state, the stopping rule ([`StopRule`]), the
 //! best-so-far iterate and the observers (progress bars, logs, Ctrl-C) — trackers, calibration
-//! and fine-tuning all call it. The bounded tracker's exact QP ([`qp`]) is an active-set
-//! *solver* with a finite termination, not an iterative descent, and lives beside it.
+//! and fine-tuning all call it. Two *solvers* of the bounded tracker's per-frame subproblem
+//! live beside it, not descent loops of an objective: the exact QP ([`qp`], an active-set
+//! method with a finite termination) and projected Levenberg-Marquardt ([`lm`]), which solves
+//! bound-constrained L1 least squares through a sequence of those QPs and stops on the KKT
+//! residual of that problem (bounds and L1 kinks, which [`minimize`]'s smooth step rules
+//! and gradient-norm rule do not handle).
 
 pub mod lbfgs;
 pub mod lm;
