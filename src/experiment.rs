@@ -20,7 +20,7 @@
 //! [`summarise`] reduces them to means and ratios against the fitted rig. `facecal experiment`
 //! prints, reports and writes them; `facecal demo` is one trial plus retargeting.
 
-use crate::calibrate::{align_capture, calibrate, static_points, CalibrateOptions};
+use crate::calibrate::{align_all, align_capture, calibrate, static_points, CalibrateOptions};
 use crate::calibrate::{CalibrationReport, NoiseEstimate};
 use crate::error::{Error, Result};
 use crate::expressions::{ExpressionSet, ResolvedSet};
@@ -384,10 +384,7 @@ fn finetune_calibrated(
     o: &TrialOptions,
 ) -> Result<(Vec<f64>, FinetuneReport)> {
     let rest_r = cal_rig.rest(theta_r);
-    let aligned: Vec<Vec<f64>> = caps
-        .iter()
-        .map(|c| align_capture(c, &rest_r, fixed_c.clone()).0)
-        .collect();
+    let aligned = align_all(caps, &rest_r, fixed_c.as_deref());
     let fo = o
         .finetune
         .clone()

@@ -3,7 +3,7 @@
 //! fine-tuned tracking rig tracks a held-out range of motion better than the calibrated rig
 //! while the geometry error through θ_R grows by less than 10%.
 
-use facecal::calibrate::{align_capture, calibrate, static_points, CalibrateOptions};
+use facecal::calibrate::{align_all, align_capture, calibrate, static_points, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::{finetune, FinetuneOptions};
 use facecal::rig::demo::demo_rig;
@@ -31,10 +31,7 @@ fn stages_improve_and_held_out_rom_tracks_better() {
     let theta_r = rig.params().to_vec();
     let rest = rig.rest(&theta_r);
     let fixed = static_points(&set, rig.n_points());
-    let aligned: Vec<Vec<f64>> = caps
-        .iter()
-        .map(|c| align_capture(c, &rest, fixed.clone()).0)
-        .collect();
+    let aligned = align_all(&caps, &rest, fixed.as_deref());
     let tracker = BoundedTracker::default();
     let opts = FinetuneOptions {
         n_spurious: 8,
@@ -180,10 +177,7 @@ fn finetune_survives_tracker_failures() {
     let theta_r = rig.params().to_vec();
     let rest = rig.rest(&theta_r);
     let fixed = static_points(&set, rig.n_points());
-    let caps: Vec<Vec<f64>> = caps
-        .iter()
-        .map(|c| align_capture(c, &rest, fixed.clone()).0)
-        .collect();
+    let caps = align_all(&caps, &rest, fixed.as_deref());
     let opts = FinetuneOptions {
         n_spurious: 2,
         stages: vec![2, 3],

@@ -1,7 +1,7 @@
 //! Fine-tuning through trackers without an exact derivative: the example black box (Broyden
 //! estimates of ∂v̂/∂θ, no stage 1, Section 6.2) and the paper's L-BFGS tracker (both sources).
 
-use facecal::calibrate::{align_capture, calibrate, static_points, CalibrateOptions};
+use facecal::calibrate::{align_all, calibrate, static_points, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::{finetune, FinetuneOptions};
 use facecal::implicit::broyden::Directions;
@@ -36,10 +36,7 @@ fn setup() -> (
         .unwrap();
     let rest = rig.rest(rig.params());
     let fixed = static_points(&set, rig.n_points());
-    let aligned = caps
-        .iter()
-        .map(|c| align_capture(c, &rest, fixed.clone()).0)
-        .collect();
+    let aligned = align_all(&caps, &rest, fixed.as_deref());
     (rig, set, aligned)
 }
 

@@ -287,6 +287,19 @@ pub fn static_points(set: &ResolvedSet, n_points: usize) -> Option<Vec<usize>> {
     (pts.len() >= 30).then_some(pts)
 }
 
+/// Every capture aligned to `reference` on `points` (all when None), each by
+/// [`align_capture`]: captures in the frame of the rig they are tracked with.
+pub fn align_all(
+    captures: &[Vec<f64>],
+    reference: &[f64],
+    points: Option<&[usize]>,
+) -> Vec<Vec<f64>> {
+    captures
+        .iter()
+        .map(|c| align_capture(c, reference, points.map(<[usize]>::to_vec)).0)
+        .collect()
+}
+
 /// Aligns `capture` to `reference` on `points` (all when None); returns the aligned capture.
 pub fn align_capture(
     capture: &[f64],

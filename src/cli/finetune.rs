@@ -1,6 +1,6 @@
 //! `facecal finetune`: semantic fine-tuning of the tracking rig (Eq. 35, four stages).
 
-use crate::calibrate::{align_capture, static_points};
+use crate::calibrate::{align_all, static_points};
 use crate::expressions::ExpressionSet;
 use crate::finetune::{finetune_with, Checkpoint, CheckpointInfo, FinetuneOptions, RunControl};
 use crate::io::{self, RigFile};
@@ -86,10 +86,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     let rest = rig.rest(&theta_r);
     let caps = super::calibrate::read_captures(&a.captures, &set, &rest, rig.control_names())?;
     let fixed = static_points(&set, rig.n_points());
-    let aligned: Vec<Vec<f64>> = caps
-        .iter()
-        .map(|c| align_capture(c, &rest, fixed.clone()).0)
-        .collect();
+    let aligned = align_all(&caps, &rest, fixed.as_deref());
     let tracker = crate::tracker::tracker_from_spec(&a.tracker)?;
     let extra = serde_json::json!({
         "animation_rig": a.rig,
