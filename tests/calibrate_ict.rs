@@ -1,8 +1,8 @@
 //! Simon-Says calibration of the real ICT-FaceKit rig to a synthetic performer built on it
 //! (issue 4): every expression's masked error drops, and tracking a held-out range of motion
 //! with the calibrated rig beats the uncalibrated and the naively calibrated rig.
-//! Data: `$FACECAL_ICT_DIR`, else `<repo>/../shared/data/ict-facekit`; skipped with a visible
-//! message when missing, unless `FACECAL_REQUIRE_DATA=1`.
+//! Data: `$FACECAL_ICT_DIR`, else `<repo>/../shared/data/ict-facekit`; reported as ignored
+//! with that reason when missing (`build.rs`), unless `FACECAL_REQUIRE_DATA=1`, where it fails.
 
 use facecal::calibrate::{align_capture, calibrate, static_points, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
@@ -16,6 +16,10 @@ mod common;
 use common::ict_dir;
 
 #[test]
+#[cfg_attr(
+    facecal_no_ict,
+    ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
+)]
 fn ict_calibration() {
     let Some(dir) = ict_dir() else { return };
     let (template, _) = facecal::io::import::import_rig(&dir, &ImportOptions::default()).unwrap();

@@ -1,6 +1,6 @@
 //! `facecal::fit` on the ICT-FaceKit rig with one of its identities. Data: `$FACECAL_ICT_DIR`,
-//! else `<repo>/../shared/data/ict-facekit`; when missing the test prints `SKIPPED: …` and
-//! passes, unless `FACECAL_REQUIRE_DATA=1`.
+//! else `<repo>/../shared/data/ict-facekit`; when missing the test is reported as ignored
+//! with that reason (`build.rs`), unless `FACECAL_REQUIRE_DATA=1`, where it fails.
 
 use facecal::fit::{fit_neutral, Warp};
 use facecal::io::{self, AnyRig, ImportOptions};
@@ -11,6 +11,10 @@ mod common;
 use common::ict_dir;
 
 #[test]
+#[cfg_attr(
+    facecal_no_ict,
+    ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
+)]
 fn ict_identity_fit_plain_and_rbf() {
     let Some(dir) = ict_dir() else { return };
     let (rig, _) = io::import_rig(&dir, &ImportOptions::default()).expect("ICT import");

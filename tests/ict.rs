@@ -1,6 +1,6 @@
 //! The ICT-FaceKit folder, imported unchanged. Data: `$FACECAL_ICT_DIR`, else
-//! `<repo>/../shared/data/ict-facekit`. When missing, each test prints `SKIPPED: …` and
-//! passes, unless `FACECAL_REQUIRE_DATA=1` (CI), where it fails.
+//! `<repo>/../shared/data/ict-facekit`. When missing, the tests are reported as ignored
+//! with that reason (`build.rs`), unless `FACECAL_REQUIRE_DATA=1` (CI), where they fail.
 
 use facecal::io::{self, ImportOptions, RigFile, RigMeta};
 use facecal::rig::{BlendshapeRig, RigExt};
@@ -24,6 +24,10 @@ fn ict() -> Option<&'static (PathBuf, BlendshapeRig)> {
 }
 
 #[test]
+#[cfg_attr(
+    facecal_no_ict,
+    ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
+)]
 fn ict_imports_unchanged() {
     let Some((dir, rig)) = ict() else { return };
     assert_eq!(rig.n_vertices(), 26_719);
@@ -72,6 +76,10 @@ fn ict_imports_unchanged() {
 }
 
 #[test]
+#[cfg_attr(
+    facecal_no_ict,
+    ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
+)]
 fn ict_each_control_reproduces_its_obj() {
     let Some((dir, rig)) = ict() else { return };
     let theta = rig.params();
@@ -99,6 +107,10 @@ fn ict_each_control_reproduces_its_obj() {
 }
 
 #[test]
+#[cfg_attr(
+    facecal_no_ict,
+    ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
+)]
 fn ict_rig_file_round_trip_and_exports() {
     let Some((dir, rig)) = ict() else { return };
     let t = tempfile::tempdir().unwrap();

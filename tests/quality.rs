@@ -7,8 +7,8 @@
 //! - fine-tuning does not undo it (fine-tuned ≤ calibrated, and lower on the mean);
 //! - the Eq. 32 augmentation (`--augment`) does not make calibration worse.
 //!
-//! Printed with `cargo test --release --test quality -- --nocapture`. The ICT half skips with a
-//! visible message without the data (`FACECAL_REQUIRE_DATA=1` makes that a failure).
+//! Printed with `cargo test --release --test quality -- --nocapture`. The ICT tests are reported as
+//! ignored without the data (`build.rs`; `FACECAL_REQUIRE_DATA=1` makes that a failure).
 
 mod common;
 
@@ -98,6 +98,10 @@ fn demo_rig_calibration_and_finetuning_beat_the_fitted_rig() {
 }
 
 #[test]
+#[cfg_attr(
+    facecal_no_ict,
+    ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
+)]
 fn ict_calibration_and_finetuning_beat_the_fitted_rig() {
     let Some(dir) = common::ict_dir() else { return };
     check(&builtin_rig("ict", &dir).unwrap());
@@ -159,6 +163,10 @@ fn joint_rig_calibration_beats_the_fitted_rig() {
 }
 
 #[test]
+#[cfg_attr(
+    facecal_no_ict,
+    ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
+)]
 fn ict_calibrated_with_one_sided_expressions_tracks_speech_at_half_the_fitted_error() {
     // `arkit` asks for left and right together, so calibration sees only their sum, and never
     // for mouthLeft/Right, mouthDimple, mouthShrug or the gazes, which speech moves one at a

@@ -48,7 +48,9 @@ pub fn demo_performer(d: &Path, seed: u64) -> String {
 
 /// The ICT-FaceKit folder: `$FACECAL_ICT_DIR`, else `<repo>/../shared/data/ict-facekit`.
 /// `None` (with a visible SKIPPED message) when it is missing, unless `FACECAL_REQUIRE_DATA=1`,
-/// which makes a missing data set a failure.
+/// which makes a missing data set a failure. The tests that call it are marked
+/// `#[cfg_attr(facecal_no_ict, ignore = …)]`, so without the data at build time (`build.rs`)
+/// they are reported as ignored; this check covers data removed after the build.
 pub fn ict_dir() -> Option<std::path::PathBuf> {
     use std::io::Write;
     let dir = std::env::var_os("FACECAL_ICT_DIR")
