@@ -16,6 +16,7 @@
 
 use crate::calibrate::align_capture;
 use crate::error::{Error, Result};
+use crate::rig::units::Length;
 use crate::rig::{Rig, RigExt};
 use crate::tracker::{PreparedTracker, Prior, TrackRequest, Tracker};
 use rayon::prelude::*;
@@ -30,8 +31,10 @@ pub struct SequenceOptions {
     pub align_points: Option<Vec<usize>>,
     /// Align at all (default false).
     pub align: bool,
-    /// Temporal smoothness weight W ≥ 0 of W‖c_t − c_{t−1}‖² (default 0: none, every frame on
-    /// its own as before). Needs a tracker that honours a prior (bounded, lbfgs).
+    /// Temporal smoothness weight W ≥ 0 of W‖c_t − c_{t−1}‖² at length scale 1 (a rig in cm;
+    /// default 0: none, every frame on its own). It weighs against the mean squared error, so
+    /// a rig of length scale s ([`crate::rig::units`]) is tracked with W·s². Needs a tracker
+    /// that honours a prior (bounded, lbfgs).
     pub smooth: f64,
     /// With `smooth` > 0: frames tracked before each chunk (after the first) to build its
     /// first frame's prior, then discarded (default 16).
@@ -186,6 +189,10 @@ pub fn track_sequence_observed(
         non_finite: &non_finite,
         rest: &rest,
         o,
+        smooth: Length {
+            scale: rig.length_scale(),
+        }
+        .apply(o.smooth, 2),
         n,
         chunk,
         on_frame,
@@ -264,6 +271,8 @@ struct ChunkJob<'a> {
     non_finite: &'a [Option<usize>],
     rest: &'a [f64],
     o: &'a SequenceOptions,
+    /// The smoothness weight on this rig: `o.smooth`·s².
+    smooth: f64,
     n: usize,
     chunk: usize,
     on_frame: &'a (dyn Fn() + Sync),
@@ -316,7 +325,7 @@ impl ChunkJob<'_> {
             let prev = warm.clone();
             let prior = prev.as_deref().filter(|_| o.smooth > 0.0).map(|p| Prior {
                 controls: p,
-                weight: o.smooth,
+                weight: self.smooth,
             });
             let attempt = |w: Option<&[f64]>| -> std::result::Result<(Vec<f64>, f64), String> {
                 let r = match &batch {

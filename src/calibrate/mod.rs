@@ -63,7 +63,8 @@ pub struct CalibrateOptions {
     /// The prior on the correction θ − θ0 ([`smooth`]; default: on, its weight by SURE).
     /// `weight = { fixed = 0.0 }` is the exact interpolating solve.
     pub prior: PriorOptions,
-    /// The capture noise σ per coordinate, when known (default: estimated, [`noise`]).
+    /// The capture noise σ per coordinate in rig units, when known (default: estimated,
+    /// [`noise`]).
     pub noise: Option<f64>,
 }
 

@@ -52,9 +52,11 @@ use std::sync::Mutex;
 pub struct StageOptions {
     /// γ1 (control term).
     pub gamma1: f64,
-    /// γ2 (geometry term through θ_R).
+    /// γ2 (geometry term through θ_R, a mean squared error) at length scale 1 (a rig in cm);
+    /// γ2/s² on a rig of length scale s ([`crate::rig::units`]), so the term is unitless.
     pub gamma2: f64,
-    /// γε (stay close to θ_R).
+    /// γε (stay close to θ_R: γε‖(θ − θ_R)/u‖², u = s on the entries of θ that are lengths,
+    /// [`Rig::length_params`], 1 on the others), so it means the same in any unit.
     pub gamma_eps: f64,
     /// SGD steps.
     pub iters: usize,
@@ -64,7 +66,10 @@ pub struct StageOptions {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FinetuneOptions {
-    /// SGD learning rate (1e-2 game character / blendshape, 1e-1 MetaHuman / joint).
+    /// SGD learning rate (1e-2 game character / blendshape, 1e-1 MetaHuman / joint). SGD runs
+    /// in the coordinates θ/u (u = s, the rig's length scale, on the entries of θ that are
+    /// lengths, 1 on angles and maps; [`crate::rig::units`]), so the same rate serves a rig in
+    /// any unit.
     pub lr: f64,
     /// Stages to run (default 1, 2, 3, 4).
     pub stages: Vec<u8>,
@@ -173,6 +178,18 @@ impl FinetuneOptions {
             return bad("noise", x, "a finite standard deviation ≥ 0");
         }
         Ok(())
+    }
+    /// The options on a rig of length scale `s` ([`crate::rig::units`]; the one place
+    /// fine-tuning scales its length defaults): γ2/s² in every stage. The learning rate and γε
+    /// act per entry of θ through its length scale in the descent itself; the tracker scales
+    /// its own L1 weight; `noise` is in rig units already.
+    pub fn at_length_scale(&self, s: f64) -> FinetuneOptions {
+        let l = crate::rig::units::Length { scale: s };
+        let mut o = self.clone();
+        for st in [&mut o.stage1, &mut o.stage23, &mut o.stage4] {
+            st.gamma2 = l.apply(st.gamma2, -2);
+        }
+        o
     }
     /// Overrides every stage's iteration count.
     pub fn with_iterations(mut self, n: usize) -> Self {
@@ -346,6 +363,9 @@ struct Problem<'a> {
     frames_r: Option<Vec<Box<dyn FrameModel + 'a>>>,
     /// Expression names, for warnings.
     names: &'a [String],
+    /// Per entry of θ its length unit u: the rig's length scale on [`Rig::length_params`], 1
+    /// elsewhere. SGD descends in θ/u.
+    unit: Vec<f64>,
     /// Expressions left out of a step since the set was last drained (one stage).
     left_out: std::sync::Mutex<std::collections::BTreeSet<usize>>,
 }
@@ -534,8 +554,25 @@ impl Problem<'_> {
         if train.is_empty() {
             return Ok((theta_t0.to_vec(), Vec::new(), false));
         }
-        let x0 = train.gather(theta_t0);
         let mut obj = StageObjective::new(self, v, stage, train, theta_t0);
+        // SGD in the unitless coordinates y = x/u (u: the entries' length units).
+        let y0: Vec<f64> = obj
+            .train
+            .gather(theta_t0)
+            .iter()
+            .zip(&obj.unit)
+            .map(|(x, u)| x / u)
+            .collect();
+        let unit = obj.unit.clone();
+        let mut x = vec![0.0; y0.len()];
+        let mut unitless = |y: &[f64], g: &mut [f64]| -> Result<f64> {
+            for ((xi, yi), u) in x.iter_mut().zip(y).zip(&unit) {
+                *xi = yi * u;
+            }
+            let f = optim::Objective::value_grad(&mut obj, &x, g)?;
+            g.iter_mut().zip(&unit).for_each(|(gi, u)| *gi *= u);
+            Ok(f)
+        };
         let stop = StopRule {
             max_iters: v.opts.iters,
             grad_tol: 0.0,
@@ -554,8 +591,8 @@ impl Problem<'_> {
             !ctl.cancelled()
         };
         let r = optim::minimize(
-            &mut obj,
-            &x0,
+            &mut unitless,
+            &y0,
             &Method::Sgd(SgdOptions {
                 lr,
                 momentum: 0.0,
@@ -564,8 +601,9 @@ impl Problem<'_> {
             &stop,
             &mut observer,
         )?;
+        let best: Vec<f64> = r.best_x.iter().zip(&unit).map(|(y, u)| y * u).collect();
         let mut theta = theta_t0.to_vec();
-        obj.train.scatter(&r.best_x, &mut theta);
+        obj.train.scatter(&best, &mut theta);
         Ok((theta, r.history, r.reason == StopReason::Interrupted))
     }
 
@@ -626,6 +664,8 @@ struct StageObjective<'p, 'a> {
     train: ParamSubset,
     /// θ_R on `train`.
     x_r: Vec<f64>,
+    /// The length unit of each trained entry ([`Problem::unit`] on `train`).
+    unit: Vec<f64>,
     /// Per expression, with [`Dvhat::Broyden`] (empty otherwise).
     broyden: Vec<Mutex<BroydenTerm>>,
     /// θ_T: outside `train` it stays at the stage's start, only the trained entries are
@@ -665,6 +705,7 @@ impl<'p, 'a> StageObjective<'p, 'a> {
             v,
             stage,
             x_r: train.gather(p.theta_r),
+            unit: train.gather(&p.unit),
             train,
             broyden,
             theta: theta_t0.to_vec(),
@@ -910,12 +951,25 @@ impl optim::Objective for StageObjective<'_, '_> {
         self.reuse = prep.into_reusable();
         let mut loss = loss?;
         for i in 0..x.len() {
-            let d = x[i] - self.x_r[i];
+            let d = (x[i] - self.x_r[i]) / self.unit[i];
             loss += v.opts.gamma_eps * d * d;
-            g[i] += 2.0 * v.opts.gamma_eps * d;
+            g[i] += 2.0 * v.opts.gamma_eps * d / self.unit[i];
         }
         Ok(loss)
     }
+}
+
+/// Per entry of θ its length unit: the rig's length scale s on [`Rig::length_params`], 1
+/// elsewhere (all 1 on a rig of length scale 1).
+fn param_units(rig: &dyn Rig) -> Vec<f64> {
+    let s = rig.length_scale();
+    let mut u = vec![1.0; rig.n_params()];
+    if s != 1.0 {
+        for b in rig.length_params().blocks() {
+            u[b.clone()].iter_mut().for_each(|x| *x = s);
+        }
+    }
+    u
 }
 
 /// Fine-tunes a tracking rig for `tracker`. `captures` are the Simon-Says captures in the rig
@@ -951,6 +1005,8 @@ pub fn finetune_with(
 ) -> Result<(Vec<f64>, FinetuneReport)> {
     opts.validate()?;
     check_inputs(rig, theta_r, set, captures, ctl)?;
+    let scaled = opts.at_length_scale(rig.length_scale());
+    let opts = &scaled;
     let names: Vec<String> = set.expressions.iter().map(|e| e.name.clone()).collect();
     let Targets { c_plus, denoised } = targets(rig, theta_r, tracker, set, captures, opts, &names)?;
     let captures: &[Vec<f64>] = denoised.as_deref().unwrap_or(captures);
@@ -978,6 +1034,7 @@ pub fn finetune_with(
         fixed_r: fixed_r.as_deref(),
         frames_r,
         names: &names,
+        unit: param_units(rig),
         left_out: Default::default(),
     };
     let mut run = Stages::new(&p, opts, ctl);

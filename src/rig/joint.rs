@@ -1023,6 +1023,16 @@ impl Rig for JointRig {
         let p = self.psd(c);
         self.per_entry(subset, |i, row| gq[row] * u[i] + hw[row] * p[i])
     }
+    /// The nonzeros of J that move a translation DOF (`tx`, `ty`, `tz`); rotations (radians)
+    /// and log-scales carry no length.
+    fn length_params(&self) -> ParamSubset {
+        ParamSubset::from_blocks(
+            (0..self.row_idx.len())
+                .filter(|&e| (self.row_idx[e] as usize) % DOFS_PER_JOINT < 3)
+                .map(|e| e..e + 1)
+                .collect(),
+        )
+    }
     fn control_param_blocks(&self, j: usize) -> ParamSubset {
         ParamSubset::from_blocks(
             self.control_cols[j]

@@ -25,6 +25,7 @@ pub mod diagnose;
 pub mod joint;
 pub mod linear;
 pub mod pca;
+pub mod units;
 
 pub use blendshape::{BlendshapeRig, Combination, Shape};
 pub use joint::{JointControl, JointMatrix, JointOutput, JointRig};
@@ -173,6 +174,8 @@ pub struct Inputs {
     pub(in crate::rig) names: Vec<String>,
     pub(in crate::rig) bounds: Vec<(f64, f64)>,
     pub(in crate::rig) theta: Vec<f64>,
+    /// The length scale s set from a known unit ([`units`]); None: inferred from the geometry.
+    pub(in crate::rig) length_scale: Option<f64>,
 }
 
 impl Inputs {
@@ -187,6 +190,7 @@ impl Inputs {
             names,
             bounds,
             theta,
+            length_scale: None,
         }
     }
     /// Control names, in order.
@@ -216,6 +220,15 @@ impl Inputs {
     /// Index of a control by name.
     pub fn index(&self, name: &str) -> Option<usize> {
         self.names.iter().position(|n| n == name)
+    }
+    /// The length scale set from the rig's unit ([`units`]), if any.
+    pub fn length_scale(&self) -> Option<f64> {
+        self.length_scale
+    }
+    /// Sets the length scale from a known unit ([`units::scale_of_unit`]; a rig file's recorded
+    /// unit or `--units`); None: inferred from the geometry ([`units::infer_length_scale`]).
+    pub fn set_length_scale(&mut self, s: Option<f64>) {
+        self.length_scale = s;
     }
 }
 
@@ -781,6 +794,12 @@ pub trait Rig: Send + Sync {
     /// Whether R is affine in c and, if not, its residual curvature Σ_m r_m ∇²_c R_m or why
     /// it has none ([`Curvature`]).
     fn curvature(&self) -> Curvature<'_>;
+    /// The entries of θ that are lengths (scale with the rig's [`units`]): blendshape deltas,
+    /// PCA expression bases, joint translations; not angles, log-scales or semantic maps.
+    /// Fine-tuning's learning rate and γε act on θ per entry through it. Default: all of θ.
+    fn length_params(&self) -> ParamSubset {
+        ParamSubset::full(self.inputs().n_params())
+    }
     /// What the rig offers beyond these products ([`Capabilities`]). Default: nothing.
     fn capabilities(&self) -> Capabilities<'_> {
         Capabilities::default()
@@ -864,6 +883,13 @@ pub trait RigExt: Rig {
     /// The rest output R(0; θ) (the neutral face).
     fn rest(&self, theta: &[f64]) -> Vec<f64> {
         self.eval(&vec![0.0; self.n_controls()], theta)
+    }
+    /// The rig's length scale s ([`units`]): the one set from its unit, else inferred from its
+    /// geometry. Every length-dependent default is scaled by it.
+    fn length_scale(&self) -> f64 {
+        self.inputs()
+            .length_scale()
+            .unwrap_or_else(|| units::infer_length_scale(self))
     }
     /// [`FastProducts::jacobian_c`].
     fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {

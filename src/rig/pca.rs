@@ -1482,6 +1482,11 @@ impl Rig for PcaRig {
         let zero = vec![0.0; r.len()];
         self.vjp_theta_pair(c, theta, &zero, y, r, subset)
     }
+    /// S_expr (a basis of vertex displacements) is lengths; the semantic map B is not.
+    fn length_params(&self) -> ParamSubset {
+        let n = if self.has_expr() { self.expr.len() } else { 0 };
+        ParamSubset::from_blocks(std::iter::once(0..n).collect())
+    }
     fn control_param_blocks(&self, j: usize) -> ParamSubset {
         let b = self.map(&self.inputs.theta);
         let k3 = self.k + 3;

@@ -47,7 +47,9 @@ pub struct SynthOptions {
     pub corrective_strength: f64,
     /// Identity change amplitude relative to the face size (default 0.02).
     pub identity: f64,
-    /// Capture noise (standard deviation, rig units; default 0.005).
+    /// Capture noise (standard deviation, rig units; default 0.005, i.e. 0.005 cm on a rig in
+    /// cm: [`SynthOptions::for_rig`] gives 0.005·s on a rig of length scale s,
+    /// [`crate::rig::units`]).
     pub noise: f64,
     /// Rigid head motion of captures: max rotation in degrees (default 2) and translation
     /// relative to the face size (default 0.02).
@@ -72,6 +74,21 @@ impl Default for SynthOptions {
             head_rotation_deg: 2.0,
             head_translation: 0.02,
             mistakes: 3,
+        }
+    }
+}
+
+impl SynthOptions {
+    /// The defaults for `rig`: the noise 0.005·s rig units, s the rig's length scale
+    /// ([`crate::rig::units`]); the other lengths are relative to the face already.
+    pub fn for_rig(rig: &dyn Rig) -> SynthOptions {
+        let d = SynthOptions::default();
+        SynthOptions {
+            noise: crate::rig::units::Length {
+                scale: rig.length_scale(),
+            }
+            .apply(d.noise, 1),
+            ..d
         }
     }
 }

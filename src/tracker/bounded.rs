@@ -24,6 +24,7 @@ use crate::error::Result;
 use crate::linalg;
 use crate::optim::lm::{projected_lm, GaussNewtonProblem, LmOptions};
 use crate::optim::qp::{self, QpOptions, VarState};
+use crate::rig::units::Length;
 use crate::rig::{FixedRig, FrameModel, ParamSubset, Rig, RigExt};
 use faer::Mat;
 use rayon::prelude::*;
@@ -32,7 +33,9 @@ use rayon::prelude::*;
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BoundedOptions {
-    /// L1 weight λ on the controls (default 1e-4, the paper's tracker's sparsity weight).
+    /// L1 weight λ on the controls at length scale 1 (a rig in cm; default 1e-4, the paper's
+    /// tracker's sparsity weight). It weighs the L1 norm against a mean squared error, so a rig
+    /// of length scale s ([`crate::rig::units`]; 0.01 in metres) is tracked with λ·s².
     pub l1: f64,
     /// KKT tolerance relative to the problem scale (default 1e-10 affine, used ×10 for LM).
     pub kkt_tol: f64,
@@ -72,6 +75,8 @@ struct Prepared<'a> {
     rig: &'a dyn Rig,
     theta: &'a [f64],
     opts: &'a BoundedOptions,
+    /// The L1 weight on this rig: `opts.l1`·s² ([`crate::rig::units`]).
+    l1: f64,
     /// For affine rigs: R(0; θ), J and JᵀJ.
     affine: Option<Affine>,
     /// For other rigs: the rig at this θ with its precomputations ([`RigExt::fix_theta`]).
@@ -115,6 +120,7 @@ impl Tracker for BoundedTracker {
             rig,
             theta,
             opts: &self.opts,
+            l1: self.l1_on(rig),
             affine,
             fixed,
         }))
@@ -165,6 +171,7 @@ impl Tracker for BoundedTracker {
             rig,
             theta,
             opts: &self.opts,
+            l1: self.l1_on(rig),
             affine: Some(*a),
             fixed: None,
         }))
@@ -172,6 +179,13 @@ impl Tracker for BoundedTracker {
 }
 
 impl BoundedTracker {
+    /// The L1 weight on `rig`: `l1`·s², s its length scale ([`crate::rig::units`]).
+    fn l1_on(&self, rig: &dyn Rig) -> f64 {
+        Length {
+            scale: rig.length_scale(),
+        }
+        .apply(self.opts.l1, 2)
+    }
     /// The affine model afresh: R(0; θ), J and JᵀJ.
     fn affine(rig: &dyn Rig, theta: &[f64]) -> Affine {
         let zero = vec![0.0; rig.n_controls()];
@@ -527,7 +541,7 @@ impl Prepared<'_> {
         let (l, u) = self.box_bounds(req.free);
         let zero = vec![0.0; n];
         let x0 = req.warm.unwrap_or(&zero);
-        let lambda = self.opts.l1;
+        let lambda = self.l1;
         let state_of = |x: &[f64]| -> Vec<VarState> {
             (0..n)
                 .map(|i| {

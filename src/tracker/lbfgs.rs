@@ -14,13 +14,15 @@ use crate::error::Result;
 use crate::linalg;
 use crate::optim::qp::VarState;
 use crate::optim::{self, lbfgs::LbfgsOptions, Method, NoObserver, StopRule};
+use crate::rig::units::Length;
 use crate::rig::{Rig, RigExt};
 
 /// Options of the L-BFGS tracker (defaults: Section 5.5).
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LbfgsTrackerOptions {
-    /// L1 weight (default 1e-4).
+    /// L1 weight at length scale 1 (a rig in cm; default 1e-4); a rig of length scale s
+    /// ([`crate::rig::units`]) is tracked with l1·s².
     pub l1: f64,
     /// Iterations (default 50).
     pub max_iters: usize,
@@ -53,6 +55,8 @@ struct Prepared<'a> {
     rig: &'a dyn Rig,
     theta: &'a [f64],
     opts: &'a LbfgsTrackerOptions,
+    /// The L1 weight on this rig: `opts.l1`·s² ([`crate::rig::units`]).
+    l1: f64,
 }
 
 impl Tracker for LbfgsTracker {
@@ -74,6 +78,10 @@ impl Tracker for LbfgsTracker {
             rig,
             theta,
             opts: &self.opts,
+            l1: Length {
+                scale: rig.length_scale(),
+            }
+            .apply(self.opts.l1, 2),
         }))
     }
 }
@@ -91,7 +99,7 @@ impl PreparedTracker for Prepared<'_> {
         let n = self.rig.n_controls();
         let free: Vec<usize> = (0..n).filter(|&i| req.free.is_none_or(|f| f[i])).collect();
         let inv_n = 1.0 / self.rig.n_points() as f64;
-        let l1 = self.opts.l1;
+        let l1 = self.l1;
         let expand = |z: &[f64]| -> Vec<f64> {
             let mut c = vec![0.0; n];
             for (k, &i) in free.iter().enumerate() {

@@ -1,0 +1,107 @@
+//! Units: the same rig in cm and in metres gives the same controls with the DEFAULT options of
+//! calibration, tracking and fine-tuning (every length-dependent default scales with the rig's
+//! length scale, `facecal::rig::units`).
+//!
+//! The metre rig is the embedded demo rig (cm) with every length ×0.01 (rest and shapes); the
+//! synthetic performer is the same on both (same seed, its noise ×0.01 on the metre rig), so
+//! the metre captures are the cm captures ×0.01 up to rounding. Tolerance: 1e-9 on controls
+//! in [0, 1] (absolute, i.e. relative to the control range; the runs differ by about 3e-13).
+//! The two runs do the same arithmetic on numbers ×0.01, which is exact in binary only up to
+//! rounding (0.01 is not a power of two), so they differ by round-off that the iterative
+//! solves (active-set QP, conjugate gradients with a relative stopping rule, SGD) carry
+//! along; before the defaults scaled, the controls differed by up to 0.96.
+
+use facecal::calibrate::{align_capture, calibrate, static_points, CalibrateOptions};
+use facecal::expressions::ExpressionSet;
+use facecal::finetune::{finetune, FinetuneOptions};
+use facecal::io::import::scale_rig;
+use facecal::rig::demo::demo_rig;
+use facecal::rig::{BlendshapeRig, RigExt};
+use facecal::synth::{self, Performer, SynthOptions};
+use facecal::tracker::bounded::BoundedTracker;
+use facecal::tracker::{TrackRequest, Tracker};
+
+struct Run {
+    /// ROM controls tracked with the calibrated rig (θ_R).
+    calibrated: Vec<Vec<f64>>,
+    /// ROM controls tracked with the fine-tuned tracking rig (θ_T).
+    finetuned: Vec<Vec<f64>>,
+}
+
+fn run(mut rig: BlendshapeRig, noise: f64) -> Run {
+    let template = rig.clone();
+    let set = ExpressionSet::load("arkit").unwrap().resolve(&rig).unwrap();
+    let o = SynthOptions {
+        seed: 3,
+        noise,
+        ..Default::default()
+    };
+    let perf = Performer::new(&template, None, &o).unwrap();
+    let (caps, _) = synth::captures(&template, &perf, &set, &o);
+    calibrate(&mut rig, &set, &caps, &CalibrateOptions::default()).unwrap();
+    let set = ExpressionSet::load("arkit").unwrap().resolve(&rig).unwrap();
+    let theta_r = rig.params().to_vec();
+    let rest = rig.rest(&theta_r);
+    let fixed = static_points(&set, rig.n_points());
+    let truth = synth::range_of_motion(&set, 5, 4);
+    let frames: Vec<Vec<f64>> = truth
+        .iter()
+        .map(|t| align_capture(&perf.geometry(&template, t), &rest, fixed.clone()).0)
+        .collect();
+    let tracker = BoundedTracker::default();
+    let track = |theta: &[f64]| -> Vec<Vec<f64>> {
+        let prep = tracker.prepare(&rig, theta).unwrap();
+        frames
+            .iter()
+            .map(|f| prep.track(&TrackRequest::new(f)).unwrap().controls)
+            .collect()
+    };
+    let calibrated = track(&theta_r);
+    let aligned: Vec<Vec<f64>> = caps
+        .iter()
+        .map(|c| align_capture(c, &rest, fixed.clone()).0)
+        .collect();
+    let opts = FinetuneOptions {
+        stages: vec![1],
+        ..FinetuneOptions::default()
+    }
+    .with_iterations(8);
+    let (theta_t, _) = finetune(&rig, &theta_r, &tracker, &set, &aligned, &opts).unwrap();
+    let finetuned = track(&theta_t);
+    Run {
+        calibrated,
+        finetuned,
+    }
+}
+
+fn max_diff(a: &[Vec<f64>], b: &[Vec<f64>]) -> f64 {
+    a.iter()
+        .zip(b)
+        .flat_map(|(x, y)| x.iter().zip(y).map(|(p, q)| (p - q).abs()))
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn metre_rig_gives_the_controls_of_the_cm_rig_with_default_options() {
+    let cm = demo_rig();
+    let mut m = cm.clone();
+    scale_rig(&mut m, 0.01).unwrap();
+    let noise = SynthOptions::default().noise;
+    let a = run(cm, noise);
+    let b = run(m, noise * 0.01);
+    let moved = a.calibrated.iter().flatten().filter(|x| **x > 0.05).count();
+    assert!(moved > 10, "the ROM moves controls ({moved})");
+    let dc = max_diff(&a.calibrated, &b.calibrated);
+    let df = max_diff(&a.finetuned, &b.finetuned);
+    let dt = max_diff(&a.calibrated, &a.finetuned);
+    eprintln!("max |Δc| cm vs m: calibrated {dc:.3e}, fine-tuned {df:.3e}; fine-tuning moved controls by {dt:.3e}");
+    assert!(dt > 1e-4, "fine-tuning changes the tracked controls ({dt})");
+    assert!(
+        dc < 1e-9,
+        "calibrated rig: cm and m controls differ by {dc}"
+    );
+    assert!(
+        df < 1e-9,
+        "fine-tuned rig: cm and m controls differ by {df}"
+    );
+}
