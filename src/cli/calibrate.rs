@@ -60,6 +60,10 @@ pub struct CalibrateArgs {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// The rig's length unit (`m`, `cm` or `mm`), overriding the unit its file records:
+    /// every length-dependent default scales with it (docs/formats.md, "Units").
+    #[arg(long)]
+    pub units: Option<String>,
 }
 
 /// Reads one capture per expression of `set`; missing, doubled and unexpected captures are
@@ -230,6 +234,9 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         .report(a.report.as_ref(), &["calibration.json", "calibration.csv"])
         .check()?;
     let mut file = RigFile::load(&a.rig)?;
+    if let Some(u) = &a.units {
+        file.set_units("--units", u)?;
+    }
     super::warn_rig_issues(&a.rig, file.rig.as_rig(), file.rig.as_rig().params());
     let framework = file.rig.framework();
     let mut opts = if a.naive {

@@ -32,6 +32,10 @@ pub struct DemoArgs {
     /// Print JSON instead of tables.
     #[arg(long)]
     pub json: bool,
+    /// The rig's length unit (`m`, `cm` or `mm`), overriding the unit its file records:
+    /// every length-dependent default scales with it (docs/formats.md, "Units").
+    #[arg(long)]
+    pub units: Option<String>,
 }
 
 /// Runs `facecal demo`.
@@ -40,10 +44,14 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         .input_opt("--rig", a.rig.as_ref())
         .report(Some(&a.output), &["demo.json", "retarget_speech.glb"])
         .check()?;
-    let any = match &a.rig {
+    let mut any = match &a.rig {
         Some(p) => RigFile::load(p)?.rig,
         None => AnyRig::Blendshape(demo_rig()),
     };
+    if let Some(u) = &a.units {
+        let s = crate::rig::units::parse_units("--units", u)?;
+        any.as_rig_mut().inputs_mut().set_length_scale(Some(s));
+    }
     let template: &dyn Rig = any.as_rig();
     if let Some(x) = a.noise {
         if !(x.is_finite() && x >= 0.0) {
@@ -53,7 +61,9 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let o = DemoOptions {
         seed: a.seed,
         iterations: a.iterations,
-        noise: a.noise.unwrap_or(DemoOptions::default().noise),
+        noise: a
+            .noise
+            .unwrap_or_else(|| SynthOptions::for_rig(template).noise),
         ..Default::default()
     };
     if !a.json {

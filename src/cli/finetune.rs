@@ -47,6 +47,10 @@ pub struct FinetuneArgs {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// The rig's length unit (`m`, `cm` or `mm`), overriding the unit its file records:
+    /// every length-dependent default scales with it (docs/formats.md, "Units").
+    #[arg(long)]
+    pub units: Option<String>,
     /// Continue an interrupted run from `<output>.checkpoint`: its completed stages are
     /// skipped, the current stage starts from its θ_T.
     #[arg(long)]
@@ -77,6 +81,9 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         .report(a.report.as_ref(), &[])
         .check()?;
     let mut file = RigFile::load(&a.rig)?;
+    if let Some(u) = &a.units {
+        file.set_units("--units", u)?;
+    }
     let rig = file.rig.as_rig();
     super::warn_rig_issues(&a.rig, rig, rig.params());
     let opts = options(&a, rig.framework())?;

@@ -45,6 +45,10 @@ pub struct PerformerArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// The rig's length unit (`m`, `cm` or `mm`), overriding the unit its file records:
+    /// every length-dependent default scales with it (docs/formats.md, "Units").
+    #[arg(long)]
+    pub units: Option<String>,
 }
 
 /// Runs a `synth` subcommand.
@@ -72,7 +76,10 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
             bail!("--noise {x}: expected a finite standard deviation ≥ 0");
         }
     }
-    let file = RigFile::load(&a.rig)?;
+    let mut file = RigFile::load(&a.rig)?;
+    if let Some(u) = &a.units {
+        file.set_units("--units", u)?;
+    }
     let rig = file.rig.as_rig();
     if rig.output_kind() != crate::rig::OutputKind::Vertices {
         bail!(
@@ -92,7 +99,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
     let resolved = set.resolve(rig)?;
     let mut o = SynthOptions {
         seed: a.seed,
-        ..Default::default()
+        ..SynthOptions::for_rig(rig)
     };
     if a.no_mistakes {
         o.mistakes = 0;

@@ -55,6 +55,10 @@ pub struct TrackArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// The rig's length unit (`m`, `cm` or `mm`), overriding the unit its file records:
+    /// every length-dependent default scales with it (docs/formats.md, "Units").
+    #[arg(long)]
+    pub units: Option<String>,
 }
 
 /// Runs `facecal track`.
@@ -75,7 +79,10 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
     if !(a.fps > 0.0 && a.fps.is_finite()) {
         anyhow::bail!("--fps {}: expected a positive number", a.fps);
     }
-    let file = RigFile::load(&a.rig)?;
+    let mut file = RigFile::load(&a.rig)?;
+    if let Some(u) = &a.units {
+        file.set_units("--units", u)?;
+    }
     if let (Some(g), Some(asset)) = (
         &a.glb,
         io::gltf::original::OriginalAsset::from_meta(&file.meta),

@@ -39,7 +39,7 @@
 use crate::error::{Error, Result};
 use crate::io::{atomic_write, npy::Array, obj::check_topology};
 use crate::rig::{
-    BlendshapeRig, Combination, JointControl, JointMatrix, JointOutput, JointRig, LinearRig,
+    units, BlendshapeRig, Combination, JointControl, JointMatrix, JointOutput, JointRig, LinearRig,
     PcaArrays, PcaParams, PcaRig, Rig, RigExt, Shape, Topology,
 };
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
@@ -294,9 +294,15 @@ fn u32_bytes(x: impl Iterator<Item = u32>) -> Vec<u8> {
 
 impl RigFile {
     /// A rig file with default metadata and no optional arrays.
+    /// A known unit in `meta` (`m`, `cm`, `mm`) sets the rig's length scale
+    /// ([`crate::rig::units`]).
     pub fn new(rig: impl Into<AnyRig>, meta: RigMeta) -> Self {
+        let mut rig = rig.into();
+        if let Some(s) = units::scale_of_unit(&meta.units) {
+            rig.as_rig_mut().inputs_mut().set_length_scale(Some(s));
+        }
         RigFile {
-            rig: rig.into(),
+            rig,
             meta,
             theta_tracking: None,
             extra_arrays: BTreeMap::new(),
@@ -471,12 +477,29 @@ impl RigFile {
                 }
             }
         }
+        let mut rig = rig;
+        // The recorded unit sets the rig's length scale (crate::rig::units); another name
+        // ("unknown") leaves it to the geometry.
+        rig.as_rig_mut()
+            .inputs_mut()
+            .set_length_scale(units::scale_of_unit(&h.meta.units));
         Ok(RigFile {
             rig,
             meta: h.meta,
             theta_tracking,
             extra_arrays,
         })
+    }
+
+    /// Overrides the rig's length unit (`m`, `cm`, `mm`; the command line's `--units`): the
+    /// recorded unit and the length scale every length-dependent default is scaled by
+    /// ([`crate::rig::units`]). The lengths themselves are not converted. An unknown unit is an
+    /// error naming `option`.
+    pub fn set_units(&mut self, option: &str, unit: &str) -> Result<()> {
+        let s = units::parse_units(option, unit)?;
+        self.meta.units = unit.to_string();
+        self.rig.as_rig_mut().inputs_mut().set_length_scale(Some(s));
+        Ok(())
     }
 }
 
