@@ -20,7 +20,8 @@ pub struct DemoOptions {
     pub iterations: usize,
     /// Spurious controls of stages 3-4 (default 8).
     pub n_spurious: usize,
-    /// Capture noise, standard deviation in rig units (default 0.005).
+    /// Capture noise, standard deviation in rig units (default 0.005, the noise of a rig in cm;
+    /// `SynthOptions::for_rig` gives it for a rig of any unit).
     pub noise: f64,
 }
 

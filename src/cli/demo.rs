@@ -26,7 +26,8 @@ pub struct DemoArgs {
     /// Fine-tuning iterations per stage.
     #[arg(long, default_value_t = 15)]
     pub iterations: usize,
-    /// Capture noise of the performer, standard deviation in rig units (default 0.005).
+    /// Capture noise of the performer, standard deviation in rig units (default 0.005·s, s the
+    /// rig's length scale: 0.005 on a rig in cm; docs/pipeline.md, "Units").
     #[arg(long)]
     pub noise: Option<f64>,
     /// Print JSON instead of tables.

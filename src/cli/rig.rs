@@ -75,7 +75,8 @@ pub struct SynthJointArgs {
     #[arg(long = "output", default_value = "vertices")]
     pub output_kind: String,
     /// Length unit scale: the generator's face is 1.5 units wide; the default 10 makes it a
-    /// 15 cm face (units "cm"), the scale the trackers' defaults (L1 weight 1e-4) expect.
+    /// 15 cm face (units "cm"). Other scales record units "unknown": the length defaults then
+    /// follow the size (docs/pipeline.md, "Units").
     #[arg(long, default_value_t = 10.0)]
     pub unit_scale: f64,
     /// Output rig file.
@@ -153,7 +154,7 @@ pub struct ImportArgs {
     #[arg(long, default_value = "expr")]
     pub theta: String,
     /// .npz model: its length unit, `m` (FLAME's, default), `cm` or `mm`; the rig is written in
-    /// cm, the scale the trackers' defaults (L1 weight 1e-4) and `synth performer` expect.
+    /// cm (the length defaults scale with any unit: docs/pipeline.md, "Units").
     #[arg(long, default_value = "m")]
     pub model_units: String,
     /// .npz model: number of identity directions at the start of `shapedirs` (default 300
@@ -165,7 +166,7 @@ pub struct ImportArgs {
     #[arg(long)]
     pub mesh: Option<String>,
     /// The source's length unit, `m`, `cm` or `mm`, overriding the format's (glTF: m by its
-    /// spec); geometry in m or mm is converted to cm, the unit of the pipeline's defaults.
+    /// spec); geometry in m or mm is converted to cm (the rig records `cm`).
     #[arg(long)]
     pub units: Option<String>,
     /// Print the summary as JSON.

@@ -39,7 +39,8 @@ pub struct PerformerArgs {
     /// Perform every capture exactly (no injected mistakes).
     #[arg(long)]
     pub no_mistakes: bool,
-    /// Noise standard deviation in rig units (default 0.005).
+    /// Noise standard deviation in rig units (default 0.005·s, s the rig's length scale: 0.005
+    /// on a rig in cm; docs/pipeline.md, "Units").
     #[arg(long)]
     pub noise: Option<f64>,
     /// Print the summary as JSON.
