@@ -15,7 +15,7 @@
 
 use crate::error::{Error, Result};
 use crate::io::{extension, obj};
-use crate::rig::{BlendshapeRig, RigExt, Shape, Topology};
+use crate::rig::{BlendshapeRig, Rig, RigExt, Shape, Topology};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -186,6 +186,9 @@ pub fn import_rig(src: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig, Im
         report.scale = f;
         report.units = RIG_UNIT.into();
     }
+    // A known unit sets the rig's length scale (crate::rig::units); else the geometry's size.
+    rig.inputs_mut()
+        .set_length_scale(crate::rig::units::scale_of_unit(&report.units));
     Ok((rig, report))
 }
 
