@@ -39,12 +39,17 @@ pub struct PerformerArgs {
     /// Perform every capture exactly (no injected mistakes).
     #[arg(long)]
     pub no_mistakes: bool,
-    /// Noise standard deviation in rig units (default 0.005).
+    /// Noise standard deviation in rig units (default 0.005·s, s the rig's length scale: 0.005
+    /// on a rig in cm; docs/pipeline.md, "Units").
     #[arg(long)]
     pub noise: Option<f64>,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// The rig's length unit (`m`, `cm` or `mm`), overriding the unit its file records:
+    /// every length-dependent default scales with it (docs/formats.md, "Units").
+    #[arg(long)]
+    pub units: Option<String>,
 }
 
 /// Runs a `synth` subcommand.
@@ -61,7 +66,10 @@ const SPEECH_FRAMES: usize = 240;
 
 fn performer(a: PerformerArgs) -> anyhow::Result<()> {
     check_performer_args(&a)?;
-    let file = RigFile::load(&a.rig)?;
+    let mut file = RigFile::load(&a.rig)?;
+    if let Some(u) = &a.units {
+        file.set_units("--units", u)?;
+    }
     let rig = file.rig.as_rig();
     if rig.output_kind() != crate::rig::OutputKind::Vertices {
         bail!(
@@ -79,7 +87,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
         None => synth::default_expression_set(rig)?,
     };
     let resolved = set.resolve(rig)?;
-    let o = synth_options(&a);
+    let o = synth_options(&a, rig);
     let bar = super::progress::steps("synthetic performer", a.json);
     bar.set_message("synthetic performer: the face");
     let p = Performer::new(rig, identity.as_deref(), &o)?;
@@ -147,11 +155,12 @@ fn check_performer_args(a: &PerformerArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The synthetic options of `--seed`, `--no-mistakes` and `--noise`.
-fn synth_options(a: &PerformerArgs) -> SynthOptions {
+/// The synthetic options of `--seed`, `--no-mistakes` and `--noise` (the defaults scaled to
+/// the rig's length unit: [`SynthOptions::for_rig`]).
+fn synth_options(a: &PerformerArgs, rig: &dyn crate::rig::Rig) -> SynthOptions {
     let mut o = SynthOptions {
         seed: a.seed,
-        ..Default::default()
+        ..SynthOptions::for_rig(rig)
     };
     if a.no_mistakes {
         o.mistakes = 0;
