@@ -108,6 +108,10 @@ fn long_commands_in_a_pipe_and_with_log_info() {
 
 /// On a terminal (emulated by util-linux `script`) the spinner draws the library's steps.
 #[test]
+#[cfg_attr(
+    facecal_no_script,
+    ignore = "needs util-linux `script` to emulate a terminal"
+)]
 fn a_terminal_sees_the_steps() {
     if std::process::Command::new("script")
         .arg("--version")

@@ -1047,6 +1047,10 @@ fn blender() -> Option<String> {
 /// assets that Blender opens with every object of the original (meshes by their node names,
 /// the armature) and the face's shape keys animated.
 #[test]
+#[cfg_attr(
+    facecal_no_blender,
+    ignore = "needs Blender (FACECAL_BLENDER or `blender` on the PATH)"
+)]
 fn retargeted_assets_open_in_blender_with_their_shape_keys_animated() {
     let Some(bin) = blender() else {
         use std::io::Write;

@@ -1,6 +1,6 @@
 //! Validates exported glTF files with the Khronos glTF-Validator. Runs only when the env var
-//! `FACECAL_GLTF_VALIDATOR` names `scripts/validate-gltf.mjs` (`.ci/run` sets it); otherwise
-//! prints `SKIPPED` and passes.
+//! `FACECAL_GLTF_VALIDATOR` names `scripts/validate-gltf.mjs` (`.ci/run` sets it); otherwise the test
+//! is reported as ignored with that reason (`build.rs`).
 
 use facecal::io::gltf::{write_gltf_with, GltfAnimation, Interpolation};
 use facecal::rig::RigExt;
@@ -28,6 +28,10 @@ fn validate(script: &str, file: &Path) {
 }
 
 #[test]
+#[cfg_attr(
+    facecal_no_gltf_validator,
+    ignore = "needs FACECAL_GLTF_VALIDATOR=scripts/validate-gltf.mjs (and node with gltf-validator)"
+)]
 fn exported_gltf_passes_the_khronos_validator() {
     let Ok(script) = std::env::var("FACECAL_GLTF_VALIDATOR") else {
         // The real stderr, not the harness's captured eprintln, so the skip is visible.
