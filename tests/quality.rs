@@ -20,25 +20,32 @@ use facecal::rig::RigExt;
 const NOISE_LEVEL: f64 = 0.02;
 const SEEDS: [u64; 3] = [1, 2, 3];
 
+/// The trial of `r` on `seed` at [`NOISE_LEVEL`] with the framework's calibration defaults
+/// (the performer's identity from `r`'s identities, when it has any).
+fn options(r: &SweepRig, seed: u64) -> TrialOptions {
+    let rig = r.rig.as_rig();
+    let size = face_size(rig, &r.set.resolve(rig).unwrap());
+    TrialOptions {
+        seed,
+        noise: NOISE_LEVEL * size / REFERENCE_FACE_CM,
+        identity: (!r.identities.is_empty())
+            .then(|| r.identities[seed as usize % r.identities.len()].clone()),
+        calibrate: Some(CalibrateOptions::for_framework(rig.framework())),
+        ..Default::default()
+    }
+}
+
 fn trial(
     r: &SweepRig,
     seed: u64,
     augment: bool,
     finetune: bool,
 ) -> facecal::experiment::TrialResult {
-    let rig = r.rig.as_rig();
-    let size = face_size(rig, &r.set.resolve(rig).unwrap());
-    let mut cal = CalibrateOptions::for_framework(rig.framework());
-    cal.augment = augment;
-    let o = TrialOptions {
-        seed,
-        noise: NOISE_LEVEL * size / REFERENCE_FACE_CM,
-        identity: (!r.identities.is_empty())
-            .then(|| r.identities[seed as usize % r.identities.len()].clone()),
-        calibrate: Some(cal),
-        skip_finetune: !finetune,
-        ..Default::default()
-    };
+    let mut o = options(r, seed);
+    if let Some(cal) = o.calibrate.as_mut() {
+        cal.augment = augment;
+    }
+    o.skip_finetune = !finetune;
     run_trial(&r.rig, &r.set, &o, &|_| {}).unwrap()
 }
 
@@ -178,16 +185,10 @@ fn ict_calibrated_with_one_sided_expressions_tracks_speech_at_half_the_fitted_er
     full.set = facecal::expressions::ExpressionSet::load("arkit-full").unwrap();
     let seed = 2;
     let run = |r: &SweepRig| {
-        let rig = r.rig.as_rig();
-        let size = face_size(rig, &r.set.resolve(rig).unwrap());
         let o = TrialOptions {
-            seed,
-            noise: NOISE_LEVEL * size / REFERENCE_FACE_CM,
-            identity: Some(r.identities[seed as usize % r.identities.len()].clone()),
-            calibrate: Some(CalibrateOptions::for_framework(rig.framework())),
             skip_finetune: true,
             rom_frames_per_ramp: 3,
-            ..Default::default()
+            ..options(r, seed)
         };
         let t = run_trial(&r.rig, &r.set, &o, &|_| {}).unwrap();
         let speech = |rig: &str| t.score(rig, "speech").unwrap().control_mae;

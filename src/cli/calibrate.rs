@@ -297,7 +297,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
         print_report(&report, secs, &a.output);
-        print_left_out(&set);
+        super::print_left_out(&set);
     }
     Ok(())
 }
@@ -312,18 +312,6 @@ pub fn parse_prior(s: &str) -> anyhow::Result<crate::calibrate::PriorWeight> {
             Ok(v) if v.is_finite() && v >= 0.0 => Ok(PriorWeight::Fixed(v)),
             _ => bail!("--prior {x}: expected `auto`, `none` or a weight λ ≥ 0"),
         },
-    }
-}
-
-/// The optional expressions of the set that the rig cannot make (`optional = true`).
-pub fn print_left_out(set: &ResolvedSet) {
-    if !set.skipped.is_empty() {
-        println!(
-            "left out of `{}` ({} optional expressions; the rig lacks a control of each): {}",
-            set.name,
-            set.skipped.len(),
-            set.skipped.join(", ")
-        );
     }
 }
 

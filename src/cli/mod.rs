@@ -174,6 +174,18 @@ where
     })
 }
 
+/// The optional expressions of the set that the rig cannot make (`optional = true`).
+pub fn print_left_out(set: &crate::expressions::ResolvedSet) {
+    if !set.skipped.is_empty() {
+        println!(
+            "left out of `{}` ({} optional expressions; the rig lacks a control of each): {}",
+            set.name,
+            set.skipped.len(),
+            set.skipped.join(", ")
+        );
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::config_over;

@@ -964,7 +964,7 @@ fn import_flame(a: ImportArgs) -> anyhow::Result<()> {
         "both" => PcaParams::Both,
         other => bail!("--theta {other}: expected `expr`, `map` or `both`"),
     };
-    let Some(to_cm) = crate::io::flame::cm_per_unit(&a.model_units) else {
+    let Some(to_cm) = crate::rig::units::cm_per_unit(&a.model_units) else {
         bail!(
             "--model-units {}: expected `m`, `cm` or `mm`",
             a.model_units

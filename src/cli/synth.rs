@@ -253,7 +253,7 @@ fn print_summary(
             speech.len(),
             mistakes.len()
         );
-        super::calibrate::print_left_out(resolved);
+        super::print_left_out(resolved);
     }
     Ok(())
 }

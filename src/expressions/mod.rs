@@ -226,23 +226,20 @@ impl ExpressionSet {
         let mut out = Vec::new();
         let mut skipped = Vec::new();
         let mut any_known = false;
-        for e in &self.expressions {
-            if e.optional
-                && e.controls
-                    .iter()
-                    .any(|(name, _)| crate::arkit::resolve(name, rig.control_names()).is_empty())
-            {
-                tracing::info!(
-                    "expression `{}` left out: the rig lacks one of its controls",
-                    e.name
-                );
-                skipped.push(e.name.clone());
-                continue;
-            }
+        'expressions: for e in &self.expressions {
             let mut c = vec![0.0; n];
+            let mut known = false;
             for (name, v) in &e.controls {
                 // Exact name, else the rig's spelling of the same ARKit shape (crate::arkit).
                 let found = crate::arkit::resolve(name, rig.control_names());
+                if found.is_empty() && e.optional {
+                    tracing::info!(
+                        "expression `{}` left out: the rig has no control `{name}`",
+                        e.name
+                    );
+                    skipped.push(e.name.clone());
+                    continue 'expressions;
+                }
                 if found.is_empty() {
                     let line = self.line_of(name, e.line);
                     return Err(Error::parse(
@@ -268,9 +265,11 @@ impl ExpressionSet {
                         ));
                     }
                     c[i] = *v;
-                    any_known = true;
+                    known = true;
                 }
             }
+            // Only an expression that is kept counts (an optional one may be left out above).
+            any_known |= known;
             let mut keep = vec![false; n];
             for name in &e.keep {
                 let found = crate::arkit::resolve(name, rig.control_names());

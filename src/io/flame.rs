@@ -335,17 +335,7 @@ pub fn write_flame_npz(path: impl AsRef<Path>, m: &FlameModel) -> Result<()> {
     })
 }
 
-/// Centimetres per unit of a model's lengths: `m` 100, `cm` 1, `mm` 0.1; None for other units.
-pub fn cm_per_unit(units: &str) -> Option<f64> {
-    match units {
-        "m" => Some(100.0),
-        "cm" => Some(1.0),
-        "mm" => Some(0.1),
-        _ => None,
-    }
-}
-
-/// Scales a model's lengths by `factor` (e.g. [`cm_per_unit`]): the template and the shape,
+/// Scales a model's lengths by `factor` (e.g. [`crate::rig::units::cm_per_unit`]): the template and the shape,
 /// expression and pose directions. The regressor and the weights are unitless.
 pub fn scale_lengths(model: &mut FlameModel, factor: f64) {
     for x in model
@@ -394,7 +384,7 @@ pub struct FlameSources<'a> {
     pub model: &'a Path,
     /// Identity directions at the start of `shapedirs` (None: [`read_flame_npz`]'s default).
     pub shape_dims: Option<usize>,
-    /// Centimetres per model unit ([`cm_per_unit`]).
+    /// Centimetres per model unit ([`crate::rig::units::cm_per_unit`]).
     pub cm_per_unit: f64,
     /// The semantic map B, `.npy` of shape (K+3, n).
     pub semantic_map: &'a Path,

@@ -48,16 +48,6 @@ pub struct ImportOptions {
 /// tuned in.
 pub const RIG_UNIT: &str = "cm";
 
-/// Centimetres per `unit` (`m`, `cm`, `mm`), or `None` for another name.
-pub fn cm_per(unit: &str) -> Option<f64> {
-    match unit {
-        "m" => Some(100.0),
-        "cm" => Some(1.0),
-        "mm" => Some(0.1),
-        _ => None,
-    }
-}
-
 /// What an import found, for the command's summary.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct ImportReport {
@@ -161,7 +151,7 @@ pub fn import_rig(src: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig, Im
         report.neutral = Some(id.clone());
     }
     if let Some(u) = &opts.units {
-        if cm_per(u).is_none() {
+        if crate::rig::units::cm_per_unit(u).is_none() {
             return Err(Error::invalid(format!(
                 "--units {u}: expected `m`, `cm` or `mm`"
             )));
@@ -170,7 +160,7 @@ pub fn import_rig(src: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig, Im
         report.source_units = Some(format!("{u} (--units)"));
     }
     report.scale = 1.0;
-    if let Some(f) = cm_per(&report.units) {
+    if let Some(f) = crate::rig::units::cm_per_unit(&report.units) {
         if f != 1.0 {
             scale_rig(&mut rig, f)?;
             report.notes.push(format!(

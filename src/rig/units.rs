@@ -1,8 +1,7 @@
 //! Units: the rig's length scale s, the one number every length-dependent default is scaled by.
 //!
-//! The pipeline's defaults (tracker L1 weight, temporal smoothing, the prior's magnitude
-//! floor, fine-tuning's learning rate and γ2/γε, synthetic noise) are tuned for a face in
-//! centimetres. A rig whose lengths are s times those of the same face in cm (s = 0.01 for
+//! The pipeline's defaults (tracker L1 weight, temporal smoothing, fine-tuning's learning
+//! rate and γ2/γε, synthetic noise) are tuned for a face in centimetres. A rig whose lengths are s times those of the same face in cm (s = 0.01 for
 //! metres, 10 for millimetres) has length scale s, and a default that carries a length to the
 //! power k is used ×s^k ([`Length`]). So a rig in metres and the same rig in cm give the same
 //! controls.
