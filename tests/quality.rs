@@ -142,6 +142,49 @@ fn semantic_pca_calibration_beats_the_fitted_rig_and_keeps_controls_apart() {
 }
 
 #[test]
+fn semantic_pca_finetuning_lowers_the_held_out_range_of_motion_error() {
+    // Every control of the PCA rig is a direction in the shared expression basis S_expr (θ),
+    // so no column belongs to a Simon-Says control alone: fine-tuning trains the shared
+    // columns. Stages 1-3 only: stage 4 finds no gain here and costs most of the time.
+    let r = builtin_rig("pca", std::path::Path::new("")).unwrap();
+    let fo = facecal::finetune::FinetuneOptions {
+        stages: vec![1, 2, 3],
+        ..facecal::finetune::FinetuneOptions::for_framework(r.rig.as_rig().framework())
+    };
+    let (mut sum_cal, mut sum_ft) = (0.0, 0.0);
+    for seed in [1, 2] {
+        let mut o = options(&r, seed);
+        o.finetune = Some(fo.clone());
+        let t = run_trial(&r.rig, &r.set, &o, &|_| {}).unwrap();
+        let rom = |rig: &str| {
+            t.scores
+                .iter()
+                .find(|s| s.rig == rig && s.take == "rom")
+                .unwrap()
+                .control_mae
+        };
+        let mae = |rig: &str| t.mean(rig, |s| s.control_mae).unwrap();
+        eprintln!(
+            "pca seed {seed}: range of motion calibrated {:.5}, fine-tuned {:.5}; both takes {:.5} → {:.5}",
+            rom("calibrated"),
+            rom("fine-tuned"),
+            mae("calibrated"),
+            mae("fine-tuned")
+        );
+        assert!(
+            rom("fine-tuned") < 0.97 * rom("calibrated"),
+            "pca seed {seed}: fine-tuning does not lower the range-of-motion error"
+        );
+        sum_cal += mae("calibrated");
+        sum_ft += mae("fine-tuned");
+    }
+    assert!(
+        sum_ft < sum_cal,
+        "pca: fine-tuned {sum_ft} ≥ calibrated {sum_cal}"
+    );
+}
+
+#[test]
 fn joint_rig_calibration_beats_the_fitted_rig() {
     // The small joint rig (150 vertices) gains from calibration at this noise only because
     // the neutral is pooled from every capture: the neutral capture alone carries as much

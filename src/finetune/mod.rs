@@ -552,6 +552,7 @@ impl Problem<'_> {
     ) -> Result<(Vec<f64>, Vec<f64>, bool)> {
         let train = self.trained_columns(&v.trainable);
         if train.is_empty() {
+            tracing::warn!("fine-tuning stage {stage}: the trained controls have no parameters");
             return Ok((theta_t0.to_vec(), Vec::new(), false));
         }
         let mut obj = StageObjective::new(self, v, stage, train, theta_t0);
@@ -609,7 +610,11 @@ impl Problem<'_> {
 
     /// The columns a (sub)stage trains: those of the `trainable` controls, less the columns of
     /// every other control (a combination column of a trainable and a frozen control stays
-    /// frozen).
+    /// frozen). When that leaves nothing although the trainable controls have columns, θ is
+    /// a basis every control shares (a PCA rig's expression basis S_expr: each control is a
+    /// direction B_j in it): then the shared columns train, as in the paper's per-expression
+    /// subsets (Section 5.1), and γε‖θ_T − θ_R‖² alone holds the other controls' shapes.
+    /// Without that, fine-tuning such a rig would silently change nothing.
     fn trained_columns(&self, trainable: &[bool]) -> ParamSubset {
         let mut train = ParamSubset::default();
         let mut frozen = ParamSubset::default();
@@ -621,7 +626,16 @@ impl Problem<'_> {
                 frozen = frozen.union(&b);
             }
         }
-        train.minus(&frozen)
+        let own = train.minus(&frozen);
+        if own.is_empty() && !train.is_empty() {
+            tracing::info!(
+                "fine-tuning: every column of the trained controls is shared with other \
+                 controls; training the {} shared entries",
+                train.len()
+            );
+            return train;
+        }
+        own
     }
 
     /// v̂(θ + s·d) for the request of one expression: θ moved by s·d on `sub` (Broyden's
