@@ -15,8 +15,9 @@ use facecal::calibrate::{align_capture, calibrate, static_points, CalibrateOptio
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::{finetune, FinetuneOptions};
 use facecal::io::import::scale_rig;
+use facecal::io::AnyRig;
 use facecal::rig::demo::demo_rig;
-use facecal::rig::{BlendshapeRig, RigExt};
+use facecal::rig::{Rig, RigExt};
 use facecal::synth::{self, Performer, SynthOptions};
 use facecal::tracker::bounded::BoundedTracker;
 use facecal::tracker::{TrackRequest, Tracker};
@@ -28,29 +29,40 @@ struct Run {
     finetuned: Vec<Vec<f64>>,
 }
 
-fn run(mut rig: BlendshapeRig, noise: f64) -> Run {
+/// Calibration (`copts`), tracking of a range of motion and `iters` fine-tuning steps of each
+/// of `stages` of `rig` on the performer of seed 3 with capture noise `noise` (rig units).
+fn run(
+    mut rig: AnyRig,
+    set: &ExpressionSet,
+    noise: f64,
+    copts: &CalibrateOptions,
+    stages: &[u8],
+    iters: usize,
+) -> Run {
     let template = rig.clone();
-    let set = ExpressionSet::load("arkit").unwrap().resolve(&rig).unwrap();
+    let template = template.as_rig();
+    let set_t = set.resolve(template).unwrap();
     let o = SynthOptions {
         seed: 3,
         noise,
         ..Default::default()
     };
-    let perf = Performer::new(&template, None, &o).unwrap();
-    let (caps, _) = synth::captures(&template, &perf, &set, &o);
-    calibrate(&mut rig, &set, &caps, &CalibrateOptions::default()).unwrap();
-    let set = ExpressionSet::load("arkit").unwrap().resolve(&rig).unwrap();
+    let perf = Performer::new(template, None, &o).unwrap();
+    let (caps, _) = synth::captures(template, &perf, &set_t, &o);
+    calibrate(rig.as_rig_mut(), &set_t, &caps, copts).unwrap();
+    let rig = rig.as_rig();
+    let set = set.resolve(rig).unwrap();
     let theta_r = rig.params().to_vec();
     let rest = rig.rest(&theta_r);
     let fixed = static_points(&set, rig.n_points());
     let truth = synth::range_of_motion(&set, 5, 4);
     let frames: Vec<Vec<f64>> = truth
         .iter()
-        .map(|t| align_capture(&perf.geometry(&template, t), &rest, fixed.clone()).0)
+        .map(|t| align_capture(&perf.geometry(template, t), &rest, fixed.clone()).0)
         .collect();
     let tracker = BoundedTracker::default();
     let track = |theta: &[f64]| -> Vec<Vec<f64>> {
-        let prep = tracker.prepare(&rig, theta).unwrap();
+        let prep = tracker.prepare(rig, theta).unwrap();
         frames
             .iter()
             .map(|f| prep.track(&TrackRequest::new(f)).unwrap().controls)
@@ -62,11 +74,11 @@ fn run(mut rig: BlendshapeRig, noise: f64) -> Run {
         .map(|c| align_capture(c, &rest, fixed.clone()).0)
         .collect();
     let opts = FinetuneOptions {
-        stages: vec![1],
-        ..FinetuneOptions::default()
+        stages: stages.to_vec(),
+        ..FinetuneOptions::for_framework(rig.framework())
     }
-    .with_iterations(8);
-    let (theta_t, _) = finetune(&rig, &theta_r, &tracker, &set, &aligned, &opts).unwrap();
+    .with_iterations(iters);
+    let (theta_t, _) = finetune(rig, &theta_r, &tracker, &set, &aligned, &opts).unwrap();
     let finetuned = track(&theta_t);
     Run {
         calibrated,
@@ -87,8 +99,10 @@ fn metre_rig_gives_the_controls_of_the_cm_rig_with_default_options() {
     let mut m = cm.clone();
     scale_rig(&mut m, 0.01).unwrap();
     let noise = SynthOptions::default().noise;
-    let a = run(cm, noise);
-    let b = run(m, noise * 0.01);
+    let set = ExpressionSet::load("arkit").unwrap();
+    let copts = CalibrateOptions::default();
+    let a = run(cm.into(), &set, noise, &copts, &[1], 8);
+    let b = run(m.into(), &set, noise * 0.01, &copts, &[1], 8);
     let moved = a.calibrated.iter().flatten().filter(|x| **x > 0.05).count();
     assert!(moved > 10, "the ROM moves controls ({moved})");
     let dc = max_diff(&a.calibrated, &b.calibrated);
@@ -103,5 +117,44 @@ fn metre_rig_gives_the_controls_of_the_cm_rig_with_default_options() {
     assert!(
         df < 1e-9,
         "fine-tuned rig: cm and m controls differ by {df}"
+    );
+}
+
+#[test]
+fn metre_joint_rig_gives_the_controls_of_the_cm_joint_rig_with_default_options() {
+    // The joint rig's θ mixes translations (lengths) with rotations and log-scales: its
+    // calibration (L-BFGS on the prior's targets) runs in θ/u with the data term over s², its
+    // fine-tuning in θ/u (the default stages 1-3). The L-BFGS line search and the performer's joint-space changes
+    // do the arithmetic of numbers ×0.01 with their own round-off, so the tolerance is 1e-6.
+    let r = facecal::experiment::builtin_rig("joint", std::path::Path::new("")).unwrap();
+    let AnyRig::Joint(cm) = r.rig.clone() else {
+        panic!("the experiment's joint rig is a JointRig")
+    };
+    let mut m = cm.clone();
+    m.scale_units(0.01).unwrap();
+    let size = facecal::experiment::face_size(&cm, &r.set.resolve(&cm).unwrap());
+    let noise = 0.02 * size / facecal::experiment::REFERENCE_FACE_CM;
+    let copts = CalibrateOptions::for_framework(cm.framework());
+    assert_eq!(
+        m.length_scale(),
+        0.01,
+        "the metre rig's inferred length scale"
+    );
+    let a = run(cm.into(), &r.set, noise, &copts, &[1, 2, 3], 50);
+    let b = run(m.into(), &r.set, noise * 0.01, &copts, &[1, 2, 3], 50);
+    let moved = a.calibrated.iter().flatten().filter(|x| **x > 0.05).count();
+    assert!(moved > 10, "the ROM moves controls ({moved})");
+    let dc = max_diff(&a.calibrated, &b.calibrated);
+    let df = max_diff(&a.finetuned, &b.finetuned);
+    let dt = max_diff(&a.calibrated, &a.finetuned);
+    eprintln!("joint rig, max |Δc| cm vs m: calibrated {dc:.3e}, fine-tuned {df:.3e}; fine-tuning moved controls by {dt:.3e}");
+    assert!(dt > 1e-4, "fine-tuning changes the tracked controls ({dt})");
+    assert!(
+        dc < 1e-6,
+        "calibrated joint rig: cm and m controls differ by {dc}"
+    );
+    assert!(
+        df < 1e-6,
+        "fine-tuned joint rig: cm and m controls differ by {df}"
     );
 }

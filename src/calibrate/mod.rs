@@ -1147,14 +1147,27 @@ fn smooth_neutral(
     (out, rep)
 }
 
-/// Eq. 33 by L-BFGS over the free parameters (rigs without an exact solve).
+/// Eq. 33 by L-BFGS over the free parameters (rigs without an exact solve), in the unitless
+/// coordinates y = x/u (u: the entries' length units, [`crate::rig::units::param_units`]) and
+/// with the data term over s² (s: the rig's length scale): the objective is the one of the
+/// same rig in cm, so a rig in metres calibrates like it (and on a cm rig, u = 1 and s = 1,
+/// this is the plain fit).
 fn lbfgs_fit(
     rig: &dyn Rig,
     fit: &MaskedFit,
     dim: usize,
     opts: &CalibrateOptions,
 ) -> Result<Vec<f64>> {
-    let x0 = fit.free.gather(fit.theta0);
+    let s = rig.length_scale();
+    let unit = fit.free.gather(&crate::rig::units::param_units(rig, s));
+    let data_scale = 1.0 / (s * s);
+    let x0: Vec<f64> = fit
+        .free
+        .gather(fit.theta0)
+        .iter()
+        .zip(&unit)
+        .map(|(x, u)| x / u)
+        .collect();
     let theta0_free = x0.clone();
     let np = rig.n_points();
     let mask_w: Vec<Vec<f64>> = fit
@@ -1169,9 +1182,10 @@ fn lbfgs_fit(
             }
         })
         .collect();
-    let mut obj = |x: &[f64], g: &mut [f64]| -> Result<f64> {
+    let mut obj = |y: &[f64], g: &mut [f64]| -> Result<f64> {
+        let x: Vec<f64> = y.iter().zip(&unit).map(|(y, u)| y * u).collect();
         let mut theta = fit.theta0.to_vec();
-        fit.free.scatter(x, &mut theta);
+        fit.free.scatter(&x, &mut theta);
         let mut f = 0.0;
         g.iter_mut().for_each(|v| *v = 0.0);
         for k in 0..fit.controls.len() {
@@ -1179,12 +1193,14 @@ fn lbfgs_fit(
             for (i, ri) in r.iter_mut().enumerate() {
                 *ri *= mask_w[k][i / dim];
             }
-            f += fit.weights[k] * linalg::norm2(&r);
+            let w = fit.weights[k] * data_scale;
+            f += w * linalg::norm2(&r);
             let gk = rig.vjp_theta(&fit.controls[k], &theta, &r, Some(fit.free));
-            linalg::axpy(2.0 * fit.weights[k], &gk, g);
+            linalg::axpy(2.0 * w, &gk, g);
         }
-        for i in 0..x.len() {
-            let d = x[i] - theta0_free[i];
+        for i in 0..y.len() {
+            g[i] *= unit[i];
+            let d = y[i] - theta0_free[i];
             f += fit.reg * d * d;
             g[i] += 2.0 * fit.reg * d;
         }
@@ -1202,8 +1218,9 @@ fn lbfgs_fit(
         &stop,
         &mut NoObserver,
     )?;
+    let best: Vec<f64> = r.best_x.iter().zip(&unit).map(|(y, u)| y * u).collect();
     let mut theta = fit.theta0.to_vec();
-    fit.free.scatter(&r.best_x, &mut theta);
+    fit.free.scatter(&best, &mut theta);
     Ok(theta)
 }
 

@@ -973,19 +973,6 @@ impl optim::Objective for StageObjective<'_, '_> {
     }
 }
 
-/// Per entry of θ its length unit: the rig's length scale s on [`Rig::length_params`], 1
-/// elsewhere (all 1 on a rig of length scale 1).
-fn param_units(rig: &dyn Rig) -> Vec<f64> {
-    let s = rig.length_scale();
-    let mut u = vec![1.0; rig.n_params()];
-    if s != 1.0 {
-        for b in rig.length_params().blocks() {
-            u[b.clone()].iter_mut().for_each(|x| *x = s);
-        }
-    }
-    u
-}
-
 /// Fine-tunes a tracking rig for `tracker`. `captures` are the Simon-Says captures in the rig
 /// frame (one per expression of `set`). Returns θ_T and the report.
 pub fn finetune(
@@ -1048,7 +1035,7 @@ pub fn finetune_with(
         fixed_r: fixed_r.as_deref(),
         frames_r,
         names: &names,
-        unit: param_units(rig),
+        unit: crate::rig::units::param_units(rig, rig.length_scale()),
         left_out: Default::default(),
     };
     let mut run = Stages::new(&p, opts, ctl);

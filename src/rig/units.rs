@@ -82,6 +82,19 @@ pub fn infer_length_scale<R: Rig + ?Sized>(rig: &R) -> f64 {
     }
 }
 
+/// Per entry of θ its length unit on a rig of length scale `s`: s on
+/// [`Rig::length_params`] (blendshape deltas, PCA expression bases, joint translations), 1
+/// elsewhere (all 1 when s = 1). Optimisers over θ run in the unitless θ/u.
+pub fn param_units<R: Rig + ?Sized>(rig: &R, s: f64) -> Vec<f64> {
+    let mut u = vec![1.0; rig.inputs().n_params()];
+    if s != 1.0 {
+        for b in rig.length_params().blocks() {
+            u[b.clone()].iter_mut().for_each(|x| *x = s);
+        }
+    }
+    u
+}
+
 /// How a value carries lengths: a value with `power` k is used as value · s^k on a rig of
 /// length scale s (k = 2 for a weight on squared lengths, e.g. the tracker's L1 weight next to
 /// a mean squared error; k = 1 for a length; k = −2 for a weight on squared lengths that must
