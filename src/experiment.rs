@@ -90,6 +90,9 @@ pub struct TrialOptions {
     pub finetune: Option<FinetuneOptions>,
     /// Skip fine-tuning (the `fine-tuned` rig is then not scored).
     pub skip_finetune: bool,
+    /// The tracker's L1 weight (at length scale 1) for fine-tuning and for scoring every rig
+    /// (None: the bounded tracker's default, 1e-4).
+    pub tracker_l1: Option<f64>,
     /// Keep the tracked controls of every run (for charts).
     pub keep_runs: bool,
 }
@@ -106,6 +109,7 @@ impl Default for TrialOptions {
             calibrate: None,
             finetune: None,
             skip_finetune: false,
+            tracker_l1: None,
             keep_runs: false,
         }
     }
@@ -267,7 +271,10 @@ pub fn run_trial(
     let set_cal = set.resolve(cal_rig)?;
     let theta_r = cal_rig.params().to_vec();
     let fixed_c = static_points(&set_cal, cal_rig.n_points());
-    let tracker = BoundedTracker::default();
+    let mut tracker = BoundedTracker::default();
+    if let Some(l1) = o.tracker_l1 {
+        tracker.opts.l1 = l1;
+    }
     let mut theta_t = theta_r.clone();
     let mut ft_report = None;
     if !o.skip_finetune {
@@ -584,6 +591,8 @@ pub struct SweepOptions {
     pub smooth_neutral: bool,
     /// Calibrate with the neutral capture alone as the neutral (`calibrate --no-pool-neutral`).
     pub no_pool_neutral: bool,
+    /// The tracker's L1 weight ([`TrialOptions::tracker_l1`]).
+    pub tracker_l1: Option<f64>,
 }
 
 /// One cell of a sweep.
@@ -631,6 +640,7 @@ pub fn sweep(
                     calibrate: Some(calibrate),
                     finetune: Some(finetune),
                     skip_finetune: o.skip_finetune,
+                    tracker_l1: o.tracker_l1,
                     ..Default::default()
                 };
                 let trial = run_trial(&r.rig, &r.set, &to, &|_| {})?;

@@ -30,6 +30,10 @@ pub struct ExperimentArgs {
     /// Skip fine-tuning.
     #[arg(long)]
     pub no_finetune: bool,
+    /// The tracker's L1 weight W for fine-tuning and scoring (as `--tracker bounded?l1=W`;
+    /// default 1e-4, at length scale 1).
+    #[arg(long, value_name = "W")]
+    pub l1: Option<f64>,
     /// Calibrate with the Eq. 32 augmentation (as `calibrate --augment`).
     #[arg(long)]
     pub augment: bool,
@@ -140,6 +144,9 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
             r.set = set.clone();
         }
     }
+    if let Some(w) = a.l1.filter(|w| !(w.is_finite() && *w >= 0.0)) {
+        bail!("--l1 {w}: expected a tracker L1 weight ≥ 0");
+    }
     let o = SweepOptions {
         seeds,
         noise_levels: a.noise.clone(),
@@ -150,6 +157,7 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
         mask_mistakes: a.mask_mistakes,
         smooth_neutral: a.smooth_neutral,
         no_pool_neutral: a.no_pool_neutral,
+        tracker_l1: a.l1,
     };
     let bar = crate::cli::progress_bar(
         (rigs.len() * o.noise_levels.len() * o.seeds.len()) as u64,

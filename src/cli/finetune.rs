@@ -24,7 +24,7 @@ pub struct FinetuneArgs {
     /// Output tracking rig (the same rig with θ_T stored as its tracking parameters).
     #[arg(short, long)]
     pub output: PathBuf,
-    /// Tracker: bounded (default, exact ∂v̂/∂θ), lbfgs (exact-inverse assumption), external:CMD.
+    /// Tracker: bounded (default, exact ∂v̂/∂θ; `bounded?l1=W` with L1 weight W), lbfgs (exact-inverse assumption), external:CMD.
     #[arg(long, default_value = "bounded")]
     pub tracker: String,
     /// Stages to run, comma separated.

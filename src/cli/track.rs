@@ -39,7 +39,7 @@ pub struct TrackArgs {
     /// discarded (chunks stay independent, results stay thread-count independent).
     #[arg(long, default_value_t = 16)]
     pub lead_in: usize,
-    /// Tracker: bounded (default), lbfgs, external:CMD, external-oneshot:CMD.
+    /// Tracker: bounded (default; `bounded?l1=W` with L1 weight W instead of 1e-4), lbfgs, external:CMD, external-oneshot:CMD.
     #[arg(long, default_value = "bounded")]
     pub tracker: String,
     /// Align each frame rigidly to the rig's rest (on the points no control moves) first.

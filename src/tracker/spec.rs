@@ -3,6 +3,7 @@
 //! | spec | tracker |
 //! |---|---|
 //! | `bounded` | [`BoundedTracker::default`] |
+//! | `bounded?l1=W` | the bounded tracker with L1 weight W (default 1e-4, at length scale 1) |
 //! | `lbfgs` | [`LbfgsTracker::default`] |
 //! | `external:CMD` | [`ExternalTracker`] speaking JSON lines with the long-lived process `CMD` |
 //! | `external-oneshot:CMD` | [`ExternalTracker`] running `CMD --rig … --frames … --out …` per batch |
@@ -22,7 +23,7 @@ use std::time::Duration;
 
 /// The spec forms [`tracker_from_spec`] accepts, for error messages and help texts.
 pub const SPEC_CHOICES: &str =
-    "bounded, lbfgs, external[?timeout=SECS&cache=N]:CMD, external-oneshot[?timeout=SECS&cache=N]:CMD";
+    "bounded[?l1=W], lbfgs, external[?timeout=SECS&cache=N]:CMD, external-oneshot[?timeout=SECS&cache=N]:CMD";
 
 /// The tracker of a spec (see the module docs).
 pub fn tracker_from_spec(spec: &str) -> Result<Box<dyn Tracker>> {
@@ -31,6 +32,9 @@ pub fn tracker_from_spec(spec: &str) -> Result<Box<dyn Tracker>> {
         "bounded" => return Ok(Box::new(BoundedTracker::default())),
         "lbfgs" => return Ok(Box::new(LbfgsTracker::default())),
         _ => {}
+    }
+    if let Some(q) = spec.strip_prefix("bounded?") {
+        return Ok(Box::new(bounded_from_query(spec, q)?));
     }
     let unknown = || {
         Error::invalid(format!(
@@ -94,6 +98,32 @@ pub fn tracker_from_spec(spec: &str) -> Result<Box<dyn Tracker>> {
     Ok(Box::new(ExternalTracker::new(cmd, opts)?))
 }
 
+/// `bounded?l1=W`: the bounded tracker with L1 weight W (at length scale 1, scaled like the
+/// default; `crate::rig::units`).
+fn bounded_from_query(spec: &str, query: &str) -> Result<BoundedTracker> {
+    let mut t = BoundedTracker::default();
+    for kv in query.split('&').filter(|s| !s.is_empty()) {
+        let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
+        match k {
+            "l1" => {
+                t.opts.l1 = v
+                    .parse()
+                    .ok()
+                    .filter(|w: &f64| w.is_finite() && *w >= 0.0)
+                    .ok_or_else(|| {
+                        Error::invalid(format!("tracker `{spec}`: l1 `{v}` is not a number ≥ 0"))
+                    })?;
+            }
+            _ => {
+                return Err(Error::invalid(format!(
+                    "tracker `{spec}`: unknown option `{k}`; expected l1=W"
+                )))
+            }
+        }
+    }
+    Ok(t)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -108,15 +138,28 @@ mod tests {
             t.differentiability(),
             crate::tracker::Differentiability::BlackBox
         );
+        assert_eq!(
+            tracker_from_spec("bounded?l1=1e-5").unwrap().name(),
+            "bounded"
+        );
+        assert_eq!(
+            bounded_from_query("bounded?l1=1e-5", "l1=1e-5")
+                .unwrap()
+                .opts
+                .l1,
+            1e-5
+        );
         let t = tracker_from_spec("external-oneshot:x").unwrap();
         assert_eq!(t.name(), "external-oneshot:x");
         for (bad, says) in [
-            ("nope", "expected one of: bounded, lbfgs"),
+            ("nope", "expected one of: bounded[?l1=W], lbfgs"),
             ("external:", "no command"),
             ("external?timeout=0:x", "positive number"),
             ("external?timeout=abc:x", "positive number"),
             ("external?speed=1:x", "unknown option `speed`"),
             ("internal:x", "unknown tracker"),
+            ("bounded?l1=-1", "not a number ≥ 0"),
+            ("bounded?l2=1", "unknown option `l2`"),
             ("external:'x", "unterminated"),
         ] {
             let e = tracker_from_spec(bad).err().unwrap().to_string();
