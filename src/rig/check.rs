@@ -349,13 +349,16 @@ impl Checker<'_> {
         }
     }
 
-    /// The fixed form's residual Hessian, when it has its own, against the rig's.
+    /// The fixed form's residual Hessian, when it has its own, and the reduced frame model's
+    /// (of the target R(c) − r), against the rig's.
     fn fixed_residual_hessian(&self, r: &[f64], rep: &mut CheckReport) {
         let (rig, c, theta) = (self.rig, self.c, self.theta);
-        if let Some(h) = rig
-            .fix_theta(theta)
-            .and_then(|f| f.residual_hessian_c(c, r))
-        {
+        let Some(f) = rig.fix_theta(theta) else {
+            return;
+        };
+        let target = linalg::sub(&rig.eval(c, theta), r);
+        let frame_h = f.frame_model(&target).and_then(|fm| fm.residual_hessian(c));
+        for h in [f.residual_hessian_c(c, r), frame_h].into_iter().flatten() {
             let h_ref = rig.residual_hessian_c(c, theta, r);
             rep.residual_hessian_c = rep.residual_hessian_c.max(rel_err(
                 &linalg::to_row_major(&h),

@@ -120,6 +120,60 @@ pub fn affine_deriv(q: &[f64], p: &[f64; 3], idx: &[usize]) -> [f64; 12] {
     out
 }
 
+/// A_k and its 9 first derivatives ∂A/∂q_a at once (the trigonometry formed once): equal
+/// to [`affine_deriv`] with `idx` = [] and [a].
+fn affine_set(q: &[f64], p: &[f64; 3]) -> (Aff, [Aff; 9]) {
+    let sc = |a: f64| a.sin_cos();
+    let (sx, cx) = sc(q[3]);
+    let (sy, cy) = sc(q[4]);
+    let (sz, cz) = sc(q[5]);
+    let fac = |axis: usize, s: f64, c: f64, k: u8| -> M3 {
+        let (dc, ds, one) = if k == 0 { (c, s, 1.0) } else { (-s, c, 0.0) };
+        match axis {
+            0 => [[one, 0.0, 0.0], [0.0, dc, -ds], [0.0, ds, dc]],
+            1 => [[dc, 0.0, ds], [0.0, one, 0.0], [-ds, 0.0, dc]],
+            _ => [[dc, -ds, 0.0], [ds, dc, 0.0], [0.0, 0.0, one]],
+        }
+    };
+    let (rx, ry, rz) = (fac(0, sx, cx, 0), fac(1, sy, cy, 0), fac(2, sz, cz, 0));
+    let (drx, dry, drz) = (fac(0, sx, cx, 1), fac(1, sy, cy, 1), fac(2, sz, cz, 1));
+    let sdiag = [q[6].exp(), q[7].exp(), q[8].exp()];
+    let rzry = m3_mul(&rz, &ry);
+    let r = m3_mul(&rzry, &rx);
+    let rots = [
+        m3_mul(&rzry, &drx),
+        m3_mul(&m3_mul(&rz, &dry), &rx),
+        m3_mul(&m3_mul(&drz, &ry), &rx),
+    ];
+    let fill = |r: &M3, only: Option<usize>, base: bool| -> Aff {
+        let mut out = [0.0; 12];
+        for i in 0..3 {
+            let mut mp = 0.0;
+            for j in 0..3 {
+                let sj = match only {
+                    Some(o) if o != j => 0.0,
+                    _ => sdiag[j],
+                };
+                let m = r[i][j] * sj;
+                out[4 * i + j] = m;
+                mp += m * p[j];
+            }
+            out[4 * i + 3] = if base { p[i] + q[i] - mp } else { -mp };
+        }
+        out
+    };
+    let a = fill(&r, None, true);
+    let mut d = [[0.0; 12]; 9];
+    for (t, dt) in d.iter_mut().take(3).enumerate() {
+        dt[4 * t + 3] = 1.0;
+    }
+    for t in 0..3 {
+        d[3 + t] = fill(&rots[t], None, false);
+        d[6 + t] = fill(&r, Some(t), false);
+    }
+    (a, d)
+}
+
 fn dot12(a: &Aff, b: &Aff) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
@@ -625,44 +679,63 @@ impl JointRig {
     fn grad_q(&self, q: &[f64], r: &[f64]) -> Vec<f64> {
         match (&self.output, &self.skin) {
             (JointOutput::Vertices, Some(skin)) => {
-                let g = Self::skin_adjoint(skin, r);
-                let mut out = vec![0.0; q.len()];
-                for k in 0..self.n_joints() {
-                    let qk = self.q_joint(q, k);
-                    for a in 0..DOFS_PER_JOINT {
-                        out[DOFS_PER_JOINT * k + a] =
-                            dot12(&affine_deriv(qk, &self.joint_rest[k], &[a]), &g[k]);
-                    }
-                }
-                out
+                self.grad_q_from_adjoint(q, &Self::skin_adjoint(skin, r))
             }
             _ => r.to_vec(),
         }
+    }
+    /// ∂(rᵀ out)/∂q of the skinned mesh from the adjoints G_k ([`Self::skin_adjoint`]).
+    fn grad_q_from_adjoint(&self, q: &[f64], g: &[Aff]) -> Vec<f64> {
+        let mut out = vec![0.0; q.len()];
+        for k in 0..self.n_joints() {
+            let qk = self.q_joint(q, k);
+            for a in 0..DOFS_PER_JOINT {
+                out[DOFS_PER_JOINT * k + a] =
+                    dot12(&affine_deriv(qk, &self.joint_rest[k], &[a]), &g[k]);
+            }
+        }
+        out
     }
     /// Per-joint 9×9 blocks of Σ_m r_m ∇²_q out_m (empty for DOF output, which is linear in q).
     fn hess_q_blocks(&self, q: &[f64], r: &[f64]) -> Vec<[[f64; 9]; 9]> {
         match (&self.output, &self.skin) {
             (JointOutput::Vertices, Some(skin)) => {
-                let g = Self::skin_adjoint(skin, r);
-                (0..self.n_joints())
-                    .into_par_iter()
-                    .map(|k| {
-                        let qk = self.q_joint(q, k);
-                        let p = &self.joint_rest[k];
-                        let mut h = [[0.0; 9]; 9];
-                        for a in 3..9 {
-                            for b in a..9 {
-                                let v = dot12(&affine_deriv(qk, p, &[a, b]), &g[k]);
-                                h[a][b] = v;
-                                h[b][a] = v;
-                            }
-                        }
-                        h
-                    })
-                    .collect()
+                self.hess_q_blocks_from_adjoint(q, &Self::skin_adjoint(skin, r))
             }
             _ => Vec::new(),
         }
+    }
+    /// [`Self::hess_q_blocks`] of the skinned mesh from the adjoints G_k.
+    fn hess_q_blocks_from_adjoint(&self, q: &[f64], g: &[Aff]) -> Vec<[[f64; 9]; 9]> {
+        (0..self.n_joints())
+            .into_par_iter()
+            .map(|k| {
+                let qk = self.q_joint(q, k);
+                let p = &self.joint_rest[k];
+                let mut h = [[0.0; 9]; 9];
+                for a in 3..9 {
+                    for b in a..9 {
+                        let v = dot12(&affine_deriv(qk, p, &[a, b]), &g[k]);
+                        h[a][b] = v;
+                        h[b][a] = v;
+                    }
+                }
+                h
+            })
+            .collect()
+    }
+    /// Σ_m r_m ∇²_c R_m of the skinned mesh from the adjoints G_k = Σ_i w_ik r_i x̃_iᵀ at DOFs
+    /// q: what the residual enters through ([`super::ResidualCurvature`]).
+    fn residual_hessian_from_adjoint(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        q: &[f64],
+        g: &[Aff],
+    ) -> Mat<f64> {
+        let gq = self.grad_q_from_adjoint(q, g);
+        let blocks = self.hess_q_blocks_from_adjoint(q, g);
+        self.residual_hessian_with(c, theta, &gq, &blocks)
     }
     /// Packed θ-vector f(i, row) over the entries of `subset` (or all of θ).
     fn per_entry(&self, subset: Option<&ParamSubset>, f: impl Fn(usize, usize) -> f64) -> Vec<f64> {
@@ -694,6 +767,15 @@ struct FixedJoint<'a> {
     rig: &'a JointRig,
     theta: &'a [f64],
     curvature: FixedCurvature,
+    /// Skinned output: which joints each control moves ([`ControlMoves`]), formed on first use.
+    moves: std::sync::OnceLock<Vec<ControlMoves>>,
+}
+
+impl FixedJoint<'_> {
+    fn moves(&self) -> &[ControlMoves] {
+        self.moves
+            .get_or_init(|| self.rig.control_moves(self.theta))
+    }
 }
 
 enum FixedCurvature {
@@ -720,9 +802,181 @@ impl super::FixedRig for FixedJoint<'_> {
                 &self.rig.psd_jacobian(c),
                 self.rig.inputs.names.len(),
             ),
-            FixedCurvature::Skinned(m) => self.rig.skinned_gauss_newton(c, self.theta, m),
+            FixedCurvature::Skinned(m) => {
+                let q = self.rig.dofs(c, self.theta);
+                let aff = self.rig.affine_sets(&q);
+                let da = self.rig.control_affine_derivs(c, &aff, self.moves());
+                self.rig.sparse_gauss_newton(&da, self.moves(), m)
+            }
         }
     }
+    /// Skinned output: the reduced data term [`SkinFrame`] (one pass over the target).
+    fn frame_model(&self, target: &[f64]) -> Option<Box<dyn super::FrameModel + '_>> {
+        let (FixedCurvature::Skinned(moments), Some(skin)) = (&self.curvature, &self.rig.skin)
+        else {
+            return None;
+        };
+        let nt = JointRig::skin_adjoint(skin, target);
+        let tt = crate::linalg::norm2(target);
+        Some(Box::new(SkinFrame {
+            fixed: self,
+            moments,
+            moves: self.moves(),
+            nt,
+            tt,
+        }))
+    }
+    fn prepare_frame_models(&self) {
+        if matches!(self.curvature, FixedCurvature::Skinned(_)) {
+            self.moves();
+        }
+    }
+}
+
+/// What one raw control moves at a fixed θ (skinned output): the joints (ascending) and,
+/// per PSD column that depends on the control, its nonzeros of J as (slot, θ_e) with slot =
+/// 9·(position of the joint in `joints`) + DOF, so ∂q/∂c_j = Σ_i ∂p_i/∂c_j J_{:,i} is
+/// accumulated over these joints only.
+struct ControlMoves {
+    joints: Vec<u32>,
+    /// (PSD column, range in `slots` / `vals`).
+    cols: Vec<(usize, Range<usize>)>,
+    slots: Vec<u32>,
+    vals: Vec<f64>,
+}
+
+/// The data term ‖R(c) − t‖² of one target on the skinned mesh, reduced to joint space
+/// ([`super::FrameModel`]). With v_i = Σ_k w_ik A_k x̃_i (x̃_i = [x_i; 1], the rest vertex;
+/// A_k the 3×4 affine of joint k from its own 9 DOFs, no hierarchy):
+///   ‖v − t‖² = Σ_k ⟨A_k, F_k − 2 N_kᵀ⟩ + ‖t‖²,  F_k = Σ_l A_l M_lk,  N_kᵀ = Σ_i w_ik t_i x̃_iᵀ,
+/// with M_kl the skinning's moments ([`skin_moments`]); the adjoint of the residual w.r.t.
+/// A_k is G_k = Σ_i w_ik r_i x̃_iᵀ = F_k − N_kᵀ, so (∂R/∂c)ᵀr = Σ_k ⟨∂A_k/∂c, G_k⟩, and the
+/// Gauss-Newton matrix ([`JointRig::sparse_gauss_newton`]) and the residual curvature
+/// ([`JointRig::residual_hessian_from_adjoint`]) need G_k only. After the one pass over the
+/// target (N), every product costs joint-space work, none reads the 3V outputs.
+struct SkinFrame<'a> {
+    fixed: &'a FixedJoint<'a>,
+    moments: &'a SkinMoments,
+    moves: &'a [ControlMoves],
+    /// N_kᵀ (3×4) per joint.
+    nt: Vec<Aff>,
+    /// ‖t‖².
+    tt: f64,
+}
+
+/// A [`SkinFrame`] at one c: the DOFs, A_k with its first derivatives, and F_k.
+struct SkinAt {
+    q: Vec<f64>,
+    aff: Vec<(Aff, [Aff; 9])>,
+    f: Vec<Aff>,
+}
+
+impl SkinFrame<'_> {
+    fn at(&self, c: &[f64]) -> SkinAt {
+        let rig = self.fixed.rig;
+        let q = rig.dofs(c, self.fixed.theta);
+        let aff = rig.affine_sets(&q);
+        let a: Vec<Aff> = aff.iter().map(|x| x.0).collect();
+        let f = moment_products(self.moments, &a);
+        SkinAt { q, aff, f }
+    }
+    fn value_at(&self, a: &SkinAt) -> f64 {
+        let mut v = self.tt;
+        for (k, (ak, _)) in a.aff.iter().enumerate() {
+            for e in 0..12 {
+                v += ak[e] * (a.f[k][e] - 2.0 * self.nt[k][e]);
+            }
+        }
+        v
+    }
+    /// G_k = F_k − N_kᵀ per joint.
+    fn adjoint(&self, a: &SkinAt) -> Vec<Aff> {
+        a.f.iter()
+            .zip(&self.nt)
+            .map(|(f, n)| std::array::from_fn(|e| f[e] - n[e]))
+            .collect()
+    }
+}
+
+impl super::FrameModel for SkinFrame<'_> {
+    fn model(&self, c: &[f64]) -> (f64, Vec<f64>, Mat<f64>) {
+        let rig = self.fixed.rig;
+        let a = self.at(c);
+        let g = self.adjoint(&a);
+        let da = rig.control_affine_derivs(c, &a.aff, self.moves);
+        let grad = control_gradient(&da, self.moves, &g);
+        let gn = rig.sparse_gauss_newton(&da, self.moves, self.moments);
+        (self.value_at(&a), grad, gn)
+    }
+    fn value(&self, c: &[f64]) -> f64 {
+        self.value_at(&self.at(c))
+    }
+    fn value_grad(&self, c: &[f64]) -> (f64, Vec<f64>) {
+        let rig = self.fixed.rig;
+        let a = self.at(c);
+        let g = self.adjoint(&a);
+        let da = rig.control_affine_derivs(c, &a.aff, self.moves);
+        (self.value_at(&a), control_gradient(&da, self.moves, &g))
+    }
+    /// The value sums ‖v‖², −2vᵀt and ‖t‖², each about ‖t‖² near a fit: 64 ε of their sum.
+    fn value_roundoff(&self) -> f64 {
+        64.0 * f64::EPSILON * 4.0 * self.tt
+    }
+    fn residual_hessian(&self, c: &[f64]) -> Option<Mat<f64>> {
+        let a = self.at(c);
+        let g = self.adjoint(&a);
+        Some(
+            self.fixed
+                .rig
+                .residual_hessian_from_adjoint(c, self.fixed.theta, &a.q, &g),
+        )
+    }
+}
+
+/// F_k = Σ_l A_l M_lk (3×4 per joint) from the skinning's moments: row r of F_k is
+/// Σ_l M_kl (row r of A_l). Pairs in a fixed order (sequential), so the sums do not depend on
+/// the thread count.
+fn moment_products(moments: &SkinMoments, a: &[Aff]) -> Vec<Aff> {
+    let mut f = vec![[0.0; 12]; a.len()];
+    for (l, al) in a.iter().enumerate() {
+        for &(k, p, transposed) in &moments.adj[l] {
+            add_moment_product(&moments.pairs[p].2, transposed, al, &mut f[k]);
+        }
+    }
+    f
+}
+
+/// out[r, i] += Σ_e m̂_ie b[r, e] for the rows r of a 3×4 b, m̂ = m or mᵀ (`transposed`).
+#[inline]
+fn add_moment_product(m: &[f64; 16], transposed: bool, b: &Aff, out: &mut Aff) {
+    for r in 0..3 {
+        let br = &b[4 * r..4 * r + 4];
+        for i in 0..4 {
+            let mut v = 0.0;
+            for e in 0..4 {
+                let mie = if transposed {
+                    m[4 * e + i]
+                } else {
+                    m[4 * i + e]
+                };
+                v += mie * br[e];
+            }
+            out[4 * r + i] += v;
+        }
+    }
+}
+
+/// (∂R/∂c)ᵀr = Σ_k ⟨∂A_k/∂c_j, G_k⟩ per control from the adjoints G_k.
+fn control_gradient(da: &[Vec<Aff>], moves: &[ControlMoves], g: &[Aff]) -> Vec<f64> {
+    da.iter()
+        .zip(moves)
+        .map(|(d, mv)| {
+            d.iter()
+                .zip(&mv.joints)
+                .map(|(dk, &k)| dot12(dk, &g[k as usize]))
+                .sum()
+        })
+        .collect()
 }
 
 /// The skinning's second moments M_kl = Σ_v w_vk w_vl x̃_v x̃_vᵀ (4×4, x̃ = [x; 1]) of every
@@ -773,79 +1027,153 @@ struct SkinMoments {
 }
 
 impl JointRig {
-    /// The Gauss-Newton matrix (∂R/∂c)ᵀ(∂R/∂c) of the skinned mesh without forming the
-    /// 3V × n ∂R/∂c. Row r of vertex v moves by ∂v_r/∂c_j = Σ_k w_vk x̃_vᵀ B_kj[r] with
-    /// B_kj[r] = Σ_a D_ka[r] ∂q_ka/∂c_j (D_ka = ∂A_k/∂q_ka, 3×4), so
-    /// (∂R/∂c)ᵀ(∂R/∂c) = Σ_r B_rᵀ M B_r with M the 4J × 4J block-sparse matrix of the
-    /// skinning's moments M_kl ([`skin_moments`]): O(pairs·n + J·n²) instead of O(V·n²).
-    /// Columns are independent and the products have fixed shapes, so the result does not
-    /// depend on the thread count.
-    fn skinned_gauss_newton(&self, c: &[f64], theta: &[f64], moments: &SkinMoments) -> Mat<f64> {
-        let n = self.inputs.names.len();
-        let mq = self.q_rest.len();
+    /// A_k and ∂A_k/∂q_k per joint ([`affine_set`]).
+    fn affine_sets(&self, q: &[f64]) -> Vec<(Aff, [Aff; 9])> {
+        (0..self.n_joints())
+            .map(|k| affine_set(self.q_joint(q, k), &self.joint_rest[k]))
+            .collect()
+    }
+    /// Per raw control, what it moves at θ ([`ControlMoves`]).
+    fn control_moves(&self, theta: &[f64]) -> Vec<ControlMoves> {
         let nj = self.n_joints();
-        let q = self.dofs(c, theta);
-        let aff = self.joint_affines(&q, true);
-        let dq = self.dq_dc(c, theta);
-        // Per control, the joints it moves.
-        let moved: Vec<Vec<usize>> = (0..n)
+        (0..self.inputs.names.len())
+            .into_par_iter()
             .map(|j| {
-                (0..nj)
-                    .filter(|&k| {
-                        dq[j * mq + DOFS_PER_JOINT * k..j * mq + DOFS_PER_JOINT * (k + 1)]
+                let mut pos = vec![u32::MAX; nj];
+                let mut joints = Vec::new();
+                for &i in &self.control_cols[j] {
+                    for e in self.column_range(i) {
+                        let k = self.row_idx[e] as usize / DOFS_PER_JOINT;
+                        if pos[k] == u32::MAX {
+                            pos[k] = 0;
+                            joints.push(k as u32);
+                        }
+                    }
+                }
+                joints.sort_unstable();
+                for (t, &k) in joints.iter().enumerate() {
+                    pos[k as usize] = t as u32;
+                }
+                let (mut cols, mut slots, mut vals) = (Vec::new(), Vec::new(), Vec::new());
+                for &i in &self.control_cols[j] {
+                    let s0 = slots.len();
+                    for e in self.column_range(i) {
+                        let row = self.row_idx[e] as usize;
+                        let k = row / DOFS_PER_JOINT;
+                        slots.push(DOFS_PER_JOINT as u32 * pos[k] + (row % DOFS_PER_JOINT) as u32);
+                        vals.push(theta[e]);
+                    }
+                    cols.push((i, s0..slots.len()));
+                }
+                ControlMoves {
+                    joints,
+                    cols,
+                    slots,
+                    vals,
+                }
+            })
+            .collect()
+    }
+    /// ∂A_k/∂c_j = Σ_a (∂A_k/∂q_ka) ∂q_ka/∂c_j per control j, over the joints it moves.
+    fn control_affine_derivs(
+        &self,
+        c: &[f64],
+        aff: &[(Aff, [Aff; 9])],
+        moves: &[ControlMoves],
+    ) -> Vec<Vec<Aff>> {
+        moves
+            .par_iter()
+            .enumerate()
+            .map(|(j, mv)| {
+                let mut dq = vec![0.0; DOFS_PER_JOINT * mv.joints.len()];
+                for (i, range) in &mv.cols {
+                    let d = self.dpsd(*i, j, c);
+                    if d == 0.0 {
+                        continue;
+                    }
+                    for t in range.clone() {
+                        dq[mv.slots[t] as usize] += d * mv.vals[t];
+                    }
+                }
+                mv.joints
+                    .iter()
+                    .enumerate()
+                    .map(|(t, &k)| {
+                        let dk = &aff[k as usize].1;
+                        let mut o = [0.0; 12];
+                        for (a, &s) in dq[DOFS_PER_JOINT * t..DOFS_PER_JOINT * (t + 1)]
                             .iter()
-                            .any(|x| *x != 0.0)
+                            .enumerate()
+                        {
+                            if s != 0.0 {
+                                for e in 0..12 {
+                                    o[e] += s * dk[a][e];
+                                }
+                            }
+                        }
+                        o
                     })
                     .collect()
             })
+            .collect()
+    }
+    /// The Gauss-Newton matrix (∂R/∂c)ᵀ(∂R/∂c) of the skinned mesh without a pass over the
+    /// vertices: vertex i moves by ∂v_i/∂c_j = Σ_k w_ik (∂A_k/∂c_j) x̃_i, so
+    /// (∂R/∂c)ᵀ(∂R/∂c)_jj' = Σ_kl ⟨∂A_k/∂c_j M_kl, ∂A_l/∂c_j'⟩ with the skinning's moments
+    /// M_kl ([`skin_moments`]). Each control moves only the joints near its region
+    /// ([`ControlMoves`]), so row j costs (joints moved by j)·(their moment pairs) + the other
+    /// controls' moved joints — never 4J·n². Rows are independent and summed in a fixed order,
+    /// so the result does not depend on the thread count; exactly symmetric.
+    fn sparse_gauss_newton(
+        &self,
+        da: &[Vec<Aff>],
+        moves: &[ControlMoves],
+        moments: &SkinMoments,
+    ) -> Mat<f64> {
+        let n = moves.len();
+        let nj = self.n_joints();
+        let rows: Vec<Vec<f64>> = (0..n)
+            .into_par_iter()
+            .map_init(
+                || (vec![[0.0; 12]; nj], vec![false; nj], Vec::new()),
+                |(e_buf, hit, touched), j| {
+                    // E_k = Σ_l ∂A_l/∂c_j M_lk on the joints next to those j moves.
+                    for (dl, &l) in da[j].iter().zip(&moves[j].joints) {
+                        for &(k, p, transposed) in &moments.adj[l as usize] {
+                            if !hit[k] {
+                                hit[k] = true;
+                                touched.push(k);
+                            }
+                            add_moment_product(&moments.pairs[p].2, transposed, dl, &mut e_buf[k]);
+                        }
+                    }
+                    let row: Vec<f64> = (j..n)
+                        .map(|jj| {
+                            da[jj]
+                                .iter()
+                                .zip(&moves[jj].joints)
+                                .filter(|(_, &k)| hit[k as usize])
+                                .map(|(dk, &k)| dot12(dk, &e_buf[k as usize]))
+                                .sum()
+                        })
+                        .collect();
+                    for &k in touched.iter() {
+                        hit[k] = false;
+                        e_buf[k] = [0.0; 12];
+                    }
+                    touched.clear();
+                    row
+                },
+            )
             .collect();
         let mut g = Mat::<f64>::zeros(n, n);
-        for r in 0..3 {
-            // Columns of B_r and M·B_r (4J each), one control per task.
-            let cols: Vec<(Vec<f64>, Vec<f64>)> = (0..n)
-                .into_par_iter()
-                .map(|j| {
-                    let mut b = vec![0.0; 4 * nj];
-                    let dqj = &dq[j * mq..(j + 1) * mq];
-                    for &k in &moved[j] {
-                        let d = &dqj[DOFS_PER_JOINT * k..DOFS_PER_JOINT * (k + 1)];
-                        for (a, &s) in d.iter().enumerate() {
-                            if s != 0.0 {
-                                for i in 0..4 {
-                                    b[4 * k + i] += s * aff[k].1[a][4 * r + i];
-                                }
-                            }
-                        }
-                    }
-                    // M·b over the moved joints' blocks only (M_kl for k ≤ l, M_lkᵀ else).
-                    let mut mb = vec![0.0; 4 * nj];
-                    for &l in &moved[j] {
-                        let bl = &b[4 * l..4 * l + 4];
-                        for &(k, p, transposed) in &moments.adj[l] {
-                            let m = &moments.pairs[p].2;
-                            for i in 0..4 {
-                                let mut v = 0.0;
-                                for e in 0..4 {
-                                    let mie = if transposed {
-                                        m[4 * e + i]
-                                    } else {
-                                        m[4 * i + e]
-                                    };
-                                    v += mie * bl[e];
-                                }
-                                mb[4 * k + i] += v;
-                            }
-                        }
-                    }
-                    (b, mb)
-                })
-                .collect();
-            let bm = Mat::from_fn(4 * nj, n, |i, j| cols[j].0[i]);
-            let mbm = Mat::from_fn(4 * nj, n, |i, j| cols[j].1[i]);
-            g += bm.transpose() * &mbm;
+        for (j, row) in rows.iter().enumerate() {
+            for (t, &v) in row.iter().enumerate() {
+                g[(j, j + t)] = v;
+                g[(j + t, j)] = v;
+            }
         }
-        // Exactly symmetric.
-        Mat::from_fn(n, n, |i, j| 0.5 * (g[(i, j)] + g[(j, i)]))
+        g
     }
     /// JᵀJ (PSD × PSD) from the sparse columns, row by row of the result (in parallel, each
     /// row summed in a fixed order).
@@ -1099,7 +1427,10 @@ impl super::FastProducts for JointRig {
             ),
             JointOutput::Vertices => match &self.skin {
                 Some(skin) => {
-                    self.skinned_gauss_newton(c, theta, &skin_moments(skin, self.n_joints()))
+                    let moves = self.control_moves(theta);
+                    let q = self.dofs(c, theta);
+                    let da = self.control_affine_derivs(c, &self.affine_sets(&q), &moves);
+                    self.sparse_gauss_newton(&da, &moves, &skin_moments(skin, self.n_joints()))
                 }
                 None => crate::linalg::gram(&super::FastProducts::jacobian_c(self, c, theta)),
             },
@@ -1121,6 +1452,7 @@ impl super::FastProducts for JointRig {
             rig: self,
             theta,
             curvature,
+            moves: std::sync::OnceLock::new(),
         }))
     }
     fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
@@ -1135,10 +1467,28 @@ impl super::FastProducts for JointRig {
 
 impl super::ResidualCurvature for JointRig {
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
-        let n = self.inputs.names.len();
         let q = self.dofs(c, theta);
-        let gq = self.grad_q(&q, r);
-        let gp = self.jt(&gq, theta);
+        match (&self.output, &self.skin) {
+            (JointOutput::Vertices, Some(skin)) => {
+                self.residual_hessian_from_adjoint(c, theta, &q, &Self::skin_adjoint(skin, r))
+            }
+            _ => self.residual_hessian_with(c, theta, r, &[]),
+        }
+    }
+}
+
+impl JointRig {
+    /// Σ_m r_m ∇²_c R_m from ∂(rᵀR)/∂q (`gq`) and the per-joint 9×9 blocks of Σ_m r_m ∇²_q R_m
+    /// (`blocks`, empty for DOF output): Σ_i (Jᵀgq)_i ∇²_c p_i + (∂q/∂c)ᵀ H_q (∂q/∂c).
+    fn residual_hessian_with(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        gq: &[f64],
+        blocks: &[[[f64; 9]; 9]],
+    ) -> Mat<f64> {
+        let n = self.inputs.names.len();
+        let gp = self.jt(gq, theta);
         let mut h = Mat::<f64>::zeros(n, n);
         // Σ_i (Jᵀ gq)_i ∇²_c p_i.
         for i in n..self.psd_ctrl.len() {
@@ -1153,9 +1503,8 @@ impl super::ResidualCurvature for JointRig {
             }
         }
         // (∂q/∂c)ᵀ H_q (∂q/∂c), joint by joint (skinned output only).
-        let blocks = self.hess_q_blocks(&q, r);
         if !blocks.is_empty() {
-            let mq = q.len();
+            let mq = gq.len();
             let dq = self.dq_dc(c, theta);
             for (k, hk) in blocks.iter().enumerate() {
                 let nz: Vec<usize> = (0..n)
@@ -1238,5 +1587,128 @@ impl super::Calibration for JointRig {
                 Ok(())
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::linalg;
+    use crate::synth::joint::{synth_joint_rig, SynthJointOptions};
+    use rand::{Rng, SeedableRng};
+
+    fn rel(a: &[f64], b: &[f64]) -> f64 {
+        let d: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum();
+        let s: f64 = b.iter().map(|y| y * y).sum();
+        (d / s.max(1e-300)).sqrt()
+    }
+
+    /// A small skinned joint rig with nonzero rest DOFs (rotations and log-scales too, so every
+    /// derivative of A_k is exercised), controls inside (0, 1) and a noisy target.
+    fn skinned_case() -> (JointRig, Vec<f64>, Vec<f64>) {
+        let mut rig = synth_joint_rig(SynthJointOptions::small(3)).unwrap();
+        rig.set_output(JointOutput::Vertices).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let q_rest: Vec<f64> = (0..rig.rest_dofs().len())
+            .map(|_| rng.gen_range(-0.05..0.05))
+            .collect();
+        rig.set_rest_dofs(q_rest).unwrap();
+        let c: Vec<f64> = (0..rig.n_controls())
+            .map(|_| rng.gen_range(0.2..0.8))
+            .collect();
+        let v = rig.eval(&c, rig.params());
+        let scale = linalg::norm_inf(&v);
+        let target: Vec<f64> = v
+            .iter()
+            .map(|x| x + 0.01 * scale * rng.gen_range(-1.0..1.0))
+            .collect();
+        (rig, c, target)
+    }
+
+    #[test]
+    fn affine_set_equals_affine_deriv() {
+        let q = [0.1, -0.2, 0.3, 0.15, -0.25, 0.35, 0.05, -0.1, 0.2];
+        let p = [0.3, -0.4, 1.2];
+        let (a, d) = affine_set(&q, &p);
+        assert_eq!(a, affine_deriv(&q, &p, &[]));
+        for (i, di) in d.iter().enumerate() {
+            assert_eq!(*di, affine_deriv(&q, &p, &[i]), "DOF {i}");
+        }
+    }
+
+    /// The reduced frame model of the skinned mesh ([`SkinFrame`]) against the plain
+    /// products on R(c): value, (∂R/∂c)ᵀr, the Gauss-Newton matrix (against the dense
+    /// Jacobian's Gram matrix) and the residual curvature, relative error ≤ 1e-8; its
+    /// gradient against central differences of its value.
+    #[test]
+    fn skinned_frame_model_matches_plain_products() {
+        let (rig, c, target) = skinned_case();
+        let theta = rig.params().to_vec();
+        let r = linalg::sub(&rig.eval(&c, &theta), &target);
+        let fixed = rig.fix_theta(&theta).unwrap();
+        let fm = fixed.frame_model(&target).expect("skinned frame model");
+        let (val, grad, gn) = fm.model(&c);
+        let want = linalg::norm2(&r);
+        assert!(
+            (val - want).abs() <= 1e-8 * want,
+            "value {val} vs {want} (round-off bound {})",
+            fm.value_roundoff()
+        );
+        assert!((fm.value(&c) - val).abs() <= 1e-12 * want);
+        let (v2, g2) = fm.value_grad(&c);
+        assert!((v2 - val).abs() <= 1e-12 * want);
+        assert_eq!(g2, grad);
+        let e = rel(&grad, &rig.vjp_c(&c, &theta, &r));
+        assert!(e <= 1e-8, "gradient rel err {e:.2e}");
+        let jac = super::super::FastProducts::jacobian_c(&rig, &c, &theta);
+        let g_ref = linalg::to_row_major(&linalg::gram(&jac));
+        let e = rel(&linalg::to_row_major(&gn), &g_ref);
+        assert!(e <= 1e-8, "Gauss-Newton rel err {e:.2e}");
+        let e = rel(&linalg::to_row_major(&fixed.gauss_newton(&c)), &g_ref);
+        assert!(e <= 1e-8, "fixed Gauss-Newton rel err {e:.2e}");
+        let e = rel(&linalg::to_row_major(&rig.gram_c(&c, &theta)), &g_ref);
+        assert!(e <= 1e-8, "gram_c rel err {e:.2e}");
+        let rh = fm.residual_hessian(&c).expect("residual curvature");
+        let e = rel(
+            &linalg::to_row_major(&rh),
+            &linalg::to_row_major(&rig.residual_hessian_c(&c, &theta, &r)),
+        );
+        assert!(e <= 1e-8, "residual curvature rel err {e:.2e}");
+        // Gradient of ‖r‖² = 2 (∂R/∂c)ᵀr against central differences of the reduced value
+        // (a step large enough that its round-off stays below the differences' truncation).
+        let h = 1e-4;
+        let fd: Vec<f64> = (0..c.len())
+            .map(|j| {
+                let mut cp = c.clone();
+                let mut cm = c.clone();
+                cp[j] += h;
+                cm[j] -= h;
+                (fm.value(&cp) - fm.value(&cm)) / (2.0 * h)
+            })
+            .collect();
+        let an: Vec<f64> = grad.iter().map(|g| 2.0 * g).collect();
+        let e = rel(&an, &fd);
+        assert!(e <= 1e-6, "gradient vs finite differences rel err {e:.2e}");
+    }
+
+    /// The reduced model is the same for any thread count.
+    #[test]
+    fn skinned_frame_model_thread_independent() {
+        let (rig, c, target) = skinned_case();
+        let theta = rig.params().to_vec();
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| {
+                    let fixed = rig.fix_theta(&theta).unwrap();
+                    let fm = fixed.frame_model(&target).unwrap();
+                    let (v, g, h) = fm.model(&c);
+                    let rh = fm.residual_hessian(&c).unwrap();
+                    (v, g, linalg::to_row_major(&h), linalg::to_row_major(&rh))
+                })
+        };
+        assert_eq!(run(1), run(3));
     }
 }

@@ -310,6 +310,12 @@ pub trait FrameModel: Send + Sync {
     /// An estimate of the absolute round-off of [`value`](Self::value): a reduced form sums
     /// large terms that cancel, so its value is less exact than a sum of squared residuals.
     fn value_roundoff(&self) -> f64;
+    /// Σ_m r_m ∇²_c R_m at c (the residual curvature of a Newton step), when the reduced form
+    /// has it without a pass over the outputs (default None: the caller forms it from R(c)).
+    fn residual_hessian(&self, c: &[f64]) -> Option<Mat<f64>> {
+        let _ = c;
+        None
+    }
 }
 
 /// Φᵀ G Φ (n×n) for a k×k G and a sparse Φ = ∂φ/∂c given as (activation, control, value)

@@ -196,7 +196,8 @@ struct Lsq<'a> {
     /// The rig at this θ, when it offers one: JᵀJ and Jᵀr without a dense M×n Jacobian.
     fixed: Option<&'a dyn FixedRig>,
     /// The target's data term reduced to the controls, when the fixed rig has one: then no
-    /// LM step reads the M outputs (a Newton polish step does, for the residual curvature).
+    /// LM step reads the M outputs (nor a Newton step when the frame model has the residual
+    /// curvature, [`FrameModel::residual_hessian`]).
     frame: Option<&'a dyn FrameModel>,
 }
 
@@ -279,12 +280,18 @@ impl GaussNewtonProblem for Lsq<'_> {
             .map_or(0.0, |fm| self.inv_n * fm.value_roundoff())
     }
     fn residual_curvature(&mut self, x: &[f64]) -> Result<Option<Mat<f64>>> {
-        let v = match self.fixed {
-            Some(f) => f.eval(x),
-            None => self.rig.eval(x, self.theta),
+        let reduced = self.frame.and_then(|fm| fm.residual_hessian(x));
+        let mut rh = match reduced {
+            Some(rh) => rh,
+            None => {
+                let v = match self.fixed {
+                    Some(f) => f.eval(x),
+                    None => self.rig.eval(x, self.theta),
+                };
+                let r = linalg::sub(&v, self.target);
+                residual_hessian(self.rig, x, self.theta, self.fixed, &r)
+            }
         };
-        let r = linalg::sub(&v, self.target);
-        let mut rh = residual_hessian(self.rig, x, self.theta, self.fixed, &r);
         let s = 2.0 * self.inv_n;
         for j in 0..rh.ncols() {
             for i in 0..rh.nrows() {
