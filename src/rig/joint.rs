@@ -732,10 +732,11 @@ impl JointRig {
         theta: &[f64],
         q: &[f64],
         g: &[Aff],
+        moves: Option<&[ControlMoves]>,
     ) -> Mat<f64> {
         let gq = self.grad_q_from_adjoint(q, g);
         let blocks = self.hess_q_blocks_from_adjoint(q, g);
-        self.residual_hessian_with(c, theta, &gq, &blocks)
+        self.residual_hessian_with(c, theta, &gq, &blocks, moves)
     }
     /// Packed θ-vector f(i, row) over the entries of `subset` (or all of θ).
     fn per_entry(&self, subset: Option<&ParamSubset>, f: impl Fn(usize, usize) -> f64) -> Vec<f64> {
@@ -925,11 +926,18 @@ impl super::FrameModel for SkinFrame<'_> {
     fn residual_hessian(&self, c: &[f64]) -> Option<Mat<f64>> {
         let a = self.at(c);
         let g = self.adjoint(&a);
-        Some(
-            self.fixed
-                .rig
-                .residual_hessian_from_adjoint(c, self.fixed.theta, &a.q, &g),
-        )
+        let rig = self.fixed.rig;
+        // ∂(rᵀR)/∂q_ka = ⟨∂A_k/∂q_ka, G_k⟩ with the derivatives already formed.
+        let gq: Vec<f64> = (0..a.q.len())
+            .map(|m| {
+                dot12(
+                    &a.aff[m / DOFS_PER_JOINT].1[m % DOFS_PER_JOINT],
+                    &g[m / DOFS_PER_JOINT],
+                )
+            })
+            .collect();
+        let blocks = rig.hess_q_blocks_from_adjoint(&a.q, &g);
+        Some(rig.residual_hessian_with(c, self.fixed.theta, &gq, &blocks, Some(self.moves)))
     }
 }
 
@@ -1085,16 +1093,7 @@ impl JointRig {
             .par_iter()
             .enumerate()
             .map(|(j, mv)| {
-                let mut dq = vec![0.0; DOFS_PER_JOINT * mv.joints.len()];
-                for (i, range) in &mv.cols {
-                    let d = self.dpsd(*i, j, c);
-                    if d == 0.0 {
-                        continue;
-                    }
-                    for t in range.clone() {
-                        dq[mv.slots[t] as usize] += d * mv.vals[t];
-                    }
-                }
+                let dq = self.control_dq(c, j, mv);
                 mv.joints
                     .iter()
                     .enumerate()
@@ -1132,6 +1131,13 @@ impl JointRig {
     ) -> Mat<f64> {
         let n = moves.len();
         let nj = self.n_joints();
+        // Per joint, the controls that move it (ascending) and the joint's place in their list.
+        let mut users: Vec<Vec<(u32, u32)>> = vec![Vec::new(); nj];
+        for (jj, mv) in moves.iter().enumerate() {
+            for (t, &k) in mv.joints.iter().enumerate() {
+                users[k as usize].push((jj as u32, t as u32));
+            }
+        }
         let rows: Vec<Vec<f64>> = (0..n)
             .into_par_iter()
             .map_init(
@@ -1147,16 +1153,15 @@ impl JointRig {
                             add_moment_product(&moments.pairs[p].2, transposed, dl, &mut e_buf[k]);
                         }
                     }
-                    let row: Vec<f64> = (j..n)
-                        .map(|jj| {
-                            da[jj]
-                                .iter()
-                                .zip(&moves[jj].joints)
-                                .filter(|(_, &k)| hit[k as usize])
-                                .map(|(dk, &k)| dot12(dk, &e_buf[k as usize]))
-                                .sum()
-                        })
-                        .collect();
+                    // Row j (from column j on): ⟨∂A_k/∂c_jj, E_k⟩ over the touched joints k.
+                    let mut row = vec![0.0; n - j];
+                    for &k in touched.iter() {
+                        let list = &users[k];
+                        let from = list.partition_point(|&(jj, _)| (jj as usize) < j);
+                        for &(jj, t) in &list[from..] {
+                            row[jj as usize - j] += dot12(&da[jj as usize][t as usize], &e_buf[k]);
+                        }
+                    }
                     for &k in touched.iter() {
                         hit[k] = false;
                         e_buf[k] = [0.0; 12];
@@ -1470,9 +1475,9 @@ impl super::ResidualCurvature for JointRig {
         let q = self.dofs(c, theta);
         match (&self.output, &self.skin) {
             (JointOutput::Vertices, Some(skin)) => {
-                self.residual_hessian_from_adjoint(c, theta, &q, &Self::skin_adjoint(skin, r))
+                self.residual_hessian_from_adjoint(c, theta, &q, &Self::skin_adjoint(skin, r), None)
             }
-            _ => self.residual_hessian_with(c, theta, r, &[]),
+            _ => self.residual_hessian_with(c, theta, r, &[], None),
         }
     }
 }
@@ -1486,6 +1491,7 @@ impl JointRig {
         theta: &[f64],
         gq: &[f64],
         blocks: &[[[f64; 9]; 9]],
+        moves: Option<&[ControlMoves]>,
     ) -> Mat<f64> {
         let n = self.inputs.names.len();
         let gp = self.jt(gq, theta);
@@ -1504,37 +1510,85 @@ impl JointRig {
         }
         // (∂q/∂c)ᵀ H_q (∂q/∂c), joint by joint (skinned output only).
         if !blocks.is_empty() {
-            let mq = gq.len();
-            let dq = self.dq_dc(c, theta);
-            for (k, hk) in blocks.iter().enumerate() {
-                let nz: Vec<usize> = (0..n)
-                    .filter(|&j| (0..9).any(|a| dq[j * mq + 9 * k + a] != 0.0))
-                    .collect();
-                if nz.is_empty() {
-                    continue;
-                }
-                // T = H_k · Dq_k on the nonzero columns.
-                let t: Vec<[f64; 9]> = nz
-                    .iter()
-                    .map(|&j| {
-                        let d = &dq[j * mq + 9 * k..j * mq + 9 * k + 9];
-                        let mut o = [0.0; 9];
-                        for a in 0..9 {
-                            o[a] = (0..9).map(|b| hk[a][b] * d[b]).sum();
-                        }
-                        o
-                    })
-                    .collect();
-                for &ja in &nz {
-                    let da = &dq[ja * mq + 9 * k..ja * mq + 9 * k + 9];
-                    for (y, &jb) in nz.iter().enumerate() {
-                        h[(ja, jb)] += (0..9).map(|a| da[a] * t[y][a]).sum::<f64>();
-                    }
-                }
-            }
+            let lists = match moves {
+                Some(m) => self.joint_dq_lists(c, m),
+                None => self.joint_dq_lists(c, &self.control_moves(theta)),
+            };
+            h += &joint_curvature(n, blocks, &lists);
         }
         h
     }
+    /// Per joint k, the controls j that move it (ascending) with ∂q_k/∂c_j (9 DOFs).
+    fn joint_dq_lists(&self, c: &[f64], moves: &[ControlMoves]) -> Vec<Vec<(usize, [f64; 9])>> {
+        let per_control: Vec<Vec<f64>> = moves
+            .par_iter()
+            .enumerate()
+            .map(|(j, mv)| self.control_dq(c, j, mv))
+            .collect();
+        let mut lists = vec![Vec::new(); self.n_joints()];
+        for (j, (mv, dq)) in moves.iter().zip(&per_control).enumerate() {
+            for (t, &k) in mv.joints.iter().enumerate() {
+                let d: [f64; 9] = std::array::from_fn(|a| dq[DOFS_PER_JOINT * t + a]);
+                if d.iter().any(|x| *x != 0.0) {
+                    lists[k as usize].push((j, d));
+                }
+            }
+        }
+        lists
+    }
+    /// ∂q/∂c_j over the joints control j moves (9 per joint, in `mv.joints` order).
+    fn control_dq(&self, c: &[f64], j: usize, mv: &ControlMoves) -> Vec<f64> {
+        let mut dq = vec![0.0; DOFS_PER_JOINT * mv.joints.len()];
+        for (i, range) in &mv.cols {
+            let d = self.dpsd(*i, j, c);
+            if d == 0.0 {
+                continue;
+            }
+            for t in range.clone() {
+                dq[mv.slots[t] as usize] += d * mv.vals[t];
+            }
+        }
+        dq
+    }
+}
+
+/// Σ_k Dq_kᵀ H_k Dq_k (n×n) from the per-joint 9×9 blocks H_k (zero in the translation rows
+/// and columns: A is linear in them) and the per-joint lists of ∂q_k/∂c_j. Joints in fixed
+/// chunks, each chunk's sum in joint order, the chunks summed in order: the result does not
+/// depend on the thread count.
+fn joint_curvature(
+    n: usize,
+    blocks: &[[[f64; 9]; 9]],
+    lists: &[Vec<(usize, [f64; 9])>],
+) -> Mat<f64> {
+    const CHUNK: usize = 64;
+    let parts: Vec<Mat<f64>> = (0..blocks.len().div_ceil(CHUNK))
+        .into_par_iter()
+        .map(|ch| {
+            let mut h = Mat::<f64>::zeros(n, n);
+            for k in ch * CHUNK..((ch + 1) * CHUNK).min(blocks.len()) {
+                let (hk, nz) = (&blocks[k], &lists[k]);
+                // T = H_k · Dq_k on the rotation and scale DOFs.
+                let t: Vec<[f64; 6]> = nz
+                    .iter()
+                    .map(|(_, d)| {
+                        std::array::from_fn(|a| (3..9).map(|b| hk[a + 3][b] * d[b]).sum())
+                    })
+                    .collect();
+                for (ja, da) in nz {
+                    for (y, (jb, _)) in nz.iter().enumerate() {
+                        h[(*ja, *jb)] += (0..6).map(|a| da[a + 3] * t[y][a]).sum::<f64>();
+                    }
+                }
+            }
+            h
+        })
+        .collect();
+    let mut h = Mat::<f64>::zeros(n, n);
+    for p in &parts {
+        h += p;
+    }
+    h
 }
 
 impl super::Calibration for JointRig {
