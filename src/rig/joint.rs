@@ -1132,10 +1132,13 @@ impl JointRig {
         let n = moves.len();
         let nj = self.n_joints();
         // Per joint, the controls that move it (ascending) and the joint's place in their list.
-        let mut users: Vec<Vec<(u32, u32)>> = vec![Vec::new(); nj];
-        for (jj, mv) in moves.iter().enumerate() {
-            for (t, &k) in mv.joints.iter().enumerate() {
-                users[k as usize].push((jj as u32, t as u32));
+        let mut users: Vec<Vec<u32>> = vec![Vec::new(); nj];
+        // ∂A_k/∂c_jj in the same order, contiguous per joint.
+        let mut by_joint: Vec<Vec<Aff>> = vec![Vec::new(); nj];
+        for (jj, (mv, d)) in moves.iter().zip(da).enumerate() {
+            for (&k, dk) in mv.joints.iter().zip(d) {
+                users[k as usize].push(jj as u32);
+                by_joint[k as usize].push(*dk);
             }
         }
         let rows: Vec<Vec<f64>> = (0..n)
@@ -1157,9 +1160,9 @@ impl JointRig {
                     let mut row = vec![0.0; n - j];
                     for &k in touched.iter() {
                         let list = &users[k];
-                        let from = list.partition_point(|&(jj, _)| (jj as usize) < j);
-                        for &(jj, t) in &list[from..] {
-                            row[jj as usize - j] += dot12(&da[jj as usize][t as usize], &e_buf[k]);
+                        let from = list.partition_point(|&jj| (jj as usize) < j);
+                        for (&jj, dk) in list[from..].iter().zip(&by_joint[k][from..]) {
+                            row[jj as usize - j] += dot12(dk, &e_buf[k]);
                         }
                     }
                     for &k in touched.iter() {
