@@ -67,8 +67,10 @@ pub struct SynthJointArgs {
     #[arg(long, default_value_t = 2026)]
     pub seed: u64,
     /// What the rig outputs: `vertices` (the skinned mesh; needed by `synth performer`,
-    /// `calibrate`, `finetune` and `track` on mesh captures; at MetaHuman scale it tracks a
-    /// range of motion at ≈ 1.1 frames/s on 2 cores, the small rig at ≈ 1,000 frames/s) or `dofs`
+    /// `calibrate`, `finetune` and `track` on mesh captures; at MetaHuman scale `track --align`
+    /// of the seed-1 performer's range of motion runs at ≈ 2.5 frames/s on 2 cores (`cargo
+    /// bench --bench metahuman -- track`: 2.3-2.5 frames/s), the small rig at ≈ 1,000
+    /// frames/s) or `dofs`
     /// (the 9·joints DOFs, as the paper's implementation: tracking ≈ 320 frames/s, one
     /// stage-1 fine-tuning step ≈ 254 ms at MetaHuman scale; it cannot make mesh captures).
     /// Measured as docs/frameworks.md says.

@@ -989,7 +989,7 @@ fn control_gradient(da: &[Vec<Aff>], moves: &[ControlMoves], g: &[Aff]) -> Vec<f
 
 /// The skinning's second moments M_kl = Σ_v w_vk w_vl x̃_v x̃_vᵀ (4×4, x̃ = [x; 1]) of every
 /// pair of joints k ≤ l that share a vertex, sorted by (k, l): with them the Gauss-Newton
-/// matrix of the skinned mesh needs no pass over the vertices ([`JointRig::skinned_gauss_newton`]).
+/// matrix of the skinned mesh needs no pass over the vertices ([`JointRig::sparse_gauss_newton`]).
 /// They depend on the rest mesh and the weights only, not on θ or c.
 fn skin_moments(skin: &Skin, n_joints: usize) -> SkinMoments {
     let mut map: std::collections::BTreeMap<(u32, u32), [f64; 16]> = Default::default();
@@ -1447,7 +1447,7 @@ impl super::FastProducts for JointRig {
     /// DOF output: q = q_rest + J·p(c), so ∂q/∂c = J·∂p/∂c and the Gauss-Newton matrix is
     /// (∂p/∂c)ᵀ(JᵀJ)(∂p/∂c) with the 814×814 JᵀJ formed once per θ. Skinned output: the
     /// Gauss-Newton matrix through the skinning's moments ([`skin_moments`]), never the dense
-    /// 3V × n ∂R/∂c.
+    /// 3V × n ∂R/∂c, and a reduced frame model per target ([`SkinFrame`]).
     fn fix_theta<'a>(&'a self, theta: &'a [f64]) -> Option<Box<dyn super::FixedRig + 'a>> {
         let curvature = match (&self.output, &self.skin) {
             (JointOutput::Dofs, _) => FixedCurvature::Dofs(self.jtj(theta)),
