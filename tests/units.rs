@@ -93,6 +93,29 @@ fn max_diff(a: &[Vec<f64>], b: &[Vec<f64>]) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// The cm run `a` and the metre run `b` track the same controls (to `tol`), and fine-tuning
+/// changed them.
+fn assert_same_controls(what: &str, a: &Run, b: &Run, tol: f64) {
+    let moved = a.calibrated.iter().flatten().filter(|x| **x > 0.05).count();
+    assert!(moved > 10, "{what}: the ROM moves controls ({moved})");
+    let dc = max_diff(&a.calibrated, &b.calibrated);
+    let df = max_diff(&a.finetuned, &b.finetuned);
+    let dt = max_diff(&a.calibrated, &a.finetuned);
+    eprintln!("{what}, max |Δc| cm vs m: calibrated {dc:.3e}, fine-tuned {df:.3e}; fine-tuning moved controls by {dt:.3e}");
+    assert!(
+        dt > 1e-4,
+        "{what}: fine-tuning changes the tracked controls ({dt})"
+    );
+    assert!(
+        dc < tol,
+        "{what}, calibrated: cm and m controls differ by {dc}"
+    );
+    assert!(
+        df < tol,
+        "{what}, fine-tuned: cm and m controls differ by {df}"
+    );
+}
+
 #[test]
 fn metre_rig_gives_the_controls_of_the_cm_rig_with_default_options() {
     let cm = demo_rig();
@@ -103,29 +126,16 @@ fn metre_rig_gives_the_controls_of_the_cm_rig_with_default_options() {
     let copts = CalibrateOptions::default();
     let a = run(cm.into(), &set, noise, &copts, &[1], 8);
     let b = run(m.into(), &set, noise * 0.01, &copts, &[1], 8);
-    let moved = a.calibrated.iter().flatten().filter(|x| **x > 0.05).count();
-    assert!(moved > 10, "the ROM moves controls ({moved})");
-    let dc = max_diff(&a.calibrated, &b.calibrated);
-    let df = max_diff(&a.finetuned, &b.finetuned);
-    let dt = max_diff(&a.calibrated, &a.finetuned);
-    eprintln!("max |Δc| cm vs m: calibrated {dc:.3e}, fine-tuned {df:.3e}; fine-tuning moved controls by {dt:.3e}");
-    assert!(dt > 1e-4, "fine-tuning changes the tracked controls ({dt})");
-    assert!(
-        dc < 1e-9,
-        "calibrated rig: cm and m controls differ by {dc}"
-    );
-    assert!(
-        df < 1e-9,
-        "fine-tuned rig: cm and m controls differ by {df}"
-    );
+    assert_same_controls("demo rig", &a, &b, 1e-9);
 }
 
 #[test]
 fn metre_joint_rig_gives_the_controls_of_the_cm_joint_rig_with_default_options() {
     // The joint rig's θ mixes translations (lengths) with rotations and log-scales: its
     // calibration (L-BFGS on the prior's targets) runs in θ/u with the data term over s², its
-    // fine-tuning in θ/u (the default stages 1-3). The L-BFGS line search and the performer's joint-space changes
-    // do the arithmetic of numbers ×0.01 with their own round-off, so the tolerance is 1e-6.
+    // fine-tuning in θ/u (the default stages 1-3). The L-BFGS line search and the
+    // performer's joint-space changes do the arithmetic of numbers ×0.01 with their own
+    // round-off, so the tolerance is 1e-6.
     let r = facecal::experiment::builtin_rig("joint", std::path::Path::new("")).unwrap();
     let AnyRig::Joint(cm) = r.rig.clone() else {
         panic!("the experiment's joint rig is a JointRig")
@@ -142,19 +152,5 @@ fn metre_joint_rig_gives_the_controls_of_the_cm_joint_rig_with_default_options()
     );
     let a = run(cm.into(), &r.set, noise, &copts, &[1, 2, 3], 50);
     let b = run(m.into(), &r.set, noise * 0.01, &copts, &[1, 2, 3], 50);
-    let moved = a.calibrated.iter().flatten().filter(|x| **x > 0.05).count();
-    assert!(moved > 10, "the ROM moves controls ({moved})");
-    let dc = max_diff(&a.calibrated, &b.calibrated);
-    let df = max_diff(&a.finetuned, &b.finetuned);
-    let dt = max_diff(&a.calibrated, &a.finetuned);
-    eprintln!("joint rig, max |Δc| cm vs m: calibrated {dc:.3e}, fine-tuned {df:.3e}; fine-tuning moved controls by {dt:.3e}");
-    assert!(dt > 1e-4, "fine-tuning changes the tracked controls ({dt})");
-    assert!(
-        dc < 1e-6,
-        "calibrated joint rig: cm and m controls differ by {dc}"
-    );
-    assert!(
-        df < 1e-6,
-        "fine-tuned joint rig: cm and m controls differ by {df}"
-    );
+    assert_same_controls("joint rig", &a, &b, 1e-6);
 }
