@@ -57,12 +57,7 @@ pub fn tracker_from_spec(spec: &str) -> Result<Box<dyn Tracker>> {
         mode,
         ..ExternalOptions::default()
     };
-    for kv in query
-        .into_iter()
-        .flat_map(|q| q.split('&'))
-        .filter(|s| !s.is_empty())
-    {
-        let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
+    for (k, v) in query_pairs(query.unwrap_or("")) {
         match k {
             "timeout" => {
                 let secs: f64 = v
@@ -98,12 +93,20 @@ pub fn tracker_from_spec(spec: &str) -> Result<Box<dyn Tracker>> {
     Ok(Box::new(ExternalTracker::new(cmd, opts)?))
 }
 
+/// The `key=value` pairs of a spec's `?…` part, separated by `&` (a key without `=` has the
+/// value "").
+fn query_pairs(query: &str) -> impl Iterator<Item = (&str, &str)> {
+    query
+        .split('&')
+        .filter(|s| !s.is_empty())
+        .map(|kv| kv.split_once('=').unwrap_or((kv, "")))
+}
+
 /// `bounded?l1=W`: the bounded tracker with L1 weight W (at length scale 1, scaled like the
 /// default; `crate::rig::units`).
 fn bounded_from_query(spec: &str, query: &str) -> Result<BoundedTracker> {
     let mut t = BoundedTracker::default();
-    for kv in query.split('&').filter(|s| !s.is_empty()) {
-        let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
+    for (k, v) in query_pairs(query) {
         match k {
             "l1" => {
                 t.opts.l1 = v
