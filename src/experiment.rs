@@ -21,7 +21,7 @@
 //! prints, reports and writes them; `facecal demo` is one trial plus retargeting.
 
 use crate::calibrate::{align_all, align_capture, calibrate, static_points, CalibrateOptions};
-use crate::calibrate::{CalibrationReport, NoiseEstimate};
+use crate::calibrate::{choose_tracker, CalibrationReport, NoiseEstimate, TrackerChoice};
 use crate::error::{Error, Result};
 use crate::expressions::{ExpressionSet, ResolvedSet};
 use crate::finetune::{finetune_with, FinetuneOptions, FinetuneReport, RunControl};
@@ -30,7 +30,7 @@ use crate::metrics::{self, Classes, EvalReport};
 use crate::rig::{OutputKind, Rig, RigExt};
 use crate::synth::{self, Performer, SynthOptions};
 use crate::track::{track_sequence, SequenceOptions};
-use crate::tracker::bounded::BoundedTracker;
+use crate::tracker::bounded::{BoundedOptions, BoundedTracker};
 use serde::Serialize;
 
 /// The tracking rigs of a trial, in the order they are reported.
@@ -90,9 +90,13 @@ pub struct TrialOptions {
     pub finetune: Option<FinetuneOptions>,
     /// Skip fine-tuning (the `fine-tuned` rig is then not scored).
     pub skip_finetune: bool,
-    /// The tracker's L1 weight (at length scale 1) for fine-tuning and for scoring every rig
-    /// (None: the bounded tracker's default, 1e-4).
-    pub tracker_l1: Option<f64>,
+    /// The bounded tracker's options for fine-tuning and for scoring every rig (L1 weight at
+    /// length scale 1, debiasing; the defaults: [`BoundedOptions::default`]).
+    pub tracker: BoundedOptions,
+    /// Track the calibrated and fine-tuned rigs with the tracker chosen on the captures
+    /// ([`crate::calibrate::choose_tracker`], as `calibrate --select-tracker`); the other rigs
+    /// keep `tracker`.
+    pub select_tracker: bool,
     /// Keep the tracked controls of every run (for charts).
     pub keep_runs: bool,
 }
@@ -109,7 +113,8 @@ impl Default for TrialOptions {
             calibrate: None,
             finetune: None,
             skip_finetune: false,
-            tracker_l1: None,
+            tracker: BoundedOptions::default(),
+            select_tracker: false,
             keep_runs: false,
         }
     }
@@ -173,6 +178,8 @@ pub struct TrialResult {
     pub calibration: CalibrationReport,
     /// The fine-tuning report (None when skipped).
     pub finetune: Option<FinetuneReport>,
+    /// The tracker chosen on the captures ([`TrialOptions::select_tracker`]).
+    pub tracker_choice: Option<TrackerChoice>,
     /// Seconds per step.
     pub seconds: Vec<(String, f64)>,
     /// The injected mistakes (expression, control, value).
@@ -271,16 +278,30 @@ pub fn run_trial(
     let set_cal = set.resolve(cal_rig)?;
     let theta_r = cal_rig.params().to_vec();
     let fixed_c = static_points(&set_cal, cal_rig.n_points());
-    let mut tracker = BoundedTracker::default();
-    if let Some(l1) = o.tracker_l1 {
-        tracker.opts.l1 = l1;
-    }
+    let tracker = BoundedTracker::new(o.tracker.clone());
+    let tracker_choice = match o.select_tracker {
+        true => Some(choose_tracker(
+            cal_rig, &theta_r, &set_cal, &caps, &o.tracker,
+        )?),
+        false => None,
+    };
+    let cal_tracker = tracker_choice.as_ref().map_or_else(
+        || tracker.clone(),
+        |c| BoundedTracker::new(c.chosen.clone()),
+    );
     let mut theta_t = theta_r.clone();
     let mut ft_report = None;
     if !o.skip_finetune {
         progress("fine-tuning");
-        let (th, rep) =
-            finetune_calibrated(cal_rig, &theta_r, &tracker, &set_cal, &caps, &fixed_c, o)?;
+        let (th, rep) = finetune_calibrated(
+            cal_rig,
+            &theta_r,
+            &cal_tracker,
+            &set_cal,
+            &caps,
+            &fixed_c,
+            o,
+        )?;
         theta_t = th;
         ft_report = Some(rep);
         lap("fine-tuning", &mut seconds);
@@ -294,17 +315,23 @@ pub fn run_trial(
     let f_params = fitted.as_rig().params().to_vec();
     let true_params = truth_rig.as_rig().params().to_vec();
     let mut rigs: Vec<Scored> = vec![
-        ("template", t_rig, &t_params, &fixed_t),
-        ("fitted", fitted.as_rig(), &f_params, &fixed_t),
-        ("calibrated", cal_rig, &theta_r, &fixed_c),
+        ("template", t_rig, &t_params, &fixed_t, &tracker),
+        ("fitted", fitted.as_rig(), &f_params, &fixed_t, &tracker),
+        ("calibrated", cal_rig, &theta_r, &fixed_c, &cal_tracker),
     ];
     if !o.skip_finetune {
-        rigs.push(("fine-tuned", cal_rig, &theta_t, &fixed_c));
+        rigs.push(("fine-tuned", cal_rig, &theta_t, &fixed_c, &cal_tracker));
     }
-    rigs.push(("true", truth_rig.as_rig(), &true_params, &fixed_t));
+    rigs.push(("true", truth_rig.as_rig(), &true_params, &fixed_t, &tracker));
     let oracle_params = oracle.as_rig().params().to_vec();
-    rigs.push(("oracle", oracle.as_rig(), &oracle_params, &fixed_t));
-    let (scores, runs) = score_rigs(&rigs, &tracker, &takes, o.keep_runs)?;
+    rigs.push((
+        "oracle",
+        oracle.as_rig(),
+        &oracle_params,
+        &fixed_t,
+        &tracker,
+    ));
+    let (scores, runs) = score_rigs(&rigs, &takes, o.keep_runs)?;
     lap("tracking", &mut seconds);
     let shape_errors = shape_errors(t_rig, &perf, &resolved, &rigs);
     Ok(TrialResult {
@@ -314,6 +341,7 @@ pub fn run_trial(
         shape_errors,
         calibration,
         finetune: ft_report,
+        tracker_choice,
         seconds,
         mistakes,
         runs,
@@ -331,8 +359,15 @@ pub fn run_trial(
     })
 }
 
-/// A rig to score: (name, rig, θ_T, the static points its frames are aligned on).
-type Scored<'r> = (&'r str, &'r dyn Rig, &'r [f64], &'r Option<Vec<usize>>);
+/// A rig to score: (name, rig, θ_T, the static points its frames are aligned on, its
+/// tracker).
+type Scored<'r> = (
+    &'r str,
+    &'r dyn Rig,
+    &'r [f64],
+    &'r Option<Vec<usize>>,
+    &'r BoundedTracker,
+);
 
 /// The held-out takes of the performer: a range of motion and speech, with their truth.
 fn held_out_takes(
@@ -410,13 +445,12 @@ fn finetune_calibrated(
 /// Every rig tracks every take: the scores, and the runs when `keep_runs`.
 fn score_rigs(
     rigs: &[Scored],
-    tracker: &BoundedTracker,
     takes: &Takes,
     keep_runs: bool,
 ) -> Result<(Vec<RigScore>, Vec<TrackedRun>)> {
     let mut scores = Vec::new();
     let mut runs = Vec::new();
-    for (name, rig, th_t, points) in rigs {
+    for (name, rig, th_t, points, tracker) in rigs {
         for (ti, take) in TAKES.iter().enumerate() {
             let run = track_take(
                 name,
@@ -462,7 +496,7 @@ fn shape_errors(
     let true_shapes = performer_shapes(t_rig, perf, &used);
     rigs.iter()
         .filter(|(name, ..)| !matches!(*name, "fine-tuned" | "oracle"))
-        .map(|(name, rig, th, _)| {
+        .map(|(name, rig, th, ..)| {
             let (relative, per) = shape_error(*rig, th, &used, &true_shapes, &face);
             ShapeError {
                 rig: name.to_string(),
@@ -591,8 +625,10 @@ pub struct SweepOptions {
     pub smooth_neutral: bool,
     /// Calibrate with the neutral capture alone as the neutral (`calibrate --no-pool-neutral`).
     pub no_pool_neutral: bool,
-    /// The tracker's L1 weight ([`TrialOptions::tracker_l1`]).
-    pub tracker_l1: Option<f64>,
+    /// The tracker's options ([`TrialOptions::tracker`]).
+    pub tracker: BoundedOptions,
+    /// [`TrialOptions::select_tracker`].
+    pub select_tracker: bool,
 }
 
 /// One cell of a sweep.
@@ -640,7 +676,8 @@ pub fn sweep(
                     calibrate: Some(calibrate),
                     finetune: Some(finetune),
                     skip_finetune: o.skip_finetune,
-                    tracker_l1: o.tracker_l1,
+                    tracker: o.tracker.clone(),
+                    select_tracker: o.select_tracker,
                     ..Default::default()
                 };
                 let trial = run_trial(&r.rig, &r.set, &to, &|_| {})?;

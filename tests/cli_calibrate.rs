@@ -4,6 +4,8 @@ use facecal::expressions::ExpressionSet;
 use facecal::rig::demo::demo_rig;
 use facecal::rig::RigExt;
 use facecal::synth::{self, Performer, SynthOptions};
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -297,4 +299,105 @@ fn calibrate_reports_the_noise_and_the_prior_and_checks_its_options() {
             "{flag} {value}: {err}"
         );
     }
+}
+
+/// `calibrate --select-tracker` records the tracker it chose on the captures; `finetune` and
+/// `track` use it unless `--tracker` says otherwise, and on a held-out performer's range of
+/// motion it tracks better than the default tracker on the same calibrated rig.
+#[test]
+fn the_tracker_chosen_on_the_captures_is_recorded_and_used() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    let p = |s: &str| common::p(d, s);
+    let run = |args: &[&str]| common::ok(args);
+    common::demo_performer(d, 13);
+    let calibrate = |out: &str, select: bool| {
+        let mut args = vec![
+            "calibrate".to_string(),
+            "--rig".into(),
+            p("demo.rig"),
+            "--captures".into(),
+            p("perf/captures"),
+            "--expressions".into(),
+            p("perf/expressions.toml"),
+            "-o".into(),
+            p(out),
+            "--json".into(),
+        ];
+        if select {
+            args.push("--select-tracker".into());
+        }
+        let a: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+        serde_json::from_str::<serde_json::Value>(&run(&a)).unwrap()
+    };
+    let j = calibrate("sel.rig", true);
+    let spec = j["tracker_choice"]["spec"].as_str().unwrap().to_string();
+    assert!(spec.starts_with("bounded?l1="), "{spec}");
+    assert_ne!(
+        spec, "bounded?l1=0.0001",
+        "the demo rig should not keep the default"
+    );
+    assert!(j["tracker_choice"]["candidates"].as_array().unwrap().len() >= 10);
+    assert!(calibrate("plain.rig", false)["tracker_choice"].is_null());
+    let info = run(&["rig", "info", &p("sel.rig"), "--json"]);
+    assert!(info.contains(&spec), "rig info does not show {spec}");
+
+    let mae = |rig: &str, extra: &[&str]| {
+        let csv = p(&format!("{rig}.csv"));
+        let (rig, frames) = (p(rig), p("perf/rom.npy"));
+        let mut args = vec![
+            "track", "--rig", &rig, "--frames", &frames, "-o", &csv, "--align",
+        ];
+        args.extend_from_slice(extra);
+        let out = run(&args);
+        let e = run(&[
+            "eval",
+            "--controls",
+            &csv,
+            "--truth",
+            &p("perf/rom_truth.csv"),
+            "--json",
+        ]);
+        let e: serde_json::Value = serde_json::from_str(&e).unwrap();
+        (out, e["mae"].as_f64().unwrap())
+    };
+    let (out, chosen) = mae("sel.rig", &[]);
+    assert!(out.contains(&format!("with `{spec}`")), "{out}");
+    let (out, given) = mae("sel.rig", &["--tracker", "bounded"]);
+    assert!(out.contains("with `bounded`"), "{out}");
+    let (_, plain) = mae("plain.rig", &[]);
+    assert_eq!(
+        given, plain,
+        "--tracker bounded on sel.rig = the plain calibrated rig"
+    );
+    assert!(
+        chosen < 0.8 * given,
+        "chosen tracker {chosen} vs the default {given}"
+    );
+
+    let out = run(&[
+        "finetune",
+        "--rig",
+        &p("sel.rig"),
+        "--captures",
+        &p("perf/captures"),
+        "--expressions",
+        &p("perf/expressions.toml"),
+        "--stages",
+        "1",
+        "--iterations",
+        "2",
+        "-o",
+        &p("ft.rig"),
+    ]);
+    assert!(out.contains(&format!("with `{spec}`")), "{out}");
+    let (out, _) = mae("ft.rig", &[]);
+    assert!(out.contains(&format!("with `{spec}`")), "{out}");
+    // finetune adds its record to the rig's metadata and keeps the rest (here the choice's
+    // candidates; for a glTF import, the record that exports need).
+    let info = run(&["rig", "info", &p("ft.rig"), "--json"]);
+    assert!(
+        info.contains("tracker_choice") && info.contains("animation_rig"),
+        "{info}"
+    );
 }

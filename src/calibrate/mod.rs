@@ -15,10 +15,12 @@
 pub mod neutral;
 pub mod noise;
 pub mod smooth;
+pub mod tracker_choice;
 
 pub use neutral::PooledNeutral;
 pub use noise::NoiseEstimate;
 pub use smooth::{PriorOptions, PriorWeight, SmoothReport};
+pub use tracker_choice::{choose_tracker, TrackerChoice};
 
 use crate::error::{Error, Result};
 use crate::expressions::{region_of_control, ResolvedSet};

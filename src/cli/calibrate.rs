@@ -64,6 +64,11 @@ pub struct CalibrateArgs {
     /// every length-dependent default scales with it (docs/formats.md, "Units").
     #[arg(long)]
     pub units: Option<String>,
+    /// Choose the bounded tracker's L1 weight and debiasing on the captures (each tracked
+    /// at full, half and quarter strength; `calibrate::tracker_choice`) and record it in the
+    /// output, where `finetune` and `track` pick it up.
+    #[arg(long)]
+    pub select_tracker: bool,
 }
 
 /// Reads one capture per expression of `set`; missing, doubled and unexpected captures are
@@ -281,6 +286,25 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     ));
     // The parameter layout may have changed (widened supports): the old tracking θ is void.
     file.theta_tracking = None;
+    let choice = match a.select_tracker {
+        true => {
+            bar.set_message("calibration: choosing the tracker on the captures");
+            let rig = file.rig.as_rig();
+            let c = crate::calibrate::choose_tracker(
+                rig,
+                rig.params(),
+                &set,
+                &captures,
+                &Default::default(),
+            )?;
+            super::merge_extra(
+                &mut file.meta.extra,
+                &serde_json::json!({ "tracker": c.spec, "tracker_choice": c }),
+            );
+            Some(c)
+        }
+        false => None,
+    };
     file.save(&a.output)?;
     drop(bar);
     if let Some(dir) = &a.report {
@@ -294,9 +318,13 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         j["seconds"] = serde_json::json!(secs);
         j["output"] = serde_json::json!(a.output);
         j["left_out"] = serde_json::json!(set.skipped);
+        j["tracker_choice"] = serde_json::to_value(&choice)?;
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
         print_report(&report, secs, &a.output);
+        if let Some(c) = &choice {
+            print_tracker_choice(c);
+        }
         super::print_left_out(&set);
     }
     Ok(())
@@ -371,6 +399,27 @@ fn print_report(r: &CalibrationReport, secs: f64, out: &Path) {
         }
     }
     println!("wrote {}", out.display());
+}
+
+fn print_tracker_choice(c: &crate::calibrate::TrackerChoice) {
+    println!("tracker chosen on the captures (control MAE at full, half and quarter strength):");
+    for k in &c.candidates {
+        println!(
+            "  l1 {:<8} debias {:<5} {:.5}{}",
+            k.l1,
+            k.debias,
+            k.control_mae,
+            if k.l1 == c.chosen.l1 && k.debias == c.chosen.debias {
+                "  ← recorded"
+            } else {
+                ""
+            }
+        );
+    }
+    println!(
+        "finetune and track use `{}` unless --tracker says otherwise",
+        c.spec
+    );
 }
 
 fn write_report(dir: &Path, r: &CalibrationReport) -> anyhow::Result<()> {

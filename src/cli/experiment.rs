@@ -2,6 +2,7 @@
 //! (library: [`crate::experiment`]).
 
 use crate::experiment::{self, lookup, SummaryRow, SweepOptions, RIGS};
+use crate::tracker::bounded::BoundedOptions;
 use anyhow::{bail, Context};
 use clap::Args;
 use std::path::PathBuf;
@@ -34,6 +35,14 @@ pub struct ExperimentArgs {
     /// default 1e-4, at length scale 1).
     #[arg(long, value_name = "W")]
     pub l1: Option<f64>,
+    /// Track with the debiased L1 (as `--tracker bounded?debias=1`): the L1 solve picks the
+    /// active controls, a second solve without it gives their values.
+    #[arg(long)]
+    pub debias: bool,
+    /// Track the calibrated and fine-tuned rigs with the tracker chosen on each performer's
+    /// captures (as `calibrate --select-tracker`); the other rigs keep --l1/--debias.
+    #[arg(long)]
+    pub select_tracker: bool,
     /// Calibrate with the Eq. 32 augmentation (as `calibrate --augment`).
     #[arg(long)]
     pub augment: bool,
@@ -157,7 +166,12 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
         mask_mistakes: a.mask_mistakes,
         smooth_neutral: a.smooth_neutral,
         no_pool_neutral: a.no_pool_neutral,
-        tracker_l1: a.l1,
+        tracker: BoundedOptions {
+            l1: a.l1.unwrap_or(BoundedOptions::default().l1),
+            debias: a.debias,
+            ..Default::default()
+        },
+        select_tracker: a.select_tracker,
     };
     let bar = crate::cli::progress_bar(
         (rigs.len() * o.noise_levels.len() * o.seeds.len()) as u64,

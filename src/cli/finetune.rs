@@ -24,9 +24,9 @@ pub struct FinetuneArgs {
     /// Output tracking rig (the same rig with θ_T stored as its tracking parameters).
     #[arg(short, long)]
     pub output: PathBuf,
-    /// Tracker: bounded (default, exact ∂v̂/∂θ; `bounded?l1=W` with L1 weight W), lbfgs (exact-inverse assumption), external:CMD.
-    #[arg(long, default_value = "bounded")]
-    pub tracker: String,
+    /// Tracker: bounded (exact ∂v̂/∂θ; `bounded?l1=W&debias=1`: L1 weight W, debiased), lbfgs (exact-inverse assumption), external:CMD. Default: the tracker the rig file records (`calibrate --select-tracker`), else bounded. The output records it, and `track` uses it.
+    #[arg(long)]
+    pub tracker: Option<String>,
     /// Stages to run, comma separated.
     #[arg(long, value_delimiter = ',', default_value = "1,2,3,4")]
     pub stages: Vec<u8>,
@@ -57,6 +57,13 @@ pub struct FinetuneArgs {
     pub resume: bool,
 }
 
+impl FinetuneArgs {
+    /// The tracker spec (`--tracker`, resolved against the rig file in `run`).
+    fn tracker(&self) -> &str {
+        self.tracker.as_deref().unwrap_or("bounded")
+    }
+}
+
 /// Least time between two checkpoints inside a stage (stage ends and Ctrl-C always write).
 const CHECKPOINT_EVERY: std::time::Duration = std::time::Duration::from_secs(30);
 
@@ -69,7 +76,7 @@ pub fn checkpoint_path(output: &std::path::Path) -> PathBuf {
 }
 
 /// Runs `facecal finetune`.
-pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
+pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
     let ck_path = checkpoint_path(&a.output);
     io::OutputPlan::new()
         .input("--rig", &a.rig)
@@ -94,10 +101,11 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
     let caps = super::calibrate::read_captures(&a.captures, &set, &rest, rig.control_names())?;
     let fixed = static_points(&set, rig.n_points());
     let aligned = align_all(&caps, &rest, fixed.as_deref());
-    let tracker = crate::tracker::tracker_from_spec(&a.tracker)?;
+    a.tracker = Some(super::tracker_spec(a.tracker.as_deref(), &file.meta));
+    let tracker = crate::tracker::tracker_from_spec(a.tracker())?;
     let extra = serde_json::json!({
         "animation_rig": a.rig,
-        "tracker": a.tracker,
+        "tracker": a.tracker(),
         "expressions": a.expressions,
         "settings": serde_json::to_value(&opts)?,
         "fingerprint": {
@@ -109,7 +117,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         Some(load_checkpoint(
             &ck_path,
             &file,
-            &a.tracker,
+            a.tracker(),
             &extra["fingerprint"],
             &extra["settings"],
         )?)
@@ -165,7 +173,7 @@ pub fn run(a: FinetuneArgs) -> anyhow::Result<()> {
         return Err(super::Interrupted.into());
     }
     file.theta_tracking = Some(theta_t);
-    file.meta.extra = extra;
+    super::merge_extra(&mut file.meta.extra, &extra);
     file.save(&a.output)?;
     // The finished rig supersedes the checkpoint.
     if ck_path.exists() {
@@ -203,7 +211,7 @@ impl CheckpointWriter<'_> {
         ck.theta_tracking = Some(c.theta_t.clone());
         let mut x = self.extra.clone();
         x["checkpoint"] = serde_json::to_value(&c.info).unwrap_or_default();
-        ck.meta.extra = x;
+        super::merge_extra(&mut ck.meta.extra, &x);
         ck.save(self.path)?;
         self.written.set(true);
         super::progress::eprint_line(&format!(
@@ -267,7 +275,7 @@ fn print_report(
     } else {
         println!(
             "fine-tuned the tracking rig in {secs:.1} s with `{}`",
-            a.tracker
+            a.tracker()
         );
         for s in &report.stages {
             println!("stage {}: Simon-Says control error {}", s.stage, s.change());

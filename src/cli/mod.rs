@@ -58,6 +58,33 @@ pub enum Command {
     Report(report::ReportArgs),
 }
 
+/// The tracker of a command that tracks with a rig file: `--tracker` when given, else the one
+/// the file records (`calibrate --select-tracker`, `finetune`), else `bounded`.
+pub fn tracker_spec(given: Option<&str>, meta: &crate::io::RigMeta) -> String {
+    given
+        .map(str::to_string)
+        .or_else(|| {
+            meta.extra
+                .get("tracker")
+                .and_then(|t| t.as_str())
+                .map(str::to_string)
+        })
+        .unwrap_or_else(|| "bounded".into())
+}
+
+/// Sets every key of the JSON object `add` in the object `extra` (a rig file's free-form
+/// metadata), keeping the others (e.g. an import record that exports need).
+pub fn merge_extra(extra: &mut serde_json::Value, add: &serde_json::Value) {
+    if !extra.is_object() {
+        *extra = serde_json::Value::Object(Default::default());
+    }
+    if let (Some(e), Some(a)) = (extra.as_object_mut(), add.as_object()) {
+        for (k, v) in a {
+            e.insert(k.clone(), v.clone());
+        }
+    }
+}
+
 /// Prints a warning on stderr for every control of the rig in `file` (path `path`) that a
 /// tracker cannot determine or tell apart ([`crate::rig::diagnose::diagnose`]).
 pub fn warn_rig_issues(path: &std::path::Path, rig: &dyn crate::rig::Rig, theta: &[f64]) {

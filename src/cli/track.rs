@@ -39,9 +39,9 @@ pub struct TrackArgs {
     /// discarded (chunks stay independent, results stay thread-count independent).
     #[arg(long, default_value_t = 16)]
     pub lead_in: usize,
-    /// Tracker: bounded (default; `bounded?l1=W` with L1 weight W instead of 1e-4), lbfgs, external:CMD, external-oneshot:CMD.
-    #[arg(long, default_value = "bounded")]
-    pub tracker: String,
+    /// Tracker: bounded (`bounded?l1=W&debias=1`: L1 weight W instead of 1e-4, debiased), lbfgs, external:CMD, external-oneshot:CMD. Default: the tracker the rig file records (`calibrate --select-tracker`, `finetune`), else bounded.
+    #[arg(long)]
+    pub tracker: Option<String>,
     /// Align each frame rigidly to the rig's rest (on the points no control moves) first.
     #[arg(long)]
     pub align: bool,
@@ -61,8 +61,15 @@ pub struct TrackArgs {
     pub units: Option<String>,
 }
 
+impl TrackArgs {
+    /// The tracker spec (`--tracker`, resolved against the rig file in `run`).
+    fn tracker(&self) -> &str {
+        self.tracker.as_deref().unwrap_or("bounded")
+    }
+}
+
 /// Runs `facecal track`.
-pub fn run(a: TrackArgs) -> anyhow::Result<()> {
+pub fn run(mut a: TrackArgs) -> anyhow::Result<()> {
     io::OutputPlan::new()
         .input("--rig", &a.rig)
         .input("--frames", &a.frames)
@@ -97,7 +104,8 @@ pub fn run(a: TrackArgs) -> anyhow::Result<()> {
     super::warn_rig_issues(&a.rig, rig, &theta);
     // NaN/Inf frames are kept: the tracker reports and skips them.
     let (frames, rest0) = read_frames(&a, rig, &theta)?;
-    let tracker = crate::tracker::tracker_from_spec(&a.tracker)?;
+    a.tracker = Some(super::tracker_spec(a.tracker.as_deref(), &file.meta));
+    let tracker = crate::tracker::tracker_from_spec(a.tracker())?;
     let o = sequence_options(&a, rig);
     let bar = super::progress::Cleared(super::progress::bar(
         frames.len() as u64,
@@ -264,7 +272,7 @@ fn print_summary(a: &TrackArgs, file: &RigFile, summary: &SequenceSummary) {
             };
             format!("{:.*}", decimals, summary.fps)
         },
-        a.tracker,
+        a.tracker(),
         if file.theta_tracking.is_some() {
             "tracking rig θ_T"
         } else {

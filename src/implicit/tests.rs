@@ -175,6 +175,39 @@ fn bounded_tracker_affine_rig_with_active_bounds_and_residual() {
     );
 }
 
+/// The debiased L1 (support from the L1 solve, values from a bounded solve without it):
+/// implicit ∂v̂/∂θ against finite differences, on an affine and on a nonlinear rig.
+#[test]
+fn debiased_bounded_tracker_matches_finite_differences() {
+    for (seed, nonlinear) in [(11, false), (12, true)] {
+        let rig = small_blendshape(seed, nonlinear);
+        let mut r = rng(seed + 1);
+        let c_true = [0.4, 0.9, 0.0, 0.7, 0.02, 0.5];
+        let mut target = rig.eval(&c_true, rig.params());
+        target
+            .iter_mut()
+            .for_each(|v| *v += r.gen_range(-0.02..0.02));
+        let tr = BoundedTracker::new(BoundedOptions {
+            l1: 0.3,
+            kkt_tol: 1e-14,
+            max_iters: 500,
+            debias: true,
+            ..Default::default()
+        });
+        let (an, fd, res) = compare(&tr, &rig, &target, Dvhat::Exact, None, seed + 2);
+        assert!(res.converged, "{res:?}");
+        assert!(
+            res.controls.contains(&0.0),
+            "the case must exercise a control the L1 switched off: {:?}",
+            res.controls
+        );
+        assert!(
+            rel(an, fd) < 1e-6,
+            "nonlinear {nonlinear}: implicit {an} vs finite differences {fd}"
+        );
+    }
+}
+
 #[test]
 fn bounded_tracker_nonlinear_rig() {
     let rig = small_blendshape(5, true);

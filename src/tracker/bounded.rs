@@ -45,6 +45,9 @@ pub struct BoundedOptions {
     /// Factor on every finite upper bound of the controls (default 1; calibration's Eq. 32
     /// tracks with 2 so that a stronger-than-template expression stays in its own controls).
     pub upper_scale: f64,
+    /// Debiased L1 (a relaxed lasso): the L1 solve only chooses which controls are active;
+    /// their values come from a second bounded solve without the L1 term on that support.
+    pub debias: bool,
 }
 
 impl Default for BoundedOptions {
@@ -54,6 +57,7 @@ impl Default for BoundedOptions {
             kkt_tol: 1e-10,
             max_iters: 100,
             upper_scale: 1.0,
+            debias: false,
         }
     }
 }
@@ -489,12 +493,48 @@ impl Prepared<'_> {
             ),
             (_, h) => h,
         };
+        let sparse = self.solve_with(req, h.clone(), frame, self.l1)?;
+        if !self.opts.debias || self.l1 == 0.0 {
+            return Ok(sparse);
+        }
+        let support: Vec<bool> = sparse.controls.iter().map(|&x| x != 0.0).collect();
+        let on_support = TrackRequest {
+            warm: Some(&sparse.controls),
+            free: Some(&support),
+            ..*req
+        };
+        let mut d = self.solve_with(&on_support, h, frame, 0.0)?;
+        for (s, &on) in d.state.iter_mut().zip(&support) {
+            if !on {
+                *s = VarState::Zero;
+            }
+        }
+        d.objective += self.l1 * d.controls.iter().map(|v| v.abs()).sum::<f64>();
+        d.iterations += sparse.iterations;
+        d.converged &= sparse.converged;
+        Ok(d)
+    }
+
+    /// [`solve`](Self::solve) with the L1 weight `lambda`.
+    fn solve_with(
+        &self,
+        req: &TrackRequest,
+        h: Option<Vec<f64>>,
+        frame: Option<&dyn FrameModel>,
+        lambda: f64,
+    ) -> Result<TrackResult> {
+        let h = match (&self.affine, h) {
+            (Some(a), None) => Some(
+                a.linear_terms(self.rig, self.theta, &[req.target])
+                    .remove(0),
+            ),
+            (_, h) => h,
+        };
         let n = self.rig.n_controls();
         let inv_n = 1.0 / self.rig.n_points() as f64;
         let (l, u) = self.box_bounds(req.free);
         let zero = vec![0.0; n];
         let x0 = req.warm.unwrap_or(&zero);
-        let lambda = self.l1;
         let state_of = |x: &[f64]| -> Vec<VarState> {
             (0..n)
                 .map(|i| {
@@ -627,6 +667,50 @@ impl Prepared<'_> {
 mod tests {
     use super::*;
     use crate::rig::demo::demo_rig;
+
+    /// Debiasing keeps the L1's support and removes its shrinkage: on a noise-free sparse
+    /// target of the demo rig, the plain L1 answer is biased low, the debiased one exact.
+    #[test]
+    fn debiasing_removes_the_l1_shrinkage_and_keeps_the_support() {
+        let rig = demo_rig();
+        let n = rig.n_controls();
+        let theta = rig.params().to_vec();
+        let c: Vec<f64> = (0..n).map(|j| if j % 7 == 3 { 0.6 } else { 0.0 }).collect();
+        let target = rig.eval(&c, &theta);
+        let track = |debias: bool| {
+            let t = BoundedTracker::new(BoundedOptions {
+                l1: 1e-5,
+                debias,
+                ..Default::default()
+            });
+            let r = t
+                .prepare(&rig, &theta)
+                .unwrap()
+                .track(&TrackRequest::new(&target))
+                .unwrap();
+            r
+        };
+        let (plain, debiased) = (track(false), track(true));
+        let err = |r: &TrackResult| {
+            r.controls
+                .iter()
+                .zip(&c)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max)
+        };
+        assert!(
+            err(&plain) > 1e-3,
+            "the L1 must shrink here: {}",
+            err(&plain)
+        );
+        assert!(err(&debiased) < 1e-6, "debiased error {}", err(&debiased));
+        for (j, (p, d)) in plain.controls.iter().zip(&debiased.controls).enumerate() {
+            assert_eq!(*p == 0.0, *d == 0.0, "control {j}: support changed");
+            if *d == 0.0 {
+                assert_eq!(debiased.state[j], VarState::Zero);
+            }
+        }
+    }
 
     /// Reusing a preparation after changing one control's columns tracks like a fresh one.
     #[test]

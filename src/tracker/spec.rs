@@ -3,7 +3,7 @@
 //! | spec | tracker |
 //! |---|---|
 //! | `bounded` | [`BoundedTracker::default`] |
-//! | `bounded?l1=W` | the bounded tracker with L1 weight W (default 1e-4, at length scale 1) |
+//! | `bounded?l1=W&debias=1` | the bounded tracker with L1 weight W (default 1e-4, at length scale 1); `debias=1`: the L1 picks the active controls, their values come without it |
 //! | `lbfgs` | [`LbfgsTracker::default`] |
 //! | `external:CMD` | [`ExternalTracker`] speaking JSON lines with the long-lived process `CMD` |
 //! | `external-oneshot:CMD` | [`ExternalTracker`] running `CMD --rig … --frames … --out …` per batch |
@@ -14,7 +14,7 @@
 //! ([`split_command`](super::external::split_command)); everything after the first colon is
 //! the command, so it may itself contain colons.
 
-use super::bounded::BoundedTracker;
+use super::bounded::{BoundedOptions, BoundedTracker};
 use super::external::{ExternalOptions, ExternalTracker, Mode};
 use super::lbfgs::LbfgsTracker;
 use super::Tracker;
@@ -23,7 +23,7 @@ use std::time::Duration;
 
 /// The spec forms [`tracker_from_spec`] accepts, for error messages and help texts.
 pub const SPEC_CHOICES: &str =
-    "bounded[?l1=W], lbfgs, external[?timeout=SECS&cache=N]:CMD, external-oneshot[?timeout=SECS&cache=N]:CMD";
+    "bounded[?l1=W&debias=1], lbfgs, external[?timeout=SECS&cache=N]:CMD, external-oneshot[?timeout=SECS&cache=N]:CMD";
 
 /// The tracker of a spec (see the module docs).
 pub fn tracker_from_spec(spec: &str) -> Result<Box<dyn Tracker>> {
@@ -102,6 +102,16 @@ fn query_pairs(query: &str) -> impl Iterator<Item = (&str, &str)> {
         .map(|kv| kv.split_once('=').unwrap_or((kv, "")))
 }
 
+/// The `--tracker` spec of bounded tracker options (L1 weight and debiasing; the other
+/// options are the defaults).
+pub fn bounded_spec(o: &BoundedOptions) -> String {
+    let mut s = format!("bounded?l1={}", o.l1);
+    if o.debias {
+        s.push_str("&debias=1");
+    }
+    s
+}
+
 /// `bounded?l1=W`: the bounded tracker with L1 weight W (at length scale 1, scaled like the
 /// default; `crate::rig::units`).
 fn bounded_from_query(spec: &str, query: &str) -> Result<BoundedTracker> {
@@ -117,9 +127,20 @@ fn bounded_from_query(spec: &str, query: &str) -> Result<BoundedTracker> {
                         Error::invalid(format!("tracker `{spec}`: l1 `{v}` is not a number ≥ 0"))
                     })?;
             }
+            "debias" => {
+                t.opts.debias = match v {
+                    "1" | "true" | "yes" => true,
+                    "0" | "false" | "no" => false,
+                    _ => {
+                        return Err(Error::invalid(format!(
+                            "tracker `{spec}`: debias `{v}` is not one of 1, 0, true, false"
+                        )))
+                    }
+                };
+            }
             _ => {
                 return Err(Error::invalid(format!(
-                    "tracker `{spec}`: unknown option `{k}`; expected l1=W"
+                    "tracker `{spec}`: unknown option `{k}`; expected l1=W or debias=1"
                 )))
             }
         }
@@ -152,10 +173,22 @@ mod tests {
                 .l1,
             1e-5
         );
+        let t = bounded_from_query("q", "l1=3e-5&debias=1").unwrap();
+        assert!(t.opts.debias && t.opts.l1 == 3e-5);
+        // What `calibrate --select-tracker` records reads back as it was chosen.
+        let chosen = crate::tracker::bounded::BoundedOptions {
+            l1: 3e-5,
+            debias: true,
+            ..Default::default()
+        };
+        let spec = bounded_spec(&chosen);
+        let back = bounded_from_query(&spec, spec.split_once('?').unwrap().1).unwrap();
+        assert_eq!((back.opts.l1, back.opts.debias), (3e-5, true));
+        assert!(!bounded_from_query("q", "debias=0").unwrap().opts.debias);
         let t = tracker_from_spec("external-oneshot:x").unwrap();
         assert_eq!(t.name(), "external-oneshot:x");
         for (bad, says) in [
-            ("nope", "expected one of: bounded[?l1=W], lbfgs"),
+            ("nope", "expected one of: bounded[?l1=W&debias=1], lbfgs"),
             ("external:", "no command"),
             ("external?timeout=0:x", "positive number"),
             ("external?timeout=abc:x", "positive number"),
@@ -163,6 +196,7 @@ mod tests {
             ("internal:x", "unknown tracker"),
             ("bounded?l1=-1", "not a number ≥ 0"),
             ("bounded?l2=1", "unknown option `l2`"),
+            ("bounded?debias=maybe", "debias `maybe` is not one of"),
             ("external:'x", "unterminated"),
         ] {
             let e = tracker_from_spec(bad).err().unwrap().to_string();
