@@ -184,6 +184,37 @@ fn semantic_pca_finetuning_lowers_the_held_out_range_of_motion_error() {
     );
 }
 
+/// The tracker chosen on the captures (`calibrate --select-tracker`) on the PCA rig, whose 97
+/// controls share 50 directions: on seeds the choice was never looked at, the calibrated rig
+/// tracks the held-out takes with less than 0.8× the error it has with the default tracker,
+/// and stays below the fitted rig (which keeps the default tracker).
+#[test]
+fn the_tracker_chosen_on_the_captures_pays_on_the_semantic_pca_rig() {
+    let r = builtin_rig("pca", std::path::Path::new("")).unwrap();
+    for seed in [10, 11] {
+        let mut o = options(&r, seed);
+        o.skip_finetune = true;
+        let plain = run_trial(&r.rig, &r.set, &o, &|_| {}).unwrap();
+        o.select_tracker = true;
+        let chosen = run_trial(&r.rig, &r.set, &o, &|_| {}).unwrap();
+        let mae = |t: &facecal::experiment::TrialResult, rig: &str| {
+            t.mean(rig, |s| s.control_mae).unwrap()
+        };
+        let spec = &chosen.tracker_choice.as_ref().unwrap().spec;
+        eprintln!(
+            "pca seed {seed}: calibrated {:.5} (default tracker) → {:.5} (`{spec}`), fitted {:.5}",
+            mae(&plain, "calibrated"),
+            mae(&chosen, "calibrated"),
+            mae(&chosen, "fitted")
+        );
+        assert_eq!(mae(&plain, "fitted"), mae(&chosen, "fitted"));
+        assert!(
+            mae(&chosen, "calibrated") < 0.8 * mae(&plain, "calibrated"),
+            "pca seed {seed}: the chosen tracker `{spec}` does not pay"
+        );
+    }
+}
+
 #[test]
 fn joint_rig_calibration_beats_the_fitted_rig() {
     // The small joint rig (150 vertices) gains from calibration at this noise only because
