@@ -23,6 +23,9 @@ pub struct DemoOptions {
     /// Capture noise, standard deviation in rig units (default 0.005, the noise of a rig in cm;
     /// `SynthOptions::for_rig` gives it for a rig of any unit).
     pub noise: f64,
+    /// Track the calibrated and fine-tuned rigs with the tracker chosen on the captures
+    /// ([`crate::calibrate::choose_tracker`], `calibrate --select-tracker`; default false).
+    pub select_tracker: bool,
 }
 
 impl Default for DemoOptions {
@@ -32,6 +35,7 @@ impl Default for DemoOptions {
             iterations: 15,
             n_spurious: 8,
             noise: SynthOptions::default().noise,
+            select_tracker: false,
         }
     }
 }
@@ -78,6 +82,7 @@ pub fn run(template: &AnyRig, o: &DemoOptions, progress: &dyn Fn(&str)) -> Resul
         noise: o.noise,
         finetune: Some(finetune),
         keep_runs: true,
+        select_tracker: o.select_tracker,
         ..Default::default()
     };
     let trial = run_trial(template, &set, &to, progress)?;

@@ -185,6 +185,49 @@ fn panel_brightness(img: &image::RgbImage, x0: u32, x1: u32) -> f64 {
     s / n.max(1) as f64
 }
 
+/// `demo --select-tracker`: the calibrated and fine-tuned rigs are tracked with the tracker
+/// chosen on the captures, which the summary names, and on this performer it beats the
+/// default tracker's calibrated rig on both takes.
+#[test]
+fn demo_with_the_tracker_chosen_on_the_captures() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |dir: &str, extra: &[&str]| {
+        let d = tmp.path().join(dir);
+        let mut args = vec!["demo", "-o", d.to_str().unwrap(), "--iterations", "3"];
+        args.extend_from_slice(extra);
+        let out = ok(&args);
+        let j: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("demo.json")).unwrap()).unwrap();
+        (out, j)
+    };
+    let (out, sel) = run("sel", &["--select-tracker"]);
+    assert!(
+        out.contains("tracked with `bounded?l1=") && out.contains("chosen on the captures"),
+        "{out}"
+    );
+    let (out, plain) = run("plain", &[]);
+    assert!(!out.contains("chosen on the captures"), "{out}");
+    let mae = |j: &serde_json::Value, rig: &str, take: &str| -> f64 {
+        j["scores"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["rig"] == rig && s["take"] == take)
+            .unwrap()["control_mae"]
+            .as_f64()
+            .unwrap()
+    };
+    for take in ["rom", "speech"] {
+        assert_eq!(mae(&sel, "fitted", take), mae(&plain, "fitted", take));
+        assert!(
+            mae(&sel, "calibrated", take) < 0.8 * mae(&plain, "calibrated", take),
+            "{take}: {} vs {}",
+            mae(&sel, "calibrated", take),
+            mae(&plain, "calibrated", take)
+        );
+    }
+}
+
 #[test]
 fn demo_prints_the_six_rigs() {
     let tmp = tempfile::tempdir().unwrap();

@@ -37,6 +37,10 @@ pub struct DemoArgs {
     /// every length-dependent default scales with it (docs/formats.md, "Units").
     #[arg(long)]
     pub units: Option<String>,
+    /// Track the calibrated and fine-tuned rigs with the tracker chosen on the captures (as
+    /// `calibrate --select-tracker`); the other rigs keep the default tracker.
+    #[arg(long)]
+    pub select_tracker: bool,
 }
 
 /// Runs `facecal demo`.
@@ -65,6 +69,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         noise: a
             .noise
             .unwrap_or_else(|| SynthOptions::for_rig(template).noise),
+        select_tracker: a.select_tracker,
         ..Default::default()
     };
     if !a.json {
@@ -188,6 +193,12 @@ fn print_summary(t: &TrialResult, html: &std::path::Path, glb: &std::path::Path,
         println!(
             "neutral: pooled from {:.1} captures per point, noise σ = {:.4}",
             p.mean_captures, p.sigma
+        );
+    }
+    if let Some(c) = &t.tracker_choice {
+        println!(
+            "calibrated and fine-tuned rigs tracked with `{}`, chosen on the captures (the others with `bounded`)",
+            c.spec
         );
     }
     if let Some(ft) = &t.finetune {
