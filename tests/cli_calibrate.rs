@@ -400,4 +400,23 @@ fn the_tracker_chosen_on_the_captures_is_recorded_and_used() {
         info.contains("tracker_choice") && info.contains("animation_rig"),
         "{info}"
     );
+    // A bad recorded tracker is an error naming the file and the field.
+    let mut f = facecal::io::RigFile::load(Path::new(&p("sel.rig"))).unwrap();
+    f.meta.extra["tracker"] = "nope".into();
+    f.save(Path::new(&p("bad.rig"))).unwrap();
+    let out = facecal(&[
+        "track",
+        "--rig",
+        &p("bad.rig"),
+        "--frames",
+        &p("perf/rom.npy"),
+        "-o",
+        &p("bad.csv"),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("bad.rig") && err.contains("extra.tracker"),
+        "{err}"
+    );
 }

@@ -14,7 +14,7 @@
 use super::{align_all, static_points};
 use crate::error::Result;
 use crate::expressions::ResolvedSet;
-use crate::rig::{Rig, RigExt};
+use crate::rig::{ParamSubset, Rig, RigExt};
 use crate::tracker::bounded::{BoundedOptions, BoundedTracker};
 use crate::tracker::spec::bounded_spec;
 use crate::tracker::{TrackRequest, Tracker};
@@ -68,21 +68,21 @@ pub fn choose_tracker(
         .expressions
         .iter()
         .position(|e| e.controls.iter().all(|v| *v == 0.0));
+    // Without a neutral capture (or for the neutral itself) only full strength.
     let mut targets: Vec<Vec<f64>> = Vec::new();
     let mut wanted: Vec<Vec<f64>> = Vec::new();
-    for (a, e) in aligned.iter().zip(&set.expressions) {
-        for alpha in STRENGTHS {
-            let Some(nv) = neutral.map(|i| &aligned[i]) else {
-                if alpha == 1.0 {
-                    targets.push(a.clone());
-                    wanted.push(e.controls.clone());
-                }
-                continue;
-            };
-            if alpha < 1.0 && e.controls.iter().all(|v| *v == 0.0) {
-                continue;
-            }
-            targets.push(nv.iter().zip(a).map(|(n, x)| n + alpha * (x - n)).collect());
+    for (i, (a, e)) in aligned.iter().zip(&set.expressions).enumerate() {
+        let nv = neutral.filter(|&k| k != i).map(|k| &aligned[k]);
+        let strengths = if nv.is_some() {
+            &STRENGTHS[..]
+        } else {
+            &STRENGTHS[..1]
+        };
+        for &alpha in strengths {
+            targets.push(match nv {
+                Some(nv) => nv.iter().zip(a).map(|(n, x)| n + alpha * (x - n)).collect(),
+                None => a.clone(),
+            });
             wanted.push(e.controls.iter().map(|c| alpha * c).collect());
         }
     }
@@ -102,6 +102,10 @@ pub fn choose_tracker(
     }
     let n = rig.n_controls().max(1) as f64;
     let mut candidates = Vec::with_capacity(settings.len());
+    // The preparation (an affine rig's J and JᵀJ) does not depend on the L1 settings: every
+    // candidate after the first reuses it, with no parameter changed.
+    let mut reuse = None;
+    let unchanged = ParamSubset::from_blocks(Vec::new());
     for (l1, debias) in settings {
         let opts = BoundedOptions {
             l1,
@@ -109,7 +113,9 @@ pub fn choose_tracker(
             ..given.clone()
         };
         let tracker = BoundedTracker::new(opts);
-        let results = tracker.prepare(rig, theta)?.track_many(&reqs)?;
+        let prepared = tracker.prepare_reusing(rig, theta, reuse.take(), &unchanged)?;
+        let results = prepared.track_many(&reqs)?;
+        reuse = prepared.into_reusable();
         let total: f64 = results
             .iter()
             .zip(&wanted)

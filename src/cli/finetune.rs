@@ -101,8 +101,8 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
     let caps = super::calibrate::read_captures(&a.captures, &set, &rest, rig.control_names())?;
     let fixed = static_points(&set, rig.n_points());
     let aligned = align_all(&caps, &rest, fixed.as_deref());
-    a.tracker = Some(super::tracker_spec(a.tracker.as_deref(), &file.meta));
-    let tracker = crate::tracker::tracker_from_spec(a.tracker())?;
+    let (spec, tracker) = super::rig_tracker(a.tracker.as_deref(), &a.rig, &file.meta)?;
+    a.tracker = Some(spec);
     let extra = serde_json::json!({
         "animation_rig": a.rig,
         "tracker": a.tracker(),

@@ -58,18 +58,37 @@ pub enum Command {
     Report(report::ReportArgs),
 }
 
-/// The tracker of a command that tracks with a rig file: `--tracker` when given, else the one
-/// the file records (`calibrate --select-tracker`, `finetune`), else `bounded`.
-pub fn tracker_spec(given: Option<&str>, meta: &crate::io::RigMeta) -> String {
-    given
-        .map(str::to_string)
-        .or_else(|| {
-            meta.extra
-                .get("tracker")
-                .and_then(|t| t.as_str())
-                .map(str::to_string)
-        })
-        .unwrap_or_else(|| "bounded".into())
+/// The tracker of a command that tracks with the rig file `path`: `--tracker` when given, else
+/// the one the file records (`extra.tracker`: `calibrate --select-tracker`, `finetune`), else
+/// `bounded`; its spec and the tracker. A bad recorded spec is an error naming the file.
+pub fn rig_tracker(
+    given: Option<&str>,
+    path: &std::path::Path,
+    meta: &crate::io::RigMeta,
+) -> anyhow::Result<(String, Box<dyn crate::tracker::Tracker>)> {
+    use anyhow::Context;
+    if let Some(g) = given {
+        return Ok((g.to_string(), crate::tracker::tracker_from_spec(g)?));
+    }
+    let Some(recorded) = meta.extra.get("tracker") else {
+        return Ok((
+            "bounded".into(),
+            crate::tracker::tracker_from_spec("bounded")?,
+        ));
+    };
+    let spec = recorded.as_str().with_context(|| {
+        format!(
+            "{}: metadata field extra.tracker is {recorded}; expected a tracker spec string",
+            path.display()
+        )
+    })?;
+    let tracker = crate::tracker::tracker_from_spec(spec).with_context(|| {
+        format!(
+            "{}: the tracker the rig file records (extra.tracker); give --tracker to override it",
+            path.display()
+        )
+    })?;
+    Ok((spec.to_string(), tracker))
 }
 
 /// Sets every key of the JSON object `add` in the object `extra` (a rig file's free-form

@@ -104,8 +104,8 @@ pub fn run(mut a: TrackArgs) -> anyhow::Result<()> {
     super::warn_rig_issues(&a.rig, rig, &theta);
     // NaN/Inf frames are kept: the tracker reports and skips them.
     let (frames, rest0) = read_frames(&a, rig, &theta)?;
-    a.tracker = Some(super::tracker_spec(a.tracker.as_deref(), &file.meta));
-    let tracker = crate::tracker::tracker_from_spec(a.tracker())?;
+    let (spec, tracker) = super::rig_tracker(a.tracker.as_deref(), &a.rig, &file.meta)?;
+    a.tracker = Some(spec);
     let o = sequence_options(&a, rig);
     let bar = super::progress::Cleared(super::progress::bar(
         frames.len() as u64,

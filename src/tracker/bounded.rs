@@ -493,10 +493,10 @@ impl Prepared<'_> {
             ),
             (_, h) => h,
         };
-        let sparse = self.solve_with(req, h.clone(), frame, self.l1)?;
         if !self.opts.debias || self.l1 == 0.0 {
-            return Ok(sparse);
+            return self.solve_with(req, h, frame, self.l1);
         }
+        let sparse = self.solve_with(req, h.clone(), frame, self.l1)?;
         let support: Vec<bool> = sparse.controls.iter().map(|&x| x != 0.0).collect();
         let on_support = TrackRequest {
             warm: Some(&sparse.controls),
@@ -515,7 +515,7 @@ impl Prepared<'_> {
         Ok(d)
     }
 
-    /// [`solve`](Self::solve) with the L1 weight `lambda`.
+    /// [`solve`](Self::solve) with the L1 weight `lambda`; `h` is formed (affine rigs).
     fn solve_with(
         &self,
         req: &TrackRequest,
@@ -523,13 +523,6 @@ impl Prepared<'_> {
         frame: Option<&dyn FrameModel>,
         lambda: f64,
     ) -> Result<TrackResult> {
-        let h = match (&self.affine, h) {
-            (Some(a), None) => Some(
-                a.linear_terms(self.rig, self.theta, &[req.target])
-                    .remove(0),
-            ),
-            (_, h) => h,
-        };
         let n = self.rig.n_controls();
         let inv_n = 1.0 / self.rig.n_points() as f64;
         let (l, u) = self.box_bounds(req.free);

@@ -133,8 +133,8 @@ fn bounded_from_query(spec: &str, query: &str) -> Result<BoundedTracker> {
                     "0" | "false" | "no" => false,
                     _ => {
                         return Err(Error::invalid(format!(
-                            "tracker `{spec}`: debias `{v}` is not one of 1, 0, true, false"
-                        )))
+                        "tracker `{spec}`: debias `{v}` is not one of 1, 0, true, false, yes, no"
+                    )))
                     }
                 };
             }
