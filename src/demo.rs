@@ -24,7 +24,7 @@ pub struct DemoOptions {
     /// `SynthOptions::for_rig` gives it for a rig of any unit).
     pub noise: f64,
     /// Track the calibrated and fine-tuned rigs with the tracker chosen on the captures
-    /// ([`crate::calibrate::choose_tracker`], `calibrate --select-tracker`; default false).
+    /// ([`crate::calibrate::choose_tracker`], as `calibrate` does by default; default true).
     pub select_tracker: bool,
 }
 
@@ -35,7 +35,7 @@ impl Default for DemoOptions {
             iterations: 15,
             n_spurious: 8,
             noise: SynthOptions::default().noise,
-            select_tracker: false,
+            select_tracker: true,
         }
     }
 }

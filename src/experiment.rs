@@ -94,8 +94,8 @@ pub struct TrialOptions {
     /// length scale 1, debiasing; the defaults: [`BoundedOptions::default`]).
     pub tracker: BoundedOptions,
     /// Track the calibrated and fine-tuned rigs with the tracker chosen on the captures
-    /// ([`crate::calibrate::choose_tracker`], as `calibrate --select-tracker`); the other rigs
-    /// keep `tracker`.
+    /// ([`crate::calibrate::choose_tracker`], as `calibrate` does by default; default true);
+    /// the other rigs keep `tracker`.
     pub select_tracker: bool,
     /// Keep the tracked controls of every run (for charts).
     pub keep_runs: bool,
@@ -114,7 +114,7 @@ impl Default for TrialOptions {
             finetune: None,
             skip_finetune: false,
             tracker: BoundedOptions::default(),
-            select_tracker: false,
+            select_tracker: true,
             keep_runs: false,
         }
     }
@@ -178,8 +178,12 @@ pub struct TrialResult {
     pub calibration: CalibrationReport,
     /// The fine-tuning report (None when skipped).
     pub finetune: Option<FinetuneReport>,
-    /// The tracker chosen on the captures ([`TrialOptions::select_tracker`]).
+    /// The tracker chosen on the captures for the calibrated rig
+    /// ([`TrialOptions::select_tracker`]).
     pub tracker_choice: Option<TrackerChoice>,
+    /// The trackers chosen the same way for the reference rigs (`true`, `oracle`), so that
+    /// the calibrated rig is compared with them at the same kind of tracker: (rig, spec).
+    pub reference_trackers: Vec<(String, String)>,
     /// Seconds per step.
     pub seconds: Vec<(String, f64)>,
     /// The injected mistakes (expression, control, value).
@@ -309,6 +313,19 @@ pub fn run_trial(
     let mut truth_rig = template.clone();
     synth::true_rig(truth_rig.as_rig_mut(), &perf)?;
     let oracle: AnyRig = synth::oracle_rig(t_rig, &perf)?.into();
+    // The reference rigs get their own choice on the same captures: "the best a linear rig
+    // can do" is with the tracker that suits it.
+    let mut reference_trackers = Vec::new();
+    let mut reference_tracker = |name: &str, rig: &dyn Rig| -> Result<BoundedTracker> {
+        if !o.select_tracker {
+            return Ok(tracker.clone());
+        }
+        let c = choose_tracker(rig, rig.params(), &resolved, &caps, &o.tracker)?;
+        reference_trackers.push((name.to_string(), c.spec.clone()));
+        Ok(BoundedTracker::new(c.chosen))
+    };
+    let true_tracker = reference_tracker("true", truth_rig.as_rig())?;
+    let oracle_tracker = reference_tracker("oracle", oracle.as_rig())?;
 
     progress("tracking");
     let t_params = t_rig.params().to_vec();
@@ -322,14 +339,20 @@ pub fn run_trial(
     if !o.skip_finetune {
         rigs.push(("fine-tuned", cal_rig, &theta_t, &fixed_c, &cal_tracker));
     }
-    rigs.push(("true", truth_rig.as_rig(), &true_params, &fixed_t, &tracker));
+    rigs.push((
+        "true",
+        truth_rig.as_rig(),
+        &true_params,
+        &fixed_t,
+        &true_tracker,
+    ));
     let oracle_params = oracle.as_rig().params().to_vec();
     rigs.push((
         "oracle",
         oracle.as_rig(),
         &oracle_params,
         &fixed_t,
-        &tracker,
+        &oracle_tracker,
     ));
     let (scores, runs) = score_rigs(&rigs, &takes, o.keep_runs)?;
     lap("tracking", &mut seconds);
@@ -342,6 +365,7 @@ pub fn run_trial(
         calibration,
         finetune: ft_report,
         tracker_choice,
+        reference_trackers,
         seconds,
         mistakes,
         runs,

@@ -301,9 +301,10 @@ fn calibrate_reports_the_noise_and_the_prior_and_checks_its_options() {
     }
 }
 
-/// `calibrate --select-tracker` records the tracker it chose on the captures; `finetune` and
-/// `track` use it unless `--tracker` says otherwise, and on a held-out performer's range of
-/// motion it tracks better than the default tracker on the same calibrated rig.
+/// `calibrate` records the tracker it chose on the captures (unless `--no-select-tracker`);
+/// `finetune` and `track` use it unless `--tracker` says otherwise, and on a held-out
+/// performer's range of motion it tracks better than the default tracker on the same
+/// calibrated rig.
 #[test]
 fn the_tracker_chosen_on_the_captures_is_recorded_and_used() {
     let tmp = tempfile::tempdir().unwrap();
@@ -324,8 +325,8 @@ fn the_tracker_chosen_on_the_captures_is_recorded_and_used() {
             p(out),
             "--json".into(),
         ];
-        if select {
-            args.push("--select-tracker".into());
+        if !select {
+            args.push("--no-select-tracker".into());
         }
         let a: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
         serde_json::from_str::<serde_json::Value>(&run(&a)).unwrap()

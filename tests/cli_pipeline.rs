@@ -185,9 +185,9 @@ fn panel_brightness(img: &image::RgbImage, x0: u32, x1: u32) -> f64 {
     s / n.max(1) as f64
 }
 
-/// `demo --select-tracker`: the calibrated and fine-tuned rigs are tracked with the tracker
-/// chosen on the captures, which the summary names, and on this performer it beats the
-/// default tracker's calibrated rig on both takes.
+/// `demo` tracks the calibrated and fine-tuned rigs with the tracker chosen on the captures,
+/// which the summary names, and on this performer it beats the plain `bounded` tracker's
+/// calibrated rig (`--no-select-tracker`) on both takes.
 #[test]
 fn demo_with_the_tracker_chosen_on_the_captures() {
     let tmp = tempfile::tempdir().unwrap();
@@ -200,13 +200,14 @@ fn demo_with_the_tracker_chosen_on_the_captures() {
             serde_json::from_str(&std::fs::read_to_string(d.join("demo.json")).unwrap()).unwrap();
         (out, j)
     };
-    let (out, sel) = run("sel", &["--select-tracker"]);
+    let (out, sel) = run("sel", &[]);
     assert!(
-        out.contains("tracked with `bounded?l1=") && out.contains("chosen on the captures"),
+        out.contains("tracker chosen on the captures: calibrated and fine-tuned `bounded?l1=")
+            && out.contains("oracle `bounded"),
         "{out}"
     );
-    let (out, plain) = run("plain", &[]);
-    assert!(!out.contains("chosen on the captures"), "{out}");
+    let (out, plain) = run("plain", &["--no-select-tracker"]);
+    assert!(!out.contains("tracker chosen on the captures"), "{out}");
     let mae = |j: &serde_json::Value, rig: &str, take: &str| -> f64 {
         j["scores"]
             .as_array()

@@ -184,16 +184,18 @@ fn semantic_pca_finetuning_lowers_the_held_out_range_of_motion_error() {
     );
 }
 
-/// The tracker chosen on the captures (`calibrate --select-tracker`) on the PCA rig, whose 97
-/// controls share 50 directions: on seeds the choice was never looked at, the calibrated rig
-/// tracks the held-out takes with less than 0.8× the error it has with the default tracker,
-/// and stays below the fitted rig (which keeps the default tracker).
+/// The tracker chosen on the captures (what `calibrate` records by default) on the PCA rig,
+/// whose 97 controls share 50 directions: on seeds the choice was never looked at, the
+/// calibrated rig tracks the held-out takes with less than 0.8× the error it has with plain
+/// `bounded` (`--no-select-tracker`), and stays below the fitted rig (which keeps plain
+/// `bounded`).
 #[test]
 fn the_tracker_chosen_on_the_captures_pays_on_the_semantic_pca_rig() {
     let r = builtin_rig("pca", std::path::Path::new("")).unwrap();
     for seed in [10, 11] {
         let mut o = options(&r, seed);
         o.skip_finetune = true;
+        o.select_tracker = false;
         let plain = run_trial(&r.rig, &r.set, &o, &|_| {}).unwrap();
         o.select_tracker = true;
         let chosen = run_trial(&r.rig, &r.set, &o, &|_| {}).unwrap();

@@ -9,7 +9,15 @@
 //! was asked for with known controls c*. [`choose_tracker`] tracks them with the calibrated
 //! rig over a grid of weights (the given weight × {0.1, 0.3, 1, 3, 10}), with and without
 //! debiasing ([`BoundedOptions::debias`]), and keeps the setting with the lowest mean
-//! control error |c − c*|. The given setting wins ties.
+//! control error |c − c*| among those *significantly* better than the given one: the
+//! paired difference of the per-capture errors (given − candidate, one value per capture,
+//! its strengths summed) must exceed [`SIGNIFICANCE`] standard errors. Otherwise the given
+//! setting stays. Without this rule a setting that wins by chance on 22 noisy captures
+//! replaces a sound default: on the small joint rig at noise 0.02 (150 vertices) the choice
+//! by the mean alone was worse than the default on held-out takes (`facecal experiment
+//! --rigs joint --seeds 1-5 --noise 0.02 --no-finetune`: calibrated/fitted 0.928 against
+//! 0.891), and its winners there had t = 0-1.5, while on the rigs where the choice pays
+//! (demo, PCA) they have t = 2.6-8.
 
 use super::{align_all, static_points};
 use crate::error::Result;
@@ -23,6 +31,22 @@ use serde::Serialize;
 /// Strengths at which [`choose_tracker`] tracks each capture (blended with the neutral).
 pub const STRENGTHS: [f64; 3] = [1.0, 0.5, 0.25];
 
+/// How many standard errors a candidate's paired improvement over the given setting must
+/// reach to replace it (see the module docs).
+pub const SIGNIFICANCE: f64 = 2.0;
+
+/// Points above which a rig that is not affine in its controls gets no tracker choice by
+/// default ([`is_default_for`]).
+pub const DEFAULT_MAX_POINTS: usize = 10_000;
+
+/// Whether `calibrate` chooses the tracker without being asked: on every rig affine in its
+/// controls (blendshape, PCA: tracking is one prepared linear solve) and on nonlinear rigs up
+/// to [`DEFAULT_MAX_POINTS`] points. The choice tracks every capture 30 times, minutes on a
+/// skinned 26,719-vertex joint rig.
+pub fn is_default_for(rig: &dyn Rig) -> bool {
+    rig.is_affine_in_c() || rig.n_points() <= DEFAULT_MAX_POINTS
+}
+
 /// Factors on the given L1 weight that [`choose_tracker`] tries.
 pub const L1_FACTORS: [f64; 5] = [0.1, 0.3, 1.0, 3.0, 10.0];
 
@@ -35,6 +59,9 @@ pub struct TrackerCandidate {
     pub debias: bool,
     /// Mean |c − c*| over the captures and the controls.
     pub control_mae: f64,
+    /// Paired t statistic of its improvement over the given setting (per-capture errors;
+    /// 0 for the given one, negative where it is worse).
+    pub t: f64,
 }
 
 /// What [`choose_tracker`] found.
@@ -71,6 +98,8 @@ pub fn choose_tracker(
     // Without a neutral capture (or for the neutral itself) only full strength.
     let mut targets: Vec<Vec<f64>> = Vec::new();
     let mut wanted: Vec<Vec<f64>> = Vec::new();
+    // The capture each target comes from: the significance test pairs per-capture errors.
+    let mut owner: Vec<usize> = Vec::new();
     for (i, (a, e)) in aligned.iter().zip(&set.expressions).enumerate() {
         let nv = neutral.filter(|&k| k != i).map(|k| &aligned[k]);
         let strengths = if nv.is_some() {
@@ -84,6 +113,7 @@ pub fn choose_tracker(
                 None => a.clone(),
             });
             wanted.push(e.controls.iter().map(|c| alpha * c).collect());
+            owner.push(i);
         }
     }
     let reqs: Vec<TrackRequest> = targets.iter().map(|a| TrackRequest::new(a)).collect();
@@ -101,7 +131,8 @@ pub fn choose_tracker(
         }
     }
     let n = rig.n_controls().max(1) as f64;
-    let mut candidates = Vec::with_capacity(settings.len());
+    let mut candidates: Vec<TrackerCandidate> = Vec::with_capacity(settings.len());
+    let mut given_per_capture: Vec<f64> = Vec::new();
     // The preparation (an affine rig's J and JᵀJ) does not depend on the L1 settings: every
     // candidate after the first reuses it, with no parameter changed.
     let mut reuse = None;
@@ -116,26 +147,29 @@ pub fn choose_tracker(
         let prepared = tracker.prepare_reusing(rig, theta, reuse.take(), &unchanged)?;
         let results = prepared.track_many(&reqs)?;
         reuse = prepared.into_reusable();
-        let total: f64 = results
-            .iter()
-            .zip(&wanted)
-            .map(|(r, w)| {
-                r.controls
-                    .iter()
-                    .zip(w)
-                    .map(|(a, b)| (a - b).abs())
-                    .sum::<f64>()
-                    / n
-            })
-            .sum();
+        let mut per_capture = vec![0.0; captures.len()];
+        for ((r, w), &k) in results.iter().zip(&wanted).zip(&owner) {
+            per_capture[k] += r
+                .controls
+                .iter()
+                .zip(w)
+                .map(|(a, b)| (a - b).abs())
+                .sum::<f64>()
+                / n;
+        }
+        let total: f64 = per_capture.iter().sum();
+        if candidates.is_empty() {
+            given_per_capture = per_capture.clone();
+        }
         candidates.push(TrackerCandidate {
             l1,
             debias,
             control_mae: total / results.len().max(1) as f64,
+            t: paired_t(&given_per_capture, &per_capture),
         });
     }
     let best = candidates.iter().enumerate().fold(0, |b, (i, c)| {
-        if c.control_mae < candidates[b].control_mae {
+        if c.t > SIGNIFICANCE && c.control_mae < candidates[b].control_mae {
             i
         } else {
             b
@@ -147,11 +181,12 @@ pub fn choose_tracker(
         ..given.clone()
     };
     tracing::info!(
-        "tracker choice: l1 {} debias {} (control MAE on the captures {:.5}, given {:.5})",
+        "tracker choice: l1 {} debias {} (control MAE on the captures {:.5}, given {:.5}, t {:.2})",
         chosen.l1,
         chosen.debias,
         candidates[best].control_mae,
-        candidates[0].control_mae
+        candidates[0].control_mae,
+        candidates[best].t
     );
     Ok(TrackerChoice {
         spec: bounded_spec(&chosen),
@@ -159,4 +194,45 @@ pub fn choose_tracker(
         given_mae: candidates[0].control_mae,
         candidates,
     })
+}
+
+/// Paired t statistic of the improvement `given − candidate` (one pair per capture): the mean
+/// difference over its standard error. 0 when the two agree everywhere; +∞ when the candidate
+/// is better by the same amount on every capture.
+fn paired_t(given: &[f64], candidate: &[f64]) -> f64 {
+    let k = given.len();
+    if k < 2 {
+        return 0.0;
+    }
+    let d: Vec<f64> = given.iter().zip(candidate).map(|(a, b)| a - b).collect();
+    let mean = d.iter().sum::<f64>() / k as f64;
+    let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (k - 1) as f64;
+    let se = (var / k as f64).sqrt();
+    if se > 0.0 {
+        mean / se
+    } else if mean > 0.0 {
+        f64::INFINITY
+    } else if mean < 0.0 {
+        f64::NEG_INFINITY
+    } else {
+        0.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::paired_t;
+
+    #[test]
+    fn the_paired_t_statistic_is_the_mean_improvement_over_its_standard_error() {
+        // Differences 1, 2, 3: mean 2, sd 1, se 1/√3.
+        let t = paired_t(&[2.0, 4.0, 6.0], &[1.0, 2.0, 3.0]);
+        assert!((t - 2.0 * 3f64.sqrt()).abs() < 1e-12, "{t}");
+        // A candidate worse on average has t < 0; identical errors give 0.
+        assert!(paired_t(&[1.0, 2.0, 3.0], &[2.0, 4.0, 6.0]) < 0.0);
+        assert_eq!(paired_t(&[1.0, 2.0], &[1.0, 2.0]), 0.0);
+        // A uniform improvement is infinitely significant; one capture proves nothing.
+        assert_eq!(paired_t(&[2.0, 3.0], &[1.0, 2.0]), f64::INFINITY);
+        assert_eq!(paired_t(&[2.0], &[1.0]), 0.0);
+    }
 }

@@ -66,9 +66,14 @@ pub struct CalibrateArgs {
     pub units: Option<String>,
     /// Choose the bounded tracker's L1 weight and debiasing on the captures (each tracked
     /// at full, half and quarter strength; `calibrate::tracker_choice`) and record it in the
-    /// output, where `finetune` and `track` pick it up.
-    #[arg(long)]
+    /// output, where `finetune` and `track` pick it up. The default, except on rigs not
+    /// affine in their controls with more than 10,000 points (there tracking the captures
+    /// 30 times costs minutes), where this flag forces it.
+    #[arg(long, conflicts_with = "no_select_tracker")]
     pub select_tracker: bool,
+    /// Record no tracker: `finetune` and `track` then use plain `bounded` (or `--tracker`).
+    #[arg(long)]
+    pub no_select_tracker: bool,
 }
 
 /// Reads one capture per expression of `set`; missing, doubled and unexpected captures are
@@ -286,7 +291,16 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     ));
     // The parameter layout may have changed (widened supports): the old tracking θ is void.
     file.theta_tracking = None;
-    let choice = match a.select_tracker {
+    let select = !a.no_select_tracker
+        && (a.select_tracker
+            || crate::calibrate::tracker_choice::is_default_for(file.rig.as_rig()));
+    if !select && !a.no_select_tracker {
+        tracing::info!(
+            "no tracker choice by default on this rig (not affine in c, {} points); --select-tracker forces it",
+            file.rig.as_rig().n_points()
+        );
+    }
+    let choice = match select {
         true => {
             bar.set_message("calibration: choosing the tracker on the captures");
             let rig = file.rig.as_rig();
@@ -402,13 +416,17 @@ fn print_report(r: &CalibrationReport, secs: f64, out: &Path) {
 }
 
 fn print_tracker_choice(c: &crate::calibrate::TrackerChoice) {
-    println!("tracker chosen on the captures (control MAE at full, half and quarter strength):");
+    println!(
+        "tracker chosen on the captures (control MAE at full, half and quarter strength; t of the gain over the first, which a setting needs above {} to replace it):",
+        crate::calibrate::tracker_choice::SIGNIFICANCE
+    );
     for k in &c.candidates {
         println!(
-            "  l1 {:<8} debias {:<5} {:.5}{}",
+            "  l1 {:<8} debias {:<5} {:.5}  t {:>6.2}{}",
             k.l1,
             k.debias,
             k.control_mae,
+            k.t,
             if k.l1 == c.chosen.l1 && k.debias == c.chosen.debias {
                 "  ← recorded"
             } else {

@@ -37,10 +37,10 @@ pub struct DemoArgs {
     /// every length-dependent default scales with it (docs/formats.md, "Units").
     #[arg(long)]
     pub units: Option<String>,
-    /// Track the calibrated and fine-tuned rigs with the tracker chosen on the captures (as
-    /// `calibrate --select-tracker`); the other rigs keep the default tracker.
+    /// Track the calibrated and fine-tuned rigs with plain `bounded`, not with the tracker
+    /// chosen on the captures (as `calibrate --no-select-tracker`).
     #[arg(long)]
-    pub select_tracker: bool,
+    pub no_select_tracker: bool,
 }
 
 /// Runs `facecal demo`.
@@ -69,7 +69,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         noise: a
             .noise
             .unwrap_or_else(|| SynthOptions::for_rig(template).noise),
-        select_tracker: a.select_tracker,
+        select_tracker: !a.no_select_tracker,
         ..Default::default()
     };
     if !a.json {
@@ -196,9 +196,15 @@ fn print_summary(t: &TrialResult, html: &std::path::Path, glb: &std::path::Path,
         );
     }
     if let Some(c) = &t.tracker_choice {
+        let refs: Vec<String> = t
+            .reference_trackers
+            .iter()
+            .map(|(rig, spec)| format!("{rig} `{spec}`"))
+            .collect();
         println!(
-            "calibrated and fine-tuned rigs tracked with `{}`, chosen on the captures (the others with `bounded`)",
-            c.spec
+            "tracker chosen on the captures: calibrated and fine-tuned `{}`; {}; template and fitted `bounded`",
+            c.spec,
+            refs.join(", ")
         );
     }
     if let Some(ft) = &t.finetune {

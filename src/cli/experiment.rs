@@ -39,10 +39,11 @@ pub struct ExperimentArgs {
     /// active controls, a second solve without it gives their values.
     #[arg(long)]
     pub debias: bool,
-    /// Track the calibrated and fine-tuned rigs with the tracker chosen on each performer's
-    /// captures (as `calibrate --select-tracker`); the other rigs keep --l1/--debias.
+    /// Track the calibrated and fine-tuned rigs with --l1/--debias like the other rigs, not
+    /// with the tracker chosen on each performer's captures (as `calibrate
+    /// --no-select-tracker`).
     #[arg(long)]
-    pub select_tracker: bool,
+    pub no_select_tracker: bool,
     /// Calibrate with the Eq. 32 augmentation (as `calibrate --augment`).
     #[arg(long)]
     pub augment: bool,
@@ -171,7 +172,7 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
             debias: a.debias,
             ..Default::default()
         },
-        select_tracker: a.select_tracker,
+        select_tracker: !a.no_select_tracker,
     };
     let bar = crate::cli::progress_bar(
         (rigs.len() * o.noise_levels.len() * o.seeds.len()) as u64,

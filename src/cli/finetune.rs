@@ -24,7 +24,7 @@ pub struct FinetuneArgs {
     /// Output tracking rig (the same rig with θ_T stored as its tracking parameters).
     #[arg(short, long)]
     pub output: PathBuf,
-    /// Tracker: bounded (exact ∂v̂/∂θ; `bounded?l1=W&debias=1`: L1 weight W, debiased), lbfgs (exact-inverse assumption), external:CMD. Default: the tracker the rig file records (`calibrate --select-tracker`), else bounded. The output records it, and `track` uses it.
+    /// Tracker: bounded (exact ∂v̂/∂θ; `bounded?l1=W&debias=1`: L1 weight W, debiased), lbfgs (exact-inverse assumption), external:CMD. Default: the tracker the rig file records (`calibrate` chooses one on the captures), else bounded. The output records it, and `track` uses it.
     #[arg(long)]
     pub tracker: Option<String>,
     /// Stages to run, comma separated.

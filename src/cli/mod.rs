@@ -59,7 +59,7 @@ pub enum Command {
 }
 
 /// The tracker of a command that tracks with the rig file `path`: `--tracker` when given, else
-/// the one the file records (`extra.tracker`: `calibrate --select-tracker`, `finetune`), else
+/// the one the file records (`extra.tracker`: `calibrate`, `finetune`), else
 /// `bounded`; its spec and the tracker. A bad recorded spec is an error naming the file.
 pub fn rig_tracker(
     given: Option<&str>,

@@ -39,7 +39,7 @@ pub struct TrackArgs {
     /// discarded (chunks stay independent, results stay thread-count independent).
     #[arg(long, default_value_t = 16)]
     pub lead_in: usize,
-    /// Tracker: bounded (`bounded?l1=W&debias=1`: L1 weight W instead of 1e-4, debiased), lbfgs, external:CMD, external-oneshot:CMD. Default: the tracker the rig file records (`calibrate --select-tracker`, `finetune`), else bounded.
+    /// Tracker: bounded (`bounded?l1=W&debias=1`: L1 weight W instead of 1e-4, debiased), lbfgs, external:CMD, external-oneshot:CMD. Default: the tracker the rig file records (`calibrate` chooses one on the captures; `finetune`), else bounded.
     #[arg(long)]
     pub tracker: Option<String>,
     /// Align each frame rigidly to the rig's rest (on the points no control moves) first.

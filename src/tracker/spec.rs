@@ -175,7 +175,7 @@ mod tests {
         );
         let t = bounded_from_query("q", "l1=3e-5&debias=1").unwrap();
         assert!(t.opts.debias && t.opts.l1 == 3e-5);
-        // What `calibrate --select-tracker` records reads back as it was chosen.
+        // What `calibrate` records reads back as it was chosen.
         let chosen = crate::tracker::bounded::BoundedOptions {
             l1: 3e-5,
             debias: true,
