@@ -221,7 +221,25 @@ fn paired_t(given: &[f64], candidate: &[f64]) -> f64 {
 
 #[cfg(test)]
 mod tests {
-    use super::paired_t;
+    use super::{is_default_for, paired_t, DEFAULT_MAX_POINTS};
+    use crate::rig::joint::JointOutput;
+    use crate::synth::joint::{synth_joint_rig, SynthJointOptions};
+
+    #[test]
+    fn the_choice_is_the_default_except_on_large_nonlinear_rigs() {
+        assert!(is_default_for(&crate::rig::demo::demo_rig()));
+        let skinned = |n_vertices| {
+            let mut r = synth_joint_rig(SynthJointOptions {
+                n_vertices,
+                ..SynthJointOptions::small(1)
+            })
+            .unwrap();
+            r.set_output(JointOutput::Vertices).unwrap();
+            r
+        };
+        assert!(is_default_for(&skinned(150)));
+        assert!(!is_default_for(&skinned(DEFAULT_MAX_POINTS + 1)));
+    }
 
     #[test]
     fn the_paired_t_statistic_is_the_mean_improvement_over_its_standard_error() {
