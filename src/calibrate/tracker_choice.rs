@@ -13,11 +13,10 @@
 //! paired difference of the per-capture errors (given − candidate, one value per capture,
 //! its strengths summed) must exceed [`SIGNIFICANCE`] standard errors. Otherwise the given
 //! setting stays. Without this rule a setting that wins by chance on 22 noisy captures
-//! replaces a sound default: on the small joint rig at noise 0.02 (150 vertices) the choice
-//! by the mean alone was worse than the default on held-out takes (`facecal experiment
-//! --rigs joint --seeds 1-5 --noise 0.02 --no-finetune`: calibrated/fitted 0.928 against
-//! 0.891), and its winners there had t = 0-1.5, while on the rigs where the choice pays
-//! (demo, PCA) they have t = 2.6-8.
+//! replaces a sound default: on the small joint rig at noise 0.02 (150 vertices) the debiased
+//! L1 wins on the captures at t = 0.4-1.5 and is worse on held-out takes (README, "The tracker
+//! chosen on the captures"), while on the rigs where the choice pays (demo, PCA) the winners
+//! have t = 2.0-5.4.
 
 use super::{align_all, static_points};
 use crate::error::Result;
