@@ -206,6 +206,12 @@ fn demo_with_the_tracker_chosen_on_the_captures() {
             && out.contains("oracle `bounded"),
         "{out}"
     );
+    // The report says which tracker scored which rig.
+    let html = std::fs::read_to_string(tmp.path().join("sel").join("index.html")).unwrap();
+    assert!(
+        html.contains("tracker chosen on the captures: calibrated and fine-tuned"),
+        "the report does not name the trackers"
+    );
     let (out, plain) = run("plain", &["--no-select-tracker"]);
     assert!(!out.contains("tracker chosen on the captures"), "{out}");
     let mae = |j: &serde_json::Value, rig: &str, take: &str| -> f64 {

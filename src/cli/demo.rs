@@ -195,17 +195,8 @@ fn print_summary(t: &TrialResult, html: &std::path::Path, glb: &std::path::Path,
             p.mean_captures, p.sigma
         );
     }
-    if let Some(c) = &t.tracker_choice {
-        let refs: Vec<String> = t
-            .reference_trackers
-            .iter()
-            .map(|(rig, spec)| format!("{rig} `{spec}`"))
-            .collect();
-        println!(
-            "tracker chosen on the captures: calibrated and fine-tuned `{}`; {}; template and fitted `bounded`",
-            c.spec,
-            refs.join(", ")
-        );
+    if let Some(s) = trackers(t) {
+        println!("{s}");
     }
     if let Some(ft) = &t.finetune {
         println!("\nfine-tuning, Simon-Says control error (L2 over expressions) per stage:");
@@ -274,6 +265,21 @@ fn write_report(
     Ok(r.add(&demo)?)
 }
 
+/// Which tracker each rig was scored with, when the tracker was chosen on the captures.
+fn trackers(t: &TrialResult) -> Option<String> {
+    let c = t.tracker_choice.as_ref()?;
+    let refs: Vec<String> = t
+        .reference_trackers
+        .iter()
+        .map(|(rig, spec)| format!("{rig} `{spec}`"))
+        .collect();
+    Some(format!(
+        "tracker chosen on the captures: calibrated and fine-tuned `{}`; {}; template and fitted `bounded`",
+        c.spec,
+        refs.join(", ")
+    ))
+}
+
 /// The bar charts of the scores per take and rig (`charted`), and of the shape errors.
 fn score_figures(t: &TrialResult, charted: &[&str]) -> Vec<Figure> {
     let bars = |title: &str, y: &str, f: fn(&RigScore) -> f64| {
@@ -296,10 +302,12 @@ fn score_figures(t: &TrialResult, charted: &[&str]) -> Vec<Figure> {
     vec![
         Figure {
             file: "demo_control_mae.png".into(),
-            caption: "Semantic error: control MAE against the ground truth, per take and \
-                      tracking rig (lower is better; the template rig with the template's \
-                      neutral is in the table only)."
-                .into(),
+            caption: format!(
+                "Semantic error: control MAE against the ground truth, per take and tracking \
+                 rig (lower is better; the template rig with the template's neutral is in the \
+                 table only).{}",
+                trackers(t).map_or(String::new(), |s| format!(" The {s}."))
+            ),
             chart: Some(bars("Control MAE", "mean absolute control error", |s| {
                 s.control_mae
             })),
