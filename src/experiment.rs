@@ -90,6 +90,9 @@ pub struct TrialOptions {
     pub finetune: Option<FinetuneOptions>,
     /// Skip fine-tuning (the `fine-tuned` rig is then not scored).
     pub skip_finetune: bool,
+    /// Do not score the performer's true rig and the oracle rig (nor choose their trackers):
+    /// for checks that compare only template, fitted, calibrated and fine-tuned rigs.
+    pub skip_references: bool,
     /// The bounded tracker's options for fine-tuning and for scoring every rig (L1 weight at
     /// length scale 1, debiasing; the defaults: [`BoundedOptions::default`]).
     pub tracker: BoundedOptions,
@@ -113,6 +116,7 @@ impl Default for TrialOptions {
             calibrate: None,
             finetune: None,
             skip_finetune: false,
+            skip_references: false,
             tracker: BoundedOptions::default(),
             select_tracker: true,
             keep_runs: false,
@@ -310,27 +314,8 @@ pub fn run_trial(
         ft_report = Some(rep);
         lap("fine-tuning", &mut seconds);
     }
-    let mut truth_rig = template.clone();
-    synth::true_rig(truth_rig.as_rig_mut(), &perf)?;
-    let oracle: AnyRig = synth::oracle_rig(t_rig, &perf)?.into();
-    // The reference rigs get their own choice on the same captures: "the best a linear rig
-    // can do" is with the tracker that suits it.
-    let mut reference_trackers = Vec::new();
-    let mut reference_tracker = |name: &str, rig: &dyn Rig| -> Result<BoundedTracker> {
-        if !o.select_tracker {
-            return Ok(tracker.clone());
-        }
-        let c = choose_tracker(rig, rig.params(), &resolved, &caps, &o.tracker)?;
-        reference_trackers.push((name.to_string(), c.spec.clone()));
-        Ok(BoundedTracker::new(c.chosen))
-    };
-    let true_tracker = reference_tracker("true", truth_rig.as_rig())?;
-    let oracle_tracker = reference_tracker("oracle", oracle.as_rig())?;
-
-    progress("tracking");
     let t_params = t_rig.params().to_vec();
     let f_params = fitted.as_rig().params().to_vec();
-    let true_params = truth_rig.as_rig().params().to_vec();
     let mut rigs: Vec<Scored> = vec![
         ("template", t_rig, &t_params, &fixed_t, &tracker),
         ("fitted", fitted.as_rig(), &f_params, &fixed_t, &tracker),
@@ -339,21 +324,40 @@ pub fn run_trial(
     if !o.skip_finetune {
         rigs.push(("fine-tuned", cal_rig, &theta_t, &fixed_c, &cal_tracker));
     }
-    rigs.push((
-        "true",
-        truth_rig.as_rig(),
-        &true_params,
-        &fixed_t,
-        &true_tracker,
-    ));
-    let oracle_params = oracle.as_rig().params().to_vec();
-    rigs.push((
-        "oracle",
-        oracle.as_rig(),
-        &oracle_params,
-        &fixed_t,
-        &oracle_tracker,
-    ));
+    // The reference rigs get their own choice on the same captures: "the best a linear rig
+    // can do" is with the tracker that suits it.
+    let mut reference_trackers = Vec::new();
+    let references = match o.skip_references {
+        true => None,
+        false => {
+            let mut truth_rig = template.clone();
+            synth::true_rig(truth_rig.as_rig_mut(), &perf)?;
+            let oracle: AnyRig = synth::oracle_rig(t_rig, &perf)?.into();
+            let mut choose = |name: &str, rig: &dyn Rig| -> Result<BoundedTracker> {
+                if !o.select_tracker {
+                    return Ok(tracker.clone());
+                }
+                let c = choose_tracker(rig, rig.params(), &resolved, &caps, &o.tracker)?;
+                reference_trackers.push((name.to_string(), c.spec.clone()));
+                Ok(BoundedTracker::new(c.chosen))
+            };
+            let trackers = [
+                choose("true", truth_rig.as_rig())?,
+                choose("oracle", oracle.as_rig())?,
+            ];
+            let params = [
+                truth_rig.as_rig().params().to_vec(),
+                oracle.as_rig().params().to_vec(),
+            ];
+            Some(([truth_rig, oracle], trackers, params))
+        }
+    };
+    progress("tracking");
+    if let Some((refs, trackers, params)) = &references {
+        for (i, name) in ["true", "oracle"].into_iter().enumerate() {
+            rigs.push((name, refs[i].as_rig(), &params[i], &fixed_t, &trackers[i]));
+        }
+    }
     let (scores, runs) = score_rigs(&rigs, &takes, o.keep_runs)?;
     lap("tracking", &mut seconds);
     let shape_errors = shape_errors(t_rig, &perf, &resolved, &rigs);

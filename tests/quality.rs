@@ -31,6 +31,8 @@ fn options(r: &SweepRig, seed: u64) -> TrialOptions {
         identity: (!r.identities.is_empty())
             .then(|| r.identities[seed as usize % r.identities.len()].clone()),
         calibrate: Some(CalibrateOptions::for_framework(rig.framework())),
+        // No check here looks at the true or oracle rig (`facecal experiment` reports them).
+        skip_references: true,
         ..Default::default()
     }
 }
@@ -124,10 +126,9 @@ fn semantic_pca_calibration_beats_the_fitted_rig_and_keeps_controls_apart() {
         let t = trial(&r, seed, false, false);
         let mae = |rig: &str| t.mean(rig, |s| s.control_mae).unwrap();
         eprintln!(
-            "pca seed {seed}: fitted {:.5}, calibrated {:.5}, true {:.5}",
+            "pca seed {seed}: fitted {:.5}, calibrated {:.5}",
             mae("fitted"),
             mae("calibrated"),
-            mae("true")
         );
         assert!(mae("calibrated") < mae("fitted"));
         let cal = t.calibrated.as_ref().unwrap().as_rig();
@@ -232,10 +233,9 @@ fn joint_rig_calibration_beats_the_fitted_rig() {
             .as_ref()
             .expect("a pooled neutral");
         eprintln!(
-            "joint seed {seed}: fitted {:.5}, calibrated {:.5}, true {:.5}; neutral pooled from {:.1} captures, σ {:.4} → {:.4}",
+            "joint seed {seed}: fitted {:.5}, calibrated {:.5}; neutral pooled from {:.1} captures, σ {:.4} → {:.4}",
             mae("fitted"),
             mae("calibrated"),
-            mae("true"),
             pool.mean_captures,
             t.noise,
             pool.sigma
