@@ -18,11 +18,13 @@
 //! its value by more than round-off): near a solution the KKT residual still resolves progress
 //! that the objective, quadratic in the distance, no longer can.
 //!
-//! The same Newton step is tried inside the loop once Gauss-Newton has become undamped and
-//! slow (a step leaving more than half the KKT residual): at a nonzero residual Gauss-Newton
-//! converges only linearly, and on the skinned MetaHuman-scale joint rig it used the whole
-//! 100-step budget for a KKT factor of ~0.9 per step; with the Newton step a frame takes ~20
-//! steps to the same answer.
+//! The same Newton step is tried inside the loop once Gauss-Newton is undamped (damping at
+//! most the default initial one, `NEWTON_MU`) and slow (a step leaving more than a tenth of
+//! the KKT residual, `SLOW`), when the problem knows its residual curvature: at a nonzero
+//! residual Gauss-Newton converges only linearly. On the skinned MetaHuman-scale joint rig a
+//! warm-started frame's Gauss-Newton steps each leave ≈ 0.4 of the KKT residual; with the
+//! switch a frame ends in ≈ 3 steps and 2 Newton steps (≈ 20 steps when the switch waited
+//! for the damping to reach `MU_FLOOR`). `--log trace` prints each solve's counts.
 
 use super::qp::{self, QpOptions};
 use crate::error::Result;
@@ -97,7 +99,8 @@ type Point = (Vec<f64>, Vec<f64>, Mat<f64>, f64, f64);
 
 /// One undamped Newton step from x (Gauss-Newton `h` plus the residual curvature when the
 /// problem knows it), taken when it lowers the KKT residual without raising the objective
-/// beyond round-off: the new point; None otherwise.
+/// beyond round-off: the new point; None otherwise, and None at once when the problem has no
+/// residual curvature and `needs_curvature` (the step would be the Gauss-Newton step).
 #[allow(clippy::too_many_arguments)]
 fn newton_step(
     p: &mut dyn GaussNewtonProblem,
@@ -110,11 +113,14 @@ fn newton_step(
     u: &[f64],
     obj: f64,
     kkt: f64,
+    needs_curvature: bool,
 ) -> Result<Option<Point>> {
     let n = x.len();
     let mut q_mat = h.clone();
-    if let Some(rc) = p.residual_curvature(x)? {
-        q_mat += &rc;
+    match p.residual_curvature(x)? {
+        Some(rc) => q_mat += &rc,
+        None if needs_curvature => return Ok(None),
+        None => {}
     }
     for i in 0..n {
         q_mat[(i, i)] += 1e-14 * dmax.max(1e-300);
@@ -139,7 +145,13 @@ const MU_FLOOR: f64 = 1e-15;
 
 /// An undamped Gauss-Newton step that leaves more than this fraction of the KKT residual is
 /// slow (linear convergence at a nonzero residual): the next step tries Newton.
-const SLOW: f64 = 0.5;
+const SLOW: f64 = 0.1;
+
+/// Damping at or below which a step counts as undamped Gauss-Newton for the Newton switch
+/// ([`SLOW`]): the default initial damping, so a warm-started solve whose first steps are
+/// accepted switches at once instead of after the ≈ 19 accepted steps that take the damping
+/// from 1e-6 down to [`MU_FLOOR`].
+const NEWTON_MU: f64 = 1e-6;
 
 /// Projected LM from x0 (clamped into the box).
 pub fn projected_lm(
@@ -161,6 +173,7 @@ pub fn projected_lm(
     let mut iterations = 0;
     let mut kkt = qp::kkt_residual_from_grad(&g, lambda, l, u, &x);
     let qp_opts = QpOptions::default();
+    let mut newton = 0;
     while kkt > tol && iterations < o.max_iters {
         let mut accepted = false;
         for _ in 0..30 {
@@ -199,10 +212,11 @@ pub fn projected_lm(
         kkt = qp::kkt_residual_from_grad(&g, lambda, l, u, &x);
         // Undamped Gauss-Newton converging only linearly (a nonzero residual): a Newton step
         // with the residual curvature converges quadratically from here.
-        if kkt > tol && mu <= MU_FLOOR && kkt > SLOW * kkt_before {
-            if let Some(step) = newton_step(p, &x, &g, &h, dmax, lambda, l, u, obj, kkt)? {
+        if kkt > tol && mu <= NEWTON_MU && kkt > SLOW * kkt_before {
+            if let Some(step) = newton_step(p, &x, &g, &h, dmax, lambda, l, u, obj, kkt, true)? {
                 (x, g, h, obj, kkt) = step;
                 dmax = diag_max(&h);
+                newton += 1;
             }
         }
     }
@@ -210,13 +224,20 @@ pub fn projected_lm(
     let mut polish = 0;
     while kkt > tol && polish < 8 {
         polish += 1;
-        let Some(step) = newton_step(p, &x, &g, &h, dmax, lambda, l, u, obj, kkt)? else {
+        let Some(step) = newton_step(p, &x, &g, &h, dmax, lambda, l, u, obj, kkt, false)? else {
             break;
         };
         (x, g, h, obj, kkt) = step;
         dmax = diag_max(&h);
     }
     let _ = f;
+    tracing::trace!(
+        iterations,
+        newton,
+        polish,
+        kkt_over_tol = kkt / tol,
+        "projected LM"
+    );
     Ok(LmResult {
         x,
         objective: obj,

@@ -287,6 +287,10 @@ impl GaussNewtonProblem for Lsq<'_> {
         let reduced = self.frame.and_then(|fm| fm.residual_hessian(x));
         let mut rh = match reduced {
             Some(rh) => rh,
+            // Zero or unknown: the Newton step would be the Gauss-Newton step.
+            None if !matches!(self.rig.curvature(), crate::rig::Curvature::Exact(_)) => {
+                return Ok(None)
+            }
             None => {
                 let v = match self.fixed {
                     Some(f) => f.eval(x),
