@@ -322,3 +322,57 @@ fn lbfgs_tracker_control_mae_on_every_rig() {
         }
     }
 }
+
+/// A skinned joint rig's frames tracked as one batch, in order with warm starts (the LM's
+/// quasi-Newton matrix carried from frame to frame, `optim::lm::projected_lm_reusing`),
+/// end where frames tracked one by one from the same warm starts do, within the tolerance.
+#[test]
+fn skinned_joint_frames_batched_like_one_by_one() {
+    let mut rig = synth_joint_rig(SynthJointOptions::small(3)).unwrap();
+    rig.set_output(JointOutput::Vertices).unwrap();
+    let theta = rig.params().to_vec();
+    let n = rig.n_controls();
+    let truth: Vec<Vec<f64>> = (0..8)
+        .map(|k| {
+            (0..n)
+                .map(|j| 0.3 + 0.25 * ((0.2 * k as f64) + 0.618 * j as f64).sin())
+                .collect()
+        })
+        .collect();
+    let frames: Vec<Vec<f64>> = truth
+        .iter()
+        .enumerate()
+        .map(|(k, c)| noisy_target(&rig, c, 1e-3, 10 + k as u64))
+        .collect();
+    let tracker = BoundedTracker::default();
+    let prep = tracker.prepare(&rig, &theta).unwrap();
+    let targets: Vec<&[f64]> = frames.iter().map(|f| f.as_slice()).collect();
+    let batch = prep
+        .batch(&targets)
+        .expect("the skinned rig has reduced frame models");
+    let mut warm: Option<Vec<f64>> = None;
+    for (i, f) in frames.iter().enumerate() {
+        let a = batch.track(i, warm.as_deref(), None).unwrap();
+        let b = prep
+            .track(&TrackRequest {
+                warm: warm.as_deref(),
+                ..TrackRequest::new(f)
+            })
+            .unwrap();
+        assert!(a.converged && b.converged, "frame {i}: {a:?} {b:?}");
+        for (x, y) in a.controls.iter().zip(&b.controls) {
+            assert!(
+                (x - y).abs() < 1e-6,
+                "frame {i}: batched {x} vs one by one {y}"
+            );
+        }
+        let rel = (a.objective - b.objective).abs() / b.objective;
+        assert!(
+            rel < 1e-9,
+            "frame {i}: objectives {} vs {}",
+            a.objective,
+            b.objective
+        );
+        warm = Some(a.controls);
+    }
+}

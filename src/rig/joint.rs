@@ -919,6 +919,11 @@ impl super::FrameModel for SkinFrame<'_> {
         let da = rig.control_affine_derivs(c, &a.aff, self.moves);
         (self.value_at(&a), control_gradient(&da, self.moves, &g))
     }
+    /// The Gauss-Newton matrix sums over the joint pairs of every control's joints: ≈ 8× the
+    /// cost of the value and gradient (perf, tracking the MetaHuman-scale rig).
+    fn costly_curvature(&self) -> bool {
+        true
+    }
     /// The value sums ‖v‖², −2vᵀt and ‖t‖², each about ‖t‖² near a fit: 64 ε of their sum.
     fn value_roundoff(&self) -> f64 {
         64.0 * f64::EPSILON * 4.0 * self.tt

@@ -316,6 +316,12 @@ pub trait FrameModel: Send + Sync {
         let _ = c;
         None
     }
+    /// True when the Gauss-Newton matrix costs much more than
+    /// [`value_grad`](Self::value_grad) (default false): the LM tracker then forms it once
+    /// and takes quasi-Newton steps ([`crate::optim::lm`]).
+    fn costly_curvature(&self) -> bool {
+        false
+    }
 }
 
 /// Φᵀ G Φ (n×n) for a k×k G and a sparse Φ = ∂φ/∂c given as (activation, control, value)

@@ -23,7 +23,7 @@ use super::{
 };
 use crate::error::Result;
 use crate::linalg;
-use crate::optim::lm::{projected_lm, GaussNewtonProblem, LmOptions};
+use crate::optim::lm::{projected_lm_reusing, CurvatureCarry, GaussNewtonProblem, LmOptions};
 use crate::optim::qp::{self, QpOptions, VarState};
 use crate::rig::units::Length;
 use crate::rig::{AffineModel, FixedRig, FrameModel, ParamSubset, Rig, RigExt};
@@ -206,6 +206,21 @@ struct Lsq<'a> {
 }
 
 impl Lsq<'_> {
+    /// The prior's value, gradient and curvature added to the data term's (f returned).
+    fn add_prior(&self, x: &[f64], f: f64, g: &mut [f64], h: Option<&mut Mat<f64>>) -> f64 {
+        let Some(p) = &self.prior else {
+            return f;
+        };
+        for i in 0..x.len() {
+            g[i] += 2.0 * p.weight * (x[i] - p.controls[i]);
+        }
+        if let Some(h) = h {
+            for i in 0..x.len() {
+                h[(i, i)] += 2.0 * p.weight;
+            }
+        }
+        f + p.value(x)
+    }
     /// ‖R(c) − v‖².
     fn data(&self, c: &[f64]) -> f64 {
         if let Some(fm) = self.frame {
@@ -265,16 +280,22 @@ impl GaussNewtonProblem for Lsq<'_> {
                 h[(i, j)] *= s;
             }
         }
-        let mut f = self.inv_n * rr;
         let mut g = g;
-        if let Some(p) = &self.prior {
-            f += p.value(x);
-            for i in 0..x.len() {
-                g[i] += 2.0 * p.weight * (x[i] - p.controls[i]);
-                h[(i, i)] += 2.0 * p.weight;
-            }
-        }
+        let f = self.add_prior(x, self.inv_n * rr, &mut g, Some(&mut h));
         Ok((f, g, h))
+    }
+    fn value_grad(&mut self, x: &[f64]) -> Result<(f64, Vec<f64>)> {
+        let Some(fm) = self.frame else {
+            let (f, g, _) = self.model(x)?;
+            return Ok((f, g));
+        };
+        let (rr, jr) = fm.value_grad(x);
+        let mut g: Vec<f64> = jr.iter().map(|v| 2.0 * self.inv_n * v).collect();
+        let f = self.add_prior(x, self.inv_n * rr, &mut g, None);
+        Ok((f, g))
+    }
+    fn costly_curvature(&self) -> bool {
+        self.frame.is_some_and(|fm| fm.costly_curvature())
     }
     fn value(&mut self, x: &[f64]) -> Result<f64> {
         Ok(self.inv_n * self.data(x) + self.prior.map_or(0.0, |p| p.value(x)))
@@ -313,7 +334,7 @@ impl GaussNewtonProblem for Lsq<'_> {
 impl PreparedTracker for Prepared<'_> {
     fn track(&self, req: &TrackRequest) -> Result<TrackResult> {
         check_target(self.rig, req.target)?;
-        self.solve(req, None, None)
+        self.solve(req, None, None, &mut CurvatureCarry::default())
     }
 
     /// Jᵀ(v − R(0)) for all targets in one product (affine rigs), or all reduced frame models
@@ -341,6 +362,7 @@ impl PreparedTracker for Prepared<'_> {
             prep: self,
             targets: targets.to_vec(),
             pre,
+            carry: Default::default(),
         }))
     }
 
@@ -357,9 +379,12 @@ impl PreparedTracker for Prepared<'_> {
             Some(pre) => reqs
                 .par_iter()
                 .zip(&pre)
-                .map(|(r, p)| self.solve_pre(r, p))
+                .map(|(r, p)| self.solve_pre(r, p, &mut CurvatureCarry::default()))
                 .collect(),
-            None => reqs.par_iter().map(|r| self.solve(r, None, None)).collect(),
+            None => reqs
+                .par_iter()
+                .map(|r| self.solve(r, None, None, &mut CurvatureCarry::default()))
+                .collect(),
         }
     }
 
@@ -426,6 +451,9 @@ struct Batch<'a> {
     prep: &'a Prepared<'a>,
     targets: Vec<&'a [f64]>,
     pre: Vec<Pre<'a>>,
+    /// The LM's Newton matrix from one target to the next: the batch's targets are one
+    /// chunk of a take, tracked in order ([`projected_lm_reusing`]).
+    carry: std::sync::Mutex<CurvatureCarry>,
 }
 
 impl TargetBatch for Batch<'_> {
@@ -441,9 +469,13 @@ impl TargetBatch for Batch<'_> {
             free: None,
             prior,
         };
+        let mut carry = self.carry.lock().unwrap_or_else(|e| e.into_inner());
         match &self.pre[i] {
-            Pre::None => self.prep.track(&req),
-            p => self.prep.solve_pre(&req, p),
+            Pre::None => {
+                check_target(self.prep.rig, req.target)?;
+                self.prep.solve(&req, None, None, &mut carry)
+            }
+            p => self.prep.solve_pre(&req, p, &mut carry),
         }
     }
 }
@@ -470,11 +502,16 @@ impl<'a> Prepared<'a> {
         }
     }
     /// [`solve`](Self::solve) with a target's [`Pre`].
-    fn solve_pre(&self, req: &TrackRequest, pre: &Pre) -> Result<TrackResult> {
+    fn solve_pre(
+        &self,
+        req: &TrackRequest,
+        pre: &Pre,
+        carry: &mut CurvatureCarry,
+    ) -> Result<TrackResult> {
         match pre {
-            Pre::Linear(h) => self.solve(req, Some(h.clone()), None),
-            Pre::Frame(f) => self.solve(req, None, Some(f.as_ref())),
-            Pre::None => self.solve(req, None, None),
+            Pre::Linear(h) => self.solve(req, Some(h.clone()), None, carry),
+            Pre::Frame(f) => self.solve(req, None, Some(f.as_ref()), carry),
+            Pre::None => self.solve(req, None, None, carry),
         }
     }
 }
@@ -488,6 +525,7 @@ impl Prepared<'_> {
         req: &TrackRequest,
         h: Option<Vec<f64>>,
         frame: Option<&dyn FrameModel>,
+        carry: &mut CurvatureCarry,
     ) -> Result<TrackResult> {
         super::check_prior(self.rig, req.prior.as_ref())?;
         let h = match (&self.affine, h) {
@@ -498,16 +536,16 @@ impl Prepared<'_> {
             (_, h) => h,
         };
         if !self.opts.debias || self.l1 == 0.0 {
-            return self.solve_with(req, h, frame, self.l1);
+            return self.solve_with(req, h, frame, self.l1, carry);
         }
-        let sparse = self.solve_with(req, h.clone(), frame, self.l1)?;
+        let sparse = self.solve_with(req, h.clone(), frame, self.l1, carry)?;
         let support: Vec<bool> = sparse.controls.iter().map(|&x| x != 0.0).collect();
         let on_support = TrackRequest {
             warm: Some(&sparse.controls),
             free: Some(&support),
             ..*req
         };
-        let mut d = self.solve_with(&on_support, h, frame, 0.0)?;
+        let mut d = self.solve_with(&on_support, h, frame, 0.0, carry)?;
         for (s, &on) in d.state.iter_mut().zip(&support) {
             if !on {
                 *s = VarState::Zero;
@@ -526,6 +564,7 @@ impl Prepared<'_> {
         h: Option<Vec<f64>>,
         frame: Option<&dyn FrameModel>,
         lambda: f64,
+        carry: &mut CurvatureCarry,
     ) -> Result<TrackResult> {
         let n = self.rig.n_controls();
         let inv_n = 1.0 / self.rig.n_points() as f64;
@@ -603,7 +642,7 @@ impl Prepared<'_> {
                     max_iters: self.opts.max_iters,
                     ..Default::default()
                 };
-                let r = projected_lm(&mut p, x0, lambda, &l, &u, &o)?;
+                let r = projected_lm_reusing(&mut p, x0, lambda, &l, &u, &o, carry)?;
                 let data = r.objective
                     - lambda * r.x.iter().map(|v| v.abs()).sum::<f64>()
                     - req.prior.map_or(0.0, |p| p.value(&r.x));
