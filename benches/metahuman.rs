@@ -24,6 +24,7 @@ use facecal::synth::joint::{synth_joint_rig, SynthJointOptions};
 use facecal::synth::{self, Performer, SynthOptions};
 use facecal::track::{track_sequence, SequenceOptions};
 use facecal::tracker::bounded::BoundedTracker;
+use facecal::tracker::Tracker;
 
 /// The rig of `facecal rig synth-joint --metahuman-scale` (seed 2026, unit scale 10).
 fn skinned_rig() -> JointRig {
@@ -57,22 +58,27 @@ fn benches(c: &mut Criterion) {
     let perf = Performer::new(&rig, None, &o).unwrap();
     let theta = rig.params().to_vec();
     let tracker = BoundedTracker::default();
-    // Eight frames per sample: at about one frame per second a larger batch only lengthens
-    // the bench. Throughput = 8 / the time printed.
+    // 64 frames per sample, the tracker's preparation included (its own bench below).
     let frames: Vec<Vec<f64>> = synth::range_of_motion(&set, 3, 7)
         .into_iter()
         .skip(10)
-        .take(8)
+        .take(64)
         .map(|t| perf.geometry(&rig, &t))
         .collect();
+    // As `facecal track --align` runs on mesh captures: the performer's neutral is not the
+    // rig's, and without the rigid alignment the controls fit the offset too (≈ 5 frames/s).
+    let so = SequenceOptions {
+        align: true,
+        ..Default::default()
+    };
     let mut g = c.benchmark_group("metahuman_skinned");
     g.sample_size(10).sampling_mode(SamplingMode::Flat);
+    g.bench_function("prepare_bounded", |b| {
+        b.iter(|| tracker.prepare(&rig, &theta).expect("prepare"))
+    });
     g.throughput(criterion::Throughput::Elements(frames.len() as u64));
-    g.bench_function("track_8_rom_frames_bounded", |b| {
-        b.iter(|| {
-            track_sequence(&rig, &theta, &tracker, &frames, &SequenceOptions::default())
-                .expect("track")
-        })
+    g.bench_function("track_64_rom_frames_bounded", |b| {
+        b.iter(|| track_sequence(&rig, &theta, &tracker, &frames, &so).expect("track"))
     });
     report_memory("track");
     let (caps, _) = synth::captures(&rig, &perf, &set, &o);

@@ -68,9 +68,9 @@ pub struct SynthJointArgs {
     pub seed: u64,
     /// What the rig outputs: `vertices` (the skinned mesh; needed by `synth performer`,
     /// `calibrate`, `finetune` and `track` on mesh captures; at MetaHuman scale `track --align`
-    /// of the seed-1 performer's range of motion runs at ≈ 50 frames/s on 2 cores (`cargo
-    /// bench --bench metahuman -- track` times 8 frames), the small rig at ≈ 1,400
-    /// frames/s) or `dofs`
+    /// of the seed-1 performer's range of motion runs at ≈ 75 frames/s on 2 cores (`cargo
+    /// bench --bench metahuman -- track`: 148 frames/s on 64 frames), the small rig at
+    /// ≈ 6,000 frames/s) or `dofs`
     /// (the 9·joints DOFs, as the paper's implementation: tracking ≈ 320 frames/s, one
     /// stage-1 fine-tuning step ≈ 254 ms at MetaHuman scale; it cannot make mesh captures).
     /// Measured as docs/frameworks.md says.

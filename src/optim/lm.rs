@@ -31,7 +31,9 @@
 //! starts with quasi-Newton steps instead: the Gauss-Newton matrix once, BFGS updates from
 //! the gradients after it, and in a sequence of solves the matrix carried from the previous
 //! one ([`projected_lm_reusing`]). Where they do not converge within [`QN_MATRICES`]
-//! Gauss-Newton matrices the LM loop runs from x0 as above. Tracking the skinned
+//! Gauss-Newton matrices the LM loop runs from x0 as above. The LM loop gives up early on a
+//! crawl ([`STALL_STEPS`]): a caller that restarts a failed solve (the trackers' sequences
+//! restart from zero) does better than a budget spent at 1e-10 of the objective a step. Tracking the skinned
 //! MetaHuman-scale rig's seed-1 range of motion, a frame then takes ≈ 7 quasi-Newton steps
 //! and 0.2 Gauss-Newton matrices (`--log trace`).
 
@@ -206,6 +208,13 @@ const SLOW: f64 = 0.1;
 /// from 1e-6 down to [`MU_FLOOR`].
 const NEWTON_MU: f64 = 1e-6;
 
+/// Accepted steps after which the LM loop stops when it has neither halved the KKT residual
+/// nor lowered the objective by [`STALL_DECREASE`] of itself.
+const STALL_STEPS: usize = 10;
+
+/// See [`STALL_STEPS`].
+const STALL_DECREASE: f64 = 1e-8;
+
 /// A quasi-Newton step that leaves more than this fraction of the KKT residual forms the
 /// matrix afresh from the Gauss-Newton matrix at the new point.
 const QN_SLOW: f64 = 0.9;
@@ -344,8 +353,8 @@ pub fn projected_lm(
 /// problem with [`costly_curvature`](GaussNewtonProblem::costly_curvature) starts its
 /// quasi-Newton steps from the matrix the previous solve left in `carry` (and its tolerance
 /// from that matrix's Gauss-Newton scale), so a warm-started solve that converges on it forms
-/// no Gauss-Newton matrix at all. The answer meets the same KKT test; it differs from a solve without the
-/// carry only within that tolerance.
+/// no Gauss-Newton matrix at all. The answer meets the same KKT test; it differs from a solve
+/// without the carry only within that tolerance.
 pub fn projected_lm_reusing(
     p: &mut dyn GaussNewtonProblem,
     x0: &[f64],
@@ -406,7 +415,20 @@ pub fn projected_lm_reusing(
     if h.nrows() == n {
         dmax = diag_max(&h);
     }
+    // The last point that halved the KKT residual: (iteration, objective, KKT residual).
+    let mut progress = (iterations, obj, kkt);
     while kkt > tol && iterations < o.max_iters {
+        // A crawl: STALL_STEPS accepted steps without halving the KKT residual or lowering
+        // the objective by STALL_DECREASE of itself. Seen on the skinned MetaHuman-scale rig
+        // (undamped Gauss-Newton steps each lowering the objective by 1e-10 of itself for the
+        // whole budget); the caller's restart does better than the budget.
+        if kkt <= 0.5 * progress.2 {
+            progress = (iterations, obj, kkt);
+        } else if iterations >= progress.0 + STALL_STEPS
+            && progress.1 - obj <= STALL_DECREASE * obj.abs()
+        {
+            break;
+        }
         let mut accepted = false;
         for _ in 0..30 {
             let mut q_mat = h.clone();

@@ -568,6 +568,17 @@ impl JointRig {
             }
         }
     }
+    /// (∂q/∂c)ᵀ g_q = (∂p/∂c)ᵀ J(θ)ᵀ g_q: a gradient over the DOFs taken to the controls.
+    fn control_grad_from_dofs(&self, c: &[f64], theta: &[f64], gq: &[f64]) -> Vec<f64> {
+        let gp = self.jt(gq, theta);
+        let mut g = vec![0.0; self.inputs.names.len()];
+        for (i, &gpi) in gp.iter().enumerate() {
+            for &j in &self.psd_ctrl[i] {
+                g[j] += self.dpsd(i, j, c) * gpi;
+            }
+        }
+        g
+    }
     /// J(θ)ᵀ g (length PSD controls).
     fn jt(&self, g: &[f64], theta: &[f64]) -> Vec<f64> {
         (0..self.psd_ctrl.len())
@@ -890,6 +901,17 @@ impl SkinFrame<'_> {
         }
         v
     }
+    /// ∂(rᵀR)/∂q_ka = ⟨∂A_k/∂q_ka, G_k⟩ per DOF, with the derivatives already formed.
+    fn dof_adjoint(&self, a: &SkinAt, g: &[Aff]) -> Vec<f64> {
+        (0..a.q.len())
+            .map(|m| {
+                dot12(
+                    &a.aff[m / DOFS_PER_JOINT].1[m % DOFS_PER_JOINT],
+                    &g[m / DOFS_PER_JOINT],
+                )
+            })
+            .collect()
+    }
     /// G_k = F_k − N_kᵀ per joint.
     fn adjoint(&self, a: &SkinAt) -> Vec<Aff> {
         a.f.iter()
@@ -912,12 +934,18 @@ impl super::FrameModel for SkinFrame<'_> {
     fn value(&self, c: &[f64]) -> f64 {
         self.value_at(&self.at(c))
     }
+    /// The gradient by the adjoint through the DOFs ([`JointRig::control_grad_from_dofs`]),
+    /// without the per-control ∂A_k/∂c that the Gauss-Newton matrix needs: about half the
+    /// cost of [`model`](super::FrameModel::model)'s gradient.
     fn value_grad(&self, c: &[f64]) -> (f64, Vec<f64>) {
-        let rig = self.fixed.rig;
         let a = self.at(c);
         let g = self.adjoint(&a);
-        let da = rig.control_affine_derivs(c, &a.aff, self.moves);
-        (self.value_at(&a), control_gradient(&da, self.moves, &g))
+        let gq = self.dof_adjoint(&a, &g);
+        let rig = self.fixed.rig;
+        (
+            self.value_at(&a),
+            rig.control_grad_from_dofs(c, self.fixed.theta, &gq),
+        )
     }
     /// The Gauss-Newton matrix sums over the joint pairs of every control's joints: ≈ 8× the
     /// cost of the value and gradient (perf, tracking the MetaHuman-scale rig).
@@ -932,15 +960,7 @@ impl super::FrameModel for SkinFrame<'_> {
         let a = self.at(c);
         let g = self.adjoint(&a);
         let rig = self.fixed.rig;
-        // ∂(rᵀR)/∂q_ka = ⟨∂A_k/∂q_ka, G_k⟩ with the derivatives already formed.
-        let gq: Vec<f64> = (0..a.q.len())
-            .map(|m| {
-                dot12(
-                    &a.aff[m / DOFS_PER_JOINT].1[m % DOFS_PER_JOINT],
-                    &g[m / DOFS_PER_JOINT],
-                )
-            })
-            .collect();
+        let gq = self.dof_adjoint(&a, &g);
         let blocks = rig.hess_q_blocks_from_adjoint(&a.q, &g);
         Some(rig.residual_hessian_with(c, self.fixed.theta, &gq, &blocks, Some(self.moves)))
     }
@@ -1286,14 +1306,7 @@ impl Rig for JointRig {
     fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
         let q = self.dofs(c, theta);
         let gq = self.grad_q(&q, r);
-        let gp = self.jt(&gq, theta);
-        let mut g = vec![0.0; self.inputs.names.len()];
-        for (i, &gpi) in gp.iter().enumerate() {
-            for &j in &self.psd_ctrl[i] {
-                g[j] += self.dpsd(i, j, c) * gpi;
-            }
-        }
-        g
+        self.control_grad_from_dofs(c, theta, &gq)
     }
     fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64> {
         super::jvp_c_by_columns(self, c, theta, dc)
@@ -1719,7 +1732,11 @@ mod tests {
         assert!((fm.value(&c) - val).abs() <= 1e-12 * want);
         let (v2, g2) = fm.value_grad(&c);
         assert!((v2 - val).abs() <= 1e-12 * want);
-        assert_eq!(g2, grad);
+        let e = rel(&g2, &grad);
+        assert!(
+            e <= 1e-12,
+            "value_grad's adjoint gradient against model's: rel err {e:.2e}"
+        );
         let e = rel(&grad, &rig.vjp_c(&c, &theta, &r));
         assert!(e <= 1e-8, "gradient rel err {e:.2e}");
         let jac = super::super::FastProducts::jacobian_c(&rig, &c, &theta);
