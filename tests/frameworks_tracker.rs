@@ -324,7 +324,7 @@ fn lbfgs_tracker_control_mae_on_every_rig() {
 }
 
 /// A skinned joint rig's frames tracked as one batch, in order with warm starts (the LM's
-/// quasi-Newton matrix carried from frame to frame, `optim::lm::projected_lm_reusing`),
+/// quasi-Newton matrix carried from frame to frame, `optim::lm::projected_lm`),
 /// end where frames tracked one by one from the same warm starts do, within the tolerance.
 #[test]
 fn skinned_joint_frames_batched_like_one_by_one() {

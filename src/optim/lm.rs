@@ -30,12 +30,12 @@
 //! ([`GaussNewtonProblem::costly_curvature`]: the skinned joint rig's, ≈ 8× by a perf profile)
 //! starts with quasi-Newton steps instead: the Gauss-Newton matrix once, BFGS updates from
 //! the gradients after it, and in a sequence of solves the matrix carried from the previous
-//! one ([`projected_lm_reusing`]). Where they do not converge within [`QN_MATRICES`]
+//! one ([`projected_lm`]). Where they do not converge within [`QN_MATRICES`]
 //! Gauss-Newton matrices the LM loop runs from x0 as above. The LM loop gives up early on a
 //! crawl ([`STALL_STEPS`]): a caller that restarts a failed solve (the trackers' sequences
-//! restart from zero) does better than a budget spent at 1e-10 of the objective a step. Tracking the skinned
-//! MetaHuman-scale rig's seed-1 range of motion, a frame then takes ≈ 7 quasi-Newton steps
-//! and 0.2 Gauss-Newton matrices (`--log trace`).
+//! restart from zero) does better than a budget spent at 1e-10 of the objective a step.
+//! Tracking the skinned MetaHuman-scale rig's seed-1 range of motion, a frame then takes
+//! ≈ 7 quasi-Newton steps and 0.2 Gauss-Newton matrices (`--log trace`).
 
 use super::qp::{self, QpOptions};
 use crate::error::Result;
@@ -224,7 +224,7 @@ const QN_SLOW: f64 = 0.9;
 const QN_MATRICES: usize = 3;
 
 /// The matrix of a quasi-Newton phase carried from one solve to the next
-/// ([`projected_lm_reusing`]), with the Gauss-Newton scale (max diagonal) it started from.
+/// ([`projected_lm`]), with the Gauss-Newton scale (max diagonal) it started from.
 #[derive(Clone, Debug, Default)]
 pub struct CurvatureCarry(Option<(Mat<f64>, f64)>);
 
@@ -337,25 +337,13 @@ fn quasi_newton_phase(
     })
 }
 
-/// Projected LM from x0 (clamped into the box).
-pub fn projected_lm(
-    p: &mut dyn GaussNewtonProblem,
-    x0: &[f64],
-    lambda: f64,
-    l: &[f64],
-    u: &[f64],
-    o: &LmOptions,
-) -> Result<LmResult> {
-    projected_lm_reusing(p, x0, lambda, l, u, o, &mut CurvatureCarry::default())
-}
-
-/// [`projected_lm`] for one of a sequence of similar problems (the frames of a take): a
-/// problem with [`costly_curvature`](GaussNewtonProblem::costly_curvature) starts its
+/// Projected LM from x0 (clamped into the box). `carry` serves a sequence of similar problems
+/// (the frames of a take; a fresh `CurvatureCarry::default()` for a lone one): a problem with [`costly_curvature`](GaussNewtonProblem::costly_curvature) starts its
 /// quasi-Newton steps from the matrix the previous solve left in `carry` (and its tolerance
 /// from that matrix's Gauss-Newton scale), so a warm-started solve that converges on it forms
 /// no Gauss-Newton matrix at all. The answer meets the same KKT test; it differs from a solve
 /// without the carry only within that tolerance.
-pub fn projected_lm_reusing(
+pub fn projected_lm(
     p: &mut dyn GaussNewtonProblem,
     x0: &[f64],
     lambda: f64,
@@ -616,9 +604,10 @@ mod tests {
         for k in 0..6 {
             let shift = 0.01 * k as f64;
             let mut a = Toy::new(shift, false);
-            let ra = projected_lm(&mut a, &warm_lm, 1e-3, &l, &u, &o).unwrap();
+            let mut none = CurvatureCarry::default();
+            let ra = projected_lm(&mut a, &warm_lm, 1e-3, &l, &u, &o, &mut none).unwrap();
             let mut b = Toy::new(shift, true);
-            let rb = projected_lm_reusing(&mut b, &warm_qn, 1e-3, &l, &u, &o, &mut carry).unwrap();
+            let rb = projected_lm(&mut b, &warm_qn, 1e-3, &l, &u, &o, &mut carry).unwrap();
             assert!(ra.converged && rb.converged, "{ra:?} {rb:?}");
             assert!(
                 ra.objective > 1e-5,

@@ -23,7 +23,7 @@ use super::{
 };
 use crate::error::Result;
 use crate::linalg;
-use crate::optim::lm::{projected_lm_reusing, CurvatureCarry, GaussNewtonProblem, LmOptions};
+use crate::optim::lm::{projected_lm, CurvatureCarry, GaussNewtonProblem, LmOptions};
 use crate::optim::qp::{self, QpOptions, VarState};
 use crate::rig::units::Length;
 use crate::rig::{AffineModel, FixedRig, FrameModel, ParamSubset, Rig, RigExt};
@@ -452,7 +452,7 @@ struct Batch<'a> {
     targets: Vec<&'a [f64]>,
     pre: Vec<Pre<'a>>,
     /// The LM's Newton matrix from one target to the next: the batch's targets are one
-    /// chunk of a take, tracked in order ([`projected_lm_reusing`]).
+    /// chunk of a take, tracked in order ([`projected_lm`]).
     carry: std::sync::Mutex<CurvatureCarry>,
 }
 
@@ -642,7 +642,7 @@ impl Prepared<'_> {
                     max_iters: self.opts.max_iters,
                     ..Default::default()
                 };
-                let r = projected_lm_reusing(&mut p, x0, lambda, &l, &u, &o, carry)?;
+                let r = projected_lm(&mut p, x0, lambda, &l, &u, &o, carry)?;
                 let data = r.objective
                     - lambda * r.x.iter().map(|v| v.abs()).sum::<f64>()
                     - req.prior.map_or(0.0, |p| p.value(&r.x));
