@@ -72,6 +72,7 @@ fn benches(c: &mut Criterion) {
         warm: None,
         free: Some(&free),
         prior: None,
+        carry: None,
     };
     let res_d = prep.track(&req_d).expect("track");
     let sub_d = rig.active_param_blocks(&res_d.controls);

@@ -1,8 +1,8 @@
 //! Benches of the skinned MetaHuman-scale joint rig, as `facecal rig synth-joint
 //! --metahuman-scale` writes it (174 controls, 814 PSD controls, 870 joints, a skinned
 //! 26,719-vertex face, vertex output, a 15 cm face): tracking throughput with the bounded
-//! tracker on range-of-motion frames, and one stage-1 fine-tuning step over the
-//! `metahuman-semantic` expressions (issue 16's goals: ≥ 200 frames/s, < 1 s per step, peak
+//! tracker on range-of-motion frames, and one stage-1 fine-tuning step of the calibrated rig
+//! over the `metahuman-semantic` expressions (issue 16's goals: ≥ 200 frames/s, < 1 s per step, peak
 //! memory < 2 GB). Peak memory (VmHWM) is printed after each bench. All four default stages
 //! (50 + 50 + 50 + 20 steps) are not benched: at the per-step cost measured here they run far
 //! beyond a bench's time (docs/frameworks.md gives the numbers).
@@ -17,6 +17,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
+use facecal::calibrate::{calibrate, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::FinetuneOptions;
 use facecal::rig::{JointOutput, JointRig, Rig, RigExt};
@@ -82,6 +83,11 @@ fn benches(c: &mut Criterion) {
     });
     report_memory("track");
     let (caps, _) = synth::captures(&rig, &perf, &set, &o);
+    // As a user runs it: `calibrate`, then `finetune` on the calibrated rig.
+    let mut cal = rig.clone();
+    let co = CalibrateOptions::for_framework(cal.framework());
+    calibrate(&mut cal, &set, &caps, &co).expect("calibrate");
+    let theta_cal = cal.params().to_vec();
     let opts = FinetuneOptions {
         stages: vec![1],
         ..FinetuneOptions::for_framework(rig.framework())
@@ -94,7 +100,8 @@ fn benches(c: &mut Criterion) {
         ),
         |b| {
             b.iter_custom(|iters| {
-                let d = common::finetune_steps(&rig, &theta, &tracker, &set, &caps, &opts, iters);
+                let d =
+                    common::finetune_steps(&cal, &theta_cal, &tracker, &set, &caps, &opts, iters);
                 // Outside the timed steps; the peak only grows, so the last line counts.
                 report_memory("stage-1 step");
                 d

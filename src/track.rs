@@ -335,6 +335,7 @@ impl ChunkJob<'_> {
                         warm: w,
                         free: None,
                         prior,
+                        carry: None,
                     }),
                 }
                 .map_err(|e| e.to_string())?;

@@ -385,12 +385,14 @@ fn warm_starts_and_decimation_masks_reach_the_black_box() {
                 warm: Some(&warm),
                 free: None,
                 prior: None,
+                carry: None,
             },
             TrackRequest {
                 target: &targets[0],
                 warm: None,
                 free: Some(&free),
                 prior: None,
+                carry: None,
             },
         ];
         let out = p.track_many(&reqs).unwrap();
@@ -404,6 +406,7 @@ fn warm_starts_and_decimation_masks_reach_the_black_box() {
             warm: None,
             free: Some(&free[1..]),
             prior: None,
+            carry: None,
         };
         assert!(matches!(p.track(&bad), Err(facecal::Error::Shape { .. })));
     }

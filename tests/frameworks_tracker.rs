@@ -55,6 +55,7 @@ fn compare(tracker: &dyn Tracker, rig: &dyn Rig, target: &[f64], seed: u64) -> (
                 warm: Some(&res.controls),
                 free: None,
                 prior: None,
+                carry: None,
             })
             .unwrap();
         assert!(rr.kkt < 1e-12, "{rr:?}");
@@ -375,4 +376,60 @@ fn skinned_joint_frames_batched_like_one_by_one() {
         );
         warm = Some(a.controls);
     }
+}
+
+/// A request's own solver state ([`TrackRequest::carry`]): one target tracked again after
+/// small changes of θ (as a capture is at every fine-tuning step) with its carry and no warm
+/// start (it starts where its last solve ended, with that solve's matrix) ends where a solve
+/// warm-started there without the carry does, in no more iterations overall.
+#[test]
+fn skinned_joint_target_retracked_with_its_carry() {
+    let mut rig = synth_joint_rig(SynthJointOptions::small(4)).unwrap();
+    rig.set_output(JointOutput::Vertices).unwrap();
+    let n = rig.n_controls();
+    let truth: Vec<f64> = (0..n).map(|j| 0.3 + 0.2 * (0.7 * j as f64).sin()).collect();
+    let target = noisy_target(&rig, &truth, 1e-3, 21);
+    let carry = std::sync::Mutex::new(facecal::optim::lm::CurvatureCarry::default());
+    let tracker = BoundedTracker::default();
+    let theta0 = rig.params().to_vec();
+    let mut warm: Option<Vec<f64>> = None;
+    let (mut its_carry, mut its_plain) = (0, 0);
+    for step in 0..6 {
+        let theta: Vec<f64> = theta0
+            .iter()
+            .enumerate()
+            .map(|(i, t)| t * (1.0 + 2e-3 * step as f64 * ((i as f64).sin())))
+            .collect();
+        let prep = tracker.prepare(&rig, &theta).unwrap();
+        // No warm start: the carry's own solution is where it starts.
+        let a = prep
+            .track(&TrackRequest {
+                carry: Some(&carry),
+                ..TrackRequest::new(&target)
+            })
+            .unwrap();
+        let b = prep
+            .track(&TrackRequest {
+                warm: warm.as_deref(),
+                ..TrackRequest::new(&target)
+            })
+            .unwrap();
+        assert!(a.converged && b.converged, "step {step}: {a:?} {b:?}");
+        for (x, y) in a.controls.iter().zip(&b.controls) {
+            assert!(
+                (x - y).abs() < 1e-6,
+                "step {step}: with carry {x}, without {y}"
+            );
+        }
+        its_carry += a.iterations;
+        its_plain += b.iterations;
+        warm = Some(a.controls);
+    }
+    let left = carry.lock().unwrap();
+    assert!(left.is_set(), "the solves leave their matrix in the carry");
+    assert_eq!(left.solution(), warm.as_deref(), "and their solution");
+    assert!(
+        its_carry <= its_plain,
+        "with the carry {its_carry} iterations, without {its_plain}"
+    );
 }

@@ -36,6 +36,7 @@ use crate::expressions::ResolvedSet;
 use crate::implicit::broyden::{self, Directions};
 use crate::implicit::{implicit_adjoint, implicit_gradient, Dvhat, ImplicitOptions};
 use crate::linalg;
+use crate::optim::lm::CurvatureCarry;
 use crate::optim::{self, IterInfo, Method, SgdOptions, StopReason, StopRule};
 use crate::rig::{FixedRig, FrameModel, PairTerm, ParamSubset, Rig, RigExt};
 use crate::tracker::{
@@ -689,6 +690,10 @@ struct StageObjective<'p, 'a> {
     /// preparation for the rest (stage 4: all but one control's columns).
     reuse: Option<Reusable>,
     evaluation: usize,
+    /// Per expression, the tracker's solver state from its last solve
+    /// ([`TrackRequest::carry`]): θ_T moves little per step, so a costly solve starts where
+    /// the last one ended, with its quasi-Newton matrix.
+    carries: Vec<Mutex<CurvatureCarry>>,
 }
 
 impl<'p, 'a> StageObjective<'p, 'a> {
@@ -725,6 +730,7 @@ impl<'p, 'a> StageObjective<'p, 'a> {
             theta: theta_t0.to_vec(),
             reuse: None,
             evaluation: 0,
+            carries: (0..p.captures.len()).map(|_| Mutex::default()).collect(),
         }
     }
 
@@ -953,6 +959,7 @@ impl optim::Objective for StageObjective<'_, '_> {
                 warm: None,
                 free: if v.decimated { Some(&v.keep[k]) } else { None },
                 prior: None,
+                carry: Some(&self.carries[k]),
             })
             .collect();
         let tracked = p.track_captures(prep.as_ref(), &reqs, &when)?;

@@ -119,6 +119,7 @@ fn compare_with(
                 warm: Some(&res.controls),
                 free: None,
                 prior,
+                carry: None,
             })
             .unwrap();
         assert!(rr.converged, "{rr:?}");
@@ -377,5 +378,37 @@ fn eq36b_with_exact_dvhat_matches_exact_adjoint() {
     assert!(
         err < 1e-8,
         "Eq. 36b with exact ∂v̂/∂θ differs from the exact adjoint by {err}"
+    );
+}
+
+/// The skinned joint rig (vertex ← joint DOFs ← PSD ← controls): Eq. 36b's gradient through
+/// the bounded tracker (projected LM with its quasi-Newton phase) against central differences
+/// of the re-tracked controls.
+#[test]
+fn bounded_tracker_skinned_joint_rig() {
+    use crate::rig::JointOutput;
+    use crate::synth::joint::{synth_joint_rig, SynthJointOptions};
+    let mut rig = synth_joint_rig(SynthJointOptions::small(5)).unwrap();
+    rig.set_output(JointOutput::Vertices).unwrap();
+    let n = rig.n_controls();
+    let c_true: Vec<f64> = (0..n)
+        .map(|j| 0.35 + 0.25 * (0.9 * j as f64).sin())
+        .collect();
+    let mut r = rng(8);
+    let mut target = rig.eval(&c_true, rig.params());
+    target
+        .iter_mut()
+        .for_each(|v| *v += r.gen_range(-0.01..0.01));
+    let tr = BoundedTracker::new(BoundedOptions {
+        l1: 1e-4,
+        kkt_tol: 1e-14,
+        max_iters: 500,
+        ..Default::default()
+    });
+    let (an, fd, res) = compare(&tr, &rig, &target, Dvhat::Exact, None, 9);
+    assert!(res.converged, "{res:?}");
+    assert!(
+        rel(an, fd) < 1e-5,
+        "implicit {an} vs finite differences {fd}"
     );
 }

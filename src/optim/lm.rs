@@ -224,9 +224,25 @@ const QN_SLOW: f64 = 0.9;
 const QN_MATRICES: usize = 3;
 
 /// The matrix of a quasi-Newton phase carried from one solve to the next
-/// ([`projected_lm`]), with the Gauss-Newton scale (max diagonal) it started from.
+/// ([`projected_lm`]), with the Gauss-Newton scale (max diagonal) it started from, and the
+/// solution of the last solve (problems with a costly curvature only).
 #[derive(Clone, Debug, Default)]
-pub struct CurvatureCarry(Option<(Mat<f64>, f64)>);
+pub struct CurvatureCarry {
+    matrix: Option<(Mat<f64>, f64)>,
+    solution: Option<Vec<f64>>,
+}
+
+impl CurvatureCarry {
+    /// Whether it holds a matrix (a solve left one for the next).
+    pub fn is_set(&self) -> bool {
+        self.matrix.is_some()
+    }
+    /// Where the last solve of a problem with a costly curvature ended: the point the carried
+    /// matrix belongs to, a warm start for the next solve of the same problem.
+    pub fn solution(&self) -> Option<&[f64]> {
+        self.solution.as_deref()
+    }
+}
 
 /// Where a quasi-Newton phase ends: x, ∇f, the Gauss-Newton matrix at x when the last matrix
 /// was formed there, f + λ‖x‖₁, the KKT residual, the accepted steps and the Gauss-Newton
@@ -281,7 +297,7 @@ fn quasi_newton_phase(
     budget: usize,
 ) -> Result<QnEnd> {
     let (mut x, mut g, mut h_at_x, mut obj, mut kkt) = start;
-    let mut b_mat = carry.0.take();
+    let mut b_mat = carry.matrix.take();
     let (mut steps, mut formed) = (0, 0);
     while kkt > tol && steps < budget {
         let fresh = b_mat.is_none();
@@ -325,7 +341,7 @@ fn quasi_newton_phase(
             b_mat = None;
         }
     }
-    carry.0 = b_mat;
+    carry.matrix = b_mat;
     Ok(QnEnd {
         x,
         g,
@@ -355,10 +371,10 @@ pub fn projected_lm(
     let n = x0.len();
     let mut x: Vec<f64> = (0..n).map(|i| x0[i].clamp(l[i], u[i])).collect();
     let costly = p.costly_curvature();
-    if !costly || carry.0.as_ref().is_some_and(|(q, _)| q.nrows() != n) {
-        carry.0 = None;
+    if !costly || carry.matrix.as_ref().is_some_and(|(q, _)| q.nrows() != n) {
+        carry.matrix = None;
     }
-    let (mut f, mut g, h0, mut dmax) = match &carry.0 {
+    let (mut f, mut g, h0, mut dmax) = match &carry.matrix {
         Some((_, d)) => {
             let (f, g) = p.value_grad(&x)?;
             (f, g, None, *d)
@@ -470,6 +486,7 @@ pub fn projected_lm(
         dmax = diag_max(&h);
     }
     let _ = f;
+    carry.solution = costly.then(|| x.clone());
     tracing::trace!(
         iterations,
         newton,

@@ -618,6 +618,34 @@ impl JointRig {
             })
             .collect()
     }
+    /// The output's tangent for a DOF tangent `dq` at controls c: dq itself for DOF outputs,
+    /// Σ_k w (Σ_a dq_ka ∂A_k/∂q_a) x̃ for the skinned mesh.
+    fn output_tangent(&self, c: &[f64], theta: &[f64], dq: Vec<f64>) -> Vec<f64> {
+        match (&self.output, &self.skin) {
+            (JointOutput::Vertices, Some(skin)) => {
+                let q = self.dofs(c, theta);
+                let da: Vec<Aff> = (0..self.n_joints())
+                    .map(|k| {
+                        let mut d = [0.0; 12];
+                        let dqk = &dq[DOFS_PER_JOINT * k..DOFS_PER_JOINT * (k + 1)];
+                        if dqk.iter().any(|&s| s != 0.0) {
+                            let (_, dk) = affine_set(self.q_joint(&q, k), &self.joint_rest[k]);
+                            for (a, &s) in dqk.iter().enumerate() {
+                                for e in 0..12 {
+                                    d[e] += s * dk[a][e];
+                                }
+                            }
+                        }
+                        d
+                    })
+                    .collect();
+                let mut out = vec![0.0; 3 * self.n_vertices()];
+                Self::skin_apply(skin, &da, &mut out);
+                out
+            }
+            _ => dq,
+        }
+    }
     fn q_joint<'a>(&self, q: &'a [f64], k: usize) -> &'a [f64] {
         &q[DOFS_PER_JOINT * k..DOFS_PER_JOINT * (k + 1)]
     }
@@ -1308,8 +1336,11 @@ impl Rig for JointRig {
         let gq = self.grad_q(&q, r);
         self.control_grad_from_dofs(c, theta, &gq)
     }
+    /// Forward through the DOFs: dq = J(θ)(∂p/∂c)dc, then the skinning's tangent (no ∂R/∂c).
     fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64> {
-        super::jvp_c_by_columns(self, c, theta, dc)
+        let mut dq = vec![0.0; self.q_rest.len()];
+        self.add_jx(&self.dpsd_y(c, dc), theta, &mut dq);
+        self.output_tangent(c, theta, dq)
     }
     fn vjp_theta(
         &self,
@@ -1327,28 +1358,7 @@ impl Rig for JointRig {
         let p = self.psd(c);
         let mut dq = vec![0.0; self.q_rest.len()];
         self.add_jx(&p, dtheta, &mut dq);
-        match (&self.output, &self.skin) {
-            (JointOutput::Vertices, Some(skin)) => {
-                let q = self.dofs(c, theta);
-                let aff = self.joint_affines(&q, true);
-                let da: Vec<Aff> = (0..self.n_joints())
-                    .map(|k| {
-                        let mut d = [0.0; 12];
-                        for a in 0..DOFS_PER_JOINT {
-                            let s = dq[DOFS_PER_JOINT * k + a];
-                            for e in 0..12 {
-                                d[e] += s * aff[k].1[a][e];
-                            }
-                        }
-                        d
-                    })
-                    .collect();
-                let mut out = vec![0.0; 3 * self.n_vertices()];
-                Self::skin_apply(skin, &da, &mut out);
-                out
-            }
-            _ => dq,
-        }
+        self.output_tangent(c, theta, dq)
     }
     fn vjp_theta_mixed(
         &self,

@@ -25,6 +25,7 @@ pub use spec::tracker_from_spec;
 
 use crate::error::Result;
 use crate::linalg;
+use crate::optim::lm::CurvatureCarry;
 use crate::optim::qp::VarState;
 use crate::rig::{FixedRig, ParamSubset, Rig, RigExt};
 use faer::Mat;
@@ -43,6 +44,12 @@ pub struct TrackRequest<'a> {
     /// previous frame's controls, `facecal track --smooth`). Trackers that cannot honour it
     /// return an error ([`Tracker::supports_prior`]).
     pub prior: Option<Prior<'a>>,
+    /// Solver state carried from one solve of this target to the next, when the same target
+    /// is tracked again after a small change of θ (a capture at every fine-tuning step): the
+    /// bounded tracker's quasi-Newton matrix ([`CurvatureCarry`]) and, for a problem whose
+    /// curvature is costly (the skinned joint rig), the last solution, where a request
+    /// without a warm start then starts. Trackers that keep no such state ignore it.
+    pub carry: Option<&'a std::sync::Mutex<CurvatureCarry>>,
 }
 
 /// A quadratic pull of the controls towards `controls`: `weight`·‖c − controls‖².
@@ -73,6 +80,7 @@ impl<'a> TrackRequest<'a> {
             warm: None,
             free: None,
             prior: None,
+            carry: None,
         }
     }
 }
