@@ -3,11 +3,13 @@
 //! 26,719-vertex face, vertex output, a 15 cm face): tracking throughput with the bounded
 //! tracker on range-of-motion frames, and one stage-1 fine-tuning step of the calibrated rig
 //! over the `metahuman-semantic` expressions (issue 16's goals: ≥ 200 frames/s, < 1 s per step, peak
-//! memory < 2 GB). Peak memory (VmHWM) is printed after each bench. All four default stages
-//! (50 + 50 + 50 + 20 steps) are not benched: at the per-step cost measured here they run far
-//! beyond a bench's time (docs/frameworks.md gives the numbers).
+//! memory < 2 GB). Peak memory (VmHWM) is printed after each bench. The step bench times the
+//! first step of a one-step run (a cold start: every capture solved from zero); each sample
+//! is a whole `finetune` call (about a minute here). All four default stages (50 + 50 + 50 +
+//! 20 steps) are not benched, since criterion needs at least 10 samples: `facecal finetune`
+//! on a calibrated rig times them (docs/frameworks.md gives the numbers).
 //!
-//! `cargo bench --bench metahuman` (about 10 minutes on 2 cores); `-- track` for the tracking
+//! `cargo bench --bench metahuman` (about 15 minutes on 2 cores); `-- track` for the tracking
 //! bench alone.
 
 /// The allocator of the `facecal` binary (src/main.rs), so the benches time what users run.
