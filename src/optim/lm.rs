@@ -654,4 +654,52 @@ mod tests {
             "Gauss-Newton models: quasi-Newton {models_qn}, LM {models_lm}"
         );
     }
+
+    /// A large-residual problem on which undamped Gauss-Newton converges only linearly, at
+    /// rate 0.95, while the objective barely moves: residuals r = (x, R + βx²/2) with
+    /// Rβ = −0.95, no residual curvature offered (no Newton step), not costly (no
+    /// quasi-Newton phase).
+    struct Crawl;
+
+    impl Crawl {
+        const R: f64 = 1e3;
+        const BETA: f64 = -0.95 / Self::R;
+        fn residuals(x: f64) -> (f64, f64, f64) {
+            let r2 = Self::R + 0.5 * Self::BETA * x * x;
+            (x, r2, Self::BETA * x)
+        }
+    }
+
+    impl GaussNewtonProblem for Crawl {
+        fn model(&mut self, x: &[f64]) -> Result<(f64, Vec<f64>, Mat<f64>)> {
+            let (r1, r2, j2) = Self::residuals(x[0]);
+            let h = Mat::from_fn(1, 1, |_, _| 1.0 + j2 * j2);
+            Ok((0.5 * (r1 * r1 + r2 * r2), vec![r1 + r2 * j2], h))
+        }
+        fn value(&mut self, x: &[f64]) -> Result<f64> {
+            let (r1, r2, _) = Self::residuals(x[0]);
+            Ok(0.5 * (r1 * r1 + r2 * r2))
+        }
+    }
+
+    /// The crawl stop: ten accepted steps that neither halve the KKT residual nor lower the
+    /// objective by 1e-8 of itself end the LM loop (the caller restarts the frame) instead of
+    /// spending the whole budget; the answer says it did not converge.
+    #[test]
+    fn a_crawling_lm_loop_stops_early() {
+        let (l, u) = (vec![-10.0], vec![10.0]);
+        let o = LmOptions::default();
+        let r = projected_lm(&mut Crawl, &[1.0], 0.0, &l, &u, &o, &mut Default::default()).unwrap();
+        assert!(!r.converged, "{r:?}");
+        assert!(r.x[0].abs() < 1.0, "it made progress: {r:?}");
+        // The KKT residual halves every 14 steps; the objective decrease of the ten steps
+        // after the first halving is below 1e-8 of it: the loop ends at 24. Without the stop
+        // it would need ≈ 400 steps to the tolerance and use the whole budget of 100.
+        assert!(
+            (STALL_STEPS..=30).contains(&r.iterations),
+            "stopped after {} accepted steps (budget {}): {r:?}",
+            r.iterations,
+            o.max_iters
+        );
+    }
 }
