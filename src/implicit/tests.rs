@@ -218,16 +218,23 @@ fn bounded_tracker_nonlinear_rig() {
     target
         .iter_mut()
         .for_each(|v| *v += r.gen_range(-0.02..0.02));
+    bounded_gradient_matches_fd(&rig, &target, 7, 1e-6);
+}
+
+/// [`compare`] for a rig not affine in its controls: the bounded tracker (L1 1e-4, KKT
+/// tolerance 1e-14), exact ∂v̂/∂θ; the implicit gradient within `tol` (relative) of central
+/// differences.
+fn bounded_gradient_matches_fd(rig: &dyn Rig, target: &[f64], seed: u64, tol: f64) {
     let tr = BoundedTracker::new(BoundedOptions {
         l1: 1e-4,
         kkt_tol: 1e-14,
         max_iters: 500,
         ..Default::default()
     });
-    let (an, fd, res) = compare(&tr, &rig, &target, Dvhat::Exact, None, 7);
+    let (an, fd, res) = compare(&tr, rig, target, Dvhat::Exact, None, seed);
     assert!(res.converged, "{res:?}");
     assert!(
-        rel(an, fd) < 1e-6,
+        rel(an, fd) < tol,
         "implicit {an} vs finite differences {fd}"
     );
 }
@@ -399,16 +406,5 @@ fn bounded_tracker_skinned_joint_rig() {
     target
         .iter_mut()
         .for_each(|v| *v += r.gen_range(-0.01..0.01));
-    let tr = BoundedTracker::new(BoundedOptions {
-        l1: 1e-4,
-        kkt_tol: 1e-14,
-        max_iters: 500,
-        ..Default::default()
-    });
-    let (an, fd, res) = compare(&tr, &rig, &target, Dvhat::Exact, None, 9);
-    assert!(res.converged, "{res:?}");
-    assert!(
-        rel(an, fd) < 1e-5,
-        "implicit {an} vs finite differences {fd}"
-    );
+    bounded_gradient_matches_fd(&rig, &target, 9, 1e-5);
 }

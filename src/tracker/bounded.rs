@@ -334,7 +334,7 @@ impl GaussNewtonProblem for Lsq<'_> {
 impl PreparedTracker for Prepared<'_> {
     fn track(&self, req: &TrackRequest) -> Result<TrackResult> {
         check_target(self.rig, req.target)?;
-        with_carry(req, |c| self.solve(req, None, None, c))
+        with_carry(req, |r, c| self.solve(r, None, None, c))
     }
 
     /// Jᵀ(v − R(0)) for all targets in one product (affine rigs), or all reduced frame models
@@ -379,11 +379,11 @@ impl PreparedTracker for Prepared<'_> {
             Some(pre) => reqs
                 .par_iter()
                 .zip(&pre)
-                .map(|(r, p)| with_carry(r, |c| self.solve_pre(r, p, c)))
+                .map(|(r, p)| with_carry(r, |r, c| self.solve_pre(r, p, c)))
                 .collect(),
             None => reqs
                 .par_iter()
-                .map(|r| with_carry(r, |c| self.solve(r, None, None, c)))
+                .map(|r| with_carry(r, |r, c| self.solve(r, None, None, c)))
                 .collect(),
         }
     }
@@ -436,12 +436,22 @@ impl PreparedTracker for Prepared<'_> {
     }
 }
 
-/// `f` with the request's own [`TrackRequest::carry`], else a fresh one (a lone solve).
-fn with_carry<T>(req: &TrackRequest, f: impl FnOnce(&mut CurvatureCarry) -> T) -> T {
-    match req.carry {
-        Some(m) => f(&mut m.lock().unwrap_or_else(|e| e.into_inner())),
-        None => f(&mut CurvatureCarry::default()),
-    }
+/// `f` with the request's own [`TrackRequest::carry`], else a fresh one (a lone solve). A
+/// request with its own carry and no warm start starts where the carry's last solve ended.
+fn with_carry<T>(req: &TrackRequest, f: impl FnOnce(&TrackRequest, &mut CurvatureCarry) -> T) -> T {
+    let Some(m) = req.carry else {
+        return f(req, &mut CurvatureCarry::default());
+    };
+    let mut carry = m.lock().unwrap_or_else(|e| e.into_inner());
+    let start = match req.warm {
+        Some(_) => None,
+        None => carry.solution().map(<[f64]>::to_vec),
+    };
+    let req = TrackRequest {
+        warm: req.warm.or(start.as_deref()),
+        ..*req
+    };
+    f(&req, &mut carry)
 }
 
 /// What a [`Batch`] formed for one target.
@@ -579,12 +589,7 @@ impl Prepared<'_> {
         let inv_n = 1.0 / self.rig.n_points() as f64;
         let (l, u) = self.box_bounds(req.free);
         let zero = vec![0.0; n];
-        // A request's own carry without a warm start: where its last solve ended.
-        let carried = match (req.carry, req.warm) {
-            (Some(_), None) => carry.solution().map(<[f64]>::to_vec),
-            _ => None,
-        };
-        let x0 = req.warm.or(carried.as_deref()).unwrap_or(&zero);
+        let x0 = req.warm.unwrap_or(&zero);
         let state_of = |x: &[f64]| -> Vec<VarState> {
             (0..n)
                 .map(|i| {
