@@ -46,6 +46,29 @@ type M3 = [[f64; 3]; 3];
 /// A 3×4 affine transform, row-major: entry (r, c) at `4r + c`.
 type Aff = [f64; 12];
 
+/// [`JointAffines::slot`] of a joint at its rest DOFs.
+const NOT_MOVED: u32 = u32::MAX;
+
+/// A_k and its 9 first derivatives per joint ([`affine_set`]): `rest`'s, except on the joints
+/// with a `slot` (index into `moved`; all of `rest` when `slot` is empty).
+struct JointAffines<'a> {
+    rest: std::borrow::Cow<'a, [(Aff, [Aff; 9])]>,
+    moved: Vec<(Aff, [Aff; 9])>,
+    slot: Vec<u32>,
+}
+
+impl JointAffines<'_> {
+    fn get(&self, k: usize) -> &(Aff, [Aff; 9]) {
+        match self.slot.get(k) {
+            Some(&s) if s != NOT_MOVED => &self.moved[s as usize],
+            _ => &self.rest[k],
+        }
+    }
+    fn len(&self) -> usize {
+        self.rest.len()
+    }
+}
+
 fn m3_mul(a: &M3, b: &M3) -> M3 {
     let mut o = [[0.0; 3]; 3];
     for i in 0..3 {
@@ -569,12 +592,24 @@ impl JointRig {
         }
     }
     /// (∂q/∂c)ᵀ g_q = (∂p/∂c)ᵀ J(θ)ᵀ g_q: a gradient over the DOFs taken to the controls.
+    /// A combination column with ∂p_i/∂c = 0 (e.g. two of its controls at 0, or its clamp
+    /// active) adds nothing, and its (Jᵀg_q)_i is skipped: at the sparse controls of a
+    /// tracked frame that is most of J's nonzeros.
     fn control_grad_from_dofs(&self, c: &[f64], theta: &[f64], gq: &[f64]) -> Vec<f64> {
-        let gp = self.jt(gq, theta);
         let mut g = vec![0.0; self.inputs.names.len()];
-        for (i, &gpi) in gp.iter().enumerate() {
-            for &j in &self.psd_ctrl[i] {
-                g[j] += self.dpsd(i, j, c) * gpi;
+        let mut d = Vec::new();
+        for (i, s) in self.psd_ctrl.iter().enumerate() {
+            d.clear();
+            d.extend(s.iter().map(|&j| self.dpsd(i, j, c)));
+            if d.iter().all(|&x| x == 0.0) {
+                continue;
+            }
+            let gpi: f64 = self
+                .column_range(i)
+                .map(|e| theta[e] * gq[self.row_idx[e] as usize])
+                .sum();
+            for (&j, &dj) in s.iter().zip(&d) {
+                g[j] += dj * gpi;
             }
         }
         g
@@ -809,12 +844,29 @@ struct FixedJoint<'a> {
     curvature: FixedCurvature,
     /// Skinned output: which joints each control moves ([`ControlMoves`]), formed on first use.
     moves: std::sync::OnceLock<Vec<ControlMoves>>,
+    /// Skinned output: the rest pose's affines and moment products, formed on first use.
+    rest: std::sync::OnceLock<SkinRest>,
+}
+
+/// The skinned rig at its rest DOFs q_rest (c = 0, any θ): A_k with its derivatives, and
+/// F_k = Σ_l A_l M_lk ([`moment_products`]); [`SkinFrame::at`] starts from them.
+struct SkinRest {
+    aff: Vec<(Aff, [Aff; 9])>,
+    f: Vec<Aff>,
 }
 
 impl FixedJoint<'_> {
     fn moves(&self) -> &[ControlMoves] {
         self.moves
             .get_or_init(|| self.rig.control_moves(self.theta))
+    }
+    fn rest(&self, moments: &SkinMoments) -> &SkinRest {
+        self.rest.get_or_init(|| {
+            let aff = self.rig.affine_sets(&self.rig.q_rest).rest.into_owned();
+            let a: Vec<Aff> = aff.iter().map(|x| x.0).collect();
+            let f = moment_products(moments, &a);
+            SkinRest { aff, f }
+        })
     }
 }
 
@@ -844,7 +896,7 @@ impl super::FixedRig for FixedJoint<'_> {
             ),
             FixedCurvature::Skinned(m) => {
                 let q = self.rig.dofs(c, self.theta);
-                let aff = self.rig.affine_sets(&q);
+                let aff = self.rig.affine_sets_from_rest(&q, &self.rest(m).aff);
                 let da = self.rig.control_affine_derivs(c, &aff, self.moves());
                 self.rig.sparse_gauss_newton(&da, self.moves(), m)
             }
@@ -867,8 +919,9 @@ impl super::FixedRig for FixedJoint<'_> {
         }))
     }
     fn prepare_frame_models(&self) {
-        if matches!(self.curvature, FixedCurvature::Skinned(_)) {
+        if let FixedCurvature::Skinned(m) = &self.curvature {
             self.moves();
+            self.rest(m);
         }
     }
 }
@@ -905,24 +958,35 @@ struct SkinFrame<'a> {
 }
 
 /// A [`SkinFrame`] at one c: the DOFs, A_k with its first derivatives, and F_k.
-struct SkinAt {
+struct SkinAt<'a> {
     q: Vec<f64>,
-    aff: Vec<(Aff, [Aff; 9])>,
+    aff: JointAffines<'a>,
     f: Vec<Aff>,
 }
 
 impl SkinFrame<'_> {
-    fn at(&self, c: &[f64]) -> SkinAt {
+    /// A_k from the rest's where q_k is at rest, and F_k = F_k(rest) + Σ_l (A_l − A_l(rest)) M_lk
+    /// over the moved joints l ([`SkinRest`]).
+    fn at(&self, c: &[f64]) -> SkinAt<'_> {
         let rig = self.fixed.rig;
+        let rest = self.fixed.rest(self.moments);
         let q = rig.dofs(c, self.fixed.theta);
-        let aff = rig.affine_sets(&q);
-        let a: Vec<Aff> = aff.iter().map(|x| x.0).collect();
-        let f = moment_products(self.moments, &a);
+        let aff = rig.affine_sets_from_rest(&q, &rest.aff);
+        let mut f = rest.f.clone();
+        for (l, &s) in aff.slot.iter().enumerate() {
+            if s == NOT_MOVED {
+                continue;
+            }
+            let (al, a0) = (&aff.moved[s as usize].0, &rest.aff[l].0);
+            let d: Aff = std::array::from_fn(|e| al[e] - a0[e]);
+            add_moment_products_of(self.moments, l, &d, &mut f);
+        }
         SkinAt { q, aff, f }
     }
     fn value_at(&self, a: &SkinAt) -> f64 {
         let mut v = self.tt;
-        for (k, (ak, _)) in a.aff.iter().enumerate() {
+        for k in 0..a.aff.len() {
+            let ak = &a.aff.get(k).0;
             for e in 0..12 {
                 v += ak[e] * (a.f[k][e] - 2.0 * self.nt[k][e]);
             }
@@ -934,7 +998,7 @@ impl SkinFrame<'_> {
         (0..a.q.len())
             .map(|m| {
                 dot12(
-                    &a.aff[m / DOFS_PER_JOINT].1[m % DOFS_PER_JOINT],
+                    &a.aff.get(m / DOFS_PER_JOINT).1[m % DOFS_PER_JOINT],
                     &g[m / DOFS_PER_JOINT],
                 )
             })
@@ -955,7 +1019,7 @@ impl super::FrameModel for SkinFrame<'_> {
         let a = self.at(c);
         let g = self.adjoint(&a);
         let da = rig.control_affine_derivs(c, &a.aff, self.moves);
-        let grad = control_gradient(&da, self.moves, &g);
+        let grad = control_gradient(&da, &g);
         let gn = rig.sparse_gauss_newton(&da, self.moves, self.moments);
         (self.value_at(&a), grad, gn)
     }
@@ -1000,11 +1064,16 @@ impl super::FrameModel for SkinFrame<'_> {
 fn moment_products(moments: &SkinMoments, a: &[Aff]) -> Vec<Aff> {
     let mut f = vec![[0.0; 12]; a.len()];
     for (l, al) in a.iter().enumerate() {
-        for &(k, p, transposed) in &moments.adj[l] {
-            add_moment_product(&moments.pairs[p].2, transposed, al, &mut f[k]);
-        }
+        add_moment_products_of(moments, l, al, &mut f);
     }
     f
+}
+
+/// f_k += b M_lk for the joints k that share a vertex with joint l.
+fn add_moment_products_of(moments: &SkinMoments, l: usize, b: &Aff, f: &mut [Aff]) {
+    for &(k, p, transposed) in &moments.adj[l] {
+        add_moment_product(&moments.pairs[p].2, transposed, b, &mut f[k]);
+    }
 }
 
 /// out[r, i] += Σ_e m̂_ie b[r, e] for the rows r of a 3×4 b, m̂ = m or mᵀ (`transposed`).
@@ -1028,15 +1097,9 @@ fn add_moment_product(m: &[f64; 16], transposed: bool, b: &Aff, out: &mut Aff) {
 }
 
 /// (∂R/∂c)ᵀr = Σ_k ⟨∂A_k/∂c_j, G_k⟩ per control from the adjoints G_k.
-fn control_gradient(da: &[Vec<Aff>], moves: &[ControlMoves], g: &[Aff]) -> Vec<f64> {
+fn control_gradient(da: &[Vec<(u32, Aff)>], g: &[Aff]) -> Vec<f64> {
     da.iter()
-        .zip(moves)
-        .map(|(d, mv)| {
-            d.iter()
-                .zip(&mv.joints)
-                .map(|(dk, &k)| dot12(dk, &g[k as usize]))
-                .sum()
-        })
+        .map(|d| d.iter().map(|(k, dk)| dot12(dk, &g[*k as usize])).sum())
         .collect()
 }
 
@@ -1089,10 +1152,39 @@ struct SkinMoments {
 
 impl JointRig {
     /// A_k and ∂A_k/∂q_k per joint ([`affine_set`]).
-    fn affine_sets(&self, q: &[f64]) -> Vec<(Aff, [Aff; 9])> {
-        (0..self.n_joints())
-            .map(|k| affine_set(self.q_joint(q, k), &self.joint_rest[k]))
-            .collect()
+    fn affine_sets(&self, q: &[f64]) -> JointAffines<'static> {
+        JointAffines {
+            rest: std::borrow::Cow::Owned(
+                (0..self.n_joints())
+                    .map(|k| affine_set(self.q_joint(q, k), &self.joint_rest[k]))
+                    .collect(),
+            ),
+            moved: Vec::new(),
+            slot: Vec::new(),
+        }
+    }
+    /// [`affine_sets`](Self::affine_sets) at q from those at the rest DOFs (`rest`): formed
+    /// anew only on the joints whose DOFs differ from q_rest, which at a tracked frame's
+    /// sparse controls are the few near the active controls' regions.
+    fn affine_sets_from_rest<'r>(
+        &self,
+        q: &[f64],
+        rest: &'r [(Aff, [Aff; 9])],
+    ) -> JointAffines<'r> {
+        let mut slot = vec![NOT_MOVED; self.n_joints()];
+        let mut moved = Vec::new();
+        for (k, sk) in slot.iter_mut().enumerate() {
+            let qk = self.q_joint(q, k);
+            if qk != self.q_joint(&self.q_rest, k) {
+                *sk = moved.len() as u32;
+                moved.push(affine_set(qk, &self.joint_rest[k]));
+            }
+        }
+        JointAffines {
+            rest: std::borrow::Cow::Borrowed(rest),
+            moved,
+            slot,
+        }
     }
     /// Per raw control, what it moves at θ ([`ControlMoves`]).
     fn control_moves(&self, theta: &[f64]) -> Vec<ControlMoves> {
@@ -1135,13 +1227,15 @@ impl JointRig {
             })
             .collect()
     }
-    /// ∂A_k/∂c_j = Σ_a (∂A_k/∂q_ka) ∂q_ka/∂c_j per control j, over the joints it moves.
+    /// ∂A_k/∂c_j = Σ_a (∂A_k/∂q_ka) ∂q_ka/∂c_j per control j, as (joint k, ∂A_k/∂c_j) over
+    /// the joints it moves at c (ascending): those of its PSD columns with ∂p_i/∂c_j ≠ 0, so a
+    /// combination whose other controls are at 0 adds no joints.
     fn control_affine_derivs(
         &self,
         c: &[f64],
-        aff: &[(Aff, [Aff; 9])],
+        aff: &JointAffines,
         moves: &[ControlMoves],
-    ) -> Vec<Vec<Aff>> {
+    ) -> Vec<Vec<(u32, Aff)>> {
         moves
             .par_iter()
             .enumerate()
@@ -1150,20 +1244,21 @@ impl JointRig {
                 mv.joints
                     .iter()
                     .enumerate()
-                    .map(|(t, &k)| {
-                        let dk = &aff[k as usize].1;
+                    .filter_map(|(t, &k)| {
+                        let dqk = &dq[DOFS_PER_JOINT * t..DOFS_PER_JOINT * (t + 1)];
+                        if dqk.iter().all(|&s| s == 0.0) {
+                            return None;
+                        }
+                        let dk = &aff.get(k as usize).1;
                         let mut o = [0.0; 12];
-                        for (a, &s) in dq[DOFS_PER_JOINT * t..DOFS_PER_JOINT * (t + 1)]
-                            .iter()
-                            .enumerate()
-                        {
+                        for (a, &s) in dqk.iter().enumerate() {
                             if s != 0.0 {
                                 for e in 0..12 {
                                     o[e] += s * dk[a][e];
                                 }
                             }
                         }
-                        o
+                        Some((k, o))
                     })
                     .collect()
             })
@@ -1178,7 +1273,7 @@ impl JointRig {
     /// so the result does not depend on the thread count; exactly symmetric.
     fn sparse_gauss_newton(
         &self,
-        da: &[Vec<Aff>],
+        da: &[Vec<(u32, Aff)>],
         moves: &[ControlMoves],
         moments: &SkinMoments,
     ) -> Mat<f64> {
@@ -1188,8 +1283,8 @@ impl JointRig {
         let mut users: Vec<Vec<u32>> = vec![Vec::new(); nj];
         // ∂A_k/∂c_jj in the same order, contiguous per joint.
         let mut by_joint: Vec<Vec<Aff>> = vec![Vec::new(); nj];
-        for (jj, (mv, d)) in moves.iter().zip(da).enumerate() {
-            for (&k, dk) in mv.joints.iter().zip(d) {
+        for (jj, d) in da.iter().enumerate() {
+            for &(k, ref dk) in d {
                 users[k as usize].push(jj as u32);
                 by_joint[k as usize].push(*dk);
             }
@@ -1200,8 +1295,8 @@ impl JointRig {
                 || (vec![[0.0; 12]; nj], vec![false; nj], Vec::new()),
                 |(e_buf, hit, touched), j| {
                     // E_k = Σ_l ∂A_l/∂c_j M_lk on the joints next to those j moves.
-                    for (dl, &l) in da[j].iter().zip(&moves[j].joints) {
-                        for &(k, p, transposed) in &moments.adj[l as usize] {
+                    for (l, dl) in &da[j] {
+                        for &(k, p, transposed) in &moments.adj[*l as usize] {
                             if !hit[k] {
                                 hit[k] = true;
                                 touched.push(k);
@@ -1489,6 +1584,7 @@ impl super::FastProducts for JointRig {
             theta,
             curvature,
             moves: std::sync::OnceLock::new(),
+            rest: std::sync::OnceLock::new(),
         }))
     }
     fn active_param_blocks(&self, c: &[f64]) -> ParamSubset {
@@ -1724,14 +1820,40 @@ mod tests {
     /// The reduced frame model of the skinned mesh ([`SkinFrame`]) against the plain
     /// products on R(c): value, (∂R/∂c)ᵀr, the Gauss-Newton matrix (against the dense
     /// Jacobian's Gram matrix) and the residual curvature, relative error ≤ 1e-8; its
-    /// gradient against central differences of its value.
+    /// gradient against central differences of its value. At every control active (every
+    /// joint moved), and at sparse controls, as a tracked frame has them: most joints at
+    /// their rest DOFs (the model starts from the rest pose's affines and moment products)
+    /// and most combinations without a derivative (skipped in the gradient and the
+    /// Gauss-Newton matrix).
     #[test]
     fn skinned_frame_model_matches_plain_products() {
         let (rig, c, target) = skinned_case();
+        frame_model_matches_plain_products(&rig, &c, &target, true);
+        let sparse: Vec<f64> = c
+            .iter()
+            .enumerate()
+            .map(|(j, &x)| if j % 5 == 0 { x } else { 0.0 })
+            .collect();
+        let q = rig.dofs(&sparse, rig.params());
+        let at_rest = (0..rig.n_joints())
+            .filter(|&k| rig.q_joint(&q, k) == rig.q_joint(rig.rest_dofs(), k))
+            .count();
+        assert!(
+            at_rest > 0 && at_rest < rig.n_joints(),
+            "{at_rest} of {} joints at rest",
+            rig.n_joints()
+        );
+        // No central differences there: a control at 0 sits on the kink of its combinations'
+        // clamp.
+        frame_model_matches_plain_products(&rig, &sparse, &target, false);
+    }
+
+    fn frame_model_matches_plain_products(rig: &JointRig, c: &[f64], target: &[f64], fd: bool) {
+        let (c, target) = (c.to_vec(), target);
         let theta = rig.params().to_vec();
-        let r = linalg::sub(&rig.eval(&c, &theta), &target);
+        let r = linalg::sub(&rig.eval(&c, &theta), target);
         let fixed = rig.fix_theta(&theta).unwrap();
-        let fm = fixed.frame_model(&target).expect("skinned frame model");
+        let fm = fixed.frame_model(target).expect("skinned frame model");
         let (val, grad, gn) = fm.model(&c);
         let want = linalg::norm2(&r);
         assert!(
@@ -1749,7 +1871,7 @@ mod tests {
         );
         let e = rel(&grad, &rig.vjp_c(&c, &theta, &r));
         assert!(e <= 1e-8, "gradient rel err {e:.2e}");
-        let jac = super::super::FastProducts::jacobian_c(&rig, &c, &theta);
+        let jac = super::super::FastProducts::jacobian_c(rig, &c, &theta);
         let g_ref = linalg::to_row_major(&linalg::gram(&jac));
         let e = rel(&linalg::to_row_major(&gn), &g_ref);
         assert!(e <= 1e-8, "Gauss-Newton rel err {e:.2e}");
@@ -1763,6 +1885,9 @@ mod tests {
             &linalg::to_row_major(&rig.residual_hessian_c(&c, &theta, &r)),
         );
         assert!(e <= 1e-8, "residual curvature rel err {e:.2e}");
+        if !fd {
+            return;
+        }
         // Gradient of ‖r‖² = 2 (∂R/∂c)ᵀr against central differences of the reduced value
         // (a step large enough that its round-off stays below the differences' truncation).
         let h = 1e-4;
