@@ -844,15 +844,9 @@ struct FixedJoint<'a> {
     curvature: FixedCurvature,
     /// Skinned output: which joints each control moves ([`ControlMoves`]), formed on first use.
     moves: std::sync::OnceLock<Vec<ControlMoves>>,
-    /// Skinned output: the rest pose's affines and moment products, formed on first use.
-    rest: std::sync::OnceLock<SkinRest>,
-}
-
-/// The skinned rig at its rest DOFs q_rest (c = 0, any θ): A_k with its derivatives, and
-/// F_k = Σ_l A_l M_lk ([`moment_products`]); [`SkinFrame::at`] starts from them.
-struct SkinRest {
-    aff: Vec<(Aff, [Aff; 9])>,
-    f: Vec<Aff>,
+    /// Skinned output: A_k with its derivatives at the rest DOFs q_rest (c = 0, any θ),
+    /// formed on first use; [`SkinFrame::at`] starts from them.
+    rest: std::sync::OnceLock<Vec<(Aff, [Aff; 9])>>,
 }
 
 impl FixedJoint<'_> {
@@ -860,13 +854,9 @@ impl FixedJoint<'_> {
         self.moves
             .get_or_init(|| self.rig.control_moves(self.theta))
     }
-    fn rest(&self, moments: &SkinMoments) -> &SkinRest {
-        self.rest.get_or_init(|| {
-            let aff = self.rig.affine_sets(&self.rig.q_rest).rest.into_owned();
-            let a: Vec<Aff> = aff.iter().map(|x| x.0).collect();
-            let f = moment_products(moments, &a);
-            SkinRest { aff, f }
-        })
+    fn rest(&self) -> &[(Aff, [Aff; 9])] {
+        self.rest
+            .get_or_init(|| self.rig.affine_sets(&self.rig.q_rest).rest.into_owned())
     }
 }
 
@@ -896,7 +886,7 @@ impl super::FixedRig for FixedJoint<'_> {
             ),
             FixedCurvature::Skinned(m) => {
                 let q = self.rig.dofs(c, self.theta);
-                let aff = self.rig.affine_sets_from_rest(&q, &self.rest(m).aff);
+                let aff = self.rig.affine_sets_from_rest(&q, self.rest());
                 let da = self.rig.control_affine_derivs(c, &aff, self.moves());
                 self.rig.sparse_gauss_newton(&da, self.moves(), m)
             }
@@ -919,9 +909,9 @@ impl super::FixedRig for FixedJoint<'_> {
         }))
     }
     fn prepare_frame_models(&self) {
-        if let FixedCurvature::Skinned(m) = &self.curvature {
+        if matches!(self.curvature, FixedCurvature::Skinned(_)) {
             self.moves();
-            self.rest(m);
+            self.rest();
         }
     }
 }
@@ -965,22 +955,16 @@ struct SkinAt<'a> {
 }
 
 impl SkinFrame<'_> {
-    /// A_k from the rest's where q_k is at rest, and F_k = F_k(rest) + Σ_l (A_l − A_l(rest)) M_lk
-    /// over the moved joints l ([`SkinRest`]).
+    /// A_k from the rest pose's where q_k is at rest ([`JointRig::affine_sets_from_rest`]),
+    /// and F_k. (F_k as the rest pose's plus the moved joints' (A_l − A_l(rest)) M_lk was
+    /// slower on the seed-1 range of motion, where most joints move, and its different
+    /// round-off kept the bounded tracker from a test's 1e-14 KKT tolerance.)
     fn at(&self, c: &[f64]) -> SkinAt<'_> {
         let rig = self.fixed.rig;
-        let rest = self.fixed.rest(self.moments);
         let q = rig.dofs(c, self.fixed.theta);
-        let aff = rig.affine_sets_from_rest(&q, &rest.aff);
-        let mut f = rest.f.clone();
-        for (l, &s) in aff.slot.iter().enumerate() {
-            if s == NOT_MOVED {
-                continue;
-            }
-            let (al, a0) = (&aff.moved[s as usize].0, &rest.aff[l].0);
-            let d: Aff = std::array::from_fn(|e| al[e] - a0[e]);
-            add_moment_products_of(self.moments, l, &d, &mut f);
-        }
+        let aff = rig.affine_sets_from_rest(&q, self.fixed.rest());
+        let a: Vec<Aff> = (0..aff.len()).map(|k| aff.get(k).0).collect();
+        let f = moment_products(self.moments, &a);
         SkinAt { q, aff, f }
     }
     fn value_at(&self, a: &SkinAt) -> f64 {
@@ -1064,16 +1048,11 @@ impl super::FrameModel for SkinFrame<'_> {
 fn moment_products(moments: &SkinMoments, a: &[Aff]) -> Vec<Aff> {
     let mut f = vec![[0.0; 12]; a.len()];
     for (l, al) in a.iter().enumerate() {
-        add_moment_products_of(moments, l, al, &mut f);
+        for &(k, p, transposed) in &moments.adj[l] {
+            add_moment_product(&moments.pairs[p].2, transposed, al, &mut f[k]);
+        }
     }
     f
-}
-
-/// f_k += b M_lk for the joints k that share a vertex with joint l.
-fn add_moment_products_of(moments: &SkinMoments, l: usize, b: &Aff, f: &mut [Aff]) {
-    for &(k, p, transposed) in &moments.adj[l] {
-        add_moment_product(&moments.pairs[p].2, transposed, b, &mut f[k]);
-    }
 }
 
 /// out[r, i] += Σ_e m̂_ie b[r, e] for the rows r of a 3×4 b, m̂ = m or mᵀ (`transposed`).
@@ -1821,10 +1800,10 @@ mod tests {
     /// products on R(c): value, (∂R/∂c)ᵀr, the Gauss-Newton matrix (against the dense
     /// Jacobian's Gram matrix) and the residual curvature, relative error ≤ 1e-8; its
     /// gradient against central differences of its value. At every control active (every
-    /// joint moved), and at sparse controls, as a tracked frame has them: most joints at
-    /// their rest DOFs (the model starts from the rest pose's affines and moment products)
-    /// and most combinations without a derivative (skipped in the gradient and the
-    /// Gauss-Newton matrix).
+    /// joint moved), and at sparse controls, as a tracked frame has them: many joints at
+    /// their rest DOFs (the model takes their affines from the rest pose's) and most
+    /// combinations without a derivative (skipped in the gradient and the Gauss-Newton
+    /// matrix).
     #[test]
     fn skinned_frame_model_matches_plain_products() {
         let (rig, c, target) = skinned_case();

@@ -802,10 +802,13 @@ impl<'a> FixedPca<'a> {
                 }
             }
         }
-        // u = u0 + U s as one matrix-vector product.
-        let us = &self.u * Mat::from_fn(s.len(), 1, |j, _| s[j]);
+        // u = u0 + U s over the active controls only (a tracked expression has few).
         let mut u = self.u0.clone();
-        crate::linalg::axpy(1.0, us.col_as_slice(0), &mut u);
+        for (j, &sj) in s.iter().enumerate() {
+            if sj != 0.0 {
+                crate::linalg::axpy(sj, self.u.col_as_slice(j), &mut u);
+            }
+        }
         let (r, d1, d2) = rodrigues(w);
         (w, u, r, d1, d2)
     }
@@ -1432,7 +1435,12 @@ impl Rig for PcaRig {
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
         let st = self.state(c, theta);
-        let (z, g) = self.grad_phi(&st, theta, lambda);
+        // The map's entries need (∂v/∂φ)ᵀλ (a pass over S_expr); S_expr's need z = Qᵀλ only.
+        let (z, g) = if self.has_map() {
+            self.grad_phi(&st, theta, lambda)
+        } else {
+            (self.q_apply(&st.r, lambda, true), Vec::new())
+        };
         self.per_entry(subset, |k, i| z[i] * st.phi[k], |k, j| g[k] * c[j])
     }
     fn jvp_theta(&self, c: &[f64], theta: &[f64], dtheta: &[f64]) -> Vec<f64> {
@@ -1560,19 +1568,26 @@ impl super::FastProducts for PcaRig {
         let zl = self.q_apply(&st.r, lambda, true);
         let zr = self.q_apply(&st.r, r, true);
         let rho = self.jaw_adjoints(&st, r);
-        let mut d = self.basis_dots(theta, &[&zl, &zr, &rho[0], &rho[1], &rho[2]]);
-        let h = self.hess_phi_from(&st, r, &d[2..]);
-        let mut gr = d.remove(1);
-        let mut gl = d.remove(0);
-        self.push_jaw_grad(&st, lambda, &mut gl);
-        self.push_jaw_grad(&st, r, &mut gr);
         let mut z2 = vec![0.0; r.len()];
         for a in 0..3 {
             crate::linalg::axpy(eta[self.k + a], &rho[a], &mut z2);
         }
-        let heta: Vec<f64> = (0..k3)
-            .map(|p| (0..k3).map(|q| h[p * k3 + q] * eta[q]).sum())
-            .collect();
+        // The map's entries need S_exprᵀ of Qᵀλ, Qᵀr and ρ (a pass over S_expr, the largest
+        // array) and the φ-curvature; S_expr's entries need neither.
+        let (gl, gr, heta) = if self.has_map() {
+            let mut d = self.basis_dots(theta, &[&zl, &zr, &rho[0], &rho[1], &rho[2]]);
+            let h = self.hess_phi_from(&st, r, &d[2..]);
+            let mut gr = d.remove(1);
+            let mut gl = d.remove(0);
+            self.push_jaw_grad(&st, lambda, &mut gl);
+            self.push_jaw_grad(&st, r, &mut gr);
+            let heta: Vec<f64> = (0..k3)
+                .map(|p| (0..k3).map(|q| h[p * k3 + q] * eta[q]).sum())
+                .collect();
+            (gl, gr, heta)
+        } else {
+            Default::default()
+        };
         self.per_entry(
             subset,
             |k, i| zl[i] * st.phi[k] + (zr[i] * eta[k] + z2[i] * st.phi[k]),
