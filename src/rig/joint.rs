@@ -1143,8 +1143,8 @@ impl JointRig {
         }
     }
     /// [`affine_sets`](Self::affine_sets) at q from those at the rest DOFs (`rest`): formed
-    /// anew only on the joints whose DOFs differ from q_rest, which at a tracked frame's
-    /// sparse controls are the few near the active controls' regions.
+    /// anew only on the joints whose DOFs differ from q_rest (at sparse controls, those near
+    /// the active controls' regions).
     fn affine_sets_from_rest<'r>(
         &self,
         q: &[f64],
