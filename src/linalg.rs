@@ -92,12 +92,17 @@ pub fn gram(j: &Mat<f64>) -> Mat<f64> {
 /// A · x for a dense matrix and a slice.
 pub fn matvec(a: &Mat<f64>, x: &[f64]) -> Vec<f64> {
     let mut y = vec![0.0; a.nrows()];
+    matvec_add(a, x, &mut y);
+    y
+}
+
+/// y += A · x, column by column over the nonzeros of x (in order).
+pub fn matvec_add(a: &Mat<f64>, x: &[f64], y: &mut [f64]) {
     for (k, &xk) in x.iter().enumerate() {
         if xk != 0.0 {
-            axpy(xk, a.col_as_slice(k), &mut y);
+            axpy(xk, a.col_as_slice(k), y);
         }
     }
-    y
 }
 
 /// Aᵀ · y for a dense matrix and a slice.

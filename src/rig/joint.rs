@@ -604,10 +604,7 @@ impl JointRig {
             if d.iter().all(|&x| x == 0.0) {
                 continue;
             }
-            let gpi: f64 = self
-                .column_range(i)
-                .map(|e| theta[e] * gq[self.row_idx[e] as usize])
-                .sum();
+            let gpi = self.jt_col(i, gq, theta);
             for (&j, &dj) in s.iter().zip(&d) {
                 g[j] += dj * gpi;
             }
@@ -617,12 +614,14 @@ impl JointRig {
     /// J(θ)ᵀ g (length PSD controls).
     fn jt(&self, g: &[f64], theta: &[f64]) -> Vec<f64> {
         (0..self.psd_ctrl.len())
-            .map(|i| {
-                self.column_range(i)
-                    .map(|e| theta[e] * g[self.row_idx[e] as usize])
-                    .sum()
-            })
+            .map(|i| self.jt_col(i, g, theta))
             .collect()
+    }
+    /// (J(θ)ᵀ g)_i: PSD column i of J against g.
+    fn jt_col(&self, i: usize, g: &[f64], theta: &[f64]) -> f64 {
+        self.column_range(i)
+            .map(|e| theta[e] * g[self.row_idx[e] as usize])
+            .sum()
     }
     /// ∂q/∂c (9·joints × n), column-major.
     fn dq_dc(&self, c: &[f64], theta: &[f64]) -> Vec<f64> {
@@ -888,7 +887,7 @@ impl super::FixedRig for FixedJoint<'_> {
                 let q = self.rig.dofs(c, self.theta);
                 let aff = self.rig.affine_sets_from_rest(&q, self.rest());
                 let da = self.rig.control_affine_derivs(c, &aff, self.moves());
-                self.rig.sparse_gauss_newton(&da, self.moves(), m)
+                self.rig.sparse_gauss_newton(&da, m)
             }
         }
     }
@@ -1004,7 +1003,7 @@ impl super::FrameModel for SkinFrame<'_> {
         let g = self.adjoint(&a);
         let da = rig.control_affine_derivs(c, &a.aff, self.moves);
         let grad = control_gradient(&da, &g);
-        let gn = rig.sparse_gauss_newton(&da, self.moves, self.moments);
+        let gn = rig.sparse_gauss_newton(&da, self.moments);
         (self.value_at(&a), grad, gn)
     }
     fn value(&self, c: &[f64]) -> f64 {
@@ -1249,14 +1248,10 @@ impl JointRig {
     /// M_kl ([`skin_moments`]). Each control moves only the joints near its region
     /// ([`ControlMoves`]), so row j costs (joints moved by j)·(their moment pairs) + the other
     /// controls' moved joints — never 4J·n². Rows are independent and summed in a fixed order,
-    /// so the result does not depend on the thread count; exactly symmetric.
-    fn sparse_gauss_newton(
-        &self,
-        da: &[Vec<(u32, Aff)>],
-        moves: &[ControlMoves],
-        moments: &SkinMoments,
-    ) -> Mat<f64> {
-        let n = moves.len();
+    /// so the result does not depend on the thread count; exactly symmetric. `da`: per control,
+    /// its (joint, ∂A_k/∂c_j) ([`JointRig::control_affine_derivs`]).
+    fn sparse_gauss_newton(&self, da: &[Vec<(u32, Aff)>], moments: &SkinMoments) -> Mat<f64> {
+        let n = da.len();
         let nj = self.n_joints();
         // Per joint, the controls that move it (ascending) and the joint's place in their list.
         let mut users: Vec<Vec<u32>> = vec![Vec::new(); nj];
@@ -1540,7 +1535,7 @@ impl super::FastProducts for JointRig {
                     let moves = self.control_moves(theta);
                     let q = self.dofs(c, theta);
                     let da = self.control_affine_derivs(c, &self.affine_sets(&q), &moves);
-                    self.sparse_gauss_newton(&da, &moves, &skin_moments(skin, self.n_joints()))
+                    self.sparse_gauss_newton(&da, &skin_moments(skin, self.n_joints()))
                 }
                 None => crate::linalg::gram(&super::FastProducts::jacobian_c(self, c, theta)),
             },
@@ -1828,7 +1823,7 @@ mod tests {
     }
 
     fn frame_model_matches_plain_products(rig: &JointRig, c: &[f64], target: &[f64], fd: bool) {
-        let (c, target) = (c.to_vec(), target);
+        let c = c.to_vec();
         let theta = rig.params().to_vec();
         let r = linalg::sub(&rig.eval(&c, &theta), target);
         let fixed = rig.fix_theta(&theta).unwrap();

@@ -502,6 +502,13 @@ impl PcaRig {
     fn has_map(&self) -> bool {
         self.kind != PcaParams::Expr
     }
+    /// Whether the entries of θ that `subset` asks for (all of θ when None) include the
+    /// semantic map's: the θ-products form the map's parts (a pass over S_expr) only then.
+    fn wants_map(&self, subset: Option<&ParamSubset>) -> bool {
+        let off = self.map_offset();
+        self.has_map()
+            && subset.is_none_or(|s| s.blocks().iter().any(|b| !b.is_empty() && b.end > off))
+    }
     fn map_offset(&self) -> usize {
         if self.kind == PcaParams::Both {
             self.expr.len()
@@ -804,11 +811,7 @@ impl<'a> FixedPca<'a> {
         }
         // u = u0 + U s over the active controls only (a tracked expression has few).
         let mut u = self.u0.clone();
-        for (j, &sj) in s.iter().enumerate() {
-            if sj != 0.0 {
-                crate::linalg::axpy(sj, self.u.col_as_slice(j), &mut u);
-            }
-        }
+        crate::linalg::matvec_add(&self.u, s, &mut u);
         let (r, d1, d2) = rodrigues(w);
         (w, u, r, d1, d2)
     }
@@ -1436,7 +1439,7 @@ impl Rig for PcaRig {
     ) -> Vec<f64> {
         let st = self.state(c, theta);
         // The map's entries need (∂v/∂φ)ᵀλ (a pass over S_expr); S_expr's need z = Qᵀλ only.
-        let (z, g) = if self.has_map() {
+        let (z, g) = if self.wants_map(subset) {
             self.grad_phi(&st, theta, lambda)
         } else {
             (self.q_apply(&st.r, lambda, true), Vec::new())
@@ -1574,7 +1577,7 @@ impl super::FastProducts for PcaRig {
         }
         // The map's entries need S_exprᵀ of Qᵀλ, Qᵀr and ρ (a pass over S_expr, the largest
         // array) and the φ-curvature; S_expr's entries need neither.
-        let (gl, gr, heta) = if self.has_map() {
+        let (gl, gr, heta) = if self.wants_map(subset) {
             let mut d = self.basis_dots(theta, &[&zl, &zr, &rho[0], &rho[1], &rho[2]]);
             let h = self.hess_phi_from(&st, r, &d[2..]);
             let mut gr = d.remove(1);
