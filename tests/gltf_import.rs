@@ -1129,3 +1129,175 @@ fn retargeted_assets_open_in_blender_with_their_shape_keys_animated() {
         assert!(f["evaluated_range"].as_f64().unwrap() > 0.1, "{name}: {f}");
     }
 }
+
+/// The demo face as an artist ships it: Apple's ARKit names (`browDownLeft`, `jawOpen`, …),
+/// metres, its one mesh under a node rotated 90° about x and scaled by 0.01 (the positions are
+/// stored in the node's frame, so the world-space face is the demo rig ×0.01), and two eye
+/// meshes first, each with targets that move every one of its vertices.
+fn artist_demo_face() -> Vec<u8> {
+    let rig = facecal::rig::demo::demo_rig();
+    let rest = rig.rest(rig.params());
+    let n = rig.n_controls();
+    // R_x(90°) maps (x, y, z) to (x, −z, y); the node frame holds R⁻¹p = (x, z, −y).
+    let local = |p: &[f64]| -> Vec<f32> {
+        p.chunks(3)
+            .flat_map(|q| [q[0] as f32, q[2] as f32, -q[1] as f32])
+            .collect()
+    };
+    let mut g = Glb::new();
+    let mut nodes = Vec::new();
+    for eye in ["EyeLeft", "EyeRight"] {
+        let nv = 300;
+        let pos: Vec<f32> = (0..nv)
+            .flat_map(|i| {
+                let a = i as f32 * 0.1;
+                [a.cos(), a.sin(), (i as f32 * 0.01).sin()]
+            })
+            .collect();
+        let d: Vec<f32> = pos.iter().map(|x| 0.05 * x).collect();
+        let pv = g.view(&f32_bytes(&pos), None);
+        let dv = g.view(&f32_bytes(&d), None);
+        let pa = g.accessor(pv, nv, C::F32, T::Vec3, false, Some(bounds3(&pos)));
+        let da = g.accessor(dv, nv, C::F32, T::Vec3, false, Some(bounds3(&d)));
+        let mut p = prim(pa, None, &[da, da]);
+        p.mode = Valid(json::mesh::Mode::Points);
+        let m = g.mesh(eye, vec![p], &["eyeBlinkLeft", "eyeLookUpLeft"]);
+        nodes.push(g.node(json::Node {
+            mesh: Some(m),
+            name: Some(eye.into()),
+            ..Default::default()
+        }));
+    }
+    let pos = local(&rest);
+    let tris: Vec<u32> = rig
+        .topology()
+        .unwrap()
+        .faces
+        .iter()
+        .flat_map(|f| (1..f.len() - 1).flat_map(move |k| [f[0], f[k], f[k + 1]]))
+        .collect();
+    let nv = pos.len() / 3;
+    let pv = g.view(&f32_bytes(&pos), None);
+    let pa = g.accessor(pv, nv, C::F32, T::Vec3, false, Some(bounds3(&pos)));
+    let iv = g.view(
+        &tris
+            .iter()
+            .flat_map(|i| i.to_le_bytes())
+            .collect::<Vec<_>>(),
+        None,
+    );
+    let ia = g.accessor(iv, tris.len(), C::U32, T::Scalar, false, None);
+    let mut targets = Vec::new();
+    let mut names = Vec::new();
+    for j in 0..n {
+        let mut e = vec![0.0; n];
+        e[j] = 1.0;
+        let v = rig.eval(&e, rig.params());
+        let d: Vec<f64> = v.iter().zip(&rest).map(|(a, b)| a - b).collect();
+        let d = local(&d);
+        let dv = g.view(&f32_bytes(&d), None);
+        targets.push(g.accessor(dv, nv, C::F32, T::Vec3, false, Some(bounds3(&d))));
+        let name = &rig.control_names()[j];
+        names.push(facecal::arkit::key(name).map_or(name.clone(), facecal::arkit::apple_name));
+    }
+    let names: Vec<&str> = names.iter().map(String::as_str).collect();
+    let m = g.mesh("Face", vec![prim(pa, Some(ia), &targets)], &names);
+    let h = std::f32::consts::FRAC_1_SQRT_2;
+    nodes.push(g.node(json::Node {
+        mesh: Some(m),
+        name: Some("Head".into()),
+        rotation: Some(json::scene::UnitQuaternion([h, 0.0, 0.0, h])),
+        scale: Some([0.01; 3]),
+        ..Default::default()
+    }));
+    g.root.push(json::Scene {
+        extensions: None,
+        extras: Default::default(),
+        name: None,
+        nodes,
+    });
+    let v = g.value();
+    g.bytes(v)
+}
+
+/// Issue 17's goal on an asset as artists ship it (`artist_demo_face`): the import finds the
+/// face (not an eye), in cm and upright, with every target under Apple's names; `demo --rig`
+/// on it resolves the `arkit` set through those names and its calibrated rig beats the fitted
+/// rig on both takes; `retarget` onto it writes the original asset with one more animation,
+/// on the Head node.
+#[test]
+fn demo_on_an_artist_asset_calibrates_better_than_the_fitted_rig() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |f: &str| dir.path().join(f).to_str().unwrap().to_string();
+    let original = artist_demo_face();
+    std::fs::write(p("face.glb"), &original).unwrap();
+    let o = facecal(&["rig", "import", &p("face.glb"), "-o", &p("face.rig")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = facecal::io::RigFile::load(Path::new(&p("face.rig"))).unwrap();
+    let demo = facecal::rig::demo::demo_rig();
+    let rig = f.rig.as_rig();
+    assert_eq!(rig.n_controls(), demo.n_controls());
+    assert_eq!(rig.n_outputs(), demo.n_outputs(), "the face, not an eye");
+    assert!(rig.control_names().iter().any(|c| c == "browDownLeft"));
+    // Upright, in cm: the demo rig's rest up to the f32 storage of the asset.
+    let (a, b) = (rig.rest(rig.params()), demo.rest(demo.params()));
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 1e-4,
+        "imported rest off the demo rig's by {worst} cm"
+    );
+    let o = facecal(&[
+        "demo",
+        "--rig",
+        &p("face.rig"),
+        "--iterations",
+        "3",
+        "-o",
+        &p("out"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("out/demo.json")).unwrap()).unwrap();
+    let mae = |rig: &str, take: &str| -> f64 {
+        j["scores"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["rig"] == rig && s["take"] == take)
+            .unwrap()["control_mae"]
+            .as_f64()
+            .unwrap()
+    };
+    for take in ["rom", "speech"] {
+        let (cal, fit) = (mae("calibrated", take), mae("fitted", take));
+        eprintln!("{take}: calibrated {cal:.4}, fitted {fit:.4}");
+        assert!(cal < fit, "{take}: calibrated {cal} ≥ fitted {fit}");
+    }
+    // Controls in ICT's spellings retarget onto the asset itself (its Apple names mapped).
+    std::fs::write(
+        p("c.csv"),
+        "frame,jawOpen,mouthSmile_L\n0,0,0\n1,0.5,0.25\n",
+    )
+    .unwrap();
+    let o = facecal(&[
+        "retarget",
+        "--controls",
+        &p("c.csv"),
+        "--rig",
+        &p("face.rig"),
+        "-o",
+        &p("anim.glb"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (before, _) = glb_json(&original);
+    let (after, _) = glb_json(&std::fs::read(p("anim.glb")).unwrap());
+    for key in ["meshes", "nodes", "scenes"] {
+        assert_eq!(before[key], after[key], "{key}");
+    }
+    let anim = &after["animations"][0];
+    assert_eq!(anim["channels"][0]["target"]["node"], 2, "the Head node");
+}

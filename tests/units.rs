@@ -14,6 +14,7 @@
 use facecal::calibrate::{align_capture, calibrate, static_points, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::{finetune, FinetuneOptions};
+use facecal::implicit::Dvhat;
 use facecal::io::import::scale_rig;
 use facecal::io::AnyRig;
 use facecal::rig::demo::demo_rig;
@@ -38,6 +39,7 @@ fn run(
     copts: &CalibrateOptions,
     stages: &[u8],
     iters: usize,
+    dvhat: Option<Dvhat>,
 ) -> Run {
     let template = rig.clone();
     let template = template.as_rig();
@@ -75,6 +77,7 @@ fn run(
         .collect();
     let opts = FinetuneOptions {
         stages: stages.to_vec(),
+        dvhat: dvhat.clone(),
         ..FinetuneOptions::for_framework(rig.framework())
     }
     .with_iterations(iters);
@@ -124,9 +127,28 @@ fn metre_rig_gives_the_controls_of_the_cm_rig_with_default_options() {
     let noise = SynthOptions::default().noise;
     let set = ExpressionSet::load("arkit").unwrap();
     let copts = CalibrateOptions::default();
-    let a = run(cm.into(), &set, noise, &copts, &[1], 8);
-    let b = run(m.into(), &set, noise * 0.01, &copts, &[1], 8);
+    let a = run(cm.into(), &set, noise, &copts, &[1], 8, None);
+    let b = run(m.into(), &set, noise * 0.01, &copts, &[1], 8, None);
     assert_same_controls("demo rig", &a, &b, 1e-9);
+}
+
+#[test]
+fn metre_rig_gives_the_controls_of_the_cm_rig_with_broyden_estimates() {
+    // Broyden's directions and step grid (Eq. 3, Section 3.6) live in the unitless θ/u of
+    // the descent: the metre rig tries the cm rig's steps ×0.01 and ends on the same θ_T.
+    // Finite differences carry the round-off of numbers ×0.01 divided by the step, hence 1e-7.
+    let cm = demo_rig();
+    let mut m = cm.clone();
+    scale_rig(&mut m, 0.01).unwrap();
+    let noise = SynthOptions::default().noise;
+    let set = ExpressionSet::load("arkit").unwrap();
+    let copts = CalibrateOptions::default();
+    let dv = Some(Dvhat::Broyden(
+        facecal::implicit::broyden::Directions::SteepestDescent,
+    ));
+    let a = run(cm.into(), &set, noise, &copts, &[1], 4, dv.clone());
+    let b = run(m.into(), &set, noise * 0.01, &copts, &[1], 4, dv);
+    assert_same_controls("demo rig, Broyden", &a, &b, 1e-7);
 }
 
 #[test]
@@ -150,7 +172,42 @@ fn metre_joint_rig_gives_the_controls_of_the_cm_joint_rig_with_default_options()
         0.01,
         "the metre rig's inferred length scale"
     );
-    let a = run(cm.into(), &r.set, noise, &copts, &[1, 2, 3], 50);
-    let b = run(m.into(), &r.set, noise * 0.01, &copts, &[1, 2, 3], 50);
+    let a = run(cm.into(), &r.set, noise, &copts, &[1, 2, 3], 50, None);
+    let b = run(m.into(), &r.set, noise * 0.01, &copts, &[1, 2, 3], 50, None);
     assert_same_controls("joint rig", &a, &b, 1e-6);
+}
+
+#[test]
+fn metre_pca_rig_gives_the_controls_of_the_cm_pca_rig_with_default_options() {
+    // The semantic PCA rig's θ is its expression basis S_expr (lengths); the map and the
+    // jaw's axis-angle are unitless. Its calibration (L-BFGS on the prior's targets) and
+    // fine-tuning (stage 1) run in θ/u; the tolerance is the joint rig's.
+    let r = facecal::experiment::builtin_rig("pca", std::path::Path::new("")).unwrap();
+    let AnyRig::Pca(cm) = r.rig.clone() else {
+        panic!("the experiment's pca rig is a PcaRig")
+    };
+    let mut m = cm.clone();
+    m.scale_units(0.01).unwrap();
+    assert_eq!(
+        m.length_scale(),
+        0.01,
+        "the metre rig's inferred length scale"
+    );
+    // R_m(c) = 0.01·R_cm(c), the jaw included.
+    let n = cm.n_controls();
+    let c: Vec<f64> = (0..n).map(|j| ((j * 7) % 10) as f64 / 10.0).collect();
+    let (vc, vm) = (cm.eval(&c, cm.params()), m.eval(&c, m.params()));
+    let worst = vc
+        .iter()
+        .zip(&vm)
+        .map(|(a, b)| (0.01 * a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-12, "R_m − 0.01·R_cm up to {worst}");
+    assert!(m.scale_units(0.0).is_err() && m.scale_units(f64::NAN).is_err());
+    let size = facecal::experiment::face_size(&cm, &r.set.resolve(&cm).unwrap());
+    let noise = 0.02 * size / facecal::experiment::REFERENCE_FACE_CM;
+    let copts = CalibrateOptions::for_framework(cm.framework());
+    let a = run(cm.into(), &r.set, noise, &copts, &[1], 8, None);
+    let b = run(m.into(), &r.set, noise * 0.01, &copts, &[1], 8, None);
+    assert_same_controls("pca rig", &a, &b, 1e-6);
 }

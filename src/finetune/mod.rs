@@ -664,6 +664,10 @@ impl Problem<'_> {
 /// (sub)stage on a fixed subset: the trainable columns active in c⁺_k.
 struct BroydenTerm {
     sub: ParamSubset,
+    /// The length units u of `sub`'s entries, None when all are 1: the estimate, its
+    /// directions and its step grid live in the unitless y = θ/u, like the descent
+    /// (B_θ = B_y·diag(1/u)), so a rig in metres gets the steps of the same rig in cm.
+    unit: Option<Vec<f64>>,
     est: broyden::Estimator,
     stream: broyden::DirectionStream,
 }
@@ -710,8 +714,11 @@ impl<'p, 'a> StageObjective<'p, 'a> {
                 .iter()
                 .enumerate()
                 .map(|(k, c)| {
+                    let sub = p.rig.active_param_blocks(c).intersect(&train);
+                    let unit = sub.gather(&p.unit);
                     Mutex::new(BroydenTerm {
-                        sub: p.rig.active_param_blocks(c).intersect(&train),
+                        unit: (!unit.iter().all(|&u| u == 1.0)).then_some(unit),
+                        sub,
                         est: broyden::Estimator::new(broyden::default_steps(), true, 16),
                         stream: broyden::DirectionStream::new(k as u64),
                     })
@@ -841,12 +848,19 @@ impl<'p, 'a> StageObjective<'p, 'a> {
         let mut guard = self.broyden[k]
             .lock()
             .map_err(|_| Error::invalid("Broyden state poisoned"))?;
-        let BroydenTerm { sub, est, stream } = &mut *guard;
-        let sub: &ParamSubset = sub;
+        let BroydenTerm {
+            sub,
+            unit,
+            est,
+            stream,
+        } = &mut *guard;
+        let (sub, unit): (&ParamSubset, Option<&[f64]>) = (sub, unit.as_deref());
         let theta: &[f64] = &self.theta;
         let vhat0 = self.p.rig.eval(&res.controls, theta);
         let io = ImplicitOptions::default();
+        // ∂ℓ/∂θ on `sub` with the estimate B_y ≈ ∂v̂/∂y.
         let gradient = |b: &broyden::LowRank| {
+            let b_theta = unit.map(|u| b.divide_columns(u));
             implicit_gradient(
                 prep,
                 req,
@@ -854,18 +868,27 @@ impl<'p, 'a> StageObjective<'p, 'a> {
                 dl_dc,
                 keep,
                 &self.p.dvhat,
-                Some(b),
+                Some(b_theta.as_ref().unwrap_or(b)),
                 Some(sub),
                 &io,
             )
         };
+        let in_y = |mut v: Vec<f64>| {
+            if let Some(u) = unit {
+                v.iter_mut().zip(u).for_each(|(x, u)| *x *= u);
+            }
+            v
+        };
         let dirs = if sub.is_empty() {
             Vec::new()
         } else {
-            directions.pick(stream, sub.len(), || gradient(&est.b))?
+            // Unit directions in y (the steepest descent of y: ∂ℓ/∂y = u ⊙ ∂ℓ/∂θ).
+            directions.pick(stream, sub.len(), || gradient(&est.b).map(in_y))?
         };
         if !dirs.is_empty() {
-            let vhat = |i: usize, s: f64| self.p.perturbed_vhat(theta, sub, &dirs[i], s, req);
+            // θ + s·(u ⊙ d): the step s·d in y.
+            let moves: Vec<Vec<f64>> = dirs.iter().map(|d| in_y(d.clone())).collect();
+            let vhat = |i: usize, s: f64| self.p.perturbed_vhat(theta, sub, &moves[i], s, req);
             // A failed perturbed track is retried once, like the others; failing again, the
             // expression is left out of this step.
             if let Err(e) = est

@@ -53,6 +53,15 @@ impl LowRank {
         let p = self.w.first().map_or(0, |w| w.len());
         self.vjp_len(lambda, p)
     }
+    /// B·diag(1/`u`): the estimate in the coordinates θ = u ⊙ y of one made in y.
+    pub fn divide_columns(&self, u: &[f64]) -> LowRank {
+        LowRank {
+            u: self.u.clone(),
+            w: (self.w.iter())
+                .map(|w| w.iter().zip(u).map(|(x, u)| x / u).collect())
+                .collect(),
+        }
+    }
     /// ‖B‖²_F = Σ_jk (u_j·u_k)(w_j·w_k).
     pub fn frob2(&self) -> f64 {
         let r = self.rank();

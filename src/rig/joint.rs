@@ -515,6 +515,7 @@ impl JointRig {
         if let Some(skin) = self.skin.as_mut() {
             skin.rest.iter_mut().for_each(|x| *x *= s);
         }
+        self.inputs.length_scale = self.inputs.length_scale.map(|l| l * s);
         Ok(())
     }
     /// The rest DOFs q_rest (9·joints).

@@ -441,6 +441,25 @@ impl PcaRig {
         self.inputs.bounds = bounds;
         Ok(())
     }
+    /// Scales the rig's geometry by `s` (a change of length unit): the neutral, the expression
+    /// basis S_expr (in θ where θ holds it) and the jaw joint; the semantic map and the jaw's
+    /// axis-angle are unitless. Afterwards R(c; θ) = s·R_before(c; θ_before).
+    pub fn scale_units(&mut self, s: f64) -> Result<()> {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(Error::invalid(format!(
+                "PCA rig unit scale {s}: expected a finite factor > 0"
+            )));
+        }
+        let n_expr = self.expr.len();
+        self.base.iter_mut().for_each(|x| *x *= s);
+        self.expr.iter_mut().for_each(|x| *x *= s);
+        self.jaw.iter_mut().for_each(|x| *x *= s);
+        if self.has_expr() {
+            self.inputs.theta[..n_expr].iter_mut().for_each(|x| *x *= s);
+        }
+        self.inputs.length_scale = self.inputs.length_scale.map(|l| l * s);
+        Ok(())
+    }
     /// Which arrays θ holds.
     pub fn param_kind(&self) -> PcaParams {
         self.kind
