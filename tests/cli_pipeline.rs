@@ -214,16 +214,7 @@ fn demo_with_the_tracker_chosen_on_the_captures() {
     );
     let (out, plain) = run("plain", &["--no-select-tracker"]);
     assert!(!out.contains("tracker chosen on the captures"), "{out}");
-    let mae = |j: &serde_json::Value, rig: &str, take: &str| -> f64 {
-        j["scores"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["rig"] == rig && s["take"] == take)
-            .unwrap()["control_mae"]
-            .as_f64()
-            .unwrap()
-    };
+    let mae = common::demo_mae;
     for take in ["rom", "speech"] {
         assert_eq!(mae(&sel, "fitted", take), mae(&plain, "fitted", take));
         assert!(
@@ -261,16 +252,7 @@ fn demo_prints_the_six_rigs() {
     let j: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tmp.path().join("demo.json")).unwrap())
             .unwrap();
-    let score = |rig: &str| -> f64 {
-        j["scores"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["rig"] == rig && s["take"] == "rom")
-            .unwrap()["control_mae"]
-            .as_f64()
-            .unwrap()
-    };
+    let score = |rig: &str| common::demo_mae(&j, rig, "rom");
     assert!(
         score("calibrated") < score("fitted") && score("fitted") < score("template"),
         "calibration must beat the fitted rig, which beats the template"

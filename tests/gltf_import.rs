@@ -3,6 +3,8 @@
 //! extensions that must not block the import, an eye-first multi-mesh avatar, a
 //! multi-primitive face in metres under a node hierarchy.
 
+mod common;
+
 use facecal::io::gltf::read::{parse_gltf, GltfReadOptions, GltfSource};
 use facecal::io::{import_rig, ImportOptions};
 use facecal::rig::{BlendshapeRig, RigExt};
@@ -716,6 +718,21 @@ fn facecal(args: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
+/// `retarget --controls d/c.csv --rig d/RIG -o d/anim.glb`, the CSV written from `csv`.
+fn retarget_csv(d: &Path, csv: &str, rig: &str) -> std::process::Output {
+    let p = |f: &str| d.join(f).to_str().unwrap().to_string();
+    std::fs::write(p("c.csv"), csv).unwrap();
+    facecal(&[
+        "retarget",
+        "--controls",
+        &p("c.csv"),
+        "--rig",
+        &p(rig),
+        "-o",
+        &p("anim.glb"),
+    ])
+}
+
 fn glb_json(bytes: &[u8]) -> (serde_json::Value, Vec<u8>) {
     let n = u32::from_le_bytes(bytes[12..16].try_into().unwrap()) as usize;
     let v = serde_json::from_slice(&bytes[20..20 + n]).unwrap();
@@ -735,20 +752,11 @@ fn animations_drop_into_the_original_asset() {
     std::fs::write(p("q.glb"), &original).unwrap();
     let o = facecal(&["rig", "import", &p("q.glb"), "-o", &p("q.rig")]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    std::fs::write(
-        p("c.csv"),
+    let o = retarget_csv(
+        dir.path(),
         "frame,jawOpen,mouthSmileLeft\n0,0,0\n1,0.5,0.25\n2,1,0\n",
-    )
-    .unwrap();
-    let o = facecal(&[
-        "retarget",
-        "--controls",
-        &p("c.csv"),
-        "--rig",
-        &p("q.rig"),
-        "-o",
-        &p("anim.glb"),
-    ]);
+        "q.rig",
+    );
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(out.contains("original asset"), "{out}");
@@ -1262,36 +1270,20 @@ fn demo_on_an_artist_asset_calibrates_better_than_the_fitted_rig() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let j: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(p("out/demo.json")).unwrap()).unwrap();
-    let mae = |rig: &str, take: &str| -> f64 {
-        j["scores"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["rig"] == rig && s["take"] == take)
-            .unwrap()["control_mae"]
-            .as_f64()
-            .unwrap()
-    };
     for take in ["rom", "speech"] {
-        let (cal, fit) = (mae("calibrated", take), mae("fitted", take));
+        let (cal, fit) = (
+            common::demo_mae(&j, "calibrated", take),
+            common::demo_mae(&j, "fitted", take),
+        );
         eprintln!("{take}: calibrated {cal:.4}, fitted {fit:.4}");
         assert!(cal < fit, "{take}: calibrated {cal} ≥ fitted {fit}");
     }
     // Controls in ICT's spellings retarget onto the asset itself (its Apple names mapped).
-    std::fs::write(
-        p("c.csv"),
+    let o = retarget_csv(
+        dir.path(),
         "frame,jawOpen,mouthSmile_L\n0,0,0\n1,0.5,0.25\n",
-    )
-    .unwrap();
-    let o = facecal(&[
-        "retarget",
-        "--controls",
-        &p("c.csv"),
-        "--rig",
-        &p("face.rig"),
-        "-o",
-        &p("anim.glb"),
-    ]);
+        "face.rig",
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let (before, _) = glb_json(&original);
     let (after, _) = glb_json(&std::fs::read(p("anim.glb")).unwrap());

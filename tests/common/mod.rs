@@ -23,6 +23,18 @@ pub fn ok(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// The control MAE of `rig` on `take` in a `demo.json` (its `scores`).
+pub fn demo_mae(demo: &serde_json::Value, rig: &str, take: &str) -> f64 {
+    demo["scores"]
+        .as_array()
+        .expect("demo.json has scores")
+        .iter()
+        .find(|s| s["rig"] == rig && s["take"] == take)
+        .unwrap_or_else(|| panic!("demo.json scores {rig} on {take}"))["control_mae"]
+        .as_f64()
+        .expect("a control MAE")
+}
+
 /// `d/f` as a string argument.
 pub fn p(d: &Path, f: &str) -> String {
     d.join(f).to_str().unwrap().to_string()
