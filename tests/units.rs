@@ -119,17 +119,23 @@ fn assert_same_controls(what: &str, a: &Run, b: &Run, tol: f64) {
     );
 }
 
-#[test]
-fn metre_rig_gives_the_controls_of_the_cm_rig_with_default_options() {
+/// The demo rig in cm and in metres, calibrated, tracked and fine-tuned (`iters` stage-1
+/// steps, ∂v̂/∂θ from `dvhat`) on the same performer: the controls agree to `tol`.
+fn demo_rig_in_cm_and_m(what: &str, iters: usize, dvhat: Option<Dvhat>, tol: f64) {
     let cm = demo_rig();
     let mut m = cm.clone();
     scale_rig(&mut m, 0.01).unwrap();
     let noise = SynthOptions::default().noise;
     let set = ExpressionSet::load("arkit").unwrap();
     let copts = CalibrateOptions::default();
-    let a = run(cm.into(), &set, noise, &copts, &[1], 8, None);
-    let b = run(m.into(), &set, noise * 0.01, &copts, &[1], 8, None);
-    assert_same_controls("demo rig", &a, &b, 1e-9);
+    let a = run(cm.into(), &set, noise, &copts, &[1], iters, dvhat.clone());
+    let b = run(m.into(), &set, noise * 0.01, &copts, &[1], iters, dvhat);
+    assert_same_controls(what, &a, &b, tol);
+}
+
+#[test]
+fn metre_rig_gives_the_controls_of_the_cm_rig_with_default_options() {
+    demo_rig_in_cm_and_m("demo rig", 8, None, 1e-9);
 }
 
 #[test]
@@ -137,18 +143,8 @@ fn metre_rig_gives_the_controls_of_the_cm_rig_with_broyden_estimates() {
     // Broyden's directions and step grid (Eq. 3, Section 3.6) live in the unitless θ/u of
     // the descent: the metre rig tries the cm rig's steps ×0.01 and ends on the same θ_T.
     // Finite differences carry the round-off of numbers ×0.01 divided by the step, hence 1e-7.
-    let cm = demo_rig();
-    let mut m = cm.clone();
-    scale_rig(&mut m, 0.01).unwrap();
-    let noise = SynthOptions::default().noise;
-    let set = ExpressionSet::load("arkit").unwrap();
-    let copts = CalibrateOptions::default();
-    let dv = Some(Dvhat::Broyden(
-        facecal::implicit::broyden::Directions::SteepestDescent,
-    ));
-    let a = run(cm.into(), &set, noise, &copts, &[1], 4, dv.clone());
-    let b = run(m.into(), &set, noise * 0.01, &copts, &[1], 4, dv);
-    assert_same_controls("demo rig, Broyden", &a, &b, 1e-7);
+    let dv = Dvhat::Broyden(facecal::implicit::broyden::Directions::SteepestDescent);
+    demo_rig_in_cm_and_m("demo rig, Broyden", 4, Some(dv), 1e-7);
 }
 
 #[test]
