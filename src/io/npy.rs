@@ -259,16 +259,24 @@ fn decode<R: Read>(
             ));
         }
     }
-    let data: Vec<f64> = if item == 8 {
-        f.into_vec::<f64>().map_err(bad)?
-    } else {
-        f.into_vec::<f32>()
-            .map_err(bad)?
-            .into_iter()
-            .map(f64::from)
-            .collect()
-    };
     let n: usize = shape.iter().product();
+    // Reserved up front (npyz's `into_vec` collects through a `Result` adapter, which grows
+    // the vector step by step: 12 % of `track`'s time on a 270 MB take), but never more than
+    // the file's data can hold, so a forged shape cannot make it allocate.
+    let cap = data_bytes.map_or(n.min(1 << 20), |b| n.min((b / item as u64) as usize));
+    let data: Vec<f64> = if item == 8 {
+        let mut v = Vec::with_capacity(cap);
+        for x in f.data::<f64>().map_err(|e| bad(std::io::Error::other(e)))? {
+            v.push(x.map_err(bad)?);
+        }
+        v
+    } else {
+        let mut v = Vec::with_capacity(cap);
+        for x in f.data::<f32>().map_err(|e| bad(std::io::Error::other(e)))? {
+            v.push(f64::from(x.map_err(bad)?));
+        }
+        v
+    };
     if data.len() != n {
         return Err(Error::parse(
             path,
