@@ -374,4 +374,27 @@ mod tests {
         assert!((1e-7..=1e-2).contains(&s), "chose s = {s}");
         assert!((fds[best][0] - 0.3f64.cos()).abs() < 1e-4);
     }
+
+    #[test]
+    fn an_estimate_in_unitless_coordinates_acts_the_same_in_theta() {
+        // B_y made along unit directions in y = θ/u; B_θ = B_y·diag(1/u) maps θ = u ⊙ y to
+        // the same output, and Bᵀλ picks up 1/u.
+        let u = [0.01, 0.01, 1.0, 2.0];
+        let mut b = LowRank::zero();
+        let mut ds = DirectionStream::new(3);
+        for _ in 0..3 {
+            let d = ds.next_unit(4);
+            b.update(&d, &[d[0] - d[3], 2.0 * d[1] + d[2]]);
+        }
+        let bt = b.divide_columns(&u);
+        let y = [0.3, -1.0, 0.5, 0.2];
+        let theta: Vec<f64> = y.iter().zip(&u).map(|(y, u)| y * u).collect();
+        let (a, c) = (b.apply(&y, 2), bt.apply(&theta, 2));
+        assert!(linalg::norm(&linalg::sub(&a, &c)) < 1e-12, "{a:?} vs {c:?}");
+        let lambda = [0.7, -0.4];
+        let (gy, gt) = (b.vjp(&lambda), bt.vjp(&lambda));
+        for i in 0..4 {
+            assert!((gy[i] / u[i] - gt[i]).abs() < 1e-9 * gy[i].abs().max(1.0));
+        }
+    }
 }
