@@ -222,12 +222,13 @@ fn bounded_tracker_nonlinear_rig() {
 }
 
 /// [`compare`] for a rig not affine in its controls: the bounded tracker (L1 1e-4, KKT
-/// tolerance 1e-14), exact ∂v̂/∂θ; the implicit gradient within `tol` (relative) of central
-/// differences.
+/// tolerance 1e-13), exact ∂v̂/∂θ; the implicit gradient within `tol` (relative) of central
+/// differences. (At 1e-14 the skinned rig's solve sat on the round-off floor of its
+/// gradient: a change of summation order in Jᵀg alone left it at KKT 2e-18, just above.)
 fn bounded_gradient_matches_fd(rig: &dyn Rig, target: &[f64], seed: u64, tol: f64) {
     let tr = BoundedTracker::new(BoundedOptions {
         l1: 1e-4,
-        kkt_tol: 1e-14,
+        kkt_tol: 1e-13,
         max_iters: 500,
         ..Default::default()
     });

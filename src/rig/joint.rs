@@ -620,9 +620,23 @@ impl JointRig {
     }
     /// (J(θ)ᵀ g)_i: PSD column i of J against g.
     fn jt_col(&self, i: usize, g: &[f64], theta: &[f64]) -> f64 {
-        self.column_range(i)
-            .map(|e| theta[e] * g[self.row_idx[e] as usize])
-            .sum()
+        // Four partial sums (a fixed order, the same for any thread count): one chain of
+        // dependent additions is what bounds a long sparse column's dot product.
+        let r = self.column_range(i);
+        let (th, idx) = (&theta[r.clone()], &self.row_idx[r]);
+        let mut acc = [0.0f64; 4];
+        let mut t4 = th.chunks_exact(4);
+        let mut i4 = idx.chunks_exact(4);
+        for (t, ix) in (&mut t4).zip(&mut i4) {
+            for k in 0..4 {
+                acc[k] += t[k] * g[ix[k] as usize];
+            }
+        }
+        let mut tail = 0.0;
+        for (t, ix) in t4.remainder().iter().zip(i4.remainder()) {
+            tail += t * g[*ix as usize];
+        }
+        (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
     }
     /// ∂q/∂c (9·joints × n), column-major.
     fn dq_dc(&self, c: &[f64], theta: &[f64]) -> Vec<f64> {
