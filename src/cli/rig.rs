@@ -71,7 +71,7 @@ pub struct SynthJointArgs {
     /// of the seed-1 performer's range of motion runs at ≈ 88-102 frames/s on 2 cores (`cargo
     /// bench --bench metahuman -- track`: 200-205 frames/s on 64 frames), the small rig at
     /// ≈ 6,000 frames/s; `finetune` of a calibrated MetaHuman-scale rig: four default stages
-    /// in ≈ 76 s, ≈ 0.3-0.4 s a stage-1 step) or `dofs`
+    /// in ≈ 70 s, ≈ 0.3-0.4 s a stage-1 step) or `dofs`
     /// (the 9·joints DOFs, as the paper's implementation: tracking ≈ 320 frames/s, one
     /// stage-1 fine-tuning step ≈ 254 ms at MetaHuman scale; it cannot make mesh captures).
     /// Measured as docs/frameworks.md says.
