@@ -200,6 +200,11 @@ fn metre_pca_rig_gives_the_controls_of_the_cm_pca_rig_with_default_options() {
         .fold(0.0, f64::max);
     assert!(worst < 1e-12, "R_m − 0.01·R_cm up to {worst}");
     assert!(m.scale_units(0.0).is_err() && m.scale_units(f64::NAN).is_err());
+    // A length scale set from the old unit follows the change.
+    let mut set = cm.clone();
+    set.inputs_mut().set_length_scale(Some(1.0));
+    set.scale_units(0.01).unwrap();
+    assert_eq!(set.inputs().length_scale(), Some(0.01));
     let size = facecal::experiment::face_size(&cm, &r.set.resolve(&cm).unwrap());
     let noise = 0.02 * size / facecal::experiment::REFERENCE_FACE_CM;
     let copts = CalibrateOptions::for_framework(cm.framework());

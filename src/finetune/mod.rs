@@ -664,10 +664,8 @@ impl Problem<'_> {
 /// (sub)stage on a fixed subset: the trainable columns active in c⁺_k.
 struct BroydenTerm {
     sub: ParamSubset,
-    /// The length units u of `sub`'s entries, None when all are 1: the estimate, its
-    /// directions and its step grid live in the unitless y = θ/u, like the descent
-    /// (B_θ = B_y·diag(1/u)), so a rig in metres gets the steps of the same rig in cm.
-    unit: Option<Vec<f64>>,
+    /// In the length units of `sub`'s entries ([`broyden::Estimator::in_units`]): its
+    /// directions and step grid live in the unitless θ/u of the descent.
     est: broyden::Estimator,
     stream: broyden::DirectionStream,
 }
@@ -717,9 +715,9 @@ impl<'p, 'a> StageObjective<'p, 'a> {
                     let sub = p.rig.active_param_blocks(c).intersect(&train);
                     let unit = sub.gather(&p.unit);
                     Mutex::new(BroydenTerm {
-                        unit: (!unit.iter().all(|&u| u == 1.0)).then_some(unit),
                         sub,
-                        est: broyden::Estimator::new(broyden::default_steps(), true, 16),
+                        est: broyden::Estimator::new(broyden::default_steps(), true, 16)
+                            .in_units(unit),
                         stream: broyden::DirectionStream::new(k as u64),
                     })
                 })
@@ -848,19 +846,12 @@ impl<'p, 'a> StageObjective<'p, 'a> {
         let mut guard = self.broyden[k]
             .lock()
             .map_err(|_| Error::invalid("Broyden state poisoned"))?;
-        let BroydenTerm {
-            sub,
-            unit,
-            est,
-            stream,
-        } = &mut *guard;
-        let (sub, unit): (&ParamSubset, Option<&[f64]>) = (sub, unit.as_deref());
+        let BroydenTerm { sub, est, stream } = &mut *guard;
+        let sub: &ParamSubset = sub;
         let theta: &[f64] = &self.theta;
         let vhat0 = self.p.rig.eval(&res.controls, theta);
         let io = ImplicitOptions::default();
-        // ∂ℓ/∂θ on `sub` with the estimate B_y ≈ ∂v̂/∂y.
         let gradient = |b: &broyden::LowRank| {
-            let b_theta = unit.map(|u| b.divide_columns(u));
             implicit_gradient(
                 prep,
                 req,
@@ -868,26 +859,21 @@ impl<'p, 'a> StageObjective<'p, 'a> {
                 dl_dc,
                 keep,
                 &self.p.dvhat,
-                Some(b_theta.as_ref().unwrap_or(b)),
+                Some(b),
                 Some(sub),
                 &io,
             )
         };
-        let in_y = |mut v: Vec<f64>| {
-            if let Some(u) = unit {
-                v.iter_mut().zip(u).for_each(|(x, u)| *x *= u);
-            }
-            v
-        };
         let dirs = if sub.is_empty() {
             Vec::new()
         } else {
-            // Unit directions in y (the steepest descent of y: ∂ℓ/∂y = u ⊙ ∂ℓ/∂θ).
-            directions.pick(stream, sub.len(), || gradient(&est.b).map(in_y))?
+            // Unit directions in the estimator's unitless coordinates (∂ℓ/∂y = u ⊙ ∂ℓ/∂θ).
+            directions.pick(stream, sub.len(), || {
+                gradient(&est.b).map(|g| est.times_units(g))
+            })?
         };
         if !dirs.is_empty() {
-            // θ + s·(u ⊙ d): the step s·d in y.
-            let moves: Vec<Vec<f64>> = dirs.iter().map(|d| in_y(d.clone())).collect();
+            let moves: Vec<Vec<f64>> = dirs.iter().map(|d| est.times_units(d.clone())).collect();
             let vhat = |i: usize, s: f64| self.p.perturbed_vhat(theta, sub, &moves[i], s, req);
             // A failed perturbed track is retried once, like the others; failing again, the
             // expression is left out of this step.

@@ -53,15 +53,6 @@ impl LowRank {
         let p = self.w.first().map_or(0, |w| w.len());
         self.vjp_len(lambda, p)
     }
-    /// B·diag(1/`u`): the estimate in the coordinates θ = u ⊙ y of one made in y.
-    pub fn divide_columns(&self, u: &[f64]) -> LowRank {
-        LowRank {
-            u: self.u.clone(),
-            w: (self.w.iter())
-                .map(|w| w.iter().zip(u).map(|(x, u)| x / u).collect())
-                .collect(),
-        }
-    }
     /// ‖B‖²_F = Σ_jk (u_j·u_k)(w_j·w_k).
     pub fn frob2(&self) -> f64 {
         let r = self.rank();
@@ -217,6 +208,11 @@ impl Directions {
 /// One Broyden estimate B ≈ ∂v̂/∂θ and how it is updated (Eq. 3): the steps s tried per
 /// direction (chosen by L_Δ, Section 3.6) and the rank cap. Fine-tuning and `paper linear`
 /// both update their estimates through [`Estimator::update`].
+///
+/// With units u ([`Estimator::in_units`], θ = u ⊙ y: the rig's length unit on the entries
+/// that are lengths) the directions, the steps and the rank cap work in the unitless y, as
+/// the fine-tuning descent does, so a rig in metres gets the estimate of the same rig in cm;
+/// `b` is kept as ∂v̂/∂θ = (∂v̂/∂y)·diag(1/u), ready for Bᵀλ.
 #[derive(Clone, Debug)]
 pub struct Estimator {
     /// The estimate B (zero at first, the paper's initial guess).
@@ -224,6 +220,8 @@ pub struct Estimator {
     steps: Vec<f64>,
     keep_step: bool,
     max_rank: usize,
+    /// u, None when every entry's unit is 1.
+    unit: Option<Vec<f64>>,
 }
 
 impl Estimator {
@@ -236,13 +234,31 @@ impl Estimator {
             steps,
             keep_step,
             max_rank,
+            unit: None,
         }
     }
 
-    /// Eq. 3 along each unit direction of `dirs` in turn, then the rank cap: `vhat(i, s)` is
-    /// v̂(θ + s·dirs[i]) and `v0` is v̂(θ); the finite difference of the step with the smallest
-    /// L_Δ is used. Returns L_Δ(s) per direction. Every finite difference is formed before the
-    /// estimate changes, so on an error of `vhat` it is left as it was.
+    /// The estimator over parameters of units `u` (see the type's docs); all 1 changes
+    /// nothing, bit for bit.
+    pub fn in_units(mut self, u: Vec<f64>) -> Self {
+        self.unit = (!u.iter().all(|&x| x == 1.0)).then_some(u);
+        self
+    }
+
+    /// u ⊙ `v`: the move in θ of a direction in y, and ∂ℓ/∂y of a gradient ∂ℓ/∂θ (`v` itself
+    /// without units).
+    pub fn times_units(&self, mut v: Vec<f64>) -> Vec<f64> {
+        if let Some(u) = &self.unit {
+            v.iter_mut().zip(u).for_each(|(x, u)| *x *= u);
+        }
+        v
+    }
+
+    /// Eq. 3 along each unit direction of `dirs` (in y) in turn, then the rank cap:
+    /// `vhat(i, s)` is v̂(θ + s·u ⊙ dirs[i]) ([`Estimator::times_units`]) and `v0` is v̂(θ);
+    /// the finite difference of the step with the smallest L_Δ is used. Returns L_Δ(s) per
+    /// direction. Every finite difference is formed before the estimate changes, so on an
+    /// error of `vhat` it is left as it was.
     pub fn update(
         &mut self,
         dirs: &[Vec<f64>],
@@ -261,10 +277,29 @@ impl Estimator {
         self.steps = steps;
         let mut lds = Vec::with_capacity(dirs.len());
         for (d, (fd, ld)) in dirs.iter().zip(found) {
-            self.b.update(d, &fd);
+            match &self.unit {
+                None => self.b.update(d, &fd),
+                Some(u) => {
+                    // B_y ← B_y + (fd − B_y d) dᵀ, kept as B_θ = B_y·diag(1/u).
+                    let bd = self.b.apply(&self.times_units(d.clone()), fd.len());
+                    self.b.u.push(linalg::sub(&fd, &bd));
+                    self.b.w.push(d.iter().zip(u).map(|(x, u)| x / u).collect());
+                }
+            }
             lds.push(ld);
         }
-        self.b.compress(self.max_rank);
+        match &self.unit {
+            None => self.b.compress(self.max_rank),
+            Some(u) => {
+                // The rank cap in y (the truncation depends on the metric).
+                let to_y = |w: &mut Vec<f64>, f: &dyn Fn(f64, f64) -> f64| {
+                    w.iter_mut().zip(u).for_each(|(x, u)| *x = f(*x, *u));
+                };
+                self.b.w.iter_mut().for_each(|w| to_y(w, &|x, u| x * u));
+                self.b.compress(self.max_rank);
+                self.b.w.iter_mut().for_each(|w| to_y(w, &|x, u| x / u));
+            }
+        }
         Ok(lds)
     }
 }
@@ -377,24 +412,44 @@ mod tests {
 
     #[test]
     fn an_estimate_in_unitless_coordinates_acts_the_same_in_theta() {
-        // B_y made along unit directions in y = θ/u; B_θ = B_y·diag(1/u) maps θ = u ⊙ y to
-        // the same output, and Bᵀλ picks up 1/u.
+        // v̂(θ) = Aθ. An estimator in units u, updated along unit directions d in y (θ moves
+        // by s·u ⊙ d), holds B_θ: B_θ(u ⊙ y) equals the estimate made without units of the
+        // map y ↦ A(u ⊙ y) at y, and Bᵀλ picks up 1/u. The rank cap (2 of 3 updates) works
+        // in y, so the two agree after it too.
         let u = [0.01, 0.01, 1.0, 2.0];
-        let mut b = LowRank::zero();
+        let a = |t: &[f64]| vec![t[0] - t[3], 2.0 * t[1] + t[2]];
+        let mut with = Estimator::new(vec![1e-3], false, 2).in_units(u.to_vec());
+        let mut plain = Estimator::new(vec![1e-3], false, 2);
         let mut ds = DirectionStream::new(3);
+        let v0 = vec![0.0, 0.0];
         for _ in 0..3 {
-            let d = ds.next_unit(4);
-            b.update(&d, &[d[0] - d[3], 2.0 * d[1] + d[2]]);
+            let d = vec![ds.next_unit(4)];
+            let moved = with.times_units(d[0].clone());
+            with.update(&d, &v0, |_, s| {
+                Ok(a(&moved.iter().map(|x| s * x).collect::<Vec<_>>()))
+            })
+            .unwrap();
+            plain
+                .update(&d, &v0, |_, s| {
+                    Ok(a(&moved.iter().map(|x| s * x).collect::<Vec<_>>()))
+                })
+                .unwrap();
         }
-        let bt = b.divide_columns(&u);
+        assert_eq!(with.b.rank(), 2);
         let y = [0.3, -1.0, 0.5, 0.2];
         let theta: Vec<f64> = y.iter().zip(&u).map(|(y, u)| y * u).collect();
-        let (a, c) = (b.apply(&y, 2), bt.apply(&theta, 2));
-        assert!(linalg::norm(&linalg::sub(&a, &c)) < 1e-12, "{a:?} vs {c:?}");
+        let (by, bt) = (plain.b.apply(&y, 2), with.b.apply(&theta, 2));
+        assert!(
+            linalg::norm(&linalg::sub(&by, &bt)) < 1e-9,
+            "{by:?} vs {bt:?}"
+        );
         let lambda = [0.7, -0.4];
-        let (gy, gt) = (b.vjp(&lambda), bt.vjp(&lambda));
+        let (gy, gt) = (plain.b.vjp(&lambda), with.b.vjp(&lambda));
         for i in 0..4 {
-            assert!((gy[i] / u[i] - gt[i]).abs() < 1e-9 * gy[i].abs().max(1.0));
+            assert!((gy[i] / u[i] - gt[i]).abs() < 1e-7 * (gy[i] / u[i]).abs().max(1.0));
         }
+        // Without units the estimator is the plain one, bit for bit.
+        let e = Estimator::new(vec![1e-3], false, 2).in_units(vec![1.0; 4]);
+        assert_eq!(e.times_units(y.to_vec()), y.to_vec());
     }
 }

@@ -182,8 +182,10 @@ pub fn import_rig(src: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig, Im
     Ok((rig, report))
 }
 
-/// Multiplies every length of a blendshape rig (neutral and deltas) by `f`.
+/// Multiplies every length of a blendshape rig (neutral and deltas) by `f` (a change of
+/// length unit: a length scale set from the old unit follows it).
 pub fn scale_rig(rig: &mut BlendshapeRig, f: f64) -> Result<()> {
+    rig.inputs_mut().change_unit("blendshape rig", f)?;
     let neutral: Vec<f64> = rig.neutral().iter().map(|x| x * f).collect();
     rig.set_neutral(neutral)?;
     let theta: Vec<f64> = rig.params().iter().map(|x| x * f).collect();

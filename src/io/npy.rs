@@ -264,19 +264,22 @@ fn decode<R: Read>(
     // the vector step by step: 12 % of `track`'s time on a 270 MB take), but never more than
     // the file's data can hold, so a forged shape cannot make it allocate.
     let cap = data_bytes.map_or(n.min(1 << 20), |b| n.min((b / item as u64) as usize));
-    let data: Vec<f64> = if item == 8 {
+    fn values<T: npyz::Deserialize + Into<f64>, R: Read>(
+        f: npyz::NpyFile<R>,
+        cap: usize,
+    ) -> std::io::Result<Vec<f64>> {
         let mut v = Vec::with_capacity(cap);
-        for x in f.data::<f64>().map_err(|e| bad(std::io::Error::other(e)))? {
-            v.push(x.map_err(bad)?);
+        for x in f.data::<T>().map_err(std::io::Error::other)? {
+            v.push(x?.into());
         }
-        v
+        Ok(v)
+    }
+    let data = if item == 8 {
+        values::<f64, R>(f, cap)
     } else {
-        let mut v = Vec::with_capacity(cap);
-        for x in f.data::<f32>().map_err(|e| bad(std::io::Error::other(e)))? {
-            v.push(f64::from(x.map_err(bad)?));
-        }
-        v
-    };
+        values::<f32, R>(f, cap)
+    }
+    .map_err(bad)?;
     if data.len() != n {
         return Err(Error::parse(
             path,

@@ -494,11 +494,7 @@ impl JointRig {
     /// rest mesh, and the translation DOFs (rest and the rows tx, ty, tz of J); rotations and
     /// log-scales are unitless. Afterwards R(c; θ) = s·R_before(c; θ_before) for vertex output.
     pub fn scale_units(&mut self, s: f64) -> Result<()> {
-        if !(s.is_finite() && s > 0.0) {
-            return Err(Error::invalid(format!(
-                "joint rig unit scale {s}: expected a finite factor > 0"
-            )));
-        }
+        self.inputs.change_unit("joint rig", s)?;
         for p in self.joint_rest.iter_mut().flatten() {
             *p *= s;
         }
@@ -515,7 +511,6 @@ impl JointRig {
         if let Some(skin) = self.skin.as_mut() {
             skin.rest.iter_mut().for_each(|x| *x *= s);
         }
-        self.inputs.length_scale = self.inputs.length_scale.map(|l| l * s);
         Ok(())
     }
     /// The rest DOFs q_rest (9·joints).

@@ -232,6 +232,18 @@ impl Inputs {
     pub fn set_length_scale(&mut self, s: Option<f64>) {
         self.length_scale = s;
     }
+    /// The common part of a change of length unit by `s` (every framework's `scale_units`):
+    /// `s` must be a finite factor > 0 (the error names `what`), and a length scale set
+    /// from the old unit follows it.
+    pub fn change_unit(&mut self, what: &str, s: f64) -> crate::error::Result<()> {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(crate::error::Error::invalid(format!(
+                "{what} unit scale {s}: expected a finite factor > 0"
+            )));
+        }
+        self.length_scale = self.length_scale.map(|l| l * s);
+        Ok(())
+    }
 }
 
 /// One term of [`RigExt::vjp_theta_pair_sum`]: α · (vjp_theta_pair(c, θ, λ, y, r) on `subset`).

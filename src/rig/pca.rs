@@ -445,11 +445,7 @@ impl PcaRig {
     /// basis S_expr (in θ where θ holds it) and the jaw joint; the semantic map and the jaw's
     /// axis-angle are unitless. Afterwards R(c; θ) = s·R_before(c; θ_before).
     pub fn scale_units(&mut self, s: f64) -> Result<()> {
-        if !(s.is_finite() && s > 0.0) {
-            return Err(Error::invalid(format!(
-                "PCA rig unit scale {s}: expected a finite factor > 0"
-            )));
-        }
+        self.inputs.change_unit("PCA rig", s)?;
         let n_expr = self.expr.len();
         self.base.iter_mut().for_each(|x| *x *= s);
         self.expr.iter_mut().for_each(|x| *x *= s);
@@ -457,7 +453,6 @@ impl PcaRig {
         if self.has_expr() {
             self.inputs.theta[..n_expr].iter_mut().for_each(|x| *x *= s);
         }
-        self.inputs.length_scale = self.inputs.length_scale.map(|l| l * s);
         Ok(())
     }
     /// Which arrays θ holds.
