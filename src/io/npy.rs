@@ -125,17 +125,19 @@ pub fn read_array_from<R: Read + Seek>(
                 ))
             }
         };
-        let file = z
-            .by_name(&chosen)
-            .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?
-            .ok_or_else(|| Error::parse(path, None, format!("array `{chosen}` is missing")))?;
-        decode(path, file, Some(&chosen), None)
+        let mut file = z
+            .zip_archive()
+            .by_name(&npyz::npz::file_name_from_array_name(&chosen))
+            .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?;
+        let header = npyz::NpyHeader::from_reader(&mut file)
+            .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?;
+        decode(path, header, file, Some(&chosen), None)
     } else {
         let mut reader = reader;
         let data_bytes = check_header(path, &mut reader)?;
-        let r = npyz::NpyFile::new(reader)
+        let header = npyz::NpyHeader::from_reader(&mut reader)
             .map_err(|e| Error::parse(path, None, format!("not a valid .npy file: {e}")))?;
-        decode(path, r, None, data_bytes)
+        decode(path, header, reader, None, data_bytes)
     }
 }
 
@@ -216,20 +218,22 @@ fn check_header<R: Read + Seek>(path: &Path, reader: &mut R) -> Result<Option<u6
     Ok(data_bytes)
 }
 
-/// Decodes the data; `data_bytes` (when known) bounds what the shape may ask for, so a header
-/// claiming a huge shape is an error, not a huge allocation.
+/// Decodes the data after `header`, which `reader` is positioned at; `data_bytes` (when
+/// known) bounds what the shape may ask for, so a header claiming a huge shape is an error,
+/// not a huge allocation.
 fn decode<R: Read>(
     path: &Path,
-    f: npyz::NpyFile<R>,
+    header: npyz::NpyHeader,
+    reader: R,
     array: Option<&str>,
     data_bytes: Option<u64>,
 ) -> Result<Array> {
     let what = array.map(|a| format!("array `{a}`: ")).unwrap_or_default();
-    let shape: Vec<usize> = f.shape().iter().map(|&d| d as usize).collect();
-    let order = f.order();
-    let dtype = match f.dtype() {
-        npyz::DType::Plain(t) => t.to_string(),
-        other => format!("{other:?}"),
+    let shape: Vec<usize> = header.shape().iter().map(|&d| d as usize).collect();
+    let order = header.order();
+    let (dtype, endian) = match header.dtype() {
+        npyz::DType::Plain(t) => (t.to_string(), Some(t.endianness())),
+        other => (format!("{other:?}"), None),
     };
     let bad = |e: std::io::Error| {
         Error::parse(path, None, format!("{what}truncated or corrupt data: {e}"))
@@ -260,24 +264,22 @@ fn decode<R: Read>(
         }
     }
     let n: usize = shape.iter().product();
-    // Reserved up front (npyz's `into_vec` collects through a `Result` adapter, which grows
-    // the vector step by step: 12 % of `track`'s time on a 270 MB take), but never more than
-    // the file's data can hold, so a forged shape cannot make it allocate.
+    // Reserved up front, but never more than the file's data can hold, so a forged shape
+    // cannot make it allocate.
     let cap = data_bytes.map_or(n.min(1 << 20), |b| n.min((b / item as u64) as usize));
-    fn values<T: npyz::Deserialize + Into<f64>, R: Read>(
-        f: npyz::NpyFile<R>,
-        cap: usize,
-    ) -> std::io::Result<Vec<f64>> {
-        let mut v = Vec::with_capacity(cap);
-        for x in f.data::<T>().map_err(std::io::Error::other)? {
-            v.push(x?.into());
+    let data = match endian {
+        Some(e @ (npyz::Endianness::Little | npyz::Endianness::Big)) => {
+            read_floats(reader, n, cap, item == 8, e == npyz::Endianness::Big)
         }
-        Ok(v)
-    }
-    let data = if item == 8 {
-        values::<f64, R>(f, cap)
-    } else {
-        values::<f32, R>(f, cap)
+        // Left to npyz, which names what it cannot read.
+        _ => {
+            let f = npyz::NpyFile::with_header(header, reader);
+            if item == 8 {
+                values::<f64, R>(f, cap)
+            } else {
+                values::<f32, R>(f, cap)
+            }
+        }
     }
     .map_err(bad)?;
     if data.len() != n {
@@ -295,6 +297,68 @@ fn decode<R: Read>(
         npyz::Order::Fortran => fortran_to_c(&shape, &data),
     };
     Ok(Array { shape, data })
+}
+
+/// Up to `n` float64 (`f64`) or float32 values of the given byte order from `reader`, read in
+/// blocks: fewer when the data ends early (the caller names the shortfall). npyz's element
+/// iterator reads 8 bytes at a time through the reader (0.65 s, a fifth of `track`'s time on a
+/// 270 MB take); a block read and `from_le_bytes` run at memory speed.
+fn read_floats<R: Read>(
+    mut reader: R,
+    n: usize,
+    cap: usize,
+    f64s: bool,
+    big: bool,
+) -> std::io::Result<Vec<f64>> {
+    let item = if f64s { 8 } else { 4 };
+    let mut out = Vec::with_capacity(cap);
+    let mut block = vec![0u8; (1 << 20) * item];
+    while out.len() < n {
+        let want = (n - out.len()).min(1 << 20) * item;
+        let got = read_up_to(&mut reader, &mut block[..want])?;
+        let whole = got - got % item;
+        out.extend(
+            block[..whole]
+                .chunks_exact(item)
+                .map(|b| match (f64s, big) {
+                    (true, false) => f64::from_le_bytes(b.try_into().expect("8 bytes")),
+                    (true, true) => f64::from_be_bytes(b.try_into().expect("8 bytes")),
+                    (false, false) => f32::from_le_bytes(b.try_into().expect("4 bytes")) as f64,
+                    (false, true) => f32::from_be_bytes(b.try_into().expect("4 bytes")) as f64,
+                }),
+        );
+        if got < want {
+            break;
+        }
+    }
+    Ok(out)
+}
+
+/// Fills `buf` from `reader` as far as the data goes: the bytes read (fewer than `buf.len()`
+/// only at the end of the data).
+fn read_up_to<R: Read>(reader: &mut R, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut got = 0;
+    while got < buf.len() {
+        match reader.read(&mut buf[got..]) {
+            Ok(0) => break,
+            Ok(k) => got += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(got)
+}
+
+/// Every value of an npyz file as f64, into a vector reserved for `cap`.
+fn values<T: npyz::Deserialize + Into<f64>, R: Read>(
+    f: npyz::NpyFile<R>,
+    cap: usize,
+) -> std::io::Result<Vec<f64>> {
+    let mut v = Vec::with_capacity(cap);
+    for x in f.data::<T>().map_err(std::io::Error::other)? {
+        v.push(x?.into());
+    }
+    Ok(v)
 }
 
 /// Reorders Fortran-order (column-major) data of `shape` into C order.
@@ -511,6 +575,54 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("no array `z`"));
+    }
+
+    #[test]
+    fn both_byte_orders_read_the_same_across_blocks() {
+        // More values than one block of the reader (1 << 20), in every byte order and width.
+        let dir = tempfile::tempdir().unwrap();
+        let n = (1usize << 20) + 7;
+        let data: Vec<f64> = (0..n).map(|i| (i as f64).sin() * 1e3).collect();
+        let as_f32: Vec<f64> = data.iter().map(|&x| x as f32 as f64).collect();
+        let cases: [(&str, Vec<u8>, &Vec<f64>); 4] = [
+            (
+                "<f8",
+                data.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                &data,
+            ),
+            (
+                ">f8",
+                data.iter().flat_map(|x| x.to_be_bytes()).collect(),
+                &data,
+            ),
+            (
+                "<f4",
+                data.iter()
+                    .flat_map(|&x| (x as f32).to_le_bytes())
+                    .collect(),
+                &as_f32,
+            ),
+            (
+                ">f4",
+                data.iter()
+                    .flat_map(|&x| (x as f32).to_be_bytes())
+                    .collect(),
+                &as_f32,
+            ),
+        ];
+        for (typestr, bytes, want) in &cases {
+            let p = fortran_file(dir.path(), typestr, &[n as u64], bytes);
+            let a = read_array(&p, None).unwrap();
+            assert_eq!(a.shape, vec![n], "{typestr}");
+            assert!(a.data == **want, "{typestr}");
+        }
+        // The same through an .npz entry (no file size to bound the read), and cut short.
+        let z = dir.path().join("big.npz");
+        write_npz_f64(&z, &[("a", &[n], &data)]).unwrap();
+        assert_eq!(read_array(&z, None).unwrap().data, data);
+        let p = fortran_file(dir.path(), "<f8", &[n as u64 + 1], &cases[0].1);
+        let e = read_array(&p, None).unwrap_err().to_string();
+        assert!(e.contains("truncated"), "{e}");
     }
 
     #[test]

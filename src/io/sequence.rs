@@ -170,7 +170,9 @@ fn read_array_frames_with(
             ),
         ));
     }
+    // In parallel: the copy of a large take is bound by the page faults of its new frames.
     Ok((0..f)
+        .into_par_iter()
         .map(|i| a.data[i * m..(i + 1) * m].to_vec())
         .collect())
 }
