@@ -365,3 +365,48 @@ fn bad_flame_inputs_are_clear_errors() {
         "{e}"
     );
 }
+
+/// The skinned MetaHuman-scale rig as a user makes and tracks it: its default output (the
+/// 26,719-vertex mesh), the seed-1 performer's 420-frame range of motion with head motion,
+/// `track --align`. At the performer's large residual (another neutral) the tracker's BFGS
+/// steps zig-zag; judged step by step they were thrown away before they had learnt the
+/// residual curvature, and frame 396 failed its warm-started solve and was restarted from
+/// zero (`optim::lm`'s `QN_WINDOW`).
+#[test]
+fn skinned_metahuman_scale_range_of_motion_tracks_without_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(&[
+        "rig",
+        "synth-joint",
+        "--metahuman-scale",
+        "-o",
+        &p(d, "mh.rig"),
+    ]);
+    ok(&[
+        "synth",
+        "performer",
+        "--rig",
+        &p(d, "mh.rig"),
+        "--seed",
+        "1",
+        "-o",
+        &p(d, "perf"),
+    ]);
+    let s = json(&ok(&[
+        "track",
+        "--rig",
+        &p(d, "mh.rig"),
+        "--frames",
+        &p(d, "perf/rom.npy"),
+        "--align",
+        "-o",
+        &p(d, "rom.csv"),
+        "--json",
+    ]));
+    assert_eq!(s["frames"], 420, "{s}");
+    assert_eq!(s["restarted"], serde_json::json!([]), "{s}");
+    assert_eq!(s["failed"], serde_json::json!([]), "{s}");
+    let csv = std::fs::read_to_string(p(d, "rom.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 421);
+}

@@ -35,7 +35,8 @@
 //! crawl ([`STALL_STEPS`]): a caller that restarts a failed solve (the trackers' sequences
 //! restart from zero) does better than a budget spent at 1e-10 of the objective a step.
 //! Tracking the skinned MetaHuman-scale rig's seed-1 range of motion, a frame then takes
-//! ≈ 7 quasi-Newton steps and 0.2 Gauss-Newton matrices (`--log trace`).
+//! ≈ 7.3 quasi-Newton steps and 0.09 Gauss-Newton matrices, and no frame reaches the LM loop
+//! (`--log trace`).
 
 use super::qp::{self, QpOptions};
 use crate::error::Result;
@@ -215,9 +216,22 @@ const STALL_STEPS: usize = 10;
 /// See [`STALL_STEPS`].
 const STALL_DECREASE: f64 = 1e-8;
 
-/// A quasi-Newton step that leaves more than this fraction of the KKT residual forms the
-/// matrix afresh from the Gauss-Newton matrix at the new point.
+/// Quasi-Newton steps that leave more than this fraction of the KKT residual of
+/// [`QN_WINDOW`] steps before form the matrix afresh from the Gauss-Newton matrix at the new
+/// point.
 const QN_SLOW: f64 = 0.9;
+
+/// The steps over which [`QN_SLOW`] is judged. BFGS steps at a large residual zig-zag: the
+/// objective falls on every step while the KKT residual rises on every second or third
+/// (frame 223 of the skinned MetaHuman-scale seed-1 range of motion). Judged step by step,
+/// such a B was thrown away every other step, before its updates had learnt the residual
+/// curvature, and the solve ran out of Gauss-Newton matrices far from its tolerance
+/// (1e5 × tol) into the LM loop and its exact Newton steps (0.2-0.6 s a frame: 6 of the
+/// take's 420 frames, and one more that failed and was restarted, half the CPU time of
+/// `track`). Over 3 steps, every frame of that take converges in the quasi-Newton phase:
+/// `track --align` of the take 124 → 228-237 frames/s on an idle machine, controls within
+/// 7e-9.
+const QN_WINDOW: usize = 3;
 
 /// A quasi-Newton phase forms at most this many Gauss-Newton matrices; a solve that needs
 /// more goes on with the LM loop and its Newton steps.
@@ -282,9 +296,9 @@ fn bfgs_update(b: &mut Mat<f64>, s: &[f64], y: &[f64]) {
 /// the matrix `carry` holds) and takes a BFGS update per accepted step ([`bfgs_update`]), so
 /// it learns the residual curvature Σ r_m ∇²R_m from the gradients and stays positive
 /// definite, which the exact Newton matrix is not at a large residual. B is formed afresh
-/// after a rejected step or one that leaves more than [`QN_SLOW`] of the KKT residual; the
-/// phase ends on a rejected step of a fresh B or after [`QN_MATRICES`] of them, and leaves
-/// its last B in `carry`.
+/// after a rejected step or when [`QN_WINDOW`] steps leave more than [`QN_SLOW`] of the KKT
+/// residual; the phase ends on a rejected step of a fresh B or after [`QN_MATRICES`] of
+/// them, and leaves its last B in `carry`.
 #[allow(clippy::too_many_arguments)]
 fn quasi_newton_phase(
     p: &mut dyn GaussNewtonProblem,
@@ -299,9 +313,13 @@ fn quasi_newton_phase(
     let (mut x, mut g, mut h_at_x, mut obj, mut kkt) = start;
     let mut b_mat = carry.matrix.take();
     let (mut steps, mut formed) = (0, 0);
+    // The KKT residuals since B was formed (or carried in), its start first.
+    let mut kkt_path: Vec<f64> = vec![kkt];
     while kkt > tol && steps < budget {
         let fresh = b_mat.is_none();
         if fresh {
+            kkt_path.clear();
+            kkt_path.push(kkt);
             if formed >= QN_MATRICES {
                 break;
             }
@@ -328,11 +346,15 @@ fn quasi_newton_phase(
         let kkt_z = qp::kkt_residual_from_grad(&g_z, lambda, l, u, &z);
         if obj_z < obj || kkt_accepts(p, obj, kkt, obj_z, kkt_z) {
             bfgs_update(b, &linalg::sub(&z, &x), &linalg::sub(&g_z, &g));
-            let kkt_before = kkt;
             (x, g, obj, kkt) = (z, g_z, obj_z, kkt_z);
             h_at_x = None;
             steps += 1;
-            if kkt > QN_SLOW * kkt_before {
+            // Slow over the last QN_WINDOW steps of this B (not over one: BFGS steps may
+            // raise the KKT residual on the way while the objective falls).
+            kkt_path.push(kkt);
+            if kkt_path.len() > QN_WINDOW
+                && kkt > QN_SLOW * kkt_path[kkt_path.len() - 1 - QN_WINDOW]
+            {
                 b_mat = None;
             }
         } else if fresh {
@@ -392,12 +414,12 @@ pub fn projected_lm(
     let mut iterations = 0;
     let mut kkt = qp::kkt_residual_from_grad(&g, lambda, l, u, &x);
     let mut newton = 0;
-    let mut quasi = (0, 0);
+    let mut quasi = (0, 0, f64::NAN);
     let mut h_opt = h0;
     if costly && kkt > tol {
         let start = (x.clone(), g.clone(), h_opt.clone(), obj, kkt);
         let end = quasi_newton_phase(p, start, carry, lambda, l, u, tol, o.max_iters)?;
-        quasi = (end.steps, end.formed);
+        quasi = (end.steps, end.formed, end.kkt / tol);
         // Converged, or the LM loop from x0: where the quasi-Newton steps stop short, the LM
         // loop from their end point can crawl (seen on the skinned rig), from x0 it does not.
         if end.kkt <= tol {
@@ -493,6 +515,7 @@ pub fn projected_lm(
         polish,
         quasi_newton_steps = quasi.0,
         gauss_newton_matrices = quasi.1,
+        quasi_newton_kkt_over_tol = quasi.2,
         kkt_over_tol = kkt / tol,
         "projected LM"
     );
