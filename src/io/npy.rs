@@ -312,7 +312,7 @@ fn read_floats<R: Read>(
 ) -> std::io::Result<Vec<f64>> {
     let item = if f64s { 8 } else { 4 };
     let mut out = Vec::with_capacity(cap);
-    let mut block = vec![0u8; (1 << 20) * item];
+    let mut block = vec![0u8; n.min(1 << 20) * item];
     while out.len() < n {
         let want = (n - out.len()).min(1 << 20) * item;
         let got = read_up_to(&mut reader, &mut block[..want])?;
