@@ -68,7 +68,7 @@ pub struct SynthJointArgs {
     pub seed: u64,
     /// What the rig outputs: `vertices` (the skinned mesh; needed by `synth performer`,
     /// `calibrate`, `finetune` and `track` on mesh captures; at MetaHuman scale `track --align`
-    /// of the seed-1 performer's range of motion tracks at ≈ 228-237 frames/s on 2 cores
+    /// of the seed-1 performer's range of motion tracks at ≈ 199-237 frames/s on 2 cores
     /// (`cargo bench --bench metahuman -- track`: 199-205 frames/s on 64 frames), the small rig at
     /// ≈ 6,000 frames/s; `finetune` of a calibrated MetaHuman-scale rig: four default stages
     /// in ≈ 70 s, ≈ 0.3-0.4 s a stage-1 step) or `dofs`

@@ -4,6 +4,7 @@
 use crate::error::{Error, Result};
 use crate::io::atomic_write;
 use npyz::WriterBuilder;
+use rayon::prelude::*;
 use std::io::{Read, Seek};
 use std::path::Path;
 
@@ -30,6 +31,23 @@ pub enum Dtype {
 pub fn read_array(path: &Path, name: Option<&str>) -> Result<Array> {
     let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     read_array_from(path, std::io::BufReader::new(f), name)
+}
+
+/// The length of the rows an array is read in, from its shape (C order); an error refuses the
+/// shape. It must divide the number of values.
+pub type RowLength<'a> = &'a dyn Fn(&[usize]) -> Result<usize>;
+
+/// [`read_array`] split into rows of the length `row_len` gives for the array's shape (e.g. the
+/// frames of an (F, V, 3) take): the shape and the rows. Each row is read into its own vector,
+/// so the array is never held twice (C order; a Fortran-order array is read whole, then
+/// split).
+pub fn read_array_rows(
+    path: &Path,
+    name: Option<&str>,
+    row_len: RowLength,
+) -> Result<(Vec<usize>, Vec<Vec<f64>>)> {
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    read_rows_from(path, std::io::BufReader::new(f), name, row_len)
 }
 
 /// The array names of an `.npz` file. An archive holding one name twice (two zip entries
@@ -100,6 +118,21 @@ pub fn read_array_from<R: Read + Seek>(
     reader: R,
     name: Option<&str>,
 ) -> Result<Array> {
+    let whole = |shape: &[usize]| Ok(shape.iter().product());
+    let (shape, rows) = read_rows_from(path, reader, name, &whole)?;
+    Ok(Array {
+        shape,
+        data: rows.into_iter().next().unwrap_or_default(),
+    })
+}
+
+/// [`read_array_from`] in rows ([`read_array_rows`]).
+fn read_rows_from<R: Read + Seek>(
+    path: &Path,
+    reader: R,
+    name: Option<&str>,
+    row_len: RowLength,
+) -> Result<(Vec<usize>, Vec<Vec<f64>>)> {
     if crate::io::extension(path) == "npz" {
         let mut z = npyz::npz::NpzArchive::new(reader)
             .map_err(|e| Error::parse(path, None, format!("not a valid .npz archive: {e}")))?;
@@ -131,13 +164,13 @@ pub fn read_array_from<R: Read + Seek>(
             .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?;
         let header = npyz::NpyHeader::from_reader(&mut file)
             .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?;
-        decode(path, header, file, Some(&chosen), None)
+        decode(path, header, file, Some(&chosen), None, row_len)
     } else {
         let mut reader = reader;
         let data_bytes = check_header(path, &mut reader)?;
         let header = npyz::NpyHeader::from_reader(&mut reader)
             .map_err(|e| Error::parse(path, None, format!("not a valid .npy file: {e}")))?;
-        decode(path, header, reader, None, data_bytes)
+        decode(path, header, reader, None, data_bytes, row_len)
     }
 }
 
@@ -218,16 +251,17 @@ fn check_header<R: Read + Seek>(path: &Path, reader: &mut R) -> Result<Option<u6
     Ok(data_bytes)
 }
 
-/// Decodes the data after `header`, which `reader` is positioned at; `data_bytes` (when
-/// known) bounds what the shape may ask for, so a header claiming a huge shape is an error,
-/// not a huge allocation.
+/// Decodes the data after `header`, which `reader` is positioned at, in rows of `row_len`
+/// (C order): the shape and the rows. `data_bytes` (when known) bounds what the shape may ask
+/// for, so a header claiming a huge shape is an error, not a huge allocation.
 fn decode<R: Read>(
     path: &Path,
     header: npyz::NpyHeader,
-    reader: R,
+    mut reader: R,
     array: Option<&str>,
     data_bytes: Option<u64>,
-) -> Result<Array> {
+    row_len: RowLength,
+) -> Result<(Vec<usize>, Vec<Vec<f64>>)> {
     let what = array.map(|a| format!("array `{a}`: ")).unwrap_or_default();
     let shape: Vec<usize> = header.shape().iter().map(|&d| d as usize).collect();
     let order = header.order();
@@ -267,55 +301,89 @@ fn decode<R: Read>(
     // Reserved up front, but never more than the file's data can hold, so a forged shape
     // cannot make it allocate.
     let cap = data_bytes.map_or(n.min(1 << 20), |b| n.min((b / item as u64) as usize));
-    let data = match endian {
-        Some(e @ (npyz::Endianness::Little | npyz::Endianness::Big)) => {
-            read_floats(reader, n, cap, item == 8, e == npyz::Endianness::Big)
-        }
-        // Left to npyz, which names what it cannot read.
-        _ => {
-            let f = npyz::NpyFile::with_header(header, reader);
-            if item == 8 {
-                values::<f64, R>(f, cap)
-            } else {
-                values::<f32, R>(f, cap)
+    let m = row_len(&shape)?;
+    if n == 0 {
+        return Ok((shape, Vec::new()));
+    }
+    if m == 0 || n % m != 0 {
+        return Err(Error::parse(
+            path,
+            None,
+            format!("{what}its shape {shape:?} does not split into rows of {m} values"),
+        ));
+    }
+    let short = |got: usize| {
+        Error::parse(
+            path,
+            None,
+            format!("{what}holds {got} values; its shape {shape:?} needs {n}"),
+        )
+    };
+    let (f64s, item) = (item == 8, item as usize);
+    let plain = matches!(
+        endian,
+        Some(npyz::Endianness::Little | npyz::Endianness::Big)
+    );
+    let big = endian == Some(npyz::Endianness::Big);
+    if plain && order == npyz::Order::C {
+        let mut block = vec![0u8; m.min(1 << 20) * item];
+        let mut rows = Vec::with_capacity((n / m).min(cap / m + 1));
+        for r in 0..n / m {
+            let row =
+                read_floats(&mut reader, m, m.min(cap), f64s, big, &mut block).map_err(bad)?;
+            if row.len() < m {
+                return Err(short(r * m + row.len()));
             }
+            rows.push(row);
+        }
+        return Ok((shape, rows));
+    }
+    let data = if plain {
+        let mut block = vec![0u8; n.min(1 << 20) * item];
+        read_floats(&mut reader, n, cap, f64s, big, &mut block)
+    } else {
+        // Left to npyz, which names what it cannot read.
+        let f = npyz::NpyFile::with_header(header, reader);
+        if f64s {
+            values::<f64, R>(f, cap)
+        } else {
+            values::<f32, R>(f, cap)
         }
     }
     .map_err(bad)?;
     if data.len() != n {
-        return Err(Error::parse(
-            path,
-            None,
-            format!(
-                "{what}holds {} values; its shape {shape:?} needs {n}",
-                data.len()
-            ),
-        ));
+        return Err(short(data.len()));
     }
     let data = match order {
         npyz::Order::C => data,
         npyz::Order::Fortran => fortran_to_c(&shape, &data),
     };
-    Ok(Array { shape, data })
+    let rows = if m == n {
+        vec![data]
+    } else {
+        data.par_chunks(m).map(<[f64]>::to_vec).collect()
+    };
+    Ok((shape, rows))
 }
 
-/// Up to `n` float64 (`f64`) or float32 values of the given byte order from `reader`, read in
-/// blocks: fewer when the data ends early (the caller names the shortfall). npyz's element
+/// Up to `n` float64 (`f64s`) or float32 values of the given byte order from `reader`, read
+/// through `block` (a whole number of values long, at least one): fewer when the data ends
+/// early (the caller names the shortfall). npyz's element
 /// iterator reads 8 bytes at a time through the reader (0.65 s, a fifth of `track`'s time on a
 /// 270 MB take); a block read and `from_le_bytes` run at memory speed.
 fn read_floats<R: Read>(
-    mut reader: R,
+    reader: &mut R,
     n: usize,
     cap: usize,
     f64s: bool,
     big: bool,
+    block: &mut [u8],
 ) -> std::io::Result<Vec<f64>> {
     let item = if f64s { 8 } else { 4 };
     let mut out = Vec::with_capacity(cap);
-    let mut block = vec![0u8; n.min(1 << 20) * item];
     while out.len() < n {
-        let want = (n - out.len()).min(1 << 20) * item;
-        let got = read_up_to(&mut reader, &mut block[..want])?;
+        let want = (n - out.len()).min(block.len() / item) * item;
+        let got = read_up_to(reader, &mut block[..want])?;
         let whole = got - got % item;
         out.extend(
             block[..whole]
@@ -575,6 +643,64 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("no array `z`"));
+    }
+
+    #[test]
+    fn rows_are_the_array_split_in_every_layout() {
+        let dir = tempfile::tempdir().unwrap();
+        let data: Vec<f64> = (0..24).map(|i| i as f64 * 0.25 - 1.0).collect();
+        let by6 = |_: &[usize]| Ok(6);
+        let split =
+            |a: &Array| -> Vec<Vec<f64>> { a.data.chunks(6).map(<[f64]>::to_vec).collect() };
+        // C order, both widths, .npy and .npz.
+        for dt in [Dtype::F32, Dtype::F64] {
+            let p = dir.path().join(format!("r{dt:?}.npy"));
+            write_npy(&p, &[4, 2, 3], &data, dt).unwrap();
+            let (shape, rows) = read_array_rows(&p, None, &by6).unwrap();
+            assert_eq!(shape, vec![4, 2, 3]);
+            assert_eq!(rows, split(&read_array(&p, None).unwrap()));
+        }
+        let z = dir.path().join("r.npz");
+        write_npz_f64(&z, &[("a", &[4, 6], &data)]).unwrap();
+        assert_eq!(
+            read_array_rows(&z, None, &by6).unwrap().1,
+            split(&read_array(&z, None).unwrap())
+        );
+        // Fortran order: read whole, transposed, then split.
+        let bytes: Vec<u8> = data.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let f = fortran_file(dir.path(), "<f8", &[4, 6], &bytes);
+        let (_, rows) = read_array_rows(&f, None, &by6).unwrap();
+        assert_eq!(rows, split(&read_array(&f, None).unwrap()));
+        assert_eq!(rows[0], (0..6).map(|j| data[4 * j]).collect::<Vec<f64>>());
+        // A row length that does not divide the array, the shape refused, a file cut short.
+        let p = dir.path().join("rF64.npy");
+        let e = read_array_rows(&p, None, &|_| Ok(5))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rows of 5"), "{e}");
+        let no = |_: &[usize]| Err(Error::invalid("not this shape"));
+        assert!(read_array_rows(&p, None, &no)
+            .unwrap_err()
+            .to_string()
+            .contains("not this shape"));
+        let zs = dir.path().join("short.npy");
+        write_npy_f64(&zs, &[4, 6], &data).unwrap();
+        let b = std::fs::read(&zs).unwrap();
+        std::fs::write(&zs, &b[..b.len() - 8 * 9]).unwrap();
+        assert!(read_array_rows(&zs, None, &by6)
+            .unwrap_err()
+            .to_string()
+            .contains("truncated"));
+        // Data that ends inside a row where its size is not known up front (an .npz entry).
+        let mut cur = std::io::Cursor::new(&b[..b.len() - 8 * 9]);
+        let header = npyz::NpyHeader::from_reader(&mut cur).unwrap();
+        let e = decode(&zs, header, cur, Some("a"), None, &by6)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("array `a`: holds 15 values; its shape [4, 6] needs 24"),
+            "{e}"
+        );
     }
 
     #[test]

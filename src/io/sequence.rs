@@ -125,56 +125,49 @@ fn read_array_frames_with(
     n_vertices: Option<usize>,
     keep_non_finite: bool,
 ) -> Result<Vec<Vec<f64>>> {
-    let a = npy::read_array(path, None)?;
-    let (f, m) = match (a.shape.as_slice(), n_vertices) {
-        ([f, v, 3], _) => (*f, 3 * v),
-        ([v, 3], Some(w)) if *v == w && w != 3 => (1, 3 * v),
-        ([f, m], _) if m % 3 == 0 => (*f, *m),
-        ([v, 3], None) => (1, 3 * v),
-        (s, _) => {
+    // The shape decides the frame length before any data is read: each frame is read into its
+    // own vector (a large take is never held twice).
+    let frame_len = |shape: &[usize]| -> Result<usize> {
+        let m = match (shape, n_vertices) {
+            ([_, v, 3], _) => 3 * v,
+            ([v, 3], Some(w)) if *v == w && w != 3 => 3 * v,
+            ([_, m], _) if m % 3 == 0 => *m,
+            ([v, 3], None) => 3 * v,
+            (s, _) => {
+                return Err(Error::parse(
+                    path,
+                    None,
+                    format!(
+                        "array shape {s:?}; expected (frames, vertices, 3) or (frames, 3·vertices)"
+                    ),
+                ))
+            }
+        };
+        if let Some(w) = n_vertices.filter(|&w| m != 3 * w) {
             return Err(Error::parse(
                 path,
                 None,
                 format!(
-                    "array shape {s:?}; expected (frames, vertices, 3) or (frames, 3·vertices)"
-                ),
-            ))
-        }
-    };
-    if let Some(w) = n_vertices {
-        if m != 3 * w {
-            return Err(Error::parse(
-                path,
-                None,
-                format!(
-                    "array shape {:?} has {} vertices per frame; expected {w}",
-                    a.shape,
+                    "array shape {shape:?} has {} vertices per frame; expected {w}",
                     m / 3
                 ),
             ));
         }
+        Ok(m)
+    };
+    let (_, frames) = npy::read_array_rows(path, None, &frame_len)?;
+    if !keep_non_finite {
+        for (i, f) in frames.iter().enumerate() {
+            if let Some(k) = f.iter().position(|x| !x.is_finite()) {
+                return Err(Error::parse(
+                    path,
+                    None,
+                    format!("frame {i}, vertex {} has a non-finite coordinate", k / 3),
+                ));
+            }
+        }
     }
-    if let Some(k) = a
-        .data
-        .iter()
-        .position(|x| !x.is_finite())
-        .filter(|_| !keep_non_finite)
-    {
-        return Err(Error::parse(
-            path,
-            None,
-            format!(
-                "frame {}, vertex {} has a non-finite coordinate",
-                k / m.max(1),
-                (k % m.max(1)) / 3
-            ),
-        ));
-    }
-    // In parallel: the copy of a large take is bound by the page faults of its new frames.
-    Ok((0..f)
-        .into_par_iter()
-        .map(|i| a.data[i * m..(i + 1) * m].to_vec())
-        .collect())
+    Ok(frames)
 }
 
 /// Writes a geometry sequence: `.npy` → one float64 (F, V, 3) array; otherwise a folder with

@@ -229,7 +229,7 @@ const QN_SLOW: f64 = 0.9;
 /// (1e5 × tol) into the LM loop and its exact Newton steps (0.2-0.6 s a frame: 6 of the
 /// take's 420 frames, and one more that failed and was restarted, half the CPU time of
 /// `track`). Over 3 steps, every frame of that take converges in the quasi-Newton phase:
-/// `track --align` of the take 124 → 228-237 frames/s on an idle machine, controls within
+/// `track --align` of the take 124 → 199-237 frames/s on an idle machine, controls within
 /// 7e-9.
 const QN_WINDOW: usize = 3;
 
