@@ -568,3 +568,45 @@ fn bad_gltf_and_rig_files() {
         &["nodir"],
     );
 }
+
+/// A neutral given as a (V, 3) `.npy` (what NumPy users write) is one mesh of V vertices for
+/// `rig fit`, not V frames of one vertex.
+#[test]
+fn rig_fit_takes_a_vertices_by_3_npy_neutral() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let o = facecal(&["rig", "demo", "-o", "demo.rig"], d);
+    assert!(o.status.success(), "{}", stderr(&o));
+    use facecal::rig::RigExt;
+    let rig = facecal::io::rigfile::RigFile::load(&d.join("demo.rig")).unwrap();
+    let r = rig.rig.as_rig();
+    let mut neutral = r.rest(r.params());
+    for (i, x) in neutral.iter_mut().enumerate() {
+        *x += 0.01 * ((i % 7) as f64 - 3.0);
+    }
+    let nv = neutral.len() / 3;
+    facecal::io::npy::write_npy_f64(&d.join("n.npy"), &[nv, 3], &neutral).unwrap();
+    let o = facecal(
+        &[
+            "rig",
+            "fit",
+            "--rig",
+            "demo.rig",
+            "--neutral",
+            "n.npy",
+            "-o",
+            "fit.rig",
+        ],
+        d,
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let fit = facecal::io::rigfile::RigFile::load(&d.join("fit.rig")).unwrap();
+    let f = fit.rig.as_rig();
+    let rest = f.rest(f.params());
+    let err = rest
+        .iter()
+        .zip(&neutral)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(err < 1e-9, "the fitted rest is {err} off the neutral");
+}

@@ -130,9 +130,10 @@ fn read_array_frames_with(
     let frame_len = |shape: &[usize]| -> Result<usize> {
         let m = match (shape, n_vertices) {
             ([_, v, 3], _) => 3 * v,
-            ([v, 3], Some(w)) if *v == w && w != 3 => 3 * v,
-            ([_, m], _) if m % 3 == 0 => *m,
+            // (V, 3): one frame (V frames of one vertex only when V is not the rig's count).
+            ([v, 3], Some(w)) if *v == w => 3 * v,
             ([v, 3], None) => 3 * v,
+            ([_, m], _) if m % 3 == 0 => *m,
             (s, _) => {
                 return Err(Error::parse(
                     path,
@@ -231,5 +232,28 @@ mod tests {
         write_geometry_sequence(&out, &f, None).unwrap();
         assert_eq!(read_geometry_sequence(&out, 2).unwrap(), f);
         assert!(read_geometry_sequence(&dir.path().join("none"), 2).is_err());
+    }
+
+    #[test]
+    fn a_vertices_by_3_array_is_one_mesh() {
+        // (V, 3) is one frame of V vertices, as a mesh (`read_mesh`: a neutral, a capture)
+        // and as a sequence of unknown vertex count; with V known it is the same.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("mesh.npy");
+        let v: Vec<f64> = (0..15).map(f64::from).collect();
+        npy::write_npy_f64(&p, &[5, 3], &v).unwrap();
+        assert_eq!(read_mesh(&p).unwrap().positions, v);
+        assert_eq!(read_geometry_sequence(&p, 0).unwrap(), vec![v.clone()]);
+        assert_eq!(read_geometry_sequence(&p, 5).unwrap(), vec![v.clone()]);
+        // (F, 3) for a one-vertex rig: F frames.
+        let one = read_geometry_sequence(&p, 1).unwrap();
+        assert_eq!(one.len(), 5);
+        assert_eq!(one[1], vec![3.0, 4.0, 5.0]);
+        // A 3-vertex rig's (3, 3) frame.
+        npy::write_npy_f64(&p, &[3, 3], &v[..9]).unwrap();
+        assert_eq!(
+            read_geometry_sequence(&p, 3).unwrap(),
+            vec![v[..9].to_vec()]
+        );
     }
 }
