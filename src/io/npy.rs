@@ -164,13 +164,13 @@ fn read_rows_from<R: Read + Seek>(
             .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?;
         let header = npyz::NpyHeader::from_reader(&mut file)
             .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?;
-        decode(path, header, file, Some(&chosen), None, row_len)
+        decode(path, &header, file, Some(&chosen), None, row_len)
     } else {
         let mut reader = reader;
         let data_bytes = check_header(path, &mut reader)?;
         let header = npyz::NpyHeader::from_reader(&mut reader)
             .map_err(|e| Error::parse(path, None, format!("not a valid .npy file: {e}")))?;
-        decode(path, header, reader, None, data_bytes, row_len)
+        decode(path, &header, reader, None, data_bytes, row_len)
     }
 }
 
@@ -256,7 +256,7 @@ fn check_header<R: Read + Seek>(path: &Path, reader: &mut R) -> Result<Option<u6
 /// for, so a header claiming a huge shape is an error, not a huge allocation.
 fn decode<R: Read>(
     path: &Path,
-    header: npyz::NpyHeader,
+    header: &npyz::NpyHeader,
     mut reader: R,
     array: Option<&str>,
     data_bytes: Option<u64>,
@@ -319,13 +319,20 @@ fn decode<R: Read>(
             format!("{what}holds {got} values; its shape {shape:?} needs {n}"),
         )
     };
+    // npyz's header parser refuses a float without a byte order (`|f8`).
+    let big = match endian {
+        Some(npyz::Endianness::Big) => true,
+        Some(npyz::Endianness::Little) => false,
+        _ => {
+            return Err(Error::parse(
+                path,
+                None,
+                format!("{what}dtype `{dtype}`; expected float32 or float64 of one byte order"),
+            ))
+        }
+    };
     let (f64s, item) = (item == 8, item as usize);
-    let plain = matches!(
-        endian,
-        Some(npyz::Endianness::Little | npyz::Endianness::Big)
-    );
-    let big = endian == Some(npyz::Endianness::Big);
-    if plain && order == npyz::Order::C {
+    if order == npyz::Order::C {
         let mut block = vec![0u8; m.min(1 << 20) * item];
         let mut rows = Vec::with_capacity((n / m).min(cap / m + 1));
         for r in 0..n / m {
@@ -338,26 +345,13 @@ fn decode<R: Read>(
         }
         return Ok((shape, rows));
     }
-    let data = if plain {
-        let mut block = vec![0u8; n.min(1 << 20) * item];
-        read_floats(&mut reader, n, cap, f64s, big, &mut block)
-    } else {
-        // Left to npyz, which names what it cannot read.
-        let f = npyz::NpyFile::with_header(header, reader);
-        if f64s {
-            values::<f64, R>(f, cap)
-        } else {
-            values::<f32, R>(f, cap)
-        }
-    }
-    .map_err(bad)?;
+    // Fortran order: read whole, reordered, then split.
+    let mut block = vec![0u8; n.min(1 << 20) * item];
+    let data = read_floats(&mut reader, n, cap, f64s, big, &mut block).map_err(bad)?;
     if data.len() != n {
         return Err(short(data.len()));
     }
-    let data = match order {
-        npyz::Order::C => data,
-        npyz::Order::Fortran => fortran_to_c(&shape, &data),
-    };
+    let data = fortran_to_c(&shape, &data);
     let rows = if m == n {
         vec![data]
     } else {
@@ -368,9 +362,9 @@ fn decode<R: Read>(
 
 /// Up to `n` float64 (`f64s`) or float32 values of the given byte order from `reader`, read
 /// through `block` (a whole number of values long, at least one): fewer when the data ends
-/// early (the caller names the shortfall). npyz's element
-/// iterator reads 8 bytes at a time through the reader (0.65 s, a fifth of `track`'s time on a
-/// 270 MB take); a block read and `from_le_bytes` run at memory speed.
+/// early (the caller names the shortfall). npyz's element iterator, one read of 8 bytes per
+/// value, takes 0.65-0.72 s on the skinned rig's 270 MB range of motion; this 0.38-0.42 s,
+/// most of it the kernel's copy of the file.
 fn read_floats<R: Read>(
     reader: &mut R,
     n: usize,
@@ -415,18 +409,6 @@ fn read_up_to<R: Read>(reader: &mut R, buf: &mut [u8]) -> std::io::Result<usize>
         }
     }
     Ok(got)
-}
-
-/// Every value of an npyz file as f64, into a vector reserved for `cap`.
-fn values<T: npyz::Deserialize + Into<f64>, R: Read>(
-    f: npyz::NpyFile<R>,
-    cap: usize,
-) -> std::io::Result<Vec<f64>> {
-    let mut v = Vec::with_capacity(cap);
-    for x in f.data::<T>().map_err(std::io::Error::other)? {
-        v.push(x?.into());
-    }
-    Ok(v)
 }
 
 /// Reorders Fortran-order (column-major) data of `shape` into C order.
@@ -694,7 +676,7 @@ mod tests {
         // Data that ends inside a row where its size is not known up front (an .npz entry).
         let mut cur = std::io::Cursor::new(&b[..b.len() - 8 * 9]);
         let header = npyz::NpyHeader::from_reader(&mut cur).unwrap();
-        let e = decode(&zs, header, cur, Some("a"), None, &by6)
+        let e = decode(&zs, &header, cur, Some("a"), None, &by6)
             .unwrap_err()
             .to_string();
         assert!(
