@@ -79,10 +79,22 @@ impl LowRank {
     /// One secant update along the unit direction `d` with finite difference `fd` ≈ ∂v̂/∂θ·d
     /// (Eq. 3): B ← B + (fd − B d) dᵀ.
     pub fn update(&mut self, d: &[f64], fd: &[f64]) {
-        let bd = self.apply(d, fd.len());
-        let corr = linalg::sub(fd, &bd);
-        self.u.push(corr);
-        self.w.push(d.to_vec());
+        self.secant(d, fd, d.to_vec());
+    }
+    /// B ← B + (fd − B·step) wᵀ: [`update`](Self::update) where the step taken and the
+    /// parameter-side factor differ (a step in other units, [`Estimator::in_units`]).
+    fn secant(&mut self, step: &[f64], fd: &[f64], w: Vec<f64>) {
+        let bs = self.apply(step, fd.len());
+        self.u.push(linalg::sub(fd, &bs));
+        self.w.push(w);
+    }
+    /// B·diag(u), or B·diag(1/u) with `divide`: every parameter-side factor scaled entrywise.
+    fn scale_columns(&mut self, u: &[f64], divide: bool) {
+        for w in &mut self.w {
+            for (x, u) in w.iter_mut().zip(u) {
+                *x = if divide { *x / u } else { *x * u };
+            }
+        }
     }
     /// Caps the rank at `max_rank` by the best rank-`max_rank` approximation (exact SVD of the
     /// small core after QR of both factor blocks).
@@ -279,25 +291,22 @@ impl Estimator {
         for (d, (fd, ld)) in dirs.iter().zip(found) {
             match &self.unit {
                 None => self.b.update(d, &fd),
-                Some(u) => {
-                    // B_y ← B_y + (fd − B_y d) dᵀ, kept as B_θ = B_y·diag(1/u).
-                    let bd = self.b.apply(&self.times_units(d.clone()), fd.len());
-                    self.b.u.push(linalg::sub(&fd, &bd));
-                    self.b.w.push(d.iter().zip(u).map(|(x, u)| x / u).collect());
-                }
+                // B_y ← B_y + (fd − B_y d) dᵀ, kept as B_θ = B_y·diag(1/u).
+                Some(u) => self.b.secant(
+                    &self.times_units(d.clone()),
+                    &fd,
+                    d.iter().zip(u).map(|(x, u)| x / u).collect(),
+                ),
             }
             lds.push(ld);
         }
         match &self.unit {
             None => self.b.compress(self.max_rank),
             Some(u) => {
-                // The rank cap in y (the truncation depends on the metric).
-                let to_y = |w: &mut Vec<f64>, f: &dyn Fn(f64, f64) -> f64| {
-                    w.iter_mut().zip(u).for_each(|(x, u)| *x = f(*x, *u));
-                };
-                self.b.w.iter_mut().for_each(|w| to_y(w, &|x, u| x * u));
+                // The rank cap in y (the truncation depends on the metric): B_y = B_θ·diag(u).
+                self.b.scale_columns(u, false);
                 self.b.compress(self.max_rank);
-                self.b.w.iter_mut().for_each(|w| to_y(w, &|x, u| x / u));
+                self.b.scale_columns(u, true);
             }
         }
         Ok(lds)
