@@ -378,8 +378,42 @@ pub fn calibrate(
         _ => NeutralOutcome::unchanged(sigma),
     };
 
-    // 2. Mistakes: Eq. 32.
-    let (controls, masks, spurious) = find_mistakes(&*rig, set, &aligned, sigma, opts)?;
+    // The residuals' noise: the capture's, plus the neutral's where it was replaced.
+    let residual_noise = if neutral.replaced {
+        (sigma * sigma + neutral.variance).sqrt()
+    } else {
+        sigma
+    };
+    let ctx = FitContext {
+        set,
+        aligned: &aligned,
+        neighbours: &neighbours,
+        vertices,
+        residual_noise,
+    };
+
+    // 2. Mistakes: Eq. 32, the captures tracked with the rig calibrated from the asked-for
+    // controls alone (a first solve of Eq. 33). Tracked with the template, a performer's own
+    // version of a shape (mixed, stronger) shows up as other controls of its region, and c⁺
+    // would bake that into their shapes.
+    let (controls, masks, spurious) = if opts.augment || opts.mask_mistakes {
+        let plain = CalibrateOptions {
+            augment: false,
+            mask_mistakes: false,
+            ..opts.clone()
+        };
+        let (c0, m0, _) = find_mistakes(&*rig, set, &aligned, sigma, &plain)?;
+        rig.widen_for_fit(&allowed_points(&*rig, set, &m0))?;
+        let theta_w = rig.params().to_vec();
+        tracing::info!("calibration: fitting the shapes to the asked-for controls (Eq. 33)");
+        let (theta1, ..) = solve_eq33(&*rig, &ctx, &c0, &m0, &theta_w, &plain)?;
+        rig.set_params(&theta1);
+        let found = find_mistakes(&*rig, set, &aligned, sigma, opts);
+        rig.set_params(&theta_w);
+        found?
+    } else {
+        find_mistakes(&*rig, set, &aligned, sigma, opts)?
+    };
     let allowed = allowed_points(&*rig, set, &masks);
     rig.widen_for_fit(&allowed)?;
     // Errors before.
@@ -390,36 +424,15 @@ pub fn calibrate(
         .map(|e| e.controls.as_slice())
         .collect();
     let before = fit_errors(&*rig, &asked, &theta_start, &aligned, &masks);
-
-    // 3. Eq. 33 over the parameters of the asked-for controls.
-    tracing::info!("calibration: fitting the shapes (Eq. 33)");
-    let (free, reg) = free_parameters(&*rig, set, opts);
-    let weights: Vec<f64> = set
-        .expressions
-        .iter()
-        .map(|e| e.weight * opts.data_weight)
-        .collect();
-    let fit = MaskedFit {
-        controls: &controls,
-        targets: &aligned,
-        masks: &masks,
-        weights: &weights,
-        theta0: &theta_start,
-        free: &free,
-        reg,
-    };
-    // The residuals' noise: the capture's, plus the neutral's where it was replaced.
-    let residual_noise = if neutral.replaced {
-        (sigma * sigma + neutral.variance).sqrt()
-    } else {
-        sigma
-    };
     tracing::debug!(
         "calibration: setup {:.2} s",
         t_start.elapsed().as_secs_f64()
     );
-    let (theta, method, shapes_prior) =
-        fit_shapes(&*rig, &fit, vertices, &neighbours, residual_noise, opts)?;
+
+    // 3. Eq. 33 over the parameters of the asked-for controls.
+    tracing::info!("calibration: fitting the shapes (Eq. 33)");
+    let (theta, method, shapes_prior, n_free) =
+        solve_eq33(&*rig, &ctx, &controls, &masks, &theta_start, opts)?;
     rig.set_params(&theta);
     let used: Vec<&[f64]> = controls.iter().map(|c| c.as_slice()).collect();
     let after = fit_errors(&*rig, &used, &theta, &aligned, &masks);
@@ -438,7 +451,7 @@ pub fn calibrate(
     Ok(CalibrationReport {
         expressions,
         method: method.into(),
-        free_parameters: free.len(),
+        free_parameters: n_free,
         neutral_replaced: neutral.replaced,
         options: opts.clone(),
         noise,
@@ -447,6 +460,53 @@ pub fn calibrate(
         neutral_prior: neutral.prior,
         neutral_pool: neutral.pool,
     })
+}
+
+/// What every solve of Eq. 33 in one calibration shares.
+struct FitContext<'a> {
+    set: &'a ResolvedSet,
+    aligned: &'a [Vec<f64>],
+    neighbours: &'a [Vec<u32>],
+    vertices: bool,
+    residual_noise: f64,
+}
+
+/// Eq. 33 over the parameters of the asked-for controls, from `theta0`, with the expressions'
+/// `controls` (c or c⁺) and `masks`: the new θ, the method, the prior's report and the
+/// number of free parameters.
+fn solve_eq33(
+    rig: &dyn Rig,
+    ctx: &FitContext,
+    controls: &[Vec<f64>],
+    masks: &[Option<Vec<u32>>],
+    theta0: &[f64],
+    opts: &CalibrateOptions,
+) -> Result<(Vec<f64>, &'static str, Option<SmoothReport>, usize)> {
+    let (free, reg) = free_parameters(rig, ctx.set, opts);
+    let weights: Vec<f64> = ctx
+        .set
+        .expressions
+        .iter()
+        .map(|e| e.weight * opts.data_weight)
+        .collect();
+    let fit = MaskedFit {
+        controls,
+        targets: ctx.aligned,
+        masks,
+        weights: &weights,
+        theta0,
+        free: &free,
+        reg,
+    };
+    let (theta, method, rep) = fit_shapes(
+        rig,
+        &fit,
+        ctx.vertices,
+        ctx.neighbours,
+        ctx.residual_noise,
+        opts,
+    )?;
+    Ok((theta, method, rep, free.len()))
 }
 
 /// RMS per-point error of the rig at `theta` and `controls[k]` against each aligned capture:
