@@ -19,7 +19,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
-use facecal::calibrate::{calibrate, CalibrateOptions};
+use facecal::calibrate::{align_all, calibrate, static_points, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::FinetuneOptions;
 use facecal::rig::{JointOutput, JointRig, Rig, RigExt};
@@ -90,6 +90,10 @@ fn benches(c: &mut Criterion) {
     let co = CalibrateOptions::for_framework(cal.framework());
     calibrate(&mut cal, &set, &caps, &co).expect("calibrate");
     let theta_cal = cal.params().to_vec();
+    // `finetune` works on the captures aligned to the calibrated rig's rigid frame (its
+    // neutral is the performer's, aligned to the template's).
+    let fixed = static_points(&set, cal.n_points());
+    let caps = align_all(&caps, &cal.rest(&theta_cal), fixed.as_deref());
     let opts = FinetuneOptions {
         stages: vec![1],
         ..FinetuneOptions::for_framework(rig.framework())

@@ -1,8 +1,9 @@
 //! Pipeline benchmarks on the real ICT-FaceKit rig (skipped when the data is missing):
-//! calibration of the 22 `arkit` captures (noise estimate, the prior's λ search and solve, the
-//! neutral), one stage-1 fine-tuning iteration over them (a whole `finetune` call, and the
-//! optimiser step alone), all four stages with the default settings, and tracking frames with
-//! the bounded tracker.
+//! calibration of the 22 `arkit` captures and of the 50 `arkit-full` ones (the ICT rig's
+//! default set) (noise estimate, the prior's λ search and solve, the neutral), one stage-1
+//! fine-tuning iteration over the 22 (a whole `finetune` call, and the optimiser step alone),
+//! all four stages with the default settings on either set, and tracking frames with the
+//! bounded tracker.
 
 /// The allocator of the `facecal` binary (src/main.rs), so the benches time what users run.
 #[global_allocator]
@@ -11,7 +12,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use facecal::calibrate::{calibrate, CalibrateOptions};
+use facecal::calibrate::{align_all, calibrate, static_points, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
 use facecal::finetune::{finetune, FinetuneOptions};
 use facecal::io::ImportOptions;
@@ -26,13 +27,24 @@ type Prepared = (
     facecal::rig::BlendshapeRig,
     Vec<f64>,
     facecal::expressions::ResolvedSet,
-    Vec<Vec<f64>>,
+    Captures,
     Vec<Vec<f64>>,
 );
 
-/// The ICT rig calibrated to a seed-2 performer's 22 `arkit` captures, the captures, and 128
-/// range-of-motion frames of the performer (None without the data).
-fn calibrated_ict() -> Option<Prepared> {
+/// The captures as synthesised (calibration aligns them itself) and aligned to the
+/// calibrated rig's rigid frame (what `finetune` works on).
+struct Captures {
+    raw: Vec<Vec<f64>>,
+    aligned: Vec<Vec<f64>>,
+}
+
+/// The ICT rig calibrated to a seed-2 performer's captures of the expression set `set_name`,
+/// the captures, and 128 range-of-motion frames of the performer (None without the data).
+/// The calibrated rig's neutral is the performer's, aligned to the template, so captures and
+/// frames are put into its rigid frame, as `finetune` and `track --align` do: unaligned, the
+/// tracker sees a rigid offset, and the four stages start from a Simon-Says control error of
+/// 21.7 (against 0.27 aligned) on `arkit-full`.
+fn calibrated_ict(set_name: &str) -> Option<Prepared> {
     let dir = std::env::var_os("FACECAL_ICT_DIR")
         .map(PathBuf::from)
         .unwrap_or_else(|| {
@@ -44,7 +56,7 @@ fn calibrated_ict() -> Option<Prepared> {
     }
     let (template, _) =
         facecal::io::import::import_rig(&dir, &ImportOptions::default()).expect("import");
-    let set = ExpressionSet::load("arkit")
+    let set = ExpressionSet::load(set_name)
         .unwrap()
         .resolve(&template)
         .unwrap();
@@ -58,30 +70,50 @@ fn calibrated_ict() -> Option<Prepared> {
     let (caps, _) = synth::captures(&template, &perf, &set, &o);
     let mut rig = template.clone();
     calibrate(&mut rig, &set, &caps, &CalibrateOptions::default()).unwrap();
-    let set = ExpressionSet::load("arkit").unwrap().resolve(&rig).unwrap();
+    let set = ExpressionSet::load(set_name)
+        .unwrap()
+        .resolve(&rig)
+        .unwrap();
     let theta = rig.params().to_vec();
     let truth: Vec<Vec<f64>> = synth::range_of_motion(&set, 3, 7)
         .into_iter()
         .take(128)
         .collect();
     let frames: Vec<Vec<f64>> = truth.iter().map(|t| perf.geometry(&template, t)).collect();
+    let rest = rig.rest(&theta);
+    let fixed = static_points(&set, rig.n_points());
+    let caps = Captures {
+        aligned: align_all(&caps, &rest, fixed.as_deref()),
+        raw: caps,
+    };
+    let frames = align_all(&frames, &rest, fixed.as_deref());
     Some((template, rig, theta, set, caps, frames))
 }
 
 fn benches(c: &mut Criterion) {
-    let Some((template, rig, theta, set, caps, frames)) = calibrated_ict() else {
+    for (set_name, bench) in [
+        ("arkit", "calibrate_ict_22_expressions"),
+        ("arkit-full", "calibrate_ict_50_expressions"),
+    ] {
+        let Some((template, _, _, _, caps, _)) = calibrated_ict(set_name) else {
+            return;
+        };
+        let set0 = ExpressionSet::load(set_name)
+            .unwrap()
+            .resolve(&template)
+            .unwrap();
+        c.bench_function(bench, |b| {
+            b.iter(|| {
+                let mut r = template.clone();
+                calibrate(&mut r, &set0, &caps.raw, &CalibrateOptions::default())
+                    .expect("calibrate")
+            })
+        });
+    }
+    let Some((_, rig, theta, set, caps, frames)) = calibrated_ict("arkit") else {
         return;
     };
-    let set0 = ExpressionSet::load("arkit")
-        .unwrap()
-        .resolve(&template)
-        .unwrap();
-    c.bench_function("calibrate_ict_22_expressions", |b| {
-        b.iter(|| {
-            let mut r = template.clone();
-            calibrate(&mut r, &set0, &caps, &CalibrateOptions::default()).expect("calibrate")
-        })
-    });
+    let caps = caps.aligned;
     let tracker = BoundedTracker::default();
     let opts = FinetuneOptions {
         stages: vec![1],
@@ -110,30 +142,37 @@ fn benches(c: &mut Criterion) {
     });
 }
 
-/// All four stages with the default settings (Section 5.5): one run takes about a minute, so
-/// criterion's minimum of 10 samples of one run each (about 10 minutes).
+/// All four stages with the default settings (Section 5.5) on the 22 `arkit` captures and on
+/// the 50 `arkit-full` ones: a run takes 30-60 s, so criterion's minimum of 10 samples of one
+/// run each (5-10 minutes a set).
 fn four_stages(c: &mut Criterion) {
-    let Some((_, rig, theta, set, caps, _)) = calibrated_ict() else {
-        return;
-    };
     let tracker = BoundedTracker::default();
     let mut g = c.benchmark_group("finetune_four_stages");
     g.sample_size(10)
         .warm_up_time(std::time::Duration::from_millis(1))
         .measurement_time(std::time::Duration::from_secs(1));
-    g.bench_function("ict_22_expressions_default_settings", |b| {
-        b.iter(|| {
-            finetune(
-                &rig,
-                &theta,
-                &tracker,
-                &set,
-                &caps,
-                &FinetuneOptions::default(),
-            )
-            .expect("finetune")
-        })
-    });
+    for (set_name, bench) in [
+        ("arkit", "ict_22_expressions_default_settings"),
+        ("arkit-full", "ict_50_expressions_default_settings"),
+    ] {
+        let Some((_, rig, theta, set, caps, _)) = calibrated_ict(set_name) else {
+            return;
+        };
+        let caps = caps.aligned;
+        g.bench_function(bench, |b| {
+            b.iter(|| {
+                finetune(
+                    &rig,
+                    &theta,
+                    &tracker,
+                    &set,
+                    &caps,
+                    &FinetuneOptions::default(),
+                )
+                .expect("finetune")
+            })
+        });
+    }
     g.finish();
 }
 
