@@ -214,3 +214,141 @@ fn synth_retarget_and_eval_accept_every_spelling() {
     ]);
     assert!(out.contains("mouthSmile_L"), "{out}");
 }
+
+/// Runs the binary; (stdout, stderr) of a successful run.
+fn run_both(args: &[&str]) -> (String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_facecal"))
+        .args(args)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(o.status.success(), "{args:?}: {err}");
+    (String::from_utf8_lossy(&o.stdout).into_owned(), err)
+}
+
+/// The demo rig with a shape for every control `arkit-full` names (the gazes, `mouthLeft`/
+/// `Right`, `mouthShrug*` it lacks: smooth fields on the points of another shape).
+fn every_arkit_shape() -> BlendshapeRig {
+    let d = demo_rig();
+    let full = ExpressionSet::load("arkit-full").unwrap();
+    let mut shapes: Vec<Shape> = (0..d.n_controls())
+        .map(|j| {
+            Shape::from_dense(
+                d.control_names()[j].clone(),
+                &d.column_dense(j, d.params()),
+                Some(0.0),
+            )
+        })
+        .collect();
+    let mut names: Vec<String> = full
+        .expressions
+        .iter()
+        .flat_map(|e| e.controls.iter().map(|c| c.0.clone()))
+        .filter(|n| arkit::resolve(n, d.control_names()).is_empty())
+        .collect();
+    names.sort();
+    names.dedup();
+    assert!(!names.is_empty(), "the demo rig has every shape");
+    for (i, n) in names.iter().enumerate() {
+        let base = d.column_dense(i % d.n_controls(), d.params());
+        let field: Vec<f64> = base
+            .iter()
+            .enumerate()
+            .map(|(k, &x)| {
+                if x != 0.0 {
+                    0.2 * ((k * (i + 2)) as f64 * 0.37).sin()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        shapes.push(Shape::from_dense(n.clone(), &field, Some(0.0)));
+    }
+    let mut r = BlendshapeRig::new(d.neutral().to_vec(), shapes).unwrap();
+    r.set_topology(d.topology().cloned());
+    r
+}
+
+/// A rig with every ARKit shape: `synth performer` captures `arkit-full` by default, and
+/// `calibrate` without --expressions takes them as the rig's default set; captures of
+/// `arkit` (asked for by name) are found as the captures' set, with no flag either.
+#[test]
+fn a_rig_with_every_arkit_shape_defaults_to_one_capture_per_shape() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |f: &str| dir.path().join(f).to_str().unwrap().to_string();
+    let rig = p("full.rig");
+    RigFile::new(every_arkit_shape(), RigMeta::default())
+        .save(&dir.path().join("full.rig"))
+        .unwrap();
+    for (set, flag, note) in [
+        ("arkit-full", None, "the rig's default"),
+        ("arkit", Some("arkit"), "the captures' set"),
+    ] {
+        let perf = p(&format!("perf-{set}"));
+        let mut synth = vec!["synth", "performer", "--rig", &rig, "--seed", "2"];
+        if let Some(f) = flag {
+            synth.extend(["--expressions", f]);
+        }
+        synth.extend(["-o", &perf]);
+        run(&synth);
+        let toml = std::fs::read_to_string(format!("{perf}/expressions.toml")).unwrap();
+        assert!(toml.contains(&format!("name = \"{set}\"")), "{toml}");
+        let caps = format!("{perf}/captures");
+        let cal = p(&format!("cal-{set}.rig"));
+        let (_, err) = run_both(&[
+            "calibrate",
+            "--rig",
+            &p("full.rig"),
+            "--captures",
+            &caps,
+            "--no-select-tracker",
+            "-o",
+            &cal,
+        ]);
+        assert!(
+            err.contains(&format!("expression set `{set}` ({note}")),
+            "{set}: {err}"
+        );
+        if flag.is_none() {
+            // `finetune` shares calibrate's choice (`cli::calibrate::expression_set`): once.
+            continue;
+        }
+        let (_, err) = run_both(&[
+            "finetune",
+            "--rig",
+            &cal,
+            "--captures",
+            &caps,
+            "--stages",
+            "1",
+            "--iterations",
+            "2",
+            "-o",
+            &p(&format!("ft-{set}.rig")),
+        ]);
+        assert!(
+            err.contains(&format!("expression set `{set}` ({note}")),
+            "{set}: {err}"
+        );
+    }
+    // Captures of neither set: the error names the default set's missing captures.
+    std::fs::create_dir(dir.path().join("empty")).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_facecal"))
+        .args([
+            "calibrate",
+            "--rig",
+            &p("full.rig"),
+            "--captures",
+            &p("empty"),
+            "-o",
+            &p("x.rig"),
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("expression set `arkit-full`") && err.contains("missing captures for neutral"),
+        "{err}"
+    );
+}

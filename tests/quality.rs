@@ -256,9 +256,11 @@ fn ict_calibrated_with_one_sided_expressions_tracks_speech_at_half_the_fitted_er
     // time. `arkit-full` isolates each of them. The speech take does not depend on the set
     // (the range of motion ramps the set's expressions), so it compares the two.
     let Some(dir) = common::ict_dir() else { return };
-    let arkit = builtin_rig("ict", &dir).unwrap();
-    let mut full = arkit.clone();
-    full.set = facecal::expressions::ExpressionSet::load("arkit-full").unwrap();
+    // `arkit-full` is the ICT rig's default set; `arkit` is the one to compare it with.
+    let full = builtin_rig("ict", &dir).unwrap();
+    assert_eq!(full.set.name, "arkit-full");
+    let mut arkit = full.clone();
+    arkit.set = facecal::expressions::ExpressionSet::load("arkit").unwrap();
     let seed = 2;
     let run = |r: &SweepRig| {
         let o = TrialOptions {

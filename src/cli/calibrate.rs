@@ -18,9 +18,12 @@ pub struct CalibrateArgs {
     /// keys are expression names.
     #[arg(long)]
     pub captures: PathBuf,
-    /// Expression set: a built-in (arkit, metahuman-semantic, game-character) or a TOML file.
-    #[arg(long, default_value = "arkit")]
-    pub expressions: String,
+    /// Expression set: a built-in (arkit-full, arkit, metahuman-semantic, game-character) or
+    /// a TOML file. Default: the rig's own (`arkit-full` on a rig with every ARKit shape,
+    /// `arkit` on one with those `arkit` asks for, ...), or the next set the rig can make
+    /// whose captures are all in --captures.
+    #[arg(long)]
+    pub expressions: Option<String>,
     /// Output rig file.
     #[arg(short, long)]
     pub output: PathBuf,
@@ -134,6 +137,53 @@ pub fn read_captures(
     Ok(caps.into_iter().map(|c| c.1).collect())
 }
 
+/// The expression set of `--expressions` (`arg`), else the rig's default set
+/// ([`crate::synth::default_expression_sets`]), else the first other set the rig can make
+/// whose captures are all in `captures` (a rig with every ARKit shape captured with `arkit`
+/// needs no flag). When no set's captures are all there, the default set, so the error
+/// names its missing captures. The name to reproduce the run with is the set's name, or the
+/// file given.
+pub fn expression_set(
+    arg: Option<&str>,
+    rig: &dyn crate::rig::Rig,
+    captures: &Path,
+) -> anyhow::Result<(ExpressionSet, String)> {
+    if let Some(a) = arg {
+        return Ok((ExpressionSet::load(a)?, a.to_string()));
+    }
+    let sets = crate::synth::default_expression_sets(rig)?;
+    let present = |set: &ExpressionSet| -> bool {
+        let Ok(r) = set.resolve(rig) else {
+            return false;
+        };
+        let names = r.expressions.iter().map(|e| e.name.as_str());
+        if captures.is_file() {
+            match io::npy::npz_names(captures) {
+                Ok(keys) => names.into_iter().all(|n| keys.iter().any(|k| k == n)),
+                Err(_) => false,
+            }
+        } else {
+            names.into_iter().all(|n| {
+                captures.join(format!("{n}.obj")).exists()
+                    || captures.join(format!("{n}.npy")).exists()
+            })
+        }
+    };
+    let k = sets.iter().position(present).unwrap_or(0);
+    let note = if k == 0 {
+        "the rig's default"
+    } else {
+        "the captures' set"
+    };
+    eprintln!(
+        "expression set `{}` ({note}; --expressions names another)",
+        sets[k].name
+    );
+    let set = sets.into_iter().nth(k).expect("a position in the list");
+    let name = set.name.clone();
+    Ok((set, name))
+}
+
 /// [`read_captures`] without the checks across captures: each capture with its file.
 fn read_capture_files(
     dir: &Path,
@@ -238,7 +288,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     io::OutputPlan::new()
         .input("--rig", &a.rig)
         .input("--captures", &a.captures)
-        .input_if_file("--expressions", &a.expressions)
+        .input_if_file("--expressions", a.expressions.as_deref().unwrap_or(""))
         .input_opt("--config", a.config.as_ref())
         .output("-o", &a.output)
         .report(a.report.as_ref(), &["calibration.json", "calibration.csv"])
@@ -271,7 +321,8 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         opts.noise = Some(x);
     }
     opts.validate()?;
-    let set = ExpressionSet::load(&a.expressions)?.resolve(file.rig.as_rig())?;
+    let (set, set_name) = expression_set(a.expressions.as_deref(), file.rig.as_rig(), &a.captures)?;
+    let set = set.resolve(file.rig.as_rig())?;
     let bar = super::progress::steps("calibration", a.json);
     bar.set_message(format!(
         "calibration: reading {} captures",
@@ -287,7 +338,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         "facecal calibrate --rig {} --captures {} --expressions {}",
         a.rig.display(),
         a.captures.display(),
-        a.expressions
+        set_name
     ));
     // The parameter layout may have changed (widened supports): the old tracking θ is void.
     file.theta_tracking = None;

@@ -57,7 +57,8 @@ pub struct ExperimentArgs {
     #[arg(long)]
     pub no_pool_neutral: bool,
     /// The Simon-Says expression set of every rig: a built-in name or a TOML file (default:
-    /// each rig's own, `arkit` on the demo and ICT rigs). The range-of-motion take ramps the
+    /// each rig's own: `arkit` on the demo rig, `arkit-full` on ICT, whose rig has every ARKit
+    /// shape). The range-of-motion take ramps the
     /// set's expressions, so it follows the set; the speech take does not.
     #[arg(long)]
     pub expressions: Option<String>,

@@ -1,7 +1,6 @@
 //! `facecal finetune`: semantic fine-tuning of the tracking rig (Eq. 35, four stages).
 
 use crate::calibrate::{align_all, static_points};
-use crate::expressions::ExpressionSet;
 use crate::finetune::{finetune_with, Checkpoint, CheckpointInfo, FinetuneOptions, RunControl};
 use crate::io::{self, RigFile};
 use crate::rig::RigExt;
@@ -18,9 +17,10 @@ pub struct FinetuneArgs {
     /// Simon-Says captures (folder of `<expression>.obj`/`.npy`, or an `.npz`).
     #[arg(long)]
     pub captures: PathBuf,
-    /// Expression set (built-in name or TOML file).
-    #[arg(long, default_value = "arkit")]
-    pub expressions: String,
+    /// Expression set (built-in name or TOML file). Default: the rig's own, or the next set
+    /// the rig can make whose captures are all in --captures (as `calibrate`).
+    #[arg(long)]
+    pub expressions: Option<String>,
     /// Output tracking rig (the same rig with θ_T stored as its tracking parameters).
     #[arg(short, long)]
     pub output: PathBuf,
@@ -81,7 +81,7 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
     io::OutputPlan::new()
         .input("--rig", &a.rig)
         .input("--captures", &a.captures)
-        .input_if_file("--expressions", &a.expressions)
+        .input_if_file("--expressions", a.expressions.as_deref().unwrap_or(""))
         .input_opt("--config", a.config.as_ref())
         .output("-o", &a.output)
         .output("the checkpoint", &ck_path)
@@ -94,7 +94,8 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
     let rig = file.rig.as_rig();
     super::warn_rig_issues(&a.rig, rig, rig.params());
     let opts = options(&a, rig.framework())?;
-    let set_file = ExpressionSet::load(&a.expressions)?;
+    let (set_file, set_name) =
+        super::calibrate::expression_set(a.expressions.as_deref(), rig, &a.captures)?;
     let set = set_file.resolve(rig)?;
     let theta_r = rig.params().to_vec();
     let rest = rig.rest(&theta_r);
@@ -106,7 +107,7 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
     let extra = serde_json::json!({
         "animation_rig": a.rig,
         "tracker": a.tracker(),
-        "expressions": a.expressions,
+        "expressions": set_name,
         "settings": serde_json::to_value(&opts)?,
         "fingerprint": {
             "captures": fingerprint(caps.iter().flatten().flat_map(|x| x.to_le_bytes())),

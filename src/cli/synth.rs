@@ -26,8 +26,9 @@ pub struct PerformerArgs {
     /// smooth random change of the rig's neutral).
     #[arg(long)]
     pub identity: Option<PathBuf>,
-    /// Expression set: a built-in name or a TOML file (default: arkit, else
-    /// metahuman-semantic, else one built from the rig's controls).
+    /// Expression set: a built-in name or a TOML file (default: the first of arkit-full,
+    /// arkit and metahuman-semantic whose every control the rig has, else one built from the
+    /// rig's controls).
     #[arg(long)]
     pub expressions: Option<String>,
     /// Seed.

@@ -516,12 +516,26 @@ pub fn oracle_rig(rig: &dyn Rig, p: &Performer) -> Result<crate::rig::Blendshape
     Ok(out)
 }
 
-/// The default expression set for a rig: `arkit` when the rig has all its controls, else
-/// `metahuman-semantic` when it has all of those, else one built from the rig's own controls
-/// ([`expressions_from_controls`]).
+/// The default expression set for a rig: the first of [`default_expression_sets`].
 pub fn default_expression_set(rig: &dyn Rig) -> Result<crate::expressions::ExpressionSet> {
+    let mut sets = default_expression_sets(rig)?;
+    Ok(sets.swap_remove(0))
+}
+
+/// The expression sets a rig can make, the default first: of `arkit-full`, `arkit` and
+/// `metahuman-semantic` (in this order) those whose every control the rig has, then one built
+/// from the rig's own controls ([`expressions_from_controls`]) where it can be built. Never
+/// empty.
+///
+/// `arkit-full` comes first: a rig with every ARKit shape (ICT-FaceKit, a full ARKit glTF) is
+/// calibrated from one capture per shape and side, since from `arkit`'s left+right and
+/// four-brow expressions calibration sees only the sum of those shapes, and never sees the
+/// shapes `arkit` does not ask for (README, "One capture per shape"). A rig that lacks some
+/// of them (the demo rig) gets `arkit`.
+pub fn default_expression_sets(rig: &dyn Rig) -> Result<Vec<crate::expressions::ExpressionSet>> {
     use crate::expressions::ExpressionSet;
-    for name in ["arkit", "metahuman-semantic"] {
+    let mut out = Vec::new();
+    for name in ["arkit-full", "arkit", "metahuman-semantic"] {
         let set = ExpressionSet::load(name)?;
         let all = set
             .expressions
@@ -529,10 +543,16 @@ pub fn default_expression_set(rig: &dyn Rig) -> Result<crate::expressions::Expre
             .flat_map(|e| e.controls.iter())
             .all(|(c, _)| !crate::arkit::resolve(c, rig.control_names()).is_empty());
         if all {
-            return Ok(set);
+            out.push(set);
         }
     }
-    expressions_from_controls(rig)
+    // The set built from the rig's controls is only needed where no built-in one fits.
+    match expressions_from_controls(rig) {
+        Ok(set) => out.push(set),
+        Err(e) if out.is_empty() => return Err(e),
+        Err(_) => {}
+    }
+    Ok(out)
 }
 
 /// The left/right partner of a control name (`_L`/`_R`, `Left`/`Right`, `_l`/`_r`), if any.
@@ -743,6 +763,40 @@ mod tests {
     fn default_sets() {
         let demo = crate::rig::demo::demo_rig();
         assert_eq!(default_expression_set(&demo).unwrap().name, "arkit");
+        // A rig with every shape `arkit-full` names gets it (one capture per shape and side);
+        // without one of them (here `mouthLeft`), the set of left+right expressions.
+        let full = crate::expressions::ExpressionSet::load("arkit-full").unwrap();
+        let mut every: Vec<String> = full
+            .expressions
+            .iter()
+            .flat_map(|e| e.controls.iter().map(|c| c.0.clone()))
+            .collect();
+        every.sort();
+        every.dedup();
+        let rig_of = |names: &[String]| {
+            let shapes = names
+                .iter()
+                .enumerate()
+                .map(|(j, n)| {
+                    let mut d = vec![0.0; 3 * names.len()];
+                    d[3 * j] = 1.0;
+                    Shape::from_dense(n.as_str(), &d, None)
+                })
+                .collect();
+            BlendshapeRig::new(vec![0.0; 3 * names.len()], shapes).unwrap()
+        };
+        let set = default_expression_set(&rig_of(&every)).unwrap();
+        assert_eq!(set.name, "arkit-full");
+        assert_eq!(set.resolve(&rig_of(&every)).unwrap().expressions.len(), 50);
+        let fewer: Vec<String> = every
+            .iter()
+            .filter(|n| *n != "mouthLeft")
+            .cloned()
+            .collect();
+        assert_eq!(
+            default_expression_set(&rig_of(&fewer)).unwrap().name,
+            "arkit"
+        );
         let names = [
             "JawOpen",
             "SmileLeft",
