@@ -54,7 +54,7 @@ pub struct PriorOptions {
     /// but the smooth bias that λ leaves is read by the tracker as expression, while the white
     /// noise it removes mostly is not (the shapes are smooth). Measured by `facecal experiment
     /// --noise 0.02 --no-finetune --smooth-neutral --no-select-tracker` (seeds 1-5), calibrated/fitted control MAE
-    /// with it vs without: demo 0.869 vs 0.871, ICT 0.584 vs 0.583, joint 0.899 vs 0.891, PCA
+    /// with it vs without: demo 0.869 vs 0.871, ICT 0.388 vs 0.388, joint 0.899 vs 0.891, PCA
     /// 0.485 vs 0.496. Turn it on for a clean neutral mesh (export, retargeting onto the
     /// performer).
     pub neutral: bool,
