@@ -309,6 +309,17 @@ fn a_rig_with_every_arkit_shape_defaults_to_one_capture_per_shape() {
             err.contains(&format!("expression set `{set}` ({note}")),
             "{set}: {err}"
         );
+        // The recorded command reproduces the run: no --expressions, as none was given.
+        let command = RigFile::load(std::path::Path::new(&cal))
+            .unwrap()
+            .meta
+            .provenance
+            .command
+            .unwrap();
+        assert!(
+            command.starts_with("facecal calibrate --rig") && !command.contains("--expressions"),
+            "{command}"
+        );
         if flag.is_none() {
             // `finetune` shares calibrate's choice (`cli::calibrate::expression_set`): once.
             continue;

@@ -141,8 +141,8 @@ pub fn read_captures(
 /// ([`crate::synth::default_expression_sets`]), else the first other set the rig can make
 /// whose captures are all in `captures` (a rig with every ARKit shape captured with `arkit`
 /// needs no flag). When no set's captures are all there, the default set, so the error
-/// names its missing captures. The name to reproduce the run with is the set's name, or the
-/// file given.
+/// names its missing captures. With it, the name to record (the argument, or the chosen
+/// set's name; the set built from the rig's controls is no built-in).
 pub fn expression_set(
     arg: Option<&str>,
     rig: &dyn crate::rig::Rig,
@@ -156,18 +156,8 @@ pub fn expression_set(
         let Ok(r) = set.resolve(rig) else {
             return false;
         };
-        let names = r.expressions.iter().map(|e| e.name.as_str());
-        if captures.is_file() {
-            match io::npy::npz_names(captures) {
-                Ok(keys) => names.into_iter().all(|n| keys.iter().any(|k| k == n)),
-                Err(_) => false,
-            }
-        } else {
-            names.into_iter().all(|n| {
-                captures.join(format!("{n}.obj")).exists()
-                    || captures.join(format!("{n}.npy")).exists()
-            })
-        }
+        let names: Vec<&str> = r.expressions.iter().map(|e| e.name.as_str()).collect();
+        missing_captures(captures, &names).is_ok_and(|m| m.is_empty())
     };
     let k = sets.iter().position(present).unwrap_or(0);
     let note = if k == 0 {
@@ -182,6 +172,26 @@ pub fn expression_set(
     let set = sets.into_iter().nth(k).expect("a position in the list");
     let name = set.name.clone();
     Ok((set, name))
+}
+
+/// The expressions of `names` without a capture in `dir` (a folder of `<expression>.obj` /
+/// `.npy`, or an `.npz` whose keys are expression names).
+fn missing_captures<'a>(dir: &Path, names: &[&'a str]) -> anyhow::Result<Vec<&'a str>> {
+    if dir.is_file() && io::extension(dir) == "npz" {
+        let keys = io::npy::npz_names(dir)?;
+        return Ok(names
+            .iter()
+            .copied()
+            .filter(|n| !keys.iter().any(|k| k == n))
+            .collect());
+    }
+    Ok(names
+        .iter()
+        .copied()
+        .filter(|n| {
+            !dir.join(format!("{n}.obj")).exists() && !dir.join(format!("{n}.npy")).exists()
+        })
+        .collect())
 }
 
 /// [`read_captures`] without the checks across captures: each capture with its file.
@@ -206,12 +216,7 @@ fn read_capture_files(
             Ok((path.to_path_buf(), v))
         };
     if dir.is_file() && io::extension(dir) == "npz" {
-        let keys = io::npy::npz_names(dir)?;
-        let missing: Vec<&str> = names
-            .iter()
-            .copied()
-            .filter(|n| !keys.iter().any(|k| k == n))
-            .collect();
+        let missing = missing_captures(dir, &names)?;
         let mut out = Vec::new();
         if missing.is_empty() {
             for n in &names {
@@ -321,7 +326,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         opts.noise = Some(x);
     }
     opts.validate()?;
-    let (set, set_name) = expression_set(a.expressions.as_deref(), file.rig.as_rig(), &a.captures)?;
+    let (set, _) = expression_set(a.expressions.as_deref(), file.rig.as_rig(), &a.captures)?;
     let set = set.resolve(file.rig.as_rig())?;
     let bar = super::progress::steps("calibration", a.json);
     bar.set_message(format!(
@@ -334,11 +339,16 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     let report = calibrate(file.rig.as_rig_mut(), &set, &captures, &opts)?;
     let secs = t0.elapsed().as_secs_f64();
     bar.set_message(format!("calibration: writing {}", a.output.display()));
+    // The command that reproduces the run: without --expressions when none was given (the
+    // same rig and captures choose the same set; a set built from the rig's controls has no
+    // name to give).
     file.meta.provenance.command = Some(format!(
-        "facecal calibrate --rig {} --captures {} --expressions {}",
+        "facecal calibrate --rig {} --captures {}{}",
         a.rig.display(),
         a.captures.display(),
-        set_name
+        a.expressions
+            .as_deref()
+            .map_or(String::new(), |e| format!(" --expressions {e}"))
     ));
     // The parameter layout may have changed (widened supports): the old tracking θ is void.
     file.theta_tracking = None;
