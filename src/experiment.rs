@@ -43,7 +43,7 @@ pub const RIGS: [&str; 6] = [
     "oracle",
 ];
 /// The held-out takes of a trial.
-pub const TAKES: [&str; 2] = ["rom", "speech"];
+pub const TAKES: [&str; 3] = ["rom", "speech", "singles"];
 /// Noise levels are given relative to a face of this size (cm): a level x on a rig whose face
 /// is s units wide is a standard deviation of x · s / 15 rig units.
 pub const REFERENCE_FACE_CM: f64 = 15.0;
@@ -76,13 +76,15 @@ pub struct TrialOptions {
     /// Capture noise: standard deviation per coordinate in rig units, on the Simon-Says
     /// captures and on the takes.
     pub noise: f64,
-    /// Expressions performed with a mistake.
-    pub mistakes: usize,
+    /// The generator's profile ([`synth::Profile`]: `hard` by default).
+    pub profile: synth::Profile,
+    /// The performer makes its profile's mistakes (default true).
+    pub mistakes: bool,
     /// The performer's neutral (a person's mesh), else a smooth random change of the rig's.
     pub identity: Option<Vec<f64>>,
     /// Frames per ramp of the range of motion.
     pub rom_frames_per_ramp: usize,
-    /// Frames of the speech take.
+    /// Frames of the speech take and of the single-controls take.
     pub speech_frames: usize,
     /// Calibration settings (None: the framework's defaults).
     pub calibrate: Option<CalibrateOptions>,
@@ -109,7 +111,8 @@ impl Default for TrialOptions {
         TrialOptions {
             seed: 1,
             noise: SynthOptions::default().noise,
-            mistakes: SynthOptions::default().mistakes,
+            profile: synth::Profile::Hard,
+            mistakes: true,
             identity: None,
             rom_frames_per_ramp: 10,
             speech_frames: 240,
@@ -121,6 +124,19 @@ impl Default for TrialOptions {
             select_tracker: true,
             keep_runs: false,
         }
+    }
+}
+
+impl TrialOptions {
+    /// The performer's generator settings: the profile's, at the trial's seed and noise.
+    pub fn synth_options(&self) -> SynthOptions {
+        let mut so = SynthOptions::of_profile(self.profile);
+        so.seed = self.seed;
+        so.noise = self.noise;
+        if !self.mistakes {
+            so.mistakes = synth::MistakeOptions::none();
+        }
+        so
     }
 }
 
@@ -258,12 +274,7 @@ pub fn run_trial(
     };
     progress("synthetic performer");
     let resolved = set.resolve(t_rig)?;
-    let so = SynthOptions {
-        seed: o.seed,
-        noise: o.noise,
-        mistakes: o.mistakes,
-        ..Default::default()
-    };
+    let so = o.synth_options();
     let perf = Performer::new(t_rig, o.identity.as_deref(), &so)?;
     let (caps, mistakes) = synth::captures(t_rig, &perf, &resolved, &so);
     let takes = held_out_takes(t_rig, &perf, &resolved, o);
@@ -397,7 +408,8 @@ type Scored<'r> = (
     &'r BoundedTracker,
 );
 
-/// The held-out takes of the performer: a range of motion and speech, with their truth.
+/// The held-out takes of the performer ([`TAKES`]): a range of motion, speech and single
+/// controls one to four at a time, with their truth.
 fn held_out_takes(
     t_rig: &dyn Rig,
     perf: &Performer,
@@ -406,6 +418,7 @@ fn held_out_takes(
 ) -> Takes {
     let rom_truth = synth::range_of_motion(resolved, o.seed, o.rom_frames_per_ramp);
     let speech_truth = synth::speech(t_rig, o.seed, o.speech_frames);
+    let singles_truth = synth::single_controls(resolved, o.seed, o.speech_frames);
     Takes {
         frames: vec![
             synth::perform(t_rig, perf, &rom_truth, o.noise, o.seed.wrapping_add(4000)),
@@ -416,8 +429,15 @@ fn held_out_takes(
                 o.noise,
                 o.seed.wrapping_add(5000),
             ),
+            synth::perform(
+                t_rig,
+                perf,
+                &singles_truth,
+                o.noise,
+                o.seed.wrapping_add(5500),
+            ),
         ],
-        truth: vec![rom_truth, speech_truth],
+        truth: vec![rom_truth, speech_truth, singles_truth],
     }
 }
 
@@ -639,13 +659,16 @@ pub struct SweepOptions {
     pub seeds: Vec<u64>,
     /// Noise levels relative to a 15 cm face ([`REFERENCE_FACE_CM`]).
     pub noise_levels: Vec<f64>,
-    /// Mistaken expressions per performer.
-    pub mistakes: usize,
+    /// The generator's profile.
+    pub profile: synth::Profile,
+    /// Performers make their profile's mistakes.
+    pub mistakes: bool,
     /// Fine-tuning iterations per stage (None: the defaults, 50 / 50 / 50 / 20).
     pub iterations: Option<usize>,
     /// Skip fine-tuning.
     pub skip_finetune: bool,
-    /// Calibrate with the Eq. 32 augmentation (`calibrate --augment`).
+    /// Calibrate with the Eq. 32 augmentation (`calibrate`'s default; false:
+    /// `calibrate --no-augment`).
     pub augment: bool,
     /// Calibrate with the spurious controls' regions masked out (`calibrate --mask-mistakes`).
     pub mask_mistakes: bool,
@@ -699,6 +722,7 @@ pub fn sweep(
                 let to = TrialOptions {
                     seed,
                     noise: level * size / REFERENCE_FACE_CM,
+                    profile: o.profile,
                     mistakes: o.mistakes,
                     identity,
                     calibrate: Some(calibrate),
@@ -744,6 +768,18 @@ pub struct SummaryRow {
     pub shape_ratio_to_fitted: Vec<(String, f64)>,
     /// Seeds on which the rig's control MAE is below the fitted rig's.
     pub beats_fitted: Vec<(String, usize)>,
+    /// Seeds on which the rig's control MAE is below the fitted rig's on every take.
+    pub beats_fitted_every_take: Vec<(String, usize)>,
+    /// The largest ratio of the calibrated rig's control MAE to the fitted rig's over the
+    /// seeds and takes (below 1: calibration helped on every take of every performer).
+    pub worst_take_ratio: f64,
+    /// Mean over the seeds of the share of the gap between the calibrated rig and the oracle
+    /// (the performer's own linear rig) that fine-tuning closes, (cal − ft) / (cal − oracle)
+    /// of the takes' mean control MAE; seeds where the calibrated rig is not above the oracle
+    /// do not count (NaN: none left, or no fine-tuning).
+    pub gap_closed: f64,
+    /// Seeds × takes on which fine-tuning did not make the control MAE worse, of all.
+    pub finetune_no_worse: (usize, usize),
     /// Mean estimated capture noise / the true noise (calibration's estimate; NaN at noise 0).
     pub noise_estimate_ratio: f64,
 }
@@ -791,7 +827,53 @@ pub fn summarise(cells: &[Cell]) -> Vec<SummaryRow> {
                     (r.to_string(), n)
                 })
                 .collect();
+            let take = |t: &TrialResult, r: &str, k: &str| t.score(r, k).map(|s| s.control_mae);
+            let every_take = RIGS
+                .iter()
+                .filter(|r| group.iter().any(|t| mae(t, r).is_some()))
+                .map(|r| {
+                    let n = group
+                        .iter()
+                        .filter(|t| {
+                            TAKES.iter().all(|k| {
+                                matches!((take(t, r, k), take(t, "fitted", k)), (Some(a), Some(b)) if a < b)
+                            })
+                        })
+                        .count();
+                    (r.to_string(), n)
+                })
+                .collect();
+            let worst_take_ratio = group
+                .iter()
+                .flat_map(|t| {
+                    TAKES
+                        .iter()
+                        .filter_map(move |k| Some(take(t, "calibrated", k)? / take(t, "fitted", k)?))
+                })
+                .fold(f64::NAN, f64::max);
+            let gaps: Vec<f64> = group
+                .iter()
+                .filter_map(|t| {
+                    let (c, f, o) = (mae(t, "calibrated")?, mae(t, "fine-tuned")?, mae(t, "oracle")?);
+                    (c > o).then(|| (c - f) / (c - o))
+                })
+                .collect();
+            let pairs: Vec<(f64, f64)> = group
+                .iter()
+                .flat_map(|t| {
+                    TAKES
+                        .iter()
+                        .filter_map(move |k| Some((take(t, "calibrated", k)?, take(t, "fine-tuned", k)?)))
+                })
+                .collect();
             SummaryRow {
+                beats_fitted_every_take: every_take,
+                worst_take_ratio,
+                gap_closed: mean(gaps).unwrap_or(f64::NAN),
+                finetune_no_worse: (
+                    pairs.iter().filter(|(c, f)| f <= c).count(),
+                    pairs.len(),
+                ),
                 rig,
                 noise_level: level,
                 seeds: group.len(),

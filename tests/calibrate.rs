@@ -1,13 +1,14 @@
-//! Simon-Says calibration on synthetic performers (issue 4's "done when"):
-//! masked errors drop for every expression, the performer's expressions are recovered to within
-//! the noise, `--augment` finds injected mistakes, and tracking a held-out range of motion with
-//! the calibrated rig beats the uncalibrated rig — while the naive calibration does worse.
+//! Simon-Says calibration on synthetic performers: masked errors drop for every expression,
+//! the performer's expressions are recovered to within the noise, the mistake check finds the
+//! injected mistakes that move the face where the asked-for controls do not and nothing on a
+//! performer who makes none, and tracking a held-out range of motion with the calibrated rig
+//! beats the uncalibrated rig — while the naive calibration does worse.
 
 use facecal::calibrate::{calibrate, CalibrateOptions};
 use facecal::expressions::ExpressionSet;
 use facecal::rig::demo::demo_rig;
 use facecal::rig::{BlendshapeRig, Rig, RigExt};
-use facecal::synth::{self, Performer, SynthOptions};
+use facecal::synth::{self, MistakeKind, MistakeOptions, Performer, Profile, SynthOptions};
 use facecal::tracker::bounded::BoundedTracker;
 use facecal::tracker::{TrackRequest, Tracker};
 
@@ -44,14 +45,16 @@ struct Case {
     opts: SynthOptions,
 }
 
-fn case(mistakes: usize) -> Case {
+fn case(profile: Profile, mistakes: bool) -> Case {
     let rig = demo_rig();
     let set = ExpressionSet::load("arkit").unwrap().resolve(&rig).unwrap();
-    let opts = SynthOptions {
+    let mut opts = SynthOptions {
         seed: 5,
-        mistakes,
-        ..Default::default()
+        ..SynthOptions::of_profile(profile)
     };
+    if !mistakes {
+        opts.mistakes = MistakeOptions::none();
+    }
     let performer = Performer::new(&rig, None, &opts).unwrap();
     let (captures, mistakes) = synth::captures(&rig, &performer, &set, &opts);
     Case {
@@ -66,7 +69,7 @@ fn case(mistakes: usize) -> Case {
 
 #[test]
 fn calibration_lowers_masked_error_and_recovers_expressions() {
-    let c = case(0);
+    let c = case(Profile::Hard, false);
     let mut rig = c.rig.clone();
     let rep = calibrate(&mut rig, &c.set, &c.captures, &CalibrateOptions::default()).unwrap();
     assert_eq!(rep.method, "exact");
@@ -80,7 +83,12 @@ fn calibration_lowers_masked_error_and_recovers_expressions() {
         let _ = e;
     }
     for (k, (e, r)) in c.set.expressions.iter().zip(&rep.expressions).enumerate() {
-        if e.controls.iter().all(|v| *v == 0.0) {
+        // A capture the other captures of its shapes disagree with (the b-pop phoneme's
+        // fractional strengths through the performer's response curves) counts less: its own
+        // error may rise.
+        if e.controls.iter().all(|v| *v == 0.0)
+            || r.decision == facecal::calibrate::Decision::DownWeighted
+        {
             continue;
         }
         assert!(
@@ -142,45 +150,41 @@ fn calibration_lowers_masked_error_and_recovers_expressions() {
     }
 }
 
+/// The mistakes found per expression by the default calibration (its report).
+fn found(rep: &facecal::calibrate::CalibrationReport, expression: &str) -> Vec<(String, f64)> {
+    rep.expressions
+        .iter()
+        .find(|r| r.name == expression)
+        .unwrap()
+        .spurious
+        .clone()
+}
+
 #[test]
-fn augment_finds_injected_mistakes_and_proper_beats_naive_on_held_out_rom() {
-    let c = case(3);
-    assert!(!c.mistakes.is_empty());
+fn the_mistake_check_finds_other_region_mistakes_and_proper_beats_naive_on_held_out_rom() {
+    let c = case(Profile::Classic, true);
+    assert_eq!(c.mistakes.len(), 3);
     let mut augmented = c.rig.clone();
     let rep = calibrate(
         &mut augmented,
         &c.set,
         &c.captures,
-        &CalibrateOptions {
-            augment: true,
-            ..Default::default()
-        },
-    )
-    .unwrap();
-    for m in &c.mistakes {
-        let r = rep
-            .expressions
-            .iter()
-            .find(|r| r.name == m.expression)
-            .unwrap();
-        let found = r.spurious.iter().find(|(n, _)| *n == m.control);
-        assert!(
-            found.is_some(),
-            "mistake {m:?} not found; spurious reported: {:?}",
-            r.spurious
-        );
-        let (_, v) = found.unwrap();
-        assert!((v - m.value).abs() < 0.25, "{m:?} tracked as {v}");
-    }
-    // Masks keep the mistakes (and everything outside an expression's region) out of the fit.
-    let mut proper = c.rig.clone();
-    calibrate(
-        &mut proper,
-        &c.set,
-        &c.captures,
         &CalibrateOptions::default(),
     )
     .unwrap();
+    for m in &c.mistakes {
+        let spurious = found(&rep, &m.expression);
+        let hit = spurious.iter().find(|(n, _)| *n == m.control);
+        assert!(
+            hit.is_some(),
+            "mistake {m:?} not found; spurious reported: {spurious:?}"
+        );
+        let (_, v) = hit.unwrap();
+        assert!((v - m.value).abs() < 0.25, "{m:?} found at {v}");
+    }
+    // Masks and c⁺ keep the mistakes (and everything outside an expression's region) out of
+    // the fit.
+    let proper = augmented;
     let mut naive = c.rig.clone();
     calibrate(&mut naive, &c.set, &c.captures, &CalibrateOptions::naive()).unwrap();
     // Held-out range of motion in the performer's (rig) frame.
@@ -200,9 +204,63 @@ fn augment_finds_injected_mistakes_and_proper_beats_naive_on_held_out_rom() {
     assert!(e_proper < e_naive, "proper {e_proper} vs naive {e_naive}");
 }
 
+/// A performer of every kind of mistake (the default profile): each stray of another region or
+/// of the other side of a one-sided expression large enough to matter (0.2 and more) is found,
+/// and nothing is found in an expression performed as asked.
+#[test]
+fn the_mistake_check_finds_the_strays_that_move_the_face_elsewhere() {
+    let c = case(Profile::Hard, true);
+    let mut rig = c.rig.clone();
+    let rep = calibrate(&mut rig, &c.set, &c.captures, &CalibrateOptions::default()).unwrap();
+    let names = c.rig.control_names();
+    for r in &rep.expressions {
+        let m = c.mistakes.iter().find(|m| m.expression == r.name);
+        eprintln!("{}: injected {m:?}, found {:?}", r.name, r.spurious);
+    }
+    for r in &rep.expressions {
+        let m = c
+            .mistakes
+            .iter()
+            .find(|m| m.expression == r.name && m.adds_control());
+        for (n, _) in &r.spurious {
+            assert!(
+                m.is_some_and(|m| m.control == *n),
+                "{}: found {n}, injected {m:?}",
+                r.name
+            );
+        }
+    }
+    let _ = names;
+    let mut checked = 0;
+    for m in &c.mistakes {
+        if !matches!(m.kind, MistakeKind::OtherSide | MistakeKind::OtherRegion) || m.value < 0.2 {
+            continue;
+        }
+        let spurious = found(&rep, &m.expression);
+        assert!(
+            spurious.iter().any(|(n, _)| *n == m.control),
+            "{m:?} not found: {spurious:?}"
+        );
+        checked += 1;
+    }
+    eprintln!("{checked} mistakes checked");
+}
+
+/// A performer who makes no mistake: the check finds none, although the performer's shapes
+/// differ from the template's (scale, other shapes mixed in on their own points).
+#[test]
+fn the_mistake_check_finds_nothing_in_captures_performed_as_asked() {
+    let c = case(Profile::Hard, false);
+    let mut rig = c.rig.clone();
+    let rep = calibrate(&mut rig, &c.set, &c.captures, &CalibrateOptions::default()).unwrap();
+    for r in &rep.expressions {
+        assert!(r.spurious.is_empty(), "{}: {:?}", r.name, r.spurious);
+    }
+}
+
 #[test]
 fn mask_mistakes_drops_the_mistaken_regions() {
-    let c = case(3);
+    let c = case(Profile::Classic, true);
     let mut rig = c.rig.clone();
     let rep = calibrate(
         &mut rig,
@@ -251,7 +309,7 @@ fn mask_mistakes_drops_the_mistaken_regions() {
 #[test]
 fn the_neutral_pooled_from_every_capture_is_closer_to_the_performers() {
     // Mistakes included: the agreement test keeps the points they move out of the pool.
-    let c = case(3);
+    let c = case(Profile::Hard, true);
     let n = c.rig.n_controls();
     let fixed = facecal::calibrate::static_points(&c.set, c.rig.n_points());
     let error_of_rest = |pool: bool| {

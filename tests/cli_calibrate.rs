@@ -73,7 +73,9 @@ fn calibrate_cli_and_bad_inputs() {
     let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(j["method"], "exact");
     for e in j["expressions"].as_array().unwrap() {
-        if e["name"] != "neutral" {
+        // A capture the other captures of its shapes disagree with counts less (robust
+        // weights): its own error may rise.
+        if e["name"] != "neutral" && e["decision"] != "down-weighted" {
             assert!(
                 e["masked_after"].as_f64().unwrap() < e["masked_before"].as_f64().unwrap(),
                 "{e}"

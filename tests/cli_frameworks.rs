@@ -110,6 +110,9 @@ fn pipeline(d: &Path, rig: &str, framework: &str) -> String {
         &p(d, "perf/rom.npy"),
         "-o",
         &p(d, "rom.csv"),
+        // The performer's neutral is not the template's: the calibrated rig's rigid frame is
+        // its neutral capture's, aligned on the points that should not move.
+        "--align",
         "--json",
     ]));
     assert!(tr["frames"].as_u64().unwrap() > 10, "{tr}");

@@ -120,6 +120,9 @@ fn synth_eval_retarget_fit_on_the_demo_rig() {
         "speech_truth.csv",
         "truth/performer.json",
         "truth/performer.rig",
+        "truth/oracle.rig",
+        "singles.npy",
+        "singles_truth.csv",
     ] {
         assert!(names.iter().any(|n| n == f), "missing {f}: {names:?}");
     }
@@ -128,7 +131,16 @@ fn synth_eval_retarget_fit_on_the_demo_rig() {
         .any(|n| n.starts_with("captures/") && n.ends_with(".obj")));
     let pj: serde_json::Value =
         serde_json::from_slice(&std::fs::read(d.join("p1/truth/performer.json")).unwrap()).unwrap();
-    assert_eq!(pj["mistakes"].as_array().unwrap().len(), 3);
+    // A quarter of the expressions that move something (the default profile), at most one
+    // per expression.
+    let moving = names
+        .iter()
+        .filter(|n| n.starts_with("captures/") && !n.ends_with("neutral.obj"))
+        .count();
+    assert_eq!(
+        pj["mistakes"].as_array().unwrap().len(),
+        (0.25 * moving as f64).round() as usize
+    );
     assert!(pj["performer"]["theta"].as_array().unwrap().len() > 100);
     let header = std::fs::read_to_string(d.join("p1/speech_truth.csv")).unwrap();
     assert!(header.starts_with("frame,browDown_L"));

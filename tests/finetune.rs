@@ -55,8 +55,10 @@ fn stages_improve_and_held_out_rom_tracks_better() {
     }
     let first = rep.stages.first().unwrap().before.total();
     let last = rep.stages.last().unwrap().after.total();
+    // Stages that fit the captures and track the performance-like frames made of them worse
+    // are undone (`FinetuneOptions::validate`), so the gain on the captures is what carries.
     assert!(
-        last < 0.9 * first,
+        last < 0.95 * first,
         "fine-tuning should lower the Simon-Says control error: {first} → {last}"
     );
 

@@ -23,7 +23,7 @@ fn setup() -> (
         .unwrap();
     let o = SynthOptions {
         seed: 4,
-        mistakes: 0,
+        mistakes: synth::MistakeOptions::none(),
         ..Default::default()
     };
     let perf = Performer::new(&template, None, &o).unwrap();

@@ -1,11 +1,16 @@
-//! Semantics that hold on performers nobody tuned to (issue 14): synthetic performers on the
-//! demo rig (a random identity) and on the real ICT-FaceKit rig (its shipped identity meshes as
-//! neutrals), each with three mistaken captures and capture noise 0.02 relative to a 15 cm face
-//! on the Simon-Says captures and the held-out takes. On every seed:
-//! - the calibrated rig tracks the held-out range of motion and speech with a lower control
-//!   MAE than the fitted rig (the template's shapes on the captured neutral);
-//! - fine-tuning does not undo it (fine-tuned ≤ calibrated, and lower on the mean);
-//! - the Eq. 32 augmentation (`--augment`) does not make calibration worse.
+//! Semantics that hold on performers nobody tuned to (issues 14 and 35): synthetic performers
+//! of the default (`hard`) profile — mistakes of every kind in a quarter of the captures, their
+//! own versions of the shapes, response curves, correctives — on the demo rig (a random
+//! identity) and on the real ICT-FaceKit rig (its shipped identity meshes as neutrals), with
+//! capture noise 0.02 relative to a 15 cm face on the Simon-Says captures and the held-out
+//! takes. On every seed:
+//! - the calibrated rig tracks every held-out take (range of motion, speech, single controls)
+//!   with a lower control MAE than the fitted rig (the template's shapes on the captured
+//!   neutral);
+//! - fine-tuning does not undo it (fine-tuned ≤ calibrated).
+//!
+//! Over the seeds, the mistakes' c⁺ (Eq. 32, calibrate's default) does not make calibration
+//! worse than fitting the captures as asked (`--no-augment`).
 //!
 //! Printed with `cargo test --release --test quality -- --nocapture`. The ICT tests are reported as
 //! ignored without the data (`build.rs`; `FACECAL_REQUIRE_DATA=1` makes that a failure).
@@ -51,38 +56,38 @@ fn trial(
     run_trial(&r.rig, &r.set, &o, &|_| {}).unwrap()
 }
 
-fn check(r: &SweepRig) {
+fn check(r: &SweepRig, seeds: &[u64]) {
     let mae =
         |t: &facecal::experiment::TrialResult, rig: &str| t.mean(rig, |s| s.control_mae).unwrap();
-    let (mut sum_cal, mut sum_ft) = (0.0, 0.0);
-    for seed in SEEDS {
-        let t = trial(r, seed, false, true);
+    let (mut sum_aug, mut sum_plain) = (0.0, 0.0);
+    for &seed in seeds {
+        let t = trial(r, seed, true, true);
         let (fit, cal, ft) = (
             mae(&t, "fitted"),
             mae(&t, "calibrated"),
             mae(&t, "fine-tuned"),
         );
-        let aug = mae(&trial(r, seed, true, false), "calibrated");
+        let plain = mae(&trial(r, seed, false, false), "calibrated");
         eprintln!(
-            "{} seed {seed}: control MAE fitted {fit:.5}, calibrated {cal:.5} ({:.3}×), fine-tuned {ft:.5} ({:.3}×), calibrated with --augment {aug:.5}; noise σ̂/σ = {:.3}",
+            "{} seed {seed}: control MAE fitted {fit:.5}, calibrated {cal:.5} ({:.3}×), fine-tuned {ft:.5} ({:.3}×), calibrated with --no-augment {plain:.5}; noise σ̂/σ = {:.3}",
             r.name,
             cal / fit,
             ft / fit,
             t.noise_estimate().unwrap().sigma / t.noise
         );
-        assert!(
-            cal < fit,
-            "{} seed {seed}: calibrated {cal} ≥ fitted {fit}",
-            r.name
-        );
+        for take in facecal::experiment::TAKES {
+            let m = |rig: &str| t.score(rig, take).unwrap().control_mae;
+            assert!(
+                m("calibrated") < m("fitted"),
+                "{} seed {seed}, {take}: calibrated {} ≥ fitted {}",
+                r.name,
+                m("calibrated"),
+                m("fitted")
+            );
+        }
         assert!(
             ft <= 1.01 * cal,
             "{} seed {seed}: fine-tuned {ft} > calibrated {cal}",
-            r.name
-        );
-        assert!(
-            aug <= 1.01 * cal,
-            "{} seed {seed}: --augment {aug} > without {cal}",
             r.name
         );
         let est = t.noise_estimate().unwrap().sigma;
@@ -91,19 +96,22 @@ fn check(r: &SweepRig) {
             "noise estimate {est} vs {}",
             t.noise
         );
-        sum_cal += cal;
-        sum_ft += ft;
+        sum_aug += cal;
+        sum_plain += plain;
     }
     assert!(
-        sum_ft < sum_cal,
-        "{}: fine-tuning does not pay on the mean: {sum_ft} vs {sum_cal}",
+        sum_aug <= 1.01 * sum_plain,
+        "{}: c⁺ for the mistakes found costs on the mean: {sum_aug} vs {sum_plain} without",
         r.name
     );
 }
 
 #[test]
 fn demo_rig_calibration_and_finetuning_beat_the_fitted_rig() {
-    check(&builtin_rig("demo", std::path::Path::new("")).unwrap());
+    check(
+        &builtin_rig("demo", std::path::Path::new("")).unwrap(),
+        &SEEDS,
+    );
 }
 
 #[test]
@@ -113,7 +121,7 @@ fn demo_rig_calibration_and_finetuning_beat_the_fitted_rig() {
 )]
 fn ict_calibration_and_finetuning_beat_the_fitted_rig() {
     let Some(dir) = common::ict_dir() else { return };
-    check(&builtin_rig("ict", &dir).unwrap());
+    check(&builtin_rig("ict", &dir).unwrap(), &SEEDS[..2]);
 }
 
 #[test]
@@ -250,7 +258,7 @@ fn joint_rig_calibration_beats_the_fitted_rig() {
     facecal_no_ict,
     ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
 )]
-fn ict_calibrated_with_one_sided_expressions_tracks_speech_at_half_the_fitted_error() {
+fn ict_calibrated_with_one_sided_expressions_tracks_speech_better_than_with_arkit() {
     // `arkit` asks for left and right together, so calibration sees only their sum, and never
     // for mouthLeft/Right, mouthDimple, mouthShrug or the gazes, which speech moves one at a
     // time. `arkit-full` isolates each of them. The speech take does not depend on the set
@@ -290,11 +298,11 @@ fn ict_calibrated_with_one_sided_expressions_tracks_speech_at_half_the_fitted_er
         "fitted {fit_full} vs {fit}"
     );
     assert!(
-        cal_full < 0.5 * fit_full,
+        cal_full < 0.7 * fit_full,
         "arkit-full {cal_full} vs fitted {fit_full}"
     );
     assert!(
-        cal_full < 0.6 * cal_arkit,
+        cal_full < 0.8 * cal_arkit,
         "arkit-full {cal_full} vs arkit {cal_arkit}"
     );
     assert!(

@@ -75,8 +75,13 @@ fn run(
         .iter()
         .map(|c| align_capture(c, &rest, fixed.clone()).0)
         .collect();
+    // With Broyden estimates the four steps of the test do not pay on the performance-like
+    // frames (the stage would be undone, leaving nothing to compare): validated stages only
+    // with the exact ∂v̂/∂θ (its test is unitless, control errors, so it does not change what
+    // is compared).
     let opts = FinetuneOptions {
         stages: stages.to_vec(),
+        validate: dvhat.is_none(),
         dvhat: dvhat.clone(),
         ..FinetuneOptions::for_framework(rig.framework())
     }

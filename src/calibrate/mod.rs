@@ -3,32 +3,36 @@
 //! 1. Each capture is aligned rigidly (Kabsch) to the rig frame on the points its mask leaves
 //!    out (the parts that should not move), the neutral capture on every point; the aligned
 //!    neutral capture replaces the rig's rest output.
-//! 2. Optional mistake handling (Section 4.1): `augment` tracks each capture with the current
-//!    rig and forms c⁺ = c + (I − H(c)) T(v; θ_R) (Eq. 32), leaving listed interfering controls
-//!    at zero; `mask_mistakes` instead removes from the mask the points the spurious controls
-//!    move (the (c, v⁻) pairs).
+//! 2. Mistakes (Section 4.1, [`mistakes`]): each capture is checked against the fitted rig
+//!    for controls it moved that its expression did not ask for, of every kind (a stray of the
+//!    same region, the other side, a stray anywhere); `augment` (the default) fits it with
+//!    c⁺ = c + (I − H(c)) t (Eq. 32), leaving listed interfering controls at zero;
+//!    `mask_mistakes` instead removes from the mask the points the strays move (the (c, v⁻)
+//!    pairs).
 //! 3. Eq. 33 — min_θ Σ_k w_k ‖M_k ⊙ (R(c_k; θ) − v_k)‖² + ρ‖θ − θ0‖² over the parameters of the
 //!    controls the expressions activate (the rest stay frozen): exactly where the rig offers
-//!    it ([`Rig::fit_masked_exact`], blendshapes), else by L-BFGS (Section 4.2: 4 iterations,
-//!    tolerance_grad 1e-7).
+//!    it ([`Rig::fit_masked_exact`], blendshapes, with the prior of [`smooth`] and its robust
+//!    weights for captures that disagree about the shapes they share), else by L-BFGS
+//!    (Section 4.2: 4 iterations, tolerance_grad 1e-7).
 
+pub mod mistakes;
 pub mod neutral;
 pub mod noise;
 pub mod smooth;
 pub mod tracker_choice;
 
+pub use mistakes::{CaptureCheck, Stray};
 pub use neutral::PooledNeutral;
 pub use noise::NoiseEstimate;
 pub use smooth::{PriorOptions, PriorWeight, SmoothReport};
 pub use tracker_choice::{choose_tracker, TrackerChoice};
 
 use crate::error::{Error, Result};
-use crate::expressions::{region_of_control, ResolvedSet};
+use crate::expressions::ResolvedSet;
 use crate::linalg;
 use crate::optim::{self, lbfgs::LbfgsOptions, Method, NoObserver, StopRule};
 use crate::rig::{MaskedFit, OutputKind, ParamSubset, Rig, RigExt};
-use crate::tracker::bounded::{BoundedOptions, BoundedTracker};
-use crate::tracker::{TrackRequest, Tracker};
+use crate::tracker::bounded::BoundedOptions;
 use faer::Mat;
 use serde::{Deserialize, Serialize};
 
@@ -52,11 +56,13 @@ pub struct CalibrateOptions {
     pub pool_neutral: bool,
     /// Use the expressions' masks (default true; false = the naive fit on every point).
     pub use_masks: bool,
-    /// Eq. 32 augmentation (default false).
+    /// Eq. 32: fit each capture with c⁺, its mistakes found by [`mistakes::check_captures`]
+    /// (default true; false: the captures as asked).
     pub augment: bool,
     /// Mask out the regions of spurious controls instead (default false).
     pub mask_mistakes: bool,
-    /// A tracked control above this value counts as spurious (default 0.05).
+    /// The smallest value of a mistake (default 0.05; [`mistakes::SAME_REGION_MIN`] for a
+    /// control of an asked-for control's region).
     pub spurious_threshold: f64,
     /// L-BFGS iterations for rigs without an exact solve (default 4).
     pub lbfgs_iters: usize,
@@ -80,7 +86,7 @@ impl Default for CalibrateOptions {
             replace_neutral: true,
             pool_neutral: true,
             use_masks: true,
-            augment: false,
+            augment: true,
             mask_mistakes: false,
             spurious_threshold: 0.05,
             lbfgs_iters: 4,
@@ -159,6 +165,27 @@ pub struct Alignment {
     pub points: usize,
 }
 
+/// What calibration made of one capture.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Decision {
+    /// Fitted with the asked-for controls.
+    Kept,
+    /// Performed with a mistake: fitted with c⁺, the strays' motion given to their shapes
+    /// (Eq. 32), or their points masked out (`mask_mistakes`).
+    Mistaken,
+    /// It disagrees with the other captures of the shapes it shares with them; its weight
+    /// in Eq. 33 went down (the robust reweighting, [`smooth::ROBUST_SCALE`]).
+    DownWeighted,
+}
+
+/// The weight factor below which an expression counts as [`Decision::DownWeighted`].
+pub const DOWN_WEIGHTED: f64 = 0.5;
+
+/// How far from 1 the strength of an asked-for control in its capture must be (against the
+/// template's shape) for the report to mention it.
+pub const STRENGTH_NOTE: f64 = 0.2;
+
 /// Per-expression report.
 #[derive(Clone, Debug, Serialize)]
 pub struct ExpressionReport {
@@ -175,10 +202,19 @@ pub struct ExpressionReport {
     pub whole_after: f64,
     /// The capture's rigid alignment.
     pub alignment: Option<Alignment>,
-    /// Spurious controls found (augment / mask-mistakes): name and tracked value.
+    /// Spurious controls found (augment / mask-mistakes): name and value in the capture.
     pub spurious: Vec<(String, f64)>,
+    /// The mistake check of the capture (augment / mask-mistakes): the strays with their
+    /// evidence, the asked-for controls' strength.
+    pub check: Option<CaptureCheck>,
     /// Points in the mask.
     pub mask_points: usize,
+    /// What calibration made of the capture.
+    pub decision: Decision,
+    /// Why, in words (empty when kept without remark).
+    pub reason: String,
+    /// The factor on its weight in Eq. 33 from the robust reweighting (1: none).
+    pub robust_weight: f64,
 }
 
 /// Calibration report.
@@ -392,28 +428,9 @@ pub fn calibrate(
         residual_noise,
     };
 
-    // 2. Mistakes: Eq. 32, the captures tracked with the rig calibrated from the asked-for
-    // controls alone (a first solve of Eq. 33). Tracked with the template, a performer's own
-    // version of a shape (mixed, stronger) shows up as other controls of its region, and c⁺
-    // would bake that into their shapes.
-    let (controls, masks, spurious) = if opts.augment || opts.mask_mistakes {
-        let plain = CalibrateOptions {
-            augment: false,
-            mask_mistakes: false,
-            ..opts.clone()
-        };
-        let (c0, m0, _) = find_mistakes(&*rig, set, &aligned, sigma, &plain)?;
-        rig.widen_for_fit(&allowed_points(&*rig, set, &m0))?;
-        let theta_w = rig.params().to_vec();
-        tracing::info!("calibration: fitting the shapes to the asked-for controls (Eq. 33)");
-        let (theta1, ..) = solve_eq33(&*rig, &ctx, &c0, &m0, &theta_w, &plain)?;
-        rig.set_params(&theta1);
-        let found = find_mistakes(&*rig, set, &aligned, sigma, opts);
-        rig.set_params(&theta_w);
-        found?
-    } else {
-        find_mistakes(&*rig, set, &aligned, sigma, opts)?
-    };
+    // 2. Mistakes: Eq. 32, from the captures checked against the fitted rig (the template's
+    // shapes on the new neutral: [`mistakes`]).
+    let (controls, masks, checks) = find_mistakes(&*rig, set, &aligned, sigma, opts)?;
     let allowed = allowed_points(&*rig, set, &masks);
     rig.widen_for_fit(&allowed)?;
     // Errors before.
@@ -436,16 +453,30 @@ pub fn calibrate(
     rig.set_params(&theta);
     let used: Vec<&[f64]> = controls.iter().map(|c| c.as_slice()).collect();
     let after = fit_errors(&*rig, &used, &theta, &aligned, &masks);
+    let robust: Vec<f64> = shapes_prior
+        .as_ref()
+        .map(|p| p.expression_weights.clone())
+        .filter(|w| w.len() == ne)
+        .unwrap_or_else(|| vec![1.0; ne]);
     let expressions = (0..ne)
-        .map(|k| ExpressionReport {
-            name: set.expressions[k].name.clone(),
-            masked_before: before[k].0,
-            masked_after: after[k].0,
-            whole_before: before[k].1,
-            whole_after: after[k].1,
-            alignment: alignments[k].clone(),
-            spurious: spurious[k].clone(),
-            mask_points: masks[k].as_ref().map_or(np, |m| m.len()),
+        .map(|k| {
+            let (decision, reason) = decide(checks[k].as_ref(), robust[k], opts);
+            ExpressionReport {
+                decision,
+                reason,
+                robust_weight: robust[k],
+                name: set.expressions[k].name.clone(),
+                masked_before: before[k].0,
+                masked_after: after[k].0,
+                whole_before: before[k].1,
+                whole_after: after[k].1,
+                alignment: alignments[k].clone(),
+                spurious: checks[k].as_ref().map_or_else(Vec::new, |c| {
+                    c.strays.iter().map(|s| (s.name.clone(), s.value)).collect()
+                }),
+                check: checks[k].clone(),
+                mask_points: masks[k].as_ref().map_or(np, |m| m.len()),
+            }
         })
         .collect();
     Ok(CalibrationReport {
@@ -460,6 +491,57 @@ pub fn calibrate(
         neutral_prior: neutral.prior,
         neutral_pool: neutral.pool,
     })
+}
+
+/// The decision on one capture and its reason: mistaken when the check found strays,
+/// down-weighted when the robust reweighting took its weight below [`DOWN_WEIGHTED`], else
+/// kept. The asked-for control whose strength in the capture is farthest from the template's
+/// shape, beyond [`STRENGTH_NOTE`], is named: a performer's own shape or an over- or underdone
+/// expression, which one capture cannot tell apart.
+fn decide(
+    check: Option<&CaptureCheck>,
+    weight: f64,
+    opts: &CalibrateOptions,
+) -> (Decision, String) {
+    let mut why = Vec::new();
+    let mut decision = Decision::Kept;
+    if let Some(c) = check {
+        for s in &c.strays {
+            decision = Decision::Mistaken;
+            let how = if opts.augment {
+                "fitted as c⁺"
+            } else {
+                "its points masked out"
+            };
+            why.push(match &s.evidence {
+                mistakes::Evidence::Outside { z } => format!(
+                    "{} at {:.2} moved the face where the asked-for controls do not (z = {z:.1}; {how})",
+                    s.name, s.value
+                ),
+                mistakes::Evidence::Size { ratio } => format!(
+                    "{} at {:.2} moved {ratio:.2}× as much as the asked-for controls on their points, more than a performer's own shape holds ({how})",
+                    s.name, s.value
+                ),
+            });
+        }
+    }
+    if weight < DOWN_WEIGHTED {
+        if decision == Decision::Kept {
+            decision = Decision::DownWeighted;
+        }
+        why.push(format!(
+            "the other captures of its shapes disagree with it: weight ×{weight:.2}"
+        ));
+    }
+    if let Some((name, s)) = check.and_then(|c| {
+        c.strength
+            .iter()
+            .filter(|(_, s)| (s - 1.0).abs() > STRENGTH_NOTE)
+            .max_by(|a, b| (a.1 - 1.0).abs().total_cmp(&(b.1 - 1.0).abs()))
+    }) {
+        why.push(format!("strength {s:.2}× ({name})"));
+    }
+    (decision, why.join("; "))
 }
 
 /// What every solve of Eq. 33 in one calibration shares.
@@ -707,12 +789,13 @@ fn replace_neutral(
 }
 
 /// Step 2, Eq. 32: the controls each capture is fitted with (c, or c⁺ with `augment`), its
-/// mask (the expression's, less the spurious controls' regions with `mask_mistakes`) and the
-/// spurious controls found.
+/// mask (the expression's, less the strays' points outside the asked-for controls' with
+/// `mask_mistakes`) and each capture's mistake check ([`mistakes::check_captures`] against the
+/// rig as it is: the fitted rig).
 type Mistakes = (
     Vec<Vec<f64>>,
     Vec<Option<Vec<u32>>>,
-    Vec<Vec<(String, f64)>>,
+    Vec<Option<CaptureCheck>>,
 );
 fn find_mistakes(
     rig: &dyn Rig,
@@ -723,72 +806,57 @@ fn find_mistakes(
 ) -> Result<Mistakes> {
     let ne = set.expressions.len();
     let np = rig.n_points();
-    tracing::info!("calibration: checking the captures for mistakes (Eq. 32)");
     let mut controls: Vec<Vec<f64>> = set.expressions.iter().map(|e| e.controls.clone()).collect();
     let mut masks: Vec<Option<Vec<u32>>> = set
         .expressions
         .iter()
         .map(|e| if opts.use_masks { e.mask.clone() } else { None })
         .collect();
-    let mut spurious: Vec<Vec<(String, f64)>> = vec![Vec::new(); ne];
-    if opts.augment || opts.mask_mistakes {
-        // The asked-for controls may exceed their upper bounds (a performer's expression may
-        // be stronger than the template's) so that they, not other controls, explain it.
-        let tracker = BoundedTracker::new(BoundedOptions {
-            upper_scale: 2.0,
-            ..Default::default()
-        });
-        let theta_now = rig.params().to_vec();
-        let prep = tracker.prepare(rig, &theta_now)?;
-        let reqs: Vec<TrackRequest> = aligned.iter().map(|v| TrackRequest::new(v)).collect();
-        let tracked: Vec<Vec<f64>> = prep
-            .track_many(&reqs)?
-            .into_iter()
-            .map(|r| r.controls)
-            .collect();
-        drop(prep);
-        let aug = augment_controls(
-            rig,
-            &theta_now,
-            set,
-            &tracked,
-            sigma,
-            opts.spurious_threshold,
-        );
-        for (k, a) in aug.into_iter().enumerate() {
-            let e = &set.expressions[k];
-            spurious[k] = a
-                .spurious
-                .iter()
-                .map(|&(j, v)| (rig.control_names()[j].clone(), v))
-                .collect();
-            if opts.augment {
-                controls[k] = a.controls;
-            }
-            if opts.mask_mistakes && !spurious[k].is_empty() {
-                let primary = e.primary();
-                let mut own = vec![false; np];
-                for j in 0..primary.len() {
-                    if primary[j] {
-                        set.regions.moved[j]
-                            .iter()
-                            .for_each(|&p| own[p as usize] = true);
-                    }
-                }
-                let mut drop = vec![false; np];
-                for &(j, _) in &a.spurious {
+    let mut checks: Vec<Option<CaptureCheck>> = vec![None; ne];
+    if !(opts.augment || opts.mask_mistakes) {
+        return Ok((controls, masks, checks));
+    }
+    tracing::info!("calibration: checking the captures for mistakes (Eq. 32)");
+    let l1 = BoundedOptions::default().l1 * rig.length_scale().powi(2);
+    let mut found = mistakes::check_captures(
+        rig,
+        rig.params(),
+        set,
+        aligned,
+        sigma,
+        l1,
+        opts.spurious_threshold,
+    )?;
+    let neutral = rig.rest(rig.params());
+    mistakes::refine_values(rig, rig.params(), set, aligned, &neutral, &mut found);
+    for (k, check) in found.into_iter().enumerate() {
+        let e = &set.expressions[k];
+        if opts.augment {
+            controls[k] = check.c_plus.clone();
+        }
+        if opts.mask_mistakes && !check.strays.is_empty() {
+            let primary = e.primary();
+            let mut own = vec![false; np];
+            for j in 0..primary.len() {
+                if primary[j] {
                     set.regions.moved[j]
                         .iter()
-                        .filter(|&&p| !own[p as usize])
-                        .for_each(|&p| drop[p as usize] = true);
+                        .for_each(|&p| own[p as usize] = true);
                 }
-                let base: Vec<u32> = masks[k].clone().unwrap_or_else(|| (0..np as u32).collect());
-                masks[k] = Some(base.into_iter().filter(|&p| !drop[p as usize]).collect());
             }
+            let mut drop = vec![false; np];
+            for s in &check.strays {
+                set.regions.moved[s.control]
+                    .iter()
+                    .filter(|&&p| !own[p as usize])
+                    .for_each(|&p| drop[p as usize] = true);
+            }
+            let base: Vec<u32> = masks[k].clone().unwrap_or_else(|| (0..np as u32).collect());
+            masks[k] = Some(base.into_iter().filter(|&p| !drop[p as usize]).collect());
         }
+        checks[k] = Some(check);
     }
-
-    Ok((controls, masks, spurious))
+    Ok((controls, masks, checks))
 }
 
 /// Let each asked-for control reach the masked points of its expressions, inside its own
@@ -910,97 +978,6 @@ pub fn capture_noise(set: &ResolvedSet, aligned: &[Vec<f64>], np: usize) -> Opti
     };
     let refs: Vec<&[usize]> = pts.iter().map(|p| p.as_slice()).collect();
     noise::estimate(aligned, k0, &refs, source)
-}
-
-/// Significance of a spurious control against the capture noise (a z-score).
-pub const SPURIOUS_Z: f64 = 5.0;
-
-/// One expression's c⁺ (Eq. 32) and the controls it added.
-#[derive(Clone, Debug)]
-pub struct Augmentation {
-    /// c⁺.
-    pub controls: Vec<f64>,
-    /// The controls added: (index, value).
-    pub spurious: Vec<(usize, f64)>,
-}
-
-/// Eq. 32, c⁺ = c + (I − H(c)) T(v; θ), from the controls `tracked` on each capture (one per
-/// expression of `set`, in order), keeping only the added controls that are significant
-/// against the capture noise and the template mismatch. A control j that the expression does
-/// not ask for (and does not list as interfering) is added when
-/// - |t_j| > `threshold` (an absolute floor),
-/// - it belongs to another face region than every asked-for control
-///   ([`crate::expressions::region_of_control`]: brows, eyes, nose, cheeks, mouth, jaw): the
-///   paper's mistake is a brow flexed while smiling, while the other controls of the same
-///   region that move with the asked-for ones are the performer's motion signature, which
-///   calibration must learn into the shapes, and
-/// - the motion it adds, Δ_j = R(t) − R(t with t_j = 0), moves the face *where the asked-for
-///   controls do not*: with F the points those move ([`crate::expressions::Regions`]),
-///   ‖Δ_j‖² outside F > z² σ² (z = [`SPURIOUS_Z`], σ the capture noise). Inside F, a
-///   performer's own version of the asked-for shapes (stronger, wider, mixed: the template
-///   mismatch) explains the same motion, and a control added there only bakes that mismatch
-///   into the wrong shape.
-pub fn augment_controls(
-    rig: &dyn Rig,
-    theta: &[f64],
-    set: &ResolvedSet,
-    tracked: &[Vec<f64>],
-    sigma: f64,
-    threshold: f64,
-) -> Vec<Augmentation> {
-    use rayon::prelude::*;
-    let np = rig.n_points();
-    let dim = (rig.n_outputs() / np.max(1)).max(1);
-    set.expressions
-        .par_iter()
-        .zip(tracked)
-        .map(|(e, t)| {
-            let mut controls = e.controls.clone();
-            let mut spurious = Vec::new();
-            let primary = e.primary();
-            if !primary.iter().any(|p| *p) {
-                return Augmentation { controls, spurious };
-            }
-            let mut own = vec![false; np];
-            for (j, _) in primary.iter().enumerate().filter(|(_, p)| **p) {
-                set.regions.moved[j]
-                    .iter()
-                    .filter(|&&p| (p as usize) < np)
-                    .for_each(|&p| own[p as usize] = true);
-            }
-            let names = rig.control_names();
-            let regions: Vec<&str> = (0..t.len())
-                .filter(|&j| primary[j])
-                .map(|j| region_of_control(&names[j]))
-                .collect();
-            let full = rig.eval(t, theta);
-            for j in 0..t.len() {
-                if primary[j]
-                    || e.keep_zero[j]
-                    || t[j].abs() <= threshold
-                    || regions.contains(&region_of_control(&names[j]))
-                {
-                    continue;
-                }
-                let mut without = t.clone();
-                without[j] = 0.0;
-                let other = rig.eval(&without, theta);
-                let outside: f64 = (0..np)
-                    .filter(|&p| !own[p])
-                    .map(|p| {
-                        (0..dim)
-                            .map(|d| (full[p * dim + d] - other[p * dim + d]).powi(2))
-                            .sum::<f64>()
-                    })
-                    .sum();
-                if outside > (SPURIOUS_Z * sigma).powi(2) && outside > 0.0 {
-                    spurious.push((j, t[j]));
-                    controls[j] = t[j];
-                }
-            }
-            Augmentation { controls, spurious }
-        })
-        .collect()
 }
 
 /// Targets of the prior for a rig whose fit is iterative (not linear in θ): the prior's solve

@@ -105,6 +105,10 @@ pub struct SmoothReport {
     pub iterations: usize,
     /// Per group of columns activated together, when solved per group.
     pub groups: Vec<GroupReport>,
+    /// Per expression of the fit, the factor the robust reweighting put on its weight
+    /// ([`solve_robust`]; 1 where it did not; empty with a fixed λ, solved as one system).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub expression_weights: Vec<f64>,
 }
 
 /// One group of columns of an automatic [`solve`].
@@ -120,6 +124,11 @@ pub struct GroupReport {
     pub unknowns: usize,
     /// The residual noise its SURE used.
     pub residual_noise: f64,
+    /// The factor on each of its expressions' weights (in the order of the fit's expressions
+    /// that activate the group) from the robust reweighting ([`solve_robust`]); empty when
+    /// the group has one expression.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub robust_weights: Vec<f64>,
 }
 
 /// One λ of the search.
@@ -661,7 +670,8 @@ fn split_by<'b>(
 /// activate together (the groups share no unknown and no observation, so they are independent
 /// problems): each group gets its own λ by SURE, with its own estimate of what its framework
 /// cannot explain (a group with a combination expression the rig reproduces badly is smoothed
-/// more than a group of clean single-control captures). The report sums the groups (λ: the
+/// more than a group of clean single-control captures), and is robust to the expressions that
+/// disagree about the shapes they share ([`solve_robust`]). The report sums the groups (λ: the
 /// median over the unknowns; `groups` lists each).
 pub fn solve(
     fit: &LinearFit,
@@ -674,32 +684,41 @@ pub fn solve(
         return solve_group(fit, neighbours, residual_noise, o, ridge);
     }
     let groups = column_groups(fit);
-    if groups.len() <= 1 {
-        return solve_group(fit, neighbours, residual_noise, o, ridge);
-    }
     let mut updates = Vec::new();
     let mut report = SmoothReport {
         residual_noise,
         ..Default::default()
     };
+    // The groups are independent systems: solved in parallel, gathered in order.
+    let solved: Vec<Robust> = groups
+        .par_iter()
+        .map(|g| {
+            let sub = LinearFit {
+                n_vertices: fit.n_vertices,
+                columns: g.iter().map(|&u| fit.columns[u].clone()).collect(),
+                expressions: fit
+                    .expressions
+                    .iter()
+                    .filter(|x| g.iter().any(|&u| x.activation[u] != 0.0))
+                    .map(|x| crate::rig::FitExpression {
+                        weight: x.weight,
+                        activation: g.iter().map(|&u| x.activation[u]).collect(),
+                        mask: x.mask.clone(),
+                        residual: x.residual.clone(),
+                    })
+                    .collect(),
+            };
+            solve_robust(sub, neighbours, residual_noise, o, ridge)
+        })
+        .collect();
     let mut lambdas: Vec<(f64, usize)> = Vec::new();
-    for g in &groups {
-        let sub = LinearFit {
-            n_vertices: fit.n_vertices,
-            columns: g.iter().map(|&u| fit.columns[u].clone()).collect(),
-            expressions: fit
-                .expressions
-                .iter()
-                .filter(|x| g.iter().any(|&u| x.activation[u] != 0.0))
-                .map(|x| crate::rig::FitExpression {
-                    weight: x.weight,
-                    activation: g.iter().map(|&u| x.activation[u]).collect(),
-                    mask: x.mask.clone(),
-                    residual: x.residual.clone(),
-                })
-                .collect(),
-        };
-        let (u, r) = solve_group(&sub, neighbours, residual_noise, o, ridge);
+    report.expression_weights = vec![1.0; fit.expressions.len()];
+    for (g, (u, r, robust)) in groups.iter().zip(solved) {
+        let members = (0..fit.expressions.len())
+            .filter(|&k| g.iter().any(|&u| fit.expressions[k].activation[u] != 0.0));
+        for (k, f) in members.zip(&robust) {
+            report.expression_weights[k] = *f;
+        }
         updates.extend(u);
         lambdas.push((r.lambda, r.unknowns));
         report.dof += r.dof;
@@ -712,6 +731,7 @@ pub fn solve(
             dof: r.dof,
             unknowns: r.unknowns,
             residual_noise: r.residual_noise,
+            robust_weights: robust,
         });
         report.curve.extend(r.curve);
     }
@@ -733,6 +753,121 @@ pub fn solve(
         .sqrt()
         / (report.unknowns.max(1) as f64).sqrt();
     (updates, report)
+}
+
+/// A group's robust solve: its updates, its report, its expressions' weight factors.
+type Robust = (Vec<(usize, f64)>, SmoothReport, Vec<f64>);
+
+/// Scale of the robust weights, in units of the residual noise σ_y: an expression whose fit
+/// leaves an RMS residual of `ROBUST_SCALE`·σ_y per coordinate counts half.
+pub const ROBUST_SCALE: f64 = 3.0;
+/// Re-solves of [`solve_robust`].
+const ROBUST_ROUNDS: usize = 2;
+
+/// One group's solve, robust to the expressions that disagree with the others about the
+/// shapes they share: where two or more expressions activate the group's columns, each
+/// expression's RMS residual e_k per coordinate (over the points its columns reach) after
+/// the fit sets its weight factor 1 / (1 + (e_k / (`ROBUST_SCALE` σ_y))²) (Cauchy), and the
+/// group is solved again at the λ of the first solve ([`ROBUST_ROUNDS`] times, each factor
+/// applied to the original weights). A capture
+/// the shared shapes cannot explain (an expression overdone while the combinations that
+/// share its shape were not, a combination corrective) then stops pulling the shapes the
+/// other captures agree on. A group of one expression, or at σ_y = 0, is solved once.
+/// Returns the updates, the report and the weight factors.
+fn solve_robust(
+    mut fit: LinearFit,
+    neighbours: &[Vec<u32>],
+    residual_noise: f64,
+    o: &PriorOptions,
+    ridge: f64,
+) -> Robust {
+    let (mut updates, mut report) = solve_group(&fit, neighbours, residual_noise, o, ridge);
+    let active = fit.expressions.iter().filter(|x| x.weight > 0.0).count();
+    if active < 2 || residual_noise <= 0.0 {
+        return (updates, report, Vec::new());
+    }
+    let base: Vec<f64> = fit.expressions.iter().map(|x| x.weight).collect();
+    let mut factors = vec![1.0; base.len()];
+    let scale = ROBUST_SCALE * residual_noise;
+    let fixed = PriorOptions {
+        weight: PriorWeight::Fixed(report.lambda),
+        ..*o
+    };
+    for _ in 0..ROBUST_ROUNDS {
+        let e = expression_rms(&fit, &updates);
+        let next: Vec<f64> = e
+            .iter()
+            .map(|&x| 1.0 / (1.0 + (x / scale).powi(2)))
+            .collect();
+        if next.iter().zip(&factors).all(|(a, b)| (a - b).abs() < 0.05) {
+            break;
+        }
+        factors = next;
+        for (x, (w, f)) in fit.expressions.iter_mut().zip(base.iter().zip(&factors)) {
+            x.weight = w * f;
+        }
+        // At the λ SURE chose for the first solve (its search, eight solves, is not repeated).
+        let curve = std::mem::take(&mut report.curve);
+        let (u, r) = solve_group(&fit, neighbours, residual_noise, &fixed, ridge);
+        updates = u;
+        report = SmoothReport {
+            curve,
+            iterations: report.iterations + r.iterations,
+            dof: r.dof,
+            ..report
+        };
+    }
+    (updates, report, factors)
+}
+
+/// Per expression: the RMS per coordinate of its residual after the `updates`, over the
+/// masked vertices some column it activates reaches.
+fn expression_rms(fit: &LinearFit, updates: &[(usize, f64)]) -> Vec<f64> {
+    let nv = fit.n_vertices;
+    // Δ_u per column, dense over the vertices (θ index → column by offsets).
+    let mut order: Vec<usize> = (0..fit.columns.len()).collect();
+    order.sort_by_key(|&u| fit.columns[u].offset);
+    let mut delta = vec![vec![0.0; 3 * nv]; fit.columns.len()];
+    let mut reach = vec![vec![false; nv]; fit.columns.len()];
+    for (u, c) in fit.columns.iter().enumerate() {
+        for &v in &c.support {
+            if (v as usize) < nv {
+                reach[u][v as usize] = true;
+            }
+        }
+    }
+    for &(i, d) in updates {
+        let pos = order.partition_point(|&u| fit.columns[u].offset <= i);
+        if pos == 0 {
+            continue;
+        }
+        let u = order[pos - 1];
+        let c = &fit.columns[u];
+        let slot = (i - c.offset) / 3;
+        if let Some(&v) = c.support.get(slot) {
+            delta[u][3 * v as usize + (i - c.offset) % 3] = d;
+        }
+    }
+    fit.expressions
+        .par_iter()
+        .map(|x| {
+            let (mut sum, mut count) = (0.0, 0usize);
+            for v in 0..nv {
+                let reached = (0..fit.columns.len()).any(|u| x.activation[u] != 0.0 && reach[u][v]);
+                if !(x.mask[v] && reached) {
+                    continue;
+                }
+                for d in 0..3 {
+                    let pred: f64 = (0..fit.columns.len())
+                        .map(|u| x.activation[u] * delta[u][3 * v + d])
+                        .sum();
+                    sum += (x.residual[3 * v + d] - pred).powi(2);
+                    count += 1;
+                }
+            }
+            (sum / count.max(1) as f64).sqrt()
+        })
+        .collect()
 }
 
 /// The groups of columns some expression activates together (connected components; columns
@@ -1277,5 +1412,50 @@ mod tests {
         );
         let scale = truth.iter().flatten().map(|x| x * x).sum::<f64>().sqrt();
         assert!(err(&clean, &auto, &truth) < 0.02 * scale);
+    }
+    /// An expression that disagrees with the others about a shape they share (here column 0
+    /// seen alone twice and once 1.4 times as strong) gets the smallest weight, and the shape
+    /// follows the captures that agree: closer to the truth than the plain fit.
+    #[test]
+    fn the_robust_reweighting_sides_with_the_captures_that_agree() {
+        let (w, h) = (20, 16);
+        let nb = grid(w, h);
+        let (mut fit, truth) = problem(w, h, 0.01, 5);
+        let mut again = fit.expressions[0].clone();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for (r, t) in again.residual.iter_mut().zip(&truth[0]) {
+            *r = t + 0.01 * gauss(&mut rng);
+        }
+        // Expression 0 overdone: 1.4 times its column.
+        for (r, t) in fit.expressions[0].residual.iter_mut().zip(&truth[0]) {
+            *r += 0.4 * t;
+        }
+        fit.expressions.push(again);
+        let o = PriorOptions::default();
+        let err0 = |upd: &[(usize, f64)]| -> f64 {
+            let got = as_fields(&fit, upd);
+            got[0]
+                .iter()
+                .zip(&truth[0])
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        };
+        let (plain, _) = solve_group(&fit, &nb, 0.01, &o, 1e-9);
+        let (robust, _, factors) = solve_robust(fit.clone(), &nb, 0.01, &o, 1e-9);
+        assert_eq!(factors.len(), 4);
+        let lowest = (0..4)
+            .min_by(|a, b| factors[*a].total_cmp(&factors[*b]))
+            .unwrap();
+        assert_eq!(lowest, 0, "weights {factors:?}");
+        assert!(factors[0] < 0.5 && factors[3] > 0.5, "weights {factors:?}");
+        let (e_plain, e_robust) = (err0(&plain), err0(&robust));
+        assert!(
+            e_robust < 0.75 * e_plain,
+            "robust {e_robust} vs plain {e_plain}"
+        );
+        // Through `solve` (one group here) the same weights, per expression of the fit.
+        let (_, rep) = solve(&fit, &nb, 0.01, &o, 1e-9);
+        assert_eq!(rep.expression_weights, factors);
     }
 }

@@ -27,8 +27,13 @@ pub struct CalibrateArgs {
     /// Output rig file.
     #[arg(short, long)]
     pub output: PathBuf,
-    /// Eq. 32: explain performer mistakes with tracked spurious controls (c⁺).
-    #[arg(long)]
+    /// Fit the captures with the asked-for controls alone, mistakes included (default: each
+    /// capture is checked for mistakes, and one found is fitted as c⁺ of Eq. 32: the stray
+    /// controls' motion goes to their own shapes).
+    #[arg(long, conflicts_with = "augment")]
+    pub no_augment: bool,
+    /// The default (c⁺ for the mistakes found); accepted for scripts written when it was not.
+    #[arg(long, hide = true)]
     pub augment: bool,
     /// Mask out the regions of spurious controls instead ((c, v⁻) pairs).
     #[arg(long)]
@@ -312,7 +317,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     if let Some(cfg) = &a.config {
         opts = super::config_over(&opts, cfg)?;
     }
-    opts.augment |= a.augment;
+    opts.augment &= !a.no_augment;
     opts.mask_mistakes |= a.mask_mistakes;
     opts.prior.neutral |= a.smooth_neutral;
     opts.pool_neutral &= !a.no_pool_neutral;
@@ -423,27 +428,39 @@ fn print_report(r: &CalibrationReport, secs: f64, out: &Path) {
         "Simon-Says calibration ({} solve, {} free parameters, {:.2} s)",
         r.method, r.free_parameters, secs
     );
-    println!("RMS per-vertex error, before → after (masked | whole):");
+    println!("RMS per-vertex error, before → after (masked | whole), and what calibration made of each capture:");
     println!(
-        "{:<24} {:>10} {:>10} {:>10} {:>10}  spurious",
+        "{:<24} {:>10} {:>10} {:>10} {:>10}  decision",
         "expression", "masked", "→", "whole", "→"
     );
     for e in &r.expressions {
-        let sp: Vec<String> = e
-            .spurious
-            .iter()
-            .map(|(n, v)| format!("{n}={v:.2}"))
-            .collect();
+        let decision = match e.decision {
+            crate::calibrate::Decision::Kept => "kept",
+            crate::calibrate::Decision::Mistaken => "mistaken",
+            crate::calibrate::Decision::DownWeighted => "down-weighted",
+        };
         println!(
-            "{:<24} {:>10.4} {:>10.4} {:>10.4} {:>10.4}  {}",
+            "{:<24} {:>10.4} {:>10.4} {:>10.4} {:>10.4}  {decision}{}",
             e.name,
             e.masked_before,
             e.masked_after,
             e.whole_before,
             e.whole_after,
-            sp.join(" ")
+            if e.reason.is_empty() {
+                String::new()
+            } else {
+                format!(": {}", e.reason)
+            }
         );
     }
+    let count = |d| r.expressions.iter().filter(|e| e.decision == d).count();
+    println!(
+        "{} kept, {} mistaken, {} down-weighted (strength: an asked-for control in the capture against the template's shape, \
+         the performer's own or an over- or underdone expression: one capture cannot tell which)",
+        count(crate::calibrate::Decision::Kept),
+        count(crate::calibrate::Decision::Mistaken),
+        count(crate::calibrate::Decision::DownWeighted)
+    );
     println!("neutral replaced by the capture: {}", r.neutral_replaced);
     match &r.noise {
         Some(n) => println!(

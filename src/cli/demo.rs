@@ -174,6 +174,43 @@ fn print_summary(t: &TrialResult, html: &std::path::Path, glb: &std::path::Path,
             }
         }
     }
+    println!("\nagainst the fitted rig (what a user has without facecal) and the oracle (the performer's own linear rig):");
+    for take in TAKES {
+        let m = |r: &str| t.score(r, take).map(|s| s.control_mae);
+        let (Some(fit), Some(cal)) = (m("fitted"), m("calibrated")) else {
+            continue;
+        };
+        let mut line = format!("  {take:<8} calibrated/fitted {:.3}", cal / fit);
+        if let Some(ft) = m("fine-tuned") {
+            line += &format!(", fine-tuned/fitted {:.3}", ft / fit);
+            if let Some(o) = m("oracle") {
+                line += &if cal > o {
+                    format!(
+                        ", fine-tuning closes {:.0}% of the calibrated → oracle gap",
+                        100.0 * (cal - ft) / (cal - o)
+                    )
+                } else {
+                    ", the calibrated rig is at or below the oracle".to_string()
+                };
+            }
+        }
+        println!("{line}");
+    }
+    let count = |d| {
+        t.calibration
+            .expressions
+            .iter()
+            .filter(|e| e.decision == d)
+            .count()
+    };
+    use crate::calibrate::Decision;
+    println!(
+        "calibration: {} captures kept, {} mistaken (fitted as c⁺), {} down-weighted; the performer made {} mistakes",
+        count(Decision::Kept),
+        count(Decision::Mistaken),
+        count(Decision::DownWeighted),
+        t.mistakes.len()
+    );
     println!("\nexpression shapes, relative error against the performer's (‖S − S*‖ / ‖S*‖):");
     for e in &t.shape_errors {
         println!("  {:<11} {:.3}", e.rig, e.relative);
@@ -199,7 +236,10 @@ fn print_summary(t: &TrialResult, html: &std::path::Path, glb: &std::path::Path,
         println!("{s}");
     }
     if let Some(ft) = &t.finetune {
-        println!("\nfine-tuning, Simon-Says control error (L2 over expressions) per stage:");
+        if let Some(h) = &ft.headroom {
+            println!("\nfine-tuning: {}", h.describe());
+        }
+        println!("fine-tuning, Simon-Says control error (L2 over expressions) per stage:");
         for s in &ft.stages {
             println!("  stage {}: {}", s.stage, s.change());
         }

@@ -22,7 +22,13 @@ pub struct ExperimentArgs {
     /// face (scaled by each rig's face size).
     #[arg(long, value_delimiter = ',', default_value = "0,0.005,0.02")]
     pub noise: Vec<f64>,
-    /// Performers make no mistakes (default: three mistaken expressions each).
+    /// The synthetic performers: `hard` (mistakes of every kind in a quarter of the
+    /// captures, shapes mixed with other shapes, responses c^γ with γ in [0.7, 1.5], 60
+    /// correctives; docs/pipeline.md, "Synthetic performers") or `classic` (three mistakes of
+    /// another region, mixing within a region, milder responses, 6 correctives).
+    #[arg(long, default_value = "hard", value_parser = parse_profile)]
+    pub profile: crate::synth::Profile,
+    /// Performers make no mistakes.
     #[arg(long)]
     pub no_mistakes: bool,
     /// Fine-tuning iterations per stage (default: the framework's, 50 / 50 / 50 / 20).
@@ -44,9 +50,10 @@ pub struct ExperimentArgs {
     /// --no-select-tracker`).
     #[arg(long)]
     pub no_select_tracker: bool,
-    /// Calibrate with the Eq. 32 augmentation (as `calibrate --augment`).
+    /// Calibrate without the Eq. 32 augmentation (as `calibrate --no-augment`): the
+    /// captures' mistakes are learnt into the asked-for shapes.
     #[arg(long)]
-    pub augment: bool,
+    pub no_augment: bool,
     /// Calibrate with the spurious controls' regions masked out (as `calibrate --mask-mistakes`).
     #[arg(long)]
     pub mask_mistakes: bool,
@@ -74,6 +81,11 @@ pub struct ExperimentArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Parses a performer profile (`hard`, `classic`).
+pub fn parse_profile(s: &str) -> Result<crate::synth::Profile, String> {
+    crate::synth::Profile::parse(s).map_err(|e| e.to_string())
 }
 
 /// Parses `1,2,3` or `1-5`.
@@ -161,10 +173,11 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
     let o = SweepOptions {
         seeds,
         noise_levels: a.noise.clone(),
-        mistakes: if a.no_mistakes { 0 } else { 3 },
+        profile: a.profile,
+        mistakes: !a.no_mistakes,
         iterations: a.iterations,
         skip_finetune: a.no_finetune,
-        augment: a.augment,
+        augment: !a.no_augment,
         mask_mistakes: a.mask_mistakes,
         smooth_neutral: a.smooth_neutral,
         no_pool_neutral: a.no_pool_neutral,
@@ -217,14 +230,18 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
 }
 
 fn print_summary(rows: &[SummaryRow]) {
-    println!("control MAE (mean over seeds and the rom + speech takes), and per-seed ratios to the fitted rig:");
+    println!(
+        "control MAE (mean over seeds and the {} takes), per-seed ratios to the fitted rig, and the share of the \
+         calibrated → oracle gap fine-tuning closes:",
+        experiment::TAKES.join(" + ")
+    );
     print!("{:<8} {:>6} {:>5}", "rig", "noise", "seeds");
     for r in RIGS {
         print!(" {r:>10}");
     }
     println!(
-        " {:>8} {:>8} {:>8} {:>9} {:>6} {:>6}",
-        "cal/fit", "ft/fit", "orc/fit", "shape c/f", "cal<f", "σ̂/σ"
+        " {:>8} {:>8} {:>8} {:>9} {:>6} {:>8} {:>7} {:>7} {:>6}",
+        "cal/fit", "ft/fit", "orc/fit", "shape c/f", "cal<f", "worst c/f", "gap", "ft≤cal", "σ̂/σ"
     );
     for row in rows {
         print!("{:<8} {:>6} {:>5}", row.rig, row.noise_level, row.seeds);
@@ -235,18 +252,33 @@ fn print_summary(rows: &[SummaryRow]) {
             }
         }
         let f = |v: Option<f64>| v.map_or("–".to_string(), |x| format!("{x:.3}"));
-        let beats = row
-            .beats_fitted
+        let every = row
+            .beats_fitted_every_take
             .iter()
             .find(|(r, _)| r == "calibrated")
             .map_or(0, |x| x.1);
+        let (no_worse, pairs) = row.finetune_no_worse;
         println!(
-            " {:>8} {:>8} {:>8} {:>9} {:>6} {:>6}",
+            " {:>8} {:>8} {:>8} {:>9} {:>6} {:>9} {:>7} {:>7} {:>6}",
             f(lookup(&row.mae_ratio_to_fitted, "calibrated")),
             f(lookup(&row.mae_ratio_to_fitted, "fine-tuned")),
             f(lookup(&row.mae_ratio_to_fitted, "oracle")),
             f(lookup(&row.shape_ratio_to_fitted, "calibrated")),
-            format!("{beats}/{}", row.seeds),
+            format!("{every}/{}", row.seeds),
+            f(row
+                .worst_take_ratio
+                .is_finite()
+                .then_some(row.worst_take_ratio)),
+            if row.gap_closed.is_finite() {
+                format!("{:.0}%", 100.0 * row.gap_closed)
+            } else {
+                "–".into()
+            },
+            if pairs > 0 {
+                format!("{no_worse}/{pairs}")
+            } else {
+                "–".into()
+            },
             if row.noise_estimate_ratio.is_finite() {
                 format!("{:.2}", row.noise_estimate_ratio)
             } else {
@@ -254,4 +286,9 @@ fn print_summary(rows: &[SummaryRow]) {
             }
         );
     }
+    println!(
+        "cal<f: seeds on which the calibrated rig beats the fitted rig on every take; worst c/f: the largest \
+         calibrated/fitted ratio of any seed and take; gap: mean share of the calibrated → oracle gap that \
+         fine-tuning closes; ft≤cal: seeds × takes on which fine-tuning did not make the error worse"
+    );
 }

@@ -278,6 +278,9 @@ fn print_report(
             "fine-tuned the tracking rig in {secs:.1} s with `{}`",
             a.tracker()
         );
+        if let Some(h) = &report.headroom {
+            println!("before the stages: {}", h.describe());
+        }
         for s in &report.stages {
             println!("stage {}: Simon-Says control error {}", s.stage, s.change());
             if !s.left_out.is_empty() {

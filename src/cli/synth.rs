@@ -37,6 +37,11 @@ pub struct PerformerArgs {
     /// Output folder.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// The performer: `hard` (mistakes of every kind in a quarter of the captures, shapes
+    /// mixed with other shapes, responses c^γ with γ in [0.7, 1.5], 60 correctives) or
+    /// `classic` (three mistakes of another region, mixing within a region).
+    #[arg(long, default_value = "hard", value_parser = super::experiment::parse_profile)]
+    pub profile: crate::synth::Profile,
     /// Perform every capture exactly (no injected mistakes).
     #[arg(long)]
     pub no_mistakes: bool,
@@ -62,7 +67,7 @@ pub fn run(cmd: SynthCommand) -> anyhow::Result<()> {
 
 /// Frames per ramp of the range of motion.
 const ROM_FRAMES_PER_RAMP: usize = 10;
-/// Frames of the speech sequence.
+/// Frames of the speech sequence and of the single-controls take.
 const SPEECH_FRAMES: usize = 240;
 
 fn performer(a: PerformerArgs) -> anyhow::Result<()> {
@@ -97,13 +102,16 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
         resolved.expressions.len()
     ));
     let (caps, mistakes) = synth::captures(rig, &p, &resolved, &o);
-    bar.set_message("synthetic performer: range of motion and speech");
+    bar.set_message("synthetic performer: range of motion, speech and single controls");
     let rom = synth::range_of_motion(&resolved, o.seed, ROM_FRAMES_PER_RAMP);
     let speech = synth::speech(rig, o.seed, SPEECH_FRAMES);
+    let singles = synth::single_controls(&resolved, o.seed, SPEECH_FRAMES);
     let rom_geo = synth::perform(rig, &p, &rom, o.noise, o.seed.wrapping_add(4000));
     let speech_geo = synth::perform(rig, &p, &speech, o.noise, o.seed.wrapping_add(5000));
-    bar.set_message("synthetic performer: the true rig");
+    let singles_geo = synth::perform(rig, &p, &singles, o.noise, o.seed.wrapping_add(5500));
+    bar.set_message("synthetic performer: the true and oracle rigs");
     let truth_file = true_rig_file(&a, &file, &p)?;
+    let oracle_file = oracle_rig_file(&a, &file, &p)?;
     let perf_json = serde_json::json!({
         "seed": a.seed,
         "rig": a.rig.file_name().map(|n| n.to_string_lossy().into_owned()),
@@ -130,8 +138,11 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
             rom_geo: &rom_geo,
             speech: &speech,
             speech_geo: &speech_geo,
+            singles: &singles,
+            singles_geo: &singles_geo,
             performer_json: &perf_json,
             truth_file: &truth_file,
+            oracle_file: &oracle_file,
         },
     )?;
     drop(bar);
@@ -161,10 +172,10 @@ fn check_performer_args(a: &PerformerArgs) -> anyhow::Result<()> {
 fn synth_options(a: &PerformerArgs, rig: &dyn crate::rig::Rig) -> SynthOptions {
     let mut o = SynthOptions {
         seed: a.seed,
-        ..SynthOptions::for_rig(rig)
+        ..SynthOptions::for_rig_profile(rig, a.profile)
     };
     if a.no_mistakes {
-        o.mistakes = 0;
+        o.mistakes = synth::MistakeOptions::none();
     }
     if let Some(x) = a.noise {
         o.noise = x;
@@ -183,12 +194,16 @@ struct PerformerFiles<'a> {
     rom_geo: &'a [Vec<f64>],
     speech: &'a [Vec<f64>],
     speech_geo: &'a [Vec<f64>],
+    singles: &'a [Vec<f64>],
+    singles_geo: &'a [Vec<f64>],
     performer_json: &'a serde_json::Value,
     truth_file: &'a RigFile,
+    oracle_file: &'a RigFile,
 }
 
 /// Writes the performer folder atomically: `captures/`, `expressions.toml`, the range of
-/// motion and speech with their true controls, `truth/` (performer.json, performer.rig).
+/// motion, speech and single controls with their true controls, `truth/` (performer.json,
+/// performer.rig: the θ* rig, oracle.rig: the performer's own linear rig).
 fn write_performer(output: &std::path::Path, out: &PerformerFiles) -> crate::Result<()> {
     io::atomic_write_dir(output, |tmp| {
         let cdir = tmp.join("captures");
@@ -211,6 +226,11 @@ fn write_performer(output: &std::path::Path, out: &PerformerFiles) -> crate::Res
             &tmp.join("speech_truth.csv"),
             &ControlTable::new(out.names.to_vec(), out.speech.to_vec()),
         )?;
+        io::write_geometry_sequence(&tmp.join("singles.npy"), out.singles_geo, None)?;
+        io::write_controls(
+            &tmp.join("singles_truth.csv"),
+            &ControlTable::new(out.names.to_vec(), out.singles.to_vec()),
+        )?;
         let tdir = tmp.join("truth");
         std::fs::create_dir(&tdir).map_err(|e| crate::Error::io(&tdir, e))?;
         let pj = tdir.join("performer.json");
@@ -219,7 +239,8 @@ fn write_performer(output: &std::path::Path, out: &PerformerFiles) -> crate::Res
         io::atomic_write(&pj, |w| {
             std::io::Write::write_all(w, text.as_bytes()).map_err(|e| crate::Error::io(&pj, e))
         })?;
-        out.truth_file.save(&tdir.join("performer.rig"))
+        out.truth_file.save(&tdir.join("performer.rig"))?;
+        out.oracle_file.save(&tdir.join("oracle.rig"))
     })
 }
 
@@ -241,17 +262,19 @@ fn print_summary(
             "left_out": resolved.skipped,
             "rom_frames": rom.len(),
             "speech_frames": speech.len(),
+            "singles_frames": SPEECH_FRAMES,
             "mistakes": mistakes,
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         println!(
-            "wrote {}: {} captures ({}), {} ROM frames, {} speech frames, {} injected mistakes (truth/)",
+            "wrote {}: {} captures ({}), {} ROM frames, {} speech frames, {} single-control frames, {} injected mistakes (truth/)",
             a.output.display(),
             n_captures,
             set.name,
             rom.len(),
             speech.len(),
+            SPEECH_FRAMES,
             mistakes.len()
         );
         super::print_left_out(resolved);
@@ -273,6 +296,33 @@ fn read_identity(p: &std::path::Path, rig: &dyn crate::rig::Rig) -> anyhow::Resu
     let size = io::robust_box(&rig.rest(rig.params())).map_or(0.0, |b| b.1);
     io::check_not_collapsed(p, "the identity", &m.positions, size)?;
     Ok(m.positions)
+}
+
+/// The performer's oracle rig ([`synth::oracle_rig`]: its own geometry for each control alone,
+/// the best a linear tracking rig can do) as a rig file (the template's units).
+fn oracle_rig_file(a: &PerformerArgs, file: &RigFile, p: &Performer) -> anyhow::Result<RigFile> {
+    let mut oracle: crate::io::AnyRig = synth::oracle_rig(file.rig.as_rig(), p)
+        .with_context(|| format!("{}: building the oracle rig", a.rig.display()))?
+        .into();
+    if let Some(s) = file.rig.as_rig().inputs().length_scale() {
+        oracle.as_rig_mut().inputs_mut().set_length_scale(Some(s));
+    }
+    Ok(RigFile::new(
+        oracle,
+        RigMeta {
+            units: file.meta.units.clone(),
+            provenance: io::rigfile::Provenance {
+                source: Some(format!(
+                    "facecal synth performer: the oracle rig of seed {} for {}",
+                    a.seed,
+                    a.rig.file_name().unwrap_or_default().to_string_lossy()
+                )),
+                command: None,
+                facecal_version: String::new(),
+            },
+            ..Default::default()
+        },
+    ))
 }
 
 /// The performer's true rig as a rig file (the template's units, its provenance named).

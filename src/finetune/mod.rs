@@ -31,6 +31,8 @@
 //! the tracker fails on every expression does the run stop, and then the best θ_T so far is
 //! handed to the checkpoint sink first.
 
+pub mod validation;
+
 use crate::error::{Error, Result};
 use crate::expressions::ResolvedSet;
 use crate::implicit::broyden::{self, Directions};
@@ -85,7 +87,7 @@ pub struct FinetuneOptions {
     /// Form c⁺ by Eq. 32 with the tracker on θ_R (default true).
     pub augment: bool,
     /// A tracked control above this may count as spurious in c⁺ (default 0.05; it must also
-    /// pass [`crate::calibrate::augment_controls`]'s significance test).
+    /// pass [`crate::calibrate::mistakes::check_captures`]' tests).
     pub spurious_threshold: f64,
     /// The capture noise σ for that test and for denoising (default: estimated from the
     /// captures).
@@ -94,6 +96,11 @@ pub struct FinetuneOptions {
     /// ([`crate::calibrate::denoise_captures`]; default true): a tracking rig fine-tuned on
     /// noisy captures learns their noise.
     pub denoise: bool,
+    /// Keep a stage only when it also lowers the control error on frames like a performance
+    /// made of the captures ([`validation`]: half-strength blends and sums of two captures;
+    /// default true): a stage that fits the captures it trains on and tracks everything else
+    /// worse is undone.
+    pub validate: bool,
     /// Source of ∂v̂/∂θ (`exact`, `exact-inverse`, `broyden`: Broyden estimates along the
     /// steepest-descent direction, s chosen by L_Δ once per stage, or `broyden-random-K`):
     /// None = automatic (exact for exact trackers, steepest-descent Broyden for black boxes,
@@ -137,6 +144,7 @@ impl FinetuneOptions {
             spurious_threshold: 0.05,
             noise: None,
             denoise: true,
+            validate: true,
             dvhat: None,
         }
     }
@@ -252,8 +260,13 @@ pub struct StageReport {
     pub loss: Vec<f64>,
     /// Spurious controls of stages 3-4.
     pub spurious_controls: Vec<String>,
-    /// True when the stage did not lower the control error and its θ_T was discarded.
+    /// True when the stage did not lower the control error (on the captures, or on the
+    /// validation frames) and its θ_T was discarded.
     pub reverted: bool,
+    /// Mean absolute control error on the validation frames ([`validation`]) before the
+    /// stage and after it (at its best θ_T, before any revert); None without validation.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub validation: Option<(f64, f64)>,
     /// Expressions left out of at least one step of the stage because the tracker failed on
     /// them twice (an error or non-finite controls; each such step warned).
     #[serde(skip_serializing_if = "Vec::is_empty")]
@@ -263,8 +276,11 @@ pub struct StageReport {
 impl StageReport {
     /// "before → after" of the Simon-Says control error, with "(no gain: …)" when reverted.
     pub fn change(&self) -> String {
+        let val = self.validation.map_or(String::new(), |(a, b)| {
+            format!(", on performance-like frames {a:.5} → {b:.5}")
+        });
         format!(
-            "{:.4} → {:.4}{}",
+            "{:.4} → {:.4}{val}{}",
             self.before.total(),
             self.after.total(),
             if self.reverted {
@@ -342,8 +358,57 @@ pub struct FinetuneReport {
     pub interrupted: Option<CheckpointInfo>,
     /// The c⁺ used per expression (name → nonzero controls).
     pub c_plus: Vec<(String, Vec<(String, f64)>)>,
+    /// What fine-tuning can correct, measured before the stages ([`Headroom`]).
+    pub headroom: Option<Headroom>,
     /// Settings.
     pub options: FinetuneOptions,
+}
+
+/// What is left for fine-tuning to correct, measured at θ_T = θ_R before the stages run, on
+/// the validation frames ([`validation`]). Fine-tuning changes the tracking rig so that the
+/// tracker returns the right controls; it corrects the tracker (its L1 shrinkage, bounds,
+/// controls it confuses), not the animation rig's shapes. `tracker_error` is the tracker's
+/// error on frames made of the animation rig itself (R(c⁺; θ_R), blended and summed like the
+/// captures: the right answer is known exactly), `capture_error` on the same frames made of
+/// the captures. When the first is a small share of the second ([`Headroom::LITTLE`]), what is
+/// left is in the captures the animation rig does not explain (mistakes no capture reveals,
+/// such as an overdone expression; noise), which no stage can see.
+#[derive(Clone, Debug, Serialize)]
+pub struct Headroom {
+    /// Mean absolute control error of the tracker on frames of the animation rig.
+    pub tracker_error: f64,
+    /// … on frames of the captures.
+    pub capture_error: f64,
+}
+
+impl Headroom {
+    /// `tracker_error / capture_error` below which fine-tuning can gain little.
+    pub const LITTLE: f64 = 0.25;
+    /// Whether fine-tuning has little to correct.
+    pub fn little(&self) -> bool {
+        self.tracker_error < Self::LITTLE * self.capture_error
+    }
+    /// The verdict in words.
+    pub fn describe(&self) -> String {
+        let share = self.tracker_error / self.capture_error.max(1e-300);
+        if self.little() {
+            format!(
+                "the tracker's own error ({:.5} on frames of the animation rig) is {:.0}% of the error on frames of the captures ({:.5}): \
+                 what is left is in the captures the animation rig does not explain, which fine-tuning cannot see; expect a small gain",
+                self.tracker_error,
+                100.0 * share,
+                self.capture_error
+            )
+        } else {
+            format!(
+                "the tracker's own error ({:.5} on frames of the animation rig) is {:.0}% of the error on frames of the captures ({:.5}): \
+                 fine-tuning has that much to correct",
+                self.tracker_error,
+                100.0 * share,
+                self.capture_error
+            )
+        }
+    }
 }
 
 struct Problem<'a> {
@@ -369,6 +434,8 @@ struct Problem<'a> {
     unit: Vec<f64>,
     /// Expressions left out of a step since the set was last drained (one stage).
     left_out: std::sync::Mutex<std::collections::BTreeSet<usize>>,
+    /// Performance-like frames for the stages' acceptance ([`FinetuneOptions::validate`]).
+    validation: validation::Validation,
 }
 
 /// Which tracker variant and terms a (sub)stage uses.
@@ -539,6 +606,27 @@ impl Problem<'_> {
             spurious,
             failed,
         })
+    }
+
+    /// The validation error at θ_T (None without validation frames).
+    fn validation_error(&self, theta_t: &[f64], when: &str) -> Result<Option<f64>> {
+        if self.validation.is_empty() {
+            return Ok(None);
+        }
+        let prep = prepare_retrying(self.tracker, self.rig, theta_t)?;
+        let reqs: Vec<TrackRequest> = self
+            .validation
+            .frames
+            .iter()
+            .map(|v| TrackRequest::new(v))
+            .collect();
+        let names: Vec<String> = (0..reqs.len())
+            .map(|i| format!("validation frame {i}"))
+            .collect();
+        let res = track_retrying(prep.as_ref(), &reqs, &names, when)?;
+        let tracked: Vec<Option<Vec<f64>>> =
+            res.into_iter().map(|r| r.map(|r| r.controls)).collect();
+        Ok(Some(self.validation.error(&tracked)))
     }
 
     /// Runs one (sub)stage from θ_T; returns the best θ_T, the loss history and whether the
@@ -1025,7 +1113,7 @@ pub fn finetune_with(
     let scaled = opts.at_length_scale(rig.length_scale());
     let opts = &scaled;
     let names: Vec<String> = set.expressions.iter().map(|e| e.name.clone()).collect();
-    let Targets { c_plus, denoised } = targets(rig, theta_r, tracker, set, captures, opts, &names)?;
+    let Targets { c_plus, denoised } = targets(rig, theta_r, set, captures, opts)?;
     let captures: &[Vec<f64>] = denoised.as_deref().unwrap_or(captures);
     let v_plus: Vec<Vec<f64>> = c_plus.iter().map(|c| rig.eval(c, theta_r)).collect();
     let primary: Vec<Vec<bool>> = c_plus
@@ -1053,7 +1141,23 @@ pub fn finetune_with(
         names: &names,
         unit: crate::rig::units::param_units(rig, rig.length_scale()),
         left_out: Default::default(),
+        validation: if opts.validate {
+            let neutral = set
+                .expressions
+                .iter()
+                .position(|e| e.controls.iter().all(|c| *c == 0.0));
+            validation::Validation::new(captures, &c_plus, neutral)
+        } else {
+            Default::default()
+        },
     };
+    let headroom = headroom(&p, set)?;
+    // Said before the stages spend their time: a warning when they can gain little.
+    match &headroom {
+        Some(h) if h.little() => tracing::warn!("fine-tuning: {}", h.describe()),
+        Some(h) => tracing::info!("fine-tuning: {}", h.describe()),
+        None => {}
+    }
     let mut run = Stages::new(&p, opts, ctl);
     run.all()?;
     let Stages {
@@ -1090,9 +1194,33 @@ pub fn finetune_with(
             resumed_stages,
             interrupted,
             c_plus: c_plus_report,
+            headroom,
             options: opts.clone(),
         },
     ))
+}
+
+/// [`Headroom`] at θ_R, on the validation frames (None without them).
+fn headroom(p: &Problem, set: &ResolvedSet) -> Result<Option<Headroom>> {
+    let Some(capture_error) = p.validation_error(p.theta_r, "headroom")? else {
+        return Ok(None);
+    };
+    let neutral = set
+        .expressions
+        .iter()
+        .position(|e| e.controls.iter().all(|c| *c == 0.0));
+    let own = validation::Validation::new(&p.v_plus, &p.c_plus, neutral);
+    let prep = prepare_retrying(p.tracker, p.rig, p.theta_r)?;
+    let reqs: Vec<TrackRequest> = own.frames.iter().map(|v| TrackRequest::new(v)).collect();
+    let names: Vec<String> = (0..reqs.len()).map(|i| format!("rig frame {i}")).collect();
+    let tracked: Vec<Option<Vec<f64>>> = track_retrying(prep.as_ref(), &reqs, &names, "headroom")?
+        .into_iter()
+        .map(|r| r.map(|r| r.controls))
+        .collect();
+    Ok(Some(Headroom {
+        tracker_error: own.error(&tracked),
+        capture_error,
+    }))
 }
 
 /// The checkpoint to resume from and the captures fit the rig and the expression set.
@@ -1139,31 +1267,21 @@ struct Targets {
     denoised: Option<Vec<Vec<f64>>>,
 }
 
-/// c⁺ per expression (Eq. 32, from the tracker on θ_R; the asked controls without
-/// augmentation) and, with [`FinetuneOptions::denoise`], the captures with their noise removed.
+/// c⁺ per expression (Eq. 32: the mistakes [`crate::calibrate::mistakes::check_captures`]
+/// finds against the animation rig θ_R, as calibration does against the fitted rig; the asked
+/// controls without augmentation) and, with
+/// [`FinetuneOptions::denoise`], the captures with their noise removed.
 fn targets(
     rig: &dyn Rig,
     theta_r: &[f64],
-    tracker: &dyn Tracker,
     set: &ResolvedSet,
     captures: &[Vec<f64>],
     opts: &FinetuneOptions,
-    names: &[String],
 ) -> Result<Targets> {
-    let prep_r = prepare_retrying(tracker, rig, theta_r)?;
     tracing::info!(
-        "fine-tuning: tracking the {} captures with the animation rig",
+        "fine-tuning: checking the {} captures against the animation rig (Eq. 32)",
         captures.len()
     );
-    let reqs: Vec<TrackRequest> = captures.iter().map(|v| TrackRequest::new(v)).collect();
-    // An expression the tracker fails on here keeps its asked controls as c⁺ (nothing to
-    // augment them with).
-    let tracked: Vec<Vec<f64>> = track_retrying(prep_r.as_ref(), &reqs, names, "c⁺")?
-        .into_iter()
-        .zip(&set.expressions)
-        .map(|(r, e)| r.map_or_else(|| e.controls.clone(), |r| r.controls))
-        .collect();
-    drop(prep_r);
     // The capture noise (given, or estimated from the captures): for the significance test of
     // c⁺ and for denoising the captures.
     let sigma = opts.noise.unwrap_or_else(|| {
@@ -1172,18 +1290,18 @@ fn targets(
             .flatten()
             .map_or(0.0, |e| e.sigma)
     });
+    let l1 = crate::tracker::bounded::BoundedOptions::default().l1 * rig.length_scale().powi(2);
+    let checks = crate::calibrate::mistakes::check_captures(
+        rig,
+        theta_r,
+        set,
+        captures,
+        sigma,
+        l1,
+        opts.spurious_threshold,
+    )?;
     let c_plus: Vec<Vec<f64>> = if opts.augment {
-        crate::calibrate::augment_controls(
-            rig,
-            theta_r,
-            set,
-            &tracked,
-            sigma,
-            opts.spurious_threshold,
-        )
-        .into_iter()
-        .map(|a| a.controls)
-        .collect()
+        checks.into_iter().map(|c| c.c_plus).collect()
     } else {
         set.expressions.iter().map(|e| e.controls.clone()).collect()
     };
@@ -1327,6 +1445,9 @@ impl<'r, 'a> Stages<'r, 'a> {
             .errors(&self.theta, p.names, &format!("stage {s}, before"))
             .map_err(|e| self.failed(e, s))?;
         let theta_before = self.theta.clone();
+        let val_before = p
+            .validation_error(&self.theta, &format!("stage {s}, validation before"))
+            .map_err(|e| self.failed(e, s))?;
         // The worst spurious controls over all expressions (against c_k).
         let spurious = worst_spurious(p, &self.theta, self.opts.n_spurious, s)
             .map_err(|e| self.failed(e, s))?;
@@ -1338,7 +1459,12 @@ impl<'r, 'a> Stages<'r, 'a> {
         // tracker: a stage whose own objective improved but whose control error did not is
         // undone (reported as such). An interrupted stage is judged the same way.
         // Over the expressions tracked both before and after (a failed one counts in neither).
-        let reverted = after.total_common(&before) > before.total_common(&after);
+        let val_after = p
+            .validation_error(&self.theta, &format!("stage {s}, validation after"))
+            .map_err(|e| self.failed(e, s))?;
+        let validation = val_before.zip(val_after);
+        let reverted = after.total_common(&before) > before.total_common(&after)
+            || validation.is_some_and(|(a, b)| b > a);
         if reverted {
             self.theta = theta_before;
             after = before.clone();
@@ -1347,6 +1473,7 @@ impl<'r, 'a> Stages<'r, 'a> {
         let report = StageReport {
             left_out: p.drain_left_out(),
             reverted,
+            validation,
             stage: s,
             before,
             after,

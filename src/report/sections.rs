@@ -51,11 +51,6 @@ pub fn calibration(r: &CalibrationReport, seconds: f64) -> Section {
         .expressions
         .iter()
         .map(|e| {
-            let sp: Vec<String> = e
-                .spurious
-                .iter()
-                .map(|(n, v)| format!("{n}={v:.2}"))
-                .collect();
             vec![
                 e.name.clone(),
                 f4(e.masked_before),
@@ -66,7 +61,11 @@ pub fn calibration(r: &CalibrationReport, seconds: f64) -> Section {
                 e.alignment
                     .as_ref()
                     .map_or("-".into(), |a| format!("{:.3}°", a.rotation_deg)),
-                sp.join(" "),
+                serde_json::to_value(e.decision)
+                    .ok()
+                    .and_then(|v| v.as_str().map(String::from))
+                    .unwrap_or_default(),
+                e.reason.clone(),
             ]
         })
         .collect();
@@ -108,10 +107,20 @@ pub fn calibration(r: &CalibrationReport, seconds: f64) -> Section {
                         .map_or("none".into(), |p| format!("{:.3}", p.lambda))
                 ),
             ),
+            ("captures kept / mistaken / down-weighted".into(), {
+                let count = |d| r.expressions.iter().filter(|e| e.decision == d).count();
+                use crate::calibrate::Decision;
+                format!(
+                    "{} / {} / {}",
+                    count(Decision::Kept),
+                    count(Decision::Mistaken),
+                    count(Decision::DownWeighted)
+                )
+            }),
             ("seconds".into(), format!("{seconds:.2}")),
         ],
         tables: vec![Table {
-            title: "Per expression".into(),
+            title: "Per expression: the fit, and what calibration made of each capture".into(),
             header: [
                 "expression",
                 "masked before",
@@ -120,7 +129,8 @@ pub fn calibration(r: &CalibrationReport, seconds: f64) -> Section {
                 "whole after",
                 "mask points",
                 "alignment",
-                "spurious (c⁺)",
+                "decision",
+                "why",
             ]
             .map(String::from)
             .to_vec(),

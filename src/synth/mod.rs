@@ -1,476 +1,79 @@
 //! Synthetic performers for experiments and tests: a hidden "true" face that a rig of the
-//! framework cannot reproduce exactly, its Simon-Says captures and performances with
-//! ground-truth controls.
-//!
-//! The true geometry of controls c is
-//!
-//!   v*(c) = R(f(M c); θ*) + δ_identity + Σ_(i,j) κ_ij c_i c_j (R(e_j; θ*) − R(0; θ*)) ⊙ w_ij,
-//!
-//! with θ* the rig's parameters with each control's blocks scaled (a different motion
-//! signature), M a mixing of controls of the same region (shapes that bleed into each other),
-//! f per-control nonlinear response curves, δ_identity a smooth change of the neutral, and
-//! combination correctives κ_ij. Everything is built from [`Rig`] products, so it works for
-//! every framework. Deterministic per seed.
+//! framework cannot reproduce exactly ([`performer`]), its Simon-Says captures with the
+//! mistakes real performers make ([`mistakes`]) and performances with ground-truth controls
+//! ([`takes`]); the performer's true and oracle rigs; the default expression sets of a rig.
 //!
 //! Synthetic rigs and models live here too: [`joint`] (the MetaHuman-scale joint rig of
 //! Section 5.1) and [`flame`] (a FLAME-structured model and semantic map, Section 6.3).
 
 use crate::error::{Error, Result};
-use crate::expressions::{region_of_control, ResolvedSet};
+use crate::expressions::region_of_control;
 use crate::linalg;
 use crate::rig::{Rig, RigExt};
-use rand::{Rng, SeedableRng};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
+pub mod captures;
 pub mod flame;
 pub mod joint;
+pub mod mistakes;
+pub mod performer;
+pub mod takes;
 
+pub use captures::captures;
 pub use flame::{synth_flame, synth_semantic_map};
 pub use joint::{synth_joint_rig, SynthJointOptions, METAHUMAN_CONTROLS, METAHUMAN_N_PRIMARY};
+pub use mistakes::{Mistake, MistakeKind, MistakeOptions};
+pub use performer::{Performer, SynthOptions};
+pub use takes::{perform, range_of_motion, single_controls, speech};
 
-/// How different the performer is from the rig.
-#[derive(Clone, Debug, Serialize)]
-pub struct SynthOptions {
-    /// Seed (default 1).
-    pub seed: u64,
-    /// Per-control scale of the motion signature: θ* blocks × U(1 − s, 1 + s) (default 0.25).
-    pub scale_spread: f64,
-    /// Mixing between controls of one region (default 0.15).
-    pub mixing: f64,
-    /// Response-curve exponent spread: f(c) = c^γ, γ ∈ [1/(1+g), 1+g] (default 0.3).
-    pub response: f64,
-    /// Number of combination correctives (default 6) and their strength (default 0.3).
-    pub correctives: usize,
-    /// Strength of the correctives.
-    pub corrective_strength: f64,
-    /// Identity change amplitude relative to the face size (default 0.02).
-    pub identity: f64,
-    /// Capture noise (standard deviation, rig units; default 0.005, i.e. 0.005 cm on a rig in
-    /// cm: [`SynthOptions::for_rig`] gives 0.005·s on a rig of length scale s,
-    /// [`crate::rig::units`]).
-    pub noise: f64,
-    /// Rigid head motion of captures: max rotation in degrees (default 2) and translation
-    /// relative to the face size (default 0.02).
-    pub head_rotation_deg: f64,
-    /// Relative translation.
-    pub head_translation: f64,
-    /// Number of expressions performed with a mistake (default 3).
-    pub mistakes: usize,
+/// Which generator's defaults a [`SynthOptions`] starts from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Profile {
+    /// What real performers do (the default): see the module docs.
+    #[default]
+    Hard,
+    /// The earlier generator: mixing within regions, mild responses, three other-region
+    /// mistakes.
+    Classic,
 }
 
-impl Default for SynthOptions {
-    fn default() -> Self {
-        SynthOptions {
-            seed: 1,
-            scale_spread: 0.25,
-            mixing: 0.15,
-            response: 0.3,
-            correctives: 6,
-            corrective_strength: 0.3,
-            identity: 0.02,
-            noise: 0.005,
-            head_rotation_deg: 2.0,
-            head_translation: 0.02,
-            mistakes: 3,
+impl Profile {
+    /// The profile of a name (`hard`, `classic`).
+    pub fn parse(s: &str) -> Result<Profile> {
+        match s {
+            "hard" => Ok(Profile::Hard),
+            "classic" => Ok(Profile::Classic),
+            other => Err(Error::invalid(format!(
+                "unknown performer profile `{other}`: expected `hard` or `classic`"
+            ))),
+        }
+    }
+    /// Its name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Profile::Hard => "hard",
+            Profile::Classic => "classic",
         }
     }
 }
 
-impl SynthOptions {
-    /// The defaults for `rig`: the noise 0.005·s rig units, s the rig's length scale
-    /// ([`crate::rig::units`]); the other lengths are relative to the face already.
-    pub fn for_rig(rig: &dyn Rig) -> SynthOptions {
-        let d = SynthOptions::default();
-        SynthOptions {
-            noise: crate::rig::units::Length {
-                scale: rig.length_scale(),
-            }
-            .apply(d.noise, 1),
-            ..d
-        }
-    }
-}
-
-/// A hidden true face. See the module docs.
-#[derive(Clone, Debug, Serialize)]
-pub struct Performer {
-    /// θ* (the true parameters).
-    pub theta: Vec<f64>,
-    /// Row-major n×n control mixing M.
-    pub mixing: Vec<f64>,
-    /// Response exponents γ_j.
-    pub gamma: Vec<f64>,
-    /// (i, j, κ) correctives.
-    pub correctives: Vec<(usize, usize, f64)>,
-    /// Identity offset of the neutral (length M).
-    #[serde(skip)]
-    pub identity: Vec<f64>,
-    /// Per-point weights of the correctives (length points).
-    #[serde(skip)]
-    pub corrective_weight: Vec<f64>,
-}
-
-fn face_size(rest: &[f64]) -> f64 {
+/// The largest extent of a point set (flat xyz).
+pub(crate) fn face_size(rest: &[f64]) -> f64 {
     linalg::extent3(rest)
         .into_iter()
         .fold(0.0, f64::max)
         .max(1e-9)
 }
 
-impl Performer {
-    /// A performer for `rig`; `identity` replaces the smooth random neutral change by a given
-    /// neutral (same point count).
-    pub fn new(rig: &dyn Rig, identity: Option<&[f64]>, o: &SynthOptions) -> Result<Performer> {
-        let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
-        let n = rig.n_controls();
-        let theta0 = rig.params();
-        let rest = rig.rest(theta0);
-        let m = rig.n_outputs();
-        // Motion signature: scale each control's own parameter blocks.
-        let mut theta = theta0.to_vec();
-        for j in 0..n {
-            let s = 1.0 + rng.gen_range(-o.scale_spread..=o.scale_spread);
-            for b in rig.control_param_blocks(j).blocks() {
-                theta[b.clone()].iter_mut().for_each(|x| *x *= s);
-            }
-        }
-        // Mixing within regions.
-        let regions: Vec<&str> = rig
-            .control_names()
-            .iter()
-            .map(|c| region_of_control(c))
-            .collect();
-        let mut mixing = vec![0.0; n * n];
-        for i in 0..n {
-            mixing[i * n + i] = 1.0;
-            for j in 0..n {
-                if i != j && regions[i] == regions[j] && rng.gen_bool(0.3) {
-                    // (An empty range panics: no mixing is 0.)
-                    mixing[i * n + j] = if o.mixing > 0.0 {
-                        rng.gen_range(0.0..o.mixing)
-                    } else {
-                        0.0
-                    };
-                }
-            }
-        }
-        let gamma = (0..n)
-            .map(|_| rng.gen_range(1.0 / (1.0 + o.response)..=1.0 + o.response))
-            .collect();
-        let mut correctives = Vec::new();
-        for _ in 0..o.correctives.min(n * n.saturating_sub(1) / 2) {
-            let i = rng.gen_range(0..n);
-            let mut j = rng.gen_range(0..n);
-            if j == i {
-                j = (i + 1) % n;
-            }
-            correctives.push((
-                i,
-                j,
-                rng.gen_range(-o.corrective_strength..=o.corrective_strength),
-            ));
-        }
-        let np = rig.n_points();
-        let size = if m == 3 * np { face_size(&rest) } else { 1.0 };
-        let identity = match identity {
-            Some(v) => {
-                if v.len() != m {
-                    return Err(Error::shape("identity neutral", m, v.len()));
-                }
-                linalg::sub(v, &rest)
-            }
-            None => {
-                // A few smooth bumps (Gaussians in space) make a different but plausible face.
-                let mut off = vec![0.0; m];
-                if m == 3 * np {
-                    for _ in 0..6 {
-                        let c = rng.gen_range(0..np);
-                        let centre = [rest[3 * c], rest[3 * c + 1], rest[3 * c + 2]];
-                        let dir: Vec<f64> = (0..3).map(|_| rng.gen_range(-1.0..1.0)).collect();
-                        let width = 0.25 * size;
-                        for p in 0..np {
-                            let d2: f64 =
-                                (0..3).map(|d| (rest[3 * p + d] - centre[d]).powi(2)).sum();
-                            let w = (-d2 / (2.0 * width * width)).exp() * o.identity * size;
-                            for d in 0..3 {
-                                off[3 * p + d] += w * dir[d];
-                            }
-                        }
-                    }
-                }
-                off
-            }
-        };
-        let corrective_weight = (0..np)
-            .map(|p| 0.5 + 0.5 * ((p as f64) * 0.01).sin().abs())
-            .collect();
-        Ok(Performer {
-            theta,
-            mixing,
-            gamma,
-            correctives,
-            identity,
-            corrective_weight,
-        })
-    }
-
-    /// The effective rig controls f(M c), clamped to the bounds.
-    pub fn effective_controls(&self, rig: &dyn Rig, c: &[f64]) -> Vec<f64> {
-        let n = c.len();
-        (0..n)
-            .map(|i| {
-                let x: f64 = (0..n).map(|j| self.mixing[i * n + j] * c[j]).sum();
-                let (lo, hi) = rig.bounds()[i];
-                let y = x.signum() * x.abs().powf(self.gamma[i]);
-                y.clamp(lo, hi)
-            })
-            .collect()
-    }
-
-    /// The true geometry v*(c).
-    pub fn geometry(&self, rig: &dyn Rig, c: &[f64]) -> Vec<f64> {
-        let ce = self.effective_controls(rig, c);
-        let mut v = rig.eval(&ce, &self.theta);
-        linalg::axpy(1.0, &self.identity, &mut v);
-        if !self.correctives.is_empty() {
-            let n = c.len();
-            let rest = rig.rest(&self.theta);
-            let dim = (rig.n_outputs() / rig.n_points()).max(1);
-            for &(i, j, k) in &self.correctives {
-                let a = c[i] * c[j] * k;
-                if a == 0.0 {
-                    continue;
-                }
-                let mut e = vec![0.0; n];
-                e[j] = 1.0;
-                let d = linalg::sub(&rig.eval(&e, &self.theta), &rest);
-                for (q, dq) in d.iter().enumerate() {
-                    v[q] += a * dq * self.corrective_weight[q / dim];
-                }
-            }
-        }
-        v
-    }
-}
-
-/// A mistake injected into a capture: the performer also moved `control` by `value`.
-#[derive(Clone, Debug, Serialize)]
-pub struct Mistake {
-    /// Expression name.
-    pub expression: String,
-    /// The spurious control.
-    pub control: String,
-    /// Its value.
-    pub value: f64,
-}
-
-/// Simon-Says captures of `set` by the performer: noise, head motion, optional mistakes.
-pub fn captures(
-    rig: &dyn Rig,
-    p: &Performer,
-    set: &ResolvedSet,
-    o: &SynthOptions,
-) -> (Vec<Vec<f64>>, Vec<Mistake>) {
-    let mut rng = ChaCha8Rng::seed_from_u64(o.seed.wrapping_add(1000));
-    let names = rig.control_names();
-    let np = rig.n_points();
-    let is_vertices = rig.n_outputs() == 3 * np;
-    let rest = rig.rest(rig.params());
-    let size = if is_vertices { face_size(&rest) } else { 1.0 };
-    // Mistakes go to expressions of the mouth or eyes region, each adding a control of another region.
-    let candidates: Vec<usize> = set
-        .expressions
-        .iter()
-        .enumerate()
-        .filter(|(_, e)| e.controls.iter().any(|v| *v != 0.0))
-        .map(|(k, _)| k)
-        .collect();
-    let mut mistakes = Vec::new();
-    let mut chosen: Vec<usize> = Vec::new();
-    for t in 0..o.mistakes.min(candidates.len()) {
-        let k = candidates[(t * 7 + 3) % candidates.len()];
-        if chosen.contains(&k) {
-            continue;
-        }
-        let e = &set.expressions[k];
-        let own: Vec<&str> = (0..names.len())
-            .filter(|&j| e.controls[j] != 0.0)
-            .map(|j| region_of_control(&names[j]))
-            .collect();
-        let others: Vec<usize> = (0..names.len())
-            .filter(|&j| !own.contains(&region_of_control(&names[j])) && e.controls[j] == 0.0)
-            .collect();
-        if others.is_empty() {
-            continue;
-        }
-        let j = others[rng.gen_range(0..others.len())];
-        chosen.push(k);
-        mistakes.push(Mistake {
-            expression: e.name.clone(),
-            control: names[j].clone(),
-            value: rng.gen_range(0.3..0.5),
-        });
-    }
-    let caps = set
-        .expressions
-        .iter()
-        .map(|e| {
-            let mut c = e.controls.clone();
-            for m in mistakes.iter().filter(|m| m.expression == e.name) {
-                if let Some(j) = rig.control_index(&m.control) {
-                    c[j] = m.value;
-                }
-            }
-            let mut v = p.geometry(rig, &c);
-            for x in v.iter_mut() {
-                *x += o.noise * gaussian(&mut rng);
-            }
-            if is_vertices && (o.head_rotation_deg > 0.0 || o.head_translation > 0.0) {
-                v = random_rigid(&v, &mut rng, o.head_rotation_deg, o.head_translation * size);
-            }
-            v
-        })
-        .collect();
-    (caps, mistakes)
-}
-
-fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+/// A standard normal draw (Box-Muller).
+pub(crate) fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
     let u2: f64 = rng.gen_range(0.0..1.0);
     (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-}
-
-fn random_rigid(v: &[f64], rng: &mut ChaCha8Rng, max_deg: f64, max_t: f64) -> Vec<f64> {
-    let ax: Vec<f64> = (0..3).map(|_| rng.gen_range(-1.0..1.0)).collect();
-    let nrm = linalg::norm(&ax).max(1e-12);
-    let (x, y, z) = (ax[0] / nrm, ax[1] / nrm, ax[2] / nrm);
-    let a = rng.gen_range(-max_deg..=max_deg).to_radians();
-    let (s, c) = a.sin_cos();
-    let r = [
-        [
-            c + x * x * (1.0 - c),
-            x * y * (1.0 - c) - z * s,
-            x * z * (1.0 - c) + y * s,
-        ],
-        [
-            y * x * (1.0 - c) + z * s,
-            c + y * y * (1.0 - c),
-            y * z * (1.0 - c) - x * s,
-        ],
-        [
-            z * x * (1.0 - c) - y * s,
-            z * y * (1.0 - c) + x * s,
-            c + z * z * (1.0 - c),
-        ],
-    ];
-    let t: Vec<f64> = (0..3).map(|_| rng.gen_range(-max_t..=max_t)).collect();
-    let mut out = vec![0.0; v.len()];
-    for p in 0..v.len() / 3 {
-        for i in 0..3 {
-            out[3 * p + i] = t[i] + (0..3).map(|j| r[i][j] * v[3 * p + j]).sum::<f64>();
-        }
-    }
-    out
-}
-
-/// A range-of-motion performance: every expression at other strengths (ramps to 0.4, 0.7 and
-/// 1.0) and pairwise mixes; returns ground-truth controls per frame.
-pub fn range_of_motion(set: &ResolvedSet, seed: u64, frames_per_ramp: usize) -> Vec<Vec<f64>> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(2000));
-    let active: Vec<&Vec<f64>> = set
-        .expressions
-        .iter()
-        .map(|e| &e.controls)
-        .filter(|c| c.iter().any(|v| *v != 0.0))
-        .collect();
-    let mut frames = Vec::new();
-    let ramp = |target: &[f64], frames: &mut Vec<Vec<f64>>| {
-        let k = frames_per_ramp.max(2);
-        for f in 0..k {
-            let t = (std::f64::consts::PI * f as f64 / (k - 1) as f64).sin();
-            frames.push(target.iter().map(|v| (v * t).clamp(0.0, 1.0)).collect());
-        }
-    };
-    for c in &active {
-        let s: f64 = [0.4, 0.7, 1.0][rng.gen_range(0..3)];
-        let target: Vec<f64> = c.iter().map(|v| v * s).collect();
-        ramp(&target, &mut frames);
-    }
-    for _ in 0..active.len() {
-        let a = active[rng.gen_range(0..active.len())];
-        let b = active[rng.gen_range(0..active.len())];
-        let (sa, sb) = (rng.gen_range(0.3..0.8), rng.gen_range(0.3..0.8));
-        let target: Vec<f64> = a
-            .iter()
-            .zip(b.iter())
-            .map(|(x, y)| (x * sa + y * sb).min(1.0))
-            .collect();
-        ramp(&target, &mut frames);
-    }
-    frames
-}
-
-/// A pangram-like speech sequence: smooth trajectories of jaw and lip controls through
-/// phoneme-like keyframes (one to three mouth/jaw controls each), eased between keys.
-pub fn speech(rig: &dyn Rig, seed: u64, n_frames: usize) -> Vec<Vec<f64>> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(3000));
-    let n = rig.n_controls();
-    let mouth: Vec<usize> = (0..n)
-        .filter(|&j| matches!(region_of_control(&rig.control_names()[j]), "mouth" | "jaw"))
-        .collect();
-    let pool = if mouth.is_empty() {
-        (0..n).collect::<Vec<_>>()
-    } else {
-        mouth
-    };
-    let key_every = 6usize;
-    let n_keys = n_frames / key_every + 2;
-    let keys: Vec<Vec<f64>> = (0..n_keys)
-        .map(|_| {
-            let mut c = vec![0.0; n];
-            for _ in 0..rng.gen_range(1..=3) {
-                let j = pool[rng.gen_range(0..pool.len())];
-                c[j] = rng.gen_range(0.2..0.8);
-            }
-            c
-        })
-        .collect();
-    (0..n_frames)
-        .map(|f| {
-            let k = f / key_every;
-            let t = (f % key_every) as f64 / key_every as f64;
-            let s = t * t * (3.0 - 2.0 * t);
-            (0..n)
-                .map(|j| (1.0 - s) * keys[k][j] + s * keys[k + 1][j])
-                .collect()
-        })
-        .collect()
-}
-
-/// Geometry of a performance: the performer's true geometry of each frame of `controls`, in
-/// the rig frame (no head motion), with Gaussian noise of standard deviation `noise` drawn
-/// from a stream seeded by `seed` (frames are computed in parallel, noise added in order, so
-/// the result is the same for any thread count).
-pub fn perform(
-    rig: &dyn Rig,
-    p: &Performer,
-    controls: &[Vec<f64>],
-    noise: f64,
-    seed: u64,
-) -> Vec<Vec<f64>> {
-    use rayon::prelude::*;
-    let mut frames: Vec<Vec<f64>> = controls.par_iter().map(|c| p.geometry(rig, c)).collect();
-    if noise > 0.0 {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        for f in frames.iter_mut() {
-            for x in f.iter_mut() {
-                *x += noise * gaussian(&mut rng);
-            }
-        }
-    }
-    frames
 }
 
 /// The rig the performer would be if it were exactly of the rig's framework: the same rig with
@@ -556,7 +159,7 @@ pub fn default_expression_sets(rig: &dyn Rig) -> Result<Vec<crate::expressions::
 }
 
 /// The left/right partner of a control name (`_L`/`_R`, `Left`/`Right`, `_l`/`_r`), if any.
-fn lr_partner(name: &str) -> Option<(String, String)> {
+pub(crate) fn lr_partner(name: &str) -> Option<(String, String)> {
     const PAIRS: [(&str, &str); 6] = [
         ("_L", "_R"),
         ("_l", "_r"),
@@ -696,10 +299,12 @@ pub fn expressions_from_controls(rig: &dyn Rig) -> Result<crate::expressions::Ex
 mod tests {
     use super::*;
     use crate::rig::{BlendshapeRig, Shape};
+    use rand::SeedableRng;
 
     /// The oracle holds each control's own geometry: with mixing, response curves and
-    /// correctives switched off the performer is linear, and the oracle reproduces it for any
-    /// controls; with mixing on, it still reproduces every single control at 1 (mixing
+    /// correctives switched off the performer is linear (its shapes mixed with others on
+    /// their own points still are), and the oracle reproduces it for any controls; with the
+    /// defaults, it still reproduces every single control at 1 (its own version of each shape
     /// included) and differs from the performer's θ* rig there.
     #[test]
     fn the_oracle_is_the_performers_linear_rig() {
@@ -708,7 +313,7 @@ mod tests {
         let linear = SynthOptions {
             seed: 3,
             mixing: 0.0,
-            response: 0.0,
+            response: [1.0, 1.0],
             correctives: 0,
             ..Default::default()
         };
