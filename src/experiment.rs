@@ -676,6 +676,9 @@ pub struct SweepOptions {
     pub smooth_neutral: bool,
     /// Calibrate with the neutral capture alone as the neutral (`calibrate --no-pool-neutral`).
     pub no_pool_neutral: bool,
+    /// Calibrate without the robust weights of captures that disagree (config
+    /// `prior.robust = false`).
+    pub no_robust_weights: bool,
     /// The tracker's options ([`TrialOptions::tracker`]).
     pub tracker: BoundedOptions,
     /// [`TrialOptions::select_tracker`].
@@ -719,6 +722,7 @@ pub fn sweep(
                 calibrate.mask_mistakes = o.mask_mistakes;
                 calibrate.prior.neutral = o.smooth_neutral;
                 calibrate.pool_neutral = !o.no_pool_neutral;
+                calibrate.prior.robust = !o.no_robust_weights;
                 let to = TrialOptions {
                     seed,
                     noise: level * size / REFERENCE_FACE_CM,
@@ -773,10 +777,9 @@ pub struct SummaryRow {
     /// The largest ratio of the calibrated rig's control MAE to the fitted rig's over the
     /// seeds and takes (below 1: calibration helped on every take of every performer).
     pub worst_take_ratio: f64,
-    /// Mean over the seeds of the share of the gap between the calibrated rig and the oracle
-    /// (the performer's own linear rig) that fine-tuning closes, (cal − ft) / (cal − oracle)
-    /// of the takes' mean control MAE; seeds where the calibrated rig is not above the oracle
-    /// do not count (NaN: none left, or no fine-tuning).
+    /// The share of the gap between the calibrated rig and the oracle (the performer's own
+    /// linear rig) that fine-tuning closes, (cal − ft) / (cal − oracle) of the row's mean
+    /// control MAE (NaN: the calibrated rig is not above the oracle, or no fine-tuning).
     pub gap_closed: f64,
     /// Seeds × takes on which fine-tuning did not make the control MAE worse, of all.
     pub finetune_no_worse: (usize, usize),
@@ -816,64 +819,54 @@ pub fn summarise(cells: &[Cell]) -> Vec<SummaryRow> {
             };
             let mae = |t: &TrialResult, r: &str| t.mean(r, |s| s.control_mae);
             let shape = |t: &TrialResult, r: &str| t.shape_error(r);
-            let beats = RIGS
-                .iter()
-                .filter(|r| group.iter().any(|t| mae(t, r).is_some()))
-                .map(|r| {
-                    let n = group
-                        .iter()
-                        .filter(|t| matches!((mae(t, r), mae(t, "fitted")), (Some(a), Some(b)) if a < b))
-                        .count();
-                    (r.to_string(), n)
-                })
-                .collect();
+            // Per scored rig, the trials on which `wins(trial, rig)`.
+            let count = |wins: &dyn Fn(&TrialResult, &str) -> bool| -> Vec<(String, usize)> {
+                RIGS.iter()
+                    .filter(|r| group.iter().any(|t| mae(t, r).is_some()))
+                    .map(|r| (r.to_string(), group.iter().filter(|t| wins(t, r)).count()))
+                    .collect()
+            };
+            let below =
+                |a: Option<f64>, b: Option<f64>| matches!((a, b), (Some(a), Some(b)) if a < b);
             let take = |t: &TrialResult, r: &str, k: &str| t.score(r, k).map(|s| s.control_mae);
-            let every_take = RIGS
-                .iter()
-                .filter(|r| group.iter().any(|t| mae(t, r).is_some()))
-                .map(|r| {
-                    let n = group
-                        .iter()
-                        .filter(|t| {
-                            TAKES.iter().all(|k| {
-                                matches!((take(t, r, k), take(t, "fitted", k)), (Some(a), Some(b)) if a < b)
-                            })
-                        })
-                        .count();
-                    (r.to_string(), n)
-                })
-                .collect();
+            let beats = count(&|t, r| below(mae(t, r), mae(t, "fitted")));
+            let every_take = count(&|t, r| {
+                TAKES
+                    .iter()
+                    .all(|k| below(take(t, r, k), take(t, "fitted", k)))
+            });
             let worst_take_ratio = group
                 .iter()
                 .flat_map(|t| {
-                    TAKES
-                        .iter()
-                        .filter_map(move |k| Some(take(t, "calibrated", k)? / take(t, "fitted", k)?))
+                    TAKES.iter().filter_map(move |k| {
+                        Some(take(t, "calibrated", k)? / take(t, "fitted", k)?)
+                    })
                 })
                 .fold(f64::NAN, f64::max);
-            let gaps: Vec<f64> = group
-                .iter()
-                .filter_map(|t| {
-                    let (c, f, o) = (mae(t, "calibrated")?, mae(t, "fine-tuned")?, mae(t, "oracle")?);
-                    (c > o).then(|| (c - f) / (c - o))
-                })
-                .collect();
+            // Of the row's mean control MAE (the printed columns), where the calibrated rig is
+            // above the oracle.
+            let mean_of = |r: &str| mean(group.iter().filter_map(|t| mae(t, r)).collect());
+            let gap_closed = match (
+                mean_of("calibrated"),
+                mean_of("fine-tuned"),
+                mean_of("oracle"),
+            ) {
+                (Some(c), Some(f), Some(o)) if c > o => (c - f) / (c - o),
+                _ => f64::NAN,
+            };
             let pairs: Vec<(f64, f64)> = group
                 .iter()
                 .flat_map(|t| {
-                    TAKES
-                        .iter()
-                        .filter_map(move |k| Some((take(t, "calibrated", k)?, take(t, "fine-tuned", k)?)))
+                    TAKES.iter().filter_map(move |k| {
+                        Some((take(t, "calibrated", k)?, take(t, "fine-tuned", k)?))
+                    })
                 })
                 .collect();
             SummaryRow {
                 beats_fitted_every_take: every_take,
                 worst_take_ratio,
-                gap_closed: mean(gaps).unwrap_or(f64::NAN),
-                finetune_no_worse: (
-                    pairs.iter().filter(|(c, f)| f <= c).count(),
-                    pairs.len(),
-                ),
+                gap_closed,
+                finetune_no_worse: (pairs.iter().filter(|(c, f)| f <= c).count(), pairs.len()),
                 rig,
                 noise_level: level,
                 seeds: group.len(),

@@ -72,6 +72,24 @@ fn calibrate_cli_and_bad_inputs() {
     );
     let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(j["method"], "exact");
+    // Every capture's decision, with its weight and its mistake check.
+    for e in j["expressions"].as_array().unwrap() {
+        let d = e["decision"].as_str().unwrap();
+        assert!(["kept", "mistaken", "down-weighted"].contains(&d), "{e}");
+        let w = e["robust_weight"].as_f64().unwrap();
+        assert!(w > 0.0 && w <= 1.0, "{e}");
+        assert_eq!(
+            d == "down-weighted",
+            w < 0.5 && e["spurious"].as_array().unwrap().is_empty(),
+            "{e}"
+        );
+        assert_eq!(
+            d == "mistaken",
+            !e["spurious"].as_array().unwrap().is_empty(),
+            "{e}"
+        );
+        assert!(e["check"].is_object(), "{e}");
+    }
     for e in j["expressions"].as_array().unwrap() {
         // A capture the other captures of its shapes disagree with counts less (robust
         // weights): its own error may rise.

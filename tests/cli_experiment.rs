@@ -54,7 +54,27 @@ fn a_small_sweep_writes_its_table_cells_and_report() {
             "calibrated / fitted = {ratio} at noise {}",
             row["noise_level"]
         );
+        // The worst take is a ratio of one seed's take, at least the mean ratio's smallest
+        // take; fine-tuning's share of the gap and its no-worse count are there.
+        let worst = row["worst_take_ratio"].as_f64().unwrap();
+        assert!(worst.is_finite() && worst > 0.0 && worst < 1.5, "{row}");
+        let (no_worse, pairs) = (
+            row["finetune_no_worse"][0].as_u64().unwrap(),
+            row["finetune_no_worse"][1].as_u64().unwrap(),
+        );
+        assert_eq!(pairs, 3, "one seed × three takes: {row}");
+        assert!(no_worse <= pairs);
+        assert!(row.get("gap_closed").is_some(), "{row}");
     }
+    // Every take of the trial is scored, the single controls included.
+    let takes: Vec<&str> = cells["cells"][0]["trial"]["scores"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["rig"] == "fitted")
+        .map(|s| s["take"].as_str().unwrap())
+        .collect();
+    assert_eq!(takes, ["rom", "speech", "singles"]);
     let page = std::fs::read_to_string(d.join("report/index.html")).unwrap();
     assert!(page.contains("id=\"experiment\""));
     for f in [

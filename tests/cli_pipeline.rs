@@ -43,7 +43,23 @@ fn pipeline_from_the_command_line() {
     .unwrap();
     let stages = j["stages"].as_array().unwrap();
     assert_eq!(stages.len(), 4);
+    // What the stages had to correct, measured before them: the tracker's own part of the
+    // error on the performance-like frames is at most the whole.
+    let h = &j["headroom"];
+    let (own, all) = (
+        h["tracker_error"].as_f64().unwrap(),
+        h["capture_error"].as_f64().unwrap(),
+    );
+    assert!(all > 0.0 && own >= 0.0 && own <= all, "{h}");
     for s in stages {
+        // A stage is kept only when the validation frames do not get worse.
+        let (vb, va) = (
+            s["validation"][0].as_f64().unwrap(),
+            s["validation"][1].as_f64().unwrap(),
+        );
+        if va > vb {
+            assert_eq!(s["reverted"], true, "{s}");
+        }
         let tot = |e: &serde_json::Value| -> f64 {
             e["primary"]
                 .as_array()

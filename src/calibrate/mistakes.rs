@@ -321,21 +321,6 @@ fn check_one(
             let ratio = motion / asked_motion.max(1e-300);
             (ratio > SIZE_RATIO).then_some((full[m], Evidence::Size { ratio }))
         };
-        if std::env::var_os("FACECAL_DEBUG_STRAYS").is_some() {
-            let motion = (0..own_rows.len())
-                .map(|i| (j_own[(i, a)] * full[m]).powi(2))
-                .sum::<f64>()
-                .sqrt();
-            eprintln!(
-                "{}: {} full {:.3} outside {:.3} z {:.1} size {:.3}",
-                e.name,
-                names[m],
-                full[m],
-                t_out,
-                z,
-                motion / asked_motion.max(1e-300)
-            );
-        }
         if let Some((value, evidence)) = evidence {
             let value = value.clamp(lo[m], hi[m]);
             c_plus[m] = value;

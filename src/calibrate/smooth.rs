@@ -55,9 +55,13 @@ pub struct PriorOptions {
     /// noise it removes mostly is not (the shapes are smooth). Measured by `facecal experiment
     /// --noise 0.02 --no-finetune --smooth-neutral --no-select-tracker` (seeds 1-5), calibrated/fitted control MAE
     /// with it vs without: demo 0.869 vs 0.871, ICT 0.388 vs 0.388, joint 0.899 vs 0.891, PCA
-    /// 0.485 vs 0.496. Turn it on for a clean neutral mesh (export, retargeting onto the
+    /// 0.485 vs 0.496 (measured with the `classic` performers, before the mistake check and
+    /// the robust weights). Turn it on for a clean neutral mesh (export, retargeting onto the
     /// performer).
     pub neutral: bool,
+    /// Weigh down the captures that disagree with the others about the shapes they share
+    /// ([`solve_robust`]; default true).
+    pub robust: bool,
 }
 
 impl Default for PriorOptions {
@@ -67,6 +71,7 @@ impl Default for PriorOptions {
             magnitude_weight: 1e-5,
             magnitude_floor: 0.05,
             neutral: false,
+            robust: true,
         }
     }
 }
@@ -783,7 +788,7 @@ fn solve_robust(
 ) -> Robust {
     let (mut updates, mut report) = solve_group(&fit, neighbours, residual_noise, o, ridge);
     let active = fit.expressions.iter().filter(|x| x.weight > 0.0).count();
-    if active < 2 || residual_noise <= 0.0 {
+    if !o.robust || active < 2 || residual_noise <= 0.0 {
         return (updates, report, Vec::new());
     }
     let base: Vec<f64> = fit.expressions.iter().map(|x| x.weight).collect();

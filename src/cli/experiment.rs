@@ -24,7 +24,7 @@ pub struct ExperimentArgs {
     pub noise: Vec<f64>,
     /// The synthetic performers: `hard` (mistakes of every kind in a quarter of the
     /// captures, shapes mixed with other shapes, responses c^γ with γ in [0.7, 1.5], 60
-    /// correctives; docs/pipeline.md, "Synthetic performers") or `classic` (three mistakes of
+    /// correctives; docs/pipeline.md, "facecal synth performer") or `classic` (three mistakes of
     /// another region, mixing within a region, milder responses, 6 correctives).
     #[arg(long, default_value = "hard", value_parser = parse_profile)]
     pub profile: crate::synth::Profile,
@@ -63,6 +63,10 @@ pub struct ExperimentArgs {
     /// Calibrate with the neutral capture alone as the neutral (as `calibrate --no-pool-neutral`).
     #[arg(long)]
     pub no_pool_neutral: bool,
+    /// Calibrate without weighing down the captures that disagree with the others about the
+    /// shapes they share (as `calibrate --config` with `prior.robust = false`).
+    #[arg(long)]
+    pub no_robust_weights: bool,
     /// The Simon-Says expression set of every rig: a built-in name or a TOML file (default:
     /// each rig's own: `arkit` on the demo rig, `arkit-full` on ICT, whose rig has every ARKit
     /// shape). The range-of-motion take ramps the
@@ -181,6 +185,7 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
         mask_mistakes: a.mask_mistakes,
         smooth_neutral: a.smooth_neutral,
         no_pool_neutral: a.no_pool_neutral,
+        no_robust_weights: a.no_robust_weights,
         tracker: BoundedOptions {
             l1: a.l1.unwrap_or(BoundedOptions::default().l1),
             debias: a.debias,
@@ -288,7 +293,7 @@ fn print_summary(rows: &[SummaryRow]) {
     }
     println!(
         "cal<f: seeds on which the calibrated rig beats the fitted rig on every take; worst c/f: the largest \
-         calibrated/fitted ratio of any seed and take; gap: mean share of the calibrated → oracle gap that \
-         fine-tuning closes; ft≤cal: seeds × takes on which fine-tuning did not make the error worse"
+         calibrated/fitted ratio of any seed and take; gap: the share of the calibrated → oracle gap of the \
+         mean MAE that fine-tuning closes; ft≤cal: seeds × takes on which fine-tuning did not make the error worse"
     );
 }

@@ -141,10 +141,17 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
             p.stage, p.iteration, p.loss
         ));
     };
+    // What the stages can gain, said before they spend their time.
+    let on_headroom = |h: &crate::finetune::Headroom| {
+        if !a.json {
+            bar.suspend(|| eprintln!("fine-tuning: {}", h.describe()));
+        }
+    };
     let ctl = RunControl {
         cancel: Some(&cancel),
         checkpoint: Some(&write_checkpoint),
         progress: Some(&on_step),
+        headroom: Some(&on_headroom),
         resume,
     };
     let t0 = std::time::Instant::now();

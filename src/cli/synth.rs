@@ -299,7 +299,7 @@ fn read_identity(p: &std::path::Path, rig: &dyn crate::rig::Rig) -> anyhow::Resu
 }
 
 /// The performer's oracle rig ([`synth::oracle_rig`]: its own geometry for each control alone,
-/// the best a linear tracking rig can do) as a rig file (the template's units).
+/// the best a linear tracking rig can do) as a rig file (the template's units and scale).
 fn oracle_rig_file(a: &PerformerArgs, file: &RigFile, p: &Performer) -> anyhow::Result<RigFile> {
     let mut oracle: crate::io::AnyRig = synth::oracle_rig(file.rig.as_rig(), p)
         .with_context(|| format!("{}: building the oracle rig", a.rig.display()))?
@@ -307,22 +307,7 @@ fn oracle_rig_file(a: &PerformerArgs, file: &RigFile, p: &Performer) -> anyhow::
     if let Some(s) = file.rig.as_rig().inputs().length_scale() {
         oracle.as_rig_mut().inputs_mut().set_length_scale(Some(s));
     }
-    Ok(RigFile::new(
-        oracle,
-        RigMeta {
-            units: file.meta.units.clone(),
-            provenance: io::rigfile::Provenance {
-                source: Some(format!(
-                    "facecal synth performer: the oracle rig of seed {} for {}",
-                    a.seed,
-                    a.rig.file_name().unwrap_or_default().to_string_lossy()
-                )),
-                command: None,
-                facecal_version: String::new(),
-            },
-            ..Default::default()
-        },
-    ))
+    Ok(performer_rig_file(a, file, oracle, "oracle"))
 }
 
 /// The performer's true rig as a rig file (the template's units, its provenance named).
@@ -330,13 +315,24 @@ fn true_rig_file(a: &PerformerArgs, file: &RigFile, p: &Performer) -> anyhow::Re
     let mut truth_rig = file.rig.clone();
     synth::true_rig(truth_rig.as_rig_mut(), p)
         .with_context(|| format!("{}: building the true rig", a.rig.display()))?;
-    Ok(RigFile::new(
-        truth_rig,
+    Ok(performer_rig_file(a, file, truth_rig, "true"))
+}
+
+/// One of the performer's rigs (`what`: true, oracle) as a rig file in the template's units,
+/// its provenance naming the seed and the template.
+fn performer_rig_file(
+    a: &PerformerArgs,
+    file: &RigFile,
+    rig: crate::io::AnyRig,
+    what: &str,
+) -> RigFile {
+    RigFile::new(
+        rig,
         RigMeta {
             units: file.meta.units.clone(),
             provenance: io::rigfile::Provenance {
                 source: Some(format!(
-                    "facecal synth performer: the true rig of seed {} for {}",
+                    "facecal synth performer: the {what} rig of seed {} for {}",
                     a.seed,
                     a.rig.file_name().unwrap_or_default().to_string_lossy()
                 )),
@@ -345,5 +341,5 @@ fn true_rig_file(a: &PerformerArgs, file: &RigFile, p: &Performer) -> anyhow::Re
             },
             ..Default::default()
         },
-    ))
+    )
 }

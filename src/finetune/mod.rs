@@ -337,6 +337,9 @@ pub struct RunControl<'a> {
     pub checkpoint: Option<CheckpointSink<'a>>,
     /// Called after the start and every step of every (sub)stage.
     pub progress: Option<&'a dyn Fn(&Progress)>,
+    /// Called with the [`Headroom`] before the stages run, so that a caller can say what they
+    /// can gain before they spend the time.
+    pub headroom: Option<&'a dyn Fn(&Headroom)>,
     /// Resume from this checkpoint: its completed stages are skipped, θ_T starts at its θ_T.
     pub resume: Option<Checkpoint>,
 }
@@ -358,21 +361,22 @@ pub struct FinetuneReport {
     pub interrupted: Option<CheckpointInfo>,
     /// The c⁺ used per expression (name → nonzero controls).
     pub c_plus: Vec<(String, Vec<(String, f64)>)>,
-    /// What fine-tuning can correct, measured before the stages ([`Headroom`]).
+    /// What fine-tuning has to correct, measured before the stages ([`Headroom`]).
     pub headroom: Option<Headroom>,
     /// Settings.
     pub options: FinetuneOptions,
 }
 
-/// What is left for fine-tuning to correct, measured at θ_T = θ_R before the stages run, on
-/// the validation frames ([`validation`]). Fine-tuning changes the tracking rig so that the
-/// tracker returns the right controls; it corrects the tracker (its L1 shrinkage, bounds,
-/// controls it confuses), not the animation rig's shapes. `tracker_error` is the tracker's
-/// error on frames made of the animation rig itself (R(c⁺; θ_R), blended and summed like the
-/// captures: the right answer is known exactly), `capture_error` on the same frames made of
-/// the captures. When the first is a small share of the second ([`Headroom::LITTLE`]), what is
-/// left is in the captures the animation rig does not explain (mistakes no capture reveals,
-/// such as an overdone expression; noise), which no stage can see.
+/// What fine-tuning has to correct, measured at θ_T = θ_R before the stages run, on the
+/// validation frames ([`validation`]). Fine-tuning changes the tracking rig so that the tracker
+/// returns the right controls. `capture_error` is the tracker's error on frames made of the
+/// captures; `tracker_error` on the same frames made of the animation rig itself (R(c⁺; θ_R),
+/// blended and summed like the captures: the right answer is exact), the part the tracker adds
+/// by itself (its L1 shrinkage, bounds, controls it confuses). When the tracker's part is a
+/// small share ([`Headroom::LITTLE`]), what the stages can correct is where the animation rig
+/// does not explain the captures: they fit the tracking rig to the captures' expressions, which
+/// pays on takes of those expressions (a range of motion) more than on takes that move the
+/// same controls in other combinations (README, "Quality on performers nobody tuned to").
 #[derive(Clone, Debug, Serialize)]
 pub struct Headroom {
     /// Mean absolute control error of the tracker on frames of the animation rig.
@@ -382,31 +386,26 @@ pub struct Headroom {
 }
 
 impl Headroom {
-    /// `tracker_error / capture_error` below which fine-tuning can gain little.
+    /// `tracker_error / capture_error` below which the tracker's own part is small.
     pub const LITTLE: f64 = 0.25;
-    /// Whether fine-tuning has little to correct.
+    /// Whether the tracker's own part of the error is small.
     pub fn little(&self) -> bool {
         self.tracker_error < Self::LITTLE * self.capture_error
     }
-    /// The verdict in words.
+    /// The measurement and what it means, in words.
     pub fn describe(&self) -> String {
-        let share = self.tracker_error / self.capture_error.max(1e-300);
+        let share = 100.0 * self.tracker_error / self.capture_error.max(1e-300);
+        let head = format!(
+            "on performance-like frames made of the captures the tracker is off by {:.5} (mean |c − c⁺|), on the same frames made of the animation rig by {:.5} ({share:.0}%)",
+            self.capture_error, self.tracker_error
+        );
         if self.little() {
             format!(
-                "the tracker's own error ({:.5} on frames of the animation rig) is {:.0}% of the error on frames of the captures ({:.5}): \
-                 what is left is in the captures the animation rig does not explain, which fine-tuning cannot see; expect a small gain",
-                self.tracker_error,
-                100.0 * share,
-                self.capture_error
+                "{head}: the stages can only fit the tracking rig to the captures' expressions where the animation rig does not explain them; \
+                 that pays on takes of those expressions (a range of motion) more than on takes that combine the controls otherwise"
             )
         } else {
-            format!(
-                "the tracker's own error ({:.5} on frames of the animation rig) is {:.0}% of the error on frames of the captures ({:.5}): \
-                 fine-tuning has that much to correct",
-                self.tracker_error,
-                100.0 * share,
-                self.capture_error
-            )
+            format!("{head}: the stages also correct the tracker's own errors (L1 shrinkage, bounds, controls it confuses)")
         }
     }
 }
@@ -1152,11 +1151,11 @@ pub fn finetune_with(
         },
     };
     let headroom = headroom(&p, set)?;
-    // Said before the stages spend their time: a warning when they can gain little.
-    match &headroom {
-        Some(h) if h.little() => tracing::warn!("fine-tuning: {}", h.describe()),
-        Some(h) => tracing::info!("fine-tuning: {}", h.describe()),
-        None => {}
+    if let Some(h) = &headroom {
+        tracing::info!("fine-tuning: {}", h.describe());
+        if let Some(f) = ctl.headroom {
+            f(h);
+        }
     }
     let mut run = Stages::new(&p, opts, ctl);
     run.all()?;

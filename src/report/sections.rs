@@ -524,7 +524,9 @@ pub fn experiment(
     Ok(Section {
         id: "experiment".into(),
         order: 5,
-        title: "facecal experiment: template / fitted / calibrated / fine-tuned / true rigs".into(),
+        title:
+            "facecal experiment: template / fitted / calibrated / fine-tuned / true / oracle rigs"
+                .into(),
         command: super::command_line(),
         key_numbers: experiment_key_numbers(rows, cells),
         tables: vec![summary_table(rows), trials_table(cells)],
@@ -547,6 +549,9 @@ fn summary_table(rows: &[crate::experiment::SummaryRow]) -> Table {
         [
             "calibrated / fitted",
             "fine-tuned / fitted",
+            "oracle / fitted",
+            "worst take calibrated / fitted",
+            "calibrated → oracle gap closed by fine-tuning",
             "shape error calibrated / fitted",
             "spurious MAE fitted",
             "spurious MAE calibrated",
@@ -569,6 +574,16 @@ fn summary_table(rows: &[crate::experiment::SummaryRow]) -> Table {
             v.extend(RIGS.iter().map(|r| opt(lookup(&row.control_mae, r))));
             v.push(opt(lookup(&row.mae_ratio_to_fitted, "calibrated")));
             v.push(opt(lookup(&row.mae_ratio_to_fitted, "fine-tuned")));
+            v.push(opt(lookup(&row.mae_ratio_to_fitted, "oracle")));
+            v.push(opt(row
+                .worst_take_ratio
+                .is_finite()
+                .then_some(row.worst_take_ratio)));
+            v.push(if row.gap_closed.is_finite() {
+                format!("{:.0}%", 100.0 * row.gap_closed)
+            } else {
+                "–".into()
+            });
             v.push(opt(lookup(&row.shape_ratio_to_fitted, "calibrated")));
             for r in ["fitted", "calibrated", "fine-tuned"] {
                 v.push(opt(lookup(&row.spurious_mae, r)));
@@ -585,7 +600,10 @@ fn summary_table(rows: &[crate::experiment::SummaryRow]) -> Table {
         })
         .collect();
     Table {
-        title: "Summary (means over seeds; MAE over the rom and speech takes)".into(),
+        title: format!(
+            "Summary (means over seeds; MAE over the {} takes)",
+            crate::experiment::TAKES.join(", ")
+        ),
         header,
         rows: table_rows,
     }
