@@ -53,10 +53,10 @@ pub struct PriorOptions {
     /// Off by default: SURE picks the λ that brings the neutral closest to the noise-free one,
     /// but the smooth bias that λ leaves is read by the tracker as expression, while the white
     /// noise it removes mostly is not (the shapes are smooth). Measured by `facecal experiment
-    /// --noise 0.02 --no-finetune --smooth-neutral --no-select-tracker` (seeds 1-5), calibrated/fitted control MAE
-    /// with it vs without: demo 0.869 vs 0.871, ICT 0.388 vs 0.388, joint 0.899 vs 0.891, PCA
-    /// 0.485 vs 0.496 (measured with the `classic` performers, before the mistake check and
-    /// the robust weights). Turn it on for a clean neutral mesh (export, retargeting onto the
+    /// --noise 0.02 --no-finetune --no-select-tracker --smooth-neutral` (seeds 1-5),
+    /// calibrated/fitted control MAE with it vs without: demo 0.936 vs 0.934, ICT 0.729 vs
+    /// 0.730, joint 0.890 vs 0.890, PCA 0.617 vs 0.637. Turn it on for a clean neutral mesh
+    /// (export, retargeting onto the
     /// performer).
     pub neutral: bool,
     /// Weigh down the captures that disagree with the others about the shapes they share
