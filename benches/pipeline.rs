@@ -140,6 +140,45 @@ fn benches(c: &mut Criterion) {
                 .expect("track")
         })
     });
+    landmarks(c, &rig, &theta, &frames);
+}
+
+/// The landmark tracker on ICT's 68 landmarks: 128 range-of-motion frames as 3D points and
+/// as pixels through the synthetic camera (`synth::view::default_view`), the latter also
+/// with a head pose solved per frame (`track --align`).
+fn landmarks(
+    c: &mut Criterion,
+    rig: &facecal::rig::BlendshapeRig,
+    theta: &[f64],
+    frames: &[Vec<f64>],
+) {
+    use facecal::rig::LandmarkRig;
+    let dir = std::env::var_os("FACECAL_ICT_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ict-facekit")
+        });
+    let (_, report) =
+        facecal::io::import::import_rig(&dir, &ImportOptions::default()).expect("import");
+    let (set, cam) = synth::view::default_view(rig, theta, report.landmarks);
+    let tracker = BoundedTracker::default();
+    let o = SequenceOptions::default();
+    let three = LandmarkRig::new(rig, theta, set.clone(), None).expect("3D view");
+    let pts: Vec<Vec<f64>> = frames.iter().map(|f| three.observe(f)).collect();
+    c.bench_function("track_128_frames_ict_68_landmarks_3d", |b| {
+        b.iter(|| track_sequence(&three, theta, &tracker, &pts, &o).expect("track"))
+    });
+    let two = LandmarkRig::new(rig, theta, set, Some(cam)).expect("2D view");
+    let px: Vec<Vec<f64>> = frames.iter().map(|f| two.observe(f)).collect();
+    c.bench_function("track_128_frames_ict_68_landmarks_2d", |b| {
+        b.iter(|| track_sequence(&two, theta, &tracker, &px, &o).expect("track"))
+    });
+    c.bench_function("track_128_frames_ict_68_landmarks_2d_head_pose", |b| {
+        b.iter(|| {
+            facecal::track::track_landmark_sequence(&two, theta, &tracker, &px, &o, &|| {})
+                .expect("track")
+        })
+    });
 }
 
 /// All four stages with the default settings (Section 5.5) on the 22 `arkit` captures and on

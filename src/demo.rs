@@ -26,6 +26,11 @@ pub struct DemoOptions {
     /// Track the calibrated and fine-tuned rigs with the tracker chosen on the captures
     /// ([`crate::calibrate::choose_tracker`], as `calibrate` does by default; default true).
     pub select_tracker: bool,
+    /// Also run the trial from 2D landmarks ([`TrialOptions::landmarks`]: the same performer
+    /// seen through a webcam-like camera, fine-tuned for that landmark tracker; default true).
+    pub landmarks: bool,
+    /// The rig's own landmark set for that trial (None: 68 spread over its moving points).
+    pub landmark_set: Option<crate::rig::LandmarkSet>,
 }
 
 impl Default for DemoOptions {
@@ -36,6 +41,8 @@ impl Default for DemoOptions {
             n_spurious: 8,
             noise: SynthOptions::default().noise,
             select_tracker: true,
+            landmarks: true,
+            landmark_set: None,
         }
     }
 }
@@ -47,6 +54,8 @@ pub struct DemoResult {
     pub trial: TrialResult,
     /// Control names (columns of the controls).
     pub names: Vec<String>,
+    /// The same performer tracked from 2D landmarks ([`DemoOptions::landmarks`]).
+    pub landmarks: Option<TrialResult>,
 }
 
 impl DemoResult {
@@ -86,8 +95,22 @@ pub fn run(template: &AnyRig, o: &DemoOptions, progress: &dyn Fn(&str)) -> Resul
         ..Default::default()
     };
     let trial = run_trial(template, &set, &to, progress)?;
+    let landmarks = if o.landmarks {
+        let lo = TrialOptions {
+            landmarks: Some(crate::experiment::LandmarkOptions {
+                set: o.landmark_set.clone(),
+            }),
+            ..to
+        };
+        Some(run_trial(template, &set, &lo, &|step| {
+            progress(&format!("{step} (2D landmarks)"))
+        })?)
+    } else {
+        None
+    };
     Ok(DemoResult {
         trial,
         names: rig.control_names().to_vec(),
+        landmarks,
     })
 }

@@ -21,7 +21,7 @@
 //! prints, reports and writes them; `facecal demo` is one trial plus retargeting.
 
 use crate::calibrate::{align_all, align_capture, calibrate, static_points, CalibrateOptions};
-use crate::calibrate::{choose_tracker, CalibrationReport, NoiseEstimate, TrackerChoice};
+use crate::calibrate::{choose_tracker_seen, CalibrationReport, NoiseEstimate, TrackerChoice};
 use crate::error::{Error, Result};
 use crate::expressions::{ExpressionSet, ResolvedSet};
 use crate::finetune::{finetune_with, FinetuneOptions, FinetuneReport, RunControl};
@@ -104,6 +104,50 @@ pub struct TrialOptions {
     pub select_tracker: bool,
     /// Keep the tracked controls of every run (for charts).
     pub keep_runs: bool,
+    /// Track every rig from 2D landmarks instead of meshes: the takes seen through a
+    /// webcam-like camera with [`synth::view::PIXEL_NOISE`] px noise
+    /// ([`synth::view::default_view`]: the template's landmark set, or 68 spread over its
+    /// moving points), each frame's head pose solved with its controls, fine-tuning through
+    /// that landmark tracker. Controls the landmarks cannot see are left out of the scores.
+    pub landmarks: Option<LandmarkOptions>,
+}
+
+/// The view of [`TrialOptions::landmarks`].
+#[derive(Clone, Debug, Default)]
+pub struct LandmarkOptions {
+    /// The template's landmark set (None: [`synth::view::SPREAD_LANDMARKS`] spread).
+    pub set: Option<crate::rig::LandmarkSet>,
+}
+
+/// A control the landmarks cannot see: at full strength it moves no landmark by this many
+/// pixels (the synthetic camera's pixel noise).
+pub const UNSEEN_PIXELS: f64 = synth::view::PIXEL_NOISE;
+
+/// The controls of `view` (of a rig at θ) that move no landmark by [`UNSEEN_PIXELS`] at full
+/// strength (from the rest): what 2D landmarks cannot see at all.
+pub fn unseen_controls(view: &crate::rig::LandmarkRig, theta: &[f64]) -> Vec<usize> {
+    let n = view.n_controls();
+    let zero = vec![0.0; n];
+    let rest = view.pixels_of(&view.eval(&zero, theta));
+    (0..n)
+        .filter(|&j| {
+            let (lo, hi) = view.bounds()[j];
+            let v = if hi.is_finite() && hi > 0.0 {
+                hi.min(1.0)
+            } else {
+                -(lo.max(-1.0))
+            };
+            let mut c = zero.clone();
+            c[j] = v;
+            let px = view.pixels_of(&view.eval(&c, theta));
+            let moved = px
+                .chunks(2)
+                .zip(rest.chunks(2))
+                .map(|(a, b)| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt())
+                .fold(0.0, f64::max);
+            moved < UNSEEN_PIXELS
+        })
+        .collect()
 }
 
 impl Default for TrialOptions {
@@ -123,6 +167,7 @@ impl Default for TrialOptions {
             tracker: BoundedOptions::default(),
             select_tracker: true,
             keep_runs: false,
+            landmarks: None,
         }
     }
 }
@@ -211,6 +256,9 @@ pub struct TrialResult {
     /// Every tracking run (when [`TrialOptions::keep_runs`]).
     #[serde(skip)]
     pub runs: Vec<TrackedRun>,
+    /// With [`TrialOptions::landmarks`]: the controls the landmarks cannot see (left out of
+    /// every score), by name.
+    pub unseen_controls: Vec<String>,
     /// Ground truth per take (when [`TrialOptions::keep_runs`]).
     #[serde(skip)]
     pub truth: Vec<(String, Vec<Vec<f64>>)>,
@@ -249,6 +297,28 @@ impl TrialResult {
 struct Takes {
     frames: Vec<Vec<Vec<f64>>>,
     truth: Vec<Vec<Vec<f64>>>,
+    /// With [`TrialOptions::landmarks`]: the takes as pixels (F × 2K) and the view.
+    seen: Option<Seen>,
+}
+
+/// `rig` (at its θ) as `seen`'s camera sees it (None without landmarks).
+fn view_of<'r>(
+    seen: Option<&Seen>,
+    rig: &'r dyn Rig,
+) -> Result<Option<crate::rig::LandmarkRig<'r>>> {
+    seen.map(|s| {
+        crate::rig::LandmarkRig::new(rig, rig.params(), s.set.clone(), Some(s.camera.clone()))
+    })
+    .transpose()
+}
+
+/// The takes seen through the synthetic camera.
+struct Seen {
+    set: crate::rig::LandmarkSet,
+    camera: crate::rig::Camera,
+    pixels: Vec<Vec<Vec<f64>>>,
+    /// The controls left out of the scores ([`unseen_controls`] of the template).
+    unseen: Vec<usize>,
 }
 
 /// Runs one trial: the performer of `o` for `template` (a rig with vertex outputs) performs
@@ -298,9 +368,16 @@ pub fn run_trial(
     let theta_r = cal_rig.params().to_vec();
     let fixed_c = static_points(&set_cal, cal_rig.n_points());
     let tracker = BoundedTracker::new(o.tracker.clone());
+    // With landmarks, trackers are chosen on the captures as the camera sees them.
     let tracker_choice = match o.select_tracker {
-        true => Some(choose_tracker(
-            cal_rig, &theta_r, &set_cal, &caps, &o.tracker,
+        true => Some(choose_tracker_seen(
+            cal_rig,
+            &theta_r,
+            &set_cal,
+            &caps,
+            &o.tracker,
+            view_of(takes.seen.as_ref(), cal_rig)?.as_ref(),
+            synth::view::PIXEL_NOISE,
         )?),
         false => None,
     };
@@ -312,6 +389,7 @@ pub fn run_trial(
     let mut ft_report = None;
     if !o.skip_finetune {
         progress("fine-tuning");
+        let view = view_of(takes.seen.as_ref(), cal_rig)?;
         let (th, rep) = finetune_calibrated(
             cal_rig,
             &theta_r,
@@ -320,6 +398,7 @@ pub fn run_trial(
             &caps,
             &fixed_c,
             o,
+            view.as_ref(),
         )?;
         theta_t = th;
         ft_report = Some(rep);
@@ -348,7 +427,15 @@ pub fn run_trial(
                 if !o.select_tracker {
                     return Ok(tracker.clone());
                 }
-                let c = choose_tracker(rig, rig.params(), &resolved, &caps, &o.tracker)?;
+                let c = choose_tracker_seen(
+                    rig,
+                    rig.params(),
+                    &resolved,
+                    &caps,
+                    &o.tracker,
+                    view_of(takes.seen.as_ref(), rig)?.as_ref(),
+                    synth::view::PIXEL_NOISE,
+                )?;
                 reference_trackers.push((name.to_string(), c.spec.clone()));
                 Ok(BoundedTracker::new(c.chosen))
             };
@@ -384,6 +471,12 @@ pub fn run_trial(
         seconds,
         mistakes,
         runs,
+        unseen_controls: takes.seen.as_ref().map_or_else(Vec::new, |s| {
+            s.unseen
+                .iter()
+                .map(|&j| t_rig.control_names()[j].clone())
+                .collect()
+        }),
         truth: if o.keep_runs {
             TAKES
                 .iter()
@@ -437,6 +530,36 @@ fn held_out_takes(
                 o.seed.wrapping_add(5500),
             ),
         ],
+        seen: o.landmarks.as_ref().map(|l| {
+            let (set, camera) = synth::view::default_view(t_rig, t_rig.params(), l.set.clone());
+            let view = crate::rig::LandmarkRig::new(
+                t_rig,
+                t_rig.params(),
+                set.clone(),
+                Some(camera.clone()),
+            )
+            .expect("the synthetic camera sees the template");
+            let pixels = [&rom_truth, &speech_truth, &singles_truth]
+                .iter()
+                .enumerate()
+                .map(|(t, take)| {
+                    let clean = synth::perform(t_rig, perf, take, 0.0, 0);
+                    synth::view::observe(
+                        &view,
+                        &clean,
+                        synth::view::PIXEL_NOISE,
+                        o.seed.wrapping_add(6000 + t as u64),
+                    )
+                })
+                .collect();
+            let unseen = unseen_controls(&view, t_rig.params());
+            Seen {
+                set,
+                camera,
+                pixels,
+                unseen,
+            }
+        }),
         truth: vec![rom_truth, speech_truth, singles_truth],
     }
 }
@@ -472,6 +595,7 @@ fn finetune_calibrated(
     caps: &[Vec<f64>],
     fixed_c: &Option<Vec<usize>>,
     o: &TrialOptions,
+    view: Option<&crate::rig::LandmarkRig>,
 ) -> Result<(Vec<f64>, FinetuneReport)> {
     let rest_r = cal_rig.rest(theta_r);
     let aligned = align_all(caps, &rest_r, fixed_c.as_deref());
@@ -486,7 +610,10 @@ fn finetune_calibrated(
         set_cal,
         &aligned,
         &fo,
-        &RunControl::default(),
+        &RunControl {
+            view,
+            ..Default::default()
+        },
     )
 }
 
@@ -509,6 +636,7 @@ fn score_rigs(
                 &takes.frames[ti],
                 &takes.truth[ti],
                 points,
+                takes.seen.as_ref().map(|s| (s, ti)),
             )?;
             scores.push(RigScore {
                 rig: name.to_string(),
@@ -570,20 +698,46 @@ fn track_take(
     frames: &[Vec<f64>],
     truth: &[Vec<f64>],
     points: &Option<Vec<usize>>,
+    seen: Option<(&Seen, usize)>,
 ) -> Result<TrackedRun> {
     let so = SequenceOptions {
         align: true,
         align_points: points.clone(),
         ..Default::default()
     };
-    let (controls, _) = track_sequence(rig, theta_t, tracker, frames, &so)?;
+    let controls = match seen {
+        None => track_sequence(rig, theta_t, tracker, frames, &so)?.0,
+        Some((s, ti)) => {
+            let view =
+                crate::rig::LandmarkRig::new(rig, theta_t, s.set.clone(), Some(s.camera.clone()))?;
+            let targets: Vec<Vec<f64>> = s.pixels[ti]
+                .iter()
+                .map(|p| view.target_from_pixels(p))
+                .collect();
+            crate::track::track_landmark_sequence(&view, theta_t, tracker, &targets, &so, &|| {})?.0
+        }
+    };
     let rest = rig.rest(rig.params());
     let aligned: Vec<Vec<f64>> = frames
         .iter()
         .map(|f| align_capture(f, &rest, points.clone()).0)
         .collect();
-    let names = rig.control_names();
-    let mut eval = metrics::evaluate(names, &controls, truth, &Classes::by_prefix(names))?;
+    let all = rig.control_names();
+    // With landmarks, the controls they cannot see are left out.
+    let unseen: &[usize] = seen.map_or(&[], |(s, _)| &s.unseen);
+    let keep: Vec<usize> = (0..all.len()).filter(|j| !unseen.contains(j)).collect();
+    let pick = |rows: &[Vec<f64>]| -> Vec<Vec<f64>> {
+        rows.iter()
+            .map(|r| keep.iter().map(|&j| r[j]).collect())
+            .collect()
+    };
+    let names: Vec<String> = keep.iter().map(|&j| all[j].clone()).collect();
+    let mut eval = metrics::evaluate(
+        &names,
+        &pick(&controls),
+        &pick(truth),
+        &Classes::by_prefix(&names),
+    )?;
     eval.geometry = Some(metrics::geometry_error(rig, &controls, &aligned)?);
     Ok(TrackedRun {
         rig: name.into(),
@@ -650,6 +804,8 @@ pub struct SweepRig {
     /// Person neutrals to use as performers' identities, by seed (seed s takes
     /// `identities[s % len]`); empty: a smooth random change of the rig's neutral.
     pub identities: Vec<Vec<f64>>,
+    /// The landmark set the rig ships (ICT-FaceKit: its 68), for [`SweepOptions::landmarks`].
+    pub landmarks: Option<crate::rig::LandmarkSet>,
 }
 
 /// Sweep settings.
@@ -679,6 +835,8 @@ pub struct SweepOptions {
     /// Calibrate without the robust weights of captures that disagree (config
     /// `prior.robust = false`).
     pub no_robust_weights: bool,
+    /// Track from 2D landmarks ([`TrialOptions::landmarks`]).
+    pub landmarks: bool,
     /// The tracker's options ([`TrialOptions::tracker`]).
     pub tracker: BoundedOptions,
     /// [`TrialOptions::select_tracker`].
@@ -734,6 +892,9 @@ pub fn sweep(
                     skip_finetune: o.skip_finetune,
                     tracker: o.tracker.clone(),
                     select_tracker: o.select_tracker,
+                    landmarks: o.landmarks.then(|| LandmarkOptions {
+                        set: r.landmarks.clone(),
+                    }),
                     ..Default::default()
                 };
                 let trial = run_trial(&r.rig, &r.set, &to, &|_| {})?;
@@ -912,10 +1073,12 @@ pub fn builtin_rig(name: &str, ict_dir: &std::path::Path) -> Result<SweepRig> {
     use crate::rig::{JointOutput, PcaParams, PcaRig};
     use crate::synth::flame::{synth_flame, synth_semantic_map};
     use crate::synth::joint::{synth_joint_rig, SynthJointOptions};
+    let mut landmarks = None;
     let (rig, identities): (AnyRig, Vec<Vec<f64>>) = match name {
         "demo" => (crate::rig::demo::demo_rig().into(), Vec::new()),
         "ict" => {
-            let (rig, _) = crate::io::import::import_rig(ict_dir, &Default::default())?;
+            let (rig, report) = crate::io::import::import_rig(ict_dir, &Default::default())?;
+            landmarks = report.landmarks;
             let mut ids = Vec::new();
             for i in 0..100 {
                 let p = ict_dir.join(format!("identity{i:03}.obj"));
@@ -962,6 +1125,7 @@ pub fn builtin_rig(name: &str, ict_dir: &std::path::Path) -> Result<SweepRig> {
         }
         path => {
             let f = crate::io::RigFile::load(std::path::Path::new(path))?;
+            landmarks = crate::io::landmarks::default_set(&f.meta, std::path::Path::new(path))?;
             (f.rig, Vec::new())
         }
     };
@@ -977,5 +1141,6 @@ pub fn builtin_rig(name: &str, ict_dir: &std::path::Path) -> Result<SweepRig> {
         rig,
         set,
         identities,
+        landmarks,
     })
 }

@@ -17,10 +17,11 @@
 use crate::calibrate::align_capture;
 use crate::error::{Error, Result};
 use crate::rig::units::Length;
-use crate::rig::{Rig, RigExt};
-use crate::tracker::{PreparedTracker, Prior, TrackRequest, Tracker};
+use crate::rig::{LandmarkBasis, LandmarkRig, Pose, Rig, RigExt};
+use crate::tracker::{PreparedTracker, Prior, TrackRequest, TrackResult, Tracker};
 use rayon::prelude::*;
 use serde::Serialize;
+use std::sync::Arc;
 
 /// Options of [`track_sequence`].
 #[derive(Clone, Debug)]
@@ -141,6 +142,98 @@ pub fn rigid_check(
     })
 }
 
+/// Per-frame head poses of 2D landmark frames ([`track_landmark_sequence`]): each frame
+/// alternates [`ROUNDS`](PoseJob::ROUNDS) times between the pose for the current controls
+/// ([`LandmarkRig::solve_pose`]) and the controls for that pose (the tracker on the view
+/// posed so).
+struct PoseJob<'a> {
+    view: &'a LandmarkRig<'a>,
+    basis: Option<Arc<LandmarkBasis>>,
+    tracker: &'a dyn Tracker,
+    theta: &'a [f64],
+}
+
+impl PoseJob<'_> {
+    const ROUNDS: usize = 3;
+    fn track(
+        &self,
+        target: &[f64],
+        warm: Option<(&[f64], Pose)>,
+        prior: Option<Prior>,
+    ) -> Result<(TrackResult, Pose)> {
+        let n = self.view.n_controls();
+        let (mut c, mut pose) = match warm {
+            Some((c, p)) => (c.to_vec(), p),
+            None => (vec![0.0; n], Pose::IDENTITY),
+        };
+        let mut last = None;
+        for round in 0..Self::ROUNDS {
+            let (p, steps) =
+                self.view
+                    .solve_pose_counted(&c, self.theta, self.basis.as_deref(), target, &pose);
+            // The pose did not move for the last controls: they are the answer.
+            if steps == 0 && round > 0 {
+                break;
+            }
+            pose = p;
+            let posed = self.view.posed(&pose, self.basis.as_ref());
+            let prep = self.tracker.prepare(&posed, self.theta)?;
+            let r = prep.track(&TrackRequest {
+                target,
+                warm: Some(&c),
+                free: None,
+                prior,
+                carry: None,
+            })?;
+            c = r.controls.clone();
+            last = Some(r);
+        }
+        Ok((last.expect("at least one round"), pose))
+    }
+}
+
+/// Tracks 2D landmark frames with a per-frame head pose: [`track_sequence`]'s chunks, warm
+/// starts, smoothing and failure handling, each frame solving the pose and the controls in
+/// turn ([`PoseJob`]). Returns the controls, the poses (the head in the rig's frame before
+/// the view's camera; the identity for failed frames) and the summary.
+pub fn track_landmark_sequence(
+    view: &LandmarkRig,
+    theta: &[f64],
+    tracker: &dyn Tracker,
+    frames: &[Vec<f64>],
+    o: &SequenceOptions,
+    on_frame: &(dyn Fn() + Sync),
+) -> Result<(Vec<Vec<f64>>, Vec<Pose>, SequenceSummary)> {
+    if view.camera().is_none() {
+        return Err(Error::invalid(
+            "per-frame head poses are for 2D landmarks; align 3D frames instead",
+        ));
+    }
+    let job = PoseJob {
+        view,
+        basis: view.basis(theta),
+        tracker,
+        theta,
+    };
+    let poses = std::sync::Mutex::new(vec![Pose::IDENTITY; frames.len()]);
+    let o = SequenceOptions {
+        align: false,
+        ..o.clone()
+    };
+    let (controls, mut summary) = run_sequence(
+        view,
+        theta,
+        tracker,
+        frames,
+        &o,
+        on_frame,
+        Some((&job, &poses)),
+    )?;
+    summary.rigid_check = None;
+    let poses = poses.into_inner().unwrap_or_else(|e| e.into_inner());
+    Ok((controls, poses, summary))
+}
+
 /// Tracks every frame with `tracker` on `rig` under θ.
 pub fn track_sequence(
     rig: &dyn Rig,
@@ -161,6 +254,22 @@ pub fn track_sequence_observed(
     frames: &[Vec<f64>],
     o: &SequenceOptions,
     on_frame: &(dyn Fn() + Sync),
+) -> Result<(Vec<Vec<f64>>, SequenceSummary)> {
+    run_sequence(rig, theta, tracker, frames, o, on_frame, None)
+}
+
+/// The poses of a [`PoseJob`] and where they go, by frame.
+type PoseSink<'a> = (&'a PoseJob<'a>, &'a std::sync::Mutex<Vec<Pose>>);
+
+/// [`track_sequence_observed`], with per-frame head poses when `pose` is given.
+fn run_sequence(
+    rig: &dyn Rig,
+    theta: &[f64],
+    tracker: &dyn Tracker,
+    frames: &[Vec<f64>],
+    o: &SequenceOptions,
+    on_frame: &(dyn Fn() + Sync),
+    pose: Option<PoseSink>,
 ) -> Result<(Vec<Vec<f64>>, SequenceSummary)> {
     let t0 = std::time::Instant::now();
     if !(o.smooth >= 0.0 && o.smooth.is_finite()) {
@@ -196,6 +305,7 @@ pub fn track_sequence_observed(
         n,
         chunk,
         on_frame,
+        pose,
     };
     let starts: Vec<usize> = (0..frames.len()).step_by(chunk).collect();
     let chunks: Vec<Vec<FrameOut>> = starts.par_iter().map(|&start| job.run(start)).collect();
@@ -276,6 +386,7 @@ struct ChunkJob<'a> {
     n: usize,
     chunk: usize,
     on_frame: &'a (dyn Fn() + Sync),
+    pose: Option<PoseSink<'a>>,
 }
 
 impl ChunkJob<'_> {
@@ -301,7 +412,13 @@ impl ChunkJob<'_> {
         let targets: Vec<&[f64]> = (first..end)
             .map(|i| aligned[i - first].as_deref().unwrap_or(&frames[i]))
             .collect();
-        let batch = self.prep.batch(&targets);
+        let batch = if self.pose.is_some() {
+            None
+        } else {
+            self.prep.batch(&targets)
+        };
+        // With head poses: the previous tracked frame's pose, the warm start of the next.
+        let mut warm_pose: Option<Pose> = None;
         // The previous tracked frame's controls: warm start and (with smoothing) prior.
         let mut warm: Option<Vec<f64>> = None;
         for i in first..end {
@@ -327,16 +444,23 @@ impl ChunkJob<'_> {
                 controls: p,
                 weight: self.smooth,
             });
-            let attempt = |w: Option<&[f64]>| -> std::result::Result<(Vec<f64>, f64), String> {
-                let r = match &batch {
-                    Some(b) => b.track(i - first, w, prior),
-                    None => self.prep.track(&TrackRequest {
-                        target: f,
-                        warm: w,
-                        free: None,
-                        prior,
-                        carry: None,
-                    }),
+            type Attempt = std::result::Result<(Vec<f64>, f64, Option<Pose>), String>;
+            let attempt = |w: Option<&[f64]>| -> Attempt {
+                let (r, pose) = match (&batch, self.pose) {
+                    (_, Some((job, _))) => job
+                        .track(f, w.zip(warm_pose), prior)
+                        .map(|(r, p)| (r, Some(p))),
+                    (Some(b), None) => b.track(i - first, w, prior).map(|r| (r, None)),
+                    (None, None) => self
+                        .prep
+                        .track(&TrackRequest {
+                            target: f,
+                            warm: w,
+                            free: None,
+                            prior,
+                            carry: None,
+                        })
+                        .map(|r| (r, None)),
                 }
                 .map_err(|e| e.to_string())?;
                 if !r.converged {
@@ -345,20 +469,25 @@ impl ChunkJob<'_> {
                 if let Some(why) = r.unusable(self.n) {
                     return Err(why);
                 }
-                Ok((r.controls, r.residual))
+                Ok((r.controls, r.residual, pose))
             };
-            match attempt(prev.as_deref()) {
-                Ok((c, res)) => {
+            let outcome = match attempt(prev.as_deref()) {
+                Ok(x) => Ok((x, false)),
+                Err(_) => attempt(None).map(|x| (x, true)),
+            };
+            match outcome {
+                Ok(((c, res, pose), cold)) => {
                     warm = Some(c.clone());
-                    out.push((Some(c), res, None, false));
-                }
-                Err(_) => match attempt(None) {
-                    Ok((c, res)) => {
-                        warm = Some(c.clone());
-                        out.push((Some(c), res, None, true));
+                    warm_pose = pose;
+                    // Only this chunk's own frames (not its lead-in) report their pose.
+                    if let (Some(p), Some((_, sink)), true) = (pose, self.pose, i >= start) {
+                        if let Ok(mut s) = sink.lock() {
+                            s[i] = p;
+                        }
                     }
-                    Err(e) => out.push((None, f64::NAN, Some(e), true)),
-                },
+                    out.push((Some(c), res, None, cold));
+                }
+                Err(e) => out.push((None, f64::NAN, Some(e), true)),
             }
         }
         if end > start {

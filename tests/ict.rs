@@ -3,7 +3,7 @@
 //! with that reason (`build.rs`), unless `FACECAL_REQUIRE_DATA=1` (CI), where they fail.
 
 use facecal::io::{self, ImportOptions, RigFile, RigMeta};
-use facecal::rig::{BlendshapeRig, RigExt};
+use facecal::rig::{BlendshapeRig, LandmarkSet, RigExt};
 use rayon::prelude::*;
 use std::path::PathBuf;
 use std::sync::OnceLock;
@@ -11,14 +11,14 @@ use std::sync::OnceLock;
 mod common;
 use common::ict_dir;
 
-/// The rig, imported once per test binary.
-fn ict() -> Option<&'static (PathBuf, BlendshapeRig)> {
-    static RIG: OnceLock<Option<(PathBuf, BlendshapeRig)>> = OnceLock::new();
+/// The import, once per test binary: the folder, the rig and its landmark set.
+fn ict() -> Option<&'static (PathBuf, BlendshapeRig, Option<LandmarkSet>)> {
+    static RIG: OnceLock<Option<(PathBuf, BlendshapeRig, Option<LandmarkSet>)>> = OnceLock::new();
     RIG.get_or_init(|| {
         let dir = ict_dir()?;
         let (rig, report) = io::import_rig(&dir, &ImportOptions::default()).expect("ICT import");
         assert_eq!(report.units, "cm");
-        Some((dir, rig))
+        Some((dir, rig, report.landmarks))
     })
     .as_ref()
 }
@@ -28,8 +28,73 @@ fn ict() -> Option<&'static (PathBuf, BlendshapeRig)> {
     facecal_no_ict,
     ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
 )]
+fn ict_records_its_68_landmarks_and_a_2d_landmark_tracker_inverts_them() {
+    use facecal::rig::LandmarkRig;
+    use facecal::tracker::{bounded::BoundedTracker, TrackRequest, Tracker};
+    let Some((dir, rig, set)) = ict() else { return };
+    let set = set.clone().expect("ICT ships landmarks");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("vertex_indices.json")).unwrap())
+            .unwrap();
+    let verts: Vec<u32> = json["idx_to_landmark_verts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
+    assert_eq!(set.len(), 68);
+    assert_eq!(set.rigid.len(), 9);
+    for (l, v) in set.points.iter().zip(&verts) {
+        assert_eq!(l.vertices[0], *v);
+    }
+    let theta = rig.params().to_vec();
+    let (set, cam) = facecal::synth::view::default_view(rig, &theta, Some(set));
+    let view = LandmarkRig::new(rig, &theta, set, Some(cam)).unwrap();
+    let unseen = facecal::experiment::unseen_controls(&view, &theta);
+    // The eyes' gaze and a few others move no landmark; the mouth, jaw, brows and lids do.
+    for name in ["jawOpen", "mouthSmile_L", "browInnerUp_R", "eyeBlink_L"] {
+        let j = rig.control_index(name).unwrap();
+        assert!(!unseen.contains(&j), "{name} is unseen");
+    }
+    let n = rig.n_controls();
+    let mut c = vec![0.0; n];
+    for (name, v) in [
+        ("jawOpen", 0.6),
+        ("mouthSmile_L", 0.5),
+        ("browInnerUp_R", 0.4),
+    ] {
+        c[rig.control_index(name).unwrap()] = v;
+    }
+    let target = view.eval(&c, &theta);
+    let tracker = BoundedTracker::new(Default::default());
+    let prep = tracker.prepare(&view, &theta).unwrap();
+    let r = prep.track(&TrackRequest::new(&target)).unwrap();
+    assert!(r.converged);
+    for name in ["jawOpen", "mouthSmile_L", "browInnerUp_R"] {
+        let j = rig.control_index(name).unwrap();
+        assert!(
+            (r.controls[j] - c[j]).abs() < 0.1,
+            "{name}: {} vs {}",
+            r.controls[j],
+            c[j]
+        );
+    }
+    // In pixels, the tracked landmarks sit on the target.
+    let px = view.pixels_of(&facecal::linalg::sub(
+        &view.eval(&r.controls, &theta),
+        &target,
+    ));
+    let rms = (px.iter().map(|x| x * x).sum::<f64>() / px.len() as f64).sqrt();
+    assert!(rms < 0.05, "landmark RMS {rms} px");
+}
+
+#[test]
+#[cfg_attr(
+    facecal_no_ict,
+    ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
+)]
 fn ict_imports_unchanged() {
-    let Some((dir, rig)) = ict() else { return };
+    let Some((dir, rig, _)) = ict() else { return };
     assert_eq!(rig.n_vertices(), 26_719);
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("vertex_indices.json")).unwrap())
@@ -81,7 +146,7 @@ fn ict_imports_unchanged() {
     ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
 )]
 fn ict_each_control_reproduces_its_obj() {
-    let Some((dir, rig)) = ict() else { return };
+    let Some((dir, rig, _)) = ict() else { return };
     let theta = rig.params();
     let worst: Vec<(String, f64)> = (0..rig.n_controls())
         .into_par_iter()
@@ -112,7 +177,7 @@ fn ict_each_control_reproduces_its_obj() {
     ignore = "needs the ICT-FaceKit data (FACECAL_ICT_DIR or ../shared/data/ict-facekit)"
 )]
 fn ict_rig_file_round_trip_and_exports() {
-    let Some((dir, rig)) = ict() else { return };
+    let Some((dir, rig, _)) = ict() else { return };
     let t = tempfile::tempdir().unwrap();
     let p = t.path().join("ict.rig");
     RigFile::new(

@@ -25,7 +25,7 @@ pub use mistakes::{CaptureCheck, Stray};
 pub use neutral::PooledNeutral;
 pub use noise::NoiseEstimate;
 pub use smooth::{PriorOptions, PriorWeight, SmoothReport};
-pub use tracker_choice::{choose_tracker, TrackerChoice};
+pub use tracker_choice::{choose_tracker, choose_tracker_seen, TrackerChoice};
 
 use crate::error::{Error, Result};
 use crate::expressions::ResolvedSet;

@@ -25,6 +25,7 @@ use crate::rig::{ParamSubset, Rig, RigExt};
 use crate::tracker::bounded::{BoundedOptions, BoundedTracker};
 use crate::tracker::spec::bounded_spec;
 use crate::tracker::{TrackRequest, Tracker};
+use rand::SeedableRng;
 use serde::Serialize;
 
 /// Strengths at which [`choose_tracker`] tracks each capture (blended with the neutral).
@@ -45,6 +46,9 @@ pub const DEFAULT_MAX_POINTS: usize = 10_000;
 pub fn is_default_for(rig: &dyn Rig) -> bool {
     rig.is_affine_in_c() || rig.n_points() <= DEFAULT_MAX_POINTS
 }
+
+/// The seed of the pixel noise of [`choose_tracker_seen`].
+const PIXEL_NOISE_SEED: u64 = 0x1a2d;
 
 /// Factors on the given L1 weight that [`choose_tracker`] tries.
 pub const L1_FACTORS: [f64; 5] = [0.1, 0.3, 1.0, 3.0, 10.0];
@@ -85,6 +89,25 @@ pub fn choose_tracker(
     captures: &[Vec<f64>],
     given: &BoundedOptions,
 ) -> Result<TrackerChoice> {
+    choose_tracker_seen(rig, theta, set, captures, given, None, 0.0)
+}
+
+/// [`choose_tracker`] for a tracker that sees the captures through `view` (landmarks, a
+/// camera: a [`crate::rig::LandmarkRig`] of `rig`): the blended captures are observed through
+/// it with Gaussian noise of `pixel_noise` px (2D: the detector's noise) and tracked on it.
+/// The noise matters: from clean landmarks a debiased tracker at the default L1 weight looks
+/// best and then lets confusable controls wander on a noisy performance (demo rig, seed 7,
+/// `facecal experiment --rigs demo --seeds 7 --noise 0.005 --landmarks`: calibrated control
+/// MAE 0.041 chosen on clean landmarks, 0.017 chosen with the takes' 0.5 px).
+pub fn choose_tracker_seen(
+    rig: &dyn Rig,
+    theta: &[f64],
+    set: &ResolvedSet,
+    captures: &[Vec<f64>],
+    given: &BoundedOptions,
+    view: Option<&crate::rig::LandmarkRig>,
+    pixel_noise: f64,
+) -> Result<TrackerChoice> {
     let rest = rig.rest(theta);
     let points = static_points(set, rig.n_points());
     let aligned = align_all(captures, &rest, points.as_deref());
@@ -115,6 +138,27 @@ pub fn choose_tracker(
             owner.push(i);
         }
     }
+    if let Some(v) = view {
+        // As the camera sees them, with its detector's noise (seeded: the choice is
+        // reproducible).
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(PIXEL_NOISE_SEED);
+        targets = targets
+            .iter()
+            .map(|t| {
+                let mut o = v.observe(t);
+                if v.camera().is_some() {
+                    for x in o.iter_mut() {
+                        *x += v.unit() * pixel_noise * crate::synth::gaussian(&mut rng);
+                    }
+                }
+                o
+            })
+            .collect();
+    }
+    let rig: &dyn Rig = match view {
+        Some(v) => v,
+        None => rig,
+    };
     let reqs: Vec<TrackRequest> = targets.iter().map(|a| TrackRequest::new(a)).collect();
     let mut settings = vec![(given.l1, given.debias)];
     for debias in [false, true] {

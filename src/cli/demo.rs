@@ -41,6 +41,9 @@ pub struct DemoArgs {
     /// chosen on the captures (as `calibrate --no-select-tracker`).
     #[arg(long)]
     pub no_select_tracker: bool,
+    /// Skip the second trial from 2D landmarks (the performer through a webcam-like camera).
+    #[arg(long)]
+    pub no_landmarks: bool,
 }
 
 /// Runs `facecal demo`.
@@ -49,9 +52,13 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         .input_opt("--rig", a.rig.as_ref())
         .report(Some(&a.output), &["demo.json", "retarget_speech.glb"])
         .check()?;
-    let mut any = match &a.rig {
-        Some(p) => RigFile::load(p)?.rig,
-        None => AnyRig::Blendshape(demo_rig()),
+    let (mut any, landmark_set) = match &a.rig {
+        Some(p) => {
+            let f = RigFile::load(p)?;
+            let set = crate::io::landmarks::default_set(&f.meta, p)?;
+            (f.rig, set)
+        }
+        None => (AnyRig::Blendshape(demo_rig()), None),
     };
     if let Some(u) = &a.units {
         let s = crate::rig::units::parse_units("--units", u)?;
@@ -70,6 +77,8 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             .noise
             .unwrap_or_else(|| SynthOptions::for_rig(template).noise),
         select_tracker: !a.no_select_tracker,
+        landmarks: !a.no_landmarks,
+        landmark_set,
         ..Default::default()
     };
     if !a.json {
@@ -100,7 +109,10 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     // Retarget the fine-tuned speech controls to a second identity of the same framework.
     let glb = a.output.join("retarget_speech.glb");
     write_retarget(&glb, &any, &res, a.seed)?;
-    let json = serde_json::to_value(&res.trial)?;
+    let mut json = serde_json::to_value(&res.trial)?;
+    if let Some(l) = &res.landmarks {
+        json["landmarks"] = serde_json::to_value(l)?;
+    }
     let report = a.output.join("demo.json");
     let text = serde_json::to_string_pretty(&json)?;
     crate::io::atomic_write(&report, |w| {
@@ -114,7 +126,37 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     print_summary(&res.trial, &html, &glb, t0.elapsed().as_secs_f64());
+    if let Some(l) = &res.landmarks {
+        print_landmarks(l);
+    }
     Ok(())
+}
+
+/// The landmark trial's lines: per take, the rigs tracked from 2D landmarks.
+fn print_landmarks(t: &TrialResult) {
+    println!(
+        "
+from 2D landmarks (the same performer through a webcam-like camera, 0.5 px noise, a head pose per frame; θ_T fine-tuned for this tracker; {} controls the landmarks cannot see left out{}):",
+        t.unseen_controls.len(),
+        if t.unseen_controls.is_empty() {
+            String::new()
+        } else {
+            format!(": {}", t.unseen_controls.join(", "))
+        }
+    );
+    println!(
+        "  {:<8} {:>9} {:>11} {:>11} {:>9}  {:>8} {:>8}",
+        "take", "fitted", "calibrated", "fine-tuned", "oracle", "cal/fit", "ft/cal"
+    );
+    for take in TAKES {
+        let m = |r: &str| t.score(r, take).map_or(f64::NAN, |s| s.control_mae);
+        let (fit, cal, ft, orc) = (m("fitted"), m("calibrated"), m("fine-tuned"), m("oracle"));
+        println!(
+            "  {take:<8} {fit:>9.4} {cal:>11.4} {ft:>11.4} {orc:>9.4}  {:>8.3} {:>8.3}",
+            cal / fit,
+            ft / cal
+        );
+    }
 }
 
 /// The retargeted animation: the fine-tuned (else calibrated) speech controls on a second
@@ -302,6 +344,9 @@ fn write_report(
     if let Some(ft) = &t.finetune {
         r.add(&sections::finetune(ft, lap(t, "fine-tuning")))?;
     }
+    if let Some(lt) = &res.landmarks {
+        r.add(&landmark_section(res, lt, &charted, &curve_rigs))?;
+    }
     Ok(r.add(&demo)?)
 }
 
@@ -452,6 +497,70 @@ fn take_figures(
         &tuned,
     )?);
     Ok(figures)
+}
+
+/// The report's section of the trial from 2D landmarks: its scores (table and bars) and the
+/// control curves of each take.
+fn landmark_section(
+    res: &demo::DemoResult,
+    lt: &TrialResult,
+    charted: &[&str],
+    curve_rigs: &[&str],
+) -> crate::report::Section {
+    let mut figures: Vec<Figure> = score_figures(lt, charted)
+        .into_iter()
+        .map(|mut f| {
+            f.file = format!("landmarks_{}", f.file);
+            f.caption = format!("From 2D landmarks. {}", f.caption);
+            f
+        })
+        .collect();
+    for take in TAKES {
+        let runs: Vec<(&str, &[Vec<f64>])> = curve_rigs
+            .iter()
+            .filter_map(|rig| {
+                lt.runs
+                    .iter()
+                    .find(|r| r.rig == *rig && r.take == take)
+                    .map(|r| (*rig, r.controls.as_slice()))
+            })
+            .collect();
+        figures.push(Figure {
+            file: format!("demo_landmarks_{take}_curves.png"),
+            caption: format!(
+                "{take} from 2D landmarks: control curves (solid) and the truth (dashed), for the controls with the largest errors."
+            ),
+            chart: Some(Chart::Curves(sections::control_curves(
+                &format!("{take} from 2D landmarks: tracked vs truth"),
+                &res.names,
+                &runs,
+                res.truth(take),
+                9,
+            ))),
+        });
+    }
+    let scored: Vec<&str> = RIGS
+        .iter()
+        .copied()
+        .filter(|rig| lt.score(rig, "rom").is_some())
+        .collect();
+    crate::report::Section {
+        id: "demo-landmarks".into(),
+        order: 1,
+        title: "facecal demo from 2D landmarks: the same performer through a webcam-like camera"
+            .into(),
+        command: crate::report::command_line(),
+        key_numbers: vec![(
+            "controls the landmarks cannot see (left out)".into(),
+            if lt.unseen_controls.is_empty() {
+                "none".into()
+            } else {
+                lt.unseen_controls.join(", ")
+            },
+        )],
+        tables: tables(lt, &scored),
+        figures,
+    }
 }
 
 /// The key numbers: control MAE per take and rig, the ratios to the fitted rig, the noise.

@@ -67,6 +67,12 @@ pub struct ExperimentArgs {
     /// shapes they share (as `calibrate --config` with `prior.robust = false`).
     #[arg(long)]
     pub no_robust_weights: bool,
+    /// Track every rig from 2D landmarks: the takes seen through a webcam-like camera (0.5 px
+    /// noise; the rig's own landmark set, ICT-FaceKit's 68, else 68 spread over its moving
+    /// points), a head pose solved per frame, fine-tuning through that landmark tracker; the
+    /// controls the landmarks cannot see are left out of the scores (and listed).
+    #[arg(long)]
+    pub landmarks: bool,
     /// The Simon-Says expression set of every rig: a built-in name or a TOML file (default:
     /// each rig's own: `arkit` on the demo rig, `arkit-full` on ICT, whose rig has every ARKit
     /// shape). The range-of-motion take ramps the
@@ -186,6 +192,7 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
         smooth_neutral: a.smooth_neutral,
         no_pool_neutral: a.no_pool_neutral,
         no_robust_weights: a.no_robust_weights,
+        landmarks: a.landmarks,
         tracker: BoundedOptions {
             l1: a.l1.unwrap_or(BoundedOptions::default().l1),
             debias: a.debias,

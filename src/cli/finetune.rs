@@ -24,6 +24,15 @@ pub struct FinetuneArgs {
     /// Output tracking rig (the same rig with θ_T stored as its tracking parameters).
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Fine-tune for a landmark tracker: the tracker sees the captures as these landmarks (a
+    /// landmark set JSON, or `default`: the set the rig file records), through `--camera` for
+    /// 2D. The set and camera are stored with θ_T, and `track` uses them by default.
+    #[arg(long)]
+    pub landmarks: Option<String>,
+    /// The camera of a 2D landmark tracker (JSON `{"K", "R", "t", "dist"}`, OpenCV's
+    /// convention, in the rig's frame).
+    #[arg(long)]
+    pub camera: Option<PathBuf>,
     /// Tracker: bounded (exact ∂v̂/∂θ; `bounded?l1=W&debias=1`: L1 weight W, debiased), lbfgs (exact-inverse assumption), external:CMD. Default: the tracker the rig file records (`calibrate` chooses one on the captures), else bounded. The output records it, and `track` uses it.
     #[arg(long)]
     pub tracker: Option<String>,
@@ -83,6 +92,11 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
         .input("--captures", &a.captures)
         .input_if_file("--expressions", a.expressions.as_deref().unwrap_or(""))
         .input_opt("--config", a.config.as_ref())
+        .input_opt("--camera", a.camera.as_ref())
+        .input_opt(
+            "--landmarks",
+            a.landmarks.as_ref().filter(|l| *l != "default"),
+        )
         .output("-o", &a.output)
         .output("the checkpoint", &ck_path)
         .report(a.report.as_ref(), &[])
@@ -104,7 +118,15 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
     let aligned = align_all(&caps, &rest, fixed.as_deref());
     let (spec, tracker) = super::rig_tracker(a.tracker.as_deref(), &a.rig, &file.meta)?;
     a.tracker = Some(spec);
-    let extra = serde_json::json!({
+    let view =
+        match super::landmark_view(a.landmarks.as_deref(), a.camera.as_deref(), &a.rig, &file)? {
+            Some((set, cam)) => Some(
+                crate::rig::LandmarkRig::new(rig, &theta_r, set, cam)
+                    .with_context(|| format!("the landmarks of {}", a.rig.display()))?,
+            ),
+            None => None,
+        };
+    let mut extra = serde_json::json!({
         "animation_rig": a.rig,
         "tracker": a.tracker(),
         "expressions": set_name,
@@ -114,6 +136,15 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
             "expressions": fingerprint(set_file.text().bytes()),
         },
     });
+    if view.is_some() && a.tracker().starts_with("external") {
+        anyhow::bail!(
+            "--tracker {}: external trackers receive meshes only; fine-tune a landmark tracker with the built-in `bounded` or `lbfgs` tracker",
+            a.tracker()
+        );
+    }
+    if let Some(v) = &view {
+        extra[io::landmarks::VIEW_KEY] = io::landmarks::view_record(v.set(), v.camera());
+    }
     let resume = if a.resume {
         Some(load_checkpoint(
             &ck_path,
@@ -153,6 +184,7 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
         progress: Some(&on_step),
         headroom: Some(&on_headroom),
         resume,
+        view: view.as_ref(),
     };
     let t0 = std::time::Instant::now();
     let (theta_t, report) =

@@ -232,6 +232,49 @@ pub fn print_left_out(set: &crate::expressions::ResolvedSet) {
     }
 }
 
+/// The landmarks and camera a tracking command uses: `--landmarks FILE` (a set for this rig)
+/// or `--landmarks default` (the set the rig file records, e.g. ICT-FaceKit's 68), with
+/// `--camera FILE`; without `--landmarks`, the view the rig's θ_T was fine-tuned for (if any,
+/// its camera unless `--camera` replaces it). None: the frames are meshes.
+pub(crate) fn landmark_view(
+    landmarks: Option<&str>,
+    camera: Option<&std::path::Path>,
+    rig_path: &std::path::Path,
+    file: &crate::io::RigFile,
+) -> anyhow::Result<Option<(crate::rig::LandmarkSet, Option<crate::rig::Camera>)>> {
+    use crate::io::landmarks as lm;
+    use crate::rig::RigExt;
+    let rig = file.rig.as_rig();
+    let cam = camera.map(lm::read_camera).transpose()?;
+    let set = match landmarks {
+        Some("default") => Some(lm::default_set(&file.meta, rig_path)?.ok_or_else(|| {
+            anyhow::anyhow!(
+                "--landmarks default: the rig {} records no landmark set (`rig import` of an ICT-FaceKit folder records its 68); give --landmarks FILE",
+                rig_path.display()
+            )
+        })?),
+        Some(p) => {
+            let tris = rig.topology().map(|t| t.triangles());
+            Some(lm::read_landmark_set(
+                std::path::Path::new(p),
+                rig.n_points(),
+                tris.as_deref(),
+            )?)
+        }
+        None => None,
+    };
+    if let Some(s) = set {
+        return Ok(Some((s, cam)));
+    }
+    match lm::tracking_view(&file.meta, rig_path)? {
+        Some((s, c)) => Ok(Some((s, cam.or(c)))),
+        None if cam.is_some() => anyhow::bail!(
+            "--camera needs landmarks: give --landmarks FILE (or `default`) with 2D landmark frames"
+        ),
+        None => Ok(None),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::config_over;

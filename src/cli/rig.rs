@@ -292,6 +292,9 @@ fn import(a: ImportArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     meta.extra["import"] = import_record(&report);
+    if let Some(l) = &report.landmarks {
+        meta.extra[io::landmarks::DEFAULT_KEY] = io::landmarks::landmark_set_to_json(l);
+    }
     if report.gltf.is_some() {
         // The original asset, for exports that write into it (io::gltf::original).
         if let Ok(abs) = std::fs::canonicalize(&a.src) {
@@ -526,8 +529,28 @@ fn info(a: InfoArgs) -> anyhow::Result<()> {
             println!("  note       {}", n.as_str().unwrap_or_default());
         }
     }
+    if let Some(l) = io::landmarks::default_set(&file.meta, &a.rig)? {
+        println!(
+            "  landmarks  `{}`: {} landmarks ({} rigid), the default of --landmarks",
+            l.name,
+            l.len(),
+            l.rigid.len()
+        );
+    }
     if file.theta_tracking.is_some() {
         println!("  has a tracking θ (theta_tracking)");
+    }
+    if let Some((l, cam)) = io::landmarks::tracking_view(&file.meta, &a.rig)? {
+        println!(
+            "  tracking view: θ_T is fine-tuned for the {} landmarks of `{}` {}; `track` uses them",
+            l.len(),
+            l.name,
+            if cam.is_some() {
+                "through its camera (2D)"
+            } else {
+                "in 3D"
+            }
+        );
     }
     for issue in d["issues"].as_array().into_iter().flatten() {
         println!(

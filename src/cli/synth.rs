@@ -49,6 +49,10 @@ pub struct PerformerArgs {
     /// on a rig in cm; docs/pipeline.md, "Units").
     #[arg(long)]
     pub noise: Option<f64>,
+    /// Pixel noise (standard deviation, px) of the landmark takes seen through the synthetic
+    /// camera (`camera.json`, `landmarks.json`, `*_landmarks.npy`).
+    #[arg(long, default_value_t = crate::synth::view::PIXEL_NOISE)]
+    pub pixel_noise: f64,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -109,6 +113,26 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
     let rom_geo = synth::perform(rig, &p, &rom, o.noise, o.seed.wrapping_add(4000));
     let speech_geo = synth::perform(rig, &p, &speech, o.noise, o.seed.wrapping_add(5000));
     let singles_geo = synth::perform(rig, &p, &singles, o.noise, o.seed.wrapping_add(5500));
+    bar.set_message("synthetic performer: the takes as 2D landmarks");
+    let (lm_set, camera) = synth::view::default_view(
+        rig,
+        rig.params(),
+        io::landmarks::default_set(&file.meta, &a.rig)?,
+    );
+    let view = crate::rig::LandmarkRig::new(rig, rig.params(), lm_set, Some(camera.clone()))?;
+    let seen: Vec<Vec<Vec<f64>>> = [&rom, &speech, &singles]
+        .iter()
+        .enumerate()
+        .map(|(t, take)| {
+            let clean = synth::perform(rig, &p, take, 0.0, 0);
+            synth::view::observe(
+                &view,
+                &clean,
+                a.pixel_noise,
+                o.seed.wrapping_add(6000 + t as u64),
+            )
+        })
+        .collect();
     bar.set_message("synthetic performer: the true and oracle rigs");
     let truth_file = true_rig_file(&a, &file, &p)?;
     let oracle_file = oracle_rig_file(&a, &file, &p)?;
@@ -143,6 +167,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
             performer_json: &perf_json,
             truth_file: &truth_file,
             oracle_file: &oracle_file,
+            landmarks: (view.set(), &camera, &seen),
         },
     )?;
     drop(bar);
@@ -163,6 +188,12 @@ fn check_performer_args(a: &PerformerArgs) -> anyhow::Result<()> {
         if !(x.is_finite() && x >= 0.0) {
             bail!("--noise {x}: expected a finite standard deviation ≥ 0");
         }
+    }
+    if !(a.pixel_noise.is_finite() && a.pixel_noise >= 0.0) {
+        bail!(
+            "--pixel-noise {}: expected a finite standard deviation ≥ 0 (px)",
+            a.pixel_noise
+        );
     }
     Ok(())
 }
@@ -199,6 +230,12 @@ struct PerformerFiles<'a> {
     performer_json: &'a serde_json::Value,
     truth_file: &'a RigFile,
     oracle_file: &'a RigFile,
+    /// The landmark set, the camera and the takes (rom, speech, singles) seen as pixels.
+    landmarks: (
+        &'a crate::rig::LandmarkSet,
+        &'a crate::rig::Camera,
+        &'a [Vec<Vec<f64>>],
+    ),
 }
 
 /// Writes the performer folder atomically: `captures/`, `expressions.toml`, the range of
@@ -231,6 +268,18 @@ fn write_performer(output: &std::path::Path, out: &PerformerFiles) -> crate::Res
             &tmp.join("singles_truth.csv"),
             &ControlTable::new(out.names.to_vec(), out.singles.to_vec()),
         )?;
+        let (set, cam, seen) = out.landmarks;
+        io::landmarks::write_landmark_set(&tmp.join("landmarks.json"), set)?;
+        io::landmarks::write_camera(&tmp.join("camera.json"), cam)?;
+        for (name, frames) in ["rom", "speech", "singles"].iter().zip(seen) {
+            io::landmarks::write_landmark_frames(
+                &tmp.join(format!("{name}_landmarks.npy")),
+                &io::landmarks::LandmarkFrames {
+                    dim: 2,
+                    frames: frames.clone(),
+                },
+            )?;
+        }
         let tdir = tmp.join("truth");
         std::fs::create_dir(&tdir).map_err(|e| crate::Error::io(&tdir, e))?;
         let pj = tdir.join("performer.json");

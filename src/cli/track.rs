@@ -15,9 +15,20 @@ pub struct TrackArgs {
     /// The rig (its tracking θ_T is used when the file holds one, e.g. from `facecal finetune`).
     #[arg(long)]
     pub rig: PathBuf,
-    /// Frames: a folder of OBJs (natural order) or one .npy (F, V, 3) / (F, 3V).
+    /// Frames: a folder of OBJs (natural order) or one .npy (F, V, 3) / (F, 3V); with
+    /// landmarks, landmark frames: .npy (F, K, 2) pixels or (F, K, 3) points, or CSV
+    /// `frame,x0,y0,…`.
     #[arg(long)]
     pub frames: PathBuf,
+    /// Track from landmarks: a landmark set JSON (`{"vertices": [i, …]}` or
+    /// `{"barycentric": [[triangle, u, v], …]}`) or `default` (the set the rig file records;
+    /// ICT-FaceKit: its 68). Default: the view the rig's θ_T was fine-tuned for, if any.
+    #[arg(long)]
+    pub landmarks: Option<String>,
+    /// The camera of 2D landmark frames: JSON `{"K": 3×3, "R": 3×3, "t": [3], "dist": [k1,
+    /// k2, p1, p2, k3]}` (OpenCV: x_cam = R·x + t). Default: the camera θ_T was fine-tuned for.
+    #[arg(long)]
+    pub camera: Option<PathBuf>,
     /// Output control table (.csv, .json or .npy).
     #[arg(short, long)]
     pub output: PathBuf,
@@ -42,9 +53,15 @@ pub struct TrackArgs {
     /// Tracker: bounded (`bounded?l1=W&debias=1`: L1 weight W instead of 1e-4, debiased), lbfgs, external:CMD, external-oneshot:CMD. Default: the tracker the rig file records (`calibrate` chooses one on the captures; `finetune`), else bounded.
     #[arg(long)]
     pub tracker: Option<String>,
-    /// Align each frame rigidly to the rig's rest (on the points no control moves) first.
+    /// Align each frame rigidly to the rig's rest (on the points no control moves; 3D
+    /// landmarks: on the set's rigid landmarks) first; 2D landmarks: solve each frame's head
+    /// pose with its controls.
     #[arg(long)]
     pub align: bool,
+    /// With 2D landmarks and --align: write each frame's head pose as .npy (F, 3, 4), [R | t]
+    /// in the rig's frame (x ↦ R·x + t before the camera).
+    #[arg(long)]
+    pub poses: Option<PathBuf>,
     /// Frames per warm-started chunk (chunks run in parallel; results do not depend on the
     /// number of threads).
     #[arg(long, default_value_t = 32)]
@@ -73,9 +90,15 @@ pub fn run(mut a: TrackArgs) -> anyhow::Result<()> {
     io::OutputPlan::new()
         .input("--rig", &a.rig)
         .input("--frames", &a.frames)
+        .input_opt("--camera", a.camera.as_ref())
+        .input_opt(
+            "--landmarks",
+            a.landmarks.as_ref().filter(|l| *l != "default"),
+        )
         .output("-o", &a.output)
         .output_opt("--npy", a.npy.as_ref())
         .output_opt("--glb", a.glb.as_ref())
+        .output_opt("--poses", a.poses.as_ref())
         .report(a.report.as_ref(), &[])
         .check()?;
     if let Some(g) = &a.glb {
@@ -102,6 +125,10 @@ pub fn run(mut a: TrackArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| rig.params().to_vec());
     super::warn_rig_issues(&a.rig, rig, &theta);
+    let view = super::landmark_view(a.landmarks.as_deref(), a.camera.as_deref(), &a.rig, &file)?;
+    if let Some((set, camera)) = view {
+        return run_landmarks(a, &file, &theta, set, camera);
+    }
     // NaN/Inf frames are kept: the tracker reports and skips them.
     let (frames, rest0) = read_frames(&a, rig, &theta)?;
     let (spec, tracker) = super::rig_tracker(a.tracker.as_deref(), &a.rig, &file.meta)?;
@@ -124,6 +151,119 @@ pub fn run(mut a: TrackArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         print_summary(&a, &file, &summary);
+    }
+    Ok(())
+}
+
+/// `facecal track` from landmark frames: the tracker inverts the rig seen as the landmarks
+/// (through the camera for 2D frames).
+fn run_landmarks(
+    mut a: TrackArgs,
+    file: &RigFile,
+    theta: &[f64],
+    set: crate::rig::LandmarkSet,
+    camera: Option<crate::rig::Camera>,
+) -> anyhow::Result<()> {
+    let rig = file.rig.as_rig();
+    let lf = io::landmarks::read_landmark_frames(&a.frames, set.len())?;
+    let camera = match (lf.dim, camera) {
+        (2, None) => anyhow::bail!(
+            "{}: 2D landmark frames (pixels) need a camera: give --camera FILE",
+            a.frames.display()
+        ),
+        (2, c) => c,
+        (_, Some(_)) if a.camera.is_some() => anyhow::bail!(
+            "{}: 3D landmark frames are points in the rig's frame; --camera is for 2D pixel frames",
+            a.frames.display()
+        ),
+        _ => None,
+    };
+    if a.poses.is_some() && !(a.align && camera.is_some()) {
+        anyhow::bail!("--poses: head poses are solved for 2D landmark frames with --align");
+    }
+    if a.tracker
+        .as_deref()
+        .is_some_and(|t| t.starts_with("external"))
+    {
+        anyhow::bail!(
+            "--tracker {}: external trackers receive meshes only; track landmark frames with the built-in `bounded` or `lbfgs` tracker",
+            a.tracker.as_deref().unwrap_or_default()
+        );
+    }
+    let lr = crate::rig::LandmarkRig::new(rig, theta, set, camera)
+        .with_context(|| format!("the landmarks of {}", a.rig.display()))?;
+    let frames: Vec<Vec<f64>> = lf.frames.iter().map(|f| lr.target_from_pixels(f)).collect();
+    let (spec, tracker) = super::rig_tracker(a.tracker.as_deref(), &a.rig, &file.meta)?;
+    a.tracker = Some(spec);
+    let mut o = sequence_options(&a, rig);
+    if a.align {
+        let rigid = &lr.set().rigid;
+        o.align_points = if rigid.len() >= 3 {
+            Some(rigid.clone())
+        } else {
+            None
+        };
+    }
+    let bar = super::progress::Cleared(super::progress::bar(
+        frames.len() as u64,
+        "{bar:30} {pos}/{len} frames  {per_sec}  eta {eta}",
+        a.json,
+    ));
+    let (controls, summary) = if a.align && lr.camera().is_some() {
+        let (c, poses, s) = crate::track::track_landmark_sequence(
+            &lr,
+            theta,
+            tracker.as_ref(),
+            &frames,
+            &o,
+            &|| bar.inc(1),
+        )?;
+        if let Some(p) = &a.poses {
+            let flat: Vec<f64> = poses
+                .iter()
+                .flat_map(|q| (0..3).flat_map(move |i| [q.r[i][0], q.r[i][1], q.r[i][2], q.t[i]]))
+                .collect();
+            io::npy::write_npy_f64(p, &[poses.len(), 3, 4], &flat)?;
+        }
+        (c, s)
+    } else {
+        track_sequence_observed(&lr, theta, tracker.as_ref(), &frames, &o, &|| bar.inc(1))?
+    };
+    drop(bar);
+    write_outputs(&a, file, theta, &controls)?;
+    super::add_report(a.report.as_deref(), |_| {
+        Ok(crate::report::sections::track(
+            rig.control_names(),
+            &controls,
+            &summary,
+        ))
+    })?;
+    let what = serde_json::json!({
+        "set": lr.set().name,
+        "landmarks": lr.set().len(),
+        "dim": lr.dim(),
+        "unit_per_pixel": (lr.dim() == 2).then_some(lr.unit()),
+    });
+    if a.json {
+        let mut v = serde_json::to_value(&summary)?;
+        v["landmarks"] = what;
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "from {} {}D landmarks of `{}`{}",
+            lr.set().len(),
+            lr.dim(),
+            lr.set().name,
+            if lr.dim() == 2 {
+                format!(
+                    " through the camera (residuals in rig units at the face: 1 px = {:.4})",
+                    lr.unit()
+                )
+            } else {
+                String::new()
+            }
+        );
+        print_summary(&a, file, &summary);
     }
     Ok(())
 }

@@ -342,6 +342,11 @@ pub struct RunControl<'a> {
     pub headroom: Option<&'a dyn Fn(&Headroom)>,
     /// Resume from this checkpoint: its completed stages are skipped, θ_T starts at its θ_T.
     pub resume: Option<Checkpoint>,
+    /// What the tracker sees (landmarks, through a camera): the rig seen as a
+    /// [`LandmarkRig`](crate::rig::LandmarkRig) of the fine-tuned rig. The captures are
+    /// checked (c⁺) and denoised on the meshes, then the tracker tracks them as this view
+    /// sees them, and Eq. 36b differentiates through that landmark tracker. None: meshes.
+    pub view: Option<&'a crate::rig::LandmarkRig<'a>>,
 }
 
 impl RunControl<'_> {
@@ -1113,7 +1118,23 @@ pub fn finetune_with(
     let opts = &scaled;
     let names: Vec<String> = set.expressions.iter().map(|e| e.name.clone()).collect();
     let Targets { c_plus, denoised } = targets(rig, theta_r, set, captures, opts)?;
-    let captures: &[Vec<f64>] = denoised.as_deref().unwrap_or(captures);
+    let meshes: &[Vec<f64>] = denoised.as_deref().unwrap_or(captures);
+    if let Some(v) = ctl.view {
+        if v.n_controls() != rig.n_controls() || v.n_params() != rig.n_params() {
+            return Err(Error::invalid(
+                "the landmark view of fine-tuning must wrap the fine-tuned rig",
+            ));
+        }
+    }
+    // From here on the tracker's rig: the view (landmarks) or the mesh rig itself.
+    let seen: Option<Vec<Vec<f64>>> = ctl
+        .view
+        .map(|v| meshes.iter().map(|m| v.observe(m)).collect());
+    let captures: &[Vec<f64>] = seen.as_deref().unwrap_or(meshes);
+    let rig: &dyn Rig = match ctl.view {
+        Some(v) => v,
+        None => rig,
+    };
     let v_plus: Vec<Vec<f64>> = c_plus.iter().map(|c| rig.eval(c, theta_r)).collect();
     let primary: Vec<Vec<bool>> = c_plus
         .iter()
@@ -1145,7 +1166,11 @@ pub fn finetune_with(
                 .expressions
                 .iter()
                 .position(|e| e.controls.iter().all(|c| *c == 0.0));
-            validation::Validation::new(captures, &c_plus, neutral)
+            let mut v = validation::Validation::new(meshes, &c_plus, neutral);
+            if let Some(view) = ctl.view {
+                v.frames = v.frames.iter().map(|f| view.observe(f)).collect();
+            }
+            v
         } else {
             Default::default()
         },

@@ -74,6 +74,10 @@ pub struct ImportReport {
     pub gltf: Option<crate::io::gltf::read::GltfSource>,
     /// What was ignored, assumed or converted.
     pub notes: Vec<String>,
+    /// The landmark set the source ships (ICT-FaceKit: the 68 of `vertex_indices.json`'s
+    /// `idx_to_landmark_verts`, rigid ones from `idx_to_rigid_landmark_idx`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub landmarks: Option<crate::rig::LandmarkSet>,
 }
 
 /// Imports a rig from `src` (an OBJ folder, or a `.gltf`/`.glb` file).
@@ -347,6 +351,15 @@ fn import_obj_folder(dir: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig,
             "unknown".into()
         };
     }
+    if dir.join("vertex_indices.json").is_file() {
+        report.landmarks = vertex_indices_landmarks(&dir.join("vertex_indices.json"))?;
+        if let Some(l) = &report.landmarks {
+            l.check(
+                rig.n_points(),
+                &dir.join("vertex_indices.json").display().to_string(),
+            )?;
+        }
+    }
     report.neutral = Some(neutral_path);
     Ok((rig, report))
 }
@@ -448,6 +461,51 @@ fn folder_controls(
         candidates.iter().map(|(s, _)| s.clone()).collect()
     };
     Ok((names, bounds))
+}
+
+/// The landmark set of ICT-FaceKit's `vertex_indices.json` (`idx_to_landmark_verts`, and
+/// `idx_to_rigid_landmark_idx` as its rigid landmarks), or None without that field.
+fn vertex_indices_landmarks(p: &Path) -> Result<Option<crate::rig::LandmarkSet>> {
+    let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| Error::parse(p, Some(e.line()), format!("not valid JSON: {e}")))?;
+    let ints = |field: &str| -> Result<Option<Vec<u32>>> {
+        let Some(a) = v.get(field) else {
+            return Ok(None);
+        };
+        let list = a.as_array().ok_or_else(|| {
+            Error::parse(
+                p,
+                None,
+                format!("field `{field}` is not an array of indices"),
+            )
+        })?;
+        list.iter()
+            .enumerate()
+            .map(|(k, x)| {
+                x.as_u64()
+                    .and_then(|x| u32::try_from(x).ok())
+                    .ok_or_else(|| {
+                        Error::parse(
+                            p,
+                            None,
+                            format!("field `{field}[{k}]` is {x}; expected an index"),
+                        )
+                    })
+            })
+            .collect::<Result<Vec<u32>>>()
+            .map(Some)
+    };
+    let Some(verts) = ints("idx_to_landmark_verts")? else {
+        return Ok(None);
+    };
+    let mut set = crate::rig::LandmarkSet::from_vertices("ict68", &verts);
+    set.rigid = ints("idx_to_rigid_landmark_idx")?
+        .unwrap_or_default()
+        .into_iter()
+        .map(|i| i as usize)
+        .collect();
+    Ok(Some(set))
 }
 
 /// The `expressions` array of ICT-FaceKit's `vertex_indices.json`.

@@ -24,6 +24,7 @@ pub mod check;
 pub mod demo;
 pub mod diagnose;
 pub mod joint;
+pub mod landmarks;
 pub mod linear;
 pub mod pca;
 pub mod units;
@@ -31,6 +32,7 @@ pub mod units;
 pub use affine::{AffineFrame, AffineModel, FixedAffine};
 pub use blendshape::{BlendshapeRig, Combination, Shape};
 pub use joint::{JointControl, JointMatrix, JointOutput, JointRig};
+pub use landmarks::{Camera, Landmark, LandmarkBasis, LandmarkRig, LandmarkSet, Pose};
 pub use linear::LinearRig;
 pub use pca::{PcaArrays, PcaParams, PcaRig};
 

@@ -21,6 +21,7 @@ pub mod joint;
 pub mod mistakes;
 pub mod performer;
 pub mod takes;
+pub mod view;
 
 pub use captures::captures;
 pub use flame::{synth_flame, synth_semantic_map};
