@@ -426,22 +426,25 @@ pub struct LandmarkRig<'a> {
 }
 
 /// The landmark rows of an affine rig at one θ: R(0) and ∂R/∂c (3K and 3K × n), so that a
-/// view's products cost O(K·n). Remembers a fingerprint of its θ and serves only that θ.
+/// view's products cost O(K·n). Remembers a fingerprint of its θ (the slice's address and
+/// length and a hash of 64 of its entries) and serves only that θ: a posed copy
+/// ([`LandmarkRig::posed`]) used with any other θ forms its own basis.
 pub struct LandmarkBasis {
     rest: Vec<f64>,
     jac: Mat<f64>,
-    fingerprint: (usize, u64),
+    fingerprint: (usize, usize, u64),
 }
 
-/// A cheap fingerprint of θ: its length and a hash of 64 evenly spaced entries.
-fn theta_fingerprint(theta: &[f64]) -> (usize, u64) {
+/// A cheap fingerprint of θ: the slice's address and length and a hash of 64 evenly spaced
+/// entries (a full comparison would read all of θ, 2M entries on ICT, once per frame).
+fn theta_fingerprint(theta: &[f64]) -> (usize, usize, u64) {
     use std::hash::{Hash, Hasher};
     let mut h = std::collections::hash_map::DefaultHasher::new();
     let step = (theta.len() / 64).max(1);
     for x in theta.iter().step_by(step) {
         x.to_bits().hash(&mut h);
     }
-    (theta.len(), h.finish())
+    (theta.as_ptr() as usize, theta.len(), h.finish())
 }
 
 /// A rigid head pose: x ↦ R·x + t, in the rig's frame.
