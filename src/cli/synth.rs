@@ -317,13 +317,14 @@ fn print_summary(
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         println!(
-            "wrote {}: {} captures ({}), {} ROM frames, {} speech frames, {} single-control frames, {} injected mistakes (truth/)",
+            "wrote {}: {} captures ({}), {} ROM frames, {} speech frames, {} single-control frames (each also as 2D landmarks: *_landmarks.npy through camera.json, {} px noise), {} injected mistakes (truth/)",
             a.output.display(),
             n_captures,
             set.name,
             rom.len(),
             speech.len(),
             SPEECH_FRAMES,
+            a.pixel_noise,
             mistakes.len()
         );
         super::print_left_out(resolved);
