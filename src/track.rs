@@ -209,9 +209,13 @@ pub fn track_landmark_sequence(
             "per-frame head poses are for 2D landmarks; align 3D frames instead",
         ));
     }
+    // The landmark rows are formed once: the sequence's own preparation (on `base`) and every
+    // frame's posed view share them.
+    let basis = view.basis(theta);
+    let base = view.posed(&Pose::IDENTITY, basis.as_ref());
     let job = PoseJob {
-        view,
-        basis: view.basis(theta),
+        view: &base,
+        basis,
         tracker,
         theta,
     };
@@ -221,7 +225,7 @@ pub fn track_landmark_sequence(
         ..o.clone()
     };
     let (controls, mut summary) = run_sequence(
-        view,
+        &base,
         theta,
         tracker,
         frames,

@@ -205,7 +205,7 @@ fn bad_landmark_input_names_the_file_and_the_culprit_and_leaves_nothing() {
     std::fs::write(d.join("behind.json"), behind.to_string()).unwrap();
     run(
         track(&frames, &lm, Some(&p(d, "behind.json"))),
-        &["behind the camera", "landmark 0"],
+        &["behind.json", "behind the camera", "landmark 0"],
     );
     let mut flat = c.clone();
     flat["K"][0][0] = serde_json::json!(0.0);

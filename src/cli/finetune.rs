@@ -122,7 +122,7 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
         match super::landmark_view(a.landmarks.as_deref(), a.camera.as_deref(), &a.rig, &file)? {
             Some((set, cam)) => Some(
                 crate::rig::LandmarkRig::new(rig, &theta_r, set, cam)
-                    .with_context(|| format!("the landmarks of {}", a.rig.display()))?,
+                    .with_context(|| super::view_context(&a.rig, a.camera.as_deref()))?,
             ),
             None => None,
         };

@@ -232,6 +232,22 @@ pub fn print_left_out(set: &crate::expressions::ResolvedSet) {
     }
 }
 
+/// What an error of a landmark view names: the rig and the camera file (or the camera the
+/// rig file records).
+pub(crate) fn view_context(rig: &std::path::Path, camera: Option<&std::path::Path>) -> String {
+    match camera {
+        Some(c) => format!(
+            "the landmarks of {} seen through {}",
+            rig.display(),
+            c.display()
+        ),
+        None => format!(
+            "the landmarks of {} (the view its file records, if any)",
+            rig.display()
+        ),
+    }
+}
+
 /// The landmarks and camera a tracking command uses: `--landmarks FILE` (a set for this rig)
 /// or `--landmarks default` (the set the rig file records, e.g. ICT-FaceKit's 68), with
 /// `--camera FILE`; without `--landmarks`, the view the rig's θ_T was fine-tuned for (if any,

@@ -191,7 +191,7 @@ fn run_landmarks(
         );
     }
     let lr = crate::rig::LandmarkRig::new(rig, theta, set, camera)
-        .with_context(|| format!("the landmarks of {}", a.rig.display()))?;
+        .with_context(|| super::view_context(&a.rig, a.camera.as_deref()))?;
     let frames: Vec<Vec<f64>> = lf.frames.iter().map(|f| lr.target_from_pixels(f)).collect();
     let (spec, tracker) = super::rig_tracker(a.tracker.as_deref(), &a.rig, &file.meta)?;
     a.tracker = Some(spec);

@@ -97,21 +97,27 @@ pub fn landmark_set_from_json(
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_else(|| "landmarks".into())
         });
+    let rigid = match obj.get("rigid") {
+        None => Vec::new(),
+        Some(r) => r
+            .as_array()
+            .ok_or_else(|| {
+                Error::parse(
+                    path,
+                    None,
+                    "field `rigid` is not an array of landmark indices",
+                )
+            })?
+            .iter()
+            .enumerate()
+            .map(|(k, x)| index(path, &format!("rigid[{k}]"), x).map(|i| i as usize))
+            .collect::<Result<Vec<_>>>()?,
+    };
     if let Some(p) = obj.get("points") {
         // The weights form: [{"vertices": [a, b, c], "weights": [wa, wb, wc]}, …].
         let points: Vec<Landmark> = serde_json::from_value(p.clone()).map_err(|e| {
             Error::parse(path, None, format!("field `points`: {e}; expected [{{\"vertices\": [a, b, c], \"weights\": [wa, wb, wc]}}, …]"))
         })?;
-        let rigid = match obj.get("rigid") {
-            None => Vec::new(),
-            Some(r) => serde_json::from_value(r.clone()).map_err(|e| {
-                Error::parse(
-                    path,
-                    None,
-                    format!("field `rigid`: {e}; expected landmark indices"),
-                )
-            })?,
-        };
         return Ok(LandmarkSet {
             name,
             points,
@@ -198,22 +204,6 @@ pub fn landmark_set_from_json(
                 "has neither `vertices` nor `barycentric`; expected one of them",
             ))
         }
-    };
-    let rigid = match obj.get("rigid") {
-        None => Vec::new(),
-        Some(r) => r
-            .as_array()
-            .ok_or_else(|| {
-                Error::parse(
-                    path,
-                    None,
-                    "field `rigid` is not an array of landmark indices",
-                )
-            })?
-            .iter()
-            .enumerate()
-            .map(|(k, x)| index(path, &format!("rigid[{k}]"), x).map(|i| i as usize))
-            .collect::<Result<Vec<_>>>()?,
     };
     Ok(LandmarkSet {
         name,

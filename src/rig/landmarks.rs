@@ -863,7 +863,8 @@ impl Rig for LandmarkRig<'_> {
         Self::push_forward(proj.as_deref(), d)
     }
     /// ∂/∂θ[rᵀ(∂out/∂c)y] = the wrapped rig's mixed product with r' = Sᵀπᵀr, plus (with a
-    /// camera) its (∂R/∂θ)ᵀ of the projection's curvature term Sᵀq.
+    /// camera) its (∂R/∂θ)ᵀ of the projection's curvature term Sᵀq: the pair product of
+    /// [`pair_to_mesh`](Self::pair_to_mesh) with λ = 0.
     fn vjp_theta_mixed(
         &self,
         c: &[f64],
@@ -872,18 +873,13 @@ impl Rig for LandmarkRig<'_> {
         r: &[f64],
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
-        let proj = self.proj_at(c, theta);
-        let r3 = self.pull_back(proj.as_deref(), r);
-        let mut g = self
-            .inner
-            .vjp_theta_mixed(c, theta, y, &self.to_mesh(&r3), subset);
-        if let Some(p) = &proj {
-            let w = self.set.gather(&self.inner.jvp_c(c, theta, y));
-            let q = Self::curvature_times(p, r, &w);
-            let g2 = self.inner.vjp_theta(c, theta, &self.to_mesh(&q), subset);
-            linalg::axpy(1.0, &g2, &mut g);
+        if self.camera.is_none() {
+            return self
+                .inner
+                .vjp_theta_mixed(c, theta, y, &self.to_mesh(r), subset);
         }
-        g
+        let (l, rr) = self.pair_to_mesh(c, theta, &vec![0.0; r.len()], y, r);
+        self.inner.vjp_theta_pair(c, theta, &l, y, &rr, subset)
     }
     fn control_param_blocks(&self, j: usize) -> ParamSubset {
         self.inner.control_param_blocks(j)
