@@ -42,7 +42,7 @@ struct MapFile {
 impl ControlMap {
     /// Reads a map file (see the module docs).
     pub fn load(path: &Path) -> Result<ControlMap> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::io::input::read_to_string(path)?;
         let f: MapFile = toml::from_str(&text).map_err(|e| {
             let line = e.span().map(|s| text[..s.start].lines().count().max(1));
             Error::parse(

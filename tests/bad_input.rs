@@ -147,6 +147,15 @@ fn fixtures() -> &'static Fx {
         write_npy_f64(&fx.dir.join("wrongv.npy"), &[3, nv - 1, 3], &short).unwrap();
         let full = fx.read("rom3.npy");
         fx.write("truncated.npy", &full[..full.len() / 2]);
+        // A header that declares 2 of the 3 frames the file holds.
+        let head_end = 10 + u16::from_le_bytes([full[8], full[9]]) as usize;
+        let header = String::from_utf8(full[10..head_end].to_vec()).unwrap();
+        let fewer = header.replace("(3, ", "(2, ");
+        assert_ne!(header, fewer);
+        fx.write(
+            "extra.npy",
+            [&full[..10], fewer.as_bytes(), &full[head_end..]].concat(),
+        );
         fx.write("empty.npy", b"");
         fx.write("empty.csv", b"");
         fx.write("empty.json", b"");
@@ -353,6 +362,39 @@ fn fixtures() -> &'static Fx {
             format!(r#"{{"asset":{{"version":"2.0"}},"extensionsUsed":["KHR_draco_mesh_compression"],"extensionsRequired":["KHR_draco_mesh_compression"],{mesh}}}"#),
         );
         fx.write("head.gltf", format!(r#"{{"asset":{{"version":"2.0"}},{mesh}}}"#));
+        // glTF assets whose buffer names a file outside the asset's folder, a device, or
+        // declares fewer bytes than its views use; a GLB whose length field lies.
+        let tri = |buffer: &str| {
+            format!(
+                r#"{{"asset":{{"version":"2.0"}},"buffers":[{buffer}],"bufferViews":[{{"buffer":0,"byteLength":36}}],"accessors":[{{"bufferView":0,"componentType":5126,"count":3,"type":"VEC3","min":[0,0,0],"max":[1,1,0]}}],"meshes":[{{"primitives":[{{"attributes":{{"POSITION":0}},"targets":[{{"POSITION":0}}]}}]}}],"nodes":[{{"mesh":0}}]}}"#
+            )
+        };
+        fx.write("escape/abs.gltf", tri(r#"{"byteLength":36,"uri":"/etc/passwd"}"#));
+        fx.write(
+            "escape/up.gltf",
+            tri(r#"{"byteLength":36,"uri":"../../../../../../../../etc/passwd"}"#),
+        );
+        fx.write("escape/zero.gltf", tri(r#"{"byteLength":72,"uri":"/dev/zero"}"#));
+        std::os::unix::fs::symlink("/dev/zero", fx.dir.join("escape/zero.bin")).unwrap();
+        fx.write("escape/zerolink.gltf", tri(r#"{"byteLength":72,"uri":"zero.bin"}"#));
+        fx.write(
+            "escape/short.gltf",
+            tri(r#"{"byteLength":12,"uri":"data:application/octet-stream;base64,AAAAAAAAAAAAAAAAAACAPwAAAAAAAAAAAAAAAAAAgD8AAAAA"}"#),
+        );
+        let mut lying = nan_uv_glb();
+        lying[8..12].copy_from_slice(&u32::MAX.to_le_bytes());
+        fx.write("escape/lying.glb", lying);
+        // A captures folder whose expression links to /dev/zero.
+        std::fs::create_dir_all(fx.dir.join("caps_dev")).unwrap();
+        for e in std::fs::read_dir(fx.dir.join("perf/captures")).unwrap() {
+            let e = e.unwrap();
+            let to = fx.dir.join("caps_dev").join(e.file_name());
+            if e.file_name() == "jaw_open.obj" {
+                std::os::unix::fs::symlink("/dev/zero", to).unwrap();
+            } else {
+                std::os::unix::fs::symlink(e.path(), to).unwrap();
+            }
+        }
         fx.write("emptyobj/neutral.obj", QUAD);
         fx.write("emptyobj/jawOpen.obj", "");
         // Frames as an OBJ folder with another topology than the rig.
@@ -458,8 +500,11 @@ fn hash_path(p: &Path, h: &mut DefaultHasher) {
             e.file_name().hash(h);
             hash_path(&e, h);
         }
-    } else if p.exists() {
+    } else if p.is_file() {
         std::fs::read(p).unwrap().hash(h);
+    } else if let Ok(target) = std::fs::read_link(p) {
+        // A link to a device (e.g. /dev/zero): its target, never its endless content.
+        target.hash(h);
     } else {
         "missing".hash(h);
     }
@@ -725,6 +770,15 @@ fn bad_geometry() {
         ("missing", "missing.npy", vec!["missing.npy"]),
         ("empty", "empty.npy", vec!["empty.npy"]),
         ("truncated", "truncated.npy", vec!["truncated.npy"]),
+        (
+            "more data than its header declares",
+            "extra.npy",
+            vec![
+                "extra.npy",
+                "header declares the shape [2,",
+                "does not describe the data",
+            ],
+        ),
         ("NaN", "nan.npy", vec!["nan.npy", "finite"]),
         ("Inf", "inf.npy", vec!["inf.npy", "finite"]),
         (
@@ -776,6 +830,11 @@ fn bad_geometry() {
         ("empty", "caps_empty", vec!["jaw_open.obj", "empty"]),
         ("truncated", "caps_truncated", vec!["jaw_open.obj"]),
         ("NaN", "caps_nan", vec!["jaw_open.obj", "finite"]),
+        (
+            "an expression linked to /dev/zero",
+            "caps_dev",
+            vec!["jaw_open.obj", "not a regular file"],
+        ),
         (
             "absurd coordinate",
             "caps_huge",
@@ -959,6 +1018,36 @@ fn bad_geometry() {
             "--units not a length unit",
             vec!["okobj", "--units", "furlong"],
             vec!["--units furlong", "`m`, `cm` or `mm`"],
+        ),
+        (
+            "a buffer uri that is absolute",
+            vec!["escape/abs.gltf"],
+            vec!["abs.gltf", "buffers[0].uri", "/etc/passwd", "is absolute"],
+        ),
+        (
+            "a buffer uri that climbs out of the asset's folder",
+            vec!["escape/up.gltf"],
+            vec!["up.gltf", "buffers[0].uri", "leaves the file's folder"],
+        ),
+        (
+            "a buffer uri naming /dev/zero",
+            vec!["escape/zero.gltf"],
+            vec!["zero.gltf", "buffers[0].uri", "is absolute"],
+        ),
+        (
+            "a buffer uri linking to /dev/zero",
+            vec!["escape/zerolink.gltf"],
+            vec!["zerolink.gltf", "zero.bin", "through a link"],
+        ),
+        (
+            "a buffer byteLength smaller than its view",
+            vec!["escape/short.gltf"],
+            vec!["short.gltf", "bufferViews[0]", "outside buffer 0"],
+        ),
+        (
+            "a GLB length field beyond the file",
+            vec!["escape/lying.glb"],
+            vec!["lying.glb", "declares a length of 4294967295"],
         ),
     ];
     for (kind, args, needles) in &gltf_cases {
@@ -1662,7 +1751,7 @@ fn bad_external_trackers() {
         (
             "timeout",
             format!("external?timeout=0.5:'{BLACKBOX}' --hang"),
-            vec!["timeout"],
+            vec!["timeout", "gave up after 3 timeouts in a row"],
         ),
         (
             "garbage",
@@ -1692,12 +1781,35 @@ fn bad_external_trackers() {
         (
             "one-shot timeout",
             format!("external-oneshot?timeout=0.5:'{BLACKBOX}' --hang"),
-            vec!["timeout"],
+            vec!["timeout", "gave up after 3 timeouts in a row"],
         ),
         (
             "one-shot garbage",
             format!("external-oneshot:'{BLACKBOX}' --garbage"),
             vec!["unreadable"],
+        ),
+        (
+            "answering twice",
+            format!("external:'{BLACKBOX}' --answer-twice"),
+            vec!["a second time", "given up"],
+        ),
+        (
+            "answering without request ids",
+            format!("external:'{BLACKBOX}' --no-id"),
+            vec!["without the request's `id`"],
+        ),
+        (
+            "a control of 1e30",
+            format!("external:'{BLACKBOX}' --first-control 1e30"),
+            vec![
+                "1000000000000000000000000000000",
+                "outside its bounds [0, 1]",
+            ],
+        ),
+        (
+            "a control of -5",
+            format!("external-oneshot:'{BLACKBOX}' --first-control -5"),
+            vec!["returned -5", "outside its bounds"],
         ),
     ];
     for (kind, spec, needles) in &trackers {

@@ -337,3 +337,84 @@ fn control_table_readers_never_panic() {
     });
     assert!(n > 0);
 }
+
+/// Pieces of buffer URIs: folder climbs, absolute roots, percent-encoded dots and slashes,
+/// devices, links inside the asset's folder that point out of it, and the legitimate file.
+const URI_PIECES: &[&str] = &[
+    "..",
+    ".",
+    "/",
+    "in.bin",
+    "sub",
+    "%2e%2e",
+    "%2E%2E%2F",
+    "%2f",
+    "out.bin",
+    "/dev/zero",
+    "/etc/passwd",
+    "link_out.bin",
+    "link_in.bin",
+    "dev.bin",
+    "sub/..",
+    "//",
+    "\\",
+    "C:",
+    "%00",
+    "~",
+];
+
+/// The glTF reader follows a buffer's `uri` only to regular files inside the asset's own
+/// folder, and reads no more than `byteLength`: a triangle whose buffer is named by a random
+/// URI either reads the legitimate file's bytes (its positions are 1, 2, 3, …) or fails with
+/// an error naming the asset; it never reads the file outside the folder (whose positions are
+/// 99) and never a device.
+#[test]
+fn gltf_buffer_uris_never_leave_the_asset_folder() {
+    let root = tempfile::tempdir().unwrap();
+    let asset_dir = root.path().join("asset");
+    std::fs::create_dir_all(asset_dir.join("sub")).unwrap();
+    let floats =
+        |v: f32| -> Vec<u8> { (0..9).flat_map(|i| (v + i as f32).to_le_bytes()).collect() };
+    std::fs::write(asset_dir.join("in.bin"), floats(1.0)).unwrap();
+    std::fs::write(asset_dir.join("sub/in.bin"), floats(1.0)).unwrap();
+    std::fs::write(root.path().join("out.bin"), floats(99.0)).unwrap();
+    std::os::unix::fs::symlink(root.path().join("out.bin"), asset_dir.join("link_out.bin"))
+        .unwrap();
+    std::os::unix::fs::symlink(asset_dir.join("in.bin"), asset_dir.join("link_in.bin")).unwrap();
+    std::os::unix::fs::symlink("/dev/zero", asset_dir.join("dev.bin")).unwrap();
+    let owner = asset_dir.join("a.gltf");
+    let strategy = (
+        prop::collection::vec((prop::sample::select(URI_PIECES), any::<bool>()), 1..6),
+        prop_oneof![Just(36u64), Just(72u64), Just(1u64 << 40)],
+    );
+    let n = fuzz("glTF buffer uris", strategy, |(pieces, len)| {
+        let uri: String = pieces
+            .iter()
+            .map(|(p, slash)| format!("{p}{}", if *slash { "/" } else { "" }))
+            .collect();
+        let uri = uri.trim_end_matches('/').to_string();
+        let js = format!(
+            r#"{{"asset":{{"version":"2.0"}},"buffers":[{{"byteLength":{len},"uri":{}}}],"bufferViews":[{{"buffer":0,"byteLength":36}}],"accessors":[{{"bufferView":0,"componentType":5126,"count":3,"type":"VEC3","min":[0,0,0],"max":[9,9,9]}}],"meshes":[{{"primitives":[{{"attributes":{{"POSITION":0}},"targets":[{{"POSITION":0}}]}}]}}],"nodes":[{{"mesh":0}}]}}"#,
+            serde_json::to_string(&uri).unwrap()
+        );
+        match facecal::io::gltf::parse_gltf_rig(&owner, js.as_bytes(), Some(&asset_dir)) {
+            Ok(r) => {
+                let n = r.neutral();
+                prop_assert!(
+                    n.iter().all(|&x| x < 50.0),
+                    "`{uri}` read the file outside the folder: {n:?}"
+                );
+            }
+            Err(e) => {
+                let m = e.to_string();
+                prop_assert!(!m.contains("panicked"));
+                prop_assert!(
+                    m.contains("a.gltf") || m.contains("in.bin") || m.contains(&uri),
+                    "error names neither the asset nor the file: {m}"
+                );
+            }
+        }
+        Ok(())
+    });
+    assert!(n > 0);
+}

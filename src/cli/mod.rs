@@ -166,9 +166,7 @@ pub(crate) fn config_over<T>(preset: &T, path: &std::path::Path) -> anyhow::Resu
 where
     T: serde::Serialize + serde::de::DeserializeOwned,
 {
-    use anyhow::Context;
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let text = crate::io::input::read_to_string(path)?;
     let line_of = |offset: usize| text[..offset.min(text.len())].matches('\n').count() + 1;
     let user: toml::Table = text.parse().map_err(|e: toml::de::Error| {
         let at = e

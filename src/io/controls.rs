@@ -46,7 +46,7 @@ impl ControlTable {
 /// `control_names` (the rig's controls): the result's columns are exactly `control_names`.
 /// Missing controls are 0; a column naming no control is an error that lists the known names.
 pub fn read_controls(path: &Path, control_names: &[String]) -> Result<ControlTable> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::io::input::read(path)?;
     parse_controls(path, &bytes, control_names)
 }
 
@@ -97,7 +97,7 @@ pub fn parse_controls(path: &Path, bytes: &[u8], control_names: &[String]) -> Re
 /// Reads a control table with the file's own columns. `.npy` files carry no names: they need
 /// `names` (their column count must match).
 pub fn read_controls_raw(path: &Path, names: Option<&[String]>) -> Result<ControlTable> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::io::input::read(path)?;
     parse_controls_raw(path, &bytes, names)
 }
 

@@ -15,6 +15,7 @@ pub mod controls;
 pub mod flame;
 pub mod gltf;
 pub mod import;
+pub mod input;
 pub mod landmarks;
 pub mod npy;
 pub mod obj;

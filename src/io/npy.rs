@@ -29,7 +29,7 @@ pub enum Dtype {
 /// Reads an array from `.npy`, or from `.npz` (the array `name`, or else the only array, or
 /// else an error listing the names).
 pub fn read_array(path: &Path, name: Option<&str>) -> Result<Array> {
-    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let f = crate::io::input::open(path)?;
     read_array_from(path, std::io::BufReader::new(f), name)
 }
 
@@ -46,7 +46,7 @@ pub fn read_array_rows(
     name: Option<&str>,
     row_len: RowLength,
 ) -> Result<(Vec<usize>, Vec<Vec<f64>>)> {
-    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let f = crate::io::input::open(path)?;
     read_rows_from(path, std::io::BufReader::new(f), name, row_len)
 }
 
@@ -54,7 +54,7 @@ pub fn read_array_rows(
 /// `a.npy`, or `a` and `a.npy`) is an error naming the key: the zip reader would silently
 /// keep one of them.
 pub fn npz_names(path: &Path) -> Result<Vec<String>> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::io::input::read(path)?;
     if let Some(entries) = zip_entry_names(&bytes) {
         let mut seen = std::collections::HashSet::new();
         for e in &entries {
@@ -293,6 +293,17 @@ fn decode<R: Read>(
                 format!(
                     "{what}truncated: its shape {shape:?} needs {need} bytes of data, the file \
                      holds {have}"
+                ),
+            ));
+        }
+        if need < have as u128 {
+            return Err(Error::parse(
+                path,
+                None,
+                format!(
+                    "{what}its header declares the shape {shape:?} ({need} bytes of data) but \
+                     the file holds {have} bytes: the header does not describe the data (was \
+                     the file written with another shape, or appended to?)"
                 ),
             ));
         }

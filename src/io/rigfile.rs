@@ -418,7 +418,7 @@ impl RigFile {
 
     /// Reads and validates a rig file.
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bytes = crate::io::input::read(path)?;
         Self::from_bytes(path, &bytes)
     }
 

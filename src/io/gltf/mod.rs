@@ -708,7 +708,7 @@ fn base64(data: &[u8]) -> String {
 /// Reads a blendshape rig from a glTF 2.0 file (the mesh [`read::parse_gltf`] picks by
 /// default, in the file's coordinates and units).
 pub fn read_gltf_rig(path: &Path) -> Result<BlendshapeRig> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::io::input::read(path)?;
     parse_gltf_rig(path, &bytes, path.parent())
 }
 

@@ -549,7 +549,15 @@ fn split_glb<'b>(cx: &Ctx, bytes: &'b [u8]) -> Result<(&'b [u8], Option<&'b [u8]
         return Err(bad("version is not 2"));
     }
     let total = u32_at(8).ok_or_else(|| bad("truncated header"))?;
-    let end = total.min(bytes.len());
+    if total > bytes.len() || total < 12 {
+        return Err(bad(&format!(
+            "the header declares a length of {total} bytes but the file holds {}",
+            bytes.len()
+        )));
+    }
+    // Only what the header declares is read; bytes after it are not part of the GLB.
+    let bytes = &bytes[..total];
+    let end = total;
     let mut at = 12;
     let (mut json, mut bin) = (None, None);
     while at + 8 <= end {
@@ -630,19 +638,28 @@ fn load_buffers(
                 let rel = percent_decode(u).ok_or_else(|| {
                     cx.err(format!("{f}.uri is not a valid percent-encoded UTF-8 path"))
                 })?;
-                let p = base.join(rel);
-                Some(std::fs::read(&p).map_err(|e| Error::io(&p, e))?)
+                let field = format!("{f}.uri");
+                let p = crate::io::input::resolve_within(cx.path, &field, base, &rel)?;
+                let read = match b.get("byteLength").and_then(Value::as_u64) {
+                    Some(n) => crate::io::input::read_declared(&p, n, &f),
+                    None => crate::io::input::read(&p),
+                };
+                Some(read.map_err(|e| cx.err(format!("{f}.uri `{u}`: {e}")))?)
             }
             None if bi == 0 => bin.map(<[u8]>::to_vec),
             None => None,
         };
-        if let (Some(d), Some(n)) = (&data, b.get("byteLength").and_then(Value::as_u64)) {
+        let mut data = data;
+        if let (Some(d), Some(n)) = (&mut data, b.get("byteLength").and_then(Value::as_u64)) {
             if (d.len() as u64) < n {
                 return Err(cx.err(format!(
                     "{f}: byteLength is {n} but only {} bytes are present",
                     d.len()
                 )));
             }
+            // The buffer is what it declares: views beyond byteLength are out of range even
+            // where the data (a GLB chunk's padding, a longer data URI) goes on.
+            d.truncate(n as usize);
         }
         out.push(data.map(Rc::new));
     }
