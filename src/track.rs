@@ -325,6 +325,16 @@ fn run_sequence(
             failed.push((i, e.clone()));
         }
     }
+    if let Some(m) = prep.given_up() {
+        return Err(Error::numerical(
+            format!(
+                "tracking stopped after {} of {} frames: {m}",
+                flat.iter().filter(|x| x.0.is_some()).count(),
+                frames.len()
+            ),
+            "nothing was written; fix the tracker and run again",
+        ));
+    }
     // A tracker that failed on every frame (crashed, hung, never converged) leaves nothing to
     // interpolate from: that is an error, not a sequence of zeros.
     if !frames.is_empty() && failed.len() == frames.len() {
@@ -430,6 +440,10 @@ impl ChunkJob<'_> {
                 (self.on_frame)();
             }
             let f = targets[i - first];
+            if let Some(m) = self.prep.given_up() {
+                out.push((None, f64::NAN, Some(m), false));
+                continue;
+            }
             if let Some(k) = self.non_finite[i] {
                 // Never tracked, never a warm start or prior.
                 out.push((

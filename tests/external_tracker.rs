@@ -153,7 +153,23 @@ fn failures_are_clear_errors_never_hangs() {
     );
     p.track_many(&reqs).unwrap();
 
-    let cases: [(Mode, &str, &[&str]); 9] = [
+    let cases: [(Mode, &str, &[&str]); 13] = [
+        (
+            Mode::JsonLines,
+            "--no-id",
+            &["without the request's `id` (0)", "protocol version 2"],
+        ),
+        (
+            Mode::JsonLines,
+            "--first-control 1e30",
+            &["outside its bounds [0, 1]", "frame 0"],
+        ),
+        (
+            Mode::OneShot,
+            "--first-control -5",
+            &["returned -5 for control", "outside its bounds"],
+        ),
+        (Mode::JsonLines, "--first-control 1.0000001", &[]),
         (Mode::JsonLines, "--hang", &["timeout", "killed"]),
         (
             Mode::JsonLines,
@@ -179,8 +195,38 @@ fn failures_are_clear_errors_never_hangs() {
     for (mode, flags, says) in cases {
         let t = tracker(mode, flags, 1.5);
         let r = t.prepare(&rig, &theta).and_then(|p| p.track_many(&reqs));
+        if says.is_empty() {
+            // Just outside the bounds (rounding): clamped back, not an error.
+            let c = r.unwrap();
+            assert!(c.iter().all(|r| r.controls[0] == 1.0), "{flags}");
+            continue;
+        }
         expect_external(r, says);
     }
+    // A second answer to a request: caught on the next request, and the tracker given up.
+    let t = tracker(Mode::JsonLines, "--answer-twice", 5.0);
+    let p = t.prepare(&rig, &theta).unwrap();
+    p.track_many(&reqs).unwrap();
+    expect_external(
+        p.track_many(&reqs),
+        &["answered request 2 a second time", "request 3"],
+    );
+    assert!(p.given_up().is_some());
+    expect_external(p.track_many(&reqs), &["given up"]);
+    // Timeouts in a row: given up after MAX_TIMEOUTS, then every request fails at once.
+    let t = tracker(Mode::JsonLines, "--hang", 0.2);
+    let p = t.prepare(&rig, &theta).unwrap();
+    for k in 1..=facecal::tracker::external::MAX_TIMEOUTS {
+        let e = expect_external(p.track_many(&reqs), &["timeout"]);
+        assert_eq!(
+            e.contains("gave up after"),
+            k == facecal::tracker::external::MAX_TIMEOUTS,
+            "{k}: {e}"
+        );
+    }
+    let quick = Instant::now();
+    expect_external(p.track_many(&reqs), &["gave up after 3 timeouts in a row"]);
+    assert!(quick.elapsed() < Duration::from_millis(100));
     // A tracker that answers ok:false, and one that is not there at all.
     let t = tracker(Mode::JsonLines, "--no-such-flag", 5.0);
     expect_external(

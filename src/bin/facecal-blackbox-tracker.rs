@@ -75,6 +75,15 @@ struct Args {
     /// Return one control column too many.
     #[arg(long)]
     wrong_shape: bool,
+    /// Return this value as the first control of every frame (e.g. outside its bounds).
+    #[arg(long, value_name = "VALUE", allow_negative_numbers = true)]
+    first_control: Option<f64>,
+    /// Answer every track request twice (a protocol error facecal must catch).
+    #[arg(long)]
+    answer_twice: bool,
+    /// Answer without the request's id (a tracker of protocol version 1).
+    #[arg(long)]
+    no_id: bool,
 }
 
 /// The loaded rig and its factorisation.
@@ -239,6 +248,11 @@ fn track_and_write(
     if args.nan && !c.is_empty() {
         c[0] = f64::NAN;
     }
+    if let Some(v) = args.first_control {
+        for row in c.chunks_mut(n.max(1)) {
+            row[0] = v;
+        }
+    }
     if args.wrong_shape {
         c = c
             .chunks(n.max(1))
@@ -319,7 +333,7 @@ fn serve(args: &Args) -> Result<(), String> {
                 serde_json::from_str(&line).map_err(|e| format!("request is not JSON: {e}"))?;
             match msg.get("op").and_then(|o| o.as_str()) {
                 Some("hello") => Ok(serde_json::json!({
-                    "ok": true, "version": 1, "name": "facecal-blackbox-tracker"
+                    "ok": true, "version": 2, "name": "facecal-blackbox-tracker"
                 })),
                 Some("rig") => {
                     let p = path_field(&msg, "path")?.ok_or("`rig` needs a path")?;
@@ -350,15 +364,28 @@ fn serve(args: &Args) -> Result<(), String> {
                 None => Err("request has no `op`".into()),
             }
         })();
+        // Every answer echoes its request's id (protocol version 2).
+        let id = serde_json::from_str::<serde_json::Value>(&line)
+            .ok()
+            .and_then(|m| m.get("id").cloned());
+        let with_id = |mut v: serde_json::Value| {
+            if let (Some(id), false) = (&id, args.no_id) {
+                v["id"] = id.clone();
+            }
+            v.to_string()
+        };
         let reply = match answer {
             Ok(v) if args.garbage && msg_is_track(&line) => {
                 let _ = v;
                 "garbage, not json".to_string()
             }
-            Ok(v) => v.to_string(),
-            Err(e) => serde_json::json!({"ok": false, "error": e}).to_string(),
+            Ok(v) => with_id(v),
+            Err(e) => with_id(serde_json::json!({"ok": false, "error": e})),
         };
         writeln!(stdout, "{reply}").map_err(|e| e.to_string())?;
+        if args.answer_twice && msg_is_track(&line) {
+            writeln!(stdout, "{reply}").map_err(|e| e.to_string())?;
+        }
         stdout.flush().map_err(|e| e.to_string())?;
     }
     Ok(())

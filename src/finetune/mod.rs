@@ -498,6 +498,9 @@ fn track_retrying(
                 .collect()
         }
         Err(e) => {
+            if let Some(m) = prep.given_up() {
+                return Err(Error::invalid(format!("fine-tuning ({when}): {m}")));
+            }
             tracing::warn!(
                 "fine-tuning ({when}): the tracker failed ({e}); retrying each expression once"
             );
@@ -521,6 +524,9 @@ fn track_retrying(
             }
         })
         .collect();
+    if let Some(m) = prep.given_up() {
+        return Err(Error::invalid(format!("fine-tuning ({when}): {m}")));
+    }
     let mut failed = 0;
     let mut results = Vec::with_capacity(out.len());
     for (k, (r, msg)) in out.into_iter().enumerate() {
@@ -973,6 +979,9 @@ impl<'p, 'a> StageObjective<'p, 'a> {
                 .update(&dirs, &vhat0, vhat)
                 .or_else(|_| est.update(&dirs, &vhat0, vhat))
             {
+                if let Some(m) = prep.given_up() {
+                    return Err(Error::invalid(format!("fine-tuning ({when}): {m}")));
+                }
                 tracing::warn!(
                     "fine-tuning ({when}): the tracker failed twice on expression `{}` ({e}); left out",
                     self.p.names[k]

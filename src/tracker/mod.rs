@@ -196,6 +196,11 @@ pub trait PreparedTracker: Send + Sync {
     fn into_reusable(self: Box<Self>) -> Option<Reusable> {
         None
     }
+    /// Why the tracker stopped serving requests for good (a black box given up after timeouts
+    /// in a row), or None (default): callers stop instead of failing every later frame.
+    fn given_up(&self) -> Option<String> {
+        None
+    }
     /// Tracks many independent targets (in parallel, results in order; identical for any
     /// thread count). Black boxes override this to send one batch.
     fn track_many(&self, reqs: &[TrackRequest]) -> Result<Vec<TrackResult>> {

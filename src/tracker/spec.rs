@@ -57,7 +57,7 @@ pub fn tracker_from_spec(spec: &str) -> Result<Box<dyn Tracker>> {
         mode,
         ..ExternalOptions::default()
     };
-    for (k, v) in query_pairs(query.unwrap_or("")) {
+    for (k, v) in query_pairs(spec, query.unwrap_or(""))? {
         match k {
             "timeout" => {
                 let secs: f64 = v
@@ -69,7 +69,13 @@ pub fn tracker_from_spec(spec: &str) -> Result<Box<dyn Tracker>> {
                             "tracker `{spec}`: timeout `{v}` is not a positive number of seconds"
                         ))
                     })?;
-                opts.timeout = Duration::from_secs_f64(secs);
+                if !(1e-3..=MAX_TIMEOUT_SECS).contains(&secs) {
+                    return Err(Error::invalid(format!(
+                        "tracker `{spec}`: timeout `{v}` s is outside 0.001 to {MAX_TIMEOUT_SECS} s (one day)"
+                    )));
+                }
+                opts.timeout = Duration::try_from_secs_f64(secs)
+                    .map_err(|e| Error::invalid(format!("tracker `{spec}`: timeout `{v}`: {e}")))?;
             }
             "cache" => {
                 opts.rig_cache = v.parse().ok().filter(|n| *n >= 1).ok_or_else(|| {
@@ -93,13 +99,25 @@ pub fn tracker_from_spec(spec: &str) -> Result<Box<dyn Tracker>> {
     Ok(Box::new(ExternalTracker::new(cmd, opts)?))
 }
 
+/// The longest per-request timeout of an external tracker spec (one day).
+pub const MAX_TIMEOUT_SECS: f64 = 86_400.0;
+
 /// The `key=value` pairs of a spec's `?…` part, separated by `&` (a key without `=` has the
-/// value "").
-fn query_pairs(query: &str) -> impl Iterator<Item = (&str, &str)> {
-    query
+/// value ""); a key given twice is an error (which one would win is a guess).
+fn query_pairs<'q>(spec: &str, query: &'q str) -> Result<Vec<(&'q str, &'q str)>> {
+    let pairs: Vec<(&str, &str)> = query
         .split('&')
         .filter(|s| !s.is_empty())
         .map(|kv| kv.split_once('=').unwrap_or((kv, "")))
+        .collect();
+    for (i, (k, _)) in pairs.iter().enumerate() {
+        if pairs[..i].iter().any(|(j, _)| j == k) {
+            return Err(Error::invalid(format!(
+                "tracker `{spec}`: option `{k}` is given twice; give each option once"
+            )));
+        }
+    }
+    Ok(pairs)
 }
 
 /// The `--tracker` spec of bounded tracker options (L1 weight and debiasing; the other
@@ -116,7 +134,7 @@ pub fn bounded_spec(o: &BoundedOptions) -> String {
 /// default; `crate::rig::units`).
 fn bounded_from_query(spec: &str, query: &str) -> Result<BoundedTracker> {
     let mut t = BoundedTracker::default();
-    for (k, v) in query_pairs(query) {
+    for (k, v) in query_pairs(spec, query)? {
         match k {
             "l1" => {
                 t.opts.l1 = v
@@ -192,6 +210,10 @@ mod tests {
             ("external:", "no command"),
             ("external?timeout=0:x", "positive number"),
             ("external?timeout=abc:x", "positive number"),
+            ("external?timeout=1e30:x", "one day"),
+            ("external?timeout=1e-9:x", "outside 0.001"),
+            ("bounded?l1=1e-4&l1=1", "given twice"),
+            ("external?cache=2&cache=3:x", "given twice"),
             ("external?speed=1:x", "unknown option `speed`"),
             ("internal:x", "unknown tracker"),
             ("bounded?l1=-1", "not a number ≥ 0"),

@@ -83,7 +83,15 @@ struct State {
     loaded: Option<u64>,
     /// Rig files on disk, least recently used first.
     rigs: Vec<(u64, PathBuf)>,
+    /// Timeouts in a row (reset by an answered `track`).
+    timeouts: usize,
+    /// Set after [`MAX_TIMEOUTS`] timeouts in a row: every later request fails at once with it.
+    gave_up: Option<String>,
 }
+
+/// Timeouts in a row after which the tracker is given up: a hung tracker must cost minutes,
+/// not a timeout (or two, with the retry) per frame for hours.
+pub const MAX_TIMEOUTS: usize = 3;
 
 /// A black-box tracker run as a separate process. See the module docs.
 ///
@@ -124,6 +132,8 @@ impl ExternalTracker {
                 process: None,
                 loaded: None,
                 rigs: Vec::new(),
+                timeouts: 0,
+                gave_up: None,
             }),
             dir: TempDir::new()?,
             files: AtomicU64::new(0),
@@ -182,7 +192,24 @@ impl ExternalTracker {
             st.process = Some(self.spawn()?);
         }
         let p = st.process.as_mut().expect("process just started");
-        match p.exchange(msg, self.opts.timeout) {
+        let answer = p.exchange(msg, self.opts.timeout);
+        let (timed_out, broke_ids) = (p.timed_out, p.broke_ids);
+        if let (true, Err(m)) = (broke_ids, &answer) {
+            // Answers that may belong to other frames: no later answer can be trusted.
+            st.process = None;
+            st.loaded = None;
+            let m =
+                format!("{m}; the tracker was given up (its answers may belong to other frames)");
+            st.gave_up = Some(m.clone());
+            return Err(self.err(m));
+        }
+        // Only an answered `track` shows the tracker works: a fresh process loads its rig
+        // quickly and may hang on every frame.
+        if timed_out || msg.get("op").and_then(|v| v.as_str()) == Some("track") {
+            self.count_timeout(st, timed_out, answer.as_ref().err())?;
+        }
+        let p = st.process.as_mut().expect("process still there");
+        match answer {
             Ok(Ok(v)) => Ok(v),
             Ok(Err(m)) => {
                 let op = msg.get("op").and_then(|v| v.as_str()).unwrap_or("?");
@@ -198,6 +225,34 @@ impl ExternalTracker {
                 Err(self.err(format!("{m}{tail}")))
             }
         }
+    }
+
+    /// Counts a timeout in a row (`timed_out`), or resets the count; after [`MAX_TIMEOUTS`]
+    /// the tracker is given up and the error says so.
+    fn count_timeout(&self, st: &mut State, timed_out: bool, why: Option<&String>) -> Result<()> {
+        if !timed_out {
+            st.timeouts = 0;
+            return Ok(());
+        }
+        st.timeouts += 1;
+        if st.timeouts < MAX_TIMEOUTS {
+            return Ok(());
+        }
+        st.process = None;
+        st.loaded = None;
+        let m = format!(
+            "gave up after {} timeouts in a row ({:.3} s each; the last: {}); check the tracker, or raise its timeout with `external?timeout=SECS:…`",
+            st.timeouts,
+            self.opts.timeout.as_secs_f64(),
+            why.map_or("no answer", String::as_str)
+        );
+        st.gave_up = Some(m.clone());
+        Err(self.err(m))
+    }
+
+    /// The reason this tracker was given up (timeouts in a row), if it was.
+    fn given_up(&self) -> Option<String> {
+        self.lock().gave_up.clone()
     }
 
     /// The rig file of (rig, θ): written on first use, kept for the `rig_cache` latest keys.
@@ -223,6 +278,9 @@ impl ExternalTracker {
 
     /// Makes sure the running process has the rig of `key` loaded (JSON-lines mode).
     fn ensure_rig(&self, st: &mut State, key: u64, rig: &dyn Rig, theta: &[f64]) -> Result<()> {
+        if let Some(m) = &st.gave_up {
+            return Err(self.err(m.clone()));
+        }
         let path = self.rig_path(st, key, rig, theta)?;
         if st.process.is_some() && st.loaded == Some(key) {
             return Ok(());
@@ -237,8 +295,15 @@ impl ExternalTracker {
     }
 
     /// Runs the one-shot command for one batch.
-    fn run_oneshot(&self, args: &[(&str, &Path)]) -> Result<()> {
-        process::run_once(&self.argv, args, self.opts.timeout).map_err(|m| self.err(m))
+    fn run_oneshot(&self, st: &mut State, args: &[(&str, &Path)]) -> Result<()> {
+        if let Some(m) = &st.gave_up {
+            return Err(self.err(m.clone()));
+        }
+        let r = process::run_once(&self.argv, args, self.opts.timeout);
+        let timed_out = matches!(&r, Err((_, true)));
+        let why = r.as_ref().err().map(|(m, _)| m.clone());
+        self.count_timeout(st, timed_out, why.as_ref())?;
+        r.map_err(|(m, _)| self.err(m))
     }
 
     fn track_batch(
@@ -288,10 +353,11 @@ impl ExternalTracker {
                         &warm_path,
                         &free_path,
                     );
-                    self.run_oneshot(&args)?;
+                    self.run_oneshot(&mut st, &args)?;
                 }
             }
-            self.read_controls(&out_path, f, n)
+            drop(st);
+            self.read_controls(rig, &out_path, f, n)
         })();
         for p in cleanup.iter().flatten() {
             let _ = std::fs::remove_file(p);
@@ -314,7 +380,7 @@ impl ExternalTracker {
     }
 
     /// Reads and validates the (F, n) controls the tracker wrote.
-    fn read_controls(&self, path: &Path, f: usize, n: usize) -> Result<Vec<f64>> {
+    fn read_controls(&self, rig: &dyn Rig, path: &Path, f: usize, n: usize) -> Result<Vec<f64>> {
         if !path.exists() {
             return Err(self.err(format!(
                 "answered ok but wrote no controls to {}",
@@ -323,7 +389,7 @@ impl ExternalTracker {
         }
         let a = read_array(path, None)
             .map_err(|e| self.err(format!("wrote an unreadable controls file: {e}")))?;
-        check_controls(a, f, n).map_err(|m| self.err(m))
+        check_controls(a, f, n, rig.bounds(), rig.control_names()).map_err(|m| self.err(m))
     }
 }
 
@@ -412,6 +478,11 @@ impl PreparedTracker for Prepared<'_> {
     fn track(&self, req: &TrackRequest) -> Result<TrackResult> {
         let mut out = self.track_many(std::slice::from_ref(req))?;
         Ok(out.remove(0))
+    }
+    fn given_up(&self) -> Option<String> {
+        self.tracker
+            .given_up()
+            .map(|m| self.tracker.err(m).to_string())
     }
     /// One batch: one `track` request (JSON lines) or one process run (one shot).
     fn track_many(&self, reqs: &[TrackRequest]) -> Result<Vec<TrackResult>> {

@@ -13,7 +13,7 @@ use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use super::protocol::{parse_answer, MAX_LINE_BYTES};
+use super::protocol::{parse_answer, MAX_LINE_BYTES, PROTOCOL_VERSION};
 
 /// Bytes of the process's stderr kept for error messages.
 const STDERR_KEEP: usize = 4096;
@@ -183,6 +183,13 @@ pub(super) struct Process {
     stdin: Option<ChildStdin>,
     lines: Receiver<std::io::Result<String>>,
     pub(super) stderr: Arc<StderrTail>,
+    /// The id of the next request (`hello` is 0); every answer must echo its request's.
+    next_id: u64,
+    /// Whether the last failed exchange was a timeout.
+    pub(super) timed_out: bool,
+    /// Whether the last failed exchange broke the request ids (an answer without its id, or a
+    /// second answer): a tracker that does this cannot be trusted with more frames.
+    pub(super) broke_ids: bool,
 }
 
 /// Waits up to `wait` for the child to exit; kills it otherwise.
@@ -245,6 +252,9 @@ impl Process {
             stdin,
             lines: rx,
             stderr,
+            next_id: 0,
+            timed_out: false,
+            broke_ids: false,
         })
     }
 
@@ -254,13 +264,27 @@ impl Process {
         reap(&mut self.child, Duration::from_secs(1));
     }
 
-    /// Sends one request line and waits for one answer line. `Err` means the process is no
-    /// longer usable (it is killed); `Ok(Err)` is a well-formed `{"ok":false}` answer.
+    /// Sends one request line (with the next request id) and waits for the one answer line
+    /// that echoes that id. `Err` means the process is no longer usable (it is killed; a
+    /// timeout also sets [`Process::timed_out`]); `Ok(Err)` is a well-formed `{"ok":false}`
+    /// answer. An answer without an id, or with the id of another request (a second answer
+    /// to an earlier one), is a protocol error: answers must never reach the wrong frames.
     pub(super) fn exchange(
         &mut self,
         msg: &serde_json::Value,
         timeout: Duration,
     ) -> std::result::Result<std::result::Result<serde_json::Value, String>, String> {
+        self.timed_out = false;
+        self.broke_ids = false;
+        let id = self.next_id;
+        self.next_id += 1;
+        let mut msg = msg.clone();
+        msg["id"] = serde_json::json!(id);
+        let op = msg
+            .get("op")
+            .and_then(|v| v.as_str())
+            .unwrap_or("?")
+            .to_string();
         let line = format!("{msg}\n");
         let sent = match self.stdin.as_mut() {
             Some(w) => w.write_all(line.as_bytes()).and_then(|_| w.flush()),
@@ -278,20 +302,26 @@ impl Process {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.lines.recv_timeout(left) {
                 Ok(Ok(l)) if l.trim().is_empty() => continue,
-                Ok(Ok(l)) => return parse_answer(&l).map_err(|m| self.kill_with(m)),
+                Ok(Ok(l)) => {
+                    let a = parse_answer(&l).map_err(|m| self.kill_with(m))?;
+                    if let Err(m) = check_id(&l, id, &op) {
+                        self.broke_ids = true;
+                        return Err(self.kill_with(m));
+                    }
+                    return Ok(a);
+                }
                 Ok(Err(e)) => return Err(self.kill_with(format!("could not read its stdout: {e}"))),
                 Err(RecvTimeoutError::Timeout) => {
+                    self.timed_out = true;
                     return Err(self.kill_with(format!(
-                        "no answer to `{}` within {:.3} s (timeout); the process was killed",
-                        msg.get("op").and_then(|v| v.as_str()).unwrap_or("?"),
+                        "no answer to `{op}` within {:.3} s (timeout); the process was killed",
                         timeout.as_secs_f64()
-                    )))
+                    )));
                 }
                 Err(RecvTimeoutError::Disconnected) => {
                     let status = reap(&mut self.child, Duration::from_millis(500));
                     return Err(format!(
-                        "the tracker exited before answering `{}` ({})",
-                        msg.get("op").and_then(|v| v.as_str()).unwrap_or("?"),
+                        "the tracker exited before answering `{op}` ({})",
                         describe(status)
                     ));
                 }
@@ -302,6 +332,29 @@ impl Process {
         let _ = self.child.kill();
         let _ = self.child.wait();
         m
+    }
+}
+
+/// Checks that the answer `line` echoes the request id `id` of `op`.
+fn check_id(line: &str, id: u64, op: &str) -> std::result::Result<(), String> {
+    let short: String = line.chars().take(200).collect();
+    let got = serde_json::from_str::<serde_json::Value>(line)
+        .ok()
+        .and_then(|v| v.get("id").cloned());
+    match got.as_ref().and_then(serde_json::Value::as_u64) {
+        Some(g) if g == id => Ok(()),
+        Some(g) if g < id => Err(format!(
+            "answered request {g} a second time while facecal waited for the answer to `{op}` (request {id}): each request takes exactly one answer (`{short}`)"
+        )),
+        Some(g) => Err(format!(
+            "answered request {g}, which was never sent, while facecal waited for the answer to `{op}` (request {id}) (`{short}`)"
+        )),
+        None if got.is_some() => Err(format!(
+            "answered `{op}` with an `id` that is not a whole number; expected {id} (`{short}`)"
+        )),
+        None => Err(format!(
+            "answered `{op}` without the request's `id` ({id}); protocol version {PROTOCOL_VERSION} requires every answer to echo it (`{short}`)"
+        )),
     }
 }
 
@@ -344,7 +397,7 @@ pub(super) fn run_once(
     argv: &[String],
     args: &[(&str, &Path)],
     timeout: Duration,
-) -> std::result::Result<(), String> {
+) -> std::result::Result<(), (String, bool)> {
     let mut cmd = Command::new(&argv[0]);
     cmd.args(&argv[1..]);
     for (flag, p) in args {
@@ -355,26 +408,32 @@ pub(super) fn run_once(
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
-        .map_err(|e| format!("could not start `{}`: {e}", argv[0]))?;
+        .map_err(|e| (format!("could not start `{}`: {e}", argv[0]), false))?;
     let tail = StderrTail::collect(child.stderr.take().expect("piped stderr"));
     let start = Instant::now();
     loop {
         match child.try_wait() {
             Ok(Some(s)) if s.success() => return Ok(()),
             Ok(Some(s)) => {
-                return Err(format!("failed ({}){}", describe(Some(s)), tail.text(WAIT)))
+                return Err((
+                    format!("failed ({}){}", describe(Some(s)), tail.text(WAIT)),
+                    false,
+                ))
             }
             Ok(None) if start.elapsed() < timeout => std::thread::sleep(Duration::from_millis(2)),
             Ok(None) => {
                 let _ = child.kill();
                 let _ = child.wait();
-                return Err(format!(
-                    "did not finish within {:.3} s (timeout); the process was killed{}",
-                    timeout.as_secs_f64(),
-                    tail.text(WAIT)
+                return Err((
+                    format!(
+                        "did not finish within {:.3} s (timeout); the process was killed{}",
+                        timeout.as_secs_f64(),
+                        tail.text(WAIT)
+                    ),
+                    true,
                 ));
             }
-            Err(e) => return Err(format!("could not wait for the process: {e}")),
+            Err(e) => return Err((format!("could not wait for the process: {e}"), false)),
         }
     }
 }

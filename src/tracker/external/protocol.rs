@@ -15,8 +15,9 @@ use crate::rig::{Rig, RigExt};
 use crate::tracker::{check_target, TrackRequest};
 use std::path::{Path, PathBuf};
 
-/// The protocol version facecal speaks (sent in `hello`).
-pub const PROTOCOL_VERSION: u32 = 1;
+/// The protocol version facecal speaks (sent in `hello`). Version 2: every request carries an
+/// `id` that its answer must echo.
+pub const PROTOCOL_VERSION: u32 = 2;
 /// The longest answer line facecal reads from a JSON-lines tracker (16 MiB; one frame's
 /// controls take a few kB): a tracker that writes more without a newline is stopped with an
 /// error instead of filling memory.
@@ -146,9 +147,21 @@ pub fn parse_answer(
     }
 }
 
+/// How far (as a share of a control's range) a black box's control may lie outside the
+/// control's bounds and be clamped back; further is an error.
+pub const BOUNDS_SLACK: f64 = 1e-3;
+
 /// Validates the controls array a black box wrote for `f` frames of a rig with `n` controls:
-/// shape (f, n), every value finite. Returns the values, or a message.
-pub fn check_controls(a: Array, f: usize, n: usize) -> std::result::Result<Vec<f64>, String> {
+/// shape (f, n), every value finite and inside its control's `bounds` (within
+/// [`BOUNDS_SLACK`] of the range, clamped there; `names` name the control in the message).
+/// Returns the values, or a message.
+pub fn check_controls(
+    a: Array,
+    f: usize,
+    n: usize,
+    bounds: &[(f64, f64)],
+    names: &[String],
+) -> std::result::Result<Vec<f64>, String> {
     if a.shape != [f, n] {
         return Err(format!(
             "wrote controls of shape {:?}; expected ({f}, {n}) (frames × rig controls)",
@@ -163,7 +176,22 @@ pub fn check_controls(a: Array, f: usize, n: usize) -> std::result::Result<Vec<f
             i % n
         ));
     }
-    Ok(a.data)
+    let mut data = a.data;
+    for (i, v) in data.iter_mut().enumerate() {
+        let Some(&(lo, hi)) = bounds.get(i % n) else {
+            continue;
+        };
+        let slack = BOUNDS_SLACK * (hi - lo).abs().max(1.0);
+        if *v < lo - slack || *v > hi + slack {
+            let name = names.get(i % n).map_or("?", String::as_str);
+            return Err(format!(
+                "returned {v} for control `{name}` (frame {}), outside its bounds [{lo}, {hi}]",
+                i / n
+            ));
+        }
+        *v = v.clamp(lo, hi);
+    }
+    Ok(data)
 }
 
 /// The tracking rig as a [`RigFile`] whose rig parameters are θ.
