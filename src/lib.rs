@@ -21,6 +21,7 @@ pub mod demo;
 pub mod error;
 pub mod experiment;
 pub mod expressions;
+pub mod files;
 pub mod finetune;
 pub mod fit;
 pub mod implicit;

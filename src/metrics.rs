@@ -57,7 +57,7 @@ impl Classes {
 
     /// A TOML file `tweakers = ["name", …]`; every name must be one of `names`.
     pub fn load(path: &Path, names: &[String]) -> Result<Classes> {
-        let text = crate::io::input::read_to_string(path)?;
+        let text = crate::files::read_to_string(path)?;
         let f: ClassesFile = toml::from_str(&text).map_err(|e| {
             let line = e.span().map(|s| text[..s.start].lines().count().max(1));
             Error::parse(

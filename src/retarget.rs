@@ -42,7 +42,7 @@ struct MapFile {
 impl ControlMap {
     /// Reads a map file (see the module docs).
     pub fn load(path: &Path) -> Result<ControlMap> {
-        let text = crate::io::input::read_to_string(path)?;
+        let text = crate::files::read_to_string(path)?;
         let f: MapFile = toml::from_str(&text).map_err(|e| {
             let line = e.span().map(|s| text[..s.start].lines().count().max(1));
             Error::parse(
@@ -66,6 +66,23 @@ impl ControlMap {
                 })
                 .map_or(0, |i| i + 1)
         };
+        for (field, fw) in [
+            ("source_framework", &f.source_framework),
+            ("target_framework", &f.target_framework),
+        ] {
+            if let Some(fw) = fw.as_deref() {
+                if !crate::io::rigfile::FRAMEWORKS.contains(&fw) {
+                    return Err(Error::parse(
+                        path,
+                        Some(line_of(field)).filter(|&l| l > 0),
+                        format!(
+                            "field `{field}` = \"{fw}\" is not a framework; expected one of {}",
+                            crate::io::rigfile::FRAMEWORKS.join(", ")
+                        ),
+                    ));
+                }
+            }
+        }
         // Keep the order of the file.
         let mut pairs: Vec<(String, String, usize)> = f
             .map

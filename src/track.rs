@@ -91,10 +91,25 @@ pub struct RigidCheck {
     pub rms: f64,
     /// The same after the best rigid alignment of each frame.
     pub rms_aligned: f64,
-    /// `rms_aligned` < `rms` / 2 and `rms` above 1e-4 of the rig's size: a rigid motion
-    /// explains most of the residual, which `--align` would remove.
+    /// Mean over the sampled frames of the rotation angle (degrees) of that alignment.
+    pub rotation_deg: f64,
+    /// Mean over the sampled frames of the length of its translation, as a share of the
+    /// rig's size.
+    pub translation_share: f64,
+    /// `rms` above 1e-4 of the rig's size and a rigid motion explains much of the residual:
+    /// `rms_aligned` < `rms` / 2, or `rms_aligned` < 0.8 `rms` with a mean rotation above
+    /// [`MISALIGNED_DEG`] or a translation above [`MISALIGNED_SHARE`] of the rig's size (the
+    /// tracker absorbs part of a head motion into the controls, so the residual alone
+    /// understates it). `--align` would remove it.
     pub misaligned: bool,
 }
+
+/// Mean rotation (degrees) of the frames onto the tracked rig above which [`RigidCheck`] calls
+/// a take misaligned (with `rms_aligned` < 0.8 `rms`).
+pub const MISALIGNED_DEG: f64 = 1.0;
+/// Mean translation, as a share of the rig's size, above which [`RigidCheck`] calls a take
+/// misaligned (with `rms_aligned` < 0.8 `rms`).
+pub const MISALIGNED_SHARE: f64 = 0.01;
 
 /// [`RigidCheck`] of `frames` tracked as `controls` on `rig` under θ; `None` for a rig whose
 /// outputs are not the frames' points.
@@ -116,16 +131,18 @@ pub fn rigid_check(
     }
     let k = ok.len().min(RIGID_CHECK_FRAMES);
     let picks: Vec<usize> = (0..k).map(|j| ok[j * ok.len() / k]).collect();
-    let pairs: Vec<(f64, f64)> = picks
+    let pairs: Vec<(f64, f64, f64, f64)> = picks
         .par_iter()
         .map(|&i| {
             let r = rig.eval(&controls[i], theta);
             let (_, a) = align_capture(&frames[i], &r, None);
-            (a.rms_before, a.rms_after)
+            let t = a.translation.iter().map(|x| x * x).sum::<f64>().sqrt();
+            (a.rms_before, a.rms_after, a.rotation_deg, t)
         })
         .collect();
-    let rms = pairs.iter().map(|p| p.0).sum::<f64>() / k as f64;
-    let rms_aligned = pairs.iter().map(|p| p.1).sum::<f64>() / k as f64;
+    let mean = |f: fn(&(f64, f64, f64, f64)) -> f64| pairs.iter().map(f).sum::<f64>() / k as f64;
+    let (rms, rms_aligned) = (mean(|p| p.0), mean(|p| p.1));
+    let rotation_deg = mean(|p| p.2);
     let rest = rig.rest(theta);
     let size = (0..3)
         .map(|d| {
@@ -134,11 +151,21 @@ pub fn rigid_check(
                 - it.cloned().fold(f64::INFINITY, f64::min)
         })
         .fold(0.0, f64::max);
+    let translation_share = if size > 0.0 {
+        mean(|p| p.3) / size
+    } else {
+        0.0
+    };
+    let moved = rotation_deg > MISALIGNED_DEG || translation_share > MISALIGNED_SHARE;
     Some(RigidCheck {
         sampled: k,
         rms,
         rms_aligned,
-        misaligned: rms.is_finite() && rms > 1e-4 * size && rms_aligned < 0.5 * rms,
+        rotation_deg,
+        translation_share,
+        misaligned: rms.is_finite()
+            && rms > 1e-4 * size
+            && (rms_aligned < 0.5 * rms || (moved && rms_aligned < 0.8 * rms)),
     })
 }
 
@@ -374,10 +401,12 @@ fn run_sequence(
         summary.rigid_check = rigid_check(rig, theta, frames, &controls);
         if let Some(c) = summary.rigid_check.as_ref().filter(|c| c.misaligned) {
             tracing::warn!(
-                "the frames do not look like they are in the rig's rigid frame: on {} sampled frames the RMS distance to the tracked rig is {:.3e}, {:.3e} after the best rigid alignment; track with --align",
+                "the frames do not look like they are in the rig's rigid frame: on {} sampled frames the RMS distance to the tracked rig is {:.3e}, {:.3e} after the best rigid alignment (a mean rotation of {:.2}° and a shift of {:.1}% of the rig's size); the controls are then wrong; track with --align",
                 c.sampled,
                 c.rms,
-                c.rms_aligned
+                c.rms_aligned,
+                c.rotation_deg,
+                100.0 * c.translation_share
             );
         }
     }

@@ -85,6 +85,134 @@ fn track_reports_and_skips_non_finite_frames() {
     }
 }
 
+/// An expression set of thousands of expressions: `synth performer` refuses before it makes
+/// any geometry (it filled memory), naming the size and the limit.
+#[test]
+fn huge_expression_sets_are_refused_before_the_work() {
+    let fx = fixtures();
+    let mut set =
+        String::from("name = \"huge\"\n\n[[expression]]\nname = \"neutral\"\ncontrols = []\n");
+    for k in 0..3000 {
+        set.push_str(&format!(
+            "\n[[expression]]\nname = \"jaw_{k}\"\ncontrols = {{ jawOpen = {} }}\n",
+            0.1 + 0.9 * k as f64 / 3000.0
+        ));
+    }
+    fx.write("huge_set.toml", set);
+    let out = tempfile::tempdir().unwrap();
+    let start = std::time::Instant::now();
+    let o = Command::new(env!("CARGO_BIN_EXE_facecal"))
+        .args([
+            "synth",
+            "performer",
+            "--seed",
+            "1",
+            "--rig",
+            &fx.p("demo.rig"),
+            "--expressions",
+        ])
+        .arg(fx.p("huge_set.toml"))
+        .arg("-o")
+        .arg(out.path().join("p"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("3001 expressions") && err.contains("the limit is 4 GB"),
+        "{err}"
+    );
+    assert!(!out.path().join("p").exists());
+    assert!(start.elapsed().as_secs() < 60, "{:?}", start.elapsed());
+}
+
+/// Results that would be wrong without a word: each run succeeds and says what is off.
+#[test]
+fn doubtful_runs_say_so() {
+    let fx = fixtures();
+    let rig = fx.p("demo.rig");
+    let (rom3, caps) = (fx.p("rom3.npy"), fx.p("perf/captures"));
+    let set = fx.p("perf/expressions.toml");
+    let out = tempfile::tempdir().unwrap();
+    let o = |f: &str| out.path().join(f).to_str().unwrap().to_string();
+    std::fs::copy(
+        fx.dir.join("resume/t.rig.checkpoint"),
+        o("t.rig.checkpoint"),
+    )
+    .unwrap();
+    let ck_rig = o("theta_t.rig");
+    std::fs::copy(fx.dir.join("resume/t.rig.checkpoint"), &ck_rig).unwrap();
+    let (c_csv, cal, t_rig) = (o("c.csv"), o("cal.rig"), o("t.rig"));
+    let runs: Vec<(Vec<&str>, Vec<&str>)> = vec![
+        (
+            vec![
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                &c_csv,
+                "--tracker",
+                "bounded?l1=1e9",
+            ],
+            vec!["every control is 0 in every one of the 3 frames", "l1"],
+        ),
+        (
+            vec![
+                "calibrate",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "-o",
+                &cal,
+                "--noise",
+                "1e9",
+            ],
+            vec![
+                "--noise 1000000000 is",
+                "× the capture noise",
+                "estimated from the captures",
+            ],
+        ),
+        (
+            vec![
+                "finetune",
+                "--rig",
+                &ck_rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "-o",
+                &t_rig,
+                "--stages",
+                "1",
+                "--iterations",
+                "1",
+            ],
+            vec![
+                "already holds a fine-tuned tracking rig θ_T",
+                "holds the checkpoint of an earlier, unfinished run",
+            ],
+        ),
+    ];
+    for (args, needles) in runs {
+        let r = Command::new(env!("CARGO_BIN_EXE_facecal"))
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(r.status.success(), "{args:?}: {err}");
+        for n in needles {
+            assert!(err.contains(n), "{args:?}: stderr lacks `{n}`: {err}");
+        }
+    }
+}
+
 fn run_ok(args: &[&str]) {
     let o = Command::new(env!("CARGO_BIN_EXE_facecal"))
         .args(args)
@@ -149,9 +277,9 @@ fn fixtures() -> &'static Fx {
         fx.write("truncated.npy", &full[..full.len() / 2]);
         // A header that declares 2 of the 3 frames the file holds.
         let head_end = 10 + u16::from_le_bytes([full[8], full[9]]) as usize;
-        let header = String::from_utf8(full[10..head_end].to_vec()).unwrap();
-        let fewer = header.replace("(3, ", "(2, ");
-        assert_ne!(header, fewer);
+        let npy_header = String::from_utf8(full[10..head_end].to_vec()).unwrap();
+        let fewer = npy_header.replace("(3, ", "(2, ");
+        assert_ne!(npy_header, fewer);
         fx.write(
             "extra.npy",
             [&full[..10], fewer.as_bytes(), &full[head_end..]].concat(),
@@ -165,6 +293,14 @@ fn fixtures() -> &'static Fx {
         fx.write("neg_lr.toml", b"lr = -1.0\n");
         fx.write("typo.toml", b"[stage1]\ngama1 = 3.0\n");
         fx.write("bad_floor.toml", b"[prior]\nmagnitude_floor = 0.0\n");
+        for (name, stages) in [
+            ("stages5", "[5]"),
+            ("stages_empty", "[]"),
+            ("stages_repeat", "[1, 1, 1]"),
+            ("stages_order", "[4, 1]"),
+        ] {
+            fx.write(&format!("{name}.toml"), format!("stages = {stages}\n"));
+        }
         fx.write("garbage.rig", b"this is not a rig file at all\n");
         let rig = fx.read("demo.rig");
         fx.write("truncated.rig", &rig[..rig.len() * 2 / 3]);
@@ -232,6 +368,12 @@ fn fixtures() -> &'static Fx {
             r#"{"controls": ["jawOpen", "jawOpen"], "frames": [[0.5, 0.5]]}"#,
         );
         fx.write("ctl_truncated.json", r#"{"controls": ["jawOpen"], "fra"#);
+        for (name, fps) in [("ctl_fps_tiny.json", "1e-300"), ("ctl_fps_huge.json", "1e308")] {
+            fx.write(
+                name,
+                format!(r#"{{"controls": ["jawOpen"], "frames": [[0.5], [0.2]], "fps": {fps}}}"#),
+            );
+        }
         // Bad expression sets.
         let set = String::from_utf8(fx.read("perf/expressions.toml")).unwrap();
         fx.write("set_truncated.toml", &set[..set.len() / 3]);
@@ -297,6 +439,7 @@ fn fixtures() -> &'static Fx {
             .collect();
         fx.captures_with("caps_zero", "jaw_open.obj", zero.as_bytes());
         fx.captures_with("caps_same", "jaw_open.obj", &fx.read("perf/captures/neutral.obj"));
+        fx.captures_with("caps_copy", "jaw_left.obj", &fx.read("perf/captures/jaw_open.obj"));
         let mut arrays: Vec<(String, Vec<f64>)> = Vec::new();
         let mut names: Vec<_> = std::fs::read_dir(fx.dir.join("perf/captures"))
             .unwrap()
@@ -866,6 +1009,14 @@ fn bad_geometry() {
             ],
         ),
         (
+            "one expression's capture copied as another's",
+            "caps_copy",
+            vec![
+                "jaw_left.obj",
+                "capture `jaw_left` is identical to capture `jaw_open`",
+            ],
+        ),
+        (
             "npz with a key twice",
             "caps_dup.npz",
             vec!["caps_dup.npz", "`jaw_open` twice"],
@@ -1086,6 +1237,11 @@ fn bad_geometry() {
             "caps_zero/jaw_open.obj",
             vec!["jaw_open.obj", "collapsed"],
         ),
+        (
+            "absurd coordinate",
+            "caps_huge/jaw_open.obj",
+            vec!["jaw_open.obj", "1e300", "rig's size"],
+        ),
     ];
     for (kind, file, needles) in &neutrals {
         let f = fx.p(file);
@@ -1171,6 +1327,16 @@ fn bad_control_tables() {
             "ctl_dup.json",
             vec!["ctl_dup.json", "jawOpen"],
         ),
+        (
+            "a tiny fps",
+            "ctl_fps_tiny.json",
+            vec!["ctl_fps_tiny.json", "\"fps\" is 1e-300", "0.001 to 10000"],
+        ),
+        (
+            "a huge fps",
+            "ctl_fps_huge.json",
+            vec!["ctl_fps_huge.json", "\"fps\" is 1e308"],
+        ),
     ];
     for (kind, file, needles) in &tables {
         let t = fx.p(file);
@@ -1226,6 +1392,42 @@ fn bad_control_tables() {
             needles,
         ));
     }
+    for fps in ["1e-300", "1e308", "0"] {
+        cases.push(case(
+            &format!("retarget: --fps {fps}"),
+            &[
+                "retarget",
+                "--controls",
+                &ctl,
+                "--rig",
+                &rig,
+                "-o",
+                "{out}/a.glb",
+                "--fps",
+                fps,
+            ],
+            &[&rig, &ctl],
+            "a.glb",
+            &["--fps", "expected a frame rate from 0.001 to 10000"],
+        ));
+        cases.push(case(
+            &format!("rig export: --fps {fps}"),
+            &[
+                "rig",
+                "export",
+                &rig,
+                "--animation",
+                &ctl,
+                "-o",
+                "{out}/a.glb",
+                "--fps",
+                fps,
+            ],
+            &[&rig, &ctl],
+            "a.glb",
+            &["--fps", "expected a frame rate"],
+        ));
+    }
     // eval matches rows by frame number: frames in only one table, a frame number twice.
     let (shifted, twice) = (fx.p("ctl_shifted.csv"), fx.p("ctl_twice.csv"));
     cases.push(case(
@@ -1246,6 +1448,60 @@ fn bad_control_tables() {
         &[&ctl, &twice],
         "",
         &["ctl_twice.csv", "frame 0 appears twice"],
+    ));
+    for command in [
+        vec![
+            "retarget",
+            "--controls",
+            &twice,
+            "--rig",
+            &rig,
+            "-o",
+            "{out}/a.glb",
+        ],
+        vec![
+            "rig",
+            "eval",
+            &rig,
+            "--controls",
+            &twice,
+            "-o",
+            "{out}/a.glb",
+        ],
+    ] {
+        cases.push(case(
+            &format!("{}: a frame number twice", command[0]),
+            &command,
+            &[&rig, &twice],
+            "a.glb",
+            &["ctl_twice.csv", "frame 0 appears twice (first on line"],
+        ));
+    }
+    fx.write(
+        "banana.toml",
+        "source_framework = \"banana\"\n[map]\njawOpen = \"jawOpen\"\n",
+    );
+    let banana = fx.p("banana.toml");
+    cases.push(case(
+        "retarget: a map whose source_framework is not a framework",
+        &[
+            "retarget",
+            "--controls",
+            &ctl,
+            "--rig",
+            &rig,
+            "--map",
+            &banana,
+            "-o",
+            "{out}/a.glb",
+        ],
+        &[&rig, &ctl, &banana],
+        "a.glb",
+        &[
+            "banana.toml:1",
+            "`source_framework` = \"banana\"",
+            "blendshape, linear",
+        ],
     ));
     run_matrix(cases);
 }
@@ -1360,6 +1616,8 @@ fn unwritable_outputs() {
     let places = [
         ("missing folder", "{out}/no/such/dir".to_string(), "no"),
         ("under a file", format!("{}/x", fx.p("afile")), ""),
+        // A folder that takes no new files, even for root (a read-only place).
+        ("folder that takes no new files", "/proc".to_string(), ""),
     ];
     for (kind, dir, output) in &places {
         let o = |f: &str| format!("{dir}/{f}");
@@ -1480,6 +1738,75 @@ fn unwritable_outputs() {
                 &[&file],
             ));
         }
+    }
+    // -o is fine but another output cannot be written: refused before any work, -o never
+    // written; an -o of an unknown format likewise.
+    let secondary = [
+        (
+            "track: --report in a folder that takes no new files",
+            vec![
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.csv",
+                "--report",
+                "/proc/facecal-report",
+            ],
+            vec!["/proc", "does not take new files"],
+        ),
+        (
+            "track: --glb in a folder that takes no new files",
+            vec![
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.csv",
+                "--glb",
+                "/proc/a.glb",
+            ],
+            vec!["/proc/a.glb", "does not take new files"],
+        ),
+        (
+            "track: -o of an unknown format",
+            vec![
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.txt",
+            ],
+            vec!["c.txt", "unknown output format `.txt`", ".csv, .json, .npy"],
+        ),
+        (
+            "finetune: --report in a folder that takes no new files",
+            vec![
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "-o",
+                "{out}/c.csv",
+                "--report",
+                "/proc/facecal-report",
+                "--iterations",
+                "1",
+            ],
+            vec!["/proc", "does not take new files"],
+        ),
+    ];
+    for (name, args, needles) in &secondary {
+        cases.push(case(name, args, &[&rig, &rom3, &caps], "c.csv", needles));
     }
     // The output is an input.
     let self_out = [
@@ -1683,6 +2010,26 @@ fn unwritable_outputs() {
             "finetune: --config with a misspelt key",
             with_config("finetune", "typo.toml"),
             vec!["typo.toml:2", "gama1"],
+        ),
+        (
+            "finetune: --config with stage 5",
+            with_config("finetune", "stages5.toml"),
+            vec!["`stages` = 5", "1, 2, 3, 4"],
+        ),
+        (
+            "finetune: --config with no stages",
+            with_config("finetune", "stages_empty.toml"),
+            vec!["`stages` is empty"],
+        ),
+        (
+            "finetune: --config with a stage repeated",
+            with_config("finetune", "stages_repeat.toml"),
+            vec!["stage 1 repeats stage 1"],
+        ),
+        (
+            "finetune: --config with stages out of order",
+            with_config("finetune", "stages_order.toml"),
+            vec!["stage 1 comes after stage 4"],
         ),
         (
             "eval: --report is a regular file",

@@ -255,7 +255,16 @@ fn synth_eval_retarget_fit_on_the_demo_rig() {
         ],
         d,
     );
-    assert_eq!(list(&d.join("frames")).len(), 2);
+    // Two frames, and the marker that makes the folder a facecal output (replaced whole by
+    // the next run into it).
+    let names: Vec<String> = list(&d.join("frames"))
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(
+        names,
+        [".facecal-output", "frame_00000.obj", "frame_00001.obj"]
+    );
     ok(
         &[
             "retarget",

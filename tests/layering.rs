@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 /// modules of lower layers only: nothing of its own layer (sideways) or above (upward).
 const LAYERS: &[&[&str]] = &[
     &["error"],
-    &["linalg", "arkit"],
+    &["linalg", "arkit", "files"],
     &["rig", "optim"],
     &["io", "expressions"],
     &["tracker", "synth", "metrics", "retarget", "fit"],

@@ -416,6 +416,28 @@ fn head_motion_without_align_is_flagged() {
     let (_, s) = track_sequence(&rig, &theta, &tracker, &moved, &o).unwrap();
     let c = s.rigid_check.unwrap();
     assert!(c.misaligned && c.rms_aligned < 0.5 * c.rms, "{c:?}");
+    // A small head motion (about 1.5-3°, a shift of 1% of the face), much of which the
+    // tracker absorbs into the controls: still flagged, by the rotation and shift.
+    let size = 15.0;
+    let nodding: Vec<Vec<f64>> = geo
+        .iter()
+        .enumerate()
+        .map(|(t, f)| {
+            let (s, co) = (0.025 + 0.001 * t as f64).sin_cos();
+            f.chunks_exact(3)
+                .flat_map(|p| {
+                    [
+                        p[0] + 0.01 * size,
+                        co * p[1] - s * p[2],
+                        s * p[1] + co * p[2],
+                    ]
+                })
+                .collect()
+        })
+        .collect();
+    let (_, s) = track_sequence(&rig, &theta, &tracker, &nodding, &o).unwrap();
+    let c = s.rigid_check.unwrap();
+    assert!(c.misaligned && c.rotation_deg > 1.0, "{c:?}");
     let aligned = SequenceOptions {
         align: true,
         ..SequenceOptions::default()

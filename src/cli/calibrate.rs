@@ -139,6 +139,27 @@ pub fn read_captures(
             }
         }
     }
+    // Two expressions that ask for different controls cannot give the same take: one of the
+    // files is a copy (each comparison stops at the first coordinate that differs).
+    let tol = 1e-7 * size;
+    for j in 1..caps.len() {
+        for i in 0..j {
+            let (ei, ej) = (&set.expressions[i], &set.expressions[j]);
+            let (vi, vj) = (&caps[i].1, &caps[j].1);
+            if ei.controls == ej.controls || vi.len() != vj.len() {
+                continue;
+            }
+            if vi.iter().zip(vj).all(|(a, b)| (a - b).abs() <= tol) {
+                bail!(
+                    "{}: capture `{}` is identical to capture `{}` ({}) though the two expressions ask for different controls; a copied file? Capture it again or remove the expression from the set",
+                    caps[j].0.display(),
+                    ej.name,
+                    ei.name,
+                    caps[i].0.display()
+                );
+            }
+        }
+    }
     Ok(caps.into_iter().map(|c| c.1).collect())
 }
 
@@ -342,6 +363,21 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     let captures = read_captures(&a.captures, &set, &rest, file.rig.as_rig().control_names())?;
     let t0 = std::time::Instant::now();
     let report = calibrate(file.rig.as_rig_mut(), &set, &captures, &opts)?;
+    if let (Some(given), Some(est)) = (opts.noise, report.noise.as_ref()) {
+        let ratio = given / est.sigma;
+        if est.sigma > 0.0 && !(0.1..=10.0).contains(&ratio) {
+            eprintln!(
+                "warning: --noise {given} is {ratio:.3}× the capture noise σ = {:.4} estimated from the captures ({}): {}; check the value and its units (rig units per coordinate)",
+                est.sigma,
+                est.source,
+                if ratio > 1.0 {
+                    "the prior then treats most of every expression as noise (the neutral pools the captures, the shapes stay the template's)"
+                } else {
+                    "the prior then trusts every capture's noise as signal"
+                }
+            );
+        }
+    }
     let secs = t0.elapsed().as_secs_f64();
     bar.set_message(format!("calibration: writing {}", a.output.display()));
     // The command that reproduces the run: without --expressions when none was given (the

@@ -36,9 +36,10 @@ pub struct FinetuneArgs {
     /// Tracker: bounded (exact ∂v̂/∂θ; `bounded?l1=W&debias=1`: L1 weight W, debiased), lbfgs (exact-inverse assumption), external:CMD. Default: the tracker the rig file records (`calibrate` chooses one on the captures), else bounded. The output records it, and `track` uses it.
     #[arg(long)]
     pub tracker: Option<String>,
-    /// Stages to run, comma separated.
-    #[arg(long, value_delimiter = ',', default_value = "1,2,3,4")]
-    pub stages: Vec<u8>,
+    /// Stages to run, comma separated, in increasing order (default: `stages` of --config,
+    /// else 1,2,3,4).
+    #[arg(long, value_delimiter = ',')]
+    pub stages: Option<Vec<u8>>,
     /// Overrides every stage's iteration count.
     #[arg(long)]
     pub iterations: Option<usize>,
@@ -101,6 +102,15 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
         .output("the checkpoint", &ck_path)
         .report(a.report.as_ref(), &[])
         .check()?;
+    // Two runs onto one output would share one checkpoint: the second waits for nothing and
+    // is refused.
+    let _lock = io::OutputLock::acquire(&a.output)?;
+    if ck_path.exists() && !a.resume {
+        eprintln!(
+            "note: {} holds the checkpoint of an earlier, unfinished run; this run starts afresh and replaces it (use --resume to continue that run instead)",
+            ck_path.display()
+        );
+    }
     let mut file = RigFile::load(&a.rig)?;
     if let Some(u) = &a.units {
         file.set_units("--units", u)?;
@@ -112,6 +122,13 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
         super::calibrate::expression_set(a.expressions.as_deref(), rig, &a.captures)?;
     let set = set_file.resolve(rig)?;
     let theta_r = rig.params().to_vec();
+    if file.theta_tracking.is_some() {
+        eprintln!(
+            "note: {} already holds a fine-tuned tracking rig θ_T; this run starts again from its animation rig θ_R and writes a new θ_T to {} (the old one is not used)",
+            a.rig.display(),
+            a.output.display()
+        );
+    }
     let rest = rig.rest(&theta_r);
     let caps = super::calibrate::read_captures(&a.captures, &set, &rest, rig.control_names())?;
     let fixed = static_points(&set, rig.n_points());
@@ -274,7 +291,9 @@ fn options(a: &FinetuneArgs, framework: crate::rig::Framework) -> anyhow::Result
     if let Some(cfg) = &a.config {
         opts = super::config_over(&opts, cfg)?;
     }
-    opts.stages = a.stages.clone();
+    if let Some(st) = &a.stages {
+        opts.stages = st.clone();
+    }
     if let Some(d) = &a.dvhat {
         match d.parse::<crate::implicit::Dvhat>() {
             Ok(v) => opts.dvhat = Some(v),
@@ -455,4 +474,54 @@ fn load_checkpoint(
         )
     })?;
     Ok(Checkpoint { theta_t, info })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    fn args(extra: &[&str]) -> FinetuneArgs {
+        let mut argv = vec![
+            "facecal",
+            "finetune",
+            "--rig",
+            "r.rig",
+            "--captures",
+            "c",
+            "-o",
+            "o.rig",
+        ];
+        argv.extend(extra);
+        match crate::cli::Cli::try_parse_from(argv).unwrap().command {
+            crate::cli::Command::Finetune(a) => a,
+            _ => unreachable!("parsed as finetune"),
+        }
+    }
+
+    /// `stages` of --config is kept unless --stages is given (it was overwritten by the flag's
+    /// default); bad stage lists are refused.
+    #[test]
+    fn config_stages_hold_unless_the_flag_is_given() {
+        let d = tempfile::tempdir().unwrap();
+        let cfg = d.path().join("ft.toml");
+        std::fs::write(&cfg, "stages = [2]\n").unwrap();
+        let c = cfg.to_str().unwrap();
+        let fw = crate::rig::Framework::Blendshape;
+        assert_eq!(options(&args(&["--config", c]), fw).unwrap().stages, [2]);
+        let both = args(&["--config", c, "--stages", "3,4"]);
+        assert_eq!(options(&both, fw).unwrap().stages, [3, 4]);
+        assert_eq!(options(&args(&[]), fw).unwrap().stages, [1, 2, 3, 4]);
+        for (bad, says) in [
+            ("4,1", "comes after"),
+            ("1,1", "repeats"),
+            ("5", "1, 2, 3, 4"),
+        ] {
+            let e = options(&args(&["--stages", bad]), fw)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
+        assert!(crate::cli::Cli::try_parse_from(["facecal", "--log", "loud", "demo"]).is_err());
+    }
 }

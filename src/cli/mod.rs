@@ -20,8 +20,9 @@ use clap::{Parser, Subcommand};
 #[derive(Parser, Debug)]
 #[command(name = "facecal", version, about, long_about = None)]
 pub struct Cli {
-    /// Log level filter (error, warn, info, debug, trace); also RUST_LOG.
-    #[arg(long, global = true, default_value = "warn")]
+    /// Log level (RUST_LOG, when set, refines it per module).
+    #[arg(long, global = true, default_value = "warn",
+          value_parser = clap::builder::PossibleValuesParser::new(["off", "error", "warn", "info", "debug", "trace"]))]
     pub log: String,
     #[command(subcommand)]
     pub command: Command,
@@ -166,7 +167,7 @@ pub(crate) fn config_over<T>(preset: &T, path: &std::path::Path) -> anyhow::Resu
 where
     T: serde::Serialize + serde::de::DeserializeOwned,
 {
-    let text = crate::io::input::read_to_string(path)?;
+    let text = crate::files::read_to_string(path)?;
     let line_of = |offset: usize| text[..offset.min(text.len())].matches('\n').count() + 1;
     let user: toml::Table = text.parse().map_err(|e: toml::de::Error| {
         let at = e

@@ -56,10 +56,8 @@ pub fn run(a: RetargetArgs) -> anyhow::Result<()> {
             a.output.display()
         );
     }
-    if let Some(f) = a.fps {
-        if !(f.is_finite() && f > 0.0) {
-            bail!("--fps {f}: expected a positive number of frames per second");
-        }
+    if let Some(m) = a.fps.and_then(io::fps_problem) {
+        bail!("--fps {m}");
     }
     let source = match &a.source_rig {
         Some(p) => Some(RigFile::load(p)?),

@@ -581,21 +581,23 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
         );
     }
     let theta = rig.params();
-    let frames: Vec<Vec<f64>> = table
-        .frames
-        .par_iter()
-        .map(|c| rig.eval(c, theta))
-        .collect();
     if io::extension(&a.output) != "npy" && rig.output_kind() != crate::rig::OutputKind::Vertices {
         bail!(
             "a {} rig has no vertices: write its outputs to a .npy file",
             rig.framework()
         );
     }
-    io::write_geometry_sequence(&a.output, &frames, rig.topology())?;
+    // Streamed: a long table never holds all its frames' geometry at once.
+    io::sequence::write_geometry_stream(
+        &a.output,
+        table.n_frames(),
+        rig.n_outputs(),
+        rig.topology(),
+        &|k| rig.eval(&table.frames[k], theta),
+    )?;
     println!(
         "wrote {} frames of {} vertices to {}",
-        frames.len(),
+        table.n_frames(),
         rig.n_points(),
         a.output.display()
     );
@@ -625,6 +627,9 @@ fn exportable(file: &RigFile, path: &Path) -> anyhow::Result<(BlendshapeRig, boo
 }
 
 fn export(a: ExportArgs) -> anyhow::Result<()> {
+    if let Some(m) = a.fps.and_then(io::fps_problem) {
+        bail!("--fps {m}");
+    }
     let plan = io::OutputPlan::new()
         .input("RIG", &a.rig)
         .input_opt("--animation", a.animation.as_ref());
@@ -768,6 +773,12 @@ fn fit(a: FitArgs) -> anyhow::Result<()> {
         let r = file.rig.as_rig();
         let size = io::robust_box(&r.rest(r.params())).map_or(0.0, |b| b.1);
         io::check_not_collapsed(&a.neutral, "the neutral", &mesh.positions, size)?;
+        io::check_magnitude(
+            &a.neutral,
+            "the neutral",
+            &mesh.positions,
+            &r.rest(r.params()),
+        )?;
     }
     let report = crate::fit::fit_neutral(&mut file.rig, &mesh.positions, warp)
         .with_context(|| format!("fitting {} to {}", a.rig.display(), a.neutral.display()))?;

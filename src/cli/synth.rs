@@ -105,11 +105,24 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
         "synthetic performer: {} Simon-Says captures",
         resolved.expressions.len()
     ));
-    let (caps, mistakes) = synth::captures(rig, &p, &resolved, &o);
-    bar.set_message("synthetic performer: range of motion, speech and single controls");
+    // The takes' controls first (cheap): what the geometry will cost is known before any of it.
     let rom = synth::range_of_motion(&resolved, o.seed, ROM_FRAMES_PER_RAMP);
     let speech = synth::speech(rig, o.seed, SPEECH_FRAMES);
     let singles = synth::single_controls(&resolved, o.seed, SPEECH_FRAMES);
+    let frames = resolved.expressions.len() + rom.len() + speech.len() + singles.len();
+    let bytes = frames as f64 * rig.n_outputs() as f64 * 8.0;
+    if bytes > MAX_PERFORMER_BYTES {
+        bail!(
+            "the expression set's {} expressions make {} captures and take frames (a range of motion of {}), {:.1} GB of geometry on this rig; the limit is {:.0} GB: use a smaller expression set",
+            resolved.expressions.len(),
+            frames,
+            rom.len(),
+            bytes / 1e9,
+            MAX_PERFORMER_BYTES / 1e9
+        );
+    }
+    let (caps, mistakes) = synth::captures(rig, &p, &resolved, &o);
+    bar.set_message("synthetic performer: range of motion, speech and single controls");
     let rom_geo = synth::perform(rig, &p, &rom, o.noise, o.seed.wrapping_add(4000));
     let speech_geo = synth::perform(rig, &p, &speech, o.noise, o.seed.wrapping_add(5000));
     let singles_geo = synth::perform(rig, &p, &singles, o.noise, o.seed.wrapping_add(5500));
@@ -332,6 +345,11 @@ fn print_summary(
     Ok(())
 }
 
+/// The most geometry (bytes of f64 coordinates over the captures and the takes) that
+/// `synth performer` generates: an expression set of thousands of expressions would
+/// otherwise fill memory (a set of 10,000 made a 200,000-frame range of motion).
+pub const MAX_PERFORMER_BYTES: f64 = 4e9;
+
 /// A person's neutral (`--identity`): the rig's vertex count, not collapsed.
 fn read_identity(p: &std::path::Path, rig: &dyn crate::rig::Rig) -> anyhow::Result<Vec<f64>> {
     let m = io::read_mesh(p)?;
@@ -345,6 +363,7 @@ fn read_identity(p: &std::path::Path, rig: &dyn crate::rig::Rig) -> anyhow::Resu
     }
     let size = io::robust_box(&rig.rest(rig.params())).map_or(0.0, |b| b.1);
     io::check_not_collapsed(p, "the identity", &m.positions, size)?;
+    io::check_magnitude(p, "the identity", &m.positions, &rig.rest(rig.params()))?;
     Ok(m.positions)
 }
 

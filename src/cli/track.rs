@@ -95,7 +95,7 @@ pub fn run(mut a: TrackArgs) -> anyhow::Result<()> {
             "--landmarks",
             a.landmarks.as_ref().filter(|l| *l != "default"),
         )
-        .output("-o", &a.output)
+        .output_as("-o", &a.output, &["csv", "json", "npy"])
         .output_opt("--npy", a.npy.as_ref())
         .output_opt("--glb", a.glb.as_ref())
         .output_opt("--poses", a.poses.as_ref())
@@ -106,8 +106,11 @@ pub fn run(mut a: TrackArgs) -> anyhow::Result<()> {
             anyhow::bail!("--glb {}: expected a .glb or .gltf file", g.display());
         }
     }
-    if !(a.fps > 0.0 && a.fps.is_finite()) {
-        anyhow::bail!("--fps {}: expected a positive number", a.fps);
+    if let Some(m) = io::fps_problem(a.fps) {
+        anyhow::bail!("--fps {m}");
+    }
+    if a.chunk == 0 {
+        anyhow::bail!("--chunk 0: expected at least 1 frame per chunk");
     }
     let mut file = RigFile::load(&a.rig)?;
     if let Some(u) = &a.units {
@@ -143,6 +146,7 @@ pub fn run(mut a: TrackArgs) -> anyhow::Result<()> {
         track_sequence_observed(rig, &theta, tracker.as_ref(), &frames, &o, &|| bar.inc(1))?;
     drop(bar);
     warn_residual(&a, &rest0, &summary);
+    warn_all_zero(&a, &rest0, &controls, &summary);
     write_outputs(&a, &file, &theta, &controls)?;
     super::add_report(a.report.as_deref(), |r| {
         track_section(r, &a, rig, &controls, &frames, &summary)
@@ -318,6 +322,23 @@ fn sequence_options(a: &TrackArgs, rig: &dyn Rig) -> SequenceOptions {
     }
 }
 
+/// Every control 0 in every frame of a take whose frames the rig does not match (a residual
+/// RMS above 0.1% of the rig's size): the tracker explained nothing (an L1 weight far too large does this), which must not pass silently.
+fn warn_all_zero(a: &TrackArgs, rest: &[f64], controls: &[Vec<f64>], summary: &SequenceSummary) {
+    let all_zero = !controls.is_empty() && controls.iter().flatten().all(|&c| c == 0.0);
+    // A neutral take also tracks to zeros, with a residual at the noise: 0.1% of the face.
+    let size = io::robust_box(rest).map_or(0.0, |b| b.1);
+    if all_zero && summary.mean_residual.sqrt() > 1e-3 * size {
+        eprintln!(
+            "warning: {}: every control is 0 in every one of the {} frames (mean residual {:.3e}): the tracker `{}` explained none of the motion; an L1 weight far too large (bounded?l1=W) does this",
+            a.frames.display(),
+            controls.len(),
+            summary.mean_residual,
+            a.tracker()
+        );
+    }
+}
+
 /// Frames of another rig (or in other units / another frame) with the same vertex count
 /// cannot be told from the header: flags a residual that is a sizeable part of the face.
 fn warn_residual(a: &TrackArgs, rest: &[f64], summary: &SequenceSummary) {
@@ -329,7 +350,7 @@ fn warn_residual(a: &TrackArgs, rest: &[f64], summary: &SequenceSummary) {
         })
         .fold(0.0, f64::max);
     let rms = summary.mean_residual.sqrt();
-    if rms > 0.05 * size {
+    if size > 0.0 && rms > 0.05 * size {
         eprintln!(
             "warning: {}: the mean residual RMS {rms:.3} is {:.0}% of the rig's size {size:.3}: are these frames of the rig {} (same units, aligned; --align)?",
             a.frames.display(),

@@ -124,7 +124,7 @@ impl ExpressionSet {
         }
         let p = Path::new(name_or_path);
         if p.extension().is_some_and(|e| e == "toml") || p.exists() {
-            let text = crate::io::input::read_to_string(p)?;
+            let text = crate::files::read_to_string(p)?;
             return Self::parse(&text, p);
         }
         Err(Error::invalid(format!(
@@ -353,7 +353,7 @@ fn suggest(name: &str, known: &[String]) -> String {
 
 /// Reads a vertex-index file (.txt or .npy) and checks the indices against the rig.
 pub fn read_index_file(path: &Path, n_points: usize) -> Result<Vec<u32>> {
-    let text = crate::io::input::read(path)?;
+    let text = crate::files::read(path)?;
     let mut idx = Vec::new();
     if path.extension().is_some_and(|e| e == "npy") {
         let arr = npyz::NpyFile::new(&text[..])

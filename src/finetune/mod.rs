@@ -176,6 +176,20 @@ impl FinetuneOptions {
         if let Some(&s) = self.stages.iter().find(|s| !(1..=4).contains(*s)) {
             return bad("stages", s as f64, "stages among 1, 2, 3, 4");
         }
+        if self.stages.is_empty() {
+            return Err(Error::invalid(
+                "fine-tuning option `stages` is empty: expected at least one of 1, 2, 3, 4",
+            ));
+        }
+        if let Some(w) = self.stages.windows(2).find(|w| w[0] >= w[1]) {
+            return Err(Error::invalid(format!(
+                "fine-tuning option `stages` = {:?}: stage {} {} stage {}; expected each stage at most once, in increasing order (e.g. [1, 2, 3, 4])",
+                self.stages,
+                w[1],
+                if w[0] == w[1] { "repeats" } else { "comes after" },
+                w[0]
+            )));
+        }
         if !(self.spurious_threshold.is_finite() && self.spurious_threshold >= 0.0) {
             return bad(
                 "spurious_threshold",

@@ -46,7 +46,7 @@ impl ControlTable {
 /// `control_names` (the rig's controls): the result's columns are exactly `control_names`.
 /// Missing controls are 0; a column naming no control is an error that lists the known names.
 pub fn read_controls(path: &Path, control_names: &[String]) -> Result<ControlTable> {
-    let bytes = crate::io::input::read(path)?;
+    let bytes = crate::files::read(path)?;
     parse_controls(path, &bytes, control_names)
 }
 
@@ -97,7 +97,7 @@ pub fn parse_controls(path: &Path, bytes: &[u8], control_names: &[String]) -> Re
 /// Reads a control table with the file's own columns. `.npy` files carry no names: they need
 /// `names` (their column count must match).
 pub fn read_controls_raw(path: &Path, names: Option<&[String]>) -> Result<ControlTable> {
-    let bytes = crate::io::input::read(path)?;
+    let bytes = crate::files::read(path)?;
     parse_controls_raw(path, &bytes, names)
 }
 
@@ -185,8 +185,17 @@ fn parse_csv(path: &Path, bytes: &[u8]) -> Result<ControlTable> {
         .has_headers(true)
         .trim(csv::Trim::All)
         .from_reader(bytes);
+    // The line of a record from its byte offset: the csv crate's own line count is one
+    // short after CRLF line ends (Live Link Face writes them).
+    let line_at = |p: &csv::Position| {
+        let mut b = (p.byte() as usize).min(bytes.len());
+        while b < bytes.len() && matches!(bytes[b], b'\r' | b'\n') {
+            b += 1;
+        }
+        1 + bytes[..b].iter().filter(|&&c| c == b'\n').count()
+    };
     let csv_err = |e: csv::Error| {
-        let line = e.position().map(|p| p.line() as usize);
+        let line = e.position().map(line_at);
         Error::parse(path, line, format!("malformed CSV: {e}"))
     };
     let header = rdr.headers().map_err(csv_err)?.clone();
@@ -212,9 +221,10 @@ fn parse_csv(path: &Path, bytes: &[u8]) -> Result<ControlTable> {
     }
     let mut frames = Vec::new();
     let mut frame_ids = Vec::new();
+    let mut seen_ids = std::collections::HashMap::new();
     for rec in rdr.records() {
         let rec = rec.map_err(csv_err)?;
-        let line = rec.position().map(|p| p.line() as usize);
+        let line = rec.position().map(line_at);
         let mut row = Vec::with_capacity(cols.len());
         for (&k, name) in cols.iter().zip(&names) {
             let field = rec.get(k).unwrap_or("");
@@ -249,6 +259,16 @@ fn parse_csv(path: &Path, bytes: &[u8]) -> Result<ControlTable> {
             }
             None => frames.len() as i64,
         };
+        if let Some(&first) = seen_ids.get(&id) {
+            return Err(Error::parse(
+                path,
+                line,
+                format!(
+                    "frame {id} appears twice (first on line {first}); expected each frame once"
+                ),
+            ));
+        }
+        seen_ids.insert(id, line.unwrap_or(0));
         frames.push(row);
         frame_ids.push(id);
     }
@@ -307,14 +327,16 @@ fn parse_json(path: &Path, bytes: &[u8]) -> Result<ControlTable> {
         }
         None => (0..t.frames.len() as i64).collect(),
     };
-    if let Some(fps) = t.fps {
-        if !(fps > 0.0 && fps.is_finite()) {
-            return Err(Error::parse(
-                path,
-                None,
-                format!("\"fps\" is {fps}; expected a positive number"),
-            ));
-        }
+    let mut seen = std::collections::HashSet::with_capacity(frame_ids.len());
+    if let Some(id) = frame_ids.iter().find(|&&id| !seen.insert(id)) {
+        return Err(Error::parse(
+            path,
+            None,
+            format!("\"frame_ids\": frame {id} appears twice; expected each frame once"),
+        ));
+    }
+    if let Some(m) = t.fps.and_then(crate::io::fps_problem) {
+        return Err(Error::parse(path, None, format!("\"fps\" is {m}")));
     }
     Ok(ControlTable {
         names: t.controls,
@@ -381,6 +403,27 @@ mod tests {
 
     fn names(v: &[&str]) -> Vec<String> {
         v.iter().map(|s| s.to_string()).collect()
+    }
+
+    /// Errors name the line of the bad value with LF and CRLF line ends alike (the csv
+    /// crate's own count is one short after CRLF).
+    #[test]
+    fn csv_errors_name_the_right_line() {
+        for end in ["\n", "\r\n"] {
+            let text = ["Timecode,jawOpen", "0,0.5", "1,0.25", "2,abc", ""].join(end);
+            let e = parse_csv(Path::new("ll.csv"), text.as_bytes())
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with("ll.csv:4:") && e.contains("abc"),
+                "{end:?}: {e}"
+            );
+            let text = ["jawOpen", "x", ""].join(end);
+            let e = parse_csv(Path::new("ll.csv"), text.as_bytes())
+                .unwrap_err()
+                .to_string();
+            assert!(e.starts_with("ll.csv:2:"), "{end:?}: {e}");
+        }
     }
 
     #[test]

@@ -351,7 +351,7 @@ pub fn scale_lengths(model: &mut FlameModel, factor: f64) {
 /// Reads a names file: one name a line, blank lines and `#` comments ignored; a duplicate name
 /// or a file without any name is an error naming the file (and line).
 pub fn read_control_names(path: &Path) -> Result<Vec<String>> {
-    let text = crate::io::input::read_to_string(path)?;
+    let text = crate::files::read_to_string(path)?;
     let mut names: Vec<String> = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let n = line.trim();

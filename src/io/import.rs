@@ -98,7 +98,7 @@ pub fn import_rig(src: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig, Im
                         "--neutral and --controls apply to OBJ folders; a glTF file names its own targets",
                     ));
                 }
-                let bytes = crate::io::input::read(src)?;
+                let bytes = crate::files::read(src)?;
                 let (mut r, g) = crate::io::gltf::read::parse_gltf(
                     src,
                     &bytes,
@@ -432,7 +432,7 @@ fn folder_controls(
         c.clone()
     } else if dir.join(CONTROLS_FILE).is_file() {
         let p = dir.join(CONTROLS_FILE);
-        let text = crate::io::input::read_to_string(&p)?;
+        let text = crate::files::read_to_string(&p)?;
         let cf: ControlsFile = serde_json::from_str(&text).map_err(|e| {
             Error::parse(
                 &p,
@@ -466,7 +466,7 @@ fn folder_controls(
 /// The landmark set of ICT-FaceKit's `vertex_indices.json` (`idx_to_landmark_verts`, and
 /// `idx_to_rigid_landmark_idx` as its rigid landmarks), or None without that field.
 fn vertex_indices_landmarks(p: &Path) -> Result<Option<crate::rig::LandmarkSet>> {
-    let text = crate::io::input::read_to_string(p)?;
+    let text = crate::files::read_to_string(p)?;
     let v: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| Error::parse(p, Some(e.line()), format!("not valid JSON: {e}")))?;
     let ints = |field: &str| -> Result<Option<Vec<u32>>> {
@@ -510,7 +510,7 @@ fn vertex_indices_landmarks(p: &Path) -> Result<Option<crate::rig::LandmarkSet>>
 
 /// The `expressions` array of ICT-FaceKit's `vertex_indices.json`.
 fn vertex_indices_expressions(p: &Path) -> Result<Vec<String>> {
-    let text = crate::io::input::read_to_string(p)?;
+    let text = crate::files::read_to_string(p)?;
     let v: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| Error::parse(p, Some(e.line()), format!("not valid JSON: {e}")))?;
     let list = v

@@ -24,7 +24,7 @@ fn read_json(path: &Path) -> Result<serde_json::Value> {
             ),
         ));
     }
-    let text = crate::io::input::read_to_string(path)?;
+    let text = crate::files::read_to_string(path)?;
     serde_json::from_str(&text)
         .map_err(|e| Error::parse(path, Some(e.line()), format!("not valid JSON: {e}")))
 }
@@ -404,7 +404,7 @@ pub fn read_landmark_frames(path: &Path, k: usize) -> Result<LandmarkFrames> {
 }
 
 fn read_csv(path: &Path, k: usize) -> Result<LandmarkFrames> {
-    let text = crate::io::input::read_to_string(path)?;
+    let text = crate::files::read_to_string(path)?;
     let mut dim = None;
     let mut frames = Vec::new();
     for (ln, line) in text.lines().enumerate() {

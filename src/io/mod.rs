@@ -15,7 +15,6 @@ pub mod controls;
 pub mod flame;
 pub mod gltf;
 pub mod import;
-pub mod input;
 pub mod landmarks;
 pub mod npy;
 pub mod obj;
@@ -49,6 +48,23 @@ fn temp_sibling(path: &Path) -> PathBuf {
         .unwrap_or_else(|| "out".into());
     let k = TMP_COUNTER.fetch_add(1, AtomicOrdering::Relaxed);
     dir.join(format!(".{name}.{}.{k}.tmp", std::process::id()))
+}
+
+/// Frame rates an animation may have (frames per second): outside them the key times of a
+/// glTF animation (f32 seconds) stop being finite or increasing.
+pub const FPS_RANGE: (f64, f64) = (1e-3, 1e4);
+
+/// Why `fps` cannot be an animation's frame rate (None: it can): not a number in
+/// [`FPS_RANGE`].
+pub fn fps_problem(fps: f64) -> Option<String> {
+    let (lo, hi) = FPS_RANGE;
+    let shown = if fps != 0.0 && fps.is_finite() && !(1e-3..1e6).contains(&fps.abs()) {
+        format!("{fps:e}")
+    } else {
+        format!("{fps}")
+    };
+    (!(lo..=hi).contains(&fps))
+        .then(|| format!("{shown} frames per second; expected a frame rate from {lo} to {hi}"))
 }
 
 /// The directory holding `path` (`.` for a bare file name).
@@ -88,33 +104,145 @@ where
     }
 }
 
-/// Writes a folder of files atomically enough for a command's output: every file is first
-/// written into a temporary sibling folder by `write(tmp_dir)`; on success the files are moved
-/// into `dir` (created if needed; existing files of the same names are replaced, others kept).
-/// On failure nothing is left in `dir`.
+/// The file that marks a folder as a facecal output ([`atomic_write_dir`]): such a folder is
+/// replaced whole by the next run that writes there; a non-empty folder without it is never
+/// written into ([`OutputPlan::check`]).
+pub const OUTPUT_MARKER: &str = ".facecal-output";
+
+/// Writes a folder output atomically: every file is first written into a temporary sibling
+/// folder by `write(tmp_dir)`; on success that folder takes `dir`'s place whole (an earlier
+/// facecal output there is replaced, so no stale frame of a longer earlier run survives; it is
+/// removed only after the new one is in place). On failure `dir` is left as it was. `dir`
+/// must be absent, empty, or an earlier facecal output (it holds [`OUTPUT_MARKER`]).
 pub fn atomic_write_dir<F>(dir: &Path, write: F) -> Result<()>
 where
     F: FnOnce(&Path) -> Result<()>,
 {
     check_writable(dir, OutputKind::Folder)?;
+    clean_stale_temporaries(dir);
     let tmp = temp_sibling(dir);
     fs::create_dir(&tmp).map_err(|e| Error::io(dir, e))?;
     let result = write(&tmp).and_then(|()| {
+        let marker = tmp.join(OUTPUT_MARKER);
+        fs::write(
+            &marker,
+            "written by facecal: the next facecal run that writes this folder replaces it whole\n",
+        )
+        .map_err(|e| Error::io(&marker, e))?;
         if !dir.exists() {
             return fs::rename(&tmp, dir).map_err(|e| Error::io(dir, e));
         }
-        let entries = fs::read_dir(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        for entry in entries {
-            let entry = entry.map_err(|e| Error::io(&tmp, e))?;
-            let target = dir.join(entry.file_name());
-            fs::rename(entry.path(), &target).map_err(|e| Error::io(&target, e))?;
+        // The old output steps aside, the new one takes its place, then the old one goes.
+        let old = temp_sibling(dir);
+        fs::rename(dir, &old).map_err(|e| Error::io(dir, e))?;
+        if let Err(e) = fs::rename(&tmp, dir) {
+            let _ = fs::rename(&old, dir);
+            return Err(Error::io(dir, e));
         }
-        fs::remove_dir(&tmp).map_err(|e| Error::io(&tmp, e))
+        let _ = fs::remove_dir_all(&old);
+        Ok(())
     });
     if result.is_err() {
         let _ = fs::remove_dir_all(&tmp);
     }
     result
+}
+
+/// Removes the temporary siblings of `path` ([`temp_sibling`]: `.NAME.PID.K.tmp`) that a
+/// process which no longer runs left behind (killed before it could clean up). Linux only
+/// (a process is alive while `/proc/PID` exists); elsewhere a no-op.
+fn clean_stale_temporaries(path: &Path) {
+    if !cfg!(target_os = "linux") {
+        return;
+    }
+    let Some(name) = path.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+        return;
+    };
+    let prefix = format!(".{name}.");
+    let Ok(entries) = fs::read_dir(parent_dir(path)) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let f = e.file_name().to_string_lossy().into_owned();
+        let Some(rest) = f.strip_prefix(&prefix).and_then(|r| r.strip_suffix(".tmp")) else {
+            continue;
+        };
+        let mut parts = rest.split('.');
+        let (Some(pid), Some(k), None) = (parts.next(), parts.next(), parts.next()) else {
+            continue;
+        };
+        let (Ok(pid), true) = (pid.parse::<u32>(), k.parse::<u64>().is_ok()) else {
+            continue;
+        };
+        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+            let p = e.path();
+            let _ = if p.is_dir() {
+                fs::remove_dir_all(&p)
+            } else {
+                fs::remove_file(&p)
+            };
+        }
+    }
+}
+
+/// A lock on an output that runs may share (`finetune -o` and its checkpoint): the file
+/// `<output>.lock` holding the owner's process id, created exclusively, removed on drop. A lock
+/// whose owner no longer runs (Linux: no `/proc/PID`) is taken over.
+#[derive(Debug)]
+pub struct OutputLock {
+    path: PathBuf,
+}
+
+impl OutputLock {
+    /// Locks `output` for this process, or fails naming the process that holds it.
+    pub fn acquire(output: &Path) -> Result<OutputLock> {
+        let mut name = output.as_os_str().to_owned();
+        name.push(".lock");
+        let path = PathBuf::from(name);
+        for _ in 0..2 {
+            match fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(mut f) => {
+                    let _ = writeln!(f, "{}", std::process::id());
+                    return Ok(OutputLock { path });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    let owner = fs::read_to_string(&path).unwrap_or_default();
+                    let pid = owner.trim().parse::<u32>().ok();
+                    let alive = match pid {
+                        Some(p) if cfg!(target_os = "linux") => {
+                            Path::new(&format!("/proc/{p}")).exists()
+                        }
+                        _ => true,
+                    };
+                    if alive {
+                        return Err(Error::invalid(format!(
+                            "{}: another facecal run{} is writing this output (lock file {}); wait for it to finish or choose another output",
+                            output.display(),
+                            pid.map_or(String::new(), |p| format!(" (process {p})")),
+                            path.display()
+                        )));
+                    }
+                    let _ = fs::remove_file(&path);
+                }
+                Err(e) => return Err(Error::io(&path, e)),
+            }
+        }
+        Err(Error::invalid(format!(
+            "{}: could not take the lock file {}",
+            output.display(),
+            path.display()
+        )))
+    }
+}
+
+impl Drop for OutputLock {
+    fn drop(&mut self) {
+        let _ = fs::remove_file(&self.path);
+    }
 }
 
 /// How an output path is written.
@@ -149,6 +277,8 @@ enum OutputKind {
 pub struct OutputPlan {
     inputs: Vec<(String, PathBuf)>,
     outputs: Vec<(String, PathBuf, OutputKind, Vec<String>)>,
+    /// The first problem found while the plan was built (an output of an unknown format).
+    bad: Option<Error>,
 }
 
 impl OutputPlan {
@@ -190,6 +320,29 @@ impl OutputPlan {
         self
     }
 
+    /// An output file whose format is chosen by its extension, one of `exts` (checked with
+    /// the rest of the plan, before any work).
+    pub fn output_as(mut self, what: &str, path: impl AsRef<Path>, exts: &[&str]) -> Self {
+        let p = path.as_ref();
+        let ext = extension(p);
+        if !exts.contains(&ext.as_str()) {
+            self.bad.get_or_insert_with(|| {
+                Error::parse(
+                    p,
+                    None,
+                    format!(
+                        "{what}: unknown output format `.{ext}`; expected {}",
+                        exts.iter()
+                            .map(|e| format!(".{e}"))
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                )
+            });
+        }
+        self.output(what, p)
+    }
+
     /// An optional output file.
     pub fn output_opt(self, what: &str, path: Option<impl AsRef<Path>>) -> Self {
         match path {
@@ -220,6 +373,9 @@ impl OutputPlan {
 
     /// Checks every output against every input and every other output (the rule above).
     pub fn check(&self) -> Result<()> {
+        if let Some(e) = &self.bad {
+            return Err(Error::invalid(e.to_string()));
+        }
         let clash = |what: &str, out: &Path, why: String| {
             Error::invalid(format!(
                 "refusing to write {what} `{}`: {why}; choose another output path",
@@ -235,9 +391,19 @@ impl OutputPlan {
         let mut placed: Vec<(&str, &Path, PathBuf, OutputKind)> = Vec::new();
         for (what, out, kind, files) in &self.outputs {
             let o = place(out);
+            // An output that is a link: the rename would replace the link, but the user
+            // named the file it points to.
+            let o_target = fs::symlink_metadata(out)
+                .is_ok_and(|m| m.file_type().is_symlink())
+                .then(|| resolve(out));
             for (iw, ip, iplace, itarget) in &inputs {
                 let is_dir = itarget.is_dir();
-                let why = if o == *iplace || o == *itarget {
+                let why = if o == *iplace
+                    || o == *itarget
+                    || o_target
+                        .as_ref()
+                        .is_some_and(|t| t == iplace || t == itarget)
+                {
                     Some(format!(
                         "it would overwrite the input {iw} `{}`",
                         ip.display()
@@ -302,9 +468,55 @@ fn is_report_file(name: &str, files: &[String]) -> bool {
         || files.iter().any(|f| f == name)
 }
 
+/// Whether files can be created in the existing folder `dir` (for the output `path`): a
+/// probe file is created there and removed at once, so a read-only place fails before the
+/// work instead of after it.
+fn probe_folder(path: &Path, dir: &Path) -> Result<()> {
+    let k = TMP_COUNTER.fetch_add(1, AtomicOrdering::Relaxed);
+    let probe = dir.join(format!(".facecal-probe.{}.{k}.tmp", std::process::id()));
+    match fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+    {
+        Ok(f) => {
+            drop(f);
+            let _ = fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) => Err(Error::parse(
+            path,
+            None,
+            format!(
+                "cannot write the output: folder `{}` does not take new files ({e})",
+                dir.display()
+            ),
+        )),
+    }
+}
+
 /// Whether `path` can receive an output of `kind` (see [`OutputPlan`]); the writers check the
-/// same before writing.
+/// same before writing. The folder that will receive it must take new files ([`probe_folder`]).
 fn check_writable(path: &Path, kind: OutputKind) -> Result<()> {
+    check_place(path, kind)?;
+    let dir = match kind {
+        OutputKind::Folder | OutputKind::Report if path.is_dir() => path.to_path_buf(),
+        _ => {
+            let mut a = parent_dir(path);
+            while !a.exists() {
+                match a.parent() {
+                    Some(p) if !p.as_os_str().is_empty() => a = p.to_path_buf(),
+                    _ => a = PathBuf::from("."),
+                }
+            }
+            a
+        }
+    };
+    probe_folder(path, &dir)
+}
+
+/// [`check_writable`] without the probe: the kind of thing at `path` and its parent.
+fn check_place(path: &Path, kind: OutputKind) -> Result<()> {
     match kind {
         OutputKind::File if path.is_dir() => Err(Error::parse(
             path,
@@ -317,6 +529,23 @@ fn check_writable(path: &Path, kind: OutputKind) -> Result<()> {
                 None,
                 "exists and is not a directory; expected a folder path for the output",
             ))
+        }
+        OutputKind::Folder if path.is_dir() && !path.join(OUTPUT_MARKER).exists() => {
+            let first = fs::read_dir(path)
+                .map_err(|e| Error::io(path, e))?
+                .flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .min();
+            match first {
+                None => Ok(()),
+                Some(f) => Err(Error::parse(
+                    path,
+                    None,
+                    format!(
+                        "exists and holds files facecal did not write (e.g. `{f}`); an output folder is replaced whole, so choose a new or empty folder (or remove this one)"
+                    ),
+                )),
+            }
         }
         OutputKind::Report => {
             // Created with its missing parents: the nearest existing ancestor must be a folder.
@@ -596,6 +825,95 @@ mod tests {
             .to_string();
         assert!(e.contains("collapsed") && e.contains("capture `x`"), "{e}");
         check_not_collapsed(p, "capture `x`", &[0.0, 0.0, 0.0, 0.1, 0.0, 0.0], 15.0).unwrap();
+    }
+
+    /// A folder output replaces an earlier facecal output whole (no stale frame survives),
+    /// never writes into a folder of other files, and cleans up the temporaries of a killed run.
+    #[test]
+    fn folder_outputs_replace_their_earlier_selves() {
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("frames");
+        let frames = |n: usize| {
+            move |tmp: &Path| {
+                for k in 0..n {
+                    fs::write(tmp.join(format!("f{k}.obj")), b"v 0 0 0\n").unwrap();
+                }
+                Ok(())
+            }
+        };
+        atomic_write_dir(&out, frames(5)).unwrap();
+        atomic_write_dir(&out, frames(2)).unwrap();
+        let mut names: Vec<String> = fs::read_dir(&out)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(names, [OUTPUT_MARKER, "f0.obj", "f1.obj"]);
+        // A folder of the user's own files is refused before any work.
+        let mine = d.path().join("mine");
+        fs::create_dir(&mine).unwrap();
+        fs::write(mine.join("notes.txt"), b"keep").unwrap();
+        let e = OutputPlan::new().folder("-o", &mine).check().unwrap_err();
+        assert!(e.to_string().contains("notes.txt"), "{e}");
+        assert!(atomic_write_dir(&mine, frames(1)).is_err());
+        assert_eq!(fs::read(mine.join("notes.txt")).unwrap(), b"keep");
+        // An empty folder is fine.
+        let empty = d.path().join("empty");
+        fs::create_dir(&empty).unwrap();
+        atomic_write_dir(&empty, frames(1)).unwrap();
+        assert!(empty.join("f0.obj").is_file());
+        // A killed run's temporary folder (its process is gone) is removed by the next run.
+        if cfg!(target_os = "linux") && !Path::new("/proc/4000000").exists() {
+            let stale = d.path().join(".frames.4000000.0.tmp");
+            fs::create_dir(&stale).unwrap();
+            fs::write(stale.join("big.obj"), b"x").unwrap();
+            atomic_write_dir(&out, frames(1)).unwrap();
+            assert!(!stale.exists());
+        }
+        let left: Vec<String> = fs::read_dir(d.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".tmp"))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
+    }
+
+    /// One run at a time per output; a lock whose owner is gone is taken over.
+    #[test]
+    fn output_locks_exclude_a_second_run() {
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("t.rig");
+        let lock = OutputLock::acquire(&out).unwrap();
+        let e = OutputLock::acquire(&out).unwrap_err().to_string();
+        assert!(
+            e.contains("another facecal run") && e.contains("t.rig.lock"),
+            "{e}"
+        );
+        drop(lock);
+        let again = OutputLock::acquire(&out).unwrap();
+        drop(again);
+        if cfg!(target_os = "linux") && !Path::new("/proc/4000000").exists() {
+            fs::write(d.path().join("t.rig.lock"), "4000000\n").unwrap();
+            OutputLock::acquire(&out).unwrap();
+        }
+    }
+
+    /// An output that is a link to an input is refused, not replaced by a regular file.
+    #[cfg(unix)]
+    #[test]
+    fn an_output_linking_to_an_input_is_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let input = d.path().join("frames.npy");
+        fs::write(&input, b"x").unwrap();
+        let link = d.path().join("out.npy");
+        std::os::unix::fs::symlink(&input, &link).unwrap();
+        let e = OutputPlan::new()
+            .input("--frames", &input)
+            .output("-o", &link)
+            .check()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("overwrite the input --frames"), "{e}");
     }
 
     #[test]

@@ -29,7 +29,7 @@ pub enum Dtype {
 /// Reads an array from `.npy`, or from `.npz` (the array `name`, or else the only array, or
 /// else an error listing the names).
 pub fn read_array(path: &Path, name: Option<&str>) -> Result<Array> {
-    let f = crate::io::input::open(path)?;
+    let f = crate::files::open(path)?;
     read_array_from(path, std::io::BufReader::new(f), name)
 }
 
@@ -46,7 +46,7 @@ pub fn read_array_rows(
     name: Option<&str>,
     row_len: RowLength,
 ) -> Result<(Vec<usize>, Vec<Vec<f64>>)> {
-    let f = crate::io::input::open(path)?;
+    let f = crate::files::open(path)?;
     read_rows_from(path, std::io::BufReader::new(f), name, row_len)
 }
 
@@ -54,7 +54,7 @@ pub fn read_array_rows(
 /// `a.npy`, or `a` and `a.npy`) is an error naming the key: the zip reader would silently
 /// keep one of them.
 pub fn npz_names(path: &Path) -> Result<Vec<String>> {
-    let bytes = crate::io::input::read(path)?;
+    let bytes = crate::files::read(path)?;
     if let Some(entries) = zip_entry_names(&bytes) {
         let mut seen = std::collections::HashSet::new();
         for e in &entries {
@@ -464,6 +464,40 @@ fn check_len(path: &Path, shape: &[usize], n: usize) -> Result<()> {
 /// Writes a float64 `.npy` array (C order), atomically.
 pub fn write_npy_f64(path: &Path, shape: &[usize], data: &[f64]) -> Result<()> {
     write_npy(path, shape, data, Dtype::F64)
+}
+
+/// Writes a float64 `.npy` array of `shape` (C order) atomically, its rows of `row_len`
+/// values handed over one at a time: `fill` calls `out(row)` for every row in order (a row of
+/// another length, or a total other than the shape's, is an error). Memory holds one row.
+pub fn write_npy_f64_rows<F>(path: &Path, shape: &[usize], row_len: usize, fill: F) -> Result<()>
+where
+    F: FnOnce(&mut dyn FnMut(&[f64]) -> Result<()>) -> Result<()>,
+{
+    let total: usize = shape.iter().product();
+    let shape64: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+    atomic_write(path, |w| {
+        let io = |e| Error::io(path, e);
+        let mut wr = npyz::WriteOptions::<f64>::new()
+            .default_dtype()
+            .shape(&shape64)
+            .writer(w)
+            .begin_nd()
+            .map_err(io)?;
+        let mut written = 0usize;
+        fill(&mut |row: &[f64]| {
+            if row.len() != row_len || written + row.len() > total {
+                return Err(Error::shape(
+                    format!("row {} of {}", written / row_len.max(1), path.display()),
+                    row_len,
+                    row.len(),
+                ));
+            }
+            written += row.len();
+            wr.extend(row.iter().copied()).map_err(io)
+        })?;
+        check_len(path, shape, written)?;
+        wr.finish().map_err(io)
+    })
 }
 
 /// Writes a `.npy` array (C order) as float32 or float64, atomically.

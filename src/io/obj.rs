@@ -37,7 +37,7 @@ impl Mesh {
 /// unknown statement, missing or malformed numbers, NaN/Inf, face indices out of range,
 /// faces with fewer than 3 corners, a file with no vertex.
 pub fn read_obj(path: &Path) -> Result<Mesh> {
-    let bytes = crate::io::input::read(path)?;
+    let bytes = crate::files::read(path)?;
     parse_obj(path, &bytes)
 }
 

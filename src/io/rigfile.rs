@@ -418,7 +418,7 @@ impl RigFile {
 
     /// Reads and validates a rig file.
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = crate::io::input::read(path)?;
+        let bytes = crate::files::read(path)?;
         Self::from_bytes(path, &bytes)
     }
 

@@ -171,6 +171,57 @@ fn read_array_frames_with(
     Ok(frames)
 }
 
+/// Frames computed and written together by [`write_geometry_stream`].
+pub const STREAM_CHUNK: usize = 64;
+
+/// [`write_geometry_sequence`] of `n_frames` frames of `m` coordinates that `frame(k)`
+/// computes, streamed: [`STREAM_CHUNK`] frames at a time are computed (in parallel) and
+/// written, so memory holds one chunk, not the take. The same files, atomically.
+pub fn write_geometry_stream(
+    path: &Path,
+    n_frames: usize,
+    m: usize,
+    topology: Option<&Topology>,
+    frame: &(dyn Fn(usize) -> Vec<f64> + Sync),
+) -> Result<()> {
+    let chunk = |start: usize| -> Result<Vec<Vec<f64>>> {
+        let end = (start + STREAM_CHUNK).min(n_frames);
+        let frames: Vec<Vec<f64>> = (start..end).into_par_iter().map(frame).collect();
+        if let Some(k) = frames.iter().position(|f| f.len() != m || m % 3 != 0) {
+            return Err(Error::shape(
+                format!("frame {} of the geometry", start + k),
+                m,
+                frames[k].len(),
+            ));
+        }
+        Ok(frames)
+    };
+    if extension(path) == "npy" {
+        return npy::write_npy_f64_rows(path, &[n_frames, m / 3, 3], m, |out| {
+            for start in (0..n_frames).step_by(STREAM_CHUNK) {
+                for f in chunk(start)? {
+                    out(&f)?;
+                }
+            }
+            Ok(())
+        });
+    }
+    atomic_write_dir(path, |tmp| {
+        for start in (0..n_frames).step_by(STREAM_CHUNK) {
+            let frames = chunk(start)?;
+            frames
+                .par_iter()
+                .enumerate()
+                .map(|(k, f)| {
+                    let name = format!("frame_{:05}.obj", start + k);
+                    obj::write_obj(&tmp.join(name), f, topology)
+                })
+                .collect::<Result<Vec<()>>>()?;
+        }
+        Ok(())
+    })
+}
+
 /// Writes a geometry sequence: `.npy` → one float64 (F, V, 3) array; otherwise a folder with
 /// one `frame_00000.obj`… per frame (with `topology` when given). Atomic.
 pub fn write_geometry_sequence(

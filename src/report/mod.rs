@@ -311,7 +311,7 @@ impl Report {
             .collect();
         paths.sort();
         for p in paths {
-            let text = crate::io::input::read_to_string(&p)?;
+            let text = crate::files::read_to_string(&p)?;
             let s: Section = serde_json::from_str(&text).map_err(|e| {
                 Error::parse(&p, Some(e.line()), format!("not a report section: {e}"))
             })?;

@@ -48,11 +48,8 @@ pub struct GltfAnimation<'a> {
 impl GltfAnimation<'_> {
     /// Checks the fps (positive) and the frames (at least one, each of `n` controls).
     fn check(&self, n: usize) -> Result<()> {
-        if !(self.fps > 0.0 && self.fps.is_finite()) {
-            return Err(Error::invalid(format!(
-                "animation fps is {}; expected a positive number",
-                self.fps
-            )));
+        if let Some(m) = crate::io::fps_problem(self.fps) {
+            return Err(Error::invalid(format!("animation fps: {m}")));
         }
         if self.frames.is_empty() {
             return Err(Error::invalid("the animation has no frame"));
@@ -63,6 +60,17 @@ impl GltfAnimation<'_> {
                 n,
                 self.frames[k].len(),
             ));
+        }
+        // glTF wants finite, strictly increasing key times (f32 seconds).
+        let t = self.times();
+        if let Some(k) = (1..t.len()).find(|&k| !(t[k].is_finite() && t[k] > t[k - 1])) {
+            return Err(Error::invalid(format!(
+                "animation of {} frames at {} fps: the key time of frame {k} ({} s) is not after frame {}'s in f32 seconds; use a lower frame count or another fps",
+                self.frames.len(),
+                self.fps,
+                t[k],
+                k - 1
+            )));
         }
         Ok(())
     }
@@ -708,7 +716,7 @@ fn base64(data: &[u8]) -> String {
 /// Reads a blendshape rig from a glTF 2.0 file (the mesh [`read::parse_gltf`] picks by
 /// default, in the file's coordinates and units).
 pub fn read_gltf_rig(path: &Path) -> Result<BlendshapeRig> {
-    let bytes = crate::io::input::read(path)?;
+    let bytes = crate::files::read(path)?;
     parse_gltf_rig(path, &bytes, path.parent())
 }
 

@@ -59,7 +59,7 @@ pub fn check_output(asset: &OriginalAsset, out: &Path) -> Result<()> {
         .input("the rig's original glTF asset", &asset.path)
         .output("the animation", out)
         .check()?;
-    let is_glb = crate::io::input::read(&asset.path)?.starts_with(b"glTF");
+    let is_glb = crate::files::read(&asset.path)?.starts_with(b"glTF");
     check_kind(&asset.path, is_glb, out)
 }
 
@@ -87,7 +87,7 @@ pub fn write_into_original(
 ) -> Result<()> {
     let src = &asset.path;
     let perr = |m: String| Error::parse(src, None, m);
-    let bytes = crate::io::input::read(src)?;
+    let bytes = crate::files::read(src)?;
     let (json_bytes, bin) = split_glb_bytes(src, &bytes)?;
     let is_glb = bytes.starts_with(b"glTF");
     check_kind(src, is_glb, out)?;

@@ -639,10 +639,10 @@ fn load_buffers(
                     cx.err(format!("{f}.uri is not a valid percent-encoded UTF-8 path"))
                 })?;
                 let field = format!("{f}.uri");
-                let p = crate::io::input::resolve_within(cx.path, &field, base, &rel)?;
+                let p = crate::files::resolve_within(cx.path, &field, base, &rel)?;
                 let read = match b.get("byteLength").and_then(Value::as_u64) {
-                    Some(n) => crate::io::input::read_declared(&p, n, &f),
-                    None => crate::io::input::read(&p),
+                    Some(n) => crate::files::read_declared(&p, n, &f),
+                    None => crate::files::read(&p),
                 };
                 Some(read.map_err(|e| cx.err(format!("{f}.uri `{u}`: {e}")))?)
             }

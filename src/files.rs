@@ -1,4 +1,4 @@
-//! Reading inputs safely: only regular files (never a device, FIFO or socket such as
+//! Reading input files safely: only regular files (never a device, FIFO or socket such as
 //! `/dev/zero`, which would be read until memory runs out), never more than a file declares,
 //! and files that an asset names (a glTF buffer's `uri`) only from inside the asset's own
 //! folder.
