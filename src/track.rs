@@ -106,10 +106,10 @@ pub struct RigidCheck {
 
 /// Mean rotation (degrees) of the frames onto the tracked rig above which [`RigidCheck`] calls
 /// a take misaligned (with `rms_aligned` < 0.8 `rms`).
-pub const MISALIGNED_DEG: f64 = 1.0;
+pub const MISALIGNED_DEG: f64 = 0.25;
 /// Mean translation, as a share of the rig's size, above which [`RigidCheck`] calls a take
 /// misaligned (with `rms_aligned` < 0.8 `rms`).
-pub const MISALIGNED_SHARE: f64 = 0.01;
+pub const MISALIGNED_SHARE: f64 = 0.003;
 
 /// [`RigidCheck`] of `frames` tracked as `controls` on `rig` under θ; `None` for a rig whose
 /// outputs are not the frames' points.

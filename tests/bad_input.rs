@@ -1808,6 +1808,13 @@ fn unwritable_outputs() {
     for (name, args, needles) in &secondary {
         cases.push(case(name, args, &[&rig, &rom3, &caps], "c.csv", needles));
     }
+    cases.push(case(
+        "report: a folder without sections (left as it was)",
+        &["report", "{out}"],
+        &[],
+        "index.html",
+        &["holds no report section"],
+    ));
     // The output is an input.
     let self_out = [
         (

@@ -23,14 +23,15 @@ pub fn run(a: ReportArgs) -> anyhow::Result<()> {
         );
     }
     let r = crate::report::Report::create(&a.dir)?;
-    let (sections, charts) = r.rebuild()?;
-    if sections == 0 {
+    // Nothing is written into a folder that holds no section.
+    if r.sections()?.is_empty() {
         anyhow::bail!(
             "{}: holds no report section (*.section.json); run a command with `--report {}` first",
             a.dir.display(),
             a.dir.display()
         );
     }
+    let (sections, charts) = r.rebuild()?;
     let index = a.dir.join("index.html");
     if a.json {
         println!(

@@ -389,6 +389,10 @@ impl OutputPlan {
             .map(|(w, p)| (w.as_str(), p.as_path(), place(p), resolve(p)))
             .collect();
         let mut placed: Vec<(&str, &Path, PathBuf, OutputKind)> = Vec::new();
+        for (_, out, _, _) in &self.outputs {
+            // What killed runs left next to this output (their temporary siblings) goes now.
+            clean_stale_temporaries(out);
+        }
         for (what, out, kind, files) in &self.outputs {
             let o = place(out);
             // An output that is a link: the rename would replace the link, but the user
