@@ -142,4 +142,36 @@ fn a_terminal_sees_the_steps() {
     let tty = String::from_utf8_lossy(&std::fs::read(&log).unwrap()).into_owned();
     assert!(tty.contains("calibration: fitting the shapes"), "{tty}");
     assert!(tty.contains('\r'), "no bar redraws on the terminal: {tty}");
+    // Fine-tuning shows its stage out of the stages, its step out of the budget and the time
+    // left.
+    let ft = [
+        env!("CARGO_BIN_EXE_facecal"),
+        "finetune",
+        "--rig",
+        &p(d, "cal.rig"),
+        "--captures",
+        &p(d, "perf/captures"),
+        "--expressions",
+        &p(d, "perf/expressions.toml"),
+        "--stages",
+        "1,4",
+        "--iterations",
+        "4",
+        "-o",
+        &p(d, "ft.rig"),
+    ]
+    .join(" ");
+    let log = p(d, "tty_ft.txt");
+    let out = std::process::Command::new("script")
+        .args(["-qec", &ft, &log])
+        .output()
+        .expect("run script");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let tty = String::from_utf8_lossy(&std::fs::read(&log).unwrap()).into_owned();
+    assert!(tty.contains("stage 1 (1 of 2) · step "), "{tty}");
+    assert!(tty.contains("/4 · loss") && tty.contains("left"), "{tty}");
 }

@@ -183,10 +183,38 @@ pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
     };
     let write_checkpoint = |c: &Checkpoint| writer.write(c);
     let bar = super::progress::steps("fine-tuning", a.json);
+    // Steps out of the stages' budgets, and the time left at the pace so far (an upper
+    // bound: a stage may stop early).
+    let budget = |stage: u8| match stage {
+        1 => opts.stage1.iters,
+        4 => opts.stage4.iters,
+        _ => opts.stage23.iters,
+    };
+    let total: usize = opts.stages.iter().map(|&s| budget(s)).sum();
+    let (started, done) = (std::time::Instant::now(), std::cell::Cell::new(0usize));
     let on_step = |p: &crate::finetune::Progress| {
+        if p.iteration > 0 {
+            done.set(done.get() + 1);
+        }
+        let k = opts
+            .stages
+            .iter()
+            .position(|&s| s == p.stage)
+            .map_or(0, |i| i + 1);
+        let left = total.saturating_sub(done.get());
+        let eta = if done.get() > 0 && left > 0 {
+            let secs = started.elapsed().as_secs_f64() / done.get() as f64 * left as f64;
+            format!(" · at most {} left", progress_time(secs))
+        } else {
+            String::new()
+        };
         bar.set_message(format!(
-            "fine-tuning: stage {} · step {} · loss {:.4e}",
-            p.stage, p.iteration, p.loss
+            "fine-tuning: stage {} ({k} of {}) · step {}/{} · loss {:.4e}{eta}",
+            p.stage,
+            opts.stages.len(),
+            p.iteration,
+            budget(p.stage),
+            p.loss
         ));
     };
     // What the stages can gain, said before they spend their time.
@@ -281,6 +309,16 @@ impl CheckpointWriter<'_> {
                 .unwrap_or_default()
         ));
         Ok(())
+    }
+}
+
+/// A duration for a progress message: `42 s`, `3 min 05 s`, `1 h 02 min`.
+fn progress_time(secs: f64) -> String {
+    let s = secs.max(0.0).round() as u64;
+    match s {
+        0..=59 => format!("{s} s"),
+        60..=3599 => format!("{} min {:02} s", s / 60, s % 60),
+        _ => format!("{} h {:02} min", s / 3600, (s % 3600) / 60),
     }
 }
 
@@ -523,5 +561,8 @@ mod tests {
             assert!(e.contains(says), "{bad}: {e}");
         }
         assert!(crate::cli::Cli::try_parse_from(["facecal", "--log", "loud", "demo"]).is_err());
+        assert_eq!(progress_time(41.6), "42 s");
+        assert_eq!(progress_time(185.0), "3 min 05 s");
+        assert_eq!(progress_time(3720.0), "1 h 02 min");
     }
 }
