@@ -1,6 +1,6 @@
 # Opens a glTF file in Blender as a user would (File > Import > glTF 2.0) and prints, on one
 # line starting with FACECAL_BLENDER, what came in: every object (name, type, vertices, shape
-# keys) and, for meshes with shape keys, their action and how far the key values move over
+# keys, whether its normals came from the file and its faces are smooth) and, for meshes with shape keys, their action and how far the key values move over
 # the action's frames.
 #
 # Usage: blender -b --factory-startup --python scripts/blender-check-glb.py -- FILE.glb
@@ -26,6 +26,9 @@ for ob in bpy.data.objects:
         entry["vertices"] = len(ob.data.vertices)
         keys = ob.data.shape_keys
         entry["shape_keys"] = 0 if keys is None else len(keys.key_blocks) - 1
+        # Normals from the file (smooth shading) or none (Blender shades it flat).
+        entry["custom_normals"] = bool(ob.data.has_custom_normals)
+        entry["smooth"] = bool(len(ob.data.polygons) > 0 and all(p.use_smooth for p in ob.data.polygons))
         action = keys.animation_data.action if keys and keys.animation_data else None
         entry["action"] = action.name if action else None
         entry["value_range"] = 0.0

@@ -1138,6 +1138,58 @@ fn retargeted_assets_open_in_blender_with_their_shape_keys_animated() {
     }
 }
 
+/// A standalone export (`rig export`) opens in Blender smooth-shaded: the file carries vertex
+/// normals, which the importer takes as the mesh's custom normals.
+#[test]
+#[cfg_attr(
+    facecal_no_blender,
+    ignore = "needs Blender (FACECAL_BLENDER or `blender` on the PATH)"
+)]
+fn exports_open_in_blender_with_their_normals() {
+    let Some(bin) = blender() else {
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED: Blender not found (set FACECAL_BLENDER or put `blender` on the PATH)"
+        );
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let p = |f: &str| dir.path().join(f).to_str().unwrap().to_string();
+    let o = facecal(&["rig", "demo", "-o", &p("demo.rig")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = facecal(&["rig", "export", &p("demo.rig"), "-o", &p("demo.glb")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/blender-check-glb.py");
+    let b = Command::new(&bin)
+        .args([
+            "-b",
+            "--factory-startup",
+            "--python",
+            script,
+            "--",
+            &p("demo.glb"),
+        ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&b.stdout);
+    let line = text
+        .lines()
+        .find_map(|l| l.strip_prefix("FACECAL_BLENDER "))
+        .unwrap_or_else(|| panic!("Blender printed no result:\n{text}"));
+    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    let mesh = v["objects"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|o| o["type"] == "MESH")
+        .unwrap_or_else(|| panic!("no mesh in {v}"))
+        .clone();
+    assert_eq!(mesh["custom_normals"], true, "{mesh}");
+    assert_eq!(mesh["smooth"], true, "{mesh}");
+    assert_eq!(mesh["shape_keys"], 41, "{mesh}");
+}
+
 /// The demo face as an artist ships it: Apple's ARKit names (`browDownLeft`, `jawOpen`, …),
 /// metres, its one mesh under a node rotated 90° about x and scaled by 0.01 (the positions are
 /// stored in the node's frame, so the world-space face is the demo rig ×0.01), and two eye

@@ -335,6 +335,62 @@ impl Builder {
         )
     }
 
+    /// The NORMAL accessor: area-weighted vertex normals of the neutral, summed per rig
+    /// vertex (so a UV seam stays smooth), unit length ((0, 0, 1) for a vertex on no triangle).
+    fn normals(
+        &mut self,
+        neutral: &[f64],
+        src: &[u32],
+        tris: &[[u32; 3]],
+        n_vertices: usize,
+    ) -> json::Index<json::Accessor> {
+        use json::accessor::{ComponentType as C, Type as T};
+        let p = |g: u32| {
+            let v = src[g as usize] as usize;
+            [neutral[3 * v], neutral[3 * v + 1], neutral[3 * v + 2]]
+        };
+        let mut acc = vec![[0.0f64; 3]; n_vertices];
+        for t in tris {
+            let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
+            let (u, w) = (
+                [b[0] - a[0], b[1] - a[1], b[2] - a[2]],
+                [c[0] - a[0], c[1] - a[1], c[2] - a[2]],
+            );
+            let n = [
+                u[1] * w[2] - u[2] * w[1],
+                u[2] * w[0] - u[0] * w[2],
+                u[0] * w[1] - u[1] * w[0],
+            ];
+            for &g in t {
+                let v = &mut acc[src[g as usize] as usize];
+                for k in 0..3 {
+                    v[k] += n[k];
+                }
+            }
+        }
+        let normals: Vec<f32> = src
+            .iter()
+            .flat_map(|&v| {
+                let n = acc[v as usize];
+                let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+                if len > 0.0 && len.is_finite() {
+                    [
+                        (n[0] / len) as f32,
+                        (n[1] / len) as f32,
+                        (n[2] / len) as f32,
+                    ]
+                } else {
+                    [0.0, 0.0, 1.0]
+                }
+            })
+            .collect();
+        let nv = self.view(
+            &f32_bytes(normals.into_iter()),
+            Some(json::buffer::Target::ArrayBuffer),
+        );
+        self.accessor(Some(nv), src.len(), C::F32, T::Vec3, None, None)
+    }
+
     /// The TEXCOORD_0 accessor (V flipped to glTF's convention; (0, 0) without a UV).
     fn texcoords(&mut self, t: &Topology, uv_of: &[Option<u32>]) -> json::Index<json::Accessor> {
         use json::accessor::{ComponentType as C, Type as T};
@@ -656,6 +712,13 @@ fn gltf_bytes(
         Valid(json::mesh::Semantic::Positions),
         b.positions(rig.neutral(), &src),
     );
+    if !tris.is_empty() {
+        // Smooth shading: without normals viewers shade every triangle flat.
+        attributes.insert(
+            Valid(json::mesh::Semantic::Normals),
+            b.normals(rig.neutral(), &src, &tris, nv),
+        );
+    }
     if let Some(t) = topo.filter(|t| !t.face_uvs.is_empty()) {
         attributes.insert(
             Valid(json::mesh::Semantic::TexCoords(0)),
