@@ -28,6 +28,8 @@ for ob in bpy.data.objects:
         entry["shape_keys"] = 0 if keys is None else len(keys.key_blocks) - 1
         # Normals from the file (smooth shading) or none (Blender shades it flat).
         entry["custom_normals"] = bool(ob.data.has_custom_normals)
+        # The largest side of the object's bounding box in the scene (metres).
+        entry["size"] = float(max(ob.dimensions))
         entry["smooth"] = bool(len(ob.data.polygons) > 0 and all(p.use_smooth for p in ob.data.polygons))
         action = keys.animation_data.action if keys and keys.animation_data else None
         entry["action"] = action.name if action else None

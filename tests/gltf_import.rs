@@ -1138,14 +1138,15 @@ fn retargeted_assets_open_in_blender_with_their_shape_keys_animated() {
     }
 }
 
-/// A standalone export (`rig export`) opens in Blender smooth-shaded: the file carries vertex
-/// normals, which the importer takes as the mesh's custom normals.
+/// A standalone export (`rig export`) opens in Blender at its size in metres (glTF's unit; the
+/// node scales the rig's cm) and smooth-shaded: the file carries vertex normals, which the
+/// importer takes as the mesh's custom normals.
 #[test]
 #[cfg_attr(
     facecal_no_blender,
     ignore = "needs Blender (FACECAL_BLENDER or `blender` on the PATH)"
 )]
-fn exports_open_in_blender_with_their_normals() {
+fn exports_open_in_blender_in_metres_with_their_normals() {
     let Some(bin) = blender() else {
         use std::io::Write;
         let _ = writeln!(
@@ -1188,6 +1189,9 @@ fn exports_open_in_blender_with_their_normals() {
     assert_eq!(mesh["custom_normals"], true, "{mesh}");
     assert_eq!(mesh["smooth"], true, "{mesh}");
     assert_eq!(mesh["shape_keys"], 41, "{mesh}");
+    // The demo face is 16 cm tall: 0.16 in Blender's metres, not 16.
+    let size = mesh["size"].as_f64().unwrap();
+    assert!((size - 0.16).abs() < 0.01, "{mesh}");
 }
 
 /// The demo face as an artist ships it: Apple's ARKit names (`browDownLeft`, `jawOpen`, …),

@@ -209,12 +209,15 @@ fn ict_rig_file_round_trip_and_exports() {
     let c: Vec<f64> = (0..rig.n_controls())
         .map(|j| if j % 7 == 0 { 0.6 } else { 0.0 })
         .collect();
+    // The export is in metres (glTF's unit; its node scales ICT's cm by 0.01).
+    let k = io::gltf::metres_per_unit(rig).unwrap();
+    assert!((k - 0.01).abs() < 1e-15, "{k}");
     let a = from_gltf.eval(&c, from_gltf.params());
     let e = rig.eval(&c, rig.params());
     let err = a
         .iter()
         .zip(&e)
-        .map(|(x, y)| (x - y).abs())
+        .map(|(x, y)| (x / k - y).abs())
         .fold(0.0, f64::max);
     assert!(err < 1e-4, "glTF round trip error {err}");
     // Identity: the neutral of another person, same topology.

@@ -108,7 +108,13 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         .with_context(|| format!("{}: cannot create", a.output.display()))?;
     // Retarget the fine-tuned speech controls to a second identity of the same framework.
     let glb = a.output.join("retarget_speech.glb");
-    write_retarget(&glb, &any, &res, a.seed)?;
+    // The embedded demo rig is in cm (as `rig demo` records): its export is placed in metres.
+    let cm = a
+        .rig
+        .is_none()
+        .then(|| crate::rig::units::scale_of_unit("cm"))
+        .flatten();
+    write_retarget(&glb, &any, &res, a.seed, cm)?;
     let mut json = serde_json::to_value(&res.trial)?;
     if let Some(l) = &res.landmarks {
         json["landmarks"] = serde_json::to_value(l)?;
@@ -166,6 +172,7 @@ fn write_retarget(
     any: &AnyRig,
     res: &demo::DemoResult,
     seed: u64,
+    length_scale: Option<f64>,
 ) -> anyhow::Result<()> {
     let speech = res
         .controls("fine-tuned", "speech")
@@ -193,6 +200,9 @@ fn write_retarget(
             .map(|(x, d)| x + d)
             .collect();
         target.set_neutral(rest)?;
+        if length_scale.is_some() && target.inputs().length_scale().is_none() {
+            target.inputs_mut().set_length_scale(length_scale);
+        }
         write_gltf_with(glb, &target, Some(&anim))?;
     } else {
         write_gltf_dyn(glb, any.as_rig(), Some(&anim))?;

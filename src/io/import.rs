@@ -108,9 +108,9 @@ pub fn import_rig(src: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig, Im
                     },
                 )?;
                 let excluded = apply_exclude_gltf(&mut r, &opts.exclude, src)?;
-                // glTF lengths are metres (glTF 2.0, 3.4); facecal's own exports carry the
-                // rig's units, which the file does not name.
-                let (units, source_units) = if g.written_by_facecal() {
+                // glTF lengths are metres (glTF 2.0, 3.4); a facecal export of a rig of
+                // unknown unit carries that rig's own lengths.
+                let (units, source_units) = if g.units_unknown() {
                     ("unknown".to_string(), None)
                 } else {
                     (

@@ -489,6 +489,10 @@ impl Builder {
         use json::accessor::{ComponentType as C, Type as T};
         let mut extras = serde_json::json!({ "targetNames": rig.control_names() });
         let mut fc = serde_json::Map::new();
+        if metres_per_unit(rig).is_some() {
+            // The node scales the positions to metres (glTF's unit).
+            fc.insert("lengths".into(), "m".into());
+        }
         if split {
             let sv = self.view(&u32_bytes(src.iter().copied()), None);
             let sa = self.accessor(Some(sv), src.len(), C::U32, T::Scalar, None, None);
@@ -752,9 +756,13 @@ fn gltf_bytes(
         }],
         weights: Some(vec![0.0; n]),
     });
+    // glTF lengths are metres: a rig of known unit is placed at metre scale by its node (the
+    // positions stay the rig's, so nothing is lost to rounding).
+    let k = metres_per_unit(rig).unwrap_or(1.0) as f32;
     let node = b.root.push(json::Node {
         mesh: Some(mesh),
         name: Some("facecal_rig".into()),
+        scale: (k != 1.0).then_some([k, k, k]),
         ..Default::default()
     });
     let scene = b.root.push(json::Scene {
@@ -769,6 +777,15 @@ fn gltf_bytes(
         b.animation(an, node);
     }
     b.finish(binary)
+}
+
+/// Metres per unit of the rig's lengths, when its unit is known (its length scale was set
+/// from a unit: `m`, `cm`, `mm`; [`crate::rig::units`]); None for a rig of unknown unit.
+pub fn metres_per_unit(rig: &BlendshapeRig) -> Option<f64> {
+    rig.inputs()
+        .length_scale()
+        .filter(|s| s.is_finite() && *s > 0.0)
+        .map(|s| 0.01 / s)
 }
 
 /// Standard base64 with padding (the `base64` crate the `gltf` crate already brings).

@@ -91,17 +91,24 @@ pub struct GltfSource {
     pub candidates: Vec<MeshCandidate>,
     /// `asset.generator`.
     pub generator: Option<String>,
+    /// A facecal export whose node scales the rig's units to metres (`extras.facecal.lengths`
+    /// = "m"): its positions, with the node's transform applied, are metres like any glTF's.
+    pub facecal_metres: bool,
     /// Notes for the import summary (what was ignored or assumed).
     pub notes: Vec<String>,
 }
 
 impl GltfSource {
-    /// Whether the file was written by facecal (`rig export`): its positions are in the rig's
-    /// own units, not metres.
+    /// Whether the file was written by facecal (`rig export`).
     pub fn written_by_facecal(&self) -> bool {
         self.generator
             .as_deref()
             .is_some_and(|g| g.starts_with("facecal"))
+    }
+    /// Whether its lengths are of unknown unit: a facecal export of a rig whose unit was not
+    /// known (written in the rig's own units, no scale to metres). Every other glTF is metres.
+    pub fn units_unknown(&self) -> bool {
+        self.written_by_facecal() && !self.facecal_metres
     }
 }
 
@@ -1469,6 +1476,7 @@ pub fn parse_gltf(
     // facecal's own vertex map (rig export).
     let extras = mesh.get("extras").cloned().unwrap_or(Value::Null);
     let fc = extras.get("facecal").cloned().unwrap_or(Value::Null);
+    src.facecal_metres = fc.get("lengths").and_then(Value::as_str) == Some("m");
     if single_primitive {
         if let Some(ar) = facecal_u32(&mut doc, &fc, mi, "faceArities")? {
             faces = super::unfan(&faces, &ar).ok_or_else(|| {
