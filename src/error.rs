@@ -41,6 +41,16 @@ pub enum Error {
     External { command: String, message: String },
 }
 
+/// A number for a message: as written (`0.25`, `30`) when that is short, else in scientific
+/// notation (`1e308`, `1.7e-300`) instead of hundreds of digits.
+pub fn shown(x: f64) -> String {
+    if x != 0.0 && x.is_finite() && !(1e-4..1e7).contains(&x.abs()) {
+        format!("{x:e}")
+    } else {
+        format!("{x}")
+    }
+}
+
 /// Result alias of the library.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 

@@ -76,6 +76,10 @@ pub struct SequenceSummary {
     pub rigid_check: Option<RigidCheck>,
 }
 
+/// The largest temporal smoothness weight (at length scale 1): far beyond any useful one
+/// (1e-3 … 10), below where the prior's terms overflow.
+pub const MAX_SMOOTH: f64 = 1e6;
+
 /// Frames sampled by [`rigid_check`].
 pub const RIGID_CHECK_FRAMES: usize = 16;
 
@@ -303,10 +307,10 @@ fn run_sequence(
     pose: Option<PoseSink>,
 ) -> Result<(Vec<Vec<f64>>, SequenceSummary)> {
     let t0 = std::time::Instant::now();
-    if !(o.smooth >= 0.0 && o.smooth.is_finite()) {
+    if !(0.0..=MAX_SMOOTH).contains(&o.smooth) {
         return Err(Error::invalid(format!(
-            "smoothness weight {}: expected a finite value ≥ 0",
-            o.smooth
+            "smoothness weight {}: expected a value from 0 to {MAX_SMOOTH:e} (larger ones freeze every frame at the first)",
+            crate::error::shown(o.smooth)
         )));
     }
     if o.smooth > 0.0 && !tracker.supports_prior() {

@@ -293,6 +293,13 @@ fn fixtures() -> &'static Fx {
         fx.write("neg_lr.toml", b"lr = -1.0\n");
         fx.write("typo.toml", b"[stage1]\ngama1 = 3.0\n");
         fx.write("bad_floor.toml", b"[prior]\nmagnitude_floor = 0.0\n");
+        // Expression sets naming a mask file beside them, and one outside their folder.
+        let masked = |mask: &str| {
+            format!("name = \"m\"\n\n[[expression]]\nname = \"neutral\"\ncontrols = []\n\n[[expression]]\nname = \"jaw_open\"\ncontrols = [\"jawOpen\"]\nmask = \"{mask}\"\n")
+        };
+        fx.write("ex/victim.toml", masked("victim.txt"));
+        fx.write("ex/victim.txt", "1 2 3\n");
+        fx.write("ex/outside.toml", masked("../afile"));
         for (name, stages) in [
             ("stages5", "[5]"),
             ("stages_empty", "[]"),
@@ -1773,6 +1780,38 @@ fn unwritable_outputs() {
             vec!["/proc/a.glb", "does not take new files"],
         ),
         (
+            "track: a smoothness weight that overflows",
+            vec![
+                "track",
+                "--rig",
+                &rig,
+                "--frames",
+                &rom3,
+                "-o",
+                "{out}/c.csv",
+                "--align",
+                "--smooth",
+                "1e308",
+            ],
+            vec!["smoothness weight 1e308", "from 0 to 1e6"],
+        ),
+        (
+            "synth performer: a noise beyond the rig's size",
+            vec![
+                "synth",
+                "performer",
+                "--rig",
+                &rig,
+                "--seed",
+                "1",
+                "--noise",
+                "1.7e308",
+                "-o",
+                "{out}/c.csv",
+            ],
+            vec!["--noise 1.7e308", "more than the rig's size"],
+        ),
+        (
             "track: -o of an unknown format",
             vec![
                 "track",
@@ -1796,7 +1835,7 @@ fn unwritable_outputs() {
                 "--expressions",
                 &set,
                 "-o",
-                "{out}/c.csv",
+                "{out}/c.rig",
                 "--report",
                 "/proc/facecal-report",
                 "--iterations",
@@ -2004,6 +2043,66 @@ fn unwritable_outputs() {
             vec!["empty.toml", "--config"],
         ),
         (
+            "calibrate: -o is a mask file of --expressions",
+            strs(&[
+                "calibrate",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &fx.p("ex/victim.toml"),
+                "-o",
+                &fx.p("ex/victim.txt"),
+            ]),
+            vec!["victim.txt", "a mask file of --expressions"],
+        ),
+        (
+            "finetune: -o is a mask file of --expressions",
+            strs(&[
+                "finetune",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &fx.p("ex/victim.toml"),
+                "-o",
+                &fx.p("ex/victim.txt"),
+            ]),
+            vec!["victim.txt", "a mask file of --expressions"],
+        ),
+        (
+            "calibrate: -o is not a .rig",
+            strs(&[
+                "calibrate",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &set,
+                "-o",
+                &fx.p("cal.txt"),
+            ]),
+            vec!["cal.txt", "unknown output format `.txt`; expected .rig"],
+        ),
+        (
+            "calibrate: a mask file outside the set's folder",
+            strs(&[
+                "calibrate",
+                "--rig",
+                &rig,
+                "--captures",
+                &caps,
+                "--expressions",
+                &fx.p("ex/outside.toml"),
+                "-o",
+                &fx.p("out_mask.rig"),
+            ]),
+            vec!["outside.toml:", "mask `../afile` leaves the file's folder"],
+        ),
+        (
             "calibrate: --config with a zero magnitude floor",
             with_config("calibrate", "bad_floor.toml"),
             vec!["`prior.magnitude_floor`", "> 0"],
@@ -2080,7 +2179,16 @@ fn unwritable_outputs() {
         cases.push(case(
             name,
             &args,
-            &[&rig, &caps, &set, &cfg, &afile, &okobj, &in_out_dir],
+            &[
+                &rig,
+                &caps,
+                &set,
+                &cfg,
+                &afile,
+                &okobj,
+                &in_out_dir,
+                &fx.p("ex"),
+            ],
             "",
             needles,
         ));

@@ -84,6 +84,24 @@ pub struct CalibrateArgs {
     pub no_select_tracker: bool,
 }
 
+/// `plan` with the `--expressions` file (when `spec` names one) and every file it names (its
+/// mask files) as inputs, so no output overwrites them. A set that does not load adds only
+/// itself: loading it later reports why.
+pub fn set_inputs(plan: io::OutputPlan, spec: Option<&str>) -> io::OutputPlan {
+    let spec = spec.unwrap_or("");
+    let plan = plan.input_if_file("--expressions", spec);
+    if !Path::new(spec).is_file() {
+        return plan;
+    }
+    match ExpressionSet::load(spec) {
+        Ok(set) => set
+            .files()
+            .iter()
+            .fold(plan, |p, f| p.input("a mask file of --expressions", f)),
+        Err(_) => plan,
+    }
+}
+
 /// Reads one capture per expression of `set`; missing, doubled and unexpected captures are
 /// named, and so are coordinates far outside the rig (`rest`: its rest geometry,
 /// [`io::check_magnitude`]) and degenerate captures: a collapsed mesh
@@ -316,12 +334,12 @@ fn read_capture_files(
 
 /// Runs `facecal calibrate`.
 pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
-    io::OutputPlan::new()
+    let plan = io::OutputPlan::new()
         .input("--rig", &a.rig)
         .input("--captures", &a.captures)
-        .input_if_file("--expressions", a.expressions.as_deref().unwrap_or(""))
-        .input_opt("--config", a.config.as_ref())
-        .output("-o", &a.output)
+        .input_opt("--config", a.config.as_ref());
+    set_inputs(plan, a.expressions.as_deref())
+        .output_as("-o", &a.output, &["rig"])
         .report(a.report.as_ref(), &["calibration.json", "calibration.csv"])
         .check()?;
     let mut file = RigFile::load(&a.rig)?;

@@ -88,17 +88,17 @@ pub fn checkpoint_path(output: &std::path::Path) -> PathBuf {
 /// Runs `facecal finetune`.
 pub fn run(mut a: FinetuneArgs) -> anyhow::Result<()> {
     let ck_path = checkpoint_path(&a.output);
-    io::OutputPlan::new()
+    let plan = io::OutputPlan::new()
         .input("--rig", &a.rig)
-        .input("--captures", &a.captures)
-        .input_if_file("--expressions", a.expressions.as_deref().unwrap_or(""))
+        .input("--captures", &a.captures);
+    super::calibrate::set_inputs(plan, a.expressions.as_deref())
         .input_opt("--config", a.config.as_ref())
         .input_opt("--camera", a.camera.as_ref())
         .input_opt(
             "--landmarks",
             a.landmarks.as_ref().filter(|l| *l != "default"),
         )
-        .output("-o", &a.output)
+        .output_as("-o", &a.output, &["rig"])
         .output("the checkpoint", &ck_path)
         .report(a.report.as_ref(), &[])
         .check()?;

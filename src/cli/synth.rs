@@ -97,6 +97,7 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
         None => synth::default_expression_set(rig)?,
     };
     let resolved = set.resolve(rig)?;
+    check_noise_size(a.noise, rig)?;
     let o = synth_options(&a, rig);
     let bar = super::progress::steps("synthetic performer", a.json);
     bar.set_message("synthetic performer: the face");
@@ -188,7 +189,8 @@ fn performer(a: PerformerArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The inputs and the output folder are usable, `--noise` a finite value ≥ 0.
+/// The inputs and the output folder are usable, `--noise` a finite value ≥ 0 (and below the
+/// rig's size: [`check_noise_size`]).
 fn check_performer_args(a: &PerformerArgs) -> anyhow::Result<()> {
     let mut plan = io::OutputPlan::new()
         .input("--rig", &a.rig)
@@ -206,6 +208,19 @@ fn check_performer_args(a: &PerformerArgs) -> anyhow::Result<()> {
         bail!(
             "--pixel-noise {}: expected a finite standard deviation ≥ 0 (px)",
             a.pixel_noise
+        );
+    }
+    Ok(())
+}
+
+/// `--noise` at most the rig's size: larger, the captures and takes are noise (1.7e308 made
+/// infinite coordinates, which every reader then refuses).
+fn check_noise_size(noise: Option<f64>, rig: &dyn crate::rig::Rig) -> anyhow::Result<()> {
+    let size = io::robust_box(&rig.rest(rig.params())).map_or(0.0, |b| b.1);
+    if let Some(x) = noise.filter(|&x| size > 0.0 && x > size) {
+        bail!(
+            "--noise {}: more than the rig's size {size:.4}; expected a capture noise well below it (rig units)",
+            crate::error::shown(x)
         );
     }
     Ok(())

@@ -117,6 +117,18 @@ fn is_snake_case(s: &str) -> bool {
 }
 
 impl ExpressionSet {
+    /// The files the set reads besides itself (its expressions' mask files), for a command's
+    /// output plan: no output may overwrite them.
+    pub fn files(&self) -> Vec<PathBuf> {
+        self.expressions
+            .iter()
+            .filter_map(|e| match &e.mask {
+                MaskSpec::File(p) => Some(p.clone()),
+                _ => None,
+            })
+            .collect()
+    }
+
     /// A built-in set by name, or a TOML file by path.
     pub fn load(name_or_path: &str) -> Result<Self> {
         if let Some((_, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
@@ -189,7 +201,18 @@ impl ExpressionSet {
             let mask = match ef.mask.as_deref() {
                 None | Some("auto") => MaskSpec::Auto,
                 Some(m) if m.ends_with(".txt") || m.ends_with(".npy") || m.contains('/') => {
-                    MaskSpec::File(path.parent().unwrap_or(Path::new(".")).join(m))
+                    // A file the set names is read only from inside the set's own folder.
+                    let base = match path.parent() {
+                        Some(p) if !p.as_os_str().is_empty() => p,
+                        _ => Path::new("."),
+                    };
+                    let field = format!("expression `{}`: mask", ef.name);
+                    MaskSpec::File(crate::files::resolve_within(path, &field, base, m).map_err(
+                        |e| match e {
+                            Error::Parse { message, .. } => Error::parse(path, Some(line), message),
+                            other => other,
+                        },
+                    )?)
                 }
                 Some(m) => MaskSpec::Region(m.to_string()),
             };

@@ -187,12 +187,20 @@ fn parse_csv(path: &Path, bytes: &[u8]) -> Result<ControlTable> {
         .from_reader(bytes);
     // The line of a record from its byte offset: the csv crate's own line count is one
     // short after CRLF line ends (Live Link Face writes them).
+    // Records come in order: the count resumes where the last one stopped (linear overall).
+    let counted = std::cell::Cell::new((0usize, 1usize));
     let line_at = |p: &csv::Position| {
         let mut b = (p.byte() as usize).min(bytes.len());
         while b < bytes.len() && matches!(bytes[b], b'\r' | b'\n') {
             b += 1;
         }
-        1 + bytes[..b].iter().filter(|&&c| c == b'\n').count()
+        let (mut from, mut line) = counted.get();
+        if b < from {
+            (from, line) = (0, 1);
+        }
+        line += bytes[from..b].iter().filter(|&&c| c == b'\n').count();
+        counted.set((b, line));
+        line
     };
     let csv_err = |e: csv::Error| {
         let line = e.position().map(line_at);
@@ -373,11 +381,18 @@ pub fn write_controls(path: &Path, table: &ControlTable) -> Result<()> {
             wr.flush().map_err(|e| Error::io(path, e))
         }),
         "json" => {
+            // Frame numbers other than 0, 1, … are kept (CSV keeps them in its `frame` column).
+            let plain = table.frame_ids.is_empty()
+                || table
+                    .frame_ids
+                    .iter()
+                    .enumerate()
+                    .all(|(k, &id)| id == k as i64);
             let t = JsonTable {
                 controls: table.names.clone(),
                 frames: table.frames.clone(),
                 fps: table.fps,
-                frame_ids: None,
+                frame_ids: (!plain).then(|| table.frame_ids.clone()),
             };
             let s = serde_json::to_string(&t)
                 .map_err(|e| Error::invalid(format!("{}: {e}", path.display())))?;
@@ -403,6 +418,21 @@ mod tests {
 
     fn names(v: &[&str]) -> Vec<String> {
         v.iter().map(|s| s.to_string()).collect()
+    }
+
+    /// JSON keeps frame numbers other than 0, 1, … as `frame_ids`, as CSV keeps them.
+    #[test]
+    fn json_tables_keep_their_frame_numbers() {
+        let d = tempfile::tempdir().unwrap();
+        let mut t = ControlTable::new(names(&["jawOpen"]), vec![vec![0.5], vec![0.25]]);
+        t.frame_ids = vec![100, 101];
+        let p = d.path().join("t.json");
+        write_controls(&p, &t).unwrap();
+        let back = read_controls(&p, &names(&["jawOpen"])).unwrap();
+        assert_eq!(back.frame_ids, [100, 101]);
+        t.frame_ids = vec![0, 1];
+        write_controls(&p, &t).unwrap();
+        assert!(!std::fs::read_to_string(&p).unwrap().contains("frame_ids"));
     }
 
     /// Errors name the line of the bad value with LF and CRLF line ends alike (the csv

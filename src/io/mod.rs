@@ -58,11 +58,7 @@ pub const FPS_RANGE: (f64, f64) = (1e-3, 1e4);
 /// [`FPS_RANGE`].
 pub fn fps_problem(fps: f64) -> Option<String> {
     let (lo, hi) = FPS_RANGE;
-    let shown = if fps != 0.0 && fps.is_finite() && !(1e-3..1e6).contains(&fps.abs()) {
-        format!("{fps:e}")
-    } else {
-        format!("{fps}")
-    };
+    let shown = crate::error::shown(fps);
     (!(lo..=hi).contains(&fps))
         .then(|| format!("{shown} frames per second; expected a frame rate from {lo} to {hi}"))
 }
@@ -373,9 +369,6 @@ impl OutputPlan {
 
     /// Checks every output against every input and every other output (the rule above).
     pub fn check(&self) -> Result<()> {
-        if let Some(e) = &self.bad {
-            return Err(Error::invalid(e.to_string()));
-        }
         let clash = |what: &str, out: &Path, why: String| {
             Error::invalid(format!(
                 "refusing to write {what} `{}`: {why}; choose another output path",
@@ -459,6 +452,10 @@ impl OutputPlan {
                 }
             }
             placed.push((what.as_str(), out.as_path(), o, *kind));
+        }
+        // After the clashes (an output onto an input is named as that): the formats.
+        if let Some(e) = &self.bad {
+            return Err(Error::invalid(e.to_string()));
         }
         Ok(())
     }

@@ -70,7 +70,9 @@ fn draw_err<E: std::fmt::Display>(what: &str) -> impl Fn(E) -> Error + '_ {
 
 /// Finite maximum of the values (0 when there is none).
 fn finite_max<'a>(v: impl Iterator<Item = &'a f64>) -> f64 {
-    v.copied().filter(|x| x.is_finite()).fold(0.0, f64::max)
+    v.copied()
+        .filter(|x| x.is_finite() && x.abs() <= AXIS_LIMIT)
+        .fold(0.0, f64::max)
 }
 
 /// Renders a grouped bar chart into an RGB buffer of `w`×`h` pixels.
@@ -165,24 +167,7 @@ pub fn render_curves(spec: &Curves, w: u32, h: u32) -> Result<Vec<u8>> {
         let areas = root.split_evenly((rows, cols));
         for (pi, (area, panel)) in areas.iter().zip(&spec.panels).enumerate() {
             let len = panel.series.iter().map(|s| s.y.len()).max().unwrap_or(0);
-            let vals = || {
-                panel
-                    .series
-                    .iter()
-                    .flat_map(|s| s.y.iter())
-                    .copied()
-                    .filter(|x| x.is_finite())
-            };
-            let lo = vals().fold(f64::INFINITY, f64::min);
-            let hi = vals().fold(f64::NEG_INFINITY, f64::max);
-            let (lo, hi) = if lo.is_finite() && hi > lo {
-                let pad = 0.08 * (hi - lo);
-                (lo - pad, hi + pad)
-            } else if lo.is_finite() {
-                (lo - 0.5, lo + 0.5)
-            } else {
-                (0.0, 1.0)
-            };
+            let (lo, hi) = padded_range(panel.series.iter().flat_map(|s| s.y.iter()).copied());
             let mut chart = ChartBuilder::on(area)
                 .caption(&panel.title, ("sans-serif", 14))
                 .margin(6)
@@ -254,10 +239,15 @@ pub(crate) fn grid(n: usize) -> (usize, usize) {
     (n.div_ceil(cols), cols)
 }
 
-/// The finite range of the values, padded by 8% (a unit range around a single value).
+/// Values beyond this magnitude are left out of an axis range (drawn clipped): a range
+/// spanning ±1e308 overflows to infinity, on which the chart library never finishes.
+pub const AXIS_LIMIT: f64 = 1e100;
+
+/// The range of the values within [`AXIS_LIMIT`], padded by 8% (a unit range around a single
+/// value).
 fn padded_range(v: impl Iterator<Item = f64>) -> (f64, f64) {
     let (lo, hi) = v
-        .filter(|x| x.is_finite())
+        .filter(|x| x.is_finite() && x.abs() <= AXIS_LIMIT)
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
             (a.min(x), b.max(x))
         });
@@ -275,7 +265,7 @@ fn padded_range(v: impl Iterator<Item = f64>) -> (f64, f64) {
 /// around a single value).
 fn color_range(v: impl Iterator<Item = f64>) -> (f64, f64) {
     let (lo, hi) = v
-        .filter(|x| x.is_finite())
+        .filter(|x| x.is_finite() && x.abs() <= AXIS_LIMIT)
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
             (a.min(x), b.max(x))
         });

@@ -177,6 +177,11 @@ impl Chart {
     /// Renders the chart as PNG bytes.
     pub fn render_png(&self) -> Result<Vec<u8>> {
         let (w, h) = self.size();
+        if u64::from(w) * u64::from(h) > MAX_CHART_PIXELS {
+            return Err(Error::invalid(format!(
+                "a chart of {w}×{h} pixels (too many panels or categories); at most {MAX_CHART_PIXELS} pixels"
+            )));
+        }
         let buf = match self {
             Chart::Bars(b) => chart::render_bars(b, w, h)?,
             Chart::Curves(c) => chart::render_curves(c, w, h)?,
@@ -186,6 +191,9 @@ impl Chart {
         chart::encode_png(&buf, w, h)
     }
 }
+
+/// The largest chart rendered (pixels): about 24 full-HD screens, 120 MB of RGB.
+pub const MAX_CHART_PIXELS: u64 = 40_000_000;
 
 /// A figure of a section: an image file in the report folder, with the chart data when it
 /// can be re-rendered (None for heat maps).
@@ -345,8 +353,14 @@ impl Report {
 
 fn render_figures(dir: &Path, s: &Section) -> Result<usize> {
     let mut n = 0;
-    for f in &s.figures {
+    for (k, f) in s.figures.iter().enumerate() {
         check_file_name(&f.file)?;
+        if s.figures[..k].iter().any(|g| g.file == f.file) {
+            return Err(Error::invalid(format!(
+                "report section `{}`: two figures are named `{}`; expected one file per figure",
+                s.id, f.file
+            )));
+        }
         if let Some(c) = &f.chart {
             write_bytes(&dir.join(&f.file), &c.render_png()?)?;
             n += 1;
@@ -355,11 +369,17 @@ fn render_figures(dir: &Path, s: &Section) -> Result<usize> {
     Ok(n)
 }
 
-/// Figure files stay inside the report folder.
+/// Figure files stay inside the report folder and are PNG images: never a section, the index
+/// or any other file a report folder holds.
 fn check_file_name(f: &str) -> Result<()> {
     if f.is_empty() || f.contains('/') || f.contains('\\') || f.starts_with('.') {
         return Err(Error::invalid(format!(
             "report figure `{f}`: expected a plain file name inside the report folder"
+        )));
+    }
+    if !f.ends_with(".png") {
+        return Err(Error::invalid(format!(
+            "report figure `{f}`: expected a .png file name (a figure is a PNG image)"
         )));
     }
     Ok(())
@@ -486,6 +506,47 @@ mod tests {
                 })),
             }],
         }
+    }
+
+    /// A section from a stranger cannot overwrite the folder's other files, and a chart of
+    /// absurd size or values is an error or drawn clipped, never a panic or a hang.
+    #[test]
+    fn hostile_sections_are_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let r = Report::create(d.path()).unwrap();
+        for bad in ["b.section.json", "index.html", "x.sh", "../x.png", ".x.png"] {
+            let mut s = section("b", 1);
+            s.figures[0].file = bad.into();
+            assert!(r.add(&s).is_err(), "{bad}");
+        }
+        let mut s = section("b", 1);
+        let f = s.figures[0].clone();
+        s.figures.push(f);
+        let e = r.add(&s).unwrap_err().to_string();
+        assert!(e.contains("two figures are named `b.png`"), "{e}");
+        let line = |y: Vec<f64>| LineSeries {
+            name: "x".into(),
+            y,
+            color: 0,
+            dashed: false,
+        };
+        let panel = Panel {
+            title: "p".into(),
+            series: vec![line(vec![1e308, -1e308, 0.0])],
+        };
+        let many = Chart::Curves(Curves {
+            title: "c".into(),
+            x_label: "frame".into(),
+            panels: vec![panel.clone(); 20_000],
+        });
+        let e = many.render_png().unwrap_err().to_string();
+        assert!(e.contains("pixels"), "{e}");
+        let huge = Chart::Curves(Curves {
+            title: "c".into(),
+            x_label: "frame".into(),
+            panels: vec![panel],
+        });
+        assert!(huge.render_png().is_ok());
     }
 
     #[test]

@@ -218,6 +218,9 @@ struct Projected {
     hess: [[[f64; 3]; 3]; 2],
 }
 
+/// The largest distortion coefficient a camera may have ([`Camera::check`]).
+pub const MAX_DISTORTION: f64 = 1e3;
+
 impl Camera {
     /// Checks the camera: finite, K of OpenCV's form with fx, fy ≠ 0 (invertible), R a
     /// rotation (orthonormal, det +1, to 1e-6). `what` names the source in the error.
@@ -232,6 +235,14 @@ impl Camera {
         if all.clone().any(|x| !x.is_finite()) {
             return Err(Error::invalid(format!(
                 "{what}: a camera entry is not a finite number"
+            )));
+        }
+        // OpenCV's calibrations give |k| of order 1 (fisheye-like lenses a few tens); far
+        // beyond, the projection overflows and every residual is NaN.
+        if let Some(d) = self.dist.iter().find(|d| d.abs() > MAX_DISTORTION) {
+            return Err(Error::invalid(format!(
+                "{what}: a distortion coefficient is {}; expected OpenCV's (k1, k2, p1, p2, k3), each at most {MAX_DISTORTION} in size",
+                crate::error::shown(*d)
             )));
         }
         let k = &self.k;
@@ -1175,6 +1186,16 @@ mod tests {
             .err()
             .unwrap();
         assert!(e.to_string().contains("not invertible"), "{e}");
+        // A distortion far beyond any lens's (the projection would overflow to NaN).
+        let mut cam = camera();
+        cam.dist = [1e300, 0.0, 0.0, 0.0, 0.0];
+        let e = LandmarkRig::new(&rig, &theta, set.clone(), Some(cam))
+            .err()
+            .unwrap();
+        assert!(
+            e.to_string().contains("distortion coefficient is 1e300"),
+            "{e}"
+        );
         // Behind: the camera looks away from the face.
         let mut cam = camera();
         cam.t[2] = -cam.t[2] - 100.0;

@@ -448,6 +448,9 @@ impl<'a> Doc<'a> {
 /// values (16.7 M: 5.6 M vertices).
 const MAX_IMPLICIT_VALUES: usize = 1 << 24;
 
+/// The most morph-target delta values (targets × vertices × 3, f64) a mesh may make: 2 GB.
+pub const MAX_DELTA_VALUES: u64 = 1 << 28;
+
 /// The layout of an accessor's elements.
 #[derive(Clone, Copy, Debug)]
 struct AccessorLayout {
@@ -1167,6 +1170,22 @@ fn read_mesh(doc: &mut Doc, mi: usize, notes: &mut Vec<String>) -> Result<MeshDa
         let (base, count) = match blocks.get(&key) {
             Some(&b) => b,
             None => {
+                // Dense deltas are targets × vertices: bounded before they are allocated (a
+                // small file may repeat one target accessor thousands of times).
+                let count = doc
+                    .item("accessors", pos_ai, &format!("{what}.attributes.POSITION"))?
+                    .get("count")
+                    .and_then(Value::as_u64)
+                    .unwrap_or(0);
+                let values = (m.positions.len() as u64 / 3 + count)
+                    .saturating_mul(n_targets as u64)
+                    .saturating_mul(3);
+                if values > MAX_DELTA_VALUES {
+                    return Err(doc.cx.err(format!(
+                        "meshes[{mi}]: {n_targets} morph targets × {} vertices make {values} delta values; at most {MAX_DELTA_VALUES} (2 GB) are read",
+                        m.positions.len() as u64 / 3 + count
+                    )));
+                }
                 let b = m.append_block(doc, p, &what, pos_ai, &tkeys)?;
                 blocks.insert(key, b);
                 b
@@ -1914,6 +1933,29 @@ mod tests {
         let mat: Vec<f64> = (0..16).map(|k| m[k % 4][k / 4]).collect();
         let m2 = local_matrix(&cx, &serde_json::json!({ "matrix": mat }), 0).unwrap();
         assert_eq!(m, m2);
+    }
+
+    /// One target accessor named by a thousand targets of a 100,000-vertex mesh: refused
+    /// before 2.4 GB of dense deltas are allocated.
+    #[test]
+    fn targets_times_vertices_are_bounded() {
+        let targets = vec![r#"{"POSITION":0}"#; 1000].join(",");
+        let js = format!(
+            r#"{{"asset":{{"version":"2.0"}},"accessors":[{{"componentType":5126,"count":100000,"type":"VEC3","min":[0,0,0],"max":[0,0,0]}}],
+            "meshes":[{{"primitives":[{{"attributes":{{"POSITION":0}},"targets":[{targets}]}}]}}]}}"#
+        );
+        let e = parse_gltf(
+            Path::new("t.gltf"),
+            js.as_bytes(),
+            None,
+            &GltfReadOptions::default(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("t.gltf") && e.contains("1000 morph targets × 100000 vertices"),
+            "{e}"
+        );
     }
 
     #[test]
