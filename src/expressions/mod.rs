@@ -183,6 +183,20 @@ impl ExpressionSet {
                 ControlsFile::List(l) => l.into_iter().map(|c| (c, 1.0)).collect::<Vec<_>>(),
                 ControlsFile::Table(t) => t.into_iter().collect(),
             };
+            if let Some((_, (c, _))) = controls
+                .iter()
+                .enumerate()
+                .find(|(k, (c, _))| controls[..*k].iter().any(|(d, _)| d == c))
+            {
+                return Err(Error::parse(
+                    path,
+                    Some(line),
+                    format!(
+                        "expression `{}` lists the control `{c}` twice; expected each control once",
+                        ef.name
+                    ),
+                ));
+            }
             if let Some((c, v)) = controls.iter().find(|(_, v)| !v.is_finite()) {
                 return Err(Error::parse(
                     path,
@@ -422,6 +436,13 @@ pub fn read_index_file(path: &Path, n_points: usize) -> Result<Vec<u32>> {
     }
     idx.sort_unstable();
     idx.dedup();
+    if idx.is_empty() {
+        return Err(Error::parse(
+            path,
+            None,
+            "holds no vertex index; expected the indices of the points the expression's error counts on",
+        ));
+    }
     Ok(idx)
 }
 
@@ -585,6 +606,37 @@ impl Regions {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A control listed twice in one expression and an empty mask file are errors, and so is
+    /// a mask outside the set's folder.
+    #[test]
+    fn doubtful_expressions_are_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("s.toml");
+        let set = |body: &str| format!("name = \"s\"\n\n[[expression]]\nname = \"jaw\"\n{body}\n");
+        let e = ExpressionSet::parse(&set("controls = [\"jawOpen\", \"jawOpen\"]"), &p)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("s.toml:4") && e.contains("`jawOpen` twice"),
+            "{e}"
+        );
+        std::fs::write(d.path().join("empty.txt"), "# nothing\n").unwrap();
+        let s = ExpressionSet::parse(&set("controls = [\"jawOpen\"]\nmask = \"empty.txt\""), &p)
+            .unwrap();
+        let MaskSpec::File(m) = &s.expressions[0].mask else {
+            panic!("a file mask")
+        };
+        let e = read_index_file(m, 10).unwrap_err().to_string();
+        assert!(
+            e.contains("empty.txt") && e.contains("no vertex index"),
+            "{e}"
+        );
+        let e = ExpressionSet::parse(&set("controls = [\"jawOpen\"]\nmask = \"/etc/m.txt\""), &p)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("s.toml:4") && e.contains("is absolute"), "{e}");
+    }
 
     #[test]
     fn builtins_parse_with_expected_sizes() {

@@ -627,6 +627,11 @@ fn load_buffers(
     let mut out = Vec::with_capacity(list.len());
     for (bi, b) in list.iter().enumerate() {
         let f = format!("buffers[{bi}]");
+        if let Some(n) = b.get("byteLength").filter(|n| n.as_u64().is_none()) {
+            return Err(cx.err(format!(
+                "{f}.byteLength is {n}; expected a whole number of bytes ≥ 0"
+            )));
+        }
         let data = match get(b, "uri").map(|u| u.as_str()) {
             Some(None) => return Err(cx.err(format!("{f}.uri is not a string"))),
             Some(Some(u)) if u.starts_with("data:") => {
@@ -1933,6 +1938,28 @@ mod tests {
         let mat: Vec<f64> = (0..16).map(|k| m[k % 4][k / 4]).collect();
         let m2 = local_matrix(&cx, &serde_json::json!({ "matrix": mat }), 0).unwrap();
         assert_eq!(m, m2);
+    }
+
+    /// A buffer whose byteLength is not a whole number is refused, not ignored.
+    #[test]
+    fn byte_lengths_must_be_whole_numbers() {
+        for n in ["-1", "647716.5", "\"647716\""] {
+            let js = format!(
+                r#"{{"asset":{{"version":"2.0"}},"buffers":[{{"byteLength":{n},"uri":"data:application/octet-stream;base64,AAAAAA=="}}]}}"#
+            );
+            let e = parse_gltf(
+                Path::new("b.gltf"),
+                js.as_bytes(),
+                None,
+                &GltfReadOptions::default(),
+            )
+            .unwrap_err()
+            .to_string();
+            assert!(
+                e.contains("buffers[0].byteLength") && e.contains("whole number"),
+                "{n}: {e}"
+            );
+        }
     }
 
     /// One target accessor named by a thousand targets of a 100,000-vertex mesh: refused
