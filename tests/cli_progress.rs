@@ -129,17 +129,7 @@ fn a_terminal_sees_the_steps() {
         .chain(cal)
         .collect::<Vec<_>>()
         .join(" ");
-    let log = p(d, "tty.txt");
-    let out = std::process::Command::new("script")
-        .args(["-qec", &cmd, &log])
-        .output()
-        .expect("run script");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let tty = String::from_utf8_lossy(&std::fs::read(&log).unwrap()).into_owned();
+    let tty = on_a_terminal(&cmd, &p(d, "tty.txt"));
     assert!(tty.contains("calibration: fitting the shapes"), "{tty}");
     assert!(tty.contains('\r'), "no bar redraws on the terminal: {tty}");
     // Fine-tuning shows its stage out of the stages, its step out of the budget and the time
@@ -161,9 +151,15 @@ fn a_terminal_sees_the_steps() {
         &p(d, "ft.rig"),
     ]
     .join(" ");
-    let log = p(d, "tty_ft.txt");
+    let tty = on_a_terminal(&ft, &p(d, "tty_ft.txt"));
+    assert!(tty.contains("stage 1 (1 of 2) · step "), "{tty}");
+    assert!(tty.contains("/4 · loss") && tty.contains("left"), "{tty}");
+}
+
+/// What the command line `cmd` shows on a terminal (util-linux `script`, its log in `log`).
+fn on_a_terminal(cmd: &str, log: &str) -> String {
     let out = std::process::Command::new("script")
-        .args(["-qec", &ft, &log])
+        .args(["-qec", cmd, log])
         .output()
         .expect("run script");
     assert!(
@@ -171,7 +167,5 @@ fn a_terminal_sees_the_steps() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let tty = String::from_utf8_lossy(&std::fs::read(&log).unwrap()).into_owned();
-    assert!(tty.contains("stage 1 (1 of 2) · step "), "{tty}");
-    assert!(tty.contains("/4 · loss") && tty.contains("left"), "{tty}");
+    String::from_utf8_lossy(&std::fs::read(log).unwrap()).into_owned()
 }

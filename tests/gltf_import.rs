@@ -1051,6 +1051,28 @@ fn blender() -> Option<String> {
     ok.then_some(bin)
 }
 
+/// The objects Blender imports from the glTF file `path` (`scripts/blender-check-glb.py`:
+/// name, type, vertices, shape keys, normals, size, animation).
+fn blender_objects(bin: &str, path: &str) -> Vec<serde_json::Value> {
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/blender-check-glb.py");
+    let b = Command::new(bin)
+        .args(["-b", "--factory-startup", "--python", script, "--", path])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&b.stdout);
+    let line = text
+        .lines()
+        .find_map(|l| l.strip_prefix("FACECAL_BLENDER "))
+        .unwrap_or_else(|| {
+            panic!(
+                "{path}: Blender printed no result:\n{text}{}",
+                String::from_utf8_lossy(&b.stderr)
+            )
+        });
+    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    v["objects"].as_array().unwrap().clone()
+}
+
 /// `retarget` onto rigs imported from an eye-first avatar and from a skinned face writes
 /// assets that Blender opens with every object of the original (meshes by their node names,
 /// the armature) and the face's shape keys animated.
@@ -1070,7 +1092,6 @@ fn retargeted_assets_open_in_blender_with_their_shape_keys_animated() {
     };
     let dir = tempfile::tempdir().unwrap();
     let p = |f: &str| dir.path().join(f).to_str().unwrap().to_string();
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/blender-check-glb.py");
     // (name, asset, control, face node, other objects)
     type Case<'a> = (&'a str, Vec<u8>, &'a str, &'a str, &'a [&'a str]);
     let cases: [Case; 2] = [
@@ -1099,22 +1120,7 @@ fn retargeted_assets_open_in_blender_with_their_shape_keys_animated() {
         let out = p(&format!("{name}_anim.glb"));
         let o = facecal(&["retarget", "--controls", &csv, "--rig", &rig, "-o", &out]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let b = Command::new(&bin)
-            .args(["-b", "--factory-startup", "--python", script, "--", &out])
-            .output()
-            .unwrap();
-        let text = String::from_utf8_lossy(&b.stdout);
-        let line = text
-            .lines()
-            .find_map(|l| l.strip_prefix("FACECAL_BLENDER "))
-            .unwrap_or_else(|| {
-                panic!(
-                    "{name}: Blender printed no result:\n{text}{}",
-                    String::from_utf8_lossy(&b.stderr)
-                )
-            });
-        let v: serde_json::Value = serde_json::from_str(line).unwrap();
-        let objects = v["objects"].as_array().unwrap();
+        let objects = blender_objects(&bin, &out);
         let by_name = |n: &str| objects.iter().find(|o| o["name"] == n);
         for n in others {
             assert!(by_name(n).is_some(), "{name}: no object {n} in {objects:?}");
@@ -1161,30 +1167,11 @@ fn exports_open_in_blender_in_metres_with_their_normals() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let o = facecal(&["rig", "export", &p("demo.rig"), "-o", &p("demo.glb")]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/blender-check-glb.py");
-    let b = Command::new(&bin)
-        .args([
-            "-b",
-            "--factory-startup",
-            "--python",
-            script,
-            "--",
-            &p("demo.glb"),
-        ])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&b.stdout);
-    let line = text
-        .lines()
-        .find_map(|l| l.strip_prefix("FACECAL_BLENDER "))
-        .unwrap_or_else(|| panic!("Blender printed no result:\n{text}"));
-    let v: serde_json::Value = serde_json::from_str(line).unwrap();
-    let mesh = v["objects"]
-        .as_array()
-        .unwrap()
+    let objects = blender_objects(&bin, &p("demo.glb"));
+    let mesh = objects
         .iter()
         .find(|o| o["type"] == "MESH")
-        .unwrap_or_else(|| panic!("no mesh in {v}"))
+        .unwrap_or_else(|| panic!("no mesh in {objects:?}"))
         .clone();
     assert_eq!(mesh["custom_normals"], true, "{mesh}");
     assert_eq!(mesh["smooth"], true, "{mesh}");

@@ -221,6 +221,18 @@ impl ExpressionSet {
                         _ => Path::new("."),
                     };
                     let field = format!("expression `{}`: mask", ef.name);
+                    // An absolute path is taken as the relative one it names inside the folder.
+                    let rel = Path::new(m)
+                        .canonicalize()
+                        .ok()
+                        .filter(|_| Path::new(m).is_absolute())
+                        .and_then(|c| {
+                            let b = base.canonicalize().ok()?;
+                            c.strip_prefix(&b)
+                                .ok()
+                                .map(|r| r.to_string_lossy().into_owned())
+                        });
+                    let m = rel.as_deref().unwrap_or(m);
                     MaskSpec::File(crate::files::resolve_within(path, &field, base, m).map_err(
                         |e| match e {
                             Error::Parse { message, .. } => Error::parse(path, Some(line), message),

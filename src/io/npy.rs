@@ -503,31 +503,21 @@ where
 /// Writes a `.npy` array (C order) as float32 or float64, atomically.
 pub fn write_npy(path: &Path, shape: &[usize], data: &[f64], dtype: Dtype) -> Result<()> {
     check_len(path, shape, data.len())?;
+    if dtype == Dtype::F64 {
+        return write_npy_f64_rows(path, shape, data.len(), |out| out(data));
+    }
     let shape64: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+    // float32
     atomic_write(path, |w| {
         let io = |e| Error::io(path, e);
-        match dtype {
-            Dtype::F64 => {
-                let mut wr = npyz::WriteOptions::<f64>::new()
-                    .default_dtype()
-                    .shape(&shape64)
-                    .writer(w)
-                    .begin_nd()
-                    .map_err(io)?;
-                wr.extend(data.iter().copied()).map_err(io)?;
-                wr.finish().map_err(io)
-            }
-            Dtype::F32 => {
-                let mut wr = npyz::WriteOptions::<f32>::new()
-                    .default_dtype()
-                    .shape(&shape64)
-                    .writer(w)
-                    .begin_nd()
-                    .map_err(io)?;
-                wr.extend(data.iter().map(|&x| x as f32)).map_err(io)?;
-                wr.finish().map_err(io)
-            }
-        }
+        let mut wr = npyz::WriteOptions::<f32>::new()
+            .default_dtype()
+            .shape(&shape64)
+            .writer(w)
+            .begin_nd()
+            .map_err(io)?;
+        wr.extend(data.iter().map(|&x| x as f32)).map_err(io)?;
+        wr.finish().map_err(io)
     })
 }
 
