@@ -164,7 +164,20 @@ fn read_rows_from<R: Read + Seek>(
             .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?;
         let header = npyz::NpyHeader::from_reader(&mut file)
             .map_err(|e| Error::parse(path, None, format!("array `{chosen}`: {e}")))?;
-        decode(path, &header, file, Some(&chosen), None, row_len)
+        let out = decode(path, &header, &mut file, Some(&chosen), None, row_len)?;
+        // As for a plain .npy: the member holds exactly what its header declares.
+        let mut more = [0u8; 1];
+        if file.read(&mut more).map_err(|e| Error::io(path, e))? > 0 {
+            return Err(Error::parse(
+                path,
+                None,
+                format!(
+                    "array `{chosen}`: its header declares the shape {:?} but the member holds more data; the header does not describe the data",
+                    out.0
+                ),
+            ));
+        }
+        Ok(out)
     } else {
         let mut reader = reader;
         let data_bytes = check_header(path, &mut reader)?;
@@ -556,6 +569,77 @@ pub fn write_npz_f64(path: &Path, arrays: &[(&str, &[usize], &[f64])]) -> Result
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A one-entry zip archive (stored, no compression) holding `data` as `name`.
+    fn stored_zip(name: &str, data: &[u8]) -> Vec<u8> {
+        let crc = {
+            let mut c = 0xFFFF_FFFFu32;
+            for &b in data {
+                c ^= u32::from(b);
+                for _ in 0..8 {
+                    c = if c & 1 != 0 {
+                        (c >> 1) ^ 0xEDB8_8320
+                    } else {
+                        c >> 1
+                    };
+                }
+            }
+            !c
+        };
+        let (n, len) = (name.len() as u16, data.len() as u32);
+        let mut z = Vec::new();
+        z.extend(0x0403_4b50u32.to_le_bytes());
+        z.extend([20u8, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
+        z.extend(crc.to_le_bytes());
+        z.extend(len.to_le_bytes());
+        z.extend(len.to_le_bytes());
+        z.extend(n.to_le_bytes());
+        z.extend(0u16.to_le_bytes());
+        z.extend(name.as_bytes());
+        z.extend(data);
+        let cd = z.len() as u32;
+        z.extend(0x0201_4b50u32.to_le_bytes());
+        z.extend([20u8, 0, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
+        z.extend(crc.to_le_bytes());
+        z.extend(len.to_le_bytes());
+        z.extend(len.to_le_bytes());
+        z.extend(n.to_le_bytes());
+        z.extend([0u8; 12]);
+        z.extend(0u32.to_le_bytes());
+        z.extend(name.as_bytes());
+        let cd_len = z.len() as u32 - cd;
+        z.extend(0x0605_4b50u32.to_le_bytes());
+        z.extend([0u8, 0, 0, 0, 1, 0, 1, 0]);
+        z.extend(cd_len.to_le_bytes());
+        z.extend(cd.to_le_bytes());
+        z.extend(0u16.to_le_bytes());
+        z
+    }
+
+    /// An `.npz` member holding more data than its header declares is refused, as a plain
+    /// `.npy` is (the rest would be ignored without a word).
+    #[test]
+    fn npz_members_hold_what_their_header_declares() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("a.npy");
+        write_npy_f64(&p, &[3], &[1.0, 2.0, 3.0]).unwrap();
+        let full = std::fs::read(&p).unwrap();
+        let ok = stored_zip("a.npy", &full);
+        let a = parse_array_bytes(Path::new("x.npz"), &ok, None).unwrap();
+        assert_eq!(a.data, [1.0, 2.0, 3.0]);
+        let head_end = 10 + u16::from_le_bytes([full[8], full[9]]) as usize;
+        let header = String::from_utf8(full[10..head_end].to_vec()).unwrap();
+        let fewer = header.replace("(3, )", "(2, )");
+        assert_ne!(header, fewer);
+        let bad = stored_zip(
+            "a.npy",
+            &[&full[..10], fewer.as_bytes(), &full[head_end..]].concat(),
+        );
+        let e = parse_array_bytes(Path::new("x.npz"), &bad, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("x.npz") && e.contains("holds more data"), "{e}");
+    }
 
     /// The central directory lists every entry, duplicates included; an archive with a key
     /// twice (`a.npy` twice, or `a` and `a.npy`) is refused naming it.
