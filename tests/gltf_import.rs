@@ -1051,6 +1051,19 @@ fn blender() -> Option<String> {
     ok.then_some(bin)
 }
 
+/// [`blender`], or None after saying the check is skipped.
+fn blender_or_skip() -> Option<String> {
+    let bin = blender();
+    if bin.is_none() {
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED: Blender not found (set FACECAL_BLENDER or put `blender` on the PATH)"
+        );
+    }
+    bin
+}
+
 /// The objects Blender imports from the glTF file `path` (`scripts/blender-check-glb.py`:
 /// name, type, vertices, shape keys, normals, size, animation).
 fn blender_objects(bin: &str, path: &str) -> Vec<serde_json::Value> {
@@ -1082,12 +1095,7 @@ fn blender_objects(bin: &str, path: &str) -> Vec<serde_json::Value> {
     ignore = "needs Blender (FACECAL_BLENDER or `blender` on the PATH)"
 )]
 fn retargeted_assets_open_in_blender_with_their_shape_keys_animated() {
-    let Some(bin) = blender() else {
-        use std::io::Write;
-        let _ = writeln!(
-            std::io::stderr(),
-            "SKIPPED: Blender not found (set FACECAL_BLENDER or put `blender` on the PATH)"
-        );
+    let Some(bin) = blender_or_skip() else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -1153,12 +1161,7 @@ fn retargeted_assets_open_in_blender_with_their_shape_keys_animated() {
     ignore = "needs Blender (FACECAL_BLENDER or `blender` on the PATH)"
 )]
 fn exports_open_in_blender_in_metres_with_their_normals() {
-    let Some(bin) = blender() else {
-        use std::io::Write;
-        let _ = writeln!(
-            std::io::stderr(),
-            "SKIPPED: Blender not found (set FACECAL_BLENDER or put `blender` on the PATH)"
-        );
+    let Some(bin) = blender_or_skip() else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();

@@ -1940,6 +1940,13 @@ mod tests {
         assert_eq!(m, m2);
     }
 
+    /// The error of reading the glTF JSON `js` as the file `name` (it must fail).
+    fn parse_err(name: &str, js: &[u8]) -> String {
+        parse_gltf(Path::new(name), js, None, &GltfReadOptions::default())
+            .unwrap_err()
+            .to_string()
+    }
+
     /// A buffer whose byteLength is not a whole number is refused, not ignored.
     #[test]
     fn byte_lengths_must_be_whole_numbers() {
@@ -1947,14 +1954,7 @@ mod tests {
             let js = format!(
                 r#"{{"asset":{{"version":"2.0"}},"buffers":[{{"byteLength":{n},"uri":"data:application/octet-stream;base64,AAAAAA=="}}]}}"#
             );
-            let e = parse_gltf(
-                Path::new("b.gltf"),
-                js.as_bytes(),
-                None,
-                &GltfReadOptions::default(),
-            )
-            .unwrap_err()
-            .to_string();
+            let e = parse_err("b.gltf", js.as_bytes());
             assert!(
                 e.contains("buffers[0].byteLength") && e.contains("whole number"),
                 "{n}: {e}"
@@ -1971,14 +1971,7 @@ mod tests {
             r#"{{"asset":{{"version":"2.0"}},"accessors":[{{"componentType":5126,"count":100000,"type":"VEC3","min":[0,0,0],"max":[0,0,0]}}],
             "meshes":[{{"primitives":[{{"attributes":{{"POSITION":0}},"targets":[{targets}]}}]}}]}}"#
         );
-        let e = parse_gltf(
-            Path::new("t.gltf"),
-            js.as_bytes(),
-            None,
-            &GltfReadOptions::default(),
-        )
-        .unwrap_err()
-        .to_string();
+        let e = parse_err("t.gltf", js.as_bytes());
         assert!(
             e.contains("t.gltf") && e.contains("1000 morph targets × 100000 vertices"),
             "{e}"
