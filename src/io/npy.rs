@@ -57,6 +57,13 @@ pub fn npz_names(path: &Path) -> Result<Vec<String>> {
     let bytes = crate::files::read(path)?;
     if let Some(entries) = zip_entry_names(&bytes) {
         let mut seen = std::collections::HashSet::new();
+        if let Some(e) = entries.iter().find(|e| !e.ends_with(".npy")) {
+            return Err(Error::parse(
+                path,
+                None,
+                format!("the archive holds `{e}`, which is not an .npy array; expected only arrays (`<key>.npy`)"),
+            ));
+        }
         for e in &entries {
             let key = e.strip_suffix(".npy").unwrap_or(e);
             if !seen.insert(key.to_string()) {
@@ -639,6 +646,14 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("x.npz") && e.contains("holds more data"), "{e}");
+        // An entry that is not an array is named, not skipped without a word.
+        let p = d.path().join("notes.npz");
+        std::fs::write(&p, stored_zip("readme.txt", b"hello")).unwrap();
+        let e = npz_names(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("notes.npz") && e.contains("`readme.txt`, which is not an .npy"),
+            "{e}"
+        );
     }
 
     /// The central directory lists every entry, duplicates included; an archive with a key
