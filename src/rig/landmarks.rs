@@ -802,6 +802,16 @@ impl<'a> LandmarkRig<'a> {
             .as_ref()
             .map(|cam| self.projections(cam, &self.points(c, theta)))
     }
+    /// An output cotangent `r` at (c, θ) as the wrapped rig's: Sᵀπᵀr (Sᵀr in 3D).
+    fn cotangent_to_mesh(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
+        let proj = self.proj_at(c, theta);
+        self.to_mesh(&self.pull_back(proj.as_deref(), r))
+    }
+    /// A tangent `d` of the wrapped rig's outputs at (c, θ) as one of the landmarks: π S d.
+    fn tangent_from_mesh(&self, c: &[f64], theta: &[f64], d: &[f64]) -> Vec<f64> {
+        let proj = self.proj_at(c, theta);
+        Self::push_forward(proj.as_deref(), self.set.gather(d))
+    }
     /// The inner products' arguments of a pair term: λ' = Sᵀ(πᵀλ + q) and r' = Sᵀπᵀr.
     fn pair_to_mesh(
         &self,
@@ -848,14 +858,11 @@ impl Rig for LandmarkRig<'_> {
         out.copy_from_slice(&self.observe(&self.inner.eval(c, theta)));
     }
     fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
-        let proj = self.proj_at(c, theta);
-        let r3 = self.pull_back(proj.as_deref(), r);
-        self.inner.vjp_c(c, theta, &self.to_mesh(&r3))
+        self.inner
+            .vjp_c(c, theta, &self.cotangent_to_mesh(c, theta, r))
     }
     fn jvp_c(&self, c: &[f64], theta: &[f64], dc: &[f64]) -> Vec<f64> {
-        let proj = self.proj_at(c, theta);
-        let d = self.set.gather(&self.inner.jvp_c(c, theta, dc));
-        Self::push_forward(proj.as_deref(), d)
+        self.tangent_from_mesh(c, theta, &self.inner.jvp_c(c, theta, dc))
     }
     fn vjp_theta(
         &self,
@@ -864,14 +871,11 @@ impl Rig for LandmarkRig<'_> {
         lambda: &[f64],
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
-        let proj = self.proj_at(c, theta);
-        let l3 = self.pull_back(proj.as_deref(), lambda);
-        self.inner.vjp_theta(c, theta, &self.to_mesh(&l3), subset)
+        let l = self.cotangent_to_mesh(c, theta, lambda);
+        self.inner.vjp_theta(c, theta, &l, subset)
     }
     fn jvp_theta(&self, c: &[f64], theta: &[f64], dtheta: &[f64]) -> Vec<f64> {
-        let proj = self.proj_at(c, theta);
-        let d = self.set.gather(&self.inner.jvp_theta(c, theta, dtheta));
-        Self::push_forward(proj.as_deref(), d)
+        self.tangent_from_mesh(c, theta, &self.inner.jvp_theta(c, theta, dtheta))
     }
     /// ∂/∂θ[rᵀ(∂out/∂c)y] = the wrapped rig's mixed product with r' = Sᵀπᵀr, plus (with a
     /// camera) its (∂R/∂θ)ᵀ of the projection's curvature term Sᵀq: the pair product of
