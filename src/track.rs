@@ -174,9 +174,11 @@ pub fn rigid_check(
 }
 
 /// Per-frame head poses of 2D landmark frames ([`track_landmark_sequence`]): each frame
-/// alternates [`ROUNDS`](PoseJob::ROUNDS) times between the pose for the current controls
-/// ([`LandmarkRig::solve_pose`]) and the controls for that pose (the tracker on the view
-/// posed so).
+/// takes up to [`ROUNDS`](PoseJob::ROUNDS) rounds of the pose for the current controls
+/// ([`LandmarkRig::solve_pose`]) and then the controls for that pose with the pose's own
+/// first-order directions taken out of the view ([`LandmarkRig::without`]: variable
+/// projection), so the controls are what the landmarks show after the best pose for them,
+/// not what is left after the last pose.
 struct PoseJob<'a> {
     view: &'a LandmarkRig<'a>,
     basis: Option<Arc<LandmarkBasis>>,
@@ -198,19 +200,32 @@ impl PoseJob<'_> {
             None => (vec![0.0; n], Pose::IDENTITY),
         };
         let mut last = None;
+        let basis = self.basis.as_deref();
         for round in 0..Self::ROUNDS {
-            let (p, steps) =
-                self.view
-                    .solve_pose_counted(&c, self.theta, self.basis.as_deref(), target, &pose);
+            let (p, steps) = self
+                .view
+                .solve_pose_counted(&c, self.theta, basis, target, &pose);
             // The pose did not move for the last controls: they are the answer.
             if steps == 0 && round > 0 {
                 break;
             }
             pose = p;
+            // The controls are solved on the view blind to the pose's own directions here
+            // (variable projection): what a change of pose would explain is not asked of
+            // the expression, so pose and controls settle together in a few rounds instead
+            // of trading a jaw drop for a nod one round at a time.
             let posed = self.view.posed(&pose, self.basis.as_ref());
+            let (posed, target) = match self.view.pose_directions(&c, self.theta, basis, &pose) {
+                Some(dirs) => {
+                    let blind = posed.without(&dirs);
+                    let t = blind.remove(target.to_vec());
+                    (blind, t)
+                }
+                None => (posed, target.to_vec()),
+            };
             let prep = self.tracker.prepare(&posed, self.theta)?;
             let r = prep.track(&TrackRequest {
-                target,
+                target: &target,
                 warm: Some(&c),
                 free: None,
                 prior,
@@ -560,5 +575,92 @@ fn fill_failed(controls: &mut [Option<Vec<f64>>], failed: &[(usize, String)], n:
             (Some(a), None) | (None, Some(a)) => a,
             (None, None) => vec![0.0; n],
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rig::{LandmarkRig, RigExt};
+    use crate::tracker::bounded::BoundedTracker;
+
+    /// Frames of the demo rig seen through the synthetic camera under a nod and a turn, with
+    /// expressions that move the landmarks much as a nod would (a jaw drop, raised brows):
+    /// the head pose and the controls come back together, noise-free (a pose that took up
+    /// part of the expression would leave it short and the landmarks unexplained).
+    #[test]
+    fn a_head_pose_and_the_controls_are_solved_together() {
+        let rig = crate::rig::demo::demo_rig();
+        let theta = rig.params().to_vec();
+        let (set, cam) = crate::synth::view::default_view(&rig, &theta, None);
+        let view = LandmarkRig::new(&rig, &theta, set, Some(cam)).unwrap();
+        let n = rig.n_controls();
+        let idx = |name: &str| rig.control_index(name).unwrap();
+        let expressions: [&[(&str, f64)]; 3] = [
+            &[("jawOpen", 0.8)],
+            &[
+                ("browInnerUp_L", 0.7),
+                ("browInnerUp_R", 0.7),
+                ("jawOpen", 0.4),
+            ],
+            &[
+                ("mouthSmile_L", 0.6),
+                ("mouthSmile_R", 0.6),
+                ("jawOpen", 0.3),
+            ],
+        ];
+        let poses = [
+            Pose::IDENTITY.updated([0.12, 0.0, 0.0], [0.0, 0.5, 0.0]),
+            Pose::IDENTITY.updated([-0.08, 0.15, 0.02], [0.3, -0.2, 1.0]),
+            Pose::IDENTITY.updated([0.1, -0.1, -0.03], [-0.4, 0.0, -0.5]),
+        ];
+        let truth: Vec<Vec<f64>> = expressions
+            .iter()
+            .map(|e| {
+                let mut c = vec![0.0; n];
+                e.iter().for_each(|(name, v)| c[idx(name)] = *v);
+                c
+            })
+            .collect();
+        let basis = view.basis(&theta);
+        let frames: Vec<Vec<f64>> = truth
+            .iter()
+            .zip(&poses)
+            .map(|(c, p)| view.posed(p, basis.as_ref()).eval(c, &theta))
+            .collect();
+        let tracker = BoundedTracker::new(Default::default());
+        let (got, got_poses, summary) = track_landmark_sequence(
+            &view,
+            &theta,
+            &tracker,
+            &frames,
+            &SequenceOptions {
+                chunk: 1,
+                ..Default::default()
+            },
+            &|| {},
+        )
+        .unwrap();
+        assert!(summary.failed.is_empty(), "{summary:?}");
+        for (f, (c, want)) in got.iter().zip(&truth).enumerate() {
+            // What is left is the L1 weight's pull in a direction the landmarks barely see
+            // (raised brows against a nod: 0.04 px rms); alternating pose and controls three
+            // times instead left 0.5-1.3 px and the controls wrong by up to 1.
+            let seen = view.posed(&got_poses[f], basis.as_ref()).eval(c, &theta);
+            let r = crate::linalg::sub(&seen, &frames[f]);
+            let px = crate::linalg::norm(&r) / view.unit() / (r.len() as f64).sqrt();
+            assert!(px < 0.1, "frame {f}: {px} px rms left");
+            let err = c
+                .iter()
+                .zip(want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(err < 0.1, "frame {f}: worst control error {err}: {c:?}");
+            let turn = (0..3)
+                .flat_map(|i| (0..3).map(move |j| (i, j)))
+                .map(|(i, j)| (got_poses[f].r[i][j] - poses[f].r[i][j]).abs())
+                .fold(0.0, f64::max);
+            assert!(turn < 2e-3, "frame {f}: rotation off by {turn}");
+        }
     }
 }

@@ -434,6 +434,9 @@ pub struct LandmarkRig<'a> {
     /// The landmark rows of an affine rig at one θ, shared by the posed copies of a view
     /// ([`LandmarkRig::posed`]).
     basis: Option<Arc<LandmarkBasis>>,
+    /// Output directions this view does not see ([`LandmarkRig::without`]): orthonormal
+    /// columns U (outputs × r); its outputs are Q·out, Q = I − UUᵀ.
+    removed: Option<Arc<Mat<f64>>>,
 }
 
 /// The landmark rows of an affine rig at one θ: R(0) and ∂R/∂c (3K and 3K × n), so that a
@@ -477,7 +480,7 @@ impl Pose {
         [0, 1, 2].map(|i| self.t[i] + (0..3).map(|j| self.r[i][j] * x[j]).sum::<f64>())
     }
     /// exp([ω]×)·R, t + δt (Rodrigues).
-    fn updated(&self, w: [f64; 3], dt: [f64; 3]) -> Pose {
+    pub fn updated(&self, w: [f64; 3], dt: [f64; 3]) -> Pose {
         let th = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
         let k = if th > 1e-12 {
             w.map(|x| x / th)
@@ -543,6 +546,7 @@ impl<'a> LandmarkRig<'a> {
             unit,
             inputs: Arc::new(inputs),
             basis: None,
+            removed: None,
         })
     }
     /// The landmark rows at θ of an affine wrapped rig (None for other rigs), to share
@@ -574,7 +578,95 @@ impl<'a> LandmarkRig<'a> {
             unit: self.unit,
             inputs: self.inputs.clone(),
             basis: basis.cloned(),
+            removed: None,
         }
+    }
+    /// This view with the output directions spanned by the columns of `dirs` (outputs × r)
+    /// taken out: its outputs are Q·out with Q = I − UUᵀ, U an orthonormal basis of `dirs`
+    /// (a constant linear map, so every product stays exact). With `dirs` the head pose's
+    /// derivatives ([`pose_directions`](Self::pose_directions)), a tracker on this view
+    /// solves the controls with the pose re-fitted to first order (variable projection), so
+    /// pose and expression are not traded against each other one round at a time.
+    pub fn without(&self, dirs: &Mat<f64>) -> LandmarkRig<'a> {
+        assert_eq!(dirs.nrows(), self.n_outputs(), "one row per output");
+        let u = dirs.qr().compute_thin_Q();
+        LandmarkRig {
+            removed: Some(Arc::new(u)),
+            basis: self.basis.clone(),
+            inputs: self.inputs.clone(),
+            set: self.set.clone(),
+            camera: self.camera.clone(),
+            ..*self
+        }
+    }
+    /// Q·x for an output-space vector x (x itself when nothing is removed).
+    pub fn remove(&self, mut x: Vec<f64>) -> Vec<f64> {
+        if let Some(u) = &self.removed {
+            let uw = linalg::matvec(u, &linalg::matvec_t(u, &x));
+            x.iter_mut().zip(uw).for_each(|(a, b)| *a -= b);
+        }
+        x
+    }
+    /// Q·J for an output-space matrix J (outputs × n).
+    fn remove_rows(&self, j: Mat<f64>) -> Mat<f64> {
+        match &self.removed {
+            None => j,
+            Some(u) => {
+                let w = u.transpose() * &j;
+                j - u.as_ref() * w
+            }
+        }
+    }
+    /// The derivatives of the 2D outputs (2K × 6) with respect to the head pose at `pose`
+    /// ([`Pose`]: a rotation ω and a shift δt of the head in the rig's frame, x ↦
+    /// exp([ω]×)·R·x + t + δt) with the controls `c` at θ. None in 3D.
+    pub fn pose_directions(
+        &self,
+        c: &[f64],
+        theta: &[f64],
+        basis: Option<&LandmarkBasis>,
+        pose: &Pose,
+    ) -> Option<Mat<f64>> {
+        let cam = self.camera.as_ref()?;
+        let pts = self.points_of(c, theta, basis);
+        let rows = self.pose_rows(cam, &pts, pose);
+        Some(Mat::from_fn(rows.len(), 6, |i, j| rows[i].1[j]))
+    }
+    /// The landmark points (3K) at c, through the shared `basis` when there is one.
+    fn points_of(&self, c: &[f64], theta: &[f64], basis: Option<&LandmarkBasis>) -> Vec<f64> {
+        match basis {
+            Some(b) => {
+                let mut p = b.rest.clone();
+                linalg::matvec_add(&b.jac, c, &mut p);
+                p
+            }
+            None => self.points(c, theta),
+        }
+    }
+    /// Per 2D output of the landmark points `pts` moved by `pose`: its value and its
+    /// derivatives with respect to the pose's (ω, δt).
+    fn pose_rows(&self, cam: &Camera, pts: &[f64], pose: &Pose) -> Vec<(f64, [f64; 6])> {
+        let mut out = Vec::with_capacity(2 * self.set.len());
+        for i in 0..self.set.len() {
+            let x = [pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]];
+            let moved = pose.apply(x);
+            let rx = [0, 1, 2].map(|d| moved[d] - pose.t[d]);
+            let pr = cam.project_full(moved);
+            for o in 0..2 {
+                let j3 = pr.jac[o].map(|v| v * self.unit);
+                // dX' = ω × (R x) + δt.
+                let row = [
+                    j3[1] * -rx[2] + j3[2] * rx[1],
+                    j3[0] * rx[2] - j3[2] * rx[0],
+                    -j3[0] * rx[1] + j3[1] * rx[0],
+                    j3[0],
+                    j3[1],
+                    j3[2],
+                ];
+                out.push((pr.uv[o] * self.unit, row));
+            }
+        }
+        out
     }
     /// The head pose that best explains 2D `target` (this rig's outputs) with the controls
     /// `c` at θ: Levenberg-Marquardt on the six pose parameters from `init`, over every
@@ -602,14 +694,7 @@ impl<'a> LandmarkRig<'a> {
         let Some(cam) = &self.camera else {
             return (*init, 0);
         };
-        let pts = match basis {
-            Some(b) => {
-                let mut p = b.rest.clone();
-                linalg::matvec_add(&b.jac, c, &mut p);
-                p
-            }
-            None => self.points(c, theta),
-        };
+        let pts = self.points_of(c, theta, basis);
         let k = self.set.len();
         let x = |i: usize| [pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]];
         let cost = |p: &Pose| -> f64 {
@@ -629,26 +714,12 @@ impl<'a> LandmarkRig<'a> {
         for _ in 0..30 {
             let mut a = [[0.0; 6]; 6];
             let mut g = [0.0; 6];
-            for i in 0..k {
-                let rx = [0, 1, 2].map(|d| pose.apply(x(i))[d] - pose.t[d]);
-                let pr = cam.project_full(pose.apply(x(i)));
-                for o in 0..2 {
-                    let j3 = pr.jac[o].map(|v| v * self.unit);
-                    // dX' = ω × (R x) + δt.
-                    let row = [
-                        j3[1] * -rx[2] + j3[2] * rx[1],
-                        j3[0] * rx[2] - j3[2] * rx[0],
-                        -j3[0] * rx[1] + j3[1] * rx[0],
-                        j3[0],
-                        j3[1],
-                        j3[2],
-                    ];
-                    let r = pr.uv[o] * self.unit - target[2 * i + o];
-                    for p in 0..6 {
-                        g[p] += row[p] * r;
-                        for q in 0..6 {
-                            a[p][q] += row[p] * row[q];
-                        }
+            for (m, (uv, row)) in self.pose_rows(cam, &pts, &pose).into_iter().enumerate() {
+                let r = uv - target[m];
+                for p in 0..6 {
+                    g[p] += row[p] * r;
+                    for q in 0..6 {
+                        a[p][q] += row[p] * row[q];
                     }
                 }
             }
@@ -805,12 +876,12 @@ impl<'a> LandmarkRig<'a> {
     /// An output cotangent `r` at (c, θ) as the wrapped rig's: Sᵀπᵀr (Sᵀr in 3D).
     fn cotangent_to_mesh(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
         let proj = self.proj_at(c, theta);
-        self.to_mesh(&self.pull_back(proj.as_deref(), r))
+        self.to_mesh(&self.pull_back(proj.as_deref(), &self.remove(r.to_vec())))
     }
     /// A tangent `d` of the wrapped rig's outputs at (c, θ) as one of the landmarks: π S d.
     fn tangent_from_mesh(&self, c: &[f64], theta: &[f64], d: &[f64]) -> Vec<f64> {
         let proj = self.proj_at(c, theta);
-        Self::push_forward(proj.as_deref(), self.set.gather(d))
+        self.remove(Self::push_forward(proj.as_deref(), self.set.gather(d)))
     }
     /// The inner products' arguments of a pair term: λ' = Sᵀ(πᵀλ + q) and r' = Sᵀπᵀr.
     fn pair_to_mesh(
@@ -821,6 +892,7 @@ impl<'a> LandmarkRig<'a> {
         y: &[f64],
         r: &[f64],
     ) -> (Vec<f64>, Vec<f64>) {
+        let (lambda, r) = (&self.remove(lambda.to_vec()), &self.remove(r.to_vec()));
         let proj = self.proj_at(c, theta);
         let mut l3 = self.pull_back(proj.as_deref(), lambda);
         if let Some(p) = &proj {
@@ -855,7 +927,7 @@ impl Rig for LandmarkRig<'_> {
         self.inner.framework()
     }
     fn eval_into(&self, c: &[f64], theta: &[f64], out: &mut [f64]) {
-        out.copy_from_slice(&self.observe(&self.inner.eval(c, theta)));
+        out.copy_from_slice(&self.remove(self.observe(&self.inner.eval(c, theta))));
     }
     fn vjp_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
         self.inner
@@ -889,9 +961,13 @@ impl Rig for LandmarkRig<'_> {
         subset: Option<&ParamSubset>,
     ) -> Vec<f64> {
         if self.camera.is_none() {
-            return self
-                .inner
-                .vjp_theta_mixed(c, theta, y, &self.to_mesh(r), subset);
+            return self.inner.vjp_theta_mixed(
+                c,
+                theta,
+                y,
+                &self.to_mesh(&self.remove(r.to_vec())),
+                subset,
+            );
         }
         let (l, rr) = self.pair_to_mesh(c, theta, &vec![0.0; r.len()], y, r);
         self.inner.vjp_theta_pair(c, theta, &l, y, &rr, subset)
@@ -922,6 +998,7 @@ impl ResidualCurvature for LandmarkRig<'_> {
     /// Σ_m r_m ∇²_c out_m = Σ_k J_kᵀ(Σ_a r_{k,a}∇²π_a)J_k + the wrapped rig's curvature of
     /// r' = Sᵀπᵀr (J_k: the landmark's rows of ∂R/∂c).
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
+        let r = &self.remove(r.to_vec());
         let proj = self.proj_at(c, theta);
         let r3 = self.pull_back(proj.as_deref(), r);
         let mut h = self.inner.residual_hessian_c(c, theta, &self.to_mesh(&r3));
@@ -961,10 +1038,10 @@ fn add_projection_curvature(h: &mut Mat<f64>, proj: &[Projected], jl: &Mat<f64>,
 impl FastProducts for LandmarkRig<'_> {
     fn jacobian_c(&self, c: &[f64], theta: &[f64]) -> Mat<f64> {
         let jl = self.set.gather_rows(&self.inner.jacobian_c(c, theta));
-        match self.proj_at(c, theta) {
+        self.remove_rows(match self.proj_at(c, theta) {
             None => jl,
             Some(p) => project_rows(&p, &jl),
-        }
+        })
     }
     fn fix_theta<'b>(&'b self, theta: &'b [f64]) -> Option<Box<dyn FixedRig + 'b>> {
         let basis = match &self.basis {
@@ -1043,19 +1120,24 @@ impl FixedLandmarks<'_> {
 impl FixedRig for FixedLandmarks<'_> {
     fn eval(&self, c: &[f64]) -> Vec<f64> {
         let pts = self.points(c);
-        match &self.proj(c) {
+        self.rig.remove(match &self.proj(c) {
             None => pts,
             Some(p) => p.iter().flat_map(|p| p.uv).collect(),
-        }
+        })
     }
     fn vjp_c(&self, c: &[f64], r: &[f64]) -> Vec<f64> {
-        let r3 = self.rig.pull_back(self.proj(c).as_deref(), r);
+        let r = self.rig.remove(r.to_vec());
+        let r3 = self.rig.pull_back(self.proj(c).as_deref(), &r);
         linalg::matvec_t(&self.basis.jac, &r3)
     }
     fn jvp_c(&self, c: &[f64], dc: &[f64]) -> Vec<f64> {
-        LandmarkRig::push_forward(self.proj(c).as_deref(), linalg::matvec(&self.basis.jac, dc))
+        self.rig.remove(LandmarkRig::push_forward(
+            self.proj(c).as_deref(),
+            linalg::matvec(&self.basis.jac, dc),
+        ))
     }
     fn residual_hessian_c(&self, c: &[f64], r: &[f64]) -> Option<Mat<f64>> {
+        let r = &self.rig.remove(r.to_vec());
         let n = self.basis.jac.ncols();
         let mut h = Mat::<f64>::zeros(n, n);
         if let Some(p) = self.proj(c) {
@@ -1064,10 +1146,10 @@ impl FixedRig for FixedLandmarks<'_> {
         Some(h)
     }
     fn gauss_newton(&self, c: &[f64]) -> Mat<f64> {
-        match self.proj(c) {
-            None => linalg::gram(&self.basis.jac),
-            Some(p) => linalg::gram(&project_rows(&p, &self.basis.jac)),
-        }
+        linalg::gram(&self.rig.remove_rows(match self.proj(c) {
+            None => self.basis.jac.clone(),
+            Some(p) => project_rows(&p, &self.basis.jac),
+        }))
     }
 }
 
@@ -1177,6 +1259,30 @@ mod tests {
         // The posed view's fixed form (the shared basis) agrees with its plain products.
         let rep = check_rig(&posed, &c, &theta, 1e-6, 2, 9);
         assert!(rep.max() < 1e-5, "{rep:?}");
+        // So does the posed view without the pose's directions, whose outputs are blind to
+        // a small change of the pose.
+        let dirs = lr
+            .pose_directions(&c, &theta, basis.as_deref(), &truth)
+            .unwrap();
+        let blind = posed.without(&dirs);
+        let rep = check_rig(&blind, &c, &theta, 1e-6, 2, 9);
+        assert!(rep.max() < 1e-5, "{rep:?}");
+        let nudged = lr.posed(
+            &truth.updated([1e-6, 0.0, -1e-6], [0.0, 1e-6, 0.0]),
+            basis.as_ref(),
+        );
+        let moved = linalg::sub(&nudged.eval(&c, &theta), &target);
+        let seen = linalg::sub(
+            &blind.remove(nudged.eval(&c, &theta)),
+            &blind.eval(&c, &theta),
+        );
+        assert!(linalg::norm(&moved) > 1e-6, "the nudge moves the landmarks");
+        assert!(
+            linalg::norm(&seen) < 1e-4 * linalg::norm(&moved),
+            "{} vs {}",
+            linalg::norm(&seen),
+            linalg::norm(&moved)
+        );
     }
 
     #[test]
