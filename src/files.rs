@@ -5,11 +5,80 @@
 //!
 //! Every reader of the crate opens its files through [`open`], [`read`] or
 //! [`read_to_string`]; paths that come from inside a file go through [`resolve_within`].
+//! JSON is parsed through [`json`], which refuses an object naming a key twice (serde would
+//! keep one of the two values without a word).
 
 use crate::error::{Error, Result};
 use std::fs::File;
 use std::io::Read;
 use std::path::{Component, Path, PathBuf};
+
+/// Parses JSON text into `T` once it has checked that no object in it names a key twice: a
+/// camera with two `"K"`, a rig's metadata with two `"bounds"`, a tracker's answer with two
+/// `"controls"` are errors (naming the key, the line and the column), not one of the values
+/// picked silently.
+pub fn json<T: serde::de::DeserializeOwned>(text: &[u8]) -> serde_json::Result<T> {
+    let mut de = serde_json::Deserializer::from_slice(text);
+    <UniqueKeys as serde::Deserialize>::deserialize(&mut de)?;
+    de.end()?;
+    serde_json::from_slice(text)
+}
+
+/// Any JSON value, checked for keys given twice in one object ([`json`]).
+struct UniqueKeys;
+
+impl<'de> serde::Deserialize<'de> for UniqueKeys {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        d.deserialize_any(UniqueKeys)
+    }
+}
+
+impl<'de> serde::de::Visitor<'de> for UniqueKeys {
+    type Value = UniqueKeys;
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("a JSON value")
+    }
+    fn visit_bool<E>(self, _: bool) -> std::result::Result<Self, E> {
+        Ok(UniqueKeys)
+    }
+    fn visit_i64<E>(self, _: i64) -> std::result::Result<Self, E> {
+        Ok(UniqueKeys)
+    }
+    fn visit_u64<E>(self, _: u64) -> std::result::Result<Self, E> {
+        Ok(UniqueKeys)
+    }
+    fn visit_f64<E>(self, _: f64) -> std::result::Result<Self, E> {
+        Ok(UniqueKeys)
+    }
+    fn visit_str<E>(self, _: &str) -> std::result::Result<Self, E> {
+        Ok(UniqueKeys)
+    }
+    fn visit_unit<E>(self) -> std::result::Result<Self, E> {
+        Ok(UniqueKeys)
+    }
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(
+        self,
+        mut a: A,
+    ) -> std::result::Result<Self, A::Error> {
+        while a.next_element::<UniqueKeys>()?.is_some() {}
+        Ok(UniqueKeys)
+    }
+    fn visit_map<A: serde::de::MapAccess<'de>>(
+        self,
+        mut a: A,
+    ) -> std::result::Result<Self, A::Error> {
+        let mut seen = std::collections::HashSet::new();
+        while let Some(key) = a.next_key::<String>()? {
+            if !seen.insert(key.clone()) {
+                return Err(serde::de::Error::custom(format!(
+                    "the key `{key}` is given twice in one object; expected each key once"
+                )));
+            }
+            a.next_value::<UniqueKeys>()?;
+        }
+        Ok(UniqueKeys)
+    }
+}
 
 /// Opens `path` for reading if it is a regular file (links followed). A device, FIFO, socket
 /// or folder is refused with an error naming the path.
@@ -112,6 +181,32 @@ pub fn resolve_within(owner: &Path, field: &str, base: &Path, rel: &str) -> Resu
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn json_with_a_key_twice_is_refused_at_any_depth() {
+        #[derive(serde::Deserialize, Debug)]
+        struct T {
+            a: Vec<serde_json::Value>,
+        }
+        let ok: T = json(br#"{"a": [1, {"b": 2, "c": [3]}, "x"]}"#).unwrap();
+        assert_eq!(ok.a.len(), 3);
+        for (text, key, line) in [
+            (&br#"{"a": [], "a": [1]}"#[..], "a", 1),
+            (b"{\"a\": [{\"b\": 1,\n \"b\": 2}]}", "b", 2),
+            (br#"{"a": [[{"c": {"d": 1, "d": 1}}]]}"#, "d", 1),
+        ] {
+            let e = json::<T>(text).unwrap_err();
+            assert!(
+                e.to_string().contains(&format!("`{key}` is given twice")),
+                "{e}"
+            );
+            assert_eq!(e.line(), line, "{e}");
+        }
+        // Keys may repeat in different objects, and malformed JSON is still an error.
+        let _: T = json(br#"{"a": [{"b": 1}, {"b": 2}]}"#).unwrap();
+        assert!(json::<T>(br#"{"a": [}"#).is_err());
+        assert!(json::<T>(br#"{"a": []} trailing"#).is_err());
+    }
 
     #[test]
     fn special_files_and_folders_are_refused() {

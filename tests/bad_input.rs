@@ -375,6 +375,10 @@ fn fixtures() -> &'static Fx {
             r#"{"controls": ["jawOpen", "jawOpen"], "frames": [[0.5, 0.5]]}"#,
         );
         fx.write("ctl_truncated.json", r#"{"controls": ["jawOpen"], "fra"#);
+        fx.write(
+            "ctl_key_twice.json",
+            r#"{"controls": ["jawOpen"], "frames": [[0.5]], "frames": [[0.9]]}"#,
+        );
         for (name, fps) in [("ctl_fps_tiny.json", "1e-300"), ("ctl_fps_huge.json", "1e308")] {
             fx.write(
                 name,
@@ -1343,6 +1347,11 @@ fn bad_control_tables() {
             "a huge fps",
             "ctl_fps_huge.json",
             vec!["ctl_fps_huge.json", "\"fps\" is 1e308"],
+        ),
+        (
+            "a key given twice",
+            "ctl_key_twice.json",
+            vec!["ctl_key_twice.json", "`frames` is given twice"],
         ),
     ];
     for (kind, file, needles) in &tables {

@@ -82,7 +82,7 @@ fn landmark_takes_track_and_finetune_end_to_end() {
         "-o",
         &p(d, "cal.rig"),
     ]);
-    ok(&[
+    let said = ok(&[
         "finetune",
         "--rig",
         &p(d, "cal.rig"),
@@ -97,6 +97,8 @@ fn landmark_takes_track_and_finetune_end_to_end() {
         "-o",
         &p(d, "ft.rig"),
     ]);
+    // A landmark tracker's stages are judged on captures they did not train on.
+    assert!(said.contains("kept out of their training"), "{said}");
     let info = ok(&["rig", "info", &p(d, "ft.rig")]);
     assert!(
         info.contains("tracking view") && info.contains("68 landmarks"),
@@ -213,6 +215,14 @@ fn bad_landmark_input_names_the_file_and_the_culprit_and_leaves_nothing() {
     run(
         track(&frames, &lm, Some(&p(d, "flat.json"))),
         &["flat.json", "not invertible"],
+    );
+    // A camera naming `K` twice (which one would be used?).
+    let text = std::fs::read_to_string(&cam).unwrap();
+    let twice = text.replacen('{', r#"{"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "#, 1);
+    std::fs::write(d.join("twice.json"), twice).unwrap();
+    run(
+        track(&frames, &lm, Some(&p(d, "twice.json"))),
+        &["twice.json", "`K` is given twice"],
     );
     // `default` on a rig that records no set.
     run(

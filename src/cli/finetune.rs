@@ -374,6 +374,13 @@ fn print_report(
             "fine-tuned the tracking rig in {secs:.1} s with `{}`",
             a.tracker()
         );
+        if !report.held_out.is_empty() {
+            println!(
+                "the stages are judged on frames of {} captures kept out of their training: {}",
+                report.held_out.len(),
+                report.held_out.join(", ")
+            );
+        }
         if let Some(h) = &report.headroom {
             println!("before the stages: {}", h.describe());
         }

@@ -101,6 +101,15 @@ pub struct FinetuneOptions {
     /// default true): a stage that fits the captures it trains on and tracks everything else
     /// worse is undone.
     pub validate: bool,
+    /// Judge the stages on frames of held-out captures instead ([`validation`]): every
+    /// `hold_out`-th capture that moves the face is kept out of the stages' training (the
+    /// controls only those captures ask for are not trained) and the validation frames are
+    /// made of those captures alone. None: automatic, 4 for a landmark tracker
+    /// ([`RunControl::view`]), off for meshes. A landmark view sees a few dozen points of
+    /// each shape, which θ_T can bend to fit every capture it trains on: frames made of those
+    /// same captures then cannot tell a stage that learnt something from one that memorised
+    /// them. 0 turns it off.
+    pub hold_out: Option<usize>,
     /// Source of ∂v̂/∂θ (`exact`, `exact-inverse`, `broyden`: Broyden estimates along the
     /// steepest-descent direction, s chosen by L_Δ once per stage, or `broyden-random-K`):
     /// None = automatic (exact for exact trackers, steepest-descent Broyden for black boxes,
@@ -145,6 +154,7 @@ impl FinetuneOptions {
             noise: None,
             denoise: true,
             validate: true,
+            hold_out: None,
             dvhat: None,
         }
     }
@@ -189,6 +199,13 @@ impl FinetuneOptions {
                 if w[0] == w[1] { "repeats" } else { "comes after" },
                 w[0]
             )));
+        }
+        if self.hold_out == Some(1) {
+            return bad(
+                "hold_out",
+                1.0,
+                "0 (off) or n ≥ 2 (every n-th capture held out)",
+            );
         }
         if !(self.spurious_threshold.is_finite() && self.spurious_threshold >= 0.0) {
             return bad(
@@ -382,6 +399,8 @@ pub struct FinetuneReport {
     pub c_plus: Vec<(String, Vec<(String, f64)>)>,
     /// What fine-tuning has to correct, measured before the stages ([`Headroom`]).
     pub headroom: Option<Headroom>,
+    /// The captures kept out of training to judge the stages ([`FinetuneOptions::hold_out`]).
+    pub held_out: Vec<String>,
     /// Settings.
     pub options: FinetuneOptions,
 }
@@ -454,6 +473,8 @@ struct Problem<'a> {
     left_out: std::sync::Mutex<std::collections::BTreeSet<usize>>,
     /// Performance-like frames for the stages' acceptance ([`FinetuneOptions::validate`]).
     validation: validation::Validation,
+    /// Per capture: kept out of the stages' training ([`FinetuneOptions::hold_out`]).
+    held_out: Vec<bool>,
 }
 
 /// Which tracker variant and terms a (sub)stage uses.
@@ -865,6 +886,9 @@ impl<'p, 'a> StageObjective<'p, 'a> {
         let Some(res) = res else {
             return Ok(None);
         };
+        if self.p.held_out[k] {
+            return Ok(None);
+        }
         let (loss, dl_dc) = self.control_loss(k, res);
         let grad = self.gradient(k, prep, req, res, &dl_dc, when)?;
         Ok(grad.map(|g| (loss, g)))
@@ -1164,6 +1188,14 @@ pub fn finetune_with(
         .map(|c| c.iter().map(|x| *x != 0.0).collect())
         .collect();
     let dvhat = dvhat_source(tracker, opts)?;
+    let held_out = held_out_captures(&c_plus, opts, ctl.view.is_some());
+    if let Some(k) = held_out.iter().position(|h| *h) {
+        tracing::info!(
+            "fine-tuning: {} of the captures (`{}`, …) kept out of training to judge the stages",
+            held_out.iter().filter(|h| **h).count(),
+            names[k]
+        );
+    }
     let fixed_r = rig.fix_theta(theta_r);
     let frames_r = fixed_r.as_deref().and_then(|f| {
         let targets: Vec<&[f64]> = v_plus.iter().map(|v| v.as_slice()).collect();
@@ -1184,12 +1216,13 @@ pub fn finetune_with(
         names: &names,
         unit: crate::rig::units::param_units(rig, rig.length_scale()),
         left_out: Default::default(),
+        held_out: held_out.clone(),
         validation: if opts.validate {
             let neutral = set
                 .expressions
                 .iter()
                 .position(|e| e.controls.iter().all(|c| *c == 0.0));
-            let mut v = validation::Validation::new(meshes, &c_plus, neutral);
+            let mut v = validation_of(meshes, &c_plus, neutral, &held_out);
             if let Some(view) = ctl.view {
                 v.frames = v.frames.iter().map(|f| view.observe(f)).collect();
             }
@@ -1242,9 +1275,60 @@ pub fn finetune_with(
             interrupted,
             c_plus: c_plus_report,
             headroom,
+            held_out: (names.iter().zip(&held_out))
+                .filter(|(_, h)| **h)
+                .map(|(n, _)| n.clone())
+                .collect(),
             options: opts.clone(),
         },
     ))
+}
+
+/// The validation frames of `frames` (one per capture) with their `c_plus`: of every capture,
+/// or with held-out captures of those alone (and the neutral).
+fn validation_of(
+    frames: &[Vec<f64>],
+    c_plus: &[Vec<f64>],
+    neutral: Option<usize>,
+    held_out: &[bool],
+) -> validation::Validation {
+    if !held_out.iter().any(|h| *h) {
+        return validation::Validation::new(frames, c_plus, neutral);
+    }
+    let judged: Vec<usize> = (0..frames.len())
+        .filter(|&k| held_out[k] || Some(k) == neutral)
+        .collect();
+    let pick =
+        |rows: &[Vec<f64>]| -> Vec<Vec<f64>> { judged.iter().map(|&k| rows[k].clone()).collect() };
+    let n0 = neutral.and_then(|n| judged.iter().position(|&k| k == n));
+    validation::Validation::new(&pick(frames), &pick(c_plus), n0)
+}
+
+/// Per capture, whether it is kept out of training ([`FinetuneOptions::hold_out`]): every
+/// n-th of the captures whose c⁺ moves the face, in set order; none without validation.
+fn held_out_captures(c_plus: &[Vec<f64>], opts: &FinetuneOptions, view: bool) -> Vec<bool> {
+    let every = match (opts.validate, opts.hold_out) {
+        (false, _) => 0,
+        (true, Some(n)) => n,
+        (true, None) => {
+            if view {
+                4
+            } else {
+                0
+            }
+        }
+    };
+    let mut moving = 0;
+    c_plus
+        .iter()
+        .map(|c| {
+            if every == 0 || c.iter().all(|x| *x == 0.0) {
+                return false;
+            }
+            moving += 1;
+            moving % every == 0
+        })
+        .collect()
 }
 
 /// [`Headroom`] at θ_R, on the validation frames (None without them).
@@ -1256,7 +1340,7 @@ fn headroom(p: &Problem, set: &ResolvedSet) -> Result<Option<Headroom>> {
         .expressions
         .iter()
         .position(|e| e.controls.iter().all(|c| *c == 0.0));
-    let own = validation::Validation::new(&p.v_plus, &p.c_plus, neutral);
+    let own = validation_of(&p.v_plus, &p.c_plus, neutral, &p.held_out);
     let prep = prepare_retrying(p.tracker, p.rig, p.theta_r)?;
     let reqs: Vec<TrackRequest> = own.frames.iter().map(|v| TrackRequest::new(v)).collect();
     let names: Vec<String> = (0..reqs.len()).map(|i| format!("rig frame {i}")).collect();
@@ -1414,7 +1498,10 @@ impl<'r, 'a> Stages<'r, 'a> {
             p,
             opts,
             ctl,
-            any_primary: (0..n).map(|j| p.primary.iter().any(|h| h[j])).collect(),
+            // Controls asked for by held-out captures only are not trained.
+            any_primary: (0..n)
+                .map(|j| (p.primary.iter().zip(&p.held_out)).any(|(h, out)| h[j] && !out))
+                .collect(),
             theta: resume.map_or_else(|| p.theta_r.to_vec(), |r| r.theta_t.clone()),
             resumed_stages: completed.clone(),
             completed,
@@ -1633,4 +1720,52 @@ fn worst_spurious(p: &Problem, theta: &[f64], k: usize, stage: u8) -> Result<Vec
     idx.sort_by(|a, b| worst[*b].total_cmp(&worst[*a]).then(a.cmp(b)));
     idx.truncate(k);
     Ok(idx)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every 4th capture that moves the face is held out for a landmark tracker, none for
+    /// meshes unless asked, never the neutral, and never without validation.
+    #[test]
+    fn held_out_captures_are_every_nth_moving_one() {
+        let c_plus: Vec<Vec<f64>> = (0..10)
+            .map(|k| {
+                if k == 0 {
+                    vec![0.0, 0.0]
+                } else {
+                    vec![0.1 * k as f64, 0.0]
+                }
+            })
+            .collect();
+        let opts = FinetuneOptions::default();
+        let picked = |o: &FinetuneOptions, view: bool| -> Vec<usize> {
+            let h = held_out_captures(&c_plus, o, view);
+            (0..h.len()).filter(|&k| h[k]).collect()
+        };
+        assert_eq!(picked(&opts, true), [4, 8]);
+        assert!(picked(&opts, false).is_empty());
+        let every3 = FinetuneOptions {
+            hold_out: Some(3),
+            ..opts.clone()
+        };
+        assert_eq!(picked(&every3, false), [3, 6, 9]);
+        let off = FinetuneOptions {
+            hold_out: Some(0),
+            ..opts.clone()
+        };
+        assert!(picked(&off, true).is_empty());
+        let unvalidated = FinetuneOptions {
+            validate: false,
+            ..opts.clone()
+        };
+        assert!(picked(&unvalidated, true).is_empty());
+        let one = FinetuneOptions {
+            hold_out: Some(1),
+            ..opts
+        };
+        let e = one.validate().unwrap_err().to_string();
+        assert!(e.contains("hold_out"), "{e}");
+    }
 }

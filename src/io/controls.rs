@@ -300,7 +300,7 @@ struct JsonTable {
 }
 
 fn parse_json(path: &Path, bytes: &[u8]) -> Result<ControlTable> {
-    let t: JsonTable = serde_json::from_slice(bytes).map_err(|e| {
+    let t: JsonTable = crate::files::json(bytes).map_err(|e| {
         Error::parse(
             path,
             Some(e.line()),

@@ -433,7 +433,7 @@ fn folder_controls(
     } else if dir.join(CONTROLS_FILE).is_file() {
         let p = dir.join(CONTROLS_FILE);
         let text = crate::files::read_to_string(&p)?;
-        let cf: ControlsFile = serde_json::from_str(&text).map_err(|e| {
+        let cf: ControlsFile = crate::files::json(text.as_bytes()).map_err(|e| {
             Error::parse(
                 &p,
                 Some(e.line()),
@@ -467,7 +467,7 @@ fn folder_controls(
 /// `idx_to_rigid_landmark_idx` as its rigid landmarks), or None without that field.
 fn vertex_indices_landmarks(p: &Path) -> Result<Option<crate::rig::LandmarkSet>> {
     let text = crate::files::read_to_string(p)?;
-    let v: serde_json::Value = serde_json::from_str(&text)
+    let v: serde_json::Value = crate::files::json(text.as_bytes())
         .map_err(|e| Error::parse(p, Some(e.line()), format!("not valid JSON: {e}")))?;
     let ints = |field: &str| -> Result<Option<Vec<u32>>> {
         let Some(a) = v.get(field) else {
@@ -511,7 +511,7 @@ fn vertex_indices_landmarks(p: &Path) -> Result<Option<crate::rig::LandmarkSet>>
 /// The `expressions` array of ICT-FaceKit's `vertex_indices.json`.
 fn vertex_indices_expressions(p: &Path) -> Result<Vec<String>> {
     let text = crate::files::read_to_string(p)?;
-    let v: serde_json::Value = serde_json::from_str(&text)
+    let v: serde_json::Value = crate::files::json(text.as_bytes())
         .map_err(|e| Error::parse(p, Some(e.line()), format!("not valid JSON: {e}")))?;
     let list = v
         .get("expressions")

@@ -25,7 +25,7 @@ fn read_json(path: &Path) -> Result<serde_json::Value> {
         ));
     }
     let text = crate::files::read_to_string(path)?;
-    serde_json::from_str(&text)
+    crate::files::json(text.as_bytes())
         .map_err(|e| Error::parse(path, Some(e.line()), format!("not valid JSON: {e}")))
 }
 

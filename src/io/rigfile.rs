@@ -691,7 +691,7 @@ fn read_header<'b>(path: &Path, bytes: &'b [u8]) -> Result<(SafeTensors<'b>, Hea
         .as_ref()
         .and_then(|m| m.get("facecal"))
         .ok_or_else(|| perr("has no `facecal` metadata; not a facecal rig file".into()))?;
-    let value: serde_json::Value = serde_json::from_str(json)
+    let value: serde_json::Value = crate::files::json(json.as_bytes())
         .map_err(|e| perr(format!("metadata `facecal` is not valid JSON: {e}")))?;
     // Check the format and version before the rest of the schema, so that a newer file
     // gets the "newer version" message rather than a schema complaint.

@@ -320,7 +320,7 @@ impl Report {
         paths.sort();
         for p in paths {
             let text = crate::files::read_to_string(&p)?;
-            let s: Section = serde_json::from_str(&text).map_err(|e| {
+            let s: Section = crate::files::json(text.as_bytes()).map_err(|e| {
                 Error::parse(&p, Some(e.line()), format!("not a report section: {e}"))
             })?;
             out.push(s);

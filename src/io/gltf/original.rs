@@ -91,7 +91,7 @@ pub fn write_into_original(
     let (json_bytes, bin) = split_glb_bytes(src, &bytes)?;
     let is_glb = bytes.starts_with(b"glTF");
     check_kind(src, is_glb, out)?;
-    let mut root: Value = serde_json::from_slice(json_bytes)
+    let mut root: Value = crate::files::json(json_bytes)
         .map_err(|e| perr(format!("not a valid glTF 2.0 file: {e}")))?;
     let route = target_route(asset, &root, control_names)?;
     anim.check(control_names.len())?;

@@ -1541,7 +1541,7 @@ pub fn parse_gltf(
 
 /// The JSON root of a glTF file, checked to be an object of `asset.version` 2.x.
 fn parse_root(cx: &Ctx, json: &[u8]) -> Result<Value> {
-    let root: Value = serde_json::from_slice(json).map_err(|e| {
+    let root: Value = crate::files::json(json).map_err(|e| {
         Error::parse(
             cx.path,
             Some(e.line()),

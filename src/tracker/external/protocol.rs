@@ -132,7 +132,7 @@ pub fn parse_answer(
     line: &str,
 ) -> std::result::Result<std::result::Result<serde_json::Value, String>, String> {
     let short: String = line.chars().take(200).collect();
-    let v: serde_json::Value = serde_json::from_str(line)
+    let v: serde_json::Value = crate::files::json(line.as_bytes())
         .map_err(|e| format!("malformed answer (not JSON: {e}): `{short}`"))?;
     match v.get("ok").and_then(|o| o.as_bool()) {
         Some(true) => Ok(Ok(v)),
