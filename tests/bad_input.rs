@@ -500,6 +500,9 @@ fn fixtures() -> &'static Fx {
             "topo/jawOpen.obj",
             "v 0 0 0\nv 1 0 0\nv 1 1 1\nv 0 1 0\nf 1 2 3\nf 1 3 4\n",
         );
+        // A shape whose file name (so its control's name) holds a newline.
+        fx.write("ctlname/neutral.obj", QUAD);
+        fx.write("ctlname/jaw\nOpen.obj", "v 0 0 0\nv 1 0 0\nv 1 1 1\nv 0 1 0\nf 1 2 3 4\n");
         fx.write("vcount/neutral.obj", QUAD);
         fx.write("vcount/jawOpen.obj", "v 0 0 0\nv 1 0 0\nv 1 1 1\nf 1 2 3\n");
         fx.write("nanobj/neutral.obj", QUAD);
@@ -1134,6 +1137,11 @@ fn bad_geometry() {
         ("wrong vertex count", "vcount", vec!["jawOpen.obj", "3"]),
         ("Inf", "nanobj", vec!["jawOpen.obj", "finite"]),
         ("empty shape", "emptyobj", vec!["jawOpen.obj", "empty"]),
+        (
+            "a control name with a newline",
+            "ctlname",
+            vec!["ctlname", "control character '\\n'"],
+        ),
         ("missing", "no_such_folder", vec!["no_such_folder"]),
         (
             "NaN UV",

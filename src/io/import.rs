@@ -148,6 +148,9 @@ pub fn import_rig(src: &Path, opts: &ImportOptions) -> Result<(BlendshapeRig, Im
             }
         }
     };
+    if let Some(m) = crate::rig::control_name_problem(rig.control_names()) {
+        return Err(Error::parse(src, None, m));
+    }
     if let Some(id) = &opts.identity {
         let m = obj::read_obj(id)?;
         check_same_mesh(id, &m, rig.n_vertices(), rig.topology())?;

@@ -725,6 +725,9 @@ fn read_header<'b>(path: &Path, bytes: &'b [u8]) -> Result<(SafeTensors<'b>, Hea
             FRAMEWORKS.join(", ")
         )));
     }
+    if let Some(m) = crate::rig::control_name_problem(&h.controls) {
+        return Err(perr(format!("field `controls`: {m}")));
+    }
     Ok((st, h))
 }
 
@@ -1287,6 +1290,18 @@ pub(crate) mod tests {
                 with_header(|h| h["columns"][0]["support"] = 7.into()),
                 "supports",
             ),
+            (
+                with_header(|h| h["controls"][0] = "jaw\nOpen".into()),
+                "control character '\\n'",
+            ),
+            (
+                with_header(|h| {
+                    let first = h["controls"][0].clone();
+                    h["controls"][1] = first;
+                }),
+                "is named twice",
+            ),
+            (with_header(|h| h["controls"][0] = " ".into()), "empty name"),
         ];
         for (bytes, needle) in cases {
             let e = RigFile::from_bytes(p, &bytes).unwrap_err().to_string();

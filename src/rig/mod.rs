@@ -170,6 +170,31 @@ impl ParamSubset {
     }
 }
 
+/// What is wrong with a rig's control names, if anything: each must be non-empty, unique and
+/// free of control characters (a newline or tab in a name would break the one-line-per-frame
+/// CSV tables, the printouts and every tool that reads them).
+pub fn control_name_problem(names: &[String]) -> Option<String> {
+    let mut seen = std::collections::HashSet::new();
+    for (j, n) in names.iter().enumerate() {
+        if n.trim().is_empty() {
+            return Some(format!(
+                "control {j} has an empty name; expected a name such as `jawOpen`"
+            ));
+        }
+        if let Some(c) = n.chars().find(|c| c.is_control()) {
+            return Some(format!(
+                "control {j} is named {n:?}, which holds the control character {c:?}; expected a name of printable characters"
+            ));
+        }
+        if !seen.insert(n.as_str()) {
+            return Some(format!(
+                "control `{n}` is named twice (control {j}); control names must be unique"
+            ));
+        }
+    }
+    None
+}
+
 /// A rig's inputs besides c's values: the n control names and bounds, and the P parameters θ
 /// (the rig's own, [`RigExt::params`]). Every framework holds one, so names, bounds and θ are
 /// kept in one place.
