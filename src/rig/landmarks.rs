@@ -607,6 +607,14 @@ impl<'a> LandmarkRig<'a> {
         }
         x
     }
+    /// Q·x for a borrowed x: x itself, uncopied, when nothing is removed (every landmark
+    /// view but a pose-blind one), so the products' hot paths do not copy their cotangents.
+    fn removed<'b>(&self, x: &'b [f64]) -> std::borrow::Cow<'b, [f64]> {
+        match self.removed {
+            None => std::borrow::Cow::Borrowed(x),
+            Some(_) => std::borrow::Cow::Owned(self.remove(x.to_vec())),
+        }
+    }
     /// Q·J for an output-space matrix J (outputs × n).
     fn remove_rows(&self, j: Mat<f64>) -> Mat<f64> {
         match &self.removed {
@@ -876,7 +884,7 @@ impl<'a> LandmarkRig<'a> {
     /// An output cotangent `r` at (c, θ) as the wrapped rig's: Sᵀπᵀr (Sᵀr in 3D).
     fn cotangent_to_mesh(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Vec<f64> {
         let proj = self.proj_at(c, theta);
-        self.to_mesh(&self.pull_back(proj.as_deref(), &self.remove(r.to_vec())))
+        self.to_mesh(&self.pull_back(proj.as_deref(), &self.removed(r)))
     }
     /// A tangent `d` of the wrapped rig's outputs at (c, θ) as one of the landmarks: π S d.
     fn tangent_from_mesh(&self, c: &[f64], theta: &[f64], d: &[f64]) -> Vec<f64> {
@@ -892,7 +900,7 @@ impl<'a> LandmarkRig<'a> {
         y: &[f64],
         r: &[f64],
     ) -> (Vec<f64>, Vec<f64>) {
-        let (lambda, r) = (&self.remove(lambda.to_vec()), &self.remove(r.to_vec()));
+        let (lambda, r) = (&self.removed(lambda), &self.removed(r));
         let proj = self.proj_at(c, theta);
         let mut l3 = self.pull_back(proj.as_deref(), lambda);
         if let Some(p) = &proj {
@@ -965,7 +973,7 @@ impl Rig for LandmarkRig<'_> {
                 c,
                 theta,
                 y,
-                &self.to_mesh(&self.remove(r.to_vec())),
+                &self.to_mesh(&self.removed(r)),
                 subset,
             );
         }
@@ -998,7 +1006,7 @@ impl ResidualCurvature for LandmarkRig<'_> {
     /// Σ_m r_m ∇²_c out_m = Σ_k J_kᵀ(Σ_a r_{k,a}∇²π_a)J_k + the wrapped rig's curvature of
     /// r' = Sᵀπᵀr (J_k: the landmark's rows of ∂R/∂c).
     fn residual_hessian_c(&self, c: &[f64], theta: &[f64], r: &[f64]) -> Mat<f64> {
-        let r = &self.remove(r.to_vec());
+        let r = &self.removed(r);
         let proj = self.proj_at(c, theta);
         let r3 = self.pull_back(proj.as_deref(), r);
         let mut h = self.inner.residual_hessian_c(c, theta, &self.to_mesh(&r3));
@@ -1126,7 +1134,7 @@ impl FixedRig for FixedLandmarks<'_> {
         })
     }
     fn vjp_c(&self, c: &[f64], r: &[f64]) -> Vec<f64> {
-        let r = self.rig.remove(r.to_vec());
+        let r = self.rig.removed(r);
         let r3 = self.rig.pull_back(self.proj(c).as_deref(), &r);
         linalg::matvec_t(&self.basis.jac, &r3)
     }
@@ -1137,7 +1145,7 @@ impl FixedRig for FixedLandmarks<'_> {
         ))
     }
     fn residual_hessian_c(&self, c: &[f64], r: &[f64]) -> Option<Mat<f64>> {
-        let r = &self.rig.remove(r.to_vec());
+        let r = &self.rig.removed(r);
         let n = self.basis.jac.ncols();
         let mut h = Mat::<f64>::zeros(n, n);
         if let Some(p) = self.proj(c) {
